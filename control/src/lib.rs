@@ -1,0 +1,2 @@
+//! Pure control mathematics for nanotrack.
+#![forbid(unsafe_code)]
