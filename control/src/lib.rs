@@ -1,2 +1,30 @@
-//! Pure control mathematics for nanotrack.
+//! Pure control mathematics for nanotrack, the paper's controller and plant:
+//! continuous blocks built from factored sections, discretisation (pole-zero
+//! matching and pre-warped Tustin), biquad cascades with separate state,
+//! state-space realisations (exact ZOH), loop analysis and the peak-filter
+//! design method of Sec. IV.
+//!
+//! Architecture invariant: no I/O, no threads, no iceoryx2, no `unsafe`.
+//! The hot path ([`Cascade::step`]) neither allocates nor returns `Result`.
 #![forbid(unsafe_code)]
+
+pub mod analysis;
+pub mod biquad;
+pub mod blocks;
+pub mod config;
+pub mod controller;
+pub mod discretise;
+pub mod peak_design;
+pub mod plant;
+pub mod section;
+pub mod state_space;
+
+pub use biquad::{Biquad, BiquadState, Cascade, CascadeState};
+pub use blocks::{PeakZeros, PidGains};
+pub use config::{ConfigError, Settings};
+pub use controller::{Block, ControllerDesign, DiscreteController};
+pub use discretise::Method;
+pub use num_complex::Complex64;
+pub use plant::Plant;
+pub use section::Section;
+pub use state_space::StateSpace;

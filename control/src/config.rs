@@ -1,0 +1,680 @@
+//! Settings (serde) for the whole stack, separate from the runtime types
+//! they build. Parsing takes a string: reading the file is the caller's I/O.
+//!
+//! Every value is validated; an error names the field and the reason, and a
+//! refused settings update leaves whatever was active untouched (the caller
+//! only swaps after [`Settings::from_toml_str`] returned `Ok`).
+
+use crate::blocks::{PeakZeros, PidGains, notch, peak_filter};
+use crate::controller::{Block, ControllerDesign, DiscreteController};
+use crate::discretise::Method;
+use crate::plant::{Mode, ModeKind, Plant};
+use serde::{Deserialize, Serialize};
+use std::f64::consts::TAU;
+
+/// Why a config was refused.
+#[derive(Clone, Debug, PartialEq)]
+pub enum ConfigError {
+    /// Not valid TOML, an unknown or a missing key, or a wrong type; the
+    /// message is the parser's and names the key and line.
+    Parse(String),
+    /// A value outside its domain.
+    Invalid {
+        /// Dotted path of the field, e.g. `tracking.notches[1].zeta`.
+        field: String,
+        /// What is wrong, with the offending value.
+        reason: String,
+    },
+}
+
+impl std::fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Parse(message) => write!(f, "invalid config: {}", message.trim_end()),
+            Self::Invalid { field, reason } => write!(f, "invalid config: `{field}`: {reason}"),
+        }
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+/// `[sampling]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SamplingSettings {
+    /// f_s (Hz).
+    pub fs_hz: f64,
+    /// `pole-zero-matching` (the paper) or `tustin-prewarp`.
+    pub discretisation: Method,
+}
+
+/// How Table I's negative ω_{s,2} is read.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ModeSign {
+    /// Keep the printed sign (a right-half-plane zero pair).
+    Literal,
+    /// Use |ω| (a left-half-plane pair of the same magnitude).
+    Abs,
+}
+
+/// One row of Table I.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModeSettings {
+    /// ζ_i.
+    pub zeta: f64,
+    /// ω_{s,i}/2π in Hz, signed as printed.
+    pub freq_hz: f64,
+    /// p_i: +1 pole pair, −1 zero pair.
+    pub p: i32,
+}
+
+/// `[plant]`: eq. (1)-(2), Table I.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlantSettings {
+    /// G_p in µm/(A s²).
+    pub gain_um_per_a_s2: f64,
+    /// T_s of eq. (1), s.
+    pub delay_s: f64,
+    /// Reading of Table I's signed frequency.
+    pub mode_sign: ModeSign,
+    /// Table I.
+    pub modes: Vec<ModeSettings>,
+    /// ω_j/2π of the sensor's and the amplifier's low-passes (Hz).
+    pub low_pass_hz: Vec<f64>,
+    /// m_p (kg).
+    pub mover_mass_kg: f64,
+    /// K_m (N/A).
+    pub motor_constant_n_per_a: f64,
+    /// Flexure suspension mode (Hz); far below every crossover, not in P(s).
+    pub suspension_hz: f64,
+}
+
+/// A PID designed by eq. (4)-(7).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DesignedPidSettings {
+    /// ω_c/2π (Hz).
+    pub crossover_hz: f64,
+}
+
+/// `[pid_design]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PidDesignSettings {
+    /// γ of eq. (4)-(7).
+    pub gamma: f64,
+}
+
+/// Explicit PID gains.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PidGainSettings {
+    /// K_p (A/µm).
+    pub kp: f64,
+    /// K_i (A/(µm s)).
+    pub ki: f64,
+    /// K_d (A s/µm).
+    pub kd: f64,
+    /// K_t (s).
+    pub kt: f64,
+}
+
+/// A notch of eq. (10), Table II.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NotchSettings {
+    /// ω_n/2π (Hz).
+    pub freq_hz: f64,
+    /// ζ_n, the width.
+    pub zeta: f64,
+    /// η_n, the depth.
+    pub eta: f64,
+}
+
+/// A peak filter of eq. (11), Table III.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PeakSettings {
+    /// ω_p/2π (Hz).
+    pub freq_hz: f64,
+    /// d_p, the height.
+    pub d_p: f64,
+    /// ζ_p, the width.
+    pub zeta_p: f64,
+    /// Zero location.
+    pub zeros: PeakZeros,
+}
+
+/// `[tracking]`: C_m (PID + notches) and C_mp (C_m + peak filters).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrackingSettings {
+    /// The PID gains of C_m.
+    pub pid: PidGainSettings,
+    /// Notches of C_m, Table II.
+    pub notches: Vec<NotchSettings>,
+    /// Peak filters added for C_mp, Table III.
+    pub peak_filters: Vec<PeakSettings>,
+}
+
+/// `[peak_design]`: the rules of Sec. IV-B.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PeakDesignSettings {
+    /// LHP zeros up to this multiple of the crossover frequency ("below or
+    /// slightly above ω_c"), RHP zeros above it.
+    pub lhp_up_to_crossover_ratio: f64,
+    /// A design whose modulus margin falls below this is refused.
+    pub min_modulus_margin: f64,
+}
+
+/// `[sensor]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorSettings {
+    /// Full measuring range (µm), centred on the working point.
+    pub range_um: f64,
+    /// Quantisation step (µm).
+    pub resolution_um: f64,
+    /// White sensor noise, rms (µm).
+    pub noise_rms_um: f64,
+}
+
+/// A shaped-noise disturbance component.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FloorSettings {
+    /// rms of the component at the plant output (µm).
+    pub rms_um: f64,
+    /// First-order high-pass corner (Hz).
+    pub high_pass_hz: f64,
+    /// Second-order low-pass corner (Hz).
+    pub low_pass_hz: f64,
+    /// Its damping ratio.
+    pub low_pass_zeta: f64,
+}
+
+/// Broadband 100 Hz – 1 kHz component.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BroadbandSettings {
+    /// rms (µm).
+    pub rms_um: f64,
+    /// 2nd-order Butterworth high-pass corner (Hz).
+    pub high_pass_hz: f64,
+    /// 2nd-order Butterworth low-pass corner (Hz).
+    pub low_pass_hz: f64,
+}
+
+/// A robot harmonic line (servo on only).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LineSettings {
+    /// Frequency (Hz).
+    pub freq_hz: f64,
+    /// rms of the sinusoid (µm).
+    pub rms_um: f64,
+}
+
+/// `[disturbance]`: the notes' model, d at the plant output.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DisturbanceSettings {
+    /// Seed of every random component.
+    pub seed: u64,
+    /// Floor vibration.
+    pub floor: FloorSettings,
+    /// Broadband vibration.
+    pub broadband: BroadbandSettings,
+    /// Robot lines.
+    pub robot_lines: Vec<LineSettings>,
+}
+
+/// `[actuator]`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActuatorSettings {
+    /// |i_a| limit (A); the controller saturates here with anti-windup.
+    pub current_limit_a: f64,
+}
+
+/// The whole configuration (`config/paper.toml`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Settings {
+    /// `[sampling]`.
+    pub sampling: SamplingSettings,
+    /// `[plant]`.
+    pub plant: PlantSettings,
+    /// `[pid_design]`.
+    pub pid_design: PidDesignSettings,
+    /// C_60.
+    pub identification: DesignedPidSettings,
+    /// C_30.
+    pub vibration_analysis: DesignedPidSettings,
+    /// C_m and C_mp.
+    pub tracking: TrackingSettings,
+    /// `[peak_design]`.
+    pub peak_design: PeakDesignSettings,
+    /// `[sensor]`.
+    pub sensor: SensorSettings,
+    /// `[disturbance]`.
+    pub disturbance: DisturbanceSettings,
+    /// `[actuator]`.
+    pub actuator: ActuatorSettings,
+}
+
+/// The paper's configuration, compiled in so that tests and tools always
+/// have the reference set (the file `config/paper.toml` is the same text).
+pub const PAPER_TOML: &str = include_str!("../../config/paper.toml");
+
+struct Check<'a> {
+    errors: &'a mut Option<ConfigError>,
+}
+
+impl Check<'_> {
+    fn fail(&mut self, field: &str, reason: String) {
+        if self.errors.is_none() {
+            *self.errors = Some(ConfigError::Invalid {
+                field: field.to_owned(),
+                reason,
+            });
+        }
+    }
+    fn finite(&mut self, field: &str, v: f64) -> bool {
+        if v.is_finite() {
+            true
+        } else {
+            self.fail(field, format!("must be a finite number (got {v})"));
+            false
+        }
+    }
+    fn positive(&mut self, field: &str, v: f64) {
+        if self.finite(field, v) && v <= 0.0 {
+            self.fail(field, format!("must be > 0 (got {v})"));
+        }
+    }
+    fn non_negative(&mut self, field: &str, v: f64) {
+        if self.finite(field, v) && v < 0.0 {
+            self.fail(field, format!("must be >= 0 (got {v})"));
+        }
+    }
+    fn frequency(&mut self, field: &str, v: f64, nyquist: f64) {
+        if !self.finite(field, v) {
+            return;
+        }
+        if v <= 0.0 {
+            self.fail(field, format!("frequency must be > 0 Hz (got {v})"));
+        } else if v >= nyquist {
+            self.fail(
+                field,
+                format!(
+                    "{v} Hz is at or above the Nyquist frequency {nyquist} Hz of the sample rate"
+                ),
+            );
+        }
+    }
+    fn zeta(&mut self, field: &str, v: f64) {
+        if self.finite(field, v) && v <= 0.0 {
+            self.fail(field, format!("damping ratio must be > 0 (got {v})"));
+        }
+    }
+}
+
+impl Settings {
+    /// Parses and validates. Unknown and missing keys are refused by the
+    /// parser; values by [`Settings::validate`].
+    pub fn from_toml_str(text: &str) -> Result<Self, ConfigError> {
+        let settings: Self = toml::from_str(text).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        settings.validate()?;
+        Ok(settings)
+    }
+
+    /// The paper's configuration.
+    pub fn paper() -> Self {
+        Self::from_toml_str(PAPER_TOML).expect("config/paper.toml is valid")
+    }
+
+    /// Checks every value; the first problem is returned.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let mut first = None;
+        let mut c = Check { errors: &mut first };
+        c.positive("sampling.fs_hz", self.sampling.fs_hz);
+        let nyquist = if self.sampling.fs_hz.is_finite() && self.sampling.fs_hz > 0.0 {
+            self.sampling.fs_hz / 2.0
+        } else {
+            f64::INFINITY
+        };
+        let p = &self.plant;
+        c.positive("plant.gain_um_per_a_s2", p.gain_um_per_a_s2);
+        c.non_negative("plant.delay_s", p.delay_s);
+        for (i, m) in p.modes.iter().enumerate() {
+            c.zeta(&format!("plant.modes[{i}].zeta"), m.zeta);
+            let field = format!("plant.modes[{i}].freq_hz");
+            // The sign of a mode frequency carries meaning (Table I); its
+            // magnitude must still be a valid frequency.
+            if c.finite(&field, m.freq_hz) {
+                c.frequency(&field, m.freq_hz.abs(), f64::INFINITY);
+            }
+            if m.p != 1 && m.p != -1 {
+                c.fail(
+                    &format!("plant.modes[{i}].p"),
+                    format!("must be +1 (pole pair) or -1 (zero pair) (got {})", m.p),
+                );
+            }
+        }
+        for (i, &f) in p.low_pass_hz.iter().enumerate() {
+            c.frequency(&format!("plant.low_pass_hz[{i}]"), f, f64::INFINITY);
+        }
+        c.positive("plant.mover_mass_kg", p.mover_mass_kg);
+        c.positive("plant.motor_constant_n_per_a", p.motor_constant_n_per_a);
+        c.frequency("plant.suspension_hz", p.suspension_hz, f64::INFINITY);
+        c.positive("pid_design.gamma", self.pid_design.gamma);
+        c.frequency(
+            "identification.crossover_hz",
+            self.identification.crossover_hz,
+            nyquist,
+        );
+        c.frequency(
+            "vibration_analysis.crossover_hz",
+            self.vibration_analysis.crossover_hz,
+            nyquist,
+        );
+        let g = &self.tracking.pid;
+        c.non_negative("tracking.pid.kp", g.kp);
+        c.non_negative("tracking.pid.ki", g.ki);
+        c.non_negative("tracking.pid.kd", g.kd);
+        c.positive("tracking.pid.kt", g.kt);
+        for (i, n) in self.tracking.notches.iter().enumerate() {
+            c.frequency(
+                &format!("tracking.notches[{i}].freq_hz"),
+                n.freq_hz,
+                nyquist,
+            );
+            c.zeta(&format!("tracking.notches[{i}].zeta"), n.zeta);
+            let field = format!("tracking.notches[{i}].eta");
+            if c.finite(&field, n.eta) && !(0.0..1.0).contains(&n.eta) {
+                c.fail(
+                    &field,
+                    format!("notch depth must be in [0, 1) (got {})", n.eta),
+                );
+            }
+        }
+        for (i, pk) in self.tracking.peak_filters.iter().enumerate() {
+            c.frequency(
+                &format!("tracking.peak_filters[{i}].freq_hz"),
+                pk.freq_hz,
+                nyquist,
+            );
+            c.zeta(&format!("tracking.peak_filters[{i}].zeta_p"), pk.zeta_p);
+            let field = format!("tracking.peak_filters[{i}].d_p");
+            if c.finite(&field, pk.d_p) && pk.d_p <= 1.0 {
+                c.fail(&field, format!("peak height must be > 1 (got {})", pk.d_p));
+            }
+        }
+        c.positive(
+            "peak_design.lhp_up_to_crossover_ratio",
+            self.peak_design.lhp_up_to_crossover_ratio,
+        );
+        c.positive(
+            "peak_design.min_modulus_margin",
+            self.peak_design.min_modulus_margin,
+        );
+        c.positive("sensor.range_um", self.sensor.range_um);
+        c.positive("sensor.resolution_um", self.sensor.resolution_um);
+        c.non_negative("sensor.noise_rms_um", self.sensor.noise_rms_um);
+        let d = &self.disturbance;
+        c.non_negative("disturbance.floor.rms_um", d.floor.rms_um);
+        c.frequency(
+            "disturbance.floor.high_pass_hz",
+            d.floor.high_pass_hz,
+            nyquist,
+        );
+        c.frequency(
+            "disturbance.floor.low_pass_hz",
+            d.floor.low_pass_hz,
+            nyquist,
+        );
+        c.zeta("disturbance.floor.low_pass_zeta", d.floor.low_pass_zeta);
+        c.non_negative("disturbance.broadband.rms_um", d.broadband.rms_um);
+        c.frequency(
+            "disturbance.broadband.high_pass_hz",
+            d.broadband.high_pass_hz,
+            nyquist,
+        );
+        c.frequency(
+            "disturbance.broadband.low_pass_hz",
+            d.broadband.low_pass_hz,
+            nyquist,
+        );
+        for (i, l) in d.robot_lines.iter().enumerate() {
+            c.frequency(
+                &format!("disturbance.robot_lines[{i}].freq_hz"),
+                l.freq_hz,
+                nyquist,
+            );
+            c.non_negative(&format!("disturbance.robot_lines[{i}].rms_um"), l.rms_um);
+        }
+        c.positive("actuator.current_limit_a", self.actuator.current_limit_a);
+        match first {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    /// T = 1/f_s.
+    pub fn sample_period_s(&self) -> f64 {
+        1.0 / self.sampling.fs_hz
+    }
+
+    /// m̃ = m_p/K_m per µm (A s²/µm), the mass line of eq. (4)-(7).
+    pub fn m_tilde(&self) -> f64 {
+        self.plant.mover_mass_kg / self.plant.motor_constant_n_per_a * 1e-6
+    }
+
+    /// P(s) from `[plant]`.
+    pub fn plant(&self) -> Plant {
+        let p = &self.plant;
+        Plant {
+            gain: p.gain_um_per_a_s2,
+            modes: p
+                .modes
+                .iter()
+                .map(|m| {
+                    let f = match p.mode_sign {
+                        ModeSign::Literal => m.freq_hz,
+                        ModeSign::Abs => m.freq_hz.abs(),
+                    };
+                    Mode {
+                        zeta: m.zeta,
+                        w_rad_s: TAU * f,
+                        kind: if m.p > 0 {
+                            ModeKind::Pole
+                        } else {
+                            ModeKind::Zero
+                        },
+                    }
+                })
+                .collect(),
+            low_pass_hz: p.low_pass_hz.clone(),
+            delay_s: p.delay_s,
+        }
+    }
+
+    fn designed_pid(&self, name: &str, crossover_hz: f64) -> ControllerDesign {
+        let gains = PidGains::from_crossover(self.m_tilde(), crossover_hz, self.pid_design.gamma);
+        ControllerDesign {
+            name: name.to_owned(),
+            blocks: vec![Block {
+                name: "pid".into(),
+                section: gains.section(),
+            }],
+        }
+    }
+
+    /// The tracking PID gains as printed (with the notes' K_i).
+    pub fn tracking_gains(&self) -> PidGains {
+        let g = &self.tracking.pid;
+        PidGains {
+            kp: g.kp,
+            ki: g.ki,
+            kd: g.kd,
+            kt: g.kt,
+        }
+    }
+
+    /// C_60, C_30, C_m and C_mp.
+    pub fn controller_designs(&self) -> ControllerSet<ControllerDesign> {
+        let mut blocks = vec![Block {
+            name: "pid".into(),
+            section: self.tracking_gains().section(),
+        }];
+        blocks.extend(
+            self.tracking
+                .notches
+                .iter()
+                .enumerate()
+                .map(|(i, n)| Block {
+                    name: format!("notch{}", i + 1),
+                    section: notch(n.freq_hz, n.zeta, n.eta),
+                }),
+        );
+        let c_m = ControllerDesign {
+            name: "C_m".into(),
+            blocks,
+        };
+        let c_mp = c_m.with_blocks(
+            "C_mp",
+            self.tracking
+                .peak_filters
+                .iter()
+                .enumerate()
+                .map(|(i, p)| Block {
+                    name: format!("peak{}", i + 1),
+                    section: peak_filter(p.freq_hz, p.zeta_p, p.d_p, p.zeros),
+                }),
+        );
+        ControllerSet {
+            c_30: self.designed_pid("C_30", self.vibration_analysis.crossover_hz),
+            c_60: self.designed_pid("C_60", self.identification.crossover_hz),
+            c_m,
+            c_mp,
+        }
+    }
+
+    /// The four controllers discretised with the configured method.
+    pub fn discrete_controllers(
+        &self,
+    ) -> Result<ControllerSet<DiscreteController>, crate::controller::BlockError> {
+        let t = self.sample_period_s();
+        let m = self.sampling.discretisation;
+        let d = self.controller_designs();
+        Ok(ControllerSet {
+            c_30: d.c_30.discretise(t, m)?,
+            c_60: d.c_60.discretise(t, m)?,
+            c_m: d.c_m.discretise(t, m)?,
+            c_mp: d.c_mp.discretise(t, m)?,
+        })
+    }
+}
+
+/// The paper's four controllers.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ControllerSet<T> {
+    /// Vibration analysis, eq. (4)-(7) at 30 Hz.
+    pub c_30: T,
+    /// Identification, eq. (4)-(7) at 60 Hz.
+    pub c_60: T,
+    /// Tracking: PID + notches, eq. (10).
+    pub c_m: T,
+    /// Tracking with peak filters, eq. (15).
+    pub c_mp: T,
+}
+
+impl<T> ControllerSet<T> {
+    /// `(name, item)` in report order.
+    pub fn iter(&self) -> impl Iterator<Item = (&'static str, &T)> {
+        [
+            ("C_30", &self.c_30),
+            ("C_60", &self.c_60),
+            ("C_m", &self.c_m),
+            ("C_mp", &self.c_mp),
+        ]
+        .into_iter()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn with(replace: &str, by: &str) -> Result<Settings, ConfigError> {
+        assert!(PAPER_TOML.contains(replace), "{replace}");
+        Settings::from_toml_str(&PAPER_TOML.replacen(replace, by, 1))
+    }
+
+    fn invalid_field(r: Result<Settings, ConfigError>) -> String {
+        match r {
+            Err(ConfigError::Invalid { field, .. }) => field,
+            other => panic!("expected an invalid field, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn the_paper_config_loads() {
+        let s = Settings::paper();
+        assert_eq!(s.sampling.fs_hz, 20_000.0);
+        assert_eq!(s.tracking.notches.len(), 2);
+        assert_eq!(s.tracking.peak_filters.len(), 2);
+        assert!((s.m_tilde() - 3.4677e-6).abs() < 1e-9);
+    }
+
+    #[test]
+    fn bad_values_name_their_field() {
+        assert_eq!(
+            invalid_field(with("zeta = 0.2", "zeta = -0.2")),
+            "tracking.notches[0].zeta"
+        );
+        assert_eq!(
+            invalid_field(with("fs_hz = 20000.0", "fs_hz = nan")),
+            "sampling.fs_hz"
+        );
+        assert_eq!(
+            invalid_field(with("d_p = 10.0", "d_p = 1.0")),
+            "tracking.peak_filters[0].d_p"
+        );
+        assert_eq!(
+            invalid_field(with("freq_hz = 5000.0", "freq_hz = 10500.0")),
+            "tracking.notches[1].freq_hz"
+        );
+        assert_eq!(
+            invalid_field(with("freq_hz = 100.0", "freq_hz = -100.0")),
+            "tracking.peak_filters[0].freq_hz"
+        );
+        assert_eq!(
+            invalid_field(with("current_limit_a = 2.0", "current_limit_a = inf")),
+            "actuator.current_limit_a"
+        );
+    }
+
+    #[test]
+    fn unknown_and_missing_keys_are_refused() {
+        let unknown = with("[sampling]", "[sampling]\nfs_khz = 20.0");
+        match unknown {
+            Err(ConfigError::Parse(m)) => assert!(m.contains("fs_khz"), "{m}"),
+            other => panic!("{other:?}"),
+        }
+        let missing = Settings::from_toml_str(&PAPER_TOML.replacen("gamma = 3.0", "", 1));
+        match missing {
+            Err(ConfigError::Parse(m)) => assert!(m.contains("gamma"), "{m}"),
+            other => panic!("{other:?}"),
+        }
+        assert!(matches!(
+            Settings::from_toml_str("this is = = not toml"),
+            Err(ConfigError::Parse(_))
+        ));
+    }
+}

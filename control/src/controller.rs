@@ -1,0 +1,122 @@
+//! Controller designs (continuous, named blocks) and their discrete
+//! realisations (a biquad cascade).
+
+use crate::biquad::Cascade;
+use crate::discretise::{DiscretiseError, Method, discretise};
+use crate::section::Section;
+use num_complex::Complex64;
+
+/// One named block of a controller (`pid`, `notch1`, `peak2`, ...).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Block {
+    /// Name used in reports and JSON.
+    pub name: String,
+    /// The continuous transfer function.
+    pub section: Section,
+}
+
+/// A continuous controller: blocks in cascade order, e.g.
+/// C_mp = C_pid · N₁ · N₂ · C_pf,1 · C_pf,2 (eq. (15)).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ControllerDesign {
+    /// `C_30`, `C_60`, `C_m`, `C_mp`, ...
+    pub name: String,
+    /// Blocks in signal order.
+    pub blocks: Vec<Block>,
+}
+
+/// A block that failed to discretise, and why.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BlockError {
+    /// Controller name.
+    pub controller: String,
+    /// Block name.
+    pub block: String,
+    /// The reason.
+    pub error: DiscretiseError,
+}
+
+impl std::fmt::Display for BlockError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} block `{}` cannot be discretised: {}",
+            self.controller, self.block, self.error
+        )
+    }
+}
+
+impl std::error::Error for BlockError {}
+
+impl ControllerDesign {
+    /// C(jω) at `f_hz`.
+    pub fn response(&self, f_hz: f64) -> Complex64 {
+        self.blocks
+            .iter()
+            .map(|b| b.section.response(f_hz))
+            .product()
+    }
+
+    /// This design followed by more blocks (e.g. C_m plus peak filters).
+    pub fn with_blocks(&self, name: &str, extra: impl IntoIterator<Item = Block>) -> Self {
+        let mut blocks = self.blocks.clone();
+        blocks.extend(extra);
+        Self {
+            name: name.to_owned(),
+            blocks,
+        }
+    }
+
+    /// The continuous sections in order.
+    pub fn sections(&self) -> Vec<Section> {
+        self.blocks.iter().map(|b| b.section).collect()
+    }
+
+    /// Discretises each block (allocates; build time only).
+    pub fn discretise(
+        &self,
+        sample_period_s: f64,
+        method: Method,
+    ) -> Result<DiscreteController, BlockError> {
+        let sections = self
+            .blocks
+            .iter()
+            .map(|b| {
+                discretise(&b.section, sample_period_s, method).map_err(|error| BlockError {
+                    controller: self.name.clone(),
+                    block: b.name.clone(),
+                    error,
+                })
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(DiscreteController {
+            name: self.name.clone(),
+            block_names: self.blocks.iter().map(|b| b.name.clone()).collect(),
+            cascade: Cascade::new(sections),
+            sample_period_s,
+            method,
+        })
+    }
+}
+
+/// A controller ready to run: the discrete cascade and its provenance.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DiscreteController {
+    /// Controller name.
+    pub name: String,
+    /// Block names, one per cascade section.
+    pub block_names: Vec<String>,
+    /// The biquads.
+    pub cascade: Cascade,
+    /// T = 1/f_s.
+    pub sample_period_s: f64,
+    /// How it was discretised.
+    pub method: Method,
+}
+
+impl DiscreteController {
+    /// C(e^{jωT}) at `f_hz`.
+    pub fn response(&self, f_hz: f64) -> Complex64 {
+        self.cascade.response(f_hz, self.sample_period_s)
+    }
+}
