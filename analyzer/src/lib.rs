@@ -1,0 +1,4 @@
+//! The nanotrack analyzer: the design report of the paper's controllers,
+//! and (with the live process set) spectra and frequency responses.
+
+pub mod design;
