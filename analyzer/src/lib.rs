@@ -2,3 +2,5 @@
 //! and (with the live process set) spectra and frequency responses.
 
 pub mod design;
+pub mod figures;
+pub mod plot;

@@ -99,7 +99,13 @@ fn run(cli: Cli) -> Result<ExitCode, String> {
             };
             print_stdout(&text);
             if let Some(dir) = plots {
-                let _ = dir;
+                let written = analyzer::figures::write_design_figures(&settings, &dir)
+                    .map_err(|e| format!("--plots {}: {e}", dir.display()))?;
+                eprintln!(
+                    "analyzer: wrote {} figure files to {}",
+                    written.len(),
+                    dir.display()
+                );
             }
             let peaks_refused = report.peak_design.as_ref().is_some_and(|p| !p.accepted);
             if !report.unstable.is_empty() {

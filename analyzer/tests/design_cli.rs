@@ -221,3 +221,43 @@ fn peak_design_picks_lhp_zeros_below_the_crossover_and_refuses_what_fails() {
         "{text}"
     );
 }
+
+#[test]
+fn plots_are_written_as_svg_and_png() {
+    let dir = std::env::temp_dir().join(format!("nanotrack-plots-{}", std::process::id()));
+    let out = analyzer()
+        .args(["design", "--plots"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for stem in [
+        "fig4_plant",
+        "fig6a_peak_filter_lhp",
+        "fig6b_peak_filter_rhp",
+        "fig7_nyquist",
+        "fig8_delta_s",
+        "fig9_controllers",
+        "fig10a_sensitivity",
+    ] {
+        for ext in ["svg", "png"] {
+            let path = dir.join(format!("{stem}.{ext}"));
+            let len = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
+            assert!(
+                len > 10_000,
+                "{} is missing or too small ({len} bytes)",
+                path.display()
+            );
+        }
+        let svg = std::fs::read_to_string(dir.join(format!("{stem}.svg"))).unwrap();
+        assert!(
+            svg.contains("Frequency (Hz)") || svg.contains("Real axis"),
+            "{stem}: no axis label"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
