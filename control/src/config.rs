@@ -655,7 +655,7 @@ mod tests {
             "tracking.peak_filters[0].freq_hz"
         );
         assert_eq!(
-            invalid_field(with("current_limit_a = 2.0", "current_limit_a = inf")),
+            invalid_field(with("current_limit_a = 5.0", "current_limit_a = inf")),
             "actuator.current_limit_a"
         );
     }

@@ -14,8 +14,12 @@ pub mod blocks;
 pub mod config;
 pub mod controller;
 pub mod discretise;
+pub mod disturbance;
+pub mod excitation;
+pub mod loop_controller;
 pub mod peak_design;
 pub mod plant;
+pub mod plant_sim;
 pub mod section;
 pub mod state_space;
 

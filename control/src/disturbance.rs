@@ -1,0 +1,529 @@
+//! The notes' disturbance model (`shared/reference/paper-notes.md`,
+//! "Disturbance model for the plant simulator"), seeded and allocation-free
+//! per sample.
+//!
+//! Every disturbance enters as an equivalent displacement `d` at the plant
+//! output (`z = P u + d`), and the sensor adds white noise `n`
+//! (`y = z + n`). Units: µm.
+//!
+//! | component | shape |
+//! |---|---|
+//! | floor | white → first-order HP (1 Hz) → second-order LP (30 Hz, ζ 0.4) |
+//! | broadband | white → 2nd-order Butterworth HP (100 Hz) → 2nd-order Butterworth LP (1 kHz) |
+//! | robot lines | `A sin(2π f t + φ)`, `A = √2 · rms`, random φ; servo on only |
+//! | sensor noise | white Gaussian |
+//!
+//! The shaping filters are discretised to biquads at the sample rate by
+//! pole-zero matching (the paper's method; the shapes are a model of the
+//! floor, not a controller, so the controllers' configured method does not
+//! change them) and scaled *analytically*: the stationary output variance of
+//! the discrete filter for unit-variance white input is the solution of its
+//! discrete Lyapunov equation `P = A P Aᵀ + B Bᵀ`, `σ² = C P Cᵀ + D²`
+//! ([`white_noise_variance`]), computed once at build time. Each filter
+//! starts in a state drawn from its stationary distribution `N(0, P)`, so the
+//! record has no start-up transient.
+//!
+//! Each random component draws from its own ChaCha8 stream of the one seed
+//! ([`component_rng`] with the `STREAM_*` numbers), and every component draws
+//! on every sample whatever its rms or the servo switch: enabling, scaling or
+//! switching one component never changes the samples of another.
+
+use crate::biquad::{Biquad, BiquadState};
+use crate::blocks::{high_pass, second_order_high_pass, second_order_low_pass};
+use crate::config::{ConfigError, SensorSettings, Settings};
+use crate::discretise::{DiscretiseError, Method, discretise};
+use crate::section::Section;
+use crate::state_space::StateSpace;
+use nalgebra::DMatrix;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use std::f64::consts::{FRAC_1_SQRT_2, SQRT_2, TAU};
+
+/// ChaCha stream of the floor vibration.
+pub const STREAM_FLOOR: u64 = 1;
+/// ChaCha stream of the broadband vibration.
+pub const STREAM_BROADBAND: u64 = 2;
+/// ChaCha stream of the robot lines' phases.
+pub const STREAM_LINES: u64 = 3;
+/// ChaCha stream of the sensor noise.
+pub const STREAM_SENSOR: u64 = 4;
+
+/// The generator of one component: ChaCha8 keyed by `seed` (expanded by
+/// `seed_from_u64`) on stream `stream`. Streams of one key are independent.
+pub fn component_rng(seed: u64, stream: u64) -> ChaCha8Rng {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    rng.set_stream(stream);
+    rng
+}
+
+/// Why a disturbance model (or a shaped noise) cannot be built.
+#[derive(Clone, Debug, PartialEq)]
+pub enum DisturbanceError {
+    /// The settings are invalid.
+    Config(ConfigError),
+    /// A shaping filter cannot be built.
+    Filter {
+        /// `floor`, `broadband`, ...
+        component: String,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+impl std::fmt::Display for DisturbanceError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Config(e) => e.fmt(f),
+            Self::Filter { component, reason } => {
+                write!(f, "disturbance component `{component}`: {reason}")
+            }
+        }
+    }
+}
+
+impl std::error::Error for DisturbanceError {}
+
+impl From<ConfigError> for DisturbanceError {
+    fn from(e: ConfigError) -> Self {
+        Self::Config(e)
+    }
+}
+
+fn filter_error(component: &str, reason: impl std::fmt::Display) -> DisturbanceError {
+    DisturbanceError::Filter {
+        component: component.to_owned(),
+        reason: reason.to_string(),
+    }
+}
+
+/// Continuous shaping sections to biquads by pole-zero matching.
+pub fn discretise_shape(
+    sections: &[Section],
+    sample_period_s: f64,
+) -> Result<Vec<Biquad>, DiscretiseError> {
+    sections
+        .iter()
+        .map(|s| discretise(s, sample_period_s, Method::PoleZeroMatching))
+        .collect()
+}
+
+/// The realisation whose state is exactly the cascade's transposed-DF-II
+/// registers `[s₀[0], s₀[1], s₁[0], s₁[1], ...]` (see
+/// [`StateSpace::from_biquad`]).
+fn realisation(sections: &[Biquad]) -> StateSpace {
+    sections
+        .iter()
+        .map(StateSpace::from_biquad)
+        .fold(StateSpace::gain(1.0), |acc, s| acc.series(&s))
+}
+
+fn is_stable(sections: &[Biquad]) -> bool {
+    sections
+        .iter()
+        .all(|q| q.is_finite() && q.poles().iter().all(|p| p.norm() < 1.0 - 1e-12))
+}
+
+/// The stationary state covariance `P = A P Aᵀ + B Bᵀ` of a cascade driven
+/// by unit-variance white noise, in the register order of
+/// [`StateSpace::from_biquad`] chained in series. Solved exactly (to
+/// rounding) as `(I − A ⊗ A) vec P = vec(B Bᵀ)`. `None` if a section is
+/// unstable or not finite. Allocates: build time only.
+pub fn stationary_covariance(sections: &[Biquad]) -> Option<DMatrix<f64>> {
+    if !is_stable(sections) {
+        return None;
+    }
+    let ss = realisation(sections);
+    let n = ss.order();
+    if n == 0 {
+        return Some(DMatrix::zeros(0, 0));
+    }
+    let m = DMatrix::<f64>::identity(n * n, n * n) - ss.a.kronecker(&ss.a);
+    let q = &ss.b * ss.b.transpose();
+    // Column-major vec: vec(A P Aᵀ) = (A ⊗ A) vec P.
+    let rhs = nalgebra::DVector::from_column_slice(q.as_slice());
+    let solution = m.lu().solve(&rhs)?;
+    let p = DMatrix::from_column_slice(n, n, solution.as_slice());
+    let p = (&p + p.transpose()) * 0.5;
+    p.iter().all(|v| v.is_finite()).then_some(p)
+}
+
+/// The stationary output variance of a cascade for unit-variance white
+/// input: `C P Cᵀ + D²` with `P` from [`stationary_covariance`].
+pub fn white_noise_variance(sections: &[Biquad]) -> Option<f64> {
+    let p = stationary_covariance(sections)?;
+    let ss = realisation(sections);
+    let cpc = if ss.order() == 0 {
+        0.0
+    } else {
+        (ss.c.transpose() * &p * &ss.c)[(0, 0)]
+    };
+    Some(cpc + ss.d * ss.d)
+}
+
+/// White Gaussian noise through a biquad cascade, scaled so that the
+/// stationary rms of the output is exactly `rms` (analytically, see the
+/// module doc), started in a state drawn from the stationary distribution.
+/// Allocation-free per sample.
+#[derive(Clone, Debug)]
+pub struct ShapedNoise {
+    sections: Vec<Biquad>,
+    state: Vec<BiquadState>,
+    gain: f64,
+    rms: f64,
+    rng: ChaCha8Rng,
+}
+
+impl ShapedNoise {
+    /// Builds the generator; the stationary initial state consumes the first
+    /// `2 · sections.len()` normal draws of `rng`.
+    pub fn new(sections: Vec<Biquad>, rms: f64, mut rng: ChaCha8Rng) -> Result<Self, String> {
+        if !(rms.is_finite() && rms >= 0.0) {
+            return Err(format!("rms must be finite and >= 0 (got {rms})"));
+        }
+        let p = stationary_covariance(&sections)
+            .ok_or_else(|| "shaping filter is unstable or not finite".to_owned())?;
+        let variance = white_noise_variance(&sections)
+            .ok_or_else(|| "shaping filter is unstable or not finite".to_owned())?;
+        if !(variance.is_finite() && variance > 0.0) {
+            return Err(format!(
+                "shaping filter passes no power (unit-input variance {variance})"
+            ));
+        }
+        let gain = rms / variance.sqrt();
+        // x₀ ~ N(0, P): P = V Λ Vᵀ, x₀ = V √Λ w. P is only positive
+        // semi-definite (a first-order section's second register is always
+        // zero), hence the eigen-decomposition rather than Cholesky.
+        let n = p.nrows();
+        let eigen = p.symmetric_eigen();
+        let w: Vec<f64> = (0..n)
+            .map(|i| eigen.eigenvalues[i].max(0.0).sqrt() * rng.sample::<f64, _>(StandardNormal))
+            .collect();
+        let x0 = &eigen.eigenvectors * nalgebra::DVector::from_vec(w);
+        let state = (0..sections.len())
+            .map(|i| BiquadState {
+                s: [x0[2 * i], x0[2 * i + 1]],
+            })
+            .collect();
+        Ok(Self {
+            sections,
+            state,
+            gain,
+            rms,
+            rng,
+        })
+    }
+
+    /// The configured stationary rms of the output.
+    pub fn rms(&self) -> f64 {
+        self.rms
+    }
+
+    /// The biquads (unit-gain shape; the output is `gain ·` their output).
+    pub fn sections(&self) -> &[Biquad] {
+        &self.sections
+    }
+
+    /// The scale applied to the unit-input filter's output.
+    pub fn gain(&self) -> f64 {
+        self.gain
+    }
+
+    /// The next sample. No allocation.
+    #[inline]
+    #[allow(
+        clippy::should_implement_trait,
+        reason = "an endless stream with no end of iteration: the value itself, not an Option"
+    )]
+    pub fn next(&mut self) -> f64 {
+        let mut y: f64 = self.rng.sample(StandardNormal);
+        for (q, s) in self.sections.iter().zip(self.state.iter_mut()) {
+            y = q.step(s, y);
+        }
+        self.gain * y
+    }
+}
+
+/// The tracking sensor: quantisation to `resolution_um` (round to nearest)
+/// and a range of `±range_um/2` around the working point.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Sensor {
+    half_range_um: f64,
+    resolution_um: f64,
+    /// The largest multiple of the resolution within the range: the extreme
+    /// reading.
+    limit_um: f64,
+}
+
+impl Sensor {
+    /// From `[sensor]` (the noise is the disturbance model's).
+    pub fn new(settings: &SensorSettings) -> Self {
+        let half = settings.range_um / 2.0;
+        let res = settings.resolution_um;
+        // The 1e-9 guards a range that is a multiple of the step up to rounding.
+        let limit = (half / res + 1e-9).floor() * res;
+        Self {
+            half_range_um: half,
+            resolution_um: res,
+            limit_um: limit,
+        }
+    }
+
+    /// Half the measuring range (µm).
+    pub fn half_range_um(&self) -> f64 {
+        self.half_range_um
+    }
+
+    /// The quantisation step (µm).
+    pub fn resolution_um(&self) -> f64 {
+        self.resolution_um
+    }
+
+    /// `(reading, out_of_range)` for a true input `value_um` (position plus
+    /// noise): the value clamped to the range and rounded to the nearest
+    /// step; readings never exceed `±limit` (the largest step inside the
+    /// range). Out of range when `|value| > range/2`, or not finite (a
+    /// diverged simulation; the reading is then NaN).
+    #[inline]
+    pub fn read(&self, value_um: f64) -> (f64, bool) {
+        if !value_um.is_finite() {
+            return (f64::NAN, true);
+        }
+        let out_of_range = value_um.abs() > self.half_range_um;
+        let clamped = value_um.clamp(-self.half_range_um, self.half_range_um);
+        let q = (clamped / self.resolution_um).round() * self.resolution_um;
+        (q.clamp(-self.limit_um, self.limit_um), out_of_range)
+    }
+}
+
+/// One sample of the disturbance model (µm).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct DisturbanceSample {
+    /// `d` at the plant output: floor + broadband + lines.
+    pub d_um: f64,
+    /// Sensor noise `n` (added to the measurement only).
+    pub noise_um: f64,
+    /// The floor vibration.
+    pub floor_um: f64,
+    /// The broadband vibration.
+    pub broadband_um: f64,
+    /// The sum of the robot lines (0 while the servo is off).
+    pub lines_um: f64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Line {
+    amplitude_um: f64,
+    /// f·T in cycles per sample.
+    increment: f64,
+    /// Current phase in cycles, in [0, 1).
+    phase: f64,
+}
+
+/// The whole disturbance model; one [`DisturbanceModel::next`] per
+/// sample.
+#[derive(Clone, Debug)]
+pub struct DisturbanceModel {
+    floor: ShapedNoise,
+    broadband: ShapedNoise,
+    lines: Vec<Line>,
+    initial_phases_rad: Vec<f64>,
+    noise_rms_um: f64,
+    noise_rng: ChaCha8Rng,
+    servo: bool,
+    samples: u64,
+}
+
+impl DisturbanceModel {
+    /// Builds the model from `[disturbance]`, `[sensor]` and `[sampling]`.
+    /// The robot servo starts **off**; see [`DisturbanceModel::set_servo`].
+    pub fn new(settings: &Settings) -> Result<Self, DisturbanceError> {
+        settings.validate()?;
+        let t = settings.sample_period_s();
+        let d = &settings.disturbance;
+        let seed = d.seed;
+        let floor_shape = discretise_shape(
+            &[
+                high_pass(d.floor.high_pass_hz),
+                second_order_low_pass(d.floor.low_pass_hz, d.floor.low_pass_zeta),
+            ],
+            t,
+        )
+        .map_err(|e| filter_error("floor", e))?;
+        let floor = ShapedNoise::new(
+            floor_shape,
+            d.floor.rms_um,
+            component_rng(seed, STREAM_FLOOR),
+        )
+        .map_err(|e| filter_error("floor", e))?;
+        let broadband_shape = discretise_shape(
+            &[
+                second_order_high_pass(d.broadband.high_pass_hz, FRAC_1_SQRT_2),
+                second_order_low_pass(d.broadband.low_pass_hz, FRAC_1_SQRT_2),
+            ],
+            t,
+        )
+        .map_err(|e| filter_error("broadband", e))?;
+        let broadband = ShapedNoise::new(
+            broadband_shape,
+            d.broadband.rms_um,
+            component_rng(seed, STREAM_BROADBAND),
+        )
+        .map_err(|e| filter_error("broadband", e))?;
+        let mut phase_rng = component_rng(seed, STREAM_LINES);
+        let initial_phases_rad: Vec<f64> = d
+            .robot_lines
+            .iter()
+            .map(|_| phase_rng.random::<f64>() * TAU)
+            .collect();
+        let lines = d
+            .robot_lines
+            .iter()
+            .zip(&initial_phases_rad)
+            .map(|(l, &phi)| Line {
+                amplitude_um: SQRT_2 * l.rms_um,
+                increment: l.freq_hz * t,
+                phase: phi / TAU,
+            })
+            .collect();
+        Ok(Self {
+            floor,
+            broadband,
+            lines,
+            initial_phases_rad,
+            noise_rms_um: settings.sensor.noise_rms_um,
+            noise_rng: component_rng(seed, STREAM_SENSOR),
+            servo: false,
+            samples: 0,
+        })
+    }
+
+    /// The robot servo switch: the lines are added to `d` only while it is
+    /// on. The lines' phases keep running while it is off (a line switched
+    /// on at sample k has the value it would have had at k), and no random
+    /// stream is touched, so one seed gives the same floor, broadband and
+    /// noise samples whatever the switch does.
+    pub fn set_servo(&mut self, on: bool) {
+        self.servo = on;
+    }
+
+    /// The servo switch.
+    pub fn servo(&self) -> bool {
+        self.servo
+    }
+
+    /// Samples produced so far.
+    pub fn samples(&self) -> u64 {
+        self.samples
+    }
+
+    /// φ of each robot line (rad), drawn from the seed, in config order.
+    pub fn line_phases_rad(&self) -> &[f64] {
+        &self.initial_phases_rad
+    }
+
+    /// The floor component's generator.
+    pub fn floor(&self) -> &ShapedNoise {
+        &self.floor
+    }
+
+    /// The broadband component's generator.
+    pub fn broadband(&self) -> &ShapedNoise {
+        &self.broadband
+    }
+
+    /// The next sample: every component advances by one sample. No
+    /// allocation, no branch on the random data.
+    #[inline]
+    #[allow(
+        clippy::should_implement_trait,
+        reason = "an endless stream with no end of iteration: the value itself, not an Option"
+    )]
+    pub fn next(&mut self) -> DisturbanceSample {
+        let floor_um = self.floor.next();
+        let broadband_um = self.broadband.next();
+        let mut lines_sum = 0.0;
+        for line in &mut self.lines {
+            lines_sum += line.amplitude_um * (TAU * line.phase).sin();
+            line.phase += line.increment;
+            line.phase -= line.phase.floor();
+        }
+        let lines_um = if self.servo { lines_sum } else { 0.0 };
+        let noise_um = self.noise_rms_um * self.noise_rng.sample::<f64, _>(StandardNormal);
+        self.samples += 1;
+        DisturbanceSample {
+            d_um: floor_um + broadband_um + lines_um,
+            noise_um,
+            floor_um,
+            broadband_um,
+            lines_um,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const T: f64 = 1.0 / 20_000.0;
+
+    fn impulse_energy(sections: &[Biquad], samples: usize) -> f64 {
+        let mut state = vec![BiquadState::default(); sections.len()];
+        let mut energy = 0.0;
+        for k in 0..samples {
+            let mut y = if k == 0 { 1.0 } else { 0.0 };
+            for (q, s) in sections.iter().zip(state.iter_mut()) {
+                y = q.step(s, y);
+            }
+            energy += y * y;
+        }
+        energy
+    }
+
+    #[test]
+    fn lyapunov_variance_equals_the_impulse_response_energy() {
+        let floor =
+            discretise_shape(&[high_pass(1.0), second_order_low_pass(30.0, 0.4)], T).unwrap();
+        let broadband = discretise_shape(
+            &[
+                second_order_high_pass(100.0, FRAC_1_SQRT_2),
+                second_order_low_pass(1000.0, FRAC_1_SQRT_2),
+            ],
+            T,
+        )
+        .unwrap();
+        for sections in [floor, broadband] {
+            let lyap = white_noise_variance(&sections).unwrap();
+            // 1 Hz high-pass: time constant 3183 samples; 40 of them.
+            let sum = impulse_energy(&sections, 130_000);
+            assert!((lyap / sum - 1.0).abs() < 1e-9, "{lyap} vs {sum}");
+        }
+    }
+
+    #[test]
+    fn unstable_shapes_are_refused() {
+        let unstable = Biquad {
+            b: [1.0, 0.0, 0.0],
+            a: [-2.1, 1.1],
+        };
+        assert!(white_noise_variance(&[unstable]).is_none());
+        assert!(ShapedNoise::new(vec![unstable], 1.0, component_rng(0, 0)).is_err());
+    }
+
+    #[test]
+    fn sensor_quantises_and_clamps() {
+        let s = Sensor::new(&SensorSettings {
+            range_um: 2.5,
+            resolution_um: 0.002,
+            noise_rms_um: 0.0,
+        });
+        assert_eq!(s.read(0.0031), (0.004, false));
+        assert_eq!(s.read(-0.0009), (-0.0, false));
+        assert!(!s.read(1.2491).1);
+        let (v, oor) = s.read(1.3);
+        assert!(oor && (v - 1.25).abs() < 1e-12, "{v}");
+        let (v, oor) = s.read(-7.0);
+        assert!(oor && (v + 1.25).abs() < 1e-12, "{v}");
+        assert!(s.read(f64::NAN).1);
+    }
+}

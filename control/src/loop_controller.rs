@@ -1,0 +1,370 @@
+//! The plain controller of the real-time loop: modes, bumpless switching,
+//! current limit with anti-windup, excitation, and the safe state. The
+//! rt-loop process wraps it in a thin task (ports, timing, handoff); the
+//! in-process simulation runs the very same code, which is what makes the
+//! cross-process determinism test meaningful.
+
+use crate::biquad::{Cascade, CascadeState};
+use crate::config::{ControllerSet, Settings};
+use crate::controller::BlockError;
+use crate::excitation::Excitation;
+use serde::{Deserialize, Serialize};
+
+/// Operating modes (Sec. III-B, III-C, IV).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+#[repr(u32)]
+pub enum Mode {
+    /// 0 A, controller idle.
+    Off = 0,
+    /// C_60 with an excitation: closed-loop identification (Sec. III-B).
+    Identify = 1,
+    /// C_30: vibration analysis (Sec. III-C).
+    Analyze = 2,
+    /// C_m: tracking (Sec. IV-A).
+    Track = 3,
+    /// C_mp: tracking with peak filters (Sec. IV-D).
+    TrackPeaks = 4,
+}
+
+impl Mode {
+    /// Every mode, in wire order.
+    pub const ALL: [Mode; 5] = [
+        Mode::Off,
+        Mode::Identify,
+        Mode::Analyze,
+        Mode::Track,
+        Mode::TrackPeaks,
+    ];
+
+    /// The wire value.
+    pub fn as_u32(self) -> u32 {
+        self as u32
+    }
+
+    /// From the wire value.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Self::ALL.get(v as usize).copied()
+    }
+
+    /// The name users type.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Off => "off",
+            Self::Identify => "identify",
+            Self::Analyze => "analyze",
+            Self::Track => "track",
+            Self::TrackPeaks => "track-peaks",
+        }
+    }
+
+    /// Parses a user's mode name.
+    pub fn parse(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.as_str() == name)
+    }
+
+    /// Index of the controller this mode runs (C_60, C_30, C_m, C_mp).
+    fn controller(self) -> Option<usize> {
+        match self {
+            Self::Off => None,
+            Self::Identify => Some(0),
+            Self::Analyze => Some(1),
+            Self::Track => Some(2),
+            Self::TrackPeaks => Some(3),
+        }
+    }
+}
+
+/// Why the loop went to the safe state (0 A, mode `off`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[repr(u32)]
+pub enum TripReason {
+    /// The sensor reported out of range (or a reading beyond the range).
+    OutOfRange = 1,
+    /// A reading that is not a finite number.
+    InvalidSample = 2,
+    /// No sensor sample for the configured number of periods.
+    SensorLost = 3,
+}
+
+/// A mode change with its excitation (built off the real-time thread).
+#[derive(Debug)]
+pub struct ModeChange {
+    /// The new mode.
+    pub mode: Mode,
+    /// Added to the reference r while the mode runs (µm); `Off` for none.
+    pub excitation: Excitation,
+}
+
+/// What one step produced.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LoopOutput {
+    /// The actuator current to apply from the next sample (A).
+    pub command_a: f64,
+    /// e = r − y (µm).
+    pub error_um: f64,
+    /// r, the excitation (µm).
+    pub excitation_um: f64,
+    /// The current limit was hit on this step.
+    pub saturated: bool,
+    /// The mode after this step.
+    pub mode: Mode,
+    /// Set on the step that tripped to the safe state.
+    pub tripped: Option<TripReason>,
+}
+
+/// The loop controller: four discrete controllers, one running.
+#[derive(Debug)]
+pub struct LoopController {
+    cascades: [Cascade; 4],
+    states: [CascadeState; 4],
+    mode: Mode,
+    excitation: Excitation,
+    current_limit_a: f64,
+    half_range_um: f64,
+    last_command_a: f64,
+    last_error_um: f64,
+    saturations: u64,
+    last_trip: Option<TripReason>,
+}
+
+impl LoopController {
+    /// Builds every controller of the settings (allocates: start-up only).
+    /// Starts in `off`.
+    pub fn new(settings: &Settings) -> Result<Self, BlockError> {
+        let ControllerSet {
+            c_30,
+            c_60,
+            c_m,
+            c_mp,
+        } = settings.discrete_controllers()?;
+        let cascades = [c_60.cascade, c_30.cascade, c_m.cascade, c_mp.cascade];
+        let states = [
+            cascades[0].new_state(),
+            cascades[1].new_state(),
+            cascades[2].new_state(),
+            cascades[3].new_state(),
+        ];
+        Ok(Self {
+            cascades,
+            states,
+            mode: Mode::Off,
+            excitation: Excitation::Off,
+            current_limit_a: settings.actuator.current_limit_a,
+            half_range_um: settings.sensor.range_um / 2.0,
+            last_command_a: 0.0,
+            last_error_um: 0.0,
+            saturations: 0,
+            last_trip: None,
+        })
+    }
+
+    /// The running mode.
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    /// The last command (A).
+    pub fn last_command_a(&self) -> f64 {
+        self.last_command_a
+    }
+
+    /// Steps on which the current limit was hit.
+    pub fn saturations(&self) -> u64 {
+        self.saturations
+    }
+
+    /// The reason of the last trip to the safe state, if any.
+    pub fn last_trip(&self) -> Option<TripReason> {
+        self.last_trip
+    }
+
+    /// The current limit (A).
+    pub fn current_limit_a(&self) -> f64 {
+        self.current_limit_a
+    }
+
+    /// Switches mode at the next step. Bumpless: the new controller's state
+    /// is initialised so that its output continues from the last command
+    /// with the last error at its input. Returns the previous change (its
+    /// excitation) so the caller can drop it off the real-time thread. No
+    /// allocation.
+    pub fn change_mode(&mut self, change: ModeChange) -> ModeChange {
+        let ModeChange { mode, excitation } = change;
+        if let Some(index) = mode.controller() {
+            self.cascades[index].initialise_for_output(
+                &mut self.states[index],
+                self.last_error_um,
+                self.last_command_a,
+            );
+        } else {
+            self.last_command_a = 0.0;
+        }
+        if mode != Mode::Off {
+            self.last_trip = None;
+        }
+        let old_mode = std::mem::replace(&mut self.mode, mode);
+        let old_excitation = std::mem::replace(&mut self.excitation, excitation);
+        ModeChange {
+            mode: old_mode,
+            excitation: old_excitation,
+        }
+    }
+
+    /// Goes to the safe state now: mode `off`, 0 A. The excitation stays
+    /// owned here until the next `change_mode` hands it back.
+    pub fn trip(&mut self, reason: TripReason) {
+        self.mode = Mode::Off;
+        self.last_command_a = 0.0;
+        self.last_trip = Some(reason);
+    }
+
+    /// One sample: the measured distance y (µm) and the sensor's
+    /// out-of-range flag in, the command for the next sample out. A reading
+    /// out of range or not finite trips to the safe state at once: the
+    /// command of this very step is 0 A.
+    #[inline]
+    pub fn step(&mut self, measured_um: f64, out_of_range: bool) -> LoopOutput {
+        let invalid = !measured_um.is_finite();
+        if invalid || out_of_range || measured_um.abs() > self.half_range_um {
+            let reason = if invalid {
+                TripReason::InvalidSample
+            } else {
+                TripReason::OutOfRange
+            };
+            let tripped = (self.mode != Mode::Off).then_some(reason);
+            if tripped.is_some() {
+                self.trip(reason);
+            }
+            return LoopOutput {
+                command_a: 0.0,
+                error_um: if invalid { 0.0 } else { -measured_um },
+                excitation_um: 0.0,
+                saturated: false,
+                mode: self.mode,
+                tripped,
+            };
+        }
+        let Some(index) = self.mode.controller() else {
+            self.last_error_um = -measured_um;
+            self.last_command_a = 0.0;
+            return LoopOutput {
+                command_a: 0.0,
+                error_um: -measured_um,
+                excitation_um: 0.0,
+                saturated: false,
+                mode: Mode::Off,
+                tripped: None,
+            };
+        };
+        let reference = self.excitation.next();
+        let error = reference - measured_um;
+        let cascade = &self.cascades[index];
+        let state = &mut self.states[index];
+        let mut command = cascade.step(state, error);
+        let saturated = command.abs() > self.current_limit_a;
+        if saturated {
+            // Anti-windup by back-calculation: the state is set so that the
+            // controller's output is the limited command, so the integrator
+            // does not run away while the actuator is saturated.
+            command = command.clamp(-self.current_limit_a, self.current_limit_a);
+            cascade.initialise_for_output(state, error, command);
+            self.saturations += 1;
+        }
+        self.last_error_um = error;
+        self.last_command_a = command;
+        LoopOutput {
+            command_a: command,
+            error_um: error,
+            excitation_um: reference,
+            saturated,
+            mode: self.mode,
+            tripped: None,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn controller() -> LoopController {
+        LoopController::new(&Settings::paper()).unwrap()
+    }
+
+    fn change(mode: Mode) -> ModeChange {
+        ModeChange {
+            mode,
+            excitation: Excitation::Off,
+        }
+    }
+
+    #[test]
+    fn off_commands_zero() {
+        let mut c = controller();
+        assert_eq!(c.step(0.1, false).command_a, 0.0);
+    }
+
+    #[test]
+    fn switching_is_bumpless() {
+        let mut c = controller();
+        c.change_mode(change(Mode::Analyze));
+        let mut last = 0.0;
+        for k in 0..4000 {
+            last = c.step(0.05 * (k as f64 * 0.01).sin(), false).command_a;
+        }
+        c.change_mode(change(Mode::TrackPeaks));
+        let after = c.step(0.05 * (4000.0f64 * 0.01).sin(), false).command_a;
+        // The tracking controller's b0 is ~49 A/µm: without initialisation
+        // the command would jump by the full PID output. With it, the step
+        // is only b0 times the change of the error over one sample.
+        assert!((after - last).abs() < 0.1, "{last} -> {after}");
+    }
+
+    #[test]
+    fn out_of_range_trips_to_zero_within_the_step() {
+        let mut c = controller();
+        c.change_mode(change(Mode::Track));
+        c.step(0.01, false);
+        let out = c.step(1.3, false);
+        assert_eq!(out.command_a, 0.0);
+        assert_eq!(out.tripped, Some(TripReason::OutOfRange));
+        assert_eq!(c.mode(), Mode::Off);
+        let out = c.step(f64::NAN, false);
+        assert_eq!(out.command_a, 0.0);
+        let mut c = controller();
+        c.change_mode(change(Mode::Track));
+        assert_eq!(c.step(0.0, true).tripped, Some(TripReason::OutOfRange));
+    }
+
+    #[test]
+    fn current_limit_with_anti_windup() {
+        let mut c = controller();
+        c.change_mode(change(Mode::Track));
+        // A small constant error (10 nm: 0.5 A of proportional action)
+        // winds the integrator up to the limit within ~0.1 s; after 1 s
+        // without anti-windup the integral would hold ~14 A. When the error
+        // goes away the command must leave the limit at once.
+        for _ in 0..20_000 {
+            let out = c.step(-0.01, false);
+            assert!(out.command_a.abs() <= c.current_limit_a() + 1e-12);
+        }
+        assert!(c.saturations() > 0);
+        let out = c.step(0.0, false);
+        assert!(
+            out.command_a.abs() < c.current_limit_a(),
+            "{}",
+            out.command_a
+        );
+    }
+
+    #[test]
+    fn mode_names_round_trip() {
+        for m in Mode::ALL {
+            assert_eq!(Mode::parse(m.as_str()), Some(m));
+            assert_eq!(Mode::from_u32(m.as_u32()), Some(m));
+        }
+        assert_eq!(Mode::parse("tracking"), None);
+        assert_eq!(Mode::from_u32(9), None);
+    }
+}
