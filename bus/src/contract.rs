@@ -1,0 +1,742 @@
+//! The shared-memory contract: every payload that crosses a process boundary.
+//!
+//! # Rules
+//!
+//! * Payloads are flat `#[repr(C)]`, `Copy`, contain no pointers, `String`, `Vec`, `bool` or
+//!   Rust enums (a peer with a different build could write any bit pattern, so enumerations
+//!   travel as `u32` and are decoded with `TryFrom`, booleans travel as `u32` 0/1).
+//! * Padding is explicit (`_reserved*` fields), so the layout is the same for every compiler
+//!   and no uninitialised bytes are ever copied into shared memory.
+//! * Every payload derives iceoryx2's `ZeroCopySend` with an explicit
+//!   `#[type_name("nanotrack.<Type>.v<CONTRACT_VERSION>")]`.
+//!
+//! # How the contract version is carried
+//!
+//! The version is carried **per service, not per sample**, twice:
+//!
+//! 1. every service is created with the attribute [`CONTRACT_ATTRIBUTE_KEY`]` = CONTRACT_VERSION`
+//!    and every binary opens it requiring that value. Before opening, [`crate::Bus`] reads the
+//!    attribute of an existing service so that the refusal names both versions
+//!    ([`crate::BusError::ContractMismatch`]);
+//! 2. every type name ends in `.v<CONTRACT_VERSION>`, so iceoryx2 itself refuses to connect
+//!    ports of different contract versions even if somebody bypasses [`crate::Bus`] (e.g. a tool
+//!    built on plain iceoryx2 that forgets the attribute). A unit test keeps the suffixes and
+//!    [`CONTRACT_VERSION`] in step.
+//!
+//! A `contract: u32` field in each sample was considered and rejected: two binaries of
+//! different versions can never be connected, so the field would always hold the same value;
+//! checking it would cost a compare per sample at 20 kHz and 8 bytes (with padding) per sample,
+//! and a mismatch would be found only after the first sample instead of at start-up.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Version of this contract. Bump it on **any** change of a payload's layout or meaning
+/// (fields, flag bits, enum values, units) and update the `.vN` suffix of every type name.
+pub const CONTRACT_VERSION: u32 = 1;
+
+/// Service attribute key that carries [`CONTRACT_VERSION`] (decimal).
+pub const CONTRACT_ATTRIBUTE_KEY: &str = "nanotrack.contract";
+
+/// Telemetry samples per [`TelemetryBatch`] (one batch per millisecond at 20 kHz).
+pub const TELEMETRY_BATCH_LEN: usize = 20;
+
+/// Capacity of [`ModeResponse::message`] in bytes.
+pub const MESSAGE_LEN: usize = 120;
+
+/// Error decoding a `u32` field into one of the contract's enumerations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct UnknownValue {
+    /// Which enumeration was decoded.
+    pub field: &'static str,
+    /// The value found in shared memory.
+    pub value: u32,
+}
+
+impl core::fmt::Display for UnknownValue {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "unknown {} value {}", self.field, self.value)
+    }
+}
+
+impl std::error::Error for UnknownValue {}
+
+macro_rules! u32_enum {
+    ($(#[$m:meta])* $name:ident { $($(#[$vm:meta])* $var:ident = $val:expr),+ $(,)? }) => {
+        $(#[$m])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+        #[repr(u32)]
+        pub enum $name { $($(#[$vm])* $var = $val),+ }
+
+        impl $name {
+            /// Every variant, in declaration order.
+            pub const ALL: &'static [$name] = &[$($name::$var),+];
+        }
+
+        impl From<$name> for u32 {
+            fn from(v: $name) -> u32 { v as u32 }
+        }
+
+        impl TryFrom<u32> for $name {
+            type Error = UnknownValue;
+            fn try_from(value: u32) -> Result<Self, UnknownValue> {
+                match value {
+                    $($val => Ok($name::$var),)+
+                    _ => Err(UnknownValue { field: stringify!($name), value }),
+                }
+            }
+        }
+    };
+}
+
+u32_enum! {
+    /// Operating mode of the control loop.
+    Mode {
+        /// Servo off, output 0 A, waiting for a command.
+        Off = 0,
+        /// 0 A forced after a fault; latched until a new mode request is accepted.
+        SafeState = 1,
+        /// Closed-loop tracking.
+        ClosedLoop = 2,
+        /// Open loop: the current follows the excitation / feed-forward only.
+        OpenLoop = 3,
+        /// Closed loop with the excitation signal added (system identification).
+        Identification = 4,
+    }
+}
+
+u32_enum! {
+    /// Excitation signal shape for identification.
+    ExcitationKind {
+        /// No excitation.
+        None = 0,
+        /// Sum of sines over the band.
+        Multisine = 1,
+        /// Frequency sweep over the band.
+        Chirp = 2,
+        /// Band-limited noise.
+        Noise = 3,
+    }
+}
+
+u32_enum! {
+    /// Why a mode request was (not) accepted.
+    ReasonCode {
+        /// Accepted.
+        Ok = 0,
+        /// The request carried an unknown mode / enum value.
+        InvalidValue = 1,
+        /// Excitation settings out of range (amplitude, band).
+        InvalidExcitation = 2,
+        /// Transition not allowed from the current mode.
+        NotAllowedInCurrentMode = 3,
+        /// A fault is latched; clear it first.
+        SafeStateLatched = 4,
+        /// Another change is still being applied.
+        Busy = 5,
+        /// Internal error in the real-time loop.
+        Internal = 6,
+    }
+}
+
+/// Flag bits of [`SensorSample::flags`].
+pub mod sensor_flags {
+    /// The distance is outside the sensor's measuring range; `distance_um` is clamped.
+    pub const OUT_OF_RANGE: u32 = 1 << 0;
+    /// The I/O stage is in safe state: the actuator current is forced to 0 A.
+    pub const SAFE_STATE: u32 = 1 << 1;
+    /// The robot servo is on.
+    pub const SERVO_ON: u32 = 1 << 2;
+    /// The sensor reported a fault; `distance_um` is not valid.
+    pub const SENSOR_FAULT: u32 = 1 << 3;
+    /// The sample comes from the plant simulator, not from hardware.
+    pub const SIMULATED: u32 = 1 << 4;
+    /// The previous command arrived too late and was not applied.
+    pub const COMMAND_LATE: u32 = 1 << 5;
+}
+
+/// Flag bits of [`ActuatorCommand::flags`].
+pub mod command_flags {
+    /// Safe state requested: the I/O stage must apply 0 A whatever `current_a` says.
+    pub const SAFE_STATE: u32 = 1 << 0;
+    /// The controller output was saturated to the current limit.
+    pub const SATURATED: u32 = 1 << 1;
+    /// The robot servo shall be on.
+    pub const SERVO_ON: u32 = 1 << 2;
+    /// The excitation signal is part of `current_a`.
+    pub const EXCITATION_ACTIVE: u32 = 1 << 3;
+    /// Peak (notch) filters are active in the controller.
+    pub const PEAK_FILTERS_ON: u32 = 1 << 4;
+    /// The controller missed its deadline for this sample (command is late).
+    pub const DEADLINE_MISSED: u32 = 1 << 5;
+}
+
+/// Flag bits of [`TelemetrySample::flags`]: the union of the sample's [`sensor_flags`] (low 16
+/// bits) and the answering command's [`command_flags`] (shifted by 16).
+pub mod telemetry_flags {
+    /// Shift applied to [`super::command_flags`] inside a telemetry flag word.
+    pub const COMMAND_SHIFT: u32 = 16;
+
+    /// Combines sensor and command flags into one telemetry flag word.
+    pub const fn combine(sensor: u32, command: u32) -> u32 {
+        (sensor & 0xffff) | (command << COMMAND_SHIFT)
+    }
+}
+
+/// One distance measurement, published by the I/O process (plant-sim or hardware) every 50 µs
+/// on `nanotrack/<instance>/sensor`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.SensorSample.v1")]
+#[repr(C)]
+pub struct SensorSample {
+    /// Sample number, +1 per sample, starting at 1. Gaps mean lost samples.
+    pub seq: u64,
+    /// When the distance was sampled, `CLOCK_MONOTONIC` ns.
+    pub sample_time_ns: u64,
+    /// When this sample was published, `CLOCK_MONOTONIC` ns.
+    pub published_ns: u64,
+    /// Measured distance in µm.
+    pub distance_um: f64,
+    /// Actuator current that was applied while sampling (read back), A.
+    pub applied_current_a: f64,
+    /// Sequence number of the command that was applied while sampling (0 = none yet).
+    pub applied_command_seq: u64,
+    /// [`sensor_flags`] bits.
+    pub flags: u32,
+    /// Explicit padding, always 0.
+    pub _reserved: u32,
+}
+
+/// The controller's answer to one [`SensorSample`], published by rt-loop on
+/// `nanotrack/<instance>/command`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.ActuatorCommand.v1")]
+#[repr(C)]
+pub struct ActuatorCommand {
+    /// `seq` of the [`SensorSample`] this command answers.
+    pub answers_seq: u64,
+    /// `sample_time_ns` of that sample, copied so the I/O side can compute the round trip.
+    pub sample_time_ns: u64,
+    /// When this command was published, `CLOCK_MONOTONIC` ns.
+    pub published_ns: u64,
+    /// Requested actuator current, A.
+    pub current_a: f64,
+    /// [`command_flags`] bits.
+    pub flags: u32,
+    /// Current [`Mode`] as `u32`.
+    pub mode: u32,
+}
+
+/// One control cycle as recorded for the analyzer.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.TelemetrySample.v1")]
+#[repr(C)]
+pub struct TelemetrySample {
+    /// Sensor sample number.
+    pub seq: u64,
+    /// Sensor sample time, `CLOCK_MONOTONIC` ns.
+    pub time_ns: u64,
+    /// Measured distance, µm.
+    pub measurement_um: f64,
+    /// Commanded current, A.
+    pub command_a: f64,
+    /// Excitation added to the reference / output, µm equivalent.
+    pub excitation_um: f64,
+    /// [`Mode`] as `u32`.
+    pub mode: u32,
+    /// [`telemetry_flags`] word.
+    pub flags: u32,
+}
+
+/// [`TELEMETRY_BATCH_LEN`] consecutive cycles, published by rt-loop once per millisecond on
+/// `nanotrack/<instance>/telemetry`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.TelemetryBatch.v1")]
+#[repr(C)]
+pub struct TelemetryBatch {
+    /// `seq` of `samples[0]`.
+    pub first_seq: u64,
+    /// Number of valid entries in `samples` (≤ [`TELEMETRY_BATCH_LEN`]).
+    pub count: u32,
+    /// Batches the publisher could not hand out so far (loan failures); a reader detects its
+    /// own losses from gaps in `first_seq`.
+    pub dropped_batches: u32,
+    /// The samples; only the first `count` are valid.
+    pub samples: [TelemetrySample; TELEMETRY_BATCH_LEN],
+}
+
+impl TelemetryBatch {
+    /// The valid samples.
+    pub fn valid(&self) -> &[TelemetrySample] {
+        &self.samples[..(self.count as usize).min(TELEMETRY_BATCH_LEN)]
+    }
+
+    /// Appends a sample; returns `false` if the batch is already full.
+    pub fn push(&mut self, sample: TelemetrySample) -> bool {
+        let n = self.count as usize;
+        if n >= TELEMETRY_BATCH_LEN {
+            return false;
+        }
+        if n == 0 {
+            self.first_seq = sample.seq;
+        }
+        self.samples[n] = sample;
+        self.count += 1;
+        true
+    }
+
+    /// Whether the batch holds [`TELEMETRY_BATCH_LEN`] samples.
+    pub fn is_full(&self) -> bool {
+        self.count as usize >= TELEMETRY_BATCH_LEN
+    }
+}
+
+/// p50 / p99 / p99.9 / max of one timing quantity over the status interval, ns (0 = no data).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+#[type_name("nanotrack.TimingStats.v1")]
+#[repr(C)]
+pub struct TimingStats {
+    /// Median, ns.
+    pub p50_ns: u64,
+    /// 99th percentile, ns.
+    pub p99_ns: u64,
+    /// 99.9th percentile, ns.
+    pub p999_ns: u64,
+    /// Maximum, ns.
+    pub max_ns: u64,
+}
+
+/// Heartbeat of the rt-loop process on `nanotrack/<instance>/status/rt-loop` (about 10 Hz).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.RtLoopStatus.v1")]
+#[repr(C)]
+pub struct RtLoopStatus {
+    /// Heartbeat counter, +1 per status message.
+    pub status_seq: u64,
+    /// When published, `CLOCK_MONOTONIC` ns.
+    pub published_ns: u64,
+    /// Time since the process started, ns.
+    pub uptime_ns: u64,
+    /// Control cycles run.
+    pub cycles: u64,
+    /// Last sensor `seq` handled.
+    pub last_seq: u64,
+    /// Cycles whose command was published after the deadline.
+    pub deadline_misses: u64,
+    /// Sensor samples never seen (gaps in `seq`).
+    pub sensor_gaps: u64,
+    /// Telemetry batches that could not be published.
+    pub telemetry_drops: u64,
+    /// Mode requests accepted / rejected.
+    pub mode_requests_accepted: u64,
+    /// Mode requests rejected.
+    pub mode_requests_rejected: u64,
+    /// Last commanded current, A.
+    pub actuator_current_a: f64,
+    /// Process id.
+    pub pid: u32,
+    /// Current [`Mode`] as `u32`.
+    pub mode: u32,
+    /// [`command_flags`] of the last command.
+    pub flags: u32,
+    /// Explicit padding, always 0.
+    pub _reserved: u32,
+    /// Cycle period (time between successive sensor samples as seen by the loop).
+    pub period: TimingStats,
+    /// Sensor publish → rt-loop receive.
+    pub latency: TimingStats,
+    /// Receive → command published (controller computation).
+    pub compute: TimingStats,
+    /// Sensor sample time → command published.
+    pub round_trip: TimingStats,
+}
+
+/// Heartbeat of the I/O process (plant-sim or hardware) on `nanotrack/<instance>/status/io`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.IoStatus.v1")]
+#[repr(C)]
+pub struct IoStatus {
+    /// Heartbeat counter, +1 per status message.
+    pub status_seq: u64,
+    /// When published, `CLOCK_MONOTONIC` ns.
+    pub published_ns: u64,
+    /// Time since the process started, ns.
+    pub uptime_ns: u64,
+    /// Sensor samples published.
+    pub samples_published: u64,
+    /// Last sensor `seq` published.
+    pub last_seq: u64,
+    /// Commands received.
+    pub commands_received: u64,
+    /// Sample periods that ended without a command for the previous sample.
+    pub commands_missing: u64,
+    /// Commands that arrived after their deadline.
+    pub commands_late: u64,
+    /// Sampling deadlines missed by the I/O loop itself.
+    pub deadline_misses: u64,
+    /// Current applied to the actuator, A.
+    pub actuator_current_a: f64,
+    /// Process id.
+    pub pid: u32,
+    /// [`sensor_flags`] of the last sample.
+    pub flags: u32,
+    /// Sampling period.
+    pub period: TimingStats,
+    /// rt-loop command publish → I/O receive.
+    pub latency: TimingStats,
+    /// Sample time → command received (the full loop as seen from the I/O side).
+    pub round_trip: TimingStats,
+}
+
+/// Excitation settings of a [`ModeRequest`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.ExcitationSettings.v1")]
+#[repr(C)]
+pub struct ExcitationSettings {
+    /// [`ExcitationKind`] as `u32`.
+    pub kind: u32,
+    /// Explicit padding, always 0.
+    pub _reserved: u32,
+    /// Amplitude, µm.
+    pub amplitude_um: f64,
+    /// Lower band edge, Hz.
+    pub band_lo_hz: f64,
+    /// Upper band edge, Hz.
+    pub band_hi_hz: f64,
+    /// Seed for noise / random phases.
+    pub seed: u64,
+}
+
+impl ExcitationSettings {
+    /// Creates settings; the kind is stored as `u32`.
+    pub fn new(kind: ExcitationKind, amplitude_um: f64, band_hz: (f64, f64), seed: u64) -> Self {
+        Self {
+            kind: kind.into(),
+            _reserved: 0,
+            amplitude_um,
+            band_lo_hz: band_hz.0,
+            band_hi_hz: band_hz.1,
+            seed,
+        }
+    }
+
+    /// Decodes [`ExcitationSettings::kind`].
+    pub fn kind(&self) -> Result<ExcitationKind, UnknownValue> {
+        ExcitationKind::try_from(self.kind)
+    }
+}
+
+/// Bits of [`ModeRequest::changes`]: which parts of the request are to be applied.
+pub mod mode_changes {
+    /// Apply [`super::ModeRequest::mode`].
+    pub const MODE: u32 = 1 << 0;
+    /// Apply [`super::ModeRequest::peak_filters_on`].
+    pub const PEAK_FILTERS: u32 = 1 << 1;
+    /// Apply [`super::ModeRequest::robot_servo_on`].
+    pub const ROBOT_SERVO: u32 = 1 << 2;
+    /// Apply [`super::ModeRequest::excitation`].
+    pub const EXCITATION: u32 = 1 << 3;
+}
+
+/// Request on `nanotrack/<instance>/mode` (request-response; rt-loop is the server).
+///
+/// Only the parts flagged in `changes` are applied; build it with the `with_*` methods.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.ModeRequest.v1")]
+#[repr(C)]
+pub struct ModeRequest {
+    /// Chosen by the client, echoed in the response.
+    pub request_id: u64,
+    /// [`mode_changes`] bits.
+    pub changes: u32,
+    /// Target [`Mode`] as `u32`.
+    pub mode: u32,
+    /// 1 = peak filters on, 0 = off.
+    pub peak_filters_on: u32,
+    /// 1 = robot servo on, 0 = off.
+    pub robot_servo_on: u32,
+    /// Excitation to use from now on.
+    pub excitation: ExcitationSettings,
+}
+
+impl ModeRequest {
+    /// An empty request (changes nothing).
+    pub fn new(request_id: u64) -> Self {
+        Self {
+            request_id,
+            ..Self::default()
+        }
+    }
+
+    /// Requests a mode change.
+    pub fn with_mode(mut self, mode: Mode) -> Self {
+        self.changes |= mode_changes::MODE;
+        self.mode = mode.into();
+        self
+    }
+
+    /// Switches the peak filters.
+    pub fn with_peak_filters(mut self, on: bool) -> Self {
+        self.changes |= mode_changes::PEAK_FILTERS;
+        self.peak_filters_on = on.into();
+        self
+    }
+
+    /// Switches the robot servo.
+    pub fn with_robot_servo(mut self, on: bool) -> Self {
+        self.changes |= mode_changes::ROBOT_SERVO;
+        self.robot_servo_on = on.into();
+        self
+    }
+
+    /// Sets the excitation.
+    pub fn with_excitation(mut self, excitation: ExcitationSettings) -> Self {
+        self.changes |= mode_changes::EXCITATION;
+        self.excitation = excitation;
+        self
+    }
+
+    /// The requested mode, if a mode change is requested.
+    pub fn requested_mode(&self) -> Result<Option<Mode>, UnknownValue> {
+        if self.changes & mode_changes::MODE == 0 {
+            return Ok(None);
+        }
+        Mode::try_from(self.mode).map(Some)
+    }
+
+    /// Requested peak filter state, if requested.
+    pub fn requested_peak_filters(&self) -> Option<bool> {
+        (self.changes & mode_changes::PEAK_FILTERS != 0).then_some(self.peak_filters_on != 0)
+    }
+
+    /// Requested robot servo state, if requested.
+    pub fn requested_robot_servo(&self) -> Option<bool> {
+        (self.changes & mode_changes::ROBOT_SERVO != 0).then_some(self.robot_servo_on != 0)
+    }
+
+    /// Requested excitation, if requested.
+    pub fn requested_excitation(&self) -> Option<&ExcitationSettings> {
+        (self.changes & mode_changes::EXCITATION != 0).then_some(&self.excitation)
+    }
+}
+
+/// Response to a [`ModeRequest`].
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.ModeResponse.v1")]
+#[repr(C)]
+pub struct ModeResponse {
+    /// [`ModeRequest::request_id`] echoed.
+    pub request_id: u64,
+    /// Sensor `seq` of the first cycle that ran with the change applied
+    /// ([`ModeResponse::NOT_APPLIED`] if rejected).
+    pub effective_seq: u64,
+    /// 1 = accepted, 0 = rejected.
+    pub accepted: u32,
+    /// [`ReasonCode`] as `u32`.
+    pub reason: u32,
+    /// [`Mode`] after the request, as `u32`.
+    pub mode: u32,
+    /// Number of valid bytes in `message`.
+    pub message_len: u32,
+    /// UTF-8 text, `message_len` bytes valid, the rest zero.
+    pub message: [u8; MESSAGE_LEN],
+}
+
+impl Default for ModeResponse {
+    fn default() -> Self {
+        Self {
+            request_id: 0,
+            effective_seq: Self::NOT_APPLIED,
+            accepted: 0,
+            reason: ReasonCode::Ok.into(),
+            mode: Mode::Off.into(),
+            message_len: 0,
+            message: [0; MESSAGE_LEN],
+        }
+    }
+}
+
+impl ModeResponse {
+    /// `effective_seq` of a request that was not applied.
+    pub const NOT_APPLIED: u64 = u64::MAX;
+
+    /// An accepted response.
+    pub fn accepted(request_id: u64, effective_seq: u64, mode: Mode) -> Self {
+        Self {
+            request_id,
+            effective_seq,
+            accepted: 1,
+            reason: ReasonCode::Ok.into(),
+            mode: mode.into(),
+            ..Self::default()
+        }
+    }
+
+    /// A rejected response with a reason and message (truncated to [`MESSAGE_LEN`] bytes).
+    pub fn rejected(request_id: u64, reason: ReasonCode, mode: Mode, message: &str) -> Self {
+        let mut r = Self {
+            request_id,
+            accepted: 0,
+            reason: reason.into(),
+            mode: mode.into(),
+            ..Self::default()
+        };
+        r.set_message(message);
+        r
+    }
+
+    /// Whether the request was accepted.
+    pub fn is_accepted(&self) -> bool {
+        self.accepted != 0
+    }
+
+    /// Decodes the reason code.
+    pub fn reason(&self) -> Result<ReasonCode, UnknownValue> {
+        ReasonCode::try_from(self.reason)
+    }
+
+    /// Stores `text`, truncated at a character boundary to at most [`MESSAGE_LEN`] bytes.
+    /// Returns `true` if it fitted entirely. Does not allocate.
+    pub fn set_message(&mut self, text: &str) -> bool {
+        let len = floor_char_boundary(text, MESSAGE_LEN);
+        self.message = [0; MESSAGE_LEN];
+        self.message[..len].copy_from_slice(&text.as_bytes()[..len]);
+        self.message_len = len as u32;
+        len == text.len()
+    }
+
+    /// The message. Invalid content from a peer (bad length or UTF-8) yields the longest valid
+    /// prefix.
+    pub fn message(&self) -> &str {
+        let len = (self.message_len as usize).min(MESSAGE_LEN);
+        let bytes = &self.message[..len];
+        match core::str::from_utf8(bytes) {
+            Ok(s) => s,
+            // SAFETY-free fallback: the prefix up to the first invalid byte is valid UTF-8.
+            Err(e) => core::str::from_utf8(&bytes[..e.valid_up_to()]).unwrap_or_default(),
+        }
+    }
+}
+
+fn floor_char_boundary(s: &str, max: usize) -> usize {
+    if s.len() <= max {
+        return s.len();
+    }
+    let mut i = max;
+    while !s.is_char_boundary(i) {
+        i -= 1;
+    }
+    i
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn type_name<T: ZeroCopySend>() -> &'static str {
+        // SAFETY: only reads the name.
+        unsafe { <T as ZeroCopySend>::type_name() }
+    }
+
+    #[test]
+    fn type_names_carry_the_contract_version() {
+        let suffix = format!(".v{CONTRACT_VERSION}");
+        for name in [
+            type_name::<SensorSample>(),
+            type_name::<ActuatorCommand>(),
+            type_name::<TelemetrySample>(),
+            type_name::<TelemetryBatch>(),
+            type_name::<TimingStats>(),
+            type_name::<RtLoopStatus>(),
+            type_name::<IoStatus>(),
+            type_name::<ExcitationSettings>(),
+            type_name::<ModeRequest>(),
+            type_name::<ModeResponse>(),
+        ] {
+            assert!(name.starts_with("nanotrack."), "{name}");
+            assert!(
+                name.ends_with(&suffix),
+                "type name {name} does not end in {suffix}: bump the type names together with CONTRACT_VERSION"
+            );
+        }
+    }
+
+    #[test]
+    fn layouts_have_no_implicit_padding() {
+        use core::mem::size_of;
+        assert_eq!(size_of::<SensorSample>(), 7 * 8);
+        assert_eq!(size_of::<ActuatorCommand>(), 5 * 8);
+        assert_eq!(size_of::<TelemetrySample>(), 6 * 8);
+        assert_eq!(size_of::<TelemetryBatch>(), 16 + 20 * 48);
+        assert_eq!(size_of::<TimingStats>(), 32);
+        assert_eq!(size_of::<RtLoopStatus>(), 11 * 8 + 16 + 4 * 32);
+        assert_eq!(size_of::<IoStatus>(), 10 * 8 + 8 + 3 * 32);
+        assert_eq!(size_of::<ExcitationSettings>(), 40);
+        assert_eq!(size_of::<ModeRequest>(), 8 + 16 + 40);
+        assert_eq!(size_of::<ModeResponse>(), 16 + 16 + MESSAGE_LEN);
+    }
+
+    #[test]
+    fn enums_round_trip_through_u32() {
+        for &m in Mode::ALL {
+            assert_eq!(Mode::try_from(u32::from(m)), Ok(m));
+        }
+        for &k in ExcitationKind::ALL {
+            assert_eq!(ExcitationKind::try_from(u32::from(k)), Ok(k));
+        }
+        for &r in ReasonCode::ALL {
+            assert_eq!(ReasonCode::try_from(u32::from(r)), Ok(r));
+        }
+        let e = Mode::try_from(99).unwrap_err();
+        assert_eq!(e.to_string(), "unknown Mode value 99");
+    }
+
+    #[test]
+    fn message_helpers_truncate_on_char_boundary() {
+        let mut r = ModeResponse::default();
+        assert!(r.set_message("servo is off"));
+        assert_eq!(r.message(), "servo is off");
+        let long = "é".repeat(100); // 200 bytes
+        assert!(!r.set_message(&long));
+        assert_eq!(r.message().len(), MESSAGE_LEN);
+        assert!(r.message().chars().all(|c| c == 'é'));
+        r.message_len = 500;
+        assert_eq!(r.message().len(), MESSAGE_LEN);
+        r.message[0] = 0xff;
+        assert_eq!(r.message(), "");
+    }
+
+    #[test]
+    fn mode_request_builder() {
+        let r = ModeRequest::new(7)
+            .with_mode(Mode::Identification)
+            .with_peak_filters(false)
+            .with_excitation(ExcitationSettings::new(
+                ExcitationKind::Chirp,
+                0.5,
+                (10.0, 2000.0),
+                42,
+            ));
+        assert_eq!(r.requested_mode(), Ok(Some(Mode::Identification)));
+        assert_eq!(r.requested_peak_filters(), Some(false));
+        assert_eq!(r.requested_robot_servo(), None);
+        assert_eq!(
+            r.requested_excitation().unwrap().kind(),
+            Ok(ExcitationKind::Chirp)
+        );
+    }
+
+    #[test]
+    fn telemetry_batch_push() {
+        let mut b = TelemetryBatch::default();
+        for i in 0..TELEMETRY_BATCH_LEN as u64 {
+            assert!(b.push(TelemetrySample {
+                seq: 100 + i,
+                ..Default::default()
+            }));
+        }
+        assert!(b.is_full());
+        assert!(!b.push(TelemetrySample::default()));
+        assert_eq!(b.first_seq, 100);
+        assert_eq!(b.valid().len(), TELEMETRY_BATCH_LEN);
+    }
+}

@@ -1,0 +1,42 @@
+//! # nanotrack `bus`: the shared-memory contract
+//!
+//! Everything the nanotrack processes (rt-loop, plant-sim / I/O, analyzer, supervisor)
+//! exchange over iceoryx2 shared memory:
+//!
+//! * [`contract`]: the flat `#[repr(C)]` payloads and [`CONTRACT_VERSION`];
+//! * [`names`]: instance names (`--instance NAME`), roles and service names;
+//! * [`Bus`]: one iceoryx2 node per process and typed ports with the QoS of each service,
+//!   contract-version checking, liveness and dead-node clean-up;
+//! * [`service::RtIpc`]: the iceoryx2 service flavour whose publish path makes no heap
+//!   allocation (see the module docs and `README.md` for the investigation).
+//!
+//! See `bus/README.md` for the service table and the findings on allocation and permissions.
+
+pub mod bus;
+pub mod contract;
+pub mod error;
+pub mod names;
+pub mod service;
+
+pub use bus::{
+    Bus, BusNode, BusPublisher, BusSubscriber, CleanupReport, Liveness, ModeClient, ModeServer,
+    Peer, PeerState, QOS_LATEST, QOS_STATUS, QOS_TELEMETRY, Qos,
+};
+pub use contract::*;
+pub use error::{BusError, PortError, SeenContract};
+pub use names::{DEFAULT_INSTANCE, Instance, InstanceNameError, Role, ServiceNames};
+pub use service::RtIpc;
+
+/// Re-export of the iceoryx2 version the contract is built on.
+pub use iceoryx2;
+
+/// `CLOCK_MONOTONIC` now, in ns (the time base of every `*_ns` field). Does not allocate.
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: valid pointer to a timespec; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
