@@ -12,19 +12,19 @@
 //!
 //! See `bus/README.md` for the service table and the findings on allocation and permissions.
 
-pub mod bus;
 pub mod contract;
 pub mod error;
 pub mod names;
+pub mod ports;
 pub mod service;
 
-pub use bus::{
-    Bus, BusNode, BusPublisher, BusSubscriber, CleanupReport, Liveness, ModeClient, ModeServer,
-    Peer, PeerState, QOS_LATEST, QOS_STATUS, QOS_TELEMETRY, Qos,
-};
 pub use contract::*;
 pub use error::{BusError, PortError, SeenContract};
 pub use names::{DEFAULT_INSTANCE, Instance, InstanceNameError, Role, ServiceNames};
+pub use ports::{
+    Bus, BusNode, BusPublisher, BusSubscriber, CleanupReport, Liveness, ModeClient, ModeServer,
+    Peer, PeerState, QOS_LATEST, QOS_STATUS, QOS_TELEMETRY, Qos,
+};
 pub use service::RtIpc;
 
 /// Re-export of the iceoryx2 version the contract is built on.

@@ -586,6 +586,18 @@ impl<T: Debug + Copy + ZeroCopySend + 'static> BusPublisher<T> {
         Ok(sample.send()?)
     }
 
+    /// Connects to subscribers that joined since the last publish and hands them the history.
+    /// `publish` does this implicitly; calling it outside the real-time loop keeps the
+    /// connection set-up (which allocates and maps shared memory) off the next cycle.
+    pub fn update_connections(&self) -> Result<(), BusError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.inner.update_connections().map_err(|e| BusError::Port {
+            service: self.service.name().as_str().to_owned(),
+            port: "publisher",
+            detail: format!("update_connections: {e:?}"),
+        })
+    }
+
     /// The raw iceoryx2 publisher.
     pub fn inner(&self) -> &IoxPublisher<RtIpc, T, ()> {
         &self.inner
