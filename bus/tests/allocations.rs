@@ -282,3 +282,31 @@ fn blackboard_write_and_read_are_allocation_free() {
     });
     assert_eq!(allocs, 0);
 }
+
+/// Known limitation, documented here so a change in iceoryx2 is noticed: when a subscriber
+/// joins, the publisher sets up the new connection (maps shared memory, allocates) inside its
+/// next `publish`/`loan`. After that one call, publishing is allocation-free again.
+#[test]
+fn a_joining_subscriber_costs_the_next_publish_some_allocations() {
+    let instance = unique_instance("jn");
+    let rt = Bus::open(&instance, Role::RtLoop).unwrap();
+    let tx = rt.telemetry_publisher().unwrap();
+    for _ in 0..100 {
+        tx.publish(TelemetryBatch::default()).unwrap();
+    }
+    let analyzer = Bus::open(&instance, Role::Analyzer).unwrap();
+    let rx = analyzer.telemetry_subscriber().unwrap();
+    let (reached, join_allocs) =
+        count_allocations(|| tx.publish(TelemetryBatch::default()).unwrap());
+    assert_eq!(reached, 1);
+    let ((), steady) = count_allocations(|| {
+        for _ in 0..1000 {
+            tx.publish(TelemetryBatch::default()).unwrap();
+        }
+    });
+    println!("publish after a subscriber joined: {join_allocs} allocations; then {steady} in 1000");
+    assert!(join_allocs > 0);
+    assert_eq!(steady, 0);
+    // 1001 batches sent since joining, the queue keeps the newest 1000
+    assert_eq!(rx.drain(|_| {}).unwrap(), bus::QOS_TELEMETRY.buffer);
+}
