@@ -17,8 +17,9 @@
 //!   memory is locked and the stack is touched *before* the loop starts.
 //! * [`environment`] — reads the settings that decide the achievable jitter
 //!   (RT throttling, `/dev/cpu_dma_latency`, isolated / `nohz_full` cores, the
-//!   kernel preemption model, cpuidle driver, frequency governor, online CPUs) and
-//!   warns about each one that costs jitter. All readers take a root directory so
+//!   kernel preemption model, cpuidle driver, frequency governor, online CPUs, the
+//!   kernel ≥ 6.12 fair deadline server) and warns about each one that costs
+//!   jitter. All readers take a root directory so
 //!   the logic is tested against a fake `/proc` + `/sys` tree.
 //! * [`tune`] — a guard that applies the standard tuning for a run (unthrottled RT
 //!   runtime, `cpu_dma_latency` = 0 held open) and restores it on drop; the
@@ -49,7 +50,8 @@
 //!   10 s are saturated into the top bucket and counted. Interval logs (`.hlog`,
 //!   V2 deflate, readable by HdrHistogram's `HistogramLogProcessor` and hdr-plot)
 //!   are written by a non-RT thread through a wait-free hand-off (see
-//!   [`timing::interval_channel`]).
+//!   [`timing::interval_channel`]). `tests/hlog_java.rs` checks the files with
+//!   the Java `HistogramLogProcessor` (Debian `libhdrhistogram-java`) when present.
 //! * [`alloc_count`] — a counting global allocator for tests and benches, used to
 //!   prove that the RT path does not allocate.
 //!

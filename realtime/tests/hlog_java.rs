@@ -1,0 +1,63 @@
+//! Cross-check: HdrHistogram's own Java `HistogramLogProcessor` reads our `.hlog`.
+//! Runs only where `java` and Debian's `libhdrhistogram-java`
+//! (`/usr/share/java/hdrhistogram.jar`) are installed; prints a note otherwise.
+
+use realtime::timing::{HlogWriter, TimingSet};
+use std::path::Path;
+use std::process::Command;
+use std::time::SystemTime;
+
+const JAR: &str = "/usr/share/java/hdrhistogram.jar";
+
+#[test]
+fn java_histogram_log_processor_reads_our_hlog() {
+    let java_ok = Command::new("java")
+        .arg("-version")
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !java_ok || !Path::new(JAR).exists() {
+        eprintln!(
+            "note: java or {JAR} missing (apt-get install libhdrhistogram-java); not checked"
+        );
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("hlog-java-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let hlog = dir.join("t.hlog");
+    let mut set = TimingSet::from_names(&["lateness", "other"]).unwrap();
+    let id = set.id("lateness").unwrap();
+    for v in 1..=1000u64 {
+        set.record(id, v * 1000); // 1 µs .. 1 ms
+    }
+    let t0 = realtime::monotonic_ns();
+    {
+        let f = std::io::BufWriter::new(std::fs::File::create(&hlog).unwrap());
+        let mut w = HlogWriter::new(f, t0, SystemTime::now(), Some("java check")).unwrap();
+        w.write_set(&set, t0, t0 + 1_000_000_000).unwrap();
+        set.reset();
+        set.record(id, 2_000_000);
+        w.write_set(&set, t0 + 1_000_000_000, t0 + 2_000_000_000)
+            .unwrap();
+        w.into_inner().unwrap();
+    }
+    let out = Command::new("java")
+        .args(["-cp", JAR, "org.HdrHistogram.HistogramLogProcessor", "-i"])
+        .arg(&hlog)
+        .args(["-tag", "lateness", "-outputValueUnitRatio", "1000", "-csv"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    // Last CSV row: the max value (µs) and the total count.
+    let last = stdout.lines().rfind(|l| !l.starts_with('#')).unwrap();
+    let cols: Vec<&str> = last.split(',').collect();
+    let max_us: f64 = cols[0].parse().unwrap();
+    let total: u64 = cols[2].parse().unwrap();
+    assert_eq!(total, 1001, "{stdout}");
+    assert!((max_us - 2000.0).abs() < 2.0, "{stdout}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
