@@ -89,18 +89,19 @@ macro_rules! u32_enum {
 }
 
 u32_enum! {
-    /// Operating mode of the control loop.
+    /// Operating mode of the control loop (the same values as
+    /// `control::loop_controller::Mode`, which rt-loop converts from).
     Mode {
-        /// Servo off, output 0 A, waiting for a command.
+        /// 0 A, controller idle (also the safe state after a trip).
         Off = 0,
-        /// 0 A forced after a fault; latched until a new mode request is accepted.
-        SafeState = 1,
-        /// Closed-loop tracking.
-        ClosedLoop = 2,
-        /// Open loop: the current follows the excitation / feed-forward only.
-        OpenLoop = 3,
-        /// Closed loop with the excitation signal added (system identification).
-        Identification = 4,
+        /// C_60 with an excitation: closed-loop identification.
+        Identify = 1,
+        /// C_30: vibration analysis.
+        Analyze = 2,
+        /// C_m: tracking.
+        Track = 3,
+        /// C_mp: tracking with peak filters.
+        TrackPeaks = 4,
     }
 }
 
@@ -708,7 +709,7 @@ mod tests {
     #[test]
     fn mode_request_builder() {
         let r = ModeRequest::new(7)
-            .with_mode(Mode::Identification)
+            .with_mode(Mode::Identify)
             .with_peak_filters(false)
             .with_excitation(ExcitationSettings::new(
                 ExcitationKind::Chirp,
@@ -716,7 +717,7 @@ mod tests {
                 (10.0, 2000.0),
                 42,
             ));
-        assert_eq!(r.requested_mode(), Ok(Some(Mode::Identification)));
+        assert_eq!(r.requested_mode(), Ok(Some(Mode::Identify)));
         assert_eq!(r.requested_peak_filters(), Some(false));
         assert_eq!(r.requested_robot_servo(), None);
         assert_eq!(

@@ -144,7 +144,7 @@ fn rt_ipc_cycle_is_allocation_free() {
             published_ns: bus::monotonic_ns(),
             current_a: -s.distance_um,
             flags: 0,
-            mode: Mode::ClosedLoop.into(),
+            mode: Mode::Track.into(),
         };
         command_pub.publish(cmd).unwrap();
         batch.push(TelemetrySample {
@@ -213,7 +213,7 @@ fn rt_ipc_mode_server_poll_is_allocation_free_and_serving_costs_one() {
         let mut served = 0;
         while let Some(req) = server.receive().unwrap() {
             let r = *req.payload();
-            let resp = ModeResponse::accepted(r.request_id, seq, Mode::ClosedLoop);
+            let resp = ModeResponse::accepted(r.request_id, seq, Mode::Track);
             req.loan_uninit()
                 .unwrap()
                 .write_payload(resp)
@@ -228,7 +228,7 @@ fn rt_ipc_mode_server_poll_is_allocation_free_and_serving_costs_one() {
     let mut allocs = 0;
     for round in 0..2_000u64 {
         let pending = client
-            .send_copy(ModeRequest::new(round).with_mode(Mode::ClosedLoop))
+            .send_copy(ModeRequest::new(round).with_mode(Mode::Track))
             .unwrap();
         let (served, n) = count_allocations(|| serve(round));
         assert_eq!(served, 1);

@@ -44,7 +44,7 @@ fn command_round_trip_and_latest_only() {
             answers_seq: seq,
             current_a: seq as f64,
             flags: command_flags::SERVO_ON,
-            mode: Mode::ClosedLoop.into(),
+            mode: Mode::Track.into(),
             ..Default::default()
         })
         .unwrap();
@@ -53,7 +53,7 @@ fn command_round_trip_and_latest_only() {
     let (latest, skipped) = rx.receive_latest().unwrap().unwrap();
     assert_eq!(latest.answers_seq, 10);
     assert_eq!(skipped, QOS_LATEST.buffer - 1);
-    assert_eq!(Mode::try_from(latest.mode), Ok(Mode::ClosedLoop));
+    assert_eq!(Mode::try_from(latest.mode), Ok(Mode::Track));
 }
 
 #[test]
@@ -71,7 +71,7 @@ fn telemetry_round_trip() {
             measurement_um: i as f64,
             command_a: -(i as f64),
             excitation_um: 0.5,
-            mode: Mode::Identification.into(),
+            mode: Mode::Identify.into(),
             flags: telemetry_flags::combine(
                 sensor_flags::SERVO_ON,
                 command_flags::EXCITATION_ACTIVE,
@@ -99,7 +99,7 @@ fn status_round_trips_with_history_for_late_joiners() {
         status_seq: 3,
         pid: std::process::id(),
         deadline_misses: 7,
-        mode: Mode::ClosedLoop.into(),
+        mode: Mode::Track.into(),
         round_trip: TimingStats {
             p50_ns: 10_000,
             p99_ns: 20_000,
@@ -137,7 +137,7 @@ fn mode_request_response_round_trip() {
     let client = sup.mode_client().unwrap();
 
     let req = ModeRequest::new(11)
-        .with_mode(Mode::Identification)
+        .with_mode(Mode::Identify)
         .with_robot_servo(true)
         .with_excitation(ExcitationSettings::new(
             ExcitationKind::Multisine,
@@ -148,12 +148,9 @@ fn mode_request_response_round_trip() {
     let pending = client.send_copy(req).unwrap();
     let active = server.receive().unwrap().unwrap();
     assert_eq!(*active.payload(), req);
-    assert_eq!(
-        active.payload().requested_mode(),
-        Ok(Some(Mode::Identification))
-    );
+    assert_eq!(active.payload().requested_mode(), Ok(Some(Mode::Identify)));
     active
-        .send_copy(ModeResponse::accepted(11, 5000, Mode::Identification))
+        .send_copy(ModeResponse::accepted(11, 5000, Mode::Identify))
         .unwrap();
     drop(active);
     let resp = pending.receive().unwrap().unwrap();
@@ -162,14 +159,14 @@ fn mode_request_response_round_trip() {
     assert_eq!(resp.request_id, 11);
 
     let pending = client
-        .send_copy(ModeRequest::new(12).with_mode(Mode::OpenLoop))
+        .send_copy(ModeRequest::new(12).with_mode(Mode::Analyze))
         .unwrap();
     let active = server.receive().unwrap().unwrap();
     active
         .send_copy(ModeResponse::rejected(
             12,
             ReasonCode::SafeStateLatched,
-            Mode::SafeState,
+            Mode::Off,
             "fault latched: sensor out of range",
         ))
         .unwrap();

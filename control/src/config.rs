@@ -241,6 +241,24 @@ pub struct ActuatorSettings {
     pub current_limit_a: f64,
 }
 
+/// `[io]`: duties of the I/O process (plant-sim or a hardware driver).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IoSettings {
+    /// With no command for this many sample periods the I/O process drives
+    /// 0 A and reports it (what a safe hardware driver must do).
+    pub command_timeout_periods: u32,
+}
+
+/// `[rt_loop]`: duties of the controller process.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RtLoopSettings {
+    /// With no sensor sample for this many periods rt-loop commands 0 A,
+    /// goes to `off` and reports it.
+    pub sensor_timeout_periods: u32,
+}
+
 /// The whole configuration (`config/paper.toml`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -265,6 +283,10 @@ pub struct Settings {
     pub disturbance: DisturbanceSettings,
     /// `[actuator]`.
     pub actuator: ActuatorSettings,
+    /// `[io]`.
+    pub io: IoSettings,
+    /// `[rt_loop]`.
+    pub rt_loop: RtLoopSettings,
 }
 
 /// The paper's configuration, compiled in so that tests and tools always
@@ -459,6 +481,18 @@ impl Settings {
             c.non_negative(&format!("disturbance.robot_lines[{i}].rms_um"), l.rms_um);
         }
         c.positive("actuator.current_limit_a", self.actuator.current_limit_a);
+        if self.io.command_timeout_periods == 0 {
+            c.fail(
+                "io.command_timeout_periods",
+                "must be at least 1 period".into(),
+            );
+        }
+        if self.rt_loop.sensor_timeout_periods == 0 {
+            c.fail(
+                "rt_loop.sensor_timeout_periods",
+                "must be at least 1 period".into(),
+            );
+        }
         match first {
             Some(e) => Err(e),
             None => Ok(()),
