@@ -14,14 +14,13 @@
 //! [`IntervalRecorder`] that owns the *active* [`TimingSet`], and a non-RT thread
 //! an [`IntervalCollector`]. Two sets circulate: at each interval edge the RT
 //! thread swaps its active set with the *spare* one and leaves the full one in a
-//! *filled* slot; the logger takes it, writes it, resets it and returns it as the
-//! spare. The slots are `Mutex<Option<_>>` but **both sides only ever use
-//! `try_lock`**: the RT side never waits (a failed `try_lock` or a missing spare
-//! just defers the rotation to the next tick, making that interval slightly
-//! longer — the written interval carries its true start and end), and since no
-//! thread ever blocks in `lock()` the futex never becomes contended, so unlock
-//! never makes a syscall. Moving a `TimingSet` in or out of a slot moves a few
-//! pointers; nothing is allocated or freed on the RT thread. At the end,
+//! *filled* ring; the logger takes it, writes it, resets it and returns it on
+//! the *spare* ring. Both are single-producer single-consumer rings (rtrb): a
+//! push or pop is a few atomic loads and stores, never a lock, a wait or a
+//! syscall. A full ring or a missing spare just defers the rotation to the
+//! next tick, making that interval slightly longer (the written interval
+//! carries its true start and end). Moving a `TimingSet` through a ring moves
+//! a few pointers; nothing is allocated or freed on the RT thread. At the end,
 //! [`IntervalRecorder::finish`] hands over the last partial interval.
 //!
 //! The simpler alternative (the RT thread keeps its histograms and the whole-run
@@ -54,7 +53,7 @@ use std::fmt;
 use std::io::{self, Write};
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard, TryLockError};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, SystemTime};
 
 /// Lowest discernible value (ns).
@@ -369,22 +368,13 @@ pub struct IntervalSnapshot {
     pub end_ns: u64,
 }
 
+/// What only the end of the run needs: the last (partial) interval and the
+/// closed flag. `finish` runs after the loop, off the RT path, so a lock is
+/// fine here; the RT path itself only touches the two rings.
 #[derive(Debug, Default)]
-struct Exchange {
-    filled: Mutex<Option<IntervalSnapshot>>,
-    spare: Mutex<Option<TimingSet>>,
+struct Tail {
     last: Mutex<Option<IntervalSnapshot>>,
     closed: AtomicBool,
-}
-
-/// `try_lock` that ignores poisoning (the data is plain histograms).
-#[inline]
-fn try_guard<T>(m: &Mutex<T>) -> Option<MutexGuard<'_, T>> {
-    match m.try_lock() {
-        Ok(g) => Some(g),
-        Err(TryLockError::Poisoned(p)) => Some(p.into_inner()),
-        Err(TryLockError::WouldBlock) => None,
-    }
 }
 
 /// Result of [`IntervalRecorder::maybe_rotate`].
@@ -412,23 +402,30 @@ pub fn interval_channel(
     now_ns: u64,
 ) -> (IntervalRecorder, IntervalCollector) {
     assert!(interval_ns > 0, "interval must be > 0");
-    let shared = Arc::new(Exchange {
-        spare: Mutex::new(Some(template.empty_clone())),
-        ..Exchange::default()
-    });
+    // Two single-producer single-consumer rings (rtrb: wait-free push/pop):
+    // finished intervals to the collector, reset sets back to the recorder.
+    let (filled_tx, filled_rx) = rtrb::RingBuffer::new(2);
+    let (mut spare_tx, spare_rx) = rtrb::RingBuffer::new(2);
+    spare_tx
+        .push(template.empty_clone())
+        .expect("a new ring has room");
+    let tail = Arc::new(Tail::default());
     let rec = IntervalRecorder {
         active: template.empty_clone(),
         interval_start_ns: now_ns,
         interval_ns,
         next_edge_ns: now_ns + interval_ns,
-        shared: Arc::clone(&shared),
+        filled: filled_tx,
+        spares: spare_rx,
+        tail: Arc::clone(&tail),
         rotations: 0,
         deferred: 0,
         finished: false,
     };
     let col = IntervalCollector {
-        shared,
-        pending_spare: None,
+        filled: filled_rx,
+        spares: spare_tx,
+        tail,
         done: false,
     };
     (rec, col)
@@ -442,7 +439,9 @@ pub struct IntervalRecorder {
     interval_start_ns: u64,
     interval_ns: u64,
     next_edge_ns: u64,
-    shared: Arc<Exchange>,
+    filled: rtrb::Producer<IntervalSnapshot>,
+    spares: rtrb::Consumer<TimingSet>,
+    tail: Arc<Tail>,
     rotations: u64,
     deferred: u64,
     finished: bool,
@@ -477,30 +476,21 @@ impl IntervalRecorder {
     /// Hands the active interval (ending at `now_ns`) to the collector if the spare
     /// set is available; never waits.
     pub fn rotate(&mut self, now_ns: u64) -> Rotation {
-        let Some(mut spare) = try_guard(&self.shared.spare) else {
-            self.deferred += 1;
-            return Rotation::Deferred;
-        };
-        let Some(mut filled) = try_guard(&self.shared.filled) else {
-            self.deferred += 1;
-            return Rotation::Deferred;
-        };
-        if filled.is_some() {
+        if self.filled.slots() == 0 {
             self.deferred += 1;
             return Rotation::Deferred;
         }
-        let Some(fresh) = spare.take() else {
+        let Ok(fresh) = self.spares.pop() else {
             self.deferred += 1;
             return Rotation::Deferred;
         };
         let full = core::mem::replace(&mut self.active, fresh);
-        *filled = Some(IntervalSnapshot {
+        // Room was checked above and only this thread pushes.
+        let _ = self.filled.push(IntervalSnapshot {
             set: full,
             start_ns: self.interval_start_ns,
             end_ns: now_ns,
         });
-        drop(filled);
-        drop(spare);
         self.interval_start_ns = now_ns;
         if now_ns >= self.next_edge_ns {
             let behind = (now_ns - self.next_edge_ns) / self.interval_ns + 1;
@@ -531,14 +521,14 @@ impl IntervalRecorder {
         }
         self.finished = true;
         let set = core::mem::take(&mut self.active);
-        let mut last = self.shared.last.lock().unwrap_or_else(|p| p.into_inner());
+        let mut last = self.tail.last.lock().unwrap_or_else(|p| p.into_inner());
         *last = Some(IntervalSnapshot {
             set,
             start_ns: self.interval_start_ns,
             end_ns: now_ns,
         });
         drop(last);
-        self.shared.closed.store(true, Ordering::Release);
+        self.tail.closed.store(true, Ordering::Release);
     }
 }
 
@@ -551,8 +541,9 @@ impl Drop for IntervalRecorder {
 /// Logger side: receives finished intervals and recycles their sets.
 #[derive(Debug)]
 pub struct IntervalCollector {
-    shared: Arc<Exchange>,
-    pending_spare: Option<TimingSet>,
+    filled: rtrb::Consumer<IntervalSnapshot>,
+    spares: rtrb::Producer<TimingSet>,
+    tail: Arc<Tail>,
     done: bool,
 }
 
@@ -560,26 +551,23 @@ impl IntervalCollector {
     /// Takes a finished interval, if any (never blocks). After the recorder has
     /// finished, returns the remaining interval(s) and then reports [`Self::is_done`].
     pub fn try_recv(&mut self) -> Option<IntervalSnapshot> {
-        self.flush_spare();
         if self.done {
             return None;
         }
-        // Read `closed` before looking at `filled`: once closed, `filled` no longer
-        // changes, so an empty `filled` then means only `last` remains.
-        let closed = self.shared.closed.load(Ordering::Acquire);
-        if let Some(mut filled) = try_guard(&self.shared.filled)
-            && let Some(s) = filled.take()
-        {
+        // Read `closed` before looking at the ring: once closed, nothing more
+        // is pushed, so an empty ring then means only `last` remains.
+        let closed = self.tail.closed.load(Ordering::Acquire);
+        if let Ok(s) = self.filled.pop() {
             return Some(s);
         }
-        if closed && let Some(mut last) = try_guard(&self.shared.last) {
-            let s = last.take();
-            if let Some(f) = try_guard(&self.shared.filled)
-                && f.is_none()
-            {
-                self.done = true;
-            }
-            return s;
+        if closed {
+            self.done = true;
+            return self
+                .tail
+                .last
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .take();
         }
         None
     }
@@ -591,22 +579,9 @@ impl IntervalCollector {
             return;
         }
         snapshot.set.reset();
-        self.pending_spare = Some(snapshot.set);
-        self.flush_spare();
-    }
-
-    fn flush_spare(&mut self) {
-        if self.pending_spare.is_none() {
-            return;
-        }
-        if let Some(mut spare) = try_guard(&self.shared.spare) {
-            if spare.is_none() {
-                *spare = self.pending_spare.take();
-            } else {
-                // Cannot happen with two circulating sets; drop the extra one.
-                self.pending_spare = None;
-            }
-        }
+        // With two circulating sets there is always room; an extra set is
+        // simply dropped here, on the logger thread.
+        let _ = self.spares.push(snapshot.set);
     }
 
     /// `true` once the recorder has finished and every interval was received.

@@ -1,0 +1,470 @@
+//! The control thread of rt-loop: serves mode requests (validating them and
+//! building excitations off the RT thread), hands them to the RT thread
+//! through the wait-free rings, publishes the status heartbeat, writes the
+//! timing logs. It may allocate and block; the RT thread never waits on it.
+
+use crate::handoff::{ControlEnd, Request};
+use crate::shared::SharedStatus;
+use bus::{
+    BusPublisher, ExcitationKind, ExcitationSettings, ModeRequest, ModeResponse, ModeServer,
+    ReasonCode, RtLoopStatus, TimingStats,
+};
+use control::analysis::DiscreteLoop;
+use control::excitation::{
+    BandNoise, BandNoiseSpec, Chirp, ChirpSpec, Excitation, Multisine, MultisineSpec, Phases, Sweep,
+};
+use control::loop_controller::{Mode, ModeChange};
+use control::{Complex64, Settings};
+use realtime::clock::monotonic_ns;
+use realtime::timing::{HlogWriter, IntervalCollector, Percentiles, TimingSet};
+use std::sync::Arc;
+use std::sync::atomic::Ordering::Relaxed;
+use std::time::Duration;
+
+/// Lines of the identification multisine.
+pub const MULTISINE_LINES: usize = 40;
+/// Record length of the multisine (1 s at 20 kHz: 1 Hz bins).
+pub const MULTISINE_RECORD: usize = 20_000;
+
+/// Why a request was refused.
+#[derive(Debug)]
+pub struct Refusal {
+    /// Machine-readable reason.
+    pub code: ReasonCode,
+    /// For the operator.
+    pub message: String,
+}
+
+fn refuse(code: ReasonCode, message: impl Into<String>) -> Refusal {
+    Refusal {
+        code,
+        message: message.into(),
+    }
+}
+
+/// Validates requests against the loop's designs.
+#[derive(Debug)]
+pub struct RequestValidator {
+    settings: Settings,
+    /// Sampled loops of C_60, C_30, C_m, C_mp, to bound the current an
+    /// excitation causes.
+    loops: [DiscreteLoop; 4],
+    controllers: [control::DiscreteController; 4],
+}
+
+fn mode_index(mode: Mode) -> Option<usize> {
+    match mode {
+        Mode::Off => None,
+        Mode::Identify => Some(0),
+        Mode::Analyze => Some(1),
+        Mode::Track => Some(2),
+        Mode::TrackPeaks => Some(3),
+    }
+}
+
+impl RequestValidator {
+    /// Builds the validator (start-up).
+    pub fn new(settings: &Settings) -> Result<Self, control::controller::BlockError> {
+        let plant = settings.plant();
+        let set = settings.discrete_controllers()?;
+        let controllers = [set.c_60, set.c_30, set.c_m, set.c_mp];
+        let loops = [
+            DiscreteLoop::new(&controllers[0], &plant),
+            DiscreteLoop::new(&controllers[1], &plant),
+            DiscreteLoop::new(&controllers[2], &plant),
+            DiscreteLoop::new(&controllers[3], &plant),
+        ];
+        Ok(Self {
+            settings: settings.clone(),
+            loops,
+            controllers,
+        })
+    }
+
+    /// The largest |C S| (A/µm) over a band: the current per µm of
+    /// excitation at the reference.
+    fn current_gain(&self, index: usize, lo_hz: f64, hi_hz: f64) -> f64 {
+        let n = 400;
+        (0..=n)
+            .map(|i| lo_hz * (hi_hz / lo_hz).powf(i as f64 / n as f64))
+            .map(|f| {
+                let l: Complex64 = self.loops[index].response(f);
+                (self.controllers[index].response(f) / (1.0 + l)).norm()
+            })
+            .fold(0.0, f64::max)
+    }
+
+    /// Builds the excitation of a request, refusing one that is invalid or
+    /// would saturate the current.
+    pub fn excitation(&self, mode: Mode, e: &ExcitationSettings) -> Result<Excitation, Refusal> {
+        let kind = e.kind().map_err(|v| {
+            refuse(
+                ReasonCode::InvalidValue,
+                format!("unknown excitation kind {}", v.value),
+            )
+        })?;
+        if kind == ExcitationKind::None {
+            return Ok(Excitation::Off);
+        }
+        let fs = self.settings.sampling.fs_hz;
+        let nyquist = fs / 2.0;
+        if !(e.amplitude_um.is_finite() && e.amplitude_um > 0.0) {
+            return Err(refuse(
+                ReasonCode::InvalidExcitation,
+                format!(
+                    "excitation amplitude must be > 0 µm (got {})",
+                    e.amplitude_um
+                ),
+            ));
+        }
+        if !(e.band_lo_hz.is_finite()
+            && e.band_hi_hz.is_finite()
+            && e.band_lo_hz > 0.0
+            && e.band_lo_hz < e.band_hi_hz
+            && e.band_hi_hz < nyquist)
+        {
+            return Err(refuse(
+                ReasonCode::InvalidExcitation,
+                format!(
+                    "excitation band must satisfy 0 < lo < hi < {nyquist} Hz (got {} .. {} Hz)",
+                    e.band_lo_hz, e.band_hi_hz
+                ),
+            ));
+        }
+        let excitation: Excitation = match kind {
+            ExcitationKind::Multisine => Multisine::flat(
+                &MultisineSpec {
+                    sample_rate_hz: fs,
+                    record_len: MULTISINE_RECORD,
+                    f_lo_hz: e.band_lo_hz,
+                    f_hi_hz: e.band_hi_hz,
+                    lines: MULTISINE_LINES,
+                    phases: Phases::Random { seed: e.seed },
+                },
+                e.amplitude_um,
+            )
+            .map(Into::into),
+            ExcitationKind::Chirp => Chirp::new(ChirpSpec {
+                sample_rate_hz: fs,
+                f0_hz: e.band_lo_hz,
+                f1_hz: e.band_hi_hz,
+                duration_s: 10.0,
+                amplitude: e.amplitude_um,
+                sweep: Sweep::Logarithmic,
+                repeating: true,
+            })
+            .map(Into::into),
+            ExcitationKind::Noise => BandNoise::new(&BandNoiseSpec {
+                sample_rate_hz: fs,
+                lo_hz: e.band_lo_hz,
+                hi_hz: e.band_hi_hz,
+                rms: e.amplitude_um,
+                seed: e.seed,
+                crest_factor: 4.0,
+            })
+            .map(Into::into),
+            ExcitationKind::None => unreachable!("handled above"),
+        }
+        .map_err(|err| refuse(ReasonCode::InvalidExcitation, err.to_string()))?;
+        if let Some(index) = mode_index(mode) {
+            let peak_current =
+                excitation.peak_amplitude() * self.current_gain(index, e.band_lo_hz, e.band_hi_hz);
+            let limit = self.settings.actuator.current_limit_a;
+            if peak_current > limit {
+                return Err(refuse(
+                    ReasonCode::InvalidExcitation,
+                    format!(
+                        "excitation would saturate the current: up to {peak_current:.2} A in {} against the {limit} A limit",
+                        mode.as_str()
+                    ),
+                ));
+            }
+        }
+        Ok(excitation)
+    }
+
+    /// Turns a request into the change to apply, or refuses it.
+    pub fn validate(
+        &self,
+        request: &ModeRequest,
+        current: Mode,
+    ) -> Result<Option<ModeChange>, Refusal> {
+        let requested = request.requested_mode().map_err(|v| {
+            refuse(
+                ReasonCode::InvalidValue,
+                format!("unknown mode value {}", v.value),
+            )
+        })?;
+        let mut mode = requested.map(|m| {
+            Mode::from_u32(u32::from(m)).expect("bus and control modes share their values")
+        });
+        if let Some(peaks) = request.requested_peak_filters() {
+            let base = mode.unwrap_or(current);
+            mode = Some(match (base, peaks) {
+                (Mode::Track | Mode::TrackPeaks, true) => Mode::TrackPeaks,
+                (Mode::Track | Mode::TrackPeaks, false) => Mode::Track,
+                (other, _) => {
+                    return Err(refuse(
+                        ReasonCode::NotAllowedInCurrentMode,
+                        format!(
+                            "peak filters belong to tracking; the loop is in {}",
+                            other.as_str()
+                        ),
+                    ));
+                }
+            });
+        }
+        let excitation = match request.requested_excitation() {
+            Some(e) => Some(self.excitation(mode.unwrap_or(current), e)?),
+            None => None,
+        };
+        if mode == Some(Mode::Identify)
+            && excitation
+                .as_ref()
+                .is_none_or(|e| matches!(e, Excitation::Off))
+        {
+            return Err(refuse(
+                ReasonCode::InvalidExcitation,
+                "identify needs an excitation (multisine, chirp or noise)",
+            ));
+        }
+        if mode.is_none() && excitation.is_none() {
+            return Ok(None);
+        }
+        Ok(Some(ModeChange {
+            mode: mode.unwrap_or(current),
+            excitation: excitation.unwrap_or(Excitation::Off),
+        }))
+    }
+}
+
+fn stats(p: Option<&Percentiles>) -> TimingStats {
+    p.map_or_else(TimingStats::default, |p| TimingStats {
+        p50_ns: p.p50_ns,
+        p99_ns: p.p99_ns,
+        p999_ns: p.p99_9_ns,
+        max_ns: p.max_ns,
+    })
+}
+
+/// The control thread's state.
+#[derive(Debug)]
+pub struct ControlThread {
+    /// Mode service.
+    pub server: ModeServer,
+    /// Status heartbeat out.
+    pub status: BusPublisher<RtLoopStatus>,
+    /// Ends of the handoff.
+    pub handoff: ControlEnd,
+    /// Counters of the RT thread.
+    pub shared: Arc<SharedStatus>,
+    /// Validation.
+    pub validator: RequestValidator,
+    /// Timing intervals from the RT thread.
+    pub collector: IntervalCollector,
+    /// Interval logs, one per histogram name (written as they come).
+    pub hlogs: Vec<(String, HlogWriter<std::io::BufWriter<std::fs::File>>)>,
+    /// All intervals merged: the run's totals.
+    pub totals: TimingSet,
+    /// Process start (monotonic ns).
+    pub started_ns: u64,
+    /// Accepted / rejected requests.
+    pub accepted: u64,
+    /// Rejected requests.
+    pub rejected: u64,
+    /// Heartbeats sent.
+    pub status_seq: u64,
+}
+
+impl ControlThread {
+    fn serve_requests(&mut self) {
+        loop {
+            let active = match self.server.receive() {
+                Ok(Some(active)) => active,
+                Ok(None) => return,
+                Err(e) => {
+                    eprintln!("rt-loop: mode service receive failed: {e:?}");
+                    return;
+                }
+            };
+            let request = *active.payload();
+            let current = Mode::from_u32(self.shared.mode.load(Relaxed)).unwrap_or(Mode::Off);
+            if let Some(servo) = request.requested_robot_servo() {
+                self.shared
+                    .servo_request
+                    .store(if servo { 2 } else { 1 }, Relaxed);
+            }
+            let response = match self.validator.validate(&request, current) {
+                Err(refusal) => {
+                    self.rejected += 1;
+                    ModeResponse::rejected(
+                        request.request_id,
+                        refusal.code,
+                        to_bus(current),
+                        &refusal.message,
+                    )
+                }
+                Ok(None) => {
+                    self.accepted += 1;
+                    ModeResponse::accepted(
+                        request.request_id,
+                        self.shared.last_seq.load(Relaxed) + 1,
+                        to_bus(current),
+                    )
+                }
+                Ok(Some(change)) => {
+                    let mode = change.mode;
+                    match self.submit(request.request_id, change) {
+                        Some(effective_seq) => {
+                            self.accepted += 1;
+                            eprintln!(
+                                "rt-loop: mode {} from sample {effective_seq}",
+                                mode.as_str()
+                            );
+                            ModeResponse::accepted(request.request_id, effective_seq, to_bus(mode))
+                        }
+                        None => {
+                            self.rejected += 1;
+                            ModeResponse::rejected(
+                                request.request_id,
+                                ReasonCode::Busy,
+                                to_bus(current),
+                                "the real-time loop did not take the request within 1 s",
+                            )
+                        }
+                    }
+                }
+            };
+            if let Err(e) = active.send_copy(response) {
+                eprintln!(
+                    "rt-loop: cannot answer mode request {}: {e:?}",
+                    request.request_id
+                );
+            }
+        }
+    }
+
+    /// Hands a change to the RT thread and waits for its acknowledgement.
+    fn submit(&mut self, request_id: u64, change: ModeChange) -> Option<u64> {
+        if let Err(rtrb::PushError::Full(_)) =
+            self.handoff.requests.push(Request { request_id, change })
+        {
+            return None;
+        }
+        let deadline = monotonic_ns() + 1_000_000_000;
+        while monotonic_ns() < deadline {
+            while let Ok(applied) = self.handoff.applied.pop() {
+                // The replaced excitation is dropped here, off the RT thread.
+                drop(applied.replaced);
+                if applied.request_id == request_id {
+                    return Some(applied.effective_seq);
+                }
+            }
+            std::thread::sleep(Duration::from_micros(100));
+        }
+        None
+    }
+
+    fn collect_timing(&mut self) -> Option<realtime::timing::PercentileTable> {
+        let mut last = None;
+        while let Some(snapshot) = self.collector.try_recv() {
+            for (name, writer) in &mut self.hlogs {
+                if let Some(h) = snapshot.set.by_name(name) {
+                    let mut one = TimingSet::new();
+                    if one.add(name).is_ok()
+                        && let Some(id) = one.id(name)
+                        && let Some(target) = one.get_mut(id)
+                    {
+                        target.add(h);
+                    }
+                    let _ = writer.write_set(&one, snapshot.start_ns, snapshot.end_ns);
+                }
+            }
+            self.totals.merge(&snapshot.set);
+            last = Some(snapshot.set.percentiles());
+            self.collector.recycle(snapshot);
+        }
+        last
+    }
+
+    fn publish_status(&mut self, recent: Option<&realtime::timing::PercentileTable>) {
+        let s = &self.shared;
+        let row = |name: &str| recent.and_then(|t| t.rows.iter().find(|r| r.name == name));
+        self.status_seq += 1;
+        let now = monotonic_ns();
+        let status = RtLoopStatus {
+            status_seq: self.status_seq,
+            published_ns: now,
+            uptime_ns: now - self.started_ns,
+            cycles: s.cycles.load(Relaxed),
+            last_seq: s.last_seq.load(Relaxed),
+            deadline_misses: s.deadline_misses.load(Relaxed),
+            sensor_gaps: s.sensor_gaps.load(Relaxed),
+            telemetry_drops: s.telemetry_drops.load(Relaxed),
+            mode_requests_accepted: self.accepted,
+            mode_requests_rejected: self.rejected,
+            actuator_current_a: s.actuator_current_a(),
+            pid: std::process::id(),
+            mode: s.mode.load(Relaxed),
+            flags: s.flags.load(Relaxed),
+            _reserved: 0,
+            period: stats(row("period")),
+            latency: stats(row("transport")),
+            compute: stats(row("compute")),
+            round_trip: stats(row("sample_to_command")),
+        };
+        let _ = self.status.publish(status);
+    }
+
+    /// Runs until the RT thread has finished; returns the run's totals.
+    pub fn run(mut self) -> TimingSet {
+        let mut last_status = 0u64;
+        let mut recent = None;
+        let mut reported_losses = 0;
+        let mut reported_trip = 0;
+        loop {
+            self.serve_requests();
+            while let Ok(applied) = self.handoff.applied.pop() {
+                drop(applied.replaced);
+            }
+            if let Some(table) = self.collect_timing() {
+                recent = Some(table);
+            }
+            let losses = self.shared.sensor_losses.load(Relaxed);
+            if losses != reported_losses {
+                reported_losses = losses;
+                eprintln!("rt-loop: no sensor sample for the timeout: commanded 0 A, mode off");
+            }
+            let trip = self.shared.trip_reason.load(Relaxed);
+            if trip != reported_trip {
+                reported_trip = trip;
+                match trip {
+                    1 => eprintln!("rt-loop: sensor out of range: safe state (0 A, mode off)"),
+                    2 => eprintln!("rt-loop: invalid sensor reading: safe state (0 A, mode off)"),
+                    _ => {}
+                }
+            }
+            let now = monotonic_ns();
+            if now - last_status >= 100_000_000 {
+                last_status = now;
+                self.publish_status(recent.as_ref());
+            }
+            if self.shared.finished.load(Relaxed) && self.collector.is_done() {
+                let _ = self.collect_timing();
+                self.publish_status(recent.as_ref());
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        for (_, writer) in self.hlogs {
+            let _ = writer
+                .into_inner()
+                .map(|mut w| std::io::Write::flush(&mut w));
+        }
+        self.totals
+    }
+}
+
+fn to_bus(mode: Mode) -> bus::Mode {
+    bus::Mode::try_from(mode.as_u32()).expect("bus and control modes share their values")
+}

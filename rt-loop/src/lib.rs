@@ -1,0 +1,10 @@
+//! rt-loop: the 20 kHz controller process. A thin shell around
+//! [`control::loop_controller::LoopController`]: the RT thread ([`task`])
+//! reacts to every sensor sample; the control thread ([`control_thread`])
+//! serves mode requests and publishes status; they meet only in wait-free
+//! rings ([`handoff`]) and atomics ([`shared`]).
+
+pub mod control_thread;
+pub mod handoff;
+pub mod shared;
+pub mod task;

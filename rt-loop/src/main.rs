@@ -1,0 +1,362 @@
+//! `rt-loop`: start-up (config, ports, RT setup), then the RT thread and the
+//! control thread. Exit status: 0 on a clean stop (SIGINT, SIGTERM,
+//! --duration), 2 on bad input (config, instance name, contract version), 1
+//! when the design is refused (unstable) or start-up fails.
+
+use clap::{Parser, ValueEnum};
+use control::Settings;
+use control::analysis;
+use control::loop_controller::{LoopController, Mode, ModeChange};
+use realtime::clock::monotonic_ns;
+use realtime::pacing::WaitStrategy;
+use realtime::setup::{Policy, RtSetup};
+use realtime::timing::{HlogWriter, TimingSet, interval_channel};
+use rt_loop::control_thread::{ControlThread, RequestValidator};
+use rt_loop::handoff;
+use rt_loop::shared::SharedStatus;
+use rt_loop::task::{RtParams, RtPorts, RtTask, TIMING_NAMES};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering::Relaxed};
+use std::time::SystemTime;
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum Sched {
+    /// SCHED_FIFO at --priority.
+    Fifo,
+    /// SCHED_OTHER (nice 0).
+    Other,
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum Wait {
+    /// Busy-poll for the next sample (one full core).
+    Spin,
+    /// Sleep until --spin-margin-us before the next sample is due, then poll.
+    SleepSpin,
+}
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "rt-loop",
+    version,
+    about = "nanotrack rt-loop: the 20 kHz controller. Reacts to every sensor sample of the I/O \
+             process (plant-sim or a hardware driver) with an actuator command; modes off, \
+             identify (C_60 + excitation), analyze (C_30), track (C_m), track-peaks (C_mp).",
+    long_about = None
+)]
+struct Cli {
+    /// Config file (TOML).
+    #[arg(long, default_value = "config/paper.toml")]
+    config: PathBuf,
+    /// Instance name: services are nanotrack/<instance>/...
+    #[arg(long, default_value = bus::DEFAULT_INSTANCE)]
+    instance: String,
+    /// Mode at start (the loop always starts in `off` unless told).
+    #[arg(long, default_value = "off")]
+    mode: String,
+    /// Core to pin the RT thread to.
+    #[arg(long)]
+    core: Option<usize>,
+    /// Scheduling class of the RT thread.
+    #[arg(long, value_enum, default_value = "fifo")]
+    sched: Sched,
+    /// SCHED_FIFO priority (1..=99).
+    #[arg(long, default_value_t = 80)]
+    priority: u8,
+    /// Wait strategy of the RT thread.
+    #[arg(long, value_enum, default_value = "spin")]
+    wait: Wait,
+    /// Spin margin of `sleep-spin` (µs).
+    #[arg(long, default_value_t = 20)]
+    spin_margin_us: u64,
+    /// Write timing logs (*.hlog) and the percentile table here at exit.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Stop after this many seconds (default: run until SIGINT/SIGTERM).
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Do not lock memory (mlockall).
+    #[arg(long)]
+    no_mlock: bool,
+}
+
+fn fail(code: u8, message: impl std::fmt::Display) -> ExitCode {
+    eprintln!("rt-loop: {message}");
+    ExitCode::from(code)
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let text = match std::fs::read_to_string(&cli.config) {
+        Ok(t) => t,
+        Err(e) => {
+            return fail(
+                2,
+                format!("cannot read config {}: {e}", cli.config.display()),
+            );
+        }
+    };
+    let settings = match Settings::from_toml_str(&text) {
+        Ok(s) => s,
+        Err(e) => return fail(2, format!("{}: {e}", cli.config.display())),
+    };
+    let Some(initial_mode) = Mode::parse(&cli.mode) else {
+        return fail(
+            2,
+            format!(
+                "--mode: unknown mode `{}` (off, identify, analyze, track, track-peaks)",
+                cli.mode
+            ),
+        );
+    };
+    if initial_mode == Mode::Identify {
+        return fail(
+            2,
+            "--mode identify needs an excitation: start in off and request it from the supervisor",
+        );
+    }
+    if cli.priority == 0 || cli.priority > 99 {
+        return fail(
+            2,
+            format!("--priority must be 1..=99 (got {})", cli.priority),
+        );
+    }
+    if cli.duration.is_some_and(|d| !(d.is_finite() && d > 0.0)) {
+        return fail(2, "--duration must be a positive number of seconds");
+    }
+
+    // The design must be stable before anything drives the actuator.
+    let designs = settings.controller_designs();
+    let discrete = match settings.discrete_controllers() {
+        Ok(d) => d,
+        Err(e) => return fail(1, e),
+    };
+    let plant = settings.plant();
+    for ((name, design), (_, sampled)) in designs.iter().zip(discrete.iter()) {
+        let figures = analysis::DiscreteLoop::new(sampled, &plant);
+        let (stable, worst) = figures.stability();
+        if !stable {
+            let _ = design;
+            return fail(
+                1,
+                format!(
+                    "design refused: the sampled loop with {name} is unstable (closed-loop pole |z| = {worst:.6})"
+                ),
+            );
+        }
+    }
+
+    let bus = match bus::Bus::open(&cli.instance, bus::Role::RtLoop) {
+        Ok(b) => b,
+        Err(e) => return fail(2, e),
+    };
+    match bus.cleanup_dead_nodes() {
+        Ok(report) if !report.removed.is_empty() => {
+            eprintln!(
+                "rt-loop: removed {} dead node(s) of an earlier run",
+                report.removed.len()
+            );
+        }
+        Ok(_) => {}
+        Err(e) => eprintln!("rt-loop: warning: dead-node cleanup failed: {e}"),
+    }
+    let (server, status) = match (bus.mode_server(), bus.rt_status_publisher()) {
+        (Ok(s), Ok(p)) => (s, p),
+        (Err(e), _) | (_, Err(e)) => return fail(2, e),
+    };
+
+    let mut controller = match LoopController::new(&settings) {
+        Ok(c) => c,
+        Err(e) => return fail(1, e),
+    };
+    if initial_mode != Mode::Off {
+        controller.change_mode(ModeChange {
+            mode: initial_mode,
+            excitation: control::excitation::Excitation::Off,
+        });
+    }
+    let validator = match RequestValidator::new(&settings) {
+        Ok(v) => v,
+        Err(e) => return fail(1, e),
+    };
+
+    let template = match TimingSet::from_names(&TIMING_NAMES) {
+        Ok(t) => t,
+        Err(e) => return fail(1, format!("timing: {e:?}")),
+    };
+    let start_ns = monotonic_ns();
+    let start_wall = SystemTime::now();
+    let (recorder, collector) = interval_channel(&template, 1_000_000_000, start_ns);
+    let mut hlogs = Vec::new();
+    if let Some(dir) = &cli.out {
+        if let Err(e) = std::fs::create_dir_all(dir) {
+            return fail(2, format!("--out {}: {e}", dir.display()));
+        }
+        for name in TIMING_NAMES {
+            let path = dir.join(format!("rt-loop-{name}.hlog"));
+            let file = match std::fs::File::create(&path) {
+                Ok(f) => std::io::BufWriter::new(f),
+                Err(e) => return fail(2, format!("{}: {e}", path.display())),
+            };
+            match HlogWriter::new(
+                file,
+                start_ns,
+                start_wall,
+                Some(&format!("[rt-loop {name}, ns]")),
+            ) {
+                Ok(w) => hlogs.push((name.to_owned(), w)),
+                Err(e) => return fail(2, format!("{}: {e}", path.display())),
+            }
+        }
+    }
+
+    let shared = Arc::new(SharedStatus::default());
+    let stop = Arc::new(AtomicBool::new(false));
+    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
+            return fail(1, format!("cannot install the signal handler: {e}"));
+        }
+    }
+    let (control_end, rt_end) = handoff::channel();
+    let period_ns = (settings.sample_period_s() * 1e9).round() as u64;
+    let params = RtParams {
+        period_ns,
+        sensor_timeout_ns: period_ns * u64::from(settings.rt_loop.sensor_timeout_periods),
+        wait: match cli.wait {
+            Wait::Spin => WaitStrategy::Spin,
+            Wait::SleepSpin => WaitStrategy::SleepSpin {
+                spin_margin_ns: cli.spin_margin_us * 1000,
+            },
+        },
+    };
+    let setup = RtSetup {
+        core: cli.core,
+        policy: match cli.sched {
+            Sched::Fifo => Policy::Fifo(cli.priority),
+            Sched::Other => Policy::Other,
+        },
+        lock_memory: !cli.no_mlock,
+        prefault_stack_kib: 256,
+    };
+    let env = realtime::environment::EnvReport::read();
+    for warning in env.warnings(&realtime::environment::Plan {
+        fifo_spin: matches!(cli.sched, Sched::Fifo) && matches!(cli.wait, Wait::Spin),
+        sleeps: matches!(cli.wait, Wait::SleepSpin),
+        rt_core: cli.core,
+    }) {
+        eprintln!("rt-loop: warning: {warning}");
+    }
+
+    // iceoryx2 ports of the allocation-free flavour belong to the thread that
+    // made them: the RT thread opens its own node and ports, then reports
+    // whether start-up succeeded before it enters the loop.
+    let rt_shared = Arc::clone(&shared);
+    let instance = cli.instance.clone();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
+    let rt_thread = std::thread::Builder::new()
+        .name("rt-loop".into())
+        .stack_size(1 << 20)
+        .spawn(move || {
+            let opened = bus::Bus::open(&instance, bus::Role::RtLoop).and_then(|rt_bus| {
+                Ok((
+                    rt_bus.sensor_subscriber()?,
+                    rt_bus.command_publisher()?,
+                    rt_bus.telemetry_publisher()?,
+                    rt_bus,
+                ))
+            });
+            let (sensor, command, telemetry, _rt_bus) = match opened {
+                Ok(p) => p,
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e.to_string()));
+                    return;
+                }
+            };
+            let ports = RtPorts {
+                sensor,
+                command,
+                telemetry,
+            };
+            let task = RtTask::new(
+                controller,
+                ports,
+                rt_end,
+                Arc::clone(&rt_shared),
+                recorder,
+                params,
+            );
+            let report = setup.apply();
+            for warning in report.warnings() {
+                eprintln!("rt-loop: warning: {warning}");
+            }
+            let _ = ready_tx.send(Ok(()));
+            drop(ready_tx);
+            task.run().finish();
+        });
+    let rt_thread = match rt_thread {
+        Ok(t) => t,
+        Err(e) => return fail(1, format!("cannot start the RT thread: {e}")),
+    };
+    match ready_rx.recv() {
+        Ok(Ok(())) => {}
+        Ok(Err(e)) => {
+            let _ = rt_thread.join();
+            return fail(2, e);
+        }
+        Err(_) => return fail(1, "the RT thread died during start-up"),
+    }
+    eprintln!(
+        "rt-loop: instance {}, mode {}, {} Hz, wait {}, started",
+        cli.instance,
+        initial_mode.as_str(),
+        settings.sampling.fs_hz,
+        params.wait
+    );
+
+    // The stop watcher: signals and --duration set `shared.stop`.
+    let watcher_shared = Arc::clone(&shared);
+    let deadline = cli.duration.map(|d| start_ns + (d * 1e9) as u64);
+    let watcher = std::thread::spawn(move || {
+        while !stop.load(Relaxed) && deadline.is_none_or(|d| monotonic_ns() < d) {
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+        watcher_shared.stop.store(true, Relaxed);
+    });
+
+    let control = ControlThread {
+        server,
+        status,
+        handoff: control_end,
+        shared: Arc::clone(&shared),
+        validator,
+        collector,
+        hlogs,
+        totals: template.empty_clone(),
+        started_ns: start_ns,
+        accepted: 0,
+        rejected: 0,
+        status_seq: 0,
+    };
+    let totals = control.run();
+    let _ = rt_thread.join();
+    let _ = watcher.join();
+
+    let table = totals.percentiles();
+    eprintln!(
+        "rt-loop: stopped after {} cycles; deadline misses {}, sensor gaps {}, telemetry drops {}",
+        shared.cycles.load(Relaxed),
+        shared.deadline_misses.load(Relaxed),
+        shared.sensor_gaps.load(Relaxed),
+        shared.telemetry_drops.load(Relaxed)
+    );
+    eprint!("{table}");
+    if let Some(dir) = &cli.out {
+        let path = dir.join("rt-loop-timing.txt");
+        if let Err(e) = std::fs::write(&path, table.to_string()) {
+            return fail(1, format!("{}: {e}", path.display()));
+        }
+    }
+    ExitCode::SUCCESS
+}

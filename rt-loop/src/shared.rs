@@ -1,0 +1,51 @@
+//! Counters the real-time thread publishes to the control thread: plain
+//! atomics, written with `Relaxed` stores by one writer (wait-free), read
+//! for status and health.
+
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering::Relaxed};
+
+/// Shared between the RT thread (sole writer) and the control thread.
+#[derive(Debug, Default)]
+pub struct SharedStatus {
+    /// Control cycles run (samples answered).
+    pub cycles: AtomicU64,
+    /// Last sensor `seq` handled.
+    pub last_seq: AtomicU64,
+    /// Commands published after the next sample was due.
+    pub deadline_misses: AtomicU64,
+    /// Sensor samples never seen (gaps in `seq`).
+    pub sensor_gaps: AtomicU64,
+    /// Telemetry batches that could not be published.
+    pub telemetry_drops: AtomicU64,
+    /// Samples refused by validation (non-finite, out of order).
+    pub invalid_samples: AtomicU64,
+    /// Last commanded current, f64 bits.
+    pub actuator_current_bits: AtomicU64,
+    /// Current mode (`control::loop_controller::Mode` as u32).
+    pub mode: AtomicU32,
+    /// `command_flags` of the last command.
+    pub flags: AtomicU32,
+    /// The last trip reason (0 none, else `TripReason` as u32).
+    pub trip_reason: AtomicU32,
+    /// Times the sensor was lost (no sample for the timeout).
+    pub sensor_losses: AtomicU64,
+    /// The RT thread has stopped.
+    pub finished: AtomicBool,
+    /// Ask the RT thread to stop.
+    pub stop: AtomicBool,
+    /// Robot servo request (simulation): 0 follow the I/O process, 1 off, 2 on.
+    pub servo_request: AtomicU32,
+}
+
+impl SharedStatus {
+    /// The last command in A.
+    pub fn actuator_current_a(&self) -> f64 {
+        f64::from_bits(self.actuator_current_bits.load(Relaxed))
+    }
+
+    /// Stores the last command.
+    #[inline]
+    pub fn set_actuator_current_a(&self, a: f64) {
+        self.actuator_current_bits.store(a.to_bits(), Relaxed);
+    }
+}

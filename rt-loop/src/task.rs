@@ -1,0 +1,360 @@
+//! The real-time task: the thin shell around [`LoopController`] that owns
+//! the ports, the timing and the safety cut-offs. After [`RtTask::new`] it
+//! never allocates, blocks or locks; its only syscalls are the clock read
+//! and, with `sleep-spin`, the sleep of the wait strategy.
+
+use crate::handoff::{Applied, RtEnd};
+use crate::shared::SharedStatus;
+use bus::{
+    ActuatorCommand, BusPublisher, BusSubscriber, SensorSample, TelemetryBatch, TelemetrySample,
+    command_flags, sensor_flags, telemetry_flags,
+};
+use control::loop_controller::{LoopController, Mode, TripReason};
+use realtime::clock::{monotonic_ns, sleep_until_ns};
+use realtime::pacing::WaitStrategy;
+use realtime::timing::{IntervalRecorder, TimingId, TimingSet};
+use std::sync::Arc;
+use std::sync::atomic::Ordering::Relaxed;
+
+/// Names of rt-loop's histograms (ns), in [`TimingSet`] order.
+pub const TIMING_NAMES: [&str; 4] = ["period", "transport", "compute", "sample_to_command"];
+
+/// Index of each histogram.
+#[derive(Clone, Copy, Debug)]
+pub struct TimingIds {
+    /// Time between successive samples as rt-loop receives them.
+    pub period: TimingId,
+    /// Sample published (I/O side) → received here.
+    pub transport: TimingId,
+    /// Received → command published (the controller and the publish).
+    pub compute: TimingId,
+    /// The sample's time → command published: the loop's latency.
+    pub sample_to_command: TimingId,
+}
+
+impl TimingIds {
+    /// Looks the ids up in a set made from [`TIMING_NAMES`].
+    pub fn of(set: &TimingSet) -> Self {
+        let id = |n: &str| set.id(n).expect("timing set built from TIMING_NAMES");
+        Self {
+            period: id("period"),
+            transport: id("transport"),
+            compute: id("compute"),
+            sample_to_command: id("sample_to_command"),
+        }
+    }
+}
+
+/// Ports of the RT thread.
+#[derive(Debug)]
+pub struct RtPorts {
+    /// Sensor samples in.
+    pub sensor: BusSubscriber<SensorSample>,
+    /// Commands out.
+    pub command: BusPublisher<ActuatorCommand>,
+    /// Telemetry out.
+    pub telemetry: BusPublisher<TelemetryBatch>,
+}
+
+/// Static parameters of the task.
+#[derive(Clone, Copy, Debug)]
+pub struct RtParams {
+    /// T (ns).
+    pub period_ns: u64,
+    /// Sensor timeout (ns): no sample for this long → 0 A, `off`.
+    pub sensor_timeout_ns: u64,
+    /// How to wait for the next sample.
+    pub wait: WaitStrategy,
+}
+
+/// The task.
+#[derive(Debug)]
+pub struct RtTask {
+    controller: LoopController,
+    ports: RtPorts,
+    handoff: RtEnd,
+    shared: Arc<SharedStatus>,
+    timing: IntervalRecorder,
+    ids: TimingIds,
+    params: RtParams,
+    batch: TelemetryBatch,
+    last_seq: u64,
+    last_receive_ns: u64,
+    last_sample_time_ns: u64,
+    sensor_lost: bool,
+    peak_filters: bool,
+}
+
+/// What one call of [`RtTask::poll`] did.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum PollOutcome {
+    /// A sample was answered.
+    Answered,
+    /// Nothing arrived.
+    Idle,
+    /// The sensor timed out on this call: 0 A commanded.
+    SensorLost,
+}
+
+impl RtTask {
+    /// Builds the task; everything it will use is created here.
+    pub fn new(
+        controller: LoopController,
+        ports: RtPorts,
+        handoff: RtEnd,
+        shared: Arc<SharedStatus>,
+        timing: IntervalRecorder,
+        params: RtParams,
+    ) -> Self {
+        let ids = TimingIds::of(timing.active());
+        shared.mode.store(controller.mode().as_u32(), Relaxed);
+        Self {
+            controller,
+            ports,
+            handoff,
+            shared,
+            timing,
+            ids,
+            params,
+            batch: TelemetryBatch::default(),
+            last_seq: 0,
+            last_receive_ns: 0,
+            last_sample_time_ns: 0,
+            sensor_lost: false,
+            peak_filters: false,
+        }
+    }
+
+    /// The controller (for tests).
+    pub fn controller(&self) -> &LoopController {
+        &self.controller
+    }
+
+    /// Applies a pending mode request, effective from sample `effective_seq`.
+    #[inline]
+    fn apply_pending(&mut self, effective_seq: u64) {
+        if let Some(request) = self.handoff.take() {
+            let mode = request.change.mode;
+            let replaced = self.controller.change_mode(request.change);
+            self.peak_filters = mode == Mode::TrackPeaks;
+            self.shared.mode.store(mode.as_u32(), Relaxed);
+            self.shared.trip_reason.store(0, Relaxed);
+            self.handoff.acknowledge(Applied {
+                request_id: request.request_id,
+                effective_seq,
+                replaced,
+            });
+        }
+    }
+
+    fn servo_flag(&self, sample_flags: u32) -> u32 {
+        let on = match self.shared.servo_request.load(Relaxed) {
+            1 => false,
+            2 => true,
+            _ => sample_flags & sensor_flags::SERVO_ON != 0,
+        };
+        if on { command_flags::SERVO_ON } else { 0 }
+    }
+
+    /// Handles one sample: validate, step the controller, publish the
+    /// command, record timing and telemetry.
+    #[inline]
+    fn answer(&mut self, sample: SensorSample, received_ns: u64) {
+        if sample.seq <= self.last_seq {
+            // Stale or repeated: never answer a sample twice.
+            self.shared.invalid_samples.fetch_add(1, Relaxed);
+            return;
+        }
+        if self.last_seq != 0 && sample.seq > self.last_seq + 1 {
+            self.shared
+                .sensor_gaps
+                .fetch_add(sample.seq - self.last_seq - 1, Relaxed);
+        }
+        self.apply_pending(sample.seq);
+        let out_of_range = sample.flags & sensor_flags::OUT_OF_RANGE != 0;
+        let out = self.controller.step(sample.distance_um, out_of_range);
+        let mut flags = self.servo_flag(sample.flags);
+        if out.saturated {
+            flags |= command_flags::SATURATED;
+        }
+        if out.mode == Mode::Off {
+            flags |= command_flags::SAFE_STATE;
+        }
+        if out.excitation_um != 0.0 {
+            flags |= command_flags::EXCITATION_ACTIVE;
+        }
+        if self.peak_filters {
+            flags |= command_flags::PEAK_FILTERS_ON;
+        }
+        let published_ns = monotonic_ns();
+        let late = published_ns > sample.sample_time_ns + self.params.period_ns;
+        if late {
+            flags |= command_flags::DEADLINE_MISSED;
+            self.shared.deadline_misses.fetch_add(1, Relaxed);
+        }
+        let command = ActuatorCommand {
+            answers_seq: sample.seq,
+            sample_time_ns: sample.sample_time_ns,
+            published_ns,
+            current_a: out.command_a,
+            flags,
+            mode: out.mode.as_u32(),
+        };
+        // A failed publish leaves the I/O process without a command: it holds
+        // the last one and, after its timeout, drives 0 A by itself.
+        let _ = self.ports.command.publish(command);
+        if let Some(reason) = out.tripped {
+            self.shared.trip_reason.store(reason as u32, Relaxed);
+        }
+
+        let done_ns = monotonic_ns();
+        if self.last_receive_ns != 0 {
+            self.timing.record(
+                self.ids.period,
+                received_ns.saturating_sub(self.last_receive_ns),
+            );
+        }
+        self.timing.record(
+            self.ids.transport,
+            received_ns.saturating_sub(sample.published_ns),
+        );
+        self.timing
+            .record(self.ids.compute, published_ns.saturating_sub(received_ns));
+        self.timing.record(
+            self.ids.sample_to_command,
+            published_ns.saturating_sub(sample.sample_time_ns),
+        );
+
+        self.batch.push(TelemetrySample {
+            seq: sample.seq,
+            time_ns: sample.sample_time_ns,
+            measurement_um: sample.distance_um,
+            command_a: out.command_a,
+            excitation_um: out.excitation_um,
+            mode: out.mode.as_u32(),
+            flags: telemetry_flags::combine(sample.flags, flags),
+        });
+        if self.batch.is_full() {
+            if self.ports.telemetry.publish(self.batch).is_err() {
+                self.shared.telemetry_drops.fetch_add(1, Relaxed);
+                self.batch.dropped_batches = self.batch.dropped_batches.wrapping_add(1);
+            }
+            self.batch.count = 0;
+        }
+
+        self.last_seq = sample.seq;
+        self.last_receive_ns = received_ns;
+        self.last_sample_time_ns = sample.sample_time_ns;
+        self.sensor_lost = false;
+        self.shared.cycles.fetch_add(1, Relaxed);
+        self.shared.last_seq.store(sample.seq, Relaxed);
+        self.shared.set_actuator_current_a(out.command_a);
+        self.shared.mode.store(out.mode.as_u32(), Relaxed);
+        self.shared.flags.store(flags, Relaxed);
+        self.timing.maybe_rotate(done_ns);
+    }
+
+    /// Commands 0 A once when the sensor has been silent for the timeout.
+    fn sensor_timeout(&mut self, now_ns: u64) -> bool {
+        if self.sensor_lost || self.last_receive_ns == 0 {
+            return false;
+        }
+        if now_ns.saturating_sub(self.last_receive_ns) < self.params.sensor_timeout_ns {
+            return false;
+        }
+        self.sensor_lost = true;
+        if self.controller.mode() != Mode::Off {
+            self.controller.trip(TripReason::SensorLost);
+            self.shared
+                .trip_reason
+                .store(TripReason::SensorLost as u32, Relaxed);
+        }
+        let _ = self.ports.command.publish(ActuatorCommand {
+            answers_seq: self.last_seq,
+            sample_time_ns: self.last_sample_time_ns,
+            published_ns: now_ns,
+            current_a: 0.0,
+            flags: command_flags::SAFE_STATE,
+            mode: Mode::Off.as_u32(),
+        });
+        self.shared.sensor_losses.fetch_add(1, Relaxed);
+        self.shared.set_actuator_current_a(0.0);
+        self.shared.mode.store(Mode::Off.as_u32(), Relaxed);
+        true
+    }
+
+    /// One poll: answer the newest sample if one arrived, else check the
+    /// sensor timeout and pending requests. Never waits.
+    #[inline]
+    pub fn poll(&mut self) -> PollOutcome {
+        match self.ports.sensor.receive_latest() {
+            // Samples skipped to reach the newest are counted by `answer`
+            // from the gap in `seq`.
+            Ok(Some((sample, _skipped))) => {
+                let now = monotonic_ns();
+                self.answer(sample, now);
+                PollOutcome::Answered
+            }
+            Ok(None) | Err(_) => {
+                let now = monotonic_ns();
+                if self.last_receive_ns == 0 || self.sensor_lost {
+                    // Not running: requests take effect from the next sample.
+                    self.apply_pending(self.last_seq + 1);
+                }
+                if self.sensor_timeout(now) {
+                    PollOutcome::SensorLost
+                } else {
+                    PollOutcome::Idle
+                }
+            }
+        }
+    }
+
+    /// Waits (per the strategy) for the next sample and answers it, or
+    /// returns on timeout / idle. With `sleep-spin` the thread sleeps until
+    /// `margin` before the next sample is due, then spins.
+    #[inline]
+    pub fn wait_and_poll(&mut self) -> PollOutcome {
+        if let WaitStrategy::SleepSpin { spin_margin_ns } = self.params.wait
+            && self.last_sample_time_ns != 0
+            && !self.sensor_lost
+        {
+            let due = self.last_sample_time_ns + self.params.period_ns;
+            let wake = due.saturating_sub(spin_margin_ns);
+            if wake > monotonic_ns() {
+                sleep_until_ns(wake);
+            }
+        }
+        loop {
+            let outcome = self.poll();
+            if outcome != PollOutcome::Idle || self.shared.stop.load(Relaxed) {
+                return outcome;
+            }
+            // Bound each call so the caller sees `stop` and the timeout.
+            if self.last_receive_ns == 0 || self.sensor_lost {
+                return PollOutcome::Idle;
+            }
+            core::hint::spin_loop();
+        }
+    }
+
+    /// Runs until `shared.stop`; then finishes the timing intervals.
+    pub fn run(mut self) -> Self {
+        while !self.shared.stop.load(Relaxed) {
+            if self.wait_and_poll() == PollOutcome::Idle
+                && (self.last_receive_ns == 0 || self.sensor_lost)
+            {
+                // Not running: poll at a relaxed pace (100 µs) to spare the core.
+                sleep_until_ns(monotonic_ns() + 100_000);
+            }
+        }
+        self
+    }
+
+    /// Ends the timing record (hands the last interval to the collector).
+    pub fn finish(self) {
+        let now = monotonic_ns();
+        self.shared.finished.store(true, Relaxed);
+        self.timing.finish(now);
+    }
+}

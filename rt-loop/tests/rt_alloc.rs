@@ -1,0 +1,185 @@
+//! Proof of the real-time path: the RT task, fed by a plant simulator in
+//! this process through real iceoryx2 ports, makes no heap allocation (and
+//! no deallocation) over 100 000 control cycles, a mode switch with a new
+//! excitation included. The counting allocator sees only this thread.
+
+use bus::{Bus, Role, SensorSample, sensor_flags};
+use control::Settings;
+use control::excitation::{Excitation, Multisine, MultisineSpec, Phases};
+use control::loop_controller::{LoopController, Mode, ModeChange};
+use control::plant_sim::PlantSimulator;
+use realtime::alloc_count::{CountingAllocator, start_counting, stop_counting};
+use realtime::clock::monotonic_ns;
+use realtime::pacing::WaitStrategy;
+use realtime::timing::{TimingSet, interval_channel};
+use rt_loop::handoff::{self, Request};
+use rt_loop::shared::SharedStatus;
+use rt_loop::task::{PollOutcome, RtParams, RtPorts, RtTask, TIMING_NAMES};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+#[global_allocator]
+static ALLOCATOR: CountingAllocator = CountingAllocator::new();
+
+const CYCLES: u64 = 100_000;
+
+#[test]
+fn rt_task_makes_no_allocation_over_100_000_cycles() {
+    // The counter works: a Vec allocates once on this thread.
+    start_counting();
+    let v = std::hint::black_box(vec![1u8; 16]);
+    drop(v);
+    let control = stop_counting();
+    assert_eq!((control.allocations, control.deallocations), (1, 1));
+
+    let settings = Settings::paper();
+    let instance = format!("rtalloc{}", std::process::id());
+    let io = Bus::open(&instance, Role::PlantSim).unwrap();
+    let sensor_out = io.sensor_publisher().unwrap();
+    let command_in = io.command_subscriber().unwrap();
+    let tool = Bus::open(&instance, Role::Tool).unwrap();
+    let telemetry_in = tool.telemetry_subscriber().unwrap();
+    let rt = Bus::open(&instance, Role::RtLoop).unwrap();
+    let ports = RtPorts {
+        sensor: rt.sensor_subscriber().unwrap(),
+        command: rt.command_publisher().unwrap(),
+        telemetry: rt.telemetry_publisher().unwrap(),
+    };
+
+    let mut controller = LoopController::new(&settings).unwrap();
+    controller.change_mode(ModeChange {
+        mode: Mode::TrackPeaks,
+        excitation: Excitation::Off,
+    });
+    let (mut control_end, rt_end) = handoff::channel();
+    let shared = Arc::new(SharedStatus::default());
+    let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
+    // Short intervals so the hand-off of timing intervals is exercised too.
+    let (recorder, mut collector) = interval_channel(&template, 10_000_000, monotonic_ns());
+    let done = Arc::new(AtomicBool::new(false));
+    let collector_done = Arc::clone(&done);
+    let collector_thread = std::thread::spawn(move || {
+        let mut intervals = 0;
+        while !collector_done.load(Ordering::Relaxed) || !collector.is_done() {
+            while let Some(s) = collector.try_recv() {
+                intervals += 1;
+                collector.recycle(s);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        intervals
+    });
+    let params = RtParams {
+        period_ns: 50_000,
+        sensor_timeout_ns: u64::MAX / 4,
+        wait: WaitStrategy::Spin,
+    };
+    let mut task = RtTask::new(
+        controller,
+        ports,
+        rt_end,
+        Arc::clone(&shared),
+        recorder,
+        params,
+    );
+    let mut sim = PlantSimulator::new(&settings).unwrap();
+    sim.set_servo(true);
+
+    let mut command_a = 0.0;
+    let mut allocations = 0;
+    let mut deallocations = 0;
+    let mut sum_sq = 0.0;
+    let mut counted = 0u64;
+    let warm_up = 1_000;
+    for k in 1..=CYCLES + warm_up {
+        if k == CYCLES / 2 {
+            // A mode switch with an excitation built here, off the RT path.
+            let spec = MultisineSpec {
+                sample_rate_hz: 20_000.0,
+                record_len: 20_000,
+                f_lo_hz: 200.0,
+                f_hi_hz: 2_000.0,
+                lines: 10,
+                phases: Phases::Random { seed: 3 },
+            };
+            let excitation = Multisine::flat(&spec, 1e-4).unwrap().into();
+            assert!(
+                control_end
+                    .requests
+                    .push(Request {
+                        request_id: 7,
+                        change: ModeChange {
+                            mode: Mode::Track,
+                            excitation,
+                        },
+                    })
+                    .is_ok()
+            );
+        }
+        let reading = sim.step(command_a);
+        let now = monotonic_ns();
+        let mut flags = sensor_flags::SERVO_ON | sensor_flags::SIMULATED;
+        if reading.out_of_range {
+            flags |= sensor_flags::OUT_OF_RANGE;
+        }
+        sensor_out
+            .publish(SensorSample {
+                seq: k,
+                sample_time_ns: now,
+                published_ns: now,
+                distance_um: reading.measured_um,
+                applied_current_a: reading.applied_a,
+                applied_command_seq: k - 1,
+                flags,
+                _reserved: 0,
+            })
+            .unwrap();
+        let counting = k > warm_up;
+        if counting {
+            start_counting();
+        }
+        let outcome = task.poll();
+        if counting {
+            let stats = stop_counting();
+            allocations += stats.allocations;
+            deallocations += stats.deallocations;
+        }
+        assert_eq!(outcome, PollOutcome::Answered, "cycle {k}");
+        let command = command_in.receive().unwrap().expect("a command per sample");
+        assert_eq!(command.answers_seq, k);
+        command_a = command.current_a;
+        telemetry_in.drain(|_| {}).unwrap();
+        while let Ok(applied) = control_end.applied.pop() {
+            assert_eq!(applied.request_id, 7);
+            assert_eq!(applied.effective_seq, CYCLES / 2);
+            drop(applied.replaced);
+        }
+        if k > 20_000 {
+            sum_sq += reading.measured_um * reading.measured_um;
+            counted += 1;
+        }
+    }
+    task.finish();
+    done.store(true, Ordering::Relaxed);
+    let intervals = collector_thread.join().unwrap();
+    assert_eq!(
+        (allocations, deallocations),
+        (0, 0),
+        "the RT task allocated on its thread"
+    );
+    assert!(
+        intervals > 10,
+        "timing intervals were handed over ({intervals})"
+    );
+    assert_eq!(task_mode(&shared), Mode::Track);
+    // The loop really controls: tracking error in the tens of nm.
+    let rms_nm = (sum_sq / counted as f64).sqrt() * 1e3;
+    assert!(
+        rms_nm > 5.0 && rms_nm < 60.0,
+        "tracking error {rms_nm} nm rms"
+    );
+}
+
+fn task_mode(shared: &SharedStatus) -> Mode {
+    Mode::from_u32(shared.mode.load(Ordering::Relaxed)).unwrap()
+}
