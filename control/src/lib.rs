@@ -21,6 +21,7 @@ pub mod peak_design;
 pub mod plant;
 pub mod plant_sim;
 pub mod section;
+pub mod simulation;
 pub mod state_space;
 
 pub use biquad::{Biquad, BiquadState, Cascade, CascadeState};
