@@ -153,6 +153,11 @@ pub mod sensor_flags {
     pub const SIMULATED: u32 = 1 << 4;
     /// The previous command arrived too late and was not applied.
     pub const COMMAND_LATE: u32 = 1 << 5;
+    /// The I/O process runs in lockstep (a simulation as fast as it can go,
+    /// waiting for each command): there is no sample clock, so the
+    /// controller applies no sensor timeout and counts no deadline misses.
+    /// A hardware driver never sets it.
+    pub const LOCKSTEP: u32 = 1 << 6;
 }
 
 /// Flag bits of [`ActuatorCommand::flags`].

@@ -83,6 +83,9 @@ pub struct RtTask {
     last_sample_time_ns: u64,
     sensor_lost: bool,
     peak_filters: bool,
+    /// The I/O process said it runs in lockstep: no sample clock, so no
+    /// sensor timeout and no deadline misses.
+    lockstep: bool,
 }
 
 /// What one call of [`RtTask::poll`] did.
@@ -122,6 +125,7 @@ impl RtTask {
             last_sample_time_ns: 0,
             sensor_lost: false,
             peak_filters: false,
+            lockstep: false,
         }
     }
 
@@ -186,8 +190,9 @@ impl RtTask {
         if self.peak_filters {
             flags |= command_flags::PEAK_FILTERS_ON;
         }
+        self.lockstep = sample.flags & sensor_flags::LOCKSTEP != 0;
         let published_ns = monotonic_ns();
-        let late = published_ns > sample.sample_time_ns + self.params.period_ns;
+        let late = !self.lockstep && published_ns > sample.sample_time_ns + self.params.period_ns;
         if late {
             flags |= command_flags::DEADLINE_MISSED;
             self.shared.deadline_misses.fetch_add(1, Relaxed);
@@ -256,7 +261,7 @@ impl RtTask {
 
     /// Commands 0 A once when the sensor has been silent for the timeout.
     fn sensor_timeout(&mut self, now_ns: u64) -> bool {
-        if self.sensor_lost || self.last_receive_ns == 0 {
+        if self.sensor_lost || self.last_receive_ns == 0 || self.lockstep {
             return false;
         }
         if now_ns.saturating_sub(self.last_receive_ns) < self.params.sensor_timeout_ns {
@@ -318,6 +323,7 @@ impl RtTask {
         if let WaitStrategy::SleepSpin { spin_margin_ns } = self.params.wait
             && self.last_sample_time_ns != 0
             && !self.sensor_lost
+            && !self.lockstep
         {
             let due = self.last_sample_time_ns + self.params.period_ns;
             let wake = due.saturating_sub(spin_margin_ns);
