@@ -3,4 +3,8 @@
 
 pub mod design;
 pub mod figures;
+pub mod frf;
+pub mod offline;
 pub mod plot;
+pub mod recording;
+pub mod spectra;
