@@ -33,7 +33,9 @@ fn controller_step(c: &mut Criterion) {
     });
     let c_m = controllers.c_m.cascade;
     let mut state = c_m.new_state();
-    c.bench_function("c_m_step", |b| b.iter(|| c_m.step(&mut state, black_box(1e-3))));
+    c.bench_function("c_m_step", |b| {
+        b.iter(|| c_m.step(&mut state, black_box(1e-3)))
+    });
     let mut plant = PlantSimulator::new(&settings).expect("paper plant");
     plant.set_servo(true);
     c.bench_function("plant_step", |b| b.iter(|| plant.step(black_box(1e-3))));

@@ -254,9 +254,13 @@ pub struct IoSettings {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RtLoopSettings {
-    /// With no sensor sample for this many periods rt-loop commands 0 A,
-    /// goes to `off` and reports it.
+    /// With no sensor sample for this many periods rt-loop commands 0 A and
+    /// reports it.
     pub sensor_timeout_periods: u32,
+    /// If the samples come back within this many periods of the last one,
+    /// the loop resumes its mode bumplessly from the 0 A it commanded; a
+    /// longer loss trips it to `off` (latched until a new mode request).
+    pub sensor_loss_trip_periods: u32,
 }
 
 /// The whole configuration (`config/paper.toml`).

@@ -211,6 +211,20 @@ impl LoopController {
         }
     }
 
+    /// Continues the running mode from `command_a` (the current the actuator
+    /// actually had, e.g. 0 A after a sensor gap): the controller's state is
+    /// initialised so that its output continues from there. No allocation.
+    pub fn resume_from(&mut self, command_a: f64) {
+        if let Some(index) = self.mode.controller() {
+            self.cascades[index].initialise_for_output(
+                &mut self.states[index],
+                self.last_error_um,
+                command_a,
+            );
+        }
+        self.last_command_a = command_a;
+    }
+
     /// Goes to the safe state now: mode `off`, 0 A. The excitation stays
     /// owned here until the next `change_mode` hands it back.
     pub fn trip(&mut self, reason: TripReason) {

@@ -433,7 +433,9 @@ impl ControlThread {
             let losses = self.shared.sensor_losses.load(Relaxed);
             if losses != reported_losses {
                 reported_losses = losses;
-                eprintln!("rt-loop: no sensor sample for the timeout: commanded 0 A, mode off");
+                eprintln!(
+                    "rt-loop: no sensor sample for the timeout: commanded 0 A ({losses} time(s) so far)"
+                );
             }
             let trip = self.shared.trip_reason.load(Relaxed);
             if trip != reported_trip {
@@ -441,6 +443,9 @@ impl ControlThread {
                 match trip {
                     1 => eprintln!("rt-loop: sensor out of range: safe state (0 A, mode off)"),
                     2 => eprintln!("rt-loop: invalid sensor reading: safe state (0 A, mode off)"),
+                    3 => eprintln!(
+                        "rt-loop: sensor lost for longer than the trip time: safe state (0 A, mode off)"
+                    ),
                     _ => {}
                 }
             }

@@ -224,6 +224,7 @@ fn main() -> ExitCode {
     let params = RtParams {
         period_ns,
         sensor_timeout_ns: period_ns * u64::from(settings.rt_loop.sensor_timeout_periods),
+        sensor_trip_ns: period_ns * u64::from(settings.rt_loop.sensor_loss_trip_periods),
         wait: match cli.wait {
             Wait::Spin => WaitStrategy::Spin,
             Wait::SleepSpin => WaitStrategy::SleepSpin {

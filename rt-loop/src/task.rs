@@ -61,8 +61,11 @@ pub struct RtPorts {
 pub struct RtParams {
     /// T (ns).
     pub period_ns: u64,
-    /// Sensor timeout (ns): no sample for this long → 0 A, `off`.
+    /// Sensor timeout (ns): no sample for this long → 0 A commanded.
     pub sensor_timeout_ns: u64,
+    /// A sensor loss longer than this (ns) trips the loop to `off`; a
+    /// shorter one is resumed from 0 A when the samples come back.
+    pub sensor_trip_ns: u64,
     /// How to wait for the next sample.
     pub wait: WaitStrategy,
 }
@@ -174,6 +177,19 @@ impl RtTask {
                 .sensor_gaps
                 .fetch_add(sample.seq - self.last_seq - 1, Relaxed);
         }
+        // A gap longer than the trip time latches the safe state; a shorter
+        // one is resumed as is: the controller keeps its state (its integral
+        // still balances the slow disturbance) and the I/O process applies
+        // the new command from the next sample.
+        if self.sensor_lost
+            && self.controller.mode() != Mode::Off
+            && received_ns.saturating_sub(self.last_receive_ns) > self.params.sensor_trip_ns
+        {
+            self.controller.trip(TripReason::SensorLost);
+            self.shared
+                .trip_reason
+                .store(TripReason::SensorLost as u32, Relaxed);
+        }
         self.apply_pending(sample.seq);
         let out_of_range = sample.flags & sensor_flags::OUT_OF_RANGE != 0;
         let out = self.controller.step(sample.distance_um, out_of_range);
@@ -268,23 +284,16 @@ impl RtTask {
             return false;
         }
         self.sensor_lost = true;
-        if self.controller.mode() != Mode::Off {
-            self.controller.trip(TripReason::SensorLost);
-            self.shared
-                .trip_reason
-                .store(TripReason::SensorLost as u32, Relaxed);
-        }
         let _ = self.ports.command.publish(ActuatorCommand {
             answers_seq: self.last_seq,
             sample_time_ns: self.last_sample_time_ns,
             published_ns: now_ns,
             current_a: 0.0,
             flags: command_flags::SAFE_STATE,
-            mode: Mode::Off.as_u32(),
+            mode: self.controller.mode().as_u32(),
         });
         self.shared.sensor_losses.fetch_add(1, Relaxed);
         self.shared.set_actuator_current_a(0.0);
-        self.shared.mode.store(Mode::Off.as_u32(), Relaxed);
         true
     }
 
@@ -336,8 +345,11 @@ impl RtTask {
             if outcome != PollOutcome::Idle || self.shared.stop.load(Relaxed) {
                 return outcome;
             }
-            // Bound each call so the caller sees `stop` and the timeout.
-            if self.last_receive_ns == 0 || self.sensor_lost {
+            // Before the first sample, return so the caller can pace its
+            // polling; once running, keep polling (the timeout is checked in
+            // `poll`), even while the sensor is lost: it may come back any
+            // moment and must be answered at once.
+            if self.last_receive_ns == 0 {
                 return PollOutcome::Idle;
             }
             core::hint::spin_loop();

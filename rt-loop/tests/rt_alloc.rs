@@ -72,6 +72,7 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
     let params = RtParams {
         period_ns: 50_000,
         sensor_timeout_ns: u64::MAX / 4,
+        sensor_trip_ns: u64::MAX / 4,
         wait: WaitStrategy::Spin,
     };
     let mut task = RtTask::new(
