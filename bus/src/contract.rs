@@ -116,6 +116,12 @@ u32_enum! {
         Chirp = 2,
         /// Band-limited noise.
         Noise = 3,
+        /// A multisine designed by rt-loop for closed-loop identification:
+        /// `lines` log-spaced lines in the band, each of amplitude
+        /// `k · √G_y(f) / |T(f)|` with `k = amplitude_um` (in √Hz) and G_y the
+        /// modelled output noise density, so every line gets the same
+        /// relative accuracy `1/(k·√T_rec)` over a record of T_rec seconds.
+        IdentificationMultisine = 4,
     }
 }
 
@@ -400,8 +406,8 @@ pub struct IoStatus {
 pub struct ExcitationSettings {
     /// [`ExcitationKind`] as `u32`.
     pub kind: u32,
-    /// Explicit padding, always 0.
-    pub _reserved: u32,
+    /// Number of multisine lines (0: the default of the kind).
+    pub lines: u32,
     /// Amplitude, µm.
     pub amplitude_um: f64,
     /// Lower band edge, Hz.
@@ -417,7 +423,7 @@ impl ExcitationSettings {
     pub fn new(kind: ExcitationKind, amplitude_um: f64, band_hz: (f64, f64), seed: u64) -> Self {
         Self {
             kind: kind.into(),
-            _reserved: 0,
+            lines: 0,
             amplitude_um,
             band_lo_hz: band_hz.0,
             band_hi_hz: band_hz.1,
@@ -623,6 +629,418 @@ impl ModeResponse {
     }
 }
 
+// ---------------------------------------------------------------------------------------------
+// Results service `nanotrack/<instance>/analysis` (request-response; the live analyzer serves)
+// ---------------------------------------------------------------------------------------------
+
+/// Largest segment length (`nperseg`) the results service accepts.
+pub const ANALYSIS_MAX_NPERSEG: usize = 4096;
+
+/// Capacity of the frequency arrays of an [`AnalysisResponse`]: the one-sided bins of
+/// [`ANALYSIS_MAX_NPERSEG`], `4096 / 2 + 1 = 2049`.
+pub const ANALYSIS_MAX_BINS: usize = ANALYSIS_MAX_NPERSEG / 2 + 1;
+
+u32_enum! {
+    /// What an [`AnalysisRequest`] asks for.
+    AnalysisKind {
+        /// rms of the signal over the window (time domain, mean removed); no arrays.
+        Rms = 0,
+        /// Welch PSD of the signal (arrays: `f_hz`, PSD, cumulative PSD).
+        Psd = 1,
+        /// Cumulative PSD `cumsum(psd)·Δf` (the same arrays as [`AnalysisKind::Psd`]).
+        Cpsd = 2,
+        /// H1 frequency response from the excitation to [`FrfOutput`] with coherence
+        /// (arrays: `f_hz`, Re Ĥ, Im Ĥ, γ²).
+        Frf = 3,
+    }
+}
+
+u32_enum! {
+    /// How the window of an [`AnalysisRequest`] is given.
+    AnalysisWindow {
+        /// Sample numbers `[first_seq, last_seq]`, both included.
+        SeqRange = 0,
+        /// The last `last_seconds` seconds up to the newest sample held.
+        LastSeconds = 1,
+    }
+}
+
+u32_enum! {
+    /// The telemetry signal of an rms / PSD request.
+    AnalysisSignal {
+        /// `measurement_um`: the sensor reading y (in analyze/track mode the tracking error).
+        Measurement = 0,
+        /// `e = excitation_um − measurement_um`.
+        Error = 1,
+        /// `excitation_um`.
+        Excitation = 2,
+        /// `command_a`.
+        Command = 3,
+    }
+}
+
+u32_enum! {
+    /// The output of a frequency-response request (the input is always the excitation r).
+    FrfOutput {
+        /// `y / r`: the complementary sensitivity T.
+        Measurement = 0,
+        /// `e / r = (r − y) / r`: the sensitivity S.
+        Error = 1,
+    }
+}
+
+u32_enum! {
+    /// Segment window of a spectral request (scipy's periodic windows).
+    SpectralWindow {
+        /// Hann.
+        Hann = 0,
+        /// Rectangular.
+        Boxcar = 1,
+        /// Hamming.
+        Hamming = 2,
+        /// Blackman.
+        Blackman = 3,
+        /// scipy's flat top.
+        FlatTop = 4,
+    }
+}
+
+u32_enum! {
+    /// Outcome of an [`AnalysisRequest`].
+    AnalysisStatus {
+        /// Answered; `message` may still carry a note (e.g. lost samples in the window).
+        Ok = 0,
+        /// The analyzer does not hold (all of) the window; `message` says what it holds.
+        WindowNotHeld = 1,
+        /// A field is out of range or unknown (`message` names it).
+        InvalidRequest = 2,
+        /// The window is shorter than one segment.
+        TooShort = 3,
+        /// The analyzer has received no telemetry yet.
+        NoData = 4,
+        /// Anything else (`message` says what).
+        Internal = 5,
+        /// A frequency response was asked but the excitation is zero over the window.
+        NoExcitation = 6,
+    }
+}
+
+/// Request on `nanotrack/<instance>/analysis` (the live analyzer is the server).
+///
+/// Build it with [`AnalysisRequest::new`] and the `with_*` / window methods.
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.AnalysisRequest.v1")]
+#[repr(C)]
+pub struct AnalysisRequest {
+    /// Chosen by the client, echoed in the response.
+    pub request_id: u64,
+    /// [`AnalysisKind`] as `u32`.
+    pub kind: u32,
+    /// [`AnalysisWindow`] as `u32`.
+    pub window: u32,
+    /// First sample number of an [`AnalysisWindow::SeqRange`] window.
+    pub first_seq: u64,
+    /// Last sample number (included) of an [`AnalysisWindow::SeqRange`] window.
+    pub last_seq: u64,
+    /// Length of an [`AnalysisWindow::LastSeconds`] window, s.
+    pub last_seconds: f64,
+    /// Segment length, 2 ..= [`ANALYSIS_MAX_NPERSEG`]; 0 = the analyzer's default (the
+    /// largest power of two ≤ 4096 that gives at least 8 segments).
+    pub nperseg: u32,
+    /// [`SpectralWindow`] as `u32`.
+    pub spectral_window: u32,
+    /// [`AnalysisSignal`] as `u32` (rms, PSD, cumulative PSD).
+    pub signal: u32,
+    /// [`FrfOutput`] as `u32` (frequency response).
+    pub frf_output: u32,
+}
+
+impl AnalysisRequest {
+    /// A request of `kind` over the last second of the measurement, default segment, Hann.
+    pub fn new(request_id: u64, kind: AnalysisKind) -> Self {
+        Self {
+            request_id,
+            kind: kind.into(),
+            window: AnalysisWindow::LastSeconds.into(),
+            first_seq: 0,
+            last_seq: 0,
+            last_seconds: 1.0,
+            nperseg: 0,
+            spectral_window: SpectralWindow::Hann.into(),
+            signal: AnalysisSignal::Measurement.into(),
+            frf_output: FrfOutput::Measurement.into(),
+        }
+    }
+
+    /// Window: sample numbers `first_seq ..= last_seq`.
+    pub fn with_seq_range(mut self, first_seq: u64, last_seq: u64) -> Self {
+        self.window = AnalysisWindow::SeqRange.into();
+        self.first_seq = first_seq;
+        self.last_seq = last_seq;
+        self
+    }
+
+    /// Window: the last `seconds` seconds.
+    pub fn with_last_seconds(mut self, seconds: f64) -> Self {
+        self.window = AnalysisWindow::LastSeconds.into();
+        self.last_seconds = seconds;
+        self
+    }
+
+    /// Segment length (0 = default).
+    pub fn with_nperseg(mut self, nperseg: u32) -> Self {
+        self.nperseg = nperseg;
+        self
+    }
+
+    /// Segment window.
+    pub fn with_spectral_window(mut self, window: SpectralWindow) -> Self {
+        self.spectral_window = window.into();
+        self
+    }
+
+    /// Signal of an rms / PSD request.
+    pub fn with_signal(mut self, signal: AnalysisSignal) -> Self {
+        self.signal = signal.into();
+        self
+    }
+
+    /// Output of a frequency-response request.
+    pub fn with_frf_output(mut self, output: FrfOutput) -> Self {
+        self.frf_output = output.into();
+        self
+    }
+
+    /// Decodes [`AnalysisRequest::kind`].
+    pub fn kind(&self) -> Result<AnalysisKind, UnknownValue> {
+        AnalysisKind::try_from(self.kind)
+    }
+
+    /// Decodes [`AnalysisRequest::window`].
+    pub fn window(&self) -> Result<AnalysisWindow, UnknownValue> {
+        AnalysisWindow::try_from(self.window)
+    }
+
+    /// Decodes [`AnalysisRequest::spectral_window`].
+    pub fn spectral_window(&self) -> Result<SpectralWindow, UnknownValue> {
+        SpectralWindow::try_from(self.spectral_window)
+    }
+
+    /// Decodes [`AnalysisRequest::signal`].
+    pub fn signal(&self) -> Result<AnalysisSignal, UnknownValue> {
+        AnalysisSignal::try_from(self.signal)
+    }
+
+    /// Decodes [`AnalysisRequest::frf_output`].
+    pub fn frf_output(&self) -> Result<FrfOutput, UnknownValue> {
+        FrfOutput::try_from(self.frf_output)
+    }
+}
+
+impl Default for AnalysisRequest {
+    fn default() -> Self {
+        Self::new(0, AnalysisKind::Rms)
+    }
+}
+
+/// Response to an [`AnalysisRequest`] (65 792 bytes).
+///
+/// The arrays hold `bins` valid values (at most [`ANALYSIS_MAX_BINS`]), the rest zero; their
+/// meaning depends on the kind (use the accessors):
+///
+/// | kind | `f_hz` | `a` | `b` | `c` |
+/// | --- | --- | --- | --- | --- |
+/// | rms | – | – | – | – |
+/// | psd, cpsd | bin frequency, Hz | PSD, unit²/Hz | cumulative PSD, unit² | – |
+/// | frf | bin frequency, Hz | Re Ĥ | Im Ĥ | coherence γ² |
+#[derive(Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.AnalysisResponse.v1")]
+#[repr(C)]
+pub struct AnalysisResponse {
+    /// [`AnalysisRequest::request_id`] echoed.
+    pub request_id: u64,
+    /// [`AnalysisStatus`] as `u32`.
+    pub status: u32,
+    /// [`AnalysisKind`] as `u32`, echoed.
+    pub kind: u32,
+    /// First sample number of the window analysed.
+    pub first_seq: u64,
+    /// Last sample number (included) of the window analysed.
+    pub last_seq: u64,
+    /// Samples in the window (`last_seq − first_seq + 1`), received or not.
+    pub samples: u64,
+    /// Of those, samples the analyzer never received (held at the previous value for spectra).
+    pub lost_samples: u64,
+    /// Sample rate, Hz.
+    pub fs_hz: f64,
+    /// Bin spacing `fs / nperseg`, Hz (0 for rms).
+    pub df_hz: f64,
+    /// rms: of the signal in the time domain (mean removed) for rms; `√(Σ psd·Δf)` for psd and
+    /// cpsd; of the output (time domain, mean removed) for frf. Unit of the signal (µm or A).
+    pub rms: f64,
+    /// Segment length used (0 for rms).
+    pub nperseg: u32,
+    /// Valid entries of each array.
+    pub bins: u32,
+    /// Segments averaged.
+    pub segments: u32,
+    /// [`SpectralWindow`] used, as `u32`.
+    pub spectral_window: u32,
+    /// [`AnalysisSignal`] analysed (rms, psd, cpsd), as `u32`.
+    pub signal: u32,
+    /// [`FrfOutput`] (frf), as `u32`.
+    pub frf_output: u32,
+    /// Number of valid bytes in `message`.
+    pub message_len: u32,
+    /// Explicit padding, always 0.
+    pub _reserved: u32,
+    /// UTF-8 text, `message_len` bytes valid, the rest zero.
+    pub message: [u8; MESSAGE_LEN],
+    /// Bin frequencies, Hz.
+    pub f_hz: [f64; ANALYSIS_MAX_BINS],
+    /// PSD (psd, cpsd) or Re Ĥ (frf).
+    pub a: [f64; ANALYSIS_MAX_BINS],
+    /// Cumulative PSD (psd, cpsd) or Im Ĥ (frf).
+    pub b: [f64; ANALYSIS_MAX_BINS],
+    /// Coherence γ² (frf).
+    pub c: [f64; ANALYSIS_MAX_BINS],
+}
+
+impl Default for AnalysisResponse {
+    fn default() -> Self {
+        Self {
+            request_id: 0,
+            status: AnalysisStatus::Ok.into(),
+            kind: AnalysisKind::Rms.into(),
+            first_seq: 0,
+            last_seq: 0,
+            samples: 0,
+            lost_samples: 0,
+            fs_hz: 0.0,
+            df_hz: 0.0,
+            rms: 0.0,
+            nperseg: 0,
+            bins: 0,
+            segments: 0,
+            spectral_window: SpectralWindow::Hann.into(),
+            signal: AnalysisSignal::Measurement.into(),
+            frf_output: FrfOutput::Measurement.into(),
+            message_len: 0,
+            _reserved: 0,
+            message: [0; MESSAGE_LEN],
+            f_hz: [0.0; ANALYSIS_MAX_BINS],
+            a: [0.0; ANALYSIS_MAX_BINS],
+            b: [0.0; ANALYSIS_MAX_BINS],
+            c: [0.0; ANALYSIS_MAX_BINS],
+        }
+    }
+}
+
+impl core::fmt::Debug for AnalysisResponse {
+    /// The header fields and the number of bins (the arrays are left out).
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("AnalysisResponse")
+            .field("request_id", &self.request_id)
+            .field("status", &self.status())
+            .field("kind", &self.kind())
+            .field("first_seq", &self.first_seq)
+            .field("last_seq", &self.last_seq)
+            .field("samples", &self.samples)
+            .field("lost_samples", &self.lost_samples)
+            .field("fs_hz", &self.fs_hz)
+            .field("df_hz", &self.df_hz)
+            .field("rms", &self.rms)
+            .field("nperseg", &self.nperseg)
+            .field("bins", &self.bins)
+            .field("segments", &self.segments)
+            .field("message", &self.message())
+            .finish_non_exhaustive()
+    }
+}
+
+impl AnalysisResponse {
+    /// A refusal of `request` with a status and a message (truncated to [`MESSAGE_LEN`]).
+    pub fn refused(request: &AnalysisRequest, status: AnalysisStatus, message: &str) -> Self {
+        let mut r = Self {
+            request_id: request.request_id,
+            status: status.into(),
+            kind: request.kind,
+            ..Self::default()
+        };
+        r.set_message(message);
+        r
+    }
+
+    /// Decodes the status.
+    pub fn status(&self) -> Result<AnalysisStatus, UnknownValue> {
+        AnalysisStatus::try_from(self.status)
+    }
+
+    /// Whether the request was answered ([`AnalysisStatus::Ok`]).
+    pub fn is_ok(&self) -> bool {
+        self.status == u32::from(AnalysisStatus::Ok)
+    }
+
+    /// Decodes the kind.
+    pub fn kind(&self) -> Result<AnalysisKind, UnknownValue> {
+        AnalysisKind::try_from(self.kind)
+    }
+
+    fn valid_bins(&self) -> usize {
+        (self.bins as usize).min(ANALYSIS_MAX_BINS)
+    }
+
+    /// The valid bin frequencies, Hz.
+    pub fn frequencies(&self) -> &[f64] {
+        &self.f_hz[..self.valid_bins()]
+    }
+
+    /// The PSD (psd, cpsd), unit²/Hz.
+    pub fn psd(&self) -> &[f64] {
+        &self.a[..self.valid_bins()]
+    }
+
+    /// The cumulative PSD (psd, cpsd), unit².
+    pub fn cumulative_psd(&self) -> &[f64] {
+        &self.b[..self.valid_bins()]
+    }
+
+    /// Re Ĥ (frf).
+    pub fn frf_re(&self) -> &[f64] {
+        &self.a[..self.valid_bins()]
+    }
+
+    /// Im Ĥ (frf).
+    pub fn frf_im(&self) -> &[f64] {
+        &self.b[..self.valid_bins()]
+    }
+
+    /// Coherence γ² (frf).
+    pub fn coherence(&self) -> &[f64] {
+        &self.c[..self.valid_bins()]
+    }
+
+    /// Stores `text`, truncated at a character boundary to at most [`MESSAGE_LEN`] bytes.
+    /// Returns `true` if it fitted entirely.
+    pub fn set_message(&mut self, text: &str) -> bool {
+        let len = floor_char_boundary(text, MESSAGE_LEN);
+        self.message = [0; MESSAGE_LEN];
+        self.message[..len].copy_from_slice(&text.as_bytes()[..len]);
+        self.message_len = len as u32;
+        len == text.len()
+    }
+
+    /// The message (the longest valid UTF-8 prefix of what a peer wrote).
+    pub fn message(&self) -> &str {
+        let len = (self.message_len as usize).min(MESSAGE_LEN);
+        let bytes = &self.message[..len];
+        match core::str::from_utf8(bytes) {
+            Ok(s) => s,
+            Err(e) => core::str::from_utf8(&bytes[..e.valid_up_to()]).unwrap_or_default(),
+        }
+    }
+}
+
 fn floor_char_boundary(s: &str, max: usize) -> usize {
     if s.len() <= max {
         return s.len();
@@ -744,5 +1162,60 @@ mod tests {
         assert!(!b.push(TelemetrySample::default()));
         assert_eq!(b.first_seq, 100);
         assert_eq!(b.valid().len(), TELEMETRY_BATCH_LEN);
+    }
+}
+
+#[cfg(test)]
+mod analysis_tests {
+    use super::*;
+
+    fn type_name<T: ZeroCopySend>() -> &'static str {
+        // SAFETY: only reads the name.
+        unsafe { <T as ZeroCopySend>::type_name() }
+    }
+
+    #[test]
+    fn analysis_type_names_carry_the_contract_version() {
+        let suffix = format!(".v{CONTRACT_VERSION}");
+        for name in [
+            type_name::<AnalysisRequest>(),
+            type_name::<AnalysisResponse>(),
+        ] {
+            assert!(
+                name.starts_with("nanotrack.") && name.ends_with(&suffix),
+                "{name}"
+            );
+        }
+    }
+
+    #[test]
+    fn analysis_layouts_have_no_implicit_padding() {
+        use core::mem::size_of;
+        assert_eq!(ANALYSIS_MAX_BINS, 2049);
+        assert_eq!(size_of::<AnalysisRequest>(), 8 + 8 + 16 + 8 + 16);
+        assert_eq!(
+            size_of::<AnalysisResponse>(),
+            8 + 8 + 4 * 8 + 3 * 8 + 8 * 4 + MESSAGE_LEN + 4 * ANALYSIS_MAX_BINS * 8
+        );
+        assert_eq!(size_of::<AnalysisResponse>(), 65_792);
+    }
+
+    #[test]
+    fn analysis_enums_round_trip_and_refusal_carries_the_message() {
+        for &k in AnalysisKind::ALL {
+            assert_eq!(AnalysisKind::try_from(u32::from(k)), Ok(k));
+        }
+        for &s in AnalysisStatus::ALL {
+            assert_eq!(AnalysisStatus::try_from(u32::from(s)), Ok(s));
+        }
+        let req = AnalysisRequest::new(9, AnalysisKind::Psd).with_seq_range(10, 20);
+        assert_eq!(req.window(), Ok(AnalysisWindow::SeqRange));
+        let r = AnalysisResponse::refused(&req, AnalysisStatus::WindowNotHeld, "not held");
+        assert_eq!(r.request_id, 9);
+        assert_eq!(r.status(), Ok(AnalysisStatus::WindowNotHeld));
+        assert_eq!(r.kind(), Ok(AnalysisKind::Psd));
+        assert_eq!(r.message(), "not held");
+        assert!(!r.is_ok());
+        assert!(r.psd().is_empty());
     }
 }

@@ -211,6 +211,22 @@ impl ServiceNames {
     }
 }
 
+/// Last component of the results service name, `nanotrack/<instance>/analysis`.
+pub const ANALYSIS_SERVICE: &str = "analysis";
+
+/// `nanotrack/<instance>/analysis`: [`crate::AnalysisRequest`] → [`crate::AnalysisResponse`],
+/// request-response, served by the live analyzer.
+pub fn analysis_service_name(instance: &Instance) -> String {
+    format!("{NAME_PREFIX}/{}/{ANALYSIS_SERVICE}", instance.as_str())
+}
+
+impl Instance {
+    /// The results service of this instance, `nanotrack/<instance>/analysis`.
+    pub fn analysis_service_name(&self) -> String {
+        analysis_service_name(self)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -276,5 +292,19 @@ mod tests {
         assert_eq!(s.status_io, "nanotrack/lab1/status/io");
         assert_eq!(s.mode, "nanotrack/lab1/mode");
         assert_eq!(Role::from_name("plant-sim"), Some(Role::PlantSim));
+    }
+}
+
+#[cfg(test)]
+mod analysis_name_tests {
+    use super::*;
+    use iceoryx2::prelude::ServiceName;
+
+    #[test]
+    fn analysis_service_name_follows_the_scheme() {
+        let i = Instance::new("lab1").unwrap();
+        assert_eq!(i.analysis_service_name(), "nanotrack/lab1/analysis");
+        let longest = Instance::new(&"Z".repeat(MAX_INSTANCE_LEN)).unwrap();
+        ServiceName::new(&longest.analysis_service_name()).unwrap();
     }
 }

@@ -24,6 +24,11 @@ pub type BusNode = Node<RtIpc>;
 pub type ModeClient = iceoryx2::port::client::Client<RtIpc, ModeRequest, (), ModeResponse, ()>;
 /// Raw iceoryx2 server of the mode service (owned by rt-loop).
 pub type ModeServer = IoxServer<RtIpc, ModeRequest, (), ModeResponse, ()>;
+/// Raw iceoryx2 client of the results service `analysis`.
+pub type AnalysisClient =
+    iceoryx2::port::client::Client<RtIpc, AnalysisRequest, (), AnalysisResponse, ()>;
+/// Raw iceoryx2 server of the results service `analysis` (owned by the live analyzer).
+pub type AnalysisServer = IoxServer<RtIpc, AnalysisRequest, (), AnalysisResponse, ()>;
 
 /// Quality of service of one publish-subscribe service.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -94,6 +99,29 @@ pub mod mode_qos {
     pub const MAX_ACTIVE_REQUESTS_PER_CLIENT: usize = 4;
     /// Responses buffered per request.
     pub const MAX_RESPONSE_BUFFER: usize = 2;
+    /// Nodes that may open the service.
+    pub const MAX_NODES: usize = 16;
+}
+
+/// Settings of the `analysis` request-response service (results of the live analyzer).
+///
+/// A response is [`AnalysisResponse`] (65 792 bytes). The server's response segment holds
+/// `MAX_CLIENTS · 2 · MAX_ACTIVE_REQUESTS_PER_CLIENT · (MAX_RESPONSE_BUFFER +
+/// MAX_BORROWED_RESPONSES + MAX_LOANED_RESPONSES)` = 8 · 2 · 1 · 3 = 48 responses ≈ 3.2 MB of
+/// shared memory; each client's request segment is a few hundred bytes.
+pub mod analysis_qos {
+    /// One server: the live analyzer (a second one in the same instance cannot serve).
+    pub const MAX_SERVERS: usize = 1;
+    /// Clients (supervisor, tools, tests).
+    pub const MAX_CLIENTS: usize = 8;
+    /// Outstanding requests per client: one at a time.
+    pub const MAX_ACTIVE_REQUESTS_PER_CLIENT: usize = 1;
+    /// Responses buffered per request (one answer per request).
+    pub const MAX_RESPONSE_BUFFER: usize = 1;
+    /// Responses a client may hold borrowed per pending request.
+    pub const MAX_BORROWED_RESPONSES: usize = 1;
+    /// Responses the server may hold loaned per request.
+    pub const MAX_LOANED_RESPONSES: usize = 1;
     /// Nodes that may open the service.
     pub const MAX_NODES: usize = 16;
 }
@@ -402,6 +430,67 @@ impl Bus {
             .create()
             .map_err(|e| BusError::Port {
                 service: self.names.mode.clone(),
+                port: "client",
+                detail: format!("{e:?}"),
+            })
+    }
+
+    /// The results service `nanotrack/<instance>/analysis` (request-response; see
+    /// [`analysis_qos`]).
+    pub fn analysis_service(
+        &self,
+    ) -> Result<ReqResFactory<RtIpc, AnalysisRequest, (), AnalysisResponse, ()>, BusError> {
+        let name = self.instance.analysis_service_name();
+        let service_name = service_name(&name)?;
+        check_contract(
+            &service_name,
+            MessagingPattern::RequestResponse,
+            self.node.config(),
+        )?;
+        self.node
+            .service_builder(&service_name)
+            .request_response::<AnalysisRequest, AnalysisResponse>()
+            .max_servers(analysis_qos::MAX_SERVERS)
+            .max_clients(analysis_qos::MAX_CLIENTS)
+            .max_active_requests_per_client(analysis_qos::MAX_ACTIVE_REQUESTS_PER_CLIENT)
+            .max_response_buffer_size(analysis_qos::MAX_RESPONSE_BUFFER)
+            .max_borrowed_responses_per_pending_response(analysis_qos::MAX_BORROWED_RESPONSES)
+            .max_nodes(analysis_qos::MAX_NODES)
+            .enable_safe_overflow_for_requests(false)
+            .enable_safe_overflow_for_responses(true)
+            .enable_fire_and_forget_requests(false)
+            .open_or_create_with_attributes(&contract_verifier())
+            .map_err(|e| {
+                open_failure(
+                    &service_name,
+                    MessagingPattern::RequestResponse,
+                    self.node.config(),
+                    format!("{e:?}"),
+                )
+            })
+    }
+
+    /// Server of the results service (the live analyzer). Responding never blocks.
+    pub fn analysis_server(&self) -> Result<AnalysisServer, BusError> {
+        self.analysis_service()?
+            .server_builder()
+            .max_loaned_responses_per_request(analysis_qos::MAX_LOANED_RESPONSES)
+            .backpressure_strategy(BackpressureStrategy::DiscardData)
+            .create()
+            .map_err(|e| BusError::Port {
+                service: self.instance.analysis_service_name(),
+                port: "server",
+                detail: format!("{e:?}"),
+            })
+    }
+
+    /// Client of the results service (supervisor, tools).
+    pub fn analysis_client(&self) -> Result<AnalysisClient, BusError> {
+        self.analysis_service()?
+            .client_builder()
+            .create()
+            .map_err(|e| BusError::Port {
+                service: self.instance.analysis_service_name(),
                 port: "client",
                 detail: format!("{e:?}"),
             })

@@ -461,6 +461,56 @@ impl DisturbanceModel {
     }
 }
 
+/// The modelled one-sided density (µm²/Hz) of what the measured output y
+/// holds besides the excitation, at `f_hz`, in a loop whose sensitivity has
+/// magnitude `sensitivity_abs` there: floor and broadband vibration and
+/// sensor noise through S (e = −S(d + n)), plus the quantisation
+/// (q²/12 spread over the band). Robot lines are narrow and not included.
+/// This sizes identification excitations (Sec. III-B; the notes' section on
+/// what the noise allows).
+pub fn output_noise_density(settings: &Settings, sensitivity_abs: f64, f_hz: f64) -> f64 {
+    use std::f64::consts::FRAC_1_SQRT_2;
+    // Density of a white noise shaped by `sections`, scaled to `rms`: the
+    // shape's |H|² normalised by its integral over 0.01 Hz .. 10 kHz.
+    let shaped = |sections: &[Section], rms: f64| {
+        let shape = |f: f64| {
+            sections
+                .iter()
+                .map(|s| s.response(f))
+                .product::<num_complex::Complex64>()
+                .norm_sqr()
+        };
+        let grid: Vec<f64> = (0..6000)
+            .map(|i| 10f64.powf(-2.0 + 6.0 * f64::from(i) / 5999.0))
+            .collect();
+        let integral: f64 = grid
+            .windows(2)
+            .map(|w| 0.5 * (shape(w[0]) + shape(w[1])) * (w[1] - w[0]))
+            .sum();
+        rms * rms * shape(f_hz) / integral
+    };
+    let fl = &settings.disturbance.floor;
+    let floor = shaped(
+        &[
+            high_pass(fl.high_pass_hz),
+            second_order_low_pass(fl.low_pass_hz, fl.low_pass_zeta),
+        ],
+        fl.rms_um,
+    );
+    let b = &settings.disturbance.broadband;
+    let broadband = shaped(
+        &[
+            second_order_high_pass(b.high_pass_hz, FRAC_1_SQRT_2),
+            second_order_low_pass(b.low_pass_hz, FRAC_1_SQRT_2),
+        ],
+        b.rms_um,
+    );
+    let nyquist = settings.sampling.fs_hz / 2.0;
+    let sensor = settings.sensor.noise_rms_um.powi(2) / nyquist;
+    let q = settings.sensor.resolution_um;
+    sensitivity_abs * sensitivity_abs * (floor + broadband + sensor) + q * q / 12.0 / nyquist
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -338,6 +338,30 @@ impl Multisine {
     }
 }
 
+impl Multisine {
+    /// The exact peak over one period of this multisine passed through a
+    /// linear system with response `h(f)` (e.g. the current it causes,
+    /// C·S): `max_k |Σ |h_i| A_i cos(2π m_i k/N + φ_i + ∠h_i)|`. Allocates
+    /// one period; for validation off the real-time path.
+    pub fn peak_through(&self, h: impl Fn(f64) -> num_complex::Complex64) -> f64 {
+        let lines: Vec<MultisineLine> = self
+            .lines
+            .iter()
+            .map(|l| {
+                let g = h(l.freq_hz);
+                MultisineLine {
+                    amplitude: l.amplitude * g.norm(),
+                    phase_rad: l.phase_rad + g.arg(),
+                    ..*l
+                }
+            })
+            .collect();
+        let mut table = vec![0.0; self.table.len()];
+        tabulate(&lines, &mut table);
+        peak_of(&table)
+    }
+}
+
 /// `table[k] = Σ A cos(2π m k/N + φ)` over one period.
 fn tabulate(lines: &[MultisineLine], table: &mut [f64]) {
     let n = table.len();

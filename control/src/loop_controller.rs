@@ -124,9 +124,27 @@ pub struct LoopController {
     half_range_um: f64,
     last_command_a: f64,
     last_error_um: f64,
+    /// The command low-passed (time constant [`TRANSFER_LOW_PASS_S`]): the
+    /// part of it a newly switched-in controller takes over.
+    command_low_a: f64,
+    command_low_alpha: f64,
+    /// What the new controller did not take over at a switch; added to its
+    /// output and decaying with [`TRANSFER_DECAY_S`], so the command has no
+    /// step and no fast content is held.
+    transfer_offset_a: f64,
+    transfer_decay: f64,
     saturations: u64,
     last_trip: Option<TripReason>,
 }
+
+/// Time constant of the command low-pass whose value a switched-in
+/// controller holds (s). The tracking command carries ~0.4 A rms above
+/// 100 Hz (it rejects the broadband vibration); a slow controller that
+/// integrated that instantaneous value would drive the mover out of range
+/// before it could react.
+pub const TRANSFER_LOW_PASS_S: f64 = 5e-3;
+/// Decay time constant of the transfer offset (s).
+pub const TRANSFER_DECAY_S: f64 = 1e-3;
 
 impl LoopController {
     /// Builds every controller of the settings (allocates: start-up only).
@@ -154,6 +172,10 @@ impl LoopController {
             half_range_um: settings.sensor.range_um / 2.0,
             last_command_a: 0.0,
             last_error_um: 0.0,
+            command_low_a: 0.0,
+            command_low_alpha: 1.0 - (-settings.sample_period_s() / TRANSFER_LOW_PASS_S).exp(),
+            transfer_offset_a: 0.0,
+            transfer_decay: (-settings.sample_period_s() / TRANSFER_DECAY_S).exp(),
             saturations: 0,
             last_trip: None,
         })
@@ -185,20 +207,25 @@ impl LoopController {
     }
 
     /// Switches mode at the next step. Bumpless: the new controller's state
-    /// is initialised so that its output continues from the last command
-    /// with the last error at its input. Returns the previous change (its
-    /// excitation) so the caller can drop it off the real-time thread. No
-    /// allocation.
+    /// is initialised so that its output continues from the low-passed
+    /// command (with the last error at its input), and the rest of the last
+    /// command is added as an offset that decays within a few milliseconds:
+    /// the command has no step, and the new controller does not hold the
+    /// old one's fast content. Returns the previous change (its excitation)
+    /// so the caller can drop it off the real-time thread. No allocation.
     pub fn change_mode(&mut self, change: ModeChange) -> ModeChange {
         let ModeChange { mode, excitation } = change;
         if let Some(index) = mode.controller() {
             self.cascades[index].initialise_for_output(
                 &mut self.states[index],
                 self.last_error_um,
-                self.last_command_a,
+                self.command_low_a,
             );
+            self.transfer_offset_a = self.last_command_a - self.command_low_a;
         } else {
             self.last_command_a = 0.0;
+            self.command_low_a = 0.0;
+            self.transfer_offset_a = 0.0;
         }
         if mode != Mode::Off {
             self.last_trip = None;
@@ -230,6 +257,8 @@ impl LoopController {
     pub fn trip(&mut self, reason: TripReason) {
         self.mode = Mode::Off;
         self.last_command_a = 0.0;
+        self.command_low_a = 0.0;
+        self.transfer_offset_a = 0.0;
         self.last_trip = Some(reason);
     }
 
@@ -262,6 +291,7 @@ impl LoopController {
         let Some(index) = self.mode.controller() else {
             self.last_error_um = -measured_um;
             self.last_command_a = 0.0;
+            self.command_low_a = 0.0;
             return LoopOutput {
                 command_a: 0.0,
                 error_um: -measured_um,
@@ -275,18 +305,21 @@ impl LoopController {
         let error = reference - measured_um;
         let cascade = &self.cascades[index];
         let state = &mut self.states[index];
-        let mut command = cascade.step(state, error);
+        let offset = self.transfer_offset_a;
+        self.transfer_offset_a *= self.transfer_decay;
+        let mut command = cascade.step(state, error) + offset;
         let saturated = command.abs() > self.current_limit_a;
         if saturated {
             // Anti-windup by back-calculation: the state is set so that the
             // controller's output is the limited command, so the integrator
             // does not run away while the actuator is saturated.
             command = command.clamp(-self.current_limit_a, self.current_limit_a);
-            cascade.initialise_for_output(state, error, command);
+            cascade.initialise_for_output(state, error, command - offset);
             self.saturations += 1;
         }
         self.last_error_um = error;
         self.last_command_a = command;
+        self.command_low_a += self.command_low_alpha * (command - self.command_low_a);
         LoopOutput {
             command_a: command,
             error_um: error,

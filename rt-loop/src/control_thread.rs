@@ -10,6 +10,7 @@ use bus::{
     ReasonCode, RtLoopStatus, TimingStats,
 };
 use control::analysis::DiscreteLoop;
+use control::disturbance::output_noise_density;
 use control::excitation::{
     BandNoise, BandNoiseSpec, Chirp, ChirpSpec, Excitation, Multisine, MultisineSpec, Phases, Sweep,
 };
@@ -25,6 +26,9 @@ use std::time::Duration;
 pub const MULTISINE_LINES: usize = 40;
 /// Record length of the multisine (1 s at 20 kHz: 1 Hz bins).
 pub const MULTISINE_RECORD: usize = 20_000;
+/// Record length of the identification multisine (0.2 s: 5 Hz bins, so a
+/// 40 s record averages 200 periods).
+pub const IDENTIFICATION_RECORD: usize = 4_000;
 
 /// Why a request was refused.
 #[derive(Debug)]
@@ -131,19 +135,38 @@ impl RequestValidator {
                 ),
             ));
         }
+        let lines = if e.lines == 0 {
+            MULTISINE_LINES
+        } else {
+            e.lines as usize
+        };
+        let spec = MultisineSpec {
+            sample_rate_hz: fs,
+            record_len: MULTISINE_RECORD,
+            f_lo_hz: e.band_lo_hz,
+            f_hi_hz: e.band_hi_hz,
+            lines,
+            phases: Phases::Random { seed: e.seed },
+        };
         let excitation: Excitation = match kind {
-            ExcitationKind::Multisine => Multisine::flat(
-                &MultisineSpec {
-                    sample_rate_hz: fs,
-                    record_len: MULTISINE_RECORD,
-                    f_lo_hz: e.band_lo_hz,
-                    f_hi_hz: e.band_hi_hz,
-                    lines: MULTISINE_LINES,
-                    phases: Phases::Random { seed: e.seed },
-                },
-                e.amplitude_um,
-            )
-            .map(Into::into),
+            ExcitationKind::Multisine => Multisine::flat(&spec, e.amplitude_um).map(Into::into),
+            ExcitationKind::IdentificationMultisine => {
+                // Sized per line for equal relative accuracy of T (Sec.
+                // III-B): amplitude k·√G_y/|T| on the loop of this mode.
+                let index = mode_index(mode).unwrap_or(0);
+                let sampled = &self.loops[index];
+                let spec = MultisineSpec {
+                    record_len: IDENTIFICATION_RECORD,
+                    ..spec
+                };
+                Multisine::new(&spec, |f| {
+                    let l = sampled.response(f);
+                    let t = l / (1.0 + l);
+                    let noise = output_noise_density(&self.settings, (1.0 - t).norm(), f);
+                    e.amplitude_um * noise.sqrt() / t.norm()
+                })
+                .map(Into::into)
+            }
             ExcitationKind::Chirp => Chirp::new(ChirpSpec {
                 sample_rate_hz: fs,
                 f0_hz: e.band_lo_hz,
@@ -167,8 +190,16 @@ impl RequestValidator {
         }
         .map_err(|err| refuse(ReasonCode::InvalidExcitation, err.to_string()))?;
         if let Some(index) = mode_index(mode) {
-            let peak_current =
-                excitation.peak_amplitude() * self.current_gain(index, e.band_lo_hz, e.band_hi_hz);
+            let peak_current = match &excitation {
+                // Exact: the multisine's lines through C·S of this loop.
+                Excitation::Multisine(m) => m.peak_through(|f| {
+                    let l: Complex64 = self.loops[index].response(f);
+                    self.controllers[index].response(f) / (1.0 + l)
+                }),
+                other => {
+                    other.peak_amplitude() * self.current_gain(index, e.band_lo_hz, e.band_hi_hz)
+                }
+            };
             let limit = self.settings.actuator.current_limit_a;
             if peak_current > limit {
                 return Err(refuse(
@@ -289,12 +320,17 @@ impl ControlThread {
             };
             let request = *active.payload();
             let current = Mode::from_u32(self.shared.mode.load(Relaxed)).unwrap_or(Mode::Off);
-            if let Some(servo) = request.requested_robot_servo() {
+            let validated = self.validator.validate(&request, current);
+            // The servo switch takes effect only with an accepted request:
+            // on a refusal nothing changes.
+            if validated.is_ok()
+                && let Some(servo) = request.requested_robot_servo()
+            {
                 self.shared
                     .servo_request
                     .store(if servo { 2 } else { 1 }, Relaxed);
             }
-            let response = match self.validator.validate(&request, current) {
+            let response = match validated {
                 Err(refusal) => {
                     self.rejected += 1;
                     ModeResponse::rejected(

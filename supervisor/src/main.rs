@@ -1,0 +1,310 @@
+//! `supervisor`: the operator console of nanotrack (a thin CLI over the `supervisor`
+//! library; the exit statuses are listed in `--help` and in `supervisor::console::exit`).
+
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use bus::{ExcitationKind, Mode};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use supervisor::Request;
+use supervisor::console::{self, EXIT_STATUS_HELP, exit};
+
+/// nanotrack supervisor: sends mode requests to the rt-loop through a guarded state
+/// machine, shows the status and health of rt-loop, plant-sim and analyzer.
+#[derive(Debug, Parser)]
+#[command(name = "supervisor", version, after_long_help = EXIT_STATUS_HELP)]
+struct Cli {
+    /// Instance name: services are nanotrack/<instance>/... (1-32 characters
+    /// [A-Za-z0-9_-], starting with a letter or digit).
+    #[arg(long, global = true, value_name = "NAME", default_value = bus::DEFAULT_INSTANCE,
+          value_parser = console::parse_instance)]
+    instance: String,
+
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Mode, currents, counters, timing and process health (exit 3 if rt-loop is not running).
+    Status {
+        /// One JSON object (mode, actuator_current_a, deadline_misses, telemetry_drops,
+        /// processes.{rt_loop,plant_sim,analyzer}.{alive,pid,state,heartbeat_age_ms}, ...).
+        #[arg(long)]
+        json: bool,
+    },
+    /// Requests a mode; identify needs --excitation.
+    Mode {
+        /// Target mode.
+        #[arg(value_enum)]
+        mode: ModeArg,
+        #[command(flatten)]
+        excitation: ExcitationArgs,
+        /// For track/track-peaks: how long to watch a loop in analyze/identify that this
+        /// process has not yet seen settled for 1 s.
+        #[arg(long, value_name = "MS", default_value_t = 1500,
+              value_parser = clap::value_parser!(u64).range(0..=60_000))]
+        settle_timeout_ms: u64,
+    },
+    /// Peak filters on (track → track-peaks) or off (track-peaks → track).
+    Peaks {
+        #[arg(value_enum)]
+        state: OnOff,
+    },
+    /// Robot servo on or off (simulation: a flag rt-loop passes to plant-sim).
+    Servo {
+        #[arg(value_enum)]
+        state: OnOff,
+    },
+    /// Live status lines until Ctrl-C; reports deaths within ~20 ms and commands the safe
+    /// state where it can.
+    Watch {
+        /// Milliseconds between status lines (health is polled every 20 ms regardless).
+        #[arg(long, value_name = "MS", default_value_t = 500,
+              value_parser = clap::value_parser!(u64).range(10..=3_600_000))]
+        interval_ms: u64,
+    },
+    /// The paper's experiment on the running set: vibration analysis (C_30, servo off
+    /// and on), tracking (C_m, C_mp), sensitivity at 100/150 Hz, closed-loop
+    /// identification; prints paper against measured; exit 0 when every figure is within
+    /// tolerance, 1 otherwise, 3 when the set is not running.
+    Experiment {
+        /// Which experiment (only `paper`).
+        #[arg(value_enum)]
+        which: ExperimentArg,
+        /// Config the set runs with (for the models the estimates are compared to).
+        #[arg(long, default_value = "config/paper.toml")]
+        config: std::path::PathBuf,
+        /// Write the table as JSON here (c30_off_nm, c30_on_nm, cm_nm, cmp_nm,
+        /// s_drop_100_db, s_drop_150_db, plant_fit_max_db, ...).
+        #[arg(long, value_name = "FILE")]
+        json: Option<std::path::PathBuf>,
+        /// Write report.md and the measured figures (Fig. 4, 5, 9, 10) here.
+        #[arg(long, value_name = "DIR")]
+        report: Option<std::path::PathBuf>,
+    },
+    /// Removes what dead processes of this instance left in shared memory
+    /// (iceoryx2 dead-node cleanup); run before starting a set.
+    Cleanup,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum ExperimentArg {
+    /// The sequence of the paper (Sec. III-B, III-C, V).
+    Paper,
+}
+
+#[derive(Debug, Args)]
+struct ExcitationArgs {
+    /// Excitation signal (sent with the mode request).
+    #[arg(long, value_enum, value_name = "KIND", requires_all = ["amplitude_um", "band"])]
+    excitation: Option<KindArg>,
+    /// Amplitude in µm: per line (multisine), peak (chirp), rms (noise).
+    #[arg(long, value_name = "A", requires = "excitation", allow_negative_numbers = true,
+          value_parser = console::parse_amplitude)]
+    amplitude_um: Option<f64>,
+    /// Band LO,HI in Hz (0 < LO < HI; the rt-loop checks HI against Nyquist).
+    #[arg(long, value_name = "LO,HI", requires = "excitation", allow_hyphen_values = true,
+          value_parser = console::parse_band)]
+    band: Option<(f64, f64)>,
+    /// Seed of the random phases / noise (default 1).
+    #[arg(
+        long,
+        value_name = "N",
+        requires = "excitation",
+        allow_negative_numbers = true
+    )]
+    seed: Option<u64>,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum ModeArg {
+    Off,
+    Identify,
+    Analyze,
+    Track,
+    TrackPeaks,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum KindArg {
+    Multisine,
+    Chirp,
+    Noise,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+enum OnOff {
+    On,
+    Off,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    // iceoryx2's own warnings (e.g. "no config file loaded") only with IOX2_LOG_LEVEL set.
+    bus::iceoryx2::prelude::set_log_level_from_env_or(bus::iceoryx2::prelude::LogLevel::Error);
+    let instance = cli.instance.as_str();
+    let code = match cli.command {
+        Command::Status { json } => console::status(instance, json),
+        Command::Mode {
+            mode,
+            excitation,
+            settle_timeout_ms,
+        } => {
+            let mut request = Request::mode(match mode {
+                ModeArg::Off => Mode::Off,
+                ModeArg::Identify => Mode::Identify,
+                ModeArg::Analyze => Mode::Analyze,
+                ModeArg::Track => Mode::Track,
+                ModeArg::TrackPeaks => Mode::TrackPeaks,
+            });
+            if let (Some(kind), Some(amplitude), Some(band)) = (
+                excitation.excitation,
+                excitation.amplitude_um,
+                excitation.band,
+            ) {
+                let kind = match kind {
+                    KindArg::Multisine => ExcitationKind::Multisine,
+                    KindArg::Chirp => ExcitationKind::Chirp,
+                    KindArg::Noise => ExcitationKind::Noise,
+                };
+                request = request.with_excitation(console::excitation(
+                    kind,
+                    amplitude,
+                    band,
+                    excitation.seed.unwrap_or(1),
+                ));
+            }
+            console::request(instance, request, Duration::from_millis(settle_timeout_ms))
+        }
+        Command::Peaks { state } => console::request(
+            instance,
+            Request::peak_filters(matches!(state, OnOff::On)),
+            console::DEFAULT_SETTLE_TIMEOUT,
+        ),
+        Command::Servo { state } => console::request(
+            instance,
+            Request::robot_servo(matches!(state, OnOff::On)),
+            console::DEFAULT_SETTLE_TIMEOUT,
+        ),
+        Command::Watch { interval_ms } => {
+            let stop = Arc::new(AtomicBool::new(false));
+            for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+                if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
+                    eprintln!("supervisor: cannot install the signal handler: {e}");
+                    return ExitCode::from(exit::BUS);
+                }
+            }
+            console::watch(instance, Duration::from_millis(interval_ms), &stop)
+        }
+        Command::Experiment {
+            which: ExperimentArg::Paper,
+            config,
+            json,
+            report,
+        } => experiment(instance, &config, json.as_deref(), report.as_deref()),
+        Command::Cleanup => cleanup(instance),
+    };
+    ExitCode::from(code)
+}
+
+fn cleanup(instance: &str) -> u8 {
+    match bus::Bus::open(instance, bus::Role::Tool) {
+        Ok(b) => match b.cleanup_dead_nodes() {
+            Ok(report) => {
+                if !report.removed.is_empty() {
+                    eprintln!(
+                        "supervisor: removed {} dead node(s) of instance {instance} and their shared memory",
+                        report.removed.len()
+                    );
+                }
+                exit::OK
+            }
+            Err(e) => {
+                eprintln!("supervisor: cleanup failed: {e}");
+                exit::BUS
+            }
+        },
+        Err(e) => {
+            eprintln!("supervisor: {e}");
+            exit::BAD_INPUT
+        }
+    }
+}
+
+fn experiment(
+    instance: &str,
+    config: &std::path::Path,
+    json: Option<&std::path::Path>,
+    report: Option<&std::path::Path>,
+) -> u8 {
+    use supervisor::experiment;
+    let settings = match std::fs::read_to_string(config)
+        .map_err(|e| format!("cannot read config {}: {e}", config.display()))
+        .and_then(|t| {
+            control::Settings::from_toml_str(&t).map_err(|e| format!("{}: {e}", config.display()))
+        }) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("supervisor: {e}");
+            return exit::BAD_INPUT;
+        }
+    };
+    let mut sup = match supervisor::Supervisor::connect(instance) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("supervisor: {e}");
+            return e.exit_code();
+        }
+    };
+    let started = std::time::Instant::now();
+    let mut log = |line: &str| {
+        eprintln!(
+            "experiment [{:6.1} s] {line}",
+            started.elapsed().as_secs_f64()
+        )
+    };
+    let outcome = match experiment::run(
+        &mut sup,
+        &settings,
+        &experiment::Durations::default(),
+        &mut log,
+    ) {
+        Ok(o) => o,
+        Err(e) => {
+            eprintln!("supervisor: experiment stopped: {e}");
+            return match e {
+                experiment::ExperimentError::Telemetry(_) => exit::NOT_RUNNING,
+                _ => exit::REFUSED,
+            };
+        }
+    };
+    print!("{}", experiment::render_table(&outcome.results));
+    if let Some(path) = json {
+        let text = serde_json::to_string_pretty(&outcome.results).unwrap_or_default();
+        if let Err(e) = std::fs::write(path, text + "\n") {
+            eprintln!("supervisor: {}: {e}", path.display());
+            return exit::BAD_INPUT;
+        }
+    }
+    if let Some(dir) = report {
+        let extra = format!(
+            "Instance `{instance}`, {:.0} s of wall-clock time; every duration of the sequence is counted in samples at 20 kHz.",
+            started.elapsed().as_secs_f64()
+        );
+        match experiment::write_report(&outcome, &settings, dir, &extra) {
+            Ok(path) => eprintln!("supervisor: report written to {}", path.display()),
+            Err(e) => {
+                eprintln!("supervisor: {e}");
+                return exit::REFUSED;
+            }
+        }
+    }
+    if outcome.results.all_ok {
+        exit::OK
+    } else {
+        exit::REFUSED
+    }
+}
