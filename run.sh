@@ -39,6 +39,7 @@ echo "run.sh: building (release)…" >&2
 cargo build --release --workspace --bins --quiet
 bin=target/release
 mkdir -p "$out"
+rm -f "$out/paper.json" "$out/report.md" "$out"/*.hlog
 
 pids=()
 cleanup() {
