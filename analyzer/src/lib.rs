@@ -4,7 +4,10 @@
 pub mod design;
 pub mod figures;
 pub mod frf;
+pub mod live;
 pub mod offline;
 pub mod plot;
 pub mod recording;
+pub mod results;
 pub mod spectra;
+pub mod tui;

@@ -1,11 +1,14 @@
 //! `analyzer`: the command-line shell around the analyzer library.
 //!
 //! Exit status: 0 success; 1 refused (an unstable design; an identification
-//! run whose loop saturated); 2 bad input (unreadable or invalid config or
-//! recording, bad arguments).
+//! run whose loop saturated; a results query the live analyzer refused); 2
+//! bad input (unreadable or invalid config or recording, bad arguments, no
+//! bus / no live analyzer to ask).
 
 use analyzer::design;
+use analyzer::live::{self, LiveConfig, LiveOptions, RecordLimit, RecordOptions};
 use analyzer::offline::{self, ControllerName, FrfRequest, PsdRequest};
+use analyzer::results;
 use analyzer::spectra::Window;
 use clap::{Parser, Subcommand};
 use control::Settings;
@@ -112,6 +115,136 @@ enum Command {
         #[arg(long, value_name = "FILE.png")]
         plot: Option<PathBuf>,
     },
+    /// Record the telemetry of a running set to a recording (.npy or .csv,
+    /// the format of `psd` / `frf`); prints the samples lost at the end.
+    /// SIGINT / SIGTERM end it with the file finished.
+    Record {
+        /// The file (.npy or .csv).
+        #[arg(long)]
+        out: PathBuf,
+        /// Instance name: services are nanotrack/<instance>/...
+        #[arg(long, default_value = bus::DEFAULT_INSTANCE)]
+        instance: String,
+        /// Stop after this many seconds.
+        #[arg(long, conflicts_with = "samples", allow_negative_numbers = true)]
+        duration: Option<f64>,
+        /// Stop after this many samples (rows).
+        #[arg(long)]
+        samples: Option<u64>,
+        /// Sample rate for the time_s column (time_s = seq / fs).
+        #[arg(long, default_value_t = live::DEFAULT_FS_HZ, allow_negative_numbers = true)]
+        fs: f64,
+    },
+    /// Live view of a running set: PSD and cumulative PSD of the measurement,
+    /// rms, mode, lost samples, timing percentiles; serves the results
+    /// service nanotrack/<instance>/analysis while it runs. q / Ctrl-C quits.
+    Live {
+        /// Instance name: services are nanotrack/<instance>/...
+        #[arg(long, default_value = bus::DEFAULT_INSTANCE)]
+        instance: String,
+        /// Segment length of the live PSD (2..=4096).
+        #[arg(long, default_value_t = live::DEFAULT_NPERSEG)]
+        nperseg: usize,
+        /// Segment window (scipy's periodic windows).
+        #[arg(long, default_value = "hann", value_parser = parse_window)]
+        window: Window,
+        /// Segments the live PSD averages (a sliding window, 50 % overlap).
+        #[arg(long, default_value_t = live::DEFAULT_SEGMENTS)]
+        segments: usize,
+        /// Seconds of telemetry kept for the results service.
+        #[arg(long, default_value_t = live::DEFAULT_RING_SECONDS, allow_negative_numbers = true)]
+        ring_seconds: f64,
+        /// Sample rate of the loop (Hz).
+        #[arg(long, default_value_t = live::DEFAULT_FS_HZ, allow_negative_numbers = true)]
+        fs: f64,
+        /// Print one status line per second instead of the terminal view.
+        #[arg(long)]
+        no_tui: bool,
+        /// Stop after this many seconds.
+        #[arg(long, allow_negative_numbers = true)]
+        duration: Option<f64>,
+    },
+    /// Ask a running `analyzer live` (results service) for the rms, PSD,
+    /// cumulative PSD or frequency response over a window it holds.
+    Query {
+        /// Instance name: services are nanotrack/<instance>/...
+        #[arg(long, default_value = bus::DEFAULT_INSTANCE)]
+        instance: String,
+        /// What to compute: rms, psd, cpsd or frf.
+        #[arg(long, default_value = "rms", value_parser = parse_kind)]
+        kind: bus::AnalysisKind,
+        /// Window: the last S seconds (default 1 s).
+        #[arg(long, conflicts_with = "seq", allow_negative_numbers = true)]
+        last: Option<f64>,
+        /// Window: sample numbers FIRST..LAST (both included).
+        #[arg(long, value_name = "FIRST..LAST", value_parser = parse_seq_range)]
+        seq: Option<(u64, u64)>,
+        /// Segment length (0 = the analyzer's default; at most 4096).
+        #[arg(long, default_value_t = 0)]
+        nperseg: u32,
+        /// Segment window.
+        #[arg(long, default_value = "hann", value_parser = parse_window)]
+        window: Window,
+        /// Signal of rms / psd / cpsd: measurement, error, excitation, command.
+        #[arg(long, default_value = "measurement", value_parser = parse_signal)]
+        signal: bus::AnalysisSignal,
+        /// Output of frf: t (excitation → measurement) or s (excitation → error).
+        #[arg(long, default_value = "t", value_parser = parse_frf_output)]
+        output: bus::FrfOutput,
+        /// Seconds to wait for the answer.
+        #[arg(long, default_value_t = 5.0)]
+        timeout: f64,
+        /// Print the answer as one JSON object (with the arrays).
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn parse_kind(name: &str) -> Result<bus::AnalysisKind, String> {
+    use bus::AnalysisKind as K;
+    match name.to_ascii_lowercase().as_str() {
+        "rms" => Ok(K::Rms),
+        "psd" => Ok(K::Psd),
+        "cpsd" => Ok(K::Cpsd),
+        "frf" => Ok(K::Frf),
+        _ => Err(format!(
+            "unknown kind `{name}` (choose rms, psd, cpsd, frf)"
+        )),
+    }
+}
+
+fn parse_signal(name: &str) -> Result<bus::AnalysisSignal, String> {
+    use bus::AnalysisSignal as S;
+    match name.to_ascii_lowercase().as_str() {
+        "measurement" | "measurement_um" | "y" => Ok(S::Measurement),
+        "error" | "error_um" | "e" => Ok(S::Error),
+        "excitation" | "excitation_um" | "r" => Ok(S::Excitation),
+        "command" | "command_a" | "u" => Ok(S::Command),
+        _ => Err(format!(
+            "unknown signal `{name}` (choose measurement, error, excitation, command)"
+        )),
+    }
+}
+
+fn parse_frf_output(name: &str) -> Result<bus::FrfOutput, String> {
+    match name.to_ascii_lowercase().as_str() {
+        "t" | "measurement" => Ok(bus::FrfOutput::Measurement),
+        "s" | "error" => Ok(bus::FrfOutput::Error),
+        _ => Err(format!("unknown frf output `{name}` (choose t or s)")),
+    }
+}
+
+fn parse_seq_range(text: &str) -> Result<(u64, u64), String> {
+    let (a, b) = text
+        .split_once("..")
+        .ok_or_else(|| format!("`{text}`: expected FIRST..LAST"))?;
+    let b = b.strip_prefix('=').unwrap_or(b);
+    let num = |v: &str| {
+        v.trim()
+            .parse::<u64>()
+            .map_err(|_| format!("`{v}` is not a sample number"))
+    };
+    Ok((num(a)?, num(b)?))
 }
 
 fn parse_window(name: &str) -> Result<Window, String> {
@@ -152,8 +285,151 @@ fn load_settings(path: &PathBuf) -> Result<Settings, String> {
     Settings::from_toml_str(&text).map_err(|e| format!("{}: {e}", path.display()))
 }
 
+fn run_query(
+    instance: &str,
+    request: &bus::AnalysisRequest,
+    timeout: f64,
+    json: bool,
+) -> Result<ExitCode, String> {
+    if !(timeout.is_finite() && timeout > 0.0) {
+        return Err(format!("--timeout: must be > 0 s (got {timeout})"));
+    }
+    let r = results::query(
+        instance,
+        request,
+        std::time::Duration::from_secs_f64(timeout),
+    )
+    .map_err(|e| e.to_string())?;
+    let status = r
+        .status()
+        .map_or_else(|e| e.to_string(), |s| format!("{s:?}"));
+    if json {
+        let value = serde_json::json!({
+            "status": status,
+            "message": r.message(),
+            "first_seq": r.first_seq,
+            "last_seq": r.last_seq,
+            "samples": r.samples,
+            "lost_samples": r.lost_samples,
+            "fs_hz": r.fs_hz,
+            "df_hz": r.df_hz,
+            "nperseg": r.nperseg,
+            "segments": r.segments,
+            "rms": r.rms,
+            "f": r.frequencies(),
+            "a": r.psd(),
+            "b": r.cumulative_psd(),
+            "c": r.coherence(),
+        });
+        print_stdout(&format!("{value}\n"));
+    } else if !r.is_ok() {
+        print_stdout(&format!("refused ({status}): {}\n", r.message()));
+    } else {
+        let mut text = format!(
+            "{status}: seq {}..={} ({} samples, {} lost), rms {:.6e}",
+            r.first_seq, r.last_seq, r.samples, r.lost_samples, r.rms
+        );
+        if r.bins > 0 {
+            text += &format!(
+                ", {} bins, nperseg {}, {} segments, df {:.4} Hz",
+                r.bins, r.nperseg, r.segments, r.df_hz
+            );
+        }
+        if !r.message().is_empty() {
+            text += &format!("; {}", r.message());
+        }
+        print_stdout(&(text + "\n"));
+    }
+    Ok(if r.is_ok() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::from(1)
+    })
+}
+
 fn run(cli: Cli) -> Result<ExitCode, String> {
     match cli.command {
+        Command::Record {
+            out,
+            instance,
+            duration,
+            samples,
+            fs,
+        } => {
+            let limit = match (duration, samples) {
+                (Some(d), _) => RecordLimit::Seconds(d),
+                (None, Some(n)) => RecordLimit::Samples(n),
+                (None, None) => RecordLimit::Unlimited,
+            };
+            let stop = live::stop_on_signals().map_err(|e| e.to_string())?;
+            let summary = live::record(
+                &RecordOptions {
+                    out,
+                    instance,
+                    limit,
+                    fs_hz: fs,
+                },
+                &stop,
+            )
+            .map_err(|e| e.to_string())?;
+            print_stdout(&format!("analyzer: {summary}\n"));
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Live {
+            instance,
+            nperseg,
+            window,
+            segments,
+            ring_seconds,
+            fs,
+            no_tui,
+            duration,
+        } => {
+            let options = LiveOptions {
+                config: LiveConfig {
+                    instance,
+                    fs_hz: fs,
+                    ring_seconds,
+                    nperseg,
+                    window,
+                    segments,
+                    serve_results: true,
+                },
+                no_tui,
+                duration,
+            };
+            options.config.validate().map_err(|e| e.to_string())?;
+            let stop = live::stop_on_signals().map_err(|e| e.to_string())?;
+            let summary = live::run_live(&options, &stop).map_err(|e| e.to_string())?;
+            print_stdout(&format!("analyzer: {summary}\n"));
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Query {
+            instance,
+            kind,
+            last,
+            seq,
+            nperseg,
+            window,
+            signal,
+            output,
+            timeout,
+            json,
+        } => {
+            let id =
+                u64::from(std::process::id()) << 20 | u64::from(bus::monotonic_ns() as u32 >> 12);
+            let mut request = bus::AnalysisRequest::new(id, kind)
+                .with_nperseg(nperseg)
+                .with_spectral_window(results::spectral_window(window))
+                .with_signal(signal)
+                .with_frf_output(output);
+            request = match (seq, last) {
+                (Some((a, b)), _) => request.with_seq_range(a, b),
+                (None, Some(s)) => request.with_last_seconds(s),
+                (None, None) => request.with_last_seconds(1.0),
+            };
+            run_query(&instance, &request, timeout, json)
+        }
         Command::Psd {
             input,
             fs,

@@ -1,0 +1,1179 @@
+//! The live side of the analyzer: telemetry from a running set, kept in a
+//! ring buffer and fed into a streaming Welch estimate; `analyzer record`
+//! and `analyzer live`.
+//!
+//! # Reading telemetry
+//!
+//! rt-loop publishes one [`TelemetryBatch`] of 20 cycles per millisecond on
+//! `nanotrack/<instance>/telemetry`; the subscriber's queue holds 1000
+//! batches (1 s) and overflows by dropping the *oldest* batch. The reader
+//! drains the whole queue every poll ([`POLL_INTERVAL`], 5 ms, with a sleep
+//! in between so the analyzer costs a few per cent of a core) and checks the
+//! sample numbers: every gap in `seq` is counted ([`SeqTracker`]), samples
+//! are never invented silently. A decreasing `seq` means a new set was
+//! started (plant-sim counts from 1 again): the ring and the spectra start
+//! over, and the restart is counted.
+//!
+//! # The ring buffer
+//!
+//! [`SampleRing`] holds the last `ring_seconds` (default 60 s) of samples,
+//! allocated once at start (1.2 M samples · 48 B = 58 MB at 20 kHz). It is
+//! addressed by sample number (`slot = seq mod capacity`) and every slot
+//! keeps its `seq`, so a lost sample is a slot whose `seq` does not match:
+//! windows by sample number need no search, and lost samples inside a
+//! window are counted exactly (see [`crate::results`]).
+//!
+//! # The live spectrum
+//!
+//! A [`WelchAccumulator`] is fed with `measurement_um` (the tracking error y
+//! in analyze / track mode). Lost samples are filled with the last value
+//! received so that the time axis stays right (a gap of a segment or more
+//! restarts the estimate instead); a change of the loop mode restarts the
+//! estimate as well, so the PSD always describes one mode.
+
+use crate::recording::{
+    self, FLAG_GAP, FLAG_OUT_OF_RANGE, FLAG_SATURATED, FLAG_TRIPPED, RecordingWriter,
+};
+use crate::spectra::{SpectraError, WelchAccumulator, WelchConfig, Window};
+use bus::ports::AnalysisServer;
+use bus::{
+    Bus, BusError, BusSubscriber, IoStatus, Role, RtLoopStatus, TelemetryBatch, TelemetrySample,
+    command_flags, sensor_flags, telemetry_flags,
+};
+use std::fmt;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// Sample rate of the loop (Hz), the default of `--fs`.
+pub const DEFAULT_FS_HZ: f64 = 20_000.0;
+
+/// Seconds of telemetry the ring buffer holds by default.
+pub const DEFAULT_RING_SECONDS: f64 = 60.0;
+
+/// Time between two polls of the telemetry queue.
+pub const POLL_INTERVAL: Duration = Duration::from_millis(5);
+
+/// Default segment length of the live PSD.
+pub const DEFAULT_NPERSEG: usize = 4096;
+
+/// Default number of segments the live PSD averages.
+pub const DEFAULT_SEGMENTS: usize = 16;
+
+/// A live command that cannot run.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LiveError {
+    /// A setting is out of range.
+    Config(String),
+    /// The bus could not be opened.
+    Bus(BusError),
+    /// Receiving failed.
+    Receive(String),
+    /// The recording could not be written.
+    Recording(String),
+    /// The terminal could not be set up or drawn.
+    Terminal(String),
+}
+
+impl fmt::Display for LiveError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Config(m) | Self::Receive(m) | Self::Recording(m) | Self::Terminal(m) => {
+                f.write_str(m)
+            }
+            Self::Bus(e) => write!(f, "{e}"),
+        }
+    }
+}
+
+impl std::error::Error for LiveError {}
+
+impl From<BusError> for LiveError {
+    fn from(e: BusError) -> Self {
+        Self::Bus(e)
+    }
+}
+
+impl From<SpectraError> for LiveError {
+    fn from(e: SpectraError) -> Self {
+        Self::Config(e.to_string())
+    }
+}
+
+impl From<recording::RecordingError> for LiveError {
+    fn from(e: recording::RecordingError) -> Self {
+        Self::Recording(e.to_string())
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Sequence tracking
+// ---------------------------------------------------------------------------
+
+/// What one sample number means for the stream.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SeqEvent {
+    /// The first sample seen (nothing before it is counted as lost).
+    First,
+    /// The next sample; `lost` samples were skipped before it.
+    Next {
+        /// Samples missing between the previous one and this one.
+        lost: u64,
+    },
+    /// The same sample number again: ignored.
+    Duplicate,
+    /// A smaller sample number: a new set was started.
+    Restart,
+}
+
+/// Counts received and lost samples from the sample numbers.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SeqTracker {
+    last: Option<u64>,
+    /// Samples received (duplicates not counted).
+    pub received: u64,
+    /// Samples lost: the sum of all gaps in `seq`.
+    pub lost: u64,
+    /// Gaps (events of loss).
+    pub gaps: u64,
+    /// Times the sample numbers went backwards (a restarted set).
+    pub restarts: u64,
+    /// Samples whose number repeated the previous one.
+    pub duplicates: u64,
+}
+
+impl SeqTracker {
+    /// Accounts for sample `seq`.
+    pub fn observe(&mut self, seq: u64) -> SeqEvent {
+        let event = match self.last {
+            None => SeqEvent::First,
+            Some(last) if seq == last => {
+                self.duplicates += 1;
+                return SeqEvent::Duplicate;
+            }
+            Some(last) if seq < last => {
+                self.restarts += 1;
+                SeqEvent::Restart
+            }
+            Some(last) => {
+                let lost = seq - last - 1;
+                if lost > 0 {
+                    self.lost += lost;
+                    self.gaps += 1;
+                }
+                SeqEvent::Next { lost }
+            }
+        };
+        self.last = Some(seq);
+        self.received += 1;
+        event
+    }
+
+    /// The last sample number seen.
+    pub fn last(&self) -> Option<u64> {
+        self.last
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Ring buffer
+// ---------------------------------------------------------------------------
+
+/// The last `capacity` samples by sample number (see the module doc).
+pub struct SampleRing {
+    slots: Vec<TelemetrySample>,
+    newest: Option<u64>,
+    first: u64,
+}
+
+impl fmt::Debug for SampleRing {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("SampleRing")
+            .field("capacity", &self.slots.len())
+            .field("held", &self.held())
+            .finish_non_exhaustive()
+    }
+}
+
+impl SampleRing {
+    /// Allocates `capacity` slots (at least 1).
+    pub fn new(capacity: usize) -> Self {
+        Self {
+            // Zeroed memory: `seq` 0 is never a valid sample number.
+            slots: vec![TelemetrySample::default(); capacity.max(1)],
+            newest: None,
+            first: 0,
+        }
+    }
+
+    /// Slots.
+    pub fn capacity(&self) -> usize {
+        self.slots.len()
+    }
+
+    /// Forgets every sample (a restarted set); keeps the allocation.
+    pub fn clear(&mut self) {
+        for s in &mut self.slots {
+            s.seq = 0;
+        }
+        self.newest = None;
+        self.first = 0;
+    }
+
+    /// Stores a sample; sample numbers must increase (the caller checks).
+    pub fn push(&mut self, sample: &TelemetrySample) {
+        if self.newest.is_none() {
+            self.first = sample.seq;
+        }
+        let cap = self.slots.len() as u64;
+        self.slots[(sample.seq % cap) as usize] = *sample;
+        self.newest = Some(sample.seq);
+    }
+
+    /// The range of sample numbers `(first, last)` the ring covers (received
+    /// or lost), `None` before the first sample.
+    pub fn held(&self) -> Option<(u64, u64)> {
+        let newest = self.newest?;
+        let cap = self.slots.len() as u64;
+        let oldest = (newest + 1).saturating_sub(cap).max(self.first);
+        Some((oldest, newest))
+    }
+
+    /// The newest sample number.
+    pub fn newest(&self) -> Option<u64> {
+        self.newest
+    }
+
+    /// Sample `seq`, if it is held and was received.
+    pub fn get(&self, seq: u64) -> Option<&TelemetrySample> {
+        let (lo, hi) = self.held()?;
+        if seq < lo || seq > hi {
+            return None;
+        }
+        let s = &self.slots[(seq % self.slots.len() as u64) as usize];
+        (s.seq == seq).then_some(s)
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Live state
+// ---------------------------------------------------------------------------
+
+/// Settings of the live reader.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LiveConfig {
+    /// Instance name.
+    pub instance: String,
+    /// Sample rate (Hz).
+    pub fs_hz: f64,
+    /// Seconds the ring buffer holds.
+    pub ring_seconds: f64,
+    /// Segment length of the live PSD (≤ [`bus::ANALYSIS_MAX_NPERSEG`]).
+    pub nperseg: usize,
+    /// Segment window.
+    pub window: Window,
+    /// Segments the live PSD averages.
+    pub segments: usize,
+    /// Serve the results service.
+    pub serve_results: bool,
+}
+
+impl Default for LiveConfig {
+    fn default() -> Self {
+        Self {
+            instance: bus::DEFAULT_INSTANCE.to_owned(),
+            fs_hz: DEFAULT_FS_HZ,
+            ring_seconds: DEFAULT_RING_SECONDS,
+            nperseg: DEFAULT_NPERSEG,
+            window: Window::Hann,
+            segments: DEFAULT_SEGMENTS,
+            serve_results: true,
+        }
+    }
+}
+
+impl LiveConfig {
+    /// Checks every field, naming the flag.
+    pub fn validate(&self) -> Result<(), LiveError> {
+        let bad = |m: String| Err(LiveError::Config(m));
+        if !(self.fs_hz.is_finite() && self.fs_hz > 0.0) {
+            return bad(format!(
+                "--fs: must be a finite number > 0 (got {})",
+                self.fs_hz
+            ));
+        }
+        if !(self.ring_seconds.is_finite() && self.ring_seconds > 0.0) {
+            return bad(format!(
+                "--ring-seconds: must be a finite number > 0 (got {})",
+                self.ring_seconds
+            ));
+        }
+        let samples = self.ring_seconds * self.fs_hz;
+        if samples > 1e9 {
+            return bad(format!(
+                "--ring-seconds: {} s at {} Hz is {samples:.0} samples, more than 10⁹",
+                self.ring_seconds, self.fs_hz
+            ));
+        }
+        if !(2..=bus::ANALYSIS_MAX_NPERSEG).contains(&self.nperseg) {
+            return bad(format!(
+                "--nperseg: must be 2..={} (got {})",
+                bus::ANALYSIS_MAX_NPERSEG,
+                self.nperseg
+            ));
+        }
+        if self.segments == 0 {
+            return bad("--segments: at least 1".into());
+        }
+        Ok(())
+    }
+
+    /// Ring capacity in samples.
+    pub fn ring_capacity(&self) -> usize {
+        (self.ring_seconds * self.fs_hz).round().max(1.0) as usize
+    }
+
+    /// The live PSD's Welch parameters (50 % overlap).
+    pub fn welch(&self) -> WelchConfig {
+        WelchConfig::new(self.fs_hz, self.nperseg, self.window)
+    }
+}
+
+/// Telemetry received so far: counters, the ring buffer, the live PSD.
+#[derive(Debug)]
+pub struct LiveState {
+    /// Sample rate (Hz).
+    pub fs_hz: f64,
+    /// Sample numbers seen, losses.
+    pub tracker: SeqTracker,
+    /// The last seconds of samples.
+    pub ring: SampleRing,
+    /// The live PSD of `measurement_um`.
+    pub welch: WelchAccumulator,
+    /// Batches received.
+    pub batches: u64,
+    /// The publisher's own count of batches it could not send (last batch).
+    pub publisher_dropped_batches: u32,
+    /// Mode wire value of the newest sample.
+    pub mode: Option<u32>,
+    /// Telemetry flags of the newest sample.
+    pub flags: u32,
+    /// Times the live PSD was restarted (mode change, long gap, restart).
+    pub psd_restarts: u64,
+    last_y: f64,
+}
+
+impl LiveState {
+    /// Allocates the ring and the Welch accumulator.
+    pub fn new(config: &LiveConfig) -> Result<Self, LiveError> {
+        config.validate()?;
+        Ok(Self {
+            fs_hz: config.fs_hz,
+            tracker: SeqTracker::default(),
+            ring: SampleRing::new(config.ring_capacity()),
+            welch: WelchAccumulator::new(config.welch(), config.segments)?,
+            batches: 0,
+            publisher_dropped_batches: 0,
+            mode: None,
+            flags: 0,
+            psd_restarts: 0,
+            last_y: 0.0,
+        })
+    }
+
+    fn restart_psd(&mut self) {
+        if self.welch.total_segments() > 0 || self.welch.segments() > 0 {
+            self.psd_restarts += 1;
+        }
+        self.welch.reset();
+    }
+
+    /// Takes in one batch.
+    pub fn ingest(&mut self, batch: &TelemetryBatch) {
+        self.batches += 1;
+        self.publisher_dropped_batches = batch.dropped_batches;
+        for s in batch.valid() {
+            self.ingest_sample(s);
+        }
+    }
+
+    /// Takes in one sample.
+    pub fn ingest_sample(&mut self, s: &TelemetrySample) {
+        match self.tracker.observe(s.seq) {
+            SeqEvent::Duplicate => return,
+            SeqEvent::Restart => {
+                self.ring.clear();
+                self.restart_psd();
+            }
+            SeqEvent::First => {}
+            SeqEvent::Next { lost } => {
+                if lost >= self.welch.config().nperseg as u64 {
+                    self.restart_psd();
+                } else {
+                    for _ in 0..lost {
+                        self.welch.push(self.last_y);
+                    }
+                }
+            }
+        }
+        if self.mode.is_some_and(|m| m != s.mode) {
+            self.restart_psd();
+        }
+        self.mode = Some(s.mode);
+        self.flags = s.flags;
+        self.ring.push(s);
+        self.welch.push(s.measurement_um);
+        self.last_y = s.measurement_um;
+    }
+}
+
+/// The telemetry subscriber with its drain loop.
+#[derive(Debug)]
+pub struct TelemetryReader {
+    subscriber: BusSubscriber<TelemetryBatch>,
+}
+
+impl TelemetryReader {
+    /// Subscribes to the telemetry of `bus`'s instance.
+    pub fn new(bus: &Bus) -> Result<Self, LiveError> {
+        Ok(Self {
+            subscriber: bus.telemetry_subscriber()?,
+        })
+    }
+
+    /// Drains every queued batch into `f`, oldest first; returns how many.
+    pub fn drain(&self, f: impl FnMut(&TelemetryBatch)) -> Result<usize, LiveError> {
+        self.subscriber
+            .drain(f)
+            .map_err(|e| LiveError::Receive(format!("telemetry: {e}")))
+    }
+}
+
+// ---------------------------------------------------------------------------
+// CPU use
+// ---------------------------------------------------------------------------
+
+/// CPU time (user + system) this process has used so far.
+pub fn process_cpu_time() -> Duration {
+    // SAFETY: getrusage writes into the zeroed struct we pass.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: valid pointer; RUSAGE_SELF always exists.
+    let rc = unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut usage) };
+    if rc != 0 {
+        return Duration::ZERO;
+    }
+    let tv = |t: libc::timeval| Duration::new(t.tv_sec as u64, t.tv_usec as u32 * 1000);
+    tv(usage.ru_utime) + tv(usage.ru_stime)
+}
+
+/// Share of one core this process uses: over the last interval (≥ 1 s) and
+/// since it was created.
+#[derive(Clone, Copy, Debug)]
+pub struct CpuMeter {
+    start_wall: Instant,
+    start_cpu: Duration,
+    mark_wall: Instant,
+    mark_cpu: Duration,
+    recent: Option<f64>,
+}
+
+impl Default for CpuMeter {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl CpuMeter {
+    /// Starts measuring now.
+    pub fn new() -> Self {
+        let now = Instant::now();
+        let cpu = process_cpu_time();
+        Self {
+            start_wall: now,
+            start_cpu: cpu,
+            mark_wall: now,
+            mark_cpu: cpu,
+            recent: None,
+        }
+    }
+
+    /// Closes the current interval if it is at least a second long.
+    pub fn update(&mut self) {
+        let now = Instant::now();
+        let wall = now - self.mark_wall;
+        if wall >= Duration::from_secs(1) {
+            let cpu = process_cpu_time();
+            self.recent = Some(percent(cpu.saturating_sub(self.mark_cpu), wall));
+            self.mark_wall = now;
+            self.mark_cpu = cpu;
+        }
+    }
+
+    /// % of a core over the last closed interval (`None` in the first second).
+    pub fn recent_percent(&self) -> Option<f64> {
+        self.recent
+    }
+
+    /// % of a core since the meter started.
+    pub fn average_percent(&self) -> f64 {
+        percent(
+            process_cpu_time().saturating_sub(self.start_cpu),
+            self.start_wall.elapsed(),
+        )
+    }
+}
+
+fn percent(cpu: Duration, wall: Duration) -> f64 {
+    if wall.is_zero() {
+        0.0
+    } else {
+        100.0 * cpu.as_secs_f64() / wall.as_secs_f64()
+    }
+}
+
+// ---------------------------------------------------------------------------
+// Signals
+// ---------------------------------------------------------------------------
+
+/// A flag set by SIGINT or SIGTERM (a second signal of the same kind while
+/// the flag is set ends the process the default way).
+pub fn stop_on_signals() -> Result<Arc<AtomicBool>, LiveError> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [SIGINT, SIGTERM] {
+        signal_hook::flag::register_conditional_shutdown(sig, 1, Arc::clone(&stop))
+            .and_then(|_| signal_hook::flag::register(sig, Arc::clone(&stop)))
+            .map_err(|e| LiveError::Config(format!("cannot install a signal handler: {e}")))?;
+    }
+    Ok(stop)
+}
+
+fn sleep_rest_of(period: Duration, since: Instant) {
+    if let Some(rest) = period.checked_sub(since.elapsed()) {
+        std::thread::sleep(rest);
+    }
+}
+
+// ---------------------------------------------------------------------------
+// analyzer record
+// ---------------------------------------------------------------------------
+
+/// When `analyzer record` stops (besides SIGINT / SIGTERM).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum RecordLimit {
+    /// Until a signal.
+    Unlimited,
+    /// After this many seconds.
+    Seconds(f64),
+    /// After this many rows.
+    Samples(u64),
+}
+
+/// What `analyzer record` is asked.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RecordOptions {
+    /// The file (`.npy` or `.csv`).
+    pub out: PathBuf,
+    /// Instance name.
+    pub instance: String,
+    /// When to stop.
+    pub limit: RecordLimit,
+    /// Sample rate for the `time_s` column (`seq / fs`).
+    pub fs_hz: f64,
+}
+
+/// What a recording run did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RecordSummary {
+    /// The file.
+    pub out: PathBuf,
+    /// Rows written.
+    pub rows: u64,
+    /// Sample numbers of the first and last row.
+    pub seq_range: Option<(u64, u64)>,
+    /// Samples lost between the first and the last row (gaps in `seq`).
+    pub lost: u64,
+    /// Restarts of the set seen during the recording.
+    pub restarts: u64,
+    /// Whether a signal ended it.
+    pub interrupted: bool,
+    /// Wall time, s.
+    pub seconds: f64,
+    /// Mean CPU use, % of a core.
+    pub cpu_percent: f64,
+}
+
+impl fmt::Display for RecordSummary {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "recorded {} samples", self.rows)?;
+        if let Some((a, b)) = self.seq_range {
+            write!(f, " (seq {a}..={b})")?;
+        }
+        write!(
+            f,
+            " to {} in {:.1} s; lost {} samples",
+            self.out.display(),
+            self.seconds,
+            self.lost
+        )?;
+        if self.restarts > 0 {
+            write!(f, "; the set restarted {} time(s)", self.restarts)?;
+        }
+        if self.interrupted {
+            write!(f, "; ended by a signal")?;
+        }
+        write!(f, "; cpu {:.1} %", self.cpu_percent)
+    }
+}
+
+/// The recording's flag bits for one telemetry sample (see
+/// [`crate::recording`]): saturated from the command, out of range from the
+/// sensor, tripped when the command carries the safe state and the previous
+/// sample's mode was not off, gap when samples are missing before it.
+pub fn recording_flags(flags: u32, prev_mode: Option<u32>, gap: bool) -> u32 {
+    let command = flags >> telemetry_flags::COMMAND_SHIFT;
+    let mut out = 0;
+    if command & command_flags::SATURATED != 0 {
+        out |= FLAG_SATURATED;
+    }
+    if flags & sensor_flags::OUT_OF_RANGE != 0 {
+        out |= FLAG_OUT_OF_RANGE;
+    }
+    if command & command_flags::SAFE_STATE != 0 && prev_mode.is_some_and(|m| m != 0) {
+        out |= FLAG_TRIPPED;
+    }
+    if gap {
+        out |= FLAG_GAP;
+    }
+    out
+}
+
+/// One telemetry sample as a recording row (`time_s = seq / fs`).
+pub fn to_row(s: &TelemetrySample, fs_hz: f64, flags: u32) -> recording::Sample {
+    recording::Sample {
+        seq: s.seq,
+        time_s: s.seq as f64 / fs_hz,
+        measurement_um: s.measurement_um,
+        command_a: s.command_a,
+        excitation_um: s.excitation_um,
+        mode: s.mode,
+        flags,
+    }
+}
+
+/// Runs `analyzer record` until the limit or `stop`; the file is finished
+/// on every path (also on an error after it was created).
+pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummary, LiveError> {
+    if !(options.fs_hz.is_finite() && options.fs_hz > 0.0) {
+        return Err(LiveError::Config(format!(
+            "--fs: must be a finite number > 0 (got {})",
+            options.fs_hz
+        )));
+    }
+    match options.limit {
+        RecordLimit::Seconds(s) if !(s.is_finite() && s > 0.0) => {
+            return Err(LiveError::Config(format!(
+                "--duration: must be a finite number of seconds > 0 (got {s})"
+            )));
+        }
+        RecordLimit::Samples(0) => {
+            return Err(LiveError::Config("--samples: at least 1".into()));
+        }
+        _ => {}
+    }
+    recording::Format::from_path(&options.out)?;
+    let bus = Bus::open(&options.instance, Role::Analyzer)?;
+    let reader = TelemetryReader::new(&bus)?;
+    let mut writer = RecordingWriter::create(&options.out)?;
+    let cpu = CpuMeter::new();
+    let start = Instant::now();
+    let mut tracker = SeqTracker::default();
+    let mut first_seq = None;
+    let mut last_seq = None;
+    let mut prev_mode = None;
+    let mut write_error = None;
+    let mut warned = false;
+    let target = match options.limit {
+        RecordLimit::Samples(n) => n,
+        _ => u64::MAX,
+    };
+    let deadline = match options.limit {
+        RecordLimit::Seconds(s) => Some(start + Duration::from_secs_f64(s)),
+        _ => None,
+    };
+    loop {
+        let poll = Instant::now();
+        reader.drain(|batch| {
+            for s in batch.valid() {
+                if writer.rows() >= target || write_error.is_some() {
+                    return;
+                }
+                let event = tracker.observe(s.seq);
+                let gap = match event {
+                    SeqEvent::Duplicate => continue,
+                    SeqEvent::First => false,
+                    SeqEvent::Next { lost } => lost > 0,
+                    SeqEvent::Restart => true,
+                };
+                let flags = recording_flags(s.flags, prev_mode, gap);
+                if let Err(e) = writer.write(&to_row(s, options.fs_hz, flags)) {
+                    write_error = Some(e);
+                    return;
+                }
+                first_seq.get_or_insert(s.seq);
+                last_seq = Some(s.seq);
+                prev_mode = Some(s.mode);
+            }
+        })?;
+        if write_error.is_some() || writer.rows() >= target || stop.load(Ordering::Relaxed) {
+            break;
+        }
+        if deadline.is_some_and(|d| Instant::now() >= d) {
+            break;
+        }
+        if !warned && first_seq.is_none() && start.elapsed() > Duration::from_secs(2) {
+            warned = true;
+            eprintln!(
+                "analyzer: waiting for telemetry on {} (is rt-loop running with --instance {}?)",
+                bus.names().telemetry,
+                options.instance
+            );
+        }
+        sleep_rest_of(POLL_INTERVAL, poll);
+    }
+    let interrupted = stop.load(Ordering::Relaxed);
+    let rows = writer.finish()?;
+    if let Some(e) = write_error {
+        return Err(e.into());
+    }
+    Ok(RecordSummary {
+        out: options.out.clone(),
+        rows,
+        seq_range: first_seq.zip(last_seq),
+        lost: tracker.lost,
+        restarts: tracker.restarts,
+        interrupted,
+        seconds: start.elapsed().as_secs_f64(),
+        cpu_percent: cpu.average_percent(),
+    })
+}
+
+// ---------------------------------------------------------------------------
+// analyzer live
+// ---------------------------------------------------------------------------
+
+/// An open live analyzer: its ports and its state. Everything runs on the
+/// thread that opened it (the ports are `!Send`): call [`poll`](Self::poll)
+/// every [`POLL_INTERVAL`].
+#[derive(Debug)]
+pub struct LiveSession {
+    bus: Bus,
+    reader: TelemetryReader,
+    rt_status: BusSubscriber<RtLoopStatus>,
+    io_status: BusSubscriber<IoStatus>,
+    server: Option<AnalysisServer>,
+    /// Why the results service is not served, if it is not.
+    pub server_note: Option<String>,
+    /// Received telemetry.
+    pub state: LiveState,
+    /// The newest rt-loop heartbeat.
+    pub rt: Option<RtLoopStatus>,
+    /// The newest I/O heartbeat.
+    pub io: Option<IoStatus>,
+    /// Results requests answered.
+    pub requests_served: u64,
+    /// When the session was opened.
+    pub started: Instant,
+    rt_gaps_base: Option<u64>,
+}
+
+impl LiveSession {
+    /// Opens the bus as the analyzer, subscribes and (if configured) creates
+    /// the results server. A results service already served by another
+    /// analyzer of the instance is noted in `server_note`, not an error.
+    pub fn open(config: &LiveConfig) -> Result<Self, LiveError> {
+        let state = LiveState::new(config)?;
+        let bus = Bus::open(&config.instance, Role::Analyzer)?;
+        let reader = TelemetryReader::new(&bus)?;
+        let rt_status = bus.rt_status_subscriber()?;
+        let io_status = bus.io_status_subscriber()?;
+        let (server, server_note) = if config.serve_results {
+            match bus.analysis_server() {
+                Ok(s) => (Some(s), None),
+                Err(e) => (None, Some(format!("not serving the results service: {e}"))),
+            }
+        } else {
+            (None, Some("results service off".to_owned()))
+        };
+        Ok(Self {
+            bus,
+            reader,
+            rt_status,
+            io_status,
+            server,
+            server_note,
+            state,
+            rt: None,
+            io: None,
+            requests_served: 0,
+            started: Instant::now(),
+            rt_gaps_base: None,
+        })
+    }
+
+    /// The bus.
+    pub fn bus(&self) -> &Bus {
+        &self.bus
+    }
+
+    /// Whether this session serves the results service.
+    pub fn serving(&self) -> bool {
+        self.server.is_some()
+    }
+
+    /// One poll: drains the telemetry, reads the heartbeats, answers pending
+    /// results requests. Returns the batches received.
+    pub fn poll(&mut self) -> Result<usize, LiveError> {
+        let state = &mut self.state;
+        let n = self.reader.drain(|b| state.ingest(b))?;
+        if let Ok(Some((s, _))) = self.rt_status.receive_latest() {
+            if self.rt_gaps_base.is_none_or(|b| s.sensor_gaps < b) {
+                self.rt_gaps_base = Some(s.sensor_gaps);
+            }
+            self.rt = Some(s);
+        }
+        if let Ok(Some((s, _))) = self.io_status.receive_latest() {
+            self.io = Some(s);
+        }
+        if let Some(server) = &self.server {
+            self.requests_served += crate::results::serve(server, &self.state);
+        }
+        Ok(n)
+    }
+
+    /// Sensor samples rt-loop itself never saw since this session's first
+    /// heartbeat from it (its `sensor_gaps` counter): they are part of the
+    /// lost samples (rt-loop cannot publish what it did not receive), the
+    /// rest were lost between rt-loop and the analyzer. Approximate: the
+    /// heartbeat comes at 10 Hz.
+    pub fn loop_gaps(&self) -> Option<u64> {
+        Some(self.rt?.sensor_gaps.saturating_sub(self.rt_gaps_base?))
+    }
+
+    /// The one-line status of `--no-tui`.
+    pub fn status_line(&mut self, cpu: &CpuMeter) -> String {
+        status_line(self, cpu)
+    }
+}
+
+/// The mode's name from its wire value.
+pub fn mode_name(mode: Option<u32>) -> String {
+    match mode {
+        None => "-".to_owned(),
+        Some(m) => control::loop_controller::Mode::from_u32(m)
+            .map_or_else(|| format!("mode {m}"), |m| m.as_str().to_owned()),
+    }
+}
+
+fn us(ns: u64) -> f64 {
+    ns as f64 / 1000.0
+}
+
+fn status_line(s: &mut LiveSession, cpu: &CpuMeter) -> String {
+    use std::fmt::Write as _;
+    let mut line = String::new();
+    let t = s.started.elapsed().as_secs_f64();
+    let mode = mode_name(s.state.mode);
+    let rms = s.state.welch.rms();
+    let st = &s.state;
+    let _ = write!(line, "t {t:.1} s mode {mode} ");
+    match rms {
+        Some(r) => {
+            let _ = write!(
+                line,
+                "rms {:.3} nm ({} seg) ",
+                r * 1000.0,
+                st.welch.segments()
+            );
+        }
+        None => line.push_str("rms - nm "),
+    }
+    let _ = write!(
+        line,
+        "received {} lost {} gaps {} restarts {}",
+        st.tracker.received, st.tracker.lost, st.tracker.gaps, st.tracker.restarts
+    );
+    if let Some(g) = s.loop_gaps() {
+        let _ = write!(line, " (rt-loop missed ~{g})");
+    }
+    if let Some(rt) = &s.rt {
+        let _ = write!(
+            line,
+            " | rt period p99 {:.1} max {:.1} us, round trip p99 {:.1} us, misses {}",
+            us(rt.period.p99_ns),
+            us(rt.period.max_ns),
+            us(rt.round_trip.p99_ns),
+            rt.deadline_misses
+        );
+    }
+    if let Some(io) = &s.io {
+        let _ = write!(
+            line,
+            " | io period p99 {:.1} us, round trip p99 {:.1} us",
+            us(io.period.p99_ns),
+            us(io.round_trip.p99_ns)
+        );
+    }
+    let _ = write!(
+        line,
+        " | served {} | cpu {} % (avg {:.1} %)",
+        s.requests_served,
+        cpu.recent_percent()
+            .map_or_else(|| "-".to_owned(), |p| format!("{p:.1}")),
+        cpu.average_percent()
+    );
+    line
+}
+
+/// What `analyzer live` is asked.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LiveOptions {
+    /// Reader, ring, PSD settings.
+    pub config: LiveConfig,
+    /// Print one status line per second instead of the terminal view.
+    pub no_tui: bool,
+    /// Stop after this many seconds.
+    pub duration: Option<f64>,
+}
+
+/// What a live run saw, printed at its end.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LiveSummary {
+    /// Samples received.
+    pub received: u64,
+    /// Samples lost.
+    pub lost: u64,
+    /// Restarts of the set.
+    pub restarts: u64,
+    /// Results requests answered.
+    pub requests_served: u64,
+    /// Mean CPU use, % of a core.
+    pub cpu_percent: f64,
+    /// Wall time, s.
+    pub seconds: f64,
+}
+
+impl fmt::Display for LiveSummary {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "live: {:.1} s, received {} samples, lost {}, restarts {}, served {} requests, cpu {:.1} % of a core",
+            self.seconds,
+            self.received,
+            self.lost,
+            self.restarts,
+            self.requests_served,
+            self.cpu_percent
+        )
+    }
+}
+
+/// Runs `analyzer live` until `q` / Ctrl-C / SIGINT / SIGTERM / the duration.
+pub fn run_live(options: &LiveOptions, stop: &AtomicBool) -> Result<LiveSummary, LiveError> {
+    if let Some(d) = options.duration
+        && !(d.is_finite() && d > 0.0)
+    {
+        return Err(LiveError::Config(format!(
+            "--duration: must be a finite number of seconds > 0 (got {d})"
+        )));
+    }
+    let mut session = LiveSession::open(&options.config)?;
+    if let Some(note) = &session.server_note {
+        eprintln!("analyzer: {note}");
+    }
+    let mut cpu = CpuMeter::new();
+    let deadline = options
+        .duration
+        .map(|d| session.started + Duration::from_secs_f64(d));
+    let mut terminal = if options.no_tui {
+        None
+    } else {
+        Some(crate::tui::Tui::start(&options.config)?)
+    };
+    let refresh = if options.no_tui {
+        Duration::from_secs(1)
+    } else {
+        crate::tui::REFRESH
+    };
+    let mut next_output = Instant::now() + refresh;
+    let result = loop {
+        let poll = Instant::now();
+        if let Err(e) = session.poll() {
+            break Err(e);
+        }
+        cpu.update();
+        if poll >= next_output {
+            next_output += refresh;
+            if next_output < poll {
+                next_output = poll + refresh;
+            }
+            match &mut terminal {
+                None => println!("{}", session.status_line(&cpu)),
+                Some(t) => {
+                    if let Err(e) = t.draw(&mut session, &cpu) {
+                        break Err(e);
+                    }
+                }
+            }
+        }
+        if let Some(t) = &mut terminal {
+            match t.quit_requested() {
+                Ok(true) => break Ok(()),
+                Ok(false) => {}
+                Err(e) => break Err(e),
+            }
+        }
+        if stop.load(Ordering::Relaxed) || deadline.is_some_and(|d| Instant::now() >= d) {
+            break Ok(());
+        }
+        sleep_rest_of(POLL_INTERVAL, poll);
+    };
+    if let Some(t) = terminal {
+        t.stop();
+    }
+    result?;
+    Ok(LiveSummary {
+        received: session.state.tracker.received,
+        lost: session.state.tracker.lost,
+        restarts: session.state.tracker.restarts,
+        requests_served: session.requests_served,
+        cpu_percent: cpu.average_percent(),
+        seconds: session.started.elapsed().as_secs_f64(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(seq: u64, y: f64) -> TelemetrySample {
+        TelemetrySample {
+            seq,
+            measurement_um: y,
+            mode: 2,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn tracker_counts_gaps_restarts_and_duplicates() {
+        let mut t = SeqTracker::default();
+        assert_eq!(t.observe(10), SeqEvent::First);
+        assert_eq!(t.observe(11), SeqEvent::Next { lost: 0 });
+        assert_eq!(t.observe(15), SeqEvent::Next { lost: 3 });
+        assert_eq!(t.observe(15), SeqEvent::Duplicate);
+        assert_eq!(t.observe(3), SeqEvent::Restart);
+        assert_eq!(t.observe(5), SeqEvent::Next { lost: 1 });
+        assert_eq!((t.received, t.lost, t.gaps), (5, 4, 2));
+        assert_eq!((t.restarts, t.duplicates), (1, 1));
+    }
+
+    #[test]
+    fn ring_is_addressed_by_seq_and_knows_lost_slots() {
+        let mut r = SampleRing::new(8);
+        assert_eq!(r.held(), None);
+        for seq in [5, 6, 7, 9, 10] {
+            r.push(&sample(seq, seq as f64));
+        }
+        assert_eq!(r.held(), Some((5, 10)));
+        assert!(r.get(8).is_none());
+        assert_eq!(r.get(9).unwrap().measurement_um, 9.0);
+        for seq in 11..=20 {
+            r.push(&sample(seq, 0.0));
+        }
+        assert_eq!(r.held(), Some((13, 20)));
+        assert!(r.get(12).is_none() && r.get(13).is_some() && r.get(21).is_none());
+        r.clear();
+        r.push(&sample(2, 0.0));
+        assert_eq!(r.held(), Some((2, 2)));
+        assert!(r.get(1).is_none());
+    }
+
+    #[test]
+    fn flags_map_to_the_recording_bits() {
+        let sat = telemetry_flags::combine(0, command_flags::SATURATED);
+        assert_eq!(recording_flags(sat, Some(3), false), FLAG_SATURATED);
+        let oor = telemetry_flags::combine(sensor_flags::OUT_OF_RANGE, 0);
+        assert_eq!(
+            recording_flags(oor, None, true),
+            FLAG_OUT_OF_RANGE | FLAG_GAP
+        );
+        let safe = telemetry_flags::combine(0, command_flags::SAFE_STATE);
+        assert_eq!(recording_flags(safe, Some(3), false), FLAG_TRIPPED);
+        assert_eq!(recording_flags(safe, Some(0), false), 0);
+    }
+
+    #[test]
+    fn state_fills_short_gaps_for_the_psd_and_restarts_on_mode_change() {
+        let config = LiveConfig {
+            nperseg: 16,
+            segments: 4,
+            ring_seconds: 1.0,
+            fs_hz: 100.0,
+            ..LiveConfig::default()
+        };
+        let mut st = LiveState::new(&config).unwrap();
+        for seq in 1..=41 {
+            if seq % 10 != 0 {
+                st.ingest_sample(&sample(seq, (seq as f64).sin()));
+            }
+        }
+        assert_eq!(st.tracker.lost, 4);
+        // 41 positions pushed (37 received + 4 held): segments at 16, 24, 32, 40.
+        assert_eq!(st.welch.total_segments(), 4);
+        let mut other = sample(42, 0.0);
+        other.mode = 3;
+        st.ingest_sample(&other);
+        assert_eq!(st.welch.total_segments(), 0);
+        assert_eq!(st.psd_restarts, 1);
+    }
+
+    #[test]
+    fn config_validation_names_the_flag() {
+        let bad = LiveConfig {
+            nperseg: 8192,
+            ..LiveConfig::default()
+        };
+        assert!(
+            bad.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("--nperseg")
+        );
+        let bad = LiveConfig {
+            ring_seconds: 0.0,
+            ..LiveConfig::default()
+        };
+        assert!(
+            bad.validate()
+                .unwrap_err()
+                .to_string()
+                .contains("--ring-seconds")
+        );
+        assert_eq!(LiveConfig::default().ring_capacity(), 1_200_000);
+    }
+
+    #[test]
+    fn cpu_meter_reports_a_share() {
+        let m = CpuMeter::new();
+        let t = Instant::now();
+        let mut x = 0u64;
+        while t.elapsed() < Duration::from_millis(50) {
+            x = x.wrapping_mul(31).wrapping_add(1);
+        }
+        std::hint::black_box(x);
+        let p = m.average_percent();
+        assert!(p > 10.0 && p < 250.0, "{p}");
+    }
+}
