@@ -77,7 +77,7 @@ pace=realtime
 [ $lockstep -eq 1 ] && pace=lockstep
 # Core layout (BENCHMARKS.md): the I/O process on core 0, rt-loop on core 1,
 # both spinning; analyzer and supervisor sleep between polls and share the
-# cores under SCHED_OTHER.
+# cores at nice 19, so that their wake-ups do not preempt the two loops.
 "$bin/rt-loop" --instance "$instance" --core 1 --sched "$sched" --out "$out" 2>"$out/rt-loop.log" &
 pids+=($!)
 sleep 0.3
@@ -87,8 +87,8 @@ else
   "$bin/plant-sim" --instance "$instance" --pace "$pace" --core 0 --sched "$sched" --out "$out" 2>"$out/plant-sim.log" &
 fi
 pids+=($!)
-if "$bin/analyzer" live --help >/dev/null 2>&1; then
-  "$bin/analyzer" live --instance "$instance" --no-tui >"$out/analyzer.log" 2>&1 &
+if [ "${NANOTRACK_NO_ANALYZER:-0}" != 1 ]; then
+  nice -n 19 "$bin/analyzer" live --instance "$instance" --no-tui >"$out/analyzer.log" 2>&1 &
   pids+=($!)
 fi
 
@@ -101,7 +101,7 @@ if [ $interactive -eq 1 ]; then
 fi
 
 set +e
-"$bin/supervisor" --instance "$instance" experiment paper --json "$out/paper.json" --report "$out"
+nice -n 19 "$bin/supervisor" --instance "$instance" experiment paper --json "$out/paper.json" --report "$out"
 rc=$?
 set -e
 exit $rc

@@ -258,8 +258,9 @@ pub struct RtLoopSettings {
     /// reports it.
     pub sensor_timeout_periods: u32,
     /// If the samples come back within this many periods of the last one,
-    /// the loop resumes its mode bumplessly from the 0 A it commanded; a
-    /// longer loss trips it to `off` (latched until a new mode request).
+    /// the loop resumes its mode as it was (the controller keeps its state:
+    /// when the I/O process itself stalled, no plant time passed); a longer
+    /// loss trips it to `off` (latched until a new mode request).
     pub sensor_loss_trip_periods: u32,
 }
 

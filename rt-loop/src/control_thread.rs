@@ -495,7 +495,7 @@ impl ControlThread {
                 self.publish_status(recent.as_ref());
                 break;
             }
-            std::thread::sleep(Duration::from_millis(1));
+            std::thread::sleep(Duration::from_millis(10));
         }
         for (_, writer) in self.hlogs {
             let _ = writer

@@ -284,8 +284,12 @@ impl RtTask {
             return false;
         }
         self.sensor_lost = true;
+        // The 0 A command answers the sample that is missing (last + 1): an
+        // I/O process that is alive but whose samples do not arrive applies
+        // it on its next tick; one that merely stalled gets the regular
+        // answer to that sample when it resumes, which is newer.
         let _ = self.ports.command.publish(ActuatorCommand {
-            answers_seq: self.last_seq,
+            answers_seq: self.last_seq + 1,
             sample_time_ns: self.last_sample_time_ns,
             published_ns: now_ns,
             current_a: 0.0,

@@ -192,7 +192,7 @@ impl Capture {
                     record.measurement.len()
                 )));
             } else {
-                std::thread::sleep(Duration::from_millis(1));
+                std::thread::sleep(Duration::from_millis(10));
             }
         }
         self.lost_total += record.lost;
@@ -417,7 +417,7 @@ pub fn run(
     // 3. Sensitivity (Fig. 10a), robot servo off.
     log("sensitivity: C_m against C_mp at 100 and 150 Hz (robot servo off)");
     let _ = ask(sup, "servo off", Request::robot_servo(false))?;
-    let two_lines = multisine(ExcitationKind::Multisine, 0.2, (100.0, 150.0), 2, 11);
+    let two_lines = multisine(ExcitationKind::Multisine, 0.05, (100.0, 150.0), 2, 11);
     let lines = [100.0, 150.0];
     let s_m = measure_sensitivity(sup, &mut capture, durations, Mode::Track, two_lines, &lines)?;
     let s_mp = measure_sensitivity(

@@ -126,8 +126,11 @@ fn realtime_run_writes_histograms_and_counts_every_miss() {
         "misses {misses}, histogram above 50 µs: {hi}..{lo}"
     );
 
-    // The run tracked: the recorded error is near the paper's 15 nm (the
-    // VM's stalls hold a command now and then, which costs a little).
+    // The run tracked. The figure itself is checked bit-exactly in lockstep;
+    // in real time on a shared 2-vCPU VM about 1 % of the periods go without
+    // a timely command (scheduler stalls), which costs C_mp 15 → 20-30 nm
+    // (BENCHMARKS.md). Here it must stay a tracking loop, far from the
+    // ±1.25 µm range.
     let (rows, cols, data) = read_npy_f64(&record);
     assert_eq!(rows, 80_000);
     let tail: Vec<f64> = (20_000..rows).map(|r| data[r * cols + 1]).collect();
