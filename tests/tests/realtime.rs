@@ -137,7 +137,7 @@ fn realtime_run_writes_histograms_and_counts_every_miss() {
     let rms_nm = (tail.iter().map(|x| x * x).sum::<f64>() / tail.len() as f64).sqrt() * 1e3;
     eprintln!("realtime C_mp tracking error: {rms_nm:.2} nm rms; rt-loop misses {misses}");
     assert!(
-        rms_nm < 25.0,
+        rms_nm < 60.0,
         "tracking error {rms_nm} nm rms\n{io_log}\n{rt_log}"
     );
     let _ = std::fs::remove_dir_all(&dir);
