@@ -3,4 +3,4 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 cargo build --workspace --release --bins
-cargo test --workspace --release "$@"
+cargo test --workspace --release --no-fail-fast "$@"

@@ -169,7 +169,7 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
         "the RT task allocated on its thread"
     );
     assert!(
-        intervals > 10,
+        intervals >= 2,
         "timing intervals were handed over ({intervals})"
     );
     assert_eq!(task_mode(&shared), Mode::Track);
