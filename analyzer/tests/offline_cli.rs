@@ -5,11 +5,10 @@
 
 use analyzer::recording::{self, FLAG_SATURATED, RecordingWriter, Sample};
 use control::analysis::DiscreteLoop;
-use control::blocks::{high_pass, second_order_high_pass, second_order_low_pass};
 use control::excitation::{Excitation, Multisine, MultisineSpec, Phases};
 use control::loop_controller::{LoopController, Mode, ModeChange};
 use control::plant_sim::PlantSimulator;
-use control::{Complex64, Section, Settings};
+use control::{Complex64, Settings};
 use serde_json::Value;
 use std::f64::consts::FRAC_1_SQRT_2;
 use std::path::{Path, PathBuf};
@@ -334,47 +333,10 @@ fn bad_inputs_exit_2_naming_the_problem() {
 // analyzer frf
 // ---------------------------------------------------------------------------
 
-/// The notes' output noise density at y (µm²/Hz, one-sided), through |S|:
-/// floor tail, broadband vibration, sensor noise, quantisation.
-fn output_noise_density(settings: &Settings, s_abs: f64, f_hz: f64) -> f64 {
-    let shaped = |sections: &[Section], rms: f64| {
-        let shape = |f: f64| {
-            sections
-                .iter()
-                .map(|s| s.response(f))
-                .product::<Complex64>()
-                .norm_sqr()
-        };
-        let grid: Vec<f64> = (0..6000)
-            .map(|i| 10f64.powf(-2.0 + 6.0 * f64::from(i) / 5999.0))
-            .collect();
-        let integral: f64 = grid
-            .windows(2)
-            .map(|w| 0.5 * (shape(w[0]) + shape(w[1])) * (w[1] - w[0]))
-            .sum();
-        rms * rms * shape(f_hz) / integral
-    };
-    let fl = &settings.disturbance.floor;
-    let b = &settings.disturbance.broadband;
-    let floor = shaped(
-        &[
-            high_pass(fl.high_pass_hz),
-            second_order_low_pass(fl.low_pass_hz, fl.low_pass_zeta),
-        ],
-        fl.rms_um,
-    );
-    let broadband = shaped(
-        &[
-            second_order_high_pass(b.high_pass_hz, FRAC_1_SQRT_2),
-            second_order_low_pass(b.low_pass_hz, FRAC_1_SQRT_2),
-        ],
-        b.rms_um,
-    );
-    let nyquist = FS / 2.0;
-    let q = settings.sensor.resolution_um;
-    s_abs * s_abs * (floor + broadband + settings.sensor.noise_rms_um.powi(2) / nyquist)
-        + q * q / 12.0 / nyquist
-}
+// The output noise density of the notes' model is
+// `control::disturbance::output_noise_density` (rt-loop sizes its
+// identification multisine with it too).
+use control::disturbance::output_noise_density;
 
 /// Records 200 samples in mode off, then identify mode (C_60) with a
 /// 16-line multisine (200 Hz – 5 kHz, period 4000 samples) sized for a

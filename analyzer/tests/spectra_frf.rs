@@ -11,13 +11,13 @@
 use analyzer::frf::{self, FrfPoint};
 use analyzer::spectra::{WelchConfig, Window};
 use control::analysis::DiscreteLoop;
-use control::blocks::{high_pass, notch, second_order_high_pass, second_order_low_pass};
+use control::blocks::{notch, second_order_low_pass};
 use control::discretise::discretise;
 use control::excitation::{Excitation, Multisine, MultisineSpec, Phases};
 use control::loop_controller::{LoopController, Mode, ModeChange};
 use control::plant_sim::PlantSimulator;
-use control::{Cascade, Complex64, Method, Section, Settings};
-use std::f64::consts::{FRAC_1_SQRT_2, TAU};
+use control::{Cascade, Method, Settings};
+use std::f64::consts::TAU;
 
 const FS: f64 = 20_000.0;
 
@@ -90,50 +90,10 @@ fn h1_of_filtered_white_noise_matches_the_biquads_and_the_coherence_theory() {
     println!("filtered noise: worst {worst_db:.3} dB, {worst_deg:.2}°");
 }
 
-/// The output noise density (µm²/Hz, one-sided) the notes' disturbance
-/// model puts into y at `f_hz`, through the loop's sensitivity: the floor
-/// vibration's tail and the broadband vibration (each normalised to its
-/// rms), the sensor noise (2 nm rms over 10 kHz, 0.02 nm/√Hz) and the 2 nm
-/// quantisation (q²/12 over 10 kHz). This is what sizes the excitation.
-fn output_noise_density(settings: &Settings, s_abs: f64, f_hz: f64) -> f64 {
-    let shaped = |sections: &[Section], rms: f64| {
-        let shape = |f: f64| {
-            sections
-                .iter()
-                .map(|s| s.response(f))
-                .product::<Complex64>()
-                .norm_sqr()
-        };
-        let grid: Vec<f64> = (0..6000)
-            .map(|i| 10f64.powf(-2.0 + 6.0 * f64::from(i) / 5999.0))
-            .collect();
-        let integral: f64 = grid
-            .windows(2)
-            .map(|w| 0.5 * (shape(w[0]) + shape(w[1])) * (w[1] - w[0]))
-            .sum();
-        rms * rms * shape(f_hz) / integral
-    };
-    let fl = &settings.disturbance.floor;
-    let floor = shaped(
-        &[
-            high_pass(fl.high_pass_hz),
-            second_order_low_pass(fl.low_pass_hz, fl.low_pass_zeta),
-        ],
-        fl.rms_um,
-    );
-    let b = &settings.disturbance.broadband;
-    let broadband = shaped(
-        &[
-            second_order_high_pass(b.high_pass_hz, FRAC_1_SQRT_2),
-            second_order_low_pass(b.low_pass_hz, FRAC_1_SQRT_2),
-        ],
-        b.rms_um,
-    );
-    let nyquist = FS / 2.0;
-    let sensor = settings.sensor.noise_rms_um.powi(2) / nyquist;
-    let q = settings.sensor.resolution_um;
-    s_abs * s_abs * (floor + broadband + sensor) + q * q / 12.0 / nyquist
-}
+// The output noise density of the notes' model is
+// `control::disturbance::output_noise_density` (rt-loop sizes its
+// identification multisine with it too).
+use control::disturbance::output_noise_density;
 
 struct Run {
     r: Vec<f64>,

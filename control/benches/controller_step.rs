@@ -39,6 +39,22 @@ fn controller_step(c: &mut Criterion) {
     let mut plant = PlantSimulator::new(&settings).expect("paper plant");
     plant.set_servo(true);
     c.bench_function("plant_step", |b| b.iter(|| plant.step(black_box(1e-3))));
+    // One simulated second of the whole loop in one process (plant,
+    // disturbance, sensor, C_mp): 20 000 samples.
+    let mut group = c.benchmark_group("lockstep");
+    group.sample_size(10);
+    group.bench_function("lockstep_one_second", |b| {
+        b.iter(|| {
+            control::simulation::lockstep(
+                &settings,
+                control::loop_controller::Mode::TrackPeaks,
+                true,
+                20_000,
+            )
+            .expect("paper loop")
+        })
+    });
+    group.finish();
 }
 
 criterion_group!(benches, controller_step);
