@@ -784,8 +784,8 @@ pub fn write_report(
         vec![panel],
         1,
     );
-    plot::write_figure(&fig, dir, "fig10a_sensitivity").map_err(err)?;
-    figures.push(("fig10a_sensitivity", "Fig. 10a: sensitivity measured with a multisine (C_m, C_mp) against the model of the sampled loop."));
+    plot::write_figure(&fig, dir, "fig10a_sensitivity_measured").map_err(err)?;
+    figures.push(("fig10a_sensitivity_measured", "Fig. 10a: sensitivity measured with a multisine (C_m, C_mp) against the model of the sampled loop."));
     if let Some((f, t, p_hat, p_model)) = &outcome.identification {
         let responses = vec![
             ("T_rz measured".to_owned(), t.clone()),
