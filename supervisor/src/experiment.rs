@@ -787,16 +787,68 @@ pub fn write_report(
     plot::write_figure(&fig, dir, "fig10a_sensitivity_measured").map_err(err)?;
     figures.push(("fig10a_sensitivity_measured", "Fig. 10a: sensitivity measured with a multisine (C_m, C_mp) against the model of the sampled loop."));
     if let Some((f, t, p_hat, p_model)) = &outcome.identification {
-        let responses = vec![
-            ("T_rz measured".to_owned(), t.clone()),
-            ("P̂ = T/(C(1−T)) measured".to_owned(), p_hat.clone()),
-            ("P model (ZOH)".to_owned(), p_model.clone()),
-        ];
-        let fig = plot::bode_figure(
-            "Fig. 4 — closed-loop identification with C_60 (measured lines)",
-            f,
-            &responses,
+        // The model on a dense grid (its phase unwraps cleanly); the
+        // measured lines are drawn as markers-like segments, their phase
+        // unwrapped onto the model's branch at each line.
+        let sampled = DiscreteLoop::new(&controllers.c_60, &plant);
+        let dense: Vec<f64> = (0..2000)
+            .map(|i| 200.0 * 25f64.powf(f64::from(i) / 1999.0))
+            .collect();
+        let t_model: Vec<Complex64> = dense
+            .iter()
+            .map(|&x| {
+                let l = sampled.response(x);
+                l / (1.0 + l)
+            })
+            .collect();
+        let p_dense: Vec<Complex64> = dense.iter().map(|&x| sampled.plant_response(x)).collect();
+        let mut fig = plot::bode_figure(
+            "Fig. 4 — closed-loop identification with C_60 (lines measured, curves model)",
+            &dense,
+            &[
+                ("T_rz model".to_owned(), t_model),
+                ("P model (ZOH)".to_owned(), p_dense),
+            ],
         );
+        let model_phase = |points: &Series, x: f64| {
+            points
+                .points
+                .iter()
+                .min_by(|a, b| (a.0 - x).abs().total_cmp(&(b.0 - x).abs()))
+                .map_or(0.0, |p| p.1)
+        };
+        for (name, values, model_index) in [
+            ("T_rz measured", t, 0usize),
+            ("P̂ = T/(C(1−T)) measured", p_hat, 1),
+        ] {
+            let magnitude: Vec<(f64, f64)> = f
+                .iter()
+                .zip(values)
+                .map(|(x, h)| (*x, 20.0 * h.norm().log10()))
+                .collect();
+            let branch = fig.panels[1].series[model_index].clone();
+            let phase: Vec<(f64, f64)> = f
+                .iter()
+                .zip(values)
+                .map(|(x, h)| {
+                    let reference = model_phase(&branch, *x);
+                    let mut deg = h.arg().to_degrees();
+                    while deg - reference > 180.0 {
+                        deg -= 360.0;
+                    }
+                    while deg - reference < -180.0 {
+                        deg += 360.0;
+                    }
+                    (*x, deg)
+                })
+                .collect();
+            fig.panels[0]
+                .series
+                .push(Series::new(name, magnitude).with_dashes());
+            fig.panels[1]
+                .series
+                .push(Series::new("", phase).with_dashes());
+        }
         plot::write_figure(&fig, dir, "fig4_identification").map_err(err)?;
         figures.push((
             "fig4_identification",
