@@ -786,7 +786,7 @@ pub fn write_report(
     );
     plot::write_figure(&fig, dir, "fig10a_sensitivity_measured").map_err(err)?;
     figures.push(("fig10a_sensitivity_measured", "Fig. 10a: sensitivity measured with a multisine (C_m, C_mp) against the model of the sampled loop."));
-    if let Some((f, t, p_hat, p_model)) = &outcome.identification {
+    if let Some((f, t, p_hat, _)) = &outcome.identification {
         // The model on a dense grid (its phase unwraps cleanly); the
         // measured lines are drawn as markers-like segments, their phase
         // unwrapped onto the model's branch at each line.
