@@ -12,7 +12,7 @@
 #                            (drive it with ./target/release/supervisor)
 #   ./run.sh --tune          also apply the standard RT tuning for the run
 #                            (RT throttling off, cpu_dma_latency held at 0;
-#                            restored on exit) and run both loops SCHED_FIFO
+#                            restored on exit) and run rt-loop SCHED_FIFO
 #   --instance NAME          iceoryx2 instance (default nanotrack)
 #   --out DIR                where results go (default out)
 #   --io 'COMMAND'           start this I/O process instead of plant-sim
@@ -65,11 +65,14 @@ trap 'exit 143' TERM
 "$bin/supervisor" --instance "$instance" cleanup >&2 || {
   echo "run.sh: cannot use instance '$instance'" >&2; exit 2; }
 
-sched=other
+sched=other io_sched=other
 if [ $tune -eq 1 ]; then
   "$bin/rt-tune" hold --quiet -- sleep 1000000 &
   pids+=($!)
   sleep 0.2
+  # rt-loop SCHED_FIFO, the I/O process SCHED_OTHER: measured side by side
+  # this halves rt-loop's missed samples, while FIFO for both does not
+  # (BENCHMARKS.md); a stall of the simulator only delays its clock.
   sched=fifo
 fi
 
@@ -84,7 +87,7 @@ sleep 0.3
 if [ -n "$io_cmd" ]; then
   $io_cmd --instance "$instance" 2>"$out/io.log" &
 else
-  "$bin/plant-sim" --instance "$instance" --pace "$pace" --core 0 --sched "$sched" --out "$out" 2>"$out/plant-sim.log" &
+  "$bin/plant-sim" --instance "$instance" --pace "$pace" --core 0 --sched "$io_sched" --out "$out" 2>"$out/plant-sim.log" &
 fi
 pids+=($!)
 if [ "${NANOTRACK_NO_ANALYZER:-0}" != 1 ]; then
