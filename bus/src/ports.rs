@@ -126,6 +126,18 @@ pub mod analysis_qos {
     pub const MAX_NODES: usize = 16;
 }
 
+/// Limits of a request-response service.
+#[derive(Debug, Clone, Copy)]
+struct ReqResQos {
+    servers: usize,
+    clients: usize,
+    active_requests_per_client: usize,
+    response_buffer: usize,
+    /// `None`: iceoryx2's default.
+    borrowed_responses: Option<usize>,
+    nodes: usize,
+}
+
 /// Liveness of a role's node.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Liveness {
@@ -378,27 +390,40 @@ impl Bus {
 
     // ---- request-response --------------------------------------------------------------
 
-    /// The mode service (request-response).
-    pub fn mode_service(
+    /// Opens (or creates) a request-response service with the contract
+    /// check and the QoS of [`ReqResQos`]: requests are never overwritten,
+    /// responses overflow (a slow client never blocks the server).
+    fn request_response_service<Req, Res>(
         &self,
-    ) -> Result<ReqResFactory<RtIpc, ModeRequest, (), ModeResponse, ()>, BusError> {
-        let service_name = service_name(&self.names.mode)?;
+        name: &str,
+        qos: &ReqResQos,
+    ) -> Result<ReqResFactory<RtIpc, Req, (), Res, ()>, BusError>
+    where
+        Req: Debug + ZeroCopySend,
+        Res: Debug + ZeroCopySend,
+    {
+        let service_name = service_name(name)?;
         check_contract(
             &service_name,
             MessagingPattern::RequestResponse,
             self.node.config(),
         )?;
-        self.node
+        let mut builder = self
+            .node
             .service_builder(&service_name)
-            .request_response::<ModeRequest, ModeResponse>()
-            .max_servers(mode_qos::MAX_SERVERS)
-            .max_clients(mode_qos::MAX_CLIENTS)
-            .max_active_requests_per_client(mode_qos::MAX_ACTIVE_REQUESTS_PER_CLIENT)
-            .max_response_buffer_size(mode_qos::MAX_RESPONSE_BUFFER)
-            .max_nodes(mode_qos::MAX_NODES)
+            .request_response::<Req, Res>()
+            .max_servers(qos.servers)
+            .max_clients(qos.clients)
+            .max_active_requests_per_client(qos.active_requests_per_client)
+            .max_response_buffer_size(qos.response_buffer)
+            .max_nodes(qos.nodes)
             .enable_safe_overflow_for_requests(false)
             .enable_safe_overflow_for_responses(true)
-            .enable_fire_and_forget_requests(false)
+            .enable_fire_and_forget_requests(false);
+        if let Some(borrowed) = qos.borrowed_responses {
+            builder = builder.max_borrowed_responses_per_pending_response(borrowed);
+        }
+        builder
             .open_or_create_with_attributes(&contract_verifier())
             .map_err(|e| {
                 open_failure(
@@ -408,6 +433,23 @@ impl Bus {
                     format!("{e:?}"),
                 )
             })
+    }
+
+    /// The mode service (request-response).
+    pub fn mode_service(
+        &self,
+    ) -> Result<ReqResFactory<RtIpc, ModeRequest, (), ModeResponse, ()>, BusError> {
+        self.request_response_service(
+            &self.names.mode,
+            &ReqResQos {
+                servers: mode_qos::MAX_SERVERS,
+                clients: mode_qos::MAX_CLIENTS,
+                active_requests_per_client: mode_qos::MAX_ACTIVE_REQUESTS_PER_CLIENT,
+                response_buffer: mode_qos::MAX_RESPONSE_BUFFER,
+                borrowed_responses: None,
+                nodes: mode_qos::MAX_NODES,
+            },
+        )
     }
 
     /// Server of the mode service (rt-loop). Responding never blocks.
@@ -440,34 +482,17 @@ impl Bus {
     pub fn analysis_service(
         &self,
     ) -> Result<ReqResFactory<RtIpc, AnalysisRequest, (), AnalysisResponse, ()>, BusError> {
-        let name = self.instance.analysis_service_name();
-        let service_name = service_name(&name)?;
-        check_contract(
-            &service_name,
-            MessagingPattern::RequestResponse,
-            self.node.config(),
-        )?;
-        self.node
-            .service_builder(&service_name)
-            .request_response::<AnalysisRequest, AnalysisResponse>()
-            .max_servers(analysis_qos::MAX_SERVERS)
-            .max_clients(analysis_qos::MAX_CLIENTS)
-            .max_active_requests_per_client(analysis_qos::MAX_ACTIVE_REQUESTS_PER_CLIENT)
-            .max_response_buffer_size(analysis_qos::MAX_RESPONSE_BUFFER)
-            .max_borrowed_responses_per_pending_response(analysis_qos::MAX_BORROWED_RESPONSES)
-            .max_nodes(analysis_qos::MAX_NODES)
-            .enable_safe_overflow_for_requests(false)
-            .enable_safe_overflow_for_responses(true)
-            .enable_fire_and_forget_requests(false)
-            .open_or_create_with_attributes(&contract_verifier())
-            .map_err(|e| {
-                open_failure(
-                    &service_name,
-                    MessagingPattern::RequestResponse,
-                    self.node.config(),
-                    format!("{e:?}"),
-                )
-            })
+        self.request_response_service(
+            &self.instance.analysis_service_name(),
+            &ReqResQos {
+                servers: analysis_qos::MAX_SERVERS,
+                clients: analysis_qos::MAX_CLIENTS,
+                active_requests_per_client: analysis_qos::MAX_ACTIVE_REQUESTS_PER_CLIENT,
+                response_buffer: analysis_qos::MAX_RESPONSE_BUFFER,
+                borrowed_responses: Some(analysis_qos::MAX_BORROWED_RESPONSES),
+                nodes: analysis_qos::MAX_NODES,
+            },
+        )
     }
 
     /// Server of the results service (the live analyzer). Responding never blocks.
