@@ -2,17 +2,24 @@
 # nanotrack: start the process set and run the paper's experiment.
 #
 #   ./run.sh                 real time at 20 kHz: plant-sim (I/O, the sample
-#                            clock) and rt-loop (the controller) on their own
-#                            cores, analyzer and supervisor beside them; runs
+#                            clock) on core 0, rt-loop (the controller) on
+#                            core 1, analyzer and supervisor beside them; runs
 #                            `supervisor experiment paper`, prints the table,
 #                            writes out/report.md, out/paper.json, out/*.hlog.
 #                            Exit 0 when every figure is within tolerance.
+#                            As root it applies the standard real-time tuning
+#                            for the run and restores it on exit (see --tune).
 #   ./run.sh --lockstep      the same, as fast as it can go (bit-reproducible)
-#   ./run.sh --interactive   start the set and leave it running until Ctrl-C
-#                            (drive it with ./target/release/supervisor)
-#   ./run.sh --tune          also apply the standard RT tuning for the run
-#                            (RT throttling off, cpu_dma_latency held at 0;
-#                            restored on exit) and run rt-loop SCHED_FIFO
+#   ./run.sh --interactive   start the set with the analyzer's live view in
+#                            this terminal; drive it with the supervisor from
+#                            another one; q or Ctrl-C stops everything
+#   ./run.sh --headless      start the set with no user interface and keep it
+#                            running until SIGINT or SIGTERM (scripts, tests)
+#   --tune                   the standard RT tuning (the default as root): RT
+#                            throttling off, cpu_dma_latency held at 0, core 1
+#                            shielded (every other task and IRQ moved to core
+#                            0), rt-loop SCHED_FIFO 80; all restored on exit
+#   --no-tune                leave the system as it is; rt-loop SCHED_OTHER
 #   --instance NAME          iceoryx2 instance (default nanotrack)
 #   --out DIR                where results go (default out)
 #   --io 'COMMAND'           start this I/O process instead of plant-sim
@@ -20,20 +27,32 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 
-lockstep=0 interactive=0 tune=0 instance=nanotrack out=out io_cmd=""
+lockstep=0 interactive=0 headless=0 instance=nanotrack out=out io_cmd=""
+tune=auto tuned=0
+args=("$@")
 while [ $# -gt 0 ]; do
   case "$1" in
     --lockstep) lockstep=1 ;;
     --interactive) interactive=1 ;;
+    --headless) headless=1 ;;
     --tune) tune=1 ;;
+    --no-tune) tune=0 ;;
+    --tuned-child) tuned=1 ;;
     --instance) instance="$2"; shift ;;
     --out) out="$2"; shift ;;
     --io) io_cmd="$2"; shift ;;
-    -h|--help) sed -n '2,22p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,28p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "run.sh: unknown argument '$1' (see ./run.sh --help)" >&2; exit 2 ;;
   esac
   shift
 done
+if [ $interactive -eq 1 ] && [ $headless -eq 1 ]; then
+  echo "run.sh: --interactive and --headless exclude each other" >&2; exit 2
+fi
+if [ "$tune" = auto ]; then
+  # Lockstep has no clock to protect; real time is tuned where permitted.
+  if [ $lockstep -eq 0 ] && [ "$(id -u)" = 0 ]; then tune=1; else tune=0; fi
+fi
 
 echo "run.sh: building (release)…" >&2
 cargo build --release --workspace --bins --quiet
@@ -66,13 +85,16 @@ trap 'exit 143' TERM
   echo "run.sh: cannot use instance '$instance'" >&2; exit 2; }
 
 sched=other io_sched=other
-if [ $tune -eq 1 ]; then
-  "$bin/rt-tune" hold --quiet -- sleep 1000000 &
-  pids+=($!)
-  sleep 0.2
-  # rt-loop SCHED_FIFO, the I/O process SCHED_OTHER: measured side by side
-  # this halves rt-loop's missed samples, while FIFO for both does not
-  # (BENCHMARKS.md); a stall of the simulator only delays its clock.
+if [ $tune -eq 1 ] && [ $tuned -eq 0 ]; then
+  # Re-run under rt-tune, which applies the tuning, forwards signals and
+  # restores everything when this script's child copy exits.
+  echo "run.sh: applying the real-time tuning for this run (restored on exit; --no-tune skips it)" >&2
+  trap - EXIT INT TERM
+  exec "$bin/rt-tune" hold --shield-core 1 -- "$0" "${args[@]}" --tuned-child
+fi
+if [ $tuned -eq 1 ]; then
+  # rt-loop SCHED_FIFO on the shielded core, the I/O process SCHED_OTHER:
+  # a stall of the simulator only delays its clock (BENCHMARKS.md).
   sched=fifo
 fi
 
@@ -81,7 +103,14 @@ pace=realtime
 # Core layout (BENCHMARKS.md): the I/O process on core 0, rt-loop on core 1,
 # both spinning; analyzer and supervisor sleep between polls and share the
 # cores at nice 19, so that their wake-ups do not preempt the two loops.
-"$bin/rt-loop" --instance "$instance" --core 1 --sched "$sched" --out "$out" 2>"$out/rt-loop.log" &
+(
+  # On a shielded core 1 the RT process starts in the cpuset that still has it.
+  if [ -n "${NANOTRACK_RT_CPUSET:-}" ]; then
+    echo "$BASHPID" >"$NANOTRACK_RT_CPUSET/cgroup.procs" ||
+      echo "run.sh: warning: cannot move rt-loop to $NANOTRACK_RT_CPUSET" >&2
+  fi
+  exec "$bin/rt-loop" --instance "$instance" --core 1 --sched "$sched" --out "$out"
+) 2>"$out/rt-loop.log" &
 pids+=($!)
 sleep 0.3
 if [ -n "$io_cmd" ]; then
@@ -90,16 +119,22 @@ else
   "$bin/plant-sim" --instance "$instance" --pace "$pace" --core 0 --sched "$io_sched" --out "$out" 2>"$out/plant-sim.log" &
 fi
 pids+=($!)
+if [ $interactive -eq 1 ]; then
+  echo "run.sh: the set runs as instance '$instance'; from another terminal e.g." >&2
+  echo "  $bin/supervisor --instance $instance watch" >&2
+  echo "  $bin/supervisor --instance $instance mode analyze" >&2
+  echo "  $bin/supervisor --instance $instance experiment paper --report $out" >&2
+  sleep 2
+  # The live view in this terminal; quitting it stops the set.
+  nice -n 19 "$bin/analyzer" live --instance "$instance" 2>"$out/analyzer.log"
+  exit 0
+fi
 if [ "${NANOTRACK_NO_ANALYZER:-0}" != 1 ]; then
   nice -n 19 "$bin/analyzer" live --instance "$instance" --no-tui >"$out/analyzer.log" 2>&1 &
   pids+=($!)
 fi
-
-if [ $interactive -eq 1 ]; then
-  echo "run.sh: the set runs as instance '$instance'; e.g." >&2
-  echo "  $bin/supervisor --instance $instance watch" >&2
-  echo "  $bin/supervisor --instance $instance mode analyze" >&2
-  echo "run.sh: Ctrl-C stops everything" >&2
+if [ $headless -eq 1 ]; then
+  echo "run.sh: the set runs headless as instance '$instance' until SIGINT or SIGTERM" >&2
   while true; do sleep 1; done
 fi
 

@@ -51,7 +51,28 @@ pub struct Qos {
     pub max_nodes: usize,
 }
 
-/// `sensor` and `command`: only the latest sample matters.
+/// Depth of the controller's sensor queue: 2048 samples (102 ms at 20 kHz), more than
+/// rt-loop's default sensor-loss trip time (2000 periods). A controller that was
+/// descheduled finds every sample it missed still queued and runs its difference
+/// equations over all of them in order (see rt-loop's task): skipping samples would
+/// leave the peak filters' resonators (eq. 11) out of phase with the disturbance.
+pub const SENSOR_QUEUE_DEPTH: usize = 2048;
+
+/// `sensor`: every sample counts (the controller catches up after a stall, oldest
+/// first); a subscriber that falls more than [`SENSOR_QUEUE_DEPTH`] behind loses the
+/// oldest samples (a gap in `seq`), the I/O process never blocks.
+pub const QOS_SENSOR: Qos = Qos {
+    history: 0,
+    buffer: SENSOR_QUEUE_DEPTH,
+    max_loaned: 2,
+    max_borrowed: 2,
+    safe_overflow: true,
+    max_publishers: 1,
+    max_subscribers: 8,
+    max_nodes: 16,
+};
+
+/// `command`: only the latest answer matters.
 pub const QOS_LATEST: Qos = Qos {
     history: 0,
     buffer: 2,
@@ -269,12 +290,12 @@ impl Bus {
 
     /// Publisher of sensor samples (I/O process).
     pub fn sensor_publisher(&self) -> Result<BusPublisher<SensorSample>, BusError> {
-        self.publisher(&self.names.sensor, &QOS_LATEST)
+        self.publisher(&self.names.sensor, &QOS_SENSOR)
     }
 
     /// Subscriber of sensor samples (rt-loop, monitors).
     pub fn sensor_subscriber(&self) -> Result<BusSubscriber<SensorSample>, BusError> {
-        self.subscriber(&self.names.sensor, &QOS_LATEST)
+        self.subscriber(&self.names.sensor, &QOS_SENSOR)
     }
 
     /// Publisher of actuator commands (rt-loop).

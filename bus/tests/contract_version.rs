@@ -146,13 +146,13 @@ fn same_version_connects() {
     let foreign = node
         .service_builder(&ServiceName::new(&names.sensor).unwrap())
         .publish_subscribe::<SensorSample>()
-        .history_size(QOS_LATEST.history)
-        .subscriber_max_buffer_size(QOS_LATEST.buffer)
-        .subscriber_max_borrowed_samples(QOS_LATEST.max_borrowed)
+        .history_size(QOS_SENSOR.history)
+        .subscriber_max_buffer_size(QOS_SENSOR.buffer)
+        .subscriber_max_borrowed_samples(QOS_SENSOR.max_borrowed)
         .enable_safe_overflow(true)
-        .max_publishers(QOS_LATEST.max_publishers)
-        .max_subscribers(QOS_LATEST.max_subscribers)
-        .max_nodes(QOS_LATEST.max_nodes)
+        .max_publishers(QOS_SENSOR.max_publishers)
+        .max_subscribers(QOS_SENSOR.max_subscribers)
+        .max_nodes(QOS_SENSOR.max_nodes)
         .create_with_attributes(&contract_attr(&CONTRACT_VERSION.to_string()))
         .unwrap();
     let bus = Bus::open(&instance, Role::RtLoop).unwrap();

@@ -66,6 +66,7 @@ pub mod clock;
 pub mod environment;
 pub mod pacing;
 pub mod setup;
+pub mod shield;
 pub mod timing;
 pub mod tune;
 

@@ -246,6 +246,44 @@ pub fn pin_current_thread(core: Option<usize>) -> StepOutcome {
     }
 }
 
+/// Keeps the current thread (and the threads it spawns from now on) off
+/// `core`: its affinity becomes its allowed CPUs minus `core`. The non-RT
+/// threads of a real-time process call this so that they never wake up on
+/// the RT thread's core (a SCHED_OTHER wake-up there preempts a FIFO spinner
+/// through the kernel's fair server). `None`, or no other CPU allowed → skipped.
+pub fn keep_off_core(core: Option<usize>) -> StepOutcome {
+    const STEP: &str = "keep-off-rt-core";
+    let Some(core) = core else {
+        return StepOutcome::skipped(STEP, "no RT core configured");
+    };
+    // SAFETY: `set` is a plain bit set, zero-initialised; sched_getaffinity and
+    // sched_setaffinity read/write at most size_of::<cpu_set_t>() bytes of it.
+    unsafe {
+        let mut set: libc::cpu_set_t = core::mem::zeroed();
+        let size = core::mem::size_of::<libc::cpu_set_t>();
+        if libc::sched_getaffinity(0, size, &mut set) != 0 {
+            return StepOutcome::refused(
+                STEP,
+                format!("sched_getaffinity: {}", std::io::Error::last_os_error()),
+            );
+        }
+        if core >= libc::CPU_SETSIZE as usize || !libc::CPU_ISSET(core, &set) {
+            return StepOutcome::skipped(STEP, format!("core {core} not allowed anyway"));
+        }
+        libc::CPU_CLR(core, &mut set);
+        if libc::CPU_COUNT(&set) == 0 {
+            return StepOutcome::skipped(STEP, format!("core {core} is the only CPU allowed"));
+        }
+        if libc::sched_setaffinity(0, size, &set) != 0 {
+            return StepOutcome::refused(
+                STEP,
+                format!("sched_setaffinity: {}", std::io::Error::last_os_error()),
+            );
+        }
+    }
+    StepOutcome::applied(STEP, format!("off core {core}"))
+}
+
 /// Sets the scheduling policy of the current thread (thread-priority crate).
 pub fn set_policy(policy: Policy) -> StepOutcome {
     use thread_priority::{

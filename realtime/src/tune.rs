@@ -9,6 +9,10 @@
 //!   drops it when it is closed, so closing *is* the restore (it also happens if the
 //!   process is killed).
 //!
+//! * with [`TuneOptions::shield_core`], keeps every other task and movable IRQ
+//!   off that core for the run ([`crate::shield::CpuShield`]); the RT process
+//!   must then be started in [`TuneGuard::rt_cpuset`].
+//!
 //! Restoring the RT runtime needs the process to get to run its restore: a guard
 //! dropped by unwinding, normal exit, or `rt-tune hold` catching SIGINT/SIGTERM/
 //! SIGHUP all restore; SIGKILL does not (restore by hand with
@@ -17,6 +21,7 @@
 
 use crate::environment::{paths, read_cpu_dma_latency};
 use crate::setup::StepOutcome;
+use crate::shield::CpuShield;
 use std::fs::{self, File, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -28,6 +33,8 @@ pub struct TuneOptions {
     pub unthrottle_rt: bool,
     /// Hold `/dev/cpu_dma_latency` at 0 for the run.
     pub hold_cpu_dma_latency: bool,
+    /// Shield this core for the RT thread (everything else moved off it).
+    pub shield_core: Option<usize>,
 }
 
 impl Default for TuneOptions {
@@ -35,12 +42,14 @@ impl Default for TuneOptions {
         Self {
             unthrottle_rt: true,
             hold_cpu_dma_latency: true,
+            shield_core: None,
         }
     }
 }
 
 const STEP_RT: &str = "rt-throttling";
 const STEP_DMA: &str = "cpu-dma-latency";
+const STEP_SHIELD: &str = "shield-core";
 
 /// Applied tuning; restores it on [`TuneGuard::restore`] or drop.
 #[derive(Debug)]
@@ -48,6 +57,7 @@ pub struct TuneGuard {
     root: PathBuf,
     saved_rt_runtime: Option<i64>,
     dma: Option<File>,
+    shield: Option<CpuShield>,
     steps: Vec<StepOutcome>,
     restored: bool,
 }
@@ -70,6 +80,7 @@ impl TuneGuard {
             root: root.to_path_buf(),
             saved_rt_runtime: None,
             dma: None,
+            shield: None,
             steps: Vec::new(),
             restored: false,
         };
@@ -85,7 +96,25 @@ impl TuneGuard {
             StepOutcome::skipped(STEP_DMA, "not requested")
         };
         g.steps.push(dma);
+        let shield = match opts.shield_core {
+            Some(core) => match CpuShield::apply_at(root, core) {
+                Ok(shield) => {
+                    let outcome = StepOutcome::applied(STEP_SHIELD, shield.summary());
+                    g.shield = Some(shield);
+                    outcome
+                }
+                Err(e) => StepOutcome::refused(STEP_SHIELD, e.to_string()),
+            },
+            None => StepOutcome::skipped(STEP_SHIELD, "not requested"),
+        };
+        g.steps.push(shield);
         g
+    }
+
+    /// Where the RT process must be started (its pid written to
+    /// `cgroup.procs`) while a core is shielded; `None` without a shield.
+    pub fn rt_cpuset(&self) -> Option<&Path> {
+        self.shield.as_ref().map(CpuShield::rt_cpuset)
     }
 
     fn unthrottle(&mut self) -> StepOutcome {
@@ -195,6 +224,26 @@ impl TuneGuard {
             }
             None => out.push(StepOutcome::skipped("restore-dma", "not held")),
         }
+        match self.shield.take() {
+            Some(mut shield) => {
+                let released = shield.release();
+                let detail = format!(
+                    "core {}: {} tasks back on every core, {} IRQ affinities restored",
+                    shield.core(),
+                    released.tasks_returned,
+                    released.irqs_restored
+                );
+                out.push(if released.problems.is_empty() {
+                    StepOutcome::applied("restore-shield", detail)
+                } else {
+                    StepOutcome::refused(
+                        "restore-shield",
+                        format!("{detail}; {}", released.problems.join("; ")),
+                    )
+                });
+            }
+            None => out.push(StepOutcome::skipped("restore-shield", "not shielded")),
+        }
         out
     }
 }
@@ -243,7 +292,12 @@ mod tests {
         let root = fake_root("drop");
         {
             let g = TuneGuard::apply_at(&root, &TuneOptions::default());
-            assert!(g.steps().iter().all(|s| s.is_applied()), "{:?}", g.steps());
+            assert!(
+                g.steps()[..2].iter().all(|s| s.is_applied()),
+                "{:?}",
+                g.steps()
+            );
+            assert!(g.rt_cpuset().is_none());
             assert_eq!(rt_runtime(&root), "-1");
             assert_eq!(g.saved_rt_runtime(), Some(950_000));
             assert!(g.holds_cpu_dma_latency());
@@ -262,8 +316,8 @@ mod tests {
         let root = fake_root("explicit");
         let g = TuneGuard::apply_at(&root, &TuneOptions::default());
         let r = g.restore();
-        assert_eq!(r.len(), 2);
-        assert!(r.iter().all(|s| s.is_applied()), "{r:?}");
+        assert_eq!(r.len(), 3);
+        assert!(r[..2].iter().all(|s| s.is_applied()), "{r:?}");
         assert_eq!(rt_runtime(&root), "950000");
         fs::remove_dir_all(root).unwrap();
     }
@@ -290,7 +344,7 @@ mod tests {
             crate::clock::monotonic_ns()
         ));
         let g = TuneGuard::apply_at(&root, &TuneOptions::default());
-        assert!(g.steps().iter().all(|s| s.is_refused()));
+        assert!(g.steps()[..2].iter().all(|s| s.is_refused()));
         assert_eq!(g.warnings().count(), 2);
         let r = g.restore();
         assert!(r.iter().all(|s| !s.is_refused()));
@@ -304,6 +358,7 @@ mod tests {
             &TuneOptions {
                 unthrottle_rt: false,
                 hold_cpu_dma_latency: false,
+                shield_core: None,
             },
         );
         assert!(

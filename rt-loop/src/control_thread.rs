@@ -456,7 +456,7 @@ impl ControlThread {
     pub fn run(mut self) -> TimingSet {
         let mut last_status = 0u64;
         let mut recent = None;
-        let mut reported_losses = 0;
+        let mut next_loss_report = 1;
         let mut reported_trip = 0;
         loop {
             self.serve_requests();
@@ -467,8 +467,10 @@ impl ControlThread {
                 recent = Some(table);
             }
             let losses = self.shared.sensor_losses.load(Relaxed);
-            if losses != reported_losses {
-                reported_losses = losses;
+            // The first five losses are reported one by one, later ones at
+            // 10, 100, 1000, ... (a stalling I/O process would flood the log).
+            if losses >= next_loss_report {
+                next_loss_report = next_report_after(losses);
                 eprintln!(
                     "rt-loop: no sensor sample for the timeout: commanded 0 A ({losses} time(s) so far)"
                 );
@@ -508,4 +510,32 @@ impl ControlThread {
 
 fn to_bus(mode: Mode) -> bus::Mode {
     bus::Mode::try_from(mode.as_u32()).expect("bus and control modes share their values")
+}
+
+/// The sensor-loss count at which the next one is reported after `losses`:
+/// each of the first five, then 10, 100, 1000, ...
+fn next_report_after(losses: u64) -> u64 {
+    if losses < 5 {
+        losses + 1
+    } else {
+        10u64.saturating_pow(losses.ilog10() + 1)
+    }
+}
+
+#[cfg(test)]
+mod report_tests {
+    use super::next_report_after;
+
+    #[test]
+    fn sensor_losses_are_reported_one_by_one_then_at_powers_of_ten() {
+        let mut at = 1;
+        let mut reported = Vec::new();
+        for losses in 1..=20_000u64 {
+            if losses >= at {
+                reported.push(losses);
+                at = next_report_after(losses);
+            }
+        }
+        assert_eq!(reported, [1, 2, 3, 4, 5, 10, 100, 1000, 10_000]);
+    }
 }

@@ -316,6 +316,12 @@ fn main() -> ExitCode {
         params.wait
     );
 
+    // This (control) thread and the watcher never run on the RT core.
+    let off_core = realtime::setup::keep_off_core(cli.core);
+    if off_core.is_refused() {
+        eprintln!("rt-loop: warning: {off_core}");
+    }
+
     // The stop watcher: signals and --duration set `shared.stop`.
     let watcher_shared = Arc::clone(&shared);
     let deadline = cli.duration.map(|d| start_ns + (d * 1e9) as u64);
@@ -346,9 +352,11 @@ fn main() -> ExitCode {
 
     let table = totals.percentiles();
     eprintln!(
-        "rt-loop: stopped after {} cycles; deadline misses {}, sensor gaps {}, telemetry drops {}",
+        "rt-loop: stopped after {} cycles; deadline misses {} (of them caught up after a stall {}), \
+         sensor gaps {}, telemetry drops {}",
         shared.cycles.load(Relaxed),
         shared.deadline_misses.load(Relaxed),
+        shared.caught_up.load(Relaxed),
         shared.sensor_gaps.load(Relaxed),
         shared.telemetry_drops.load(Relaxed)
     );

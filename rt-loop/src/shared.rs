@@ -13,8 +13,11 @@ pub struct SharedStatus {
     pub last_seq: AtomicU64,
     /// Commands published after the next sample was due.
     pub deadline_misses: AtomicU64,
-    /// Sensor samples never seen (gaps in `seq`).
+    /// Sensor samples never seen (gaps in `seq`: lost from a full queue).
     pub sensor_gaps: AtomicU64,
+    /// Samples the controller ran over late, after a stall, without
+    /// publishing their command (a newer sample was already queued).
+    pub caught_up: AtomicU64,
     /// Telemetry batches that could not be published.
     pub telemetry_drops: AtomicU64,
     /// Samples refused by validation (non-finite, out of order).

@@ -163,16 +163,23 @@ impl RtTask {
         if on { command_flags::SERVO_ON } else { 0 }
     }
 
-    /// Handles one sample: validate, step the controller, publish the
-    /// command, record timing and telemetry.
+    /// Steps the controller over one sample (validation, gap accounting, the
+    /// sensor-loss trip, pending requests) and returns its output and the
+    /// command flags, or `None` for a stale or repeated sample.
     #[inline]
-    fn answer(&mut self, sample: SensorSample, received_ns: u64) {
+    fn step_sample(
+        &mut self,
+        sample: &SensorSample,
+        received_ns: u64,
+    ) -> Option<(control::loop_controller::LoopOutput, u32)> {
         if sample.seq <= self.last_seq {
             // Stale or repeated: never answer a sample twice.
             self.shared.invalid_samples.fetch_add(1, Relaxed);
-            return;
+            return None;
         }
         if self.last_seq != 0 && sample.seq > self.last_seq + 1 {
+            // Lost before they reached us (the queue overflowed): the controller
+            // cannot run over samples it never saw.
             self.shared
                 .sensor_gaps
                 .fetch_add(sample.seq - self.last_seq - 1, Relaxed);
@@ -206,7 +213,74 @@ impl RtTask {
         if self.peak_filters {
             flags |= command_flags::PEAK_FILTERS_ON;
         }
+        if let Some(reason) = out.tripped {
+            self.shared.trip_reason.store(reason as u32, Relaxed);
+        }
         self.lockstep = sample.flags & sensor_flags::LOCKSTEP != 0;
+        self.last_seq = sample.seq;
+        self.last_sample_time_ns = sample.sample_time_ns;
+        Some((out, flags))
+    }
+
+    /// Runs the controller over a sample whose command can no longer be on
+    /// time because a newer sample is already queued (this thread was
+    /// descheduled). Its difference equations still see every sample in
+    /// order, so that the controller's state is the one it would have had
+    /// running on time: skipping samples instead would leave the peak
+    /// filters' resonators (eq. 11) behind the disturbance's phase by the
+    /// length of the stall (at 150 Hz, 54 degrees per millisecond), and
+    /// C_mp's lightly damped loop would ring for hundreds of ms after every
+    /// stall (`cargo run --release -p control --example stall_cost`). No
+    /// command is published for it (the I/O process has held the last one);
+    /// it goes into the telemetry with `DEADLINE_MISSED` and counts as a
+    /// deadline miss.
+    #[inline]
+    fn catch_up(&mut self, sample: SensorSample, received_ns: u64) {
+        let Some((out, flags)) = self.step_sample(&sample, received_ns) else {
+            return;
+        };
+        let flags = flags | command_flags::DEADLINE_MISSED;
+        if !self.lockstep {
+            self.shared.deadline_misses.fetch_add(1, Relaxed);
+        }
+        self.shared.caught_up.fetch_add(1, Relaxed);
+        self.push_telemetry(&sample, &out, flags);
+    }
+
+    /// Adds one sample to the telemetry batch; publishes the batch when full
+    /// (a subscriber that fell behind costs a counted drop, never a wait).
+    #[inline]
+    fn push_telemetry(
+        &mut self,
+        sample: &SensorSample,
+        out: &control::loop_controller::LoopOutput,
+        flags: u32,
+    ) {
+        self.batch.push(TelemetrySample {
+            seq: sample.seq,
+            time_ns: sample.sample_time_ns,
+            measurement_um: sample.distance_um,
+            command_a: out.command_a,
+            excitation_um: out.excitation_um,
+            mode: out.mode.as_u32(),
+            flags: telemetry_flags::combine(sample.flags, flags),
+        });
+        if self.batch.is_full() {
+            if self.ports.telemetry.publish(self.batch).is_err() {
+                self.shared.telemetry_drops.fetch_add(1, Relaxed);
+                self.batch.dropped_batches = self.batch.dropped_batches.wrapping_add(1);
+            }
+            self.batch.count = 0;
+        }
+    }
+
+    /// Handles the newest sample: steps the controller, publishes the
+    /// command, records timing and telemetry.
+    #[inline]
+    fn answer(&mut self, sample: SensorSample, received_ns: u64) {
+        let Some((out, mut flags)) = self.step_sample(&sample, received_ns) else {
+            return;
+        };
         let published_ns = monotonic_ns();
         let late = !self.lockstep && published_ns > sample.sample_time_ns + self.params.period_ns;
         if late {
@@ -224,9 +298,6 @@ impl RtTask {
         // A failed publish leaves the I/O process without a command: it holds
         // the last one and, after its timeout, drives 0 A by itself.
         let _ = self.ports.command.publish(command);
-        if let Some(reason) = out.tripped {
-            self.shared.trip_reason.store(reason as u32, Relaxed);
-        }
 
         let done_ns = monotonic_ns();
         if self.last_receive_ns != 0 {
@@ -246,26 +317,9 @@ impl RtTask {
             published_ns.saturating_sub(sample.sample_time_ns),
         );
 
-        self.batch.push(TelemetrySample {
-            seq: sample.seq,
-            time_ns: sample.sample_time_ns,
-            measurement_um: sample.distance_um,
-            command_a: out.command_a,
-            excitation_um: out.excitation_um,
-            mode: out.mode.as_u32(),
-            flags: telemetry_flags::combine(sample.flags, flags),
-        });
-        if self.batch.is_full() {
-            if self.ports.telemetry.publish(self.batch).is_err() {
-                self.shared.telemetry_drops.fetch_add(1, Relaxed);
-                self.batch.dropped_batches = self.batch.dropped_batches.wrapping_add(1);
-            }
-            self.batch.count = 0;
-        }
+        self.push_telemetry(&sample, &out, flags);
 
-        self.last_seq = sample.seq;
         self.last_receive_ns = received_ns;
-        self.last_sample_time_ns = sample.sample_time_ns;
         self.sensor_lost = false;
         self.shared.cycles.fetch_add(1, Relaxed);
         self.shared.last_seq.store(sample.seq, Relaxed);
@@ -301,16 +355,23 @@ impl RtTask {
         true
     }
 
-    /// One poll: answer the newest sample if one arrived, else check the
-    /// sensor timeout and pending requests. Never waits.
+    /// One poll: runs the controller over every queued sample, oldest first,
+    /// and answers the newest ([`Self::catch_up`] for the older ones); if
+    /// none arrived, checks the sensor timeout and pending requests. Never
+    /// waits.
     #[inline]
     pub fn poll(&mut self) -> PollOutcome {
-        match self.ports.sensor.receive_latest() {
-            // Samples skipped to reach the newest are counted by `answer`
-            // from the gap in `seq`.
-            Ok(Some((sample, _skipped))) => {
+        let first = self.ports.sensor.receive();
+        match first {
+            Ok(Some(mut newest)) => {
                 let now = monotonic_ns();
-                self.answer(sample, now);
+                // One sample of look-ahead: a sample is answered only if no
+                // newer one is queued behind it.
+                while let Ok(Some(next)) = self.ports.sensor.receive() {
+                    self.catch_up(newest, now);
+                    newest = next;
+                }
+                self.answer(newest, now);
                 PollOutcome::Answered
             }
             Ok(None) | Err(_) => {

@@ -103,9 +103,12 @@ fn realtime_run_writes_histograms_and_counts_every_miss() {
     }
 
     // rt-loop counts a miss when its command is published more than one
-    // period after the sample's time; the sample_to_command histogram holds
-    // exactly that interval for every cycle.
+    // period after the sample's time (the sample_to_command histogram holds
+    // exactly that interval for every answered cycle), and for every sample it
+    // could only catch up on after a stall (no command of its own).
     let misses = count_line(&rt_log, "deadline misses");
+    let caught_up = count_line(&rt_log, "caught up after a stall");
+    assert!(caught_up <= misses, "{rt_log}");
     let h = realtime::timing::read_hlog(
         &out.join("rt-loop-sample_to_command.hlog"),
         Some("sample_to_command"),
@@ -121,16 +124,17 @@ fn realtime_run_writes_histograms_and_counts_every_miss() {
     };
     // HDR buckets are 0.1 % wide: allow the bucket around 50 µs either way.
     let (hi, lo) = (above(50_000 + 64), above(50_000 - 64));
+    let late_answers = misses - caught_up;
     assert!(
-        misses >= hi && misses <= lo,
-        "misses {misses}, histogram above 50 µs: {hi}..{lo}"
+        late_answers >= hi && late_answers <= lo,
+        "late answers {late_answers} ({misses} misses, {caught_up} caught up), \
+         histogram above 50 µs: {hi}..{lo}"
     );
 
     // The run tracked. The figure itself is checked bit-exactly in lockstep;
-    // in real time on a shared 2-vCPU VM about 1 % of the periods go without
-    // a timely command (scheduler stalls), which costs C_mp 15 → 20-30 nm
-    // (BENCHMARKS.md). Here it must stay a tracking loop, far from the
-    // ±1.25 µm range.
+    // in real time on a shared 2-vCPU VM, untuned as here, about 1 % of the
+    // periods go without a timely command (scheduler stalls; BENCHMARKS.md).
+    // Here it must stay a tracking loop, far from the ±1.25 µm range.
     let (rows, cols, data) = read_npy_f64(&record);
     assert_eq!(rows, 80_000);
     let tail: Vec<f64> = (20_000..rows).map(|r| data[r * cols + 1]).collect();

@@ -3,7 +3,8 @@
 //!
 //! ```text
 //! rt-tune report [--root DIR] [--fifo-spin] [--sleeps] [--core N]
-//! rt-tune hold   [--root DIR] [--keep-throttling] [--no-dma-latency] [--quiet] -- CMD [ARGS...]
+//! rt-tune hold   [--root DIR] [--keep-throttling] [--no-dma-latency] [--shield-core N]
+//!                [--quiet] -- CMD [ARGS...]
 //! ```
 //!
 //! `hold` writes -1 to `sched_rt_runtime_us` and holds `/dev/cpu_dma_latency` at
@@ -11,6 +12,9 @@
 //! when CMD exits and exits with CMD's status (128 + signal if CMD was killed by
 //! a signal; 127 if CMD could not be started). A refused tuning step is a warning,
 //! never an error: CMD runs anyway. `--root` points at a fake tree (tests).
+//! `--shield-core N` also moves every other task and movable IRQ off core N
+//! for the run (`realtime::shield`); CMD gets the cpuset its RT process must
+//! join in `NANOTRACK_RT_CPUSET` (unset when the shield was refused).
 
 use realtime::environment::{Plan, read_environment};
 use realtime::tune::{TuneGuard, TuneOptions};
@@ -20,7 +24,8 @@ use std::process::{Command, ExitCode};
 
 const USAGE: &str = "usage:
   rt-tune report [--root DIR] [--fifo-spin] [--sleeps] [--core N]
-  rt-tune hold   [--root DIR] [--keep-throttling] [--no-dma-latency] [--quiet] -- CMD [ARGS...]";
+  rt-tune hold   [--root DIR] [--keep-throttling] [--no-dma-latency] [--shield-core N]
+                 [--quiet] -- CMD [ARGS...]";
 
 const FORWARDED: [libc::c_int; 4] = [libc::SIGINT, libc::SIGTERM, libc::SIGHUP, libc::SIGQUIT];
 
@@ -101,6 +106,10 @@ fn hold(args: &[String]) -> ExitCode {
             },
             "--keep-throttling" => opts.unthrottle_rt = false,
             "--no-dma-latency" => opts.hold_cpu_dma_latency = false,
+            "--shield-core" => match it.next().and_then(|c| c.parse().ok()) {
+                Some(c) => opts.shield_core = Some(c),
+                None => return usage_error("--shield-core needs a CPU number"),
+            },
             "--quiet" | "-q" => quiet = true,
             "--" => {
                 cmd = it.by_ref().cloned().collect();
@@ -125,6 +134,10 @@ fn hold(args: &[String]) -> ExitCode {
 
     let mut command = Command::new(&cmd[0]);
     command.args(&cmd[1..]);
+    command.env_remove("NANOTRACK_RT_CPUSET");
+    if let Some(cpuset) = guard.rt_cpuset() {
+        command.env("NANOTRACK_RT_CPUSET", cpuset);
+    }
     // SAFETY: the hook runs in the forked child before exec and only calls
     // sigemptyset and pthread_sigmask (async-signal-safe) on a local sigset, so
     // CMD starts with an empty signal mask instead of inheriting ours.
