@@ -353,12 +353,13 @@ fn main() -> ExitCode {
     let table = totals.percentiles();
     eprintln!(
         "rt-loop: stopped after {} cycles; deadline misses {} (of them caught up after a stall {}), \
-         sensor gaps {}, telemetry drops {}",
+         sensor gaps {}, telemetry drops {}, I/O process restarts {}",
         shared.cycles.load(Relaxed),
         shared.deadline_misses.load(Relaxed),
         shared.caught_up.load(Relaxed),
         shared.sensor_gaps.load(Relaxed),
-        shared.telemetry_drops.load(Relaxed)
+        shared.telemetry_drops.load(Relaxed),
+        shared.io_restarts.load(Relaxed)
     );
     eprint!("{table}");
     if let Some(dir) = &cli.out {

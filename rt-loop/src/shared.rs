@@ -15,6 +15,8 @@ pub struct SharedStatus {
     pub deadline_misses: AtomicU64,
     /// Sensor samples never seen (gaps in `seq`: lost from a full queue).
     pub sensor_gaps: AtomicU64,
+    /// Times a new I/O process was seen (its `seq` began again at 1).
+    pub io_restarts: AtomicU64,
     /// Samples the controller ran over late, after a stall, without
     /// publishing their command (a newer sample was already queued).
     pub caught_up: AtomicU64,

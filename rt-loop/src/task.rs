@@ -173,9 +173,14 @@ impl RtTask {
         received_ns: u64,
     ) -> Option<(control::loop_controller::LoopOutput, u32)> {
         if sample.seq <= self.last_seq {
-            // Stale or repeated: never answer a sample twice.
-            self.shared.invalid_samples.fetch_add(1, Relaxed);
-            return None;
+            if sample.seq == 1 && self.last_seq > 1 {
+                // A new I/O process: its sample clock starts again at 1.
+                self.new_io_session();
+            } else {
+                // Stale or repeated: never answer a sample twice.
+                self.shared.invalid_samples.fetch_add(1, Relaxed);
+                return None;
+            }
         }
         if self.last_seq != 0 && sample.seq > self.last_seq + 1 {
             // Lost before they reached us (the queue overflowed): the controller
@@ -199,7 +204,14 @@ impl RtTask {
         }
         self.apply_pending(sample.seq);
         let out_of_range = sample.flags & sensor_flags::OUT_OF_RANGE != 0;
-        let out = self.controller.step(sample.distance_um, out_of_range);
+        // A reading the I/O process flags as a sensor fault is no reading: the
+        // controller trips on it as on a non-finite value (`InvalidSample`).
+        let measured_um = if sample.flags & sensor_flags::SENSOR_FAULT != 0 {
+            f64::NAN
+        } else {
+            sample.distance_um
+        };
+        let out = self.controller.step(measured_um, out_of_range);
         let mut flags = self.servo_flag(sample.flags);
         if out.saturated {
             flags |= command_flags::SATURATED;
@@ -220,6 +232,24 @@ impl RtTask {
         self.last_seq = sample.seq;
         self.last_sample_time_ns = sample.sample_time_ns;
         Some((out, flags))
+    }
+
+    /// The I/O process was restarted (its numbering began again at 1): the
+    /// plant's state is unknown to the controller, so a running loop goes to
+    /// the safe state (`SensorLost`; the operator brings it back), and the
+    /// new numbering is followed from here.
+    fn new_io_session(&mut self) {
+        self.shared.io_restarts.fetch_add(1, Relaxed);
+        if self.controller.mode() != Mode::Off {
+            self.controller.trip(TripReason::SensorLost);
+            self.shared
+                .trip_reason
+                .store(TripReason::SensorLost as u32, Relaxed);
+        }
+        self.last_seq = 0;
+        self.last_receive_ns = 0;
+        self.last_sample_time_ns = 0;
+        self.sensor_lost = false;
     }
 
     /// Runs the controller over a sample whose command can no longer be on
