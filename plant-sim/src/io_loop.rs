@@ -244,6 +244,10 @@ pub struct IoLoop<B: IoBackend> {
     /// Last published `seq` (0: none yet).
     seq: u64,
     last_sample: SensorSample,
+    /// Grid deadline of the tick now being served (set by [`Self::note_tick`]; 0 in lockstep).
+    tick_deadline_ns: u64,
+    /// Grid deadline of the tick that published `last_sample` (0: none, lockstep).
+    last_sample_deadline_ns: u64,
     answer: Answer,
     /// The previous tick had its answer (the controller is keeping up).
     last_answered: bool,
@@ -279,6 +283,8 @@ impl<B: IoBackend> IoLoop<B> {
             cfg,
             seq: 0,
             last_sample: SensorSample::default(),
+            tick_deadline_ns: 0,
+            last_sample_deadline_ns: 0,
             answer: Answer::Waiting,
             last_answered: false,
             first_answer_wins: false,
@@ -362,6 +368,14 @@ impl<B: IoBackend> IoLoop<B> {
                 let latency = now.saturating_sub(cmd.published_ns);
                 self.timing.record(Quantity::RoundTrip, round_trip);
                 self.timing.record(Quantity::Latency, latency);
+                if self.last_sample_deadline_ns != 0 {
+                    // The controller's reaction against the sample clock's grid:
+                    // the comparable of a bare pacing loop's lateness.
+                    self.timing.record(
+                        Quantity::Reaction,
+                        cmd.published_ns.saturating_sub(self.last_sample_deadline_ns),
+                    );
+                }
                 self.status.record(StatusQuantity::RoundTrip, round_trip);
                 self.status.record(StatusQuantity::Latency, latency);
                 self.answer = Answer::Held(cmd);
@@ -472,6 +486,7 @@ impl<B: IoBackend> IoLoop<B> {
         }
         self.seq = seq;
         self.last_sample = sample;
+        self.last_sample_deadline_ns = core::mem::take(&mut self.tick_deadline_ns);
         if let Some(r) = &mut self.record {
             r.push([
                 seq as f64,
@@ -492,6 +507,7 @@ impl<B: IoBackend> IoLoop<B> {
     #[inline]
     pub fn note_tick(&mut self, tick: &Tick) {
         self.timing.record(Quantity::Lateness, tick.lateness_ns);
+        self.tick_deadline_ns = tick.deadline_ns;
         self.counters.deadline_misses += tick.missed_periods;
     }
 

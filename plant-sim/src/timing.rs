@@ -7,12 +7,19 @@
 //! * `period`: interval between the sample times of consecutive samples;
 //! * `round_trip`: command received minus the `sample_time_ns` of the sample it
 //!   answers (the whole loop as seen by the I/O side);
-//! * `latency`: command received minus its `published_ns` (the bus hop).
+//! * `latency`: command received minus its `published_ns` (the bus hop);
+//! * `reaction`: the answering command's `published_ns` minus the grid
+//!   deadline of the tick that published the sample (`--pace realtime` only):
+//!   the controller's reaction against the sample clock's schedule, i.e. this
+//!   tick's lateness plus the sample's transport plus the controller's compute.
+//!   It is the loop's comparable of a bare pacing loop's lateness
+//!   (`bench/latency.sh`, BENCHMARKS.md).
 //!
 //! With `--out DIR` three HdrHistogram interval logs (1 s intervals) are
 //! written by non-real-time threads through `realtime`'s wait-free hand-off:
 //! `plant-sim-period.hlog` (tags `lateness` and `period`),
-//! `plant-sim-round_trip.hlog` and `plant-sim-latency.hlog`.
+//! `plant-sim-round_trip.hlog` (tags `round_trip` and `reaction`) and
+//! `plant-sim-latency.hlog`.
 
 use std::fs::File;
 use std::io::{self, BufWriter};
@@ -26,7 +33,7 @@ use realtime::timing::{
 };
 
 /// Names of the whole-run histograms, in table order.
-pub const NAMES: [&str; 4] = ["lateness", "period", "round_trip", "latency"];
+pub const NAMES: [&str; 5] = ["lateness", "period", "round_trip", "latency", "reaction"];
 
 /// Which quantity.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -39,6 +46,8 @@ pub enum Quantity {
     RoundTrip = 2,
     /// Command published → received.
     Latency = 3,
+    /// Command published − grid deadline of the answered sample's tick.
+    Reaction = 4,
 }
 
 /// The interval recorders of the three `--out` logs (RT side).
@@ -50,6 +59,7 @@ pub struct HlogRecorders {
     lateness_id: TimingId,
     period_id: TimingId,
     round_trip_id: TimingId,
+    reaction_id: TimingId,
     latency_id: TimingId,
 }
 
@@ -119,7 +129,7 @@ pub fn create_hlogs(
         Ok((rec, template))
     };
     let (period, pt) = open("period", &["lateness", "period"])?;
-    let (round_trip, rt) = open("round_trip", &["round_trip"])?;
+    let (round_trip, rt) = open("round_trip", &["round_trip", "reaction"])?;
     let (latency, lt) = open("latency", &["latency"])?;
     let id = |set: &TimingSet, n: &str| set.id(n).expect("name was just added");
     Ok((
@@ -127,6 +137,7 @@ pub fn create_hlogs(
             lateness_id: id(&pt, "lateness"),
             period_id: id(&pt, "period"),
             round_trip_id: id(&rt, "round_trip"),
+            reaction_id: id(&rt, "reaction"),
             latency_id: id(&lt, "latency"),
             period,
             round_trip,
@@ -140,7 +151,7 @@ pub fn create_hlogs(
 #[derive(Debug)]
 pub struct LoopTiming {
     whole: TimingSet,
-    ids: [TimingId; 4],
+    ids: [TimingId; 5],
     hlogs: Option<HlogRecorders>,
 }
 
@@ -177,6 +188,7 @@ impl LoopTiming {
                 Quantity::Period => h.period.record(h.period_id, value_ns),
                 Quantity::RoundTrip => h.round_trip.record(h.round_trip_id, value_ns),
                 Quantity::Latency => h.latency.record(h.latency_id, value_ns),
+                Quantity::Reaction => h.round_trip.record(h.reaction_id, value_ns),
             }
         }
     }

@@ -348,8 +348,15 @@ fn sigterm_shuts_down_cleanly_and_writes_the_out_files() {
         let (h, _) = tags.get(tag).unwrap_or_else(|| panic!("{name}: {tags:?}"));
         assert!(h.len() > 100, "{name}: {} values", h.len());
     }
+    // The reaction against the grid includes the tick's lateness and the
+    // controller's answer, so it is never below either.
+    let bytes = std::fs::read(out.join("plant-sim-round_trip.hlog")).unwrap();
+    let tags = realtime::timing::read_hlog_by_tag(&bytes).unwrap();
+    let (reaction, _) = tags.get("reaction").expect("reaction tag");
+    assert!(reaction.len() > 100, "reaction: {} values", reaction.len());
+    assert!(reaction.min() > 0);
     let table = std::fs::read_to_string(out.join("plant-sim-timing.txt")).unwrap();
-    for row in ["lateness", "period", "round_trip", "latency", "p99.99"] {
+    for row in ["lateness", "period", "round_trip", "latency", "reaction", "p99.99"] {
         assert!(table.contains(row), "{table}");
     }
     let last = *ctl.statuses().last().expect("final heartbeat");
