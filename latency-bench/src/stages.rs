@@ -1,0 +1,508 @@
+//! The bare pacing loop and the ping-pong (ping: paced like plant-sim; pong:
+//! answers like rt-loop) with their RT set-up, child process and results.
+
+use crate::procstat::{cpu_ticks, percent};
+use crate::summary::{CpuUse, StageSummary, dists, write_hlog};
+use crate::transport::{IoxPing, IoxPong, PingEnd, PongEnd, Transport, UdsEnd};
+use bus::{ActuatorCommand, SensorSample};
+use realtime::clock::{NS_PER_SEC, sleep_until_ns};
+use realtime::monotonic_ns;
+use realtime::pacing::{Pacer, WaitStrategy};
+use realtime::setup::{Policy, RtSetup};
+use realtime::timing::TimingSet;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, SystemTime};
+
+/// The sample period of the loop under test (20 kHz).
+pub const PERIOD_NS: u64 = 50_000;
+
+/// Where and how a loop runs.
+#[derive(Debug, Clone)]
+pub struct LoopSetup {
+    /// Core to pin to.
+    pub core: Option<usize>,
+    /// Scheduling class.
+    pub policy: Policy,
+    /// Wait strategy between ticks.
+    pub wait: WaitStrategy,
+}
+
+impl LoopSetup {
+    /// Pins, sets the class and locks memory for the calling thread; prints refusals.
+    pub fn apply(&self, who: &str) {
+        let report = RtSetup {
+            core: self.core,
+            policy: self.policy,
+            lock_memory: true,
+            prefault_stack_kib: 256,
+        }
+        .apply();
+        for w in report.warnings() {
+            eprintln!("latency-bench {who}: {w}");
+        }
+    }
+
+    /// `core N, SCHED_..., wait`.
+    pub fn describe(&self) -> String {
+        format!(
+            "core {}, {}, {}",
+            self.core.map_or("-".to_string(), |c| c.to_string()),
+            self.policy,
+            self.wait
+        )
+    }
+}
+
+fn own_cpu() -> Option<(String, u64)> {
+    cpu_ticks(std::process::id())
+}
+
+/// The bare pacing loop: [`Pacer`] at 50 µs for `seconds`, nothing else.
+/// Writes `DIR/bare_pacing.{hlog,json}` (histogram `lateness`: wake-up minus
+/// deadline, as cyclictest reports it).
+pub fn run_pacing(setup: &LoopSetup, seconds: f64, dir: &Path) -> Result<StageSummary, String> {
+    let mut set = TimingSet::from_names(&["lateness"]).map_err(|e| e.to_string())?;
+    let lateness = set.id("lateness").ok_or("lateness")?;
+    setup.apply("pacing");
+    let wall = SystemTime::now();
+    let cpu0 = own_cpu();
+    let t0 = monotonic_ns();
+    let end = t0 + (seconds * NS_PER_SEC as f64) as u64;
+    let mut pacer = Pacer::new(PERIOD_NS, setup.wait);
+    loop {
+        let tick = pacer.wait_next();
+        set.record(lateness, tick.lateness_ns);
+        if tick.woke_ns >= end {
+            break;
+        }
+    }
+    let t1 = monotonic_ns();
+    let cpu1 = own_cpu();
+    let secs = (t1 - t0) as f64 / 1e9;
+    let hlog = dir.join("bare_pacing.hlog");
+    write_hlog(
+        &hlog,
+        &set,
+        t0,
+        t1,
+        wall,
+        &format!("bare pacing loop, 50 µs, {}", setup.describe()),
+    )?;
+    let mut counters = BTreeMap::new();
+    counters.insert("ticks".into(), pacer.ticks());
+    counters.insert("missed_deadlines".into(), pacer.missed_total());
+    let cpu = match (cpu0, cpu1) {
+        (Some((comm, a)), Some((_, b))) => vec![CpuUse {
+            process: comm,
+            pid: std::process::id(),
+            percent_of_core: percent(a, b, secs),
+        }],
+        _ => Vec::new(),
+    };
+    let summary = StageSummary {
+        stage: "bare_pacing".into(),
+        setup: setup.describe(),
+        seconds: secs,
+        histograms: dists(&set),
+        counters,
+        cpu,
+        hlogs: vec![hlog],
+    };
+    summary.write(dir)?;
+    Ok(summary)
+}
+
+/// A child process that is stopped (SIGTERM, then SIGKILL after 2 s) when dropped.
+#[derive(Debug)]
+pub struct ChildGuard {
+    child: Option<Child>,
+    name: String,
+}
+
+impl ChildGuard {
+    /// Spawns `cmd`.
+    pub fn spawn(mut cmd: Command, name: &str) -> Result<Self, String> {
+        let child = cmd
+            .spawn()
+            .map_err(|e| format!("cannot start {name}: {e}"))?;
+        Ok(Self {
+            child: Some(child),
+            name: name.to_string(),
+        })
+    }
+
+    /// Process id.
+    pub fn pid(&self) -> u32 {
+        self.child.as_ref().map_or(0, Child::id)
+    }
+
+    /// Sends SIGTERM and waits (SIGKILL after `grace`); returns the exit code.
+    pub fn stop(&mut self, grace: Duration) -> Option<i32> {
+        let mut child = self.child.take()?;
+        // SAFETY: kill(2) on our own child's pid; it is not reaped yet.
+        unsafe {
+            libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+        }
+        let t0 = std::time::Instant::now();
+        loop {
+            match child.try_wait() {
+                Ok(Some(status)) => return status.code(),
+                Ok(None) if t0.elapsed() < grace => std::thread::sleep(Duration::from_millis(10)),
+                _ => {
+                    eprintln!("latency-bench: {} did not stop: killed", self.name);
+                    let _ = child.kill();
+                    let _ = child.wait();
+                    return None;
+                }
+            }
+        }
+    }
+
+    /// `true` while the child has not exited.
+    pub fn running(&mut self) -> bool {
+        self.child
+            .as_mut()
+            .is_some_and(|c| matches!(c.try_wait(), Ok(None)))
+    }
+}
+}
+
+impl Drop for ChildGuard {
+    fn drop(&mut self) {
+        self.stop(Duration::from_secs(2));
+    }
+}
+
+/// Counters of the ping loop.
+#[derive(Debug, Default, Clone, Copy)]
+struct PingCounters {
+    unanswered: u64,
+    late_commands: u64,
+    send_failures: u64,
+}
+
+/// The ping loop: plant-sim's real-time loop without the plant. Tick k
+/// publishes sample k (`sample_time_ns` = wake-up, as plant-sim does);
+/// between ticks the commands are polled (with sleep-spin: once, then sleep
+/// to `deadline - margin`, then poll; as plant-sim does), the first answer to
+/// the newest sample gives the round trip (received minus sample time) and
+/// the reaction (the command's publish time minus the tick's grid deadline).
+fn ping_loop(
+    end: &mut dyn PingEnd,
+    wait: WaitStrategy,
+    seconds: f64,
+    set: &mut TimingSet,
+) -> (Pacer, PingCounters, u64, u64) {
+    let ids = (
+        set.id("lateness").expect("names"),
+        set.id("round_trip").expect("names"),
+        set.id("reaction").expect("names"),
+    );
+    let mut counters = PingCounters::default();
+    let mut seq = 0u64;
+    let mut sample_time = 0u64;
+    let mut grid_deadline = 0u64;
+    let mut answered = true;
+    let poll = |end: &mut dyn PingEnd,
+                set: &mut TimingSet,
+                seq: u64,
+                sample_time: u64,
+                grid_deadline: u64,
+                answered: &mut bool,
+                counters: &mut PingCounters| {
+        while let Some(cmd) = end.recv() {
+            if cmd.answers_seq == seq && !*answered {
+                let now = monotonic_ns();
+                set.record(ids.1, now.saturating_sub(sample_time));
+                set.record(ids.2, cmd.published_ns.saturating_sub(grid_deadline));
+                *answered = true;
+            } else {
+                counters.late_commands += 1;
+            }
+        }
+    };
+    let t0 = monotonic_ns();
+    let stop_at = t0 + (seconds * NS_PER_SEC as f64) as u64;
+    let mut pacer = Pacer::new(PERIOD_NS, wait);
+    loop {
+        let deadline = pacer.next_deadline_ns();
+        if let WaitStrategy::SleepSpin { spin_margin_ns } = wait {
+            poll(
+                end,
+                set,
+                seq,
+                sample_time,
+                grid_deadline,
+                &mut answered,
+                &mut counters,
+            );
+            let wake = deadline.saturating_sub(spin_margin_ns);
+            if monotonic_ns() < wake {
+                sleep_until_ns(wake);
+            }
+        }
+        loop {
+            poll(
+                end,
+                set,
+                seq,
+                sample_time,
+                grid_deadline,
+                &mut answered,
+                &mut counters,
+            );
+            if monotonic_ns() >= deadline {
+                break;
+            }
+            core::hint::spin_loop();
+        }
+        let tick = pacer.wait_next();
+        set.record(ids.0, tick.lateness_ns);
+        if !answered {
+            counters.unanswered += 1;
+        }
+        seq += 1;
+        sample_time = tick.woke_ns;
+        grid_deadline = tick.deadline_ns;
+        answered = false;
+        let sample = SensorSample {
+            seq,
+            sample_time_ns: sample_time,
+            published_ns: monotonic_ns(),
+            ..Default::default()
+        };
+        if !end.send(&sample) {
+            counters.send_failures += 1;
+        }
+        if tick.woke_ns >= stop_at {
+            break;
+        }
+    }
+    (pacer, counters, t0, monotonic_ns())
+}
+
+/// Arguments the ping passes to its pong child.
+#[derive(Debug, Clone)]
+pub struct PongArgs {
+    /// Transport.
+    pub transport: Transport,
+    /// iceoryx2 service prefix or socket path.
+    pub endpoint: String,
+    /// Where and how the pong runs.
+    pub setup: LoopSetup,
+}
+
+fn pong_command(a: &PongArgs) -> Result<Command, String> {
+    let exe = std::env::current_exe().map_err(|e| format!("own executable: {e}"))?;
+    let mut cmd = Command::new(exe);
+    cmd.arg("pong")
+        .arg("--transport")
+        .arg(a.transport.arg())
+        .arg("--endpoint")
+        .arg(&a.endpoint);
+    push_setup_args(&mut cmd, &a.setup);
+    cmd.stdin(Stdio::null());
+    Ok(cmd)
+}
+
+/// Appends `--core --sched --priority --wait --spin-margin-us` of `s`.
+pub fn push_setup_args(cmd: &mut Command, s: &LoopSetup) {
+    if let Some(c) = s.core {
+        cmd.arg("--core").arg(c.to_string());
+    }
+    match s.policy {
+        Policy::Fifo(p) => cmd.args(["--sched", "fifo", "--priority", &p.to_string()]),
+        Policy::Other => cmd.args(["--sched", "other"]),
+    };
+    match s.wait {
+        WaitStrategy::Spin => cmd.args(["--wait", "spin"]),
+        WaitStrategy::SleepSpin { spin_margin_ns } => cmd.args([
+            "--wait",
+            "sleep-spin",
+            "--spin-margin-us",
+            &(spin_margin_ns / 1000).to_string(),
+        ]),
+    };
+}
+
+/// The ping-pong over `transport`: this process is the ping (paced like
+/// plant-sim with `ping`), a child process the pong (answers like rt-loop
+/// with `pong`). Writes `DIR/{iceoryx2_raw,uds}.{hlog,json}`.
+pub fn run_ping(
+    transport: Transport,
+    ping: &LoopSetup,
+    pong: &LoopSetup,
+    seconds: f64,
+    dir: &Path,
+) -> Result<StageSummary, String> {
+    let endpoint_name = format!("lb{}", std::process::id());
+    let connect_timeout = Duration::from_secs(10);
+    let sock_path: PathBuf = std::env::temp_dir().join(format!("nanotrack-{endpoint_name}.sock"));
+    let pong_args = PongArgs {
+        transport,
+        endpoint: match transport {
+            Transport::Iceoryx2 => endpoint_name.clone(),
+            Transport::Uds | Transport::UdsBlocking => sock_path.display().to_string(),
+        },
+        setup: pong.clone(),
+    };
+    // The ping's end exists before the child starts; the child is started
+    // before this thread's RT set-up, so it inherits neither core nor class.
+    match transport {
+        Transport::Iceoryx2 => {
+            let mut end = IoxPing::create(&endpoint_name)?;
+            let child = ChildGuard::spawn(pong_command(&pong_args)?, "pong")?;
+            end.wait_connected(connect_timeout)?;
+            measure_ping(&mut end, child, transport, ping, pong, seconds, dir)
+        }
+        Transport::Uds | Transport::UdsBlocking => {
+            let listener = UdsEnd::listen(&sock_path)?;
+            let child = ChildGuard::spawn(pong_command(&pong_args)?, "pong")?;
+            let accepted = UdsEnd::accept(&listener, &sock_path, connect_timeout);
+            let mut end = match accepted {
+                Ok(end) => end,
+                Err(e) => {
+                    let _ = std::fs::remove_file(&sock_path);
+                    return Err(e);
+                }
+            };
+            measure_ping(&mut end, child, transport, ping, pong, seconds, dir)
+        }
+    }
+}
+
+fn measure_ping(
+    end: &mut dyn PingEnd,
+    mut child: ChildGuard,
+    transport: Transport,
+    ping: &LoopSetup,
+    pong: &LoopSetup,
+    seconds: f64,
+    dir: &Path,
+) -> Result<StageSummary, String> {
+    let stage = transport.stage();
+    let mut set = TimingSet::from_names(&["lateness", "round_trip", "reaction"])
+        .map_err(|e| e.to_string())?;
+    ping.apply("ping");
+    let wall = SystemTime::now();
+    let pong_pid = child.pid();
+    let cpu0 = (own_cpu(), cpu_ticks(pong_pid));
+    let (pacer, counters, t0, t1) = ping_loop(end, ping.wait, seconds, &mut set);
+    let cpu1 = (own_cpu(), cpu_ticks(pong_pid));
+    let code = child.stop(Duration::from_secs(2));
+    if code != Some(0) {
+        return Err(format!("the pong exited with {code:?}"));
+    }
+    let secs = (t1 - t0) as f64 / 1e9;
+    let setup = format!(
+        "{transport:?} ping-pong, SensorSample out / ActuatorCommand back; ping {}; pong {}",
+        ping.describe(),
+        pong.describe()
+    );
+    let hlog = dir.join(format!("{stage}.hlog"));
+    write_hlog(&hlog, &set, t0, t1, wall, &setup)?;
+    let mut cpu = Vec::new();
+    for (who, pid, before, after) in [
+        ("ping", std::process::id(), &cpu0.0, &cpu1.0),
+        ("pong", pong_pid, &cpu0.1, &cpu1.1),
+    ] {
+        if let (Some((_, a)), Some((_, b))) = (before, after) {
+            cpu.push(CpuUse {
+                process: who.to_string(),
+                pid,
+                percent_of_core: percent(*a, *b, secs),
+            });
+        }
+    }
+    let mut c = BTreeMap::new();
+    c.insert("ticks".into(), pacer.ticks());
+    c.insert("missed_deadlines".into(), pacer.missed_total());
+    c.insert("unanswered".into(), counters.unanswered);
+    c.insert("late_commands".into(), counters.late_commands);
+    c.insert("send_failures".into(), counters.send_failures);
+    let summary = StageSummary {
+        stage: stage.into(),
+        setup,
+        seconds: secs,
+        histograms: dists(&set),
+        counters: c,
+        cpu,
+        hlogs: vec![hlog],
+    };
+    summary.write(dir)?;
+    Ok(summary)
+}
+
+/// The pong: rt-loop's reaction without the controller. Busy-polls (with
+/// sleep-spin: sleeps until `margin` before the next sample is due, as
+/// rt-loop does; with `uds-blocking` waits in `poll(2)`), answers the newest sample received with a command carrying
+/// its `seq` and `sample_time_ns`. Ends on SIGINT/SIGTERM, when the socket
+/// closes, or 2 s after the last sample (10 s before the first).
+pub fn run_pong(transport: Transport, endpoint: &str, setup: &LoopSetup) -> Result<u64, String> {
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(sig, Arc::clone(&stop)).map_err(|e| format!("signal: {e}"))?;
+    }
+    let timeout = Duration::from_secs(10);
+    match transport {
+        Transport::Iceoryx2 => {
+            let mut end = IoxPong::connect(endpoint)?;
+            setup.apply("pong");
+            Ok(pong_loop(&mut end, setup.wait, &stop))
+        }
+        Transport::Uds | Transport::UdsBlocking => {
+            let mut end = UdsEnd::connect(Path::new(endpoint), timeout)?;
+            if transport == Transport::UdsBlocking {
+                end = end.wait_in_poll();
+            }
+            setup.apply("pong");
+            Ok(pong_loop(&mut end, setup.wait, &stop))
+        }
+    }
+}
+
+fn pong_loop(end: &mut dyn PongEnd, wait: WaitStrategy, stop: &AtomicBool) -> u64 {
+    let started = monotonic_ns();
+    let mut last_ns = 0u64;
+    let mut answered = 0u64;
+    while !stop.load(Ordering::Relaxed) && !end.peer_gone() {
+        end.wait_readable(100);
+        let mut newest = None;
+        while let Some(s) = end.recv() {
+            newest = Some(s);
+        }
+        let now = monotonic_ns();
+        let Some(sample) = newest else {
+            let idle = if last_ns == 0 {
+                now - started > 10 * NS_PER_SEC
+            } else {
+                now - last_ns > 2 * NS_PER_SEC
+            };
+            if idle {
+                break;
+            }
+            core::hint::spin_loop();
+            continue;
+        };
+        let command = ActuatorCommand {
+            answers_seq: sample.seq,
+            sample_time_ns: sample.sample_time_ns,
+            published_ns: monotonic_ns(),
+            ..Default::default()
+        };
+        end.send(&command);
+        answered += 1;
+        last_ns = now;
+        if let WaitStrategy::SleepSpin { spin_margin_ns } = wait {
+            let wake = (sample.sample_time_ns + PERIOD_NS).saturating_sub(spin_margin_ns);
+            if monotonic_ns() < wake {
+                sleep_until_ns(wake);
+            }
+        }
+    }
+    answered
+}

@@ -1,0 +1,257 @@
+//! Smoke test of every `latency-bench` mode with tiny durations: each stage
+//! runs, writes its summary and its HdrHistogram log, the report reads them
+//! back, and bad input is refused. No timing is asserted (machine timing is
+//! measured by `bench/latency.sh`, never in a test).
+
+use latency_bench::summary::StageSummary;
+use realtime::timing::read_hlog_by_tag;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+const EXE: &str = env!("CARGO_BIN_EXE_latency-bench");
+
+/// A scratch directory removed on drop.
+struct Scratch(PathBuf);
+impl Scratch {
+    fn new(tag: &str) -> Self {
+        let p = std::env::temp_dir().join(format!("lbtest-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&p);
+        std::fs::create_dir_all(&p).unwrap();
+        Self(p)
+    }
+}
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// A child killed on drop (also when an assertion fails).
+struct Guard(Option<Child>);
+impl Drop for Guard {
+    fn drop(&mut self) {
+        if let Some(c) = &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// Runs `latency-bench ARGS`, killing it after `timeout`.
+fn run(args: &[&str], timeout: Duration) -> Output {
+    let child = Command::new(EXE)
+        .args(args)
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut guard = Guard(Some(child));
+    let t0 = Instant::now();
+    loop {
+        let c = guard.0.as_mut().unwrap();
+        if c.try_wait().unwrap().is_some() {
+            return guard.0.take().unwrap().wait_with_output().unwrap();
+        }
+        assert!(t0.elapsed() < timeout, "latency-bench {args:?} hung");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+fn ok(args: &[&str]) -> Output {
+    let out = run(args, Duration::from_secs(60));
+    assert_eq!(
+        out.status.code(),
+        Some(0),
+        "latency-bench {args:?}: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+fn hlog_has(path: &Path, tag: &str) -> u64 {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let tags = read_hlog_by_tag(&bytes).unwrap();
+    tags.get(tag)
+        .unwrap_or_else(|| panic!("{}: no tag {tag}", path.display()))
+        .0
+        .len()
+}
+
+fn samples(dir: &Path, stage: &str, hist: &str) -> u64 {
+    let s = StageSummary::read(dir, stage).unwrap();
+    s.histograms
+        .get(hist)
+        .unwrap_or_else(|| panic!("{stage}: no {hist}: {s:?}"))
+        .samples
+}
+
+#[test]
+fn bad_input_is_refused_with_status_2_or_1() {
+    for args in [
+        &["pacing", "--duration", "0", "--out", "/tmp"][..],
+        &["pacing", "--duration", "abc", "--out", "/tmp"][..],
+        &[
+            "ping-pong",
+            "--transport",
+            "carrier-pigeon",
+            "--out",
+            "/tmp",
+        ][..],
+        &[
+            "pacing",
+            "--out",
+            "/tmp",
+            "--priority",
+            "0",
+            "--sched",
+            "fifo",
+        ][..],
+    ] {
+        let out = run(args, Duration::from_secs(10));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(
+            err.contains("--duration") || err.contains("--transport") || err.contains("--priority"),
+            "{args:?}: {err}"
+        );
+    }
+    // A report of a directory without stage results names the missing file.
+    let empty = Scratch::new("empty");
+    let out = run(
+        &["report", "--dir", empty.0.to_str().unwrap()],
+        Duration::from_secs(10),
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("process_set.json"), "{err}");
+}
+
+#[test]
+fn every_stage_and_the_report_run_with_tiny_durations() {
+    let scratch = Scratch::new("stages");
+    let dir = scratch.0.to_str().unwrap();
+    let bin = Path::new(EXE).parent().unwrap();
+    for b in ["rt-loop", "plant-sim"] {
+        assert!(
+            bin.join(b).exists(),
+            "{b} is missing in {}: build the binaries first (./test.sh does)",
+            bin.display()
+        );
+    }
+
+    ok(&["pacing", "--duration", "0.2", "--out", dir]);
+    assert!(samples(&scratch.0, "bare_pacing", "lateness") > 100);
+    assert!(hlog_has(&scratch.0.join("bare_pacing.hlog"), "lateness") > 100);
+
+    for (transport, stage) in [
+        ("iceoryx2", "iceoryx2_raw"),
+        ("uds", "uds"),
+        ("uds-blocking", "uds_blocking"),
+    ] {
+        ok(&[
+            "ping-pong",
+            "--transport",
+            transport,
+            "--duration",
+            "0.3",
+            "--out",
+            dir,
+        ]);
+        // The pong answered: round trips were measured over the transport.
+        assert!(samples(&scratch.0, stage, "round_trip") > 0, "{stage}");
+        assert!(samples(&scratch.0, stage, "lateness") > 100, "{stage}");
+        let hlog = scratch.0.join(format!("{stage}.hlog"));
+        assert!(hlog_has(&hlog, "round_trip") > 0);
+        assert!(hlog_has(&hlog, "reaction") > 0);
+        let s = StageSummary::read(&scratch.0, stage).unwrap();
+        assert_eq!(s.cpu.len(), 2, "ping and pong CPU: {s:?}");
+    }
+
+    ok(&[
+        "process-set",
+        "--bin",
+        bin.to_str().unwrap(),
+        "--config",
+        concat!(env!("CARGO_MANIFEST_DIR"), "/../config/paper.toml"),
+        "--duration",
+        "1",
+        "--out",
+        dir,
+    ]);
+    let set = StageSummary::read(&scratch.0, "process_set").unwrap();
+    assert!(set.histograms["reaction"].samples > 0, "{set:?}");
+    assert!(set.histograms["rt_loop.period"].samples > 0, "{set:?}");
+    assert!(set.counters.contains_key("plant_sim_commands_missing"));
+    assert!(set.counters.contains_key("rt_loop_late_commands"));
+    assert_eq!(set.cpu.len(), 2, "{set:?}");
+
+    let cyclic = run(
+        &["cyclictest", "--duration", "1", "--out", dir],
+        Duration::from_secs(30),
+    );
+    let have_cyclictest = Command::new("cyclictest")
+        .arg("--help")
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .status()
+        .is_ok();
+    if !have_cyclictest {
+        // Without rt-tests the stage says what to install, and the report
+        // cannot be built (bench/latency.sh installs it).
+        let err = String::from_utf8_lossy(&cyclic.stderr);
+        assert_eq!(cyclic.status.code(), Some(1), "{err}");
+        assert!(err.contains("rt-tests"), "{err}");
+        return;
+    }
+    assert_eq!(
+        cyclic.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&cyclic.stderr)
+    );
+    assert!(samples(&scratch.0, "cyclictest", "latency") > 100);
+
+    let json = scratch.0.join("report.json");
+    let out = ok(&["report", "--dir", dir, "--json", json.to_str().unwrap()]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("== ratios"), "{text}");
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    for key in [
+        "rt_loop_period",
+        "rt_loop_round_trip",
+        "bare_pacing",
+        "cyclictest",
+        "iceoryx2_raw_round_trip",
+        "uds_round_trip",
+    ] {
+        let e = &report[key];
+        for field in ["p50_ns", "p99_ns", "p999_ns", "p9999_ns", "max_ns"] {
+            assert!(e[field].is_u64(), "{key}.{field}: {report}");
+        }
+        assert!(e["samples"].as_u64().unwrap() > 0, "{key}: {report}");
+    }
+    for ratio in [
+        "period_p99_over_bare_pacing",
+        "period_p999_over_bare_pacing",
+        "period_p99_over_cyclictest",
+        "round_trip_p50_over_iceoryx2_raw",
+        "uds_p50_over_ours",
+    ] {
+        assert!(
+            report["ratios"][ratio]["value"].is_number(),
+            "{ratio}: {report}"
+        );
+    }
+    assert!(report["deadline_misses"].is_object());
+    for ext in ["svg", "png"] {
+        let p = scratch.0.join(format!("latency-percentiles.{ext}"));
+        assert!(
+            std::fs::metadata(&p).unwrap().len() > 1000,
+            "{}",
+            p.display()
+        );
+    }
+}
