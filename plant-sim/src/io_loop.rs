@@ -373,7 +373,8 @@ impl<B: IoBackend> IoLoop<B> {
                     // the comparable of a bare pacing loop's lateness.
                     self.timing.record(
                         Quantity::Reaction,
-                        cmd.published_ns.saturating_sub(self.last_sample_deadline_ns),
+                        cmd.published_ns
+                            .saturating_sub(self.last_sample_deadline_ns),
                     );
                 }
                 self.status.record(StatusQuantity::RoundTrip, round_trip);

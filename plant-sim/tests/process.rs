@@ -356,7 +356,14 @@ fn sigterm_shuts_down_cleanly_and_writes_the_out_files() {
     assert!(reaction.len() > 100, "reaction: {} values", reaction.len());
     assert!(reaction.min() > 0);
     let table = std::fs::read_to_string(out.join("plant-sim-timing.txt")).unwrap();
-    for row in ["lateness", "period", "round_trip", "latency", "reaction", "p99.99"] {
+    for row in [
+        "lateness",
+        "period",
+        "round_trip",
+        "latency",
+        "reaction",
+        "p99.99",
+    ] {
         assert!(table.contains(row), "{table}");
     }
     let last = *ctl.statuses().last().expect("final heartbeat");
