@@ -80,7 +80,10 @@ pub fn run(
     // Start-up (mlockall, prefault, first samples) is not part of the CPU figure.
     std::thread::sleep(Duration::from_millis(500));
     if !ps.running() || !rt.running() {
-        let _ = (ps.stop(Duration::from_secs(2)), rt.stop(Duration::from_secs(2)));
+        let _ = (
+            ps.stop(Duration::from_secs(2)),
+            rt.stop(Duration::from_secs(2)),
+        );
         return Err(format!(
             "the process set did not start:\n{}\n{}",
             std::fs::read_to_string(out.join("plant-sim.log"))

@@ -326,10 +326,11 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>, String> {
         "process_set/plant-sim-period.hlog",
         "lateness",
     )];
-    let optional = dir
-        .join(UDS_BLOCKING.3)
-        .exists()
-        .then_some((UDS_BLOCKING.0, UDS_BLOCKING.3, UDS_BLOCKING.4));
+    let optional = dir.join(UDS_BLOCKING.3).exists().then_some((
+        UDS_BLOCKING.0,
+        UDS_BLOCKING.3,
+        UDS_BLOCKING.4,
+    ));
     let all = ENTRIES
         .iter()
         .map(|(k, _, _, f, t)| (*k, *f, *t))

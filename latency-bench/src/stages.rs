@@ -169,7 +169,6 @@ impl ChildGuard {
             .is_some_and(|c| matches!(c.try_wait(), Ok(None)))
     }
 }
-}
 
 impl Drop for ChildGuard {
     fn drop(&mut self) {
