@@ -235,6 +235,9 @@ struct Reports {
     episodes_reported: u64,
 }
 
+/// Samples whose grid deadlines are kept for the `reaction` histogram (3.2 ms at 20 kHz).
+const REACTION_RING: usize = 64;
+
 /// The I/O process's loop around an [`IoBackend`].
 #[derive(Debug)]
 pub struct IoLoop<B: IoBackend> {
@@ -246,8 +249,10 @@ pub struct IoLoop<B: IoBackend> {
     last_sample: SensorSample,
     /// Grid deadline of the tick now being served (set by [`Self::note_tick`]; 0 in lockstep).
     tick_deadline_ns: u64,
-    /// Grid deadline of the tick that published `last_sample` (0: none, lockstep).
-    last_sample_deadline_ns: u64,
+    /// `(seq, grid deadline)` of the last [`REACTION_RING`] samples, at `seq % REACTION_RING`.
+    recent_deadlines: [(u64, u64); REACTION_RING],
+    /// The oldest published sample no command has reacted to yet: `(seq, grid deadline)`.
+    awaiting_reaction: Option<(u64, u64)>,
     answer: Answer,
     /// The previous tick had its answer (the controller is keeping up).
     last_answered: bool,
@@ -284,7 +289,8 @@ impl<B: IoBackend> IoLoop<B> {
             seq: 0,
             last_sample: SensorSample::default(),
             tick_deadline_ns: 0,
-            last_sample_deadline_ns: 0,
+            recent_deadlines: [(0, 0); REACTION_RING],
+            awaiting_reaction: None,
             answer: Answer::Waiting,
             last_answered: false,
             first_answer_wins: false,
@@ -349,6 +355,7 @@ impl<B: IoBackend> IoLoop<B> {
                 self.refuse(Refusal::Unpublished, cmd);
             } else if cmd.answers_seq < self.seq {
                 self.counters.commands_late += 1;
+                self.note_reaction(&cmd);
             } else if self.first_answer_wins && self.answer != Answer::Waiting {
                 // Lockstep: the first answer (valid or refused) decides; what
                 // arrives later could depend on timing and is ignored.
@@ -364,25 +371,50 @@ impl<B: IoBackend> IoLoop<B> {
                 self.answer = Answer::Held(cmd);
             } else {
                 // The first valid answer to this sample: the round trip is measured here.
+                self.note_reaction(&cmd);
                 let round_trip = now.saturating_sub(self.last_sample.sample_time_ns);
                 let latency = now.saturating_sub(cmd.published_ns);
                 self.timing.record(Quantity::RoundTrip, round_trip);
                 self.timing.record(Quantity::Latency, latency);
-                if self.last_sample_deadline_ns != 0 {
-                    // The controller's reaction against the sample clock's grid:
-                    // the comparable of a bare pacing loop's lateness.
-                    self.timing.record(
-                        Quantity::Reaction,
-                        cmd.published_ns
-                            .saturating_sub(self.last_sample_deadline_ns),
-                    );
-                }
                 self.status.record(StatusQuantity::RoundTrip, round_trip);
                 self.status.record(StatusQuantity::Latency, latency);
                 self.answer = Answer::Held(cmd);
             }
         }
         self.answer
+    }
+
+    /// Records the controller's reaction against the sample clock's grid
+    /// (`reaction`, `--pace realtime` only): a command answering sample `j`
+    /// is a reaction to every sample up to `j` not reacted to yet; its
+    /// lateness is taken against the grid deadline of the oldest of them,
+    /// the one that waited longest. The others are superseded, as a pacer
+    /// skips the deadlines a late wake-up has passed, so a controller stall
+    /// shows up once with its full length (as a stalled pacer's tick does),
+    /// whether the controller answers the sample it missed or a newer one.
+    #[inline]
+    fn note_reaction(&mut self, cmd: &ActuatorCommand) {
+        let Some((oldest_seq, deadline)) = self.awaiting_reaction else {
+            return;
+        };
+        if cmd.answers_seq < oldest_seq {
+            return;
+        }
+        self.timing.record(
+            Quantity::Reaction,
+            cmd.published_ns.saturating_sub(deadline),
+        );
+        let next = cmd.answers_seq + 1;
+        self.awaiting_reaction = if next > self.seq {
+            None
+        } else {
+            // The ring holds the last REACTION_RING samples; an older one
+            // (a reaction more than that many samples behind) is taken at
+            // the oldest deadline still known, a lower bound.
+            let lowest = self.seq.saturating_sub(REACTION_RING as u64 - 1).max(next);
+            let (s, d) = self.recent_deadlines[(lowest % REACTION_RING as u64) as usize];
+            (s == lowest).then_some((s, d))
+        };
     }
 
     #[inline]
@@ -487,7 +519,11 @@ impl<B: IoBackend> IoLoop<B> {
         }
         self.seq = seq;
         self.last_sample = sample;
-        self.last_sample_deadline_ns = core::mem::take(&mut self.tick_deadline_ns);
+        let deadline = core::mem::take(&mut self.tick_deadline_ns);
+        if deadline != 0 {
+            self.recent_deadlines[(seq % REACTION_RING as u64) as usize] = (seq, deadline);
+            self.awaiting_reaction.get_or_insert((seq, deadline));
+        }
         if let Some(r) = &mut self.record {
             r.push([
                 seq as f64,

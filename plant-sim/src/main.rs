@@ -62,7 +62,8 @@ OUTPUT
                  deadline, period = interval between sample times),
                  DIR/plant-sim-round_trip.hlog (tags round_trip = command received
                  minus sample time, reaction = command published minus the grid
-                 deadline of the sample's tick), DIR/plant-sim-latency.hlog
+                 deadline of the oldest sample it is the first reaction to),
+                 DIR/plant-sim-latency.hlog
                  (HdrHistogram interval logs, 1 s intervals, values in ns) and
                  DIR/plant-sim-timing.txt (p50, p90, p99, p99.9, p99.99, max).
   --record FILE  NPY v1.0 file, float64 ('<f8'), C order, shape (N, 5); columns:
@@ -468,7 +469,7 @@ fn write_outputs(cli: &Cli, io: &IoLoop<SimBackend>, outputs: Outputs) -> Result
             "# plant-sim timing, instance {}, {} samples; values in µs\n\
              # lateness = tick wake-up - deadline; period = interval between sample times;\n\
              # round_trip = command received - sample time; latency = command received - published;\n\
-             # reaction = command published - grid deadline of the sample's tick\n\
+             # reaction = command published - grid deadline of the oldest sample it first reacts to\n\
              # commands received {} applied {} missing {} late {} refused {}; deadline misses {}\n{table}",
             cli.instance,
             io.seq(),

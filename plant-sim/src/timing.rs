@@ -8,11 +8,13 @@
 //! * `round_trip`: command received minus the `sample_time_ns` of the sample it
 //!   answers (the whole loop as seen by the I/O side);
 //! * `latency`: command received minus its `published_ns` (the bus hop);
-//! * `reaction`: the answering command's `published_ns` minus the grid
-//!   deadline of the tick that published the sample (`--pace realtime` only):
-//!   the controller's reaction against the sample clock's schedule, i.e. this
-//!   tick's lateness plus the sample's transport plus the controller's compute.
-//!   It is the loop's comparable of a bare pacing loop's lateness
+//! * `reaction`: the controller's reaction against the sample clock's grid
+//!   (`--pace realtime` only): a command's `published_ns` minus the grid
+//!   deadline of the oldest sample it is the first reaction to. It holds the
+//!   tick's lateness, the transport and the controller's compute; a
+//!   controller stall appears once with its full length (the samples it
+//!   supersedes are skipped, as a pacer skips passed deadlines). It is the
+//!   loop's comparable of a bare pacing loop's lateness
 //!   (`bench/latency.sh`, BENCHMARKS.md).
 //!
 //! With `--out DIR` three HdrHistogram interval logs (1 s intervals) are
@@ -46,7 +48,7 @@ pub enum Quantity {
     RoundTrip = 2,
     /// Command published → received.
     Latency = 3,
-    /// Command published − grid deadline of the answered sample's tick.
+    /// Command published − grid deadline of the oldest sample it reacts to.
     Reaction = 4,
 }
 

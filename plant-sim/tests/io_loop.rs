@@ -346,3 +346,64 @@ fn lockstep_applies_the_first_answer() {
     assert_eq!(c.commands_applied, 499);
     assert!(c.commands_duplicate + c.commands_late >= 499, "{c:?}");
 }
+
+#[test]
+fn reaction_is_taken_against_the_grid_deadline_of_the_oldest_sample_not_reacted_to() {
+    let mut h = Harness::new("reaction", config(false));
+    let deadline = |k: u64| 10_000_000 + k * 50_000;
+    let answer_at = |h: &Harness, seq: u64, published_ns: u64| {
+        h.command
+            .publish(ActuatorCommand {
+                answers_seq: seq,
+                published_ns,
+                ..Default::default()
+            })
+            .unwrap();
+    };
+    let tick = |h: &mut Harness, k: u64| {
+        h.io.note_tick(&realtime::pacing::Tick {
+            deadline_ns: deadline(k),
+            woke_ns: deadline(k) + 100,
+            lateness_ns: 100,
+            missed_periods: 0,
+        });
+        h.tick();
+    };
+    // On time: 3 µs after its deadline.
+    tick(&mut h, 1);
+    answer_at(&h, 1, deadline(1) + 3_000);
+    h.io.poll_commands();
+    // A stall: samples 2, 3, 4 unanswered, then the answer to 4 reacts to all
+    // of them; its lateness counts from sample 2's deadline, once.
+    for k in 2..=4 {
+        tick(&mut h, k);
+    }
+    answer_at(&h, 4, deadline(4) + 1_000);
+    h.io.poll_commands();
+    // A late answer (to 5 when 6 is out) reacts to 5; then 6 is answered.
+    tick(&mut h, 5);
+    tick(&mut h, 6);
+    answer_at(&h, 5, deadline(5) + 60_000);
+    answer_at(&h, 6, deadline(6) + 20_000);
+    h.io.poll_commands();
+    // A repeated answer is no reaction.
+    answer_at(&h, 6, deadline(6) + 40_000);
+    h.io.poll_commands();
+
+    let r =
+        h.io.timing()
+            .whole()
+            .by_name("reaction")
+            .unwrap()
+            .histogram();
+    assert_eq!(r.len(), 4);
+    let close = |v: u64, want: u64| v.abs_diff(want) <= want / 500 + 1;
+    assert!(close(r.min(), 3_000), "{}", r.min());
+    assert!(
+        close(r.max(), deadline(4) + 1_000 - deadline(2)),
+        "{}",
+        r.max()
+    );
+    assert_eq!(r.count_between(59_000, 61_000), 1);
+    assert_eq!(r.count_between(19_900, 20_100), 1);
+}
