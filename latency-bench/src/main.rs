@@ -266,6 +266,10 @@ fn main() -> ExitCode {
         }
     };
     bus::iceoryx2::prelude::set_log_level(bus::iceoryx2::prelude::LogLevel::Error);
+    if let Err(e) = latency_bench::stages::install_stop_handler() {
+        eprintln!("latency-bench: {e}");
+        return ExitCode::from(1);
+    }
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

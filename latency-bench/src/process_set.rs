@@ -6,7 +6,7 @@
 //! `DIR/process_set.json`.
 
 use crate::procstat::{cpu_ticks, percent};
-use crate::stages::{ChildGuard, LoopSetup, push_setup_args};
+use crate::stages::{ChildGuard, LoopSetup, check_stop, push_setup_args, stop_flag};
 use crate::summary::{CpuUse, Dist, StageSummary};
 use realtime::monotonic_ns;
 use realtime::timing::read_hlog_by_tag;
@@ -97,11 +97,15 @@ pub fn run(
     let pids = [("plant-sim", ps.pid()), ("rt-loop", rt.pid())];
     let before: Vec<_> = pids.iter().map(|(_, p)| cpu_ticks(*p)).collect();
     let t0 = monotonic_ns();
-    std::thread::sleep(Duration::from_secs_f64(seconds));
+    let end = t0 + (seconds * 1e9) as u64;
+    while monotonic_ns() < end && !stop_flag().load(std::sync::atomic::Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(20));
+    }
     let after: Vec<_> = pids.iter().map(|(_, p)| cpu_ticks(*p)).collect();
     let wall = (monotonic_ns() - t0) as f64 / 1e9;
     let ps_code = ps.stop(Duration::from_secs(5));
     let rt_code = rt.stop(Duration::from_secs(5));
+    check_stop()?;
     let rt_log = std::fs::read_to_string(out.join("rt-loop.log")).unwrap_or_default();
     let ps_log = std::fs::read_to_string(out.join("plant-sim.log")).unwrap_or_default();
     if ps_code != Some(0) || rt_code != Some(0) {

@@ -20,6 +20,31 @@ use std::time::{Duration, SystemTime};
 /// The sample period of the loop under test (20 kHz).
 pub const PERIOD_NS: u64 = 50_000;
 
+/// Set by SIGINT/SIGTERM (after [`install_stop_handler`]): every stage ends
+/// early, stops its children and reports the interruption.
+pub fn stop_flag() -> &'static Arc<AtomicBool> {
+    static STOP: std::sync::OnceLock<Arc<AtomicBool>> = std::sync::OnceLock::new();
+    STOP.get_or_init(|| Arc::new(AtomicBool::new(false)))
+}
+
+/// Routes SIGINT and SIGTERM to [`stop_flag`].
+pub fn install_stop_handler() -> Result<(), String> {
+    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
+        signal_hook::flag::register(sig, Arc::clone(stop_flag()))
+            .map_err(|e| format!("signal handler: {e}"))?;
+    }
+    Ok(())
+}
+
+/// `Err` when a signal asked to stop.
+pub fn check_stop() -> Result<(), String> {
+    if stop_flag().load(Ordering::Relaxed) {
+        Err("interrupted by a signal".into())
+    } else {
+        Ok(())
+    }
+}
+
 /// Where and how a loop runs.
 #[derive(Debug, Clone)]
 pub struct LoopSetup {
@@ -76,10 +101,11 @@ pub fn run_pacing(setup: &LoopSetup, seconds: f64, dir: &Path) -> Result<StageSu
     loop {
         let tick = pacer.wait_next();
         set.record(lateness, tick.lateness_ns);
-        if tick.woke_ns >= end {
+        if tick.woke_ns >= end || stop_flag().load(Ordering::Relaxed) {
             break;
         }
     }
+    check_stop()?;
     let t1 = monotonic_ns();
     let cpu1 = own_cpu();
     let secs = (t1 - t0) as f64 / 1e9;
@@ -277,7 +303,7 @@ fn ping_loop(
         if !end.send(&sample) {
             counters.send_failures += 1;
         }
-        if tick.woke_ns >= stop_at {
+        if tick.woke_ns >= stop_at || stop_flag().load(Ordering::Relaxed) {
             break;
         }
     }
@@ -393,6 +419,7 @@ fn measure_ping(
     let (pacer, counters, t0, t1) = ping_loop(end, ping.wait, seconds, &mut set);
     let cpu1 = (own_cpu(), cpu_ticks(pong_pid));
     let code = child.stop(Duration::from_secs(2));
+    check_stop()?;
     if code != Some(0) {
         return Err(format!("the pong exited with {code:?}"));
     }
@@ -442,16 +469,13 @@ fn measure_ping(
 /// its `seq` and `sample_time_ns`. Ends on SIGINT/SIGTERM, when the socket
 /// closes, or 2 s after the last sample (10 s before the first).
 pub fn run_pong(transport: Transport, endpoint: &str, setup: &LoopSetup) -> Result<u64, String> {
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGTERM, signal_hook::consts::SIGINT] {
-        signal_hook::flag::register(sig, Arc::clone(&stop)).map_err(|e| format!("signal: {e}"))?;
-    }
+    let stop = stop_flag();
     let timeout = Duration::from_secs(10);
     match transport {
         Transport::Iceoryx2 => {
             let mut end = IoxPong::connect(endpoint)?;
             setup.apply("pong");
-            Ok(pong_loop(&mut end, setup.wait, &stop))
+            Ok(pong_loop(&mut end, setup.wait, stop))
         }
         Transport::Uds | Transport::UdsBlocking => {
             let mut end = UdsEnd::connect(Path::new(endpoint), timeout)?;
@@ -459,7 +483,7 @@ pub fn run_pong(transport: Transport, endpoint: &str, setup: &LoopSetup) -> Resu
                 end = end.wait_in_poll();
             }
             setup.apply("pong");
-            Ok(pong_loop(&mut end, setup.wait, &stop))
+            Ok(pong_loop(&mut end, setup.wait, stop))
         }
     }
 }
