@@ -467,7 +467,7 @@ fn measure_ping(
 /// sleep-spin: sleeps until `margin` before the next sample is due, as
 /// rt-loop does; with `uds-blocking` waits in `poll(2)`), answers the newest sample received with a command carrying
 /// its `seq` and `sample_time_ns`. Ends on SIGINT/SIGTERM, when the socket
-/// closes, or 2 s after the last sample (10 s before the first).
+/// closes, or 10 s after the last sample (20 s before the first).
 pub fn run_pong(transport: Transport, endpoint: &str, setup: &LoopSetup) -> Result<u64, String> {
     let stop = stop_flag();
     let timeout = Duration::from_secs(10);
@@ -500,10 +500,12 @@ fn pong_loop(end: &mut dyn PongEnd, wait: WaitStrategy, stop: &AtomicBool) -> u6
         }
         let now = monotonic_ns();
         let Some(sample) = newest else {
+            // A ping that died leaves no orphan for long; a stalled one
+            // (seconds on an overloaded machine) is waited for.
             let idle = if last_ns == 0 {
-                now - started > 10 * NS_PER_SEC
+                now - started > 20 * NS_PER_SEC
             } else {
-                now - last_ns > 2 * NS_PER_SEC
+                now - last_ns > 10 * NS_PER_SEC
             };
             if idle {
                 break;
