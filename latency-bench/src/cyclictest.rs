@@ -166,6 +166,7 @@ pub fn run(core: usize, policy: Policy, seconds: f64, dir: &Path) -> Result<Stag
         counters,
         cpu,
         hlogs: vec![hlog],
+        warnings: Vec::new(),
     };
     summary.write(dir)?;
     Ok(summary)

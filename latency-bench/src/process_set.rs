@@ -164,6 +164,11 @@ pub fn run(
         counters,
         cpu,
         hlogs,
+        warnings: [
+            crate::summary::refusals("plant-sim", &ps_log),
+            crate::summary::refusals("rt-loop", &rt_log),
+        ]
+        .concat(),
     };
     summary.write(dir)?;
     Ok(summary)

@@ -91,6 +91,8 @@ pub struct Report {
     pub cpu_percent: BTreeMap<String, f64>,
     /// How each stage ran.
     pub setups: BTreeMap<String, String>,
+    /// Refused real-time set-up steps by stage (empty: every stage ran as asked).
+    pub warnings: BTreeMap<String, Vec<String>>,
 }
 
 fn ratio(num: u64, den: u64) -> f64 {
@@ -212,7 +214,11 @@ pub fn build(dir: &Path) -> Result<(Report, Vec<StageSummary>), String> {
     }
     let mut cpu_percent = BTreeMap::new();
     let mut setups = BTreeMap::new();
+    let mut warnings = BTreeMap::new();
     for (stage, s) in &stages {
+        if !s.warnings.is_empty() {
+            warnings.insert(stage.to_string(), s.warnings.clone());
+        }
         for c in &s.cpu {
             cpu_percent.insert(format!("{stage}.{}", c.process), c.percent_of_core);
         }
@@ -225,6 +231,7 @@ pub fn build(dir: &Path) -> Result<(Report, Vec<StageSummary>), String> {
             ratios,
             cpu_percent,
             setups,
+            warnings,
         },
         stages.into_values().collect(),
     ))
@@ -266,6 +273,17 @@ pub fn text(report: &Report, stages: &[StageSummary]) -> String {
     let _ = writeln!(s, "\n== CPU (% of one core)");
     for (k, v) in &report.cpu_percent {
         let _ = writeln!(s, "{k:<48} {v:.1}");
+    }
+    if !report.warnings.is_empty() {
+        let _ = writeln!(
+            s,
+            "\n== WARNING: refused real-time set-up (these stages did not run as asked)"
+        );
+        for (stage, ws) in &report.warnings {
+            for w in ws {
+                let _ = writeln!(s, "{stage}: {w}");
+            }
+        }
     }
     let _ = writeln!(s, "\n== ratios");
     for r in report.ratios.values() {

@@ -57,8 +57,9 @@ pub struct LoopSetup {
 }
 
 impl LoopSetup {
-    /// Pins, sets the class and locks memory for the calling thread; prints refusals.
-    pub fn apply(&self, who: &str) {
+    /// Pins, sets the class and locks memory for the calling thread; prints
+    /// and returns the refused steps.
+    pub fn apply(&self, who: &str) -> Vec<String> {
         let report = RtSetup {
             core: self.core,
             policy: self.policy,
@@ -66,9 +67,12 @@ impl LoopSetup {
             prefault_stack_kib: 256,
         }
         .apply();
+        let mut refused = Vec::new();
         for w in report.warnings() {
             eprintln!("latency-bench {who}: {w}");
+            refused.push(format!("{who}: {w}"));
         }
+        refused
     }
 
     /// `core N, SCHED_..., wait`.
@@ -92,7 +96,7 @@ fn own_cpu() -> Option<(String, u64)> {
 pub fn run_pacing(setup: &LoopSetup, seconds: f64, dir: &Path) -> Result<StageSummary, String> {
     let mut set = TimingSet::from_names(&["lateness"]).map_err(|e| e.to_string())?;
     let lateness = set.id("lateness").ok_or("lateness")?;
-    setup.apply("pacing");
+    let warnings = setup.apply("pacing");
     let wall = SystemTime::now();
     let cpu0 = own_cpu();
     let t0 = monotonic_ns();
@@ -137,6 +141,7 @@ pub fn run_pacing(setup: &LoopSetup, seconds: f64, dir: &Path) -> Result<StageSu
         counters,
         cpu,
         hlogs: vec![hlog],
+        warnings,
     };
     summary.write(dir)?;
     Ok(summary)
@@ -321,7 +326,7 @@ pub struct PongArgs {
     pub setup: LoopSetup,
 }
 
-fn pong_command(a: &PongArgs) -> Result<Command, String> {
+fn pong_command(a: &PongArgs, log: &Path) -> Result<Command, String> {
     let exe = std::env::current_exe().map_err(|e| format!("own executable: {e}"))?;
     let mut cmd = Command::new(exe);
     cmd.arg("pong")
@@ -330,7 +335,8 @@ fn pong_command(a: &PongArgs) -> Result<Command, String> {
         .arg("--endpoint")
         .arg(&a.endpoint);
     push_setup_args(&mut cmd, &a.setup);
-    cmd.stdin(Stdio::null());
+    let log = std::fs::File::create(log).map_err(|e| format!("{}: {e}", log.display()))?;
+    cmd.stdin(Stdio::null()).stderr(log);
     Ok(cmd)
 }
 
@@ -375,18 +381,19 @@ pub fn run_ping(
         },
         setup: pong.clone(),
     };
+    let pong_log = dir.join(format!("{}-pong.log", transport.stage()));
     // The ping's end exists before the child starts; the child is started
     // before this thread's RT set-up, so it inherits neither core nor class.
     match transport {
         Transport::Iceoryx2 => {
             let mut end = IoxPing::create(&endpoint_name)?;
-            let child = ChildGuard::spawn(pong_command(&pong_args)?, "pong")?;
+            let child = ChildGuard::spawn(pong_command(&pong_args, &pong_log)?, "pong")?;
             end.wait_connected(connect_timeout)?;
             measure_ping(&mut end, child, transport, ping, pong, seconds, dir)
         }
         Transport::Uds | Transport::UdsBlocking => {
             let listener = UdsEnd::listen(&sock_path)?;
-            let child = ChildGuard::spawn(pong_command(&pong_args)?, "pong")?;
+            let child = ChildGuard::spawn(pong_command(&pong_args, &pong_log)?, "pong")?;
             let accepted = UdsEnd::accept(&listener, &sock_path, connect_timeout);
             let mut end = match accepted {
                 Ok(end) => end,
@@ -412,7 +419,7 @@ fn measure_ping(
     let stage = transport.stage();
     let mut set = TimingSet::from_names(&["lateness", "round_trip", "reaction"])
         .map_err(|e| e.to_string())?;
-    ping.apply("ping");
+    let mut warnings = ping.apply("ping");
     let wall = SystemTime::now();
     let pong_pid = child.pid();
     let cpu0 = (own_cpu(), cpu_ticks(pong_pid));
@@ -420,8 +427,14 @@ fn measure_ping(
     let cpu1 = (own_cpu(), cpu_ticks(pong_pid));
     let code = child.stop(Duration::from_secs(2));
     check_stop()?;
+    let pong_log = dir.join(format!("{stage}-pong.log"));
+    let pong_text = std::fs::read_to_string(&pong_log).unwrap_or_default();
+    warnings.extend(crate::summary::refusals("pong", &pong_text));
     if code != Some(0) {
-        return Err(format!("the pong exited with {code:?}"));
+        return Err(format!(
+            "the pong exited with {code:?}: {}",
+            pong_text.trim()
+        ));
     }
     let secs = (t1 - t0) as f64 / 1e9;
     let setup = format!(
@@ -458,6 +471,7 @@ fn measure_ping(
         counters: c,
         cpu,
         hlogs: vec![hlog],
+        warnings,
     };
     summary.write(dir)?;
     Ok(summary)

@@ -73,6 +73,19 @@ pub struct StageSummary {
     pub cpu: Vec<CpuUse>,
     /// The HdrHistogram log(s) holding the histograms.
     pub hlogs: Vec<PathBuf>,
+    /// Real-time set-up steps that were refused (pinning, class, mlockall),
+    /// of this process and its children: a stage that ran unpinned or in the
+    /// wrong class measured something else, and the report says so.
+    #[serde(default)]
+    pub warnings: Vec<String>,
+}
+
+/// The lines of `text` that report a refused real-time set-up step.
+pub fn refusals(who: &str, text: &str) -> Vec<String> {
+    text.lines()
+        .filter(|l| l.contains("REFUSED"))
+        .map(|l| format!("{who}: {}", l.trim()))
+        .collect()
 }
 
 impl StageSummary {
@@ -133,4 +146,19 @@ pub fn dists(set: &TimingSet) -> BTreeMap<String, Dist> {
             )
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn refusals_are_the_refused_lines() {
+        let log = "rt-loop: instance x started\nrt-loop: warning: rt setup: affinity       REFUSED: core 1 is not in this process' allowed CPU set [0]\n";
+        let r = super::refusals("rt-loop", log);
+        assert_eq!(r.len(), 1);
+        assert!(
+            r[0].starts_with("rt-loop: ") && r[0].contains("core 1"),
+            "{r:?}"
+        );
+        assert!(super::refusals("x", "all fine\n").is_empty());
+    }
 }
