@@ -362,7 +362,8 @@ pub fn push_setup_args(cmd: &mut Command, s: &LoopSetup) {
 
 /// The ping-pong over `transport`: this process is the ping (paced like
 /// plant-sim with `ping`), a child process the pong (answers like rt-loop
-/// with `pong`). Writes `DIR/{iceoryx2_raw,uds}.{hlog,json}`.
+/// with `pong`). Writes `DIR/STAGE.{hlog,json}` and the pong's stderr
+/// `DIR/STAGE-pong.log` (STAGE: `iceoryx2_raw`, `uds`, `uds_blocking`).
 pub fn run_ping(
     transport: Transport,
     ping: &LoopSetup,
