@@ -213,18 +213,32 @@ fn record_and_live_against_a_real_set() {
                 &instance,
                 "--no-tui",
                 "--duration",
-                "6",
+                "15",
             ])
             .stdout(log_file(&dir, "live.out"))
             .stderr(log_file(&dir, "live.err")),
     );
-    std::thread::sleep(Duration::from_secs(3));
-    let r = analyzer::results::query(
-        &instance,
-        &AnalysisRequest::new(42, AnalysisKind::Rms).with_last_seconds(1.0),
-        Duration::from_secs(10),
-    )
-    .unwrap_or_else(|e| panic!("{e}: {}", read(&dir, "live.err")));
+    // Asked until it holds the last second (a loaded machine runs the
+    // simulated clock slower than real time; plant-sim skips deadlines).
+    let asked = std::time::Instant::now();
+    let mut requests = 0;
+    let r = loop {
+        requests += 1;
+        std::thread::sleep(Duration::from_millis(500));
+        let answer = analyzer::results::query(
+            &instance,
+            &AnalysisRequest::new(42, AnalysisKind::Rms).with_last_seconds(1.0),
+            Duration::from_secs(10),
+        );
+        let timed_out = asked.elapsed() > Duration::from_secs(12);
+        match answer {
+            // Not serving yet: the analyzer is still starting.
+            Err(e) if timed_out => panic!("{e}: {}", read(&dir, "live.err")),
+            Err(_) => requests -= 1,
+            Ok(r) if r.is_ok() || timed_out => break r,
+            Ok(_) => {}
+        }
+    };
     assert!(r.is_ok(), "{r:?}");
     assert_eq!((r.request_id, r.samples, r.lost_samples), (42, 20_000, 0));
     assert!(r.rms.is_finite() && r.rms > 0.0, "{r:?}");
@@ -237,7 +251,7 @@ fn record_and_live_against_a_real_set() {
     );
     let summary = live_out.lines().last().unwrap_or_default();
     assert!(
-        summary.contains("lost 0,") && summary.contains("served 1 requests"),
+        summary.contains("lost 0,") && summary.contains(&format!("served {requests} requests")),
         "{live_out}"
     );
     assert!(
