@@ -151,6 +151,16 @@ impl PlantSimulator {
     #[inline]
     pub fn step(&mut self, command_a: f64) -> SensorReading {
         let disturbance = self.disturbance.next();
+        self.step_with(command_a, disturbance)
+    }
+
+    /// One sample with a disturbance given from outside instead of drawn
+    /// from the model (steps 2-5 of the module doc; the model is not
+    /// advanced). A replay of recorded vibration passes the recorded
+    /// disturbance at the sensor as `d_um` with `noise_um = 0`, so the reading
+    /// is `quantise(clamp(P u + d_recorded))`. No allocation.
+    #[inline]
+    pub fn step_with(&mut self, command_a: f64, disturbance: DisturbanceSample) -> SensorReading {
         let u = command_a;
         let mut plant_um = self.d * u;
         for (ci, xi) in self.c.iter().zip(&self.x) {

@@ -571,3 +571,35 @@ fn no_allocation_per_step() {
     let v = std::hint::black_box(vec![1u8; 3]);
     assert!(allocations() > before, "{v:?}");
 }
+
+/// `step_with` given the model's own draws is `step`; given an external
+/// disturbance it adds exactly that at the plant output (the replay driver's
+/// use: `quantise(clamp(P u + d_recorded))`) and does not advance the model.
+#[test]
+fn step_with_an_external_disturbance_matches_step() {
+    let settings = Settings::from_toml_str(include_str!("../../config/paper.toml")).unwrap();
+    let mut a = PlantSimulator::new(&settings).unwrap();
+    let mut b = a.clone();
+    let mut model = b.disturbance().clone();
+    for k in 0..2000u64 {
+        let u = 1e-3 * ((k % 7) as f64 - 3.0);
+        let ra = a.step(u);
+        let rb = b.step_with(u, model.next());
+        assert_eq!(ra, rb, "sample {k}");
+    }
+    // The model inside `b` was never drawn from: it still starts at sample 0.
+    let mut fresh = PlantSimulator::new(&settings).unwrap();
+    assert_eq!(
+        b.disturbance().clone().next(),
+        fresh.disturbance_mut().next()
+    );
+    let mut c = PlantSimulator::new(&settings).unwrap();
+    let d = DisturbanceSample {
+        d_um: 0.4,
+        ..DisturbanceSample::default()
+    };
+    let r = c.step_with(0.0, d);
+    assert_eq!(r.z_um, 0.4);
+    let res = settings.sensor.resolution_um;
+    assert!((r.measured_um - (0.4 / res).round() * res).abs() < 1e-12);
+}

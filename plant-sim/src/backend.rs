@@ -22,6 +22,11 @@ pub struct Reading {
     pub applied_a: f64,
     /// The true position (µm) where the backend knows it (the simulator), NaN otherwise.
     pub z_um: f64,
+    /// The output disturbance at the sensor (µm) where the backend knows it, NaN
+    /// otherwise: what the sensor would read with the plant at rest and 0 A,
+    /// before range and quantisation (the simulator: `d + n`, vibration plus
+    /// sensor noise). Recorded by `--record` so that `io-replay` can play it back.
+    pub disturbance_um: f64,
 }
 
 /// Applies the actuator current and samples the sensor, once per tick.
@@ -76,6 +81,7 @@ impl IoBackend for SimBackend {
             out_of_range: r.out_of_range,
             applied_a: r.applied_a,
             z_um: r.z_um,
+            disturbance_um: r.disturbance.d_um + r.disturbance.noise_um,
         }
     }
 

@@ -479,6 +479,7 @@ impl<B: IoBackend> IoLoop<B> {
                 reading.applied_a,
                 reading.z_um,
                 flags as f64,
+                reading.disturbance_um,
             ]);
         }
         if seq.is_multiple_of(self.cfg.status_every) {

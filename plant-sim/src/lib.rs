@@ -15,13 +15,18 @@
 //! * [`status`]: the `IoStatus` heartbeat, built in slices between ticks;
 //! * [`timing`]: whole-run HDR histograms and the `--out` interval logs;
 //! * [`record`]: the preallocated `--record` buffer and the NPY writer;
-//! * [`report`]: allocation-free one-time stderr reports.
+//! * [`report`]: allocation-free one-time stderr reports;
+//! * [`process`]: the start-up (bus, ports, real-time set-up), run and
+//!   shutdown of an I/O process around any backend, with the common
+//!   command-line options: `plant-sim`, `io-replay` and drivers made from
+//!   `io-driver-template` differ only in the backend they build.
 //!
-//! Start-up (config, bus, ports, simulator, real-time set-up) is the binary's
-//! (`src/main.rs`); everything the loop touches is allocated before it starts.
+//! Everything the loop touches is allocated before it starts. The contract is
+//! written down in `docs/io-driver.md`.
 
 pub mod backend;
 pub mod io_loop;
+pub mod process;
 pub mod record;
 pub mod report;
 pub mod status;

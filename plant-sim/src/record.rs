@@ -3,11 +3,22 @@
 
 use std::io::{self, Write};
 
-/// Columns of a recorded row, in order.
-pub const COLUMNS: [&str; 5] = ["seq", "measured_um", "applied_current_a", "z_um", "flags"];
+/// Columns of a recorded row, in order. `disturbance_um` is the output
+/// disturbance at the sensor ([`crate::Reading::disturbance_um`]: what the
+/// sensor reads at 0 A with the plant at rest, before range and quantisation);
+/// it was added after the first five, which keep their positions.
+pub const COLUMNS: [&str; 6] = [
+    "seq",
+    "measured_um",
+    "applied_current_a",
+    "z_um",
+    "flags",
+    "disturbance_um",
+];
 
-/// One recorded row: `seq, measured_um, applied_current_a, z_um, flags` (all f64).
-pub type Row = [f64; 5];
+/// One recorded row: `seq, measured_um, applied_current_a, z_um, flags,
+/// disturbance_um` (all f64).
+pub type Row = [f64; 6];
 
 /// Why the record buffer cannot be allocated.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -113,8 +124,9 @@ pub fn write_npy<W: Write, const N: usize>(mut out: W, rows: &[[f64; N]]) -> io:
     out.flush()
 }
 
-/// Reads an NPY file written by [`write_npy`] back (for tests and tools):
-/// returns the shape and the values in C order.
+/// Reads an NPY v1 file of little-endian f64 in C order (as [`write_npy`]
+/// writes it; also `analyzer record`'s files) back: returns the shape (a 1-d
+/// array as `(N, 1)`) and the values in C order.
 pub fn read_npy_f64(bytes: &[u8]) -> Result<((usize, usize), Vec<f64>), String> {
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" || bytes[6] != 1 {
         return Err("not an NPY v1 file".into());
@@ -139,8 +151,10 @@ pub fn read_npy_f64(bytes: &[u8]) -> Result<((usize, usize), Vec<f64>), String> 
         .filter(|s| !s.is_empty())
         .map(|s| s.parse::<usize>().map_err(|e| e.to_string()))
         .collect::<Result<_, _>>()?;
-    let [r, c] = dims[..] else {
-        return Err(format!("shape {shape:?} is not 2-d"));
+    let (r, c) = match dims[..] {
+        [r] => (r, 1),
+        [r, c] => (r, c),
+        _ => return Err(format!("shape {shape:?} is not 1-d or 2-d")),
     };
     let data = &bytes[data_start..];
     if data.len() != r * c * 8 {
@@ -196,7 +210,7 @@ mod tests {
         let mut rec = Recorder::with_capacity(3).unwrap();
         let cap = rec.rows.capacity();
         for i in 0..(cap + 2) {
-            rec.push([i as f64; 5]);
+            rec.push([i as f64; 6]);
         }
         assert_eq!(rec.rows().len(), cap);
         assert_eq!(rec.overflow(), 2);

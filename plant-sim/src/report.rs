@@ -66,10 +66,26 @@ impl fmt::Write for StackLine {
     }
 }
 
-/// Writes `plant-sim: <args>\n` to stderr with one `write_all`, no allocation.
+/// The program name the reports start with (set once at start-up by
+/// [`set_program_name`]; `plant-sim` if never set).
+static PROGRAM: std::sync::OnceLock<&'static str> = std::sync::OnceLock::new();
+
+/// Names the I/O process in its reports (`io-replay`, a hardware driver...).
+/// Call it once before the loop; later calls are ignored.
+pub fn set_program_name(name: &'static str) {
+    let _ = PROGRAM.set(name);
+}
+
+/// The program name of the reports.
+pub fn program_name() -> &'static str {
+    PROGRAM.get().copied().unwrap_or("plant-sim")
+}
+
+/// Writes `<program>: <args>\n` to stderr with one `write_all`, no allocation.
 pub fn report(args: fmt::Arguments<'_>) {
     let mut line = StackLine::new();
-    let _ = line.write_str("plant-sim: ");
+    let _ = line.write_str(program_name());
+    let _ = line.write_str(": ");
     let _ = line.write_fmt(args);
     if line.truncated {
         line.buf[line.len..line.len + 3].copy_from_slice(b"...");

@@ -83,14 +83,16 @@ impl HlogLoggers {
     }
 }
 
-/// Path of the `--out` log of `name` (`period`, `round_trip`, `latency`).
+/// Path of the `--out` log of `name` (`period`, `round_trip`, `latency`):
+/// `<program>-<name>.hlog`, the program being [`crate::report::program_name`]
+/// (`plant-sim`, `io-replay`, ...).
 pub fn hlog_path(dir: &Path, name: &str) -> PathBuf {
-    dir.join(format!("plant-sim-{name}.hlog"))
+    dir.join(format!("{}-{name}.hlog", crate::report::program_name()))
 }
 
-/// Path of the `--out` percentile table.
+/// Path of the `--out` percentile table (`<program>-timing.txt`).
 pub fn table_path(dir: &Path) -> PathBuf {
-    dir.join("plant-sim-timing.txt")
+    dir.join(format!("{}-timing.txt", crate::report::program_name()))
 }
 
 /// Creates the three log files in `dir` (which must exist), writes their

@@ -23,6 +23,7 @@ impl IoBackend for Mock {
             out_of_range: command_a.abs() > 1.0,
             applied_a: command_a,
             z_um: 0.0,
+            disturbance_um: f64::NAN,
         }
     }
     fn drive_zero(&mut self) {

@@ -234,8 +234,8 @@ fn lockstep_record_is_bit_identical_for_a_seed() {
     assert_eq!(a, b, "same seed, same commands: identical files");
     assert_ne!(a, c);
     let ((rows, cols), v) = read_npy_f64(&a).unwrap();
-    assert_eq!((rows, cols), (4000, 5));
-    for (i, row) in v.chunks(5).enumerate() {
+    assert_eq!((rows, cols), (4000, 6));
+    for (i, row) in v.chunks(6).enumerate() {
         let seq = i as u64 + 1;
         assert_eq!(row[0], seq as f64);
         let flags = row[4] as u32;
@@ -244,6 +244,9 @@ fn lockstep_record_is_bit_identical_for_a_seed() {
         // The servo switch answered sample 1000, so it acts from sample 1001.
         assert_eq!(flags & sensor_flags::SERVO_ON != 0, seq > 1000, "seq {seq}");
         assert!(row[3].is_finite(), "z_um");
+        // The disturbance at the sensor: z without the plant's response, plus
+        // noise; within the sensor's noise of z while the plant is near rest.
+        assert!(row[5].is_finite(), "disturbance_um");
     }
 }
 

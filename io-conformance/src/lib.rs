@@ -1,0 +1,690 @@
+//! # io-conformance: does an I/O process keep nanotrack's I/O contract?
+//!
+//! The binary (`io-conformance --driver 'COMMAND'`) starts the I/O process,
+//! plays the controller on the bus and runs the phases below; this library
+//! holds what it observes ([`Seen`]) and the checks, pure functions of the
+//! observations, so that each check is tested against good and bad data.
+//!
+//! | phase | the suite | checks |
+//! |---|---|---|
+//! | `answer` (≥ 1 s and 10 000 samples) | answers every sample with a weak PD plus a dither, so every command differs | [`check_sample_clock`], [`check_heartbeat`], [`check_sequence`], [`check_command_echo`] |
+//! | `silent` (≥ 0.1 s and 1000 samples) | stops answering | [`check_timeout`] |
+//! | `drive` (≤ 5 s) | answers with a constant current | [`check_out_of_range`] |
+//! | `shutdown` | SIGTERM while the constant current is applied | [`check_shutdown`] |
+//! | `version` | a peer of another contract version, then the driver again | [`check_version`] |
+//!
+//! The contract is in `docs/io-driver.md`.
+
+use std::fmt;
+
+/// What one sample told the suite.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Seen {
+    /// `seq`.
+    pub seq: u64,
+    /// `sample_time_ns`.
+    pub sample_time_ns: u64,
+    /// `distance_um`.
+    pub distance_um: f64,
+    /// `applied_current_a`.
+    pub applied_current_a: f64,
+    /// `applied_command_seq`.
+    pub applied_command_seq: u64,
+    /// `flags`.
+    pub flags: u32,
+}
+
+/// The result of one check: the line the suite prints.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Outcome {
+    /// Short name of the check.
+    pub name: &'static str,
+    /// Whether the contract is kept.
+    pub pass: bool,
+    /// The measured values (and, on failure, what is wrong).
+    pub detail: String,
+}
+
+impl Outcome {
+    /// A passed check.
+    pub fn pass(name: &'static str, detail: String) -> Self {
+        Self {
+            name,
+            pass: true,
+            detail,
+        }
+    }
+
+    /// A failed check.
+    pub fn fail(name: &'static str, detail: String) -> Self {
+        Self {
+            name,
+            pass: false,
+            detail,
+        }
+    }
+}
+
+impl fmt::Display for Outcome {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(
+            f,
+            "{} {:<18} {}",
+            if self.pass { "PASS" } else { "FAIL" },
+            self.name,
+            self.detail
+        )
+    }
+}
+
+/// The `q` quantile (0..=1) of sorted values (nearest rank).
+pub fn quantile(sorted: &[u64], q: f64) -> u64 {
+    if sorted.is_empty() {
+        return 0;
+    }
+    let i = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1;
+    sorted[i]
+}
+
+fn us(ns: u64) -> f64 {
+    ns as f64 / 1e3
+}
+
+/// The sample clock: intervals between the `sample_time_ns` of consecutive
+/// samples (`seq` + 1). PASS when the median period is within ±1 % of
+/// `period_ns` and the driver is not in lockstep (no sample clock); p99,
+/// p99.9, max and the jitter p99 − p50 are reported.
+pub fn check_sample_clock(seen: &[Seen], period_ns: u64, lockstep_flag: u32) -> Outcome {
+    const NAME: &str = "sample clock";
+    if let Some(s) = seen.iter().find(|s| s.flags & lockstep_flag != 0) {
+        return Outcome::fail(
+            NAME,
+            format!(
+                "sample {} carries LOCKSTEP: a lockstep driver has no sample clock; run it in real time",
+                s.seq
+            ),
+        );
+    }
+    let mut periods: Vec<u64> = seen
+        .windows(2)
+        .filter(|w| w[1].seq == w[0].seq + 1)
+        .map(|w| w[1].sample_time_ns.saturating_sub(w[0].sample_time_ns))
+        .collect();
+    if periods.len() < 100 {
+        return Outcome::fail(
+            NAME,
+            format!(
+                "only {} intervals between consecutive samples seen",
+                periods.len()
+            ),
+        );
+    }
+    periods.sort_unstable();
+    let (p50, p99, p999, max) = (
+        quantile(&periods, 0.5),
+        quantile(&periods, 0.99),
+        quantile(&periods, 0.999),
+        *periods.last().unwrap_or(&0),
+    );
+    let off = (p50 as f64 - period_ns as f64).abs() / period_ns as f64;
+    let detail = format!(
+        "period p50 {:.3} µs, p99 {:.3} µs, p99.9 {:.3} µs, max {:.3} µs, jitter p99-p50 {:.3} µs over {} intervals (nominal {:.3} µs, p50 within ±1 %)",
+        us(p50),
+        us(p99),
+        us(p999),
+        us(max),
+        us(p99.saturating_sub(p50)),
+        periods.len(),
+        us(period_ns)
+    );
+    if off <= 0.01 {
+        Outcome::pass(NAME, detail)
+    } else {
+        Outcome::fail(NAME, detail)
+    }
+}
+
+/// What the suite kept of one `IoStatus` heartbeat.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Heartbeat {
+    /// When the suite received it (`CLOCK_MONOTONIC` ns).
+    pub received_ns: u64,
+    /// `status_seq`.
+    pub status_seq: u64,
+    /// `last_seq`.
+    pub last_seq: u64,
+    /// `samples_published`.
+    pub samples_published: u64,
+    /// `actuator_current_a`.
+    pub actuator_current_a: f64,
+    /// `flags`.
+    pub flags: u32,
+    /// `period.p50_ns`.
+    pub period_p50_ns: u64,
+    /// `period.p99_ns`.
+    pub period_p99_ns: u64,
+    /// `pid`.
+    pub pid: u32,
+}
+
+/// The heartbeat: `IoStatus` arrives at least every 0.5 s over `window_ns`,
+/// with `status_seq` increasing and the driver's own period statistics (p50
+/// within ±1 % of the period once it has any).
+pub fn check_heartbeat(beats: &[Heartbeat], window_ns: u64, period_ns: u64) -> Outcome {
+    const NAME: &str = "heartbeat";
+    if beats.len() < 2 {
+        return Outcome::fail(
+            NAME,
+            format!(
+                "{} IoStatus received in {:.2} s (need one at least every 0.5 s)",
+                beats.len(),
+                window_ns as f64 / 1e9
+            ),
+        );
+    }
+    let max_gap = beats
+        .windows(2)
+        .map(|w| w[1].received_ns.saturating_sub(w[0].received_ns))
+        .max()
+        .unwrap_or(0);
+    let increasing = beats.windows(2).all(|w| w[1].status_seq > w[0].status_seq);
+    let with_period: Vec<&Heartbeat> = beats.iter().filter(|b| b.period_p50_ns > 0).collect();
+    let last = with_period.last();
+    let rate = beats.len() as f64 / (window_ns as f64 / 1e9);
+    let detail = format!(
+        "{} IoStatus in {:.2} s ({rate:.1} Hz, largest gap {:.0} ms), status_seq {}; reported period p50 {} / p99 {}",
+        beats.len(),
+        window_ns as f64 / 1e9,
+        max_gap as f64 / 1e6,
+        if increasing {
+            "increasing"
+        } else {
+            "NOT increasing"
+        },
+        last.map_or("none".into(), |b| format!("{:.3} µs", us(b.period_p50_ns))),
+        last.map_or("none".into(), |b| format!("{:.3} µs", us(b.period_p99_ns))),
+    );
+    let period_ok = last.is_some_and(|b| {
+        (b.period_p50_ns as f64 - period_ns as f64).abs() <= 0.01 * period_ns as f64
+    });
+    if max_gap <= 500_000_000 && increasing && period_ok {
+        Outcome::pass(NAME, detail)
+    } else {
+        Outcome::fail(NAME, detail)
+    }
+}
+
+/// Sequence numbers: the first sample is `seq` 1, every next one is larger
+/// (no repeat, never backwards), and the driver's heartbeat says it numbered
+/// every sample it published once (`last_seq` = `samples_published`). Samples
+/// this subscriber did not see (its queue holds 2) are counted, not failed:
+/// the driver's own count tells numbering gaps from lost reads.
+pub fn check_sequence(seen: &[Seen], last_beat: Option<&Heartbeat>) -> Outcome {
+    const NAME: &str = "sequence numbers";
+    let Some(first) = seen.first() else {
+        return Outcome::fail(NAME, "no sample seen".into());
+    };
+    if let Some(w) = seen.windows(2).find(|w| w[1].seq <= w[0].seq) {
+        return Outcome::fail(
+            NAME,
+            format!(
+                "seq {} followed by {}: repeated or backwards",
+                w[0].seq, w[1].seq
+            ),
+        );
+    }
+    let last = seen.last().map_or(0, |s| s.seq);
+    let missed = last - first.seq + 1 - seen.len() as u64;
+    let driver = match last_beat {
+        Some(b) => format!(
+            "driver: last_seq {} {} samples_published {}",
+            b.last_seq,
+            if b.last_seq == b.samples_published {
+                "="
+            } else {
+                "!="
+            },
+            b.samples_published
+        ),
+        None => "no heartbeat".into(),
+    };
+    let detail = format!(
+        "seq {}..{} strictly increasing, {} seen, {missed} not seen by this subscriber; {driver}",
+        first.seq,
+        last,
+        seen.len()
+    );
+    if first.seq != 1 {
+        return Outcome::fail(
+            NAME,
+            format!("first sample is seq {}, not 1; {detail}", first.seq),
+        );
+    }
+    match last_beat {
+        Some(b) if b.last_seq == b.samples_published => Outcome::pass(NAME, detail),
+        _ => Outcome::fail(NAME, detail),
+    }
+}
+
+/// Command echo: every sample that names the command it applied
+/// (`applied_command_seq` ≠ 0) carries the current that command asked for
+/// (`applied_current_a` within `tolerance_a`; a command with SAFE_STATE asks
+/// for 0 A), and names a sample that was answered. `sent(seq)` is the current
+/// the suite sent in answer to `seq`, if it did.
+pub fn check_command_echo(
+    seen: &[Seen],
+    sent: impl Fn(u64) -> Option<f64>,
+    tolerance_a: f64,
+) -> Outcome {
+    const NAME: &str = "command echo";
+    let mut echoed = 0u64;
+    let mut next_sample = 0u64;
+    let mut worst = 0.0f64;
+    for s in seen.iter().filter(|s| s.applied_command_seq != 0) {
+        if s.applied_command_seq >= s.seq {
+            return Outcome::fail(
+                NAME,
+                format!(
+                    "sample {} says it applied the answer to sample {}, which was not yet published",
+                    s.seq, s.applied_command_seq
+                ),
+            );
+        }
+        let Some(want) = sent(s.applied_command_seq) else {
+            return Outcome::fail(
+                NAME,
+                format!(
+                    "sample {} says it applied the answer to sample {}, which was never answered",
+                    s.seq, s.applied_command_seq
+                ),
+            );
+        };
+        let err = (s.applied_current_a - want).abs();
+        if err > tolerance_a {
+            return Outcome::fail(
+                NAME,
+                format!(
+                    "sample {} applied {} A for the answer to {}, which asked for {want} A (tolerance {tolerance_a} A)",
+                    s.seq, s.applied_current_a, s.applied_command_seq
+                ),
+            );
+        }
+        worst = worst.max(err);
+        echoed += 1;
+        next_sample += u64::from(s.applied_command_seq + 1 == s.seq);
+    }
+    let detail = format!(
+        "{echoed} of {} samples echo the command they applied: max |applied - sent| {worst:.3e} A (tolerance {tolerance_a:.1e} A); the answer to k applied at k+1 in {:.2} %",
+        seen.len(),
+        100.0 * next_sample as f64 / echoed.max(1) as f64
+    );
+    if echoed >= 1000 {
+        Outcome::pass(NAME, detail)
+    } else {
+        Outcome::fail(NAME, format!("too few echoed samples; {detail}"))
+    }
+}
+
+/// Timeout → 0 A: after the last command (answering `last_answered`), at the
+/// latest sample `last_answered + 1 + timeout_periods` (that many samples
+/// without a command after the last one could be applied) every sample
+/// carries SAFE_STATE, 0 A (within `tolerance_a`) and `applied_command_seq`
+/// 0, as long as no command comes.
+pub fn check_timeout(
+    silent: &[Seen],
+    last_answered: u64,
+    timeout_periods: u32,
+    tolerance_a: f64,
+    safe_flag: u32,
+) -> Outcome {
+    const NAME: &str = "timeout -> 0 A";
+    let due = last_answered + 1 + u64::from(timeout_periods);
+    let first_safe = silent
+        .iter()
+        .find(|s| s.flags & safe_flag != 0 && s.applied_current_a.abs() <= tolerance_a);
+    let after: Vec<&Seen> = silent.iter().filter(|s| s.seq >= due).collect();
+    if after.len() < 100 {
+        return Outcome::fail(
+            NAME,
+            format!("only {} samples seen after sample {due}", after.len()),
+        );
+    }
+    if let Some(bad) = after.iter().find(|s| {
+        s.flags & safe_flag == 0
+            || s.applied_current_a.abs() > tolerance_a
+            || s.applied_command_seq != 0
+    }) {
+        return Outcome::fail(
+            NAME,
+            format!(
+                "last command answered sample {last_answered}; sample {} (due safe from {due}) has {} A, applied_command_seq {}, SAFE_STATE {}",
+                bad.seq,
+                bad.applied_current_a,
+                bad.applied_command_seq,
+                if bad.flags & safe_flag != 0 {
+                    "set"
+                } else {
+                    "not set"
+                }
+            ),
+        );
+    }
+    // The first safe sample is exact when the sample before it was seen (and
+    // not safe); else the subscriber missed the switch and only a bound is known.
+    let when = match first_safe {
+        Some(f) if silent.iter().any(|s| s.seq + 1 == f.seq) || f.seq == last_answered + 1 => {
+            format!(
+                "from sample {}, {} periods without a command",
+                f.seq,
+                f.seq.saturating_sub(last_answered + 1)
+            )
+        }
+        Some(f) => format!(
+            "first seen at sample {} (the switch itself was not seen), at most {timeout_periods} periods by every sample seen from {due} on",
+            f.seq
+        ),
+        None => format!("from sample {due} on"),
+    };
+    Outcome::pass(
+        NAME,
+        format!(
+            "last command answered sample {last_answered}; SAFE_STATE and 0 A {when} (limit {timeout_periods}), held for {} samples seen",
+            after.len()
+        ),
+    )
+}
+
+/// The out-of-range flag: driven with a constant current, a sample carries
+/// OUT_OF_RANGE and its reading is clamped to the range (`|distance| ≤
+/// half_range_um`).
+pub fn check_out_of_range(
+    drive: &[Seen],
+    current_a: f64,
+    half_range_um: f64,
+    oor_flag: u32,
+    period_ns: u64,
+) -> Outcome {
+    const NAME: &str = "out-of-range flag";
+    let Some(first) = drive.first() else {
+        return Outcome::fail(NAME, "no sample seen while driving".into());
+    };
+    match drive.iter().find(|s| s.flags & oor_flag != 0) {
+        Some(s) if s.distance_um.abs() <= half_range_um * (1.0 + 1e-9) => Outcome::pass(
+            NAME,
+            format!(
+                "constant {current_a} A: OUT_OF_RANGE at sample {} ({:.1} ms after the first driven sample), reading {} µm clamped to ±{half_range_um} µm",
+                s.seq,
+                (s.seq - first.seq) as f64 * period_ns as f64 / 1e6,
+                s.distance_um
+            ),
+        ),
+        Some(s) => Outcome::fail(
+            NAME,
+            format!(
+                "sample {} carries OUT_OF_RANGE but reads {} µm, outside ±{half_range_um} µm (not clamped)",
+                s.seq, s.distance_um
+            ),
+        ),
+        None => Outcome::fail(
+            NAME,
+            format!(
+                "constant {current_a} A for {} samples: no OUT_OF_RANGE (last reading {} µm); raise --oor-current-a",
+                drive.len(),
+                drive.last().map_or(f64::NAN, |s| s.distance_um)
+            ),
+        ),
+    }
+}
+
+/// What the suite saw of the shutdown.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ShutdownSeen {
+    /// The exit status (`None`: did not exit in time, or killed by a signal).
+    pub exit_code: Option<i32>,
+    /// SIGTERM → exit, ns (`None`: did not exit in time).
+    pub exit_after_ns: Option<u64>,
+    /// The last heartbeat, if one was published after SIGTERM.
+    pub final_beat: Option<Heartbeat>,
+    /// Nodes of the instance left behind (alive or dead).
+    pub nodes_left: Vec<String>,
+    /// Services of the instance left once every port was closed.
+    pub services_left: Vec<String>,
+    /// `/dev/shm` entries created by the driver's process and left behind.
+    pub shm_left: Vec<String>,
+}
+
+/// Clean shutdown: exit 0 within `limit_ns` of SIGTERM, a last heartbeat
+/// with 0 A and SAFE_STATE, and nothing of the instance left in shared
+/// memory.
+pub fn check_shutdown(
+    s: &ShutdownSeen,
+    limit_ns: u64,
+    tolerance_a: f64,
+    safe_flag: u32,
+) -> Outcome {
+    const NAME: &str = "clean shutdown";
+    let exit = match (s.exit_code, s.exit_after_ns) {
+        (Some(c), Some(t)) => format!("SIGTERM -> exit {c} after {:.1} ms", t as f64 / 1e6),
+        (None, Some(t)) => format!(
+            "SIGTERM -> killed by a signal after {:.1} ms",
+            t as f64 / 1e6
+        ),
+        _ => format!("no exit within {:.1} s of SIGTERM", limit_ns as f64 / 1e9),
+    };
+    let beat = match &s.final_beat {
+        Some(b) => format!(
+            "last heartbeat {} A, SAFE_STATE {}",
+            b.actuator_current_a,
+            if b.flags & safe_flag != 0 {
+                "set"
+            } else {
+                "not set"
+            }
+        ),
+        None => "no heartbeat after SIGTERM".into(),
+    };
+    let left = if s.nodes_left.is_empty() && s.services_left.is_empty() && s.shm_left.is_empty() {
+        "no node, service or /dev/shm segment of the instance left".to_string()
+    } else {
+        format!(
+            "left behind: nodes {:?}, services {:?}, /dev/shm {:?}",
+            s.nodes_left, s.services_left, s.shm_left
+        )
+    };
+    let ok = s.exit_code == Some(0)
+        && s.exit_after_ns.is_some_and(|t| t <= limit_ns)
+        && s.final_beat
+            .as_ref()
+            .is_some_and(|b| b.actuator_current_a.abs() <= tolerance_a && b.flags & safe_flag != 0)
+        && s.nodes_left.is_empty()
+        && s.services_left.is_empty()
+        && s.shm_left.is_empty();
+    let detail = format!("{exit}; {beat}; {left}");
+    if ok {
+        Outcome::pass(NAME, detail)
+    } else {
+        Outcome::fail(NAME, detail)
+    }
+}
+
+/// The contract version: started against a peer of version `theirs`, the
+/// driver exits non-zero with a message naming `v<ours>` and `v<theirs>`.
+pub fn check_version(exit_code: Option<i32>, stderr: &str, ours: u32, theirs: u32) -> Outcome {
+    const NAME: &str = "contract version";
+    let line = stderr
+        .lines()
+        .find(|l| l.contains(&format!("v{theirs}")))
+        .unwrap_or("")
+        .trim();
+    let names_both = stderr.contains(&format!("v{ours}")) && stderr.contains(&format!("v{theirs}"));
+    match exit_code {
+        Some(c) if c != 0 && names_both => Outcome::pass(
+            NAME,
+            format!("a v{theirs} peer is refused with exit {c}: {line:?}"),
+        ),
+        Some(c) => Outcome::fail(
+            NAME,
+            format!(
+                "against a v{theirs} peer: exit {c}, message naming v{ours} and v{theirs}: {}",
+                if names_both { "yes" } else { "no" }
+            ),
+        ),
+        None => Outcome::fail(
+            NAME,
+            format!("against a v{theirs} peer the driver kept running (or was killed by a signal)"),
+        ),
+    }
+}
+
+/// The pid encoded in an iceoryx2 `/dev/shm` entry name
+/// (`iox2_<hash>_<id>.<suffix>`, `<id>` a `UniqueSystemId`: seconds,
+/// nanoseconds, pid, counter as four little-endian u32 in one u128).
+pub fn shm_entry_pid(name: &str) -> Option<u32> {
+    let stem = name.strip_prefix("iox2_")?;
+    let stem = stem.split('.').next()?;
+    let id: u128 = stem.rsplit('_').next()?.parse().ok()?;
+    Some((id >> 64) as u32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SAFE: u32 = 2;
+    const OOR: u32 = 1;
+    const LOCK: u32 = 64;
+
+    fn clock(n: u64, period: u64) -> Vec<Seen> {
+        (1..=n)
+            .map(|seq| Seen {
+                seq,
+                sample_time_ns: seq * period + (seq % 3) * 100,
+                distance_um: 0.0,
+                applied_current_a: seq as f64 * 1e-3,
+                applied_command_seq: seq - 1,
+                flags: 0,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn sample_clock_passes_on_the_period_and_fails_off_it() {
+        assert!(check_sample_clock(&clock(2000, 50_000), 50_000, LOCK).pass);
+        let slow = check_sample_clock(&clock(2000, 52_000), 50_000, LOCK);
+        assert!(!slow.pass, "{slow}");
+        let mut locked = clock(2000, 50_000);
+        locked[5].flags |= LOCK;
+        assert!(!check_sample_clock(&locked, 50_000, LOCK).pass);
+        assert!(!check_sample_clock(&clock(10, 50_000), 50_000, LOCK).pass);
+    }
+
+    fn beat(t: u64, seq: u64, last: u64, published: u64) -> Heartbeat {
+        Heartbeat {
+            received_ns: t,
+            status_seq: seq,
+            last_seq: last,
+            samples_published: published,
+            actuator_current_a: 0.0,
+            flags: SAFE,
+            period_p50_ns: 50_000,
+            period_p99_ns: 51_000,
+            pid: 1,
+        }
+    }
+
+    #[test]
+    fn sequence_needs_seq_one_increasing_and_the_drivers_count() {
+        let seen = clock(3000, 50_000);
+        let good = beat(0, 1, 3000, 3000);
+        assert!(check_sequence(&seen, Some(&good)).pass);
+        let skipped = beat(0, 1, 3000, 2990);
+        assert!(!check_sequence(&seen, Some(&skipped)).pass);
+        assert!(!check_sequence(&seen[1..], Some(&good)).pass, "starts at 2");
+        let mut rep = seen.clone();
+        rep[10].seq = rep[9].seq;
+        assert!(!check_sequence(&rep, Some(&good)).pass);
+        let mut lost = seen.clone();
+        lost.remove(100);
+        let o = check_sequence(&lost, Some(&good));
+        assert!(o.pass && o.detail.contains("1 not seen"), "{o}");
+    }
+
+    #[test]
+    fn echo_compares_with_what_was_sent() {
+        let seen = clock(3000, 50_000);
+        let sent = |k: u64| Some((k + 1) as f64 * 1e-3);
+        let o = check_command_echo(&seen, sent, 1e-6);
+        assert!(o.pass, "{o}");
+        let wrong = |k: u64| Some(k as f64 * 1e-3);
+        assert!(!check_command_echo(&seen, wrong, 1e-6).pass);
+        let never = |_k: u64| None;
+        assert!(!check_command_echo(&seen, never, 1e-6).pass);
+    }
+
+    #[test]
+    fn timeout_must_force_zero_in_time() {
+        let mk = |seq: u64, safe: bool| Seen {
+            seq,
+            sample_time_ns: 0,
+            distance_um: 0.0,
+            applied_current_a: if safe { 0.0 } else { 0.3 },
+            applied_command_seq: if safe { 0 } else { 100 },
+            flags: if safe { SAFE } else { 0 },
+        };
+        let good: Vec<Seen> = (101..400).map(|s| mk(s, s >= 105)).collect();
+        let o = check_timeout(&good, 100, 4, 1e-6, SAFE);
+        assert!(o.pass, "{o}");
+        assert!(o.detail.contains("from sample 105, 4 periods"), "{o}");
+        let late: Vec<Seen> = (101..400).map(|s| mk(s, s >= 107)).collect();
+        assert!(!check_timeout(&late, 100, 4, 1e-6, SAFE).pass);
+        let never: Vec<Seen> = (101..400).map(|s| mk(s, false)).collect();
+        assert!(!check_timeout(&never, 100, 4, 1e-6, SAFE).pass);
+    }
+
+    #[test]
+    fn out_of_range_needs_the_flag_and_a_clamped_reading() {
+        let mut drive = clock(100, 50_000);
+        assert!(!check_out_of_range(&drive, 0.5, 1.25, OOR, 50_000).pass);
+        drive[50].flags |= OOR;
+        drive[50].distance_um = 1.25;
+        assert!(check_out_of_range(&drive, 0.5, 1.25, OOR, 50_000).pass);
+        drive[50].distance_um = 3.0;
+        assert!(!check_out_of_range(&drive, 0.5, 1.25, OOR, 50_000).pass);
+    }
+
+    #[test]
+    fn shutdown_and_version() {
+        let good = ShutdownSeen {
+            exit_code: Some(0),
+            exit_after_ns: Some(5_000_000),
+            final_beat: Some(beat(0, 9, 10, 10)),
+            nodes_left: vec![],
+            services_left: vec![],
+            shm_left: vec![],
+        };
+        assert!(check_shutdown(&good, 2_000_000_000, 1e-6, SAFE).pass);
+        let mut b = good.clone();
+        b.final_beat.as_mut().unwrap().actuator_current_a = 0.5;
+        assert!(!check_shutdown(&b, 2_000_000_000, 1e-6, SAFE).pass);
+        let mut b = good.clone();
+        b.exit_code = Some(1);
+        assert!(!check_shutdown(&b, 2_000_000_000, 1e-6, SAFE).pass);
+        let mut b = good.clone();
+        b.shm_left.push("iox2_x_1.data".into());
+        assert!(!check_shutdown(&b, 2_000_000_000, 1e-6, SAFE).pass);
+        let msg = "plant-sim: contract version mismatch on service s: this binary speaks v1, the running set speaks v2\n";
+        assert!(check_version(Some(2), msg, 1, 2).pass);
+        assert!(!check_version(Some(2), "plant-sim: error\n", 1, 2).pass);
+        assert!(!check_version(Some(0), msg, 1, 2).pass);
+        assert!(!check_version(None, msg, 1, 2).pass);
+    }
+
+    #[test]
+    fn shm_names_carry_the_creating_pid() {
+        // seconds 937, nanoseconds 391864868, pid 19984, counter 1
+        let id: u128 = 937 | (391_864_868u128 << 32) | (19_984u128 << 64) | (1u128 << 96);
+        let name = format!("iox2_112437a14a36c452eeea7e2aefc2af954fc5a3f2_{id}.dynamic");
+        assert_eq!(shm_entry_pid(&name), Some(19_984));
+        assert_eq!(shm_entry_pid("other_file"), None);
+    }
+}

@@ -1,0 +1,154 @@
+//! # io-driver-template: start here to drive the bench
+//!
+//! A hardware I/O driver of nanotrack is an [`IoBackend`]: per sample it
+//! writes the actuator current (a DAC feeding the current amplifier) and
+//! reads the distance sensor (an ADC). Everything else the contract asks for
+//! (docs/io-driver.md) is done by [`plant_sim::IoLoop`] and
+//! [`plant_sim::process::run_io_process`], which this template uses:
+//!
+//! * the sample clock at absolute deadlines, sequence numbers, the heartbeat;
+//! * validation of every command (non-finite or over `actuator.current_limit_a`:
+//!   refused and never written to the DAC);
+//! * hold of the last command for a late answer, and after
+//!   `io.command_timeout_periods` periods without one, 0 A and `SAFE_STATE`;
+//! * 0 A on shutdown (SIGINT/SIGTERM) through [`IoBackend::drive_zero`];
+//! * the contract version check and the refusal of a second I/O process.
+//!
+//! What you write is a [`Daq`] for your card: fill in the three functions
+//! marked **HARDWARE** ([`Daq::write_dac`], [`Daq::read_adc`],
+//! [`Daq::read_current_monitor`]) and, if the robot's servo enable is wired
+//! to the I/O card, [`Daq::write_servo_enable`]. [`DaqBackend`] converts
+//! between amperes / micrometres and codes, flags out-of-range readings
+//! (the ADC at a rail) and sensor faults. [`LoopbackDaq`] is a demo device
+//! (a first-order stage between DAC and ADC) so the template runs and passes
+//! `io-conformance` as it is.
+//!
+//! Rules for the hardware functions: they run on the real-time path, once per
+//! 50 µs period: no allocation, no blocking call, no lock; a register access
+//! or a memory-mapped read/write is fine, a blocking `read(2)` on a device
+//! file is not (use the card's DMA ring or a polled register).
+
+pub mod device;
+
+pub use device::{AdcReading, Daq, LoopbackDaq, Scaling};
+
+use bus::sensor_flags;
+use plant_sim::{IoBackend, Reading};
+
+/// An [`IoBackend`] around a [`Daq`]: unit conversion, range and fault flags.
+#[derive(Debug)]
+pub struct DaqBackend<D: Daq> {
+    daq: D,
+    scaling: Scaling,
+    fault: bool,
+    servo_written: Option<bool>,
+}
+
+impl<D: Daq> DaqBackend<D> {
+    /// The backend; the DAC is written to 0 A at once (a driver starts safe).
+    pub fn new(mut daq: D, scaling: Scaling) -> Self {
+        daq.write_dac(scaling.dac_code(0.0));
+        Self {
+            daq,
+            scaling,
+            fault: false,
+            servo_written: None,
+        }
+    }
+
+    /// The device.
+    pub fn daq(&self) -> &D {
+        &self.daq
+    }
+}
+
+impl<D: Daq> IoBackend for DaqBackend<D> {
+    #[inline]
+    fn sample(&mut self, command_a: f64, servo_on: bool) -> Reading {
+        if self.servo_written != Some(servo_on) {
+            self.daq.write_servo_enable(servo_on);
+            self.servo_written = Some(servo_on);
+        }
+        // The command is already validated by IoLoop (finite, within the
+        // current limit); the DAC code is clamped to its range anyway.
+        self.daq.write_dac(self.scaling.dac_code(command_a));
+        let adc = self.daq.read_adc();
+        let applied_a = self
+            .scaling
+            .current_from_code(self.daq.read_current_monitor());
+        self.fault = adc.fault;
+        let (measured_um, out_of_range) = self.scaling.distance_from_code(adc.code);
+        Reading {
+            measured_um,
+            out_of_range,
+            applied_a,
+            z_um: f64::NAN,
+            disturbance_um: f64::NAN,
+        }
+    }
+
+    fn drive_zero(&mut self) {
+        self.daq.write_dac(self.scaling.dac_code(0.0));
+    }
+
+    #[inline]
+    fn extra_flags(&self) -> u32 {
+        let mut flags = 0;
+        if self.fault {
+            flags |= sensor_flags::SENSOR_FAULT;
+        }
+        if self.daq.is_simulated() {
+            flags |= sensor_flags::SIMULATED;
+        }
+        flags
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn backend() -> DaqBackend<LoopbackDaq> {
+        let scaling = Scaling::new(5.0, 2.5);
+        DaqBackend::new(LoopbackDaq::new(scaling, 50e-6, 0.0), scaling)
+    }
+
+    #[test]
+    fn command_is_written_and_read_back_within_one_dac_step() {
+        let mut b = backend();
+        let step = 5.0 / 32767.0;
+        for i in [-4.9, -0.3, 0.0, 0.001, 0.25, 5.0] {
+            let r = b.sample(i, false);
+            assert!(
+                (r.applied_a - i).abs() <= step / 2.0 + 1e-12,
+                "{i}: {}",
+                r.applied_a
+            );
+        }
+        b.drive_zero();
+        assert_eq!(b.daq().dac_code(), 0);
+        assert_ne!(b.extra_flags() & sensor_flags::SIMULATED, 0);
+    }
+
+    #[test]
+    fn constant_current_drives_the_reading_out_of_range() {
+        let mut b = backend();
+        let mut first = None;
+        for k in 0..2000 {
+            let r = b.sample(0.5, false);
+            assert!(r.measured_um.abs() <= 1.25);
+            if r.out_of_range {
+                first.get_or_insert(k);
+            }
+        }
+        assert!(
+            first.is_some(),
+            "0.5 A × 5 µm/A = 2.5 µm is beyond ±1.25 µm"
+        );
+        // back in range at 0 A
+        for _ in 0..2000 {
+            b.sample(0.0, false);
+        }
+        assert!(!b.sample(0.0, false).out_of_range);
+    }
+}
