@@ -15,8 +15,14 @@
 #                            restored on exit) and run rt-loop SCHED_FIFO
 #   --instance NAME          iceoryx2 instance (default nanotrack)
 #   --out DIR                where results go (default out)
-#   --io 'COMMAND'           start this I/O process instead of plant-sim
-#                            (it gets --instance NAME appended)
+#   --io 'COMMAND'           start this I/O process instead of plant-sim, e.g.
+#                            a hardware driver, or io-replay playing a recording:
+#                            --io 'target/release/io-replay --trace off.npy
+#                                  --trace-servo-on on.npy'
+#                            It is run as sh -c 'exec COMMAND --instance NAME'
+#                            (plus --pace lockstep with --lockstep), stderr in
+#                            DIR/io.log; docs/io-driver.md is its contract and
+#                            `io-conformance --driver 'COMMAND'` checks it.
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -29,7 +35,7 @@ while [ $# -gt 0 ]; do
     --instance) instance="$2"; shift ;;
     --out) out="$2"; shift ;;
     --io) io_cmd="$2"; shift ;;
-    -h|--help) sed -n '2,22p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,25p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "run.sh: unknown argument '$1' (see ./run.sh --help)" >&2; exit 2 ;;
   esac
   shift
@@ -85,7 +91,10 @@ pace=realtime
 pids+=($!)
 sleep 0.3
 if [ -n "$io_cmd" ]; then
-  $io_cmd --instance "$instance" 2>"$out/io.log" &
+  io_pace=""
+  [ $lockstep -eq 1 ] && io_pace="--pace lockstep"
+  # exec: the pid run.sh stops is the I/O process itself.
+  sh -c "exec $io_cmd --instance $instance $io_pace" 2>"$out/io.log" &
 else
   "$bin/plant-sim" --instance "$instance" --pace "$pace" --core 0 --sched "$io_sched" --out "$out" 2>"$out/plant-sim.log" &
 fi

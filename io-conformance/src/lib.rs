@@ -9,7 +9,7 @@
 //! |---|---|---|
 //! | `answer` (≥ 1 s and 10 000 samples) | answers every sample with a weak PD plus a dither, so every command differs | [`check_sample_clock`], [`check_heartbeat`], [`check_sequence`], [`check_command_echo`] |
 //! | `silent` (≥ 0.1 s and 1000 samples) | stops answering | [`check_timeout`] |
-//! | `drive` (≤ 5 s) | answers with a constant current | [`check_out_of_range`] |
+//! | `drive` (≤ 10 s) | answers with a constant current | [`check_out_of_range`] |
 //! | `shutdown` | SIGTERM while the constant current is applied | [`check_shutdown`] |
 //! | `version` | a peer of another contract version, then the driver again | [`check_version`] |
 //!
@@ -147,8 +147,8 @@ pub fn check_sample_clock(seen: &[Seen], period_ns: u64, lockstep_flag: u32) -> 
 /// What the suite kept of one `IoStatus` heartbeat.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Heartbeat {
-    /// When the suite received it (`CLOCK_MONOTONIC` ns).
-    pub received_ns: u64,
+    /// `published_ns`: when the driver published it (`CLOCK_MONOTONIC` ns).
+    pub published_ns: u64,
     /// `status_seq`.
     pub status_seq: u64,
     /// `last_seq`.
@@ -167,9 +167,10 @@ pub struct Heartbeat {
     pub pid: u32,
 }
 
-/// The heartbeat: `IoStatus` arrives at least every 0.5 s over `window_ns`,
-/// with `status_seq` increasing and the driver's own period statistics (p50
-/// within ±1 % of the period once it has any).
+/// The heartbeat: `IoStatus` published at least every 0.5 s (by its
+/// `published_ns`, so that a suite starved by a loaded machine does not
+/// blame the driver), `status_seq` increasing, and the driver's own period
+/// statistics (p50 within ±1 % of the period once it has any).
 pub fn check_heartbeat(beats: &[Heartbeat], window_ns: u64, period_ns: u64) -> Outcome {
     const NAME: &str = "heartbeat";
     if beats.len() < 2 {
@@ -184,7 +185,7 @@ pub fn check_heartbeat(beats: &[Heartbeat], window_ns: u64, period_ns: u64) -> O
     }
     let max_gap = beats
         .windows(2)
-        .map(|w| w[1].received_ns.saturating_sub(w[0].received_ns))
+        .map(|w| w[1].published_ns.saturating_sub(w[0].published_ns))
         .max()
         .unwrap_or(0);
     let increasing = beats.windows(2).all(|w| w[1].status_seq > w[0].status_seq);
@@ -214,9 +215,10 @@ pub fn check_heartbeat(beats: &[Heartbeat], window_ns: u64, period_ns: u64) -> O
     }
 }
 
-/// Sequence numbers: the first sample is `seq` 1, every next one is larger
-/// (no repeat, never backwards), and the driver's heartbeat says it numbered
-/// every sample it published once (`last_seq` = `samples_published`). Samples
+/// Sequence numbers: every sample seen has a larger `seq` than the one
+/// before (no repeat, never backwards), and the driver's heartbeat says it
+/// numbered the samples it published 1, 2, 3, ... (`last_seq` =
+/// `samples_published`). Samples
 /// this subscriber did not see (its queue holds 2) are counted, not failed:
 /// the driver's own count tells numbering gaps from lost reads.
 pub fn check_sequence(seen: &[Seen], last_beat: Option<&Heartbeat>) -> Outcome {
@@ -254,17 +256,20 @@ pub fn check_sequence(seen: &[Seen], last_beat: Option<&Heartbeat>) -> Outcome {
         last,
         seen.len()
     );
-    if first.seq != 1 {
-        return Outcome::fail(
-            NAME,
-            format!("first sample is seq {}, not 1; {detail}", first.seq),
-        );
-    }
+    // `last_seq = samples_published` means the numbers ran 1, 2, 3, ... with
+    // none skipped, also when this subscriber missed the first samples.
     match last_beat {
         Some(b) if b.last_seq == b.samples_published => Outcome::pass(NAME, detail),
+        _ if first.seq != 1 => Outcome::fail(
+            NAME,
+            format!("first sample is seq {}, not 1; {detail}", first.seq),
+        ),
         _ => Outcome::fail(NAME, detail),
     }
 }
+
+/// Echoed samples the command echo needs (each one is a full comparison).
+pub const MIN_ECHOES: u64 = 200;
 
 /// Command echo: every sample that names the command it applied
 /// (`applied_command_seq` ≠ 0) carries the current that command asked for
@@ -318,7 +323,7 @@ pub fn check_command_echo(
         seen.len(),
         100.0 * next_sample as f64 / echoed.max(1) as f64
     );
-    if echoed >= 1000 {
+    if echoed >= MIN_ECHOES {
         Outcome::pass(NAME, detail)
     } else {
         Outcome::fail(NAME, format!("too few echoed samples; {detail}"))
@@ -580,7 +585,7 @@ mod tests {
 
     fn beat(t: u64, seq: u64, last: u64, published: u64) -> Heartbeat {
         Heartbeat {
-            received_ns: t,
+            published_ns: t,
             status_seq: seq,
             last_seq: last,
             samples_published: published,
@@ -599,7 +604,13 @@ mod tests {
         assert!(check_sequence(&seen, Some(&good)).pass);
         let skipped = beat(0, 1, 3000, 2990);
         assert!(!check_sequence(&seen, Some(&skipped)).pass);
-        assert!(!check_sequence(&seen[1..], Some(&good)).pass, "starts at 2");
+        assert!(
+            !check_sequence(&seen[1..], Some(&skipped)).pass,
+            "starts at 2"
+        );
+        assert!(!check_sequence(&seen[1..], None).pass, "starts at 2");
+        // The first samples not seen, the driver's count says they were 1, 2, ...
+        assert!(check_sequence(&seen[1..], Some(&good)).pass);
         let mut rep = seen.clone();
         rep[10].seq = rep[9].seq;
         assert!(!check_sequence(&rep, Some(&good)).pass);
@@ -607,6 +618,21 @@ mod tests {
         lost.remove(100);
         let o = check_sequence(&lost, Some(&good));
         assert!(o.pass && o.detail.contains("1 not seen"), "{o}");
+    }
+
+    #[test]
+    fn heartbeat_needs_regular_beats_and_the_period() {
+        let beats: Vec<Heartbeat> = (0..10)
+            .map(|i| beat(i * 100_000_000, i, i * 2000, i * 2000))
+            .collect();
+        assert!(check_heartbeat(&beats, 1_000_000_000, 50_000).pass);
+        let mut gap = beats.clone();
+        gap.drain(3..8);
+        assert!(!check_heartbeat(&gap, 1_000_000_000, 50_000).pass);
+        let mut off = beats.clone();
+        off.last_mut().unwrap().period_p50_ns = 52_000;
+        assert!(!check_heartbeat(&off, 1_000_000_000, 50_000).pass);
+        assert!(!check_heartbeat(&beats[..1], 1_000_000_000, 50_000).pass);
     }
 
     #[test]

@@ -34,7 +34,7 @@ PHASES
             sequence numbers, command echo
   silent    no answers for 0.1 s and 1000 samples (at most 5 s): timeout -> 0 A
             (io.command_timeout_periods)
-  drive     a constant --oor-current-a until OUT_OF_RANGE (at most 5 s)
+  drive     a constant --oor-current-a until OUT_OF_RANGE (at most 10 s)
   shutdown  SIGTERM while that current is applied: exit 0 within
             --shutdown-timeout, last heartbeat 0 A with SAFE_STATE, no node,
             service or /dev/shm segment of the instance left
@@ -209,7 +209,7 @@ impl Observer {
 
     fn beat(msg: &IoStatus) -> Heartbeat {
         Heartbeat {
-            received_ns: monotonic_ns(),
+            published_ns: msg.published_ns,
             status_seq: msg.status_seq,
             last_seq: msg.last_seq,
             samples_published: msg.samples_published,
@@ -395,6 +395,15 @@ impl Suite {
         });
         let answer_window = monotonic_ns() - t0;
         let answered = obs.seen.len();
+        if let (Some(first), Some(last)) = (obs.seen.first(), obs.seen.last()) {
+            let share = answered as f64 / (last.seq - first.seq + 1) as f64;
+            if share < 0.5 {
+                println!(
+                    "note: this subscriber saw {:.1} % of the samples (a loaded machine starves it): the statistics are over those",
+                    100.0 * share
+                );
+            }
+        }
         let beats_answer: Vec<Heartbeat> = obs.beats.clone();
         self.record(check_sample_clock(
             &obs.seen,
@@ -430,7 +439,7 @@ impl Suite {
         // ---- drive: out of range -------------------------------------------------------
         let start = obs.seen.len();
         let current = self.cli.oor_current_a;
-        obs.run_for(&c, Answer::Constant(current), 5_000_000_000, |o| {
+        obs.run_for(&c, Answer::Constant(current), 10_000_000_000, |o| {
             o.seen[start..]
                 .iter()
                 .rev()

@@ -7,7 +7,8 @@ pub struct AdcReading {
     /// The signed code (two's complement, full scale ±32768).
     pub code: i32,
     /// The sensor or the ADC reports a fault (no target, overload, lost
-    /// sync...): the sample carries `SENSOR_FAULT` and rt-loop trips.
+    /// sync...): the sample carries `SENSOR_FAULT` and `OUT_OF_RANGE` (on
+    /// which rt-loop trips to `off`).
     pub fault: bool,
 }
 

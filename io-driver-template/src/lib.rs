@@ -19,7 +19,8 @@
 //! [`Daq::read_current_monitor`]) and, if the robot's servo enable is wired
 //! to the I/O card, [`Daq::write_servo_enable`]. [`DaqBackend`] converts
 //! between amperes / micrometres and codes, flags out-of-range readings
-//! (the ADC at a rail) and sensor faults. [`LoopbackDaq`] is a demo device
+//! (the ADC at a rail) and sensor faults (`SENSOR_FAULT` together with
+//! `OUT_OF_RANGE`, on which rt-loop trips to `off`). [`LoopbackDaq`] is a demo device
 //! (a first-order stage between DAC and ADC) so the template runs and passes
 //! `io-conformance` as it is.
 //!
@@ -77,10 +78,12 @@ impl<D: Daq> IoBackend for DaqBackend<D> {
             .scaling
             .current_from_code(self.daq.read_current_monitor());
         self.fault = adc.fault;
-        let (measured_um, out_of_range) = self.scaling.distance_from_code(adc.code);
+        let (measured_um, at_rail) = self.scaling.distance_from_code(adc.code);
         Reading {
             measured_um,
-            out_of_range,
+            // rt-loop trips on OUT_OF_RANGE; a faulted reading is not valid
+            // either, so it carries both flags (SENSOR_FAULT says why).
+            out_of_range: at_rail || adc.fault,
             applied_a,
             z_um: f64::NAN,
             disturbance_um: f64::NAN,
@@ -128,6 +131,35 @@ mod tests {
         b.drive_zero();
         assert_eq!(b.daq().dac_code(), 0);
         assert_ne!(b.extra_flags() & sensor_flags::SIMULATED, 0);
+    }
+
+    /// A card whose sensor reports a fault on every conversion.
+    #[derive(Debug, Default)]
+    struct FaultyDaq {
+        dac: i32,
+    }
+
+    impl Daq for FaultyDaq {
+        fn write_dac(&mut self, code: i32) {
+            self.dac = code;
+        }
+        fn read_adc(&mut self) -> AdcReading {
+            AdcReading {
+                code: 10,
+                fault: true,
+            }
+        }
+        fn read_current_monitor(&mut self) -> i32 {
+            self.dac
+        }
+    }
+
+    #[test]
+    fn a_sensor_fault_is_flagged_and_not_a_valid_reading() {
+        let mut b = DaqBackend::new(FaultyDaq::default(), Scaling::new(5.0, 2.5));
+        let r = b.sample(0.1, false);
+        assert!(r.out_of_range);
+        assert_eq!(b.extra_flags(), sensor_flags::SENSOR_FAULT);
     }
 
     #[test]

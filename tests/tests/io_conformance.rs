@@ -1,0 +1,144 @@
+//! The I/O contract's conformance suite against the three I/O processes of
+//! the workspace (plant-sim, io-replay fed by a plant-sim recording, the
+//! driver template's loopback device), and against a driver that breaks the
+//! contract (its command timeout is ten times too long), which must fail.
+
+use std::process::{Command, Output};
+use std::sync::Mutex;
+use std::time::Duration;
+
+use nanotrack_tests::{Proc, bin, read_log, read_npy_f64, temp_dir, unique_instance, workspace};
+
+/// Each suite run busy-polls a core and so does its driver: one at a time.
+static TURN: Mutex<()> = Mutex::new(());
+
+const CHECKS: [&str; 8] = [
+    "sample clock",
+    "heartbeat",
+    "sequence numbers",
+    "command echo",
+    "timeout -> 0 A",
+    "out-of-range flag",
+    "clean shutdown",
+    "contract version",
+];
+
+fn suite(driver: &str, extra: &[&str]) -> (Output, String) {
+    let out = Command::new(bin("io-conformance"))
+        .arg("--driver")
+        .arg(driver)
+        .args(extra)
+        .current_dir(workspace())
+        .output()
+        .expect("running io-conformance");
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    (out, text)
+}
+
+fn assert_all_pass(driver: &str) {
+    let (out, text) = suite(driver, &[]);
+    assert!(out.status.success(), "{driver}: {:?}\n{text}", out.status);
+    for check in CHECKS {
+        assert!(
+            text.lines()
+                .any(|l| l.starts_with("PASS") && l[4..].trim_start().starts_with(check)),
+            "{driver}: no PASS line for {check}\n{text}"
+        );
+    }
+    assert!(!text.contains("FAIL"), "{text}");
+    assert!(text.contains("RESULT: 8 of 8 checks passed"), "{text}");
+}
+
+#[test]
+fn plant_sim_passes() {
+    let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
+    assert_all_pass(bin("plant-sim").to_str().unwrap());
+}
+
+#[test]
+fn driver_template_passes() {
+    let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
+    assert_all_pass(bin("io-driver-template").to_str().unwrap());
+}
+
+/// io-replay, fed by plant-sim's recorded disturbance (its disturbance_um column).
+#[test]
+fn io_replay_of_a_plant_sim_recording_passes() {
+    let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = temp_dir("ior");
+    let trace = dir.join("disturbance.npy");
+    let mut rec = Proc::spawn(
+        "plant-sim",
+        &[
+            "--instance",
+            &unique_instance("ior"),
+            "--samples",
+            "20000",
+            "--wait",
+            "sleep-spin",
+            "--record",
+            trace.to_str().unwrap(),
+            "--quiet",
+        ],
+        &dir,
+    );
+    let status = rec
+        .wait_timeout(Duration::from_secs(30))
+        .expect("recording ends");
+    assert!(status.success(), "{}", read_log(&dir, "plant-sim"));
+    let (rows, cols, data) = read_npy_f64(&trace);
+    assert_eq!((rows, cols), (20_000, 6));
+    // With no controller the plant is at rest at 0 A: the reading is the
+    // recorded disturbance at the sensor, quantised (2 nm).
+    for r in 100..rows {
+        let (measured, disturbance) = (data[r * cols + 1], data[r * cols + 5]);
+        assert!((measured - disturbance).abs() <= 0.001 + 1e-9, "row {r}");
+    }
+    let driver = format!("{} --trace {}", bin("io-replay").display(), trace.display());
+    assert_all_pass(&driver);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A driver whose command timeout is 40 periods, checked against the
+/// contract's 4: the timeout check fails, and so does the suite (exit 1).
+#[test]
+fn a_driver_with_a_long_command_timeout_fails() {
+    let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = temp_dir("iof");
+    let config = dir.join("slow-timeout.toml");
+    let text = std::fs::read_to_string(workspace().join("config/paper.toml")).unwrap();
+    assert!(text.contains("command_timeout_periods = 4"));
+    std::fs::write(
+        &config,
+        text.replace(
+            "command_timeout_periods = 4",
+            "command_timeout_periods = 40",
+        ),
+    )
+    .unwrap();
+    let driver = format!(
+        "{} --config {}",
+        bin("io-driver-template").display(),
+        config.display()
+    );
+    let (out, text) = suite(&driver, &[]);
+    assert_eq!(out.status.code(), Some(1), "{text}");
+    let line = text
+        .lines()
+        .find(|l| l.contains("timeout -> 0 A"))
+        .unwrap_or_else(|| panic!("{text}"));
+    assert!(line.starts_with("FAIL"), "{line}");
+    assert!(text.contains("RESULT: 7 of 8 checks passed"), "{text}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Bad input to the suite itself: exit 2, nothing started.
+#[test]
+fn bad_suite_input_exits_2() {
+    let (out, _) = suite("", &[]);
+    assert_eq!(out.status.code(), Some(2));
+    let (out, _) = suite("true", &["--oor-current-a", "9"]);
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("current_limit_a"), "{err}");
+}
