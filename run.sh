@@ -95,10 +95,23 @@ if [ -n "$io_cmd" ]; then
   [ $lockstep -eq 1 ] && io_pace="--pace lockstep"
   # exec: the pid run.sh stops is the I/O process itself.
   sh -c "exec $io_cmd --instance $instance $io_pace" 2>"$out/io.log" &
+  io_pid=$!
+  pids+=($io_pid)
+  # A driver may take a while to open its device (io-replay: to load its
+  # traces); the experiment starts when its heartbeat is there.
+  for _ in $(seq 600); do
+    "$bin/supervisor" --instance "$instance" status 2>/dev/null | grep -Eq '^plant-sim +running' && break
+    if ! kill -0 "$io_pid" 2>/dev/null; then
+      echo "run.sh: the I/O process '$io_cmd' exited; its stderr:" >&2
+      cat "$out/io.log" >&2
+      exit 2
+    fi
+    sleep 0.1
+  done
 else
   "$bin/plant-sim" --instance "$instance" --pace "$pace" --core 0 --sched "$io_sched" --out "$out" 2>"$out/plant-sim.log" &
+  pids+=($!)
 fi
-pids+=($!)
 if [ "${NANOTRACK_NO_ANALYZER:-0}" != 1 ]; then
   nice -n 19 "$bin/analyzer" live --instance "$instance" --no-tui >"$out/analyzer.log" 2>&1 &
   pids+=($!)

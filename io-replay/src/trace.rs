@@ -70,7 +70,7 @@ impl std::error::Error for TraceError {}
 pub struct Table {
     /// Column names, in file order.
     pub names: Vec<String>,
-    /// Values, one `Vec` per column.
+    /// Values, one `Vec` per column (empty for a column not read).
     pub columns: Vec<Vec<f64>>,
     /// What kind of file it is, for messages.
     pub kind: &'static str,
@@ -87,15 +87,22 @@ impl Table {
 
     /// The column replayed when none is asked for (see the module doc).
     pub fn default_column(&self) -> Option<&str> {
-        ["disturbance_um", "measurement_um"]
-            .into_iter()
-            .find(|n| self.names.iter().any(|m| m == n))
-            .or(match self.names.as_slice() {
-                [only] => Some(only.as_str()),
-                _ => None,
-            })
+        default_column(&self.names)
     }
 }
+
+fn default_column(names: &[String]) -> Option<&str> {
+    ["disturbance_um", "measurement_um"]
+        .into_iter()
+        .find(|n| names.iter().any(|m| m == n))
+        .or(match names {
+            [only] => Some(only.as_str()),
+            _ => None,
+        })
+}
+
+/// The columns [`load`] looks at besides the one replayed.
+const CHECKED_COLUMNS: [&str; 3] = ["seq", "time_s", "command_a"];
 
 /// One trace, checked and ready to replay.
 #[derive(Debug, Clone, PartialEq)]
@@ -114,8 +121,13 @@ pub struct Trace {
     pub recorded_in_closed_loop: bool,
 }
 
-/// Reads `path` into columns (NPY or CSV by extension).
-pub fn read_table(path: &Path) -> Result<Table, TraceError> {
+/// Reads `path` into columns (NPY or CSV by extension). Of an NPY file only
+/// the columns `wanted` says yes to are read (a 2.2 M-row recording is
+/// 100 MB; the replay needs one column of it).
+pub fn read_table(
+    path: &Path,
+    wanted: &dyn Fn(&[String], &str) -> bool,
+) -> Result<Table, TraceError> {
     let err = |reason: String| TraceError {
         path: path.to_owned(),
         reason,
@@ -127,7 +139,7 @@ pub fn read_table(path: &Path) -> Result<Table, TraceError> {
     match ext.as_deref() {
         Some("npy") => {
             let bytes = std::fs::read(path).map_err(|e| err(format!("cannot read it: {e}")))?;
-            let ((rows, cols), values) = plant_sim::record::read_npy_f64(&bytes)
+            let ((rows, cols), start) = plant_sim::record::npy_f64_layout(&bytes)
                 .map_err(|e| err(format!("{e} (need NPY v1, '<f8', C order)")))?;
             let (names, kind): (Vec<String>, &'static str) = match cols {
                 1 => (vec!["value".into()], "one-column NPY"),
@@ -157,8 +169,21 @@ pub fn read_table(path: &Path) -> Result<Table, TraceError> {
                     )));
                 }
             };
-            let columns = (0..cols)
-                .map(|c| (0..rows).map(|r| values[r * cols + c]).collect())
+            let data = &bytes[start..];
+            let columns = names
+                .iter()
+                .enumerate()
+                .map(|(c, name)| {
+                    if !wanted(&names, name) {
+                        return Vec::new();
+                    }
+                    (0..rows)
+                        .map(|r| {
+                            let at = 8 * (r * cols + c);
+                            f64::from_le_bytes(data[at..at + 8].try_into().expect("8 bytes"))
+                        })
+                        .collect()
+                })
                 .collect();
             Ok(Table {
                 names,
@@ -230,7 +255,10 @@ pub fn parse_csv(text: &str) -> Result<Table, String> {
 /// Loads the trace `column` (or the default column) of `path` and checks it
 /// (module doc), except for the sample rate ([`check_rate`]).
 pub fn load(path: &Path, column: Option<&str>) -> Result<Trace, TraceError> {
-    let table = read_table(path)?;
+    let wanted = |names: &[String], name: &str| {
+        CHECKED_COLUMNS.contains(&name) || Some(name) == column.or(default_column(names))
+    };
+    let table = read_table(path, &wanted)?;
     let err = |reason: String| TraceError {
         path: path.to_owned(),
         reason,
@@ -401,6 +429,39 @@ mod tests {
         let one = load(&write("one.csv", "0.1\n0.2\n"), None).unwrap();
         assert!(check_rate(&one, None, 20_000.0).is_ok());
         assert!(check_rate(&one, Some(10_000.0), 20_000.0).is_err());
+    }
+
+    fn write_npy<const N: usize>(name: &str, rows: &[[f64; N]]) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("io-replay-unit-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join(name);
+        let mut bytes = Vec::new();
+        plant_sim::record::write_npy(&mut bytes, rows).unwrap();
+        std::fs::write(&p, bytes).unwrap();
+        p
+    }
+
+    #[test]
+    fn npy_layouts() {
+        let rows: Vec<[f64; 6]> = (1..=4)
+            .map(|k| [k as f64, 0.0, 0.0, 0.0, 16.0, 0.01 * k as f64])
+            .collect();
+        let t = load(&write_npy("rec.npy", &rows), None).unwrap();
+        assert_eq!(t.column, "disturbance_um");
+        assert_eq!(t.values, [0.01, 0.02, 0.03, 0.04]);
+        assert_eq!(t.file_fs_hz, None);
+        let old: Vec<[f64; 5]> = vec![[1.0, 0.0, 0.0, 0.0, 0.0]];
+        let e = load(&write_npy("old.npy", &old), None).unwrap_err();
+        assert!(e.reason.contains("without the disturbance_um"), "{e}");
+        let one: Vec<[f64; 1]> = vec![[0.5], [0.25]];
+        assert_eq!(load(&write_npy("one.npy", &one), None).unwrap().values, [0.5, 0.25]);
+        let odd: Vec<[f64; 3]> = vec![[0.5, 0.0, 1.0]];
+        let e = load(&write_npy("odd.npy", &odd), None).unwrap_err();
+        assert!(e.reason.contains("1 × 3 columns"), "{e}");
+        let mut gap = rows.clone();
+        gap[2][0] = 7.0;
+        let e = load(&write_npy("gap.npy", &gap), None).unwrap_err();
+        assert!(e.reason.contains("seq jumps from 2 to 7"), "{e}");
     }
 
     #[test]

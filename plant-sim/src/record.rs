@@ -124,10 +124,11 @@ pub fn write_npy<W: Write, const N: usize>(mut out: W, rows: &[[f64; N]]) -> io:
     out.flush()
 }
 
-/// Reads an NPY v1 file of little-endian f64 in C order (as [`write_npy`]
-/// writes it; also `analyzer record`'s files) back: returns the shape (a 1-d
-/// array as `(N, 1)`) and the values in C order.
-pub fn read_npy_f64(bytes: &[u8]) -> Result<((usize, usize), Vec<f64>), String> {
+/// The layout of an NPY v1 file of little-endian f64 in C order (as
+/// [`write_npy`] writes it; also `analyzer record`'s files): the shape (a
+/// 1-d array as `(N, 1)`) and the byte offset of the data, checked against
+/// the file's length. Value `(r, c)` is at `offset + 8 (r·cols + c)`.
+pub fn npy_f64_layout(bytes: &[u8]) -> Result<((usize, usize), usize), String> {
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" || bytes[6] != 1 {
         return Err("not an NPY v1 file".into());
     }
@@ -156,19 +157,25 @@ pub fn read_npy_f64(bytes: &[u8]) -> Result<((usize, usize), Vec<f64>), String> 
         [r, c] => (r, c),
         _ => return Err(format!("shape {shape:?} is not 1-d or 2-d")),
     };
-    let data = &bytes[data_start..];
-    if data.len() != r * c * 8 {
+    let data = bytes.len() - data_start;
+    if Some(data) != r.checked_mul(c).and_then(|n| n.checked_mul(8)) {
         return Err(format!(
-            "data is {} bytes, shape ({r}, {c}) needs {}",
-            data.len(),
-            r * c * 8
+            "data is {data} bytes, shape ({r}, {c}) needs {}",
+            r.saturating_mul(c).saturating_mul(8)
         ));
     }
-    let values = data
+    Ok(((r, c), data_start))
+}
+
+/// Reads an NPY file of the layout of [`npy_f64_layout`]: the shape and the
+/// values in C order.
+pub fn read_npy_f64(bytes: &[u8]) -> Result<((usize, usize), Vec<f64>), String> {
+    let (shape, start) = npy_f64_layout(bytes)?;
+    let values = bytes[start..]
         .chunks_exact(8)
         .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")))
         .collect();
-    Ok(((r, c), values))
+    Ok((shape, values))
 }
 
 #[cfg(test)]
