@@ -45,4 +45,4 @@ done
 for p in "${pids[@]}"; do wait "$p"; done
 pids=()
 ./run.sh $pace --instance "ioreplay$$" --out "$out" \
-  --io "$bin/io-replay --trace $out/off.npy --trace-servo-on $out/on.npy"
+  --io "$bin/io-replay --lockstep-timeout 30 --trace $out/off.npy --trace-servo-on $out/on.npy"

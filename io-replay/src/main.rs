@@ -35,11 +35,12 @@ TRACES
   a gap in seq, and a sample rate other than sampling.fs_hz (from time_s, else
   --trace-fs; a file without either is taken at the loop's rate).
 
-  To replay plant-sim's disturbance (servo off and on, 60 s each):
-    plant-sim --instance rec --servo off --duration 60 --record off.npy
-    plant-sim --instance rec --servo on  --duration 60 --record on.npy
-    ./run.sh --lockstep --io 'target/release/io-replay --pace lockstep
-             --trace off.npy --trace-servo-on on.npy'
+  To replay plant-sim's disturbance (servo off and on, longer than the paper
+  experiment's 95 s of samples; bench/io-replay.sh does all of this):
+    plant-sim --instance rec-off --servo off --duration 110 --record off.npy
+    plant-sim --instance rec-on  --servo on  --duration 110 --record on.npy
+    ./run.sh --lockstep --io 'target/release/io-replay --trace off.npy
+             --trace-servo-on on.npy'      (run.sh adds --pace lockstep)
 
 ";
 

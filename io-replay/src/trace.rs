@@ -454,7 +454,10 @@ mod tests {
         let e = load(&write_npy("old.npy", &old), None).unwrap_err();
         assert!(e.reason.contains("without the disturbance_um"), "{e}");
         let one: Vec<[f64; 1]> = vec![[0.5], [0.25]];
-        assert_eq!(load(&write_npy("one.npy", &one), None).unwrap().values, [0.5, 0.25]);
+        assert_eq!(
+            load(&write_npy("one.npy", &one), None).unwrap().values,
+            [0.5, 0.25]
+        );
         let odd: Vec<[f64; 3]> = vec![[0.5, 0.0, 1.0]];
         let e = load(&write_npy("odd.npy", &odd), None).unwrap_err();
         assert!(e.reason.contains("1 × 3 columns"), "{e}");
