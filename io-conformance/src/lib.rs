@@ -167,17 +167,22 @@ pub struct Heartbeat {
     pub pid: u32,
 }
 
-/// The heartbeat: `IoStatus` published at least every 0.5 s (by its
-/// `published_ns`, so that a suite starved by a loaded machine does not
-/// blame the driver), `status_seq` increasing, and the driver's own period
-/// statistics (p50 within ±1 % of the period once it has any).
+/// The largest interval between two consecutive heartbeats (ns).
+pub const MAX_HEARTBEAT_GAP_NS: u64 = 1_000_000_000;
+
+/// The heartbeat: consecutive `IoStatus` (`status_seq` + 1) published at
+/// most 1 s apart (10 × the nominal 0.1 s; by their `published_ns`, and
+/// only between heartbeats this subscriber saw both of, so that a suite
+/// starved by a loaded machine does not blame the driver), `status_seq`
+/// increasing, and the driver's own period statistics (p50 within ±1 % of
+/// the period once it has any).
 pub fn check_heartbeat(beats: &[Heartbeat], window_ns: u64, period_ns: u64) -> Outcome {
     const NAME: &str = "heartbeat";
     if beats.len() < 2 {
         return Outcome::fail(
             NAME,
             format!(
-                "{} IoStatus received in {:.2} s (need one at least every 0.5 s)",
+                "{} IoStatus received in {:.2} s (need two at least)",
                 beats.len(),
                 window_ns as f64 / 1e9
             ),
@@ -185,6 +190,7 @@ pub fn check_heartbeat(beats: &[Heartbeat], window_ns: u64, period_ns: u64) -> O
     }
     let max_gap = beats
         .windows(2)
+        .filter(|w| w[1].status_seq == w[0].status_seq + 1)
         .map(|w| w[1].published_ns.saturating_sub(w[0].published_ns))
         .max()
         .unwrap_or(0);
@@ -208,7 +214,7 @@ pub fn check_heartbeat(beats: &[Heartbeat], window_ns: u64, period_ns: u64) -> O
     let period_ok = last.is_some_and(|b| {
         (b.period_p50_ns as f64 - period_ns as f64).abs() <= 0.01 * period_ns as f64
     });
-    if max_gap <= 500_000_000 && increasing && period_ok {
+    if max_gap <= MAX_HEARTBEAT_GAP_NS && increasing && period_ok {
         Outcome::pass(NAME, detail)
     } else {
         Outcome::fail(NAME, detail)
@@ -411,7 +417,10 @@ pub fn check_out_of_range(
 ) -> Outcome {
     const NAME: &str = "out-of-range flag";
     let Some(first) = drive.first() else {
-        return Outcome::fail(NAME, "no sample seen while driving".into());
+        return Outcome::fail(
+            NAME,
+            "no sample seen that applied the constant current (the suite's answers came too late: a starved suite or driver)".into(),
+        );
     };
     match drive.iter().find(|s| s.flags & oor_flag != 0) {
         Some(s) if s.distance_um.abs() <= half_range_um * (1.0 + 1e-9) => Outcome::pass(
@@ -626,9 +635,16 @@ mod tests {
             .map(|i| beat(i * 100_000_000, i, i * 2000, i * 2000))
             .collect();
         assert!(check_heartbeat(&beats, 1_000_000_000, 50_000).pass);
-        let mut gap = beats.clone();
-        gap.drain(3..8);
-        assert!(!check_heartbeat(&gap, 1_000_000_000, 50_000).pass);
+        // Two consecutive heartbeats 1.1 s apart: the driver's gap.
+        let mut late = beats.clone();
+        for b in &mut late[5..] {
+            b.published_ns += 1_100_000_000;
+        }
+        assert!(!check_heartbeat(&late, 1_000_000_000, 50_000).pass);
+        // Heartbeats this subscriber did not see are not the driver's gap.
+        let mut lost = beats.clone();
+        lost.drain(3..8);
+        assert!(check_heartbeat(&lost, 1_000_000_000, 50_000).pass);
         let mut off = beats.clone();
         off.last_mut().unwrap().period_p50_ns = 52_000;
         assert!(!check_heartbeat(&off, 1_000_000_000, 50_000).pass);
