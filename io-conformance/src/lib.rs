@@ -380,21 +380,30 @@ pub fn check_timeout(
             ),
         );
     }
-    // The first safe sample is exact when the sample before it was seen (and
-    // not safe); else the subscriber missed the switch and only a bound is known.
+    // Evidence that 0 A came in time: a safe sample seen at or before `due`
+    // (it stays safe until a command comes, and every sample seen after `due`
+    // is safe). A subscriber that missed those samples cannot tell a timeout
+    // of 4 periods from one of 40: that is a failure to check, not a pass.
     let when = match first_safe {
-        Some(f) if silent.iter().any(|s| s.seq + 1 == f.seq) || f.seq == last_answered + 1 => {
+        Some(f) if f.seq <= due => {
+            let exact = silent.iter().any(|s| s.seq + 1 == f.seq) || f.seq == last_answered + 1;
             format!(
-                "from sample {}, {} periods without a command",
+                "from sample {}{}, {} periods without a command",
                 f.seq,
+                if exact { "" } else { " (or earlier: not seen)" },
                 f.seq.saturating_sub(last_answered + 1)
             )
         }
-        Some(f) => format!(
-            "first seen at sample {} (the switch itself was not seen), at most {timeout_periods} periods by every sample seen from {due} on",
-            f.seq
-        ),
-        None => format!("from sample {due} on"),
+        _ => {
+            return Outcome::fail(
+                NAME,
+                format!(
+                    "no sample between {} and {due} seen (this subscriber missed them: a loaded machine), so a timeout of {timeout_periods} periods cannot be told from a longer one; first safe sample seen: {}",
+                    last_answered + 1,
+                    first_safe.map_or("none".into(), |f| f.seq.to_string())
+                ),
+            );
+        }
     };
     Outcome::pass(
         NAME,
@@ -681,6 +690,11 @@ mod tests {
         assert!(!check_timeout(&late, 100, 4, 1e-6, SAFE).pass);
         let never: Vec<Seen> = (101..400).map(|s| mk(s, false)).collect();
         assert!(!check_timeout(&never, 100, 4, 1e-6, SAFE).pass);
+        // A 40-period timeout whose switch this subscriber did not see:
+        // not a pass, whatever it saw afterwards.
+        let unseen: Vec<Seen> = (150..400).map(|s| mk(s, true)).collect();
+        let o = check_timeout(&unseen, 100, 4, 1e-6, SAFE);
+        assert!(!o.pass && o.detail.contains("cannot be told"), "{o}");
     }
 
     #[test]
