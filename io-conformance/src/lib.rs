@@ -5,10 +5,14 @@
 //! holds what it observes ([`Seen`]) and the checks, pure functions of the
 //! observations, so that each check is tested against good and bad data.
 //!
+//! The phases follow each other without a pause (the checks are computed
+//! when they are over), so that the switch to 0 A is watched from the first
+//! unanswered sample on.
+//!
 //! | phase | the suite | checks |
 //! |---|---|---|
 //! | `answer` (≥ 1 s and 10 000 samples) | answers every sample with a weak PD plus a dither, so every command differs | [`check_sample_clock`], [`check_heartbeat`], [`check_sequence`], [`check_command_echo`] |
-//! | `silent` (≥ 0.1 s and 1000 samples) | stops answering | [`check_timeout`] |
+//! | `silent` (≥ 0.1 s and 2000 samples) | stops answering | [`check_timeout`] |
 //! | `drive` (≤ 10 s) | answers with a constant current | [`check_out_of_range`] |
 //! | `shutdown` | SIGTERM while the constant current is applied | [`check_shutdown`] |
 //! | `version` | a peer of another contract version, then the driver again | [`check_version`] |
@@ -174,8 +178,8 @@ pub const MAX_HEARTBEAT_GAP_NS: u64 = 1_000_000_000;
 /// most 1 s apart (10 × the nominal 0.1 s; by their `published_ns`, and
 /// only between heartbeats this subscriber saw both of, so that a suite
 /// starved by a loaded machine does not blame the driver), `status_seq`
-/// increasing, and the driver's own period statistics (p50 within ±1 % of
-/// the period once it has any).
+/// increasing, and the driver's own period statistics (the median of the
+/// heartbeats' p50 within ±1 % of the period).
 pub fn check_heartbeat(beats: &[Heartbeat], window_ns: u64, period_ns: u64) -> Outcome {
     const NAME: &str = "heartbeat";
     if beats.len() < 2 {
@@ -195,11 +199,18 @@ pub fn check_heartbeat(beats: &[Heartbeat], window_ns: u64, period_ns: u64) -> O
         .max()
         .unwrap_or(0);
     let increasing = beats.windows(2).all(|w| w[1].status_seq > w[0].status_seq);
-    let with_period: Vec<&Heartbeat> = beats.iter().filter(|b| b.period_p50_ns > 0).collect();
-    let last = with_period.last();
+    // The median over the heartbeats of their reported p50 and p99: one
+    // heartbeat covers 0.1 s, which a single stall of the machine can fill.
+    let median = |f: fn(&Heartbeat) -> u64| {
+        let mut v: Vec<u64> = beats.iter().map(f).filter(|v| *v > 0).collect();
+        v.sort_unstable();
+        (!v.is_empty()).then(|| quantile(&v, 0.5))
+    };
+    let p50 = median(|b| b.period_p50_ns);
+    let p99 = median(|b| b.period_p99_ns);
     let rate = beats.len() as f64 / (window_ns as f64 / 1e9);
     let detail = format!(
-        "{} IoStatus in {:.2} s ({rate:.1} Hz, largest gap {:.0} ms), status_seq {}; reported period p50 {} / p99 {}",
+        "{} IoStatus in {:.2} s ({rate:.1} Hz, largest gap {:.0} ms), status_seq {}; reported period p50 {} / p99 {} (median over the heartbeats)",
         beats.len(),
         window_ns as f64 / 1e9,
         max_gap as f64 / 1e6,
@@ -208,12 +219,11 @@ pub fn check_heartbeat(beats: &[Heartbeat], window_ns: u64, period_ns: u64) -> O
         } else {
             "NOT increasing"
         },
-        last.map_or("none".into(), |b| format!("{:.3} µs", us(b.period_p50_ns))),
-        last.map_or("none".into(), |b| format!("{:.3} µs", us(b.period_p99_ns))),
+        p50.map_or("none".into(), |v| format!("{:.3} µs", us(v))),
+        p99.map_or("none".into(), |v| format!("{:.3} µs", us(v))),
     );
-    let period_ok = last.is_some_and(|b| {
-        (b.period_p50_ns as f64 - period_ns as f64).abs() <= 0.01 * period_ns as f64
-    });
+    let period_ok =
+        p50.is_some_and(|v| (v as f64 - period_ns as f64).abs() <= 0.01 * period_ns as f64);
     if max_gap <= MAX_HEARTBEAT_GAP_NS && increasing && period_ok {
         Outcome::pass(NAME, detail)
     } else {
@@ -412,6 +422,22 @@ pub fn check_timeout(
             after.len()
         ),
     )
+}
+
+/// Whether the silent samples show the switch to 0 A in time: a sample with
+/// SAFE_STATE and 0 A seen at or before `last_answered + 1 + timeout_periods`
+/// (what [`check_timeout`] needs to pass).
+pub fn timeout_observed(
+    silent: &[Seen],
+    last_answered: u64,
+    timeout_periods: u32,
+    tolerance_a: f64,
+    safe_flag: u32,
+) -> bool {
+    let due = last_answered + 1 + u64::from(timeout_periods);
+    silent.iter().any(|s| {
+        s.seq <= due && s.flags & safe_flag != 0 && s.applied_current_a.abs() <= tolerance_a
+    })
 }
 
 /// The out-of-range flag: driven with a constant current, a sample carries
@@ -655,8 +681,13 @@ mod tests {
         lost.drain(3..8);
         assert!(check_heartbeat(&lost, 1_000_000_000, 50_000).pass);
         let mut off = beats.clone();
-        off.last_mut().unwrap().period_p50_ns = 52_000;
+        for b in &mut off[4..] {
+            b.period_p50_ns = 52_000;
+        }
         assert!(!check_heartbeat(&off, 1_000_000_000, 50_000).pass);
+        let mut one_stall = beats.clone();
+        one_stall[9].period_p50_ns = 98_000;
+        assert!(check_heartbeat(&one_stall, 1_000_000_000, 50_000).pass);
         assert!(!check_heartbeat(&beats[..1], 1_000_000_000, 50_000).pass);
     }
 
@@ -695,6 +726,8 @@ mod tests {
         let unseen: Vec<Seen> = (150..400).map(|s| mk(s, true)).collect();
         let o = check_timeout(&unseen, 100, 4, 1e-6, SAFE);
         assert!(!o.pass && o.detail.contains("cannot be told"), "{o}");
+        assert!(!timeout_observed(&unseen, 100, 4, 1e-6, SAFE));
+        assert!(timeout_observed(&good, 100, 4, 1e-6, SAFE));
     }
 
     #[test]

@@ -17,7 +17,7 @@ use control::Settings;
 use io_conformance::{
     Heartbeat, Outcome, Seen, ShutdownSeen, check_command_echo, check_heartbeat,
     check_out_of_range, check_sample_clock, check_sequence, check_shutdown, check_timeout,
-    check_version, shm_entry_pid,
+    check_version, shm_entry_pid, timeout_observed,
 };
 use realtime::monotonic_ns;
 
@@ -32,8 +32,8 @@ PHASES
   answer    1 s and 10 000 samples (at most 10 s): every sample is answered at once with a weak PD (--kp, --kd) plus
             a dither, so every command differs: sample clock, heartbeat,
             sequence numbers, command echo
-  silent    no answers for 0.1 s and 1000 samples (at most 5 s): timeout -> 0 A
-            (io.command_timeout_periods)
+  silent    no answers for 0.1 s and 2000 samples past the deadline (at most 5 s):
+            timeout -> 0 A (io.command_timeout_periods)
   drive     a constant --oor-current-a until OUT_OF_RANGE (at most 10 s)
   shutdown  SIGTERM while that current is applied: exit 0 within
             --shutdown-timeout, last heartbeat 0 A with SAFE_STATE, no node,
@@ -298,6 +298,9 @@ impl Observer {
     }
 }
 
+/// Silent phases tried before the timeout check gives up observing the switch.
+const TIMEOUT_ATTEMPTS: u32 = 5;
+
 fn secs_ns(s: f64) -> u64 {
     (s * 1e9) as u64
 }
@@ -404,52 +407,90 @@ impl Suite {
                 );
             }
         }
-        let beats_answer: Vec<Heartbeat> = obs.beats.clone();
+        let beats_answer = obs.beats.len();
+
+        // ---- silent: timeout -> 0 A ----------------------------------------------------
+        // Straight on from the answer phase (the checks are computed at the
+        // end: a pause here would miss the samples that show the switch). At
+        // least 0.1 s and 2000 sample numbers past the deadline, at most 5 s.
+        // A subscriber starved at the switch cannot tell a 4-period timeout
+        // from a longer one: then it answers again for 50 ms and retries, up
+        // to TIMEOUT_ATTEMPTS times; a violation seen in any attempt fails.
+        let timeout_periods = self.settings.io.command_timeout_periods;
+        let mut timeout_outcome = None;
+        for attempt in 1..=TIMEOUT_ATTEMPTS {
+            let from = obs.seen.len();
+            let last_answered = obs.last_answered;
+            let due = last_answered + 1 + u64::from(timeout_periods);
+            let t1 = monotonic_ns();
+            obs.run_for(&c, Answer::Silent, 5_000_000_000, |o| {
+                monotonic_ns() >= t1 + 100_000_000
+                    && o.seen.last().is_some_and(|s| s.seq >= due + 2000)
+            });
+            let silent = &obs.seen[from..];
+            let mut o = check_timeout(
+                silent,
+                last_answered,
+                timeout_periods,
+                self.cli.echo_tolerance_a,
+                sensor_flags::SAFE_STATE,
+            );
+            let observed = timeout_observed(
+                silent,
+                last_answered,
+                timeout_periods,
+                self.cli.echo_tolerance_a,
+                sensor_flags::SAFE_STATE,
+            );
+            o.detail = format!("attempt {attempt} of {TIMEOUT_ATTEMPTS}: {}", o.detail);
+            let done = o.pass || observed || attempt == TIMEOUT_ATTEMPTS || {
+                // A violation (a sample due at 0 A that is not) ends it too.
+                !o.detail.contains("cannot be told")
+            };
+            timeout_outcome = Some(o);
+            if done {
+                break;
+            }
+            obs.run_for(&c, Answer::Loop, 50_000_000, |_| false);
+        }
+
+        // ---- drive: out of range -------------------------------------------------------
+        // Until a sample that applied the constant current is out of range.
+        let start = obs.seen.len();
+        let drive_from = obs.seen.last().map_or(0, |s| s.seq);
+        let current = self.cli.oor_current_a;
+        obs.run_for(&c, Answer::Constant(current), 10_000_000_000, |o| {
+            o.seen[start..].iter().rev().take(4).any(|s| {
+                s.applied_command_seq > drive_from && s.flags & sensor_flags::OUT_OF_RANGE != 0
+            })
+        });
+        let drive_end = obs.seen.len();
+
+        // ---- the checks of the three phases --------------------------------------------
+        let answer = &obs.seen[..answered];
         self.record(check_sample_clock(
-            &obs.seen,
+            answer,
             period_ns,
             sensor_flags::LOCKSTEP,
         ));
-        self.record(check_heartbeat(&beats_answer, answer_window, period_ns));
-        self.record(check_sequence(&obs.seen, beats_answer.last()));
+        self.record(check_heartbeat(
+            &obs.beats[..beats_answer],
+            answer_window,
+            period_ns,
+        ));
+        self.record(check_sequence(answer, obs.beats[..beats_answer].last()));
         self.record(check_command_echo(
-            &obs.seen,
+            answer,
             |k| obs.sent_for(k),
             self.cli.echo_tolerance_a,
         ));
-
-        // ---- silent: timeout -> 0 A ----------------------------------------------------
-        // At least 0.1 s and 1000 samples seen after the timeout is due, at most 5 s.
-        let last_answered = obs.last_answered;
-        let due = last_answered + 1 + u64::from(self.settings.io.command_timeout_periods);
-        let t1 = monotonic_ns();
-        obs.run_for(&c, Answer::Silent, 5_000_000_000, |o| {
-            monotonic_ns() >= t1 + 100_000_000
-                && o.seen[answered..].iter().filter(|s| s.seq >= due).count() >= 1000
-        });
-        let silent = &obs.seen[answered..];
-        self.record(check_timeout(
-            silent,
-            last_answered,
-            self.settings.io.command_timeout_periods,
-            self.cli.echo_tolerance_a,
-            sensor_flags::SAFE_STATE,
-        ));
-
-        // ---- drive: out of range -------------------------------------------------------
-        let start = obs.seen.len();
-        let current = self.cli.oor_current_a;
-        obs.run_for(&c, Answer::Constant(current), 10_000_000_000, |o| {
-            o.seen[start..]
-                .iter()
-                .rev()
-                .take(4)
-                .any(|s| s.flags & sensor_flags::OUT_OF_RANGE != 0)
-        });
-        // Samples answered by the constant current, from the first one applied.
-        let drive: Vec<Seen> = obs.seen[start..]
+        if let Some(o) = timeout_outcome {
+            self.record(o);
+        }
+        // Samples that applied the constant current.
+        let drive: Vec<Seen> = obs.seen[start..drive_end]
             .iter()
-            .filter(|s| s.applied_command_seq != 0)
+            .filter(|s| s.applied_command_seq > drive_from)
             .copied()
             .collect();
         self.record(check_out_of_range(
