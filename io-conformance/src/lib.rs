@@ -440,6 +440,24 @@ pub fn timeout_observed(
     })
 }
 
+/// Whether a silent sample due at 0 A (seq ≥ `last_answered + 1 +
+/// timeout_periods`) is seen without SAFE_STATE, 0 A and
+/// `applied_command_seq` 0: a failure whatever else was missed.
+pub fn timeout_violated(
+    silent: &[Seen],
+    last_answered: u64,
+    timeout_periods: u32,
+    tolerance_a: f64,
+    safe_flag: u32,
+) -> bool {
+    let due = last_answered + 1 + u64::from(timeout_periods);
+    silent.iter().filter(|s| s.seq >= due).any(|s| {
+        s.flags & safe_flag == 0
+            || s.applied_current_a.abs() > tolerance_a
+            || s.applied_command_seq != 0
+    })
+}
+
 /// The out-of-range flag: driven with a constant current, a sample carries
 /// OUT_OF_RANGE and its reading is clamped to the range (`|distance| ≤
 /// half_range_um`).
@@ -728,6 +746,9 @@ mod tests {
         assert!(!o.pass && o.detail.contains("cannot be told"), "{o}");
         assert!(!timeout_observed(&unseen, 100, 4, 1e-6, SAFE));
         assert!(timeout_observed(&good, 100, 4, 1e-6, SAFE));
+        assert!(!timeout_violated(&good, 100, 4, 1e-6, SAFE));
+        assert!(timeout_violated(&late, 100, 4, 1e-6, SAFE));
+        assert!(!timeout_violated(&unseen, 100, 4, 1e-6, SAFE));
     }
 
     #[test]

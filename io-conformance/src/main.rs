@@ -17,7 +17,7 @@ use control::Settings;
 use io_conformance::{
     Heartbeat, Outcome, Seen, ShutdownSeen, check_command_echo, check_heartbeat,
     check_out_of_range, check_sample_clock, check_sequence, check_shutdown, check_timeout,
-    check_version, shm_entry_pid, timeout_observed,
+    check_version, shm_entry_pid, timeout_observed, timeout_violated,
 };
 use realtime::monotonic_ns;
 
@@ -443,10 +443,18 @@ impl Suite {
                 sensor_flags::SAFE_STATE,
             );
             o.detail = format!("attempt {attempt} of {TIMEOUT_ATTEMPTS}: {}", o.detail);
-            let done = o.pass || observed || attempt == TIMEOUT_ATTEMPTS || {
-                // A violation (a sample due at 0 A that is not) ends it too.
-                !o.detail.contains("cannot be told")
-            };
+            // A violation (a sample due at 0 A that is not) ends it too.
+            let violated = timeout_violated(
+                silent,
+                last_answered,
+                timeout_periods,
+                self.cli.echo_tolerance_a,
+                sensor_flags::SAFE_STATE,
+            );
+            let done = o.pass
+                || (observed && silent.len() >= 100)
+                || violated
+                || attempt == TIMEOUT_ATTEMPTS;
             timeout_outcome = Some(o);
             if done {
                 break;
