@@ -32,8 +32,9 @@ PHASES
   answer    1 s and 10 000 samples (at most 10 s): every sample is answered at once with a weak PD (--kp, --kd) plus
             a dither, so every command differs: sample clock, heartbeat,
             sequence numbers, command echo
-  silent    no answers for 0.1 s and 2000 samples past the deadline (at most 5 s):
-            timeout -> 0 A (io.command_timeout_periods)
+  silent    no answers for 0.1 s, 2000 sample numbers and 100 samples seen past
+            the deadline (at most 5 s; up to 5 attempts if the switch itself was
+            not seen): timeout -> 0 A (io.command_timeout_periods)
   drive     a constant --oor-current-a until OUT_OF_RANGE (at most 10 s)
   shutdown  SIGTERM while that current is applied: exit 0 within
             --shutdown-timeout, last heartbeat 0 A with SAFE_STATE, no node,
@@ -411,8 +412,7 @@ impl Suite {
 
         // ---- silent: timeout -> 0 A ----------------------------------------------------
         // Straight on from the answer phase (the checks are computed at the
-        // end: a pause here would miss the samples that show the switch). At
-        // least 0.1 s and 2000 sample numbers past the deadline, at most 5 s.
+        // end: a pause here would miss the samples that show the switch).
         // A subscriber starved at the switch cannot tell a 4-period timeout
         // from a longer one: then it answers again for 50 ms and retries, up
         // to TIMEOUT_ATTEMPTS times; a violation seen in any attempt fails.
@@ -423,8 +423,12 @@ impl Suite {
             let last_answered = obs.last_answered;
             let due = last_answered + 1 + u64::from(timeout_periods);
             let t1 = monotonic_ns();
+            // At least 0.1 s, and 100 samples seen past the deadline (at
+            // most `timeout + 1` of those seen are before it); at most 5 s.
+            let enough = from + timeout_periods as usize + 1 + 100;
             obs.run_for(&c, Answer::Silent, 5_000_000_000, |o| {
                 monotonic_ns() >= t1 + 100_000_000
+                    && o.seen.len() >= enough
                     && o.seen.last().is_some_and(|s| s.seq >= due + 2000)
             });
             let silent = &obs.seen[from..];
