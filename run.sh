@@ -22,8 +22,14 @@
 #   --no-tune                leave the system as it is; rt-loop SCHED_OTHER
 #   --instance NAME          iceoryx2 instance (default nanotrack)
 #   --out DIR                where results go (default out)
-#   --io 'COMMAND'           start this I/O process instead of plant-sim
-#                            (it gets --instance NAME appended)
+#   --io 'COMMAND'           start this I/O process instead of plant-sim, e.g.
+#                            a hardware driver, or io-replay playing a recording:
+#                            --io 'target/release/io-replay --trace off.npy
+#                                  --trace-servo-on on.npy'
+#                            It is run as sh -c 'exec COMMAND --instance NAME'
+#                            (plus --pace lockstep with --lockstep), stderr in
+#                            DIR/io.log; docs/io-driver.md is its contract and
+#                            `io-conformance --driver 'COMMAND'` checks it.
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -41,7 +47,7 @@ while [ $# -gt 0 ]; do
     --instance) instance="$2"; shift ;;
     --out) out="$2"; shift ;;
     --io) io_cmd="$2"; shift ;;
-    -h|--help) sed -n '2,28p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; exit 0 ;;
     *) echo "run.sh: unknown argument '$1' (see ./run.sh --help)" >&2; exit 2 ;;
   esac
   shift
@@ -114,11 +120,27 @@ pace=realtime
 pids+=($!)
 sleep 0.3
 if [ -n "$io_cmd" ]; then
-  $io_cmd --instance "$instance" 2>"$out/io.log" &
+  io_pace=""
+  [ $lockstep -eq 1 ] && io_pace="--pace lockstep"
+  # exec: the pid run.sh stops is the I/O process itself.
+  sh -c "exec $io_cmd --instance $instance $io_pace" 2>"$out/io.log" &
+  io_pid=$!
+  pids+=($io_pid)
+  # A driver may take a while to open its device (io-replay: to load its
+  # traces); the experiment starts when its heartbeat is there.
+  for _ in $(seq 600); do
+    "$bin/supervisor" --instance "$instance" status 2>/dev/null | grep -Eq '^plant-sim +running' && break
+    if ! kill -0 "$io_pid" 2>/dev/null; then
+      echo "run.sh: the I/O process '$io_cmd' exited; its stderr:" >&2
+      cat "$out/io.log" >&2
+      exit 2
+    fi
+    sleep 0.1
+  done
 else
   "$bin/plant-sim" --instance "$instance" --pace "$pace" --core 0 --sched "$io_sched" --out "$out" 2>"$out/plant-sim.log" &
+  pids+=($!)
 fi
-pids+=($!)
 if [ $interactive -eq 1 ]; then
   echo "run.sh: the set runs as instance '$instance'; from another terminal e.g." >&2
   echo "  $bin/supervisor --instance $instance watch" >&2
