@@ -60,22 +60,44 @@ pub struct Proc {
 
 impl Proc {
     /// Spawns `bin(name)` with `args` in the workspace root, stderr to a
-    /// file under `log_dir` (read it with [`Proc::stderr`]).
+    /// file under `log_dir` (read it with [`read_log`]).
     pub fn spawn(name: &str, args: &[&str], log_dir: &Path) -> Self {
-        let log = log_dir.join(format!("{name}.stderr"));
-        let stderr = std::fs::File::create(&log).expect("log file");
+        Self::spawn_as(name, name, args, log_dir)
+    }
+
+    /// As [`Proc::spawn`], logging to `<label>.stderr` and `<label>.stdout`
+    /// (e.g. a restarted process gets its own log).
+    pub fn spawn_as(label: &str, name: &str, args: &[&str], log_dir: &Path) -> Self {
+        let file = |ext: &str| {
+            std::fs::File::create(log_dir.join(format!("{label}.{ext}"))).expect("log file")
+        };
         let child = Command::new(bin(name))
             .args(args)
             .current_dir(workspace())
             .stdin(Stdio::null())
-            .stdout(Stdio::null())
-            .stderr(stderr)
+            .stdout(file("stdout"))
+            .stderr(file("stderr"))
             .spawn()
             .unwrap_or_else(|e| panic!("spawning {name}: {e}"));
         Self {
-            name: name.to_owned(),
+            name: label.to_owned(),
             child: Some(child),
         }
+    }
+
+    /// SIGKILL now and reap: the process gets no chance to clean up.
+    pub fn kill_now(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
+    /// Whether it is still running.
+    pub fn running(&mut self) -> bool {
+        self.child
+            .as_mut()
+            .is_some_and(|c| matches!(c.try_wait(), Ok(None)))
     }
 
     /// The pid.
@@ -135,6 +157,11 @@ pub fn read_log(log_dir: &Path, name: &str) -> String {
     std::fs::read_to_string(log_dir.join(format!("{name}.stderr"))).unwrap_or_default()
 }
 
+/// Reads a child's stdout log.
+pub fn read_stdout(log_dir: &Path, name: &str) -> String {
+    std::fs::read_to_string(log_dir.join(format!("{name}.stdout"))).unwrap_or_default()
+}
+
 /// Polls `f` every 5 ms until it is true or `timeout` passes.
 pub fn wait_for(timeout: Duration, mut f: impl FnMut() -> bool) -> bool {
     let end = Instant::now() + timeout;
@@ -178,4 +205,101 @@ pub fn read_npy_f64(path: &Path) -> (usize, usize, Vec<f64>) {
         .collect();
     assert_eq!(data.len(), rows * cols, "{}", path.display());
     (rows, cols, data)
+}
+
+/// Serialises the process-level tests of one test binary: each spins up to
+/// two real-time processes and the machine may have only two cores (a failed
+/// test does not block the others).
+pub fn serial() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Runs `bin(name)` with `args` to completion in the workspace root:
+/// (exit code, stdout, stderr); the code is -1 when a signal ended it.
+pub fn run(name: &str, args: &[&str]) -> (i32, String, String) {
+    let out = Command::new(bin(name))
+        .args(args)
+        .current_dir(workspace())
+        .stdin(Stdio::null())
+        .output()
+        .unwrap_or_else(|e| panic!("running {name}: {e}"));
+    (
+        out.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// `supervisor --instance INSTANCE status --json`, parsed (`Null` if it did
+/// not print one JSON object), and its exit code.
+pub fn status_json(instance: &str) -> (i32, serde_json::Value) {
+    let (code, out, _) = run("supervisor", &["--instance", instance, "status", "--json"]);
+    (
+        code,
+        serde_json::from_str(out.trim()).unwrap_or(serde_json::Value::Null),
+    )
+}
+
+/// What is left of `instance` in shared memory: the iceoryx2 services named
+/// `nanotrack/<instance>/...` and the nodes of the instance (alive or dead),
+/// as names. iceoryx2 hashes the file names in `/dev/shm` and
+/// `/tmp/iceoryx2`, so the instance is found through iceoryx2's own listing
+/// of the static service configs and the node directories those files hold.
+pub fn leftovers(instance: &str) -> Vec<String> {
+    use bus::iceoryx2::node::{NodeState, NodeView};
+    use bus::iceoryx2::prelude::*;
+    let prefix = format!("nanotrack/{instance}/");
+    let config = bus::iceoryx2::config::Config::global_config();
+    let mut found = Vec::new();
+    let _ = bus::service::RtIpc::list(config, |s| {
+        let name = s.static_details.name().as_str();
+        if name.starts_with(&prefix) {
+            found.push(format!("service {name}"));
+        }
+        CallbackProgression::Continue
+    });
+    let _ = Node::<bus::service::RtIpc>::list(config, |state| {
+        let (details, what) = match &state {
+            NodeState::Alive(v) => (v.details().clone(), "alive"),
+            NodeState::Dead(v) => (v.details().clone(), "dead"),
+            _ => (None, ""),
+        };
+        if let Some(d) = details
+            && d.name().as_str().starts_with(&prefix)
+        {
+            found.push(format!("{what} node {}", d.name().as_str()));
+        }
+        CallbackProgression::Continue
+    });
+    found
+}
+
+/// Removes what killed processes of `instance` left (iceoryx2 dead-node
+/// cleanup, as `supervisor cleanup` does) and returns what is still there
+/// afterwards; a test asserts that this is empty once its children are gone.
+pub fn clean_up_instance(instance: &str) -> Vec<String> {
+    if let Ok(tool) = bus::Bus::open(instance, bus::Role::Tool) {
+        let _ = tool.cleanup_dead_nodes();
+    }
+    leftovers(instance)
+}
+
+/// Resident set size of a process (`VmRSS` of `/proc/PID/status`), KiB.
+pub fn rss_kib(pid: u32) -> Option<u64> {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+}
+
+/// The number after the last `key` in `text` (e.g. `"deadline misses 12"`).
+pub fn number_after(text: &str, key: &str) -> Option<u64> {
+    let at = text.rfind(key)?;
+    text[at + key.len()..]
+        .trim_start()
+        .split(|c: char| !c.is_ascii_digit())
+        .next()
+        .and_then(|n| n.parse().ok())
 }

@@ -1,0 +1,590 @@
+//! Bad input on the binaries that take it (issue 7, item 2): each case gets
+//! a clear message naming what is wrong, a documented non-zero exit status
+//! (rt-loop, plant-sim, analyzer, supervisor: 2 = bad input, 1 = refused),
+//! and changes nothing: a refused start creates nothing on the bus and
+//! writes no output; a refused request leaves the running loop's mode and
+//! its accepted-request count as they were.
+//!
+//! The unit tests of `control::config`, the supervisor's transition table
+//! and `bus` check the same rules on the libraries; these run the binaries.
+
+use std::path::Path;
+use std::time::Duration;
+
+use bus::iceoryx2::prelude::*;
+use bus::iceoryx2::service::attribute::{AttributeKey, AttributeValue};
+use nanotrack_tests::{
+    Proc, clean_up_instance, leftovers, run, serial, status_json, temp_dir, unique_instance,
+    wait_for, workspace,
+};
+use serde_json::Value;
+
+/// The paper's config with `from` replaced by `to` (the text must occur).
+fn edited(from: &str, to: &str) -> String {
+    let text = std::fs::read_to_string(workspace().join("config/paper.toml")).expect("paper.toml");
+    assert!(text.contains(from), "`{from}` not in config/paper.toml");
+    text.replacen(from, to, 1)
+}
+
+/// One bad config: the file's text, what the message must name, and the
+/// exit status of rt-loop (an unstable design is refused with 1, a config
+/// that does not parse or validate with 2).
+struct BadConfig {
+    what: &'static str,
+    text: String,
+    names: &'static [&'static str],
+    rt_loop_exit: i32,
+    /// plant-sim simulates the plant and does not build the controller: it
+    /// refuses what it parses and validates, not an unstable controller.
+    plant_sim_refuses: bool,
+}
+
+fn bad_configs() -> Vec<BadConfig> {
+    let case = |what, text, names, rt_loop_exit, plant_sim_refuses| BadConfig {
+        what,
+        text,
+        names,
+        rt_loop_exit,
+        plant_sim_refuses,
+    };
+    vec![
+        case(
+            "invalid TOML",
+            "[sampling\nfs_hz = 20000.0\n".to_owned(),
+            &["TOML parse error", "line 1"],
+            2,
+            true,
+        ),
+        case(
+            "unknown key",
+            edited("kd = 7.7e-3", "kd = 7.7e-3\nkdd = 1.0"),
+            &["unknown field `kdd`"],
+            2,
+            true,
+        ),
+        case(
+            "missing key",
+            edited("kt = 1.52e-4", ""),
+            &["missing field `kt`"],
+            2,
+            true,
+        ),
+        case(
+            "NaN value",
+            edited("kp = 5.64", "kp = nan"),
+            &["tracking.pid.kp", "finite", "NaN"],
+            2,
+            true,
+        ),
+        case(
+            "infinite value",
+            edited("current_limit_a = 5.0", "current_limit_a = inf"),
+            &["actuator.current_limit_a", "finite"],
+            2,
+            true,
+        ),
+        case(
+            "negative frequency",
+            edited("crossover_hz = 60.0", "crossover_hz = -60.0"),
+            &["identification.crossover_hz", "-60"],
+            2,
+            true,
+        ),
+        case(
+            "negative sample rate",
+            edited("fs_hz = 20000.0", "fs_hz = -20000.0"),
+            &["sampling.fs_hz", "-20000"],
+            2,
+            true,
+        ),
+        case(
+            "zeta out of range (negative)",
+            edited("zeta = 0.2 ", "zeta = -0.2 "),
+            &["tracking.notches[0].zeta", "damping ratio must be > 0"],
+            2,
+            true,
+        ),
+        case(
+            "zeta out of range (zero)",
+            edited("zeta_p = 0.005", "zeta_p = 0.0"),
+            &[
+                "tracking.peak_filters[0].zeta_p",
+                "damping ratio must be > 0",
+            ],
+            2,
+            true,
+        ),
+        case(
+            "the printed K_i = 1.38e4 (unstable loop)",
+            edited("ki = 1.38e3", "ki = 1.38e4"),
+            &["design refused", "C_m", "unstable"],
+            1,
+            false,
+        ),
+    ]
+}
+
+/// Asserts one refused start: exit status, the message, nothing on the bus
+/// of the instance, no output directory.
+fn assert_refused(
+    who: &str,
+    instance: &str,
+    out_dir: &Path,
+    (code, stderr): (i32, &str),
+    exit: i32,
+    names: &[&str],
+    what: &str,
+) {
+    assert_eq!(code, exit, "{who}, {what}: exit status\n{stderr}");
+    for n in names {
+        assert!(
+            stderr.contains(n),
+            "{who}, {what}: the message does not name `{n}`:\n{stderr}"
+        );
+    }
+    assert!(
+        !stderr.contains("panicked"),
+        "{who}, {what}: panicked\n{stderr}"
+    );
+    let left = leftovers(instance);
+    assert!(left.is_empty(), "{who}, {what}: left {left:?}");
+    assert!(
+        !out_dir.exists(),
+        "{who}, {what}: wrote {}",
+        out_dir.display()
+    );
+}
+
+#[test]
+fn bad_configs_are_refused_by_rt_loop_plant_sim_and_analyzer_design() {
+    let dir = temp_dir("cfg");
+    for (i, case) in bad_configs().iter().enumerate() {
+        let path = dir.join(format!("bad{i}.toml"));
+        std::fs::write(&path, &case.text).unwrap();
+        let config = path.to_str().unwrap();
+        let out = dir.join(format!("out{i}"));
+        let out_s = out.to_str().unwrap();
+        let instance = unique_instance("cfg");
+
+        let (code, _, err) = run(
+            "rt-loop",
+            &[
+                "--config",
+                config,
+                "--instance",
+                &instance,
+                "--sched",
+                "other",
+                "--no-mlock",
+                "--out",
+                out_s,
+                "--duration",
+                "1",
+            ],
+        );
+        println!("rt-loop, {}: exit {code}: {}", case.what, err.trim());
+        assert!(err.starts_with("rt-loop: "), "{err}");
+        assert_refused(
+            "rt-loop",
+            &instance,
+            &out,
+            (code, &err),
+            case.rt_loop_exit,
+            case.names,
+            case.what,
+        );
+
+        let (code, _, err) = run(
+            "plant-sim",
+            &[
+                "--config",
+                config,
+                "--instance",
+                &instance,
+                "--samples",
+                "100",
+                "--out",
+                out_s,
+                "--quiet",
+            ],
+        );
+        if case.plant_sim_refuses {
+            assert_refused(
+                "plant-sim",
+                &instance,
+                &out,
+                (code, &err),
+                2,
+                case.names,
+                case.what,
+            );
+        } else {
+            // it ran its 100 samples (without a controller: 0 A)
+            assert_eq!(code, 0, "plant-sim, {}: {err}", case.what);
+            let _ = std::fs::remove_dir_all(&out);
+            assert!(clean_up_instance(&instance).is_empty());
+        }
+
+        // the design report reads the same file: an unstable design exits 1
+        let (code, _, err) = run("analyzer", &["design", "--config", config]);
+        let exit = if case.rt_loop_exit == 1 { 1 } else { 2 };
+        assert_eq!(code, exit, "analyzer design, {}: {err}", case.what);
+        if exit == 2 {
+            for n in case.names {
+                assert!(err.contains(n), "analyzer design, {}: {err}", case.what);
+            }
+        }
+    }
+    // an unreadable file names the path
+    let missing = dir.join("no-such.toml");
+    let missing = missing.to_str().unwrap();
+    for bin in ["rt-loop", "plant-sim"] {
+        let (code, _, err) = run(bin, &["--config", missing, "--samples", "1"]);
+        let (code, err) = if bin == "rt-loop" {
+            let (c, _, e) = run(bin, &["--config", missing]);
+            (c, e)
+        } else {
+            (code, err)
+        };
+        assert_eq!(code, 2, "{bin}: {err}");
+        assert!(err.contains("no-such.toml"), "{bin}: {err}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn invalid_instance_names_are_refused_by_every_binary() {
+    for name in ["a/b", "", "-lead", &"x".repeat(33), "sp ace", "ünï"] {
+        let flag = format!("--instance={name}");
+        let cases: [(&str, Vec<&str>); 6] = [
+            ("rt-loop", vec![&flag, "--sched", "other", "--no-mlock"]),
+            ("plant-sim", vec![&flag, "--samples", "10"]),
+            ("supervisor", vec![&flag, "status"]),
+            ("supervisor", vec![&flag, "mode", "off"]),
+            (
+                "analyzer",
+                vec!["live", &flag, "--no-tui", "--duration", "1"],
+            ),
+            (
+                "analyzer",
+                vec!["query", &flag, "--kind", "rms", "--last", "1"],
+            ),
+        ];
+        for (bin, args) in cases {
+            let (code, _, err) = run(bin, &args);
+            println!("{bin} --instance {name:?}: exit {code}: {}", err.trim());
+            assert_eq!(code, 2, "{bin} {args:?}: {err}");
+            assert!(
+                err.contains("instance") || err.contains("--instance"),
+                "{bin} {args:?}: the message does not say it is the instance name: {err}"
+            );
+            assert!(!err.contains("panicked"), "{err}");
+        }
+    }
+}
+
+fn contract_attr(version: &str) -> AttributeSpecifier {
+    AttributeSpecifier::new()
+        .define(
+            &AttributeKey::try_from(bus::CONTRACT_ATTRIBUTE_KEY).unwrap(),
+            &AttributeValue::try_from(version).unwrap(),
+        )
+        .unwrap()
+}
+
+#[test]
+fn a_set_of_another_contract_version_is_refused_by_every_binary() {
+    // "A set of binaries of another contract version" is running: its
+    // services carry another `nanotrack.contract` attribute.
+    let instance = unique_instance("cv");
+    let names = bus::Instance::new(&instance).unwrap().services();
+    let theirs = (bus::CONTRACT_VERSION + 1).to_string();
+    let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
+    let mut services = Vec::new();
+    for name in [&names.sensor, &names.command, &names.telemetry] {
+        services.push(
+            node.service_builder(&ServiceName::new(name).unwrap())
+                .publish_subscribe::<[u8; 8]>()
+                .create_with_attributes(&contract_attr(&theirs))
+                .unwrap(),
+        );
+    }
+    let mode = node
+        .service_builder(&ServiceName::new(&names.mode).unwrap())
+        .request_response::<u64, u64>()
+        .create_with_attributes(&contract_attr(&theirs))
+        .unwrap();
+    let expected = format!(
+        "this binary speaks v{}, the running set speaks v{theirs}",
+        bus::CONTRACT_VERSION
+    );
+    let cases: [(&str, Vec<&str>); 4] = [
+        (
+            "rt-loop",
+            vec!["--instance", &instance, "--sched", "other", "--no-mlock"],
+        ),
+        (
+            "plant-sim",
+            vec!["--instance", &instance, "--samples", "10"],
+        ),
+        ("supervisor", vec!["--instance", &instance, "mode", "off"]),
+        (
+            "analyzer",
+            vec![
+                "live",
+                "--instance",
+                &instance,
+                "--no-tui",
+                "--duration",
+                "2",
+            ],
+        ),
+    ];
+    for (bin, args) in cases {
+        let (code, _, err) = run(bin, &args);
+        println!(
+            "{bin}: exit {code}: {}",
+            err.trim().lines().last().unwrap_or("")
+        );
+        assert_eq!(code, 2, "{bin}: {err}");
+        assert!(err.contains(&expected), "{bin}: {err}");
+        assert!(err.contains("contract version mismatch"), "{bin}: {err}");
+    }
+    drop((mode, services, node));
+    assert!(clean_up_instance(&instance).is_empty());
+}
+
+/// rt-loop and plant-sim on one instance (sleep-spin, SCHED_OTHER), and a
+/// guard that stops them and checks the instance is clean.
+struct RunningSet {
+    instance: String,
+    dir: std::path::PathBuf,
+    rt: Proc,
+    io: Proc,
+}
+
+impl RunningSet {
+    fn start(tag: &str) -> Self {
+        let instance = unique_instance(tag);
+        let dir = temp_dir(tag);
+        let rt = Proc::spawn(
+            "rt-loop",
+            &[
+                "--instance",
+                &instance,
+                "--sched",
+                "other",
+                "--wait",
+                "sleep-spin",
+                "--no-mlock",
+            ],
+            &dir,
+        );
+        let io = Proc::spawn(
+            "plant-sim",
+            &[
+                "--instance",
+                &instance,
+                "--sched",
+                "other",
+                "--wait",
+                "sleep-spin",
+                "--duration",
+                "120",
+            ],
+            &dir,
+        );
+        let set = Self {
+            instance,
+            dir,
+            rt,
+            io,
+        };
+        assert!(
+            wait_for(Duration::from_secs(30), || {
+                let v = status_json(&set.instance).1;
+                v["processes"]["rt_loop"]["alive"] == true
+                    && v["processes"]["plant_sim"]["alive"] == true
+                    && v["io"]["samples_published"].as_u64() > Some(0)
+            }),
+            "the set did not come up"
+        );
+        set
+    }
+
+    fn supervisor(&self, args: &[&str]) -> (i32, String) {
+        let mut all = vec!["--instance", self.instance.as_str()];
+        all.extend_from_slice(args);
+        let (code, out, err) = run("supervisor", &all);
+        (code, format!("{out}{err}"))
+    }
+
+    /// (mode, accepted, rejected) from a heartbeat newer than now.
+    fn state(&self) -> (Value, u64, u64) {
+        let v = status_json(&self.instance).1;
+        (
+            v["mode"].clone(),
+            v["rt_loop"]["mode_requests_accepted"].as_u64().unwrap_or(0),
+            v["rt_loop"]["mode_requests_rejected"].as_u64().unwrap_or(0),
+        )
+    }
+
+    /// Waits for the next rt-loop heartbeat (10 Hz) so that counters are fresh.
+    fn fresh_state(&self) -> (Value, u64, u64) {
+        std::thread::sleep(Duration::from_millis(250));
+        self.state()
+    }
+}
+
+impl Drop for RunningSet {
+    fn drop(&mut self) {
+        self.rt.terminate(Duration::from_secs(5));
+        self.io.terminate(Duration::from_secs(5));
+        let left = clean_up_instance(&self.instance);
+        let _ = std::fs::remove_dir_all(&self.dir);
+        if !std::thread::panicking() {
+            assert!(left.is_empty(), "left: {left:?}");
+        }
+    }
+}
+
+#[test]
+fn refused_requests_change_nothing_on_a_running_set() {
+    let _serial = serial();
+    let set = RunningSet::start("req");
+    let before = set.fresh_state();
+    assert_eq!(before.0, "off");
+    // illegal transition: off → track (tracking starts only from a settled
+    // analyze or identify): refused by the supervisor, nothing sent
+    let (code, out) = set.supervisor(&["mode", "track"]);
+    println!("off → track: exit {code}: {out}");
+    assert_eq!(code, 1, "{out}");
+    assert!(
+        out.contains("refused by the supervisor") && out.contains("off → track"),
+        "{out}"
+    );
+    assert_eq!(
+        set.fresh_state(),
+        before,
+        "a refused request changed the loop"
+    );
+
+    let (code, out) = set.supervisor(&["mode", "analyze"]);
+    assert_eq!(code, 0, "{out}");
+    let before = set.fresh_state();
+    assert_eq!(before.0, "analyze");
+    // unknown mode: bad input, nothing sent
+    let (code, out) = set.supervisor(&["mode", "tracking"]);
+    println!("mode tracking: exit {code}: {out}");
+    assert_eq!(code, 2, "{out}");
+    assert!(
+        out.contains("tracking") && out.contains("track-peaks"),
+        "{out}"
+    );
+    // peaks on outside tracking: not in the table either
+    let (code, out) = set.supervisor(&["peaks", "on"]);
+    println!("analyze → peaks on: exit {code}: {out}");
+    assert_eq!(code, 1, "{out}");
+    assert!(out.contains("refused by the supervisor"), "{out}");
+    // nothing of these reached rt-loop
+    let after = set.fresh_state();
+    assert_eq!(after, before, "a refused request changed the loop");
+
+    // an excitation that would saturate the current: refused by rt-loop (the
+    // supervisor passes it on; rt-loop's check is the one that knows the
+    // controller's gain over the band), counted as rejected, mode unchanged
+    let (code, out) = set.supervisor(&[
+        "mode",
+        "identify",
+        "--excitation",
+        "multisine",
+        "--amplitude-um",
+        "1",
+        "--band",
+        "10,5000",
+    ]);
+    println!("saturating excitation: exit {code}: {out}");
+    assert_eq!(code, 1, "{out}");
+    assert!(
+        out.contains("excitation would saturate the current") && out.contains("A limit"),
+        "{out}"
+    );
+    let after = set.fresh_state();
+    assert_eq!(after.0, before.0, "mode changed");
+    assert_eq!(after.1, before.1, "accepted count changed");
+    assert_eq!(after.2, before.2 + 1, "the refusal is counted once");
+    // a band above Nyquist: the same
+    let (code, out) = set.supervisor(&[
+        "mode",
+        "identify",
+        "--excitation",
+        "chirp",
+        "--amplitude-um",
+        "0.01",
+        "--band",
+        "10,12000",
+    ]);
+    assert_eq!(code, 1, "{out}");
+    assert!(out.contains("excitation band must satisfy"), "{out}");
+    let after = set.fresh_state();
+    assert_eq!((after.0.clone(), after.1), (before.0.clone(), before.1));
+    assert_eq!(after.2, before.2 + 2);
+
+    // and a valid request still works afterwards
+    let (code, out) = set.supervisor(&["mode", "off"]);
+    assert_eq!(code, 0, "{out}");
+    assert!(wait_for(Duration::from_secs(5), || set.state().0 == "off"));
+}
+
+#[test]
+fn bad_command_lines_exit_2_and_name_the_option() {
+    let instance = unique_instance("cli");
+    let cases: &[(&str, &[&str], &[&str])] = &[
+        ("rt-loop", &["--mode", "tracking"], &["--mode", "tracking"]),
+        (
+            "rt-loop",
+            &["--mode", "identify"],
+            &["--mode identify needs an excitation"],
+        ),
+        (
+            "rt-loop",
+            &["--priority", "0", "--mode", "off"],
+            &["--priority", "1..=99"],
+        ),
+        ("rt-loop", &["--duration=-1"], &["--duration"]),
+        ("rt-loop", &["--wait", "nap"], &["nap", "--wait"]),
+        ("plant-sim", &["--pace", "fast"], &["fast", "--pace"]),
+        ("plant-sim", &["--duration", "nan"], &["--duration"]),
+        (
+            "plant-sim",
+            &["--record", "/tmp/x.npy"],
+            &["--record", "--samples or --duration"],
+        ),
+        ("analyzer", &["live", "--nperseg", "1"], &["--nperseg"]),
+        ("analyzer", &["live", "--fs", "-20000"], &["--fs"]),
+    ];
+    for (bin, args, names) in cases {
+        let mut all: Vec<&str> = vec!["--instance", &instance];
+        if *bin == "analyzer" {
+            all = vec![args[0], "--instance", &instance];
+            all.extend_from_slice(&args[1..]);
+        } else if *bin == "supervisor" {
+            all.extend_from_slice(args);
+        } else {
+            all.extend_from_slice(args);
+            if *bin == "rt-loop" {
+                all.extend_from_slice(&["--sched", "other", "--no-mlock"]);
+            }
+        }
+        let (code, _, err) = run(bin, &all);
+        println!(
+            "{bin} {args:?}: exit {code}: {}",
+            err.trim().lines().next().unwrap_or("")
+        );
+        assert_eq!(code, 2, "{bin} {all:?}: {err}");
+        for n in *names {
+            assert!(err.contains(n), "{bin} {all:?}: `{n}` not in\n{err}");
+        }
+        assert!(leftovers(&instance).is_empty(), "{bin} {all:?}");
+    }
+}

@@ -1,0 +1,346 @@
+//! The trust boundary on the bus (issue 7, items 2 and 5): every value that
+//! arrives over shared memory is validated before it reaches the controller
+//! or the actuator. The test process takes the place of the peer (it opens
+//! the bus as the I/O process for rt-loop, as the controller for plant-sim)
+//! and sends what a faulty or rogue peer could: readings out of range, NaN
+//! and infinite readings, repeated and older sample numbers, NaN and
+//! over-limit currents.
+//!
+//! A *second* writer on a service is not possible: every publish-subscribe
+//! service allows one publisher (`bus::ports::QOS_*`, `max_publishers: 1`),
+//! so the rogue publisher of these tests is the only one; that is checked
+//! too.
+
+use std::time::{Duration, Instant};
+
+use bus::{ActuatorCommand, Bus, Mode, Role, SensorSample, command_flags, sensor_flags};
+use nanotrack_tests::{
+    Proc, clean_up_instance, read_log, read_npy_f64, serial, temp_dir, unique_instance, wait_for,
+};
+
+/// The test as the I/O process of one rt-loop (started in `analyze`), in
+/// lockstep: each sample is answered before the next goes out, so no
+/// timing is involved and rt-loop applies no sensor timeout.
+struct FakeIo {
+    instance: String,
+    dir: std::path::PathBuf,
+    rt: Proc,
+    sensor: bus::BusPublisher<SensorSample>,
+    commands: bus::BusSubscriber<ActuatorCommand>,
+    seq: u64,
+    _bus: Bus,
+}
+
+impl FakeIo {
+    fn start(tag: &str) -> Self {
+        let instance = unique_instance(tag);
+        let dir = temp_dir(tag);
+        let bus = Bus::open(&instance, Role::PlantSim).expect("open as the I/O process");
+        let sensor = bus.sensor_publisher().expect("sensor publisher");
+        let commands = bus.command_subscriber().expect("command subscriber");
+        let rt = Proc::spawn(
+            "rt-loop",
+            &[
+                "--instance",
+                &instance,
+                "--mode",
+                "analyze",
+                "--sched",
+                "other",
+                "--no-mlock",
+            ],
+            &dir,
+        );
+        let io = Self {
+            instance,
+            dir,
+            rt,
+            sensor,
+            commands,
+            seq: 0,
+            _bus: bus,
+        };
+        assert!(
+            wait_for(Duration::from_secs(20), || read_log(&io.dir, "rt-loop")
+                .contains(", started")),
+            "rt-loop did not start:\n{}",
+            read_log(&io.dir, "rt-loop")
+        );
+        // rt-loop's subscriber exists now (it opens its ports before it says
+        // "started"); connect to it
+        io.sensor.update_connections().expect("update connections");
+        io
+    }
+
+    /// Publishes a sample with `seq` and waits up to `timeout` for the
+    /// command that answers it.
+    fn send(
+        &mut self,
+        seq: u64,
+        distance_um: f64,
+        flags: u32,
+        timeout: Duration,
+    ) -> Option<ActuatorCommand> {
+        let now = bus::monotonic_ns();
+        self.sensor
+            .publish(SensorSample {
+                seq,
+                sample_time_ns: now,
+                published_ns: now,
+                distance_um,
+                flags: flags | sensor_flags::LOCKSTEP | sensor_flags::SIMULATED,
+                ..SensorSample::default()
+            })
+            .expect("publish");
+        let end = Instant::now() + timeout;
+        while Instant::now() < end {
+            while let Ok(Some(c)) = self.commands.receive() {
+                if c.answers_seq == seq {
+                    return Some(c);
+                }
+            }
+            std::hint::spin_loop();
+        }
+        None
+    }
+
+    /// The next sample in sequence; it must be answered.
+    fn next(&mut self, distance_um: f64, flags: u32) -> ActuatorCommand {
+        self.seq += 1;
+        let seq = self.seq;
+        self.send(seq, distance_um, flags, Duration::from_secs(2))
+            .unwrap_or_else(|| {
+                panic!(
+                    "sample {seq} not answered\n{}",
+                    read_log(&self.dir, "rt-loop")
+                )
+            })
+    }
+
+    /// 2 000 samples of a small in-range disturbance: the loop runs in analyze.
+    fn warm_up(&mut self) -> ActuatorCommand {
+        let mut last = None;
+        for k in 0..2000 {
+            let d = 0.05 * (k as f64 * 0.01).sin();
+            last = Some(self.next(d, 0));
+        }
+        let c = last.unwrap();
+        assert_eq!(Mode::try_from(c.mode), Ok(Mode::Analyze), "{c:?}");
+        assert!(c.current_a.is_finite());
+        c
+    }
+
+    fn finish(mut self) {
+        self.rt.terminate(Duration::from_secs(5));
+        let instance = self.instance.clone();
+        let dir = self.dir.clone();
+        drop(self);
+        let left = clean_up_instance(&instance);
+        assert!(left.is_empty(), "left: {left:?}");
+        let _ = std::fs::remove_dir_all(dir);
+    }
+}
+
+/// The answer to a bad reading is already the safe state: 0 A, flagged,
+/// mode off. The I/O process applies it from the next sample, so the
+/// actuator is safe within one period of the reading; the loop stays off.
+fn assert_trips(name: &str, distance_um: f64, flags: u32, message: &str) {
+    let _serial = serial();
+    let mut io = FakeIo::start(name);
+    io.warm_up();
+    let c = io.next(distance_um, flags);
+    println!("{name}: reading {distance_um} flags {flags:#x} answered with {c:?}");
+    assert_eq!(c.current_a, 0.0, "{name}: {c:?}");
+    assert_ne!(c.flags & command_flags::SAFE_STATE, 0, "{name}: {c:?}");
+    assert_eq!(Mode::try_from(c.mode), Ok(Mode::Off), "{name}: {c:?}");
+    // latched: good readings afterwards stay at 0 A in off
+    for _ in 0..100 {
+        let c = io.next(0.0, 0);
+        assert_eq!(c.current_a, 0.0);
+        assert_eq!(Mode::try_from(c.mode), Ok(Mode::Off));
+    }
+    assert!(
+        wait_for(Duration::from_secs(2), || read_log(&io.dir, "rt-loop")
+            .contains(message)),
+        "{name}: rt-loop did not report `{message}`:\n{}",
+        read_log(&io.dir, "rt-loop")
+    );
+    io.finish();
+}
+
+#[test]
+fn a_reading_beyond_the_range_trips_within_the_same_step() {
+    // the sensor range is 2.5 µm: ±1.25 µm around the working point
+    assert_trips("oor", 1.3, 0, "sensor out of range: safe state");
+    assert_trips("oorn", -1.26, 0, "sensor out of range: safe state");
+}
+
+#[test]
+fn a_reading_flagged_out_of_range_trips_within_the_same_step() {
+    assert_trips(
+        "oorf",
+        0.5,
+        sensor_flags::OUT_OF_RANGE,
+        "sensor out of range: safe state",
+    );
+}
+
+#[test]
+fn nan_and_infinite_readings_trip_within_the_same_step() {
+    assert_trips("nan", f64::NAN, 0, "invalid sensor reading: safe state");
+    assert_trips(
+        "inf",
+        f64::NEG_INFINITY,
+        0,
+        "invalid sensor reading: safe state",
+    );
+}
+
+/// `sensor_flags::SENSOR_FAULT` says the reading is not valid; rt-loop only
+/// looks at `OUT_OF_RANGE` and the value (`rt-loop/src/task.rs`,
+/// `RtTask::answer`). Reported to the lead (task.rs is being edited):
+/// `out_of_range` there should include `SENSOR_FAULT` (and trip as an
+/// invalid reading). Un-ignore with the fix.
+#[test]
+#[ignore = "defect in rt-loop/src/task.rs: SENSOR_FAULT is not treated as an invalid reading"]
+fn a_reading_flagged_as_a_sensor_fault_trips_within_the_same_step() {
+    assert_trips(
+        "fault",
+        0.1,
+        sensor_flags::SENSOR_FAULT,
+        "invalid sensor reading: safe state",
+    );
+}
+
+#[test]
+fn repeated_and_older_sample_numbers_are_not_answered() {
+    let _serial = serial();
+    let mut io = FakeIo::start("seq");
+    io.warm_up();
+    let last = io.seq;
+    // the same number again, an older one, and 0: none is answered (a
+    // controller answering a sample twice would step its state twice)
+    for seq in [last, last - 10, 0] {
+        let c = io.send(seq, 1.0, 0, Duration::from_millis(200));
+        assert!(c.is_none(), "sample {seq} answered again: {c:?}");
+    }
+    // and the loop goes on in analyze with the next number (the bogus
+    // readings of 1.0 µm did not reach the controller)
+    let c = io.next(0.0, 0);
+    assert_eq!(Mode::try_from(c.mode), Ok(Mode::Analyze), "{c:?}");
+    assert!(c.current_a.is_finite() && c.current_a.abs() < 1.0, "{c:?}");
+    // a jump ahead is a gap (counted), not a fault: answered
+    io.seq += 100;
+    let c = io.next(0.0, 0);
+    assert_eq!(Mode::try_from(c.mode), Ok(Mode::Analyze), "{c:?}");
+    io.finish();
+}
+
+#[test]
+fn a_second_writer_is_refused_on_every_service_of_a_running_instance() {
+    let _serial = serial();
+    let io = FakeIo::start("two");
+    let rogue = Bus::open(&io.instance, Role::Tool).expect("a tool node");
+    let err = rogue.sensor_publisher().unwrap_err().to_string();
+    println!("second sensor publisher: {err}");
+    assert!(err.contains("sensor"), "{err}");
+    assert!(rogue.command_publisher().is_err(), "second command writer");
+    assert!(
+        rogue.telemetry_publisher().is_err(),
+        "second telemetry writer"
+    );
+    assert!(rogue.rt_status_publisher().is_err(), "second status writer");
+    assert!(rogue.mode_server().is_err(), "second mode server");
+    // and a second I/O process refuses to start, exit 2
+    let (code, _, err) = nanotrack_tests::run(
+        "plant-sim",
+        &["--instance", &io.instance, "--samples", "10"],
+    );
+    assert_eq!(code, 2, "{err}");
+    println!(
+        "second plant-sim: {}",
+        err.trim().lines().last().unwrap_or("")
+    );
+    drop(rogue);
+    io.finish();
+}
+
+#[test]
+fn plant_sim_never_applies_a_nan_or_over_limit_current() {
+    let _serial = serial();
+    let instance = unique_instance("cmd");
+    let dir = temp_dir("cmd");
+    // The test as the controller: it answers every sample at once.
+    let bus = Bus::open(&instance, Role::RtLoop).expect("open as rt-loop");
+    let commands = bus.command_publisher().expect("command publisher");
+    let sensor = bus.sensor_subscriber().expect("sensor subscriber");
+    let record = dir.join("record.npy");
+    let mut io = Proc::spawn(
+        "plant-sim",
+        &[
+            "--instance",
+            &instance,
+            "--pace",
+            "realtime",
+            "--sched",
+            "other",
+            "--wait",
+            "sleep-spin",
+            "--samples",
+            "20000",
+            "--record",
+            record.to_str().unwrap(),
+        ],
+        &dir,
+    );
+    // what the rogue controller sends for sample k
+    let current_for = |seq: u64| match seq % 1000 {
+        100..=109 => f64::NAN,
+        200..=209 => 5.5, // above actuator.current_limit_a = 5 A
+        300..=309 => f64::INFINITY,
+        400..=409 => -7.0,
+        _ => 0.01,
+    };
+    let end = Instant::now() + Duration::from_secs(30);
+    let mut last = 0;
+    while io.wait_timeout(Duration::ZERO).is_none() && Instant::now() < end {
+        while let Ok(Some(s)) = sensor.receive() {
+            last = s.seq;
+            let now = bus::monotonic_ns();
+            let _ = commands.publish(ActuatorCommand {
+                answers_seq: s.seq,
+                sample_time_ns: s.sample_time_ns,
+                published_ns: now,
+                current_a: current_for(s.seq),
+                flags: 0,
+                mode: Mode::Track as u32,
+            });
+        }
+        std::hint::spin_loop();
+    }
+    assert!(last > 0, "no sample arrived");
+    let log = read_log(&dir, "plant-sim");
+    let (rows, cols, data) = read_npy_f64(&record);
+    let mut refused_rows = 0;
+    for r in 0..rows {
+        let applied = data[r * cols + 2];
+        assert!(
+            applied.is_finite() && applied.abs() <= 5.0,
+            "sample {} applied {applied} A\n{log}",
+            data[r * cols]
+        );
+        // the refused values are never applied: only 0.01 A (held) or 0 A
+        assert!(applied == 0.01 || applied == 0.0, "row {r}: {applied}");
+        if applied == 0.0 && r > 1000 {
+            refused_rows += 1;
+        }
+    }
+    println!(
+        "plant-sim applied only 0.01 A or 0 A over {rows} samples ({refused_rows} at 0 A after start-up)"
+    );
+    assert!(log.contains("refused"), "{log}");
+    drop((commands, sensor, bus));
+    io.terminate(Duration::from_secs(5));
+    assert!(clean_up_instance(&instance).is_empty());
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -1,0 +1,601 @@
+//! Process faults while the loop runs in real time (issue 7, item 1): each
+//! process of the set is SIGKILLed in turn and the test checks what the
+//! others do about it, that the restarted process rejoins without a manual
+//! cleanup (iceoryx2 dead-node cleanup when it opens the bus), and that the
+//! instance leaves nothing in shared memory at the end.
+//!
+//! Both loops wait with `sleep-spin` so that a set does not take both cores
+//! of a small CI machine; the command timeout and the sensor timeout work the
+//! same with either wait strategy.
+
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use bus::{command_flags, sensor_flags};
+use nanotrack_tests::{
+    Proc, clean_up_instance, leftovers, read_log, read_npy_f64, read_stdout, run, serial,
+    status_json, temp_dir, unique_instance, wait_for,
+};
+use serde_json::Value;
+
+/// One process set of a test: its instance, its log directory and its
+/// children. Dropping it kills what is still running and removes what the
+/// killed processes left in shared memory (also when the test fails).
+struct Set {
+    instance: String,
+    dir: PathBuf,
+    procs: Vec<Proc>,
+}
+
+impl Set {
+    fn new(tag: &str) -> Self {
+        Self {
+            instance: unique_instance(tag),
+            dir: temp_dir(tag),
+            procs: Vec::new(),
+        }
+    }
+
+    /// rt-loop, SCHED_OTHER, sleep-spin, logging as `label`.
+    fn rt_loop(&mut self, label: &str) -> usize {
+        let instance = self.instance.clone();
+        let args = [
+            "--instance",
+            &instance,
+            "--sched",
+            "other",
+            "--wait",
+            "sleep-spin",
+            "--no-mlock",
+        ];
+        self.spawn(label, "rt-loop", &args)
+    }
+
+    /// plant-sim in real time for at most `seconds`, recording every sample
+    /// to `<dir>/<label>.npy`.
+    fn plant_sim(&mut self, label: &str, seconds: u32) -> usize {
+        let record = self.record(label);
+        let duration = seconds.to_string();
+        let instance = self.instance.clone();
+        let args = [
+            "--instance",
+            &instance,
+            "--pace",
+            "realtime",
+            "--sched",
+            "other",
+            "--wait",
+            "sleep-spin",
+            "--servo",
+            "on",
+            "--duration",
+            &duration,
+            "--record",
+            record.to_str().expect("utf-8 path"),
+        ];
+        self.spawn(label, "plant-sim", &args)
+    }
+
+    fn analyzer(&mut self, label: &str) -> usize {
+        let instance = self.instance.clone();
+        let args = [
+            "live",
+            "--instance",
+            &instance,
+            "--no-tui",
+            "--ring-seconds",
+            "5",
+        ];
+        self.spawn(label, "analyzer", &args)
+    }
+
+    fn spawn(&mut self, label: &str, name: &str, args: &[&str]) -> usize {
+        self.procs
+            .push(Proc::spawn_as(label, name, args, &self.dir));
+        self.procs.len() - 1
+    }
+
+    fn record(&self, label: &str) -> PathBuf {
+        self.dir.join(format!("{label}.npy"))
+    }
+
+    fn pid(&self, i: usize) -> u64 {
+        u64::from(self.procs[i].pid())
+    }
+
+    /// `supervisor CMD...` on this instance: (exit code, stdout + stderr).
+    fn supervisor(&self, args: &[&str]) -> (i32, String) {
+        let mut all = vec!["--instance", self.instance.as_str()];
+        all.extend_from_slice(args);
+        let (code, out, err) = run("supervisor", &all);
+        (code, format!("{out}{err}"))
+    }
+
+    /// Polls `supervisor status --json` until `f` holds (up to `timeout`).
+    fn status_until(&self, timeout: Duration, f: impl Fn(&Value) -> bool) -> Value {
+        let mut last = Value::Null;
+        let ok = wait_for(timeout, || {
+            last = status_json(&self.instance).1;
+            f(&last)
+        });
+        assert!(
+            ok,
+            "status never showed the expected state within {timeout:?}:\n{last:#}\n{}",
+            self.logs()
+        );
+        last
+    }
+
+    /// Waits until rt-loop and plant-sim are up and report each other.
+    fn wait_running(&self) -> Value {
+        self.status_until(Duration::from_secs(30), |v| {
+            alive(v, "rt_loop")
+                && alive(v, "plant_sim")
+                && v["rt_loop"]["cycles"].as_u64() > Some(0)
+        })
+    }
+
+    fn logs(&self) -> String {
+        let mut text = String::new();
+        for p in &self.procs {
+            text += &format!(
+                "--- {} stderr:\n{}\n",
+                p.name,
+                tail(&read_log(&self.dir, &p.name))
+            );
+        }
+        text
+    }
+
+    /// Stops every child (SIGTERM, SIGKILL after 5 s), then asserts that the
+    /// instance left nothing in shared memory.
+    fn finish(mut self) {
+        for p in &mut self.procs {
+            p.terminate(Duration::from_secs(5));
+        }
+        let left = clean_up_instance(&self.instance);
+        assert!(
+            left.is_empty(),
+            "instance {} left in shared memory: {left:?}",
+            self.instance
+        );
+    }
+}
+
+impl Drop for Set {
+    fn drop(&mut self) {
+        for p in &mut self.procs {
+            p.kill_now();
+        }
+        let _ = clean_up_instance(&self.instance);
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
+}
+
+fn tail(text: &str) -> &str {
+    let start = text.len().saturating_sub(3000);
+    let start = (start..text.len())
+        .find(|&i| text.is_char_boundary(i))
+        .unwrap_or(text.len());
+    &text[start..]
+}
+
+fn alive(v: &Value, who: &str) -> bool {
+    v["processes"][who]["alive"] == true
+}
+
+/// Brings a running set to `analyze` (C_30) with the robot servo on, so that
+/// the actuator carries a current that a fault must take away.
+fn analyze(set: &Set) {
+    let (code, out) = set.supervisor(&["servo", "on"]);
+    assert_eq!(code, 0, "servo on: {out}\n{}", set.logs());
+    let (code, out) = set.supervisor(&["mode", "analyze"]);
+    assert_eq!(code, 0, "mode analyze: {out}\n{}", set.logs());
+    set.status_until(Duration::from_secs(5), |v| v["mode"] == "analyze");
+}
+
+/// The longest run of consecutive samples flagged `COMMAND_LATE` in a
+/// plant-sim record: (first row, length).
+fn longest_late_run(data: &[f64], rows: usize, cols: usize) -> (usize, usize) {
+    let (mut best, mut start, mut len) = ((0, 0), 0, 0);
+    for r in 0..rows {
+        let flags = data[r * cols + 4] as u32;
+        if flags & sensor_flags::COMMAND_LATE != 0 {
+            if len == 0 {
+                start = r;
+            }
+            len += 1;
+            if len > best.1 {
+                best = (start, len);
+            }
+        } else {
+            len = 0;
+        }
+    }
+    best
+}
+
+#[test]
+fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_rejoins_in_off() {
+    let _serial = serial();
+    let mut set = Set::new("krt");
+    let rt = set.rt_loop("rt-loop");
+    let io = set.plant_sim("plant-sim", 60);
+    set.wait_running();
+    analyze(&set);
+    std::thread::sleep(Duration::from_millis(500));
+    let before = status_json(&set.instance).1;
+    assert_ne!(
+        before["applied_current_a"].as_f64(),
+        Some(0.0),
+        "no current before the kill: {before:#}"
+    );
+
+    // SIGKILL: rt-loop gets no chance to command anything.
+    set.procs[rt].kill_now();
+    let killed_at = Instant::now();
+    // plant-sim reports the safe state in its heartbeat: 0 A applied. (Only
+    // listing here: a supervisor would clean the dead node up, and the
+    // restarted rt-loop is to do that itself.)
+    std::thread::sleep(Duration::from_millis(500));
+    let dead_node = format!("dead node nanotrack/{}/rt-loop", set.instance);
+    let left = leftovers(&set.instance);
+    assert!(
+        left.contains(&dead_node),
+        "the killed rt-loop left no dead node: {left:?}"
+    );
+    assert!(set.procs[io].running(), "plant-sim died with rt-loop");
+
+    // A restarted rt-loop removes the dead node itself when it opens the bus
+    // (nothing else opens a node of the instance meanwhile: only listing),
+    // starts in off, and the supervisor brings it back to tracking.
+    let rt2 = set.rt_loop("rt-loop-restarted");
+    let alive_node = format!("alive node nanotrack/{}/rt-loop", set.instance);
+    assert!(
+        wait_for(Duration::from_secs(20), || {
+            let left = leftovers(&set.instance);
+            left.contains(&alive_node) && !left.contains(&dead_node)
+        }),
+        "the restarted rt-loop did not replace the dead node: {:?}\n{}",
+        leftovers(&set.instance),
+        set.logs()
+    );
+    let v = set.status_until(Duration::from_secs(20), |v| {
+        v["processes"]["rt_loop"]["pid"].as_u64() == Some(set.pid(rt2))
+            && v["rt_loop"]["cycles"].as_u64() > Some(0)
+    });
+    println!(
+        "rt-loop restarted {:.1} s after the kill",
+        killed_at.elapsed().as_secs_f64()
+    );
+    assert_eq!(v["mode"], "off", "a restarted rt-loop starts in off: {v:#}");
+    // At 0 A the simulated mover drifts on with the velocity it had when the
+    // current was cut (P(s) is a double integrator; the flexure suspension
+    // that brings a real mover to rest is not part of it), so the sensor is
+    // usually out of range by now: the restarted loop holds the safe state
+    // (an `analyze` would trip it out of range at once) until the I/O side
+    // is re-homed. From off, tracking is refused either way and nothing
+    // changes. (Re-homing means restarting plant-sim; see
+    // `a_restarted_plant_sim_is_answered_from_its_first_sample`.)
+    println!(
+        "after the restart: sensor out of range: {}",
+        v["io"]["out_of_range"]
+    );
+    let received = v["io"]["commands_received"].as_u64().unwrap_or(0);
+    let v = set.status_until(Duration::from_secs(5), |v| {
+        v["io"]["commands_received"].as_u64() > Some(received + 1000)
+    });
+    assert_eq!(v["mode"], "off", "{v:#}");
+    let (code, out) = set.supervisor(&["mode", "track"]);
+    assert_eq!(code, 1, "track straight from off: {out}");
+    assert!(out.contains("refused by the supervisor"), "{out}");
+    let v = status_json(&set.instance).1;
+    assert_eq!(v["mode"], "off", "{v:#}");
+
+    // The record of the first plant-sim: the kill is the longest stretch
+    // without commands; from its 4th period on plant-sim applied 0 A and
+    // flagged SAFE_STATE, until the restarted rt-loop's commands came.
+    set.procs[io].terminate(Duration::from_secs(10));
+    let io_log = read_log(&set.dir, "plant-sim");
+    let (rows, cols, data) = read_npy_f64(&set.record("plant-sim"));
+    let (start, len) = longest_late_run(&data, rows, cols);
+    let seq_of = |r: usize| data[r * cols] as u64;
+    println!(
+        "kill gap: samples {}..{} ({len} periods without a command)",
+        seq_of(start),
+        seq_of(start + len - 1)
+    );
+    assert!(
+        len > 1000,
+        "the longest gap ({len} samples) is not the kill\n{io_log}"
+    );
+    let held = data[(start - 1) * cols + 2];
+    for r in start..start + len {
+        let (current, flags) = (data[r * cols + 2], data[r * cols + 4] as u32);
+        if r < start + 3 {
+            // periods 1-3 without a command: the last command is held
+            assert_eq!(current, held, "row {r}");
+        } else {
+            assert_eq!(current, 0.0, "sample {} not at 0 A", seq_of(r));
+            assert_ne!(flags & sensor_flags::SAFE_STATE, 0, "sample {}", seq_of(r));
+        }
+    }
+    let reported = format!(
+        "no command for 4 periods: actuator current forced to 0 A (sample {})",
+        seq_of(start + 3)
+    );
+    assert!(
+        io_log.contains(&reported) || io_log.contains("(further episodes are only counted)"),
+        "plant-sim did not report the safe state ({reported}):\n{io_log}"
+    );
+    // and the samples after the gap carry the restarted rt-loop's commands
+    assert!(start + len < rows, "commands never came back");
+
+    set.finish();
+}
+
+#[test]
+fn killed_plant_sim_rt_loop_commands_0_a_and_the_supervisor_shows_it() {
+    let _serial = serial();
+    let mut set = Set::new("kio");
+    set.rt_loop("rt-loop");
+    let io = set.plant_sim("plant-sim", 60);
+    set.wait_running();
+    analyze(&set);
+    std::thread::sleep(Duration::from_millis(300));
+    // A subscriber on the command service, as a second I/O reader would be.
+    let tool = bus::Bus::open(&set.instance, bus::Role::Tool).expect("tool node");
+    let commands = tool.command_subscriber().expect("command subscriber");
+    let sensor = tool.sensor_subscriber().expect("sensor subscriber");
+    std::thread::sleep(Duration::from_millis(200));
+    let mut last_sample = None;
+    let mut before = None;
+    while let Ok(Some(s)) = sensor.receive() {
+        last_sample = Some(s);
+    }
+    while let Ok(Some(c)) = commands.receive() {
+        before = Some(c);
+    }
+    let before = before.expect("commands flow before the kill");
+    assert!(before.current_a != 0.0, "{before:?}");
+    assert!(last_sample.is_some());
+
+    set.procs[io].kill_now();
+    std::thread::sleep(Duration::from_millis(500));
+    // the last sample plant-sim published before it died, and rt-loop's last command
+    let mut last_sample = last_sample.unwrap();
+    while let Ok(Some(s)) = sensor.receive() {
+        last_sample = s;
+    }
+    let mut last = before;
+    while let Ok(Some(c)) = commands.receive() {
+        last = c;
+    }
+    let delay_us = last.published_ns.saturating_sub(last_sample.sample_time_ns) as f64 / 1e3;
+    println!(
+        "plant-sim SIGKILLed after sample {}; rt-loop's last command answers {} with {} A, \
+         flags {:#x}, {delay_us:.0} µs after that sample's time",
+        last_sample.seq, last.answers_seq, last.current_a, last.flags
+    );
+    assert_eq!(last.current_a, 0.0, "{last:?}");
+    assert_ne!(last.flags & command_flags::SAFE_STATE, 0, "{last:?}");
+    assert_eq!(
+        last.answers_seq,
+        last_sample.seq + 1,
+        "the 0 A command answers the first missing sample"
+    );
+    // it waited the sensor timeout (4 periods) and did not wait for the trip time (100 ms)
+    assert!((200.0..100_000.0).contains(&delay_us), "{delay_us} µs");
+    let rt_log = read_log(&set.dir, "rt-loop");
+    assert!(
+        rt_log.contains("no sensor sample for the timeout: commanded 0 A"),
+        "{rt_log}"
+    );
+    let v = status_json(&set.instance).1;
+    assert_eq!(v["processes"]["plant_sim"]["state"], "dead", "{v:#}");
+    assert_eq!(v["processes"]["plant_sim"]["alive"], false, "{v:#}");
+    assert_eq!(v["processes"]["rt_loop"]["alive"], true, "{v:#}");
+    assert_eq!(v["rt_loop"]["actuator_current_a"], 0.0, "{v:#}");
+    drop((commands, sensor, tool));
+
+    // A restarted plant-sim rejoins; the samples were gone for longer than the
+    // trip time (100 ms), so rt-loop latched the safe state: mode off.
+    let io2 = set.plant_sim("plant-sim-restarted", 60);
+    let v = set.status_until(Duration::from_secs(20), |v| {
+        v["processes"]["plant_sim"]["pid"].as_u64() == Some(set.pid(io2)) && v["mode"] == "off"
+    });
+    assert_eq!(v["processes"]["plant_sim"]["alive"], true);
+    let rt_log = read_log(&set.dir, "rt-loop");
+    assert!(
+        rt_log.contains("sensor lost for longer than the trip time: safe state (0 A, mode off)"),
+        "{rt_log}"
+    );
+    set.finish();
+}
+
+/// `analyzer live --no-tui` prints `... received N lost L ...` once a second.
+fn analyzer_counts(dir: &Path, label: &str) -> Option<(u64, u64)> {
+    let text = read_stdout(dir, label);
+    let line = text.lines().rev().find(|l| l.contains("received "))?;
+    Some((
+        nanotrack_tests::number_after(line, "received ")?,
+        nanotrack_tests::number_after(line, " lost ")?,
+    ))
+}
+
+#[test]
+fn killed_analyzer_costs_the_loop_nothing_and_a_restarted_one_reattaches() {
+    let _serial = serial();
+    let mut set = Set::new("kan");
+    set.rt_loop("rt-loop");
+    set.plant_sim("plant-sim", 60);
+    let an = set.analyzer("analyzer");
+    set.wait_running();
+    analyze(&set);
+    let v = set.status_until(Duration::from_secs(20), |v| {
+        alive(v, "analyzer") && v["processes"]["analyzer"]["pid"].as_u64() == Some(set.pid(an))
+    });
+    assert!(
+        wait_for(Duration::from_secs(10), || analyzer_counts(
+            &set.dir, "analyzer"
+        )
+        .is_some_and(|(r, _)| r > 0)),
+        "the analyzer received nothing:\n{}",
+        read_stdout(&set.dir, "analyzer")
+    );
+    let drops_before = v["telemetry_drops"].as_u64().expect("telemetry_drops");
+    let cycles_before = v["rt_loop"]["cycles"].as_u64().unwrap();
+
+    set.procs[an].kill_now();
+    std::thread::sleep(Duration::from_millis(1500));
+    // rt-loop publishes into a queue nobody reads any more: the publish does
+    // not fail (safe overflow), so no telemetry drop is counted; what it
+    // publishes while no analyzer subscribes is delivered to nobody.
+    let v = status_json(&set.instance).1;
+    assert_eq!(v["processes"]["analyzer"]["alive"], false, "{v:#}");
+    assert_eq!(v["mode"], "analyze", "{v:#}");
+    assert!(v["rt_loop"]["cycles"].as_u64().unwrap() > cycles_before + 10_000);
+    assert_eq!(
+        v["telemetry_drops"].as_u64(),
+        Some(drops_before),
+        "rt-loop's telemetry publish failed after the analyzer died: {v:#}"
+    );
+
+    // A restarted analyzer reattaches: it receives, serves the results
+    // service again (one server allowed: the dead one's port is gone) and
+    // counts its losses from its first sample on.
+    let an2 = set.analyzer("analyzer-restarted");
+    set.status_until(Duration::from_secs(20), |v| {
+        v["processes"]["analyzer"]["pid"].as_u64() == Some(set.pid(an2))
+    });
+    assert!(
+        wait_for(Duration::from_secs(10), || analyzer_counts(
+            &set.dir,
+            "analyzer-restarted"
+        )
+        .is_some_and(|(r, _)| r >= 20_000)),
+        "the restarted analyzer did not receive:\n{}\n{}",
+        read_stdout(&set.dir, "analyzer-restarted"),
+        read_log(&set.dir, "analyzer-restarted")
+    );
+    let (code, out, err) = run(
+        "analyzer",
+        &[
+            "query",
+            "--instance",
+            &set.instance,
+            "--kind",
+            "rms",
+            "--last",
+            "0.5",
+        ],
+    );
+    assert_eq!(code, 0, "query the restarted analyzer: {out}{err}");
+    let (received, lost) = analyzer_counts(&set.dir, "analyzer-restarted").unwrap();
+    println!("restarted analyzer: received {received}, lost {lost}; query: {out}");
+    set.finish();
+}
+
+#[test]
+fn killed_supervisor_leaves_the_mode_and_a_restarted_one_sees_the_true_state() {
+    let _serial = serial();
+    let mut set = Set::new("ksv");
+    set.rt_loop("rt-loop");
+    set.plant_sim("plant-sim", 60);
+    set.wait_running();
+    analyze(&set);
+    let instance = set.instance.clone();
+    let watch_args = ["--instance", &instance, "watch", "--interval-ms", "200"];
+    let watch = set.spawn("supervisor-watch", "supervisor", &watch_args);
+    assert!(
+        wait_for(Duration::from_secs(10), || read_stdout(
+            &set.dir,
+            "supervisor-watch"
+        )
+        .contains("mode analyze")),
+        "{}",
+        read_stdout(&set.dir, "supervisor-watch")
+    );
+
+    set.procs[watch].kill_now();
+    let node = format!("dead node nanotrack/{}/supervisor", set.instance);
+    assert!(
+        wait_for(Duration::from_secs(2), || leftovers(&set.instance)
+            .contains(&node)),
+        "{:?}",
+        leftovers(&set.instance)
+    );
+    // The loop does not depend on its supervisor: it keeps its mode and runs on.
+    let before = status_json(&set.instance).1;
+    std::thread::sleep(Duration::from_secs(1));
+    let v = set.status_until(Duration::from_secs(5), |v| alive(v, "rt_loop"));
+    assert_eq!(v["mode"], "analyze", "{v:#}");
+    assert!(
+        v["rt_loop"]["cycles"].as_u64().unwrap()
+            > before["rt_loop"]["cycles"].as_u64().unwrap() + 10_000,
+        "{v:#}"
+    );
+    assert!(
+        !leftovers(&set.instance).contains(&node),
+        "status cleaned it up"
+    );
+
+    // A restarted watch reattaches and shows the true state at once.
+    let watch2 = set.spawn("supervisor-watch-restarted", "supervisor", &watch_args);
+    assert!(
+        wait_for(Duration::from_secs(10), || read_stdout(
+            &set.dir,
+            "supervisor-watch-restarted"
+        )
+        .contains("mode analyze")),
+        "{}",
+        read_stdout(&set.dir, "supervisor-watch-restarted")
+    );
+    assert!(set.procs[watch2].running());
+    // and it can still drive the loop
+    let (code, out) = set.supervisor(&["mode", "off"]);
+    assert_eq!(code, 0, "{out}");
+    set.status_until(Duration::from_secs(5), |v| v["mode"] == "off");
+    set.finish();
+}
+
+/// A restarted I/O process numbers its samples from 1 again. rt-loop must
+/// answer them at once (a new sample clock, after a loss longer than the
+/// trip time: in off). Today it drops every sample whose `seq` is not above
+/// the last one of the dead I/O process (`rt-loop/src/task.rs`,
+/// `RtTask::answer`, "stale or repeated"), so after a run of N samples the
+/// restarted plant-sim gets no command for N periods and drives 0 A by its
+/// timeout. Reported to the lead (task.rs is being edited); un-ignore with
+/// the fix.
+#[test]
+#[ignore = "defect in rt-loop/src/task.rs: a restarted I/O process is ignored until its seq passes the old one"]
+fn a_restarted_plant_sim_is_answered_from_its_first_sample() {
+    let _serial = serial();
+    let mut set = Set::new("rio");
+    set.rt_loop("rt-loop");
+    let io = set.plant_sim("plant-sim", 60);
+    set.wait_running();
+    // 3 s of samples: the old numbering reaches about 60 000
+    std::thread::sleep(Duration::from_secs(3));
+    let old_last = status_json(&set.instance).1["io"]["last_seq"]
+        .as_u64()
+        .unwrap();
+    set.procs[io].kill_now();
+    let io2 = set.plant_sim("plant-sim-restarted", 60);
+    let v = set.status_until(Duration::from_secs(20), |v| {
+        v["processes"]["plant_sim"]["pid"].as_u64() == Some(set.pid(io2))
+            && v["io"]["commands_received"].as_u64() > Some(1000)
+    });
+    let published = v["io"]["samples_published"].as_u64().unwrap();
+    println!(
+        "old run ended at sample {old_last}; the new one had {published} samples when answered"
+    );
+    assert!(
+        published < old_last,
+        "commands came only after the new numbering passed the old one: {v:#}"
+    );
+    assert_eq!(v["mode"], "off", "{v:#}");
+    set.finish();
+}
