@@ -37,6 +37,22 @@ enum Wait {
     SleepSpin,
 }
 
+/// The safety behaviour and the exit statuses, for `--help`.
+const AFTER_HELP: &str = "\
+SAFETY
+  No sensor sample for rt_loop.sensor_timeout_periods periods: a 0 A command (SAFE_STATE) is
+  published, reported on stderr; samples back within rt_loop.sensor_loss_trip_periods: resumed,
+  later: the loop trips to off (latched). A reading out of the sensor range, flagged
+  OUT_OF_RANGE or not finite trips to off in the same step (its answer is already 0 A). Samples
+  whose seq is not above the last one answered are not answered.
+
+EXIT STATUS
+  0  clean stop: SIGINT, SIGTERM or --duration (timing files written)
+  1  the design is refused (a sampled loop is unstable, e.g. K_i = 1.38e4) or start-up failed
+     (RT thread, signal handler, writing the timing table)
+  2  bad input: command line, config (the message names the field), instance name, contract
+     version mismatch or another rt-loop on the instance, --out path";
+
 #[derive(Parser, Debug)]
 #[command(
     name = "rt-loop",
@@ -44,7 +60,8 @@ enum Wait {
     about = "nanotrack rt-loop: the 20 kHz controller. Reacts to every sensor sample of the I/O \
              process (plant-sim or a hardware driver) with an actuator command; modes off, \
              identify (C_60 + excitation), analyze (C_30), track (C_m), track-peaks (C_mp).",
-    long_about = None
+    long_about = None,
+    after_help = AFTER_HELP
 )]
 struct Cli {
     /// Config file (TOML).

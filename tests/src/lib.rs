@@ -68,15 +68,34 @@ impl Proc {
     /// As [`Proc::spawn`], logging to `<label>.stderr` and `<label>.stdout`
     /// (e.g. a restarted process gets its own log).
     pub fn spawn_as(label: &str, name: &str, args: &[&str], log_dir: &Path) -> Self {
+        Self::spawn_niced(label, name, args, log_dir, 0)
+    }
+
+    /// As [`Proc::spawn_as`], at nice level `nice` (run.sh starts the
+    /// analyzer and the supervisor at nice 19 beside the two loops).
+    pub fn spawn_niced(label: &str, name: &str, args: &[&str], log_dir: &Path, nice: i32) -> Self {
+        use std::os::unix::process::CommandExt as _;
         let file = |ext: &str| {
             std::fs::File::create(log_dir.join(format!("{label}.{ext}"))).expect("log file")
         };
-        let child = Command::new(bin(name))
+        let mut command = Command::new(bin(name));
+        command
             .args(args)
             .current_dir(workspace())
             .stdin(Stdio::null())
             .stdout(file("stdout"))
-            .stderr(file("stderr"))
+            .stderr(file("stderr"));
+        if nice != 0 {
+            // SAFETY: nice(2) is async-signal-safe; the closure touches no
+            // memory of the parent.
+            unsafe {
+                command.pre_exec(move || {
+                    libc::nice(nice);
+                    Ok(())
+                });
+            }
+        }
+        let child = command
             .spawn()
             .unwrap_or_else(|e| panic!("spawning {name}: {e}"));
         Self {
@@ -302,4 +321,16 @@ pub fn number_after(text: &str, key: &str) -> Option<u64> {
         .split(|c: char| !c.is_ascii_digit())
         .next()
         .and_then(|n| n.parse().ok())
+}
+
+/// Cleans up an instance when dropped (declare it before the children so
+/// that it drops after them): a failing test that SIGKILLs its children
+/// still leaves no dead node or service behind.
+#[derive(Debug)]
+pub struct CleanOnDrop(pub String);
+
+impl Drop for CleanOnDrop {
+    fn drop(&mut self) {
+        let _ = clean_up_instance(&self.0);
+    }
 }

@@ -588,3 +588,15 @@ fn bad_command_lines_exit_2_and_name_the_option() {
         assert!(leftovers(&instance).is_empty(), "{bin} {all:?}");
     }
 }
+
+#[test]
+fn the_exit_statuses_are_documented_in_the_help() {
+    for bin in ["rt-loop", "plant-sim", "supervisor"] {
+        let (code, out, _) = run(bin, &["--help"]);
+        assert_eq!(code, 0);
+        assert!(out.contains("EXIT STATUS"), "{bin} --help:\n{out}");
+        for status in ["  0  ", "  1  ", "  2  "] {
+            assert!(out.contains(status), "{bin} --help: no `{status}`\n{out}");
+        }
+    }
+}

@@ -15,7 +15,8 @@ use std::time::{Duration, Instant};
 
 use bus::{ActuatorCommand, Bus, Mode, Role, SensorSample, command_flags, sensor_flags};
 use nanotrack_tests::{
-    Proc, clean_up_instance, read_log, read_npy_f64, serial, temp_dir, unique_instance, wait_for,
+    CleanOnDrop, Proc, clean_up_instance, read_log, read_npy_f64, serial, temp_dir,
+    unique_instance, wait_for,
 };
 
 /// The test as the I/O process of one rt-loop (started in `analyze`), in
@@ -29,6 +30,7 @@ struct FakeIo {
     commands: bus::BusSubscriber<ActuatorCommand>,
     seq: u64,
     _bus: Bus,
+    _clean: CleanOnDrop,
 }
 
 impl FakeIo {
@@ -52,13 +54,14 @@ impl FakeIo {
             &dir,
         );
         let io = Self {
-            instance,
+            instance: instance.clone(),
             dir,
             rt,
             sensor,
             commands,
             seq: 0,
             _bus: bus,
+            _clean: CleanOnDrop(instance.clone()),
         };
         assert!(
             wait_for(Duration::from_secs(20), || read_log(&io.dir, "rt-loop")
@@ -269,6 +272,7 @@ fn a_second_writer_is_refused_on_every_service_of_a_running_instance() {
 fn plant_sim_never_applies_a_nan_or_over_limit_current() {
     let _serial = serial();
     let instance = unique_instance("cmd");
+    let _clean = CleanOnDrop(instance.clone());
     let dir = temp_dir("cmd");
     // The test as the controller: it answers every sample at once.
     let bus = Bus::open(&instance, Role::RtLoop).expect("open as rt-loop");

@@ -1,0 +1,341 @@
+//! Soak (issue 7, item 3): the whole set in real time with the analyzer and
+//! an active supervisor, for `NANOTRACK_SOAK_SECONDS` (default 20 s, the CI
+//! variant; `bench/soak.sh 600` runs the 10-minute soak of BENCHMARKS.md).
+//!
+//! Measured and checked:
+//! - telemetry lost between rt-loop and the analyzer: rt-loop's cycles (every
+//!   answered sample goes into a telemetry batch of 20; a last, partial batch
+//!   is never published) against the samples the analyzer received. The
+//!   telemetry queue holds 1 s of batches, so nothing is lost unless the
+//!   analyzer stalls for a second; the bound checked is 0.1 % of the samples
+//!   (the exact count is printed);
+//! - resident memory (VmRSS) of each process, sampled every second: after a
+//!   warm-up (the analyzer's ring filled) it may grow by at most 1 MiB;
+//! - deadline misses of rt-loop and plant-sim, and rt-loop's sensor gaps:
+//!   counted and printed (timing is the machine's, see BENCHMARKS.md; no
+//!   timing is asserted);
+//! - every process runs to the end and stops cleanly; nothing is left in
+//!   shared memory.
+//!
+//! `NANOTRACK_SOAK_WAIT` = `spin` (run.sh's layout) or `sleep-spin` (the
+//! default, lighter on a CI machine); `NANOTRACK_SOAK_MODE` = `analyze`,
+//! `track` or `track-peaks` (the default; a trip to off on a stalled machine
+//! is reported, not a failure: the loop is then safe, and telemetry, memory
+//! and counters are still measured); `NANOTRACK_SOAK_OUT` = a directory for
+//! `rss.csv`, `summary.txt` and the timing files.
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use nanotrack_tests::{
+    CleanOnDrop, Proc, clean_up_instance, number_after, read_log, read_stdout, rss_kib, run,
+    serial, status_json, temp_dir, unique_instance, wait_for,
+};
+
+/// Growth of resident memory allowed after the warm-up, KiB.
+const RSS_GROWTH_LIMIT_KIB: u64 = 1024;
+/// Telemetry samples lost in transit allowed, as a fraction of the cycles.
+const TELEMETRY_LOSS_LIMIT: f64 = 1e-3;
+
+fn env_or(name: &str, default: &str) -> String {
+    std::env::var(name).unwrap_or_else(|_| default.to_owned())
+}
+
+#[test]
+fn soak_realtime_set_with_analyzer_and_supervisor() {
+    let _serial = serial();
+    let seconds: u64 = env_or("NANOTRACK_SOAK_SECONDS", "20")
+        .parse()
+        .expect("NANOTRACK_SOAK_SECONDS: whole seconds");
+    assert!(seconds >= 10, "a soak needs at least 10 s");
+    let wait = env_or("NANOTRACK_SOAK_WAIT", "sleep-spin");
+    let dir = temp_dir("soak");
+    let out: PathBuf = std::env::var("NANOTRACK_SOAK_OUT")
+        .map(PathBuf::from)
+        .unwrap_or_else(|_| dir.join("out"));
+    std::fs::create_dir_all(&out).unwrap();
+    let out_s = out.to_str().unwrap().to_owned();
+    let instance = unique_instance("soak");
+    let _clean = CleanOnDrop(instance.clone());
+    // the analyzer's ring is filled after `ring` seconds: RSS is compared from then on
+    let ring = (seconds / 4).clamp(5, 60);
+    let ring_s = ring.to_string();
+    let duration = seconds.to_string();
+
+    let mut rt = Proc::spawn_as(
+        "rt-loop",
+        "rt-loop",
+        &[
+            "--instance",
+            &instance,
+            "--core",
+            "1",
+            "--sched",
+            "other",
+            "--wait",
+            &wait,
+            "--out",
+            &out_s,
+        ],
+        &dir,
+    );
+    let mut an = Proc::spawn_niced(
+        "analyzer",
+        "analyzer",
+        &[
+            "live",
+            "--instance",
+            &instance,
+            "--no-tui",
+            "--ring-seconds",
+            &ring_s,
+        ],
+        &dir,
+        19,
+    );
+    let mut watch = Proc::spawn_niced(
+        "supervisor-watch",
+        "supervisor",
+        &["--instance", &instance, "watch", "--interval-ms", "1000"],
+        &dir,
+        19,
+    );
+    // the analyzer subscribes before the first sample exists, so it sees
+    // every telemetry batch rt-loop publishes
+    assert!(
+        wait_for(Duration::from_secs(30), || {
+            let v = status_json(&instance).1;
+            v["processes"]["analyzer"]["alive"] == true
+                && v["processes"]["rt_loop"]["alive"] == true
+        }),
+        "rt-loop / analyzer did not come up:\n{}\n{}",
+        read_log(&dir, "rt-loop"),
+        read_log(&dir, "analyzer")
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    let mut io = Proc::spawn_as(
+        "plant-sim",
+        "plant-sim",
+        &[
+            "--instance",
+            &instance,
+            "--pace",
+            "realtime",
+            "--core",
+            "0",
+            "--sched",
+            "other",
+            "--wait",
+            &wait,
+            "--servo",
+            "on",
+            "--duration",
+            &duration,
+            "--out",
+            &out_s,
+        ],
+        &dir,
+    );
+    let started = Instant::now();
+    assert!(
+        wait_for(
+            Duration::from_secs(10),
+            || status_json(&instance).1["io"]["samples_published"].as_u64() > Some(0)
+        ),
+        "plant-sim did not come up:\n{}",
+        read_log(&dir, "plant-sim")
+    );
+
+    // the supervisor brings the loop to tracking with peak filters (C_mp)
+    let sup = |args: &[&str]| {
+        let mut all = vec!["--instance", instance.as_str()];
+        all.extend_from_slice(args);
+        let (code, o, e) = run("supervisor", &all);
+        (code, format!("{o}{e}").trim().to_owned())
+    };
+    let mut requests = String::new();
+    let mode = env_or("NANOTRACK_SOAK_MODE", "track-peaks");
+    let steps: &[&[&str]] = match mode.as_str() {
+        "analyze" => &[&["mode", "analyze"]],
+        "track" => &[&["mode", "analyze"], &["mode", "track"]],
+        "track-peaks" => &[&["mode", "analyze"], &["mode", "track"], &["peaks", "on"]],
+        other => panic!("NANOTRACK_SOAK_MODE: analyze, track or track-peaks (got {other})"),
+    };
+    for args in steps {
+        let (code, text) = sup(args);
+        let _ = writeln!(
+            requests,
+            "supervisor {}: exit {code}: {text}",
+            args.join(" ")
+        );
+    }
+    print!("{requests}");
+
+    // resident memory every second until plant-sim ends
+    let pids = [
+        ("rt-loop", rt.pid()),
+        ("plant-sim", io.pid()),
+        ("analyzer", an.pid()),
+        ("supervisor", watch.pid()),
+    ];
+    let mut rss: Vec<(f64, [u64; 4])> = Vec::new();
+    let mut last_status = serde_json::Value::Null;
+    let mut io_status = None;
+    // plant-sim publishes `seconds` of samples; a tick more than a period
+    // late skips samples, so on a loaded machine the wall time is longer
+    let limit = Duration::from_secs(2 * seconds + 60);
+    while started.elapsed() < limit {
+        if let Some(s) = io.wait_timeout(Duration::from_secs(1)) {
+            io_status = Some(s);
+            break;
+        }
+        let mut row = [0; 4];
+        for (i, (name, pid)) in pids.iter().enumerate() {
+            row[i] = rss_kib(*pid).unwrap_or_else(|| {
+                panic!(
+                    "{name} (pid {pid}) is gone after {:.0} s:\n{}",
+                    started.elapsed().as_secs_f64(),
+                    read_log(&dir, name)
+                )
+            });
+        }
+        rss.push((started.elapsed().as_secs_f64(), row));
+        if rss.len() % 10 == 0 {
+            let v = status_json(&instance).1;
+            if !v.is_null() {
+                last_status = v;
+            }
+        }
+    }
+    if io_status.is_none() {
+        io_status = io.terminate(Duration::from_secs(10));
+    }
+    assert!(
+        io_status.is_some_and(|s| s.success()),
+        "plant-sim: {io_status:?}\n{}",
+        read_log(&dir, "plant-sim")
+    );
+    // the analyzer drains its queue, then everything stops cleanly
+    std::thread::sleep(Duration::from_secs(1));
+    let an_status = an.terminate(Duration::from_secs(10));
+    let rt_status = rt.terminate(Duration::from_secs(10));
+    let watch_status = watch.terminate(Duration::from_secs(10));
+    let (rt_log, io_log) = (read_log(&dir, "rt-loop"), read_log(&dir, "plant-sim"));
+    let an_out = read_stdout(&dir, "analyzer");
+    assert!(
+        an_status.is_some_and(|s| s.success()),
+        "analyzer {an_status:?}\n{an_out}"
+    );
+    assert!(
+        rt_status.is_some_and(|s| s.success()),
+        "rt-loop {rt_status:?}\n{rt_log}"
+    );
+    assert!(watch_status.is_some(), "supervisor watch did not stop");
+
+    let summary_line = an_out
+        .lines()
+        .rev()
+        .find(|l| l.starts_with("analyzer: live:"))
+        .unwrap_or_else(|| panic!("no analyzer summary:\n{an_out}"));
+    let received = number_after(summary_line, "received ").unwrap();
+    let analyzer_lost = number_after(summary_line, "lost ").unwrap();
+    let cycles = number_after(&rt_log, "stopped after ").unwrap();
+    let rt_misses = number_after(&rt_log, "deadline misses ").unwrap();
+    let sensor_gaps = number_after(&rt_log, "sensor gaps ").unwrap();
+    let telemetry_drops = number_after(&rt_log, "telemetry drops ").unwrap();
+    let io_line = io_log
+        .lines()
+        .rev()
+        .find(|l| l.contains("commands received"))
+        .unwrap_or("");
+    let io_misses = number_after(io_line, "deadline misses ").unwrap_or(0);
+    let io_missing = number_after(io_line, "missing ").unwrap_or(0);
+    // every answered sample went into a batch; a last partial batch (< 20) is not published
+    let published = cycles / bus::TELEMETRY_BATCH_LEN as u64 * bus::TELEMETRY_BATCH_LEN as u64;
+    let transit_lost = published.saturating_sub(received);
+
+    // resident memory: from the warm-up on
+    let warm = (ring as f64 + 5.0).max(0.2 * seconds as f64);
+    let mut text = String::new();
+    let _ = writeln!(
+        text,
+        "soak {seconds} s ({wait}), instance {instance}; {} RSS samples",
+        rss.len()
+    );
+    let _ = writeln!(text, "{requests}");
+    let base = rss.iter().find(|(t, _)| *t >= warm).map(|(_, r)| *r);
+    let mut growth = [0i64; 4];
+    for (i, (name, _)) in pids.iter().enumerate() {
+        let first = rss.first().map_or(0, |(_, r)| r[i]);
+        let max = rss.iter().map(|(_, r)| r[i]).max().unwrap_or(0);
+        let last = rss.last().map_or(0, |(_, r)| r[i]);
+        let at_warm = base.map_or(first, |b| b[i]);
+        let max_after = rss
+            .iter()
+            .filter(|(t, _)| *t >= warm)
+            .map(|(_, r)| r[i])
+            .max()
+            .unwrap_or(at_warm);
+        growth[i] = max_after as i64 - at_warm as i64;
+        let _ = writeln!(
+            text,
+            "RSS {name:<10} first {first} KiB, at {warm:.0} s {at_warm} KiB, max {max} KiB, last {last} KiB, growth after warm-up {} KiB",
+            growth[i]
+        );
+    }
+    let _ = writeln!(
+        text,
+        "telemetry: rt-loop cycles {cycles} (published in full batches {published}), analyzer received {received}, lost in transit {transit_lost}; \
+         analyzer's own gap count {analyzer_lost} (includes the {sensor_gaps} samples rt-loop never saw); rt-loop telemetry publish failures {telemetry_drops}"
+    );
+    let _ = writeln!(
+        text,
+        "deadline misses: rt-loop {rt_misses} of {cycles} cycles ({:.3} %), plant-sim ticks late {io_misses}, periods without a timely command {io_missing}",
+        100.0 * rt_misses as f64 / cycles.max(1) as f64
+    );
+    let trips: Vec<&str> = rt_log
+        .lines()
+        .filter(|l| l.contains("safe state (0 A, mode off)"))
+        .collect();
+    let _ = writeln!(text, "trips to off: {} {trips:?}", trips.len());
+    let _ = writeln!(
+        text,
+        "last status: mode {}, rt p99 period {} ns, round trip p99 {} ns",
+        last_status["mode"],
+        last_status["rt_loop"]["timing"]["period"]["p99_ns"],
+        last_status["rt_loop"]["timing"]["round_trip"]["p99_ns"]
+    );
+    print!("{text}");
+    let mut csv = String::from("t_s,rt_loop_kib,plant_sim_kib,analyzer_kib,supervisor_kib\n");
+    for (t, r) in &rss {
+        let _ = writeln!(csv, "{t:.1},{},{},{},{}", r[0], r[1], r[2], r[3]);
+    }
+    std::fs::write(out.join("rss.csv"), csv).unwrap();
+    std::fs::write(out.join("summary.txt"), &text).unwrap();
+
+    // the loop ran (on a loaded machine rt-loop misses samples: they are
+    // counted as sensor gaps above, not asserted)
+    assert!(
+        cycles > seconds * 1000,
+        "rt-loop ran {cycles} cycles\n{rt_log}"
+    );
+    assert!(
+        received <= published,
+        "the analyzer received more than rt-loop published"
+    );
+    assert!(
+        (transit_lost as f64) <= TELEMETRY_LOSS_LIMIT * cycles as f64,
+        "{transit_lost} telemetry samples lost of {cycles}\n{text}"
+    );
+    for (i, (name, _)) in pids.iter().enumerate() {
+        assert!(
+            growth[i] <= RSS_GROWTH_LIMIT_KIB as i64,
+            "{name} grew by {} KiB after the warm-up\n{text}",
+            growth[i]
+        );
+    }
+    let left = clean_up_instance(&instance);
+    assert!(left.is_empty(), "left: {left:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
