@@ -274,7 +274,9 @@ fn main() -> ExitCode {
     let instance = cli.instance.clone();
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
     let rt_thread = std::thread::Builder::new()
-        .name("rt-loop".into())
+        // its own name: the main thread (the control thread) carries the
+        // process name `rt-loop`, and `strace -p` / `chrt -p` need this one
+        .name("rt-loop-rt".into())
         .stack_size(1 << 20)
         .spawn(move || {
             let opened = bus::Bus::open(&instance, bus::Role::RtLoop).and_then(|rt_bus| {
@@ -336,12 +338,18 @@ fn main() -> ExitCode {
     // The stop watcher: signals and --duration set `shared.stop`.
     let watcher_shared = Arc::clone(&shared);
     let deadline = cli.duration.map(|d| start_ns + (d * 1e9) as u64);
-    let watcher = std::thread::spawn(move || {
-        while !stop.load(Relaxed) && deadline.is_none_or(|d| monotonic_ns() < d) {
-            std::thread::sleep(std::time::Duration::from_millis(5));
-        }
-        watcher_shared.stop.store(true, Relaxed);
-    });
+    let watcher = std::thread::Builder::new()
+        .name("rt-loop-stop".into())
+        .spawn(move || {
+            while !stop.load(Relaxed) && deadline.is_none_or(|d| monotonic_ns() < d) {
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
+            watcher_shared.stop.store(true, Relaxed);
+        });
+    let watcher = match watcher {
+        Ok(w) => w,
+        Err(e) => return fail(1, format!("cannot start the stop watcher: {e}")),
+    };
 
     let control = ControlThread {
         server,

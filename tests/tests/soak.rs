@@ -201,7 +201,7 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
             });
         }
         rss.push((started.elapsed().as_secs_f64(), row));
-        if rss.len() % 10 == 0 {
+        if rss.len().is_multiple_of(10) {
             let v = status_json(&instance).1;
             if !v.is_null() {
                 last_status = v;
