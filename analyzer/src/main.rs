@@ -19,7 +19,14 @@ use std::process::ExitCode;
 #[command(
     name = "analyzer",
     version,
-    about = "nanotrack analyzer: design report, spectra, frequency responses, plots"
+    about = "nanotrack analyzer: design report, spectra, frequency responses, plots",
+    after_help = "\
+EXIT STATUS
+  0  success
+  1  refused: an unstable design (e.g. the printed K_i = 1.38e4); an identification run whose
+     loop saturated; a results query the live analyzer refused
+  2  bad input: unreadable or invalid config or recording, bad arguments, instance name,
+     contract version mismatch, no bus / no live analyzer to ask"
 )]
 struct Cli {
     #[command(subcommand)]

@@ -591,7 +591,7 @@ fn bad_command_lines_exit_2_and_name_the_option() {
 
 #[test]
 fn the_exit_statuses_are_documented_in_the_help() {
-    for bin in ["rt-loop", "plant-sim", "supervisor"] {
+    for bin in ["rt-loop", "plant-sim", "supervisor", "analyzer"] {
         let (code, out, _) = run(bin, &["--help"]);
         assert_eq!(code, 0);
         assert!(out.contains("EXIT STATUS"), "{bin} --help:\n{out}");
