@@ -8,7 +8,7 @@ pub struct AdcReading {
     pub code: i32,
     /// The sensor or the ADC reports a fault (no target, overload, lost
     /// sync...): the sample carries `SENSOR_FAULT` and `OUT_OF_RANGE` (on
-    /// which rt-loop trips to `off`).
+    /// either of which rt-loop trips to `off`).
     pub fault: bool,
 }
 

@@ -81,8 +81,9 @@ impl<D: Daq> IoBackend for DaqBackend<D> {
         let (measured_um, at_rail) = self.scaling.distance_from_code(adc.code);
         Reading {
             measured_um,
-            // rt-loop trips on OUT_OF_RANGE; a faulted reading is not valid
-            // either, so it carries both flags (SENSOR_FAULT says why).
+            // A faulted reading is no distance: it carries SENSOR_FAULT (on
+            // which rt-loop trips as on an invalid value) and OUT_OF_RANGE
+            // too, for controllers that only look at the range.
             out_of_range: at_rail || adc.fault,
             applied_a,
             z_um: f64::NAN,
