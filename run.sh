@@ -152,7 +152,12 @@ if [ $interactive -eq 1 ]; then
   exit 0
 fi
 if [ "${NANOTRACK_NO_ANALYZER:-0}" != 1 ]; then
-  nice -n 19 "$bin/analyzer" live --instance "$instance" --no-tui >"$out/analyzer.log" 2>&1 &
+  # In real time the analyzer yields to the two loops (nice 19); in lockstep
+  # there is no clock to protect and it must keep up with a loop running at
+  # 20x real time, so it runs at the loops' priority.
+  analyzer_nice=19
+  [ $lockstep -eq 1 ] && analyzer_nice=0
+  nice -n "$analyzer_nice" "$bin/analyzer" live --instance "$instance" --no-tui >"$out/analyzer.log" 2>&1 &
   pids+=($!)
 fi
 if [ $headless -eq 1 ]; then

@@ -469,7 +469,12 @@ pub fn run(
     // Leave the excitation in tracking first, then hand over to C_30.
     let quiet = ask(sup, "track", Request::mode(Mode::Track))?;
     let _ = capture.record(quiet + durations.settle / 4, 1)?;
-    let _ = ask(sup, "analyze", Request::mode(Mode::Analyze))?;
+    let analyzing = ask(sup, "analyze", Request::mode(Mode::Analyze))?;
+    // C_30 settles for `settle` samples before the excitation starts: the
+    // guard's settled check reads a 10 Hz heartbeat, which in lockstep is
+    // thousands of samples old, and the multisine on top of the transfer
+    // transient can leave the sensor range.
+    let _ = capture.record(analyzing + durations.settle, 1)?;
     let record_s = durations.identification as f64 / FS_HZ;
     let scale = 60.0 / record_s.sqrt();
     let id_excitation = multisine(
