@@ -218,20 +218,17 @@ fn longest_late_run(data: &[f64], rows: usize, cols: usize) -> (usize, usize) {
 }
 
 #[test]
-fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_rejoins_in_off() {
+fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_to_tracking() {
     let _serial = serial();
     let mut set = Set::new("krt");
     let rt = set.rt_loop("rt-loop");
     let io = set.plant_sim("plant-sim", 60);
     set.wait_running();
     analyze(&set);
-    std::thread::sleep(Duration::from_millis(500));
-    let before = status_json(&set.instance).1;
-    assert_ne!(
-        before["applied_current_a"].as_f64(),
-        Some(0.0),
-        "no current before the kill: {before:#}"
-    );
+    // plant-sim's heartbeat (10 Hz) shows the loop's current applied
+    set.status_until(Duration::from_secs(10), |v| {
+        v["applied_current_a"].as_f64().is_some_and(|a| a != 0.0)
+    });
 
     // SIGKILL: rt-loop gets no chance to command anything.
     set.procs[rt].kill_now();
@@ -332,6 +329,23 @@ fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_rejoins_in_off() 
     );
     // and the samples after the gap carry the restarted rt-loop's commands
     assert!(start + len < rows, "commands never came back");
+
+    // Re-homed (a new I/O process, whose numbering starts at 1 again: the
+    // restarted rt-loop follows it at once), the supervisor brings the
+    // restarted rt-loop back to tracking: analyze, then track once settled.
+    let io2 = set.plant_sim("plant-sim-rehomed", 60);
+    set.status_until(Duration::from_secs(20), |v| {
+        v["processes"]["plant_sim"]["pid"].as_u64() == Some(set.pid(io2))
+            && v["io"]["commands_received"].as_u64() > Some(1000)
+    });
+    analyze(&set);
+    let tracking = wait_for(Duration::from_secs(20), || {
+        let (code, _) = set.supervisor(&["mode", "track"]);
+        code == 0
+    });
+    let v = status_json(&set.instance).1;
+    assert!(tracking, "track was never accepted: {v:#}\n{}", set.logs());
+    assert_eq!(v["mode"], "track", "{v:#}");
 
     set.finish();
 }
