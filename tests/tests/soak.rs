@@ -3,8 +3,9 @@
 //! variant; `bench/soak.sh 600` runs the 10-minute soak of BENCHMARKS.md).
 //!
 //! Measured and checked:
-//! - telemetry lost between rt-loop and the analyzer: rt-loop's cycles (every
-//!   answered sample goes into a telemetry batch of 20; a last, partial batch
+//! - telemetry lost between rt-loop and the analyzer: the samples rt-loop's
+//!   controller ran over (the answered ones plus those caught up after a
+//!   stall; each goes into a telemetry batch of 20; a last, partial batch
 //!   is never published) against the samples the analyzer received. The
 //!   telemetry queue holds 1 s of batches, so nothing is lost unless the
 //!   analyzer stalls for a second; the bound checked is 0.1 % of the samples
@@ -251,8 +252,11 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
         .unwrap_or("");
     let io_misses = number_after(io_line, "deadline misses ").unwrap_or(0);
     let io_missing = number_after(io_line, "missing ").unwrap_or(0);
-    // every answered sample went into a batch; a last partial batch (< 20) is not published
-    let published = cycles / bus::TELEMETRY_BATCH_LEN as u64 * bus::TELEMETRY_BATCH_LEN as u64;
+    // every sample the controller ran over (answered, or caught up after a
+    // stall) went into a batch; a last partial batch (< 20) is not published
+    let caught_up = number_after(&rt_log, "caught up after a stall ").unwrap();
+    let stepped = cycles + caught_up;
+    let published = stepped / bus::TELEMETRY_BATCH_LEN as u64 * bus::TELEMETRY_BATCH_LEN as u64;
     let transit_lost = published.saturating_sub(received);
 
     // resident memory: from the warm-up on
@@ -286,7 +290,7 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
     }
     let _ = writeln!(
         text,
-        "telemetry: rt-loop cycles {cycles} (published in full batches {published}), analyzer received {received}, lost in transit {transit_lost}; \
+        "telemetry: rt-loop cycles {cycles} + {caught_up} caught up (published in full batches {published}), analyzer received {received}, lost in transit {transit_lost}; \
          analyzer's own gap count {analyzer_lost} (includes the {sensor_gaps} samples rt-loop never saw); rt-loop telemetry publish failures {telemetry_drops}"
     );
     let _ = writeln!(
@@ -325,8 +329,8 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
         "the analyzer received more than rt-loop published"
     );
     assert!(
-        (transit_lost as f64) <= TELEMETRY_LOSS_LIMIT * cycles as f64,
-        "{transit_lost} telemetry samples lost of {cycles}\n{text}"
+        (transit_lost as f64) <= TELEMETRY_LOSS_LIMIT * stepped as f64,
+        "{transit_lost} telemetry samples lost of {stepped}\n{text}"
     );
     for (i, (name, _)) in pids.iter().enumerate() {
         assert!(
