@@ -5,18 +5,18 @@
 //! missed samples are in the telemetry flagged `DEADLINE_MISSED`, and the
 //! catch-up makes no heap allocation.
 
-use bus::{Bus, Role, SensorSample, TelemetrySample, command_flags, sensor_flags, telemetry_flags};
+mod common;
+
+use bus::{TelemetrySample, command_flags, telemetry_flags};
 use control::Settings;
-use control::excitation::Excitation;
-use control::loop_controller::{LoopController, Mode, ModeChange};
+use control::loop_controller::Mode;
 use control::plant_sim::PlantSimulator;
 use realtime::alloc_count::{CountingAllocator, start_counting, stop_counting};
 use realtime::clock::monotonic_ns;
-use realtime::pacing::WaitStrategy;
 use realtime::timing::{TimingSet, interval_channel};
 use rt_loop::handoff;
 use rt_loop::shared::SharedStatus;
-use rt_loop::task::{PollOutcome, RtParams, RtPorts, RtTask, TIMING_NAMES};
+use rt_loop::task::{PollOutcome, RtTask, TIMING_NAMES};
 use std::sync::Arc;
 use std::sync::atomic::Ordering::Relaxed;
 
@@ -28,42 +28,20 @@ const SAMPLES: u64 = 20_000;
 const STALL_EVERY: u64 = 1_000;
 const STALL_LEN: u64 = 20;
 
-fn track_peaks(settings: &Settings) -> LoopController {
-    let mut controller = LoopController::new(settings).unwrap();
-    controller.change_mode(ModeChange {
-        mode: Mode::TrackPeaks,
-        excitation: Excitation::Off,
-    });
-    controller
-}
-
 #[test]
 fn a_stalled_controller_runs_over_every_missed_sample_and_answers_the_newest() {
     let settings = Settings::paper();
     let instance = format!("rtcatch{}", std::process::id());
-    let io = Bus::open(&instance, Role::PlantSim).unwrap();
-    let sensor_out = io.sensor_publisher().unwrap();
-    let command_in = io.command_subscriber().unwrap();
-    let tool = Bus::open(&instance, Role::Tool).unwrap();
-    let telemetry_in = tool.telemetry_subscriber().unwrap();
-    let rt = Bus::open(&instance, Role::RtLoop).unwrap();
-    let ports = RtPorts {
-        sensor: rt.sensor_subscriber().unwrap(),
-        command: rt.command_publisher().unwrap(),
-        telemetry: rt.telemetry_publisher().unwrap(),
-    };
+    let (peers, ports) = common::open(&instance);
+    let (sensor_out, command_in, telemetry_in) =
+        (&peers.sensor_out, &peers.command_in, &peers.telemetry_in);
     let (_control_end, rt_end) = handoff::channel();
     let shared = Arc::new(SharedStatus::default());
     let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
     let (recorder, _collector) = interval_channel(&template, 1_000_000_000, monotonic_ns());
-    let params = RtParams {
-        period_ns: 50_000,
-        sensor_timeout_ns: u64::MAX / 4,
-        sensor_trip_ns: u64::MAX / 4,
-        wait: WaitStrategy::Spin,
-    };
+    let params = common::params_without_timeouts();
     let mut task = RtTask::new(
-        track_peaks(&settings),
+        common::controller_in(&settings, Mode::TrackPeaks),
         ports,
         rt_end,
         Arc::clone(&shared),
@@ -72,7 +50,7 @@ fn a_stalled_controller_runs_over_every_missed_sample_and_answers_the_newest() {
     );
     // The same controller, stepped over every reading in order: what the
     // task's controller must equal after each answer.
-    let mut reference = track_peaks(&settings);
+    let mut reference = common::controller_in(&settings, Mode::TrackPeaks);
     let mut sim = PlantSimulator::new(&settings).unwrap();
     sim.set_servo(true);
 
@@ -83,22 +61,8 @@ fn a_stalled_controller_runs_over_every_missed_sample_and_answers_the_newest() {
     let mut catch_up_polls = 0u64;
     for seq in 1..=SAMPLES {
         let reading = sim.step(applied_a);
-        let now = monotonic_ns();
-        let mut flags = sensor_flags::SERVO_ON | sensor_flags::SIMULATED;
-        if reading.out_of_range {
-            flags |= sensor_flags::OUT_OF_RANGE;
-        }
         sensor_out
-            .publish(SensorSample {
-                seq,
-                sample_time_ns: now,
-                published_ns: now,
-                distance_um: reading.measured_um,
-                applied_current_a: reading.applied_a,
-                applied_command_seq: seq - 1,
-                flags,
-                _reserved: 0,
-            })
+            .publish(common::sample(seq, &reading, monotonic_ns()))
             .unwrap();
         let expected = reference.step(reading.measured_um, reading.out_of_range);
         // Stalled: the sample stays queued, the I/O side holds the current.

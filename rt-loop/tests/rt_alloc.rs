@@ -3,18 +3,18 @@
 //! no deallocation) over 100 000 control cycles, a mode switch with a new
 //! excitation included. The counting allocator sees only this thread.
 
-use bus::{Bus, Role, SensorSample, sensor_flags};
+mod common;
+
 use control::Settings;
-use control::excitation::{Excitation, Multisine, MultisineSpec, Phases};
-use control::loop_controller::{LoopController, Mode, ModeChange};
+use control::excitation::{Multisine, MultisineSpec, Phases};
+use control::loop_controller::{Mode, ModeChange};
 use control::plant_sim::PlantSimulator;
 use realtime::alloc_count::{CountingAllocator, start_counting, stop_counting};
 use realtime::clock::monotonic_ns;
-use realtime::pacing::WaitStrategy;
 use realtime::timing::{TimingSet, interval_channel};
 use rt_loop::handoff::{self, Request};
 use rt_loop::shared::SharedStatus;
-use rt_loop::task::{PollOutcome, RtParams, RtPorts, RtTask, TIMING_NAMES};
+use rt_loop::task::{PollOutcome, RtTask, TIMING_NAMES};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -34,23 +34,10 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
 
     let settings = Settings::paper();
     let instance = format!("rtalloc{}", std::process::id());
-    let io = Bus::open(&instance, Role::PlantSim).unwrap();
-    let sensor_out = io.sensor_publisher().unwrap();
-    let command_in = io.command_subscriber().unwrap();
-    let tool = Bus::open(&instance, Role::Tool).unwrap();
-    let telemetry_in = tool.telemetry_subscriber().unwrap();
-    let rt = Bus::open(&instance, Role::RtLoop).unwrap();
-    let ports = RtPorts {
-        sensor: rt.sensor_subscriber().unwrap(),
-        command: rt.command_publisher().unwrap(),
-        telemetry: rt.telemetry_publisher().unwrap(),
-    };
-
-    let mut controller = LoopController::new(&settings).unwrap();
-    controller.change_mode(ModeChange {
-        mode: Mode::TrackPeaks,
-        excitation: Excitation::Off,
-    });
+    let (peers, ports) = common::open(&instance);
+    let (sensor_out, command_in, telemetry_in) =
+        (&peers.sensor_out, &peers.command_in, &peers.telemetry_in);
+    let controller = common::controller_in(&settings, Mode::TrackPeaks);
     let (mut control_end, rt_end) = handoff::channel();
     let shared = Arc::new(SharedStatus::default());
     let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
@@ -69,12 +56,7 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
         }
         intervals
     });
-    let params = RtParams {
-        period_ns: 50_000,
-        sensor_timeout_ns: u64::MAX / 4,
-        sensor_trip_ns: u64::MAX / 4,
-        wait: WaitStrategy::Spin,
-    };
+    let params = common::params_without_timeouts();
     let mut task = RtTask::new(
         controller,
         ports,
@@ -118,22 +100,8 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
             );
         }
         let reading = sim.step(command_a);
-        let now = monotonic_ns();
-        let mut flags = sensor_flags::SERVO_ON | sensor_flags::SIMULATED;
-        if reading.out_of_range {
-            flags |= sensor_flags::OUT_OF_RANGE;
-        }
         sensor_out
-            .publish(SensorSample {
-                seq: k,
-                sample_time_ns: now,
-                published_ns: now,
-                distance_um: reading.measured_um,
-                applied_current_a: reading.applied_a,
-                applied_command_seq: k - 1,
-                flags,
-                _reserved: 0,
-            })
+            .publish(common::sample(k, &reading, monotonic_ns()))
             .unwrap();
         let counting = k > warm_up;
         if counting {

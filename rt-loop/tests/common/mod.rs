@@ -1,0 +1,82 @@
+//! The in-process harness of the RT-task tests: the three peers of a set
+//! (I/O side, tool, rt-loop) on one instance, the task's ports, parameters
+//! without timeouts, and sensor samples built from the plant simulator.
+
+use bus::{
+    ActuatorCommand, Bus, BusPublisher, BusSubscriber, Role, SensorSample, TelemetryBatch,
+    sensor_flags,
+};
+use control::Settings;
+use control::excitation::Excitation;
+use control::loop_controller::{LoopController, Mode, ModeChange};
+use control::plant_sim::SensorReading;
+use realtime::pacing::WaitStrategy;
+use rt_loop::task::{RtParams, RtPorts};
+
+/// The peers' ports; the buses stay open as long as this lives.
+pub struct Peers {
+    /// Sensor samples out (the I/O side).
+    pub sensor_out: BusPublisher<SensorSample>,
+    /// Commands in (the I/O side).
+    pub command_in: BusSubscriber<ActuatorCommand>,
+    /// Telemetry in (a tool).
+    pub telemetry_in: BusSubscriber<TelemetryBatch>,
+    _buses: [Bus; 3],
+}
+
+/// Opens the peers on `instance` and the RT task's ports.
+pub fn open(instance: &str) -> (Peers, RtPorts) {
+    let io = Bus::open(instance, Role::PlantSim).unwrap();
+    let tool = Bus::open(instance, Role::Tool).unwrap();
+    let rt = Bus::open(instance, Role::RtLoop).unwrap();
+    let ports = RtPorts {
+        sensor: rt.sensor_subscriber().unwrap(),
+        command: rt.command_publisher().unwrap(),
+        telemetry: rt.telemetry_publisher().unwrap(),
+    };
+    let peers = Peers {
+        sensor_out: io.sensor_publisher().unwrap(),
+        command_in: io.command_subscriber().unwrap(),
+        telemetry_in: tool.telemetry_subscriber().unwrap(),
+        _buses: [io, tool, rt],
+    };
+    (peers, ports)
+}
+
+/// 20 kHz, spinning, with sensor timeout and trip out of the way.
+pub fn params_without_timeouts() -> RtParams {
+    RtParams {
+        period_ns: 50_000,
+        sensor_timeout_ns: u64::MAX / 4,
+        sensor_trip_ns: u64::MAX / 4,
+        wait: WaitStrategy::Spin,
+    }
+}
+
+/// The paper's controller, already in `mode`.
+pub fn controller_in(settings: &Settings, mode: Mode) -> LoopController {
+    let mut controller = LoopController::new(settings).unwrap();
+    controller.change_mode(ModeChange {
+        mode,
+        excitation: Excitation::Off,
+    });
+    controller
+}
+
+/// Sample `seq` of a simulated reading, robot servo on, stamped `now_ns`.
+pub fn sample(seq: u64, reading: &SensorReading, now_ns: u64) -> SensorSample {
+    let mut flags = sensor_flags::SERVO_ON | sensor_flags::SIMULATED;
+    if reading.out_of_range {
+        flags |= sensor_flags::OUT_OF_RANGE;
+    }
+    SensorSample {
+        seq,
+        sample_time_ns: now_ns,
+        published_ns: now_ns,
+        distance_um: reading.measured_um,
+        applied_current_a: reading.applied_a,
+        applied_command_seq: seq - 1,
+        flags,
+        _reserved: 0,
+    }
+}
