@@ -345,7 +345,16 @@ fn lockstep_applies_the_first_answer() {
     assert!(given[1..].iter().all(|g| g.0 == 0.1), "{given:?}");
     let c = io.counters();
     assert_eq!(c.commands_applied, 499);
-    assert!(c.commands_duplicate + c.commands_late >= 499, "{c:?}");
+    // Every second answer that arrived was classified and none applied. The
+    // second answer to the last applied sample may come only after the run
+    // ended (those to sample 500 are never read): at most one is missing.
+    assert_eq!(c.commands_refused, 0, "{c:?}");
+    assert_eq!(
+        c.commands_duplicate + c.commands_late,
+        c.commands_received - c.commands_applied,
+        "{c:?}"
+    );
+    assert!(c.commands_duplicate + c.commands_late >= 498, "{c:?}");
 }
 
 #[test]

@@ -68,6 +68,9 @@ pub mod paths {
     pub const CPUIDLE_GOVERNOR: &str = "sys/devices/system/cpu/cpuidle/current_governor_ro";
     /// Fair deadline server directory (debugfs, kernel >= 6.12): cpuN/runtime in ns.
     pub const FAIR_SERVER: &str = "sys/kernel/debug/sched/fair_server";
+    /// CPUs of the cpuset that `rt-tune hold --shield-core` moves every other
+    /// task into (see [`crate::shield`]); absent when no shield is up.
+    pub const SHIELD_SYSTEM_CPUS: &str = "sys/fs/cgroup/cpuset/nanotrack-system/cpuset.cpus";
 }
 
 /// A value read from the system.
@@ -322,6 +325,8 @@ pub struct EnvReport {
     pub kernel_release: Reading<(u32, u32)>,
     /// Fair-server runtime per CPU in ns (debugfs; usually not readable).
     pub fair_server_runtime_ns: Reading<Vec<(usize, u64)>>,
+    /// CPUs the core shield keeps every other task on (`Absent`: no shield up).
+    pub shield_system_cpus: Reading<Vec<usize>>,
 }
 
 fn read_text(path: &Path) -> Reading<String> {
@@ -473,6 +478,7 @@ pub fn read_environment(root: &Path) -> EnvReport {
         cmdline: read_text(&root.join(paths::CMDLINE)).map_value(|s| s.trim().to_string()),
         kernel_release: read_parsed(&root.join(paths::PROC_VERSION), parse_kernel_release),
         fair_server_runtime_ns: read_fair_server(root),
+        shield_system_cpus: read_parsed(&root.join(paths::SHIELD_SYSTEM_CPUS), parse_cpu_list),
     }
 }
 
@@ -581,7 +587,21 @@ impl EnvReport {
             r => w.push(format!("cannot read /dev/cpu_dma_latency {r}")),
         }
         let isolated = self.isolated.value().cloned().unwrap_or_default();
+        let shielded_from = match &self.shield_system_cpus {
+            Reading::Value(system) => plan.rt_core.filter(|c| !system.contains(c)),
+            _ => None,
+        };
         match plan.rt_core {
+            // The shield moves tasks and IRQs away, but it is not isolation:
+            // say what still reaches the core rather than a plain "not isolated".
+            Some(c) if !isolated.contains(&c) && shielded_from == Some(c) => w.push(format!(
+                "RT core {c} is shielded, not isolated: the other tasks and the movable IRQs run \
+                 on CPUs {} (cpuset {}), but per-CPU kernel threads, the tick and, on a VM, the \
+                 host's scheduling of this vCPU still reach it (boot with isolcpus=/nohz_full= \
+                 for more)",
+                cpus_to_string(self.shield_system_cpus.value().map_or(&[][..], |v| v)),
+                crate::shield::SYSTEM_CPUSET
+            )),
             Some(c) if !isolated.contains(&c) => w.push(format!(
                 "RT core {c} is not isolated (isolated: {}): other tasks and kernel threads \
                  share it (boot with isolcpus=/nohz_full=)",
@@ -678,6 +698,14 @@ impl fmt::Display for EnvReport {
         writeln!(f, "online CPUs         : {}", list(&self.online))?;
         writeln!(f, "isolated CPUs       : {}", list(&self.isolated))?;
         writeln!(f, "nohz_full CPUs      : {}", list(&self.nohz_full))?;
+        writeln!(
+            f,
+            "shield (other CPUs) : {}",
+            match &self.shield_system_cpus {
+                Reading::Absent => "(none: no rt-tune shield up)".to_string(),
+                r => list(r),
+            }
+        )?;
         match &self.preemption {
             Reading::Value(p) => writeln!(
                 f,
@@ -888,6 +916,21 @@ mod tests {
         assert!(has("stopped for 50 ms every 1000 ms"), "{w:#?}");
         assert!(has("nobody holds it"));
         assert!(has("RT core 1 is not isolated"));
+        assert!(!has("shielded"), "{w:#?}");
+        // With the shield up, the warning says what it does and does not keep away.
+        write_fake(&root, paths::SHIELD_SYSTEM_CPUS, b"0\n").unwrap();
+        let shielded = read_environment(&root);
+        assert_eq!(shielded.shield_system_cpus, Reading::Value(vec![0]));
+        let ws = shielded.warnings(&plan);
+        assert!(
+            ws.iter()
+                .any(|l| l.contains("RT core 1 is shielded, not isolated")
+                    && l.contains("CPUs [0] (cpuset nanotrack-system)")),
+            "{ws:#?}"
+        );
+        assert!(!ws.iter().any(|l| l.contains("is not isolated")), "{ws:#?}");
+        assert!(shielded.to_string().contains("shield (other CPUs) : [0]"));
+        fs::remove_file(root.join(paths::SHIELD_SYSTEM_CPUS)).unwrap();
         assert!(has("nohz_full"));
         assert!(has("PREEMPT_DYNAMIC"));
         assert!(has("kernel 6.18 has the fair deadline server"), "{w:#?}");

@@ -285,15 +285,18 @@ mod tests {
         let busy_until = monotonic_ns() + 3 * period + period / 2;
         wait_until(busy_until, WaitStrategy::Spin);
         let t1 = p.wait_next();
-        // The deadline served is the next grid point (late); later passed ones skipped.
-        assert_eq!(t1.deadline_ns, first + period);
+        // The deadline served is the next grid point after t0's (late); later
+        // passed ones are skipped. (t0 itself may have woken late on a loaded
+        // machine: the grid point after it is then further on, by whole periods.)
+        let t1_deadline = first + (1 + t0.missed_periods) * period;
+        assert_eq!(t1.deadline_ns, t1_deadline, "{t0:?}");
         assert!(t1.missed_periods >= 2, "{t1:?}");
         assert_eq!(
             p.next_deadline_ns(),
-            first + (2 + t1.missed_periods) * period
+            t1_deadline + (1 + t1.missed_periods) * period
         );
         assert!(p.next_deadline_ns() > t1.woke_ns);
-        assert_eq!(p.missed_total(), t1.missed_periods);
+        assert_eq!(p.missed_total(), t0.missed_periods + t1.missed_periods);
         let t2 = p.wait_next();
         assert_eq!((t2.deadline_ns - first) % period, 0);
         assert_eq!(p.ticks(), 3);

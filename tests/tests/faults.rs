@@ -363,17 +363,24 @@ fn killed_plant_sim_rt_loop_commands_0_a_and_the_supervisor_shows_it() {
     let tool = bus::Bus::open(&set.instance, bus::Role::Tool).expect("tool node");
     let commands = tool.command_subscriber().expect("command subscriber");
     let sensor = tool.sensor_subscriber().expect("sensor subscriber");
-    std::thread::sleep(Duration::from_millis(200));
+    // The loop drives a current before the kill. On a loaded machine the
+    // newest command can be the 0 A of a sensor timeout (plant-sim held off
+    // its core for more than 4 periods, shorter than the trip time): look
+    // again until the newest command is a driven one.
     let mut last_sample = None;
     let mut before = None;
-    while let Ok(Some(s)) = sensor.receive() {
-        last_sample = Some(s);
-    }
-    while let Ok(Some(c)) = commands.receive() {
-        before = Some(c);
-    }
+    let driving = wait_for(Duration::from_secs(5), || {
+        std::thread::sleep(Duration::from_millis(50));
+        while let Ok(Some(s)) = sensor.receive() {
+            last_sample = Some(s);
+        }
+        while let Ok(Some(c)) = commands.receive() {
+            before = Some(c);
+        }
+        before.is_some_and(|c| c.current_a != 0.0 && c.flags & command_flags::SAFE_STATE == 0)
+    });
     let before = before.expect("commands flow before the kill");
-    assert!(before.current_a != 0.0, "{before:?}");
+    assert!(driving, "the loop never drove a current: last {before:?}");
     assert!(last_sample.is_some());
 
     set.procs[io].kill_now();
@@ -542,13 +549,16 @@ fn killed_supervisor_leaves_the_mode_and_a_restarted_one_sees_the_true_state() {
         leftovers(&set.instance)
     );
     // The loop does not depend on its supervisor: it keeps its mode and runs on.
+    // (Progress, not a rate: a loaded machine may give it less than real time.)
     let before = status_json(&set.instance).1;
+    let cycles_before = before["rt_loop"]["cycles"].as_u64().unwrap();
     std::thread::sleep(Duration::from_secs(1));
-    let v = set.status_until(Duration::from_secs(5), |v| alive(v, "rt_loop"));
+    let v = set.status_until(Duration::from_secs(10), |v| {
+        alive(v, "rt_loop") && v["rt_loop"]["cycles"].as_u64() > Some(cycles_before + 10_000)
+    });
     assert_eq!(v["mode"], "analyze", "{v:#}");
     assert!(
-        v["rt_loop"]["cycles"].as_u64().unwrap()
-            > before["rt_loop"]["cycles"].as_u64().unwrap() + 10_000,
+        v["rt_loop"]["cycles"].as_u64().unwrap() > cycles_before + 10_000,
         "{v:#}"
     );
     assert!(
