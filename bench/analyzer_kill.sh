@@ -8,6 +8,10 @@
 # (from rt-loop-timing.txt); the differences between the two kinds of runs
 # are to be compared with the spread within one kind.
 #   bench/analyzer_kill.sh [SECONDS] [ROUNDS] [OUT]
+# RT_SCHED=fifo runs rt-loop SCHED_FIFO (priority 80) as the tuned run.sh
+# does; under `target/release/rt-tune hold --shield-core 1 -- bench/analyzer_kill.sh`
+# rt-loop then starts in $NANOTRACK_RT_CPUSET, the cpuset with core 1, and
+# everything else (analyzer included) runs on core 0.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds=${1:-20}
@@ -24,7 +28,10 @@ one_run() { # kind run-index
   local kind=$1 i=$2 instance="akb$$x$2$1" dir="$out/$1-$2"
   mkdir -p "$dir"
   "$bin/supervisor" --instance "$instance" cleanup >/dev/null 2>&1 || true
-  "$bin/rt-loop" --instance "$instance" --core 1 --sched other --out "$dir" 2>"$dir/rt-loop.log" &
+  (
+    [ -n "${NANOTRACK_RT_CPUSET:-}" ] && echo "$BASHPID" >"$NANOTRACK_RT_CPUSET/cgroup.procs"
+    exec "$bin/rt-loop" --instance "$instance" --core 1 --sched "${RT_SCHED:-other}" --out "$dir"
+  ) 2>"$dir/rt-loop.log" &
   local rt=$!; pids+=("$rt")
   nice -n 19 "$bin/analyzer" live --instance "$instance" --no-tui >"$dir/analyzer.log" 2>&1 &
   local an=$!; pids+=("$an")
@@ -45,6 +52,11 @@ one_run() { # kind run-index
   wait "$io" || true
   kill -TERM "$an" 2>/dev/null || true; wait "$an" 2>/dev/null || true
   kill -TERM "$rt" 2>/dev/null || true; wait "$rt" 2>/dev/null || true
+  # (bash may already have reaped it: wait until it is gone and has written its table)
+  for _ in $(seq 100); do
+    kill -0 "$rt" 2>/dev/null || [ ! -e "$dir/rt-loop-timing.txt" ] || break
+    sleep 0.1
+  done
   "$bin/supervisor" --instance "$instance" cleanup >/dev/null 2>&1 || true
   local misses
   misses=$(grep -o "deadline misses [0-9]*" "$dir/rt-loop.log" | tail -1 || true)

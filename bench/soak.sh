@@ -5,7 +5,10 @@
 # OUT/summary.txt (telemetry lost, RSS per process, deadline misses) and
 # OUT/rss.csv. It is tests/tests/soak.rs (the CI test runs the same for 20 s
 # with sleep-spin) with the length and layout given here.
-#   bench/soak.sh [DURATION] [OUT]    environment: NANOTRACK_SOAK_WAIT, NANOTRACK_SOAK_MODE
+#   bench/soak.sh [DURATION] [OUT]    environment: NANOTRACK_SOAK_WAIT, NANOTRACK_SOAK_MODE,
+#                                     NANOTRACK_SOAK_SCHED (other | fifo)
+# The tuned layout of run.sh (rt-loop SCHED_FIFO alone on a shielded core 1):
+#   NANOTRACK_SOAK_SCHED=fifo target/release/rt-tune hold --shield-core 1 -- bench/soak.sh 600
 set -euo pipefail
 cd "$(dirname "$0")/.."
 duration=${1:-600}

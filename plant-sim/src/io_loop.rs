@@ -11,7 +11,11 @@
 //!    is stale (`commands_late`); one answering a sample not yet published, a
 //!    non-finite current or `|current_a|` above `actuator.current_limit_a` is
 //!    refused (`commands_refused`, the first one reported on stderr) and
-//!    treated as missing;
+//!    treated as missing. The one exception: a [`command_flags::SAFE_STATE`]
+//!    command answering the *next* sample `k` is the controller's sensor
+//!    timeout ("no sample came after `k − 1`"): it is kept as the answer to
+//!    sample `k` from its publication on, and applied at tick `k + 1` unless
+//!    a regular answer to `k` replaces it (`early_safe_requests`);
 //! 2. with the answer to `k − 1`: it is applied (0 A if it carries
 //!    [`command_flags::SAFE_STATE`]), and the robot servo follows its
 //!    [`command_flags::SERVO_ON`]. Without it (`commands_missing`, sample flag
@@ -174,6 +178,9 @@ pub struct Counters {
     /// Commands refused (non-finite or over-limit current, or answering a
     /// sample not yet published).
     pub commands_refused: u64,
+    /// Safe-state commands answering the sample not yet published (the
+    /// controller's sensor timeout; see the module doc): not refused.
+    pub early_safe_requests: u64,
     /// Receive errors on the command port.
     pub receive_errors: u64,
     /// Times the command timeout forced 0 A.
@@ -254,6 +261,9 @@ pub struct IoLoop<B: IoBackend> {
     /// The oldest published sample no command has reacted to yet: `(seq, grid deadline)`.
     awaiting_reaction: Option<(u64, u64)>,
     answer: Answer,
+    /// A safe-state command answering the sample not yet published (the
+    /// controller's sensor timeout): the answer to that sample once it is out.
+    early_safe: Option<ActuatorCommand>,
     /// The previous tick had its answer (the controller is keeping up).
     last_answered: bool,
     /// Of several valid answers to one sample the first is applied (lockstep),
@@ -292,6 +302,7 @@ impl<B: IoBackend> IoLoop<B> {
             recent_deadlines: [(0, 0); REACTION_RING],
             awaiting_reaction: None,
             answer: Answer::Waiting,
+            early_safe: None,
             last_answered: false,
             first_answer_wins: false,
             pace_flags: 0,
@@ -351,7 +362,15 @@ impl<B: IoBackend> IoLoop<B> {
             };
             let now = monotonic_ns();
             self.counters.commands_received += 1;
-            if self.seq == 0 || cmd.answers_seq > self.seq {
+            if self.seq > 0
+                && cmd.answers_seq == self.seq + 1
+                && cmd.flags & command_flags::SAFE_STATE != 0
+            {
+                // The controller saw no sample after `self.seq` for its sensor
+                // timeout: 0 A for the next sample unless it answers that one.
+                self.counters.early_safe_requests += 1;
+                self.early_safe = Some(cmd);
+            } else if self.seq == 0 || cmd.answers_seq > self.seq {
                 self.refuse(Refusal::Unpublished, cmd);
             } else if cmd.answers_seq < self.seq {
                 self.counters.commands_late += 1;
@@ -519,6 +538,14 @@ impl<B: IoBackend> IoLoop<B> {
         }
         self.seq = seq;
         self.last_sample = sample;
+        // Sample `seq` is out: a safe request made for it is its answer until
+        // a regular one arrives (which replaces it: the newest valid wins).
+        if let Some(early) = self.early_safe.take()
+            && early.answers_seq == seq
+            && self.answer == Answer::Waiting
+        {
+            self.answer = Answer::Held(early);
+        }
         let deadline = core::mem::take(&mut self.tick_deadline_ns);
         if deadline != 0 {
             self.recent_deadlines[(seq % REACTION_RING as u64) as usize] = (seq, deadline);

@@ -407,7 +407,8 @@ pub fn run_io_process<B: IoBackend>(
         let c = io.counters();
         eprintln!(
             "{program}: {} after {} samples ({}): commands received {}, applied {}, missing {}, \
-             late {}, duplicate {}, refused {}; safe-state entries {}; deadline misses {}; \
+             late {}, duplicate {}, refused {}, early safe requests {}; safe-state entries {}; \
+             deadline misses {}; \
              heartbeats {}; actuator {} A",
             match end {
                 RunEnd::Samples => "done",
@@ -422,6 +423,7 @@ pub fn run_io_process<B: IoBackend>(
             c.commands_late,
             c.commands_duplicate,
             c.commands_refused,
+            c.early_safe_requests,
             c.safe_state_entries,
             c.deadline_misses,
             c.status_published,
@@ -451,7 +453,7 @@ fn write_outputs<B: IoBackend>(
              # lateness = tick wake-up - deadline; period = interval between sample times;\n\
              # round_trip = command received - sample time; latency = command received - published;\n\
              # reaction = command published - grid deadline of the oldest sample it first reacts to\n\
-             # commands received {} applied {} missing {} late {} refused {}; deadline misses {}\n{table}",
+             # commands received {} applied {} missing {} late {} refused {} early-safe {}; deadline misses {}\n{table}",
             cli.instance,
             io.seq(),
             c.commands_received,
@@ -459,6 +461,7 @@ fn write_outputs<B: IoBackend>(
             c.commands_missing,
             c.commands_late,
             c.commands_refused,
+            c.early_safe_requests,
             c.deadline_misses,
         );
         let path = table_path(dir);

@@ -230,6 +230,57 @@ fn invalid_commands_are_refused_and_treated_as_missing() {
     while h.io.background(0, u64::MAX) {}
 }
 
+/// The controller's sensor timeout: a SAFE_STATE command answering the next,
+/// unpublished sample is not refused; once that sample is out it is its
+/// answer (0 A from the tick after, servo as the command says) unless the
+/// regular answer to it comes, which replaces it.
+#[test]
+fn a_safe_request_for_the_next_sample_acts_unless_that_sample_is_answered() {
+    let mut h = Harness::new("early-safe", config(false));
+    let servo_on = command_flags::SERVO_ON;
+    h.tick();
+    let seq = h.io.seq();
+    h.send(seq, 0.3, servo_on);
+    h.send(seq + 1, 0.0, command_flags::SAFE_STATE | servo_on);
+    // tick seq+1 applies the answer to seq; the safe request waits for seq+1
+    let s = h.tick();
+    assert_eq!((s.seq, s.applied_current_a), (seq + 1, 0.3));
+    assert_eq!(s.flags & sensor_flags::SAFE_STATE, 0);
+    // nothing answers seq+1: the safe request does, at once
+    let s = h.tick();
+    assert_eq!(s.applied_current_a, 0.0);
+    assert_eq!(s.applied_command_seq, seq + 1);
+    assert_ne!(s.flags & sensor_flags::SAFE_STATE, 0);
+    assert_eq!(s.flags & sensor_flags::COMMAND_LATE, 0);
+    assert_ne!(
+        s.flags & sensor_flags::SERVO_ON,
+        0,
+        "the servo is left as it was"
+    );
+    // A regular answer to the sample the request was made for replaces it.
+    let seq = h.io.seq();
+    h.send(seq, 0.2, servo_on);
+    h.send(seq + 1, 0.0, command_flags::SAFE_STATE | servo_on);
+    assert_eq!(h.tick().applied_current_a, 0.2);
+    h.send(seq + 1, 0.25, servo_on);
+    let s = h.tick();
+    assert_eq!(
+        (s.applied_current_a, s.applied_command_seq),
+        (0.25, seq + 1)
+    );
+    assert_eq!(s.flags & sensor_flags::SAFE_STATE, 0);
+    let c = *h.io.counters();
+    assert_eq!(c.early_safe_requests, 2, "{c:?}");
+    assert_eq!(c.commands_refused, 0, "{c:?}");
+    // Without SAFE_STATE, or further ahead than the next sample, it is refused.
+    let seq = h.io.seq();
+    h.send(seq + 1, 0.0, 0);
+    h.send(seq + 2, 0.0, command_flags::SAFE_STATE);
+    h.tick();
+    let c = *h.io.counters();
+    assert_eq!((c.commands_refused, c.early_safe_requests), (2, 2), "{c:?}");
+}
+
 #[test]
 fn stale_commands_are_late_and_the_newest_answer_wins() {
     let mut h = Harness::new("stale", config(false));

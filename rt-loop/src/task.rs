@@ -84,6 +84,10 @@ pub struct RtTask {
     last_seq: u64,
     last_receive_ns: u64,
     last_sample_time_ns: u64,
+    /// `command_flags::SERVO_ON` of the last command: the sensor-timeout
+    /// command keeps the robot's servo as it was (0 A is the safe state of
+    /// the actuator; the robot is not this loop's to switch).
+    last_servo_flag: u32,
     sensor_lost: bool,
     peak_filters: bool,
     /// The I/O process said it runs in lockstep: no sample clock, so no
@@ -126,6 +130,7 @@ impl RtTask {
             last_seq: 0,
             last_receive_ns: 0,
             last_sample_time_ns: 0,
+            last_servo_flag: 0,
             sensor_lost: false,
             peak_filters: false,
             lockstep: false,
@@ -213,6 +218,7 @@ impl RtTask {
         };
         let out = self.controller.step(measured_um, out_of_range);
         let mut flags = self.servo_flag(sample.flags);
+        self.last_servo_flag = flags & command_flags::SERVO_ON;
         if out.saturated {
             flags |= command_flags::SATURATED;
         }
@@ -368,16 +374,17 @@ impl RtTask {
             return false;
         }
         self.sensor_lost = true;
-        // The 0 A command answers the sample that is missing (last + 1): an
-        // I/O process that is alive but whose samples do not arrive applies
-        // it on its next tick; one that merely stalled gets the regular
-        // answer to that sample when it resumes, which is newer.
+        // The 0 A command answers the sample that is missing (last + 1): the
+        // I/O process keeps it as the answer to that sample once it publishes
+        // it (docs/io-driver.md, tick step 1), so 0 A acts from the tick
+        // after unless the regular answer to that sample, which is newer,
+        // replaces it (as when the I/O process merely stalled).
         let _ = self.ports.command.publish(ActuatorCommand {
             answers_seq: self.last_seq + 1,
             sample_time_ns: self.last_sample_time_ns,
             published_ns: now_ns,
             current_a: 0.0,
-            flags: command_flags::SAFE_STATE,
+            flags: command_flags::SAFE_STATE | self.last_servo_flag,
             mode: self.controller.mode().as_u32(),
         });
         self.shared.sensor_losses.fetch_add(1, Relaxed);

@@ -74,7 +74,30 @@ impl Proc {
     /// As [`Proc::spawn_as`], at nice level `nice` (run.sh starts the
     /// analyzer and the supervisor at nice 19 beside the two loops).
     pub fn spawn_niced(label: &str, name: &str, args: &[&str], log_dir: &Path, nice: i32) -> Self {
+        Self::spawn_in(label, name, args, log_dir, nice, None)
+    }
+
+    /// As [`Proc::spawn_niced`], started inside the cgroup-v1 cpuset
+    /// `cpuset` when given (the one `rt-tune hold --shield-core` names in
+    /// `NANOTRACK_RT_CPUSET`: the only one that still has the RT core), as
+    /// run.sh starts rt-loop.
+    pub fn spawn_in(
+        label: &str,
+        name: &str,
+        args: &[&str],
+        log_dir: &Path,
+        nice: i32,
+        cpuset: Option<&Path>,
+    ) -> Self {
+        use std::os::fd::AsRawFd as _;
         use std::os::unix::process::CommandExt as _;
+        // Opened here, written by the child before exec ("0" = the writer itself).
+        let cpuset_procs = cpuset.map(|c| {
+            std::fs::OpenOptions::new()
+                .write(true)
+                .open(c.join("cgroup.procs"))
+                .unwrap_or_else(|e| panic!("{}/cgroup.procs: {e}", c.display()))
+        });
         let file = |ext: &str| {
             std::fs::File::create(log_dir.join(format!("{label}.{ext}"))).expect("log file")
         };
@@ -92,6 +115,20 @@ impl Proc {
                 command.pre_exec(move || {
                     libc::nice(nice);
                     Ok(())
+                });
+            }
+        }
+        if let Some(procs) = &cpuset_procs {
+            let fd = procs.as_raw_fd();
+            // SAFETY: write(2) on an fd opened before the fork is
+            // async-signal-safe; the closure allocates nothing.
+            unsafe {
+                command.pre_exec(move || {
+                    if libc::write(fd, b"0\n".as_ptr().cast(), 2) == 2 {
+                        Ok(())
+                    } else {
+                        Err(std::io::Error::last_os_error())
+                    }
                 });
             }
         }

@@ -403,6 +403,11 @@ fn killed_plant_sim_rt_loop_commands_0_a_and_the_supervisor_shows_it() {
     assert_eq!(last.current_a, 0.0, "{last:?}");
     assert_ne!(last.flags & command_flags::SAFE_STATE, 0, "{last:?}");
     assert_eq!(
+        last.flags & command_flags::SERVO_ON,
+        before.flags & command_flags::SERVO_ON,
+        "the robot's servo is left as it was: {last:?} after {before:?}"
+    );
+    assert_eq!(
         last.answers_seq,
         last_sample.seq + 1,
         "the 0 A command answers the first missing sample"

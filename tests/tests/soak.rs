@@ -23,7 +23,10 @@
 //! `track` or `track-peaks` (the default; a trip to off on a stalled machine
 //! is reported, not a failure: the loop is then safe, and telemetry, memory
 //! and counters are still measured); `NANOTRACK_SOAK_OUT` = a directory for
-//! `rss.csv`, `summary.txt` and the timing files.
+//! `rss.csv`, `summary.txt` and the timing files; `NANOTRACK_SOAK_SCHED` =
+//! `other` (the default) or `fifo`: rt-loop SCHED_FIFO as the tuned run.sh
+//! starts it, inside `NANOTRACK_RT_CPUSET` when `rt-tune hold
+//! --shield-core 1` set it.
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -64,7 +67,13 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
     let ring_s = ring.to_string();
     let duration = seconds.to_string();
 
-    let mut rt = Proc::spawn_as(
+    let rt_sched = env_or("NANOTRACK_SOAK_SCHED", "other");
+    assert!(
+        ["other", "fifo"].contains(&rt_sched.as_str()),
+        "NANOTRACK_SOAK_SCHED: other or fifo (got {rt_sched})"
+    );
+    let rt_cpuset = std::env::var_os("NANOTRACK_RT_CPUSET").map(PathBuf::from);
+    let mut rt = Proc::spawn_in(
         "rt-loop",
         "rt-loop",
         &[
@@ -73,13 +82,23 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
             "--core",
             "1",
             "--sched",
-            "other",
+            &rt_sched,
             "--wait",
             &wait,
             "--out",
             &out_s,
         ],
         &dir,
+        0,
+        rt_cpuset.as_deref(),
+    );
+    let layout = format!(
+        "{wait}, rt-loop {rt_sched}{}",
+        if rt_cpuset.is_some() {
+            " in the shield's RT cpuset"
+        } else {
+            ""
+        }
     );
     let mut an = Proc::spawn_niced(
         "analyzer",
@@ -264,7 +283,7 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
     let mut text = String::new();
     let _ = writeln!(
         text,
-        "soak {seconds} s ({wait}), instance {instance}; {} RSS samples",
+        "soak {seconds} s ({layout}), instance {instance}; {} RSS samples",
         rss.len()
     );
     let _ = writeln!(text, "{requests}");
