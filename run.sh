@@ -166,7 +166,13 @@ if [ $headless -eq 1 ]; then
 fi
 
 set +e
-nice -n 19 "$bin/supervisor" --instance "$instance" experiment paper --json "$out/paper.json" --report "$out"
+# The experiment reads the telemetry as the analyzer does: in lockstep it
+# runs beside the loops at their priority, or it loses samples and renders
+# its report while starved (nice 19 there cost 6 580 lost samples and a
+# minute of rendering in one run).
+supervisor_nice=19
+[ $lockstep -eq 1 ] && supervisor_nice=0
+nice -n "$supervisor_nice" "$bin/supervisor" --instance "$instance" experiment paper --json "$out/paper.json" --report "$out"
 rc=$?
 set -e
 exit $rc
