@@ -538,12 +538,11 @@ impl<B: IoBackend> IoLoop<B> {
         }
         self.seq = seq;
         self.last_sample = sample;
-        // Sample `seq` is out: a safe request made for it is its answer until
-        // a regular one arrives (which replaces it: the newest valid wins).
-        if let Some(early) = self.early_safe.take()
-            && early.answers_seq == seq
-            && self.answer == Answer::Waiting
-        {
+        // Sample `seq` is out: a safe request made for it (only ever for the
+        // next sample) is its answer until a regular one arrives, which
+        // replaces it (the newest valid wins).
+        if let Some(early) = self.early_safe.take() {
+            debug_assert_eq!(early.answers_seq, seq);
             self.answer = Answer::Held(early);
         }
         let deadline = core::mem::take(&mut self.tick_deadline_ns);

@@ -408,8 +408,7 @@ pub fn run_io_process<B: IoBackend>(
         eprintln!(
             "{program}: {} after {} samples ({}): commands received {}, applied {}, missing {}, \
              late {}, duplicate {}, refused {}, early safe requests {}; safe-state entries {}; \
-             deadline misses {}; \
-             heartbeats {}; actuator {} A",
+             deadline misses {}; heartbeats {}; actuator {} A",
             match end {
                 RunEnd::Samples => "done",
                 RunEnd::Signal => "stopped by signal",

@@ -587,21 +587,20 @@ impl EnvReport {
             r => w.push(format!("cannot read /dev/cpu_dma_latency {r}")),
         }
         let isolated = self.isolated.value().cloned().unwrap_or_default();
-        let shielded_from = match &self.shield_system_cpus {
-            Reading::Value(system) => plan.rt_core.filter(|c| !system.contains(c)),
-            _ => None,
-        };
+        let shield_cpus = self.shield_system_cpus.value();
         match plan.rt_core {
             // The shield moves tasks and IRQs away, but it is not isolation:
             // say what still reaches the core rather than a plain "not isolated".
-            Some(c) if !isolated.contains(&c) && shielded_from == Some(c) => w.push(format!(
+            Some(c) if !isolated.contains(&c) && shield_cpus.is_some_and(|s| !s.contains(&c)) => {
+                w.push(format!(
                 "RT core {c} is shielded, not isolated: the other tasks and the movable IRQs run \
                  on CPUs {} (cpuset {}), but per-CPU kernel threads, the tick and, on a VM, the \
                  host's scheduling of this vCPU still reach it (boot with isolcpus=/nohz_full= \
                  for more)",
-                cpus_to_string(self.shield_system_cpus.value().map_or(&[][..], |v| v)),
-                crate::shield::SYSTEM_CPUSET
-            )),
+                    cpus_to_string(shield_cpus.map_or(&[][..], Vec::as_slice)),
+                    crate::shield::SYSTEM_CPUSET
+                ))
+            }
             Some(c) if !isolated.contains(&c) => w.push(format!(
                 "RT core {c} is not isolated (isolated: {}): other tasks and kernel threads \
                  share it (boot with isolcpus=/nohz_full=)",
