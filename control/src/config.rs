@@ -88,8 +88,12 @@ pub struct PlantSettings {
     pub mover_mass_kg: f64,
     /// K_m (N/A).
     pub motor_constant_n_per_a: f64,
-    /// Flexure suspension mode (Hz); far below every crossover, not in P(s).
+    /// Flexure suspension mode (Hz); far below every crossover, so not in
+    /// the design model P(s) of eq. (1)-(2), but in the simulated plant
+    /// ([`Settings::simulated_plant`]).
     pub suspension_hz: f64,
+    /// Damping ratio of the suspension mode (simulated plant only).
+    pub suspension_zeta: f64,
 }
 
 /// A PID designed by eq. (4)-(7).
@@ -399,6 +403,7 @@ impl Settings {
         c.positive("plant.mover_mass_kg", p.mover_mass_kg);
         c.positive("plant.motor_constant_n_per_a", p.motor_constant_n_per_a);
         c.frequency("plant.suspension_hz", p.suspension_hz, f64::INFINITY);
+        c.zeta("plant.suspension_zeta", p.suspension_zeta);
         c.positive("pid_design.gamma", self.pid_design.gamma);
         c.frequency(
             "identification.crossover_hz",
@@ -514,11 +519,14 @@ impl Settings {
         self.plant.mover_mass_kg / self.plant.motor_constant_n_per_a * 1e-6
     }
 
-    /// P(s) from `[plant]`.
+    /// P(s) from `[plant]`: the paper's design model of eq. (1)-(2), with the
+    /// mass line G_p/s². Every controller design, loop figure, stability
+    /// check and estimate of the plant is made against this model.
     pub fn plant(&self) -> Plant {
         let p = &self.plant;
         Plant {
             gain: p.gain_um_per_a_s2,
+            suspension: None,
             modes: p
                 .modes
                 .iter()
@@ -540,6 +548,21 @@ impl Settings {
                 .collect(),
             low_pass_hz: p.low_pass_hz.clone(),
             delay_s: p.delay_s,
+        }
+    }
+
+    /// The plant the simulator runs: [`Settings::plant`] with the mover on
+    /// its flexure suspension (`plant.suspension_hz`, `plant.suspension_zeta`)
+    /// instead of the free mass line. It differs from the design model only
+    /// well below every crossover; it is what makes 0 A a physical safe state
+    /// (the mover settles back to rest instead of drifting out of range).
+    pub fn simulated_plant(&self) -> Plant {
+        Plant {
+            suspension: Some(crate::plant::Suspension {
+                w_rad_s: TAU * self.plant.suspension_hz,
+                zeta: self.plant.suspension_zeta,
+            }),
+            ..self.plant()
         }
     }
 

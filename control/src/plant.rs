@@ -27,12 +27,33 @@ pub struct Mode {
     pub kind: ModeKind,
 }
 
+/// The mover's flexure suspension (Sec. II-A, Fig. 3b: spring k, damper d):
+/// the mass line G_p/s² of eq. (2) becomes G_p/(s² + 2ζω_s s + ω_s²).
+///
+/// The paper's model leaves it out, rightly for the controller design: at
+/// 5 Hz it is far below every crossover and the loop gain there is huge.
+/// The simulated hardware must carry it, because it is what brings the mover
+/// back to rest when the actuator is at 0 A (after a trip): without it the
+/// mover of G_p/s² drifts away at whatever velocity it had and never comes
+/// back into the sensor's range.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Suspension {
+    /// ω_s in rad/s.
+    pub w_rad_s: f64,
+    /// Its damping ratio ζ.
+    pub zeta: f64,
+}
+
 /// P(s) = G_p/s² · Π modes · Π ω_j/(s + ω_j) · e^{−T_s s}  (eq. (1)-(2), with
-/// the delay's sign corrected as the notes explain).
+/// the delay's sign corrected as the notes explain), optionally with the
+/// flexure suspension in place of the pure mass line ([`Suspension`]).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Plant {
     /// G_p in µm/(A s²).
     pub gain: f64,
+    /// `None`: the paper's mass line G_p/s² (the design model of eq. (2));
+    /// `Some`: the mass on its flexure suspension (the simulated hardware).
+    pub suspension: Option<Suspension>,
     /// Structural modes.
     pub modes: Vec<Mode>,
     /// Corner frequencies of the first-order low-passes (Hz).
@@ -48,9 +69,13 @@ impl Plant {
     /// whose numerator is a constant, so every section is proper and
     /// realisable on its own.
     pub fn sections(&self) -> Vec<Section> {
+        let mass_line = match self.suspension {
+            None => [1.0, 0.0, 0.0],
+            Some(Suspension { w_rad_s, zeta }) => [1.0, 2.0 * zeta * w_rad_s, w_rad_s * w_rad_s],
+        };
         let mut sections = vec![Section {
             num: [0.0, 0.0, self.gain],
-            den: [1.0, 0.0, 0.0],
+            den: mass_line,
         }];
         let mut zero_pairs = Vec::new();
         for mode in &self.modes {
@@ -116,6 +141,7 @@ mod tests {
         let sign = if literal { -1.0 } else { 1.0 };
         Plant {
             gain: 0.21e6,
+            suspension: None,
             modes: vec![
                 Mode {
                     zeta: 0.030,
@@ -166,6 +192,46 @@ mod tests {
         // Literal sign: the zero pair is in the right half-plane.
         let zeros: Vec<_> = p.sections().iter().flat_map(|s| s.zeros()).collect();
         assert!(zeros.iter().any(|z| z.re > 0.0));
+    }
+
+    #[test]
+    fn the_suspension_replaces_the_mass_line_and_returns_the_mover_to_rest() {
+        let free = paper_plant(true);
+        let suspended = Plant {
+            suspension: Some(Suspension {
+                w_rad_s: TAU * 5.0,
+                zeta: 0.1,
+            }),
+            ..free.clone()
+        };
+        // Far above 5 Hz the two agree (the design model holds there) ...
+        for f in [300.0, 2000.0] {
+            let ratio = suspended.rational_response(f) / free.rational_response(f);
+            let w = TAU * f;
+            let s = Complex64::new(0.0, w);
+            let want = s * s / (s * s + 2.0 * 0.1 * TAU * 5.0 * s + (TAU * 5.0).powi(2));
+            assert!((ratio - want).norm() < 1e-12, "{f} Hz: {ratio}");
+            assert!(
+                (ratio.norm() - 1.0).abs() < 1e-3,
+                "{f} Hz: {}",
+                ratio.norm()
+            );
+        }
+        // ... and at DC the suspended mover has the finite compliance G_p/ω_s².
+        let dc = suspended.rational_response(0.0);
+        let want = 0.21e6 / (TAU * 5.0).powi(2);
+        assert!((dc.re - want).abs() / want < 1e-9, "{dc}");
+        // Free response from a displaced state at 0 A: the discrete plant's
+        // poles are all inside the unit circle, so the mover comes to rest.
+        let zoh = suspended.zoh(50e-6);
+        assert!(zoh.poles().iter().all(|p| p.norm() < 1.0));
+        // (a double pole at z = 1: found to about √ε)
+        assert!(
+            free.zoh(50e-6)
+                .poles()
+                .iter()
+                .any(|p| (p.norm() - 1.0).abs() < 1e-6)
+        );
     }
 
     #[test]

@@ -95,12 +95,14 @@ pub struct PlantSimulator {
 }
 
 impl PlantSimulator {
-    /// The paper's plant from `[plant]`, discretised with the exact ZOH at
-    /// the configured sample rate, with the disturbance model and sensor of
-    /// the same settings. The state starts at zero, the servo off.
+    /// The simulated plant of `[plant]` ([`Settings::simulated_plant`]: the
+    /// paper's P(s) with the mover on its flexure suspension), discretised
+    /// with the exact ZOH at the configured sample rate, with the
+    /// disturbance model and sensor of the same settings. The state starts
+    /// at zero, the servo off.
     pub fn new(settings: &Settings) -> Result<Self, SimulatorError> {
         let disturbance = DisturbanceModel::new(settings)?;
-        let zoh = settings.plant().zoh(settings.sample_period_s());
+        let zoh = settings.simulated_plant().zoh(settings.sample_period_s());
         Self::from_parts(&zoh, disturbance, Sensor::new(&settings.sensor))
     }
 

@@ -129,7 +129,9 @@ fn with_seed(seed: u64) -> Settings {
 fn predicted_nm(settings: &Settings, controller: &DiscreteController, servo: bool) -> [f64; 5] {
     let t = settings.sample_period_s();
     let model = DisturbanceModel::new(settings).unwrap();
-    let lp = DiscreteLoop::new(controller, &settings.plant());
+    // The loop the simulation closes: the controller around the simulated
+    // plant (the design model with the mover's suspension).
+    let lp = DiscreteLoop::new(controller, &settings.simulated_plant());
     let sens = |f: f64| 1.0 / (1.0 + lp.response(f));
     let points = 40_000;
     let df = settings.sampling.fs_hz / 2.0 / points as f64;
@@ -424,7 +426,7 @@ fn quiet_settings() -> Settings {
 #[test]
 fn command_acts_one_sample_later_through_the_zoh_plant() {
     let settings = quiet_settings();
-    let zoh = settings.plant().zoh(settings.sample_period_s());
+    let zoh = settings.simulated_plant().zoh(settings.sample_period_s());
     let mut sim = PlantSimulator::new(&settings).unwrap();
     let u0 = 1e-3;
     // Reading 0, then the answer to it (u0) passed to call 1, then zero.
@@ -451,8 +453,14 @@ fn readings_are_quantised_clamped_and_flagged() {
     let settings = quiet_settings();
     let res = settings.sensor.resolution_um;
     let half = settings.sensor.range_um / 2.0;
-    let mut sim = PlantSimulator::new(&settings).unwrap();
-    // Open loop, a constant current: the mass runs away quadratically.
+    // The free mass line of the design model (no suspension), open loop, a
+    // constant current: the mass runs away quadratically.
+    let mut sim = PlantSimulator::from_parts(
+        &settings.plant().zoh(settings.sample_period_s()),
+        DisturbanceModel::new(&settings).unwrap(),
+        control::disturbance::Sensor::new(&settings.sensor),
+    )
+    .unwrap();
     let mut first_oor = None;
     for k in 0..40_000u64 {
         let r = sim.step(1e-3);
@@ -476,6 +484,38 @@ fn readings_are_quantised_clamped_and_flagged() {
     // 1 mA on 0.21e6 µm/(A s²): z = G u t²/2 reaches 1.25 µm after ~0.11 s.
     let k = first_oor.expect("the reading must leave the range");
     assert!((2_000..2_400).contains(&k), "{k}");
+}
+
+/// The simulated plant carries the mover's 5 Hz suspension: at 0 A a mover
+/// displaced to the edge of the range and moving settles back to rest (the
+/// physical safe state after a trip), where the free mass line would drift
+/// away for ever.
+#[test]
+fn at_zero_amperes_the_suspended_mover_comes_back_to_rest() {
+    let settings = quiet_settings();
+    let half = settings.sensor.range_um / 2.0;
+    let mut sim = PlantSimulator::new(&settings).unwrap();
+    // Kick the mover (1 A for 1 ms: 210 µm/s, a 6.7 µm swing on the 5 Hz
+    // suspension, far beyond the range), then 0 A.
+    for _ in 0..20 {
+        sim.step(1.0);
+    }
+    let mut last_out_of_range = None;
+    let mut tail_max: f64 = 0.0;
+    for k in 0..40_000u64 {
+        let r = sim.step(0.0);
+        if r.out_of_range {
+            last_out_of_range = Some(k);
+        }
+        if k >= 30_000 {
+            tail_max = tail_max.max(r.z_um.abs());
+        }
+    }
+    // Back in range within a second, and after 1.5 s within 0.1 µm of rest
+    // (the swing decays as e^(−ζ ω_s t), a time constant of 0.32 s).
+    let last = last_out_of_range.expect("the kick must take the mover out of range");
+    assert!(last < 20_000, "still out of range at sample {last}");
+    assert!(tail_max < 0.1, "still moving: {tail_max} µm");
 }
 
 // ---------------------------------------------------------------------------
