@@ -493,7 +493,6 @@ fn readings_are_quantised_clamped_and_flagged() {
 #[test]
 fn at_zero_amperes_the_suspended_mover_comes_back_to_rest() {
     let settings = quiet_settings();
-    let half = settings.sensor.range_um / 2.0;
     let mut sim = PlantSimulator::new(&settings).unwrap();
     // Kick the mover (1 A for 1 ms: 210 µm/s, a 6.7 µm swing on the 5 Hz
     // suspension, far beyond the range), then 0 A.
