@@ -36,9 +36,10 @@ use crate::recording::{
 };
 use crate::spectra::{SpectraError, WelchAccumulator, WelchConfig, Window};
 use bus::ports::AnalysisServer;
+use bus::stall::StallSummary;
 use bus::{
-    Bus, BusError, BusSubscriber, IoStatus, Role, RtLoopStatus, TelemetryBatch, TelemetrySample,
-    command_flags, sensor_flags, telemetry_flags,
+    Bus, BusError, BusSubscriber, EventKind, IoStatus, LoopEvent, Role, RtLoopStatus,
+    TelemetryBatch, TelemetrySample, command_flags, sensor_flags, telemetry_flags,
 };
 use std::fmt;
 use std::path::PathBuf;
@@ -772,6 +773,7 @@ pub struct LiveSession {
     reader: TelemetryReader,
     rt_status: BusSubscriber<RtLoopStatus>,
     io_status: BusSubscriber<IoStatus>,
+    events: BusSubscriber<LoopEvent>,
     server: Option<AnalysisServer>,
     /// Why the results service is not served, if it is not.
     pub server_note: Option<String>,
@@ -785,7 +787,17 @@ pub struct LiveSession {
     pub requests_served: u64,
     /// When the session was opened.
     pub started: Instant,
+    started_ns: u64,
     rt_gaps_base: Option<u64>,
+    /// The loop's stalls seen on `events` since the session opened.
+    pub stalls: StallSummary,
+    /// Trips seen on `events`.
+    pub trips: u64,
+    /// The newest trip event.
+    pub last_trip: Option<LoopEvent>,
+    /// Events this session missed (gaps in `event_seq`).
+    pub events_lost: u64,
+    last_event_seq: Option<u64>,
 }
 
 impl LiveSession {
@@ -798,6 +810,7 @@ impl LiveSession {
         let reader = TelemetryReader::new(&bus)?;
         let rt_status = bus.rt_status_subscriber()?;
         let io_status = bus.io_status_subscriber()?;
+        let events = bus.event_subscriber()?;
         let (server, server_note) = if config.serve_results {
             match bus.analysis_server() {
                 Ok(s) => (Some(s), None),
@@ -811,6 +824,7 @@ impl LiveSession {
             reader,
             rt_status,
             io_status,
+            events,
             server,
             server_note,
             state,
@@ -818,7 +832,13 @@ impl LiveSession {
             io: None,
             requests_served: 0,
             started: Instant::now(),
+            started_ns: bus::monotonic_ns(),
             rt_gaps_base: None,
+            stalls: StallSummary::default(),
+            trips: 0,
+            last_trip: None,
+            events_lost: 0,
+            last_event_seq: None,
         })
     }
 
@@ -846,6 +866,33 @@ impl LiveSession {
         if let Ok(Some((s, _))) = self.io_status.receive_latest() {
             self.io = Some(s);
         }
+        let started_ns = self.started_ns;
+        let _ = self.events.drain(|e| {
+            // The service's history brings events from before this session: skip them.
+            if e.time_ns < started_ns {
+                return;
+            }
+            if let Some(last) = self.last_event_seq
+                && e.event_seq > last + 1
+            {
+                self.events_lost += e.event_seq - last - 1;
+            }
+            self.last_event_seq = Some(e.event_seq);
+            match EventKind::try_from(e.kind) {
+                Ok(EventKind::Stall) => {
+                    self.stalls.count += 1;
+                    self.stalls.total_ns += e.duration_ns;
+                    self.stalls.max_ns = self.stalls.max_ns.max(e.duration_ns);
+                    self.stalls.io_zero +=
+                        u64::from(e.detail & bus::stall_flags::IO_ZERO_CURRENT != 0);
+                }
+                Ok(EventKind::Trip) => {
+                    self.trips += 1;
+                    self.last_trip = Some(*e);
+                }
+                Ok(EventKind::ModeChange) | Err(_) => {}
+            }
+        });
         if let Some(server) = &self.server {
             self.requests_served += crate::results::serve(server, &self.state);
         }
@@ -917,6 +964,14 @@ fn status_line(s: &mut LiveSession, cpu: &CpuMeter) -> String {
             rt.deadline_misses
         );
     }
+    let _ = write!(
+        line,
+        " | stalls {} (longest {:.1} ms, 0 A in {}) trips {}",
+        s.stalls.count,
+        s.stalls.max_ns as f64 * 1e-6,
+        s.stalls.io_zero,
+        s.trips
+    );
     if let Some(io) = &s.io {
         let _ = write!(
             line,

@@ -211,7 +211,7 @@ impl View<'_> {
         let rows = Layout::default()
             .direction(Direction::Vertical)
             .constraints([
-                Constraint::Length(4),
+                Constraint::Length(5),
                 Constraint::Min(10),
                 Constraint::Length(11),
                 Constraint::Length(1),
@@ -275,6 +275,40 @@ impl View<'_> {
                     held,
                     s.requests_served
                 )),
+            ]),
+            Line::from(vec![
+                Span::styled(
+                    format!(
+                        "stalls {} (longest {:.1} ms, {:.1} ms in all, 0 A in {})",
+                        s.stalls.count,
+                        s.stalls.max_ns as f64 * 1e-6,
+                        s.stalls.total_ns as f64 * 1e-6,
+                        s.stalls.io_zero
+                    ),
+                    if s.stalls.count > 0 {
+                        Style::default().fg(Color::Yellow)
+                    } else {
+                        Style::default().fg(Color::Green)
+                    },
+                ),
+                Span::raw("   "),
+                Span::styled(
+                    match s.last_trip {
+                        None => "no trip".to_owned(),
+                        Some(e) => format!(
+                            "trips {}: the last at sample {} ({}; supervisor arm)",
+                            s.trips,
+                            e.first_seq,
+                            control::loop_controller::TripReason::from_u32(e.detail)
+                                .map_or("unknown cause", |r| r.describe())
+                        ),
+                    },
+                    if s.trips > 0 {
+                        Style::default().fg(Color::Red).add_modifier(Modifier::BOLD)
+                    } else {
+                        Style::default().fg(Color::Green)
+                    },
+                ),
             ]),
         ];
         let block = Block::default()

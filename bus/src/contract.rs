@@ -32,7 +32,7 @@ use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of this contract. Bump it on **any** change of a payload's layout or meaning
 /// (fields, flag bits, enum values, units) and update the `.vN` suffix of every type name.
-pub const CONTRACT_VERSION: u32 = 1;
+pub const CONTRACT_VERSION: u32 = 2;
 
 /// Service attribute key that carries [`CONTRACT_VERSION`] (decimal).
 pub const CONTRACT_ATTRIBUTE_KEY: &str = "nanotrack.contract";
@@ -145,6 +145,83 @@ u32_enum! {
     }
 }
 
+u32_enum! {
+    /// Why the loop went to the safe state (mode `off`, 0 A) by itself: the latched trip of
+    /// [`RtLoopStatus::trip_reason`] and of a [`EventKind::Trip`] event (the same values as
+    /// `control::loop_controller::TripReason`). 0 on the wire means "no trip".
+    TripCause {
+        /// The sensor reported out of range, or a reading beyond ±range/2.
+        OutOfRange = 1,
+        /// A reading that is not a finite number.
+        InvalidSample = 2,
+        /// No sensor sample for longer than the sensor-loss trip time.
+        SensorLost = 3,
+        /// Samples missing from the sensor stream (a stall longer than the sensor queue,
+        /// [`crate::SENSOR_QUEUE_DEPTH`]): the difference equations would skip them.
+        SensorGap = 4,
+        /// The I/O process flagged the reading as a sensor fault.
+        SensorFault = 5,
+    }
+}
+
+u32_enum! {
+    /// What a [`LoopEvent`] reports.
+    EventKind {
+        /// A stall of the loop (see `bus::stall`): samples the plant was not driven by a fresh
+        /// answer of the controller.
+        Stall = 1,
+        /// The loop tripped to the safe state (`detail` = [`TripCause`]).
+        Trip = 2,
+        /// A mode change took effect (`mode` = the new mode).
+        ModeChange = 3,
+    }
+}
+
+/// Bits of [`LoopEvent::detail`] for [`EventKind::Stall`].
+pub mod stall_flags {
+    /// The I/O side drove 0 A during the stall (its command timeout, or the controller's
+    /// sensor-timeout safe state): samples flagged `SAFE_STATE` while the loop ran.
+    pub const IO_ZERO_CURRENT: u32 = 1 << 0;
+    /// The I/O side held an earlier command (samples flagged `COMMAND_LATE`).
+    pub const IO_HELD: u32 = 1 << 1;
+    /// The sample clock itself stopped: a gap between sample times of two or more periods
+    /// (the I/O process was descheduled).
+    pub const CLOCK_GAP: u32 = 1 << 2;
+    /// Samples were lost (a gap in `seq`).
+    pub const SAMPLES_LOST: u32 = 1 << 3;
+}
+
+/// An event of the loop, published by rt-loop on `nanotrack/<instance>/events` as it happens
+/// (stalls when they end, trips, mode changes). Rare: at most a few per second on a noisy
+/// machine; a reader detects its own losses from gaps in `event_seq`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.LoopEvent.v2")]
+#[repr(C)]
+pub struct LoopEvent {
+    /// +1 per event, from 1.
+    pub event_seq: u64,
+    /// [`EventKind`] as `u32`.
+    pub kind: u32,
+    /// [`Mode`] as `u32`: the mode that ran during a stall, the mode that tripped, the new mode.
+    pub mode: u32,
+    /// The first sample concerned (stall: the first sample not driven by a fresh answer;
+    /// trip: the sample that tripped; mode change: the first sample computed in the new mode).
+    pub first_seq: u64,
+    /// Stall: its length in sample periods (rounded `duration_ns / T`).
+    pub periods: u64,
+    /// Stall: its length in ns, from the first affected sample to the first sample driven
+    /// again by a fresh answer (sample times, `CLOCK_MONOTONIC`).
+    pub duration_ns: u64,
+    /// Stall: samples the controller ran over late, without publishing their command.
+    pub caught_up: u64,
+    /// `sample_time_ns` of `first_seq`.
+    pub time_ns: u64,
+    /// Stall: [`stall_flags`]; trip: [`TripCause`] as `u32`; mode change: 0.
+    pub detail: u32,
+    /// Explicit padding, always 0.
+    pub _reserved: u32,
+}
+
 /// Flag bits of [`SensorSample::flags`].
 pub mod sensor_flags {
     /// The distance is outside the sensor's measuring range; `distance_um` is clamped.
@@ -174,12 +251,17 @@ pub mod command_flags {
     pub const SATURATED: u32 = 1 << 1;
     /// The robot servo shall be on.
     pub const SERVO_ON: u32 = 1 << 2;
-    /// The excitation signal is part of `current_a`.
+    /// An excitation is added to the controller's reference (`excitation_um` of the
+    /// telemetry), so `current_a` carries the loop's response to it.
     pub const EXCITATION_ACTIVE: u32 = 1 << 3;
-    /// Peak (notch) filters are active in the controller.
+    /// The controller runs with its peak filters (eq. 11): mode `track-peaks` (C_mp).
     pub const PEAK_FILTERS_ON: u32 = 1 << 4;
     /// The controller missed its deadline for this sample (command is late).
     pub const DEADLINE_MISSED: u32 = 1 << 5;
+    /// Telemetry only: no command was published for this sample, because a newer sample was
+    /// already queued when the controller ran over it (it caught up after a stall; see
+    /// rt-loop's task). Always together with [`DEADLINE_MISSED`].
+    pub const CAUGHT_UP: u32 = 1 << 6;
 }
 
 /// Flag bits of [`TelemetrySample::flags`]: the union of the sample's [`sensor_flags`] (low 16
@@ -197,7 +279,7 @@ pub mod telemetry_flags {
 /// One distance measurement, published by the I/O process (plant-sim or hardware) every 50 µs
 /// on `nanotrack/<instance>/sensor`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.SensorSample.v1")]
+#[type_name("nanotrack.SensorSample.v2")]
 #[repr(C)]
 pub struct SensorSample {
     /// Sample number, +1 per sample, starting at 1. Gaps mean lost samples.
@@ -221,7 +303,7 @@ pub struct SensorSample {
 /// The controller's answer to one [`SensorSample`], published by rt-loop on
 /// `nanotrack/<instance>/command`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ActuatorCommand.v1")]
+#[type_name("nanotrack.ActuatorCommand.v2")]
 #[repr(C)]
 pub struct ActuatorCommand {
     /// `seq` of the [`SensorSample`] this command answers.
@@ -240,7 +322,7 @@ pub struct ActuatorCommand {
 
 /// One control cycle as recorded for the analyzer.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TelemetrySample.v1")]
+#[type_name("nanotrack.TelemetrySample.v2")]
 #[repr(C)]
 pub struct TelemetrySample {
     /// Sensor sample number.
@@ -262,7 +344,7 @@ pub struct TelemetrySample {
 /// [`TELEMETRY_BATCH_LEN`] consecutive cycles, published by rt-loop once per millisecond on
 /// `nanotrack/<instance>/telemetry`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TelemetryBatch.v1")]
+#[type_name("nanotrack.TelemetryBatch.v2")]
 #[repr(C)]
 pub struct TelemetryBatch {
     /// `seq` of `samples[0]`.
@@ -304,7 +386,7 @@ impl TelemetryBatch {
 
 /// p50 / p99 / p99.9 / max of one timing quantity over the status interval, ns (0 = no data).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("nanotrack.TimingStats.v1")]
+#[type_name("nanotrack.TimingStats.v2")]
 #[repr(C)]
 pub struct TimingStats {
     /// Median, ns.
@@ -319,7 +401,7 @@ pub struct TimingStats {
 
 /// Heartbeat of the rt-loop process on `nanotrack/<instance>/status/rt-loop` (about 10 Hz).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.RtLoopStatus.v1")]
+#[type_name("nanotrack.RtLoopStatus.v2")]
 #[repr(C)]
 pub struct RtLoopStatus {
     /// Heartbeat counter, +1 per status message.
@@ -360,11 +442,37 @@ pub struct RtLoopStatus {
     pub compute: TimingStats,
     /// Sensor sample time → command published.
     pub round_trip: TimingStats,
+    /// Stalls of the loop so far (see `bus::stall` and [`EventKind::Stall`]).
+    pub stalls: u64,
+    /// Their total length, ns.
+    pub stall_total_ns: u64,
+    /// The longest, ns.
+    pub stall_max_ns: u64,
+    /// Stalls during which the I/O side drove 0 A.
+    pub stalls_io_zero: u64,
+    /// Samples the controller ran over late after a stall (no command published for them).
+    pub caught_up: u64,
+    /// Times no sensor sample came for the sensor timeout (0 A commanded).
+    pub sensor_losses: u64,
+    /// The sample at which the latched trip happened (0: no trip latched).
+    pub trip_seq: u64,
+    /// [`TripCause`] of the latched trip as `u32` (0: none). Cleared by the next mode change.
+    pub trip_reason: u32,
+    /// [`Mode`] as `u32` that ran when the loop tripped.
+    pub trip_mode: u32,
+    /// Kernel thread id of the RT thread (`/proc/<pid>/task/<tid>`), 0 if unknown.
+    pub rt_tid: u32,
+    /// The core the RT thread is pinned to, −1 if it is not pinned.
+    pub rt_core: i32,
+    /// [`LoopEvent`]s published so far (the last one's `event_seq`).
+    pub events_published: u64,
+    /// Events the RT thread could not hand over (its ring was full): not published.
+    pub events_dropped: u64,
 }
 
 /// Heartbeat of the I/O process (plant-sim or hardware) on `nanotrack/<instance>/status/io`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.IoStatus.v1")]
+#[type_name("nanotrack.IoStatus.v2")]
 #[repr(C)]
 pub struct IoStatus {
     /// Heartbeat counter, +1 per status message.
@@ -401,7 +509,7 @@ pub struct IoStatus {
 
 /// Excitation settings of a [`ModeRequest`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ExcitationSettings.v1")]
+#[type_name("nanotrack.ExcitationSettings.v2")]
 #[repr(C)]
 pub struct ExcitationSettings {
     /// [`ExcitationKind`] as `u32`.
@@ -453,7 +561,7 @@ pub mod mode_changes {
 ///
 /// Only the parts flagged in `changes` are applied; build it with the `with_*` methods.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ModeRequest.v1")]
+#[type_name("nanotrack.ModeRequest.v2")]
 #[repr(C)]
 pub struct ModeRequest {
     /// Chosen by the client, echoed in the response.
@@ -533,7 +641,7 @@ impl ModeRequest {
 
 /// Response to a [`ModeRequest`].
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ModeResponse.v1")]
+#[type_name("nanotrack.ModeResponse.v2")]
 #[repr(C)]
 pub struct ModeResponse {
     /// [`ModeRequest::request_id`] echoed.
@@ -729,7 +837,7 @@ u32_enum! {
 ///
 /// Build it with [`AnalysisRequest::new`] and the `with_*` / window methods.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.AnalysisRequest.v1")]
+#[type_name("nanotrack.AnalysisRequest.v2")]
 #[repr(C)]
 pub struct AnalysisRequest {
     /// Chosen by the client, echoed in the response.
@@ -854,7 +962,7 @@ impl Default for AnalysisRequest {
 /// | psd, cpsd | bin frequency, Hz | PSD, unit²/Hz | cumulative PSD, unit² | – |
 /// | frf | bin frequency, Hz | Re Ĥ | Im Ĥ | coherence γ² |
 #[derive(Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.AnalysisResponse.v1")]
+#[type_name("nanotrack.AnalysisResponse.v2")]
 #[repr(C)]
 pub struct AnalysisResponse {
     /// [`AnalysisRequest::request_id`] echoed.
@@ -1075,6 +1183,7 @@ mod tests {
             type_name::<ExcitationSettings>(),
             type_name::<ModeRequest>(),
             type_name::<ModeResponse>(),
+            type_name::<LoopEvent>(),
         ] {
             assert!(name.starts_with("nanotrack."), "{name}");
             assert!(
@@ -1092,7 +1201,11 @@ mod tests {
         assert_eq!(size_of::<TelemetrySample>(), 6 * 8);
         assert_eq!(size_of::<TelemetryBatch>(), 16 + 20 * 48);
         assert_eq!(size_of::<TimingStats>(), 32);
-        assert_eq!(size_of::<RtLoopStatus>(), 11 * 8 + 16 + 4 * 32);
+        assert_eq!(
+            size_of::<RtLoopStatus>(),
+            11 * 8 + 16 + 4 * 32 + 7 * 8 + 16 + 2 * 8
+        );
+        assert_eq!(size_of::<LoopEvent>(), 8 + 8 + 5 * 8 + 8);
         assert_eq!(size_of::<IoStatus>(), 10 * 8 + 8 + 3 * 32);
         assert_eq!(size_of::<ExcitationSettings>(), 40);
         assert_eq!(size_of::<ModeRequest>(), 8 + 16 + 40);
@@ -1110,6 +1223,13 @@ mod tests {
         for &r in ReasonCode::ALL {
             assert_eq!(ReasonCode::try_from(u32::from(r)), Ok(r));
         }
+        for &c in TripCause::ALL {
+            assert_eq!(TripCause::try_from(u32::from(c)), Ok(c));
+        }
+        for &k in EventKind::ALL {
+            assert_eq!(EventKind::try_from(u32::from(k)), Ok(k));
+        }
+        assert!(TripCause::try_from(0).is_err(), "0 means no trip");
         let e = Mode::try_from(99).unwrap_err();
         assert_eq!(e.to_string(), "unknown Mode value 99");
     }

@@ -7,6 +7,7 @@
 //! * [`names`]: instance names (`--instance NAME`), roles and service names;
 //! * [`Bus`]: one iceoryx2 node per process and typed ports with the QoS of each service,
 //!   contract-version checking, liveness and dead-node clean-up;
+//! * [`stall`]: what a stall of the loop is, and the tracker rt-loop and the experiment share;
 //! * [`service::RtIpc`]: the iceoryx2 service flavour whose publish path makes no heap
 //!   allocation (see the module docs and `README.md` for the investigation).
 //!
@@ -17,13 +18,15 @@ pub mod error;
 pub mod names;
 pub mod ports;
 pub mod service;
+pub mod stall;
 
 pub use contract::*;
 pub use error::{BusError, PortError, SeenContract};
 pub use names::{DEFAULT_INSTANCE, Instance, InstanceNameError, Role, ServiceNames};
 pub use ports::{
     Bus, BusNode, BusPublisher, BusSubscriber, CleanupReport, Liveness, ModeClient, ModeServer,
-    Peer, PeerState, QOS_LATEST, QOS_SENSOR, QOS_STATUS, QOS_TELEMETRY, Qos, SENSOR_QUEUE_DEPTH,
+    Peer, PeerState, QOS_EVENTS, QOS_LATEST, QOS_SENSOR, QOS_STATUS, QOS_TELEMETRY, Qos,
+    SENSOR_QUEUE_DEPTH,
 };
 pub use service::RtIpc;
 

@@ -182,6 +182,8 @@ pub struct ServiceNames {
     /// `nanotrack/<instance>/mode`: [`crate::ModeRequest`] → [`crate::ModeResponse`],
     /// request-response.
     pub mode: String,
+    /// `nanotrack/<instance>/events`: [`crate::LoopEvent`], publish-subscribe.
+    pub events: String,
 }
 
 impl ServiceNames {
@@ -195,11 +197,12 @@ impl ServiceNames {
             status_rt_loop: format!("{base}/status/rt-loop"),
             status_io: format!("{base}/status/io"),
             mode: format!("{base}/mode"),
+            events: format!("{base}/events"),
         }
     }
 
     /// All names.
-    pub fn all(&self) -> [&str; 6] {
+    pub fn all(&self) -> [&str; 7] {
         [
             &self.sensor,
             &self.command,
@@ -207,6 +210,7 @@ impl ServiceNames {
             &self.status_rt_loop,
             &self.status_io,
             &self.mode,
+            &self.events,
         ]
     }
 }

@@ -110,6 +110,19 @@ pub const QOS_STATUS: Qos = Qos {
     max_nodes: 16,
 };
 
+/// `events`: rare (stalls, trips, mode changes); a late joiner gets the last 64, a reader
+/// polling every 100 ms loses nothing below 10 000 events per second.
+pub const QOS_EVENTS: Qos = Qos {
+    history: 64,
+    buffer: 1024,
+    max_loaned: 2,
+    max_borrowed: 4,
+    safe_overflow: true,
+    max_publishers: 1,
+    max_subscribers: 8,
+    max_nodes: 16,
+};
+
 /// Settings of the `mode` request-response service.
 pub mod mode_qos {
     /// One server: the rt-loop.
@@ -336,6 +349,16 @@ impl Bus {
     /// Subscriber of the I/O heartbeat.
     pub fn io_status_subscriber(&self) -> Result<BusSubscriber<IoStatus>, BusError> {
         self.subscriber(&self.names.status_io, &QOS_STATUS)
+    }
+
+    /// Publisher of the loop's events (rt-loop).
+    pub fn event_publisher(&self) -> Result<BusPublisher<LoopEvent>, BusError> {
+        self.publisher(&self.names.events, &QOS_EVENTS)
+    }
+
+    /// Subscriber of the loop's events.
+    pub fn event_subscriber(&self) -> Result<BusSubscriber<LoopEvent>, BusError> {
+        self.subscriber(&self.names.events, &QOS_EVENTS)
     }
 
     fn publisher<T: Debug + Copy + ZeroCopySend>(

@@ -249,6 +249,51 @@ impl DiscreteLoop {
         a.complex_eigenvalues().iter().copied().collect()
     }
 
+    /// How long the loop needs to recover from a stall: the time (s) after
+    /// which its response to a stall has decayed, for good, below `fraction`
+    /// of its peak.
+    ///
+    /// A stall holds the actuator on an old command for a few periods: for the
+    /// plant that is an input disturbance pulse (the held command minus the
+    /// fresh ones). After it the closed loop's modes carry the transient away;
+    /// the slowest of them as the pulse excites it sets how long the tracking
+    /// error is not the loop's steady state. This runs the sampled loop
+    /// (controller, one-sample delay, ZOH plant) from rest with a 4-period
+    /// pulse (the shortest stall the I/O side turns into a held command) and
+    /// returns the last time |y| exceeds `fraction` of the peak, within
+    /// `horizon_s`. For C_m the slowest mode is the 4.5 kHz resonance and the
+    /// transient is gone in about 13 ms (2 %); for C_mp the peak filters'
+    /// closed-loop poles at 100 and 150 Hz (time constants 0.24 and 0.15 s)
+    /// keep a small ringing for about 60 ms on the design model (0.14 s on
+    /// the simulated plant with its suspension).
+    pub fn stall_settling_s(&self, fraction: f64, horizon_s: f64) -> f64 {
+        const PULSE_PERIODS: usize = 4;
+        let samples = (horizon_s / self.sample_period_s).ceil() as usize;
+        let mut state = self.cascade.new_state();
+        let zoh = &self.plant_zoh;
+        let mut x = nalgebra::DVector::<f64>::zeros(zoh.order());
+        let mut u_applied = 0.0;
+        let mut peak = 0.0f64;
+        let mut last_above = 0usize;
+        let mut y_abs = Vec::with_capacity(samples);
+        for k in 0..samples {
+            let y = zoh.c.dot(&x) + zoh.d * u_applied;
+            y_abs.push(y.abs());
+            peak = peak.max(y.abs());
+            // The answer to y_k acts from sample k + 1 (z⁻¹), plus the pulse.
+            let u = self.cascade.step(&mut state, -y);
+            let pulse = if k < PULSE_PERIODS { 1.0 } else { 0.0 };
+            x = &zoh.a * &x + &zoh.b * (u_applied + pulse);
+            u_applied = u;
+        }
+        for (k, &v) in y_abs.iter().enumerate() {
+            if v > fraction * peak {
+                last_above = k;
+            }
+        }
+        (last_above + 1) as f64 * self.sample_period_s
+    }
+
     /// Stable and the largest pole magnitude.
     pub fn stability(&self) -> (bool, f64) {
         let worst = self
@@ -330,6 +375,29 @@ pub fn sensitivity_db(l: Complex64) -> f64 {
 /// that added filters cause (below 1: better rejection).
 pub fn delta_s(l_without: Complex64, l_with: Complex64) -> f64 {
     ((l_without + 1.0) / (l_with + 1.0)).norm()
+}
+
+#[cfg(test)]
+mod settling_tests {
+    use super::*;
+    use crate::config::Settings;
+
+    #[test]
+    fn a_stall_settles_fast_in_c_m_and_slower_in_c_mp() {
+        let settings = Settings::paper();
+        let set = settings.discrete_controllers().unwrap();
+        let plant = settings.plant();
+        let cm = DiscreteLoop::new(&set.c_m, &plant).stall_settling_s(0.02, 2.0);
+        let cmp = DiscreteLoop::new(&set.c_mp, &plant).stall_settling_s(0.02, 2.0);
+        // C_m: the 4.5 kHz mode (τ 10.7 ms) barely excited; C_mp: the
+        // peak filters' 100/150 Hz poles ring for a fraction of a second.
+        assert!((0.005..0.03).contains(&cm), "C_m {cm} s");
+        assert!((0.04..0.4).contains(&cmp), "C_mp {cmp} s");
+        assert!(cmp > 3.0 * cm, "C_mp {cmp} s against C_m {cm} s");
+        // A stricter fraction can only take longer.
+        let cmp_1 = DiscreteLoop::new(&set.c_mp, &plant).stall_settling_s(0.01, 2.0);
+        assert!(cmp_1 >= cmp);
+    }
 }
 
 #[cfg(test)]

@@ -85,6 +85,37 @@ pub enum TripReason {
     InvalidSample = 2,
     /// No sensor sample for the configured number of periods.
     SensorLost = 3,
+    /// Samples missing from the sensor stream (a stall longer than the sensor queue): the
+    /// difference equations cannot run over samples they never saw, and resuming would put
+    /// the peak filters' resonators out of phase with the disturbance.
+    SensorGap = 4,
+}
+
+impl TripReason {
+    /// Every reason, in wire order.
+    pub const ALL: [TripReason; 4] = [
+        TripReason::OutOfRange,
+        TripReason::InvalidSample,
+        TripReason::SensorLost,
+        TripReason::SensorGap,
+    ];
+
+    /// From the wire value (`bus::TripCause`).
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|r| *r as u32 == v)
+    }
+
+    /// What an operator reads.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Self::OutOfRange => "sensor out of range",
+            Self::InvalidSample => "invalid sensor reading",
+            Self::SensorLost => "sensor lost for longer than the trip time",
+            Self::SensorGap => {
+                "samples missing from the sensor stream (a stall longer than the sensor queue)"
+            }
+        }
+    }
 }
 
 /// A mode change with its excitation (built off the real-time thread).

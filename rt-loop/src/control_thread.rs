@@ -6,8 +6,8 @@
 use crate::handoff::{ControlEnd, Request};
 use crate::shared::SharedStatus;
 use bus::{
-    BusPublisher, ExcitationKind, ExcitationSettings, ModeRequest, ModeResponse, ModeServer,
-    ReasonCode, RtLoopStatus, TimingStats,
+    BusPublisher, EventKind, ExcitationKind, ExcitationSettings, LoopEvent, ModeRequest,
+    ModeResponse, ModeServer, ReasonCode, RtLoopStatus, TimingStats, stall_flags,
 };
 use control::analysis::DiscreteLoop;
 use control::disturbance::output_noise_density;
@@ -285,6 +285,14 @@ pub struct ControlThread {
     pub server: ModeServer,
     /// Status heartbeat out.
     pub status: BusPublisher<RtLoopStatus>,
+    /// The loop's events out (stalls, trips, mode changes).
+    pub events: BusPublisher<LoopEvent>,
+    /// The core the RT thread is pinned to (−1: not pinned), for the status.
+    pub rt_core: i32,
+    /// Events published.
+    pub events_published: u64,
+    /// Stalls reported on stderr so far, and the count at which the next is.
+    pub stall_reports: (u64, u64),
     /// Ends of the handoff.
     pub handoff: ControlEnd,
     /// Counters of the RT thread.
@@ -448,8 +456,71 @@ impl ControlThread {
             latency: stats(row("transport")),
             compute: stats(row("compute")),
             round_trip: stats(row("sample_to_command")),
+            stalls: s.stalls.load(Relaxed),
+            stall_total_ns: s.stall_total_ns.load(Relaxed),
+            stall_max_ns: s.stall_max_ns.load(Relaxed),
+            stalls_io_zero: s.stalls_io_zero.load(Relaxed),
+            caught_up: s.caught_up.load(Relaxed),
+            sensor_losses: s.sensor_losses.load(Relaxed),
+            trip_seq: s.trip_seq.load(Relaxed),
+            trip_reason: s.trip_reason.load(Relaxed),
+            trip_mode: s.trip_mode.load(Relaxed),
+            rt_tid: s.rt_tid.load(Relaxed),
+            rt_core: self.rt_core,
+            events_published: self.events_published,
+            events_dropped: s.events_dropped.load(Relaxed),
         };
         let _ = self.status.publish(status);
+    }
+
+    /// Publishes the RT thread's events on the bus and reports trips (all)
+    /// and stalls (the first five one by one, then at 10, 100, 1000, ...).
+    fn publish_events(&mut self) {
+        while let Ok(event) = self.handoff.events.pop() {
+            if self.events.publish(event).is_ok() {
+                self.events_published = event.event_seq;
+            }
+            let mode = |m: u32| Mode::from_u32(m).map_or("?", Mode::as_str);
+            match EventKind::try_from(event.kind) {
+                Ok(EventKind::Trip) => {
+                    let cause = control::loop_controller::TripReason::from_u32(event.detail)
+                        .map_or("unknown cause", |r| r.describe());
+                    eprintln!(
+                        "rt-loop: {cause}: safe state (0 A, mode off) at sample {}, from {}; `supervisor arm` restarts it",
+                        event.first_seq,
+                        mode(event.mode)
+                    );
+                }
+                Ok(EventKind::Stall) => {
+                    let (reported, next) = &mut self.stall_reports;
+                    *reported += 1;
+                    if *reported >= *next {
+                        *next = next_report_after(*reported);
+                        eprintln!(
+                            "rt-loop: stall {} at sample {}: {} periods ({:.3} ms) in {}, {} samples caught up{}{} ({} stall(s) so far)",
+                            event.event_seq,
+                            event.first_seq,
+                            event.periods,
+                            event.duration_ns as f64 * 1e-6,
+                            mode(event.mode),
+                            event.caught_up,
+                            if event.detail & stall_flags::IO_ZERO_CURRENT != 0 {
+                                ", the I/O side drove 0 A"
+                            } else {
+                                ""
+                            },
+                            if event.detail & stall_flags::CLOCK_GAP != 0 {
+                                ", the sample clock stopped"
+                            } else {
+                                ""
+                            },
+                            *reported
+                        );
+                    }
+                }
+                Ok(EventKind::ModeChange) | Err(_) => {}
+            }
+        }
     }
 
     /// Runs until the RT thread has finished; returns the run's totals.
@@ -457,7 +528,6 @@ impl ControlThread {
         let mut last_status = 0u64;
         let mut recent = None;
         let mut next_loss_report = 1;
-        let mut reported_trip = 0;
         loop {
             self.serve_requests();
             while let Ok(applied) = self.handoff.applied.pop() {
@@ -475,18 +545,7 @@ impl ControlThread {
                     "rt-loop: no sensor sample for the timeout: commanded 0 A ({losses} time(s) so far)"
                 );
             }
-            let trip = self.shared.trip_reason.load(Relaxed);
-            if trip != reported_trip {
-                reported_trip = trip;
-                match trip {
-                    1 => eprintln!("rt-loop: sensor out of range: safe state (0 A, mode off)"),
-                    2 => eprintln!("rt-loop: invalid sensor reading: safe state (0 A, mode off)"),
-                    3 => eprintln!(
-                        "rt-loop: sensor lost for longer than the trip time: safe state (0 A, mode off)"
-                    ),
-                    _ => {}
-                }
-            }
+            self.publish_events();
             let now = monotonic_ns();
             if now - last_status >= 100_000_000 {
                 last_status = now;
@@ -494,6 +553,7 @@ impl ControlThread {
             }
             if self.shared.finished.load(Relaxed) && self.collector.is_done() {
                 let _ = self.collect_timing();
+                self.publish_events();
                 self.publish_status(recent.as_ref());
                 break;
             }

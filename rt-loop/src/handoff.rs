@@ -2,11 +2,14 @@
 //! service, validates requests and builds excitations, allocating as it
 //! likes) and the RT thread (which must not allocate, block or lock).
 //!
-//! Two single-producer single-consumer rings (rtrb: a push or pop is a few
+//! Three single-producer single-consumer rings (rtrb: a push or pop is a few
 //! atomic loads and stores, never a wait): requests go to the RT thread;
 //! what the RT thread replaced goes back, so that the old excitation's
-//! memory is freed on the control thread, never on the RT thread.
+//! memory is freed on the control thread, never on the RT thread; the loop's
+//! events (stalls, trips, mode changes) go to the control thread, which
+//! publishes them on the bus.
 
+use bus::LoopEvent;
 use control::loop_controller::ModeChange;
 
 /// A request on its way to the RT thread.
@@ -34,6 +37,11 @@ pub struct Applied {
 /// and waits for its acknowledgement, so two slots are plenty.
 pub const CAPACITY: usize = 4;
 
+/// Capacity of the event ring: the control thread drains it every 10 ms, so
+/// it holds a burst of 25 000 events per second; beyond that an event is
+/// counted as dropped, never waited for.
+pub const EVENT_CAPACITY: usize = 256;
+
 /// Control-thread ends.
 #[derive(Debug)]
 pub struct ControlEnd {
@@ -41,6 +49,8 @@ pub struct ControlEnd {
     pub requests: rtrb::Producer<Request>,
     /// Acknowledgements in.
     pub applied: rtrb::Consumer<Applied>,
+    /// Events in.
+    pub events: rtrb::Consumer<LoopEvent>,
 }
 
 /// RT-thread ends.
@@ -50,20 +60,25 @@ pub struct RtEnd {
     pub requests: rtrb::Consumer<Request>,
     /// Acknowledgements out.
     pub applied: rtrb::Producer<Applied>,
+    /// Events out.
+    pub events: rtrb::Producer<LoopEvent>,
 }
 
 /// Creates both ends (allocates the rings: start-up only).
 pub fn channel() -> (ControlEnd, RtEnd) {
     let (req_tx, req_rx) = rtrb::RingBuffer::new(CAPACITY);
     let (ack_tx, ack_rx) = rtrb::RingBuffer::new(CAPACITY);
+    let (event_tx, event_rx) = rtrb::RingBuffer::new(EVENT_CAPACITY);
     (
         ControlEnd {
             requests: req_tx,
             applied: ack_rx,
+            events: event_rx,
         },
         RtEnd {
             requests: req_rx,
             applied: ack_tx,
+            events: event_tx,
         },
     )
 }
@@ -78,6 +93,13 @@ impl RtEnd {
             return None;
         }
         self.requests.pop().ok()
+    }
+
+    /// Hands an event to the control thread; `false` if the ring is full (the
+    /// event is dropped, never waited for).
+    #[inline]
+    pub fn send_event(&mut self, event: LoopEvent) -> bool {
+        self.events.push(event).is_ok()
     }
 
     /// Sends an acknowledgement; room was checked by [`RtEnd::take`].

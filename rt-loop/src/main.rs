@@ -179,9 +179,13 @@ fn main() -> ExitCode {
         Ok(_) => {}
         Err(e) => eprintln!("rt-loop: warning: dead-node cleanup failed: {e}"),
     }
-    let (server, status) = match (bus.mode_server(), bus.rt_status_publisher()) {
-        (Ok(s), Ok(p)) => (s, p),
-        (Err(e), _) | (_, Err(e)) => return fail(2, e),
+    let (server, status, events) = match (
+        bus.mode_server(),
+        bus.rt_status_publisher(),
+        bus.event_publisher(),
+    ) {
+        (Ok(s), Ok(p), Ok(e)) => (s, p, e),
+        (Err(e), _, _) | (_, Err(e), _) | (_, _, Err(e)) => return fail(2, e),
     };
 
     let mut controller = match LoopController::new(&settings) {
@@ -311,6 +315,12 @@ fn main() -> ExitCode {
             for warning in report.warnings() {
                 eprintln!("rt-loop: warning: {warning}");
             }
+            // For the outside witness of stolen time (/proc/<pid>/task/<tid>).
+            // SAFETY: gettid has no preconditions.
+            let tid = unsafe { libc::gettid() };
+            rt_shared
+                .rt_tid
+                .store(u32::try_from(tid).unwrap_or(0), Relaxed);
             let _ = ready_tx.send(Ok(()));
             drop(ready_tx);
             task.run().finish();
@@ -360,6 +370,10 @@ fn main() -> ExitCode {
     let control = ControlThread {
         server,
         status,
+        events,
+        rt_core: cli.core.and_then(|c| i32::try_from(c).ok()).unwrap_or(-1),
+        events_published: 0,
+        stall_reports: (0, 1),
         handoff: control_end,
         shared: Arc::clone(&shared),
         validator,
@@ -385,6 +399,18 @@ fn main() -> ExitCode {
         shared.sensor_gaps.load(Relaxed),
         shared.telemetry_drops.load(Relaxed),
         shared.io_restarts.load(Relaxed)
+    );
+    let stalls = shared.stalls.load(Relaxed);
+    eprintln!(
+        "rt-loop: stalls {stalls} (the plant not driven by a fresh answer: {:.3} ms in all, the longest {:.3} ms; \
+         the I/O side drove 0 A in {} of them){}",
+        shared.stall_total_ns.load(Relaxed) as f64 * 1e-6,
+        shared.stall_max_ns.load(Relaxed) as f64 * 1e-6,
+        shared.stalls_io_zero.load(Relaxed),
+        match shared.events_dropped.load(Relaxed) {
+            0 => String::new(),
+            n => format!("; {n} event(s) dropped (ring full)"),
+        }
     );
     eprint!("{table}");
     if let Some(dir) = &cli.out {

@@ -4,7 +4,9 @@
 
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering::Relaxed};
 
-/// Shared between the RT thread (sole writer) and the control thread.
+/// Shared between the RT thread and the control thread. Each field has one
+/// writer: the RT thread, except `stop` (the stop watcher) and
+/// `servo_request` (the control thread, from an accepted request).
 #[derive(Debug, Default)]
 pub struct SharedStatus {
     /// Control cycles run (samples answered).
@@ -30,8 +32,24 @@ pub struct SharedStatus {
     pub mode: AtomicU32,
     /// `command_flags` of the last command.
     pub flags: AtomicU32,
-    /// The last trip reason (0 none, else `TripReason` as u32).
+    /// The latched trip's reason (0 none, else `TripReason` as u32).
     pub trip_reason: AtomicU32,
+    /// The sample at which it tripped.
+    pub trip_seq: AtomicU64,
+    /// The mode that ran when it tripped (`Mode` as u32).
+    pub trip_mode: AtomicU32,
+    /// Stalls (see `bus::stall`) ended so far.
+    pub stalls: AtomicU64,
+    /// Their total length (ns).
+    pub stall_total_ns: AtomicU64,
+    /// The longest (ns).
+    pub stall_max_ns: AtomicU64,
+    /// Stalls during which the I/O side drove 0 A.
+    pub stalls_io_zero: AtomicU64,
+    /// Events the RT thread could not hand to the control thread (ring full).
+    pub events_dropped: AtomicU64,
+    /// Kernel thread id of the RT thread (set once at its start).
+    pub rt_tid: AtomicU32,
     /// Times the sensor was lost (no sample for the timeout).
     pub sensor_losses: AtomicU64,
     /// The RT thread has stopped.

@@ -5,16 +5,23 @@
 
 use crate::handoff::{Applied, RtEnd};
 use crate::shared::SharedStatus;
+use bus::stall::{StallInput, StallTracker};
 use bus::{
-    ActuatorCommand, BusPublisher, BusSubscriber, SensorSample, TelemetryBatch, TelemetrySample,
-    command_flags, sensor_flags, telemetry_flags,
+    ActuatorCommand, BusPublisher, BusSubscriber, EventKind, LoopEvent, SensorSample,
+    TelemetryBatch, TelemetrySample, command_flags, sensor_flags, telemetry_flags,
 };
-use control::loop_controller::{LoopController, Mode, TripReason};
+use control::loop_controller::{LoopController, LoopOutput, Mode, TripReason};
 use realtime::clock::{monotonic_ns, sleep_until_ns};
 use realtime::pacing::WaitStrategy;
 use realtime::timing::{IntervalRecorder, TimingId, TimingSet};
 use std::sync::Arc;
 use std::sync::atomic::Ordering::Relaxed;
+
+/// The most samples a running loop may lose from the sensor stream and go
+/// on: as many as the I/O side holds a command for before it drives 0 A
+/// (`io.command_timeout_periods` of the paper's config), a phase error of
+/// at most 11° of the 150 Hz peak filter. A longer gap trips (`SensorGap`).
+pub const MAX_SKIPPED_SAMPLES: u64 = 4;
 
 /// Names of rt-loop's histograms (ns), in [`TimingSet`] order.
 pub const TIMING_NAMES: [&str; 4] = ["period", "transport", "compute", "sample_to_command"];
@@ -89,10 +96,22 @@ pub struct RtTask {
     /// the actuator; the robot is not this loop's to switch).
     last_servo_flag: u32,
     sensor_lost: bool,
-    peak_filters: bool,
     /// The I/O process said it runs in lockstep: no sample clock, so no
     /// sensor timeout and no deadline misses.
     lockstep: bool,
+    /// Finds the stalls in the samples the controller steps (`bus::stall`).
+    stalls: StallTracker,
+    /// `event_seq` of the last event handed to the control thread.
+    event_seq: u64,
+}
+
+/// One sample stepped: the controller's output, the command flags, and the
+/// mode that ran when the sample came.
+#[derive(Clone, Copy, Debug)]
+struct Stepped {
+    out: LoopOutput,
+    flags: u32,
+    ran: Mode,
 }
 
 /// What one call of [`RtTask::poll`] did.
@@ -132,8 +151,9 @@ impl RtTask {
             last_sample_time_ns: 0,
             last_servo_flag: 0,
             sensor_lost: false,
-            peak_filters: false,
             lockstep: false,
+            stalls: StallTracker::new(params.period_ns),
+            event_seq: 0,
         }
     }
 
@@ -148,14 +168,86 @@ impl RtTask {
         if let Some(request) = self.handoff.take() {
             let mode = request.change.mode;
             let replaced = self.controller.change_mode(request.change);
-            self.peak_filters = mode == Mode::TrackPeaks;
             self.shared.mode.store(mode.as_u32(), Relaxed);
             self.shared.trip_reason.store(0, Relaxed);
+            self.shared.trip_seq.store(0, Relaxed);
             self.handoff.acknowledge(Applied {
                 request_id: request.request_id,
                 effective_seq,
                 replaced,
             });
+            self.send_event(EventKind::ModeChange, mode, effective_seq, 0);
+        }
+    }
+
+    /// Hands an event to the control thread (dropped and counted if its ring
+    /// is full: the RT thread never waits).
+    #[inline]
+    fn send_event(&mut self, kind: EventKind, mode: Mode, first_seq: u64, detail: u32) {
+        self.event_seq += 1;
+        let event = LoopEvent {
+            event_seq: self.event_seq,
+            kind: kind.into(),
+            mode: mode.as_u32(),
+            first_seq,
+            time_ns: self.last_sample_time_ns,
+            detail,
+            ..LoopEvent::default()
+        };
+        if !self.handoff.send_event(event) {
+            self.shared.events_dropped.fetch_add(1, Relaxed);
+        }
+    }
+
+    /// Latches a trip of the running mode `ran` at sample `seq` for the status
+    /// and publishes it as an event.
+    #[inline]
+    fn note_trip(&mut self, reason: TripReason, ran: Mode, seq: u64) {
+        self.shared.trip_reason.store(reason as u32, Relaxed);
+        self.shared.trip_seq.store(seq, Relaxed);
+        self.shared.trip_mode.store(ran.as_u32(), Relaxed);
+        self.send_event(EventKind::Trip, ran, seq, reason as u32);
+    }
+
+    /// Trips the running controller to the safe state (no-op when off).
+    fn trip(&mut self, reason: TripReason, seq: u64) {
+        let ran = self.controller.mode();
+        if ran != Mode::Off {
+            self.controller.trip(reason);
+            self.note_trip(reason, ran, seq);
+        }
+    }
+
+    /// Feeds the stall tracker; a stall that ends here is counted and
+    /// published.
+    #[inline]
+    fn track_stalls(&mut self, sample: &SensorSample, stepped: &Stepped) {
+        let input = StallInput {
+            seq: sample.seq,
+            sample_time_ns: sample.sample_time_ns,
+            sensor_flags: sample.flags,
+            command_flags: stepped.flags,
+            running: stepped.ran != Mode::Off,
+        };
+        if let Some(stall) = self.stalls.observe(&input) {
+            self.count_stall(&stall, stepped.ran);
+        }
+    }
+
+    fn count_stall(&mut self, stall: &bus::stall::Stall, ran: Mode) {
+        let s = &self.shared;
+        s.stalls.fetch_add(1, Relaxed);
+        s.stall_total_ns.fetch_add(stall.duration_ns, Relaxed);
+        s.stall_max_ns.fetch_max(stall.duration_ns, Relaxed);
+        if stall.io_zero_current() {
+            s.stalls_io_zero.fetch_add(1, Relaxed);
+        }
+        self.event_seq += 1;
+        if !self
+            .handoff
+            .send_event(stall.to_event(self.event_seq, ran.as_u32()))
+        {
+            self.shared.events_dropped.fetch_add(1, Relaxed);
         }
     }
 
@@ -170,13 +262,10 @@ impl RtTask {
 
     /// Steps the controller over one sample (validation, gap accounting, the
     /// sensor-loss trip, pending requests) and returns its output and the
-    /// command flags, or `None` for a stale or repeated sample.
+    /// command flags, or `None` for a stale or repeated sample. Arithmetic on
+    /// the sample's fields saturates: no value a peer writes can panic it.
     #[inline]
-    fn step_sample(
-        &mut self,
-        sample: &SensorSample,
-        received_ns: u64,
-    ) -> Option<(control::loop_controller::LoopOutput, u32)> {
+    fn step_sample(&mut self, sample: &SensorSample, received_ns: u64) -> Option<Stepped> {
         if sample.seq <= self.last_seq {
             if sample.seq == 1 && self.last_seq > 1 {
                 // A new I/O process: its sample clock starts again at 1.
@@ -187,27 +276,30 @@ impl RtTask {
                 return None;
             }
         }
-        if self.last_seq != 0 && sample.seq > self.last_seq + 1 {
-            // Lost before they reached us (the queue overflowed): the controller
-            // cannot run over samples it never saw.
-            self.shared
-                .sensor_gaps
-                .fetch_add(sample.seq - self.last_seq - 1, Relaxed);
+        if self.last_seq != 0 && sample.seq > self.last_seq.saturating_add(1) {
+            // Lost before they reached us (a stall longer than the sensor
+            // queue, or a publish the I/O side failed): the controller cannot
+            // run over samples it never saw. A few are a small phase error
+            // of the resonators (2.7° per sample at 150 Hz); more would leave
+            // them out of phase with the lines, so a running loop trips
+            // (`SensorGap`).
+            let lost = sample.seq - self.last_seq - 1;
+            self.shared.sensor_gaps.fetch_add(lost, Relaxed);
+            if lost > MAX_SKIPPED_SAMPLES {
+                self.trip(TripReason::SensorGap, sample.seq);
+            }
         }
         // A gap longer than the trip time latches the safe state; a shorter
         // one is resumed as is: the controller keeps its state (its integral
         // still balances the slow disturbance) and the I/O process applies
         // the new command from the next sample.
         if self.sensor_lost
-            && self.controller.mode() != Mode::Off
             && received_ns.saturating_sub(self.last_receive_ns) > self.params.sensor_trip_ns
         {
-            self.controller.trip(TripReason::SensorLost);
-            self.shared
-                .trip_reason
-                .store(TripReason::SensorLost as u32, Relaxed);
+            self.trip(TripReason::SensorLost, sample.seq);
         }
         self.apply_pending(sample.seq);
+        let ran = self.controller.mode();
         let out_of_range = sample.flags & sensor_flags::OUT_OF_RANGE != 0;
         // A reading the I/O process flags as a sensor fault is no reading: the
         // controller trips on it as on a non-finite value (`InvalidSample`).
@@ -228,16 +320,18 @@ impl RtTask {
         if out.excitation_um != 0.0 {
             flags |= command_flags::EXCITATION_ACTIVE;
         }
-        if self.peak_filters {
+        // From the controller's output alone: after a trip the loop is off,
+        // whatever ran before.
+        if out.mode == Mode::TrackPeaks {
             flags |= command_flags::PEAK_FILTERS_ON;
         }
         if let Some(reason) = out.tripped {
-            self.shared.trip_reason.store(reason as u32, Relaxed);
+            self.note_trip(reason, ran, sample.seq);
         }
         self.lockstep = sample.flags & sensor_flags::LOCKSTEP != 0;
         self.last_seq = sample.seq;
         self.last_sample_time_ns = sample.sample_time_ns;
-        Some((out, flags))
+        Some(Stepped { out, flags, ran })
     }
 
     /// The I/O process was restarted (its numbering began again at 1): the
@@ -246,11 +340,9 @@ impl RtTask {
     /// new numbering is followed from here.
     fn new_io_session(&mut self) {
         self.shared.io_restarts.fetch_add(1, Relaxed);
-        if self.controller.mode() != Mode::Off {
-            self.controller.trip(TripReason::SensorLost);
-            self.shared
-                .trip_reason
-                .store(TripReason::SensorLost as u32, Relaxed);
+        self.trip(TripReason::SensorLost, self.last_seq);
+        if let Some(stall) = self.stalls.restart() {
+            self.count_stall(&stall, self.controller.mode());
         }
         self.last_seq = 0;
         self.last_receive_ns = 0;
@@ -272,26 +364,22 @@ impl RtTask {
     /// deadline miss.
     #[inline]
     fn catch_up(&mut self, sample: SensorSample, received_ns: u64) {
-        let Some((out, flags)) = self.step_sample(&sample, received_ns) else {
+        let Some(mut stepped) = self.step_sample(&sample, received_ns) else {
             return;
         };
-        let flags = flags | command_flags::DEADLINE_MISSED;
+        stepped.flags |= command_flags::DEADLINE_MISSED | command_flags::CAUGHT_UP;
         if !self.lockstep {
             self.shared.deadline_misses.fetch_add(1, Relaxed);
         }
         self.shared.caught_up.fetch_add(1, Relaxed);
-        self.push_telemetry(&sample, &out, flags);
+        self.track_stalls(&sample, &stepped);
+        self.push_telemetry(&sample, &stepped.out, stepped.flags);
     }
 
     /// Adds one sample to the telemetry batch; publishes the batch when full
     /// (a subscriber that fell behind costs a counted drop, never a wait).
     #[inline]
-    fn push_telemetry(
-        &mut self,
-        sample: &SensorSample,
-        out: &control::loop_controller::LoopOutput,
-        flags: u32,
-    ) {
+    fn push_telemetry(&mut self, sample: &SensorSample, out: &LoopOutput, flags: u32) {
         self.batch.push(TelemetrySample {
             seq: sample.seq,
             time_ns: sample.sample_time_ns,
@@ -314,15 +402,17 @@ impl RtTask {
     /// command, records timing and telemetry.
     #[inline]
     fn answer(&mut self, sample: SensorSample, received_ns: u64) {
-        let Some((out, mut flags)) = self.step_sample(&sample, received_ns) else {
+        let Some(mut stepped) = self.step_sample(&sample, received_ns) else {
             return;
         };
         let published_ns = monotonic_ns();
-        let late = !self.lockstep && published_ns > sample.sample_time_ns + self.params.period_ns;
+        let late = !self.lockstep
+            && published_ns > sample.sample_time_ns.saturating_add(self.params.period_ns);
         if late {
-            flags |= command_flags::DEADLINE_MISSED;
+            stepped.flags |= command_flags::DEADLINE_MISSED;
             self.shared.deadline_misses.fetch_add(1, Relaxed);
         }
+        let Stepped { out, flags, .. } = stepped;
         let command = ActuatorCommand {
             answers_seq: sample.seq,
             sample_time_ns: sample.sample_time_ns,
@@ -353,6 +443,7 @@ impl RtTask {
             published_ns.saturating_sub(sample.sample_time_ns),
         );
 
+        self.track_stalls(&sample, &stepped);
         self.push_telemetry(&sample, &out, flags);
 
         self.last_receive_ns = received_ns;
@@ -380,7 +471,7 @@ impl RtTask {
         // after unless the regular answer to that sample, which is newer,
         // replaces it (as when the I/O process merely stalled).
         let _ = self.ports.command.publish(ActuatorCommand {
-            answers_seq: self.last_seq + 1,
+            answers_seq: self.last_seq.saturating_add(1),
             sample_time_ns: self.last_sample_time_ns,
             published_ns: now_ns,
             current_a: 0.0,
@@ -415,7 +506,7 @@ impl RtTask {
                 let now = monotonic_ns();
                 if self.last_receive_ns == 0 || self.sensor_lost {
                     // Not running: requests take effect from the next sample.
-                    self.apply_pending(self.last_seq + 1);
+                    self.apply_pending(self.last_seq.saturating_add(1));
                 }
                 if self.sensor_timeout(now) {
                     PollOutcome::SensorLost
@@ -436,9 +527,16 @@ impl RtTask {
             && !self.sensor_lost
             && !self.lockstep
         {
-            let due = self.last_sample_time_ns + self.params.period_ns;
+            // Bounded by one period from now: a sample time far in the future
+            // (a driver whose clock is not this host's CLOCK_MONOTONIC) must
+            // not put the thread to sleep beyond the next sample.
+            let now = monotonic_ns();
+            let due = self
+                .last_sample_time_ns
+                .saturating_add(self.params.period_ns)
+                .min(now.saturating_add(self.params.period_ns));
             let wake = due.saturating_sub(spin_margin_ns);
-            if wake > monotonic_ns() {
+            if wake > now {
                 sleep_until_ns(wake);
             }
         }

@@ -42,6 +42,10 @@ EXIT STATUS
   3  rt-loop not running (nothing sent) or no answer within 2 s (outcome unknown);
      for status: printed, but rt-loop is not running
   4  bus failure (iceoryx2 node, service or port)
+  experiment: 0 every figure within tolerance; 1 a judged figure out of tolerance or a
+     step failed (the controller or the software); 3 the machine gave the loop too
+     little clean time to judge a tracking row; 5 the set is not running
+  arm: 1 also when the trip's cause persists (the message says which) or nothing is tripped
 
 STATE MACHINE (checked before sending, from the live status)
   off, and the robot servo, are always allowed. identify needs an excitation;

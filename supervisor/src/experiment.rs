@@ -17,21 +17,75 @@
 //! sequence runs in real time and in lockstep. The telemetry is read from
 //! the bus as it streams; a lost sample is counted and a record with losses
 //! is taken again (once) where the estimate needs contiguous data.
+//!
+//! # The machine and the software, told apart
+//!
+//! On a shared or virtual machine the host takes the RT core now and then
+//! (BENCHMARKS.md). Each window of the tracking rows is therefore split into
+//! blocks of [`BLOCK_SAMPLES`] (100 ms). A block is *clean* when no stall of
+//! [`STALL_MIN_PERIODS`] periods or more (`bus::stall`: samples at which the
+//! plant was not driven by a fresh answer, found in the telemetry by the same
+//! tracker rt-loop runs) touched it or the loop's settling time before it.
+//! The settling time comes from the closed loop's slowest mode as a stall
+//! excites it: the time after which the sampled loop's response to a
+//! 4-period held command stays below [`SETTLE_FRACTION`] of its peak
+//! (`DiscreteLoop::stall_settling_s`: about 13 ms for C_m, whose slowest mode
+//! is the 4.5 kHz resonance, and 0.14 s for C_mp, whose peak filters' closed
+//! loop poles at 100 and 150 Hz ring longest). A tracking row is judged on
+//! the rms over its clean blocks if at least [`MIN_CLEAN_FRACTION`] of them
+//! are clean; the whole-window rms is printed beside it. An outside witness,
+//! the RT core's `steal` and the RT thread's run delay ([`crate::witness`]),
+//! says how much of it the host took.
+//!
+//! A trip no longer ends the run: the experiment re-arms the loop
+//! ([`crate::arm`]) and repeats the interrupted phase, at most
+//! [`MAX_PHASE_RETRIES`] times, and lists every trip.
 
+use crate::arm;
+use crate::capture::{Capture, CaptureError, Record, mode_name_of, rms_nm};
+use crate::witness::{self, RtThread};
 use crate::{Refusal, Request, Supervisor};
 use analyzer::frf;
 use analyzer::plot::{self, Figure, Panel, Scale, Series};
 use analyzer::spectra::{WelchConfig, Window, welch};
-use bus::{BusSubscriber, ExcitationKind, ExcitationSettings, Mode, TelemetryBatch};
+use bus::stall::Stall;
+use bus::{ExcitationKind, ExcitationSettings, Mode, TripCause};
 use control::analysis::DiscreteLoop;
 use control::{Complex64, Settings};
 use serde::Serialize;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// Sample rate the experiment assumes (checked against the config).
 const FS_HZ: f64 = 20_000.0;
+
+/// The sample period (ns) at [`FS_HZ`].
+const PERIOD_NS: u64 = 50_000;
+
+/// Samples per block of a tracking window (100 ms).
+pub const BLOCK_SAMPLES: u64 = 2_000;
+
+/// A stall this long (sample periods) or longer spoils the blocks it touches: the I/O side
+/// holds a command for up to `io.command_timeout_periods` (4) before it drives 0 A, and a
+/// shorter hold costs the tracking error nothing measurable (catch-up keeps the controller's
+/// state exact).
+pub const STALL_MIN_PERIODS: u64 = 4;
+
+/// Below this fraction of clean blocks the machine did not give the loop enough clean time
+/// to judge a tracking row.
+pub const MIN_CLEAN_FRACTION: f64 = 0.5;
+
+/// A stall's transient has settled when the loop's response stays below this fraction of its
+/// peak.
+pub const SETTLE_FRACTION: f64 = 0.02;
+
+/// A phase a trip interrupted is repeated at most this many times.
+pub const MAX_PHASE_RETRIES: usize = 2;
+
+/// How long re-arming may wait for the trip's cause to go (the mover settles on its
+/// suspension within about a second).
+pub const ARM_WAIT: Duration = Duration::from_secs(10);
 
 /// How long each phase runs, in samples.
 #[derive(Clone, Copy, Debug)]
@@ -68,6 +122,13 @@ pub enum ExperimentError {
     Analysis(String),
     /// Writing the report failed.
     Report(String),
+    /// The loop tripped to the safe state during a step (at this sample).
+    Tripped {
+        /// The step.
+        step: String,
+        /// The first sample in `off`.
+        seq: u64,
+    },
 }
 
 impl std::fmt::Display for ExperimentError {
@@ -77,166 +138,144 @@ impl std::fmt::Display for ExperimentError {
             Self::Telemetry(m) => write!(f, "telemetry: {m}"),
             Self::Analysis(m) => write!(f, "analysis: {m}"),
             Self::Report(m) => write!(f, "report: {m}"),
+            Self::Tripped { step, seq } => write!(
+                f,
+                "{step}: the loop tripped to the safe state at sample {seq} (see rt-loop's log)"
+            ),
         }
     }
 }
 
 impl std::error::Error for ExperimentError {}
 
-/// A stretch of telemetry.
-#[derive(Clone, Debug, Default)]
-pub struct Record {
-    /// First sample number.
-    pub first_seq: u64,
-    /// Measured distance y (µm).
-    pub measurement: Vec<f64>,
-    /// Excitation r (µm).
-    pub excitation: Vec<f64>,
-    /// Command (A).
-    pub command: Vec<f64>,
-    /// Samples lost inside the stretch.
-    pub lost: u64,
-    /// The mode of the first sample, and the first sample (seq, mode) that
-    /// ran in another one (a trip to the safe state, say).
-    pub mode: u32,
-    /// See [`Record::mode`].
-    pub left_mode: Option<(u64, u32)>,
-}
-
-impl Record {
-    /// rms of y in nm: the tracking error (the setpoint is 0).
-    pub fn rms_nm(&self) -> f64 {
-        let n = self.measurement.len().max(1) as f64;
-        (self.measurement.iter().map(|y| y * y).sum::<f64>() / n).sqrt() * 1e3
-    }
-
-    /// e = r − y.
-    pub fn error(&self) -> Vec<f64> {
-        self.excitation
-            .iter()
-            .zip(&self.measurement)
-            .map(|(r, y)| r - y)
-            .collect()
+impl From<CaptureError> for ExperimentError {
+    fn from(e: CaptureError) -> Self {
+        Self::Telemetry(e.0)
     }
 }
 
-/// Reads telemetry as it streams.
-#[derive(Debug)]
-pub struct Capture {
-    subscriber: BusSubscriber<TelemetryBatch>,
-    /// Samples lost over the whole experiment.
-    pub lost_total: u64,
-}
-
-impl Capture {
-    /// Subscribes through the supervisor's node.
-    pub fn new(sup: &Supervisor) -> Result<Self, ExperimentError> {
-        let subscriber = sup
-            .bus()
-            .telemetry_subscriber()
-            .map_err(|e| ExperimentError::Telemetry(e.to_string()))?;
-        Ok(Self {
-            subscriber,
-            lost_total: 0,
-        })
-    }
-
-    /// Collects `samples` samples starting at `from_seq` (earlier ones are
-    /// skipped). Gives up when no telemetry arrives for 5 s.
-    pub fn record(&mut self, from_seq: u64, samples: u64) -> Result<Record, ExperimentError> {
-        let mut record = Record {
-            first_seq: from_seq,
-            ..Record::default()
-        };
-        let wanted = samples as usize;
-        record.measurement.reserve(wanted);
-        record.excitation.reserve(wanted);
-        record.command.reserve(wanted);
-        let mut expected = from_seq;
-        let mut last_data = Instant::now();
-        while record.measurement.len() < wanted {
-            let mut got = false;
-            self.subscriber
-                .drain(|batch| {
-                    got = true;
-                    for s in batch.valid() {
-                        if s.seq < expected || record.measurement.len() >= wanted {
-                            continue;
-                        }
-                        if s.seq > expected {
-                            let gap = s.seq - expected;
-                            // Before the first sample a gap only means we
-                            // started late; inside the record it is a loss.
-                            if !record.measurement.is_empty() {
-                                record.lost += gap;
-                            }
-                        }
-                        if record.measurement.is_empty() {
-                            record.first_seq = s.seq;
-                            record.mode = s.mode;
-                        } else if s.mode != record.mode && record.left_mode.is_none() {
-                            record.left_mode = Some((s.seq, s.mode));
-                        }
-                        record.measurement.push(s.measurement_um);
-                        record.excitation.push(s.excitation_um);
-                        record.command.push(s.command_a);
-                        expected = s.seq + 1;
-                    }
-                })
-                .map_err(|e| ExperimentError::Telemetry(format!("{e:?}")))?;
-            if got {
-                last_data = Instant::now();
-            } else if last_data.elapsed() > Duration::from_secs(5) {
-                return Err(ExperimentError::Telemetry(format!(
-                    "no telemetry for 5 s (have {} of {wanted} samples from {from_seq}); is rt-loop running?",
-                    record.measurement.len()
-                )));
-            } else {
-                std::thread::sleep(Duration::from_millis(10));
-            }
-        }
-        self.lost_total += record.lost;
-        Ok(record)
-    }
-
-    /// Like [`Capture::record`], taken again once if samples were lost.
-    pub fn record_contiguous(
-        &mut self,
-        from_seq: u64,
-        samples: u64,
-    ) -> Result<Record, ExperimentError> {
-        let first = self.record(from_seq, samples)?;
-        if first.lost == 0 {
-            return Ok(first);
-        }
-        let next = first.first_seq + first.measurement.len() as u64 + first.lost;
-        self.record(next, samples)
-    }
-}
-
-/// Fails when a record did not run entirely in `mode`.
+/// Fails when a record did not run entirely in `mode`; a record that went to `off` reports
+/// the trip.
 fn expect_mode(record: &Record, mode: Mode, step: &str) -> Result<(), ExperimentError> {
-    let name = |m: u32| {
-        Mode::try_from(m).map_or_else(
-            |_| format!("mode {m}"),
-            |m| crate::request::mode_name(m).to_owned(),
-        )
-    };
+    let off = u32::from(Mode::Off);
+    if record.mode == off && mode != Mode::Off {
+        return Err(ExperimentError::Tripped {
+            step: step.to_owned(),
+            seq: record.first_seq,
+        });
+    }
     if record.mode != u32::from(mode) {
         return Err(ExperimentError::Analysis(format!(
             "{step}: the loop ran in {} instead of {}",
-            name(record.mode),
-            name(u32::from(mode))
+            mode_name_of(record.mode),
+            mode_name_of(u32::from(mode))
         )));
     }
     if let Some((seq, other)) = record.left_mode {
+        if other == off {
+            return Err(ExperimentError::Tripped {
+                step: step.to_owned(),
+                seq,
+            });
+        }
         return Err(ExperimentError::Analysis(format!(
             "{step}: the loop left {} for {} at sample {seq} (see rt-loop's log)",
-            name(record.mode),
-            name(other)
+            mode_name_of(record.mode),
+            mode_name_of(other)
         )));
     }
     Ok(())
+}
+
+/// Stall figures of a window (JSON `X_stalls`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct StallFigures {
+    /// Stalls that touched the window.
+    pub count: u64,
+    /// Their total length (ms).
+    pub total_ms: f64,
+    /// The longest (ms).
+    pub max_ms: f64,
+    /// Those during which the I/O side drove 0 A.
+    pub io_zero: u64,
+    /// Those of [`STALL_MIN_PERIODS`] or more, which spoil blocks.
+    pub spoiling: u64,
+}
+
+impl StallFigures {
+    fn of(stalls: &[Stall]) -> Self {
+        let mut f = Self::default();
+        for s in stalls {
+            f.count += 1;
+            let ms = s.duration_ns as f64 * 1e-6;
+            f.total_ms += ms;
+            f.max_ms = f.max_ms.max(ms);
+            f.io_zero += u64::from(s.io_zero_current());
+            f.spoiling += u64::from(s.periods >= STALL_MIN_PERIODS);
+        }
+        f
+    }
+}
+
+/// One measurement window told apart into clean and spoiled blocks.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct WindowFigures {
+    /// rms over the whole window (nm).
+    pub whole_nm: f64,
+    /// rms over the clean blocks (nm); `None` without a clean block.
+    pub clean_nm: Option<f64>,
+    /// Clean blocks / blocks.
+    pub clean_fraction: f64,
+    /// Blocks of the window.
+    pub blocks: usize,
+    /// The settling time after a stall that spoils a block too (ms).
+    pub settle_ms: f64,
+    /// The stalls.
+    pub stalls: StallFigures,
+    /// Steal time of the RT core over the window (ms), where /proc tells.
+    pub host_steal_ms: Option<f64>,
+    /// Run delay of the RT thread over the window (ms), where /proc tells.
+    pub rt_run_delay_ms: Option<f64>,
+}
+
+/// Splits `record` into blocks of [`BLOCK_SAMPLES`] and finds the clean ones: no stall of
+/// [`STALL_MIN_PERIODS`] or more touches the block or the `settle_samples` before it.
+pub fn window_figures(record: &Record, settle_samples: u64) -> WindowFigures {
+    let spoiling: Vec<&Stall> = record
+        .stalls
+        .iter()
+        .filter(|s| s.periods >= STALL_MIN_PERIODS)
+        .collect();
+    let block = BLOCK_SAMPLES as usize;
+    let blocks = record.measurement.len() / block;
+    let mut clean = Vec::new();
+    let mut clean_blocks = 0;
+    for b in 0..blocks {
+        let range = b * block..(b + 1) * block;
+        let from = record.seq[range.start];
+        let to = record.seq[range.end - 1] + 1;
+        if spoiling
+            .iter()
+            .all(|s| !s.touches(from, to, settle_samples))
+        {
+            clean_blocks += 1;
+            clean.extend_from_slice(&record.measurement[range]);
+        }
+    }
+    WindowFigures {
+        whole_nm: record.rms_nm(),
+        clean_nm: (clean_blocks > 0).then(|| rms_nm(&clean)),
+        clean_fraction: if blocks == 0 {
+            0.0
+        } else {
+            clean_blocks as f64 / blocks as f64
+        },
+        blocks,
+        settle_ms: settle_samples as f64 * PERIOD_NS as f64 * 1e-6,
+        stalls: StallFigures::of(&record.stalls),
+        host_steal_ms: None,
+        rt_run_delay_ms: None,
+    }
 }
 
 /// One row of the table.
@@ -246,12 +285,79 @@ pub struct Row {
     pub quantity: String,
     /// The paper's figure (text).
     pub paper: String,
-    /// Measured here.
+    /// Measured here (the whole window for the rms rows).
     pub measured: f64,
+    /// Tracking rows: the rms over the clean blocks.
+    pub clean: Option<f64>,
+    /// Tracking rows: the fraction of clean blocks.
+    pub clean_fraction: Option<f64>,
+    /// Which figure is judged: `measured`, `clean`, or `none` (too little clean time).
+    pub judged: &'static str,
     /// The acceptance rule (text).
     pub tolerance: String,
     /// Within it.
     pub ok: bool,
+}
+
+impl Row {
+    fn plain(quantity: &str, paper: &str, measured: f64, tolerance: &str, ok: bool) -> Self {
+        Self {
+            quantity: quantity.into(),
+            paper: paper.into(),
+            measured,
+            clean: None,
+            clean_fraction: None,
+            judged: "measured",
+            tolerance: tolerance.into(),
+            ok,
+        }
+    }
+
+    /// A tracking row: judged on the clean blocks when enough of them are clean.
+    fn tracking(quantity: &str, paper: f64, w: &WindowFigures) -> Self {
+        let judged_value = w
+            .clean_nm
+            .filter(|_| w.clean_fraction >= MIN_CLEAN_FRACTION);
+        Self {
+            quantity: quantity.into(),
+            paper: format!("{paper}"),
+            measured: w.whole_nm,
+            clean: w.clean_nm,
+            clean_fraction: Some(w.clean_fraction),
+            judged: if judged_value.is_some() {
+                "clean"
+            } else {
+                "none"
+            },
+            tolerance: "±10 %".into(),
+            ok: judged_value.is_some_and(|v| within(v, paper, 0.1)),
+        }
+    }
+}
+
+/// A trip the experiment recovered from (or not).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct TripReport {
+    /// The phase it interrupted.
+    pub phase: String,
+    /// The sample at which the loop tripped.
+    pub seq: u64,
+    /// Why (rt-loop's trip cause).
+    pub cause: String,
+    /// The mode that tripped.
+    pub mode: String,
+}
+
+/// Who a run's verdict blames.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Verdict {
+    /// Every row within tolerance (exit 0).
+    Pass,
+    /// A judged row out of tolerance: the controller or the software failed (exit 1).
+    OutOfTolerance,
+    /// Too little clean time to judge a tracking row: the machine failed (exit 3).
+    Machine,
 }
 
 /// The experiment's results (the JSON of `--json`).
@@ -261,10 +367,30 @@ pub struct PaperResults {
     pub c30_off_nm: f64,
     /// C_30, robot servo on (nm rms); paper 83.
     pub c30_on_nm: f64,
-    /// C_m, servo on (nm rms); paper 28.
+    /// C_m, servo on (nm rms, whole window); paper 28.
     pub cm_nm: f64,
-    /// C_mp, servo on (nm rms); paper 15.
+    /// C_mp, servo on (nm rms, whole window); paper 15.
     pub cmp_nm: f64,
+    /// C_m over its clean blocks (nm rms); `null` without one.
+    pub cm_clean_nm: Option<f64>,
+    /// C_m: clean blocks / blocks.
+    pub cm_clean_fraction: f64,
+    /// C_m: the stalls in its window.
+    pub cm_stalls: StallFigures,
+    /// C_m: the RT core's steal over its window (ms; `null` where /proc does not tell).
+    pub cm_host_steal_ms: Option<f64>,
+    /// C_m: the RT thread's run delay over its window (ms).
+    pub cm_rt_run_delay_ms: Option<f64>,
+    /// C_mp over its clean blocks (nm rms).
+    pub cmp_clean_nm: Option<f64>,
+    /// C_mp: clean blocks / blocks.
+    pub cmp_clean_fraction: f64,
+    /// C_mp: the stalls in its window.
+    pub cmp_stalls: StallFigures,
+    /// C_mp: the RT core's steal over its window (ms).
+    pub cmp_host_steal_ms: Option<f64>,
+    /// C_mp: the RT thread's run delay over its window (ms).
+    pub cmp_rt_run_delay_ms: Option<f64>,
     /// |S_m| − |S_mp| at 100 Hz (dB); paper ≈ 20.
     pub s_drop_100_db: f64,
     /// |S_m| − |S_mp| at 150 Hz (dB); paper ≈ 20.
@@ -279,31 +405,22 @@ pub struct PaperResults {
     pub sensitivity_db: [[f64; 2]; 2],
     /// Samples lost in the telemetry over the whole experiment.
     pub lost_samples: u64,
+    /// The set ran in lockstep (no sample clock: no stalls by construction).
+    pub lockstep: bool,
+    /// Every trip, in order; each interrupted phase was repeated after re-arming.
+    pub trips: Vec<TripReport>,
     /// Every figure within tolerance.
     pub all_ok: bool,
+    /// Who failed, if anyone.
+    pub verdict: Verdict,
+    /// For [`Verdict::Machine`]: what the machine took, in one line.
+    pub machine: Option<String>,
     /// The table.
     pub rows: Vec<Row>,
 }
 
 fn within(measured: f64, paper: f64, fraction: f64) -> bool {
     (measured - paper).abs() <= fraction * paper
-}
-
-/// Requests, naming the step on refusal.
-fn ask(sup: &mut Supervisor, step: &'static str, request: Request) -> Result<u64, ExperimentError> {
-    sup.request(request)
-        .map(|ack| ack.effective_seq)
-        .map_err(|r| ExperimentError::Refused(step, r))
-}
-
-fn ask_when_settled(
-    sup: &mut Supervisor,
-    step: &'static str,
-    request: Request,
-) -> Result<u64, ExperimentError> {
-    sup.request_when_settled(request, Duration::from_secs(10))
-        .map(|ack| ack.effective_seq)
-        .map_err(|r| ExperimentError::Refused(step, r))
 }
 
 fn multisine(
@@ -330,30 +447,6 @@ fn periodic_h1(input: &[f64], output: &[f64], period: usize) -> Result<frf::Frf,
     frf::h1(input, output, &config).map_err(|e| ExperimentError::Analysis(e.to_string()))
 }
 
-/// Sensitivity records: (lines, measured S at them).
-struct SensitivityRun {
-    s: Vec<Complex64>,
-}
-
-fn measure_sensitivity(
-    sup: &mut Supervisor,
-    capture: &mut Capture,
-    durations: &Durations,
-    mode: Mode,
-    excitation: ExcitationSettings,
-    lines_hz: &[f64],
-) -> Result<SensitivityRun, ExperimentError> {
-    let request = Request::mode(mode).with_excitation(excitation);
-    let effective = ask(sup, "sensitivity", request)?;
-    let record = capture.record_contiguous(effective + durations.settle, durations.sensitivity)?;
-    expect_mode(&record, mode, "sensitivity")?;
-    let h = periodic_h1(&record.excitation, &record.error(), 20_000)?;
-    let points = h.at_frequencies(lines_hz);
-    Ok(SensitivityRun {
-        s: points.iter().map(|p| p.h).collect(),
-    })
-}
-
 /// The identification's lines: frequencies, T_rz, P̂ and the model P.
 type Identification = (Vec<f64>, Vec<Complex64>, Vec<Complex64>, Vec<Complex64>);
 
@@ -365,6 +458,180 @@ pub struct Outcome {
     records: Vec<(String, Record)>,
     s_broadband: Vec<(String, Vec<f64>, Vec<Complex64>)>,
     identification: Option<Identification>,
+}
+
+/// The experiment's connection to the set: requests, telemetry, the trips seen.
+struct Runner<'a> {
+    sup: &'a mut Supervisor,
+    capture: Capture,
+    durations: Durations,
+    log: &'a mut dyn FnMut(&str),
+    trips: Vec<TripReport>,
+}
+
+impl Runner<'_> {
+    /// A request, naming the step on refusal; refused because the loop has tripped, it
+    /// reports the trip.
+    fn ask(&mut self, step: &'static str, request: Request) -> Result<u64, ExperimentError> {
+        let answer = self.sup.request(request);
+        self.answer(step, answer)
+    }
+
+    /// [`Runner::ask`], waiting (up to 10 s) for the loop to be seen settled.
+    fn ask_when_settled(
+        &mut self,
+        step: &'static str,
+        request: Request,
+    ) -> Result<u64, ExperimentError> {
+        let answer = self
+            .sup
+            .request_when_settled(request, Duration::from_secs(10));
+        self.answer(step, answer)
+    }
+
+    fn answer(
+        &mut self,
+        step: &'static str,
+        answer: Result<crate::Ack, Refusal>,
+    ) -> Result<u64, ExperimentError> {
+        match answer {
+            Ok(ack) => Ok(ack.effective_seq),
+            Err(refusal) => {
+                let st = self.sup.status();
+                match st.rt.filter(|rt| rt.trip_reason != 0 && rt.mode == 0) {
+                    Some(rt) => Err(ExperimentError::Tripped {
+                        step: step.to_owned(),
+                        seq: rt.trip_seq,
+                    }),
+                    None => Err(ExperimentError::Refused(step, refusal)),
+                }
+            }
+        }
+    }
+
+    fn record(&mut self, from_seq: u64, samples: u64) -> Result<Record, ExperimentError> {
+        Ok(self.capture.record(from_seq, samples)?)
+    }
+
+    fn record_contiguous(
+        &mut self,
+        from_seq: u64,
+        samples: u64,
+    ) -> Result<Record, ExperimentError> {
+        Ok(self.capture.record_contiguous(from_seq, samples)?)
+    }
+
+    /// The RT thread, for the outside witness.
+    fn rt_thread(&mut self) -> Option<RtThread> {
+        let rt = self.sup.status().rt?;
+        Some(RtThread {
+            pid: rt.pid,
+            tid: rt.rt_tid,
+            core: usize::try_from(rt.rt_core).ok(),
+        })
+    }
+
+    /// A tracking window: waits for its first sample, reads the witness, records it, reads
+    /// the witness again, and tells its clean blocks apart.
+    fn tracking_window(
+        &mut self,
+        from_seq: u64,
+        mode: Mode,
+        step: &str,
+        settle_samples: u64,
+    ) -> Result<(Record, WindowFigures), ExperimentError> {
+        self.record(from_seq.saturating_sub(1), 1)?;
+        let thread = self.rt_thread();
+        let before = thread.map(|t| t.read());
+        let record = self.record(from_seq, self.durations.record)?;
+        let after = thread.map(|t| t.read());
+        expect_mode(&record, mode, step)?;
+        let mut figures = window_figures(&record, settle_samples);
+        if let (Some(b), Some(a)) = (before, after) {
+            let taken = witness::taken(&b, &a);
+            figures.host_steal_ms = taken.host_steal_ms;
+            figures.rt_run_delay_ms = taken.run_delay_ms;
+        }
+        Ok((record, figures))
+    }
+
+    /// Runs a phase; when the loop trips during it, reports the trip, re-arms the loop to
+    /// `arm_to` and runs the phase again (at most [`MAX_PHASE_RETRIES`] times).
+    fn phase<T>(
+        &mut self,
+        name: &str,
+        arm_to: Mode,
+        mut body: impl FnMut(&mut Self) -> Result<T, ExperimentError>,
+    ) -> Result<T, ExperimentError> {
+        let mut retries = 0;
+        loop {
+            match body(self) {
+                Err(ExperimentError::Tripped { step, seq }) if retries < MAX_PHASE_RETRIES => {
+                    retries += 1;
+                    let report = self.trip_report(name, seq);
+                    (self.log)(&format!(
+                        "  {step}: tripped at sample {} ({}, in {}); re-arming to {} and repeating ({retries} of {MAX_PHASE_RETRIES})",
+                        report.seq,
+                        report.cause,
+                        report.mode,
+                        crate::request::mode_name(arm_to)
+                    ));
+                    self.trips.push(report);
+                    arm::arm(self.sup, Some(arm_to), ARM_WAIT)
+                        .map_err(|r| ExperimentError::Refused("re-arming after a trip", r))?;
+                }
+                Err(ExperimentError::Tripped { step, seq }) => {
+                    let report = self.trip_report(name, seq);
+                    self.trips.push(report);
+                    return Err(ExperimentError::Tripped { step, seq });
+                }
+                other => return other,
+            }
+        }
+    }
+
+    /// The latched trip as rt-loop reports it (waits up to 1 s for its heartbeat).
+    fn trip_report(&mut self, phase: &str, seq: u64) -> TripReport {
+        let st = self
+            .sup
+            .wait_for(
+                |s| s.rt.is_some_and(|rt| rt.trip_reason != 0),
+                Duration::from_secs(1),
+            )
+            .unwrap_or_else(|s| *s);
+        let rt = st.rt.filter(|rt| rt.trip_reason != 0);
+        TripReport {
+            phase: phase.to_owned(),
+            seq: rt.map_or(seq, |rt| rt.trip_seq),
+            cause: rt
+                .and_then(|rt| TripCause::try_from(rt.trip_reason).ok())
+                .map_or_else(|| "unknown".to_owned(), |c| format!("{c:?}")),
+            mode: rt.map_or_else(|| "unknown".to_owned(), |rt| mode_name_of(rt.trip_mode)),
+        }
+    }
+}
+
+/// The samples of a stall's settling time in the sampled loop of `controller`.
+fn settle_samples(controller: &control::DiscreteController, settings: &Settings) -> u64 {
+    let settle_s =
+        DiscreteLoop::new(controller, &settings.plant()).stall_settling_s(SETTLE_FRACTION, 2.0);
+    (settle_s * FS_HZ).ceil() as u64
+}
+
+/// The sensitivity at `lines_hz`, measured with a multisine at the reference.
+fn measure_sensitivity(
+    run: &mut Runner<'_>,
+    mode: Mode,
+    excitation: ExcitationSettings,
+    lines_hz: &[f64],
+) -> Result<Vec<Complex64>, ExperimentError> {
+    let request = Request::mode(mode).with_excitation(excitation);
+    let effective = run.ask("sensitivity", request)?;
+    let record =
+        run.record_contiguous(effective + run.durations.settle, run.durations.sensitivity)?;
+    expect_mode(&record, mode, "sensitivity")?;
+    let h = periodic_h1(&record.excitation, &record.error(), 20_000)?;
+    Ok(h.at_frequencies(lines_hz).iter().map(|p| p.h).collect())
 }
 
 /// Runs the paper's sequence. `log` receives progress lines.
@@ -380,77 +647,110 @@ pub fn run(
             settings.sampling.fs_hz
         )));
     }
-    let mut capture = Capture::new(sup)?;
-    let mut records = Vec::new();
+    let capture = Capture::new(sup, PERIOD_NS)?;
     let status = sup.wait_for_heartbeats(Duration::from_secs(5));
     if !status.rt_loop.alive() || !status.plant_sim.alive() {
         return Err(ExperimentError::Telemetry(
             "rt-loop and the I/O process must both be running".into(),
         ));
     }
+    let controllers = settings
+        .discrete_controllers()
+        .map_err(|e| ExperimentError::Analysis(e.to_string()))?;
+    let settle_cm = settle_samples(&controllers.c_m, settings);
+    let settle_cmp = settle_samples(&controllers.c_mp, settings);
+    let mut run = Runner {
+        sup,
+        capture,
+        durations: *durations,
+        log,
+        trips: Vec::new(),
+    };
+    let d = *durations;
 
     // 1. Vibration analysis with C_30 (Sec. III-C).
-    log("vibration analysis: C_30, robot servo off");
-    let _ = ask(sup, "servo off", Request::robot_servo(false))?;
-    let mut effective = ask(sup, "analyze", Request::mode(Mode::Analyze))?;
-    let c30_off = capture.record(effective + durations.settle, durations.record)?;
-    expect_mode(&c30_off, Mode::Analyze, "C_30, servo off")?;
-    log(&format!("  {:.1} nm rms", c30_off.rms_nm()));
-    log("vibration analysis: C_30, robot servo on");
-    effective = ask(sup, "servo on", Request::robot_servo(true))?;
-    let c30_on = capture.record(effective + durations.settle, durations.record)?;
-    expect_mode(&c30_on, Mode::Analyze, "C_30, servo on")?;
-    log(&format!("  {:.1} nm rms", c30_on.rms_nm()));
+    (run.log)("vibration analysis: C_30, robot servo off");
+    let c30_off = run.phase("C_30, servo off", Mode::Analyze, |run| {
+        run.ask("servo off", Request::robot_servo(false))?;
+        let effective = run.ask("analyze", Request::mode(Mode::Analyze))?;
+        let record = run.record(effective + d.settle, d.record)?;
+        expect_mode(&record, Mode::Analyze, "C_30, servo off")?;
+        Ok(record)
+    })?;
+    (run.log)(&format!("  {:.1} nm rms", c30_off.rms_nm()));
+    (run.log)("vibration analysis: C_30, robot servo on");
+    let c30_on = run.phase("C_30, servo on", Mode::Analyze, |run| {
+        let effective = run.ask("servo on", Request::robot_servo(true))?;
+        let record = run.record(effective + d.settle, d.record)?;
+        expect_mode(&record, Mode::Analyze, "C_30, servo on")?;
+        Ok(record)
+    })?;
+    (run.log)(&format!("  {:.1} nm rms", c30_on.rms_nm()));
 
     // 2. Tracking with C_m and C_mp, servo on (Sec. V-B).
-    log("tracking: C_m, robot servo on");
-    effective = ask_when_settled(sup, "track", Request::mode(Mode::Track))?;
-    let cm = capture.record(effective + durations.settle, durations.record)?;
-    expect_mode(&cm, Mode::Track, "C_m")?;
-    log(&format!("  {:.1} nm rms", cm.rms_nm()));
-    log("tracking: C_mp (peak filters on), robot servo on");
-    effective = ask(sup, "peaks on", Request::peak_filters(true))?;
-    let cmp = capture.record(effective + durations.settle, durations.record)?;
-    expect_mode(&cmp, Mode::TrackPeaks, "C_mp")?;
-    log(&format!("  {:.1} nm rms", cmp.rms_nm()));
+    (run.log)("tracking: C_m, robot servo on");
+    let (cm, cm_figures) = run.phase("C_m", Mode::Track, |run| {
+        let effective = run.ask_when_settled("track", Request::mode(Mode::Track))?;
+        run.tracking_window(effective + d.settle, Mode::Track, "C_m", settle_cm)
+    })?;
+    (run.log)(&format!(
+        "  {:.1} nm rms ({} over the clean blocks, {:.0} % clean; {} stall(s))",
+        cm.rms_nm(),
+        cm_figures
+            .clean_nm
+            .map_or_else(|| "–".to_owned(), |v| format!("{v:.1}")),
+        cm_figures.clean_fraction * 100.0,
+        cm_figures.stalls.count
+    ));
+    (run.log)("tracking: C_mp (peak filters on), robot servo on");
+    let (cmp, cmp_figures) = run.phase("C_mp", Mode::TrackPeaks, |run| {
+        let effective = run.ask("peaks on", Request::peak_filters(true))?;
+        run.tracking_window(effective + d.settle, Mode::TrackPeaks, "C_mp", settle_cmp)
+    })?;
+    (run.log)(&format!(
+        "  {:.1} nm rms ({} over the clean blocks, {:.0} % clean; {} stall(s))",
+        cmp.rms_nm(),
+        cmp_figures
+            .clean_nm
+            .map_or_else(|| "–".to_owned(), |v| format!("{v:.1}")),
+        cmp_figures.clean_fraction * 100.0,
+        cmp_figures.stalls.count
+    ));
 
     // 3. Sensitivity (Fig. 10a), robot servo off.
-    log("sensitivity: C_m against C_mp at 100 and 150 Hz (robot servo off)");
-    let _ = ask(sup, "servo off", Request::robot_servo(false))?;
+    (run.log)("sensitivity: C_m against C_mp at 100 and 150 Hz (robot servo off)");
+    run.ask("servo off", Request::robot_servo(false))?;
     let two_lines = multisine(ExcitationKind::Multisine, 0.05, (100.0, 150.0), 2, 11);
     let lines = [100.0, 150.0];
-    let s_m = measure_sensitivity(sup, &mut capture, durations, Mode::Track, two_lines, &lines)?;
-    let s_mp = measure_sensitivity(
-        sup,
-        &mut capture,
-        durations,
-        Mode::TrackPeaks,
-        two_lines,
-        &lines,
-    )?;
+    let s_m = run.phase("sensitivity, C_m", Mode::Track, |run| {
+        measure_sensitivity(run, Mode::Track, two_lines, &lines)
+    })?;
+    let s_mp = run.phase("sensitivity, C_mp", Mode::TrackPeaks, |run| {
+        measure_sensitivity(run, Mode::TrackPeaks, two_lines, &lines)
+    })?;
     let db = |s: Complex64| 20.0 * s.norm().log10();
-    let sensitivity_db = [[db(s_m.s[0]), db(s_m.s[1])], [db(s_mp.s[0]), db(s_mp.s[1])]];
-    log(&format!(
+    let sensitivity_db = [[db(s_m[0]), db(s_m[1])], [db(s_mp[0]), db(s_mp[1])]];
+    (run.log)(&format!(
         "  |S| C_m {:.1} / {:.1} dB, C_mp {:.1} / {:.1} dB",
         sensitivity_db[0][0], sensitivity_db[0][1], sensitivity_db[1][0], sensitivity_db[1][1]
     ));
-    log("sensitivity: broadband multisine for Fig. 10a");
+    (run.log)("sensitivity: broadband multisine for Fig. 10a");
     let broadband = multisine(ExcitationKind::Multisine, 0.004, (10.0, 3000.0), 30, 12);
     let mut s_broadband: Vec<(String, Vec<f64>, Vec<Complex64>)> = Vec::new();
     for (name, mode) in [("C_m", Mode::Track), ("C_mp", Mode::TrackPeaks)] {
-        let request = Request::mode(mode).with_excitation(broadband);
-        let effective = ask(sup, "broadband sensitivity", request)?;
-        let record =
-            capture.record_contiguous(effective + durations.settle, durations.sensitivity)?;
-        expect_mode(&record, mode, "broadband sensitivity")?;
-        let h = periodic_h1(&record.excitation, &record.error(), 20_000)?;
-        let bins = h.excited_bins(1e-6);
-        let points = h.at_bins(&bins);
-        s_broadband.push((
-            name.to_owned(),
-            points.iter().map(|p| p.f_hz).collect(),
-            points.iter().map(|p| p.h).collect(),
-        ));
+        let (f, s) = run.phase("broadband sensitivity", mode, |run| {
+            let request = Request::mode(mode).with_excitation(broadband);
+            let effective = run.ask("broadband sensitivity", request)?;
+            let record = run.record_contiguous(effective + d.settle, d.sensitivity)?;
+            expect_mode(&record, mode, "broadband sensitivity")?;
+            let h = periodic_h1(&record.excitation, &record.error(), 20_000)?;
+            let points = h.at_bins(&h.excited_bins(1e-6));
+            Ok((
+                points.iter().map(|p| p.f_hz).collect::<Vec<_>>(),
+                points.iter().map(|p| p.h).collect::<Vec<_>>(),
+            ))
+        })?;
+        s_broadband.push((name.to_owned(), f, s));
     }
     let s_unity_cm_hz = s_broadband.first().and_then(|(_, f, s)| {
         f.windows(2)
@@ -465,16 +765,7 @@ pub fn run(
     });
 
     // 4. Closed-loop identification with C_60 (Sec. III-B, Fig. 4).
-    log("identification: C_60 with a multisine, 200 Hz .. 5 kHz");
-    // Leave the excitation in tracking first, then hand over to C_30.
-    let quiet = ask(sup, "track", Request::mode(Mode::Track))?;
-    let _ = capture.record(quiet + durations.settle / 4, 1)?;
-    let analyzing = ask(sup, "analyze", Request::mode(Mode::Analyze))?;
-    // C_30 settles for `settle` samples before the excitation starts: the
-    // guard's settled check reads a 10 Hz heartbeat, which in lockstep is
-    // thousands of samples old, and the multisine on top of the transfer
-    // transient can leave the sensor range.
-    let _ = capture.record(analyzing + durations.settle, 1)?;
+    (run.log)("identification: C_60 with a multisine, 200 Hz .. 5 kHz");
     let record_s = durations.identification as f64 / FS_HZ;
     let scale = 60.0 / record_s.sqrt();
     let id_excitation = multisine(
@@ -484,18 +775,29 @@ pub fn run(
         24,
         7,
     );
-    effective = ask_when_settled(
-        sup,
-        "identify",
-        Request::mode(Mode::Identify).with_excitation(id_excitation),
-    )?;
-    let id = capture.record_contiguous(effective + durations.settle, durations.identification)?;
-    expect_mode(&id, Mode::Identify, "identification")?;
+    let id = run.phase("identification", Mode::Analyze, |run| {
+        let mode = run.sup.status().mode();
+        if matches!(mode, Some(Mode::Track | Mode::TrackPeaks)) {
+            // Leave the excitation in tracking first, then hand over to C_30.
+            let quiet = run.ask("track", Request::mode(Mode::Track))?;
+            run.record(quiet + d.settle / 4, 1)?;
+        }
+        let analyzing = run.ask("analyze", Request::mode(Mode::Analyze))?;
+        // C_30 settles for `settle` samples before the excitation starts: the
+        // guard's settled check reads a 10 Hz heartbeat, which in lockstep is
+        // thousands of samples old, and the multisine on top of the transfer
+        // transient can leave the sensor range.
+        run.record(analyzing + d.settle, 1)?;
+        let effective = run.ask_when_settled(
+            "identify",
+            Request::mode(Mode::Identify).with_excitation(id_excitation),
+        )?;
+        let id = run.record_contiguous(effective + d.settle, d.identification)?;
+        expect_mode(&id, Mode::Identify, "identification")?;
+        Ok(id)
+    })?;
     let h = periodic_h1(&id.excitation, &id.measurement, 4_000)?;
     let points = h.at_bins(&h.excited_bins(1e-6));
-    let controllers = settings
-        .discrete_controllers()
-        .map_err(|e| ExperimentError::Analysis(e.to_string()))?;
     let plant = settings.plant();
     let sampled = DiscreteLoop::new(&controllers.c_60, &plant);
     let mut fit_db = 0.0f64;
@@ -520,112 +822,119 @@ pub fn run(
         p_hat.push(estimate);
         p_model.push(model);
     }
-    log(&format!(
+    (run.log)(&format!(
         "  P̂ within {fit_db:.2} dB and {fit_deg:.2}° of the model (200 Hz .. 5 kHz, {} lines)",
         points.len()
     ));
-    let _ = ask(sup, "analyze", Request::mode(Mode::Analyze))?;
+    run.ask("analyze", Request::mode(Mode::Analyze))?;
 
     let s_drop_100_db = sensitivity_db[0][0] - sensitivity_db[1][0];
     let s_drop_150_db = sensitivity_db[0][1] - sensitivity_db[1][1];
     let mut rows = vec![
-        Row {
-            quantity: "C_30, robot servo off (nm rms)".into(),
-            paper: "58".into(),
-            measured: c30_off.rms_nm(),
-            tolerance: "±10 %".into(),
-            ok: within(c30_off.rms_nm(), 58.0, 0.1),
-        },
-        Row {
-            quantity: "C_30, robot servo on (nm rms)".into(),
-            paper: "83".into(),
-            measured: c30_on.rms_nm(),
-            tolerance: "±10 %".into(),
-            ok: within(c30_on.rms_nm(), 83.0, 0.1),
-        },
-        Row {
-            quantity: "C_m, robot servo on (nm rms)".into(),
-            paper: "28".into(),
-            measured: cm.rms_nm(),
-            tolerance: "±10 %".into(),
-            ok: within(cm.rms_nm(), 28.0, 0.1),
-        },
-        Row {
-            quantity: "C_mp, robot servo on (nm rms)".into(),
-            paper: "15".into(),
-            measured: cmp.rms_nm(),
-            tolerance: "±10 %".into(),
-            ok: within(cmp.rms_nm(), 15.0, 0.1),
-        },
-        Row {
-            quantity: "|S| C_m − C_mp at 100 Hz (dB)".into(),
-            paper: "≈ 20".into(),
-            measured: s_drop_100_db,
-            tolerance: "≥ 18 dB".into(),
-            ok: s_drop_100_db >= 18.0,
-        },
-        Row {
-            quantity: "|S| C_m − C_mp at 150 Hz (dB)".into(),
-            paper: "≈ 20".into(),
-            measured: s_drop_150_db,
-            tolerance: "≥ 18 dB".into(),
-            ok: s_drop_150_db >= 18.0,
-        },
-        Row {
-            quantity: "P̂ vs model, 200 Hz–5 kHz, max |dB|".into(),
-            paper: "fit (Fig. 4)".into(),
-            measured: fit_db,
-            tolerance: "≤ 1 dB".into(),
-            ok: fit_db <= 1.0,
-        },
-        Row {
-            quantity: "P̂ vs model, 200 Hz–5 kHz, max |deg|".into(),
-            paper: "fit (Fig. 4)".into(),
-            measured: fit_deg,
-            tolerance: "≤ 5°".into(),
-            ok: fit_deg <= 5.0,
-        },
+        Row::plain(
+            "C_30, robot servo off (nm rms)",
+            "58",
+            c30_off.rms_nm(),
+            "±10 %",
+            within(c30_off.rms_nm(), 58.0, 0.1),
+        ),
+        Row::plain(
+            "C_30, robot servo on (nm rms)",
+            "83",
+            c30_on.rms_nm(),
+            "±10 %",
+            within(c30_on.rms_nm(), 83.0, 0.1),
+        ),
+        Row::tracking("C_m, robot servo on (nm rms)", 28.0, &cm_figures),
+        Row::tracking("C_mp, robot servo on (nm rms)", 15.0, &cmp_figures),
+        Row::plain(
+            "|S| C_m − C_mp at 100 Hz (dB)",
+            "≈ 20",
+            s_drop_100_db,
+            "≥ 18 dB",
+            s_drop_100_db >= 18.0,
+        ),
+        Row::plain(
+            "|S| C_m − C_mp at 150 Hz (dB)",
+            "≈ 20",
+            s_drop_150_db,
+            "≥ 18 dB",
+            s_drop_150_db >= 18.0,
+        ),
+        Row::plain(
+            "P̂ vs model, 200 Hz–5 kHz, max |dB|",
+            "fit (Fig. 4)",
+            fit_db,
+            "≤ 1 dB",
+            fit_db <= 1.0,
+        ),
+        Row::plain(
+            "P̂ vs model, 200 Hz–5 kHz, max |deg|",
+            "fit (Fig. 4)",
+            fit_deg,
+            "≤ 5°",
+            fit_deg <= 5.0,
+        ),
     ];
     if let Some(f) = s_unity_cm_hz {
-        rows.push(Row {
-            quantity: "|S| = 0 dB crossing, C_m (Hz)".into(),
-            paper: "180".into(),
-            measured: f,
-            tolerance: "report".into(),
-            ok: true,
-        });
+        rows.push(Row::plain(
+            "|S| = 0 dB crossing, C_m (Hz)",
+            "180",
+            f,
+            "report",
+            true,
+        ));
     }
     let design =
         control::analysis::analyse(&settings.controller_designs().c_m, &controllers.c_m, &plant);
     if let Some(fc) = design.discrete.crossover_hz {
-        rows.push(Row {
-            quantity: "crossover of C_m (model, Hz)".into(),
-            paper: "270 (design)".into(),
-            measured: fc,
-            tolerance: "report".into(),
-            ok: true,
-        });
+        rows.push(Row::plain(
+            "crossover of C_m (model, Hz)",
+            "270 (design)",
+            fc,
+            "report",
+            true,
+        ));
     }
-    let all_ok = rows.iter().all(|r| r.ok);
-    records.push(("C_30, servo off".to_owned(), c30_off));
-    records.push(("C_30, servo on".to_owned(), c30_on));
-    records.push(("C_m".to_owned(), cm));
-    records.push(("C_mp".to_owned(), cmp));
+    let (verdict, machine) = verdict(&rows, &[("C_m", &cm_figures), ("C_mp", &cmp_figures)]);
+    let lockstep = cm.lockstep;
+    let lost_samples = run.capture.lost_total;
+    let trips = std::mem::take(&mut run.trips);
     let results = PaperResults {
-        c30_off_nm: records[0].1.rms_nm(),
-        c30_on_nm: records[1].1.rms_nm(),
-        cm_nm: records[2].1.rms_nm(),
-        cmp_nm: records[3].1.rms_nm(),
+        c30_off_nm: c30_off.rms_nm(),
+        c30_on_nm: c30_on.rms_nm(),
+        cm_nm: cm.rms_nm(),
+        cmp_nm: cmp.rms_nm(),
+        cm_clean_nm: cm_figures.clean_nm,
+        cm_clean_fraction: cm_figures.clean_fraction,
+        cm_stalls: cm_figures.stalls,
+        cm_host_steal_ms: cm_figures.host_steal_ms,
+        cm_rt_run_delay_ms: cm_figures.rt_run_delay_ms,
+        cmp_clean_nm: cmp_figures.clean_nm,
+        cmp_clean_fraction: cmp_figures.clean_fraction,
+        cmp_stalls: cmp_figures.stalls,
+        cmp_host_steal_ms: cmp_figures.host_steal_ms,
+        cmp_rt_run_delay_ms: cmp_figures.rt_run_delay_ms,
         s_drop_100_db,
         s_drop_150_db,
         plant_fit_max_db: fit_db,
         plant_fit_max_deg: fit_deg,
         s_unity_cm_hz,
         sensitivity_db,
-        lost_samples: capture.lost_total,
-        all_ok,
+        lost_samples,
+        lockstep,
+        trips,
+        all_ok: verdict == Verdict::Pass,
+        verdict,
+        machine,
         rows,
     };
+    let records = vec![
+        ("C_30, servo off".to_owned(), c30_off),
+        ("C_30, servo on".to_owned(), c30_on),
+        ("C_m".to_owned(), cm),
+        ("C_mp".to_owned(), cmp),
+    ];
     Ok(Outcome {
         results,
         records,
@@ -634,26 +943,118 @@ pub fn run(
     })
 }
 
+/// Who failed: a judged row out of tolerance blames the controller or the software; a
+/// tracking row without enough clean time blames the machine (with one line saying what it
+/// took).
+pub fn verdict(rows: &[Row], windows: &[(&str, &WindowFigures)]) -> (Verdict, Option<String>) {
+    if rows.iter().any(|r| !r.ok && r.judged != "none") {
+        return (Verdict::OutOfTolerance, None);
+    }
+    let starved: Vec<String> = windows
+        .iter()
+        .filter(|(_, w)| w.clean_fraction < MIN_CLEAN_FRACTION || w.clean_nm.is_none())
+        .map(|(name, w)| {
+            format!(
+                "{name} clean in {:.0} % of its blocks: {} stall(s), {:.1} ms in all, the longest {:.1} ms{}",
+                w.clean_fraction * 100.0,
+                w.stalls.count,
+                w.stalls.total_ms,
+                w.stalls.max_ms,
+                w.host_steal_ms
+                    .map_or_else(String::new, |s| format!(", host steal {s:.0} ms on the RT core"))
+            )
+        })
+        .collect();
+    if starved.is_empty() {
+        return (Verdict::Pass, None);
+    }
+    (
+        Verdict::Machine,
+        Some(format!(
+            "the machine did not give the loop enough clean time to judge (at least {:.0} % of the blocks): {}; \
+             run tuned as root (./run.sh --tune) and see BENCHMARKS.md, \"Real time on this machine class\"",
+            MIN_CLEAN_FRACTION * 100.0,
+            starved.join("; ")
+        )),
+    )
+}
+
 /// The table as text.
 pub fn render_table(results: &PaperResults) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "{:<40} {:>14} {:>10} {:>10} {:>4}",
-        "quantity", "paper", "measured", "tolerance", "ok"
+        "{:<40} {:>14} {:>10} {:>16} {:>10} {:>4}",
+        "quantity", "paper", "measured", "clean blocks", "tolerance", "ok"
     );
     for r in &results.rows {
+        let mark = |judged: bool| if judged { "*" } else { " " };
+        let clean = match (r.clean, r.clean_fraction) {
+            (Some(v), Some(f)) => {
+                format!("{v:.2}{} ({:.0} %)", mark(r.judged == "clean"), f * 100.0)
+            }
+            (None, Some(f)) => format!("– ({:.0} %)", f * 100.0),
+            _ => String::new(),
+        };
         let _ = writeln!(
             out,
-            "{:<40} {:>14} {:>10.2} {:>10} {:>4}",
+            "{:<40} {:>14} {:>9.2}{} {:>16} {:>10} {:>4}",
             r.quantity,
             r.paper,
             r.measured,
+            mark(r.judged == "measured"),
+            clean,
             r.tolerance,
             if r.ok { "yes" } else { "NO" }
         );
     }
+    let _ = writeln!(
+        out,
+        "* the figure judged. Tracking rows are judged on their clean blocks: 100 ms blocks that no stall of \
+         ≥ {STALL_MIN_PERIODS} periods (nor the loop's settling after it) touched, if at least {:.0} % are clean.",
+        MIN_CLEAN_FRACTION * 100.0
+    );
+    for (name, stalls, steal, delay) in [
+        (
+            "C_m",
+            &results.cm_stalls,
+            results.cm_host_steal_ms,
+            results.cm_rt_run_delay_ms,
+        ),
+        (
+            "C_mp",
+            &results.cmp_stalls,
+            results.cmp_host_steal_ms,
+            results.cmp_rt_run_delay_ms,
+        ),
+    ] {
+        let ms = |v: Option<f64>| v.map_or_else(|| "n/a".to_owned(), |v| format!("{v:.0} ms"));
+        let _ = writeln!(
+            out,
+            "stalls in the {name} window: {} ({:.1} ms in all, the longest {:.1} ms, 0 A in {}); host steal of the RT core {}, RT thread run delay {}",
+            stalls.count,
+            stalls.total_ms,
+            stalls.max_ms,
+            stalls.io_zero,
+            ms(steal),
+            ms(delay)
+        );
+    }
+    if results.trips.is_empty() {
+        let _ = writeln!(out, "trips: none");
+    } else {
+        for t in &results.trips {
+            let _ = writeln!(
+                out,
+                "trip: {} at sample {} in {} ({}); re-armed and repeated",
+                t.cause, t.seq, t.mode, t.phase
+            );
+        }
+    }
     let _ = writeln!(out, "telemetry samples lost: {}", results.lost_samples);
+    if let Some(line) = &results.machine {
+        let _ = writeln!(out, "{line}");
+    }
     out
 }
 

@@ -12,6 +12,8 @@
 //! * [`guard`]: the transition table as data ([`guard::TABLE`]) and its guards (settled,
 //!   sensor in range, I/O running, excitation present).
 //! * [`health`]: process state changes and the safe-state response to a death.
+//! * [`arm`]: bringing a tripped loop back, once its cause is gone; [`capture`]: reading
+//!   stretches of telemetry (with the loop's stalls) for it and for the experiment.
 //! * [`console`]: the `supervisor` commands (`status`, `mode`, `peaks`, `servo`, `watch`) and
 //!   their exit statuses ([`console::exit`]).
 //!
@@ -33,6 +35,8 @@
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
+pub mod arm;
+pub mod capture;
 pub mod console;
 pub mod experiment;
 pub mod guard;
@@ -40,6 +44,7 @@ pub mod health;
 pub mod request;
 pub mod session;
 pub mod status;
+pub mod witness;
 
 pub use guard::{Action, Conditions, Guard, Rule, SETTLE_TIME, TABLE};
 pub use health::{HealthEvent, HealthMonitor, SafeAction};

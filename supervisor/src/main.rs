@@ -66,10 +66,26 @@ enum Command {
               value_parser = clap::value_parser!(u64).range(10..=3_600_000))]
         interval_ms: u64,
     },
+    /// After a trip: once the reading is in range and the mover has settled, starts the
+    /// loop again bumplessly (C_30 from 0 A, then the mode); refused with the reason while
+    /// the trip's cause persists.
+    Arm {
+        /// The mode to start (default: the mode that tripped).
+        #[arg(long, value_enum)]
+        mode: Option<ModeArg>,
+        /// How long to wait for the trip's cause to go before refusing (ms).
+        #[arg(long, value_name = "MS", default_value_t = 5_000,
+              value_parser = clap::value_parser!(u64).range(0..=600_000))]
+        wait_ms: u64,
+    },
     /// The paper's experiment on the running set: vibration analysis (C_30, servo off
     /// and on), tracking (C_m, C_mp), sensitivity at 100/150 Hz, closed-loop
-    /// identification; prints paper against measured; exit 0 when every figure is within
-    /// tolerance, 1 otherwise, 3 when the set is not running.
+    /// identification; prints paper against measured. Tracking rows are judged on the
+    /// 100 ms blocks no stall touched (the whole-window figure beside them); a trip is
+    /// re-armed and its phase repeated (at most twice). Exit 0: every figure within
+    /// tolerance; 1: a judged figure out of tolerance, or a step failed (the controller or
+    /// the software); 3: the machine gave the loop too little clean time to judge (under
+    /// half the blocks clean); 5: the set is not running.
     Experiment {
         /// Which experiment (only `paper`).
         #[arg(value_enum)]
@@ -128,6 +144,18 @@ enum ModeArg {
     TrackPeaks,
 }
 
+impl ModeArg {
+    fn mode(self) -> Mode {
+        match self {
+            ModeArg::Off => Mode::Off,
+            ModeArg::Identify => Mode::Identify,
+            ModeArg::Analyze => Mode::Analyze,
+            ModeArg::Track => Mode::Track,
+            ModeArg::TrackPeaks => Mode::TrackPeaks,
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum KindArg {
     Multisine,
@@ -153,13 +181,7 @@ fn main() -> ExitCode {
             excitation,
             settle_timeout_ms,
         } => {
-            let mut request = Request::mode(match mode {
-                ModeArg::Off => Mode::Off,
-                ModeArg::Identify => Mode::Identify,
-                ModeArg::Analyze => Mode::Analyze,
-                ModeArg::Track => Mode::Track,
-                ModeArg::TrackPeaks => Mode::TrackPeaks,
-            });
+            let mut request = Request::mode(mode.mode());
             if let (Some(kind), Some(amplitude), Some(band)) = (
                 excitation.excitation,
                 excitation.amplitude_um,
@@ -199,6 +221,11 @@ fn main() -> ExitCode {
             }
             console::watch(instance, Duration::from_millis(interval_ms), &stop)
         }
+        Command::Arm { mode, wait_ms } => arm(
+            instance,
+            mode.map(ModeArg::mode),
+            Duration::from_millis(wait_ms),
+        ),
         Command::Experiment {
             which: ExperimentArg::Paper,
             config,
@@ -208,6 +235,40 @@ fn main() -> ExitCode {
         Command::Cleanup => cleanup(instance),
     };
     ExitCode::from(code)
+}
+
+fn arm(instance: &str, mode: Option<Mode>, wait: Duration) -> u8 {
+    let mut sup = match supervisor::Supervisor::connect(instance) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("supervisor: {e}");
+            return e.exit_code();
+        }
+    };
+    match supervisor::arm::arm(&mut sup, mode, wait) {
+        Ok(armed) => {
+            let trip = armed.trip.map_or_else(
+                || "no trip was latched".to_owned(),
+                |(cause, seq)| {
+                    format!(
+                        "the trip ({}) at sample {seq} is cleared",
+                        cause.map_or_else(|| "unknown cause".to_owned(), |c| format!("{c:?}"))
+                    )
+                },
+            );
+            println!(
+                "armed: {trip}; C_30 from sample {}, {} from sample {}",
+                armed.analyze_seq,
+                supervisor::request::mode_name(armed.mode),
+                armed.effective_seq
+            );
+            exit::OK
+        }
+        Err(refusal) => {
+            eprintln!("supervisor: arm: {refusal}");
+            refusal.code.exit_code()
+        }
+    }
 }
 
 fn cleanup(instance: &str) -> u8 {
@@ -276,7 +337,7 @@ fn experiment(
         Err(e) => {
             eprintln!("supervisor: experiment stopped: {e}");
             return match e {
-                experiment::ExperimentError::Telemetry(_) => exit::NOT_RUNNING,
+                experiment::ExperimentError::Telemetry(_) => EXPERIMENT_NOT_RUNNING,
                 _ => exit::REFUSED,
             };
         }
@@ -302,9 +363,14 @@ fn experiment(
             }
         }
     }
-    if outcome.results.all_ok {
-        exit::OK
-    } else {
-        exit::REFUSED
+    match outcome.results.verdict {
+        experiment::Verdict::Pass => exit::OK,
+        experiment::Verdict::OutOfTolerance => exit::REFUSED,
+        experiment::Verdict::Machine => EXPERIMENT_MACHINE,
     }
 }
+
+/// `experiment`: the machine gave the loop too little clean time to judge a tracking row.
+const EXPERIMENT_MACHINE: u8 = 3;
+/// `experiment`: the set is not running (or its telemetry stopped).
+const EXPERIMENT_NOT_RUNNING: u8 = 5;

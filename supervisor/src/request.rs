@@ -267,6 +267,8 @@ pub enum RefusalCode {
     ExcitationRequired,
     /// An undecodable value in the request (supervisor).
     InvalidValue,
+    /// `arm`: nothing to arm, or the trip's cause persists (supervisor).
+    NotArmable,
     /// The rt-loop refused it; its code (the message is passed on verbatim).
     RtLoop(ReasonCode),
     /// The rt-loop is not running (no live node, no heartbeat or no mode server): nothing sent.
@@ -288,6 +290,7 @@ impl RefusalCode {
                 | RefusalCode::IoNotRunning
                 | RefusalCode::ExcitationRequired
                 | RefusalCode::InvalidValue
+                | RefusalCode::NotArmable
         )
     }
 
@@ -297,7 +300,8 @@ impl RefusalCode {
             RefusalCode::NotAllowed
             | RefusalCode::NotSettled
             | RefusalCode::SensorNotInRange
-            | RefusalCode::IoNotRunning => ReasonCode::NotAllowedInCurrentMode,
+            | RefusalCode::IoNotRunning
+            | RefusalCode::NotArmable => ReasonCode::NotAllowedInCurrentMode,
             RefusalCode::ExcitationRequired => ReasonCode::InvalidExcitation,
             RefusalCode::InvalidValue => ReasonCode::InvalidValue,
             RefusalCode::RtLoop(code) => code,
@@ -326,6 +330,7 @@ impl RefusalCode {
             RefusalCode::IoNotRunning => "io-not-running".into(),
             RefusalCode::ExcitationRequired => "excitation-required".into(),
             RefusalCode::InvalidValue => "invalid-value".into(),
+            RefusalCode::NotArmable => "not-armable".into(),
             RefusalCode::RtLoop(code) => format!("rt-loop:{code:?}"),
             RefusalCode::RtLoopNotRunning => "rt-loop-not-running".into(),
             RefusalCode::NoAnswer => "no-answer".into(),

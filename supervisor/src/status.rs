@@ -186,6 +186,18 @@ impl ProcessStatus {
     }
 }
 
+/// The latched trip of a heartbeat (`None`: none latched).
+pub fn trip_json(s: &RtLoopStatus) -> Option<Value> {
+    (s.trip_reason != 0).then(|| {
+        json!({
+            "cause": bus::TripCause::try_from(s.trip_reason)
+                .map_or_else(|_| format!("unknown {}", s.trip_reason), |c| format!("{c:?}")),
+            "seq": s.trip_seq,
+            "mode": Mode::try_from(s.trip_mode).map(mode_name).ok(),
+        })
+    })
+}
+
 fn timing_json(t: &TimingStats) -> Value {
     json!({"p50_ns": t.p50_ns, "p99_ns": t.p99_ns, "p999_ns": t.p999_ns, "max_ns": t.max_ns})
 }
@@ -199,6 +211,7 @@ pub fn sensor_flag_names(flags: u32) -> Vec<&'static str> {
         (sensor_flags::SENSOR_FAULT, "SENSOR_FAULT"),
         (sensor_flags::SIMULATED, "SIMULATED"),
         (sensor_flags::COMMAND_LATE, "COMMAND_LATE"),
+        (sensor_flags::LOCKSTEP, "LOCKSTEP"),
     ]
     .into_iter()
     .filter(|(bit, _)| flags & bit != 0)
@@ -215,6 +228,7 @@ pub fn command_flag_names(flags: u32) -> Vec<&'static str> {
         (command_flags::EXCITATION_ACTIVE, "EXCITATION_ACTIVE"),
         (command_flags::PEAK_FILTERS_ON, "PEAK_FILTERS_ON"),
         (command_flags::DEADLINE_MISSED, "DEADLINE_MISSED"),
+        (command_flags::CAUGHT_UP, "CAUGHT_UP"),
     ]
     .into_iter()
     .filter(|(bit, _)| flags & bit != 0)
@@ -314,6 +328,19 @@ impl SystemStatus {
                 "flag_names": command_flag_names(s.flags),
                 "peak_filters_on": s.flags & command_flags::PEAK_FILTERS_ON != 0,
                 "robot_servo_on": s.flags & command_flags::SERVO_ON != 0,
+                "stalls": {
+                    "count": s.stalls,
+                    "total_ms": s.stall_total_ns as f64 * 1e-6,
+                    "max_ms": s.stall_max_ns as f64 * 1e-6,
+                    "io_zero": s.stalls_io_zero,
+                },
+                "caught_up": s.caught_up,
+                "sensor_losses": s.sensor_losses,
+                "trip": trip_json(&s),
+                "events_published": s.events_published,
+                "events_dropped": s.events_dropped,
+                "rt_tid": s.rt_tid,
+                "rt_core": (s.rt_core >= 0).then_some(s.rt_core),
                 "timing": {
                     "period": timing_json(&s.period),
                     "latency": timing_json(&s.latency),
@@ -357,6 +384,8 @@ impl SystemStatus {
             "deadline_misses": self.rt.map(|s| s.deadline_misses),
             "telemetry_drops": self.rt.map(|s| s.telemetry_drops),
             "sensor_gaps": self.rt.map(|s| s.sensor_gaps),
+            "stalls": self.rt.map(|s| s.stalls),
+            "trip": self.rt.and_then(|s| trip_json(&s)),
             "io_deadline_misses": self.io.map(|s| s.deadline_misses),
             "processes": {
                 "rt_loop": self.rt_loop.to_json(),
@@ -470,6 +499,21 @@ impl SystemStatus {
                 r.mode_requests_accepted,
                 r.mode_requests_rejected,
                 command_flag_names(r.flags).join(", ")
+            ));
+            line(format!(
+                "rt stalls    {} ({:.1} ms in all, the longest {:.1} ms, 0 A in {}), caught up {} samples, sensor losses {}{}",
+                r.stalls,
+                r.stall_total_ns as f64 * 1e-6,
+                r.stall_max_ns as f64 * 1e-6,
+                r.stalls_io_zero,
+                r.caught_up,
+                r.sensor_losses,
+                trip_json(&r).map_or_else(String::new, |t| format!(
+                    "; TRIPPED: {} at sample {} in {} (supervisor arm restarts it)",
+                    t["cause"].as_str().unwrap_or("?"),
+                    r.trip_seq,
+                    t["mode"].as_str().unwrap_or("?")
+                ))
             ));
             line(format!(
                 "rt timing    p99: period {}, latency {}, compute {}, round trip {} (max {})",

@@ -228,10 +228,18 @@ fn repeated_and_older_sample_numbers_are_not_answered() {
     let c = io.next(0.0, 0);
     assert_eq!(Mode::try_from(c.mode), Ok(Mode::Analyze), "{c:?}");
     assert!(c.current_a.is_finite() && c.current_a.abs() < 1.0, "{c:?}");
-    // a jump ahead is a gap (counted), not a fault: answered
-    io.seq += 100;
+    // a short jump ahead (a publish the I/O side failed) is a gap, counted
+    // and answered in analyze ...
+    io.seq += 3;
     let c = io.next(0.0, 0);
     assert_eq!(Mode::try_from(c.mode), Ok(Mode::Analyze), "{c:?}");
+    // ... a longer one leaves the difference equations out of phase: the
+    // loop trips (`SensorGap`) and answers with 0 A in the safe state
+    io.seq += 100;
+    let c = io.next(0.0, 0);
+    assert_eq!(Mode::try_from(c.mode), Ok(Mode::Off), "{c:?}");
+    assert_eq!(c.current_a, 0.0, "{c:?}");
+    assert_ne!(c.flags & command_flags::SAFE_STATE, 0, "{c:?}");
     io.finish();
 }
 

@@ -1,0 +1,217 @@
+//! Reading stretches of telemetry as they stream: the measurement windows of the
+//! experiment, and the recent readings `arm` judges a tripped loop by.
+//!
+//! Every stretch also runs the loop's stall tracker (`bus::stall`) over its samples, the same
+//! code rt-loop runs on its RT thread, so a window knows which of its samples the plant was
+//! not driven by a fresh answer at (the experiment's clean blocks are decided from them).
+
+use std::time::{Duration, Instant};
+
+use bus::stall::{Stall, StallInput, StallTracker};
+use bus::{BusSubscriber, Mode, TelemetryBatch, sensor_flags};
+
+/// Why a stretch could not be read.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CaptureError(pub String);
+
+impl std::fmt::Display for CaptureError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for CaptureError {}
+
+/// A stretch of telemetry.
+#[derive(Clone, Debug, Default)]
+pub struct Record {
+    /// First sample number.
+    pub first_seq: u64,
+    /// The sample numbers.
+    pub seq: Vec<u64>,
+    /// The samples carry `LOCKSTEP` (no sample clock).
+    pub lockstep: bool,
+    /// Measured distance y (µm).
+    pub measurement: Vec<f64>,
+    /// Excitation r (µm).
+    pub excitation: Vec<f64>,
+    /// Command (A).
+    pub command: Vec<f64>,
+    /// Samples lost inside the stretch (telemetry the reader did not get).
+    pub lost: u64,
+    /// The mode of the first sample, and the first sample (seq, mode) that
+    /// ran in another one (a trip to the safe state, say).
+    pub mode: u32,
+    /// See [`Record::mode`].
+    pub left_mode: Option<(u64, u32)>,
+    /// Stalls of the loop that touched the stretch (`bus::stall`), in order.
+    pub stalls: Vec<Stall>,
+    /// Readings flagged out of range, or beyond the largest |y| the caller allows.
+    pub out_of_range: u64,
+}
+
+impl Record {
+    /// rms of y in nm: the tracking error (the setpoint is 0).
+    pub fn rms_nm(&self) -> f64 {
+        rms_nm(&self.measurement)
+    }
+
+    /// e = r − y.
+    pub fn error(&self) -> Vec<f64> {
+        self.excitation
+            .iter()
+            .zip(&self.measurement)
+            .map(|(r, y)| r - y)
+            .collect()
+    }
+
+    /// The largest |y| (µm).
+    pub fn max_abs_um(&self) -> f64 {
+        self.measurement.iter().fold(0.0, |m, y| m.max(y.abs()))
+    }
+
+    /// One past the last sample number of the stretch.
+    pub fn end_seq(&self) -> u64 {
+        self.first_seq + self.measurement.len() as u64 + self.lost
+    }
+}
+
+/// rms of `y` (µm) in nm.
+pub fn rms_nm(y: &[f64]) -> f64 {
+    let n = y.len().max(1) as f64;
+    (y.iter().map(|y| y * y).sum::<f64>() / n).sqrt() * 1e3
+}
+
+/// Reads telemetry as it streams.
+#[derive(Debug)]
+pub struct Capture {
+    subscriber: BusSubscriber<TelemetryBatch>,
+    period_ns: u64,
+    /// Give up when no telemetry arrives for this long.
+    pub silence_timeout: Duration,
+    /// Samples lost over every stretch read so far.
+    pub lost_total: u64,
+}
+
+impl Capture {
+    /// Subscribes through the supervisor's node; `period_ns` is the loop's sample period.
+    pub fn new(sup: &crate::Supervisor, period_ns: u64) -> Result<Self, CaptureError> {
+        let subscriber = sup
+            .bus()
+            .telemetry_subscriber()
+            .map_err(|e| CaptureError(e.to_string()))?;
+        Ok(Self {
+            subscriber,
+            period_ns,
+            silence_timeout: Duration::from_secs(5),
+            lost_total: 0,
+        })
+    }
+
+    /// Collects `samples` samples starting at `from_seq` (earlier ones are
+    /// skipped). Gives up when no telemetry arrives for [`Capture::silence_timeout`] or,
+    /// if given, at `deadline`.
+    pub fn record_until(
+        &mut self,
+        from_seq: u64,
+        samples: u64,
+        deadline: Option<Instant>,
+    ) -> Result<Record, CaptureError> {
+        let mut record = Record {
+            first_seq: from_seq,
+            ..Record::default()
+        };
+        let wanted = samples as usize;
+        record.measurement.reserve(wanted);
+        record.excitation.reserve(wanted);
+        record.command.reserve(wanted);
+        record.seq.reserve(wanted);
+        let mut stalls = StallTracker::new(self.period_ns);
+        let mut expected = from_seq;
+        let mut last_data = Instant::now();
+        while record.measurement.len() < wanted {
+            let mut got = false;
+            self.subscriber
+                .drain(|batch| {
+                    got = true;
+                    for s in batch.valid() {
+                        if s.seq < expected || record.measurement.len() >= wanted {
+                            continue;
+                        }
+                        if s.seq > expected && !record.measurement.is_empty() {
+                            // Inside the record a gap is a loss of this reader, not of the
+                            // loop: the stall tracker starts again after it.
+                            record.lost += s.seq - expected;
+                            record.stalls.extend(stalls.restart());
+                        }
+                        if record.measurement.is_empty() {
+                            record.first_seq = s.seq;
+                            record.mode = s.mode;
+                            record.lockstep = s.flags & sensor_flags::LOCKSTEP != 0;
+                        } else if s.mode != record.mode && record.left_mode.is_none() {
+                            record.left_mode = Some((s.seq, s.mode));
+                        }
+                        if s.flags & sensor_flags::OUT_OF_RANGE != 0
+                            || !s.measurement_um.is_finite()
+                        {
+                            record.out_of_range += 1;
+                        }
+                        record
+                            .stalls
+                            .extend(stalls.observe(&StallInput::from_telemetry(s)));
+                        record.seq.push(s.seq);
+                        record.measurement.push(s.measurement_um);
+                        record.excitation.push(s.excitation_um);
+                        record.command.push(s.command_a);
+                        expected = s.seq + 1;
+                    }
+                })
+                .map_err(|e| CaptureError(format!("{e:?}")))?;
+            if got {
+                last_data = Instant::now();
+            } else if last_data.elapsed() > self.silence_timeout {
+                return Err(CaptureError(format!(
+                    "no telemetry for {:.0} s (have {} of {wanted} samples from {from_seq}); is rt-loop running?",
+                    self.silence_timeout.as_secs_f64(),
+                    record.measurement.len()
+                )));
+            } else if deadline.is_some_and(|d| Instant::now() >= d) {
+                return Err(CaptureError(format!(
+                    "the telemetry did not bring {wanted} samples from {from_seq} in time (have {})",
+                    record.measurement.len()
+                )));
+            } else {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
+        record.stalls.extend(stalls.finish());
+        self.lost_total += record.lost;
+        Ok(record)
+    }
+
+    /// [`Capture::record_until`] without an overall deadline.
+    pub fn record(&mut self, from_seq: u64, samples: u64) -> Result<Record, CaptureError> {
+        self.record_until(from_seq, samples, None)
+    }
+
+    /// Like [`Capture::record`], taken again once if samples were lost.
+    pub fn record_contiguous(
+        &mut self,
+        from_seq: u64,
+        samples: u64,
+    ) -> Result<Record, CaptureError> {
+        let first = self.record(from_seq, samples)?;
+        if first.lost == 0 {
+            return Ok(first);
+        }
+        self.record(first.end_seq(), samples)
+    }
+}
+
+/// The name of a mode value of the telemetry (for messages).
+pub fn mode_name_of(value: u32) -> String {
+    Mode::try_from(value).map_or_else(
+        |_| format!("mode {value}"),
+        |m| crate::request::mode_name(m).to_owned(),
+    )
+}
