@@ -14,7 +14,7 @@ use std::process::ExitCode;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum Sched {
-    /// SCHED_OTHER (nice 0).
+    /// SCHED_OTHER (at the nice value it was started with).
     Other,
     /// SCHED_FIFO at --priority.
     Fifo,

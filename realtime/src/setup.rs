@@ -92,8 +92,9 @@ impl fmt::Display for StepOutcome {
 pub enum Policy {
     /// SCHED_FIFO at the given priority (1..=99).
     Fifo(u8),
-    /// SCHED_OTHER at nice 0 (explicitly non-RT: e.g. for a spin loop on a kernel
-    /// with RT throttling, or where FIFO is not wanted).
+    /// SCHED_OTHER (explicitly non-RT: e.g. for a spin loop on a kernel with RT
+    /// throttling, or where FIFO is not wanted), at the nice value the thread
+    /// has: a process started under `nice` keeps it.
     Other,
 }
 
@@ -284,12 +285,14 @@ pub fn keep_off_core(core: Option<usize>) -> StepOutcome {
     StepOutcome::applied(STEP, format!("off core {core}"))
 }
 
-/// Sets the scheduling policy of the current thread (thread-priority crate).
+/// Sets the scheduling policy of the current thread: SCHED_FIFO through the
+/// thread-priority crate; SCHED_OTHER with `pthread_setschedparam` alone,
+/// which leaves the nice value as it is (thread-priority also sets a nice
+/// value for normal policies: nice 0, which as root undid a `nice -n 19`).
 pub fn set_policy(policy: Policy) -> StepOutcome {
     use thread_priority::{
-        NormalThreadSchedulePolicy, RealtimeThreadSchedulePolicy, ThreadPriority,
-        ThreadPriorityValue, ThreadSchedulePolicy, set_thread_priority_and_policy,
-        thread_native_id,
+        RealtimeThreadSchedulePolicy, ThreadPriority, ThreadPriorityValue, ThreadSchedulePolicy,
+        set_thread_priority_and_policy, thread_native_id,
     };
     const STEP: &str = "scheduling";
     let (prio, sched) = match policy {
@@ -305,12 +308,7 @@ pub fn set_policy(policy: Policy) -> StepOutcome {
                 ThreadSchedulePolicy::Realtime(RealtimeThreadSchedulePolicy::Fifo),
             )
         }
-        // thread-priority maps a cross-platform value p to nice
-        // -20 + trunc(39 * (1 - p/99)) for normal policies; p = 48 gives nice 0.
-        Policy::Other => (
-            48,
-            ThreadSchedulePolicy::Normal(NormalThreadSchedulePolicy::Other),
-        ),
+        Policy::Other => return set_other(),
     };
     let value = match ThreadPriorityValue::try_from(prio) {
         Ok(v) => v,
@@ -331,6 +329,31 @@ pub fn set_policy(policy: Policy) -> StepOutcome {
             };
             StepOutcome::refused(STEP, format!("{policy}: {}{hint}", describe_tp_error(&e)))
         }
+    }
+}
+
+/// SCHED_OTHER (static priority 0) for the current thread; its nice value
+/// is not touched.
+fn set_other() -> StepOutcome {
+    const STEP: &str = "scheduling";
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: pthread_self names the calling thread; `param` is a valid local.
+    let rc =
+        unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_OTHER, &param) };
+    if rc == 0 {
+        // SAFETY: getpriority only reads the calling thread's nice value
+        // (PRIO_PROCESS with who = 0 is the calling thread on Linux).
+        let nice = unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) };
+        StepOutcome::applied(STEP, format!("{} (nice {nice}, as started)", Policy::Other))
+    } else {
+        StepOutcome::refused(
+            STEP,
+            format!(
+                "{}: {}",
+                Policy::Other,
+                std::io::Error::from_raw_os_error(rc)
+            ),
+        )
     }
 }
 
@@ -532,7 +555,7 @@ mod tests {
             Outcome::Skipped { .. }
         ));
         assert!(report.step("prefault-stack").unwrap().is_applied());
-        // SCHED_OTHER at nice 0 is allowed for everyone when already at nice 0.
+        // SCHED_OTHER at the thread's own nice value is allowed for everyone.
         assert!(report.step("scheduling").unwrap().is_applied(), "{report}");
     }
 
@@ -549,16 +572,29 @@ mod tests {
     }
 
     #[test]
-    fn other_policy_means_nice_zero() {
-        let nice = std::thread::spawn(|| {
+    fn other_policy_keeps_the_nice_value() {
+        let (nice, after_fifo) = std::thread::spawn(|| {
+            // SAFETY: setpriority/getpriority on the calling thread (who = 0);
+            // raising the nice value is allowed for every user.
+            let nice = || unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) };
+            let start = nice();
+            unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, start + 5) };
             let s = set_policy(Policy::Other);
             assert!(s.is_applied(), "{s}");
-            // SAFETY: getpriority only reads the calling thread's nice value.
-            unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) }
+            let kept = nice() - start;
+            // From SCHED_FIFO (where permitted) back to SCHED_OTHER: same.
+            let after_fifo = set_policy(Policy::Fifo(10)).is_applied().then(|| {
+                assert!(set_policy(Policy::Other).is_applied());
+                // SAFETY: sched_getscheduler on the calling thread.
+                assert_eq!(unsafe { libc::sched_getscheduler(0) }, libc::SCHED_OTHER);
+                nice() - start
+            });
+            (kept, after_fifo)
         })
         .join()
         .unwrap();
-        assert_eq!(nice, 0);
+        assert_eq!(nice, 5, "SCHED_OTHER must not reset the nice value");
+        assert!(after_fifo.is_none_or(|n| n == 5), "{after_fifo:?}");
     }
 
     #[test]
