@@ -22,8 +22,15 @@
 //!   jitter. All readers take a root directory so
 //!   the logic is tested against a fake `/proc` + `/sys` tree.
 //! * [`tune`] — a guard that applies the standard tuning for a run (unthrottled RT
-//!   runtime, `cpu_dma_latency` = 0 held open) and restores it on drop; the
-//!   `rt-tune` binary wraps it for shell scripts (`rt-tune hold -- CMD ...`).
+//!   runtime, `cpu_dma_latency` = 0 held open, a shielded core: [`shield`]) and
+//!   restores it on drop; every change is recorded before it is made
+//!   ([`records`], `/run/nanotrack`) so that the tuning of a holder killed by
+//!   SIGKILL is put back by the next one, and holders share what they may and
+//!   are refused what they may not (the same shielded core); the `rt-tune`
+//!   binary wraps it for shell scripts (`rt-tune hold -- CMD ...`,
+//!   `rt-tune restore`).
+//! * [`launcher`] — the processes a launcher starts die with it
+//!   (`PR_SET_PDEATHSIG` through `NANOTRACK_PARENT_PID`).
 //! * [`clock`] and [`pacing`] — `CLOCK_MONOTONIC` in ns (a vDSO call: the only
 //!   "syscall" the RT path makes) and wait strategies for an absolute-deadline
 //!   loop.
@@ -64,7 +71,9 @@
 pub mod alloc_count;
 pub mod clock;
 pub mod environment;
+pub mod launcher;
 pub mod pacing;
+pub mod records;
 pub mod setup;
 pub mod shield;
 pub mod timing;

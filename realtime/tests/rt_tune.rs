@@ -1,4 +1,5 @@
-//! `rt-tune` against a fake root tree (never the real /proc).
+//! `rt-tune` against a fake root tree (never the real /proc tunables; the
+//! holders' liveness is read from the real /proc, as their pids are real).
 
 use realtime::environment::{DMA_LATENCY_DEFAULT_US, paths, write_fake};
 use std::path::{Path, PathBuf};
@@ -123,6 +124,7 @@ fn hold_missing_command_and_refused_steps() {
     let out = Command::new(BIN).args(["hold"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     std::fs::remove_dir_all(root).unwrap();
+    let _ = std::fs::remove_dir_all(empty);
 }
 
 #[test]
@@ -137,5 +139,204 @@ fn report_prints_environment_and_warnings() {
     assert!(out.status.success());
     assert!(stdout.contains("sched_rt_runtime_us : 950000"), "{stdout}");
     assert!(stdout.contains("warning: RT throttling active"), "{stdout}");
+    std::fs::remove_dir_all(root).unwrap();
+}
+
+// ---- records, lost holders, guardians, conflicts (issue 13) -----------------
+
+fn fake_cpuset(root: &Path) {
+    let cpuset = root.join(realtime::shield::CPUSET_V1);
+    std::fs::create_dir_all(&cpuset).unwrap();
+    std::fs::write(cpuset.join("cpuset.cpus"), "0-1\n").unwrap();
+    std::fs::write(cpuset.join("cpuset.mems"), "0\n").unwrap();
+    std::fs::write(cpuset.join("tasks"), "").unwrap();
+}
+
+fn record(root: &Path, instance: &str) -> Option<serde_json::Value> {
+    let path = root.join(format!("run/nanotrack/tune-{instance}.json"));
+    serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()
+}
+
+/// `rt-tune hold --root ROOT --instance INSTANCE [EXTRA] -- sleep 30`, once
+/// it is applied and recorded (each test waits for or kills it).
+#[allow(clippy::zombie_processes)]
+fn holder(root: &Path, instance: &str, extra: &[&str]) -> (std::process::Child, serde_json::Value) {
+    let child = Command::new(BIN)
+        .args(["hold", "--quiet", "--root"])
+        .arg(root)
+        .args(["--instance", instance])
+        .args(extra)
+        .args(["--", "sleep", "30"])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    loop {
+        if rt_runtime(root) == "-1"
+            && let Some(r) = record(root, instance)
+        {
+            // The command runs once the tuning is applied.
+            std::thread::sleep(Duration::from_millis(50));
+            return (child, r);
+        }
+        assert!(t0.elapsed() < Duration::from_secs(10), "never applied");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn kill(pid: u64) {
+    assert!(pid > 1, "refusing to signal pid {pid}");
+    // SAFETY: kill(2) on a pid of a process this test started.
+    unsafe { libc::kill(pid as libc::pid_t, libc::SIGKILL) };
+}
+
+/// The pid of `sleep` below `parent`.
+fn sleep_below(parent: u32) -> Option<u32> {
+    std::fs::read_dir("/proc").ok()?.flatten().find_map(|e| {
+        let pid: u32 = e.file_name().to_str()?.parse().ok()?;
+        let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+        let ppid: u32 = stat[stat.rfind(')')? + 1..]
+            .split_whitespace()
+            .nth(1)?
+            .parse()
+            .ok()?;
+        (ppid == parent && stat.contains("(sleep)")).then_some(pid)
+    })
+}
+
+/// SIGKILL of the holder, its guardian and its command: nothing restores.
+fn lose(child: &mut std::process::Child, rec: &serde_json::Value) {
+    if let Some(g) = rec["guardian_pid"].as_u64() {
+        kill(g);
+    }
+    let sleep = sleep_below(child.id());
+    child.kill().unwrap();
+    child.wait().unwrap();
+    if let Some(s) = sleep {
+        kill(u64::from(s));
+    }
+    std::thread::sleep(Duration::from_millis(100));
+}
+
+#[test]
+fn a_lost_holder_is_restored_by_the_next_hold_not_taken_for_its_baseline() {
+    let root = fake_root("lost");
+    let (mut a, rec) = holder(&root, "a", &[]);
+    assert_eq!(rec["pid"].as_u64(), Some(u64::from(a.id())));
+    assert!(rec["guardian_pid"].as_u64().is_some(), "{rec}");
+    lose(&mut a, &rec);
+    assert_eq!(rt_runtime(&root), "-1", "what a lost holder leaves");
+
+    let file = root.join(paths::RT_RUNTIME);
+    let out = Command::new(BIN)
+        .args(["hold", "--root"])
+        .arg(&root)
+        .args(["--instance", "b", "--", "cat"])
+        .arg(&file)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(0), "{stderr}");
+    assert_eq!(String::from_utf8_lossy(&out.stdout), "-1\n", "{stderr}");
+    assert!(
+        stderr.contains("instance a") && stderr.contains("gone"),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("sched_rt_runtime_us 950000 -> -1"),
+        "{stderr}"
+    );
+    assert_eq!(rt_runtime(&root), "950000", "{stderr}");
+    assert!(record(&root, "a").is_none() && record(&root, "b").is_none());
+    assert!(!root.join("run/nanotrack/machine.json").exists());
+    std::fs::remove_dir_all(root).unwrap();
+}
+
+#[test]
+fn restore_puts_back_what_a_lost_holder_left_and_is_idempotent() {
+    let root = fake_root("restore");
+    let (mut a, rec) = holder(&root, "lost-one", &[]);
+    lose(&mut a, &rec);
+    let restore = || {
+        let out = Command::new(BIN)
+            .args(["restore", "--root"])
+            .arg(&root)
+            .output()
+            .unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (code, text) = restore();
+    assert_eq!(code, Some(0), "{text}");
+    assert!(text.contains("instance lost-one"), "{text}");
+    assert!(text.contains("sched_rt_runtime_us -> 950000"), "{text}");
+    assert_eq!(rt_runtime(&root), "950000");
+    let (code, again) = restore();
+    assert_eq!(code, Some(0), "{again}");
+    assert!(again.contains("nothing to restore"), "{again}");
+    std::fs::remove_dir_all(root).unwrap();
+}
+
+#[test]
+fn the_guardian_restores_a_killed_holder_and_the_command_gets_sigterm() {
+    let root = fake_root("guardian");
+    let (mut a, _) = holder(&root, "a", &[]);
+    let sleep = sleep_below(a.id()).expect("the command runs");
+    a.kill().unwrap(); // rt-tune alone
+    a.wait().unwrap();
+    let t0 = Instant::now();
+    while rt_runtime(&root) != "950000" || Path::new(&format!("/proc/{sleep}")).exists() {
+        assert!(
+            t0.elapsed() < Duration::from_secs(5),
+            "5 s after rt-tune was SIGKILLed: sched_rt_runtime_us {}, command alive {}",
+            rt_runtime(&root),
+            Path::new(&format!("/proc/{sleep}")).exists()
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(record(&root, "a").is_none());
+    std::fs::remove_dir_all(root).unwrap();
+}
+
+#[test]
+fn holders_share_rt_throttling_and_a_shielded_core_or_instance_is_refused() {
+    let root = fake_root("share");
+    fake_cpuset(&root);
+    let (mut a, _) = holder(&root, "a", &["--shield-core", "1"]);
+    let cpuset = root.join(realtime::shield::CPUSET_V1);
+    assert!(cpuset.join("nanotrack-system").is_dir());
+    let hold = |args: &[&str]| {
+        let out = Command::new(BIN)
+            .args(["hold", "--root"])
+            .arg(&root)
+            .args(args)
+            .output()
+            .unwrap();
+        (
+            out.status.code(),
+            String::from_utf8_lossy(&out.stderr).into_owned(),
+        )
+    };
+    let (code, text) = hold(&["--instance", "b", "--shield-core", "1", "--", "true"]);
+    assert_eq!(code, Some(3), "{text}");
+    assert!(
+        text.contains("core 1 is already shielded for instance a"),
+        "{text}"
+    );
+    let (code, text) = hold(&["--instance", "a", "--", "true"]);
+    assert_eq!(code, Some(3), "{text}");
+    assert!(text.contains("already tuned"), "{text}");
+    // No shield: it shares RT throttling and leaves it to the last holder.
+    let (code, text) = hold(&["--instance", "c", "--", "true"]);
+    assert_eq!(code, Some(0), "{text}");
+    assert!(text.contains("another holder"), "{text}");
+    assert_eq!(rt_runtime(&root), "-1");
+    assert!(record(&root, "a").is_some());
+    // SAFETY: kill(2) on our child.
+    unsafe { libc::kill(a.id() as libc::pid_t, libc::SIGTERM) };
+    a.wait().unwrap();
+    assert_eq!(rt_runtime(&root), "950000");
     std::fs::remove_dir_all(root).unwrap();
 }
