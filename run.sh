@@ -19,9 +19,17 @@
 #                            throttling off, cpu_dma_latency held at 0, core 1
 #                            shielded (every other task and IRQ moved to core
 #                            0), rt-loop SCHED_FIFO 80; all restored on exit
+#                            The tuning is shared with other tuned runs where
+#                            it can be; core 1 cannot: while another tuned run
+#                            holds it, this one is refused (exit 3). A run
+#                            killed by SIGKILL is restored by rt-tune's guardian
+#                            or the next run (`target/release/rt-tune restore`)
 #   --no-tune                leave the system as it is; rt-loop SCHED_OTHER
 #   --instance NAME          iceoryx2 instance (default nanotrack)
-#   --out DIR                where results go (default out)
+#   --out DIR                where results go (default out); one run at a time:
+#                            DIR/.run.lock is held while this run or anything
+#                            it started lives, a second run on DIR is refused
+#                            (exit 2) and nothing of the first one's is removed
 #   --io 'COMMAND'           start this I/O process instead of plant-sim, e.g.
 #                            a hardware driver, or io-replay playing a recording:
 #                            --io 'target/release/io-replay --trace off.npy
@@ -30,6 +38,12 @@
 #                            (plus --pace lockstep with --lockstep), stderr in
 #                            DIR/io.log; docs/io-driver.md is its contract and
 #                            `io-conformance --driver 'COMMAND'` checks it.
+#
+# Every process the set starts dies with this script (SIGTERM when its
+# parent dies: NANOTRACK_PARENT_PID, realtime::launcher), so a SIGKILLed
+# run.sh leaves nothing running. NANOTRACK_BIN_DIR=DIR takes the binaries
+# from DIR and does not build (the tests); otherwise they are built into
+# ${CARGO_TARGET_DIR:-target}/release.
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -60,11 +74,13 @@ if [ "$tune" = auto ]; then
   if [ $lockstep -eq 0 ] && [ "$(id -u)" = 0 ]; then tune=1; else tune=0; fi
 fi
 
-echo "run.sh: building (release)…" >&2
-cargo build --release --workspace --bins --quiet
-bin=target/release
-mkdir -p "$out"
-rm -f "$out/paper.json" "$out/report.md" "$out"/*.hlog
+if [ -n "${NANOTRACK_BIN_DIR:-}" ]; then
+  bin=$NANOTRACK_BIN_DIR
+else
+  echo "run.sh: building (release)…" >&2
+  cargo build --release --workspace --bins --quiet
+  bin=${CARGO_TARGET_DIR:-target}/release
+fi
 
 pids=()
 cleanup() {
@@ -96,8 +112,25 @@ if [ $tune -eq 1 ] && [ $tuned -eq 0 ]; then
   # restores everything when this script's child copy exits.
   echo "run.sh: applying the real-time tuning for this run (restored on exit; --no-tune skips it)" >&2
   trap - EXIT INT TERM
-  exec "$bin/rt-tune" hold --shield-core 1 -- "$0" "${args[@]}" --tuned-child
+  exec "$bin/rt-tune" hold --instance "$instance" --shield-core 1 -- "$0" "${args[@]}" --tuned-child
 fi
+
+# The output directory is this run's while it (or anything it started) lives:
+# the lock is on fd 9, which every child inherits.
+mkdir -p "$out"
+if command -v flock >/dev/null; then
+  exec 9<>"$out/.run.lock"
+  if ! flock -n 9; then
+    echo "run.sh: $out is in use by another run (pid $(cat "$out/.run.lock" 2>/dev/null || echo '?')); use another --out" >&2
+    exit 2
+  fi
+  echo "$$" >"$out/.run.lock"
+else
+  echo "run.sh: warning: no flock(1): $out is not protected against a concurrent run" >&2
+fi
+rm -f "$out/paper.json" "$out/report.md" "$out"/*.hlog
+# Every process started from here gets SIGTERM when this script dies.
+export NANOTRACK_PARENT_PID=$$
 if [ $tuned -eq 1 ]; then
   # rt-loop SCHED_FIFO on the shielded core, the I/O process SCHED_OTHER:
   # a stall of the simulator only delays its clock (BENCHMARKS.md).
@@ -162,7 +195,12 @@ if [ "${NANOTRACK_NO_ANALYZER:-0}" != 1 ]; then
 fi
 if [ $headless -eq 1 ]; then
   echo "run.sh: the set runs headless as instance '$instance' until SIGINT or SIGTERM" >&2
-  while true; do sleep 1; done
+  # `wait` returns at once on a trapped signal (a foreground sleep would not);
+  # a short sleep, so that one orphaned by a SIGKILL ends by itself.
+  while true; do
+    sleep 1 9>&- &
+    wait $! || true
+  done
 fi
 
 set +e
@@ -172,7 +210,11 @@ set +e
 # minute of rendering in one run).
 supervisor_nice=19
 [ $lockstep -eq 1 ] && supervisor_nice=0
-nice -n "$supervisor_nice" "$bin/supervisor" --instance "$instance" experiment paper --json "$out/paper.json" --report "$out"
+# In the background and waited for, so that a signal (the parent-death
+# SIGTERM from rt-tune, a SIGTERM) ends the run at once.
+nice -n "$supervisor_nice" "$bin/supervisor" --instance "$instance" experiment paper --json "$out/paper.json" --report "$out" &
+pids+=($!)
+wait $!
 rc=$?
 set -e
 exit $rc

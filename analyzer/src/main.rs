@@ -572,6 +572,10 @@ fn run(cli: Cli) -> Result<ExitCode, String> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Started by a launcher (run.sh): die with it.
+    if !realtime::launcher::die_with_parent_or_exit("analyzer") {
+        return ExitCode::from(1);
+    }
     match run(cli) {
         Ok(code) => code,
         Err(message) => {

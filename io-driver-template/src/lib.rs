@@ -11,7 +11,9 @@
 //!   refused and never written to the DAC);
 //! * hold of the last command for a late answer, and after
 //!   `io.command_timeout_periods` periods without one, 0 A and `SAFE_STATE`;
-//! * 0 A on shutdown (SIGINT/SIGTERM) through [`IoBackend::drive_zero`];
+//! * 0 A on shutdown (SIGINT/SIGTERM, also several in a row, and the SIGTERM
+//!   a dying launcher sends: `NANOTRACK_PARENT_PID`) through
+//!   [`IoBackend::drive_zero`], and on drop (error return, panic);
 //! * the contract version check and the refusal of a second I/O process.
 //!
 //! What you write is a [`Daq`] for your card: fill in the three functions
@@ -60,6 +62,16 @@ impl<D: Daq> DaqBackend<D> {
     /// The device.
     pub fn daq(&self) -> &D {
         &self.daq
+    }
+}
+
+/// The DAC goes to 0 A whenever the backend goes away without a shutdown:
+/// an error return after start-up, a panic (unwinding). What no software
+/// can cover is the driver's own SIGKILL or a crash of the machine: the
+/// current amplifier needs its own watchdog (docs/io-driver.md).
+impl<D: Daq> Drop for DaqBackend<D> {
+    fn drop(&mut self) {
+        self.daq.write_dac(self.scaling.dac_code(0.0));
     }
 }
 

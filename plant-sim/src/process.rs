@@ -35,7 +35,10 @@ use crate::{IoConfig, IoLoop, IoPorts, RunEnd};
 pub const EXIT_STATUS_HELP: &str = "\
 EXIT STATUS
   0  the requested samples were published, or SIGINT/SIGTERM (clean shutdown:
-     0 A, last heartbeat, files written); a second signal exits at once with 1
+     0 A, last heartbeat, files written); further signals wait for the 0 A, and
+     one that comes after it (while the files are written) exits at once with 1.
+     Started with NANOTRACK_PARENT_PID (run.sh), the process gets SIGTERM when
+     that launcher dies, and does not start if it is gone already
   1  lockstep controller timeout, or writing an output file failed
   2  bad command line, config (the message names the field), input file or
      device, bus (invalid instance name, contract version mismatch, a second I/O
@@ -64,7 +67,7 @@ pub enum OnOff {
 pub enum Sched {
     /// SCHED_FIFO at --priority.
     Fifo,
-    /// SCHED_OTHER (nice 0).
+    /// SCHED_OTHER (at the nice value it was started with).
     Other,
 }
 
@@ -192,11 +195,14 @@ pub fn sample_limit(cli: &IoArgs, settings: &Settings) -> Result<Option<u64>, Fa
     })
 }
 
-fn register_signals(stop: &Arc<AtomicBool>) -> Result<(), Fail> {
+/// SIGINT/SIGTERM set `stop`; once `armed` is set (after the shutdown has
+/// driven 0 A) a signal exits at once (status 1). Before that a second
+/// signal (run.sh's SIGTERM after a Ctrl-C's SIGINT) must not skip the 0 A:
+/// a hardware driver's DAC would keep its last current.
+fn register_signals(stop: &Arc<AtomicBool>, armed: &Arc<AtomicBool>) -> Result<(), Fail> {
     use signal_hook::consts::{SIGINT, SIGTERM};
     for sig in [SIGINT, SIGTERM] {
-        // A second signal while shutting down exits at once (status 1).
-        signal_hook::flag::register_conditional_shutdown(sig, 1, Arc::clone(stop))
+        signal_hook::flag::register_conditional_shutdown(sig, 1, Arc::clone(armed))
             .and_then(|_| signal_hook::flag::register(sig, Arc::clone(stop)))
             .map_err(|e| Fail(1, format!("cannot install the signal handlers: {e}")))?;
     }
@@ -231,8 +237,17 @@ pub fn run_io_process<B: IoBackend>(
     let start_ns = realtime::monotonic_ns();
     set_program_name(process.program);
     let program = process.program;
+    // Started by a launcher (run.sh): die with it (SIGTERM: the clean stop).
+    let binding = realtime::launcher::die_with_parent();
+    if let realtime::launcher::ParentBinding::LauncherGone { .. } = binding {
+        return Err(Fail(1, binding.message().unwrap_or_default()));
+    }
+    if let Some(m) = binding.message() {
+        eprintln!("{program}: {m}");
+    }
     let stop = Arc::new(AtomicBool::new(false));
-    register_signals(&stop)?;
+    let armed = Arc::new(AtomicBool::new(false));
+    register_signals(&stop, &armed)?;
 
     // ---- settings and command line ------------------------------------------------------
     let max_samples = match (sample_limit(cli, settings)?, process.backend_sample_limit) {
@@ -395,6 +410,8 @@ pub fn run_io_process<B: IoBackend>(
         );
     }
     let last = io.shutdown();
+    // 0 A is driven: from here a signal may cut the file writing short.
+    armed.store(true, std::sync::atomic::Ordering::Relaxed);
     let mut status = match end {
         RunEnd::Samples | RunEnd::Signal => 0,
         RunEnd::ControllerTimeout { .. } => 1,

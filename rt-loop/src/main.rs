@@ -25,7 +25,7 @@ use std::time::SystemTime;
 enum Sched {
     /// SCHED_FIFO at --priority.
     Fifo,
-    /// SCHED_OTHER (nice 0).
+    /// SCHED_OTHER (at the nice value it was started with).
     Other,
 }
 
@@ -106,6 +106,10 @@ fn fail(code: u8, message: impl std::fmt::Display) -> ExitCode {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Started by a launcher (run.sh): die with it (SIGTERM: the clean stop).
+    if !realtime::launcher::die_with_parent_or_exit("rt-loop") {
+        return ExitCode::from(1);
+    }
     let text = match std::fs::read_to_string(&cli.config) {
         Ok(t) => t,
         Err(e) => {

@@ -143,6 +143,10 @@ enum OnOff {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // Started by a launcher (run.sh): die with it.
+    if !realtime::launcher::die_with_parent_or_exit("supervisor") {
+        return ExitCode::from(1);
+    }
     // iceoryx2's own warnings (e.g. "no config file loaded") only with IOX2_LOG_LEVEL set.
     bus::iceoryx2::prelude::set_log_level_from_env_or(bus::iceoryx2::prelude::LogLevel::Error);
     let instance = cli.instance.as_str();
