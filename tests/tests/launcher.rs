@@ -1,0 +1,348 @@
+//! The launcher and the processes it starts (issue 13, items 2, 10 and 12),
+//! untuned: nothing here changes the machine's tuning.
+//!
+//! * A SIGKILLed `run.sh` takes its whole set with it: every process it
+//!   started ends within seconds (parent-death signal), nothing of the
+//!   instance is left in shared memory.
+//! * Two runs never share an `--out` directory: the second is refused and
+//!   the files of the first stay as they are; a run that died no longer
+//!   holds it.
+//! * A process started under `nice` keeps its nice value (run.sh starts
+//!   the analyzer and the supervisor at nice 19): `Policy::Other` used to
+//!   reset it to 0 as root.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use nanotrack_tests::{
+    CleanOnDrop, ProcInfo, clean_up_instance, descendants, has_ended, read_log, run_sh, serial,
+    signal_proc, status_json, temp_dir, thread_nices, unique_instance, wait_for,
+};
+
+/// The processes of a set below `launcher` (by command name).
+const SET: [&str; 3] = ["rt-loop", "plant-sim", "analyzer"];
+
+fn set_of(launcher: u32) -> Vec<ProcInfo> {
+    descendants(launcher)
+        .into_iter()
+        .filter(|p| SET.contains(&p.comm.as_str()))
+        .collect()
+}
+
+/// Waits until rt-loop, plant-sim and the analyzer run below `launcher`
+/// and rt-loop reports itself running on `instance`.
+fn wait_for_set(launcher: u32, instance: &str, dir: &Path, label: &str) -> Vec<ProcInfo> {
+    let up = wait_for(Duration::from_secs(60), || {
+        let set = set_of(launcher);
+        SET.iter().all(|w| set.iter().any(|p| p.comm == *w)) && status_json(instance).0 == 0
+    });
+    assert!(
+        up,
+        "the set of {label} never came up: {:?}\n{}",
+        descendants(launcher),
+        read_log(dir, label)
+    );
+    set_of(launcher)
+}
+
+/// SIGKILLs whatever of `procs` still runs (a failed test leaves nothing
+/// spinning) and returns what had to be killed.
+fn kill_leftovers(procs: &[ProcInfo]) -> Vec<ProcInfo> {
+    let left: Vec<ProcInfo> = procs.iter().filter(|p| !has_ended(p)).cloned().collect();
+    for p in &left {
+        signal_proc(p, libc::SIGKILL);
+    }
+    left
+}
+
+#[test]
+fn a_sigkilled_run_sh_takes_its_whole_set_with_it() {
+    let _serial = serial();
+    let instance = unique_instance("rkill");
+    let _clean = CleanOnDrop(instance.clone());
+    let dir = temp_dir("rkill");
+    let out = dir.join("out");
+    let mut run = run_sh(
+        "run.sh",
+        &[
+            "--headless",
+            "--lockstep",
+            "--no-tune",
+            "--instance",
+            &instance,
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &dir,
+    );
+    let set = wait_for_set(run.pid(), &instance, &dir, "run.sh");
+    run.kill_now();
+    let ended = wait_for(Duration::from_secs(5), || set.iter().all(has_ended));
+    let left = kill_leftovers(&set);
+    assert!(
+        ended && left.is_empty(),
+        "5 s after run.sh was SIGKILLed these still ran (now SIGKILLed): {left:?}"
+    );
+    assert!(
+        wait_for(Duration::from_secs(5), || clean_up_instance(&instance)
+            .is_empty()),
+        "instance {instance} left in shared memory: {:?}",
+        clean_up_instance(&instance)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `(file name, inode)` of every `*.hlog` in `dir`.
+fn hlogs(dir: &Path) -> Vec<(String, u64)> {
+    use std::os::unix::fs::MetadataExt as _;
+    let mut v: Vec<(String, u64)> = std::fs::read_dir(dir)
+        .map(|d| {
+            d.flatten()
+                .filter(|e| e.file_name().to_string_lossy().ends_with(".hlog"))
+                .filter_map(|e| {
+                    Some((
+                        e.file_name().to_string_lossy().into_owned(),
+                        e.metadata().ok()?.ino(),
+                    ))
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+fn headless(instance: &str, out: &Path) -> Vec<String> {
+    [
+        "--headless",
+        "--lockstep",
+        "--no-tune",
+        "--instance",
+        instance,
+        "--out",
+        out.to_str().unwrap(),
+    ]
+    .map(String::from)
+    .to_vec()
+}
+
+#[test]
+fn a_second_run_on_the_same_out_dir_is_refused_and_wipes_nothing() {
+    let _serial = serial();
+    let (a_instance, b_instance) = (unique_instance("oa"), unique_instance("ob"));
+    let _clean_a = CleanOnDrop(a_instance.clone());
+    let _clean_b = CleanOnDrop(b_instance.clone());
+    let dir = temp_dir("outdir");
+    let out: PathBuf = dir.join("out");
+    let args = headless(&a_instance, &out);
+    let mut a = run_sh(
+        "a",
+        &args.iter().map(String::as_str).collect::<Vec<_>>(),
+        &dir,
+    );
+    let a_set = wait_for_set(a.pid(), &a_instance, &dir, "a");
+    assert!(
+        wait_for(Duration::from_secs(10), || hlogs(&out).len() >= 2),
+        "run a wrote no hlog files in {}: {:?}",
+        out.display(),
+        hlogs(&out)
+    );
+    let before = hlogs(&out);
+
+    let args = headless(&b_instance, &out);
+    let mut b = run_sh(
+        "b",
+        &args.iter().map(String::as_str).collect::<Vec<_>>(),
+        &dir,
+    );
+    let status = b.wait_timeout(Duration::from_secs(10));
+    // Only while it runs: a reaped pid may be another process's by now.
+    let b_set = if status.is_none() {
+        descendants(b.pid())
+    } else {
+        Vec::new()
+    };
+    b.kill_now();
+    kill_leftovers(&b_set);
+    let b_log = read_log(&dir, "b");
+    let after = hlogs(&out);
+    assert_eq!(
+        status.and_then(|s| s.code()),
+        Some(2),
+        "a second run on {} must be refused (exit 2); stderr:\n{b_log}",
+        out.display()
+    );
+    assert!(
+        b_log.contains(&a.pid().to_string()),
+        "the refusal names the run that holds the directory (pid {}):\n{b_log}",
+        a.pid()
+    );
+    assert_eq!(after, before, "run b changed run a's files");
+
+    // A run that died holds nothing: the next one may use the directory.
+    a.kill_now();
+    let a_ended = wait_for(Duration::from_secs(5), || a_set.iter().all(has_ended));
+    let a_left = kill_leftovers(&a_set);
+    assert!(a_ended, "run a's set outlived it: {a_left:?}");
+    let mut c = run_sh(
+        "c",
+        &args.iter().map(String::as_str).collect::<Vec<_>>(),
+        &dir,
+    );
+    let c_set = wait_for_set(c.pid(), &b_instance, &dir, "c");
+    c.terminate(Duration::from_secs(10));
+    let c_ended = wait_for(Duration::from_secs(5), || c_set.iter().all(has_ended));
+    let c_left = kill_leftovers(&c_set);
+    assert!(c_ended, "run c's set outlived it: {c_left:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// Spawns `name ARGS` at nice `nice`, waits until `ready` holds on its
+/// stderr log, returns the nice value of each of its threads.
+fn nices_under(nice: i32, name: &str, args: &[&str], ready: &str) -> Vec<(String, i32)> {
+    let dir = temp_dir("nice");
+    let mut p = nanotrack_tests::Proc::spawn_niced(name, name, args, &dir, nice);
+    let up = wait_for(Duration::from_secs(20), || {
+        read_log(&dir, name).contains(ready)
+    });
+    // The set-up runs before that line; give threads spawned after it a moment.
+    std::thread::sleep(Duration::from_millis(300));
+    let nices = thread_nices(p.pid());
+    p.terminate(Duration::from_secs(5));
+    assert!(
+        up,
+        "{name} never printed {ready:?}: {}",
+        read_log(&dir, name)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+    nices
+}
+
+#[test]
+fn an_io_process_started_under_nice_keeps_it() {
+    let _serial = serial();
+    let instance = unique_instance("nio");
+    let _clean = CleanOnDrop(instance.clone());
+    // `--sched other` is plant-sim's default: the RT set-up applies SCHED_OTHER.
+    let nices = nices_under(
+        10,
+        "plant-sim",
+        &[
+            "--instance",
+            &instance,
+            "--pace",
+            "realtime",
+            "--wait",
+            "sleep-spin",
+            "--duration",
+            "20",
+        ],
+        "pid ",
+    );
+    assert!(!nices.is_empty());
+    assert!(
+        nices.iter().all(|(_, n)| *n == 10),
+        "plant-sim started at nice 10: {nices:?}"
+    );
+}
+
+#[test]
+fn rt_loop_with_sched_other_started_under_nice_keeps_it() {
+    let _serial = serial();
+    let instance = unique_instance("nrt");
+    let _clean = CleanOnDrop(instance.clone());
+    let nices = nices_under(
+        10,
+        "rt-loop",
+        &[
+            "--instance",
+            &instance,
+            "--sched",
+            "other",
+            "--wait",
+            "sleep-spin",
+            "--no-mlock",
+        ],
+        "started",
+    );
+    assert!(
+        nices.iter().any(|(t, _)| t == "rt-loop-rt"),
+        "no RT thread among {nices:?}"
+    );
+    assert!(
+        nices.iter().all(|(_, n)| *n == 10),
+        "rt-loop started at nice 10: {nices:?}"
+    );
+}
+
+/// The reading "run.sh's nice 19 for the analyzer and the supervisor is
+/// reset" is wrong for those two: neither sets a scheduling policy.
+#[test]
+fn the_analyzer_and_the_supervisor_started_at_nice_19_keep_it() {
+    let _serial = serial();
+    let instance = unique_instance("nan");
+    let _clean = CleanOnDrop(instance.clone());
+    let analyzer = nices_under(
+        19,
+        "analyzer",
+        &["live", "--instance", &instance, "--no-tui"],
+        "",
+    );
+    assert!(!analyzer.is_empty());
+    assert!(
+        analyzer.iter().all(|(_, n)| *n == 19),
+        "analyzer: {analyzer:?}"
+    );
+    let supervisor = nices_under(19, "supervisor", &["--instance", &instance, "watch"], "");
+    assert!(!supervisor.is_empty());
+    assert!(
+        supervisor.iter().all(|(_, n)| *n == 19),
+        "supervisor: {supervisor:?}"
+    );
+}
+
+/// What the I/O process does when its launcher's signals come fast: run.sh's
+/// clean-up SIGTERMs a process that a Ctrl-C (SIGINT to the whole group)
+/// already asked to stop. The second signal used to exit at once, skipping
+/// the 0 A that a hardware driver must write to its DAC; now only a signal
+/// after the 0 A is driven exits early.
+#[test]
+fn a_second_stop_signal_does_not_skip_the_io_process_zero_current() {
+    let _serial = serial();
+    let instance = unique_instance("zero");
+    let _clean = CleanOnDrop(instance.clone());
+    let dir = temp_dir("zero");
+    let mut io = nanotrack_tests::Proc::spawn(
+        "io-driver-template",
+        &[
+            "--instance",
+            &instance,
+            "--pace",
+            "realtime",
+            "--wait",
+            "sleep-spin",
+        ],
+        &dir,
+    );
+    assert!(
+        wait_for(Duration::from_secs(20), || read_log(
+            &dir,
+            "io-driver-template"
+        )
+        .contains("pid ")),
+        "{}",
+        read_log(&dir, "io-driver-template")
+    );
+    std::thread::sleep(Duration::from_millis(200));
+    io.signal(libc::SIGINT);
+    io.signal(libc::SIGTERM);
+    let status = io.wait_timeout(Duration::from_secs(10));
+    let log = read_log(&dir, "io-driver-template");
+    assert_eq!(
+        status.and_then(|s| s.code()),
+        Some(0),
+        "SIGINT then SIGTERM: a clean stop (exit 0) with 0 A driven:\n{log}"
+    );
+    assert!(log.contains("actuator 0 A"), "{log}");
+    let _ = std::fs::remove_dir_all(&dir);
+}

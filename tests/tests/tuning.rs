@@ -1,0 +1,535 @@
+//! The machine's real-time tuning left behind (issue 13, items 1 and 2):
+//! `rt-tune hold` SIGKILLed, concurrent holders, dead holders, the stale
+//! shield, and a tuned `run.sh` whose launcher is SIGKILLed.
+//!
+//! These change the real machine (RT throttling, the core shield, IRQ
+//! affinities), so they need root, take the machine lock
+//! (`/tmp/nanotrack-machine.lock`, as `flock` from a shell does) so that
+//! they never overlap another tuned run, and compare the machine with what
+//! it was before at the end of each test; a failing test puts back what it
+//! found (`Machine::drop`). Without root they print why and pass.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use nanotrack_tests::{
+    CleanOnDrop, MachineLock, Proc, ProcInfo, TuningSnapshot, bin, descendants, has_ended, is_root,
+    machine_lock, read_log, run_sh, serial, signal_proc, status_json, temp_dir, tuning_snapshot,
+    unique_instance, wait_for,
+};
+
+const RT_RUNTIME: &str = "/proc/sys/kernel/sched_rt_runtime_us";
+const CPUSET: &str = "/sys/fs/cgroup/cpuset";
+
+/// The machine as a test found it: held under the machine lock, put back
+/// on drop if the test left it changed (and then the test fails anyway).
+struct Machine {
+    before: TuningSnapshot,
+    dir: std::path::PathBuf,
+    _lock: MachineLock,
+    _serial: std::sync::MutexGuard<'static, ()>,
+}
+
+impl Machine {
+    /// `None` (and a printed reason) when not root.
+    fn take(tag: &str) -> Option<Self> {
+        if !is_root() {
+            eprintln!("skipped: changing the machine's real-time tuning needs root");
+            return None;
+        }
+        if !Path::new(CPUSET).join("cpuset.cpus").is_file() {
+            eprintln!("skipped: no cgroup-v1 cpuset hierarchy at {CPUSET} on this machine");
+            return None;
+        }
+        let serial = serial();
+        let lock = machine_lock();
+        Some(Self {
+            before: tuning_snapshot(),
+            dir: temp_dir(tag),
+            _lock: lock,
+            _serial: serial,
+        })
+    }
+
+    fn hold(&self, label: &str, args: &[&str]) -> Proc {
+        let mut command = Command::new(bin("rt-tune"));
+        command.arg("hold").args(args);
+        Proc::spawn_command(label, command, &self.dir)
+    }
+
+    /// `rt-tune ARGS` to completion: (exit code, stderr + stdout).
+    fn rt_tune(&self, args: &[&str]) -> (i32, String) {
+        let out = Command::new(bin("rt-tune"))
+            .args(args)
+            .output()
+            .expect("rt-tune runs");
+        (
+            out.status.code().unwrap_or(-1),
+            format!(
+                "{}{}",
+                String::from_utf8_lossy(&out.stderr),
+                String::from_utf8_lossy(&out.stdout)
+            ),
+        )
+    }
+
+    fn log(&self, label: &str) -> String {
+        read_log(&self.dir, label)
+    }
+
+    /// Asserts that the machine is as the test found it.
+    fn assert_as_before(&self, when: &str) {
+        let now = tuning_snapshot();
+        assert_eq!(now, self.before, "{when}: the machine is not as before");
+    }
+}
+
+impl Drop for Machine {
+    fn drop(&mut self) {
+        put_back(&self.before);
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
+    }
+}
+
+/// Puts back RT throttling, IRQ affinities and the cpusets of `before`,
+/// removes records, whatever the code under test did.
+fn put_back(before: &TuningSnapshot) {
+    let now = tuning_snapshot();
+    if now == *before {
+        return;
+    }
+    eprintln!("test clean-up: putting the machine back:\n  now    {now:?}\n  before {before:?}");
+    if now.rt_runtime != before.rt_runtime {
+        let _ = std::fs::write(RT_RUNTIME, format!("{}\n", before.rt_runtime));
+    }
+    for (irq, affinity) in &before.irqs {
+        let _ = std::fs::write(format!("/proc/irq/{irq}/smp_affinity_list"), affinity);
+    }
+    for dir in now.cpusets.iter().filter(|c| !before.cpusets.contains(c)) {
+        let (hierarchy, root) = match dir.split_once('/') {
+            Some(("cpuset", name)) => (Path::new(CPUSET).join(name), CPUSET),
+            Some(("cgroup2", name)) => (Path::new("/sys/fs/cgroup").join(name), "/sys/fs/cgroup"),
+            _ => continue,
+        };
+        for file in ["tasks", "cgroup.procs"] {
+            if let Ok(list) = std::fs::read_to_string(hierarchy.join(file)) {
+                for pid in list.split_whitespace() {
+                    let _ = std::fs::write(Path::new(root).join(file), pid);
+                }
+            }
+        }
+        let _ = std::fs::remove_dir(&hierarchy);
+    }
+    for record in now.records.iter().filter(|r| !before.records.contains(r)) {
+        let _ = std::fs::remove_file(Path::new("/run/nanotrack").join(record));
+    }
+}
+
+fn rt_runtime() -> String {
+    std::fs::read_to_string(RT_RUNTIME)
+        .unwrap_or_default()
+        .trim()
+        .to_string()
+}
+
+fn shielded() -> bool {
+    Path::new(CPUSET).join("nanotrack-system").exists()
+}
+
+/// Waits until a hold is applied (RT throttling off; the shield up if
+/// `shield`) and its command (`sleep`) runs.
+fn wait_applied(m: &Machine, holder: &Proc, label: &str, shield: bool) {
+    let ok = wait_for(Duration::from_secs(10), || {
+        rt_runtime() == "-1"
+            && (!shield || shielded())
+            && descendants(holder.pid()).iter().any(|p| p.comm == "sleep")
+    });
+    assert!(ok, "{label} never applied its tuning:\n{}", m.log(label));
+}
+
+fn cmdline(pid: u32) -> String {
+    std::fs::read(format!("/proc/{pid}/cmdline"))
+        .map(|b| String::from_utf8_lossy(&b).replace('\0', " "))
+        .unwrap_or_default()
+}
+
+/// SIGKILLs `p` and every process below it, the parent-death signal and the
+/// guardian of rt-tune included: the holder is lost without any chance to
+/// restore (what the OOM killer or `kill -9` of its process group does).
+fn kill_tree(p: &mut Proc) -> Vec<ProcInfo> {
+    let below = descendants(p.pid());
+    // The guardian first (else it restores), then the holder (else its
+    // command's end starts its own restore), then the command.
+    for q in below.iter().filter(|q| q.comm == "rt-tune") {
+        signal_proc(q, libc::SIGKILL);
+    }
+    p.kill_now();
+    for q in &below {
+        signal_proc(q, libc::SIGKILL);
+    }
+    assert!(
+        wait_for(Duration::from_secs(5), || below.iter().all(has_ended)),
+        "{below:?}"
+    );
+    below
+}
+
+fn original_rt_runtime(m: &Machine) -> &str {
+    assert_ne!(
+        m.before.rt_runtime, "-1",
+        "RT throttling is already off before the test: another tuned run without the machine lock?"
+    );
+    &m.before.rt_runtime
+}
+
+#[test]
+fn a_sigkilled_hold_is_restored_by_the_next_one_not_taken_as_its_baseline() {
+    let Some(m) = Machine::take("killed") else {
+        return;
+    };
+    let original = original_rt_runtime(&m).to_string();
+    let mut a = m.hold("a", &["--shield-core", "1", "--", "sleep", "60"]);
+    wait_applied(&m, &a, "a", true);
+    kill_tree(&mut a);
+    // What a lost holder leaves: RT throttling off, the shield up.
+    assert_eq!(rt_runtime(), "-1");
+    assert!(shielded());
+
+    let (code, out) = m.rt_tune(&[
+        "hold",
+        "--shield-core",
+        "1",
+        "--",
+        "cat",
+        "/proc/sys/kernel/sched_rt_runtime_us",
+    ]);
+    assert_eq!(code, 0, "{out}");
+    assert!(out.contains("-1"), "the second hold ran tuned: {out}");
+    assert_eq!(
+        rt_runtime(),
+        original,
+        "the second hold took the first one's -1 for the original value:\n{out}"
+    );
+    m.assert_as_before("after the hold that followed a SIGKILLed one");
+}
+
+#[test]
+fn rt_tune_restore_puts_back_what_a_lost_holder_left_and_is_idempotent() {
+    let Some(m) = Machine::take("restore") else {
+        return;
+    };
+    original_rt_runtime(&m);
+    let instance = "wt13-restore";
+    let mut a = m.hold(
+        "a",
+        &[
+            "--instance",
+            instance,
+            "--shield-core",
+            "1",
+            "--",
+            "sleep",
+            "60",
+        ],
+    );
+    wait_applied(&m, &a, "a", true);
+    assert!(
+        Path::new(&format!("/run/nanotrack/tune-{instance}.json")).is_file(),
+        "no record of the hold: {:?}",
+        tuning_snapshot().records
+    );
+    kill_tree(&mut a);
+    assert_eq!(rt_runtime(), "-1");
+
+    let (code, out) = m.rt_tune(&["restore"]);
+    assert_eq!(code, 0, "{out}");
+    assert!(
+        out.contains(instance),
+        "names the holder it restored for: {out}"
+    );
+    assert!(out.contains("sched_rt_runtime_us"), "{out}");
+    assert!(out.contains("core 1"), "{out}");
+    m.assert_as_before("after rt-tune restore");
+
+    let (code, again) = m.rt_tune(&["restore"]);
+    assert_eq!(code, 0, "{again}");
+    assert!(again.contains("nothing to restore"), "{again}");
+    m.assert_as_before("after a second rt-tune restore");
+}
+
+#[test]
+fn a_sigkilled_rt_tune_is_restored_by_its_guardian_and_its_command_ends() {
+    let Some(m) = Machine::take("guardian") else {
+        return;
+    };
+    original_rt_runtime(&m);
+    let mut a = m.hold("a", &["--shield-core", "1", "--", "sleep", "60"]);
+    wait_applied(&m, &a, "a", true);
+    let below = descendants(a.pid());
+    let sleep: Vec<ProcInfo> = below
+        .iter()
+        .filter(|p| p.comm == "sleep")
+        .cloned()
+        .collect();
+    assert_eq!(sleep.len(), 1, "{below:?}");
+    a.kill_now(); // rt-tune alone
+    let restored = wait_for(Duration::from_secs(5), || tuning_snapshot() == m.before);
+    let ended = wait_for(Duration::from_secs(5), || below.iter().all(has_ended));
+    for p in below.iter().filter(|p| !has_ended(p)) {
+        signal_proc(p, libc::SIGKILL);
+    }
+    assert!(
+        ended,
+        "5 s after rt-tune hold was SIGKILLed its command still ran: {below:?}"
+    );
+    assert!(
+        restored,
+        "5 s after rt-tune hold was SIGKILLed the tuning was still there:\n{}",
+        m.log("a")
+    );
+}
+
+#[test]
+fn a_second_hold_of_the_shielded_core_is_refused_and_changes_nothing() {
+    let Some(m) = Machine::take("samecore") else {
+        return;
+    };
+    original_rt_runtime(&m);
+    let mut a = m.hold("a", &["--shield-core", "1", "--", "sleep", "60"]);
+    wait_applied(&m, &a, "a", true);
+    let held = tuning_snapshot();
+
+    let (code, out) = m.rt_tune(&["hold", "--shield-core", "1", "--", "true"]);
+    assert_eq!(
+        code, 3,
+        "a second hold of the shielded core must be refused (exit 3):\n{out}"
+    );
+    assert!(
+        out.contains(&a.pid().to_string()),
+        "names the holder: {out}"
+    );
+    assert!(out.contains("core 1"), "{out}");
+    assert_eq!(
+        tuning_snapshot(),
+        held,
+        "the refused hold changed the tuning"
+    );
+
+    // Without a shield it may share the rest; the first holder keeps its own.
+    let (code, out) = m.rt_tune(&["hold", "--", "cat", RT_RUNTIME]);
+    assert_eq!(code, 0, "{out}");
+    assert!(out.contains("-1"), "{out}");
+    assert_eq!(
+        tuning_snapshot(),
+        held,
+        "the second holder tore down the first's"
+    );
+
+    a.terminate(Duration::from_secs(10));
+    m.assert_as_before("after the first holder ended");
+}
+
+#[test]
+fn the_last_holder_to_end_restores_rt_throttling() {
+    let Some(m) = Machine::take("lastholder") else {
+        return;
+    };
+    original_rt_runtime(&m);
+    let mut a = m.hold("a", &["--", "sleep", "60"]);
+    wait_applied(&m, &a, "a", false);
+    let mut b = m.hold("b", &["--", "sleep", "60"]);
+    assert!(wait_for(Duration::from_secs(5), || m
+        .log("b")
+        .contains("rt-throttling")));
+    a.terminate(Duration::from_secs(10));
+    std::thread::sleep(Duration::from_millis(200));
+    assert_eq!(
+        rt_runtime(),
+        "-1",
+        "the first holder to end restored RT throttling under the second:\n{}\n{}",
+        m.log("a"),
+        m.log("b")
+    );
+    b.terminate(Duration::from_secs(10));
+    m.assert_as_before("after both holders ended");
+}
+
+#[test]
+fn a_lost_shield_holder_is_cleaned_up_while_a_live_holder_keeps_its_tuning() {
+    let Some(m) = Machine::take("deadholder") else {
+        return;
+    };
+    original_rt_runtime(&m);
+    let mut a = m.hold("a", &["--instance", "wt13-live", "--", "sleep", "60"]);
+    wait_applied(&m, &a, "a", false);
+    let mut b = m.hold(
+        "b",
+        &[
+            "--instance",
+            "wt13-lost",
+            "--shield-core",
+            "1",
+            "--",
+            "sleep",
+            "60",
+        ],
+    );
+    wait_applied(&m, &b, "b", true);
+    kill_tree(&mut b);
+    assert!(shielded());
+
+    let (code, out) = m.rt_tune(&["restore"]);
+    assert_eq!(code, 0, "{out}");
+    assert!(out.contains("wt13-lost"), "{out}");
+    assert!(
+        out.contains("wt13-live"),
+        "names the live holder it left alone: {out}"
+    );
+    assert!(!shielded(), "the lost holder's shield is still up:\n{out}");
+    assert_eq!(
+        rt_runtime(),
+        "-1",
+        "the live holder lost RT throttling:\n{out}"
+    );
+    assert_eq!(tuning_snapshot().irqs, m.before.irqs, "{out}");
+
+    a.terminate(Duration::from_secs(10));
+    m.assert_as_before("after the live holder ended");
+}
+
+/// The stale-shield path: a `nanotrack-system` cpuset without any record
+/// (left by an rt-tune older than the records, or made by hand) is taken
+/// down by the next hold, its tasks moved back.
+#[test]
+fn a_stale_shield_cpuset_without_a_record_is_released_by_the_next_hold() {
+    let Some(m) = Machine::take("stale") else {
+        return;
+    };
+    original_rt_runtime(&m);
+    let stale = Path::new(CPUSET).join("nanotrack-system");
+    std::fs::create_dir(&stale).unwrap();
+    std::fs::write(stale.join("cpuset.cpus"), "0").unwrap();
+    std::fs::write(stale.join("cpuset.mems"), "0").unwrap();
+    let mut sleeper = Proc::spawn_command(
+        "sleeper",
+        {
+            let mut c = Command::new("sleep");
+            c.arg("60");
+            c
+        },
+        &m.dir,
+    );
+    std::fs::write(stale.join("tasks"), sleeper.pid().to_string()).unwrap();
+
+    let (code, out) = m.rt_tune(&["hold", "--shield-core", "1", "--", "true"]);
+    assert_eq!(code, 0, "{out}");
+    let cgroup = std::fs::read_to_string(format!("/proc/{}/cpuset", sleeper.pid())).unwrap();
+    sleeper.kill_now();
+    assert_eq!(
+        cgroup.trim(),
+        "/",
+        "the stale cpuset's task was not moved back"
+    );
+    assert!(!stale.exists(), "{out}");
+    m.assert_as_before("after the hold that found a stale shield");
+}
+
+// ---- a tuned run.sh whose launcher is SIGKILLed (item 2) --------------------
+
+const SET: [&str; 3] = ["rt-loop", "plant-sim", "analyzer"];
+
+/// Starts `run.sh --headless` tuned (real time, rt-loop SCHED_FIFO on the
+/// shielded core 1) and waits for its set: (rt-tune, the set below it).
+fn tuned_run(m: &Machine, instance: &str) -> (Proc, Vec<ProcInfo>) {
+    let out = m.dir.join("out");
+    let run = run_sh(
+        "run.sh",
+        &[
+            "--headless",
+            "--tune",
+            "--instance",
+            instance,
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        &m.dir,
+    );
+    let up = wait_for(Duration::from_secs(60), || {
+        let d = descendants(run.pid());
+        SET.iter().all(|w| d.iter().any(|p| p.comm == *w)) && status_json(instance).0 == 0
+    });
+    assert!(
+        up,
+        "the tuned set never came up: {:?}\n{}",
+        descendants(run.pid()),
+        m.log("run.sh")
+    );
+    assert!(shielded() && rt_runtime() == "-1", "{}", m.log("run.sh"));
+    let below = descendants(run.pid());
+    eprintln!(
+        "the tuned set: {:?}",
+        below.iter().map(|p| (p.pid, &p.comm)).collect::<Vec<_>>()
+    );
+    (run, below)
+}
+
+fn assert_all_ended_and_untuned(m: &Machine, below: &[ProcInfo], what: &str) {
+    let ended = wait_for(Duration::from_secs(8), || below.iter().all(has_ended));
+    let left: Vec<&ProcInfo> = below.iter().filter(|p| !has_ended(p)).collect();
+    for p in &left {
+        signal_proc(p, libc::SIGKILL);
+    }
+    assert!(
+        ended,
+        "8 s after {what} these still ran (now SIGKILLed): {left:?}\n{}",
+        m.log("run.sh")
+    );
+    assert!(
+        wait_for(Duration::from_secs(5), || tuning_snapshot() == m.before),
+        "{what}: the tuning was left behind:\n{}",
+        m.log("run.sh")
+    );
+}
+
+#[test]
+fn a_sigkilled_rt_tune_under_run_sh_takes_the_set_and_the_tuning_with_it() {
+    let Some(m) = Machine::take("runtune") else {
+        return;
+    };
+    original_rt_runtime(&m);
+    let instance = unique_instance("kt");
+    let _clean = CleanOnDrop(instance.clone());
+    let (mut rt_tune, below) = tuned_run(&m, &instance);
+    assert!(
+        below.iter().any(|p| cmdline(p.pid).contains("run.sh")),
+        "{below:?}"
+    );
+    rt_tune.kill_now();
+    assert_all_ended_and_untuned(&m, &below, "rt-tune hold was SIGKILLed");
+}
+
+#[test]
+fn a_sigkilled_tuned_run_sh_takes_its_set_with_it_and_rt_tune_restores() {
+    let Some(m) = Machine::take("runsh") else {
+        return;
+    };
+    original_rt_runtime(&m);
+    let instance = unique_instance("ks");
+    let _clean = CleanOnDrop(instance.clone());
+    let (mut rt_tune, below) = tuned_run(&m, &instance);
+    let script = below
+        .iter()
+        .find(|p| cmdline(p.pid).contains("run.sh"))
+        .expect("run.sh below rt-tune")
+        .clone();
+    signal_proc(&script, libc::SIGKILL);
+    let status = rt_tune.wait_timeout(Duration::from_secs(10));
+    assert!(
+        status.is_some(),
+        "rt-tune did not end after its run.sh was SIGKILLed"
+    );
+    assert_all_ended_and_untuned(&m, &below, "the tuned run.sh was SIGKILLed");
+}
