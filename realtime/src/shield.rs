@@ -26,7 +26,10 @@
 //!   of every other cgroup's effective CPUs and, for `isolated`, out of load
 //!   balancing. The `cpuset` controller is enabled in the root's
 //!   `cgroup.subtree_control` for the run if it was not. The real-time
-//!   process is started in the partition.
+//!   process is started in the partition. (Tested against a fake tree
+//!   only: the project's VM has `cpuset` bound to the v1 hierarchy, and its
+//!   v2 hierarchy at `/sys/fs/cgroup/unified` cannot get it; on a v2-only
+//!   machine `tests/tests/tuning.rs` runs the real path.)
 //!
 //! Either way [`Raised::rt_cpuset`] is the directory whose `cgroup.procs` the
 //! real-time process must be written to (`rt-tune hold` passes it to its

@@ -469,7 +469,9 @@ impl TuneGuard {
                 }
                 None => StepOutcome::skipped(
                     STEP_RT,
-                    "sched_rt_runtime_us already -1 (not by nanotrack: left as found)",
+                    "sched_rt_runtime_us already -1, with no record of nanotrack changing it: \
+                     left as found (if a killed rt-tune older than the records left it: echo \
+                     950000 > /proc/sys/kernel/sched_rt_runtime_us)",
                 ),
             };
         }
