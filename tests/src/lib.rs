@@ -569,6 +569,9 @@ pub struct TuningSnapshot {
     pub irqs: Vec<(String, String)>,
     /// Records in `/run/nanotrack` (the lock file aside).
     pub records: Vec<String>,
+    /// Whether `cpuset` is in the cgroup-v2 root's `cgroup.subtree_control`
+    /// (`"cpuset"` or empty).
+    pub subtree_control: String,
 }
 
 /// Reads the [`TuningSnapshot`] of this machine.
@@ -620,5 +623,10 @@ pub fn tuning_snapshot() -> TuningSnapshot {
         cpusets,
         irqs,
         records,
+        subtree_control: std::fs::read_to_string("/sys/fs/cgroup/cgroup.subtree_control")
+            .ok()
+            .filter(|c| c.split_whitespace().any(|c| c == "cpuset"))
+            .map(|_| "cpuset".to_string())
+            .unwrap_or_default(),
     }
 }

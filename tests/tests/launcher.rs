@@ -334,8 +334,12 @@ fn a_second_stop_signal_does_not_skip_the_io_process_zero_current() {
         read_log(&dir, "io-driver-template")
     );
     std::thread::sleep(Duration::from_millis(200));
+    // Both pending when it runs again: it sees them back to back, however
+    // this test thread is scheduled.
+    io.signal(libc::SIGSTOP);
     io.signal(libc::SIGINT);
     io.signal(libc::SIGTERM);
+    io.signal(libc::SIGCONT);
     let status = io.wait_timeout(Duration::from_secs(10));
     let log = read_log(&dir, "io-driver-template");
     assert_eq!(

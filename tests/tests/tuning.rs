@@ -21,6 +21,18 @@ use nanotrack_tests::{
 
 const RT_RUNTIME: &str = "/proc/sys/kernel/sched_rt_runtime_us";
 const CPUSET: &str = "/sys/fs/cgroup/cpuset";
+const CGROUP2: &str = "/sys/fs/cgroup";
+
+/// The shield goes into the v1 cpuset hierarchy where there is one ...
+fn v1() -> bool {
+    Path::new(CPUSET).join("cpuset.cpus").is_file()
+}
+
+/// ... else into a cgroup-v2 partition.
+fn v2() -> bool {
+    std::fs::read_to_string(Path::new(CGROUP2).join("cgroup.controllers"))
+        .is_ok_and(|c| c.split_whitespace().any(|c| c == "cpuset"))
+}
 
 /// The machine as a test found it: held under the machine lock, put back
 /// on drop if the test left it changed (and then the test fails anyway).
@@ -38,8 +50,11 @@ impl Machine {
             eprintln!("skipped: changing the machine's real-time tuning needs root");
             return None;
         }
-        if !Path::new(CPUSET).join("cpuset.cpus").is_file() {
-            eprintln!("skipped: no cgroup-v1 cpuset hierarchy at {CPUSET} on this machine");
+        if !v1() && !v2() {
+            eprintln!(
+                "skipped: no cpuset hierarchy (neither cgroup v1 at {CPUSET} nor cgroup v2 \
+                 with the cpuset controller at {CGROUP2})"
+            );
             return None;
         }
         let serial = serial();
@@ -121,7 +136,11 @@ fn put_back(before: &TuningSnapshot) {
                 }
             }
         }
+        let _ = std::fs::write(hierarchy.join("cpuset.cpus.partition"), "member");
         let _ = std::fs::remove_dir(&hierarchy);
+    }
+    if now.subtree_control != before.subtree_control && before.subtree_control.is_empty() {
+        let _ = std::fs::write(Path::new(CGROUP2).join("cgroup.subtree_control"), "-cpuset");
     }
     for record in now.records.iter().filter(|r| !before.records.contains(r)) {
         let _ = std::fs::remove_file(Path::new("/run/nanotrack").join(record));
@@ -136,7 +155,11 @@ fn rt_runtime() -> String {
 }
 
 fn shielded() -> bool {
-    Path::new(CPUSET).join("nanotrack-system").exists()
+    if v1() {
+        Path::new(CPUSET).join("nanotrack-system").exists()
+    } else {
+        Path::new(CGROUP2).join("nanotrack-rt1").exists()
+    }
 }
 
 /// Waits until a hold is applied (RT throttling off; the shield up if
@@ -408,6 +431,10 @@ fn a_stale_shield_cpuset_without_a_record_is_released_by_the_next_hold() {
     let Some(m) = Machine::take("stale") else {
         return;
     };
+    if !v1() {
+        eprintln!("skipped: the stale v1 cpuset needs a cgroup-v1 cpuset hierarchy");
+        return;
+    }
     original_rt_runtime(&m);
     let stale = Path::new(CPUSET).join("nanotrack-system");
     std::fs::create_dir(&stale).unwrap();
