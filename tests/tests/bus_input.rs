@@ -15,7 +15,7 @@ use std::time::{Duration, Instant};
 
 use bus::{ActuatorCommand, Bus, Mode, Role, SensorSample, command_flags, sensor_flags};
 use nanotrack_tests::{
-    CleanOnDrop, Proc, clean_up_instance, read_log, read_npy_f64, serial, temp_dir,
+    CleanOnDrop, Proc, clean_up_instance, number_after, read_log, read_npy_f64, serial, temp_dir,
     unique_instance, wait_for,
 };
 
@@ -293,52 +293,141 @@ fn plant_sim_never_applies_a_nan_or_over_limit_current() {
         ],
         &dir,
     );
+    const VALID_A: f64 = 0.01;
+    const LIMIT_A: f64 = 5.0; // actuator.current_limit_a
     // what the rogue controller sends for sample k
     let current_for = |seq: u64| match seq % 1000 {
         100..=109 => f64::NAN,
-        200..=209 => 5.5, // above actuator.current_limit_a = 5 A
+        200..=209 => 5.5, // above the limit
         300..=309 => f64::INFINITY,
         400..=409 => -7.0,
-        _ => 0.01,
+        _ => VALID_A,
     };
     let end = Instant::now() + Duration::from_secs(30);
     let mut last = 0;
-    while io.wait_timeout(Duration::ZERO).is_none() && Instant::now() < end {
+    let (mut sent_valid, mut sent_bad) = (0u64, 0u64);
+    let exit = loop {
+        if let Some(status) = io.wait_timeout(Duration::ZERO) {
+            break status;
+        }
+        assert!(
+            Instant::now() < end,
+            "plant-sim did not finish 20 000 samples in 30 s"
+        );
         while let Ok(Some(s)) = sensor.receive() {
             last = s.seq;
             let now = bus::monotonic_ns();
-            let _ = commands.publish(ActuatorCommand {
-                answers_seq: s.seq,
-                sample_time_ns: s.sample_time_ns,
-                published_ns: now,
-                current_a: current_for(s.seq),
-                flags: 0,
-                mode: Mode::Track as u32,
-            });
+            let current_a = current_for(s.seq);
+            // a publish error would let the test pass with nothing sent
+            commands
+                .publish(ActuatorCommand {
+                    answers_seq: s.seq,
+                    sample_time_ns: s.sample_time_ns,
+                    published_ns: now,
+                    current_a,
+                    flags: 0,
+                    mode: Mode::Track as u32,
+                })
+                .expect("publish the command");
+            if current_a == VALID_A {
+                sent_valid += 1;
+            } else {
+                sent_bad += 1;
+            }
         }
         std::hint::spin_loop();
-    }
-    assert!(last > 0, "no sample arrived");
+    };
     let log = read_log(&dir, "plant-sim");
+    assert!(exit.success(), "plant-sim: {exit}\n{log}");
+    assert!(last > 0, "no sample arrived");
+    assert!(sent_bad >= 40, "only {sent_bad} bad commands sent\n{log}");
+
+    // the first refusal is reported by name: a sample of a bad range, with
+    // the value sent and the reason that value has
+    let first = log
+        .lines()
+        .find(|l| l.contains("refused the command answering sample "))
+        .unwrap_or_else(|| panic!("no refusal reported\n{log}"));
+    let seq = number_after(first, "refused the command answering sample ")
+        .unwrap_or_else(|| panic!("no sample number in `{first}`"));
+    let sent = current_for(seq);
+    assert_ne!(
+        sent, VALID_A,
+        "refused sample {seq} had a valid command: `{first}`"
+    );
+    let why = if sent.is_finite() {
+        "over the current limit"
+    } else {
+        "not finite"
+    };
+    assert!(
+        first.contains(&format!("current_a = {sent} A ({why}, limit ±{LIMIT_A} A)")),
+        "sample {seq} was sent {sent} A: `{first}`"
+    );
+    assert!(
+        !log.contains("which was not published"),
+        "a command answering a published sample was refused as unpublished\n{log}"
+    );
+    // every bad command that arrived in time for its sample is refused: only
+    // the late ones (counted as late; good ones count there too) and those
+    // the 2-deep command queue dropped after a stall of this test (sent but
+    // not received) escape it
+    let received = number_after(&log, "commands received ").expect("received count");
+    let refused = number_after(&log, ", refused ").expect("refused count in the exit report");
+    let late = number_after(&log, ", late ").expect("late count in the exit report");
+    let applied = number_after(&log, ", applied ").expect("applied count in the exit report");
+    let dropped = (sent_valid + sent_bad).saturating_sub(received);
+    println!(
+        "sent {sent_valid} valid and {sent_bad} bad commands; plant-sim: received {received}, \
+         applied {applied}, refused {refused}, late {late}"
+    );
+    assert!(
+        refused <= sent_bad && refused + late + dropped >= sent_bad && refused > 0,
+        "refused {refused} of {sent_bad} bad commands ({late} late, {dropped} dropped)\n{log}"
+    );
+    assert!(
+        applied <= sent_valid,
+        "applied {applied} > {sent_valid} valid sent"
+    );
+
     let (rows, cols, data) = read_npy_f64(&record);
-    let mut refused_rows = 0;
+    assert_eq!(rows, 20_000, "record rows");
+    let (mut refused_rows, mut valid_rows) = (0, 0);
     for r in 0..rows {
         let applied = data[r * cols + 2];
         assert!(
-            applied.is_finite() && applied.abs() <= 5.0,
+            applied.is_finite() && applied.abs() <= LIMIT_A,
             "sample {} applied {applied} A\n{log}",
             data[r * cols]
         );
         // the refused values are never applied: only 0.01 A (held) or 0 A
-        assert!(applied == 0.01 || applied == 0.0, "row {r}: {applied}");
-        if applied == 0.0 && r > 1000 {
+        assert!(applied == VALID_A || applied == 0.0, "row {r}: {applied}");
+        if applied == VALID_A {
+            valid_rows += 1;
+        } else if r > 1000 {
             refused_rows += 1;
         }
     }
     println!(
-        "plant-sim applied only 0.01 A or 0 A over {rows} samples ({refused_rows} at 0 A after start-up)"
+        "plant-sim applied 0.01 A on {valid_rows} and 0 A on {refused_rows} of {rows} samples after start-up"
     );
-    assert!(log.contains("refused"), "{log}");
+    // the valid current was applied: every command that arrived in time and
+    // was not refused is applied to the next sample (the exit report's
+    // accounting, exact but for one answer pending at the end), each such
+    // sample and the ones holding it are at 0.01 A, and that is most of them
+    let duplicate = number_after(&log, ", duplicate ").expect("duplicate count");
+    let early_safe = number_after(&log, ", early safe requests ").expect("early-safe count");
+    let answered = received - refused - late - duplicate - early_safe;
+    assert!(
+        applied <= answered && applied + 1 >= answered,
+        "applied {applied} of {answered} valid answers received in time\n{log}"
+    );
+    assert!(
+        valid_rows >= applied && 2 * valid_rows > rows as u64,
+        "0.01 A on {valid_rows} rows of {rows}, {applied} commands applied\n{log}"
+    );
+    // ten refused commands in a row outlast the 4-period timeout: 0 A
+    assert!(refused_rows > 0, "no sample at 0 A after start-up\n{log}");
     drop((commands, sensor, bus));
     io.terminate(Duration::from_secs(5));
     assert!(clean_up_instance(&instance).is_empty());
