@@ -221,10 +221,11 @@ mod tests {
         let cascade = Cascade::new(vec![lowpass(), integrator(), lowpass()]);
         let mut state = cascade.new_state();
         cascade.initialise_for_output(&mut state, 0.3, 1.7);
-        // Same input held: the output starts at the target and moves only by
-        // the integrator's own slope, not by a jump.
+        // Same input held: the next output is the target itself (y + b0·(x −
+        // x) for every section), to rounding; the integrator's slope shows
+        // only from the step after.
         let first = cascade.step(&mut state, 0.3);
-        assert!((first - 1.7).abs() < 0.05, "{first}");
+        assert!((first - 1.7).abs() < 1e-12, "{first}");
         // With zero input the integrating cascade holds its output.
         let mut state = cascade.new_state();
         cascade.initialise_for_output(&mut state, 0.0, -2.5);
