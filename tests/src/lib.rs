@@ -308,14 +308,16 @@ pub fn leftovers(instance: &str) -> Vec<String> {
     let prefix = format!("nanotrack/{instance}/");
     let config = bus::iceoryx2::config::Config::global_config();
     let mut found = Vec::new();
-    let _ = bus::service::RtIpc::list(config, |s| {
+    // a listing that fails would report nothing left: it must not pass
+    bus::service::RtIpc::list(config, |s| {
         let name = s.static_details.name().as_str();
         if name.starts_with(&prefix) {
             found.push(format!("service {name}"));
         }
         CallbackProgression::Continue
-    });
-    let _ = Node::<bus::service::RtIpc>::list(config, |state| {
+    })
+    .unwrap_or_else(|e| panic!("listing the iceoryx2 services failed: {e:?}"));
+    Node::<bus::service::RtIpc>::list(config, |state| {
         let (details, what) = match &state {
             NodeState::Alive(v) => (v.details().clone(), "alive"),
             NodeState::Dead(v) => (v.details().clone(), "dead"),
@@ -327,7 +329,8 @@ pub fn leftovers(instance: &str) -> Vec<String> {
             found.push(format!("{what} node {}", d.name().as_str()));
         }
         CallbackProgression::Continue
-    });
+    })
+    .unwrap_or_else(|e| panic!("listing the iceoryx2 nodes failed: {e:?}"));
     found
 }
 
