@@ -29,6 +29,8 @@ struct FakeIo {
     sensor: bus::BusPublisher<SensorSample>,
     commands: bus::BusSubscriber<ActuatorCommand>,
     seq: u64,
+    /// Every reading answered, with its answer, in order.
+    answered: Vec<(f64, ActuatorCommand)>,
     _bus: Bus,
     _clean: CleanOnDrop,
 }
@@ -60,6 +62,7 @@ impl FakeIo {
             sensor,
             commands,
             seq: 0,
+            answered: Vec::new(),
             _bus: bus,
             _clean: CleanOnDrop(instance.clone()),
         };
@@ -111,13 +114,45 @@ impl FakeIo {
     fn next(&mut self, distance_um: f64, flags: u32) -> ActuatorCommand {
         self.seq += 1;
         let seq = self.seq;
-        self.send(seq, distance_um, flags, Duration::from_secs(2))
+        let c = self
+            .send(seq, distance_um, flags, Duration::from_secs(2))
             .unwrap_or_else(|| {
                 panic!(
                     "sample {seq} not answered\n{}",
                     read_log(&self.dir, "rt-loop")
                 )
-            })
+            });
+        self.answered.push((distance_um, c));
+        c
+    }
+
+    /// The answers are those of an in-process controller (the same
+    /// `LoopController`, the same settings, started in analyze as rt-loop
+    /// is) stepped over exactly the answered readings, bit for bit: a
+    /// reading that reached rt-loop's controller without being answered
+    /// would have changed its state, and every answer after it.
+    fn assert_controller_saw_only_the_answered_readings(&self) {
+        let text = std::fs::read_to_string(nanotrack_tests::workspace().join("config/paper.toml"))
+            .expect("config/paper.toml");
+        let settings = control::config::Settings::from_toml_str(&text).expect("settings");
+        let mut controller =
+            control::loop_controller::LoopController::new(&settings).expect("controller");
+        controller.change_mode(control::loop_controller::ModeChange {
+            mode: control::loop_controller::Mode::Analyze,
+            excitation: control::excitation::Excitation::Off,
+        });
+        assert!(!self.answered.is_empty());
+        for (k, (distance_um, c)) in self.answered.iter().enumerate() {
+            let out = controller.step(*distance_um, false);
+            assert_eq!(
+                out.command_a.to_bits(),
+                c.current_a.to_bits(),
+                "answer {k} (sample {}, reading {distance_um} µm): rt-loop {} A, in-process {} A",
+                c.answers_seq,
+                c.current_a,
+                out.command_a
+            );
+        }
     }
 
     /// 2 000 samples of a small in-range disturbance: the loop runs in analyze.
@@ -223,15 +258,18 @@ fn repeated_and_older_sample_numbers_are_not_answered() {
         let c = io.send(seq, 1.0, 0, Duration::from_millis(200));
         assert!(c.is_none(), "sample {seq} answered again: {c:?}");
     }
-    // and the loop goes on in analyze with the next number (the bogus
-    // readings of 1.0 µm did not reach the controller)
+    // and the loop goes on in analyze with the next number
     let c = io.next(0.0, 0);
     assert_eq!(Mode::try_from(c.mode), Ok(Mode::Analyze), "{c:?}");
-    assert!(c.current_a.is_finite() && c.current_a.abs() < 1.0, "{c:?}");
     // a jump ahead is a gap (counted), not a fault: answered
     io.seq += 100;
     let c = io.next(0.0, 0);
     assert_eq!(Mode::try_from(c.mode), Ok(Mode::Analyze), "{c:?}");
+    for k in 0..200 {
+        io.next(0.05 * (k as f64 * 0.01).cos(), 0);
+    }
+    // the bogus readings of 1.0 µm did not reach the controller
+    io.assert_controller_saw_only_the_answered_readings();
     io.finish();
 }
 
