@@ -572,13 +572,70 @@ mod tests {
         ));
     }
 
+    /// Whether this thread may take SCHED_FIFO `prio`, from its privileges:
+    /// CAP_SYS_NICE in the effective set (root has it) or an RLIMIT_RTPRIO
+    /// allowance of at least `prio`, and, with RT group scheduling (cgroup
+    /// v1 `cpu`), an RT budget in the thread's cpu cgroup. `Err` names a
+    /// privilege that cannot be read.
+    fn fifo_allowed(prio: u64) -> Result<bool, String> {
+        let status =
+            std::fs::read_to_string("/proc/thread-self/status").map_err(|e| e.to_string())?;
+        let cap_eff = status
+            .lines()
+            .find_map(|l| l.strip_prefix("CapEff:"))
+            .and_then(|v| u64::from_str_radix(v.trim(), 16).ok())
+            .ok_or("no CapEff in /proc/thread-self/status")?;
+        const CAP_SYS_NICE: u32 = 23;
+        let mut limit = libc::rlimit {
+            rlim_cur: 0,
+            rlim_max: 0,
+        };
+        // SAFETY: getrlimit writes the struct it is given.
+        if unsafe { libc::getrlimit(libc::RLIMIT_RTPRIO, &mut limit) } != 0 {
+            return Err(std::io::Error::last_os_error().to_string());
+        }
+        let privileged = cap_eff & (1 << CAP_SYS_NICE) != 0 || limit.rlim_cur >= prio;
+        // RT group scheduling: a non-root cpu cgroup without RT runtime
+        // refuses SCHED_FIFO even to root
+        let cgroup = std::fs::read_to_string("/proc/thread-self/cgroup").unwrap_or_default();
+        let cpu_path = cgroup.lines().find_map(|l| {
+            let mut parts = l.splitn(3, ':');
+            let (_, controllers, path) = (parts.next()?, parts.next()?, parts.next()?);
+            controllers
+                .split(',')
+                .any(|c| c == "cpu")
+                .then(|| path.to_owned())
+        });
+        let no_rt_budget = cpu_path.is_some_and(|p| {
+            p != "/"
+                && std::fs::read_to_string(format!("/sys/fs/cgroup/cpu{p}/cpu.rt_runtime_us"))
+                    .is_ok_and(|v| v.trim() == "0")
+        });
+        Ok(privileged && !no_rt_budget)
+    }
+
     #[test]
-    fn fifo_applied_or_refused_cleanly() {
-        let s = std::thread::spawn(|| set_policy(Policy::Fifo(10)))
-            .join()
-            .unwrap();
-        // Root here: applied; elsewhere it must be a clean refusal.
-        assert!(s.is_applied() || s.is_refused(), "{s}");
+    fn fifo_is_applied_exactly_when_the_privileges_allow_it() {
+        let allowed = fifo_allowed(10).expect("the thread's privileges");
+        let (s, policy, priority) = std::thread::spawn(|| {
+            let s = set_policy(Policy::Fifo(10));
+            let mut param = libc::sched_param { sched_priority: -1 };
+            // SAFETY: both read the calling thread's scheduling.
+            let policy = unsafe { libc::sched_getscheduler(0) };
+            assert_eq!(unsafe { libc::sched_getparam(0, &mut param) }, 0);
+            (s, policy, param.sched_priority)
+        })
+        .join()
+        .unwrap();
+        println!("SCHED_FIFO allowed by the privileges: {allowed}; {s}");
+        if allowed {
+            assert!(s.is_applied(), "{s}");
+            assert_eq!((policy, priority), (libc::SCHED_FIFO, 10), "{s}");
+        } else {
+            assert!(s.is_refused(), "{s}");
+            assert!(s.to_string().contains("CAP_SYS_NICE"), "{s}");
+            assert_ne!(policy, libc::SCHED_FIFO, "{s}");
+        }
     }
 
     #[test]
