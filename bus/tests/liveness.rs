@@ -1,7 +1,7 @@
 //! Node liveness and recovery after a SIGKILL of a peer.
 //!
-//! The peer is this test binary re-executed as a child that runs only `child_peer` (selected
-//! by the environment variable `NANOTRACK_TEST_CHILD_INSTANCE`).
+//! The peer is the helper binary `bus-liveness-peer` (`tests/bin/liveness_peer.rs`, a bin
+//! target of this crate that cargo builds for these tests), started as a child and killed.
 
 mod common;
 
@@ -11,26 +11,6 @@ use std::time::{Duration, Instant};
 
 use bus::*;
 use common::unique_instance;
-
-const CHILD_ENV: &str = "NANOTRACK_TEST_CHILD_INSTANCE";
-
-/// Child side: joins the instance as plant-sim, publishes, reports READY, then waits to be
-/// killed. A no-op in a normal test run.
-#[test]
-fn child_peer() {
-    let Ok(instance) = std::env::var(CHILD_ENV) else {
-        return;
-    };
-    let bus = Bus::open(&instance, Role::PlantSim).unwrap();
-    let tx = bus.sensor_publisher().unwrap();
-    tx.publish(SensorSample {
-        seq: 1,
-        ..Default::default()
-    })
-    .unwrap();
-    println!("READY {}", std::process::id());
-    std::thread::sleep(Duration::from_secs(120));
-}
 
 /// Kills the child if the test fails before it does.
 struct KillOnDrop(std::process::Child);
@@ -44,9 +24,8 @@ impl Drop for KillOnDrop {
 
 fn spawn_child(instance: &str) -> KillOnDrop {
     KillOnDrop(
-        Command::new(std::env::current_exe().unwrap())
-            .args(["--exact", "child_peer", "--nocapture", "--test-threads=1"])
-            .env(CHILD_ENV, instance)
+        Command::new(env!("CARGO_BIN_EXE_bus-liveness-peer"))
+            .arg(instance)
             .stdout(Stdio::piped())
             .stderr(Stdio::null())
             .spawn()
@@ -88,8 +67,7 @@ fn sigkilled_peer_is_detected_cleaned_up_and_can_rejoin() {
     let mut lines = BufReader::new(child.0.stdout.take().unwrap()).lines();
     let child_pid = loop {
         let line = lines.next().expect("child exited before READY").unwrap();
-        // libtest prints "test child_peer ... " on the same line
-        if let Some((_, pid)) = line.split_once("READY ") {
+        if let Some(pid) = line.strip_prefix("READY ") {
             break pid.trim().parse::<i32>().unwrap();
         }
     };
