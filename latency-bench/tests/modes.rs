@@ -2,6 +2,12 @@
 //! runs, writes its summary and its HdrHistogram log, the report reads them
 //! back, and bad input is refused. No timing is asserted (machine timing is
 //! measured by `bench/latency.sh`, never in a test).
+//!
+//! The cyclictest stage needs rt-tests' `cyclictest` (Debian `rt-tests`;
+//! `.ci/run` installs it). Without it the test fails, unless
+//! `NANOTRACK_SKIP_CYCLICTEST=1` is set: then it checks that the stage names
+//! what to install, and runs the stage and the report against a stand-in
+//! `cyclictest` that prints a known histogram, so the report is still checked.
 
 use latency_bench::summary::StageSummary;
 use realtime::timing::read_hlog_by_tag;
@@ -38,9 +44,24 @@ impl Drop for Guard {
     }
 }
 
+/// The opt-out of the real cyclictest (see the module doc).
+const SKIP_CYCLICTEST: &str = "NANOTRACK_SKIP_CYCLICTEST";
+
 /// Runs `latency-bench ARGS`, killing it after `timeout`.
 fn run(args: &[&str], timeout: Duration) -> Output {
-    let child = Command::new(EXE)
+    run_with_path(args, timeout, None)
+}
+
+/// As [`run`], with `dir` first on `PATH` when given.
+fn run_with_path(args: &[&str], timeout: Duration, dir: Option<&Path>) -> Output {
+    let mut command = Command::new(EXE);
+    if let Some(dir) = dir {
+        let path = std::env::var_os("PATH").unwrap_or_default();
+        let mut paths = vec![dir.to_path_buf()];
+        paths.extend(std::env::split_paths(&path));
+        command.env("PATH", std::env::join_paths(paths).unwrap());
+    }
+    let child = command
         .args(args)
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
@@ -188,24 +209,47 @@ fn every_stage_and_the_report_run_with_tiny_durations() {
     assert!(set.counters.contains_key("rt_loop_late_commands"));
     assert_eq!(set.cpu.len(), 2, "{set:?}");
 
-    let cyclic = run(
-        &["cyclictest", "--duration", "1", "--out", dir],
-        Duration::from_secs(30),
-    );
+    let cyclic_args = ["cyclictest", "--duration", "1", "--out", dir];
     let have_cyclictest = Command::new("cyclictest")
         .arg("--help")
         .stdout(Stdio::null())
         .stderr(Stdio::null())
         .status()
         .is_ok();
-    if !have_cyclictest {
-        // Without rt-tests the stage says what to install, and the report
-        // cannot be built (bench/latency.sh installs it).
+    let stand_in = if have_cyclictest {
+        None
+    } else {
+        assert_eq!(
+            std::env::var(SKIP_CYCLICTEST).as_deref(),
+            Ok("1"),
+            "cyclictest is missing: install rt-tests (apt-get install rt-tests; .ci/run does), \
+             or set {SKIP_CYCLICTEST}=1 to check the report against a stand-in"
+        );
+        // Without rt-tests the stage says what to install.
+        let cyclic = run(&cyclic_args, Duration::from_secs(30));
         let err = String::from_utf8_lossy(&cyclic.stderr);
         assert_eq!(cyclic.status.code(), Some(1), "{err}");
         assert!(err.contains("rt-tests"), "{err}");
-        return;
-    }
+        // A stand-in with cyclictest's -h output: 150 wake-ups at 1 µs, 40
+        // at 2 µs, 9 at 57 µs, one overflow at the 25 ms maximum.
+        let bin_dir = scratch.0.join("stand-in");
+        std::fs::create_dir_all(&bin_dir).unwrap();
+        let script = bin_dir.join("cyclictest");
+        std::fs::write(
+            &script,
+            "#!/bin/sh\n/bin/cat <<'EOF'\n000000 000000\n000001 000150\n000002 000040\n\
+             000057 000009\n# Total: 000000200\n# Min Latencies: 00001\n\
+             # Avg Latencies: 00002\n# Max Latencies: 25000\n# Histogram Overflows: 00001\nEOF\n",
+        )
+        .unwrap();
+        use std::os::unix::fs::PermissionsExt as _;
+        std::fs::set_permissions(&script, std::fs::Permissions::from_mode(0o755)).unwrap();
+        eprintln!(
+            "note: cyclictest missing, {SKIP_CYCLICTEST}=1: the report is checked against a stand-in"
+        );
+        Some(bin_dir)
+    };
+    let cyclic = run_with_path(&cyclic_args, Duration::from_secs(30), stand_in.as_deref());
     assert_eq!(
         cyclic.status.code(),
         Some(0),
@@ -213,6 +257,15 @@ fn every_stage_and_the_report_run_with_tiny_durations() {
         String::from_utf8_lossy(&cyclic.stderr)
     );
     assert!(samples(&scratch.0, "cyclictest", "latency") > 0);
+    if stand_in.is_some() {
+        let c = StageSummary::read(&scratch.0, "cyclictest").unwrap();
+        let d = c.histograms["latency"];
+        assert_eq!(d.samples, 200, "{c:?}");
+        // HdrHistogram quantiles: the 100th of 200 is a 1 µs wake-up, the
+        // maximum the overflow recorded at 25 ms
+        assert!((1_000..1_010).contains(&d.p50_ns), "{d:?}");
+        assert!((25_000_000..25_100_000).contains(&d.max_ns), "{d:?}");
+    }
 
     let json = scratch.0.join("report.json");
     let out = ok(&["report", "--dir", dir, "--json", json.to_str().unwrap()]);

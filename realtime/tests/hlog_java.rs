@@ -1,6 +1,7 @@
 //! Cross-check: HdrHistogram's own Java `HistogramLogProcessor` reads our `.hlog`.
-//! Runs only where `java` and Debian's `libhdrhistogram-java`
-//! (`/usr/share/java/hdrhistogram.jar`) are installed; prints a note otherwise.
+//! Needs `java` and Debian's `libhdrhistogram-java` (`/usr/share/java/hdrhistogram.jar`;
+//! `.ci/run` installs both). Where they are missing the test fails, unless
+//! `NANOTRACK_SKIP_JAVA=1` is set: then it is skipped with a note.
 
 use realtime::timing::{HlogWriter, TimingSet};
 use std::path::Path;
@@ -8,6 +9,8 @@ use std::process::Command;
 use std::time::SystemTime;
 
 const JAR: &str = "/usr/share/java/hdrhistogram.jar";
+/// The opt-out where java or the jar cannot be installed.
+const SKIP_JAVA: &str = "NANOTRACK_SKIP_JAVA";
 
 #[test]
 fn java_histogram_log_processor_reads_our_hlog() {
@@ -16,9 +19,13 @@ fn java_histogram_log_processor_reads_our_hlog() {
         .output()
         .is_ok_and(|o| o.status.success());
     if !java_ok || !Path::new(JAR).exists() {
-        eprintln!(
-            "note: java or {JAR} missing (apt-get install libhdrhistogram-java); not checked"
+        assert_eq!(
+            std::env::var(SKIP_JAVA).as_deref(),
+            Ok("1"),
+            "java or {JAR} missing: apt-get install libhdrhistogram-java default-jre-headless \
+             (.ci/run does), or set {SKIP_JAVA}=1 to skip this cross-check"
         );
+        eprintln!("note: java or {JAR} missing, {SKIP_JAVA}=1: not checked");
         return;
     }
     let dir = std::env::temp_dir().join(format!("hlog-java-{}", std::process::id()));
