@@ -21,20 +21,51 @@ const ITERATIONS: u64 = 100_000;
 
 #[test]
 fn counter_counts_only_this_thread() {
+    const N: usize = 1000;
+    // exactly what this thread allocates is counted
     let ((), n) = count_allocations(|| {
-        let v: Vec<u8> = Vec::with_capacity(10);
-        std::hint::black_box(&v);
-        // an allocation on another thread is not counted
-        std::thread::spawn(|| std::hint::black_box(Box::new(1)))
-            .join()
-            .ok();
+        for i in 0..N {
+            std::hint::black_box(Box::new(i));
+        }
     });
-    // Vec + the spawn machinery of this thread (>= 1); what matters: > 0
-    assert!(n >= 1, "{n}");
+    assert_eq!(n, N as u64, "{N} boxes on this thread");
     let ((), n) = count_allocations(|| {
         std::hint::black_box(1 + 1);
     });
     assert_eq!(n, 0);
+    // another thread's allocations are not: spawning a thread that
+    // allocates N boxes counts what spawning one that allocates nothing
+    // counts (the spawn machinery on this thread), while that thread itself
+    // counts its N
+    let spawn = |boxes: usize| {
+        count_allocations(|| {
+            std::thread::spawn(move || {
+                count_allocations(|| {
+                    for i in 0..boxes {
+                        std::hint::black_box(Box::new(i));
+                    }
+                })
+                .1
+            })
+            .join()
+            .expect("the allocating thread panicked")
+        })
+    };
+    let (other_idle, here_idle) = spawn(0);
+    let (other_busy, here_busy) = spawn(N);
+    println!(
+        "spawn + join: {here_idle} allocations here (other thread: {other_idle}), \
+         {here_busy} with {other_busy} on the other thread"
+    );
+    assert_eq!((other_idle, other_busy), (0, N as u64));
+    assert!(
+        here_idle >= 1,
+        "spawning allocates on this thread: {here_idle}"
+    );
+    assert_eq!(
+        here_busy, here_idle,
+        "the other thread's {N} boxes were counted here"
+    );
 }
 
 #[test]
