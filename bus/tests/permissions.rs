@@ -1,7 +1,8 @@
 //! What iceoryx2 0.10.0 (without its `dev_permissions` feature) creates on disk and in
 //! `/dev/shm`, checked even with `umask 000`: shared memory and files are owner-only,
-//! directories are at most group-readable, except the one global management segment which
-//! iceoryx2 deliberately makes world read-write (a 16-byte node counter).
+//! directories are at most group-readable (0750: owner rwx, group r-x, others nothing),
+//! except the one global management segment which iceoryx2 deliberately makes world
+//! read-write (0666, a 16-byte node counter).
 //!
 //! Its own test binary, because it changes the process-wide umask.
 
@@ -88,14 +89,16 @@ fn shared_memory_and_files_are_owner_only_even_with_umask_000() {
         report.push_str(&format!("{mode:o} {}\n", path.display()));
         let p = path.to_string_lossy();
         if p.ends_with(".global_mgmt") {
-            // iceoryx2 creates this one with `enable_global_access(true)`
+            // iceoryx2 creates this one with `enable_global_access(true)`: the
+            // exception is exactly the documented one
+            assert_eq!(*mode, 0o666, "global management segment: {mode:o} {p}");
             continue;
         }
         if *is_dir {
             assert_eq!(
-                mode & 0o022,
+                mode & !0o750,
                 0,
-                "directory writable by others: {mode:o} {p}"
+                "directory more than group-readable: {mode:o} {p}"
             );
         } else {
             assert_eq!(mode & 0o077, 0, "not owner-only: {mode:o} {p}");
