@@ -1,6 +1,7 @@
 //! `analyzer live --no-tui` as a process against telemetry published at
-//! exactly 20 kHz (1000 batches/s) by this test: it keeps up (no sample
-//! lost), answers a results query, and stays under 10 % of a core.
+//! exactly 20 kHz (1000 batches/s) by this test: it keeps up (it receives
+//! every sample sent, none lost), answers a results query, and stays under
+//! 10 % of a core.
 
 use bus::{AnalysisKind, AnalysisRequest, Bus, Role, TELEMETRY_BATCH_LEN, TelemetryBatch};
 use std::process::{Command, Stdio};
@@ -39,7 +40,11 @@ fn live_keeps_up_with_20_khz_on_a_few_per_cent_of_a_core() {
     let mut child = Guard(child);
 
     // Wait for the analyzer's subscriber, then publish 1000 batches/s on
-    // absolute deadlines until it exits.
+    // absolute deadlines for 5.5 s and wait for it to exit. Its 6 s run
+    // started before its subscriber existed, so it ends at most 6 s after
+    // the connection: the last batch is sent at least 0.5 s before that,
+    // and every sample sent must have been received.
+    const BATCHES: u64 = 5_500;
     let start = Instant::now();
     let mut batch = TelemetryBatch::default();
     let mut seq = 1u64;
@@ -54,6 +59,10 @@ fn live_keeps_up_with_20_khz_on_a_few_per_cent_of_a_core() {
             start.elapsed() < Duration::from_secs(60),
             "live did not end"
         );
+        if sent == BATCHES {
+            std::thread::sleep(Duration::from_millis(10));
+            continue;
+        }
         let Some(t0) = connected_at else {
             batch.count = 0;
             if publisher.publish(batch).unwrap() > 0 {
@@ -106,7 +115,21 @@ fn live_keeps_up_with_20_khz_on_a_few_per_cent_of_a_core() {
     assert!(r.is_ok(), "{r:?}");
     assert_eq!((r.samples, r.lost_samples), (20_000, 0));
     assert!((r.rms / (0.01 / 2f64.sqrt()) - 1.0).abs() < 1e-3, "{r:?}");
+    assert_eq!(
+        sent, BATCHES,
+        "the analyzer ended before the test had sent its batches"
+    );
     let summary = out.lines().last().unwrap_or_default();
+    let received = summary
+        .split_once("received ")
+        .and_then(|(_, rest)| rest.split_whitespace().next())
+        .and_then(|v| v.parse::<u64>().ok())
+        .unwrap_or_else(|| panic!("no received count in {summary}"));
+    assert_eq!(
+        received,
+        BATCHES * TELEMETRY_BATCH_LEN as u64,
+        "samples received of those sent: {summary}"
+    );
     assert!(summary.contains("lost 0,"), "{out}");
     let cpu: f64 = summary
         .rsplit_once("cpu ")
