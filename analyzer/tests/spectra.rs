@@ -145,11 +145,23 @@ fn rms_from_the_integrated_psd_equals_the_time_domain_rms() {
         / 16.0;
     assert!(((psd.rms().powi(2) + between) / time_rms.powi(2) - 1.0).abs() < 1e-12);
 
-    for case in r["cases"].as_array().unwrap() {
-        let rms = case["rms_from_psd"].as_f64().unwrap();
-        let rel = rms / time_rms - 1.0;
-        println!("{}/{}: {rel:+.2e}", case["window"], case["nperseg"]);
-        assert!(rel.abs() < 0.01, "{rel}");
+    // Each fixture case's configuration through our Welch, against our
+    // time-domain rms (the fixture's values are not used here: comparing
+    // them with each other would check scipy, not this code).
+    let own_time_rms = rms_detrended(&x);
+    let cases = r["cases"].as_array().unwrap();
+    assert_eq!(cases.len(), 3);
+    for case in cases {
+        let window = Window::parse(case["window"].as_str().unwrap()).unwrap();
+        let cfg = WelchConfig {
+            fs_hz: fs,
+            nperseg: case["nperseg"].as_u64().unwrap() as usize,
+            noverlap: case["noverlap"].as_u64().unwrap() as usize,
+            window,
+        };
+        let rel = welch(&x, &cfg).unwrap().rms() / own_time_rms - 1.0;
+        println!("{window}/{}: {rel:+.2e}", cfg.nperseg);
+        assert!(rel.abs() < 0.01, "{window}/{}: {rel}", cfg.nperseg);
     }
 }
 
