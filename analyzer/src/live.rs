@@ -1164,16 +1164,50 @@ mod tests {
         assert_eq!(LiveConfig::default().ring_capacity(), 1_200_000);
     }
 
+    /// CPU time of the whole process from `CLOCK_PROCESS_CPUTIME_ID`, a
+    /// clock the meter does not use (it reads `getrusage`).
+    fn clock_process_cpu() -> Duration {
+        let mut ts = libc::timespec {
+            tv_sec: 0,
+            tv_nsec: 0,
+        };
+        // SAFETY: clock_gettime writes the timespec it is given.
+        assert_eq!(
+            unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) },
+            0
+        );
+        Duration::new(ts.tv_sec as u64, ts.tv_nsec as u32)
+    }
+
     #[test]
-    fn cpu_meter_reports_a_share() {
+    fn cpu_meter_reports_the_share_an_independent_clock_measures() {
+        // The meter's start and end readings are bracketed by readings of
+        // the process CPU clock and the wall clock, so its share must lie
+        // between the smallest and the largest the brackets allow (other
+        // tests' threads count on both sides alike); getrusage has µs
+        // resolution.
+        let (cpu_a, wall_a) = (clock_process_cpu(), Instant::now());
         let m = CpuMeter::new();
-        let t = Instant::now();
+        let (cpu_b, wall_b) = (clock_process_cpu(), Instant::now());
         let mut x = 0u64;
-        while t.elapsed() < Duration::from_millis(50) {
+        while wall_b.elapsed() < Duration::from_millis(200) {
             x = x.wrapping_mul(31).wrapping_add(1);
         }
         std::hint::black_box(x);
+        let (cpu_c, wall_c) = (clock_process_cpu(), Instant::now());
         let p = m.average_percent();
-        assert!(p > 10.0 && p < 250.0, "{p}");
+        let (cpu_d, wall_d) = (clock_process_cpu(), Instant::now());
+        let slack = Duration::from_micros(2);
+        let share = |cpu: Duration, wall: Duration| 100.0 * cpu.as_secs_f64() / wall.as_secs_f64();
+        let low = share((cpu_c - cpu_b).saturating_sub(slack), wall_d - wall_a);
+        let high = share(cpu_d - cpu_a + slack, wall_c - wall_b);
+        println!("cpu meter {p:.2} %, bracket {low:.2}..{high:.2} %");
+        assert!(low <= p && p <= high, "{p} outside {low}..{high}");
+        // the bracket is far narrower than the factor 2 the old 10-250 %
+        // window let pass
+        assert!(
+            low > 0.0 && high < 1.5 * low,
+            "bracket too wide: {low}..{high}"
+        );
     }
 }
