@@ -1039,9 +1039,45 @@ mod tests {
     }
 
     #[test]
-    fn real_system_report_does_not_panic() {
+    fn real_system_report_matches_what_the_kernel_says() {
         let r = EnvReport::read();
-        let _ = r.to_string();
+        let text = r.to_string();
         let _ = r.warnings(&Plan::default());
+        // RT throttling, read here with plain std
+        let runtime: i64 = fs::read_to_string("/proc/sys/kernel/sched_rt_runtime_us")
+            .expect("sched_rt_runtime_us")
+            .trim()
+            .parse()
+            .unwrap();
+        assert_eq!(r.rt_runtime_us, Reading::Value(runtime), "{text}");
+        assert!(
+            text.contains(&format!("sched_rt_runtime_us : {runtime}\n")),
+            "{text}"
+        );
+        // online CPUs: as many as sysconf counts, and printed as a list
+        // SAFETY: sysconf only reads a system value.
+        let online = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+        let Reading::Value(cpus) = &r.online else {
+            panic!("online CPUs not read: {text}");
+        };
+        assert_eq!(cpus.len() as i64, online, "{text}");
+        assert!(
+            text.contains(&format!("online CPUs         : {}\n", cpus_to_string(cpus))),
+            "{text}"
+        );
+        // kernel release: uname's major.minor
+        // SAFETY: uname fills the zeroed struct it is given.
+        let mut u: libc::utsname = unsafe { std::mem::zeroed() };
+        assert_eq!(unsafe { libc::uname(&mut u) }, 0);
+        // SAFETY: uname NUL-terminates release.
+        let release = unsafe { std::ffi::CStr::from_ptr(u.release.as_ptr()) }
+            .to_string_lossy()
+            .into_owned();
+        let mut parts = release.split(['.', '-']).map(|p| p.parse::<u32>());
+        let want = (
+            parts.next().unwrap().unwrap(),
+            parts.next().unwrap().unwrap(),
+        );
+        assert_eq!(r.kernel_release, Reading::Value(want), "uname {release}");
     }
 }
