@@ -13,6 +13,36 @@ fn fixture() -> Value {
     serde_json::from_str(include_str!("fixtures/reference.json")).unwrap()
 }
 
+/// The blocks and loops `tools/reference/generate.py` writes: a fixture
+/// with one missing (or renamed) would otherwise be checked for less.
+const BLOCKS: [&str; 10] = [
+    "notch1",
+    "notch2",
+    "peak1",
+    "peak1_rhp",
+    "peak2",
+    "peak2_rhp",
+    "pid_30",
+    "pid_60",
+    "pid_m",
+    "pid_m_unstable",
+];
+const LOOPS: [&str; 6] = ["C_30", "C_60", "C_m", "C_m_unstable", "C_mp", "C_mp_rhp"];
+/// Frequencies of every response in the fixture.
+const FREQUENCIES: usize = 24;
+
+fn names(v: &Value) -> Vec<&str> {
+    let mut n: Vec<&str> = v.as_object().unwrap().keys().map(String::as_str).collect();
+    n.sort_unstable();
+    n
+}
+
+fn frequencies(r: &Value) -> Vec<f64> {
+    let f = floats(&r["freqs_hz"]);
+    assert_eq!(f.len(), FREQUENCIES, "fixture frequencies");
+    f
+}
+
 fn floats(v: &Value) -> Vec<f64> {
     v.as_array()
         .unwrap()
@@ -36,6 +66,11 @@ fn assert_coefficients(what: &str, got: &[f64], want: &[f64]) {
 fn assert_response(what: &str, freqs: &[f64], got: impl Fn(f64) -> Complex64, want: &Value) {
     let re = floats(&want["re"]);
     let im = floats(&want["im"]);
+    assert_eq!(
+        (re.len(), im.len()),
+        (freqs.len(), freqs.len()),
+        "{what}: points"
+    );
     for (i, &f) in freqs.iter().enumerate() {
         let w = Complex64::new(re[i], im[i]);
         let g = got(f);
@@ -76,7 +111,8 @@ const T: f64 = 1.0 / 20_000.0;
 #[test]
 fn block_coefficients_and_responses() {
     let r = fixture();
-    let freqs = floats(&r["freqs_hz"]);
+    let freqs = frequencies(&r);
+    assert_eq!(names(&r["blocks"]), BLOCKS, "fixture blocks");
     for (name, want) in r["blocks"].as_object().unwrap() {
         let section = block(name);
         let mut num = section.num.to_vec();
@@ -119,7 +155,7 @@ fn block_coefficients_and_responses() {
 #[test]
 fn plant_continuous_and_zoh() {
     let r = fixture();
-    let freqs = floats(&r["freqs_hz"]);
+    let freqs = frequencies(&r);
     let mut settings = Settings::paper();
     let plant = settings.plant();
     assert_response(
@@ -142,6 +178,7 @@ fn plant_continuous_and_zoh() {
         floats(&r["plant"]["literal"]["zoh_poles_re"]),
         floats(&r["plant"]["literal"]["zoh_poles_im"]),
     );
+    assert_eq!((re.len(), im.len()), (got.len(), got.len()), "ZOH poles");
     for (g, (wr, wi)) in got.iter().zip(re.iter().zip(&im)) {
         // The double pole at z = 1 is resolved by eig only to ~sqrt(eps).
         assert!(
@@ -193,8 +230,9 @@ fn close(what: &str, got: Option<f64>, want: &Value, tolerance: f64, relative: b
 #[test]
 fn loop_figures_of_every_controller() {
     let r = fixture();
-    let freqs = floats(&r["freqs_hz"]);
+    let freqs = frequencies(&r);
     let plant = Settings::paper().plant();
+    assert_eq!(names(&r["loops"]), LOOPS, "fixture loops");
     for (name, want) in r["loops"].as_object().unwrap() {
         let design = design(name, want["blocks"].as_array().unwrap());
         let discrete = design.discretise(T, Method::PoleZeroMatching).unwrap();
@@ -304,7 +342,7 @@ fn loop_figures_of_every_controller() {
 #[test]
 fn delta_s_of_the_peak_filters() {
     let r = fixture();
-    let freqs = floats(&r["freqs_hz"]);
+    let freqs = frequencies(&r);
     let plant = Settings::paper().plant();
     let names = |v: &[&str]| v.iter().map(|s| Value::from(*s)).collect::<Vec<_>>();
     let c_m = design("C_m", &names(&["pid_m", "notch1", "notch2"]));
@@ -314,6 +352,11 @@ fn delta_s_of_the_peak_filters() {
     );
     let want_c = floats(&r["delta_s"]["C_mp_over_C_m"]["continuous"]);
     let want_d = floats(&r["delta_s"]["C_mp_over_C_m"]["discrete"]);
+    assert_eq!(
+        (want_c.len(), want_d.len()),
+        (freqs.len(), freqs.len()),
+        "δS points"
+    );
     let dm = DiscreteLoop::new(
         &c_m.discretise(T, Method::PoleZeroMatching).unwrap(),
         &plant,
