@@ -14,8 +14,8 @@ use std::time::Duration;
 use bus::iceoryx2::prelude::*;
 use bus::iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use nanotrack_tests::{
-    Proc, clean_up_instance, leftovers, run, serial, status_json, temp_dir, unique_instance,
-    wait_for, workspace,
+    Proc, clean_up_instance, leftovers, read_log, run, serial, status_json, temp_dir,
+    unique_instance, wait_for, workspace,
 };
 use serde_json::Value;
 
@@ -419,20 +419,49 @@ impl RunningSet {
         (code, format!("{out}{err}"))
     }
 
-    /// (mode, accepted, rejected) from a heartbeat newer than now.
-    fn state(&self) -> (Value, u64, u64) {
+    /// (mode, accepted, rejected) and rt-loop's `status_seq` of the status
+    /// now; every field must be there (a missing one is no evidence).
+    fn state_and_seq(&self) -> ((Value, u64, u64), u64) {
         let v = status_json(&self.instance).1;
+        let rt = &v["rt_loop"];
+        let field = |name: &str| {
+            rt[name]
+                .as_u64()
+                .unwrap_or_else(|| panic!("no rt_loop.{name} in the status:\n{v:#}"))
+        };
+        assert!(v["mode"].is_string(), "no mode in the status:\n{v:#}");
         (
-            v["mode"].clone(),
-            v["rt_loop"]["mode_requests_accepted"].as_u64().unwrap_or(0),
-            v["rt_loop"]["mode_requests_rejected"].as_u64().unwrap_or(0),
+            (
+                v["mode"].clone(),
+                field("mode_requests_accepted"),
+                field("mode_requests_rejected"),
+            ),
+            field("status_seq"),
         )
     }
 
-    /// Waits for the next rt-loop heartbeat (10 Hz) so that counters are fresh.
+    /// (mode, accepted, rejected) now.
+    fn state(&self) -> (Value, u64, u64) {
+        self.state_and_seq().0
+    }
+
+    /// (mode, accepted, rejected) from an rt-loop status published after
+    /// this call (a newer `status_seq` than the one seen now), so that it
+    /// counts every request answered before the call.
     fn fresh_state(&self) -> (Value, u64, u64) {
-        std::thread::sleep(Duration::from_millis(250));
-        self.state()
+        let seen = self.state_and_seq().1;
+        let end = std::time::Instant::now() + Duration::from_secs(5);
+        loop {
+            let (state, seq) = self.state_and_seq();
+            if seq > seen {
+                return state;
+            }
+            assert!(
+                std::time::Instant::now() < end,
+                "no rt-loop status after {seen} within 5 s (published at 10 Hz)"
+            );
+            std::thread::sleep(Duration::from_millis(20));
+        }
     }
 }
 
@@ -472,7 +501,7 @@ fn refused_requests_change_nothing_on_a_running_set() {
     let (code, out) = set.supervisor(&["mode", "analyze"]);
     assert_eq!(code, 0, "{out}");
     let before = set.fresh_state();
-    assert_eq!(before.0, "analyze");
+    assert_eq!(before.0, "analyze", "{}", read_log(&set.dir, "rt-loop"));
     // unknown mode: bad input, nothing sent
     let (code, out) = set.supervisor(&["mode", "tracking"]);
     println!("mode tracking: exit {code}: {out}");
