@@ -12,17 +12,29 @@
 //!   (the exact count is printed);
 //! - resident memory (VmRSS) of each process, sampled every second: after a
 //!   warm-up (the analyzer's ring filled) it may grow by at most 1 MiB;
-//! - deadline misses of rt-loop and plant-sim, and rt-loop's sensor gaps:
-//!   counted and printed (timing is the machine's, see BENCHMARKS.md; no
-//!   timing is asserted);
+//! - the loop is soaked in the mode asked for: every supervisor request is
+//!   accepted (exit 0), every status taken from then to the end shows that
+//!   mode (and the peak filters for `track-peaks`), and the loop never trips
+//!   to off;
+//! - the controller ran over every sample the I/O process published that
+//!   reached it (answered + caught up + sensor gaps = samples published,
+//!   exactly), and the gaps are at most 1 % of them: the bound is what the
+//!   machine delivered, not the wall clock (a host that steals the vCPU for
+//!   milliseconds makes plant-sim skip ticks, fewer samples; a stall of
+//!   rt-loop longer than its 2048-deep queue, 102 ms, loses samples, but
+//!   in a running mode one over 100 ms trips it, which fails the test anyway);
+//! - deadline misses of rt-loop and plant-sim: counted and printed (timing
+//!   is the machine's, see BENCHMARKS.md; no timing is asserted);
 //! - every process runs to the end and stops cleanly; nothing is left in
 //!   shared memory.
 //!
 //! `NANOTRACK_SOAK_WAIT` = `spin` (run.sh's layout) or `sleep-spin` (the
 //! default, lighter on a CI machine); `NANOTRACK_SOAK_MODE` = `analyze`,
-//! `track` or `track-peaks` (the default; a trip to off on a stalled machine
-//! is reported, not a failure: the loop is then safe, and telemetry, memory
-//! and counters are still measured); `NANOTRACK_SOAK_OUT` = a directory for
+//! `track` or `track-peaks` (the default; a trip to off fails the test: the
+//! loop is then safe, but what was soaked is no longer the mode asked for;
+//! BENCHMARKS.md has untuned runs that tripped after a stall of both loops,
+//! `bench/soak.sh` prints the figures before the assertions);
+//! `NANOTRACK_SOAK_OUT` = a directory for
 //! `rss.csv`, `summary.txt` and the timing files; `NANOTRACK_SOAK_SCHED` =
 //! `other` (the default) or `fifo`: rt-loop SCHED_FIFO as the tuned run.sh
 //! starts it, inside `NANOTRACK_RT_CPUSET` when `rt-tune hold
@@ -176,21 +188,67 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
     };
     let mut requests = String::new();
     let mode = env_or("NANOTRACK_SOAK_MODE", "track-peaks");
-    let steps: &[&[&str]] = match mode.as_str() {
-        "analyze" => &[&["mode", "analyze"]],
-        "track" => &[&["mode", "analyze"], &["mode", "track"]],
-        "track-peaks" => &[&["mode", "analyze"], &["mode", "track"], &["peaks", "on"]],
+    let (steps, peaks): (&[&[&str]], bool) = match mode.as_str() {
+        "analyze" => (&[&["mode", "analyze"]], false),
+        "track" => (&[&["mode", "analyze"], &["mode", "track"]], false),
+        "track-peaks" => (
+            &[&["mode", "analyze"], &["mode", "track"], &["peaks", "on"]],
+            true,
+        ),
         other => panic!("NANOTRACK_SOAK_MODE: analyze, track or track-peaks (got {other})"),
     };
     for args in steps {
-        let (code, text) = sup(args);
-        let _ = writeln!(
-            requests,
-            "supervisor {}: exit {code}: {text}",
-            args.join(" ")
+        // The supervisor's guard refuses (nothing sent) while the I/O
+        // status shows the safe state or the loop has not settled: on an
+        // untuned, loaded machine a moment of plant-sim without a timely
+        // command raises SAFE_STATE. Such a refusal is asked again for up to
+        // 10 s, as an operator would; rt-loop's refusals are not.
+        let asked = Instant::now();
+        let (code, text) = loop {
+            let (code, text) = sup(args);
+            let _ = writeln!(
+                requests,
+                "supervisor {}: exit {code}: {text}",
+                args.join(" ")
+            );
+            if code == 0
+                || !text.contains("refused by the supervisor")
+                || asked.elapsed() > Duration::from_secs(10)
+            {
+                break (code, text);
+            }
+            std::thread::sleep(Duration::from_millis(200));
+        };
+        assert_eq!(
+            code,
+            0,
+            "supervisor {} was not accepted ({text}):\n{requests}\n{}",
+            args.join(" "),
+            read_log(&dir, "rt-loop")
         );
     }
     print!("{requests}");
+    // the mode the loop is soaked in, from the status, now and every 5 s to
+    // the end (rt-loop's log below names every change)
+    let check_mode = |v: &serde_json::Value, when: f64| {
+        assert!(!v.is_null(), "no status at {when:.0} s");
+        assert_eq!(
+            (
+                v["rt_loop"]["mode"].as_str(),
+                v["rt_loop"]["peak_filters_on"].as_bool()
+            ),
+            (Some(mode.as_str()), Some(peaks)),
+            "the loop left {mode} at {when:.0} s:\n{v:#}\n{}",
+            read_log(&dir, "rt-loop")
+        );
+    };
+    // the status is published at 10 Hz: the last request's mode shows within 2 s
+    let mut now_status = serde_json::Value::Null;
+    wait_for(Duration::from_secs(2), || {
+        now_status = status_json(&instance).1;
+        now_status["rt_loop"]["mode"].as_str() == Some(mode.as_str())
+    });
+    check_mode(&now_status, started.elapsed().as_secs_f64());
 
     // resident memory every second until plant-sim ends
     let pids = [
@@ -221,13 +279,13 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
             });
         }
         rss.push((started.elapsed().as_secs_f64(), row));
-        if rss.len().is_multiple_of(10) {
+        if rss.len().is_multiple_of(5) {
             let v = status_json(&instance).1;
-            if !v.is_null() {
-                last_status = v;
-            }
+            check_mode(&v, started.elapsed().as_secs_f64());
+            last_status = v;
         }
     }
+
     if io_status.is_none() {
         io_status = io.terminate(Duration::from_secs(10));
     }
@@ -271,6 +329,9 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
         .unwrap_or("");
     let io_misses = number_after(io_line, "deadline misses ").unwrap_or(0);
     let io_missing = number_after(io_line, "missing ").unwrap_or(0);
+    // plant-sim: "done after N samples (PUBLISHED): ..."
+    let io_published = number_after(io_line, "samples (")
+        .unwrap_or_else(|| panic!("no samples published in plant-sim's report:\n{io_log}"));
     // every sample the controller ran over (answered, or caught up after a
     // stall) went into a batch; a last partial batch (< 20) is not published
     let caught_up = number_after(&rt_log, "caught up after a stall ").unwrap();
@@ -337,11 +398,40 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
     std::fs::write(out.join("rss.csv"), csv).unwrap();
     std::fs::write(out.join("summary.txt"), &text).unwrap();
 
-    // the loop ran (on a loaded machine rt-loop misses samples: they are
-    // counted as sensor gaps above, not asserted)
+    // the loop was soaked in its mode: no trip, and the only mode changes
+    // rt-loop reports while plant-sim ran are the requested ones, the last
+    // one `mode` (after plant-sim's end `supervisor watch` commands off, as
+    // it must when the I/O process is gone: from a sample never published)
     assert!(
-        cycles > seconds * 1000,
-        "rt-loop ran {cycles} cycles\n{rt_log}"
+        trips.is_empty(),
+        "the loop tripped to off\n{text}\n{rt_log}"
+    );
+    let changes: Vec<&str> = rt_log
+        .lines()
+        .filter_map(|l| l.strip_prefix("rt-loop: mode "))
+        .filter_map(|l| l.split_once(" from sample "))
+        .filter(|(_, from)| from.trim().parse::<u64>().is_ok_and(|n| n <= io_published))
+        .map(|(m, _)| m)
+        .collect();
+    assert_eq!(
+        changes.last().copied(),
+        Some(mode.as_str()),
+        "mode changes {changes:?}\n{rt_log}"
+    );
+    assert!(
+        changes.len() <= steps.len(),
+        "mode changes {changes:?}\n{rt_log}"
+    );
+    // the controller ran over every sample the I/O process published that
+    // reached it, and nearly all reached it (see the module doc)
+    assert_eq!(
+        stepped + sensor_gaps,
+        io_published,
+        "rt-loop's answered + caught up + gaps against plant-sim's samples published\n{text}\n{io_line}"
+    );
+    assert!(
+        io_published > 0 && sensor_gaps as f64 <= 0.01 * io_published as f64,
+        "rt-loop ran over {stepped} of {io_published} samples published ({sensor_gaps} gaps)\n{text}"
     );
     assert!(
         received <= published,
