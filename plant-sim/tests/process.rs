@@ -107,14 +107,31 @@ fn realtime_times_out_to_safe_state_and_recovers() {
     assert!((49_000..=500_000).contains(&mean), "mean period {mean} ns");
 
     // Phase 2: answer every sample, until 2000 had their command applied in time
-    // or 10 s passed.
+    // or 10 s passed. An answer published before the next sample's time was
+    // there when plant-sim polled for that tick (it polls at or after the
+    // tick's time): it must be applied to that sample, exactly, whatever the
+    // load. How many answers are timely is the machine's (a test behind
+    // its queue answers late), so that is only counted.
     let mut recovered = 0;
     let mut answered = 0;
+    let mut timely = 0;
+    let mut last_answer: Option<(u64, u64)> = None;
     let t0 = Instant::now();
     while recovered < 2000 && t0.elapsed() < Duration::from_secs(10) {
         let Some(x) = ctl.next_sample(T) else {
             continue;
         };
+        if let Some((seq, published_ns)) = last_answer
+            && x.seq == seq + 1
+            && published_ns < x.sample_time_ns
+        {
+            timely += 1;
+            assert_eq!(
+                x.applied_command_seq, seq,
+                "a timely answer not applied: {x:?}"
+            );
+            assert_eq!(x.flags & sensor_flags::SAFE_STATE, 0, "{x:?}");
+        }
         if x.flags & sensor_flags::SAFE_STATE == 0 {
             // Whatever was applied is one of ours (answers never pass the limit).
             assert_eq!(x.applied_current_a, 0.02, "{x:?}");
@@ -132,11 +149,14 @@ fn realtime_times_out_to_safe_state_and_recovers() {
             0
         };
         ctl.answer(&x, 0.02, servo);
+        // taken after the publish: later than it, so never flatters it
+        last_answer = Some((x.seq, bus::monotonic_ns()));
         answered += 1;
     }
+    println!("phase 2: {answered} answered, {timely} timely, {recovered} applied in time");
     assert!(
-        recovered >= 10,
-        "only {recovered} of {answered} samples had their command applied in time"
+        timely > 0 && recovered >= timely,
+        "{timely} timely answers, {recovered} of {answered} applied in time"
     );
 
     // Phase 3: stop answering: safe state again within a few periods.
@@ -235,6 +255,10 @@ fn lockstep_record_is_bit_identical_for_a_seed() {
     assert_ne!(a, c);
     let ((rows, cols), v) = read_npy_f64(&a).unwrap();
     assert_eq!((rows, cols), (4000, 6));
+    // config/paper.toml: white sensor noise 2 nm rms, 2 nm quantisation step
+    const NOISE_UM: f64 = 0.002;
+    const STEP_UM: f64 = 0.002;
+    let mut reading_error_sq = 0.0;
     for (i, row) in v.chunks(6).enumerate() {
         let seq = i as u64 + 1;
         assert_eq!(row[0], seq as f64);
@@ -243,11 +267,41 @@ fn lockstep_record_is_bit_identical_for_a_seed() {
         assert_ne!(flags & sensor_flags::LOCKSTEP, 0);
         // The servo switch answered sample 1000, so it acts from sample 1001.
         assert_eq!(flags & sensor_flags::SERVO_ON != 0, seq > 1000, "seq {seq}");
-        assert!(row[3].is_finite(), "z_um");
-        // The disturbance at the sensor: z without the plant's response, plus
-        // noise; within the sensor's noise of z while the plant is near rest.
-        assert!(row[5].is_finite(), "disturbance_um");
+        let (measured, z, disturbance) = (row[1], row[3], row[5]);
+        assert!(z.is_finite() && disturbance.is_finite(), "row {row:?}");
+        // The reading is z plus the sensor noise, quantised: within 6 σ of
+        // the noise and half a step of z on every sample (the P loop keeps
+        // it in range)
+        assert_eq!(flags & sensor_flags::OUT_OF_RANGE, 0, "seq {seq}");
+        assert!(
+            (measured - z).abs() <= 6.0 * NOISE_UM + STEP_UM / 2.0,
+            "seq {seq}: measured {measured} against z {z}"
+        );
+        reading_error_sq += (measured - z).powi(2);
+        // The disturbance at the sensor is z without the plant's response,
+        // plus the noise: on the first two samples the plant is at rest
+        // exactly (nothing applied yet, then the first command acting through
+        // a strictly proper plant), so it is z within the noise, and the
+        // reading is it quantised.
+        if seq <= 2 {
+            assert!(
+                (disturbance - z).abs() <= 6.0 * NOISE_UM,
+                "seq {seq}: disturbance {disturbance} against z {z}"
+            );
+            assert!(
+                (measured - disturbance).abs() <= STEP_UM / 2.0 + 1e-12,
+                "seq {seq}: measured {measured} against disturbance {disturbance}"
+            );
+        }
     }
+    // and the noise has its rms: sqrt(σ² + step²/12) = 2.08 nm, ±10 % (the
+    // estimate over 4000 samples has a relative spread of about 1.1 %)
+    let rms = (reading_error_sq / rows as f64).sqrt();
+    let want = (NOISE_UM.powi(2) + STEP_UM.powi(2) / 12.0).sqrt();
+    assert!(
+        (rms / want - 1.0).abs() < 0.1,
+        "reading - z: {rms} µm rms, want {want}"
+    );
 }
 
 /// Bad input: exit status 2 and a message naming the problem.
