@@ -451,6 +451,36 @@ fn analyzer_counts(dir: &Path, label: &str) -> Option<(u64, u64)> {
     ))
 }
 
+/// rt-loop's deadline misses per sample it saw, over `n` consecutive
+/// windows of about a second each (from its 10 Hz status).
+fn miss_rates(set: &Set, n: usize) -> Vec<f64> {
+    let read = || {
+        let v = status_json(&set.instance).1;
+        (
+            v["rt_loop"]["deadline_misses"]
+                .as_u64()
+                .unwrap_or_else(|| panic!("no deadline_misses: {v:#}")),
+            v["rt_loop"]["last_seq"]
+                .as_u64()
+                .unwrap_or_else(|| panic!("no last_seq: {v:#}")),
+        )
+    };
+    let mut last = read();
+    (0..n)
+        .map(|_| {
+            std::thread::sleep(Duration::from_secs(1));
+            let now = read();
+            let rate = (now.0 - last.0) as f64 / (now.1 - last.1).max(1) as f64;
+            last = now;
+            rate
+        })
+        .collect()
+}
+
+/// Allowed rise of the miss rate: one host stall of 10 ms in a 1 s window
+/// (the VM deschedules a vCPU for 1-7 ms several times in 10 s: README).
+const ONE_STALL_PER_WINDOW: f64 = 200.0 / 20_000.0;
+
 #[test]
 fn killed_analyzer_costs_the_loop_nothing_and_a_restarted_one_reattaches() {
     let _serial = serial();
@@ -473,9 +503,31 @@ fn killed_analyzer_costs_the_loop_nothing_and_a_restarted_one_reattaches() {
     );
     let drops_before = v["telemetry_drops"].as_u64().expect("telemetry_drops");
     let cycles_before = v["rt_loop"]["cycles"].as_u64().unwrap();
+    // the miss rate with the analyzer: its spread on this machine is the
+    // yardstick for the rate after the kill
+    let before = miss_rates(&set, 4);
 
     set.procs[an].kill_now();
-    std::thread::sleep(Duration::from_millis(1500));
+    let after = miss_rates(&set, 4);
+    let mut sorted = after.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median_after = (sorted[1] + sorted[2]) / 2.0;
+    let max_before = before.iter().copied().fold(0.0, f64::max);
+    let min_before = before.iter().copied().fold(1.0, f64::min);
+    // The kill costs the loop nothing: the typical window after it is no
+    // worse than the worst with the analyzer, plus the spread measured
+    // between the windows with the analyzer (the machine's own noise: on a
+    // VM shared with other builds it was 0.08-0.22 misses per sample) and one
+    // host stall; the median ignores one stall that lands after the kill.
+    let bound = max_before + (max_before - min_before) + ONE_STALL_PER_WINDOW;
+    println!(
+        "deadline misses per sample, analyzer alive {before:.4?}, killed {after:.4?}; \
+         median after {median_after:.4} <= {bound:.4}"
+    );
+    assert!(
+        median_after <= bound,
+        "the miss rate rose after the analyzer was killed: {before:?} -> {after:?} (bound {bound})"
+    );
     // rt-loop publishes into a queue nobody reads any more: the publish does
     // not fail (safe overflow), so no telemetry drop is counted; what it
     // publishes while no analyzer subscribes is delivered to nobody.
@@ -521,6 +573,15 @@ fn killed_analyzer_costs_the_loop_nothing_and_a_restarted_one_reattaches() {
     assert_eq!(code, 0, "query the restarted analyzer: {out}{err}");
     let (received, lost) = analyzer_counts(&set.dir, "analyzer-restarted").unwrap();
     println!("restarted analyzer: received {received}, lost {lost}; query: {out}");
+    // it counts from its first sample on: what was published while no
+    // analyzer ran is not its loss; the queue holds 1 s, so it loses at
+    // most the soak's bound (0.1 %) on a machine that stalls it
+    assert!(received >= 20_000, "{received}");
+    assert!(
+        lost as f64 <= 1e-3 * received as f64,
+        "the restarted analyzer lost {lost} of {received}\n{}",
+        read_stdout(&set.dir, "analyzer-restarted")
+    );
     set.finish();
 }
 
