@@ -1,0 +1,131 @@
+//! The sample stream of the process set, fingerprinted: plant-sim in lockstep with rt-loop
+//! in each of the paper's loop configurations records exactly the stream it recorded when
+//! the fixture was made (`tests/fixtures/lockstep-fingerprint.json`).
+//!
+//! This is the guard of a refactor that must change nothing the loop does (issue 14): every
+//! column plant-sim records (sequence, reading, applied current, true position, flags,
+//! disturbance) of every sample, bit for bit. The paper's whole experiment cannot be
+//! compared this way: its mode switches land where the supervisor's requests happen to meet
+//! the running loop, so its windows start at other samples from run to run (the loop itself
+//! is bit-identical, `lockstep.rs`); the five scenarios here start each configuration from
+//! the first sample instead.
+//!
+//! An intended change of what the loop computes (the plant, the disturbance model, a
+//! controller) changes the fingerprints: regenerate the fixture with
+//! `NANOTRACK_WRITE_FINGERPRINT=1 cargo test --release -p nanotrack-tests --test fingerprint`
+//! and say why in the commit.
+
+use nanotrack_tests::{Proc, read_log, temp_dir, unique_instance, workspace};
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+/// Samples per scenario (2 s at 20 kHz).
+const SAMPLES: u64 = 40_000;
+
+/// (name, rt-loop start mode, robot servo).
+const SCENARIOS: [(&str, &str, &str); 5] = [
+    ("off", "off", "off"),
+    ("c30-servo-off", "analyze", "off"),
+    ("c30-servo-on", "analyze", "on"),
+    ("cm", "track", "on"),
+    ("cmp", "track-peaks", "on"),
+];
+
+/// FNV-1a (64 bit) over bytes: a stable, dependency-free checksum.
+fn fnv1a(bytes: &[u8]) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in bytes {
+        h ^= u64::from(*b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    h
+}
+
+/// One lockstep run; the fingerprint of plant-sim's record (its data, header excluded).
+fn fingerprint(name: &str, mode: &str, servo: &str) -> String {
+    let dir = temp_dir(&format!("fp{name}"));
+    let instance = unique_instance("fp");
+    let record = dir.join("record.npy");
+    let mut rt = Proc::spawn(
+        "rt-loop",
+        &[
+            "--instance",
+            &instance,
+            "--mode",
+            mode,
+            "--sched",
+            "other",
+            "--no-mlock",
+        ],
+        &dir,
+    );
+    let samples = SAMPLES.to_string();
+    let mut io = Proc::spawn(
+        "plant-sim",
+        &[
+            "--instance",
+            &instance,
+            "--pace",
+            "lockstep",
+            "--samples",
+            &samples,
+            "--servo",
+            servo,
+            "--sched",
+            "other",
+            "--record",
+            record.to_str().expect("utf-8 path"),
+            "--quiet",
+        ],
+        &dir,
+    );
+    let status = io.wait_timeout(Duration::from_secs(120));
+    rt.terminate(Duration::from_secs(10));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "{name}: plant-sim {status:?}\n{}\n{}",
+        read_log(&dir, "plant-sim"),
+        read_log(&dir, "rt-loop")
+    );
+    let bytes = std::fs::read(&record).expect("record");
+    // NPY v1.0: magic (6), version (2), header length (2, little-endian), header, data.
+    let header_len = usize::from(u16::from_le_bytes([bytes[8], bytes[9]]));
+    let data = &bytes[10 + header_len..];
+    assert_eq!(data.len() as u64 % SAMPLES, 0, "{name}: whole rows");
+    let _ = std::fs::remove_dir_all(&dir);
+    format!("{:016x} {} bytes", fnv1a(data), data.len())
+}
+
+#[test]
+fn the_loop_records_the_same_stream_as_when_the_fixture_was_made() {
+    let got: BTreeMap<String, String> = SCENARIOS
+        .iter()
+        .map(|(name, mode, servo)| ((*name).to_owned(), fingerprint(name, mode, servo)))
+        .collect();
+    let path = workspace().join("tests/fixtures/lockstep-fingerprint.json");
+    if std::env::var_os("NANOTRACK_WRITE_FINGERPRINT").is_some() {
+        std::fs::create_dir_all(path.parent().expect("fixtures dir")).expect("fixtures dir");
+        let text = serde_json::to_string_pretty(&got).expect("json");
+        std::fs::write(&path, text + "\n").expect("writing the fixture");
+        eprintln!("wrote {}", path.display());
+        return;
+    }
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| {
+        panic!(
+            "{}: {e} (make it with NANOTRACK_WRITE_FINGERPRINT=1)",
+            path.display()
+        )
+    });
+    let want: BTreeMap<String, String> = serde_json::from_str(&text).expect("fixture json");
+    assert_eq!(
+        want.keys().collect::<Vec<_>>(),
+        got.keys().collect::<Vec<_>>(),
+        "the fixture's scenarios"
+    );
+    for (name, fp) in &got {
+        assert_eq!(
+            &want[name], fp,
+            "scenario {name}: the process set no longer records the same sample stream"
+        );
+    }
+}
