@@ -6,8 +6,8 @@
 //! the figure is what the analyzer pays every 2048 samples (102 ms of data).
 
 use analyzer::live::{DEFAULT_NPERSEG, DEFAULT_SEGMENTS};
-use analyzer::spectra::{WelchAccumulator, WelchConfig, Window};
 use criterion::{Criterion, criterion_group, criterion_main};
+use spectra::{WelchAccumulator, WelchConfig, Window};
 use std::hint::black_box;
 
 fn welch_update(c: &mut Criterion) {

@@ -2,12 +2,8 @@
 //! and (with the live process set) spectra and frequency responses.
 
 pub mod design;
-pub mod figures;
-pub mod frf;
 pub mod live;
 pub mod offline;
-pub mod plot;
 pub mod recording;
 pub mod results;
-pub mod spectra;
 pub mod tui;

@@ -34,13 +34,13 @@
 use crate::recording::{
     self, FLAG_GAP, FLAG_OUT_OF_RANGE, FLAG_SATURATED, FLAG_TRIPPED, RecordingWriter,
 };
-use crate::spectra::{SpectraError, WelchAccumulator, WelchConfig, Window};
 use bus::ports::AnalysisServer;
 use bus::stall::StallSummary;
 use bus::{
     Bus, BusError, BusSubscriber, EventKind, IoStatus, LoopEvent, Role, RtLoopStatus,
     TelemetryBatch, TelemetrySample, command_flags, sensor_flags, telemetry_flags,
 };
+use spectra::{SpectraError, WelchAccumulator, WelchConfig, Window};
 use std::fmt;
 use std::path::PathBuf;
 use std::sync::Arc;

@@ -9,9 +9,9 @@ use analyzer::design;
 use analyzer::live::{self, LiveConfig, LiveOptions, RecordLimit, RecordOptions};
 use analyzer::offline::{self, ControllerName, FrfRequest, PsdRequest};
 use analyzer::results;
-use analyzer::spectra::Window;
 use clap::{Parser, Subcommand};
 use control::Settings;
+use spectra::Window;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -272,7 +272,7 @@ fn parse_controller(name: &str) -> Result<ControllerName, String> {
     })
 }
 
-fn write_plot(figure: &analyzer::plot::Figure, path: &std::path::Path) -> Result<(), String> {
+fn write_plot(figure: &plot::Figure, path: &std::path::Path) -> Result<(), String> {
     let written = offline::write_plot(figure, path).map_err(|e| e.to_string())?;
     let names: Vec<String> = written.iter().map(|p| p.display().to_string()).collect();
     eprintln!("analyzer: wrote {}", names.join(", "));
@@ -543,7 +543,7 @@ fn run(cli: Cli) -> Result<ExitCode, String> {
             };
             print_stdout(&text);
             if let Some(dir) = plots {
-                let written = analyzer::figures::write_design_figures(&settings, &dir)
+                let written = plot::figures::write_design_figures(&settings, &dir)
                     .map_err(|e| format!("--plots {}: {e}", dir.display()))?;
                 eprintln!(
                     "analyzer: wrote {} figure files to {}",

@@ -7,14 +7,14 @@
 //! command exits 2); a report that is computed but must not be trusted (a
 //! saturated identification run) says so in [`FrfReport::refusal`] (exit 1).
 
-use crate::frf::{self, Frf};
-use crate::plot::{self, Figure, Panel, Scale, Series};
 use crate::recording::{self, Column, Loaded, Recording};
-use crate::spectra::{self, Psd, SpectralLine, WelchConfig, Window};
 use control::analysis::DiscreteLoop;
 use control::loop_controller::Mode;
 use control::{Complex64, DiscreteController, Settings};
+use plot::{self, Figure, Panel, Scale, Series};
 use serde::Serialize;
+use spectra::frf::{self, Frf};
+use spectra::{self, Psd, SpectralLine, WelchConfig, Window};
 use std::fmt;
 use std::path::{Path, PathBuf};
 

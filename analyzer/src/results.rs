@@ -17,7 +17,7 @@
 //!   `analyzer psd`), with `f_hz`, the PSD and its cumulative sum, and
 //!   `rms = √(Σ psd·Δf)`;
 //! * `frf`: the H1 estimate from the excitation r to y (T) or to
-//!   `e = r − y` (S) with the coherence ([`crate::frf::h1`]); `rms` is the
+//!   `e = r − y` (S) with the coherence ([`spectra::frf::h1`]); `rms` is the
 //!   output's.
 //!
 //! Every response carries the window's sample count and how many of those
@@ -26,16 +26,16 @@
 //! A window the ring does not hold (entirely) is refused
 //! ([`AnalysisStatus::WindowNotHeld`]) with the range it does hold.
 
-use crate::frf;
 use crate::live::{LiveState, SampleRing};
 use crate::offline;
-use crate::spectra::{self, WelchConfig, Window};
 use bus::ports::{AnalysisClient, AnalysisServer};
 use bus::{
     ANALYSIS_MAX_BINS, ANALYSIS_MAX_NPERSEG, AnalysisKind, AnalysisRequest, AnalysisResponse,
     AnalysisSignal, AnalysisStatus, AnalysisWindow, Bus, BusError, FrfOutput, Role, SpectralWindow,
     TelemetrySample,
 };
+use spectra::frf;
+use spectra::{self, WelchConfig, Window};
 use std::fmt;
 use std::time::{Duration, Instant};
 

@@ -3,8 +3,8 @@
 //! time domain, and the streaming accumulator against the batch estimate.
 
 use analyzer::recording::{self, Loaded};
-use analyzer::spectra::{Psd, WelchAccumulator, WelchConfig, Window, rms_detrended, welch};
 use serde_json::Value;
+use spectra::{Psd, WelchAccumulator, WelchConfig, Window, rms_detrended, welch};
 use std::path::PathBuf;
 
 fn fixtures() -> PathBuf {

@@ -2,7 +2,7 @@
 //! and the HDR percentile plot.
 
 use crate::summary::{Dist, StageSummary};
-use analyzer::plot::{Figure, Panel, Scale, Series, write_figure};
+use plot::{Figure, Panel, Scale, Series, write_figure};
 use realtime::timing::read_hlog_by_tag;
 use serde::Serialize;
 use std::collections::BTreeMap;

@@ -45,14 +45,14 @@ use crate::arm;
 use crate::capture::{Capture, CaptureError, Record, mode_name_of, rms_nm};
 use crate::witness::{self, RtThread};
 use crate::{Refusal, Request, Supervisor};
-use analyzer::frf;
-use analyzer::plot::{self, Figure, Panel, Scale, Series};
-use analyzer::spectra::{WelchConfig, Window, welch};
 use bus::stall::Stall;
 use bus::{ExcitationKind, ExcitationSettings, Mode, TripCause};
 use control::analysis::DiscreteLoop;
 use control::{Complex64, Settings};
+use plot::{self as plot, Figure, Panel, Scale, Series};
 use serde::Serialize;
+use spectra::frf;
+use spectra::{WelchConfig, Window, welch};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -1058,7 +1058,7 @@ pub fn render_table(results: &PaperResults) -> String {
     out
 }
 
-fn psd_of(record: &Record) -> Result<analyzer::spectra::Psd, ExperimentError> {
+fn psd_of(record: &Record) -> Result<spectra::Psd, ExperimentError> {
     let nm: Vec<f64> = record.measurement.iter().map(|y| y * 1e3).collect();
     let config = WelchConfig::new(FS_HZ, 20_000, Window::Hann).with_overlap_fraction(0.5);
     welch(&nm, &config).map_err(|e| ExperimentError::Analysis(e.to_string()))
@@ -1262,7 +1262,7 @@ pub fn write_report(
         ));
     }
     // Fig. 9 and the model figures.
-    analyzer::figures::write_design_figures(settings, dir).map_err(err)?;
+    plot::figures::write_design_figures(settings, dir).map_err(err)?;
     figures.push((
         "fig9_controllers",
         "Fig. 9: the controllers C_m and C_mp (model).",

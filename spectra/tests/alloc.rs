@@ -1,7 +1,7 @@
 //! The streaming Welch accumulator allocates nothing per push or per PSD
 //! read: a counting global allocator watches this (single-test) binary.
 
-use analyzer::spectra::{WelchAccumulator, WelchConfig, Window};
+use spectra::{WelchAccumulator, WelchConfig, Window};
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 

@@ -8,8 +8,6 @@
 //!   `T = y/r` at the lines, the exact inversion `P̂ = T / (C (1 − T))`
 //!   against the model's ZOH plant.
 
-use analyzer::frf::{self, FrfPoint};
-use analyzer::spectra::{WelchConfig, Window};
 use control::analysis::DiscreteLoop;
 use control::blocks::{notch, second_order_low_pass};
 use control::discretise::discretise;
@@ -17,6 +15,8 @@ use control::excitation::{Excitation, Multisine, MultisineSpec, Phases};
 use control::loop_controller::{LoopController, Mode, ModeChange};
 use control::plant_sim::PlantSimulator;
 use control::{Cascade, Method, Settings};
+use spectra::frf::{self, FrfPoint};
+use spectra::{WelchConfig, Window};
 use std::f64::consts::TAU;
 
 const FS: f64 = 20_000.0;

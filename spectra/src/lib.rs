@@ -1,3 +1,9 @@
+//! # nanotrack `spectra`: power spectra and frequency responses of sampled signals
+//!
+//! Welch PSD, CPSD, coherence and rms (this module) and H1 frequency responses, the
+//! closed-loop plant estimate P̂ = T/(C(1 − T)) ([`frf`]); pure functions, no I/O, used by
+//! the analyzer (offline and live), the supervisor's experiment and the benchmarks.
+//!
 //! Power spectral densities: Welch's method exactly as
 //! `scipy.signal.welch(x, fs, window, nperseg, noverlap, detrend='constant',
 //! scaling='density', return_onesided=True, average='mean')` computes it,
@@ -24,6 +30,8 @@
 //!
 //! The cumulative PSD is `cumsum(psd) · Δf` (unit²) and the rms is
 //! `√(Σ psd · Δf)`: the last value of the cumulative PSD, square-rooted.
+
+pub mod frf;
 
 use num_complex::Complex64;
 use realfft::{RealFftPlanner, RealToComplex};

@@ -2,7 +2,7 @@
 //! and T_rz), Fig. 6 (peak filters), Fig. 7 (Nyquist with peak filters),
 //! Fig. 8 (|δS|), Fig. 9 (C_m and C_mp), Fig. 10a (|S|).
 
-use crate::plot::{self, Figure, Marker, Panel, PlotError, Scale, Series};
+use crate::{self as plot, Figure, Marker, Panel, PlotError, Scale, Series};
 use control::analysis::{self, DiscreteLoop, analysis_grid};
 use control::blocks::{PeakZeros, peak_filter};
 use control::{Complex64, ControllerDesign, Section, Settings};

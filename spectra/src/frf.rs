@@ -1,7 +1,7 @@
 //! Frequency-response estimates from an excitation r and a response y: the
 //! H1 estimate `Ĥ = P_ry / P_rr` (Welch-averaged cross-spectrum over the
 //! input auto-spectrum, the same segments, windows and scaling as
-//! [`crate::spectra::welch`], i.e. `scipy.signal.csd`) with the
+//! [`crate::welch`], i.e. `scipy.signal.csd`) with the
 //! magnitude-squared coherence `γ² = |P_ry|² / (P_rr P_yy)`, and the
 //! closed-loop algebra of the identification experiment.
 //!
@@ -31,7 +31,7 @@
 //! leakage and no bias, only noise. [`detect_period`] finds the period of a
 //! recorded excitation, [`Frf::excited_bins`] the lines.
 
-use crate::spectra::{SegmentFft, SpectraError, WelchConfig};
+use crate::{SegmentFft, SpectraError, WelchConfig};
 use num_complex::Complex64;
 
 /// Welch-averaged auto- and cross-spectra of an input x and an output y
@@ -311,7 +311,7 @@ pub fn deviation(estimate: Complex64, model: Complex64) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::spectra::Window;
+    use crate::Window;
 
     /// y[k] = 0.5 x[k] + 0.25 x[k−1]: H(z) = 0.5 + 0.25 z⁻¹.
     fn fir_pair(n: usize) -> (Vec<f64>, Vec<f64>) {

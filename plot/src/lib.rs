@@ -1,7 +1,7 @@
-//! Publication-style figures (SVG + PNG) for nanotrack analyses.
+//! # nanotrack `plot`: publication-style figures (SVG + PNG)
 //!
-//! Everything figure-related lives in this one file (plus the embedded font
-//! under `assets/`), so it can be moved between crates as a unit.
+//! The plotting layer every tool draws with (analyzer, the supervisor's report, the
+//! benchmarks), and the paper's figures computed from the model ([`figures`]).
 //!
 //! * Rendering uses `plotters` without its system-font path: the PNG text is
 //!   rasterised from an embedded DejaVu Sans (registered through the
@@ -17,6 +17,8 @@
 //! * Series are split at non-finite points (and at values `<= 0` on log axes),
 //!   clipped to the axes and decimated to a few points per pixel column, so
 //!   100k-point series draw quickly and keep the SVG small.
+
+pub mod figures;
 
 use std::f64::consts::{PI, TAU};
 use std::fmt;

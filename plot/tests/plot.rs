@@ -4,10 +4,10 @@
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
 
-use analyzer::plot::{
+use num_complex::Complex64;
+use plot::{
     Figure, Marker, Panel, PlotError, Scale, Series, bode_figure, nyquist_panel, write_figure,
 };
-use num_complex::Complex64;
 
 fn out_dir(test: &str) -> PathBuf {
     Path::new(env!("CARGO_TARGET_TMPDIR"))
@@ -414,5 +414,5 @@ fn zero_size_means_default_and_ranges_are_respected() {
     fig.height = 0;
     let dir = out_dir("default-size");
     let paths = write_figure(&fig, &dir, "default").unwrap();
-    assert_eq!(png_size(&paths[1]), analyzer::plot::default_size(2, 2));
+    assert_eq!(png_size(&paths[1]), plot::default_size(2, 2));
 }
