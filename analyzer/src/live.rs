@@ -916,11 +916,7 @@ impl LiveSession {
 
 /// The mode's name from its wire value.
 pub fn mode_name(mode: Option<u32>) -> String {
-    match mode {
-        None => "-".to_owned(),
-        Some(m) => control::loop_controller::Mode::from_u32(m)
-            .map_or_else(|| format!("mode {m}"), |m| m.as_str().to_owned()),
-    }
+    mode.map_or_else(|| "-".to_owned(), bus::Mode::name_of)
 }
 
 fn us(ns: u64) -> f64 {

@@ -375,7 +375,7 @@ fn record_identification(path: &Path) -> u64 {
             });
         }
         let reading = plant.step(command);
-        let out = controller.step(reading.measured_um, reading.out_of_range);
+        let out = controller.step(reading.reading());
         command = out.command_a;
         let mut flags = 0;
         if out.saturated {

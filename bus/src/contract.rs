@@ -43,22 +43,7 @@ pub const TELEMETRY_BATCH_LEN: usize = 20;
 /// Capacity of [`ModeResponse::message`] in bytes.
 pub const MESSAGE_LEN: usize = 120;
 
-/// Error decoding a `u32` field into one of the contract's enumerations.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct UnknownValue {
-    /// Which enumeration was decoded.
-    pub field: &'static str,
-    /// The value found in shared memory.
-    pub value: u32,
-}
-
-impl core::fmt::Display for UnknownValue {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        write!(f, "unknown {} value {}", self.field, self.value)
-    }
-}
-
-impl std::error::Error for UnknownValue {}
+pub use modes::{Mode, TripReason, UnknownValue};
 
 macro_rules! u32_enum {
     ($(#[$m:meta])* $name:ident { $($(#[$vm:meta])* $var:ident = $val:expr),+ $(,)? }) => {
@@ -86,23 +71,6 @@ macro_rules! u32_enum {
             }
         }
     };
-}
-
-u32_enum! {
-    /// Operating mode of the control loop (the same values as
-    /// `control::loop_controller::Mode`, which rt-loop converts from).
-    Mode {
-        /// 0 A, controller idle (also the safe state after a trip).
-        Off = 0,
-        /// C_60 with an excitation: closed-loop identification.
-        Identify = 1,
-        /// C_30: vibration analysis.
-        Analyze = 2,
-        /// C_m: tracking.
-        Track = 3,
-        /// C_mp: tracking with peak filters.
-        TrackPeaks = 4,
-    }
 }
 
 u32_enum! {
@@ -146,31 +114,12 @@ u32_enum! {
 }
 
 u32_enum! {
-    /// Why the loop went to the safe state (mode `off`, 0 A) by itself: the latched trip of
-    /// [`RtLoopStatus::trip_reason`] and of a [`EventKind::Trip`] event (the same values as
-    /// `control::loop_controller::TripReason`). 0 on the wire means "no trip".
-    TripCause {
-        /// The sensor reported out of range, or a reading beyond ±range/2.
-        OutOfRange = 1,
-        /// A reading that is not a finite number.
-        InvalidSample = 2,
-        /// No sensor sample for longer than the sensor-loss trip time.
-        SensorLost = 3,
-        /// Samples missing from the sensor stream (a stall longer than the sensor queue,
-        /// [`crate::SENSOR_QUEUE_DEPTH`]): the difference equations would skip them.
-        SensorGap = 4,
-        /// The I/O process flagged the reading as a sensor fault.
-        SensorFault = 5,
-    }
-}
-
-u32_enum! {
     /// What a [`LoopEvent`] reports.
     EventKind {
         /// A stall of the loop (see `bus::stall`): samples the plant was not driven by a fresh
         /// answer of the controller.
         Stall = 1,
-        /// The loop tripped to the safe state (`detail` = [`TripCause`]).
+        /// The loop tripped to the safe state (`detail` = [`TripReason`]).
         Trip = 2,
         /// A mode change took effect (`mode` = the new mode).
         ModeChange = 3,
@@ -216,7 +165,7 @@ pub struct LoopEvent {
     pub caught_up: u64,
     /// `sample_time_ns` of `first_seq`.
     pub time_ns: u64,
-    /// Stall: [`stall_flags`]; trip: [`TripCause`] as `u32`; mode change: 0.
+    /// Stall: [`stall_flags`]; trip: [`TripReason`] as `u32`; mode change: 0.
     pub detail: u32,
     /// Explicit padding, always 0.
     pub _reserved: u32,
@@ -456,7 +405,7 @@ pub struct RtLoopStatus {
     pub sensor_losses: u64,
     /// The sample at which the latched trip happened (0: no trip latched).
     pub trip_seq: u64,
-    /// [`TripCause`] of the latched trip as `u32` (0: none). Cleared by the next mode change.
+    /// [`TripReason`] of the latched trip as `u32` (0: none). Cleared by the next mode change.
     pub trip_reason: u32,
     /// [`Mode`] as `u32` that ran when the loop tripped.
     pub trip_mode: u32,
@@ -1214,7 +1163,7 @@ mod tests {
 
     #[test]
     fn enums_round_trip_through_u32() {
-        for &m in Mode::ALL {
+        for m in Mode::ALL {
             assert_eq!(Mode::try_from(u32::from(m)), Ok(m));
         }
         for &k in ExcitationKind::ALL {
@@ -1223,13 +1172,13 @@ mod tests {
         for &r in ReasonCode::ALL {
             assert_eq!(ReasonCode::try_from(u32::from(r)), Ok(r));
         }
-        for &c in TripCause::ALL {
-            assert_eq!(TripCause::try_from(u32::from(c)), Ok(c));
+        for c in TripReason::ALL {
+            assert_eq!(TripReason::try_from(u32::from(c)), Ok(c));
         }
         for &k in EventKind::ALL {
             assert_eq!(EventKind::try_from(u32::from(k)), Ok(k));
         }
-        assert!(TripCause::try_from(0).is_err(), "0 means no trip");
+        assert!(TripReason::try_from(0).is_err(), "0 means no trip");
         let e = Mode::try_from(99).unwrap_err();
         assert_eq!(e.to_string(), "unknown Mode value 99");
     }

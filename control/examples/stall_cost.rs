@@ -23,7 +23,7 @@
 
 use control::Settings;
 use control::excitation::Excitation;
-use control::loop_controller::{LoopController, Mode, ModeChange};
+use control::loop_controller::{LoopController, Mode, ModeChange, Reading};
 use control::plant_sim::PlantSimulator;
 
 /// How the controller resumes after a stall.
@@ -89,11 +89,15 @@ fn tracking_error_nm(settings: &Settings, mode: Mode, stall: Stall, resume: Resu
         let (newest_um, newest_out_of_range) = queued.pop().expect("this sample");
         if resume == Resume::CatchUp {
             for (y, out_of_range) in queued.drain(..) {
-                controller.step(y, out_of_range);
+                controller.step(Reading::of(y, out_of_range));
             }
         }
         queued.clear();
-        answer_a = Some(controller.step(newest_um, newest_out_of_range).command_a);
+        answer_a = Some(
+            controller
+                .step(Reading::of(newest_um, newest_out_of_range))
+                .command_a,
+        );
     }
     (sum_sq / counted as f64).sqrt() * 1e3
 }

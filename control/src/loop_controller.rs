@@ -8,112 +8,40 @@ use crate::biquad::{Cascade, CascadeState};
 use crate::config::{ControllerSet, Settings};
 use crate::controller::BlockError;
 use crate::excitation::Excitation;
-use serde::{Deserialize, Serialize};
 
-/// Operating modes (Sec. III-B, III-C, IV).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-#[repr(u32)]
-pub enum Mode {
-    /// 0 A, controller idle.
-    Off = 0,
-    /// C_60 with an excitation: closed-loop identification (Sec. III-B).
-    Identify = 1,
-    /// C_30: vibration analysis (Sec. III-C).
-    Analyze = 2,
-    /// C_m: tracking (Sec. IV-A).
-    Track = 3,
-    /// C_mp: tracking with peak filters (Sec. IV-D).
-    TrackPeaks = 4,
-}
+pub use modes::{Mode, TripReason};
 
-impl Mode {
-    /// Every mode, in wire order.
-    pub const ALL: [Mode; 5] = [
-        Mode::Off,
-        Mode::Identify,
-        Mode::Analyze,
-        Mode::Track,
-        Mode::TrackPeaks,
-    ];
-
-    /// The wire value.
-    pub fn as_u32(self) -> u32 {
-        self as u32
-    }
-
-    /// From the wire value.
-    pub fn from_u32(v: u32) -> Option<Self> {
-        Self::ALL.get(v as usize).copied()
-    }
-
-    /// The name users type.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Self::Off => "off",
-            Self::Identify => "identify",
-            Self::Analyze => "analyze",
-            Self::Track => "track",
-            Self::TrackPeaks => "track-peaks",
-        }
-    }
-
-    /// Parses a user's mode name.
-    pub fn parse(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|m| m.as_str() == name)
-    }
-
-    /// Index of the controller this mode runs (C_60, C_30, C_m, C_mp).
-    fn controller(self) -> Option<usize> {
-        match self {
-            Self::Off => None,
-            Self::Identify => Some(0),
-            Self::Analyze => Some(1),
-            Self::Track => Some(2),
-            Self::TrackPeaks => Some(3),
-        }
+/// Index of the controller a mode runs (C_60, C_30, C_m, C_mp); `None` for `off`.
+fn controller_index(mode: Mode) -> Option<usize> {
+    match mode {
+        Mode::Off => None,
+        Mode::Identify => Some(0),
+        Mode::Analyze => Some(1),
+        Mode::Track => Some(2),
+        Mode::TrackPeaks => Some(3),
     }
 }
 
-/// Why the loop went to the safe state (0 A, mode `off`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
-#[repr(u32)]
-pub enum TripReason {
-    /// The sensor reported out of range (or a reading beyond the range).
-    OutOfRange = 1,
-    /// A reading that is not a finite number.
-    InvalidSample = 2,
-    /// No sensor sample for the configured number of periods.
-    SensorLost = 3,
-    /// Samples missing from the sensor stream (a stall longer than the sensor queue): the
-    /// difference equations cannot run over samples they never saw, and resuming would put
-    /// the peak filters' resonators out of phase with the disturbance.
-    SensorGap = 4,
+/// One sensor reading as the controller takes it. A fault is its own case, not a NaN
+/// smuggled in as a value, so that the trip names it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Reading {
+    /// A reading (µm); the controller still checks it against the range and for a finite
+    /// value.
+    Valid(f64),
+    /// The sensor reported out of range; its clamped value (µm).
+    OutOfRange(f64),
+    /// The I/O process flagged a sensor fault: no value.
+    Fault,
 }
 
-impl TripReason {
-    /// Every reason, in wire order.
-    pub const ALL: [TripReason; 4] = [
-        TripReason::OutOfRange,
-        TripReason::InvalidSample,
-        TripReason::SensorLost,
-        TripReason::SensorGap,
-    ];
-
-    /// From the wire value (`bus::TripCause`).
-    pub fn from_u32(v: u32) -> Option<Self> {
-        Self::ALL.into_iter().find(|r| *r as u32 == v)
-    }
-
-    /// What an operator reads.
-    pub fn describe(self) -> &'static str {
-        match self {
-            Self::OutOfRange => "sensor out of range",
-            Self::InvalidSample => "invalid sensor reading",
-            Self::SensorLost => "sensor lost for longer than the trip time",
-            Self::SensorGap => {
-                "samples missing from the sensor stream (a stall longer than the sensor queue)"
-            }
+impl Reading {
+    /// From the sensor's two outputs: the reading and its out-of-range flag.
+    pub fn of(measured_um: f64, out_of_range: bool) -> Self {
+        if out_of_range {
+            Self::OutOfRange(measured_um)
+        } else {
+            Self::Valid(measured_um)
         }
     }
 }
@@ -246,7 +174,7 @@ impl LoopController {
     /// so the caller can drop it off the real-time thread. No allocation.
     pub fn change_mode(&mut self, change: ModeChange) -> ModeChange {
         let ModeChange { mode, excitation } = change;
-        if let Some(index) = mode.controller() {
+        if let Some(index) = controller_index(mode) {
             self.cascades[index].initialise_for_output(
                 &mut self.states[index],
                 self.last_error_um,
@@ -273,7 +201,7 @@ impl LoopController {
     /// actually had, e.g. 0 A after a sensor gap): the controller's state is
     /// initialised so that its output continues from there. No allocation.
     pub fn resume_from(&mut self, command_a: f64) {
-        if let Some(index) = self.mode.controller() {
+        if let Some(index) = controller_index(self.mode) {
             self.cascades[index].initialise_for_output(
                 &mut self.states[index],
                 self.last_error_um,
@@ -293,33 +221,39 @@ impl LoopController {
         self.last_trip = Some(reason);
     }
 
-    /// One sample: the measured distance y (µm) and the sensor's
-    /// out-of-range flag in, the command for the next sample out. A reading
-    /// out of range or not finite trips to the safe state at once: the
-    /// command of this very step is 0 A.
+    /// One sample: the sensor's reading (µm) in, the command for the next
+    /// sample out. A reading out of range, not finite, or a fault trips to the
+    /// safe state at once: the command of this very step is 0 A.
     #[inline]
-    pub fn step(&mut self, measured_um: f64, out_of_range: bool) -> LoopOutput {
-        let invalid = !measured_um.is_finite();
-        if invalid || out_of_range || measured_um.abs() > self.half_range_um {
-            let reason = if invalid {
-                TripReason::InvalidSample
-            } else {
-                TripReason::OutOfRange
-            };
+    pub fn step(&mut self, reading: Reading) -> LoopOutput {
+        let (measured_um, bad) = match reading {
+            Reading::Fault => (f64::NAN, Some(TripReason::SensorFault)),
+            Reading::Valid(y) | Reading::OutOfRange(y) if !y.is_finite() => {
+                (y, Some(TripReason::InvalidSample))
+            }
+            Reading::OutOfRange(y) => (y, Some(TripReason::OutOfRange)),
+            Reading::Valid(y) if y.abs() > self.half_range_um => (y, Some(TripReason::OutOfRange)),
+            Reading::Valid(y) => (y, None),
+        };
+        if let Some(reason) = bad {
             let tripped = (self.mode != Mode::Off).then_some(reason);
             if tripped.is_some() {
                 self.trip(reason);
             }
             return LoopOutput {
                 command_a: 0.0,
-                error_um: if invalid { 0.0 } else { -measured_um },
+                error_um: if measured_um.is_finite() {
+                    -measured_um
+                } else {
+                    0.0
+                },
                 excitation_um: 0.0,
                 saturated: false,
                 mode: self.mode,
                 tripped,
             };
         }
-        let Some(index) = self.mode.controller() else {
+        let Some(index) = controller_index(self.mode) else {
             self.last_error_um = -measured_um;
             self.last_command_a = 0.0;
             self.command_low_a = 0.0;
@@ -380,7 +314,7 @@ mod tests {
     #[test]
     fn off_commands_zero() {
         let mut c = controller();
-        assert_eq!(c.step(0.1, false).command_a, 0.0);
+        assert_eq!(c.step(Reading::Valid(0.1)).command_a, 0.0);
     }
 
     #[test]
@@ -389,10 +323,14 @@ mod tests {
         c.change_mode(change(Mode::Analyze));
         let mut last = 0.0;
         for k in 0..4000 {
-            last = c.step(0.05 * (k as f64 * 0.01).sin(), false).command_a;
+            last = c
+                .step(Reading::Valid(0.05 * (k as f64 * 0.01).sin()))
+                .command_a;
         }
         c.change_mode(change(Mode::TrackPeaks));
-        let after = c.step(0.05 * (4000.0f64 * 0.01).sin(), false).command_a;
+        let after = c
+            .step(Reading::Valid(0.05 * (4000.0f64 * 0.01).sin()))
+            .command_a;
         // The tracking controller's b0 is ~49 A/µm: without initialisation
         // the command would jump by the full PID output. With it, the step
         // is only b0 times the change of the error over one sample.
@@ -403,16 +341,19 @@ mod tests {
     fn out_of_range_trips_to_zero_within_the_step() {
         let mut c = controller();
         c.change_mode(change(Mode::Track));
-        c.step(0.01, false);
-        let out = c.step(1.3, false);
+        c.step(Reading::Valid(0.01));
+        let out = c.step(Reading::Valid(1.3));
         assert_eq!(out.command_a, 0.0);
         assert_eq!(out.tripped, Some(TripReason::OutOfRange));
         assert_eq!(c.mode(), Mode::Off);
-        let out = c.step(f64::NAN, false);
+        let out = c.step(Reading::Valid(f64::NAN));
         assert_eq!(out.command_a, 0.0);
         let mut c = controller();
         c.change_mode(change(Mode::Track));
-        assert_eq!(c.step(0.0, true).tripped, Some(TripReason::OutOfRange));
+        assert_eq!(
+            c.step(Reading::OutOfRange(0.0)).tripped,
+            Some(TripReason::OutOfRange)
+        );
     }
 
     #[test]
@@ -424,11 +365,11 @@ mod tests {
         // without anti-windup the integral would hold ~14 A. When the error
         // goes away the command must leave the limit at once.
         for _ in 0..20_000 {
-            let out = c.step(-0.01, false);
+            let out = c.step(Reading::Valid(-0.01));
             assert!(out.command_a.abs() <= c.current_limit_a() + 1e-12);
         }
         assert!(c.saturations() > 0);
-        let out = c.step(0.0, false);
+        let out = c.step(Reading::Valid(0.0));
         assert!(
             out.command_a.abs() < c.current_limit_a(),
             "{}",
@@ -437,12 +378,18 @@ mod tests {
     }
 
     #[test]
-    fn mode_names_round_trip() {
-        for m in Mode::ALL {
-            assert_eq!(Mode::parse(m.as_str()), Some(m));
-            assert_eq!(Mode::from_u32(m.as_u32()), Some(m));
-        }
-        assert_eq!(Mode::parse("tracking"), None);
-        assert_eq!(Mode::from_u32(9), None);
+    fn a_sensor_fault_trips_with_its_own_cause() {
+        let mut c = controller();
+        c.change_mode(change(Mode::Track));
+        c.step(Reading::Valid(0.01));
+        let out = c.step(Reading::Fault);
+        assert_eq!(out.command_a, 0.0);
+        assert_eq!(out.tripped, Some(TripReason::SensorFault));
+        assert_eq!(c.last_trip(), Some(TripReason::SensorFault));
+        assert_eq!(
+            Reading::of(0.3, true),
+            Reading::OutOfRange(0.3),
+            "the flag decides"
+        );
     }
 }

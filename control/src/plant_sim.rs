@@ -78,6 +78,13 @@ pub struct SensorReading {
     pub disturbance: DisturbanceSample,
 }
 
+impl SensorReading {
+    /// What the controller takes of it ([`crate::loop_controller::Reading`]).
+    pub fn reading(&self) -> crate::loop_controller::Reading {
+        crate::loop_controller::Reading::of(self.measured_um, self.out_of_range)
+    }
+}
+
 /// The exact ZOH plant with delay, disturbance and sensor.
 #[derive(Clone, Debug)]
 pub struct PlantSimulator {

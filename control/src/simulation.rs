@@ -59,7 +59,7 @@ pub fn lockstep(
     let mut records = Vec::with_capacity(samples as usize);
     for seq in 1..=samples {
         let reading = plant.step(command_a);
-        let out = controller.step(reading.measured_um, reading.out_of_range);
+        let out = controller.step(reading.reading());
         command_a = out.command_a;
         records.push(Record {
             seq,

@@ -20,7 +20,7 @@ fn run(from: Mode, excitation: Excitation) -> (f64, f64, bool) {
     let mut u = 0.0;
     let step = |controller: &mut LoopController, plant: &mut PlantSimulator, u: &mut f64| {
         let r = plant.step(*u);
-        let out = controller.step(r.measured_um, r.out_of_range);
+        let out = controller.step(r.reading());
         let jump = (out.command_a - *u).abs();
         *u = out.command_a;
         (r.measured_um, jump, out.tripped.is_some() || r.out_of_range)

@@ -10,7 +10,7 @@ use bus::{
     ActuatorCommand, BusPublisher, BusSubscriber, EventKind, LoopEvent, SensorSample,
     TelemetryBatch, TelemetrySample, command_flags, sensor_flags, telemetry_flags,
 };
-use control::loop_controller::{LoopController, LoopOutput, Mode, TripReason};
+use control::loop_controller::{LoopController, LoopOutput, Mode, Reading, TripReason};
 use realtime::clock::{monotonic_ns, sleep_until_ns};
 use realtime::pacing::WaitStrategy;
 use realtime::timing::{IntervalRecorder, TimingId, TimingSet};
@@ -300,15 +300,17 @@ impl RtTask {
         }
         self.apply_pending(sample.seq);
         let ran = self.controller.mode();
-        let out_of_range = sample.flags & sensor_flags::OUT_OF_RANGE != 0;
         // A reading the I/O process flags as a sensor fault is no reading: the
-        // controller trips on it as on a non-finite value (`InvalidSample`).
-        let measured_um = if sample.flags & sensor_flags::SENSOR_FAULT != 0 {
-            f64::NAN
+        // controller trips on it with its own cause (`SensorFault`).
+        let reading = if sample.flags & sensor_flags::SENSOR_FAULT != 0 {
+            Reading::Fault
         } else {
-            sample.distance_um
+            Reading::of(
+                sample.distance_um,
+                sample.flags & sensor_flags::OUT_OF_RANGE != 0,
+            )
         };
-        let out = self.controller.step(measured_um, out_of_range);
+        let out = self.controller.step(reading);
         let mut flags = self.servo_flag(sample.flags);
         self.last_servo_flag = flags & command_flags::SERVO_ON;
         if out.saturated {

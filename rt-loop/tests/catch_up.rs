@@ -64,7 +64,7 @@ fn a_stalled_controller_runs_over_every_missed_sample_and_answers_the_newest() {
         sensor_out
             .publish(common::sample(seq, &reading, monotonic_ns()))
             .unwrap();
-        let expected = reference.step(reading.measured_um, reading.out_of_range);
+        let expected = reference.step(reading.reading());
         // Stalled: the sample stays queued, the I/O side holds the current.
         if stalled(seq) {
             continue;

@@ -123,7 +123,7 @@ fn identify(settings: &Settings, multisine: Multisine, periods: usize, skip: usi
     let (mut command, mut max_command_a, mut max_abs_y_um, mut trips) = (0.0, 0.0f64, 0.0f64, 0);
     for _ in 0..total {
         let reading = plant.step(command);
-        let out = controller.step(reading.measured_um, reading.out_of_range);
+        let out = controller.step(reading.reading());
         command = out.command_a;
         max_command_a = max_command_a.max(command.abs());
         max_abs_y_um = max_abs_y_um.max(reading.measured_um.abs());

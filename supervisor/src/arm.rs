@@ -17,11 +17,11 @@
 
 use std::time::{Duration, Instant};
 
-use bus::{Mode, TripCause};
+use bus::{Mode, TripReason};
 
 use crate::capture::Capture;
 use crate::guard::SETTLE_SAMPLES;
-use crate::request::{Refusal, RefusalCode, Request, mode_name};
+use crate::request::{Refusal, RefusalCode, Request};
 use crate::session::Supervisor;
 
 /// Readings judged before arming: 0.5 s at 20 kHz.
@@ -36,7 +36,7 @@ pub const ARM_MAX_UM: f64 = 0.5;
 #[derive(Debug, Clone, PartialEq)]
 pub struct Armed {
     /// The trip that was latched (cause, sample), if one was.
-    pub trip: Option<(Option<TripCause>, u64)>,
+    pub trip: Option<(Option<TripReason>, u64)>,
     /// The mode the loop runs now.
     pub mode: Mode,
     /// The sample from which it runs it.
@@ -82,11 +82,11 @@ pub fn arm(sup: &mut Supervisor, given: Option<Mode>, wait: Duration) -> Result<
     if mode != Mode::Off {
         return Err(not_armable(format!(
             "the loop runs {}: nothing to arm",
-            mode_name(mode)
+            mode.as_str()
         )));
     }
     let trip =
-        (rt.trip_reason != 0).then(|| (TripCause::try_from(rt.trip_reason).ok(), rt.trip_seq));
+        (rt.trip_reason != 0).then(|| (TripReason::try_from(rt.trip_reason).ok(), rt.trip_seq));
     let tripped_mode = if trip.is_some() {
         Mode::try_from(rt.trip_mode)
             .ok()

@@ -8,7 +8,7 @@
 use std::time::{Duration, Instant};
 
 use bus::stall::{Stall, StallInput, StallTracker};
-use bus::{BusSubscriber, Mode, TelemetryBatch, sensor_flags};
+use bus::{BusSubscriber, TelemetryBatch, sensor_flags};
 
 /// Why a stretch could not be read.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -206,12 +206,4 @@ impl Capture {
         }
         self.record(first.end_seq(), samples)
     }
-}
-
-/// The name of a mode value of the telemetry (for messages).
-pub fn mode_name_of(value: u32) -> String {
-    Mode::try_from(value).map_or_else(
-        |_| format!("mode {value}"),
-        |m| crate::request::mode_name(m).to_owned(),
-    )
 }

@@ -9,7 +9,7 @@ use std::time::Instant;
 use bus::{ExcitationKind, ExcitationSettings, Instance, Mode};
 
 use crate::health::{HealthMonitor, SafeAction};
-use crate::request::{Refusal, RefusalCode, Request, mode_name};
+use crate::request::{Refusal, RefusalCode, Request};
 use crate::session::Supervisor;
 use crate::status::{ProcessState, SystemStatus};
 
@@ -151,7 +151,7 @@ fn report_outcome(request: &Request, outcome: Result<crate::request::Ack, Refusa
         Ok(ack) => {
             println!(
                 "accepted: {request}; mode {} from sample {}",
-                mode_name(ack.mode),
+                ack.mode.as_str(),
                 ack.effective_seq
             );
             exit::OK

@@ -42,11 +42,11 @@
 //! [`MAX_PHASE_RETRIES`] times, and lists every trip.
 
 use crate::arm;
-use crate::capture::{Capture, CaptureError, Record, mode_name_of, rms_nm};
+use crate::capture::{Capture, CaptureError, Record, rms_nm};
 use crate::witness::{self, RtThread};
 use crate::{Refusal, Request, Supervisor};
 use bus::stall::Stall;
-use bus::{ExcitationKind, ExcitationSettings, Mode, TripCause};
+use bus::{ExcitationKind, ExcitationSettings, Mode, TripReason};
 use control::analysis::DiscreteLoop;
 use control::{Complex64, Settings};
 use plot::{self as plot, Figure, Panel, Scale, Series};
@@ -167,8 +167,8 @@ fn expect_mode(record: &Record, mode: Mode, step: &str) -> Result<(), Experiment
     if record.mode != u32::from(mode) {
         return Err(ExperimentError::Analysis(format!(
             "{step}: the loop ran in {} instead of {}",
-            mode_name_of(record.mode),
-            mode_name_of(u32::from(mode))
+            Mode::name_of(record.mode),
+            Mode::name_of(u32::from(mode))
         )));
     }
     if let Some((seq, other)) = record.left_mode {
@@ -180,8 +180,8 @@ fn expect_mode(record: &Record, mode: Mode, step: &str) -> Result<(), Experiment
         }
         return Err(ExperimentError::Analysis(format!(
             "{step}: the loop left {} for {} at sample {seq} (see rt-loop's log)",
-            mode_name_of(record.mode),
-            mode_name_of(other)
+            Mode::name_of(record.mode),
+            Mode::name_of(other)
         )));
     }
     Ok(())
@@ -574,7 +574,7 @@ impl Runner<'_> {
                         report.seq,
                         report.cause,
                         report.mode,
-                        crate::request::mode_name(arm_to)
+                        arm_to.as_str()
                     ));
                     self.trips.push(report);
                     arm::arm(self.sup, Some(arm_to), ARM_WAIT)
@@ -604,9 +604,9 @@ impl Runner<'_> {
             phase: phase.to_owned(),
             seq: rt.map_or(seq, |rt| rt.trip_seq),
             cause: rt
-                .and_then(|rt| TripCause::try_from(rt.trip_reason).ok())
+                .and_then(|rt| TripReason::try_from(rt.trip_reason).ok())
                 .map_or_else(|| "unknown".to_owned(), |c| format!("{c:?}")),
-            mode: rt.map_or_else(|| "unknown".to_owned(), |rt| mode_name_of(rt.trip_mode)),
+            mode: rt.map_or_else(|| "unknown".to_owned(), |rt| Mode::name_of(rt.trip_mode)),
         }
     }
 }

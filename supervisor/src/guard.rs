@@ -27,7 +27,7 @@ use core::time::Duration;
 
 use bus::{ExcitationKind, Mode, sensor_flags};
 
-use crate::request::{Refusal, RefusalCode, Request, mode_name};
+use crate::request::{Refusal, RefusalCode, Request};
 
 /// How long the loop must have run `analyze` or `identify` before tracking may start.
 pub const SETTLE_TIME: Duration = Duration::from_secs(1);
@@ -91,7 +91,7 @@ impl Action {
     /// For messages.
     pub fn describe(self) -> String {
         match self {
-            Action::Mode(m) => mode_name(m).to_owned(),
+            Action::Mode(m) => m.as_str().to_owned(),
             Action::PeakFilters(on) => format!("peaks {}", if on { "on" } else { "off" }),
             Action::Excitation => "excitation".to_owned(),
             Action::RobotServo => "servo".to_owned(),
@@ -251,7 +251,7 @@ fn check_guard(
                     RefusalCode::NotSettled,
                     format!(
                         "the loop is not settled: it has been in {} for {:.2} s{} (as seen by this supervisor), tracking needs {:.1} s ({SETTLE_SAMPLES} samples) in analyze or identify",
-                        mode_name(c.mode),
+                        c.mode.as_str(),
                         c.in_mode_for.as_secs_f64(),
                         c.in_mode_samples
                             .map_or(String::new(), |n| format!(" / {n} samples")),
@@ -300,10 +300,10 @@ fn apply(from: Mode, action: Action, c: &Conditions, request: &Request) -> Resul
     let to = action.target(from);
     let transition = match action {
         Action::Mode(_) | Action::PeakFilters(_) => {
-            format!("{} → {}", mode_name(from), action.describe())
+            format!("{} → {}", from.as_str(), action.describe())
         }
         Action::Excitation | Action::RobotServo => {
-            format!("{} in {}", action.describe(), mode_name(from))
+            format!("{} in {}", action.describe(), from.as_str())
         }
     };
     match rule(from, action) {

@@ -263,7 +263,7 @@ fn arm(instance: &str, mode: Option<Mode>, wait: Duration) -> u8 {
             println!(
                 "armed: {trip}; C_30 from sample {}, {} from sample {}",
                 armed.analyze_seq,
-                supervisor::request::mode_name(armed.mode),
+                armed.mode.as_str(),
                 armed.effective_seq
             );
             exit::OK

@@ -161,7 +161,7 @@ impl fmt::Display for Request {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         let mut parts = Vec::new();
         if let Some(m) = self.mode {
-            parts.push(format!("mode {}", mode_name(m)));
+            parts.push(format!("mode {}", m.as_str()));
         }
         if let Some(p) = self.peak_filters {
             parts.push(format!("peak filters {}", on_off(p)));
@@ -183,22 +183,6 @@ impl fmt::Display for Request {
 /// `on` / `off`.
 pub fn on_off(on: bool) -> &'static str {
     if on { "on" } else { "off" }
-}
-
-/// The CLI / log name of a mode.
-pub fn mode_name(mode: Mode) -> &'static str {
-    match mode {
-        Mode::Off => "off",
-        Mode::Identify => "identify",
-        Mode::Analyze => "analyze",
-        Mode::Track => "track",
-        Mode::TrackPeaks => "track-peaks",
-    }
-}
-
-/// Parses a mode name (`off`, `identify`, `analyze`, `track`, `track-peaks`).
-pub fn parse_mode(name: &str) -> Option<Mode> {
-    Mode::ALL.iter().copied().find(|m| mode_name(*m) == name)
 }
 
 /// The CLI name of an excitation kind (kinds without a CLI name: their `Debug` name).

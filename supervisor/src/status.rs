@@ -7,7 +7,6 @@ use bus::{IoStatus, Liveness, Mode, Role, RtLoopStatus, TimingStats, command_fla
 use serde_json::{Value, json};
 
 use crate::guard::Conditions;
-use crate::request::mode_name;
 
 /// A heartbeat older than this marks a live process as stalled (heartbeats come at 10 Hz).
 pub const HEARTBEAT_STALE: Duration = Duration::from_millis(500);
@@ -190,10 +189,10 @@ impl ProcessStatus {
 pub fn trip_json(s: &RtLoopStatus) -> Option<Value> {
     (s.trip_reason != 0).then(|| {
         json!({
-            "cause": bus::TripCause::try_from(s.trip_reason)
+            "cause": bus::TripReason::try_from(s.trip_reason)
                 .map_or_else(|_| format!("unknown {}", s.trip_reason), |c| format!("{c:?}")),
             "seq": s.trip_seq,
-            "mode": Mode::try_from(s.trip_mode).map(mode_name).ok(),
+            "mode": Mode::try_from(s.trip_mode).map(Mode::as_str).ok(),
         })
     })
 }
@@ -315,7 +314,7 @@ impl SystemStatus {
                 "pid": s.pid,
                 "status_seq": s.status_seq,
                 "uptime_s": s.uptime_ns as f64 * 1e-9,
-                "mode": Mode::try_from(s.mode).map(mode_name).ok(),
+                "mode": Mode::try_from(s.mode).map(Mode::as_str).ok(),
                 "cycles": s.cycles,
                 "last_seq": s.last_seq,
                 "deadline_misses": s.deadline_misses,
@@ -375,7 +374,7 @@ impl SystemStatus {
         });
         json!({
             "instance": self.instance,
-            "mode": self.mode().map(mode_name),
+            "mode": self.mode().map(Mode::as_str),
             "in_mode_s": self.in_mode_for().map(|d| d.as_secs_f64()),
             "in_mode_samples": self.in_mode_samples(),
             "settled": self.settled(),
@@ -411,8 +410,8 @@ impl SystemStatus {
             s
         };
         let mode = match (self.mode(), self.in_mode_for()) {
-            (Some(m), Some(d)) => format!("{} {:.1} s", mode_name(m), d.as_secs_f64()),
-            (Some(m), None) => mode_name(m).to_owned(),
+            (Some(m), Some(d)) => format!("{} {:.1} s", m.as_str(), d.as_secs_f64()),
+            (Some(m), None) => m.as_str().to_owned(),
             (None, _) => "-".to_owned(),
         };
         let current = self
@@ -463,11 +462,11 @@ impl SystemStatus {
         let mode = match (self.mode(), self.in_mode_for()) {
             (Some(m), Some(d)) => format!(
                 "{} (for {:.1} s{})",
-                mode_name(m),
+                m.as_str(),
                 d.as_secs_f64(),
                 if self.settled() { ", settled" } else { "" }
             ),
-            (Some(m), None) => mode_name(m).to_owned(),
+            (Some(m), None) => m.as_str().to_owned(),
             (None, _) => "unknown (rt-loop not running)".to_owned(),
         };
         line(format!("mode         {mode}"));

@@ -129,7 +129,7 @@ fn every_cell_matches_the_expected_table() {
 
 #[test]
 fn every_pair_with_all_guards_satisfied() {
-    for &from in Mode::ALL {
+    for from in Mode::ALL {
         for action in Action::ALL {
             let request = request_for(action, true);
             let outcome = guard::check(&request, &good(from));
@@ -140,7 +140,7 @@ fn every_pair_with_all_guards_satisfied() {
                     assert!(r.code.by_supervisor());
                     assert!(r.message.contains(why), "{}", r.message);
                     assert!(
-                        r.message.contains(supervisor::request::mode_name(from)),
+                        r.message.contains(from.as_str()),
                         "the reason names the current mode: {}",
                         r.message
                     );
@@ -156,7 +156,7 @@ fn every_pair_with_all_guards_satisfied() {
 
 #[test]
 fn every_pair_fails_on_each_of_its_guards() {
-    for &from in Mode::ALL {
+    for from in Mode::ALL {
         for action in Action::ALL {
             let Rule::Allow(guards) = guard::rule(from, action) else {
                 continue;

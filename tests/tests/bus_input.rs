@@ -143,7 +143,7 @@ impl FakeIo {
         });
         assert!(!self.answered.is_empty());
         for (k, (distance_um, c)) in self.answered.iter().enumerate() {
-            let out = controller.step(*distance_um, false);
+            let out = controller.step(control::loop_controller::Reading::Valid(*distance_um));
             assert_eq!(
                 out.command_a.to_bits(),
                 c.current_a.to_bits(),
@@ -235,14 +235,14 @@ fn nan_and_infinite_readings_trip_within_the_same_step() {
 }
 
 /// `sensor_flags::SENSOR_FAULT` says the reading is not valid: rt-loop trips
-/// on it as on a non-finite reading, whatever the value.
+/// on it, whatever the value, with its own cause (`SensorFault`).
 #[test]
 fn a_reading_flagged_as_a_sensor_fault_trips_within_the_same_step() {
     assert_trips(
         "fault",
         0.1,
         sensor_flags::SENSOR_FAULT,
-        "invalid sensor reading: safe state",
+        "sensor fault reported by the I/O process: safe state",
     );
 }
 

@@ -13,7 +13,7 @@
 
 use std::time::{Duration, Instant};
 
-use bus::{EventKind, LoopEvent, TripCause, stall_flags};
+use bus::{EventKind, LoopEvent, TripReason, stall_flags};
 use nanotrack_tests::{
     CleanOnDrop, Proc, clean_up_instance, read_log, run, serial, status_json, temp_dir,
     unique_instance, wait_for,
@@ -241,7 +241,7 @@ fn a_stall_beyond_the_sensor_queue_trips_with_its_cause_and_arm_brings_tracking_
         .into_iter()
         .find(is_trip)
         .expect("a trip event");
-    assert_eq!(trip.detail, u32::from(TripCause::SensorGap));
+    assert_eq!(trip.detail, u32::from(TripReason::SensorGap));
     assert_eq!(trip.mode, u32::from(bus::Mode::Track));
     assert_eq!(Some(trip.first_seq), v["rt_loop"]["trip"]["seq"].as_u64());
     drop(subscriber);
