@@ -183,9 +183,74 @@ impl Cascade {
     }
 }
 
+/// A cascade and its state, made together so that the state always fits the cascade: what
+/// the loop controller runs. The coefficients stay immutable ([`Cascade`]), the state
+/// separate ([`CascadeState`]); this only pairs them, so that no state of another cascade
+/// (with another number of sections) can be stepped with these coefficients.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CascadeFilter {
+    cascade: Cascade,
+    state: CascadeState,
+}
+
+impl CascadeFilter {
+    /// The cascade with a zeroed state (allocates: start-up only).
+    pub fn new(cascade: Cascade) -> Self {
+        let state = cascade.new_state();
+        Self { cascade, state }
+    }
+
+    /// The coefficients.
+    pub fn cascade(&self) -> &Cascade {
+        &self.cascade
+    }
+
+    /// The state.
+    pub fn state(&self) -> &CascadeState {
+        &self.state
+    }
+
+    /// One sample ([`Cascade::step`]). No allocation.
+    #[inline]
+    pub fn step(&mut self, x: f64) -> f64 {
+        self.cascade.step(&mut self.state, x)
+    }
+
+    /// [`Cascade::initialise_for_output`] on the own state. No allocation.
+    pub fn initialise_for_output(&mut self, input: f64, output: f64) {
+        self.cascade
+            .initialise_for_output(&mut self.state, input, output);
+    }
+
+    /// Zeroes the state.
+    pub fn reset(&mut self) {
+        self.state.reset();
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_filter_steps_as_its_cascade_with_a_fresh_state() {
+        let cascade = Cascade::new(vec![lowpass(), integrator()]);
+        let mut state = cascade.new_state();
+        let mut filter = CascadeFilter::new(cascade.clone());
+        for k in 0..50 {
+            let x = (k as f64 * 0.3).sin();
+            assert_eq!(
+                filter.step(x).to_bits(),
+                cascade.step(&mut state, x).to_bits()
+            );
+        }
+        assert_eq!(filter.state(), &state);
+        filter.initialise_for_output(0.2, 1.7);
+        cascade.initialise_for_output(&mut state, 0.2, 1.7);
+        assert_eq!(filter.state(), &state);
+        filter.reset();
+        assert_eq!(filter.state(), &cascade.new_state());
+    }
 
     fn lowpass() -> Biquad {
         // A stable section with DC gain 1.

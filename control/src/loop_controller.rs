@@ -4,7 +4,7 @@
 //! in-process simulation runs the very same code, which is what makes the
 //! cross-process determinism test meaningful.
 
-use crate::biquad::{Cascade, CascadeState};
+use crate::biquad::CascadeFilter;
 use crate::config::{ControllerSet, Settings};
 use crate::controller::BlockError;
 use crate::excitation::Excitation;
@@ -75,8 +75,8 @@ pub struct LoopOutput {
 /// The loop controller: four discrete controllers, one running.
 #[derive(Debug)]
 pub struct LoopController {
-    cascades: [Cascade; 4],
-    states: [CascadeState; 4],
+    /// C_60, C_30, C_m, C_mp, each with its own state.
+    filters: [CascadeFilter; 4],
     mode: Mode,
     excitation: Excitation,
     current_limit_a: f64,
@@ -115,16 +115,10 @@ impl LoopController {
             c_m,
             c_mp,
         } = settings.discrete_controllers()?;
-        let cascades = [c_60.cascade, c_30.cascade, c_m.cascade, c_mp.cascade];
-        let states = [
-            cascades[0].new_state(),
-            cascades[1].new_state(),
-            cascades[2].new_state(),
-            cascades[3].new_state(),
-        ];
+        let filters =
+            [c_60.cascade, c_30.cascade, c_m.cascade, c_mp.cascade].map(CascadeFilter::new);
         Ok(Self {
-            cascades,
-            states,
+            filters,
             mode: Mode::Off,
             excitation: Excitation::Off,
             current_limit_a: settings.actuator.current_limit_a,
@@ -175,11 +169,7 @@ impl LoopController {
     pub fn change_mode(&mut self, change: ModeChange) -> ModeChange {
         let ModeChange { mode, excitation } = change;
         if let Some(index) = controller_index(mode) {
-            self.cascades[index].initialise_for_output(
-                &mut self.states[index],
-                self.last_error_um,
-                self.command_low_a,
-            );
+            self.filters[index].initialise_for_output(self.last_error_um, self.command_low_a);
             self.transfer_offset_a = self.last_command_a - self.command_low_a;
         } else {
             self.last_command_a = 0.0;
@@ -202,11 +192,7 @@ impl LoopController {
     /// initialised so that its output continues from there. No allocation.
     pub fn resume_from(&mut self, command_a: f64) {
         if let Some(index) = controller_index(self.mode) {
-            self.cascades[index].initialise_for_output(
-                &mut self.states[index],
-                self.last_error_um,
-                command_a,
-            );
+            self.filters[index].initialise_for_output(self.last_error_um, command_a);
         }
         self.last_command_a = command_a;
     }
@@ -268,18 +254,17 @@ impl LoopController {
         };
         let reference = self.excitation.next();
         let error = reference - measured_um;
-        let cascade = &self.cascades[index];
-        let state = &mut self.states[index];
+        let filter = &mut self.filters[index];
         let offset = self.transfer_offset_a;
         self.transfer_offset_a *= self.transfer_decay;
-        let mut command = cascade.step(state, error) + offset;
+        let mut command = filter.step(error) + offset;
         let saturated = command.abs() > self.current_limit_a;
         if saturated {
             // Anti-windup by back-calculation: the state is set so that the
             // controller's output is the limited command, so the integrator
             // does not run away while the actuator is saturated.
             command = command.clamp(-self.current_limit_a, self.current_limit_a);
-            cascade.initialise_for_output(state, error, command - offset);
+            filter.initialise_for_output(error, command - offset);
             self.saturations += 1;
         }
         self.last_error_um = error;
