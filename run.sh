@@ -6,7 +6,12 @@
 #                            core 1, analyzer and supervisor beside them; runs
 #                            `supervisor experiment paper`, prints the table,
 #                            writes out/report.md, out/paper.json, out/*.hlog.
-#                            Exit 0 when every figure is within tolerance.
+#                            Each tracking row is judged on its clean 100 ms
+#                            blocks (no stall of >= 4 periods, nor the loop's
+#                            settling after one); each window's stalls, the
+#                            host's steal of the RT core and the RT thread's
+#                            run delay are printed beside the table. A trip
+#                            re-arms the loop and repeats the phase.
 #                            As root it applies the standard real-time tuning
 #                            for the run and restores it on exit (see --tune).
 #   ./run.sh --lockstep      the same, as fast as it can go (bit-reproducible)
@@ -38,6 +43,15 @@
 #                            (plus --pace lockstep with --lockstep), stderr in
 #                            DIR/io.log; docs/io-driver.md is its contract and
 #                            `io-conformance --driver 'COMMAND'` checks it.
+#
+# Exit status of a run of the experiment:
+#   0  every figure within tolerance
+#   1  a figure out of tolerance on the blocks the machine left clean: the
+#      controller (the software) is wrong
+#   2  bad arguments, --out held by another run, or the I/O process died
+#   3  the machine: fewer than half of a tracking window's blocks were clean
+#      (the host took the time), or core 1 is held by another tuned run
+#   5  the set stopped running during the experiment (no telemetry)
 #
 # Every process the set starts dies with this script (SIGTERM when its
 # parent dies: NANOTRACK_PARENT_PID, realtime::launcher), so a SIGKILLed

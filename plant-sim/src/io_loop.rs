@@ -30,6 +30,14 @@
 //!    in lockstep every sample carries [`sensor_flags::LOCKSTEP`]);
 //!    every `status_every` samples an [`IoStatus`] heartbeat is started.
 //!
+//! After a tick the next one is at least half a period away
+//! ([`Pacer::defer_next_to`]): a tick that woke late would otherwise be
+//! followed within ns by the next, which finds the controller's answer to
+//! the sample just published not there yet and counts the I/O side's own
+//! delay as a controller stall (`COMMAND_LATE`, or 0 A after the
+//! controller's sensor-timeout request). The grid deadlines skipped for it
+//! count as deadline misses.
+//!
 //! Between ticks the loop polls the command subscriber, so a command is picked
 //! up (and its round trip measured) as soon as it arrives, and runs the
 //! background work (heartbeat slices, one-time reports, interval-log hand-off)
@@ -702,6 +710,14 @@ impl<B: IoBackend> IoLoop<B> {
             }
             self.note_tick(&tick);
             self.tick(tick.woke_ns);
+            // A late tick must not be followed at once by the next one: the
+            // controller gets at least half a period to answer the sample
+            // just published (`Pacer::defer_next_to`), else an on-time
+            // answer is counted missing and the I/O side's own delay shows
+            // up as a controller stall.
+            let answer_window_ns = self.cfg.period_ns / 2;
+            let deferred = pacer.defer_next_to(monotonic_ns().saturating_add(answer_window_ns));
+            self.counters.deadline_misses += deferred;
             if max_samples.is_some_and(|n| self.seq >= n) {
                 return RunEnd::Samples;
             }

@@ -194,6 +194,31 @@ impl Pacer {
         }
     }
 
+    /// Moves the next deadline to the first grid deadline at or after
+    /// `earliest_ns` and returns how many grid deadlines that skipped (0 when
+    /// the next deadline is that late already). The grid's phase is kept.
+    ///
+    /// Why: a tick that woke late leaves less than a period before the next
+    /// grid deadline, at worst a few ns. The I/O process publishes a sample
+    /// at each tick and reads the answer to it at the next one, so a late
+    /// tick followed at once by the next one gives the controller no time to
+    /// answer: the sample is counted as unanswered (and after a sensor
+    /// timeout request, driven at 0 A) although the controller was on time.
+    /// The I/O loop defers the next deadline to leave the controller a
+    /// minimum answer window after each published sample.
+    pub fn defer_next_to(&mut self, earliest_ns: u64) -> u64 {
+        if self.next_deadline_ns >= earliest_ns {
+            return 0;
+        }
+        let behind = earliest_ns - self.next_deadline_ns;
+        let skipped = behind.div_ceil(self.period_ns);
+        self.next_deadline_ns = self
+            .next_deadline_ns
+            .saturating_add(skipped.saturating_mul(self.period_ns));
+        self.missed_total += skipped;
+        skipped
+    }
+
     /// Period in ns.
     pub fn period_ns(&self) -> u64 {
         self.period_ns
@@ -237,6 +262,25 @@ fn advance(deadline_ns: u64, woke_ns: u64, period_ns: u64) -> (u64, u64) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn deferring_keeps_the_grid_and_counts_what_it_skips() {
+        let mut pacer = Pacer::starting_at(1_000, 100, WaitStrategy::Spin);
+        // Already late enough: nothing moves.
+        assert_eq!(pacer.defer_next_to(900), 0);
+        assert_eq!(pacer.defer_next_to(1_000), 0);
+        assert_eq!(pacer.next_deadline_ns(), 1_000);
+        // 1 ns past the deadline: the next grid deadline, one skipped.
+        assert_eq!(pacer.defer_next_to(1_001), 1);
+        assert_eq!(pacer.next_deadline_ns(), 1_100);
+        // Far ahead: lands on the grid at or after the bound.
+        assert_eq!(pacer.defer_next_to(1_350), 3);
+        assert_eq!(pacer.next_deadline_ns(), 1_400);
+        assert_eq!(pacer.missed_total(), 4);
+        // Exactly on a grid deadline: that one is kept.
+        assert_eq!(pacer.defer_next_to(1_500), 1);
+        assert_eq!(pacer.next_deadline_ns(), 1_500);
+    }
 
     #[test]
     fn advance_on_time_and_overruns() {

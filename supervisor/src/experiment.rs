@@ -1014,6 +1014,18 @@ pub fn render_table(results: &PaperResults) -> String {
          ≥ {STALL_MIN_PERIODS} periods (nor the loop's settling after it) touched, if at least {:.0} % are clean.",
         MIN_CLEAN_FRACTION * 100.0
     );
+    let real_time_windows: &[_] = if results.lockstep {
+        // No sample clock: no stall can happen, and the host's steal or the
+        // RT thread's run delay say nothing about a loop that waits for
+        // its peer by design.
+        let _ = writeln!(
+            out,
+            "lockstep: no sample clock, so no stalls and no real-time witness"
+        );
+        &[]
+    } else {
+        &["C_m", "C_mp"]
+    };
     for (name, stalls, steal, delay) in [
         (
             "C_m",
@@ -1027,7 +1039,10 @@ pub fn render_table(results: &PaperResults) -> String {
             results.cmp_host_steal_ms,
             results.cmp_rt_run_delay_ms,
         ),
-    ] {
+    ]
+    .into_iter()
+    .filter(|(name, ..)| real_time_windows.contains(name))
+    {
         let ms = |v: Option<f64>| v.map_or_else(|| "n/a".to_owned(), |v| format!("{v:.0} ms"));
         let _ = writeln!(
             out,
