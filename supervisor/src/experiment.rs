@@ -972,7 +972,7 @@ pub fn verdict(rows: &[Row], windows: &[(&str, &WindowFigures)]) -> (Verdict, Op
         Verdict::Machine,
         Some(format!(
             "the machine did not give the loop enough clean time to judge (at least {:.0} % of the blocks): {}; \
-             run tuned as root (./run.sh --tune) and see BENCHMARKS.md, \"Real time on this machine class\"",
+             run tuned as root (./run.sh --tune) and see BENCHMARKS.md, \"The verdict that separates the machine from the controller\"",
             MIN_CLEAN_FRACTION * 100.0,
             starved.join("; ")
         )),
