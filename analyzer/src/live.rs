@@ -237,7 +237,7 @@ impl SampleRing {
     pub fn held(&self) -> Option<(u64, u64)> {
         let newest = self.newest?;
         let cap = self.slots.len() as u64;
-        let oldest = (newest + 1).saturating_sub(cap).max(self.first);
+        let oldest = newest.saturating_add(1).saturating_sub(cap).max(self.first);
         Some((oldest, newest))
     }
 

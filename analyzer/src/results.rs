@@ -550,6 +550,49 @@ mod tests {
         assert_eq!(r.status(), Ok(AnalysisStatus::NoData));
     }
 
+    /// Issue 13, item 3: every size of a request is bounded before anything
+    /// is allocated from it: the window by what the ring holds, `nperseg` by
+    /// [`ANALYSIS_MAX_NPERSEG`]; the extremes a peer can write are refused.
+    #[test]
+    fn the_largest_sizes_a_peer_can_write_are_refused_before_anything_is_allocated() {
+        let ring = ring_with(100..=200, |_| (0.0, 0.0));
+        let cases = [
+            (
+                AnalysisRequest::new(1, AnalysisKind::Psd).with_seq_range(0, u64::MAX),
+                AnalysisStatus::WindowNotHeld,
+            ),
+            (
+                AnalysisRequest::new(1, AnalysisKind::Psd).with_seq_range(u64::MAX, u64::MAX),
+                AnalysisStatus::WindowNotHeld,
+            ),
+            (
+                AnalysisRequest::new(1, AnalysisKind::Rms).with_last_seconds(f64::MAX),
+                AnalysisStatus::WindowNotHeld,
+            ),
+            (
+                AnalysisRequest::new(1, AnalysisKind::Rms).with_last_seconds(f64::INFINITY),
+                AnalysisStatus::InvalidRequest,
+            ),
+            (
+                AnalysisRequest::new(1, AnalysisKind::Psd)
+                    .with_seq_range(100, 200)
+                    .with_nperseg(u32::MAX),
+                AnalysisStatus::InvalidRequest,
+            ),
+        ];
+        for (req, status) in cases {
+            let r = answer_boxed(&ring, 20_000.0, &req);
+            assert_eq!(r.status(), Ok(status), "{req:?}: {r:?}");
+        }
+        // and a ring whose newest sample number is the largest one
+        let mut top = SampleRing::new(16);
+        top.push(&TelemetrySample {
+            seq: u64::MAX,
+            ..Default::default()
+        });
+        assert_eq!(top.held(), Some((u64::MAX, u64::MAX)));
+    }
+
     #[test]
     fn frf_of_a_gain_is_the_gain() {
         let mut state = 0x9e37_79b9_7f4a_7c15u64;

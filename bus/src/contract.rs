@@ -514,7 +514,8 @@ pub struct IoStatus {
 pub struct ExcitationSettings {
     /// [`ExcitationKind`] as `u32`.
     pub kind: u32,
-    /// Number of multisine lines (0: the default of the kind).
+    /// Number of multisine lines (0: the default of the kind; at most
+    /// [`request_limits::MAX_EXCITATION_LINES`]).
     pub lines: u32,
     /// Amplitude, µm.
     pub amplitude_um: f64,
@@ -543,7 +544,54 @@ impl ExcitationSettings {
     pub fn kind(&self) -> Result<ExcitationKind, UnknownValue> {
         ExcitationKind::try_from(self.kind)
     }
+
+    /// Checks every count and size against [`request_limits`] (before anything is built from
+    /// it: `lines` sizes the multisine's tables).
+    pub fn check_sizes(&self) -> Result<(), SizeLimitError> {
+        if self.lines > request_limits::MAX_EXCITATION_LINES {
+            return Err(SizeLimitError {
+                field: "excitation.lines",
+                value: u64::from(self.lines),
+                bound: u64::from(request_limits::MAX_EXCITATION_LINES),
+            });
+        }
+        Ok(())
+    }
 }
+
+/// The bounds on the counts and sizes a request may carry: checked by the supervisor before it
+/// sends and again by the server (rt-loop) before it allocates anything, so that no request
+/// can make a process of the set allocate without bound.
+pub mod request_limits {
+    /// Most lines of a multisine ([`super::ExcitationSettings::lines`]). 25 times the paper's
+    /// 40; the 1 s multisine record is tabulated as `20 000 × lines` cosines on rt-loop's
+    /// control thread (1000 lines: about 0.1 s), and a record of 20 000 samples has no more
+    /// than 9 999 bins below Nyquist anyway.
+    pub const MAX_EXCITATION_LINES: u32 = 1000;
+}
+
+/// A count or size of a request above its bound ([`request_limits`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SizeLimitError {
+    /// The field (`excitation.lines`).
+    pub field: &'static str,
+    /// Its value in the request.
+    pub value: u64,
+    /// The largest value allowed.
+    pub bound: u64,
+}
+
+impl core::fmt::Display for SizeLimitError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(
+            f,
+            "{} = {} is above the bound {}",
+            self.field, self.value, self.bound
+        )
+    }
+}
+
+impl std::error::Error for SizeLimitError {}
 
 /// Bits of [`ModeRequest::changes`]: which parts of the request are to be applied.
 pub mod mode_changes {
@@ -636,6 +684,14 @@ impl ModeRequest {
     /// Requested excitation, if requested.
     pub fn requested_excitation(&self) -> Option<&ExcitationSettings> {
         (self.changes & mode_changes::EXCITATION != 0).then_some(&self.excitation)
+    }
+
+    /// Checks the counts and sizes of the parts requested ([`request_limits`]).
+    pub fn check_sizes(&self) -> Result<(), SizeLimitError> {
+        match self.requested_excitation() {
+            Some(e) => e.check_sizes(),
+            None => Ok(()),
+        }
     }
 }
 

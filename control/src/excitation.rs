@@ -183,6 +183,16 @@ impl Multisine {
             ));
         }
         let top_bin = ((spec.f_hi_hz / resolution).round() as usize).clamp(1, nyquist_bin);
+        // Bounded before anything is allocated from it: no more lines than bins.
+        if spec.lines > top_bin {
+            return Err(invalid(
+                "lines",
+                format!(
+                    "{} lines do not fit between {} and {} Hz at {resolution} Hz per bin",
+                    spec.lines, spec.f_lo_hz, spec.f_hi_hz
+                ),
+            ));
+        }
         let mut bins: Vec<usize> = Vec::with_capacity(spec.lines);
         let ratio = spec.f_hi_hz / spec.f_lo_hz;
         for i in 0..spec.lines {
@@ -680,6 +690,25 @@ mod tests {
         assert!(crest < 4.5, "crest factor {crest}");
         let rms = (first.iter().map(|v| v * v).sum::<f64>() / first.len() as f64).sqrt();
         assert!((rms / m.rms() - 1.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_line_count_beyond_the_bins_is_refused_before_anything_is_allocated() {
+        // usize::MAX lines would ask `Vec::with_capacity` for 2^67 bytes
+        // (an abort, not an error) if the count were not bounded first.
+        for lines in [usize::MAX, u32::MAX as usize, 5_001, 4_992] {
+            match Multisine::bins(&spec(lines, Phases::Schroeder)) {
+                Err(e) => assert_eq!(e.field, "lines", "{e}"),
+                Ok(bins) => panic!("{lines} lines: {} bins", bins.len()),
+            }
+        }
+        // 10 .. 5000 Hz at 1 Hz per bin holds 4 991 bins, all of them usable
+        assert_eq!(
+            Multisine::bins(&spec(4_991, Phases::Schroeder))
+                .unwrap()
+                .len(),
+            4_991
+        );
     }
 
     #[test]

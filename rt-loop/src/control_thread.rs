@@ -101,6 +101,9 @@ impl RequestValidator {
     /// Builds the excitation of a request, refusing one that is invalid or
     /// would saturate the current.
     pub fn excitation(&self, mode: Mode, e: &ExcitationSettings) -> Result<Excitation, Refusal> {
+        // Counts and sizes first: nothing is allocated from an unbounded one.
+        e.check_sizes()
+            .map_err(|err| refuse(ReasonCode::InvalidExcitation, err.to_string()))?;
         let kind = e.kind().map_err(|v| {
             refuse(
                 ReasonCode::InvalidValue,
@@ -220,6 +223,9 @@ impl RequestValidator {
         request: &ModeRequest,
         current: Mode,
     ) -> Result<Option<ModeChange>, Refusal> {
+        request
+            .check_sizes()
+            .map_err(|err| refuse(ReasonCode::InvalidExcitation, err.to_string()))?;
         let requested = request.requested_mode().map_err(|v| {
             refuse(
                 ReasonCode::InvalidValue,

@@ -125,6 +125,9 @@ struct ExcitationArgs {
     #[arg(long, value_name = "LO,HI", requires = "excitation", allow_hyphen_values = true,
           value_parser = console::parse_band)]
     band: Option<(f64, f64)>,
+    /// Lines of a multisine (default 40; at most bus::request_limits::MAX_EXCITATION_LINES).
+    #[arg(long, value_name = "N", requires = "excitation")]
+    lines: Option<u32>,
     /// Seed of the random phases / noise (default 1).
     #[arg(
         long,
@@ -196,12 +199,10 @@ fn main() -> ExitCode {
                     KindArg::Chirp => ExcitationKind::Chirp,
                     KindArg::Noise => ExcitationKind::Noise,
                 };
-                request = request.with_excitation(console::excitation(
-                    kind,
-                    amplitude,
-                    band,
-                    excitation.seed.unwrap_or(1),
-                ));
+                let mut settings =
+                    console::excitation(kind, amplitude, band, excitation.seed.unwrap_or(1));
+                settings.lines = excitation.lines.unwrap_or(0);
+                request = request.with_excitation(settings);
             }
             console::request(instance, request, Duration::from_millis(settle_timeout_ms))
         }

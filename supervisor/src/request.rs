@@ -90,7 +90,9 @@ impl Request {
         })
     }
 
-    /// Refuses a request converted from a [`ModeRequest`] with an unknown enumeration value.
+    /// Refuses a request converted from a [`ModeRequest`] with an unknown enumeration value,
+    /// and one whose counts or sizes are above the contract's bounds
+    /// ([`bus::request_limits`]: the message names the field, its value and the bound).
     pub fn validate_fields(&self) -> Result<(), Refusal> {
         if let Some(f) = self.invalid {
             return Err(Refusal::new(
@@ -100,6 +102,13 @@ impl Request {
         }
         if let Some(Err(r)) = self.excitation_kind() {
             return Err(r);
+        }
+        // Every count and size within the contract's bounds (`bus::request_limits`), so that
+        // nothing unbounded is sent; rt-loop checks them again before it allocates.
+        if let Some(e) = &self.excitation
+            && let Err(err) = e.check_sizes()
+        {
+            return Err(Refusal::new(RefusalCode::InvalidValue, err.to_string()));
         }
         Ok(())
     }

@@ -629,3 +629,105 @@ fn the_exit_statuses_are_documented_in_the_help() {
         }
     }
 }
+
+/// Sends `request` straight to rt-loop's mode service (no supervisor in
+/// between) and waits up to 5 s for the answer; `None`: no answer.
+fn send_raw(instance: &str, request: bus::ModeRequest) -> Option<bus::ModeResponse> {
+    let bus = bus::Bus::open(instance, bus::Role::Tool).expect("open as a tool");
+    let client = bus.mode_client().expect("mode client");
+    let pending = client.send_copy(request).expect("send the request");
+    let end = std::time::Instant::now() + Duration::from_secs(5);
+    while std::time::Instant::now() < end {
+        if let Ok(Some(r)) = pending.receive()
+            && r.payload().request_id == request.request_id
+        {
+            return Some(*r.payload());
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    None
+}
+
+/// Issue 13, item 3: a count in a request reached `Vec::with_capacity`
+/// unchecked, so one request with `lines = u32::MAX` (32 GiB) aborted
+/// rt-loop. Every count is bounded (`bus::request_limits`) by the
+/// supervisor before it sends and by rt-loop before it builds anything; the
+/// refusal names the field, the value and the bound and changes nothing.
+#[test]
+fn a_request_with_an_unbounded_count_is_refused_and_changes_nothing() {
+    let _serial = serial();
+    let set = RunningSet::start("lines");
+    let (code, out) = set.supervisor(&["mode", "analyze"]);
+    assert_eq!(code, 0, "{out}");
+    let before = set.fresh_state();
+    assert_eq!(before.0, "analyze");
+    let bound = format!(
+        "excitation.lines = 4294967295 is above the bound {}",
+        bus::request_limits::MAX_EXCITATION_LINES
+    );
+
+    // the supervisor refuses it as bad input and sends nothing
+    let (code, out) = set.supervisor(&[
+        "mode",
+        "identify",
+        "--excitation",
+        "multisine",
+        "--amplitude-um",
+        "0.001",
+        "--band",
+        "200,5000",
+        "--lines",
+        "4294967295",
+    ]);
+    println!("supervisor, lines = u32::MAX: exit {code}: {out}");
+    assert_eq!(code, 2, "{out}");
+    assert!(out.contains(&bound), "{out}");
+    // (the counts, not the mode: a loaded machine can stall this untuned
+    // set into a sensor-loss trip, which is not what is under test)
+    let after = set.fresh_state();
+    assert_eq!(
+        (after.1, after.2),
+        (before.1, before.2),
+        "the supervisor sent it"
+    );
+    assert_ne!(after.0, "identify");
+
+    // sent to rt-loop directly: refused by rt-loop, which stays up
+    let mut excitation =
+        bus::ExcitationSettings::new(bus::ExcitationKind::Multisine, 0.001, (200.0, 5000.0), 1);
+    excitation.lines = u32::MAX;
+    let request = bus::ModeRequest::new(77)
+        .with_mode(bus::Mode::Identify)
+        .with_excitation(excitation);
+    let answer = send_raw(&set.instance, request);
+    let log = read_log(&set.dir, "rt-loop");
+    let answer = answer.unwrap_or_else(|| panic!("rt-loop did not answer\n{log}"));
+    println!(
+        "rt-loop, lines = u32::MAX: {:?}: {}",
+        answer.reason(),
+        answer.message()
+    );
+    assert!(!answer.is_accepted());
+    assert_eq!(answer.reason(), Ok(bus::ReasonCode::InvalidExcitation));
+    assert!(answer.message().contains(&bound), "{}", answer.message());
+    let after = set.fresh_state();
+    assert_eq!(after.1, before.1, "it was accepted");
+    assert_ne!(after.0, "identify", "it changed the loop");
+    assert_eq!(after.2, before.2 + 1, "the refusal is counted once");
+    assert!(
+        !log.contains("panicked") && !log.contains("memory allocation"),
+        "{log}"
+    );
+
+    // a bounded line count still works
+    excitation.lines = 24;
+    excitation.amplitude_um = 0.0005;
+    let answer = send_raw(
+        &set.instance,
+        bus::ModeRequest::new(78)
+            .with_mode(bus::Mode::Identify)
+            .with_excitation(excitation),
+    )
+    .expect("an answer");
+    assert!(answer.is_accepted(), "{}", answer.message());
+}
