@@ -3,7 +3,7 @@
 //! through the wait-free rings, publishes the status heartbeat, writes the
 //! timing logs. It may allocate and block; the RT thread never waits on it.
 
-use crate::handoff::{ControlEnd, Request};
+use crate::handoff::{ControlEnd, Submitted};
 use crate::shared::SharedStatus;
 use bus::{
     BusPublisher, EventKind, ExcitationKind, ExcitationSettings, LoopEvent, ModeRequest,
@@ -379,7 +379,7 @@ impl ControlThread {
                                 request.request_id,
                                 ReasonCode::Busy,
                                 to_bus(current),
-                                "the real-time loop did not take the request within 1 s",
+                                "the real-time loop did not take the request within 1 s; withdrawn, nothing changed",
                             )
                         }
                     }
@@ -394,25 +394,17 @@ impl ControlThread {
         }
     }
 
-    /// Hands a change to the RT thread and waits for its acknowledgement.
+    /// Hands a change to the RT thread and waits for its acknowledgement
+    /// (up to 1 s); `None` when it was not taken in time: then it has been
+    /// withdrawn and is never applied ([`crate::handoff`]).
     fn submit(&mut self, request_id: u64, change: ModeChange) -> Option<u64> {
-        if let Err(rtrb::PushError::Full(_)) =
-            self.handoff.requests.push(Request { request_id, change })
+        match self
+            .handoff
+            .submit(request_id, change, Duration::from_secs(1))
         {
-            return None;
+            Submitted::Applied { effective_seq } => Some(effective_seq),
+            Submitted::Busy => None,
         }
-        let deadline = monotonic_ns() + 1_000_000_000;
-        while monotonic_ns() < deadline {
-            while let Ok(applied) = self.handoff.applied.pop() {
-                // The replaced excitation is dropped here, off the RT thread.
-                drop(applied.replaced);
-                if applied.request_id == request_id {
-                    return Some(applied.effective_seq);
-                }
-            }
-            std::thread::sleep(Duration::from_micros(100));
-        }
-        None
     }
 
     fn collect_timing(&mut self) -> Option<realtime::timing::PercentileTable> {

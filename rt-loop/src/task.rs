@@ -173,6 +173,7 @@ impl RtTask {
             self.shared.trip_seq.store(0, Relaxed);
             self.handoff.acknowledge(Applied {
                 request_id: request.request_id,
+                ticket: request.ticket,
                 effective_seq,
                 replaced,
             });

@@ -12,7 +12,7 @@ use control::plant_sim::PlantSimulator;
 use realtime::alloc_count::{CountingAllocator, start_counting, stop_counting};
 use realtime::clock::monotonic_ns;
 use realtime::timing::{TimingSet, interval_channel};
-use rt_loop::handoff::{self, Request};
+use rt_loop::handoff;
 use rt_loop::shared::SharedStatus;
 use rt_loop::task::{PollOutcome, RtTask, TIMING_NAMES};
 use std::sync::Arc;
@@ -88,14 +88,13 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
             let excitation = Multisine::flat(&spec, 1e-4).unwrap().into();
             assert!(
                 control_end
-                    .requests
-                    .push(Request {
-                        request_id: 7,
-                        change: ModeChange {
+                    .offer(
+                        7,
+                        ModeChange {
                             mode: Mode::Track,
                             excitation,
                         },
-                    })
+                    )
                     .is_ok()
             );
         }
