@@ -179,7 +179,7 @@ impl StallTracker {
             match &mut self.open {
                 Some(open) => {
                     open.flags |= flags;
-                    open.caught_up += caught_up;
+                    open.caught_up = open.caught_up.saturating_add(caught_up);
                 }
                 None => {
                     self.open = Some(Stall {
@@ -223,7 +223,8 @@ impl StallTracker {
         let mut stall = self.open.take()?;
         stall.end_seq = end_seq;
         stall.duration_ns = end_ns.saturating_sub(stall.start_ns);
-        stall.periods = (stall.duration_ns + self.period_ns / 2) / self.period_ns.max(1);
+        stall.periods =
+            stall.duration_ns.saturating_add(self.period_ns / 2) / self.period_ns.max(1);
         Some(stall)
     }
 }

@@ -319,6 +319,9 @@ pub struct ControlThread {
     pub rejected: u64,
     /// Heartbeats sent.
     pub status_seq: u64,
+    /// Test hook (`NANOTRACK_TEST_PANIC=control`): panic when a request is
+    /// served.
+    pub test_panic_on_request: bool,
 }
 
 impl ControlThread {
@@ -333,6 +336,12 @@ impl ControlThread {
                 }
             };
             let request = *active.payload();
+            if self.test_panic_on_request {
+                panic!(
+                    "NANOTRACK_TEST_PANIC=control: the test hook's panic on the control thread (request {})",
+                    request.request_id
+                );
+            }
             let current = Mode::from_u32(self.shared.mode.load(Relaxed)).unwrap_or(Mode::Off);
             let validated = self.validator.validate(&request, current);
             // The servo switch takes effect only with an accepted request:
@@ -358,14 +367,14 @@ impl ControlThread {
                     self.accepted += 1;
                     ModeResponse::accepted(
                         request.request_id,
-                        self.shared.last_seq.load(Relaxed) + 1,
+                        self.shared.last_seq.load(Relaxed).saturating_add(1),
                         to_bus(current),
                     )
                 }
                 Ok(Some(change)) => {
                     let mode = change.mode;
                     match self.submit(request.request_id, change) {
-                        Some(effective_seq) => {
+                        Ok(effective_seq) => {
                             self.accepted += 1;
                             eprintln!(
                                 "rt-loop: mode {} from sample {effective_seq}",
@@ -373,7 +382,16 @@ impl ControlThread {
                             );
                             ModeResponse::accepted(request.request_id, effective_seq, to_bus(mode))
                         }
-                        None => {
+                        Err(Submitted::RtGone) => {
+                            self.rejected += 1;
+                            ModeResponse::rejected(
+                                request.request_id,
+                                ReasonCode::Internal,
+                                to_bus(current),
+                                "the real-time thread has stopped (internal error): nothing applied",
+                            )
+                        }
+                        Err(_) => {
                             self.rejected += 1;
                             ModeResponse::rejected(
                                 request.request_id,
@@ -395,15 +413,15 @@ impl ControlThread {
     }
 
     /// Hands a change to the RT thread and waits for its acknowledgement
-    /// (up to 1 s); `None` when it was not taken in time: then it has been
-    /// withdrawn and is never applied ([`crate::handoff`]).
-    fn submit(&mut self, request_id: u64, change: ModeChange) -> Option<u64> {
+    /// (up to 1 s); `Err(Busy)` when it was not taken in time: then it has
+    /// been withdrawn and is never applied ([`crate::handoff`]).
+    fn submit(&mut self, request_id: u64, change: ModeChange) -> Result<u64, Submitted> {
         match self
             .handoff
             .submit(request_id, change, Duration::from_secs(1))
         {
-            Submitted::Applied { effective_seq } => Some(effective_seq),
-            Submitted::Busy => None,
+            Submitted::Applied { effective_seq } => Ok(effective_seq),
+            other => Err(other),
         }
     }
 
@@ -521,7 +539,10 @@ impl ControlThread {
         }
     }
 
-    /// Runs until the RT thread has finished; returns the run's totals.
+    /// Runs until the RT thread has finished (or a thread panicked: then
+    /// the RT thread is stopped, no status with a stale mode follows, and
+    /// the timing logs written so far are flushed); returns the run's
+    /// totals.
     pub fn run(mut self) -> TimingSet {
         let mut last_status = 0u64;
         let mut recent = None;
@@ -548,6 +569,19 @@ impl ControlThread {
             if now - last_status >= 100_000_000 {
                 last_status = now;
                 self.publish_status(recent.as_ref());
+            }
+            if self.shared.rt_failed.load(Relaxed) || crate::shared::PANICKED.load(Relaxed) {
+                // A panic: the loop is gone (or about to go). Stop the RT
+                // thread if it still runs, keep what was measured, publish
+                // no further heartbeat (its mode would be stale).
+                self.shared.stop.store(true, Relaxed);
+                let end = monotonic_ns() + 1_000_000_000;
+                while !self.shared.finished.load(Relaxed) && monotonic_ns() < end {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                let _ = self.collect_timing();
+                self.publish_events();
+                break;
             }
             if self.shared.finished.load(Relaxed) && self.collector.is_done() {
                 let _ = self.collect_timing();

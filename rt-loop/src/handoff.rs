@@ -138,6 +138,8 @@ pub enum Submitted {
     /// The RT thread did not take it in time (or the ring was full): it was
     /// withdrawn and will never be applied.
     Busy,
+    /// The RT thread is gone (it panicked): nothing will be applied.
+    RtGone,
 }
 
 impl ControlEnd {
@@ -193,6 +195,10 @@ impl ControlEnd {
                 if mine && was_applied {
                     return Submitted::Applied { effective_seq: seq };
                 }
+            }
+            if self.applied.is_abandoned() {
+                // The RT thread ended (a panic) without acknowledging it.
+                return Submitted::RtGone;
             }
             if !withdrawal_failed && Instant::now() >= deadline {
                 if self.withdraw(ticket) {

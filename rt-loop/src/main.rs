@@ -49,7 +49,9 @@ SAFETY
 EXIT STATUS
   0  clean stop: SIGINT, SIGTERM or --duration (timing files written)
   1  the design is refused (a sampled loop is unstable, e.g. K_i = 1.38e4) or start-up failed
-     (RT thread, signal handler, writing the timing table)
+     (RT thread, signal handler, writing the timing table), or an internal error: a panic on
+     any thread stops the process with a message naming the thread (the timing logs written
+     so far are kept; the I/O process drives 0 A after its command timeout)
   2  bad input: command line, config (the message names the field), instance name, contract
      version mismatch or another rt-loop on the instance, --out path";
 
@@ -106,6 +108,10 @@ fn fail(code: u8, message: impl std::fmt::Display) -> ExitCode {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // A panic on any thread stops the process (exit 1) with a message that
+    // names the thread; the loop never runs on without its RT thread.
+    rt_loop::shared::install_panic_hook();
+    let test_panic = rt_loop::shared::PanicHook::from_env();
     // Started by a launcher (run.sh): die with it (SIGTERM: the clean stop).
     if !realtime::launcher::die_with_parent_or_exit("rt-loop") {
         return ExitCode::from(1);
@@ -253,9 +259,10 @@ fn main() -> ExitCode {
         wait: match cli.wait {
             Wait::Spin => WaitStrategy::Spin,
             Wait::SleepSpin => WaitStrategy::SleepSpin {
-                spin_margin_ns: cli.spin_margin_us * 1000,
+                spin_margin_ns: cli.spin_margin_us.saturating_mul(1000),
             },
         },
+        test_panic_on_request: test_panic.rt_on_request,
     };
     let setup = RtSetup {
         core: cli.core,
@@ -287,6 +294,9 @@ fn main() -> ExitCode {
         .name("rt-loop-rt".into())
         .stack_size(1 << 20)
         .spawn(move || {
+            // `finished` (and `rt_failed` on a panic) when this thread ends,
+            // however it ends.
+            let _exit = rt_loop::shared::RtThreadExit(Arc::clone(&rt_shared));
             let opened = bus::Bus::open(&instance, bus::Role::RtLoop).and_then(|rt_bus| {
                 Ok((
                     rt_bus.sensor_subscriber()?,
@@ -361,7 +371,10 @@ fn main() -> ExitCode {
     let watcher = std::thread::Builder::new()
         .name("rt-loop-stop".into())
         .spawn(move || {
-            while !stop.load(Relaxed) && deadline.is_none_or(|d| monotonic_ns() < d) {
+            while !stop.load(Relaxed)
+                && !watcher_shared.finished.load(Relaxed)
+                && deadline.is_none_or(|d| monotonic_ns() < d)
+            {
                 std::thread::sleep(std::time::Duration::from_millis(5));
             }
             watcher_shared.stop.store(true, Relaxed);
@@ -388,10 +401,40 @@ fn main() -> ExitCode {
         accepted: 0,
         rejected: 0,
         status_seq: 0,
+        test_panic_on_request: test_panic.control_on_request,
     };
-    let totals = control.run();
-    let _ = rt_thread.join();
+    // A panic of the control thread (this one) is caught here so that the
+    // RT thread is stopped and the process exits like for any panic; the
+    // timing logs were flushed as the control thread's state was dropped.
+    let control_shared = Arc::clone(&shared);
+    let totals = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| control.run()));
+    let control_panicked = totals.is_err();
+    if control_panicked {
+        control_shared.stop.store(true, Relaxed);
+    }
+    let rt_panicked = rt_thread.join().is_err();
     let _ = watcher.join();
+    let failed = rt_panicked || control_panicked || rt_loop::shared::PANICKED.load(Relaxed);
+    let Ok(totals) = totals else {
+        // The run's totals went with the control thread: no table.
+        eprintln!(
+            "rt-loop: stopped by an internal error on the control thread (reported above); \
+             the timing logs hold what was measured until then"
+        );
+        return ExitCode::from(1);
+    };
+    if failed {
+        eprintln!(
+            "rt-loop: stopped by an internal error (a panic, reported above){}; the timing \
+             logs hold what was measured until then",
+            if rt_panicked {
+                ": the RT thread is gone, no command follows (the I/O process drives 0 A \
+                 after its command timeout)"
+            } else {
+                ""
+            }
+        );
+    }
 
     let table = totals.percentiles();
     eprintln!(
@@ -422,6 +465,9 @@ fn main() -> ExitCode {
         if let Err(e) = std::fs::write(&path, table.to_string()) {
             return fail(1, format!("{}: {e}", path.display()));
         }
+    }
+    if failed {
+        return ExitCode::from(1);
     }
     ExitCode::SUCCESS
 }

@@ -52,8 +52,10 @@ pub struct SharedStatus {
     pub rt_tid: AtomicU32,
     /// Times the sensor was lost (no sample for the timeout).
     pub sensor_losses: AtomicU64,
-    /// The RT thread has stopped.
+    /// The RT thread has stopped (also when it panicked).
     pub finished: AtomicBool,
+    /// The RT thread panicked: the loop is gone, the process must stop.
+    pub rt_failed: AtomicBool,
     /// Ask the RT thread to stop.
     pub stop: AtomicBool,
     /// Robot servo request (simulation): 0 follow the I/O process, 1 off, 2 on.
@@ -70,5 +72,80 @@ impl SharedStatus {
     #[inline]
     pub fn set_actuator_current_a(&self, a: f64) {
         self.actuator_current_bits.store(a.to_bits(), Relaxed);
+    }
+}
+
+/// A thread of this process panicked (set by [`install_panic_hook`]'s hook):
+/// the control thread stops the process (exit 1) instead of running on
+/// without its loop.
+pub static PANICKED: AtomicBool = AtomicBool::new(false);
+
+/// The test hook `NANOTRACK_TEST_PANIC` (read once at start-up; nothing on
+/// the hot path reads the environment): `rt` makes the RT thread panic
+/// when it takes a mode request, `control` the control thread when it
+/// serves one. For the process tests of the panic path only.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PanicHook {
+    /// Panic on the RT thread when a request is taken.
+    pub rt_on_request: bool,
+    /// Panic on the control thread when a request is served.
+    pub control_on_request: bool,
+}
+
+impl PanicHook {
+    /// Reads `NANOTRACK_TEST_PANIC`.
+    pub fn from_env() -> Self {
+        match std::env::var("NANOTRACK_TEST_PANIC").as_deref() {
+            Ok("rt") => Self {
+                rt_on_request: true,
+                ..Self::default()
+            },
+            Ok("control") => Self {
+                control_on_request: true,
+                ..Self::default()
+            },
+            _ => Self::default(),
+        }
+    }
+}
+
+/// Installs the panic hook of rt-loop: a panic on any thread is reported as
+/// an internal error naming the thread and the place, sets [`PANICKED`],
+/// then the default hook prints its usual report.
+pub fn install_panic_hook() {
+    let default = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        PANICKED.store(true, Relaxed);
+        let thread = std::thread::current();
+        let name = thread.name().unwrap_or("unnamed");
+        let what = info
+            .payload()
+            .downcast_ref::<&str>()
+            .map(|s| (*s).to_owned())
+            .or_else(|| info.payload().downcast_ref::<String>().cloned())
+            .unwrap_or_default();
+        let place = info
+            .location()
+            .map_or_else(String::new, |l| format!(" at {}:{}", l.file(), l.line()));
+        eprintln!(
+            "rt-loop: internal error: thread '{name}' panicked{place}: {what}; the process stops \
+             (exit 1; the I/O process drives 0 A after its command timeout)"
+        );
+        default(info);
+    }));
+}
+
+/// Marks the RT thread's end when dropped: `finished` always, `rt_failed`
+/// too when it is dropped while the thread unwinds from a panic, so that the
+/// control thread never waits for a thread that is gone.
+#[derive(Debug)]
+pub struct RtThreadExit(pub std::sync::Arc<SharedStatus>);
+
+impl Drop for RtThreadExit {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            self.0.rt_failed.store(true, Relaxed);
+        }
+        self.0.finished.store(true, Relaxed);
     }
 }

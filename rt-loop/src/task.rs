@@ -75,6 +75,9 @@ pub struct RtParams {
     pub sensor_trip_ns: u64,
     /// How to wait for the next sample.
     pub wait: WaitStrategy,
+    /// Test hook (`NANOTRACK_TEST_PANIC=rt`, read at start-up): panic when a
+    /// mode request is taken, off the per-sample path.
+    pub test_panic_on_request: bool,
 }
 
 /// The task.
@@ -166,6 +169,12 @@ impl RtTask {
     #[inline]
     fn apply_pending(&mut self, effective_seq: u64) {
         if let Some(request) = self.handoff.take() {
+            if self.params.test_panic_on_request {
+                panic!(
+                    "NANOTRACK_TEST_PANIC=rt: the test hook's panic on the RT thread (request {})",
+                    request.request_id
+                );
+            }
             let mode = request.change.mode;
             let replaced = self.controller.change_mode(request.change);
             self.shared.mode.store(mode.as_u32(), Relaxed);

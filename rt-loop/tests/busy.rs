@@ -137,6 +137,7 @@ fn busy_and_applied_answers_agree_with_what_the_rt_thread_did() {
         match control.submit(id, change(Mode::Analyze), timeout) {
             Submitted::Applied { .. } => accepted.insert(id),
             Submitted::Busy => busy.insert(id),
+            Submitted::RtGone => panic!("the RT side is running"),
         };
     }
     stop.store(true, Relaxed);

@@ -50,6 +50,7 @@ pub fn params_without_timeouts() -> RtParams {
         sensor_timeout_ns: u64::MAX / 4,
         sensor_trip_ns: u64::MAX / 4,
         wait: WaitStrategy::Spin,
+        test_panic_on_request: false,
     }
 }
 
