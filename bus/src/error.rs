@@ -76,6 +76,19 @@ pub enum BusError {
         /// iceoryx2's error.
         detail: String,
     },
+    /// An existing service is not configured as the contract's: e.g. a tool created it
+    /// first allowing two publishers, so a second writer could drive the actuator beside
+    /// the set's. Refused on open.
+    LimitMismatch {
+        /// Service name.
+        service: String,
+        /// Which limit (`max_publishers`, ...).
+        limit: &'static str,
+        /// The contract's value.
+        ours: usize,
+        /// The existing service's value.
+        theirs: usize,
+    },
     /// Listing or cleaning up nodes failed.
     Nodes {
         /// iceoryx2's error.
@@ -108,6 +121,17 @@ impl fmt::Display for BusError {
                 port,
                 detail,
             } => write!(f, "cannot create {port} on service {service}: {detail}"),
+            BusError::LimitMismatch {
+                service,
+                limit,
+                ours,
+                theirs,
+            } => write!(
+                f,
+                "service {service} allows {limit} = {theirs} where the contract allows {ours}: \
+                 it was not created by a nanotrack set (one writer per service); stop what \
+                 created it, then `supervisor cleanup`"
+            ),
             BusError::Nodes { detail } => write!(f, "cannot list or clean up nodes: {detail}"),
         }
     }

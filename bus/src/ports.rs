@@ -399,7 +399,8 @@ impl Bus {
     }
 
     /// Opens (or creates) a publish-subscribe service of this instance with the contract
-    /// check. Public so that tests and tools can open a service with custom settings.
+    /// check and the check that an existing service has exactly the limits of `qos`. Public so
+    /// that tests and tools can open a service with custom settings.
     pub fn pubsub<T: Debug + ZeroCopySend>(
         &self,
         name: &str,
@@ -411,7 +412,8 @@ impl Bus {
             MessagingPattern::PublishSubscribe,
             self.node.config(),
         )?;
-        self.node
+        let service = self
+            .node
             .service_builder(&service_name)
             .publish_subscribe::<T>()
             .history_size(qos.history)
@@ -429,7 +431,33 @@ impl Bus {
                     self.node.config(),
                     format!("{e:?}"),
                 )
-            })
+            })?;
+        // iceoryx2 opens an existing service that allows *at least* what is asked; the
+        // set's services allow exactly the contract's limits, so anything else was created
+        // by someone else (e.g. with two publishers: a second writer beside the set's).
+        // The payload type (name with the contract version, size, alignment) is checked
+        // by iceoryx2 itself.
+        let c = service.static_config();
+        check_limits(
+            name,
+            &[
+                ("max_publishers", qos.max_publishers, c.max_publishers()),
+                ("max_subscribers", qos.max_subscribers, c.max_subscribers()),
+                ("max_nodes", qos.max_nodes, c.max_nodes()),
+                ("history_size", qos.history, c.history_size()),
+                (
+                    "subscriber_max_buffer_size",
+                    qos.buffer,
+                    c.subscriber_max_buffer_size(),
+                ),
+                (
+                    "subscriber_max_borrowed_samples",
+                    qos.max_borrowed,
+                    c.subscriber_max_borrowed_samples(),
+                ),
+            ],
+        )?;
+        Ok(service)
     }
 
     // ---- request-response --------------------------------------------------------------
@@ -467,7 +495,7 @@ impl Bus {
         if let Some(borrowed) = qos.borrowed_responses {
             builder = builder.max_borrowed_responses_per_pending_response(borrowed);
         }
-        builder
+        let service = builder
             .open_or_create_with_attributes(&contract_verifier())
             .map_err(|e| {
                 open_failure(
@@ -476,7 +504,33 @@ impl Bus {
                     self.node.config(),
                     format!("{e:?}"),
                 )
-            })
+            })?;
+        // As for publish-subscribe: exactly the contract's limits (one server).
+        let c = service.static_config();
+        let mut limits = vec![
+            ("max_servers", qos.servers, c.max_servers()),
+            ("max_clients", qos.clients, c.max_clients()),
+            (
+                "max_active_requests_per_client",
+                qos.active_requests_per_client,
+                c.max_active_requests_per_client(),
+            ),
+            (
+                "max_response_buffer_size",
+                qos.response_buffer,
+                c.max_response_buffer_size(),
+            ),
+            ("max_nodes", qos.nodes, c.max_nodes()),
+        ];
+        if let Some(borrowed) = qos.borrowed_responses {
+            limits.push((
+                "max_borrowed_responses_per_pending_response",
+                borrowed,
+                c.max_borrowed_responses_per_pending_response(),
+            ));
+        }
+        check_limits(name, &limits)?;
+        Ok(service)
     }
 
     /// The mode service (request-response).
@@ -636,6 +690,19 @@ fn list_instance_nodes(
     .map_err(|e| BusError::Nodes {
         detail: format!("{e:?}"),
     })
+}
+
+/// Refuses a service whose limits are not the contract's: `(limit, ours, theirs)`.
+fn check_limits(service: &str, limits: &[(&'static str, usize, usize)]) -> Result<(), BusError> {
+    match limits.iter().find(|(_, ours, theirs)| ours != theirs) {
+        Some(&(limit, ours, theirs)) => Err(BusError::LimitMismatch {
+            service: service.to_owned(),
+            limit,
+            ours,
+            theirs,
+        }),
+        None => Ok(()),
+    }
 }
 
 fn service_name(name: &str) -> Result<ServiceName, BusError> {

@@ -479,3 +479,72 @@ fn plant_sim_never_applies_a_nan_or_over_limit_current() {
     assert!(clean_up_instance(&instance).is_empty());
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Issue 13, item 7: "one writer per service" held only when the set created
+/// the service. A tool that creates `command` first, allowing two
+/// publishers, could drive the actuator beside rt-loop. The set's binaries
+/// now check an existing service's limits on open and refuse one that is not
+/// configured as the contract's, naming the service and the limit (exit 2).
+#[test]
+fn a_service_created_first_with_room_for_a_second_writer_is_refused() {
+    let _serial = serial();
+    for service in ["command", "sensor"] {
+        let instance = unique_instance("twow");
+        let _clean = CleanOnDrop(instance.clone());
+        let names = bus::Instance::new(&instance).unwrap().services();
+        // the rogue tool: the right payload type and contract version, one
+        // publisher more than the contract allows, and it holds one
+        let tool = Bus::open(&instance, Role::Tool).expect("a tool node");
+        let (name, writer): (String, Box<dyn std::any::Any>) = if service == "command" {
+            let qos = bus::Qos {
+                max_publishers: 2,
+                ..bus::QOS_LATEST
+            };
+            let f = tool
+                .pubsub::<ActuatorCommand>(&names.command, &qos)
+                .unwrap();
+            let p = f.publisher_builder().create().expect("publisher");
+            (names.command.clone(), Box::new((f, p)))
+        } else {
+            let qos = bus::Qos {
+                max_publishers: 2,
+                ..bus::QOS_SENSOR
+            };
+            let f = tool.pubsub::<SensorSample>(&names.sensor, &qos).unwrap();
+            let p = f.publisher_builder().create().expect("publisher");
+            (names.sensor.clone(), Box::new((f, p)))
+        };
+        for bin in ["rt-loop", "plant-sim"] {
+            let args: Vec<&str> = if bin == "rt-loop" {
+                vec![
+                    "--instance",
+                    &instance,
+                    "--sched",
+                    "other",
+                    "--no-mlock",
+                    "--duration",
+                    "3",
+                ]
+            } else {
+                vec!["--instance", &instance, "--samples", "2000", "--quiet"]
+            };
+            let (code, _, err) = nanotrack_tests::run(bin, &args);
+            println!(
+                "{bin} beside a {service} service with two publishers: exit {code}: {}",
+                err.trim().lines().last().unwrap_or("")
+            );
+            assert_eq!(
+                code, 2,
+                "{bin} ran beside a second {service} writer:\n{err}"
+            );
+            assert!(
+                err.contains(&format!(
+                    "service {name} allows max_publishers = 2 where the contract allows 1"
+                )),
+                "{bin}: {err}"
+            );
+        }
+        drop((writer, tool));
+        assert!(clean_up_instance(&instance).is_empty());
+    }
+}
