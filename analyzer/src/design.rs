@@ -51,6 +51,11 @@ pub struct DesignReport {
     pub controllers: BTreeMap<String, ControllerReport>,
     /// Names of the controllers whose continuous or sampled loop is unstable.
     pub unstable: Vec<String>,
+    /// Controllers whose sampled loop's modulus margin is below
+    /// `peak_design.min_modulus_margin` (refused by rt-loop too), with it.
+    pub below_modulus_margin: Vec<(String, f64)>,
+    /// The floor, `peak_design.min_modulus_margin`.
+    pub min_modulus_margin: f64,
     /// The peak design of `--peak`, if asked for.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub peak_design: Option<PeakDesignReport>,
@@ -149,10 +154,14 @@ pub fn build_report(
     let discrete = settings.discrete_controllers()?;
     let mut controllers = BTreeMap::new();
     let mut unstable = Vec::new();
+    let mut below_modulus_margin = Vec::new();
     for ((name, design), (_, sampled)) in designs.iter().zip(discrete.iter()) {
         let report = controller_report(design, sampled, &plant);
         if !(report.continuous.stable && report.discrete.stable) {
             unstable.push(name.to_owned());
+        }
+        if report.discrete.modulus_margin < settings.peak_design.min_modulus_margin {
+            below_modulus_margin.push((name.to_owned(), report.discrete.modulus_margin));
         }
         controllers.insert(name.to_owned(), report);
     }
@@ -176,6 +185,8 @@ pub fn build_report(
         discretisation: settings.sampling.discretisation.as_str(),
         controllers,
         unstable,
+        below_modulus_margin,
+        min_modulus_margin: settings.peak_design.min_modulus_margin,
         peak_design,
     })
 }
@@ -326,6 +337,13 @@ pub fn render_text(report: &DesignReport) -> String {
                     ))
             );
         }
+    }
+    for (name, margin) in &report.below_modulus_margin {
+        let _ = writeln!(
+            out,
+            "\nMODULUS MARGIN: {name} {margin:.3} below peak_design.min_modulus_margin = {} — this design is refused",
+            report.min_modulus_margin
+        );
     }
     if report.unstable.is_empty() {
         let _ = writeln!(out, "\nall four loops are stable");

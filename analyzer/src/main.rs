@@ -23,7 +23,8 @@ use std::process::ExitCode;
     after_help = "\
 EXIT STATUS
   0  success
-  1  refused: an unstable design (e.g. the printed K_i = 1.38e4); an identification run whose
+  1  refused: an unstable design (e.g. the printed K_i = 1.38e4) or one whose sampled loop's
+     modulus margin is below peak_design.min_modulus_margin; an identification run whose
      loop saturated; a results query the live analyzer refused
   2  bad input: unreadable or invalid config or recording, bad arguments, instance name,
      contract version mismatch, no bus / no live analyzer to ask"
@@ -556,6 +557,13 @@ fn run(cli: Cli) -> Result<ExitCode, String> {
                 eprintln!(
                     "analyzer: unstable design refused: {} (worst poles in the report)",
                     report.unstable.join(", ")
+                );
+                Ok(ExitCode::from(1))
+            } else if let Some((name, margin)) = report.below_modulus_margin.first() {
+                eprintln!(
+                    "analyzer: design refused: the sampled loop with {name} has a modulus margin \
+                     of {margin:.3}, below peak_design.min_modulus_margin = {}",
+                    report.min_modulus_margin
                 );
                 Ok(ExitCode::from(1))
             } else if peaks_refused {

@@ -298,6 +298,21 @@ pub struct Settings {
     pub rt_loop: RtLoopSettings,
 }
 
+/// The highest sample rate accepted (`sampling.fs_hz`): a 10 µs period, about
+/// the loop's round trip (sample → shared memory → controller → command) on
+/// the machines measured (BENCHMARKS.md); far above it the period rounds to
+/// 0 ns and the pacer cannot run.
+pub const MAX_FS_HZ: f64 = 100_000.0;
+
+/// The longest `io.command_timeout_periods` and `rt_loop.sensor_timeout_periods`
+/// may last (s): the actuator is at 0 A within 1 ms of the last command
+/// computed (20 periods at 20 kHz; the paper's config: 4).
+pub const MAX_SAFE_STATE_DELAY_S: f64 = 1e-3;
+
+/// The longest sensor loss after which the loop may resume as is
+/// (`rt_loop.sensor_loss_trip_periods`, s; the paper's config: 0.1 s).
+pub const MAX_RESUME_AFTER_S: f64 = 1.0;
+
 /// The paper's configuration, compiled in so that tests and tools always
 /// have the reference set (the file `config/paper.toml` is the same text).
 pub const PAPER_TOML: &str = include_str!("../../config/paper.toml");
@@ -374,6 +389,17 @@ impl Settings {
         let mut first = None;
         let mut c = Check { errors: &mut first };
         c.positive("sampling.fs_hz", self.sampling.fs_hz);
+        if self.sampling.fs_hz.is_finite() && self.sampling.fs_hz > MAX_FS_HZ {
+            c.fail(
+                "sampling.fs_hz",
+                format!(
+                    "{} Hz is above the bound of {MAX_FS_HZ} Hz: one period ({} µs) must hold \
+                     the loop's round trip through shared memory and the controller",
+                    self.sampling.fs_hz,
+                    1e6 / MAX_FS_HZ
+                ),
+            );
+        }
         let nyquist = if self.sampling.fs_hz.is_finite() && self.sampling.fs_hz > 0.0 {
             self.sampling.fs_hz / 2.0
         } else {
@@ -491,16 +517,57 @@ impl Settings {
             c.non_negative(&format!("disturbance.robot_lines[{i}].rms_um"), l.rms_um);
         }
         c.positive("actuator.current_limit_a", self.actuator.current_limit_a);
-        if self.io.command_timeout_periods == 0 {
-            c.fail(
+        // The timeouts bound how long the actuator is driven by a command
+        // nobody computed: at most MAX_SAFE_STATE_DELAY_S before 0 A.
+        let period_s = if self.sampling.fs_hz.is_finite() && self.sampling.fs_hz > 0.0 {
+            1.0 / self.sampling.fs_hz
+        } else {
+            0.0
+        };
+        for (field, periods) in [
+            (
                 "io.command_timeout_periods",
-                "must be at least 1 period".into(),
-            );
-        }
-        if self.rt_loop.sensor_timeout_periods == 0 {
-            c.fail(
+                self.io.command_timeout_periods,
+            ),
+            (
                 "rt_loop.sensor_timeout_periods",
-                "must be at least 1 period".into(),
+                self.rt_loop.sensor_timeout_periods,
+            ),
+        ] {
+            if periods == 0 {
+                c.fail(field, "must be at least 1 period".into());
+            } else if f64::from(periods) * period_s > MAX_SAFE_STATE_DELAY_S {
+                c.fail(
+                    field,
+                    format!(
+                        "{periods} periods ({:.3} ms) is above the bound of {} ms: the actuator \
+                         must be at 0 A within that of the last command computed",
+                        f64::from(periods) * period_s * 1e3,
+                        MAX_SAFE_STATE_DELAY_S * 1e3
+                    ),
+                );
+            }
+        }
+        let trip = self.rt_loop.sensor_loss_trip_periods;
+        if trip < self.rt_loop.sensor_timeout_periods {
+            c.fail(
+                "rt_loop.sensor_loss_trip_periods",
+                format!(
+                    "{trip} periods is below rt_loop.sensor_timeout_periods ({}): a loss is \
+                     only seen after the sensor timeout",
+                    self.rt_loop.sensor_timeout_periods
+                ),
+            );
+        } else if f64::from(trip) * period_s > MAX_RESUME_AFTER_S {
+            c.fail(
+                "rt_loop.sensor_loss_trip_periods",
+                format!(
+                    "{trip} periods ({:.3} s) is above the bound of {} s: a loop resumed as is \
+                     after a longer loss would run a controller state that no longer matches \
+                     the plant (the mover settles on its suspension meanwhile)",
+                    f64::from(trip) * period_s,
+                    MAX_RESUME_AFTER_S
+                ),
             );
         }
         match first {
@@ -682,6 +749,61 @@ mod tests {
         match r {
             Err(ConfigError::Invalid { field, .. }) => field,
             other => panic!("expected an invalid field, got {other:?}"),
+        }
+    }
+
+    /// Issue 13, item 11: the bounds that keep the safety timeouts and the
+    /// sample rate meaningful, each refusal naming its field.
+    #[test]
+    fn timeouts_trip_time_and_sample_rate_are_bounded() {
+        let cases = [
+            (
+                "command_timeout_periods = 4",
+                "command_timeout_periods = 4294967295",
+                "io.command_timeout_periods",
+            ),
+            (
+                "command_timeout_periods = 4",
+                "command_timeout_periods = 21",
+                "io.command_timeout_periods",
+            ),
+            (
+                "sensor_timeout_periods = 4",
+                "sensor_timeout_periods = 4294967295",
+                "rt_loop.sensor_timeout_periods",
+            ),
+            (
+                "sensor_loss_trip_periods = 2000",
+                "sensor_loss_trip_periods = 4294967295",
+                "rt_loop.sensor_loss_trip_periods",
+            ),
+            (
+                "sensor_loss_trip_periods = 2000",
+                "sensor_loss_trip_periods = 3",
+                "rt_loop.sensor_loss_trip_periods",
+            ),
+            ("fs_hz = 20000.0", "fs_hz = 1e12", "sampling.fs_hz"),
+            ("fs_hz = 20000.0", "fs_hz = 100001.0", "sampling.fs_hz"),
+        ];
+        for (from, to, field) in cases {
+            assert_eq!(invalid_field(with(from, to)), field, "{to}");
+        }
+        // the bounds themselves are accepted
+        for (from, to) in [
+            (
+                "command_timeout_periods = 4",
+                "command_timeout_periods = 20",
+            ),
+            (
+                "sensor_loss_trip_periods = 2000",
+                "sensor_loss_trip_periods = 20000",
+            ),
+            (
+                "sensor_loss_trip_periods = 2000",
+                "sensor_loss_trip_periods = 4",
+            ),
+        ] {
+            assert!(with(from, to).is_ok(), "{to}");
         }
     }
 

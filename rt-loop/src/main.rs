@@ -48,7 +48,8 @@ SAFETY
 
 EXIT STATUS
   0  clean stop: SIGINT, SIGTERM or --duration (timing files written)
-  1  the design is refused (a sampled loop is unstable, e.g. K_i = 1.38e4) or start-up failed
+  1  the design is refused (a sampled loop is unstable, e.g. K_i = 1.38e4, or its modulus
+     margin is below peak_design.min_modulus_margin) or start-up failed
      (RT thread, signal handler, writing the timing table), or an internal error: a panic on
      any thread stops the process with a message naming the thread (the timing logs written
      so far are kept; the I/O process drives 0 A after its command timeout)
@@ -161,15 +162,28 @@ fn main() -> ExitCode {
         Err(e) => return fail(1, e),
     };
     let plant = settings.plant();
+    let floor = settings.peak_design.min_modulus_margin;
     for ((name, design), (_, sampled)) in designs.iter().zip(discrete.iter()) {
         let figures = analysis::DiscreteLoop::new(sampled, &plant);
         let (stable, worst) = figures.stability();
         if !stable {
-            let _ = design;
             return fail(
                 1,
                 format!(
                     "design refused: the sampled loop with {name} is unstable (closed-loop pole |z| = {worst:.6})"
+                ),
+            );
+        }
+        // The configured floor of the vector margin min |1 + L| holds for
+        // every loop that may run, not only for the peak-filter design.
+        let margin = analysis::analyse(design, sampled, &plant).discrete;
+        if margin.modulus_margin < floor {
+            return fail(
+                1,
+                format!(
+                    "design refused: the sampled loop with {name} has a modulus margin of {:.3} \
+                     (at {:.0} Hz), below peak_design.min_modulus_margin = {floor}",
+                    margin.modulus_margin, margin.modulus_margin_hz
                 ),
             );
         }

@@ -114,6 +114,56 @@ fn bad_configs() -> Vec<BadConfig> {
             2,
             true,
         ),
+        // issue 13, item 11: the bounds of the safety timeouts and the
+        // sample rate, and the modulus-margin floor enforced at start-up
+        case(
+            "a command timeout that never drives 0 A",
+            edited(
+                "command_timeout_periods = 4",
+                "command_timeout_periods = 4294967295",
+            ),
+            &["io.command_timeout_periods", "4294967295", "1 ms"],
+            2,
+            true,
+        ),
+        case(
+            "a sensor timeout that never commands 0 A",
+            edited(
+                "sensor_timeout_periods = 4 ",
+                "sensor_timeout_periods = 4294967295 ",
+            ),
+            &["rt_loop.sensor_timeout_periods", "4294967295", "1 ms"],
+            2,
+            true,
+        ),
+        case(
+            "a sensor-loss trip time of u32::MAX periods",
+            edited(
+                "sensor_loss_trip_periods = 2000",
+                "sensor_loss_trip_periods = 4294967295",
+            ),
+            &["rt_loop.sensor_loss_trip_periods", "4294967295", "1 s"],
+            2,
+            true,
+        ),
+        case(
+            "a sample rate whose period rounds to 0 ns",
+            edited("fs_hz = 20000.0", "fs_hz = 1e12"),
+            &["sampling.fs_hz", "100000 Hz"],
+            2,
+            true,
+        ),
+        case(
+            "a modulus-margin floor the tracking loops do not reach",
+            edited("min_modulus_margin = 0.4", "min_modulus_margin = 0.5"),
+            &[
+                "design refused",
+                "C_m has a modulus margin of 0.471",
+                "peak_design.min_modulus_margin = 0.5",
+            ],
+            1,
+            false,
+        ),
         case(
             "the printed K_i = 1.38e4 (unstable loop)",
             edited("ki = 1.38e3", "ki = 1.38e4"),

@@ -99,8 +99,9 @@ fn io_replay_of_a_plant_sim_recording_passes() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// A driver whose command timeout is 40 periods, checked against the
-/// contract's 4: the timeout check fails, and so does the suite (exit 1).
+/// A driver whose command timeout is 16 periods (800 µs, within the 1 ms a
+/// config may set), checked against the contract's 4: the timeout check
+/// fails, and so does the suite (exit 1).
 #[test]
 fn a_driver_with_a_long_command_timeout_fails() {
     let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
@@ -112,7 +113,7 @@ fn a_driver_with_a_long_command_timeout_fails() {
         &config,
         text.replace(
             "command_timeout_periods = 4",
-            "command_timeout_periods = 40",
+            "command_timeout_periods = 16",
         ),
     )
     .unwrap();
