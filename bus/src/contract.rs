@@ -32,7 +32,7 @@ use iceoryx2::prelude::ZeroCopySend;
 
 /// Version of this contract. Bump it on **any** change of a payload's layout or meaning
 /// (fields, flag bits, enum values, units) and update the `.vN` suffix of every type name.
-pub const CONTRACT_VERSION: u32 = 2;
+pub const CONTRACT_VERSION: u32 = 3;
 
 /// Service attribute key that carries [`CONTRACT_VERSION`] (decimal).
 pub const CONTRACT_ATTRIBUTE_KEY: &str = "nanotrack.contract";
@@ -195,7 +195,7 @@ pub mod stall_flags {
 /// (stalls when they end, trips, mode changes). Rare: at most a few per second on a noisy
 /// machine; a reader detects its own losses from gaps in `event_seq`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.LoopEvent.v2")]
+#[type_name("nanotrack.LoopEvent.v3")]
 #[repr(C)]
 pub struct LoopEvent {
     /// +1 per event, from 1.
@@ -279,7 +279,7 @@ pub mod telemetry_flags {
 /// One distance measurement, published by the I/O process (plant-sim or hardware) every 50 µs
 /// on `nanotrack/<instance>/sensor`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.SensorSample.v2")]
+#[type_name("nanotrack.SensorSample.v3")]
 #[repr(C)]
 pub struct SensorSample {
     /// Sample number, +1 per sample, starting at 1. Gaps mean lost samples.
@@ -303,7 +303,7 @@ pub struct SensorSample {
 /// The controller's answer to one [`SensorSample`], published by rt-loop on
 /// `nanotrack/<instance>/command`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ActuatorCommand.v2")]
+#[type_name("nanotrack.ActuatorCommand.v3")]
 #[repr(C)]
 pub struct ActuatorCommand {
     /// `seq` of the [`SensorSample`] this command answers.
@@ -322,7 +322,7 @@ pub struct ActuatorCommand {
 
 /// One control cycle as recorded for the analyzer.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TelemetrySample.v2")]
+#[type_name("nanotrack.TelemetrySample.v3")]
 #[repr(C)]
 pub struct TelemetrySample {
     /// Sensor sample number.
@@ -344,7 +344,7 @@ pub struct TelemetrySample {
 /// [`TELEMETRY_BATCH_LEN`] consecutive cycles, published by rt-loop once per millisecond on
 /// `nanotrack/<instance>/telemetry`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TelemetryBatch.v2")]
+#[type_name("nanotrack.TelemetryBatch.v3")]
 #[repr(C)]
 pub struct TelemetryBatch {
     /// `seq` of `samples[0]`.
@@ -386,7 +386,7 @@ impl TelemetryBatch {
 
 /// p50 / p99 / p99.9 / max of one timing quantity over the status interval, ns (0 = no data).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("nanotrack.TimingStats.v2")]
+#[type_name("nanotrack.TimingStats.v3")]
 #[repr(C)]
 pub struct TimingStats {
     /// Median, ns.
@@ -401,7 +401,7 @@ pub struct TimingStats {
 
 /// Heartbeat of the rt-loop process on `nanotrack/<instance>/status/rt-loop` (about 10 Hz).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.RtLoopStatus.v2")]
+#[type_name("nanotrack.RtLoopStatus.v3")]
 #[repr(C)]
 pub struct RtLoopStatus {
     /// Heartbeat counter, +1 per status message.
@@ -472,7 +472,7 @@ pub struct RtLoopStatus {
 
 /// Heartbeat of the I/O process (plant-sim or hardware) on `nanotrack/<instance>/status/io`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.IoStatus.v2")]
+#[type_name("nanotrack.IoStatus.v3")]
 #[repr(C)]
 pub struct IoStatus {
     /// Heartbeat counter, +1 per status message.
@@ -505,11 +505,21 @@ pub struct IoStatus {
     pub latency: TimingStats,
     /// Sample time → command received (the full loop as seen from the I/O side).
     pub round_trip: TimingStats,
+    /// The sample period the I/O process runs at, ns (its settings' `1 / sampling.fs_hz`,
+    /// rounded): rt-loop refuses to run with an I/O process of another period.
+    pub period_ns: u64,
+    /// The current limit it applies commands within, A (`actuator.current_limit_a`):
+    /// rt-loop refuses to run with an I/O process of another limit.
+    pub current_limit_a: f64,
+    /// Its command timeout, periods (`io.command_timeout_periods`).
+    pub command_timeout_periods: u32,
+    /// Padding (0).
+    pub _reserved: u32,
 }
 
 /// Excitation settings of a [`ModeRequest`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ExcitationSettings.v2")]
+#[type_name("nanotrack.ExcitationSettings.v3")]
 #[repr(C)]
 pub struct ExcitationSettings {
     /// [`ExcitationKind`] as `u32`.
@@ -609,7 +619,7 @@ pub mod mode_changes {
 ///
 /// Only the parts flagged in `changes` are applied; build it with the `with_*` methods.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ModeRequest.v2")]
+#[type_name("nanotrack.ModeRequest.v3")]
 #[repr(C)]
 pub struct ModeRequest {
     /// Chosen by the client, echoed in the response.
@@ -697,7 +707,7 @@ impl ModeRequest {
 
 /// Response to a [`ModeRequest`].
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ModeResponse.v2")]
+#[type_name("nanotrack.ModeResponse.v3")]
 #[repr(C)]
 pub struct ModeResponse {
     /// [`ModeRequest::request_id`] echoed.
@@ -893,7 +903,7 @@ u32_enum! {
 ///
 /// Build it with [`AnalysisRequest::new`] and the `with_*` / window methods.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.AnalysisRequest.v2")]
+#[type_name("nanotrack.AnalysisRequest.v3")]
 #[repr(C)]
 pub struct AnalysisRequest {
     /// Chosen by the client, echoed in the response.
@@ -1018,7 +1028,7 @@ impl Default for AnalysisRequest {
 /// | psd, cpsd | bin frequency, Hz | PSD, unit²/Hz | cumulative PSD, unit² | – |
 /// | frf | bin frequency, Hz | Re Ĥ | Im Ĥ | coherence γ² |
 #[derive(Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.AnalysisResponse.v2")]
+#[type_name("nanotrack.AnalysisResponse.v3")]
 #[repr(C)]
 pub struct AnalysisResponse {
     /// [`AnalysisRequest::request_id`] echoed.
@@ -1262,7 +1272,7 @@ mod tests {
             11 * 8 + 16 + 4 * 32 + 7 * 8 + 16 + 2 * 8
         );
         assert_eq!(size_of::<LoopEvent>(), 8 + 8 + 5 * 8 + 8);
-        assert_eq!(size_of::<IoStatus>(), 10 * 8 + 8 + 3 * 32);
+        assert_eq!(size_of::<IoStatus>(), 10 * 8 + 8 + 3 * 32 + 2 * 8 + 8);
         assert_eq!(size_of::<ExcitationSettings>(), 40);
         assert_eq!(size_of::<ModeRequest>(), 8 + 16 + 40);
         assert_eq!(size_of::<ModeResponse>(), 16 + 16 + MESSAGE_LEN);

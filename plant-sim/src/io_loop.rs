@@ -662,6 +662,9 @@ impl<B: IoBackend> IoLoop<B> {
             actuator_current_a: self.last_sample.applied_current_a,
             pid: self.cfg.pid,
             flags: self.last_sample.flags,
+            period_ns: self.cfg.period_ns,
+            current_limit_a: self.cfg.current_limit_a,
+            command_timeout_periods: self.cfg.command_timeout_periods,
             ..IoStatus::default()
         };
         self.status_seq += 1;

@@ -6,8 +6,9 @@
 use crate::handoff::{ControlEnd, Submitted};
 use crate::shared::SharedStatus;
 use bus::{
-    BusPublisher, EventKind, ExcitationKind, ExcitationSettings, LoopEvent, ModeRequest,
-    ModeResponse, ModeServer, ReasonCode, RtLoopStatus, TimingStats, stall_flags,
+    BusPublisher, BusSubscriber, EventKind, ExcitationKind, ExcitationSettings, IoStatus,
+    LoopEvent, ModeRequest, ModeResponse, ModeServer, ReasonCode, RtLoopStatus, TimingStats,
+    stall_flags,
 };
 use control::analysis::DiscreteLoop;
 use control::disturbance::output_noise_density;
@@ -275,6 +276,55 @@ impl RequestValidator {
     }
 }
 
+/// What the I/O process must run with for rt-loop to close the loop with
+/// it: the same sample period and current limit (published in every
+/// [`IoStatus`]). A mismatch stops rt-loop (exit 1): its controllers were
+/// discretised for its own period, its saturation and anti-windup assume its
+/// own limit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IoExpectation {
+    /// rt-loop's period (ns).
+    pub period_ns: u64,
+    /// rt-loop's current limit (A).
+    pub current_limit_a: f64,
+}
+
+impl IoExpectation {
+    /// From rt-loop's settings (the same rounding as the I/O process's).
+    pub fn from_settings(settings: &Settings) -> Self {
+        Self {
+            period_ns: (settings.sample_period_s() * 1e9).round() as u64,
+            current_limit_a: settings.actuator.current_limit_a,
+        }
+    }
+
+    /// Checks one heartbeat of the I/O process.
+    pub fn check(&self, io: &IoStatus) -> Result<(), String> {
+        if io.period_ns == self.period_ns && io.current_limit_a == self.current_limit_a {
+            return Ok(());
+        }
+        let hz = |ns: u64| {
+            if ns == 0 {
+                "an unknown rate".to_owned()
+            } else {
+                format!("{} Hz", 1e9 / ns as f64)
+            }
+        };
+        Err(format!(
+            "the I/O process (pid {}) runs at {} (period {} ns) with a current limit of {} A; \
+             this rt-loop at {} (period {} ns) with {} A: refusing to close the loop with it \
+             (sampling.fs_hz and actuator.current_limit_a must be the same on both sides)",
+            io.pid,
+            hz(io.period_ns),
+            io.period_ns,
+            io.current_limit_a,
+            hz(self.period_ns),
+            self.period_ns,
+            self.current_limit_a
+        ))
+    }
+}
+
 fn stats(p: Option<&Percentiles>) -> TimingStats {
     p.map_or_else(TimingStats::default, |p| TimingStats {
         p50_ns: p.p50_ns,
@@ -322,6 +372,10 @@ pub struct ControlThread {
     /// Test hook (`NANOTRACK_TEST_PANIC=control`): panic when a request is
     /// served.
     pub test_panic_on_request: bool,
+    /// The I/O process's heartbeats, checked against [`Self::io_expectation`].
+    pub io_status: BusSubscriber<IoStatus>,
+    /// What the I/O process must run with.
+    pub io_expectation: IoExpectation,
 }
 
 impl ControlThread {
@@ -423,6 +477,17 @@ impl ControlThread {
             Submitted::Applied { effective_seq } => Ok(effective_seq),
             other => Err(other),
         }
+    }
+
+    /// Checks every I/O heartbeat received since the last call.
+    fn check_io(&mut self) -> Result<(), String> {
+        let mut result = Ok(());
+        let _ = self.io_status.drain(|status| {
+            if result.is_ok() {
+                result = self.io_expectation.check(status);
+            }
+        });
+        result
     }
 
     fn collect_timing(&mut self) -> Option<realtime::timing::PercentileTable> {
@@ -548,6 +613,22 @@ impl ControlThread {
         let mut recent = None;
         let mut next_loss_report = 1;
         loop {
+            // The I/O side first: no request is served for a loop that
+            // would close with an I/O process of another rate or limit.
+            if let Err(why) = self.check_io() {
+                eprintln!("rt-loop: {why}; stopping (exit 1)");
+                self.shared.io_refused.store(true, Relaxed);
+                self.shared.stop.store(true, Relaxed);
+            }
+            if self.shared.io_refused.load(Relaxed) {
+                let end = monotonic_ns() + 1_000_000_000;
+                while !self.shared.finished.load(Relaxed) && monotonic_ns() < end {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                let _ = self.collect_timing();
+                self.publish_events();
+                break;
+            }
             self.serve_requests();
             while let Ok(applied) = self.handoff.applied.pop() {
                 drop(applied.replaced);

@@ -49,7 +49,9 @@ SAFETY
 EXIT STATUS
   0  clean stop: SIGINT, SIGTERM or --duration (timing files written)
   1  the design is refused (a sampled loop is unstable, e.g. K_i = 1.38e4, or its modulus
-     margin is below peak_design.min_modulus_margin) or start-up failed
+     margin is below peak_design.min_modulus_margin), the I/O process runs at another sample
+     rate or current limit (at start-up or when it appears; nothing is applied with it), or
+     start-up failed
      (RT thread, signal handler, writing the timing table), or an internal error: a panic on
      any thread stops the process with a message naming the thread (the timing logs written
      so far are kept; the I/O process drives 0 A after its command timeout)
@@ -211,6 +213,38 @@ fn main() -> ExitCode {
         (Ok(s), Ok(p), Ok(e)) => (s, p, e),
         (Err(e), _, _) | (_, Err(e), _) | (_, _, Err(e)) => return fail(2, e),
     };
+    // An I/O process of another sample rate or current limit: refused
+    // before the RT thread answers a single sample (its last heartbeat is
+    // the service's history); one that starts later is refused by the
+    // control thread within 10 ms.
+    let io_expectation = rt_loop::control_thread::IoExpectation::from_settings(&settings);
+    let io_status = match bus.io_status_subscriber() {
+        Ok(s) => s,
+        Err(e) => return fail(2, e),
+    };
+    // A running I/O process hands its last heartbeat to a new subscriber
+    // with its next publish (10 Hz): wait that long for it.
+    let io_running = matches!(
+        bus.liveness(bus::Role::PlantSim),
+        Ok(bus::Liveness::Alive { .. })
+    );
+    let wait_until = monotonic_ns() + if io_running { 300_000_000 } else { 0 };
+    loop {
+        let (mut seen, mut io_mismatch) = (false, None);
+        let _ = io_status.drain(|s| {
+            seen = true;
+            if io_mismatch.is_none() {
+                io_mismatch = io_expectation.check(s).err();
+            }
+        });
+        if let Some(why) = io_mismatch {
+            return fail(1, why);
+        }
+        if seen || monotonic_ns() >= wait_until {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
 
     let mut controller = match LoopController::new(&settings) {
         Ok(c) => c,
@@ -416,6 +450,8 @@ fn main() -> ExitCode {
         rejected: 0,
         status_seq: 0,
         test_panic_on_request: test_panic.control_on_request,
+        io_status,
+        io_expectation,
     };
     // A panic of the control thread (this one) is caught here so that the
     // RT thread is stopped and the process exits like for any panic; the
@@ -428,7 +464,10 @@ fn main() -> ExitCode {
     }
     let rt_panicked = rt_thread.join().is_err();
     let _ = watcher.join();
-    let failed = rt_panicked || control_panicked || rt_loop::shared::PANICKED.load(Relaxed);
+    let failed = rt_panicked
+        || control_panicked
+        || rt_loop::shared::PANICKED.load(Relaxed)
+        || shared.io_refused.load(Relaxed);
     let Ok(totals) = totals else {
         // The run's totals went with the control thread: no table.
         eprintln!(
@@ -437,7 +476,7 @@ fn main() -> ExitCode {
         );
         return ExitCode::from(1);
     };
-    if failed {
+    if failed && !shared.io_refused.load(Relaxed) {
         eprintln!(
             "rt-loop: stopped by an internal error (a panic, reported above){}; the timing \
              logs hold what was measured until then",

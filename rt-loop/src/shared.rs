@@ -56,6 +56,9 @@ pub struct SharedStatus {
     pub finished: AtomicBool,
     /// The RT thread panicked: the loop is gone, the process must stop.
     pub rt_failed: AtomicBool,
+    /// The I/O process runs with another sample period or current limit:
+    /// the process stops (exit 1) rather than close the loop with it.
+    pub io_refused: AtomicBool,
     /// Ask the RT thread to stop.
     pub stop: AtomicBool,
     /// Robot servo request (simulation): 0 follow the I/O process, 1 off, 2 on.

@@ -781,3 +781,109 @@ fn a_request_with_an_unbounded_count_is_refused_and_changes_nothing() {
     .expect("an answer");
     assert!(answer.is_accepted(), "{}", answer.message());
 }
+
+/// Issue 13, item 11: rt-loop and an I/O process whose sample rate or
+/// current limit differ must not close the loop together. The I/O process
+/// publishes both in every heartbeat (`IoStatus.period_ns`,
+/// `current_limit_a`); rt-loop refuses one that differs from its own
+/// settings: at start-up (the heartbeat is already there) and when one
+/// appears later, exit 1 with both values named. The I/O process, left
+/// without commands, holds 0 A.
+#[test]
+fn rt_loop_refuses_an_io_process_of_another_rate_or_current_limit() {
+    let _serial = serial();
+    let dir = temp_dir("iocfg");
+    for (what, from, to, named) in [
+        (
+            "another sample rate, I/O process first",
+            "fs_hz = 20000.0",
+            "fs_hz = 16000.0",
+            [
+                "runs at 16000 Hz (period 62500 ns)",
+                "this rt-loop at 20000 Hz",
+            ],
+        ),
+        (
+            "another current limit, rt-loop first",
+            "current_limit_a = 5.0",
+            "current_limit_a = 3.0",
+            ["with a current limit of 3 A", "(period 50000 ns) with 5 A"],
+        ),
+    ] {
+        let instance = unique_instance("iocfg");
+        let config = dir.join("io.toml");
+        std::fs::write(&config, edited(from, to)).unwrap();
+        let io_args = [
+            "--config",
+            config.to_str().unwrap(),
+            "--instance",
+            &instance,
+            "--sched",
+            "other",
+            "--wait",
+            "sleep-spin",
+            "--duration",
+            "60",
+        ];
+        let rt_args = [
+            "--instance",
+            &instance,
+            "--sched",
+            "other",
+            "--wait",
+            "sleep-spin",
+            "--no-mlock",
+        ];
+        let io_first = what.ends_with("I/O process first");
+        let mut io = None;
+        if io_first {
+            io = Some(Proc::spawn("plant-sim", &io_args, &dir));
+            assert!(
+                wait_for(Duration::from_secs(20), || {
+                    status_json(&instance).1["io"]["samples_published"].as_u64() > Some(0)
+                }),
+                "plant-sim did not come up\n{}",
+                read_log(&dir, "plant-sim")
+            );
+        }
+        let mut rt = Proc::spawn("rt-loop", &rt_args, &dir);
+        if !io_first {
+            assert!(
+                wait_for(Duration::from_secs(20), || read_log(&dir, "rt-loop")
+                    .contains(", started")),
+                "rt-loop did not start\n{}",
+                read_log(&dir, "rt-loop")
+            );
+            io = Some(Proc::spawn("plant-sim", &io_args, &dir));
+        }
+        let status = rt.wait_timeout(Duration::from_secs(10));
+        let log = read_log(&dir, "rt-loop");
+        println!(
+            "{what}: rt-loop {status:?}: {}",
+            log.trim().lines().last().unwrap_or("")
+        );
+        assert_eq!(
+            status.and_then(|s| s.code()),
+            Some(1),
+            "{what}: rt-loop ran with it\n{log}"
+        );
+        for n in named {
+            assert!(log.contains(n), "{what}: `{n}` not in\n{log}");
+        }
+        assert!(log.contains("refusing to close the loop"), "{log}");
+        if io_first {
+            // refused before the RT thread answered a sample
+            assert!(!log.contains(", started"), "{log}");
+        }
+        let mut io = io.unwrap();
+        assert!(
+            wait_for(Duration::from_secs(5), || {
+                status_json(&instance).1["io"]["actuator_current_a"].as_f64() == Some(0.0)
+            }),
+            "{what}: the I/O process is not at 0 A"
+        );
+        io.terminate(Duration::from_secs(5));
+        assert!(clean_up_instance(&instance).is_empty());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
