@@ -34,13 +34,13 @@
 use crate::recording::{
     self, FLAG_GAP, FLAG_OUT_OF_RANGE, FLAG_SATURATED, FLAG_TRIPPED, RecordingWriter,
 };
-use crate::spectra::{SpectraError, WelchAccumulator, WelchConfig, Window};
 use bus::ports::AnalysisServer;
 use bus::stall::StallSummary;
 use bus::{
     Bus, BusError, BusSubscriber, EventKind, IoStatus, LoopEvent, Role, RtLoopStatus,
     TelemetryBatch, TelemetrySample, command_flags, sensor_flags, telemetry_flags,
 };
+use spectra::{SpectraError, WelchAccumulator, WelchConfig, Window};
 use std::fmt;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -916,11 +916,7 @@ impl LiveSession {
 
 /// The mode's name from its wire value.
 pub fn mode_name(mode: Option<u32>) -> String {
-    match mode {
-        None => "-".to_owned(),
-        Some(m) => control::loop_controller::Mode::from_u32(m)
-            .map_or_else(|| format!("mode {m}"), |m| m.as_str().to_owned()),
-    }
+    mode.map_or_else(|| "-".to_owned(), bus::Mode::name_of)
 }
 
 fn us(ns: u64) -> f64 {

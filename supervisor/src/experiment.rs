@@ -42,17 +42,17 @@
 //! [`MAX_PHASE_RETRIES`] times, and lists every trip.
 
 use crate::arm;
-use crate::capture::{Capture, CaptureError, Record, mode_name_of, rms_nm};
+use crate::capture::{Capture, CaptureError, Record, rms_nm};
 use crate::witness::{self, RtThread};
 use crate::{Refusal, Request, Supervisor};
-use analyzer::frf;
-use analyzer::plot::{self, Figure, Panel, Scale, Series};
-use analyzer::spectra::{WelchConfig, Window, welch};
 use bus::stall::Stall;
-use bus::{ExcitationKind, ExcitationSettings, Mode, TripCause};
+use bus::{ExcitationKind, ExcitationSettings, Mode, TripReason};
 use control::analysis::DiscreteLoop;
 use control::{Complex64, Settings};
+use plot::{self as plot, Figure, Panel, Scale, Series};
 use serde::Serialize;
+use spectra::frf;
+use spectra::{WelchConfig, Window, welch};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
@@ -167,8 +167,8 @@ fn expect_mode(record: &Record, mode: Mode, step: &str) -> Result<(), Experiment
     if record.mode != u32::from(mode) {
         return Err(ExperimentError::Analysis(format!(
             "{step}: the loop ran in {} instead of {}",
-            mode_name_of(record.mode),
-            mode_name_of(u32::from(mode))
+            Mode::name_of(record.mode),
+            Mode::name_of(u32::from(mode))
         )));
     }
     if let Some((seq, other)) = record.left_mode {
@@ -180,8 +180,8 @@ fn expect_mode(record: &Record, mode: Mode, step: &str) -> Result<(), Experiment
         }
         return Err(ExperimentError::Analysis(format!(
             "{step}: the loop left {} for {} at sample {seq} (see rt-loop's log)",
-            mode_name_of(record.mode),
-            mode_name_of(other)
+            Mode::name_of(record.mode),
+            Mode::name_of(other)
         )));
     }
     Ok(())
@@ -574,7 +574,7 @@ impl Runner<'_> {
                         report.seq,
                         report.cause,
                         report.mode,
-                        crate::request::mode_name(arm_to)
+                        arm_to.as_str()
                     ));
                     self.trips.push(report);
                     arm::arm(self.sup, Some(arm_to), ARM_WAIT)
@@ -604,9 +604,9 @@ impl Runner<'_> {
             phase: phase.to_owned(),
             seq: rt.map_or(seq, |rt| rt.trip_seq),
             cause: rt
-                .and_then(|rt| TripCause::try_from(rt.trip_reason).ok())
+                .and_then(|rt| TripReason::try_from(rt.trip_reason).ok())
                 .map_or_else(|| "unknown".to_owned(), |c| format!("{c:?}")),
-            mode: rt.map_or_else(|| "unknown".to_owned(), |rt| mode_name_of(rt.trip_mode)),
+            mode: rt.map_or_else(|| "unknown".to_owned(), |rt| Mode::name_of(rt.trip_mode)),
         }
     }
 }
@@ -1058,7 +1058,7 @@ pub fn render_table(results: &PaperResults) -> String {
     out
 }
 
-fn psd_of(record: &Record) -> Result<analyzer::spectra::Psd, ExperimentError> {
+fn psd_of(record: &Record) -> Result<spectra::Psd, ExperimentError> {
     let nm: Vec<f64> = record.measurement.iter().map(|y| y * 1e3).collect();
     let config = WelchConfig::new(FS_HZ, 20_000, Window::Hann).with_overlap_fraction(0.5);
     welch(&nm, &config).map_err(|e| ExperimentError::Analysis(e.to_string()))
@@ -1262,7 +1262,7 @@ pub fn write_report(
         ));
     }
     // Fig. 9 and the model figures.
-    analyzer::figures::write_design_figures(settings, dir).map_err(err)?;
+    plot::figures::write_design_figures(settings, dir).map_err(err)?;
     figures.push((
         "fig9_controllers",
         "Fig. 9: the controllers C_m and C_mp (model).",
