@@ -128,7 +128,7 @@ if command -v flock >/dev/null; then
 else
   echo "run.sh: warning: no flock(1): $out is not protected against a concurrent run" >&2
 fi
-rm -f "$out/paper.json" "$out/report.md" "$out"/*.hlog
+rm -f "$out/paper.json" "$out/report.md" "$out"/*.hlog "$out"/.*.partial
 # Every process started from here gets SIGTERM when this script dies.
 export NANOTRACK_PARENT_PID=$$
 if [ $tuned -eq 1 ]; then

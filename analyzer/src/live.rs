@@ -537,17 +537,13 @@ fn percent(cpu: Duration, wall: Duration) -> f64 {
 // Signals
 // ---------------------------------------------------------------------------
 
-/// A flag set by SIGINT or SIGTERM (a second signal of the same kind while
-/// the flag is set ends the process the default way).
+/// A flag set by SIGINT, SIGTERM, SIGHUP or SIGQUIT (`realtime::signals`):
+/// a second signal waits for the files to be finished, a third ends the
+/// process at once (exit 1).
 pub fn stop_on_signals() -> Result<Arc<AtomicBool>, LiveError> {
-    use signal_hook::consts::{SIGINT, SIGTERM};
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [SIGINT, SIGTERM] {
-        signal_hook::flag::register_conditional_shutdown(sig, 1, Arc::clone(&stop))
-            .and_then(|_| signal_hook::flag::register(sig, Arc::clone(&stop)))
-            .map_err(|e| LiveError::Config(format!("cannot install a signal handler: {e}")))?;
-    }
-    Ok(stop)
+    realtime::signals::StopSignals::install(true)
+        .map(|s| Arc::clone(s.flag()))
+        .map_err(|e| LiveError::Config(format!("cannot install a signal handler: {e}")))
 }
 
 fn sleep_rest_of(period: Duration, since: Instant) {
@@ -695,6 +691,7 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
     let mut prev_mode = None;
     let mut write_error = None;
     let mut warned = false;
+    let mut last_flush = Instant::now();
     let target = match options.limit {
         RecordLimit::Samples(n) => n,
         _ => u64::MAX,
@@ -729,6 +726,13 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
         })?;
         if write_error.is_some() || writer.rows() >= target || stop.load(Ordering::Relaxed) {
             break;
+        }
+        if last_flush.elapsed() >= recording::FLUSH_EVERY {
+            last_flush = Instant::now();
+            if let Err(e) = writer.flush() {
+                write_error = Some(e);
+                break;
+            }
         }
         if deadline.is_some_and(|d| Instant::now() >= d) {
             break;

@@ -33,8 +33,9 @@
 //! Errors name the file and what is wrong with it.
 
 use std::fmt;
-use std::fs::File;
-use std::io::{BufWriter, Seek, SeekFrom, Write};
+use std::io::Write;
+
+use realtime::files::PartialFile;
 use std::path::{Path, PathBuf};
 
 /// The column names, in file order.
@@ -640,6 +641,10 @@ fn parse_csv(text: &str) -> Result<Loaded, String> {
 // Writing
 // ---------------------------------------------------------------------------
 
+/// How often `analyzer record` flushes its file (and the NPY header's row
+/// count): what a SIGKILL can lose at most.
+pub const FLUSH_EVERY: std::time::Duration = std::time::Duration::from_millis(250);
+
 fn npy_header(shape: &str) -> Vec<u8> {
     let dict = format!("{{'descr': '<f8', 'fortran_order': False, 'shape': {shape}, }}");
     let mut header = Vec::with_capacity(NPY_HEADER_LEN);
@@ -652,25 +657,29 @@ fn npy_header(shape: &str) -> Vec<u8> {
     header
 }
 
-/// A streaming writer of a recording (`.npy` or `.csv` by extension): rows
-/// go through a buffer; [`finish`](Self::finish) flushes and, for NPY,
-/// rewrites the row count in the header. Dropping an unfinished writer
-/// finishes it as well as it can, so an interrupted recording stays
-/// readable up to its last whole row.
+/// A streaming writer of a recording (`.npy` or `.csv` by extension),
+/// written as `.NAME.partial` (`realtime::files::PartialFile`) and renamed to
+/// its own name by [`finish`](Self::finish): a file under that name is a
+/// finished recording. Rows go through a buffer; [`flush`](Self::flush)
+/// (called by `analyzer record` every [`FLUSH_EVERY`]) writes them out and,
+/// for NPY, rewrites the row count in the header, so that the partial file
+/// is a readable recording of the rows flushed whenever the process dies.
+/// Dropping an unfinished writer finishes it as well as it can.
 #[derive(Debug)]
 pub struct RecordingWriter {
     path: PathBuf,
     format: Format,
-    out: Option<BufWriter<File>>,
+    out: Option<PartialFile>,
     rows: u64,
 }
 
 impl RecordingWriter {
-    /// Creates (truncates) the file and writes the header.
+    /// Creates the temporary file (`path` itself is replaced only by the
+    /// finish) and writes the header.
     pub fn create(path: &Path) -> Result<Self, RecordingError> {
         let format = Format::from_path(path)?;
-        let file = File::create(path).map_err(|e| error(path, format!("cannot create: {e}")))?;
-        let mut out = BufWriter::with_capacity(1 << 16, file);
+        let mut out = PartialFile::with_capacity(1 << 16, path)
+            .map_err(|e| error(path, format!("cannot create: {e}")))?;
         let header = match format {
             Format::Npy => npy_header(&format!("(0, {})", COLUMNS.len())),
             Format::Csv => format!("{}\n", COLUMNS.join(",")).into_bytes(),
@@ -719,6 +728,23 @@ impl RecordingWriter {
         Ok(())
     }
 
+    /// Writes the buffered rows out and, for NPY, rewrites the header's
+    /// shape to the rows written so far: the file on disk is a complete
+    /// recording of them whenever the process stops (even by SIGKILL) after
+    /// a flush. No-op once finished.
+    pub fn flush(&mut self) -> Result<(), RecordingError> {
+        let Some(out) = self.out.as_mut() else {
+            return Ok(());
+        };
+        let io = |e: std::io::Error| error(&self.path, format!("cannot write: {e}"));
+        out.flush().map_err(io)?;
+        if self.format == Format::Npy {
+            let header = npy_header(&format!("({}, {})", self.rows, COLUMNS.len()));
+            out.overwrite_at(0, &header).map_err(io)?;
+        }
+        Ok(())
+    }
+
     /// Flushes, fixes the NPY row count; returns the rows written.
     pub fn finish(mut self) -> Result<u64, RecordingError> {
         self.finish_inner()
@@ -729,14 +755,13 @@ impl RecordingWriter {
             return Ok(self.rows);
         };
         let io = |e: std::io::Error| error(&self.path, format!("cannot write: {e}"));
-        let mut file = out.into_inner().map_err(|e| io(e.into_error()))?;
+        let mut out = out;
         if self.format == Format::Npy {
             let header = npy_header(&format!("({}, {})", self.rows, COLUMNS.len()));
             debug_assert_eq!(header.len(), NPY_HEADER_LEN);
-            file.seek(SeekFrom::Start(0)).map_err(io)?;
-            file.write_all(&header).map_err(io)?;
+            out.overwrite_at(0, &header).map_err(io)?;
         }
-        file.flush().map_err(io)?;
+        out.commit().map_err(io)?;
         Ok(self.rows)
     }
 }
@@ -763,7 +788,8 @@ pub fn write_signal_npy(path: &Path, values: &[f64]) -> Result<(), RecordingErro
     for v in values {
         bytes.extend_from_slice(&v.to_le_bytes());
     }
-    std::fs::write(path, bytes).map_err(|e| error(path, format!("cannot write: {e}")))
+    realtime::files::write_atomically(path, bytes)
+        .map_err(|e| error(path, format!("cannot write: {e}")))
 }
 
 #[cfg(test)]

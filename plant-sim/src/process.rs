@@ -34,9 +34,10 @@ use crate::{IoConfig, IoLoop, IoPorts, RunEnd};
 /// The exit statuses of every I/O process built on [`run_io_process`].
 pub const EXIT_STATUS_HELP: &str = "\
 EXIT STATUS
-  0  the requested samples were published, or SIGINT/SIGTERM (clean shutdown:
-     0 A, last heartbeat, files written); further signals wait for the 0 A, and
-     one that comes after it (while the files are written) exits at once with 1.
+  0  the requested samples were published, or SIGINT/SIGTERM/SIGHUP/SIGQUIT (clean
+     shutdown: 0 A, last heartbeat, files written, each complete under its own name);
+     a second signal waits for the 0 A and the files; a third one, once the 0 A is
+     driven, exits at once with 1.
      Started with NANOTRACK_PARENT_PID (run.sh), the process gets SIGTERM when
      that launcher dies, and does not start if it is gone already
   1  lockstep controller timeout, or writing an output file failed
@@ -195,18 +196,14 @@ pub fn sample_limit(cli: &IoArgs, settings: &Settings) -> Result<Option<u64>, Fa
     })
 }
 
-/// SIGINT/SIGTERM set `stop`; once `armed` is set (after the shutdown has
-/// driven 0 A) a signal exits at once (status 1). Before that a second
-/// signal (run.sh's SIGTERM after a Ctrl-C's SIGINT) must not skip the 0 A:
-/// a hardware driver's DAC would keep its last current.
-fn register_signals(stop: &Arc<AtomicBool>, armed: &Arc<AtomicBool>) -> Result<(), Fail> {
-    use signal_hook::consts::{SIGINT, SIGTERM};
-    for sig in [SIGINT, SIGTERM] {
-        signal_hook::flag::register_conditional_shutdown(sig, 1, Arc::clone(armed))
-            .and_then(|_| signal_hook::flag::register(sig, Arc::clone(stop)))
-            .map_err(|e| Fail(1, format!("cannot install the signal handlers: {e}")))?;
-    }
-    Ok(())
+/// SIGINT, SIGTERM, SIGHUP and SIGQUIT set `stop` (`realtime::signals`):
+/// a hardware driver killed by a hang-up drives 0 A too. No signal cuts the
+/// process before the shutdown has driven 0 A (a hardware driver's DAC would
+/// keep its last current); after it, the second signal (run.sh's SIGTERM
+/// after a Ctrl-C's SIGINT) still waits for the files, a third cuts.
+fn register_signals() -> Result<realtime::signals::StopSignals, Fail> {
+    realtime::signals::StopSignals::install(false)
+        .map_err(|e| Fail(1, format!("cannot install the signal handlers: {e}")))
 }
 
 /// What a binary tells [`run_io_process`] besides its options and backend.
@@ -245,9 +242,8 @@ pub fn run_io_process<B: IoBackend>(
     if let Some(m) = binding.message() {
         eprintln!("{program}: {m}");
     }
-    let stop = Arc::new(AtomicBool::new(false));
-    let armed = Arc::new(AtomicBool::new(false));
-    register_signals(&stop, &armed)?;
+    let signals = register_signals()?;
+    let stop: Arc<AtomicBool> = Arc::clone(signals.flag());
 
     // ---- settings and command line ------------------------------------------------------
     let max_samples = match (sample_limit(cli, settings)?, process.backend_sample_limit) {
@@ -410,8 +406,8 @@ pub fn run_io_process<B: IoBackend>(
         );
     }
     let last = io.shutdown();
-    // 0 A is driven: from here a signal may cut the file writing short.
-    armed.store(true, std::sync::atomic::Ordering::Relaxed);
+    // 0 A is driven: from here a third signal may cut the file writing short.
+    signals.allow_cut();
     let mut status = match end {
         RunEnd::Samples | RunEnd::Signal => 0,
         RunEnd::ControllerTimeout { .. } => 1,
@@ -481,7 +477,7 @@ fn write_outputs<B: IoBackend>(
             c.deadline_misses,
         );
         let path = table_path(dir);
-        if let Err(e) = std::fs::write(&path, text) {
+        if let Err(e) = realtime::files::write_atomically(&path, text) {
             first_err.get_or_insert(format!("writing {}: {e}", path.display()));
         }
     }
@@ -505,8 +501,9 @@ fn write_outputs<B: IoBackend>(
     }
 }
 
+/// The record is written under a temporary name and renamed: a reader finds
+/// the whole file or none.
 fn write_record(path: &Path, rec: &Recorder) -> Result<(), String> {
-    let f = std::fs::File::create(path).map_err(|e| format!("writing {}: {e}", path.display()))?;
-    rec.write_npy(std::io::BufWriter::new(f))
+    realtime::files::write_atomically_with(path, |w| rec.write_npy(w))
         .map_err(|e| format!("writing {}: {e}", path.display()))
 }

@@ -23,12 +23,12 @@
 //! `plant-sim-round_trip.hlog` (tags `round_trip` and `reaction`) and
 //! `plant-sim-latency.hlog`.
 
-use std::fs::File;
-use std::io::{self, BufWriter};
+use std::io;
 use std::path::{Path, PathBuf};
 use std::thread::JoinHandle;
 use std::time::{Duration, SystemTime};
 
+use realtime::files::PartialFile;
 use realtime::timing::{
     HlogWriter, IntervalRecorder, PercentileTable, TimingId, TimingSet, interval_channel,
     spawn_hlog_logger,
@@ -68,7 +68,7 @@ pub struct HlogRecorders {
 /// The logger threads writing the `--out` logs (non-RT side).
 #[derive(Debug)]
 pub struct HlogLoggers {
-    threads: Vec<(PathBuf, JoinHandle<io::Result<BufWriter<File>>>)>,
+    threads: Vec<(PathBuf, JoinHandle<io::Result<PartialFile>>)>,
 }
 
 impl HlogLoggers {
@@ -79,7 +79,13 @@ impl HlogLoggers {
         let mut first_err = None;
         for (path, h) in self.threads {
             match h.join() {
-                Ok(Ok(_)) => written.push(path),
+                // The log gets its own name only now, complete.
+                Ok(Ok(file)) => match file.commit() {
+                    Ok(()) => written.push(path),
+                    Err(e) => {
+                        first_err.get_or_insert(format!("writing {}: {e}", path.display()));
+                    }
+                },
                 Ok(Err(e)) => {
                     first_err.get_or_insert(format!("writing {}: {e}", path.display()));
                 }
@@ -123,9 +129,9 @@ pub fn create_hlogs(
         let template = TimingSet::from_names(tags).map_err(|e| io::Error::other(e.to_string()))?;
         let (rec, col) = interval_channel(&template, interval_ns, start_mono);
         let path = hlog_path(dir, name);
-        let file = File::create(&path)
+        let file = PartialFile::create(&path)
             .map_err(|e| io::Error::new(e.kind(), format!("{}: {e}", path.display())))?;
-        let writer = HlogWriter::new(BufWriter::new(file), start_mono, start_wall, Some(comment))?;
+        let writer = HlogWriter::new(file, start_mono, start_wall, Some(comment))?;
         threads.push((
             path,
             spawn_hlog_logger(col, writer, Duration::from_millis(200)),

@@ -227,11 +227,19 @@ pub fn write_figure(figure: &Figure, dir: &Path, stem: &str) -> Result<Vec<PathB
     let svg_path = dir.join(format!("{stem}.svg"));
     let png_path = dir.join(format!("{stem}.png"));
 
+    // Each file is written under a temporary name and renamed: a figure
+    // under its own name is always a whole one, whenever the process stops.
     let svg = render_svg(figure, w, h)?;
-    std::fs::write(&svg_path, svg).map_err(|e| PlotError::Io(e, svg_path.clone()))?;
+    let svg_partial = dir.join(format!(".{stem}.partial.svg"));
+    std::fs::write(&svg_partial, svg)
+        .and_then(|()| std::fs::rename(&svg_partial, &svg_path))
+        .map_err(|e| PlotError::Io(e, svg_path.clone()))?;
 
     let rgb = render_rgb(figure, w, h)?;
-    save_png(&png_path, &rgb, w, h)?;
+    // the extension tells the encoder the format: keep `.png` last
+    let png_partial = dir.join(format!(".{stem}.partial.png"));
+    save_png(&png_partial, &rgb, w, h)?;
+    std::fs::rename(&png_partial, &png_path).map_err(|e| PlotError::Io(e, png_path.clone()))?;
     Ok(vec![svg_path, png_path])
 }
 

@@ -71,11 +71,13 @@
 pub mod alloc_count;
 pub mod clock;
 pub mod environment;
+pub mod files;
 pub mod launcher;
 pub mod pacing;
 pub mod records;
 pub mod setup;
 pub mod shield;
+pub mod signals;
 pub mod timing;
 pub mod tune;
 

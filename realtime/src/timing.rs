@@ -667,6 +667,7 @@ impl<W: Write> HlogWriter<W> {
         out.write_all(
             b"\"StartTimestamp\",\"Interval_Length\",\"Interval_Max\",\"Interval_Compressed_Histogram\"\n",
         )?;
+        out.flush()?;
         Ok(Self {
             out,
             serializer,
@@ -675,17 +676,19 @@ impl<W: Write> HlogWriter<W> {
         })
     }
 
-    /// Creates `path` and writes the header, with `now` as the start.
+    /// Creates `path`'s temporary file (`realtime::files::PartialFile`,
+    /// renamed to `path` by [`HlogWriter::commit`]) and writes the header,
+    /// with `now` as the start.
     pub fn create(
         path: &Path,
         comment: Option<&str>,
-    ) -> io::Result<HlogWriter<io::BufWriter<std::fs::File>>> {
-        let f = io::BufWriter::new(std::fs::File::create(path)?);
+    ) -> io::Result<HlogWriter<crate::files::PartialFile>> {
+        let f = crate::files::PartialFile::create(path)?;
         HlogWriter::new(f, crate::clock::monotonic_ns(), SystemTime::now(), comment)
     }
 
     /// Writes every histogram of `set` as one interval `[start_ns, end_ns]`
-    /// (monotonic ns), tagged with its name.
+    /// (monotonic ns), tagged with its name, and flushes.
     pub fn write_set(&mut self, set: &TimingSet, start_ns: u64, end_ns: u64) -> io::Result<()> {
         let start = Duration::from_nanos(start_ns.saturating_sub(self.start_mono_ns));
         let len = Duration::from_nanos(end_ns.saturating_sub(start_ns));
@@ -696,7 +699,9 @@ impl<W: Write> HlogWriter<W> {
                 .map_err(|e| io::Error::other(e.to_string()))?;
         }
         self.intervals += 1;
-        Ok(())
+        // Whole lines on disk after every interval: a log cut by any stop
+        // (even SIGKILL) ends with a complete interval.
+        self.out.flush()
     }
 
     /// Writes a received interval.
@@ -713,6 +718,14 @@ impl<W: Write> HlogWriter<W> {
     pub fn into_inner(mut self) -> io::Result<W> {
         self.out.flush()?;
         Ok(self.out)
+    }
+}
+
+impl HlogWriter<crate::files::PartialFile> {
+    /// Flushes the log and gives it its own name (until then it is
+    /// `.NAME.partial`, complete up to its last interval).
+    pub fn commit(self) -> io::Result<()> {
+        self.into_inner()?.commit()
     }
 }
 

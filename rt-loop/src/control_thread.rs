@@ -358,7 +358,7 @@ pub struct ControlThread {
     /// Timing intervals from the RT thread.
     pub collector: IntervalCollector,
     /// Interval logs, one per histogram name (written as they come).
-    pub hlogs: Vec<(String, HlogWriter<std::io::BufWriter<std::fs::File>>)>,
+    pub hlogs: Hlogs,
     /// All intervals merged: the run's totals.
     pub totals: TimingSet,
     /// Process start (monotonic ns).
@@ -493,7 +493,7 @@ impl ControlThread {
     fn collect_timing(&mut self) -> Option<realtime::timing::PercentileTable> {
         let mut last = None;
         while let Some(snapshot) = self.collector.try_recv() {
-            for (name, writer) in &mut self.hlogs {
+            for (name, writer) in &mut self.hlogs.0 {
                 if let Some(h) = snapshot.set.by_name(name) {
                     let mut one = TimingSet::new();
                     if one.add(name).is_ok()
@@ -672,12 +672,32 @@ impl ControlThread {
             }
             std::thread::sleep(Duration::from_millis(10));
         }
-        for (_, writer) in self.hlogs {
-            let _ = writer
-                .into_inner()
-                .map(|mut w| std::io::Write::flush(&mut w));
-        }
+        self.hlogs.commit();
         self.totals
+    }
+}
+
+/// rt-loop's timing logs (`--out`), written as `.NAME.partial` and flushed
+/// after every interval. Each gets its own name when the control thread
+/// ends, also by a panic (the drop): what was measured until then is kept.
+#[derive(Debug, Default)]
+pub struct Hlogs(pub Vec<(String, HlogWriter<realtime::files::PartialFile>)>);
+
+impl Hlogs {
+    /// Gives every log its own name (`realtime::files`); a failure is
+    /// reported and leaves that log under its temporary name.
+    pub fn commit(&mut self) {
+        for (name, writer) in self.0.drain(..) {
+            if let Err(e) = writer.commit() {
+                eprintln!("rt-loop: writing the {name} log: {e}");
+            }
+        }
+    }
+}
+
+impl Drop for Hlogs {
+    fn drop(&mut self) {
+        self.commit();
     }
 }
 

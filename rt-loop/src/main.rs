@@ -1,5 +1,5 @@
 //! `rt-loop`: start-up (config, ports, RT setup), then the RT thread and the
-//! control thread. Exit status: 0 on a clean stop (SIGINT, SIGTERM,
+//! control thread. Exit status: 0 on a clean stop (SIGINT, SIGTERM, SIGHUP, SIGQUIT,
 //! --duration), 2 on bad input (config, instance name, contract version), 1
 //! when the design is refused (unstable) or start-up fails.
 
@@ -47,7 +47,8 @@ SAFETY
   whose seq is not above the last one answered are not answered.
 
 EXIT STATUS
-  0  clean stop: SIGINT, SIGTERM or --duration (timing files written)
+  0  clean stop: SIGINT, SIGTERM, SIGHUP, SIGQUIT or --duration (timing files written; a
+     second signal waits for them, a third exits at once with 1)
   1  the design is refused (a sampled loop is unstable, e.g. K_i = 1.38e4, or its modulus
      margin is below peak_design.min_modulus_margin), the I/O process runs at another sample
      rate or current limit (at start-up or when it appears; nothing is applied with it), or
@@ -275,8 +276,9 @@ fn main() -> ExitCode {
         }
         for name in TIMING_NAMES {
             let path = dir.join(format!("rt-loop-{name}.hlog"));
-            let file = match std::fs::File::create(&path) {
-                Ok(f) => std::io::BufWriter::new(f),
+            // Written as .NAME.partial, renamed when the log is complete.
+            let file = match realtime::files::PartialFile::create(&path) {
+                Ok(f) => f,
                 Err(e) => return fail(2, format!("{}: {e}", path.display())),
             };
             match HlogWriter::new(
@@ -292,11 +294,11 @@ fn main() -> ExitCode {
     }
 
     let shared = Arc::new(SharedStatus::default());
+    // SIGINT, SIGTERM, SIGHUP, SIGQUIT: the clean stop; a second signal
+    // waits for the timing files, a third cuts (`realtime::signals`).
     let stop = Arc::new(AtomicBool::new(false));
-    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
-            return fail(1, format!("cannot install the signal handler: {e}"));
-        }
+    if let Err(e) = realtime::signals::StopSignals::install_with(Arc::clone(&stop), true) {
+        return fail(1, format!("cannot install the signal handler: {e}"));
     }
     let (control_end, rt_end) = handoff::channel();
     let period_ns = (settings.sample_period_s() * 1e9).round() as u64;
@@ -443,7 +445,7 @@ fn main() -> ExitCode {
         shared: Arc::clone(&shared),
         validator,
         collector,
-        hlogs,
+        hlogs: rt_loop::control_thread::Hlogs(hlogs),
         totals: template.empty_clone(),
         started_ns: start_ns,
         accepted: 0,
@@ -515,7 +517,7 @@ fn main() -> ExitCode {
     eprint!("{table}");
     if let Some(dir) = &cli.out {
         let path = dir.join("rt-loop-timing.txt");
-        if let Err(e) = std::fs::write(&path, table.to_string()) {
+        if let Err(e) = realtime::files::write_atomically(&path, table.to_string()) {
             return fail(1, format!("{}: {e}", path.display()));
         }
     }

@@ -1303,7 +1303,7 @@ pub fn write_report(
         let _ = writeln!(md, "![{caption}]({stem}.png)\n\n{caption}\n");
     }
     let path = dir.join("report.md");
-    std::fs::write(&path, md)
+    realtime::files::write_atomically(&path, md)
         .map_err(|e| ExperimentError::Report(format!("{}: {e}", path.display())))?;
     Ok(path)
 }

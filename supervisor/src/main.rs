@@ -218,11 +218,9 @@ fn main() -> ExitCode {
         ),
         Command::Watch { interval_ms } => {
             let stop = Arc::new(AtomicBool::new(false));
-            for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-                if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
-                    eprintln!("supervisor: cannot install the signal handler: {e}");
-                    return ExitCode::from(exit::BUS);
-                }
+            if let Err(e) = realtime::signals::StopSignals::install_with(Arc::clone(&stop), true) {
+                eprintln!("supervisor: cannot install the signal handler: {e}");
+                return ExitCode::from(exit::BUS);
             }
             console::watch(instance, Duration::from_millis(interval_ms), &stop)
         }
@@ -350,7 +348,7 @@ fn experiment(
     print!("{}", experiment::render_table(&outcome.results));
     if let Some(path) = json {
         let text = serde_json::to_string_pretty(&outcome.results).unwrap_or_default();
-        if let Err(e) = std::fs::write(path, text + "\n") {
+        if let Err(e) = realtime::files::write_atomically(path, text + "\n") {
             eprintln!("supervisor: {}: {e}", path.display());
             return exit::BAD_INPUT;
         }

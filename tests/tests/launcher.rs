@@ -92,13 +92,17 @@ fn a_sigkilled_run_sh_takes_its_whole_set_with_it() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// `(file name, inode)` of every `*.hlog` in `dir`.
+/// `(file name, inode)` of every `*.hlog` in `dir`, with those still
+/// written (`.NAME.hlog.partial`, renamed when the run ends).
 fn hlogs(dir: &Path) -> Vec<(String, u64)> {
     use std::os::unix::fs::MetadataExt as _;
     let mut v: Vec<(String, u64)> = std::fs::read_dir(dir)
         .map(|d| {
             d.flatten()
-                .filter(|e| e.file_name().to_string_lossy().ends_with(".hlog"))
+                .filter(|e| {
+                    let name = e.file_name().to_string_lossy().into_owned();
+                    name.ends_with(".hlog") || name.ends_with(".hlog.partial")
+                })
                 .filter_map(|e| {
                     Some((
                         e.file_name().to_string_lossy().into_owned(),

@@ -1,0 +1,277 @@
+//! Issue 13, item 6: a stop must never lose outputs. A Ctrl-C on run.sh
+//! gives plant-sim and the analyzer a second signal milliseconds after the
+//! first; they used to `_exit` on it (truncated .hlog files, no timing
+//! table, an NPY whose header said 0 rows). SIGHUP and SIGQUIT were not
+//! handled at all, so a driver killed by a hang-up never drove 0 A. Now
+//! every binary of the set stops cleanly on SIGINT, SIGTERM, SIGHUP and
+//! SIGQUIT, a second signal waits for the files, and every file is complete
+//! afterwards: one-shot files are written under a temporary name and
+//! renamed, the analyzer's NPY header is rewritten on every flush, the hlogs
+//! are flushed after every interval. A streamed file (hlog, recording) is
+//! written as `.NAME.partial` and renamed when it is finished; what a
+//! SIGKILL leaves under that name is still readable (whole hlog intervals,
+//! an NPY header that counts the rows on disk).
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use nanotrack_tests::{
+    CleanOnDrop, Proc, clean_up_instance, read_log, read_npy_f64, serial, status_json, temp_dir,
+    unique_instance, wait_for,
+};
+
+struct Set {
+    instance: String,
+    dir: PathBuf,
+    rt: Proc,
+    io: Proc,
+    an: Proc,
+}
+
+fn start(tag: &str) -> Set {
+    let instance = unique_instance(tag);
+    let dir = temp_dir(tag);
+    for d in ["rt", "io"] {
+        std::fs::create_dir_all(dir.join(d)).unwrap();
+    }
+    let p = |rel: &str| dir.join(rel).to_str().unwrap().to_owned();
+    let rt = Proc::spawn(
+        "rt-loop",
+        &[
+            "--instance",
+            &instance,
+            "--sched",
+            "other",
+            "--wait",
+            "sleep-spin",
+            "--no-mlock",
+            "--mode",
+            "analyze",
+            "--out",
+            &p("rt"),
+        ],
+        &dir,
+    );
+    let io = Proc::spawn(
+        "plant-sim",
+        &[
+            "--instance",
+            &instance,
+            "--sched",
+            "other",
+            "--wait",
+            "sleep-spin",
+            "--duration",
+            "60",
+            "--record",
+            &p("io/record.npy"),
+            "--out",
+            &p("io"),
+        ],
+        &dir,
+    );
+    let an = Proc::spawn(
+        "analyzer",
+        &[
+            "record",
+            "--instance",
+            &instance,
+            "--out",
+            &p("analyzer.npy"),
+            "--duration",
+            "60",
+        ],
+        &dir,
+    );
+    let set = Set {
+        instance,
+        dir,
+        rt,
+        io,
+        an,
+    };
+    assert!(
+        wait_for(Duration::from_secs(30), || {
+            status_json(&set.instance).1["rt_loop"]["last_seq"].as_u64() > Some(40_000)
+        }),
+        "the set did not run\n{}",
+        read_log(&set.dir, "rt-loop")
+    );
+    set
+}
+
+/// Every file of the set is there, complete and parseable; no partial file
+/// is left.
+fn assert_outputs_complete(set: &Set, what: &str) {
+    let dir = &set.dir;
+    let (rows, cols, _) = read_npy_f64(&dir.join("io/record.npy"));
+    println!("{what}: plant-sim record {rows} x {cols}");
+    assert!(rows > 40_000, "{what}: plant-sim recorded {rows} rows");
+    let (rows, cols, _) = read_npy_f64(&dir.join("analyzer.npy"));
+    println!("{what}: analyzer record {rows} x {cols}");
+    assert!(rows > 20_000, "{what}: the analyzer recorded {rows} rows");
+    for (sub, program, names) in [
+        (
+            "rt",
+            "rt-loop",
+            &["period", "transport", "compute", "sample_to_command"][..],
+        ),
+        ("io", "plant-sim", &["period", "round_trip", "latency"][..]),
+    ] {
+        for name in names {
+            let path = dir.join(sub).join(format!("{program}-{name}.hlog"));
+            let text = std::fs::read_to_string(&path)
+                .unwrap_or_else(|e| panic!("{what}: {}: {e}", path.display()));
+            assert!(text.ends_with('\n'), "{what}: {} cut short", path.display());
+            let h = realtime::timing::read_hlog(&path, None)
+                .unwrap_or_else(|e| panic!("{what}: {}: {e}", path.display()));
+            assert!(!h.is_empty(), "{what}: {} is empty", path.display());
+        }
+        let table = dir.join(sub).join(format!("{program}-timing.txt"));
+        let text = std::fs::read_to_string(&table)
+            .unwrap_or_else(|e| panic!("{what}: {}: {e}", table.display()));
+        assert!(
+            text.contains("p50") || text.contains("p99"),
+            "{what}: {text}"
+        );
+    }
+    let partial: Vec<_> = walk(dir)
+        .into_iter()
+        .filter(|p| p.to_string_lossy().contains(".partial"))
+        .collect();
+    assert!(partial.is_empty(), "{what}: left {partial:?}");
+}
+
+fn walk(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
+        let p = e.path();
+        if p.is_dir() {
+            out.extend(walk(&p));
+        } else {
+            out.push(p);
+        }
+    }
+    out
+}
+
+fn stop_with(tag: &str, signals: &[i32]) {
+    let _serial = serial();
+    let mut set = start(tag);
+    let _clean = CleanOnDrop(set.instance.clone());
+    // the analyzer, the I/O process, the controller: each gets the signals
+    // a few milliseconds apart, as after a Ctrl-C on run.sh
+    for who in ["analyzer", "plant-sim", "rt-loop"] {
+        let p = match who {
+            "analyzer" => &mut set.an,
+            "plant-sim" => &mut set.io,
+            _ => &mut set.rt,
+        };
+        for (i, &sig) in signals.iter().enumerate() {
+            if i > 0 {
+                std::thread::sleep(Duration::from_millis(3));
+            }
+            p.signal(sig);
+        }
+        let status = p.wait_timeout(Duration::from_secs(20));
+        let log = read_log(&set.dir, who);
+        println!(
+            "{tag}: {who} {status:?}: {}",
+            log.trim().lines().last().unwrap_or("")
+        );
+        assert_eq!(
+            status.and_then(|s| s.code()),
+            Some(0),
+            "{tag}: {who} did not stop cleanly ({status:?})\n{log}"
+        );
+    }
+    // the I/O process drove 0 A before it ended
+    let io_log = read_log(&set.dir, "plant-sim");
+    assert!(io_log.contains("actuator 0 A"), "{tag}\n{io_log}");
+    assert_outputs_complete(&set, tag);
+    assert!(clean_up_instance(&set.instance).is_empty());
+    let _ = std::fs::remove_dir_all(&set.dir);
+}
+
+#[test]
+fn a_second_signal_waits_for_the_files_of_every_binary() {
+    stop_with("sig2", &[libc::SIGINT, libc::SIGTERM]);
+}
+
+#[test]
+fn sighup_stops_every_binary_cleanly() {
+    stop_with("sighup", &[libc::SIGHUP]);
+}
+
+#[test]
+fn sigquit_stops_every_binary_cleanly() {
+    stop_with("sigquit", &[libc::SIGQUIT]);
+}
+
+/// The NPY header's row count and the data bytes after the header.
+fn npy_rows_and_data_len(path: &Path) -> (usize, usize, usize) {
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    assert_eq!(&bytes[..6], b"\x93NUMPY", "{} is not NPY", path.display());
+    assert_eq!(bytes[6], 1, "NPY version");
+    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
+    let header = std::str::from_utf8(&bytes[10..10 + header_len]).expect("ascii header");
+    let shape = &header[header.find("'shape': (").expect("shape") + 10..];
+    let shape = &shape[..shape.find(')').expect("shape end")];
+    let dims: Vec<usize> = shape
+        .split(',')
+        .filter_map(|d| d.trim().parse().ok())
+        .collect();
+    assert_eq!(dims.len(), 2, "{header}");
+    (dims[0], dims[1], bytes.len() - 10 - header_len)
+}
+
+/// A SIGKILL cannot be handled: what it leaves must still be readable. The
+/// analyzer's recording is `.analyzer.npy.partial` until it is finished, and
+/// its header counts rows that are on disk (it is rewritten at every flush,
+/// so it is not the `(0, 7)` of the start); rt-loop's hlogs end at a whole
+/// interval. Nothing is left under the files' own names.
+#[test]
+fn a_sigkill_leaves_readable_partial_files() {
+    let _serial = serial();
+    let mut set = start("sigkill");
+    let _clean = CleanOnDrop(set.instance.clone());
+    let dir = set.dir.clone();
+    // a second beyond the first flush of the recording and of the hlogs
+    std::thread::sleep(Duration::from_millis(2500));
+    set.an.kill_now();
+    set.rt.kill_now();
+    assert!(
+        !dir.join("analyzer.npy").exists(),
+        "a killed recording has its own name"
+    );
+    let partial = dir.join(".analyzer.npy.partial");
+    let (rows, cols, data_len) = npy_rows_and_data_len(&partial);
+    println!("sigkill: analyzer partial header {rows} x {cols}, {data_len} data bytes");
+    assert!(
+        rows > 0,
+        "the header of the killed recording says {rows} rows"
+    );
+    assert!(
+        data_len >= rows * cols * 8,
+        "the header says {rows} rows, the file holds {data_len} bytes"
+    );
+    for name in ["period", "transport", "compute", "sample_to_command"] {
+        let own = dir.join(format!("rt/rt-loop-{name}.hlog"));
+        assert!(!own.exists(), "{} exists after a SIGKILL", own.display());
+        let path = dir.join(format!("rt/.rt-loop-{name}.hlog.partial"));
+        let text =
+            std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert!(text.ends_with('\n'), "{} cut in a line", path.display());
+        let h = realtime::timing::read_hlog(&path, None)
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert!(!h.is_empty(), "{} holds no interval", path.display());
+    }
+    set.io.signal(libc::SIGTERM);
+    assert_eq!(
+        set.io
+            .wait_timeout(Duration::from_secs(20))
+            .and_then(|s| s.code()),
+        Some(0)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
