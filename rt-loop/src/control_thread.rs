@@ -3,11 +3,12 @@
 //! through the wait-free rings, publishes the status heartbeat, writes the
 //! timing logs. It may allocate and block; the RT thread never waits on it.
 
-use crate::handoff::{ControlEnd, Request};
+use crate::handoff::{ControlEnd, Submitted};
 use crate::shared::SharedStatus;
 use bus::{
-    BusPublisher, EventKind, ExcitationKind, ExcitationSettings, LoopEvent, ModeRequest,
-    ModeResponse, ModeServer, ReasonCode, RtLoopStatus, TimingStats, stall_flags,
+    BusPublisher, BusSubscriber, EventKind, ExcitationKind, ExcitationSettings, IoStatus,
+    LoopEvent, ModeRequest, ModeResponse, ModeServer, ReasonCode, RtLoopStatus, TimingStats,
+    stall_flags,
 };
 use control::analysis::DiscreteLoop;
 use control::disturbance::output_noise_density;
@@ -101,6 +102,9 @@ impl RequestValidator {
     /// Builds the excitation of a request, refusing one that is invalid or
     /// would saturate the current.
     pub fn excitation(&self, mode: Mode, e: &ExcitationSettings) -> Result<Excitation, Refusal> {
+        // Counts and sizes first: nothing is allocated from an unbounded one.
+        e.check_sizes()
+            .map_err(|err| refuse(ReasonCode::InvalidExcitation, err.to_string()))?;
         let kind = e.kind().map_err(|v| {
             refuse(
                 ReasonCode::InvalidValue,
@@ -220,6 +224,9 @@ impl RequestValidator {
         request: &ModeRequest,
         current: Mode,
     ) -> Result<Option<ModeChange>, Refusal> {
+        request
+            .check_sizes()
+            .map_err(|err| refuse(ReasonCode::InvalidExcitation, err.to_string()))?;
         let requested = request.requested_mode().map_err(|v| {
             refuse(
                 ReasonCode::InvalidValue,
@@ -269,6 +276,55 @@ impl RequestValidator {
     }
 }
 
+/// What the I/O process must run with for rt-loop to close the loop with
+/// it: the same sample period and current limit (published in every
+/// [`IoStatus`]). A mismatch stops rt-loop (exit 1): its controllers were
+/// discretised for its own period, its saturation and anti-windup assume its
+/// own limit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct IoExpectation {
+    /// rt-loop's period (ns).
+    pub period_ns: u64,
+    /// rt-loop's current limit (A).
+    pub current_limit_a: f64,
+}
+
+impl IoExpectation {
+    /// From rt-loop's settings (the same rounding as the I/O process's).
+    pub fn from_settings(settings: &Settings) -> Self {
+        Self {
+            period_ns: (settings.sample_period_s() * 1e9).round() as u64,
+            current_limit_a: settings.actuator.current_limit_a,
+        }
+    }
+
+    /// Checks one heartbeat of the I/O process.
+    pub fn check(&self, io: &IoStatus) -> Result<(), String> {
+        if io.period_ns == self.period_ns && io.current_limit_a == self.current_limit_a {
+            return Ok(());
+        }
+        let hz = |ns: u64| {
+            if ns == 0 {
+                "an unknown rate".to_owned()
+            } else {
+                format!("{} Hz", 1e9 / ns as f64)
+            }
+        };
+        Err(format!(
+            "the I/O process (pid {}) runs at {} (period {} ns) with a current limit of {} A; \
+             this rt-loop at {} (period {} ns) with {} A: refusing to close the loop with it \
+             (sampling.fs_hz and actuator.current_limit_a must be the same on both sides)",
+            io.pid,
+            hz(io.period_ns),
+            io.period_ns,
+            io.current_limit_a,
+            hz(self.period_ns),
+            self.period_ns,
+            self.current_limit_a
+        ))
+    }
+}
+
 fn stats(p: Option<&Percentiles>) -> TimingStats {
     p.map_or_else(TimingStats::default, |p| TimingStats {
         p50_ns: p.p50_ns,
@@ -302,7 +358,7 @@ pub struct ControlThread {
     /// Timing intervals from the RT thread.
     pub collector: IntervalCollector,
     /// Interval logs, one per histogram name (written as they come).
-    pub hlogs: Vec<(String, HlogWriter<std::io::BufWriter<std::fs::File>>)>,
+    pub hlogs: Hlogs,
     /// All intervals merged: the run's totals.
     pub totals: TimingSet,
     /// Process start (monotonic ns).
@@ -313,6 +369,13 @@ pub struct ControlThread {
     pub rejected: u64,
     /// Heartbeats sent.
     pub status_seq: u64,
+    /// Test hook (`NANOTRACK_TEST_PANIC=control`): panic when a request is
+    /// served.
+    pub test_panic_on_request: bool,
+    /// The I/O process's heartbeats, checked against [`Self::io_expectation`].
+    pub io_status: BusSubscriber<IoStatus>,
+    /// What the I/O process must run with.
+    pub io_expectation: IoExpectation,
 }
 
 impl ControlThread {
@@ -327,6 +390,12 @@ impl ControlThread {
                 }
             };
             let request = *active.payload();
+            if self.test_panic_on_request {
+                panic!(
+                    "NANOTRACK_TEST_PANIC=control: the test hook's panic on the control thread (request {})",
+                    request.request_id
+                );
+            }
             let current = Mode::from_u32(self.shared.mode.load(Relaxed)).unwrap_or(Mode::Off);
             let validated = self.validator.validate(&request, current);
             // The servo switch takes effect only with an accepted request:
@@ -352,14 +421,14 @@ impl ControlThread {
                     self.accepted += 1;
                     ModeResponse::accepted(
                         request.request_id,
-                        self.shared.last_seq.load(Relaxed) + 1,
+                        self.shared.last_seq.load(Relaxed).saturating_add(1),
                         to_bus(current),
                     )
                 }
                 Ok(Some(change)) => {
                     let mode = change.mode;
                     match self.submit(request.request_id, change) {
-                        Some(effective_seq) => {
+                        Ok(effective_seq) => {
                             self.accepted += 1;
                             eprintln!(
                                 "rt-loop: mode {} from sample {effective_seq}",
@@ -367,13 +436,22 @@ impl ControlThread {
                             );
                             ModeResponse::accepted(request.request_id, effective_seq, to_bus(mode))
                         }
-                        None => {
+                        Err(Submitted::RtGone) => {
+                            self.rejected += 1;
+                            ModeResponse::rejected(
+                                request.request_id,
+                                ReasonCode::Internal,
+                                to_bus(current),
+                                "the real-time thread has stopped (internal error): nothing applied",
+                            )
+                        }
+                        Err(_) => {
                             self.rejected += 1;
                             ModeResponse::rejected(
                                 request.request_id,
                                 ReasonCode::Busy,
                                 to_bus(current),
-                                "the real-time loop did not take the request within 1 s",
+                                "the real-time loop did not take the request within 1 s; withdrawn, nothing changed",
                             )
                         }
                     }
@@ -388,31 +466,34 @@ impl ControlThread {
         }
     }
 
-    /// Hands a change to the RT thread and waits for its acknowledgement.
-    fn submit(&mut self, request_id: u64, change: ModeChange) -> Option<u64> {
-        if let Err(rtrb::PushError::Full(_)) =
-            self.handoff.requests.push(Request { request_id, change })
+    /// Hands a change to the RT thread and waits for its acknowledgement
+    /// (up to 1 s); `Err(Busy)` when it was not taken in time: then it has
+    /// been withdrawn and is never applied ([`crate::handoff`]).
+    fn submit(&mut self, request_id: u64, change: ModeChange) -> Result<u64, Submitted> {
+        match self
+            .handoff
+            .submit(request_id, change, Duration::from_secs(1))
         {
-            return None;
+            Submitted::Applied { effective_seq } => Ok(effective_seq),
+            other => Err(other),
         }
-        let deadline = monotonic_ns() + 1_000_000_000;
-        while monotonic_ns() < deadline {
-            while let Ok(applied) = self.handoff.applied.pop() {
-                // The replaced excitation is dropped here, off the RT thread.
-                drop(applied.replaced);
-                if applied.request_id == request_id {
-                    return Some(applied.effective_seq);
-                }
+    }
+
+    /// Checks every I/O heartbeat received since the last call.
+    fn check_io(&mut self) -> Result<(), String> {
+        let mut result = Ok(());
+        let _ = self.io_status.drain(|status| {
+            if result.is_ok() {
+                result = self.io_expectation.check(status);
             }
-            std::thread::sleep(Duration::from_micros(100));
-        }
-        None
+        });
+        result
     }
 
     fn collect_timing(&mut self) -> Option<realtime::timing::PercentileTable> {
         let mut last = None;
         while let Some(snapshot) = self.collector.try_recv() {
-            for (name, writer) in &mut self.hlogs {
+            for (name, writer) in &mut self.hlogs.0 {
                 if let Some(h) = snapshot.set.by_name(name) {
                     let mut one = TimingSet::new();
                     if one.add(name).is_ok()
@@ -523,12 +604,31 @@ impl ControlThread {
         }
     }
 
-    /// Runs until the RT thread has finished; returns the run's totals.
+    /// Runs until the RT thread has finished (or a thread panicked: then
+    /// the RT thread is stopped, no status with a stale mode follows, and
+    /// the timing logs written so far are flushed); returns the run's
+    /// totals.
     pub fn run(mut self) -> TimingSet {
         let mut last_status = 0u64;
         let mut recent = None;
         let mut next_loss_report = 1;
         loop {
+            // The I/O side first: no request is served for a loop that
+            // would close with an I/O process of another rate or limit.
+            if let Err(why) = self.check_io() {
+                eprintln!("rt-loop: {why}; stopping (exit 1)");
+                self.shared.io_refused.store(true, Relaxed);
+                self.shared.stop.store(true, Relaxed);
+            }
+            if self.shared.io_refused.load(Relaxed) {
+                let end = monotonic_ns() + 1_000_000_000;
+                while !self.shared.finished.load(Relaxed) && monotonic_ns() < end {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                let _ = self.collect_timing();
+                self.publish_events();
+                break;
+            }
             self.serve_requests();
             while let Ok(applied) = self.handoff.applied.pop() {
                 drop(applied.replaced);
@@ -551,6 +651,19 @@ impl ControlThread {
                 last_status = now;
                 self.publish_status(recent.as_ref());
             }
+            if self.shared.rt_failed.load(Relaxed) || crate::shared::PANICKED.load(Relaxed) {
+                // A panic: the loop is gone (or about to go). Stop the RT
+                // thread if it still runs, keep what was measured, publish
+                // no further heartbeat (its mode would be stale).
+                self.shared.stop.store(true, Relaxed);
+                let end = monotonic_ns() + 1_000_000_000;
+                while !self.shared.finished.load(Relaxed) && monotonic_ns() < end {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                let _ = self.collect_timing();
+                self.publish_events();
+                break;
+            }
             if self.shared.finished.load(Relaxed) && self.collector.is_done() {
                 let _ = self.collect_timing();
                 self.publish_events();
@@ -559,12 +672,32 @@ impl ControlThread {
             }
             std::thread::sleep(Duration::from_millis(10));
         }
-        for (_, writer) in self.hlogs {
-            let _ = writer
-                .into_inner()
-                .map(|mut w| std::io::Write::flush(&mut w));
-        }
+        self.hlogs.commit();
         self.totals
+    }
+}
+
+/// rt-loop's timing logs (`--out`), written as `.NAME.partial` and flushed
+/// after every interval. Each gets its own name when the control thread
+/// ends, also by a panic (the drop): what was measured until then is kept.
+#[derive(Debug, Default)]
+pub struct Hlogs(pub Vec<(String, HlogWriter<realtime::files::PartialFile>)>);
+
+impl Hlogs {
+    /// Gives every log its own name (`realtime::files`); a failure is
+    /// reported and leaves that log under its temporary name.
+    pub fn commit(&mut self) {
+        for (name, writer) in self.0.drain(..) {
+            if let Err(e) = writer.commit() {
+                eprintln!("rt-loop: writing the {name} log: {e}");
+            }
+        }
+    }
+}
+
+impl Drop for Hlogs {
+    fn drop(&mut self) {
+        self.commit();
     }
 }
 

@@ -1,5 +1,5 @@
 //! `rt-loop`: start-up (config, ports, RT setup), then the RT thread and the
-//! control thread. Exit status: 0 on a clean stop (SIGINT, SIGTERM,
+//! control thread. Exit status: 0 on a clean stop (SIGINT, SIGTERM, SIGHUP, SIGQUIT,
 //! --duration), 2 on bad input (config, instance name, contract version), 1
 //! when the design is refused (unstable) or start-up fails.
 
@@ -47,9 +47,15 @@ SAFETY
   whose seq is not above the last one answered are not answered.
 
 EXIT STATUS
-  0  clean stop: SIGINT, SIGTERM or --duration (timing files written)
-  1  the design is refused (a sampled loop is unstable, e.g. K_i = 1.38e4) or start-up failed
-     (RT thread, signal handler, writing the timing table)
+  0  clean stop: SIGINT, SIGTERM, SIGHUP, SIGQUIT or --duration (timing files written; a
+     second signal waits for them, a third exits at once with 1)
+  1  the design is refused (a sampled loop is unstable, e.g. K_i = 1.38e4, or its modulus
+     margin is below peak_design.min_modulus_margin), the I/O process runs at another sample
+     rate or current limit (at start-up or when it appears; nothing is applied with it), or
+     start-up failed
+     (RT thread, signal handler, writing the timing table), or an internal error: a panic on
+     any thread stops the process with a message naming the thread (the timing logs written
+     so far are kept; the I/O process drives 0 A after its command timeout)
   2  bad input: command line, config (the message names the field), instance name, contract
      version mismatch or another rt-loop on the instance, --out path";
 
@@ -106,6 +112,10 @@ fn fail(code: u8, message: impl std::fmt::Display) -> ExitCode {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // A panic on any thread stops the process (exit 1) with a message that
+    // names the thread; the loop never runs on without its RT thread.
+    rt_loop::shared::install_panic_hook();
+    let test_panic = rt_loop::shared::PanicHook::from_env();
     // Started by a launcher (run.sh): die with it (SIGTERM: the clean stop).
     if !realtime::launcher::die_with_parent_or_exit("rt-loop") {
         return ExitCode::from(1);
@@ -155,15 +165,28 @@ fn main() -> ExitCode {
         Err(e) => return fail(1, e),
     };
     let plant = settings.plant();
+    let floor = settings.peak_design.min_modulus_margin;
     for ((name, design), (_, sampled)) in designs.iter().zip(discrete.iter()) {
         let figures = analysis::DiscreteLoop::new(sampled, &plant);
         let (stable, worst) = figures.stability();
         if !stable {
-            let _ = design;
             return fail(
                 1,
                 format!(
                     "design refused: the sampled loop with {name} is unstable (closed-loop pole |z| = {worst:.6})"
+                ),
+            );
+        }
+        // The configured floor of the vector margin min |1 + L| holds for
+        // every loop that may run, not only for the peak-filter design.
+        let margin = analysis::analyse(design, sampled, &plant).discrete;
+        if margin.modulus_margin < floor {
+            return fail(
+                1,
+                format!(
+                    "design refused: the sampled loop with {name} has a modulus margin of {:.3} \
+                     (at {:.0} Hz), below peak_design.min_modulus_margin = {floor}",
+                    margin.modulus_margin, margin.modulus_margin_hz
                 ),
             );
         }
@@ -191,6 +214,38 @@ fn main() -> ExitCode {
         (Ok(s), Ok(p), Ok(e)) => (s, p, e),
         (Err(e), _, _) | (_, Err(e), _) | (_, _, Err(e)) => return fail(2, e),
     };
+    // An I/O process of another sample rate or current limit: refused
+    // before the RT thread answers a single sample (its last heartbeat is
+    // the service's history); one that starts later is refused by the
+    // control thread within 10 ms.
+    let io_expectation = rt_loop::control_thread::IoExpectation::from_settings(&settings);
+    let io_status = match bus.io_status_subscriber() {
+        Ok(s) => s,
+        Err(e) => return fail(2, e),
+    };
+    // A running I/O process hands its last heartbeat to a new subscriber
+    // with its next publish (10 Hz): wait that long for it.
+    let io_running = matches!(
+        bus.liveness(bus::Role::PlantSim),
+        Ok(bus::Liveness::Alive { .. })
+    );
+    let wait_until = monotonic_ns() + if io_running { 300_000_000 } else { 0 };
+    loop {
+        let (mut seen, mut io_mismatch) = (false, None);
+        let _ = io_status.drain(|s| {
+            seen = true;
+            if io_mismatch.is_none() {
+                io_mismatch = io_expectation.check(s).err();
+            }
+        });
+        if let Some(why) = io_mismatch {
+            return fail(1, why);
+        }
+        if seen || monotonic_ns() >= wait_until {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
 
     let mut controller = match LoopController::new(&settings) {
         Ok(c) => c,
@@ -221,8 +276,9 @@ fn main() -> ExitCode {
         }
         for name in TIMING_NAMES {
             let path = dir.join(format!("rt-loop-{name}.hlog"));
-            let file = match std::fs::File::create(&path) {
-                Ok(f) => std::io::BufWriter::new(f),
+            // Written as .NAME.partial, renamed when the log is complete.
+            let file = match realtime::files::PartialFile::create(&path) {
+                Ok(f) => f,
                 Err(e) => return fail(2, format!("{}: {e}", path.display())),
             };
             match HlogWriter::new(
@@ -238,11 +294,11 @@ fn main() -> ExitCode {
     }
 
     let shared = Arc::new(SharedStatus::default());
+    // SIGINT, SIGTERM, SIGHUP, SIGQUIT: the clean stop; a second signal
+    // waits for the timing files, a third cuts (`realtime::signals`).
     let stop = Arc::new(AtomicBool::new(false));
-    for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
-            return fail(1, format!("cannot install the signal handler: {e}"));
-        }
+    if let Err(e) = realtime::signals::StopSignals::install_with(Arc::clone(&stop), true) {
+        return fail(1, format!("cannot install the signal handler: {e}"));
     }
     let (control_end, rt_end) = handoff::channel();
     let period_ns = (settings.sample_period_s() * 1e9).round() as u64;
@@ -253,9 +309,10 @@ fn main() -> ExitCode {
         wait: match cli.wait {
             Wait::Spin => WaitStrategy::Spin,
             Wait::SleepSpin => WaitStrategy::SleepSpin {
-                spin_margin_ns: cli.spin_margin_us * 1000,
+                spin_margin_ns: cli.spin_margin_us.saturating_mul(1000),
             },
         },
+        test_panic_on_request: test_panic.rt_on_request,
     };
     let setup = RtSetup {
         core: cli.core,
@@ -287,6 +344,9 @@ fn main() -> ExitCode {
         .name("rt-loop-rt".into())
         .stack_size(1 << 20)
         .spawn(move || {
+            // `finished` (and `rt_failed` on a panic) when this thread ends,
+            // however it ends.
+            let _exit = rt_loop::shared::RtThreadExit(Arc::clone(&rt_shared));
             let opened = bus::Bus::open(&instance, bus::Role::RtLoop).and_then(|rt_bus| {
                 Ok((
                     rt_bus.sensor_subscriber()?,
@@ -361,7 +421,10 @@ fn main() -> ExitCode {
     let watcher = std::thread::Builder::new()
         .name("rt-loop-stop".into())
         .spawn(move || {
-            while !stop.load(Relaxed) && deadline.is_none_or(|d| monotonic_ns() < d) {
+            while !stop.load(Relaxed)
+                && !watcher_shared.finished.load(Relaxed)
+                && deadline.is_none_or(|d| monotonic_ns() < d)
+            {
                 std::thread::sleep(std::time::Duration::from_millis(5));
             }
             watcher_shared.stop.store(true, Relaxed);
@@ -382,16 +445,51 @@ fn main() -> ExitCode {
         shared: Arc::clone(&shared),
         validator,
         collector,
-        hlogs,
+        hlogs: rt_loop::control_thread::Hlogs(hlogs),
         totals: template.empty_clone(),
         started_ns: start_ns,
         accepted: 0,
         rejected: 0,
         status_seq: 0,
+        test_panic_on_request: test_panic.control_on_request,
+        io_status,
+        io_expectation,
     };
-    let totals = control.run();
-    let _ = rt_thread.join();
+    // A panic of the control thread (this one) is caught here so that the
+    // RT thread is stopped and the process exits like for any panic; the
+    // timing logs were flushed as the control thread's state was dropped.
+    let control_shared = Arc::clone(&shared);
+    let totals = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| control.run()));
+    let control_panicked = totals.is_err();
+    if control_panicked {
+        control_shared.stop.store(true, Relaxed);
+    }
+    let rt_panicked = rt_thread.join().is_err();
     let _ = watcher.join();
+    let failed = rt_panicked
+        || control_panicked
+        || rt_loop::shared::PANICKED.load(Relaxed)
+        || shared.io_refused.load(Relaxed);
+    let Ok(totals) = totals else {
+        // The run's totals went with the control thread: no table.
+        eprintln!(
+            "rt-loop: stopped by an internal error on the control thread (reported above); \
+             the timing logs hold what was measured until then"
+        );
+        return ExitCode::from(1);
+    };
+    if failed && !shared.io_refused.load(Relaxed) {
+        eprintln!(
+            "rt-loop: stopped by an internal error (a panic, reported above){}; the timing \
+             logs hold what was measured until then",
+            if rt_panicked {
+                ": the RT thread is gone, no command follows (the I/O process drives 0 A \
+                 after its command timeout)"
+            } else {
+                ""
+            }
+        );
+    }
 
     let table = totals.percentiles();
     eprintln!(
@@ -419,9 +517,12 @@ fn main() -> ExitCode {
     eprint!("{table}");
     if let Some(dir) = &cli.out {
         let path = dir.join("rt-loop-timing.txt");
-        if let Err(e) = std::fs::write(&path, table.to_string()) {
+        if let Err(e) = realtime::files::write_atomically(&path, table.to_string()) {
             return fail(1, format!("{}: {e}", path.display()));
         }
+    }
+    if failed {
+        return ExitCode::from(1);
     }
     ExitCode::SUCCESS
 }

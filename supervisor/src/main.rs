@@ -125,6 +125,9 @@ struct ExcitationArgs {
     #[arg(long, value_name = "LO,HI", requires = "excitation", allow_hyphen_values = true,
           value_parser = console::parse_band)]
     band: Option<(f64, f64)>,
+    /// Lines of a multisine (default 40; at most bus::request_limits::MAX_EXCITATION_LINES).
+    #[arg(long, value_name = "N", requires = "excitation")]
+    lines: Option<u32>,
     /// Seed of the random phases / noise (default 1).
     #[arg(
         long,
@@ -196,12 +199,10 @@ fn main() -> ExitCode {
                     KindArg::Chirp => ExcitationKind::Chirp,
                     KindArg::Noise => ExcitationKind::Noise,
                 };
-                request = request.with_excitation(console::excitation(
-                    kind,
-                    amplitude,
-                    band,
-                    excitation.seed.unwrap_or(1),
-                ));
+                let mut settings =
+                    console::excitation(kind, amplitude, band, excitation.seed.unwrap_or(1));
+                settings.lines = excitation.lines.unwrap_or(0);
+                request = request.with_excitation(settings);
             }
             console::request(instance, request, Duration::from_millis(settle_timeout_ms))
         }
@@ -217,11 +218,9 @@ fn main() -> ExitCode {
         ),
         Command::Watch { interval_ms } => {
             let stop = Arc::new(AtomicBool::new(false));
-            for signal in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-                if let Err(e) = signal_hook::flag::register(signal, Arc::clone(&stop)) {
-                    eprintln!("supervisor: cannot install the signal handler: {e}");
-                    return ExitCode::from(exit::BUS);
-                }
+            if let Err(e) = realtime::signals::StopSignals::install_with(Arc::clone(&stop), true) {
+                eprintln!("supervisor: cannot install the signal handler: {e}");
+                return ExitCode::from(exit::BUS);
             }
             console::watch(instance, Duration::from_millis(interval_ms), &stop)
         }
@@ -349,7 +348,7 @@ fn experiment(
     print!("{}", experiment::render_table(&outcome.results));
     if let Some(path) = json {
         let text = serde_json::to_string_pretty(&outcome.results).unwrap_or_default();
-        if let Err(e) = std::fs::write(path, text + "\n") {
+        if let Err(e) = realtime::files::write_atomically(path, text + "\n") {
             eprintln!("supervisor: {}: {e}", path.display());
             return exit::BAD_INPUT;
         }

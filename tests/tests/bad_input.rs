@@ -114,6 +114,56 @@ fn bad_configs() -> Vec<BadConfig> {
             2,
             true,
         ),
+        // issue 13, item 11: the bounds of the safety timeouts and the
+        // sample rate, and the modulus-margin floor enforced at start-up
+        case(
+            "a command timeout that never drives 0 A",
+            edited(
+                "command_timeout_periods = 4",
+                "command_timeout_periods = 4294967295",
+            ),
+            &["io.command_timeout_periods", "4294967295", "1 ms"],
+            2,
+            true,
+        ),
+        case(
+            "a sensor timeout that never commands 0 A",
+            edited(
+                "sensor_timeout_periods = 4 ",
+                "sensor_timeout_periods = 4294967295 ",
+            ),
+            &["rt_loop.sensor_timeout_periods", "4294967295", "1 ms"],
+            2,
+            true,
+        ),
+        case(
+            "a sensor-loss trip time of u32::MAX periods",
+            edited(
+                "sensor_loss_trip_periods = 2000",
+                "sensor_loss_trip_periods = 4294967295",
+            ),
+            &["rt_loop.sensor_loss_trip_periods", "4294967295", "1 s"],
+            2,
+            true,
+        ),
+        case(
+            "a sample rate whose period rounds to 0 ns",
+            edited("fs_hz = 20000.0", "fs_hz = 1e12"),
+            &["sampling.fs_hz", "100000 Hz"],
+            2,
+            true,
+        ),
+        case(
+            "a modulus-margin floor the tracking loops do not reach",
+            edited("min_modulus_margin = 0.4", "min_modulus_margin = 0.5"),
+            &[
+                "design refused",
+                "C_m has a modulus margin of 0.471",
+                "peak_design.min_modulus_margin = 0.5",
+            ],
+            1,
+            false,
+        ),
         case(
             "the printed K_i = 1.38e4 (unstable loop)",
             edited("ki = 1.38e3", "ki = 1.38e4"),
@@ -628,4 +678,212 @@ fn the_exit_statuses_are_documented_in_the_help() {
             assert!(out.contains(status), "{bin} --help: no `{status}`\n{out}");
         }
     }
+}
+
+/// Sends `request` straight to rt-loop's mode service (no supervisor in
+/// between) and waits up to 5 s for the answer; `None`: no answer.
+fn send_raw(instance: &str, request: bus::ModeRequest) -> Option<bus::ModeResponse> {
+    let bus = bus::Bus::open(instance, bus::Role::Tool).expect("open as a tool");
+    let client = bus.mode_client().expect("mode client");
+    let pending = client.send_copy(request).expect("send the request");
+    let end = std::time::Instant::now() + Duration::from_secs(5);
+    while std::time::Instant::now() < end {
+        if let Ok(Some(r)) = pending.receive()
+            && r.payload().request_id == request.request_id
+        {
+            return Some(*r.payload());
+        }
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    None
+}
+
+/// Issue 13, item 3: a count in a request reached `Vec::with_capacity`
+/// unchecked, so one request with `lines = u32::MAX` (32 GiB) aborted
+/// rt-loop. Every count is bounded (`bus::request_limits`) by the
+/// supervisor before it sends and by rt-loop before it builds anything; the
+/// refusal names the field, the value and the bound and changes nothing.
+#[test]
+fn a_request_with_an_unbounded_count_is_refused_and_changes_nothing() {
+    let _serial = serial();
+    let set = RunningSet::start("lines");
+    let (code, out) = set.supervisor(&["mode", "analyze"]);
+    assert_eq!(code, 0, "{out}");
+    let before = set.fresh_state();
+    assert_eq!(before.0, "analyze");
+    let bound = format!(
+        "excitation.lines = 4294967295 is above the bound {}",
+        bus::request_limits::MAX_EXCITATION_LINES
+    );
+
+    // the supervisor refuses it as bad input and sends nothing
+    let (code, out) = set.supervisor(&[
+        "mode",
+        "identify",
+        "--excitation",
+        "multisine",
+        "--amplitude-um",
+        "0.001",
+        "--band",
+        "200,5000",
+        "--lines",
+        "4294967295",
+    ]);
+    println!("supervisor, lines = u32::MAX: exit {code}: {out}");
+    assert_eq!(code, 2, "{out}");
+    assert!(out.contains(&bound), "{out}");
+    // (the counts, not the mode: a loaded machine can stall this untuned
+    // set into a sensor-loss trip, which is not what is under test)
+    let after = set.fresh_state();
+    assert_eq!(
+        (after.1, after.2),
+        (before.1, before.2),
+        "the supervisor sent it"
+    );
+    assert_ne!(after.0, "identify");
+
+    // sent to rt-loop directly: refused by rt-loop, which stays up
+    let mut excitation =
+        bus::ExcitationSettings::new(bus::ExcitationKind::Multisine, 0.001, (200.0, 5000.0), 1);
+    excitation.lines = u32::MAX;
+    let request = bus::ModeRequest::new(77)
+        .with_mode(bus::Mode::Identify)
+        .with_excitation(excitation);
+    let answer = send_raw(&set.instance, request);
+    let log = read_log(&set.dir, "rt-loop");
+    let answer = answer.unwrap_or_else(|| panic!("rt-loop did not answer\n{log}"));
+    println!(
+        "rt-loop, lines = u32::MAX: {:?}: {}",
+        answer.reason(),
+        answer.message()
+    );
+    assert!(!answer.is_accepted());
+    assert_eq!(answer.reason(), Ok(bus::ReasonCode::InvalidExcitation));
+    assert!(answer.message().contains(&bound), "{}", answer.message());
+    let after = set.fresh_state();
+    assert_eq!(after.1, before.1, "it was accepted");
+    assert_ne!(after.0, "identify", "it changed the loop");
+    assert_eq!(after.2, before.2 + 1, "the refusal is counted once");
+    assert!(
+        !log.contains("panicked") && !log.contains("memory allocation"),
+        "{log}"
+    );
+
+    // a bounded line count still works
+    excitation.lines = 24;
+    excitation.amplitude_um = 0.0005;
+    let answer = send_raw(
+        &set.instance,
+        bus::ModeRequest::new(78)
+            .with_mode(bus::Mode::Identify)
+            .with_excitation(excitation),
+    )
+    .expect("an answer");
+    assert!(answer.is_accepted(), "{}", answer.message());
+}
+
+/// Issue 13, item 11: rt-loop and an I/O process whose sample rate or
+/// current limit differ must not close the loop together. The I/O process
+/// publishes both in every heartbeat (`IoStatus.period_ns`,
+/// `current_limit_a`); rt-loop refuses one that differs from its own
+/// settings: at start-up (the heartbeat is already there) and when one
+/// appears later, exit 1 with both values named. The I/O process, left
+/// without commands, holds 0 A.
+#[test]
+fn rt_loop_refuses_an_io_process_of_another_rate_or_current_limit() {
+    let _serial = serial();
+    let dir = temp_dir("iocfg");
+    for (what, from, to, named) in [
+        (
+            "another sample rate, I/O process first",
+            "fs_hz = 20000.0",
+            "fs_hz = 16000.0",
+            [
+                "runs at 16000 Hz (period 62500 ns)",
+                "this rt-loop at 20000 Hz",
+            ],
+        ),
+        (
+            "another current limit, rt-loop first",
+            "current_limit_a = 5.0",
+            "current_limit_a = 3.0",
+            ["with a current limit of 3 A", "(period 50000 ns) with 5 A"],
+        ),
+    ] {
+        let instance = unique_instance("iocfg");
+        let config = dir.join("io.toml");
+        std::fs::write(&config, edited(from, to)).unwrap();
+        let io_args = [
+            "--config",
+            config.to_str().unwrap(),
+            "--instance",
+            &instance,
+            "--sched",
+            "other",
+            "--wait",
+            "sleep-spin",
+            "--duration",
+            "60",
+        ];
+        let rt_args = [
+            "--instance",
+            &instance,
+            "--sched",
+            "other",
+            "--wait",
+            "sleep-spin",
+            "--no-mlock",
+        ];
+        let io_first = what.ends_with("I/O process first");
+        let mut io = None;
+        if io_first {
+            io = Some(Proc::spawn("plant-sim", &io_args, &dir));
+            assert!(
+                wait_for(Duration::from_secs(20), || {
+                    status_json(&instance).1["io"]["samples_published"].as_u64() > Some(0)
+                }),
+                "plant-sim did not come up\n{}",
+                read_log(&dir, "plant-sim")
+            );
+        }
+        let mut rt = Proc::spawn("rt-loop", &rt_args, &dir);
+        if !io_first {
+            assert!(
+                wait_for(Duration::from_secs(20), || read_log(&dir, "rt-loop")
+                    .contains(", started")),
+                "rt-loop did not start\n{}",
+                read_log(&dir, "rt-loop")
+            );
+            io = Some(Proc::spawn("plant-sim", &io_args, &dir));
+        }
+        let status = rt.wait_timeout(Duration::from_secs(10));
+        let log = read_log(&dir, "rt-loop");
+        println!(
+            "{what}: rt-loop {status:?}: {}",
+            log.trim().lines().last().unwrap_or("")
+        );
+        assert_eq!(
+            status.and_then(|s| s.code()),
+            Some(1),
+            "{what}: rt-loop ran with it\n{log}"
+        );
+        for n in named {
+            assert!(log.contains(n), "{what}: `{n}` not in\n{log}");
+        }
+        assert!(log.contains("refusing to close the loop"), "{log}");
+        if io_first {
+            // refused before the RT thread answered a sample
+            assert!(!log.contains(", started"), "{log}");
+        }
+        let mut io = io.unwrap();
+        assert!(
+            wait_for(Duration::from_secs(5), || {
+                status_json(&instance).1["io"]["actuator_current_a"].as_f64() == Some(0.0)
+            }),
+            "{what}: the I/O process is not at 0 A"
+        );
+        io.terminate(Duration::from_secs(5));
+        assert!(clean_up_instance(&instance).is_empty());
+    }
+    let _ = std::fs::remove_dir_all(&dir);
 }
