@@ -11,7 +11,7 @@
 //!
 //! | phase | the suite | checks |
 //! |---|---|---|
-//! | `answer` (≥ 1 s and 10 000 samples) | answers every sample with a weak PD plus a dither, so every command differs | [`check_sample_clock`], [`check_heartbeat`], [`check_sequence`], [`check_command_echo`] |
+//! | `answer` (≥ 1 s and 10 000 samples) | answers every sample with a weak PD plus a dither, so every command differs | [`check_sample_clock`], [`check_host_clock`], [`check_heartbeat`], [`check_sequence`], [`check_command_echo`] |
 //! | `silent` (≥ 0.1 s and 2000 samples) | stops answering | [`check_timeout`] |
 //! | `drive` (≤ 10 s) | answers with a constant current | [`check_out_of_range`] |
 //! | `shutdown` | SIGTERM while the constant current is applied | [`check_shutdown`] |
@@ -36,6 +36,8 @@ pub struct Seen {
     pub applied_command_seq: u64,
     /// `flags`.
     pub flags: u32,
+    /// When the suite received it: this host's `CLOCK_MONOTONIC` (ns).
+    pub received_ns: u64,
 }
 
 /// The result of one check: the line the suite prints.
@@ -146,6 +148,76 @@ pub fn check_sample_clock(seen: &[Seen], period_ns: u64, lockstep_flag: u32) -> 
     } else {
         Outcome::fail(NAME, detail)
     }
+}
+
+/// How far the median sample may lag its receipt by the suite
+/// ([`check_host_clock`]): far above a loaded machine's delivery, far below
+/// any other clock's offset (`CLOCK_REALTIME` is decades away,
+/// `CLOCK_BOOTTIME` or a time namespace seconds to days).
+pub const HOST_CLOCK_MAX_LAG_NS: u64 = 100_000_000;
+
+/// How far a sample may be stamped after its receipt ([`check_host_clock`]):
+/// on this host's clock it never is; the slack covers a hardware sample
+/// clock converted to `CLOCK_MONOTONIC` with a small error.
+pub const HOST_CLOCK_MAX_LEAD_NS: u64 = 1_000_000;
+
+/// The sample times are this host's `CLOCK_MONOTONIC`: the lag of each sample
+/// (its receipt by the suite, on this host's clock, minus its
+/// `sample_time_ns`). PASS when the median lag is within
+/// [0, [`HOST_CLOCK_MAX_LAG_NS`]] and no sample is stamped more than
+/// [`HOST_CLOCK_MAX_LEAD_NS`] after its receipt (a time from the future).
+/// rt-loop bounds its waits and times its stalls by these times: a driver on
+/// another clock would be misjudged as stalled or sleep through samples.
+pub fn check_host_clock(seen: &[Seen]) -> Outcome {
+    const NAME: &str = "host clock";
+    if seen.len() < 100 {
+        return Outcome::fail(NAME, format!("only {} samples seen", seen.len()));
+    }
+    // signed: a sample from the future has a negative lag
+    let mut lags: Vec<i128> = seen
+        .iter()
+        .map(|s| i128::from(s.received_ns) - i128::from(s.sample_time_ns))
+        .collect();
+    lags.sort_unstable();
+    let (min, p50, max) = (lags[0], lags[lags.len() / 2], lags[lags.len() - 1]);
+    let fmt = |ns: i128| {
+        if ns.abs() >= 1_000_000_000 {
+            format!("{:.3} s", ns as f64 / 1e9)
+        } else {
+            format!("{:.3} µs", ns as f64 / 1e3)
+        }
+    };
+    let future = lags
+        .iter()
+        .filter(|&&l| l < -i128::from(HOST_CLOCK_MAX_LEAD_NS))
+        .count();
+    let detail = format!(
+        "receipt minus sample_time_ns: p50 {}, min {}, max {} over {} samples (p50 within 0..{} ms, none more than {} ms in the future)",
+        fmt(p50),
+        fmt(min),
+        fmt(max),
+        lags.len(),
+        HOST_CLOCK_MAX_LAG_NS / 1_000_000,
+        HOST_CLOCK_MAX_LEAD_NS / 1_000_000,
+    );
+    if future > 0 {
+        return Outcome::fail(
+            NAME,
+            format!(
+                "{future} samples stamped after this host's CLOCK_MONOTONIC at their receipt: the driver's sample times are not this host's CLOCK_MONOTONIC; {detail}"
+            ),
+        );
+    }
+    if p50 > i128::from(HOST_CLOCK_MAX_LAG_NS) {
+        return Outcome::fail(
+            NAME,
+            format!(
+                "the samples lag their receipt by {}: the driver's sample times are not this host's CLOCK_MONOTONIC; {detail}",
+                fmt(p50)
+            ),
+        );
+    }
+    Outcome::pass(NAME, detail)
 }
 
 /// What the suite kept of one `IoStatus` heartbeat.
@@ -630,8 +702,58 @@ mod tests {
                 applied_current_a: seq as f64 * 1e-3,
                 applied_command_seq: seq - 1,
                 flags: 0,
+                received_ns: seq * period + 20_000,
             })
             .collect()
+    }
+
+    #[test]
+    fn host_clock_passes_on_this_hosts_clock_and_fails_off_it() {
+        let good = clock(2000, 50_000);
+        assert!(check_host_clock(&good).pass, "{}", check_host_clock(&good));
+        // an hour ahead (a time namespace, CLOCK_REALTIME, a free-running
+        // hardware counter): every sample from the future
+        let ahead: Vec<Seen> = good
+            .iter()
+            .map(|s| Seen {
+                sample_time_ns: s.sample_time_ns + 3_600_000_000_000,
+                ..*s
+            })
+            .collect();
+        let o = check_host_clock(&ahead);
+        assert!(
+            !o.pass && o.detail.contains("2000 samples stamped after"),
+            "{o}"
+        );
+        // an hour behind: every sample an hour old at its receipt
+        let behind: Vec<Seen> = good
+            .iter()
+            .map(|s| Seen {
+                received_ns: s.received_ns + 3_600_000_000_000,
+                ..*s
+            })
+            .collect();
+        let o = check_host_clock(&behind);
+        assert!(
+            !o.pass && o.detail.contains("lag their receipt by 3600.000 s"),
+            "{o}"
+        );
+        // a single sample from the future fails; late ones within the
+        // median's tolerance (a starved suite) do not
+        let mut one = good.clone();
+        one[1000].sample_time_ns = one[1000].received_ns + 2_000_000;
+        assert!(!check_host_clock(&one).pass);
+        let mut late = good.clone();
+        for s in &mut late[..900] {
+            s.received_ns += 5_000_000_000;
+        }
+        assert!(check_host_clock(&late).pass);
+        assert!(!check_host_clock(&good[..50]).pass);
+        // the extremes of the wire do not overflow
+        let mut extreme = good.clone();
+        extreme[0].sample_time_ns = u64::MAX;
+        extreme[1].received_ns = u64::MAX;
+        let _ = check_host_clock(&extreme);
     }
 
     #[test]
@@ -730,6 +852,7 @@ mod tests {
             applied_current_a: if safe { 0.0 } else { 0.3 },
             applied_command_seq: if safe { 0 } else { 100 },
             flags: if safe { SAFE } else { 0 },
+            received_ns: 0,
         };
         let good: Vec<Seen> = (101..400).map(|s| mk(s, s >= 105)).collect();
         let o = check_timeout(&good, 100, 4, 1e-6, SAFE);

@@ -15,7 +15,7 @@ use bus::{
 use clap::Parser;
 use control::Settings;
 use io_conformance::{
-    Heartbeat, Outcome, Seen, ShutdownSeen, check_command_echo, check_heartbeat,
+    Heartbeat, Outcome, Seen, ShutdownSeen, check_command_echo, check_heartbeat, check_host_clock,
     check_out_of_range, check_sample_clock, check_sequence, check_shutdown, check_timeout,
     check_version, shm_entry_pid, timeout_observed, timeout_violated,
 };
@@ -30,8 +30,10 @@ THE DRIVER
 
 PHASES
   answer    1 s and 10 000 samples (at most 10 s): every sample is answered at once with a weak PD (--kp, --kd) plus
-            a dither, so every command differs: sample clock, heartbeat,
-            sequence numbers, command echo
+            a dither, so every command differs: sample clock, host clock (the
+            sample times are this host's CLOCK_MONOTONIC: the median lag behind
+            the receipt within 100 ms, none more than 1 ms in the future),
+            heartbeat, sequence numbers, command echo
   silent    no answers for 0.1 s, 2000 sample numbers and 100 samples seen past
             the deadline (at most 5 s; up to 5 attempts if the switch itself was
             not seen): timeout -> 0 A (io.command_timeout_periods)
@@ -235,6 +237,7 @@ impl Observer {
                 applied_current_a: s.applied_current_a,
                 applied_command_seq: s.applied_command_seq,
                 flags: s.flags,
+                received_ns: monotonic_ns(),
             });
             let current = match answer {
                 Answer::Silent => {
@@ -485,6 +488,7 @@ impl Suite {
             period_ns,
             sensor_flags::LOCKSTEP,
         ));
+        self.record(check_host_clock(answer));
         self.record(check_heartbeat(
             &obs.beats[..beats_answer],
             answer_window,

@@ -12,8 +12,9 @@ use nanotrack_tests::{Proc, bin, read_log, read_npy_f64, temp_dir, unique_instan
 /// Each suite run busy-polls a core and so does its driver: one at a time.
 static TURN: Mutex<()> = Mutex::new(());
 
-const CHECKS: [&str; 8] = [
+const CHECKS: [&str; 9] = [
     "sample clock",
+    "host clock",
     "heartbeat",
     "sequence numbers",
     "command echo",
@@ -46,7 +47,7 @@ fn assert_all_pass(driver: &str) {
         );
     }
     assert!(!text.contains("FAIL"), "{text}");
-    assert!(text.contains("RESULT: 8 of 8 checks passed"), "{text}");
+    assert!(text.contains("RESULT: 9 of 9 checks passed"), "{text}");
 }
 
 #[test]
@@ -129,8 +130,46 @@ fn a_driver_with_a_long_command_timeout_fails() {
         .find(|l| l.contains("timeout -> 0 A"))
         .unwrap_or_else(|| panic!("{text}"));
     assert!(line.starts_with("FAIL"), "{line}");
-    assert!(!text.contains("RESULT: 8 of 8"), "{text}");
+    assert!(!text.contains("RESULT: 9 of 9"), "{text}");
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A driver whose sample times are not this host's `CLOCK_MONOTONIC`:
+/// plant-sim itself, run in a time namespace whose monotonic clock is an
+/// hour ahead or behind (`unshare --time --monotonic`, root only). Its
+/// sample clock is perfect, its times are not ours: the host clock check
+/// fails (rt-loop would bound its waits and time its stalls by them), every
+/// other check passes, the suite exits 1.
+#[test]
+fn a_driver_on_another_clock_fails_the_host_clock_check() {
+    if !nanotrack_tests::is_root() {
+        eprintln!("skipped: a time namespace (unshare --time) needs root");
+        return;
+    }
+    let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
+    for offset_s in ["3600", "-3600"] {
+        let driver = format!(
+            "unshare --time --monotonic {offset_s} {}",
+            bin("plant-sim").display()
+        );
+        let (out, text) = suite(&driver, &[]);
+        println!("{offset_s} s:\n{text}");
+        assert_eq!(out.status.code(), Some(1), "{offset_s} s: {text}");
+        for check in CHECKS {
+            let line = text
+                .lines()
+                .find(|l| l[4..].trim_start().starts_with(check))
+                .unwrap_or_else(|| panic!("{offset_s} s: no line for {check}\n{text}"));
+            let want = if check == "host clock" {
+                "FAIL"
+            } else {
+                "PASS"
+            };
+            assert!(line.starts_with(want), "{offset_s} s: {line}\n{text}");
+        }
+        assert!(text.contains("not this host's CLOCK_MONOTONIC"), "{text}");
+        assert!(text.contains("RESULT: 8 of 9 checks passed"), "{text}");
+    }
 }
 
 /// Bad input to the suite itself: exit 2, nothing started.
