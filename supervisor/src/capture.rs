@@ -5,6 +5,8 @@
 //! code rt-loop runs on its RT thread, so a window knows which of its samples the plant was
 //! not driven by a fresh answer at (the experiment's clean blocks are decided from them).
 
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use bus::stall::{Stall, StallInput, StallTracker};
@@ -91,7 +93,23 @@ pub struct Capture {
     pub silence_timeout: Duration,
     /// Samples lost over every stretch read so far.
     pub lost_total: u64,
+    /// Give up when this is set (the experiment's stop signals).
+    pub stop: Option<Arc<AtomicBool>>,
 }
+
+/// The overall deadline of [`Capture::record`]: twice the stretch's own
+/// length in real time plus [`RECORD_DEADLINE_MARGIN`] (for the settling
+/// before it starts and the stalls of a loaded machine). Without it a
+/// trickle of telemetry that never brings the samples asked for (a
+/// restarted rt-loop numbering from 1 again) would be waited for forever:
+/// the silence timeout alone never fires while something arrives.
+pub fn record_deadline(samples: u64, period_ns: u64) -> Duration {
+    Duration::from_nanos(samples.saturating_mul(period_ns).saturating_mul(2))
+        .saturating_add(RECORD_DEADLINE_MARGIN)
+}
+
+/// See [`record_deadline`].
+pub const RECORD_DEADLINE_MARGIN: Duration = Duration::from_secs(30);
 
 impl Capture {
     /// Subscribes through the supervisor's node; `period_ns` is the loop's sample period.
@@ -105,6 +123,7 @@ impl Capture {
             period_ns,
             silence_timeout: Duration::from_secs(5),
             lost_total: 0,
+            stop: None,
         })
     }
 
@@ -130,6 +149,16 @@ impl Capture {
         let mut expected = from_seq;
         let mut last_data = Instant::now();
         while record.measurement.len() < wanted {
+            if self
+                .stop
+                .as_ref()
+                .is_some_and(|s| s.load(std::sync::atomic::Ordering::Relaxed))
+            {
+                return Err(CaptureError(format!(
+                    "stopped by a signal (have {} of {wanted} samples from {from_seq})",
+                    record.measurement.len()
+                )));
+            }
             let mut got = false;
             self.subscriber
                 .drain(|batch| {
@@ -189,9 +218,10 @@ impl Capture {
         Ok(record)
     }
 
-    /// [`Capture::record_until`] without an overall deadline.
+    /// [`Capture::record_until`] with the deadline of [`record_deadline`] from now.
     pub fn record(&mut self, from_seq: u64, samples: u64) -> Result<Record, CaptureError> {
-        self.record_until(from_seq, samples, None)
+        let deadline = Instant::now() + record_deadline(samples, self.period_ns);
+        self.record_until(from_seq, samples, Some(deadline))
     }
 
     /// Like [`Capture::record`], taken again once if samples were lost.

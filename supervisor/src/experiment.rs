@@ -55,6 +55,8 @@ use spectra::frf;
 use spectra::{WelchConfig, Window, welch};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 /// Sample rate the experiment assumes (checked against the config).
@@ -122,6 +124,8 @@ pub enum ExperimentError {
     Analysis(String),
     /// Writing the report failed.
     Report(String),
+    /// A stop signal (SIGINT, SIGTERM, SIGHUP, SIGQUIT) ended the experiment.
+    Interrupted(String),
     /// The loop tripped to the safe state during a step (at this sample).
     Tripped {
         /// The step.
@@ -138,6 +142,7 @@ impl std::fmt::Display for ExperimentError {
             Self::Telemetry(m) => write!(f, "telemetry: {m}"),
             Self::Analysis(m) => write!(f, "analysis: {m}"),
             Self::Report(m) => write!(f, "report: {m}"),
+            Self::Interrupted(m) => write!(f, "interrupted: {m}"),
             Self::Tripped { step, seq } => write!(
                 f,
                 "{step}: the loop tripped to the safe state at sample {seq} (see rt-loop's log)"
@@ -150,7 +155,11 @@ impl std::error::Error for ExperimentError {}
 
 impl From<CaptureError> for ExperimentError {
     fn from(e: CaptureError) -> Self {
-        Self::Telemetry(e.0)
+        if e.0.starts_with("stopped by a signal") {
+            Self::Interrupted(e.0)
+        } else {
+            Self::Telemetry(e.0)
+        }
     }
 }
 
@@ -467,12 +476,27 @@ struct Runner<'a> {
     durations: Durations,
     log: &'a mut dyn FnMut(&str),
     trips: Vec<TripReport>,
+    stop: Option<Arc<AtomicBool>>,
 }
 
 impl Runner<'_> {
+    fn check_stop(&self, step: &str) -> Result<(), ExperimentError> {
+        if self
+            .stop
+            .as_ref()
+            .is_some_and(|s| s.load(Ordering::Relaxed))
+        {
+            return Err(ExperimentError::Interrupted(format!(
+                "stopped by a signal before {step}"
+            )));
+        }
+        Ok(())
+    }
+
     /// A request, naming the step on refusal; refused because the loop has tripped, it
     /// reports the trip.
     fn ask(&mut self, step: &'static str, request: Request) -> Result<u64, ExperimentError> {
+        self.check_stop(step)?;
         let answer = self.sup.request(request);
         self.answer(step, answer)
     }
@@ -483,6 +507,7 @@ impl Runner<'_> {
         step: &'static str,
         request: Request,
     ) -> Result<u64, ExperimentError> {
+        self.check_stop(step)?;
         let answer = self
             .sup
             .request_when_settled(request, Duration::from_secs(10));
@@ -635,10 +660,65 @@ fn measure_sensitivity(
 }
 
 /// Runs the paper's sequence. `log` receives progress lines.
+///
+/// Every wait has a deadline (each record [`crate::capture::record_deadline`], each
+/// request [`crate::session::ANSWER_TIMEOUT`], each re-arming [`ARM_WAIT`]), and every
+/// exit leaves the loop in a safe mode with the excitation off: the sequence ends in
+/// analyze; on any error, a deadline or `stop` (set by a signal) [`leave_safe`] asks for
+/// analyze (C_30, no excitation), or, where that is refused (the I/O process gone), for
+/// off (0 A), and logs what it left.
 pub fn run(
     sup: &mut Supervisor,
     settings: &Settings,
     durations: &Durations,
+    stop: Option<Arc<AtomicBool>>,
+    log: &mut dyn FnMut(&str),
+) -> Result<Outcome, ExperimentError> {
+    let result = run_sequence(sup, settings, durations, stop, log);
+    if let Err(e) = &result {
+        log(&format!("stopping ({e})"));
+        log(&leave_safe(sup));
+    }
+    result
+}
+
+/// What the loop is left in after the experiment stopped: analyze (C_30, excitation off)
+/// if rt-loop takes it, else off (0 A). A latched trip is already off and is left so.
+/// Returns the line to log.
+pub fn leave_safe(sup: &mut Supervisor) -> String {
+    let st = sup.status();
+    if st
+        .rt
+        .is_some_and(|rt| rt.trip_reason != 0 && rt.mode == u32::from(Mode::Off))
+    {
+        return "the loop is tripped: left off (0 A, latched)".to_owned();
+    }
+    let analyze = match sup.request(Request::mode(Mode::Analyze)) {
+        Ok(ack) => {
+            return format!(
+                "left the loop in analyze (C_30, excitation off) from sample {}",
+                ack.effective_seq
+            );
+        }
+        Err(r) => r,
+    };
+    match sup.request(Request::mode(Mode::Off)) {
+        Ok(ack) => format!(
+            "analyze refused ({}): left the loop off (0 A) from sample {}",
+            analyze.message, ack.effective_seq
+        ),
+        Err(r) => format!(
+            "could not leave the loop in a safe mode: analyze: {}; off: {}",
+            analyze.message, r.message
+        ),
+    }
+}
+
+fn run_sequence(
+    sup: &mut Supervisor,
+    settings: &Settings,
+    durations: &Durations,
+    stop: Option<Arc<AtomicBool>>,
     log: &mut dyn FnMut(&str),
 ) -> Result<Outcome, ExperimentError> {
     if (settings.sampling.fs_hz - FS_HZ).abs() > 1e-9 {
@@ -647,7 +727,8 @@ pub fn run(
             settings.sampling.fs_hz
         )));
     }
-    let capture = Capture::new(sup, PERIOD_NS)?;
+    let mut capture = Capture::new(sup, PERIOD_NS)?;
+    capture.stop = stop.clone();
     let status = sup.wait_for_heartbeats(Duration::from_secs(5));
     if !status.rt_loop.alive() || !status.plant_sim.alive() {
         return Err(ExperimentError::Telemetry(
@@ -665,6 +746,7 @@ pub fn run(
         durations: *durations,
         log,
         trips: Vec::new(),
+        stop,
     };
     let d = *durations;
 

@@ -85,7 +85,10 @@ enum Command {
     /// re-armed and its phase repeated (at most twice). Exit 0: every figure within
     /// tolerance; 1: a judged figure out of tolerance, or a step failed (the controller or
     /// the software); 3: the machine gave the loop too little clean time to judge (under
-    /// half the blocks clean); 5: the set is not running.
+    /// half the blocks clean); 5: the set is not running (or its telemetry stopped); 6:
+    /// stopped by SIGINT, SIGTERM, SIGHUP or SIGQUIT. Every wait has a deadline, and
+    /// every stop (error, deadline, signal) leaves the loop in analyze (C_30, excitation
+    /// off), or off (0 A) where analyze is refused; a second signal waits for that.
     Experiment {
         /// Which experiment (only `paper`).
         #[arg(value_enum)]
@@ -323,6 +326,15 @@ fn experiment(
             return e.exit_code();
         }
     };
+    // A stop signal ends the sequence at its next wait; the loop is then left in a safe
+    // mode before the process ends (a second signal waits for that, a third cuts).
+    let signals = match realtime::signals::StopSignals::install(false) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("supervisor: cannot install the signal handlers: {e}");
+            return exit::BUS;
+        }
+    };
     let started = std::time::Instant::now();
     let mut log = |line: &str| {
         eprintln!(
@@ -334,17 +346,22 @@ fn experiment(
         &mut sup,
         &settings,
         &experiment::Durations::default(),
+        Some(std::sync::Arc::clone(signals.flag())),
         &mut log,
     ) {
         Ok(o) => o,
         Err(e) => {
+            signals.allow_cut();
             eprintln!("supervisor: experiment stopped: {e}");
             return match e {
                 experiment::ExperimentError::Telemetry(_) => EXPERIMENT_NOT_RUNNING,
+                experiment::ExperimentError::Interrupted(_) => EXPERIMENT_INTERRUPTED,
                 _ => exit::REFUSED,
             };
         }
     };
+    // the loop is in analyze: from here a third signal may cut the report
+    signals.allow_cut();
     print!("{}", experiment::render_table(&outcome.results));
     if let Some(path) = json {
         let text = serde_json::to_string_pretty(&outcome.results).unwrap_or_default();
@@ -377,3 +394,5 @@ fn experiment(
 const EXPERIMENT_MACHINE: u8 = 3;
 /// `experiment`: the set is not running (or its telemetry stopped).
 const EXPERIMENT_NOT_RUNNING: u8 = 5;
+/// `experiment`: stopped by a signal (the loop left in a safe mode).
+const EXPERIMENT_INTERRUPTED: u8 = 6;

@@ -3,6 +3,7 @@
 //! processes count is visible in their histograms (and the other way round),
 //! and the loop tracks.
 
+use bus::sensor_flags;
 use nanotrack_tests::{Proc, read_log, read_npy_f64, temp_dir, unique_instance};
 use std::time::Duration;
 
@@ -131,18 +132,87 @@ fn realtime_run_writes_histograms_and_counts_every_miss() {
          histogram above 50 µs: {hi}..{lo}"
     );
 
-    // The run tracked. The figure itself is checked bit-exactly in lockstep;
-    // in real time on a shared 2-vCPU VM, untuned as here, about 1 % of the
-    // periods go without a timely command (scheduler stalls; BENCHMARKS.md).
-    // Here it must stay a tracking loop, far from the ±1.25 µm range.
+    // The run tracked, judged as the experiment judges it (issue 12): the
+    // figure itself is checked bit-exactly in lockstep; in real time on a
+    // shared 2-vCPU VM, untuned as here, the host or the scheduler stops a
+    // process for milliseconds now and then, the I/O side drives 0 A after
+    // 4 periods without a command, and a stall at the wrong moment can even
+    // push the mover out of range (a trip). That is the machine. So: the
+    // rms over the clean 100 ms blocks (no 0 A sample, no out-of-range
+    // sample, none in the 150 ms of settling before the block, none after
+    // a trip) must be a tracking loop's; at least half the blocks after the
+    // first second must be clean; and a trip must be one the machine
+    // explains (out of range, within 150 ms after the I/O side drove 0 A).
     let (rows, cols, data) = read_npy_f64(&record);
     assert_eq!(rows, 80_000);
-    let tail: Vec<f64> = (20_000..rows).map(|r| data[r * cols + 1]).collect();
-    let rms_nm = (tail.iter().map(|x| x * x).sum::<f64>() / tail.len() as f64).sqrt() * 1e3;
-    eprintln!("realtime C_mp tracking error: {rms_nm:.2} nm rms; rt-loop misses {misses}");
+    let flags = |r: usize| data[r * cols + 4] as u32;
+    let dirty = |r: usize| flags(r) & (sensor_flags::SAFE_STATE | sensor_flags::OUT_OF_RANGE) != 0;
+    const TRIP: &str = "safe state (0 A, mode off) at sample ";
+    let trip_sample = rt_log.find(TRIP).map(|at| {
+        let digits: String = rt_log[at + TRIP.len()..]
+            .chars()
+            .take_while(char::is_ascii_digit)
+            .collect();
+        digits.parse::<usize>().expect("trip sample number")
+    });
+    if let Some(trip) = trip_sample {
+        assert!(
+            rt_log.contains("sensor out of range: safe state"),
+            "a trip other than out of range:\n{rt_log}"
+        );
+        let zero_a_before = (trip.saturating_sub(3_000)..trip.min(rows))
+            .any(|r| flags(r) & sensor_flags::SAFE_STATE != 0);
+        assert!(
+            zero_a_before,
+            "the loop tripped at sample {trip} with no 0 A stall of the I/O side before it\n{rt_log}"
+        );
+    }
+    const BLOCK: usize = 2_000;
+    const SETTLING: usize = 3_000;
+    let (mut clean_blocks, mut blocks, mut sum_sq, mut n) = (0, 0, 0.0, 0usize);
+    for start in (20_000..rows - BLOCK + 1).step_by(BLOCK) {
+        blocks += 1;
+        let end = start + BLOCK;
+        let after_trip = trip_sample.is_some_and(|t| end > t);
+        if after_trip || (start - SETTLING..end).any(dirty) {
+            continue;
+        }
+        clean_blocks += 1;
+        for r in start..end {
+            let y = data[r * cols + 1];
+            sum_sq += y * y;
+            n += 1;
+        }
+    }
+    // Untuned, this VM often leaves fewer than half the blocks clean (the
+    // experiment's verdict would be "the machine", exit 3). Then the machine
+    // must be the one to blame, with evidence: the I/O side's 0 A episodes,
+    // counted by both processes. Whatever the machine left clean (at least
+    // 5 blocks, 0.5 s) must track.
+    if 2 * clean_blocks < blocks {
+        let zero_a_stalls = count_line(&rt_log, "the I/O side drove 0 A in");
+        let safe_entries = count_line(&io_log, "safe-state entries");
+        assert!(
+            zero_a_stalls > 0 && safe_entries > 0,
+            "only {clean_blocks} of {blocks} blocks clean but no 0 A stall reported\n{io_log}\n{rt_log}"
+        );
+        eprintln!(
+            "realtime: the machine left {clean_blocks} of {blocks} blocks clean \
+             ({zero_a_stalls} stalls at 0 A, {safe_entries} safe-state entries)"
+        );
+    }
     assert!(
-        rms_nm < 60.0,
-        "tracking error {rms_nm} nm rms\n{io_log}\n{rt_log}"
+        clean_blocks >= 5,
+        "only {clean_blocks} of {blocks} blocks clean: nothing to judge the loop on\n{io_log}\n{rt_log}"
+    );
+    let rms_nm = (sum_sq / n as f64).sqrt() * 1e3;
+    eprintln!(
+        "realtime C_mp tracking error: {rms_nm:.2} nm rms over {clean_blocks} of {blocks} clean blocks; \
+         rt-loop misses {misses}"
+    );
+    assert!(
+        rms_nm < 20.0,
+        "tracking error {rms_nm} nm rms on the clean blocks\n{io_log}\n{rt_log}"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
