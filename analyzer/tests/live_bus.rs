@@ -11,10 +11,11 @@ use bus::{
     TELEMETRY_BATCH_LEN, TelemetryBatch, TelemetrySample,
 };
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
+use testkit::unique_instance;
 
 const FS: f64 = 20_000.0;
 const SINE_HZ: f64 = 150.0;
@@ -22,15 +23,6 @@ const SINE_UM: f64 = 0.05;
 const NOISE_UM: f64 = 0.02; // peak-to-peak of the uniform noise
 const EXCITATION_UM: f64 = 0.04; // peak-to-peak of the uniform excitation
 const GAIN: f64 = 0.5; // y contains GAIN · r
-
-fn unique_instance(tag: &str) -> String {
-    static N: AtomicUsize = AtomicUsize::new(0);
-    format!(
-        "lv{tag}{}x{}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
-    )
-}
 
 /// What the analyzer thread saw.
 #[derive(Debug)]

@@ -1,6 +1,6 @@
 //! `analyzer record` and `analyzer live` against a real process set
-//! (rt-loop + plant-sim, release binaries from this target directory, built
-//! first if they are missing).
+//! (rt-loop + plant-sim, the binaries `./test.sh` builds first, located by
+//! `testkit`).
 //!
 //! plant-sim runs in lockstep: every sensor sample is answered by rt-loop, so
 //! the telemetry's `seq` is contiguous by construction and every gap the
@@ -11,42 +11,9 @@
 
 use analyzer::recording::{self, Column};
 use bus::{AnalysisKind, AnalysisRequest};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn workspace_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .expect("workspace root")
-        .to_path_buf()
-}
-
-/// `<target>/release/{rt-loop,plant-sim}`, built if missing.
-fn release_binaries() -> (PathBuf, PathBuf) {
-    let exe = std::env::current_exe().expect("test executable");
-    // <target>/<profile>/deps/<test>
-    let target = exe
-        .ancestors()
-        .nth(3)
-        .expect("target directory")
-        .to_path_buf();
-    let release = target.join("release");
-    let rt = release.join("rt-loop");
-    let ps = release.join("plant-sim");
-    if !(rt.is_file() && ps.is_file()) {
-        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
-        let status = Command::new(cargo)
-            .args(["build", "--release", "-p", "rt-loop", "-p", "plant-sim"])
-            .arg("--target-dir")
-            .arg(&target)
-            .current_dir(workspace_root())
-            .status()
-            .expect("cargo build");
-        assert!(status.success(), "building rt-loop and plant-sim failed");
-    }
-    (rt, ps)
-}
 
 /// Children that are stopped (SIGTERM, then SIGKILL) on every path.
 #[derive(Default)]
@@ -112,7 +79,7 @@ fn read(dir: &Path, name: &str) -> String {
 
 #[test]
 fn record_and_live_against_a_real_set() {
-    let (rt_loop, plant_sim) = release_binaries();
+    let (rt_loop, plant_sim) = (testkit::bin("rt-loop"), testkit::bin("plant-sim"));
     let analyzer = env!("CARGO_BIN_EXE_analyzer");
     let instance = format!("lp{}", std::process::id());
     let dir = std::env::temp_dir().join(format!("nanotrack-live-process-{}", std::process::id()));
@@ -132,7 +99,7 @@ fn record_and_live_against_a_real_set() {
                 "analyze",
             ])
             .arg("--no-mlock")
-            .current_dir(workspace_root())
+            .current_dir(testkit::workspace())
             .stdout(log_file(&dir, "rt-loop.out"))
             .stderr(log_file(&dir, "rt-loop.err")),
     );
@@ -166,7 +133,7 @@ fn record_and_live_against_a_real_set() {
                 "on",
             ])
             .args(["--sched", "other", "--duration", "3000", "--quiet"])
-            .current_dir(workspace_root())
+            .current_dir(testkit::workspace())
             .stdout(log_file(&dir, "plant-sim.out"))
             .stderr(log_file(&dir, "plant-sim.err")),
     );

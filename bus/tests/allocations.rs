@@ -1,21 +1,25 @@
-//! Heap allocations on the publishing / receiving thread, counted with a thread-local counting
-//! global allocator (`common/counting_alloc.rs`).
+//! Heap allocations on the publishing / receiving thread, counted with the thread-local counting
+//! global allocator of `testkit`.
 //!
 //! * `plain_ipc_loan_allocates_once_per_sample` proves the counter works: iceoryx2 0.10.0's
 //!   `ipc::Service` allocates once per loan (the `Rc::new` in `ChunkMutSharedState::new`).
 //! * `rt_ipc_cycle_is_allocation_free` proves the path the real-time thread uses
 //!   (`bus::RtIpc` ports via `Bus`) makes 0 allocations over 100 000 iterations.
 
-mod common;
-
 use bus::iceoryx2::prelude::*;
 use bus::{ActuatorCommand, Bus, Mode, ModeRequest, ModeResponse, Role, SensorSample};
 use bus::{RtLoopStatus, TelemetryBatch, TelemetrySample};
-use common::counting_alloc::{CountingAlloc, count_allocations};
-use common::unique_instance;
+use testkit::alloc::CountingAllocator;
+use testkit::unique_instance;
 
 #[global_allocator]
-static ALLOC: CountingAlloc = CountingAlloc;
+static ALLOC: CountingAllocator = CountingAllocator::new();
+
+/// The allocations (`alloc`, `alloc_zeroed`, `realloc`) `f` makes on this thread.
+fn count_allocations<R>(f: impl FnOnce() -> R) -> (R, u64) {
+    let (r, stats) = testkit::alloc::count_allocations(f);
+    (r, stats.allocations)
+}
 
 const ITERATIONS: u64 = 100_000;
 

@@ -2,12 +2,10 @@
 //! version numbers. The "other binary" is simulated by creating the services with plain
 //! iceoryx2 and a different `nanotrack.contract` attribute.
 
-mod common;
-
 use bus::iceoryx2::prelude::*;
 use bus::iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use bus::*;
-use common::unique_instance;
+use testkit::unique_instance;
 
 fn foreign_node() -> Node<ipc::Service> {
     NodeBuilder::new().create::<ipc::Service>().unwrap()

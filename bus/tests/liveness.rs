@@ -3,14 +3,12 @@
 //! The peer is the helper binary `bus-liveness-peer` (`tests/bin/liveness_peer.rs`, a bin
 //! target of this crate that cargo builds for these tests), started as a child and killed.
 
-mod common;
-
 use std::io::{BufRead, BufReader};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use bus::*;
-use common::unique_instance;
+use testkit::unique_instance;
 
 /// Kills the child if the test fails before it does.
 struct KillOnDrop(std::process::Child);

@@ -6,14 +6,12 @@
 //!
 //! Its own test binary, because it changes the process-wide umask.
 
-mod common;
-
 use std::os::unix::fs::{MetadataExt, PermissionsExt};
 use std::path::Path;
 use std::time::SystemTime;
 
 use bus::*;
-use common::unique_instance;
+use testkit::unique_instance;
 
 fn created_since(dir: &Path, since: SystemTime, out: &mut Vec<(std::path::PathBuf, u32, bool)>) {
     let Ok(entries) = std::fs::read_dir(dir) else {

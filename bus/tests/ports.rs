@@ -1,10 +1,8 @@
 //! Round trips of every payload, instance isolation, name validation, interoperability.
 
-mod common;
-
 use bus::iceoryx2::prelude::*;
 use bus::*;
-use common::unique_instance;
+use testkit::unique_instance;
 
 fn pair(tag: &str) -> (Bus, Bus) {
     let instance = unique_instance(tag);

@@ -12,53 +12,11 @@ use control::excitation::{
 };
 use control::plant_sim::PlantSimulator;
 use control::{Complex64, DiscreteController};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
+use testkit::alloc::{CountingAllocator, count_allocations, start_counting, stop_counting};
 
-// ---------------------------------------------------------------------------
-// A counting allocator: every allocation made by this thread is counted.
-
-struct Counting;
-
-thread_local! {
-    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn count_one() {
-    // `try_with`: never panic inside the allocator (thread teardown).
-    let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
-}
-
-fn allocations() -> u64 {
-    ALLOCATIONS.with(Cell::get)
-}
-
-// SAFETY: forwards every call unchanged to the system allocator; the counter
-// is a const-initialised thread-local `Cell` that itself never allocates.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count_one();
-        // SAFETY: the caller's contract is passed through.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        count_one();
-        // SAFETY: as above.
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: as above.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count_one();
-        // SAFETY: as above.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
+// Every allocation this thread makes while counting is on is counted.
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: CountingAllocator = CountingAllocator::new();
 
 // ---------------------------------------------------------------------------
 // The closed loop.
@@ -588,7 +546,7 @@ fn no_allocation_per_step() {
     let mut state = controller.cascade.new_state();
     let mut u = 0.0;
     let mut checksum = 0.0;
-    let before = allocations();
+    start_counting();
     for k in 0..100_000 {
         let d = model.next();
         let r = sim.step(u);
@@ -603,12 +561,12 @@ fn no_allocation_per_step() {
             model.set_servo(false);
         }
     }
-    let during = allocations() - before;
+    let during = stop_counting();
     assert!(checksum.is_finite());
-    assert_eq!(during, 0, "allocations in 100 000 steps");
+    assert_eq!(during.allocations, 0, "allocations in 100 000 steps");
     // The counter works.
-    let v = std::hint::black_box(vec![1u8; 3]);
-    assert!(allocations() > before, "{v:?}");
+    let (v, counted) = count_allocations(|| std::hint::black_box(vec![1u8; 3]));
+    assert!(counted.allocations > 0, "{v:?}");
 }
 
 /// `step_with` given the model's own draws is `step`; given an external

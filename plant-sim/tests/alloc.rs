@@ -13,15 +13,11 @@ use control::plant_sim::PlantSimulator;
 use plant_sim::record::Recorder;
 use plant_sim::timing::create_hlogs;
 use plant_sim::{IoConfig, IoLoop, IoPorts, RunEnd, SimBackend};
-use realtime::alloc_count::{CountingAllocator, start_counting, stop_counting};
 use realtime::pacing::WaitStrategy;
+use testkit::alloc::{CountingAllocator, start_counting, stop_counting};
 
 #[global_allocator]
 static A: CountingAllocator = CountingAllocator::new();
-
-fn instance(tag: &str) -> String {
-    format!("psa-{}-{tag}", std::process::id())
-}
 
 fn new_loop(bus: &Bus, samples: u64) -> IoLoop<SimBackend> {
     let settings = Settings::paper();
@@ -39,7 +35,7 @@ fn new_loop(bus: &Bus, samples: u64) -> IoLoop<SimBackend> {
 
 #[test]
 fn ticks_heartbeats_reports_and_refusals_do_not_allocate() {
-    let inst = instance("tick");
+    let inst = testkit::unique_instance("psatick");
     let io_bus = Bus::open(&inst, Role::PlantSim).unwrap();
     let ctl = Bus::open(&inst, Role::RtLoop).unwrap();
     let sensor = ctl.sensor_subscriber().unwrap();
@@ -128,7 +124,7 @@ fn spawn_controller(inst: String, stop: Arc<AtomicBool>) -> std::thread::JoinHan
 
 #[test]
 fn run_loops_do_not_allocate() {
-    let inst = instance("run");
+    let inst = testkit::unique_instance("psarun");
     let io_bus = Bus::open(&inst, Role::PlantSim).unwrap();
     let mut io = new_loop(&io_bus, 30_000);
     let stop_ctl = Arc::new(AtomicBool::new(false));

@@ -59,16 +59,13 @@
 //!   are written by a non-RT thread through a wait-free hand-off (see
 //!   [`timing::interval_channel`]). `tests/hlog_java.rs` checks the files with
 //!   the Java `HistogramLogProcessor` (Debian `libhdrhistogram-java`) when present.
-//! * [`alloc_count`] — a counting global allocator for tests and benches, used to
-//!   prove that the RT path does not allocate.
 //!
 //! The RT-path functions ([`clock::monotonic_ns`], [`pacing::wait_until`],
 //! [`pacing::Pacer::wait_next`], [`pacing::spin_until`], [`pacing::poll_until`],
 //! [`timing::TimingHistogram::record`], [`timing::IntervalRecorder::record`] and
 //! [`timing::IntervalRecorder::maybe_rotate`]) never allocate; `tests/alloc_free.rs`
-//! checks this with [`alloc_count::CountingAllocator`].
+//! checks this with the counting allocator of `testkit`.
 
-pub mod alloc_count;
 pub mod clock;
 pub mod environment;
 pub mod launcher;

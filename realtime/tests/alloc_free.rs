@@ -1,48 +1,15 @@
-//! Proves that the RT-path functions do not allocate, using the crate's own
-//! counting allocator as this test binary's global allocator.
+//! Proves that the RT-path functions do not allocate, with the counting allocator of
+//! `testkit` as this test binary's global allocator (its own tests are there).
 
-use realtime::alloc_count::{CountingAllocator, count_allocations, start_counting, stop_counting};
 use realtime::pacing::{Pacer, WaitStrategy, poll_until, spin_until, wait_until};
 use realtime::timing::{Rotation, TimingHistogram, TimingSet, interval_channel};
 use realtime::{clock, monotonic_ns};
+use testkit::alloc::{CountingAllocator, count_allocations, start_counting, stop_counting};
 
 #[global_allocator]
 static A: CountingAllocator = CountingAllocator::new();
 
 const N: u64 = 100_000;
-
-#[test]
-fn vec_push_is_counted() {
-    start_counting();
-    let mut v: Vec<u64> = Vec::new();
-    for i in 0..100 {
-        v.push(i);
-    }
-    drop(v);
-    let s = stop_counting();
-    assert!(s.allocations >= 1, "{s:?}");
-    assert!(s.deallocations >= 1, "{s:?}");
-    assert!(s.bytes >= 100 * 8, "{s:?}");
-
-    let (_, s) = count_allocations(|| Box::new(42u32));
-    assert_eq!(s.allocations, 1);
-    assert_eq!(s.bytes, 4);
-}
-
-#[test]
-fn counting_is_per_thread() {
-    start_counting();
-    std::thread::spawn(|| {
-        let v: Vec<u8> = Vec::with_capacity(1 << 20);
-        drop(v);
-    })
-    .join()
-    .unwrap();
-    let s = stop_counting();
-    // The spawn itself allocates on this thread (thread handle), but the 1 MiB
-    // buffer was allocated on the other thread and must not be counted here.
-    assert!(s.bytes < 1 << 20, "{s:?}");
-}
 
 #[test]
 fn clock_does_not_allocate() {
@@ -118,7 +85,7 @@ fn interval_recorder_does_not_allocate() {
     let id = template.id("lat").unwrap();
     let (mut rec, mut col) = interval_channel(&template, 1_000, 0);
     let mut rotated = 0;
-    let mut s_total = realtime::alloc_count::AllocStats::default();
+    let mut s_total = testkit::alloc::AllocStats::default();
     for i in 0..N {
         start_counting();
         rec.record(id, i);

@@ -11,7 +11,6 @@ use bus::{TelemetrySample, command_flags, telemetry_flags};
 use control::Settings;
 use control::loop_controller::Mode;
 use control::plant_sim::PlantSimulator;
-use realtime::alloc_count::{CountingAllocator, start_counting, stop_counting};
 use realtime::clock::monotonic_ns;
 use realtime::timing::{TimingSet, interval_channel};
 use rt_loop::handoff;
@@ -19,6 +18,7 @@ use rt_loop::shared::SharedStatus;
 use rt_loop::task::{PollOutcome, RtTask, TIMING_NAMES};
 use std::sync::Arc;
 use std::sync::atomic::Ordering::Relaxed;
+use testkit::alloc::{CountingAllocator, start_counting, stop_counting};
 
 #[global_allocator]
 static ALLOCATOR: CountingAllocator = CountingAllocator::new();

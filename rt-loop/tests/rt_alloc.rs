@@ -9,7 +9,6 @@ use control::Settings;
 use control::excitation::{Multisine, MultisineSpec, Phases};
 use control::loop_controller::{Mode, ModeChange};
 use control::plant_sim::PlantSimulator;
-use realtime::alloc_count::{CountingAllocator, start_counting, stop_counting};
 use realtime::clock::monotonic_ns;
 use realtime::timing::{TimingSet, interval_channel};
 use rt_loop::handoff::{self, Request};
@@ -17,6 +16,7 @@ use rt_loop::shared::SharedStatus;
 use rt_loop::task::{PollOutcome, RtTask, TIMING_NAMES};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use testkit::alloc::{CountingAllocator, start_counting, stop_counting};
 
 #[global_allocator]
 static ALLOCATOR: CountingAllocator = CountingAllocator::new();

@@ -2,42 +2,10 @@
 //! read: a counting global allocator watches this (single-test) binary.
 
 use spectra::{WelchAccumulator, WelchConfig, Window};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
-struct Counting;
-
-thread_local! {
-    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
-}
-
-// SAFETY: forwards every call to the system allocator unchanged; it only
-// counts the allocations made on the calling thread.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.with(|c| c.set(c.get() + 1));
-        // SAFETY: the caller's contract for `alloc` is passed on.
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: `ptr` came from `System.alloc` with this layout.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.with(|c| c.set(c.get() + 1));
-        // SAFETY: the caller's contract for `realloc` is passed on.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+use testkit::alloc::{CountingAllocator, count_allocations, start_counting, stop_counting};
 
 #[global_allocator]
-static ALLOCATOR: Counting = Counting;
-
-fn allocations() -> u64 {
-    ALLOCATIONS.with(Cell::get)
-}
+static ALLOCATOR: CountingAllocator = CountingAllocator::new();
 
 #[test]
 fn pushing_and_reading_never_allocate() {
@@ -48,7 +16,7 @@ fn pushing_and_reading_never_allocate() {
         window: Window::Hann,
     };
     let mut acc = WelchAccumulator::new(cfg, 8).unwrap();
-    let before = allocations();
+    start_counting();
     let mut segments = 0;
     let mut checksum = 0.0;
     for k in 0..60_000u32 {
@@ -59,12 +27,12 @@ fn pushing_and_reading_never_allocate() {
             checksum += acc.rms().unwrap();
         }
     }
-    let after = allocations();
+    let streaming = stop_counting();
     assert_eq!(segments, (60_000 - 1500) / 500);
     assert!(checksum.is_finite());
-    assert_eq!(after - before, 0, "allocations while streaming");
+    assert_eq!(streaming.allocations, 0, "allocations while streaming");
     // The counter does count: a snapshot copies the PSD.
-    let snapshot = acc.snapshot().unwrap();
-    assert!(allocations() > after);
+    let (snapshot, counted) = count_allocations(|| acc.snapshot().unwrap());
+    assert!(counted.allocations > 0);
     assert_eq!(snapshot.segments, 8);
 }

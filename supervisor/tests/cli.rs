@@ -3,7 +3,8 @@
 
 mod common;
 
-use common::{run_supervisor, unique_instance};
+use common::run_supervisor;
+use testkit::unique_instance;
 
 fn bad(args: &[&str], expected: &[&str]) {
     let (code, out, err) = run_supervisor(args);

@@ -13,16 +13,7 @@ use bus::{
     Role, RtLoopStatus, sensor_flags,
 };
 use supervisor::{ProcessState, RefusalCode, Request, Supervisor};
-
-fn unique_instance(tag: &str) -> String {
-    use std::sync::atomic::AtomicU32;
-    static N: AtomicU32 = AtomicU32::new(0);
-    format!(
-        "sf{tag}{}x{}",
-        std::process::id(),
-        N.fetch_add(1, Ordering::Relaxed)
-    )
-}
+use testkit::unique_instance;
 
 #[derive(Debug, Default)]
 struct Script {

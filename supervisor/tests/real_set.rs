@@ -7,8 +7,9 @@ mod common;
 use std::time::{Duration, Instant};
 
 use bus::{Mode, ReasonCode};
-use common::{RealSet, Watcher, run_supervisor, serial};
+use common::{RealSet, Watcher, run_supervisor};
 use supervisor::{ProcessState, RefusalCode, Request};
+use testkit::serial;
 
 #[test]
 fn status_json_against_a_running_set() {
@@ -207,7 +208,7 @@ fn a_killed_plant_sim_is_reported_dead_by_status() {
     );
     set.io.reap();
     assert_eq!(st.plant_sim.state, ProcessState::Dead, "{}", st.report());
-    assert_eq!(st.plant_sim.pid(), Some(pid));
+    assert_eq!(st.plant_sim.pid(), Some(pid as i32));
     assert!(st.rt_loop.alive());
     assert!(
         latency <= Duration::from_millis(250),

@@ -13,11 +13,11 @@ use std::time::Duration;
 
 use bus::iceoryx2::prelude::*;
 use bus::iceoryx2::service::attribute::{AttributeKey, AttributeValue};
-use nanotrack_tests::{
-    Proc, clean_up_instance, leftovers, read_log, run, serial, status_json, temp_dir,
+use serde_json::Value;
+use testkit::{
+    ProcessSet, clean_up_instance, leftovers, read_log, run, serial, status_json, temp_dir,
     unique_instance, wait_for, workspace,
 };
-use serde_json::Value;
 
 /// The paper's config with `from` replaced by `to` (the text must occur).
 fn edited(from: &str, to: &str) -> String {
@@ -356,50 +356,13 @@ fn a_set_of_another_contract_version_is_refused_by_every_binary() {
 
 /// rt-loop and plant-sim on one instance (sleep-spin, SCHED_OTHER), and a
 /// guard that stops them and checks the instance is clean.
-struct RunningSet {
-    instance: String,
-    dir: std::path::PathBuf,
-    rt: Proc,
-    io: Proc,
-}
+struct RunningSet(ProcessSet);
 
 impl RunningSet {
     fn start(tag: &str) -> Self {
-        let instance = unique_instance(tag);
-        let dir = temp_dir(tag);
-        let rt = Proc::spawn(
-            "rt-loop",
-            &[
-                "--instance",
-                &instance,
-                "--sched",
-                "other",
-                "--wait",
-                "sleep-spin",
-                "--no-mlock",
-            ],
-            &dir,
-        );
-        let io = Proc::spawn(
-            "plant-sim",
-            &[
-                "--instance",
-                &instance,
-                "--sched",
-                "other",
-                "--wait",
-                "sleep-spin",
-                "--duration",
-                "120",
-            ],
-            &dir,
-        );
-        let set = Self {
-            instance,
-            dir,
-            rt,
-            io,
-        };
+        let mut set = ProcessSet::new(tag);
+        set.rt_loop("rt-loop", &[]);
+        set.plant_sim("plant-sim", &["--duration", "120"]);
         assert!(
             wait_for(Duration::from_secs(30), || {
                 let v = status_json(&set.instance).1;
@@ -409,20 +372,17 @@ impl RunningSet {
             }),
             "the set did not come up"
         );
-        set
+        Self(set)
     }
 
     fn supervisor(&self, args: &[&str]) -> (i32, String) {
-        let mut all = vec!["--instance", self.instance.as_str()];
-        all.extend_from_slice(args);
-        let (code, out, err) = run("supervisor", &all);
-        (code, format!("{out}{err}"))
+        self.0.supervisor(args)
     }
 
     /// (mode, accepted, rejected) and rt-loop's `status_seq` of the status
     /// now; every field must be there (a missing one is no evidence).
     fn state_and_seq(&self) -> ((Value, u64, u64), u64) {
-        let v = status_json(&self.instance).1;
+        let v = status_json(&self.0.instance).1;
         let rt = &v["rt_loop"];
         let field = |name: &str| {
             rt[name]
@@ -467,10 +427,7 @@ impl RunningSet {
 
 impl Drop for RunningSet {
     fn drop(&mut self) {
-        self.rt.terminate(Duration::from_secs(5));
-        self.io.terminate(Duration::from_secs(5));
-        let left = clean_up_instance(&self.instance);
-        let _ = std::fs::remove_dir_all(&self.dir);
+        let left = self.0.stop();
         if !std::thread::panicking() {
             assert!(left.is_empty(), "left: {left:?}");
         }
@@ -501,7 +458,7 @@ fn refused_requests_change_nothing_on_a_running_set() {
     let (code, out) = set.supervisor(&["mode", "analyze"]);
     assert_eq!(code, 0, "{out}");
     let before = set.fresh_state();
-    assert_eq!(before.0, "analyze", "{}", read_log(&set.dir, "rt-loop"));
+    assert_eq!(before.0, "analyze", "{}", read_log(&set.0.dir, "rt-loop"));
     // unknown mode: bad input, nothing sent
     let (code, out) = set.supervisor(&["mode", "tracking"]);
     println!("mode tracking: exit {code}: {out}");

@@ -14,7 +14,7 @@
 use std::time::{Duration, Instant};
 
 use bus::{ActuatorCommand, Bus, Mode, Role, SensorSample, command_flags, sensor_flags};
-use nanotrack_tests::{
+use testkit::{
     CleanOnDrop, Proc, clean_up_instance, number_after, read_log, read_npy_f64, serial, temp_dir,
     unique_instance, wait_for,
 };
@@ -132,7 +132,7 @@ impl FakeIo {
     /// reading that reached rt-loop's controller without being answered
     /// would have changed its state, and every answer after it.
     fn assert_controller_saw_only_the_answered_readings(&self) {
-        let text = std::fs::read_to_string(nanotrack_tests::workspace().join("config/paper.toml"))
+        let text = std::fs::read_to_string(testkit::workspace().join("config/paper.toml"))
             .expect("config/paper.toml");
         let settings = control::config::Settings::from_toml_str(&text).expect("settings");
         let mut controller =
@@ -297,7 +297,7 @@ fn a_second_writer_is_refused_on_every_service_of_a_running_instance() {
     assert!(rogue.rt_status_publisher().is_err(), "second status writer");
     assert!(rogue.mode_server().is_err(), "second mode server");
     // and a second I/O process refuses to start, exit 2
-    let (code, _, err) = nanotrack_tests::run(
+    let (code, _, err) = testkit::run(
         "plant-sim",
         &["--instance", &io.instance, "--samples", "10"],
     );

@@ -12,60 +12,31 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use bus::{command_flags, sensor_flags};
-use nanotrack_tests::{
-    Proc, clean_up_instance, leftovers, read_log, read_npy_f64, read_stdout, run, serial,
-    status_json, temp_dir, unique_instance, wait_for,
-};
 use serde_json::Value;
+use testkit::{
+    ProcessSet, leftovers, read_log, read_npy_f64, read_stdout, run, serial, status_json, wait_for,
+};
 
-/// One process set of a test: its instance, its log directory and its
-/// children. Dropping it kills what is still running and removes what the
-/// killed processes left in shared memory (also when the test fails).
-struct Set {
-    instance: String,
-    dir: PathBuf,
-    procs: Vec<Proc>,
+/// What these tests start in a [`ProcessSet`] beside rt-loop, and wait for.
+trait FaultSet {
+    /// plant-sim in real time with the robot servo on for at most `seconds`, recording
+    /// every sample to `<dir>/<label>.npy`.
+    fn plant_sim_recorded(&mut self, label: &str, seconds: u32) -> usize;
+    /// `analyzer live` without its terminal view.
+    fn analyzer(&mut self, label: &str) -> usize;
+    /// The record of the plant-sim logging as `label`.
+    fn record(&self, label: &str) -> PathBuf;
+    /// The pid of process `i`, as the status gives it.
+    fn pid(&self, i: usize) -> u64;
+    /// Waits until rt-loop and plant-sim are up and report each other.
+    fn wait_running(&self) -> Value;
 }
 
-impl Set {
-    fn new(tag: &str) -> Self {
-        Self {
-            instance: unique_instance(tag),
-            dir: temp_dir(tag),
-            procs: Vec::new(),
-        }
-    }
-
-    /// rt-loop, SCHED_OTHER, sleep-spin, logging as `label`.
-    fn rt_loop(&mut self, label: &str) -> usize {
-        let instance = self.instance.clone();
-        let args = [
-            "--instance",
-            &instance,
-            "--sched",
-            "other",
-            "--wait",
-            "sleep-spin",
-            "--no-mlock",
-        ];
-        self.spawn(label, "rt-loop", &args)
-    }
-
-    /// plant-sim in real time for at most `seconds`, recording every sample
-    /// to `<dir>/<label>.npy`.
-    fn plant_sim(&mut self, label: &str, seconds: u32) -> usize {
+impl FaultSet for ProcessSet {
+    fn plant_sim_recorded(&mut self, label: &str, seconds: u32) -> usize {
         let record = self.record(label);
         let duration = seconds.to_string();
-        let instance = self.instance.clone();
-        let args = [
-            "--instance",
-            &instance,
-            "--pace",
-            "realtime",
-            "--sched",
-            "other",
-            "--wait",
-            "sleep-spin",
+        let extra = [
             "--servo",
             "on",
             "--duration",
@@ -73,7 +44,7 @@ impl Set {
             "--record",
             record.to_str().expect("utf-8 path"),
         ];
-        self.spawn(label, "plant-sim", &args)
+        self.plant_sim(label, &extra)
     }
 
     fn analyzer(&mut self, label: &str) -> usize {
@@ -89,44 +60,14 @@ impl Set {
         self.spawn(label, "analyzer", &args)
     }
 
-    fn spawn(&mut self, label: &str, name: &str, args: &[&str]) -> usize {
-        self.procs
-            .push(Proc::spawn_as(label, name, args, &self.dir));
-        self.procs.len() - 1
-    }
-
     fn record(&self, label: &str) -> PathBuf {
-        self.dir.join(format!("{label}.npy"))
+        self.path(&format!("{label}.npy"))
     }
 
     fn pid(&self, i: usize) -> u64 {
-        u64::from(self.procs[i].pid())
+        u64::from(self.proc(i).pid())
     }
 
-    /// `supervisor CMD...` on this instance: (exit code, stdout + stderr).
-    fn supervisor(&self, args: &[&str]) -> (i32, String) {
-        let mut all = vec!["--instance", self.instance.as_str()];
-        all.extend_from_slice(args);
-        let (code, out, err) = run("supervisor", &all);
-        (code, format!("{out}{err}"))
-    }
-
-    /// Polls `supervisor status --json` until `f` holds (up to `timeout`).
-    fn status_until(&self, timeout: Duration, f: impl Fn(&Value) -> bool) -> Value {
-        let mut last = Value::Null;
-        let ok = wait_for(timeout, || {
-            last = status_json(&self.instance).1;
-            f(&last)
-        });
-        assert!(
-            ok,
-            "status never showed the expected state within {timeout:?}:\n{last:#}\n{}",
-            self.logs()
-        );
-        last
-    }
-
-    /// Waits until rt-loop and plant-sim are up and report each other.
     fn wait_running(&self) -> Value {
         self.status_until(Duration::from_secs(30), |v| {
             alive(v, "rt_loop")
@@ -134,52 +75,6 @@ impl Set {
                 && v["rt_loop"]["cycles"].as_u64() > Some(0)
         })
     }
-
-    fn logs(&self) -> String {
-        let mut text = String::new();
-        for p in &self.procs {
-            text += &format!(
-                "--- {} stderr:\n{}\n",
-                p.name,
-                tail(&read_log(&self.dir, &p.name))
-            );
-        }
-        text
-    }
-
-    /// Stops every child (SIGTERM, SIGKILL after 5 s), then asserts that the
-    /// instance left nothing in shared memory.
-    fn finish(mut self) {
-        for p in &mut self.procs {
-            p.terminate(Duration::from_secs(5));
-        }
-        let left = clean_up_instance(&self.instance);
-        assert!(
-            left.is_empty(),
-            "instance {} left in shared memory: {left:?}",
-            self.instance
-        );
-    }
-}
-
-impl Drop for Set {
-    fn drop(&mut self) {
-        for p in &mut self.procs {
-            p.kill_now();
-        }
-        let _ = clean_up_instance(&self.instance);
-        if !std::thread::panicking() {
-            let _ = std::fs::remove_dir_all(&self.dir);
-        }
-    }
-}
-
-fn tail(text: &str) -> &str {
-    let start = text.len().saturating_sub(3000);
-    let start = (start..text.len())
-        .find(|&i| text.is_char_boundary(i))
-        .unwrap_or(text.len());
-    &text[start..]
 }
 
 fn alive(v: &Value, who: &str) -> bool {
@@ -188,7 +83,7 @@ fn alive(v: &Value, who: &str) -> bool {
 
 /// Brings a running set to `analyze` (C_30) with the robot servo on, so that
 /// the actuator carries a current that a fault must take away.
-fn analyze(set: &Set) {
+fn analyze(set: &ProcessSet) {
     let (code, out) = set.supervisor(&["servo", "on"]);
     assert_eq!(code, 0, "servo on: {out}\n{}", set.logs());
     let (code, out) = set.supervisor(&["mode", "analyze"]);
@@ -220,9 +115,9 @@ fn longest_late_run(data: &[f64], rows: usize, cols: usize) -> (usize, usize) {
 #[test]
 fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_to_tracking() {
     let _serial = serial();
-    let mut set = Set::new("krt");
-    let rt = set.rt_loop("rt-loop");
-    let io = set.plant_sim("plant-sim", 60);
+    let mut set = ProcessSet::new("krt");
+    let rt = set.rt_loop("rt-loop", &[]);
+    let io = set.plant_sim_recorded("plant-sim", 60);
     set.wait_running();
     analyze(&set);
     // plant-sim's heartbeat (10 Hz) shows the loop's current applied
@@ -231,7 +126,7 @@ fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_t
     });
 
     // SIGKILL: rt-loop gets no chance to command anything.
-    set.procs[rt].kill_now();
+    set.proc_mut(rt).kill_now();
     let killed_at = Instant::now();
     // plant-sim reports the safe state in its heartbeat: 0 A applied. (Only
     // listing here: a supervisor would clean the dead node up, and the
@@ -243,12 +138,12 @@ fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_t
         left.contains(&dead_node),
         "the killed rt-loop left no dead node: {left:?}"
     );
-    assert!(set.procs[io].running(), "plant-sim died with rt-loop");
+    assert!(set.proc_mut(io).running(), "plant-sim died with rt-loop");
 
     // A restarted rt-loop removes the dead node itself when it opens the bus
     // (nothing else opens a node of the instance meanwhile: only listing),
     // starts in off, and the supervisor brings it back to tracking.
-    let rt2 = set.rt_loop("rt-loop-restarted");
+    let rt2 = set.rt_loop("rt-loop-restarted", &[]);
     let alive_node = format!("alive node nanotrack/{}/rt-loop", set.instance);
     assert!(
         wait_for(Duration::from_secs(20), || {
@@ -294,7 +189,7 @@ fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_t
     // The record of the first plant-sim: the kill is the longest stretch
     // without commands; from its 4th period on plant-sim applied 0 A and
     // flagged SAFE_STATE, until the restarted rt-loop's commands came.
-    set.procs[io].terminate(Duration::from_secs(10));
+    set.proc_mut(io).terminate(Duration::from_secs(10));
     let io_log = read_log(&set.dir, "plant-sim");
     let (rows, cols, data) = read_npy_f64(&set.record("plant-sim"));
     let (start, len) = longest_late_run(&data, rows, cols);
@@ -333,7 +228,7 @@ fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_t
     // Re-homed (a new I/O process, whose numbering starts at 1 again: the
     // restarted rt-loop follows it at once), the supervisor brings the
     // restarted rt-loop back to tracking: analyze, then track once settled.
-    let io2 = set.plant_sim("plant-sim-rehomed", 60);
+    let io2 = set.plant_sim_recorded("plant-sim-rehomed", 60);
     set.status_until(Duration::from_secs(20), |v| {
         v["processes"]["plant_sim"]["pid"].as_u64() == Some(set.pid(io2))
             && v["io"]["commands_received"].as_u64() > Some(1000)
@@ -353,9 +248,9 @@ fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_t
 #[test]
 fn killed_plant_sim_rt_loop_commands_0_a_and_the_supervisor_shows_it() {
     let _serial = serial();
-    let mut set = Set::new("kio");
-    set.rt_loop("rt-loop");
-    let io = set.plant_sim("plant-sim", 60);
+    let mut set = ProcessSet::new("kio");
+    set.rt_loop("rt-loop", &[]);
+    let io = set.plant_sim_recorded("plant-sim", 60);
     set.wait_running();
     analyze(&set);
     std::thread::sleep(Duration::from_millis(300));
@@ -383,7 +278,7 @@ fn killed_plant_sim_rt_loop_commands_0_a_and_the_supervisor_shows_it() {
     assert!(driving, "the loop never drove a current: last {before:?}");
     assert!(last_sample.is_some());
 
-    set.procs[io].kill_now();
+    set.proc_mut(io).kill_now();
     std::thread::sleep(Duration::from_millis(500));
     // the last sample plant-sim published before it died, and rt-loop's last command
     let mut last_sample = last_sample.unwrap();
@@ -428,7 +323,7 @@ fn killed_plant_sim_rt_loop_commands_0_a_and_the_supervisor_shows_it() {
 
     // A restarted plant-sim rejoins; the samples were gone for longer than the
     // trip time (100 ms), so rt-loop latched the safe state: mode off.
-    let io2 = set.plant_sim("plant-sim-restarted", 60);
+    let io2 = set.plant_sim_recorded("plant-sim-restarted", 60);
     let v = set.status_until(Duration::from_secs(20), |v| {
         v["processes"]["plant_sim"]["pid"].as_u64() == Some(set.pid(io2)) && v["mode"] == "off"
     });
@@ -446,14 +341,14 @@ fn analyzer_counts(dir: &Path, label: &str) -> Option<(u64, u64)> {
     let text = read_stdout(dir, label);
     let line = text.lines().rev().find(|l| l.contains("received "))?;
     Some((
-        nanotrack_tests::number_after(line, "received ")?,
-        nanotrack_tests::number_after(line, " lost ")?,
+        testkit::number_after(line, "received ")?,
+        testkit::number_after(line, " lost ")?,
     ))
 }
 
 /// rt-loop's deadline misses per sample it saw, over `n` consecutive
 /// windows of about a second each (from its 10 Hz status).
-fn miss_rates(set: &Set, n: usize) -> Vec<f64> {
+fn miss_rates(set: &ProcessSet, n: usize) -> Vec<f64> {
     let read = || {
         let v = status_json(&set.instance).1;
         (
@@ -484,9 +379,9 @@ const ONE_STALL_PER_WINDOW: f64 = 200.0 / 20_000.0;
 #[test]
 fn killed_analyzer_costs_the_loop_nothing_and_a_restarted_one_reattaches() {
     let _serial = serial();
-    let mut set = Set::new("kan");
-    set.rt_loop("rt-loop");
-    set.plant_sim("plant-sim", 60);
+    let mut set = ProcessSet::new("kan");
+    set.rt_loop("rt-loop", &[]);
+    set.plant_sim_recorded("plant-sim", 60);
     let an = set.analyzer("analyzer");
     set.wait_running();
     analyze(&set);
@@ -507,7 +402,7 @@ fn killed_analyzer_costs_the_loop_nothing_and_a_restarted_one_reattaches() {
     // yardstick for the rate after the kill
     let before = miss_rates(&set, 4);
 
-    set.procs[an].kill_now();
+    set.proc_mut(an).kill_now();
     let after = miss_rates(&set, 4);
     let mut sorted = after.clone();
     sorted.sort_by(f64::total_cmp);
@@ -588,9 +483,9 @@ fn killed_analyzer_costs_the_loop_nothing_and_a_restarted_one_reattaches() {
 #[test]
 fn killed_supervisor_leaves_the_mode_and_a_restarted_one_sees_the_true_state() {
     let _serial = serial();
-    let mut set = Set::new("ksv");
-    set.rt_loop("rt-loop");
-    set.plant_sim("plant-sim", 60);
+    let mut set = ProcessSet::new("ksv");
+    set.rt_loop("rt-loop", &[]);
+    set.plant_sim_recorded("plant-sim", 60);
     set.wait_running();
     analyze(&set);
     let instance = set.instance.clone();
@@ -606,7 +501,7 @@ fn killed_supervisor_leaves_the_mode_and_a_restarted_one_sees_the_true_state() {
         read_stdout(&set.dir, "supervisor-watch")
     );
 
-    set.procs[watch].kill_now();
+    set.proc_mut(watch).kill_now();
     let node = format!("dead node nanotrack/{}/supervisor", set.instance);
     assert!(
         wait_for(Duration::from_secs(2), || leftovers(&set.instance)
@@ -643,7 +538,7 @@ fn killed_supervisor_leaves_the_mode_and_a_restarted_one_sees_the_true_state() {
         "{}",
         read_stdout(&set.dir, "supervisor-watch-restarted")
     );
-    assert!(set.procs[watch2].running());
+    assert!(set.proc_mut(watch2).running());
     // and it can still drive the loop
     let (code, out) = set.supervisor(&["mode", "off"]);
     assert_eq!(code, 0, "{out}");
@@ -659,17 +554,17 @@ fn killed_supervisor_leaves_the_mode_and_a_restarted_one_sees_the_true_state() {
 #[test]
 fn a_restarted_plant_sim_is_answered_from_its_first_sample() {
     let _serial = serial();
-    let mut set = Set::new("rio");
-    set.rt_loop("rt-loop");
-    let io = set.plant_sim("plant-sim", 60);
+    let mut set = ProcessSet::new("rio");
+    set.rt_loop("rt-loop", &[]);
+    let io = set.plant_sim_recorded("plant-sim", 60);
     set.wait_running();
     // 3 s of samples: the old numbering reaches about 60 000
     std::thread::sleep(Duration::from_secs(3));
     let old_last = status_json(&set.instance).1["io"]["last_seq"]
         .as_u64()
         .unwrap();
-    set.procs[io].kill_now();
-    let io2 = set.plant_sim("plant-sim-restarted", 60);
+    set.proc_mut(io).kill_now();
+    let io2 = set.plant_sim_recorded("plant-sim-restarted", 60);
     let v = set.status_until(Duration::from_secs(20), |v| {
         v["processes"]["plant_sim"]["pid"].as_u64() == Some(set.pid(io2))
             && v["io"]["commands_received"].as_u64() > Some(1000)

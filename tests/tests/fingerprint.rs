@@ -15,9 +15,9 @@
 //! `NANOTRACK_WRITE_FINGERPRINT=1 cargo test --release -p nanotrack-tests --test fingerprint`
 //! and say why in the commit.
 
-use nanotrack_tests::{Proc, read_log, temp_dir, unique_instance, workspace};
 use std::collections::BTreeMap;
-use std::time::Duration;
+use testkit::set::lockstep_run;
+use testkit::{temp_dir, unique_instance, workspace};
 
 /// Samples per scenario (2 s at 20 kHz).
 const SAMPLES: u64 = 40_000;
@@ -46,47 +46,7 @@ fn fingerprint(name: &str, mode: &str, servo: &str) -> String {
     let dir = temp_dir(&format!("fp{name}"));
     let instance = unique_instance("fp");
     let record = dir.join("record.npy");
-    let mut rt = Proc::spawn(
-        "rt-loop",
-        &[
-            "--instance",
-            &instance,
-            "--mode",
-            mode,
-            "--sched",
-            "other",
-            "--no-mlock",
-        ],
-        &dir,
-    );
-    let samples = SAMPLES.to_string();
-    let mut io = Proc::spawn(
-        "plant-sim",
-        &[
-            "--instance",
-            &instance,
-            "--pace",
-            "lockstep",
-            "--samples",
-            &samples,
-            "--servo",
-            servo,
-            "--sched",
-            "other",
-            "--record",
-            record.to_str().expect("utf-8 path"),
-            "--quiet",
-        ],
-        &dir,
-    );
-    let status = io.wait_timeout(Duration::from_secs(120));
-    rt.terminate(Duration::from_secs(10));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "{name}: plant-sim {status:?}\n{}\n{}",
-        read_log(&dir, "plant-sim"),
-        read_log(&dir, "rt-loop")
-    );
+    lockstep_run(name, &instance, &dir, mode, servo, SAMPLES, &record);
     let bytes = std::fs::read(&record).expect("record");
     // NPY v1.0: magic (6), version (2), header length (2, little-endian), header, data.
     let header_len = usize::from(u16::from_le_bytes([bytes[8], bytes[9]]));

@@ -7,7 +7,7 @@ use std::process::{Command, Output};
 use std::sync::Mutex;
 use std::time::Duration;
 
-use nanotrack_tests::{Proc, bin, read_log, read_npy_f64, temp_dir, unique_instance, workspace};
+use testkit::{Proc, bin, read_log, read_npy_f64, temp_dir, unique_instance, workspace};
 
 /// Each suite run busy-polls a core and so does its driver: one at a time.
 static TURN: Mutex<()> = Mutex::new(());

@@ -14,9 +14,11 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use nanotrack_tests::{
-    CleanOnDrop, ProcInfo, clean_up_instance, descendants, has_ended, read_log, run_sh, serial,
-    signal_proc, status_json, temp_dir, thread_nices, unique_instance, wait_for,
+use testkit::machine::{ProcInfo, descendants, has_ended, run_sh, signal_proc, thread_nices};
+use testkit::set::rt_loop_args;
+use testkit::{
+    CleanOnDrop, clean_up_instance, read_log, serial, status_json, temp_dir, unique_instance,
+    wait_for,
 };
 
 /// The processes of a set below `launcher` (by command name).
@@ -199,9 +201,14 @@ fn a_second_run_on_the_same_out_dir_is_refused_and_wipes_nothing() {
 
 /// Spawns `name ARGS` at nice `nice`, waits until `ready` holds on its
 /// stderr log, returns the nice value of each of its threads.
-fn nices_under(nice: i32, name: &str, args: &[&str], ready: &str) -> Vec<(String, i32)> {
+fn nices_under<S: AsRef<std::ffi::OsStr>>(
+    nice: i32,
+    name: &str,
+    args: &[S],
+    ready: &str,
+) -> Vec<(String, i32)> {
     let dir = temp_dir("nice");
-    let mut p = nanotrack_tests::Proc::spawn_niced(name, name, args, &dir, nice);
+    let mut p = testkit::Proc::spawn_niced(name, name, args, &dir, nice);
     let up = wait_for(Duration::from_secs(20), || {
         read_log(&dir, name).contains(ready)
     });
@@ -251,20 +258,7 @@ fn rt_loop_with_sched_other_started_under_nice_keeps_it() {
     let _serial = serial();
     let instance = unique_instance("nrt");
     let _clean = CleanOnDrop(instance.clone());
-    let nices = nices_under(
-        10,
-        "rt-loop",
-        &[
-            "--instance",
-            &instance,
-            "--sched",
-            "other",
-            "--wait",
-            "sleep-spin",
-            "--no-mlock",
-        ],
-        "started",
-    );
+    let nices = nices_under(10, "rt-loop", &rt_loop_args(&instance, &[]), "started");
     assert!(
         nices.iter().any(|(t, _)| t == "rt-loop-rt"),
         "no RT thread among {nices:?}"
@@ -312,7 +306,7 @@ fn a_second_stop_signal_does_not_skip_the_io_process_zero_current() {
     let instance = unique_instance("zero");
     let _clean = CleanOnDrop(instance.clone());
     let dir = temp_dir("zero");
-    let mut io = nanotrack_tests::Proc::spawn(
+    let mut io = testkit::Proc::spawn(
         "io-driver-template",
         &[
             "--instance",

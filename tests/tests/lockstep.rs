@@ -6,8 +6,8 @@
 use control::Settings;
 use control::loop_controller::Mode;
 use control::simulation;
-use nanotrack_tests::{Proc, read_log, read_npy_f64, temp_dir, unique_instance};
-use std::time::Duration;
+use testkit::set::lockstep_run;
+use testkit::{read_npy_f64, temp_dir, unique_instance};
 
 const SAMPLES: u64 = 200_000; // 10 s at 20 kHz
 
@@ -16,52 +16,7 @@ fn run(tag: &str) -> Vec<f64> {
     let dir = temp_dir(tag);
     let instance = unique_instance(tag);
     let record = dir.join("record.npy");
-    let mut rt = Proc::spawn(
-        "rt-loop",
-        &[
-            "--instance",
-            &instance,
-            "--mode",
-            "track-peaks",
-            "--sched",
-            "other",
-            "--no-mlock",
-        ],
-        &dir,
-    );
-    let samples = SAMPLES.to_string();
-    let mut io = Proc::spawn(
-        "plant-sim",
-        &[
-            "--instance",
-            &instance,
-            "--pace",
-            "lockstep",
-            "--samples",
-            &samples,
-            "--servo",
-            "on",
-            "--sched",
-            "other",
-            "--record",
-            record.to_str().unwrap(),
-            "--quiet",
-        ],
-        &dir,
-    );
-    let status = io.wait_timeout(Duration::from_secs(120));
-    let rt_status = rt.terminate(Duration::from_secs(10));
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "plant-sim: {status:?}\n{}\nrt-loop:\n{}",
-        read_log(&dir, "plant-sim"),
-        read_log(&dir, "rt-loop")
-    );
-    assert!(
-        rt_status.is_some_and(|s| s.success()),
-        "rt-loop: {rt_status:?}\n{}",
-        read_log(&dir, "rt-loop")
-    );
+    lockstep_run(tag, &instance, &dir, "track-peaks", "on", SAMPLES, &record);
     let (rows, cols, data) = read_npy_f64(&record);
     assert_eq!(rows as u64, SAMPLES);
     assert!(cols >= 2);

@@ -3,20 +3,13 @@
 //! processes count is visible in their histograms (and the other way round),
 //! and the loop tracks.
 
-use nanotrack_tests::{Proc, read_log, read_npy_f64, temp_dir, unique_instance};
 use std::time::Duration;
+use testkit::{Proc, number_after, read_log, read_npy_f64, temp_dir, unique_instance};
 
 fn count_line(log: &str, key: &str) -> u64 {
     // "..., deadline misses 12, ..." → 12
-    let at = log
-        .rfind(key)
-        .unwrap_or_else(|| panic!("`{key}` not in log:\n{log}"));
-    log[at + key.len()..]
-        .trim_start()
-        .split(|c: char| !c.is_ascii_digit())
-        .next()
-        .and_then(|n| n.parse().ok())
-        .unwrap_or_else(|| panic!("no number after `{key}`"))
+    assert!(log.contains(key), "`{key}` not in log:\n{log}");
+    number_after(log, key).unwrap_or_else(|| panic!("no number after `{key}`"))
 }
 
 #[test]

@@ -44,7 +44,7 @@ use std::fmt::Write as _;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use nanotrack_tests::{
+use testkit::{
     CleanOnDrop, Proc, clean_up_instance, number_after, read_log, read_stdout, rss_kib, run,
     serial, status_json, temp_dir, unique_instance, wait_for,
 };

@@ -14,116 +14,29 @@
 use std::time::{Duration, Instant};
 
 use bus::{EventKind, LoopEvent, TripReason, stall_flags};
-use nanotrack_tests::{
-    CleanOnDrop, Proc, clean_up_instance, read_log, run, serial, status_json, temp_dir,
-    unique_instance, wait_for,
-};
-use serde_json::Value;
+use testkit::{Proc, ProcessSet, read_log, serial, status_json, wait_for};
 
-/// A set of plant-sim (real time, servo on) and rt-loop, both `sleep-spin`.
-struct Set {
-    instance: String,
-    dir: std::path::PathBuf,
-    rt_loop: Proc,
-    plant_sim: Proc,
-    _clean: CleanOnDrop,
+/// A set of plant-sim (real time, servo on) and rt-loop, both `sleep-spin`, running
+/// (2 000 cycles done); `.1` is rt-loop's index.
+fn start(tag: &str) -> (ProcessSet, usize) {
+    let mut set = ProcessSet::new(tag);
+    let rt_loop = set.rt_loop("rt-loop", &[]);
+    set.plant_sim("plant-sim", &["--servo", "on", "--duration", "120"]);
+    set.status_until(Duration::from_secs(30), |v| {
+        v["processes"]["rt_loop"]["alive"] == true
+            && v["processes"]["plant_sim"]["alive"] == true
+            && v["rt_loop"]["cycles"].as_u64() > Some(2_000)
+    });
+    (set, rt_loop)
 }
 
-impl Set {
-    fn start(tag: &str) -> Self {
-        let instance = unique_instance(tag);
-        let dir = temp_dir(tag);
-        let clean = CleanOnDrop(instance.clone());
-        let rt_loop = Proc::spawn(
-            "rt-loop",
-            &[
-                "--instance",
-                &instance,
-                "--sched",
-                "other",
-                "--wait",
-                "sleep-spin",
-                "--no-mlock",
-            ],
-            &dir,
-        );
-        let plant_sim = Proc::spawn(
-            "plant-sim",
-            &[
-                "--instance",
-                &instance,
-                "--pace",
-                "realtime",
-                "--sched",
-                "other",
-                "--wait",
-                "sleep-spin",
-                "--servo",
-                "on",
-                "--duration",
-                "120",
-            ],
-            &dir,
-        );
-        let set = Self {
-            instance,
-            dir,
-            rt_loop,
-            plant_sim,
-            _clean: clean,
-        };
-        set.status_until(Duration::from_secs(30), |v| {
-            v["processes"]["rt_loop"]["alive"] == true
-                && v["processes"]["plant_sim"]["alive"] == true
-                && v["rt_loop"]["cycles"].as_u64() > Some(2_000)
-        });
-        set
-    }
-
-    fn supervisor(&self, args: &[&str]) -> (i32, String) {
-        let mut all = vec!["--instance", self.instance.as_str()];
-        all.extend_from_slice(args);
-        let (code, out, err) = run("supervisor", &all);
-        (code, format!("{out}{err}"))
-    }
-
-    fn status_until(&self, timeout: Duration, f: impl Fn(&Value) -> bool) -> Value {
-        let mut last = Value::Null;
-        let ok = wait_for(timeout, || {
-            last = status_json(&self.instance).1;
-            f(&last)
-        });
-        assert!(
-            ok,
-            "status never showed the expected state within {timeout:?}:\n{last:#}\n{}",
-            self.logs()
-        );
-        last
-    }
-
-    fn logs(&self) -> String {
-        format!(
-            "--- rt-loop:\n{}\n--- plant-sim:\n{}",
-            read_log(&self.dir, "rt-loop"),
-            read_log(&self.dir, "plant-sim")
-        )
-    }
-
-    /// Stops rt-loop for `pause`; returns how long it was stopped, as measured here.
-    fn stop_rt_loop_for(&self, pause: Duration) -> Duration {
-        let started = Instant::now();
-        self.rt_loop.signal(libc::SIGSTOP);
-        std::thread::sleep(pause);
-        self.rt_loop.signal(libc::SIGCONT);
-        started.elapsed()
-    }
-
-    fn finish(mut self) {
-        self.rt_loop.terminate(Duration::from_secs(5));
-        self.plant_sim.terminate(Duration::from_secs(5));
-        let left = clean_up_instance(&self.instance);
-        assert!(left.is_empty(), "left in shared memory: {left:?}");
-    }
+/// Stops rt-loop for `pause`; returns how long it was stopped, as measured here.
+fn stop_for(rt_loop: &Proc, pause: Duration) -> Duration {
+    let started = Instant::now();
+    rt_loop.signal(libc::SIGSTOP);
+    std::thread::sleep(pause);
+    rt_loop.signal(libc::SIGCONT);
+    started.elapsed()
 }
 
 /// The events the subscriber has received (it was made before the fault, so nothing falls
@@ -145,7 +58,7 @@ fn events(
 #[test]
 fn a_stopped_rt_loop_shows_as_one_stall_of_the_stopped_length() {
     let _serial = serial();
-    let set = Set::start("stall");
+    let (set, rt_loop) = start("stall");
     let (code, out) = set.supervisor(&["mode", "analyze"]);
     assert_eq!(code, 0, "analyze: {out}");
     set.status_until(Duration::from_secs(5), |v| v["mode"] == "analyze");
@@ -153,7 +66,7 @@ fn a_stopped_rt_loop_shows_as_one_stall_of_the_stopped_length() {
     let subscriber = bus.event_subscriber().expect("event subscriber");
     // 40 ms: 800 samples, inside the 2048-sample queue and below the 100 ms
     // sensor-loss trip time; far beyond the I/O side's 4-period command timeout.
-    let stopped = set.stop_rt_loop_for(Duration::from_millis(40));
+    let stopped = stop_for(set.proc(rt_loop), Duration::from_millis(40));
     let stopped_ms = stopped.as_secs_f64() * 1e3;
     let v = set.status_until(Duration::from_secs(5), |v| {
         v["rt_loop"]["stalls"]["max_ms"].as_f64() >= Some(stopped_ms - 1.0)
@@ -209,7 +122,7 @@ fn a_stopped_rt_loop_shows_as_one_stall_of_the_stopped_length() {
 #[test]
 fn a_stall_beyond_the_sensor_queue_trips_with_its_cause_and_arm_brings_tracking_back() {
     let _serial = serial();
-    let set = Set::start("gaparm");
+    let (set, rt_loop) = start("gaparm");
     // Off, nothing tripped, no mode given: nothing to arm.
     let (code, out) = set.supervisor(&["arm"]);
     assert_eq!(code, 1, "{out}");
@@ -225,7 +138,7 @@ fn a_stall_beyond_the_sensor_queue_trips_with_its_cause_and_arm_brings_tracking_
     let bus = bus::Bus::open(&set.instance, bus::Role::Tool).expect("bus");
     let subscriber = bus.event_subscriber().expect("event subscriber");
     // 250 ms: 5 000 samples against a queue of 2 048; the oldest are lost.
-    set.stop_rt_loop_for(Duration::from_millis(250));
+    stop_for(set.proc(rt_loop), Duration::from_millis(250));
     let v = set.status_until(Duration::from_secs(5), |v| !v["trip"].is_null());
     assert_eq!(v["mode"], "off", "{v:#}");
     assert_eq!(v["trip"]["cause"], "SensorGap", "{v:#}\n{}", set.logs());

@@ -13,10 +13,12 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
-use nanotrack_tests::{
-    CleanOnDrop, MachineLock, Proc, ProcInfo, TuningSnapshot, bin, descendants, has_ended, is_root,
-    machine_lock, read_log, run_sh, serial, signal_proc, status_json, temp_dir, tuning_snapshot,
-    unique_instance, wait_for,
+use testkit::machine::{
+    MachineLock, ProcInfo, TuningSnapshot, descendants, has_ended, is_root, machine_lock, run_sh,
+    signal_proc, tuning_snapshot,
+};
+use testkit::{
+    CleanOnDrop, Proc, bin, read_log, serial, status_json, temp_dir, unique_instance, wait_for,
 };
 
 const RT_RUNTIME: &str = "/proc/sys/kernel/sched_rt_runtime_us";

@@ -2,45 +2,39 @@
 //! (I/O side, tool, rt-loop) on one instance, the task's ports, parameters
 //! without timeouts, and sensor samples built from the plant simulator.
 
-use bus::{
-    ActuatorCommand, Bus, BusPublisher, BusSubscriber, Role, SensorSample, TelemetryBatch,
-    sensor_flags,
-};
+use bus::{Bus, Role, SensorSample, sensor_flags};
 use control::Settings;
 use control::excitation::Excitation;
 use control::loop_controller::{LoopController, Mode, ModeChange};
 use control::plant_sim::SensorReading;
 use realtime::pacing::WaitStrategy;
 use rt_loop::task::{RtParams, RtPorts};
+use testkit::peers::IoAndTool;
 
-/// The peers' ports; the buses stay open as long as this lives.
+/// The peers' ports (the I/O side and a tool); the buses stay open as long as this lives.
 pub struct Peers {
-    /// Sensor samples out (the I/O side).
-    pub sensor_out: BusPublisher<SensorSample>,
-    /// Commands in (the I/O side).
-    pub command_in: BusSubscriber<ActuatorCommand>,
-    /// Telemetry in (a tool).
-    pub telemetry_in: BusSubscriber<TelemetryBatch>,
-    _buses: [Bus; 3],
+    /// The I/O side and a tool.
+    pub peers: IoAndTool,
+    _rt: Bus,
+}
+
+impl std::ops::Deref for Peers {
+    type Target = IoAndTool;
+    fn deref(&self) -> &IoAndTool {
+        &self.peers
+    }
 }
 
 /// Opens the peers on `instance` and the RT task's ports.
 pub fn open(instance: &str) -> (Peers, RtPorts) {
-    let io = Bus::open(instance, Role::PlantSim).unwrap();
-    let tool = Bus::open(instance, Role::Tool).unwrap();
+    let peers = IoAndTool::open(instance);
     let rt = Bus::open(instance, Role::RtLoop).unwrap();
     let ports = RtPorts {
         sensor: rt.sensor_subscriber().unwrap(),
         command: rt.command_publisher().unwrap(),
         telemetry: rt.telemetry_publisher().unwrap(),
     };
-    let peers = Peers {
-        sensor_out: io.sensor_publisher().unwrap(),
-        command_in: io.command_subscriber().unwrap(),
-        telemetry_in: tool.telemetry_subscriber().unwrap(),
-        _buses: [io, tool, rt],
-    };
-    (peers, ports)
+    (Peers { peers, _rt: rt }, ports)
 }
 
 /// 20 kHz, spinning, with sensor timeout and trip out of the way.

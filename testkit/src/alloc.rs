@@ -1,13 +1,12 @@
-//! A counting global allocator for tests and benches.
+//! A counting global allocator for the allocation tests.
 //!
 //! ```ignore
 //! #[global_allocator]
-//! static A: realtime::alloc_count::CountingAllocator =
-//!     realtime::alloc_count::CountingAllocator::new();
+//! static A: testkit::alloc::CountingAllocator = testkit::alloc::CountingAllocator::new();
 //!
-//! realtime::alloc_count::start_counting();
+//! testkit::alloc::start_counting();
 //! hot_path();
-//! let stats = realtime::alloc_count::stop_counting();
+//! let stats = testkit::alloc::stop_counting();
 //! assert_eq!(stats.allocations, 0);
 //! ```
 //!
