@@ -13,6 +13,7 @@ use serde_json::Value;
 use std::f64::consts::FRAC_1_SQRT_2;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+use testkit::compare::{floats, max_rel_error};
 
 const FS: f64 = 20_000.0;
 
@@ -45,26 +46,6 @@ fn stderr(out: &Output) -> String {
 fn json_of(out: &Output) -> Value {
     assert!(out.status.success(), "{}", stderr(out));
     serde_json::from_slice(&out.stdout).unwrap()
-}
-
-fn floats(v: &Value) -> Vec<f64> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect()
-}
-
-/// Largest relative error, with a floor of 1e-12 of the largest reference
-/// value for bins that are zero up to rounding (boxcar DC after mean
-/// removal).
-fn max_rel_error(got: &[f64], want: &[f64]) -> f64 {
-    assert_eq!(got.len(), want.len());
-    let floor = 1e-12 * want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-    got.iter()
-        .zip(want)
-        .map(|(g, w)| (g - w).abs() / w.abs().max(floor))
-        .fold(0.0, f64::max)
 }
 
 #[test]

@@ -6,6 +6,7 @@ use analyzer::recording::{self, Loaded};
 use serde_json::Value;
 use spectra::{Psd, WelchAccumulator, WelchConfig, Window, rms_detrended, welch};
 use std::path::PathBuf;
+use testkit::compare::{floats, max_rel_error};
 
 fn fixtures() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../control/tests/fixtures")
@@ -14,27 +15,6 @@ fn fixtures() -> PathBuf {
 fn reference() -> Value {
     let text = std::fs::read_to_string(fixtures().join("welch_reference.json")).unwrap();
     serde_json::from_str(&text).unwrap()
-}
-
-fn floats(v: &Value) -> Vec<f64> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect()
-}
-
-/// Largest relative error; a bin whose reference value is below `1e-12` of
-/// the spectrum's maximum is compared absolutely against that floor instead
-/// (the DC bin of a boxcar segment after mean removal is zero up to
-/// rounding: scipy has 1.4e-37 there).
-fn max_rel_error(got: &[f64], want: &[f64]) -> f64 {
-    assert_eq!(got.len(), want.len());
-    let floor = 1e-12 * want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-    got.iter()
-        .zip(want)
-        .map(|(g, w)| (g - w).abs() / w.abs().max(floor))
-        .fold(0.0, f64::max)
 }
 
 /// The input signal, from the committed NPY (bit-exact: serde_json's

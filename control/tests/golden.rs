@@ -8,6 +8,7 @@ use control::config::{ModeSign, Settings};
 use control::discretise::{Method, discretise};
 use control::{Block, Complex64, ControllerDesign, Section};
 use serde_json::Value;
+use testkit::compare::floats;
 
 fn fixture() -> Value {
     serde_json::from_str(include_str!("fixtures/reference.json")).unwrap()
@@ -41,14 +42,6 @@ fn frequencies(r: &Value) -> Vec<f64> {
     let f = floats(&r["freqs_hz"]);
     assert_eq!(f.len(), FREQUENCIES, "fixture frequencies");
     f
-}
-
-fn floats(v: &Value) -> Vec<f64> {
-    v.as_array()
-        .unwrap()
-        .iter()
-        .map(|x| x.as_f64().unwrap())
-        .collect()
 }
 
 fn assert_coefficients(what: &str, got: &[f64], want: &[f64]) {

@@ -16,10 +16,12 @@
 //! * [`peers`]: fake peers on the bus (the I/O side, a tool) for in-process tests.
 //! * [`machine`]: processes by identity (`/proc`), the machine lock, the machine's
 //!   real-time tuning as a test can see it.
-//! * [`npy`], [`text`]: reading what the processes wrote.
+//! * [`npy`], [`text`]: reading what the processes wrote; [`compare`]: against the
+//!   reference fixtures.
 
 pub mod alloc;
 pub mod bins;
+pub mod compare;
 pub mod instance;
 pub mod machine;
 pub mod names;

@@ -14,6 +14,7 @@
 use std::time::{Duration, Instant};
 
 use bus::{ActuatorCommand, Bus, Mode, Role, SensorSample, command_flags, sensor_flags};
+use testkit::set::plant_sim_args;
 use testkit::{
     CleanOnDrop, Proc, clean_up_instance, number_after, read_log, read_npy_f64, serial, temp_dir,
     unique_instance, wait_for,
@@ -321,24 +322,11 @@ fn plant_sim_never_applies_a_nan_or_over_limit_current() {
     let commands = bus.command_publisher().expect("command publisher");
     let sensor = bus.sensor_subscriber().expect("sensor subscriber");
     let record = dir.join("record.npy");
-    let mut io = Proc::spawn(
-        "plant-sim",
-        &[
-            "--instance",
-            &instance,
-            "--pace",
-            "realtime",
-            "--sched",
-            "other",
-            "--wait",
-            "sleep-spin",
-            "--samples",
-            "20000",
-            "--record",
-            record.to_str().unwrap(),
-        ],
-        &dir,
+    let args = plant_sim_args(
+        &instance,
+        &["--samples", "20000", "--record", record.to_str().unwrap()],
     );
+    let mut io = Proc::spawn("plant-sim", &args, &dir);
     const VALID_A: f64 = 0.01;
     const LIMIT_A: f64 = 5.0; // actuator.current_limit_a
     // what the rogue controller sends for sample k

@@ -225,6 +225,15 @@ fn nices_under<S: AsRef<std::ffi::OsStr>>(
     nices
 }
 
+/// Every thread of `what` (there is one at least) runs at `nice`.
+fn assert_all_at(nice: i32, what: &str, nices: &[(String, i32)]) {
+    assert!(!nices.is_empty(), "{what}: no threads seen");
+    assert!(
+        nices.iter().all(|(_, n)| *n == nice),
+        "{what} started at nice {nice}: {nices:?}"
+    );
+}
+
 #[test]
 fn an_io_process_started_under_nice_keeps_it() {
     let _serial = serial();
@@ -246,11 +255,7 @@ fn an_io_process_started_under_nice_keeps_it() {
         ],
         "pid ",
     );
-    assert!(!nices.is_empty());
-    assert!(
-        nices.iter().all(|(_, n)| *n == 10),
-        "plant-sim started at nice 10: {nices:?}"
-    );
+    assert_all_at(10, "plant-sim", &nices);
 }
 
 #[test]
@@ -263,10 +268,7 @@ fn rt_loop_with_sched_other_started_under_nice_keeps_it() {
         nices.iter().any(|(t, _)| t == "rt-loop-rt"),
         "no RT thread among {nices:?}"
     );
-    assert!(
-        nices.iter().all(|(_, n)| *n == 10),
-        "rt-loop started at nice 10: {nices:?}"
-    );
+    assert_all_at(10, "rt-loop", &nices);
 }
 
 /// The reading "run.sh's nice 19 for the analyzer and the supervisor is
@@ -282,17 +284,9 @@ fn the_analyzer_and_the_supervisor_started_at_nice_19_keep_it() {
         &["live", "--instance", &instance, "--no-tui"],
         "",
     );
-    assert!(!analyzer.is_empty());
-    assert!(
-        analyzer.iter().all(|(_, n)| *n == 19),
-        "analyzer: {analyzer:?}"
-    );
+    assert_all_at(19, "analyzer", &analyzer);
     let supervisor = nices_under(19, "supervisor", &["--instance", &instance, "watch"], "");
-    assert!(!supervisor.is_empty());
-    assert!(
-        supervisor.iter().all(|(_, n)| *n == 19),
-        "supervisor: {supervisor:?}"
-    );
+    assert_all_at(19, "supervisor", &supervisor);
 }
 
 /// What the I/O process does when its launcher's signals come fast: run.sh's

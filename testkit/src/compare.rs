@@ -1,0 +1,25 @@
+//! Comparing computed numbers with reference values (the scipy / python-control fixtures).
+
+use serde_json::Value;
+
+/// A JSON array of numbers as `f64`s; panics on anything else.
+pub fn floats(v: &Value) -> Vec<f64> {
+    v.as_array()
+        .unwrap_or_else(|| panic!("not an array: {v}"))
+        .iter()
+        .map(|x| x.as_f64().unwrap_or_else(|| panic!("not a number: {x}")))
+        .collect()
+}
+
+/// Largest relative error; a bin whose reference value is below `1e-12` of
+/// the largest reference value is compared absolutely against that floor instead
+/// (the DC bin of a boxcar segment after mean removal is zero up to
+/// rounding: scipy has 1.4e-37 there). Panics if the lengths differ.
+pub fn max_rel_error(got: &[f64], want: &[f64]) -> f64 {
+    assert_eq!(got.len(), want.len());
+    let floor = 1e-12 * want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    got.iter()
+        .zip(want)
+        .map(|(g, w)| (g - w).abs() / w.abs().max(floor))
+        .fold(0.0, f64::max)
+}
