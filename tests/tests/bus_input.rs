@@ -14,7 +14,8 @@
 use std::time::{Duration, Instant};
 
 use bus::{ActuatorCommand, Bus, Mode, Role, SensorSample, command_flags, sensor_flags};
-use nanotrack_tests::{
+use testkit::set::plant_sim_args;
+use testkit::{
     CleanOnDrop, Proc, clean_up_instance, number_after, read_log, read_npy_f64, serial, temp_dir,
     unique_instance, wait_for,
 };
@@ -132,7 +133,7 @@ impl FakeIo {
     /// reading that reached rt-loop's controller without being answered
     /// would have changed its state, and every answer after it.
     fn assert_controller_saw_only_the_answered_readings(&self) {
-        let text = std::fs::read_to_string(nanotrack_tests::workspace().join("config/paper.toml"))
+        let text = std::fs::read_to_string(testkit::workspace().join("config/paper.toml"))
             .expect("config/paper.toml");
         let settings = control::config::Settings::from_toml_str(&text).expect("settings");
         let mut controller =
@@ -297,7 +298,7 @@ fn a_second_writer_is_refused_on_every_service_of_a_running_instance() {
     assert!(rogue.rt_status_publisher().is_err(), "second status writer");
     assert!(rogue.mode_server().is_err(), "second mode server");
     // and a second I/O process refuses to start, exit 2
-    let (code, _, err) = nanotrack_tests::run(
+    let (code, _, err) = testkit::run(
         "plant-sim",
         &["--instance", &io.instance, "--samples", "10"],
     );
@@ -321,24 +322,11 @@ fn plant_sim_never_applies_a_nan_or_over_limit_current() {
     let commands = bus.command_publisher().expect("command publisher");
     let sensor = bus.sensor_subscriber().expect("sensor subscriber");
     let record = dir.join("record.npy");
-    let mut io = Proc::spawn(
-        "plant-sim",
-        &[
-            "--instance",
-            &instance,
-            "--pace",
-            "realtime",
-            "--sched",
-            "other",
-            "--wait",
-            "sleep-spin",
-            "--samples",
-            "20000",
-            "--record",
-            record.to_str().unwrap(),
-        ],
-        &dir,
+    let args = plant_sim_args(
+        &instance,
+        &["--samples", "20000", "--record", record.to_str().unwrap()],
     );
+    let mut io = Proc::spawn("plant-sim", &args, &dir);
     const VALID_A: f64 = 0.01;
     const LIMIT_A: f64 = 5.0; // actuator.current_limit_a
     // what the rogue controller sends for sample k
@@ -528,7 +516,7 @@ fn a_service_created_first_with_room_for_a_second_writer_is_refused() {
             } else {
                 vec!["--instance", &instance, "--samples", "2000", "--quiet"]
             };
-            let (code, _, err) = nanotrack_tests::run(bin, &args);
+            let (code, _, err) = testkit::run(bin, &args);
             println!(
                 "{bin} beside a {service} service with two publishers: exit {code}: {}",
                 err.trim().lines().last().unwrap_or("")

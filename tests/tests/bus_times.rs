@@ -15,7 +15,7 @@
 use std::time::{Duration, Instant};
 
 use bus::{ActuatorCommand, Bus, Mode, Role, SensorSample, command_flags, sensor_flags};
-use nanotrack_tests::{
+use testkit::{
     CleanOnDrop, Proc, clean_up_instance, read_log, serial, status_json, temp_dir, unique_instance,
     wait_for,
 };
@@ -234,7 +234,7 @@ fn a_short_sensor_loss_is_resumed_as_is_and_a_long_one_trips() {
     let v = status_json(&io.instance).1;
     assert!(v["rt_loop"]["trip"].is_null(), "tripped: {v:#}");
     // resumed as is: the controller's state carried over the gap
-    let text = std::fs::read_to_string(nanotrack_tests::workspace().join("config/paper.toml"))
+    let text = std::fs::read_to_string(testkit::workspace().join("config/paper.toml"))
         .expect("config/paper.toml");
     let settings = control::config::Settings::from_toml_str(&text).expect("settings");
     let mut controller =

@@ -4,8 +4,9 @@
 //! tolerances. In lockstep there is no sample clock, so the verdict must
 //! find no stall and the table must not print a real-time witness.
 
-use nanotrack_tests::{CleanOnDrop, read_log, run_sh, serial, temp_dir, unique_instance};
 use std::time::Duration;
+use testkit::machine::run_sh;
+use testkit::{CleanOnDrop, read_log, serial, temp_dir, unique_instance};
 
 #[test]
 fn run_sh_lockstep_reproduces_the_paper_table_and_exits_0() {

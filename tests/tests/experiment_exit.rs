@@ -13,7 +13,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use nanotrack_tests::{
+use testkit::{
     CleanOnDrop, Proc, read_log, serial, status_json, temp_dir, unique_instance, wait_for,
 };
 

@@ -7,7 +7,7 @@ use std::process::{Command, Output};
 use std::sync::Mutex;
 use std::time::Duration;
 
-use nanotrack_tests::{Proc, bin, read_log, read_npy_f64, temp_dir, unique_instance, workspace};
+use testkit::{Proc, bin, read_log, read_npy_f64, temp_dir, unique_instance, workspace};
 
 /// Each suite run busy-polls a core and so does its driver: one at a time.
 static TURN: Mutex<()> = Mutex::new(());
@@ -142,7 +142,7 @@ fn a_driver_with_a_long_command_timeout_fails() {
 /// other check passes, the suite exits 1.
 #[test]
 fn a_driver_on_another_clock_fails_the_host_clock_check() {
-    if !nanotrack_tests::is_root() {
+    if !testkit::machine::is_root() {
         eprintln!("skipped: a time namespace (unshare --time) needs root");
         return;
     }

@@ -14,9 +14,11 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use nanotrack_tests::{
-    CleanOnDrop, ProcInfo, clean_up_instance, descendants, has_ended, read_log, run_sh, serial,
-    signal_proc, status_json, temp_dir, thread_nices, unique_instance, wait_for,
+use testkit::machine::{ProcInfo, descendants, has_ended, run_sh, signal_proc, thread_nices};
+use testkit::set::rt_loop_args;
+use testkit::{
+    CleanOnDrop, clean_up_instance, read_log, serial, status_json, temp_dir, unique_instance,
+    wait_for,
 };
 
 /// The processes of a set below `launcher` (by command name).
@@ -203,9 +205,14 @@ fn a_second_run_on_the_same_out_dir_is_refused_and_wipes_nothing() {
 
 /// Spawns `name ARGS` at nice `nice`, waits until `ready` holds on its
 /// stderr log, returns the nice value of each of its threads.
-fn nices_under(nice: i32, name: &str, args: &[&str], ready: &str) -> Vec<(String, i32)> {
+fn nices_under<S: AsRef<std::ffi::OsStr>>(
+    nice: i32,
+    name: &str,
+    args: &[S],
+    ready: &str,
+) -> Vec<(String, i32)> {
     let dir = temp_dir("nice");
-    let mut p = nanotrack_tests::Proc::spawn_niced(name, name, args, &dir, nice);
+    let mut p = testkit::Proc::spawn_niced(name, name, args, &dir, nice);
     let up = wait_for(Duration::from_secs(20), || {
         read_log(&dir, name).contains(ready)
     });
@@ -220,6 +227,15 @@ fn nices_under(nice: i32, name: &str, args: &[&str], ready: &str) -> Vec<(String
     );
     let _ = std::fs::remove_dir_all(&dir);
     nices
+}
+
+/// Every thread of `what` (there is one at least) runs at `nice`.
+fn assert_all_at(nice: i32, what: &str, nices: &[(String, i32)]) {
+    assert!(!nices.is_empty(), "{what}: no threads seen");
+    assert!(
+        nices.iter().all(|(_, n)| *n == nice),
+        "{what} started at nice {nice}: {nices:?}"
+    );
 }
 
 #[test]
@@ -243,11 +259,7 @@ fn an_io_process_started_under_nice_keeps_it() {
         ],
         "pid ",
     );
-    assert!(!nices.is_empty());
-    assert!(
-        nices.iter().all(|(_, n)| *n == 10),
-        "plant-sim started at nice 10: {nices:?}"
-    );
+    assert_all_at(10, "plant-sim", &nices);
 }
 
 #[test]
@@ -255,28 +267,12 @@ fn rt_loop_with_sched_other_started_under_nice_keeps_it() {
     let _serial = serial();
     let instance = unique_instance("nrt");
     let _clean = CleanOnDrop(instance.clone());
-    let nices = nices_under(
-        10,
-        "rt-loop",
-        &[
-            "--instance",
-            &instance,
-            "--sched",
-            "other",
-            "--wait",
-            "sleep-spin",
-            "--no-mlock",
-        ],
-        "started",
-    );
+    let nices = nices_under(10, "rt-loop", &rt_loop_args(&instance, &[]), "started");
     assert!(
         nices.iter().any(|(t, _)| t == "rt-loop-rt"),
         "no RT thread among {nices:?}"
     );
-    assert!(
-        nices.iter().all(|(_, n)| *n == 10),
-        "rt-loop started at nice 10: {nices:?}"
-    );
+    assert_all_at(10, "rt-loop", &nices);
 }
 
 /// The reading "run.sh's nice 19 for the analyzer and the supervisor is
@@ -292,17 +288,9 @@ fn the_analyzer_and_the_supervisor_started_at_nice_19_keep_it() {
         &["live", "--instance", &instance, "--no-tui"],
         "",
     );
-    assert!(!analyzer.is_empty());
-    assert!(
-        analyzer.iter().all(|(_, n)| *n == 19),
-        "analyzer: {analyzer:?}"
-    );
+    assert_all_at(19, "analyzer", &analyzer);
     let supervisor = nices_under(19, "supervisor", &["--instance", &instance, "watch"], "");
-    assert!(!supervisor.is_empty());
-    assert!(
-        supervisor.iter().all(|(_, n)| *n == 19),
-        "supervisor: {supervisor:?}"
-    );
+    assert_all_at(19, "supervisor", &supervisor);
 }
 
 /// What the I/O process does when its launcher's signals come fast: run.sh's
@@ -316,7 +304,7 @@ fn a_second_stop_signal_does_not_skip_the_io_process_zero_current() {
     let instance = unique_instance("zero");
     let _clean = CleanOnDrop(instance.clone());
     let dir = temp_dir("zero");
-    let mut io = nanotrack_tests::Proc::spawn(
+    let mut io = testkit::Proc::spawn(
         "io-driver-template",
         &[
             "--instance",

@@ -14,7 +14,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use nanotrack_tests::{
+use testkit::{
     CleanOnDrop, Proc, bin, clean_up_instance, read_log, run, serial, status_json, temp_dir,
     unique_instance, wait_for, workspace,
 };

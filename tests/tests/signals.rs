@@ -15,7 +15,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use nanotrack_tests::{
+use testkit::{
     CleanOnDrop, Proc, clean_up_instance, read_log, read_npy_f64, serial, status_json, temp_dir,
     unique_instance, wait_for,
 };
