@@ -360,6 +360,118 @@ impl Multisine {
         tabulate(&lines, &mut table);
         peak_of(&table)
     }
+
+    /// A multisine on explicitly given bins of a `record_len`-sample period
+    /// (e.g. lines concentrated around a plant's resonances, planned from a
+    /// first measurement): line `i` sits on bin `bins[i]`, i.e. at
+    /// `bins[i] · f_s / record_len` Hz, with peak amplitude `amplitudes[i]`.
+    /// The bins must be strictly increasing, above DC and below Nyquist.
+    /// Phases as in [`Multisine::new`]: Schroeder's rule over the given bins,
+    /// or seeded random phases drawn in bin order from the same stream (the
+    /// same bins and seed give the same signal as `new`). Periodic in
+    /// `record_len` like every multisine: no leakage over whole periods.
+    pub fn on_bins(
+        sample_rate_hz: f64,
+        record_len: usize,
+        bins: &[usize],
+        amplitudes: &[f64],
+        phases: Phases,
+    ) -> Result<Self, ExcitationError> {
+        check_rate(sample_rate_hz)?;
+        if record_len < 4 {
+            return Err(invalid(
+                "record_len",
+                format!("must be at least 4 samples (got {record_len})"),
+            ));
+        }
+        if bins.is_empty() {
+            return Err(invalid("bins", "at least one line"));
+        }
+        if bins.len() != amplitudes.len() {
+            return Err(invalid(
+                "amplitudes",
+                format!(
+                    "one amplitude per bin ({} bins, {} amplitudes)",
+                    bins.len(),
+                    amplitudes.len()
+                ),
+            ));
+        }
+        let nyquist_bin = (record_len - 1) / 2;
+        if let Some(w) = bins.windows(2).find(|w| w[1] <= w[0]) {
+            return Err(invalid(
+                "bins",
+                format!("must be strictly increasing (got {} then {})", w[0], w[1]),
+            ));
+        }
+        if let Some(&bad) = bins.iter().find(|&&b| b == 0 || b > nyquist_bin) {
+            return Err(invalid(
+                "bins",
+                format!("bin {bad} is not in 1..={nyquist_bin} (above DC, below Nyquist)"),
+            ));
+        }
+        let resolution = sample_rate_hz / record_len as f64;
+        let mut lines: Vec<MultisineLine> = bins
+            .iter()
+            .zip(amplitudes)
+            .map(|(&bin, &amplitude)| MultisineLine {
+                bin,
+                freq_hz: bin as f64 * resolution,
+                amplitude,
+                phase_rad: 0.0,
+            })
+            .collect();
+        if let Some(bad) = lines
+            .iter()
+            .find(|l| !(l.amplitude.is_finite() && l.amplitude >= 0.0))
+        {
+            return Err(invalid(
+                "amplitude",
+                format!(
+                    "line at {} Hz: amplitude must be finite and >= 0 (got {})",
+                    bad.freq_hz, bad.amplitude
+                ),
+            ));
+        }
+        match phases {
+            Phases::Schroeder => {
+                let total: f64 = lines.iter().map(|l| l.amplitude * l.amplitude).sum();
+                let count = lines.len() as f64;
+                let powers: Vec<f64> = lines
+                    .iter()
+                    .map(|l| {
+                        if total > 0.0 {
+                            l.amplitude * l.amplitude / total
+                        } else {
+                            1.0 / count
+                        }
+                    })
+                    .collect();
+                for i in 0..lines.len() {
+                    let s: f64 = (0..i)
+                        .map(|j| (lines[i].bin - lines[j].bin) as f64 * powers[j])
+                        .sum();
+                    lines[i].phase_rad = (-TAU * s).rem_euclid(TAU);
+                }
+            }
+            Phases::Random { seed } => {
+                let mut rng = component_rng(seed, STREAM_MULTISINE_PHASES);
+                for line in &mut lines {
+                    line.phase_rad = rng.random::<f64>() * TAU;
+                }
+            }
+        }
+        let mut table = vec![0.0; record_len];
+        tabulate(&lines, &mut table);
+        let peak = peak_of(&table);
+        Ok(Self {
+            lines,
+            table,
+            position: 0,
+            peak,
+            sample_rate_hz,
+        })
+    }
 }
 
 /// `table[k] = Σ A cos(2π m k/N + φ)` over one period.
@@ -703,6 +815,37 @@ mod tests {
         s.f_hi_hz = 10_000.0;
         assert!(Multisine::flat(&s, 1.0).is_err());
         assert!(Multisine::new(&spec(5, Phases::Schroeder), |_| f64::NAN).is_err());
+    }
+
+    #[test]
+    fn a_multisine_on_given_bins_is_the_same_signal_as_the_spec_one() {
+        let s = spec(12, Phases::Random { seed: 5 });
+        let from_spec = Multisine::new(&s, |f| 1e-3 * f.sqrt()).unwrap();
+        let bins: Vec<usize> = from_spec.lines().iter().map(|l| l.bin).collect();
+        let amplitudes: Vec<f64> = from_spec.lines().iter().map(|l| l.amplitude).collect();
+        let on_bins = Multisine::on_bins(
+            FS,
+            s.record_len,
+            &bins,
+            &amplitudes,
+            Phases::Random { seed: 5 },
+        )
+        .unwrap();
+        assert_eq!(on_bins, from_spec);
+        let schroeder = Multisine::on_bins(
+            FS,
+            20_000,
+            &[4500, 4503, 4507],
+            &[1.0; 3],
+            Phases::Schroeder,
+        )
+        .unwrap();
+        assert_eq!(schroeder.lines()[1].freq_hz, 4503.0);
+        assert!(Multisine::on_bins(FS, 20_000, &[10, 10], &[1.0; 2], Phases::Schroeder).is_err());
+        assert!(Multisine::on_bins(FS, 20_000, &[0, 10], &[1.0; 2], Phases::Schroeder).is_err());
+        assert!(Multisine::on_bins(FS, 20_000, &[10_000], &[1.0], Phases::Schroeder).is_err());
+        assert!(Multisine::on_bins(FS, 20_000, &[10], &[1.0; 2], Phases::Schroeder).is_err());
+        assert!(Multisine::on_bins(FS, 20_000, &[10], &[f64::NAN], Phases::Schroeder).is_err());
     }
 
     #[test]
