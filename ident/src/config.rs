@@ -1,0 +1,170 @@
+//! The identification's own settings, with the defaults this crate was
+//! sized for (the paper's loop, noise and limits). Not part of
+//! `config/paper.toml`: everything about the plant and the loop comes from
+//! `control::Settings`; this only says how to measure and fit it.
+
+use serde::{Deserialize, Serialize};
+
+/// How the identification measures and fits. [`IdentConfig::default`] is
+/// the plan of the crate documentation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IdentConfig {
+    /// The band identified and compared (Hz): lines are placed in it and the
+    /// deviation is reported over it.
+    pub band_hz: [f64; 2],
+    /// Sample time for the whole identification (s): every pass's settling
+    /// and record together.
+    pub budget_s: f64,
+    /// The first, log-spaced pass.
+    pub first_pass: FirstPassConfig,
+    /// The passes that concentrate lines around the modes found.
+    pub refine_pass: RefinePassConfig,
+    /// The excitation's peak current (through C·S of the identification
+    /// loop) may use this fraction of `actuator.current_limit_a`; the rest
+    /// is left for the loop's own disturbance rejection.
+    pub current_fraction: f64,
+    /// The excitation's peak at the sensor (through T) may use this
+    /// fraction of half the sensor range; the rest is left for the
+    /// disturbance.
+    pub output_fraction: f64,
+    /// A line with γ² below this is marked `poor_coherence` (kept in the
+    /// fit with its weight). 0.5: the noise carries as much power as the
+    /// excitation's response in one period.
+    pub poor_coherence: f64,
+    /// Random multisine phases: seeds `phase_seed .. phase_seed +
+    /// phase_trials` are tried and the one with the lowest peak (current and
+    /// sensor, relative to their limits) is kept.
+    pub phase_seed: u64,
+    /// Number of phase seeds tried per pass (at least 1).
+    pub phase_trials: usize,
+    /// How the model is fitted.
+    pub fit: FitConfig,
+}
+
+/// The first pass: log-spaced lines over the band.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FirstPassConfig {
+    /// Number of log-spaced lines.
+    pub lines: usize,
+    /// Multisine period (samples); 4000 at 20 kHz = 0.2 s, 5 Hz bins, as
+    /// the experiment's identification.
+    pub period: usize,
+    /// Periods dropped before the record (the loop's transient).
+    pub settle_periods: usize,
+    /// Periods recorded and averaged.
+    pub record_periods: usize,
+    /// Design relative standard error of T̂ per line (before the current and
+    /// sensor limits): sets the amplitudes.
+    pub target_rel_sigma: f64,
+}
+
+/// A refining pass: lines concentrated around each mode of the preliminary
+/// fit, plus a sparse log-spaced background.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RefinePassConfig {
+    /// Multisine period (samples): 20 000 at 20 kHz = 1 s, 1 Hz bins. The
+    /// period is lengthened (whole multiples) if the narrowest mode's
+    /// half-power half-width ζf is below `min_bins_per_half_width` bins.
+    pub period: usize,
+    /// Periods dropped before the record (the transient after the switch).
+    pub settle_periods: usize,
+    /// Log-spaced background lines over the band (the mass line, the delay
+    /// and the low-passes between the modes).
+    pub background_lines: usize,
+    /// Lines around each mode at these offsets from its frequency, in units
+    /// of its half-power half-width ζf (0 and ± each value); the dense part
+    /// (|u| ≤ 1) is widened to ±3σ of the preliminary frequency when that
+    /// is uncertain.
+    pub offsets: Vec<f64>,
+    /// The target: at least this many lines within ±ζf of every mode.
+    pub min_lines_in_half_power: usize,
+    /// Lengthen the period until ζf is at least this many bins.
+    pub min_bins_per_half_width: f64,
+    /// Design relative standard error of T̂ per line.
+    pub target_rel_sigma: f64,
+    /// Further refining passes at most (the first is always planned if the
+    /// budget allows).
+    pub max_passes: usize,
+    /// A refining pass is planned only if at least this many periods fit in
+    /// the remaining budget.
+    pub min_record_periods: usize,
+}
+
+/// Low-pass and delay treatment in the fit (identifiability).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LowPassFit {
+    /// The low-passes are the configured ones (component data), not fitted.
+    Fixed,
+    /// One scale factor on all low-pass corners (their ratios as
+    /// configured) is fitted with a weak log-normal prior around the
+    /// configured corners (`low_pass_prior_sigma`).
+    ScaledWithPrior,
+    /// As `ScaledWithPrior` without the prior.
+    Scaled,
+}
+
+/// How the model of eq. (1)-(2) is fitted.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FitConfig {
+    /// What is fitted of the low-passes.
+    pub low_pass: LowPassFit,
+    /// 1σ of ln(corner scale) in the prior: 0.2 is ±20 %.
+    pub low_pass_prior_sigma: f64,
+    /// A peak or dip is a feature if it stands out of |P̂|ω² by this much
+    /// (dB) and by `min_prominence_sigmas` of its noise.
+    pub min_prominence_db: f64,
+    /// See `min_prominence_db`.
+    pub min_prominence_sigmas: f64,
+    /// A candidate mode (a zero pair at a dip, or a mode where the model
+    /// misses most) is kept if it lowers χ² by at least this many times the
+    /// residual variance `max(1, χ²/dof)` (two new parameters would lower
+    /// it by about 2 by chance).
+    pub candidate_acceptance: f64,
+    /// Levenberg–Marquardt iterations at most per fit.
+    pub max_iterations: usize,
+}
+
+impl Default for IdentConfig {
+    fn default() -> Self {
+        Self {
+            band_hz: [200.0, 5000.0],
+            budget_s: 60.0,
+            first_pass: FirstPassConfig {
+                lines: 60,
+                period: 4000,
+                settle_periods: 2,
+                record_periods: 50,
+                target_rel_sigma: 0.02,
+            },
+            refine_pass: RefinePassConfig {
+                period: 20_000,
+                settle_periods: 1,
+                background_lines: 30,
+                offsets: vec![0.35, 0.7, 1.0, 1.5, 2.2, 3.2, 4.5],
+                min_lines_in_half_power: 3,
+                min_bins_per_half_width: 2.0,
+                target_rel_sigma: 0.0125,
+                max_passes: 1,
+                min_record_periods: 10,
+            },
+            current_fraction: 0.7,
+            output_fraction: 0.4,
+            poor_coherence: 0.5,
+            phase_seed: 7,
+            phase_trials: 6,
+            fit: FitConfig {
+                low_pass: LowPassFit::ScaledWithPrior,
+                low_pass_prior_sigma: 0.2,
+                min_prominence_db: 1.0,
+                min_prominence_sigmas: 5.0,
+                candidate_acceptance: 30.0,
+                max_iterations: 100,
+            },
+        }
+    }
+}

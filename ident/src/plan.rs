@@ -1,0 +1,433 @@
+//! The line plan: which multisine lines each pass excites, with which
+//! amplitudes, for how long.
+//!
+//! * **First pass**: `first_pass.lines` log-spaced lines over the band on
+//!   the bins of a 0.2 s period (5 Hz), as the experiment's identification;
+//!   it finds the peaks and dips.
+//! * **Refining pass**: lines on the bins of a 1 s period (1 Hz) placed
+//!   around every mode of the preliminary fit at offsets in units of its
+//!   half-power half-width ζf (`refine_pass.offsets`: seven lines within
+//!   ±ζf, four more on each skirt), widened to ±3σ of the preliminary
+//!   frequency where that is uncertain, plus a sparse log-spaced
+//!   background. 1 Hz bins put 27 lines across the narrowest mode of the
+//!   paper (4.5 kHz, 2ζf = 27 Hz) and keep ≥ 3 within ±ζf down to
+//!   ζf = 1.5 Hz (ζ = 0.0003 at 5 kHz); a 1 s period still leaves some
+//!   45 periods to average (and to estimate the coherence from) in the
+//!   remaining budget. A narrower mode lengthens the period.
+//!
+//! # Amplitudes
+//!
+//! Per line, for equal relative accuracy of T̂ (as rt-loop's
+//! `IdentificationMultisine`): over a record of `T_rec` seconds the error of
+//! a line's T̂ per quadrature component, relative, is `√(G_y/T_rec)/(|T| a)`
+//! (`G_y` the output noise density, `control::disturbance::output_noise_density`
+//! through |S|), so `a = √(G_y/T_rec)/(|T| ε)` for a target ε. T is the
+//! identification loop's on a sizing plant: the first pass uses the
+//! configured plant **without its modes** (the modes are what is looked
+//! for; a sizing model with them would starve the lines near where the
+//! model, not the plant, resonates), a refining pass the preliminary fit.
+//! The design must respect the limits: the exact peak current through C·S
+//! (`Multisine::peak_through`) within `current_fraction` of the current
+//! limit and the peak at the sensor (through T) within `output_fraction` of
+//! half the range. The phases are the best of `phase_trials` seeds; if the
+//! design is still over a limit, the current amplitude `|C S| a` of the
+//! dearest lines (the top of the band, where |T| is small and |C S| about
+//! 1.6 A/µm) is capped at a common level found by bisection: the cheap lines
+//! keep the design accuracy, the capped ones get what the current allows
+//! (`LinePlan::expected_rel_sigma`). A uniform scale would instead spend the
+//! whole shortfall on every line (in the first pass it took the 200 Hz
+//! lines from 2 % to 10 %).
+
+use crate::IdentError;
+use crate::config::IdentConfig;
+use crate::model::{ModalPair, ModelParams};
+use control::analysis::DiscreteLoop;
+use control::disturbance::output_noise_density;
+use control::excitation::{Multisine, MultisineSpec, Phases};
+use control::{DiscreteController, Plant, Settings};
+use num_complex::Complex64;
+use serde::Serialize;
+
+/// What a pass excites.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct LinePlan {
+    /// 0 for the first pass.
+    pub pass: usize,
+    /// f_s (Hz).
+    pub sample_rate_hz: f64,
+    /// Multisine period = analysis segment (samples).
+    pub period: usize,
+    /// Line bins of the period, increasing.
+    pub bins: Vec<usize>,
+    /// Peak amplitude per line (µm, added to the reference).
+    pub amplitudes_um: Vec<f64>,
+    /// Seed of the random phases.
+    pub phase_seed: u64,
+    /// Periods to let pass before recording.
+    pub settle_periods: usize,
+    /// Periods to record.
+    pub record_periods: usize,
+    /// The design relative error of T̂ per line before the limits.
+    pub target_rel_sigma: f64,
+    /// The expected relative error of T̂ per line on the sizing plant:
+    /// `target_rel_sigma`, or more where the limits capped the line.
+    pub expected_rel_sigma: Vec<f64>,
+    /// Exact peak current of the excitation through C·S on the sizing
+    /// plant (A).
+    pub peak_current_a: f64,
+    /// Peak of the excitation's response at the sensor through T (µm).
+    pub peak_output_um: f64,
+    /// Why each line is there: `None` background, `Some(i)` around mode `i`
+    /// of the preliminary model.
+    pub purpose: Vec<Option<usize>>,
+}
+
+impl LinePlan {
+    /// Line frequencies (Hz).
+    pub fn frequencies_hz(&self) -> Vec<f64> {
+        let df = self.bin_hz();
+        self.bins.iter().map(|&b| b as f64 * df).collect()
+    }
+
+    /// Bin spacing (Hz).
+    pub fn bin_hz(&self) -> f64 {
+        self.sample_rate_hz / self.period as f64
+    }
+
+    /// The excitation to add to the reference (identify mode, C_60).
+    pub fn multisine(&self) -> Result<Multisine, IdentError> {
+        Multisine::on_bins(
+            self.sample_rate_hz,
+            self.period,
+            &self.bins,
+            &self.amplitudes_um,
+            Phases::Random {
+                seed: self.phase_seed,
+            },
+        )
+        .map_err(|e| IdentError::Plan(e.to_string()))
+    }
+
+    /// Samples to let pass after the excitation starts.
+    pub fn settle_samples(&self) -> usize {
+        self.settle_periods * self.period
+    }
+
+    /// Samples to record after the settling.
+    pub fn record_samples(&self) -> usize {
+        self.record_periods * self.period
+    }
+
+    /// Settling plus record (samples).
+    pub fn total_samples(&self) -> usize {
+        self.settle_samples() + self.record_samples()
+    }
+
+    /// Settling plus record (s).
+    pub fn duration_s(&self) -> f64 {
+        self.total_samples() as f64 / self.sample_rate_hz
+    }
+}
+
+/// The identification loop (C_60) on a sizing plant: T and C·S per line.
+struct Sizing<'a> {
+    settings: &'a Settings,
+    c60: &'a DiscreteController,
+    sampled: DiscreteLoop,
+}
+
+impl<'a> Sizing<'a> {
+    fn new(settings: &'a Settings, c60: &'a DiscreteController, plant: &Plant) -> Self {
+        Self {
+            settings,
+            c60,
+            sampled: DiscreteLoop::new(c60, plant),
+        }
+    }
+
+    fn t(&self, f: f64) -> Complex64 {
+        let l = self.sampled.response(f);
+        l / (1.0 + l)
+    }
+
+    fn current_gain(&self, f: f64) -> Complex64 {
+        self.c60.response(f) * (1.0 - self.t(f))
+    }
+
+    fn amplitude(&self, f: f64, record_s: f64, target: f64) -> f64 {
+        let t = self.t(f);
+        let g = output_noise_density(self.settings, (1.0 - t).norm(), f);
+        (g / record_s).sqrt() / (t.norm() * target)
+    }
+}
+
+/// Sizes the amplitudes of `bins`, tries the phase seeds, applies the
+/// limits.
+#[allow(clippy::too_many_arguments)]
+fn sized_plan(
+    settings: &Settings,
+    c60: &DiscreteController,
+    config: &IdentConfig,
+    sizing_plant: &Plant,
+    pass: usize,
+    period: usize,
+    bins: Vec<usize>,
+    purpose: Vec<Option<usize>>,
+    settle_periods: usize,
+    record_periods: usize,
+    target_rel_sigma: f64,
+) -> Result<LinePlan, IdentError> {
+    let fs = settings.sampling.fs_hz;
+    let sizing = Sizing::new(settings, c60, sizing_plant);
+    let df = fs / period as f64;
+    let record_s = (record_periods * period) as f64 / fs;
+    let amplitudes: Vec<f64> = bins
+        .iter()
+        .map(|&b| sizing.amplitude(b as f64 * df, record_s, target_rel_sigma))
+        .collect();
+    let current_limit = config.current_fraction * settings.actuator.current_limit_a;
+    let output_limit = config.output_fraction * settings.sensor.range_um / 2.0;
+    let current_gain: Vec<f64> = bins
+        .iter()
+        .map(|&b| sizing.current_gain(b as f64 * df).norm())
+        .collect();
+    // The load of a set of amplitudes with a seed: the larger of the peak
+    // current and the peak output, each relative to its limit.
+    let load = |amplitudes: &[f64], seed: u64| -> Result<(f64, f64, f64), IdentError> {
+        let m = Multisine::on_bins(fs, period, &bins, amplitudes, Phases::Random { seed })
+            .map_err(|e| IdentError::Plan(e.to_string()))?;
+        let current = m.peak_through(|f| sizing.current_gain(f));
+        let output = m.peak_through(|f| sizing.t(f));
+        Ok((
+            (current / current_limit).max(output / output_limit),
+            current,
+            output,
+        ))
+    };
+    // The phases: the seed with the lowest load at the design amplitudes.
+    let mut seed = config.phase_seed;
+    let mut best = f64::INFINITY;
+    for k in 0..config.phase_trials.max(1) as u64 {
+        let l = load(&amplitudes, config.phase_seed + k)?.0;
+        if l < best {
+            (best, seed) = (l, config.phase_seed + k);
+        }
+    }
+    // Over the limits: cap the current amplitude of the dearest lines (the
+    // high ones, where |T| is small and |C S| large) at a common level found
+    // by bisection, so the cheap lines keep their design accuracy.
+    let capped = |cap: f64| -> Vec<f64> {
+        amplitudes
+            .iter()
+            .zip(&current_gain)
+            .map(|(&a, &g)| a.min(cap / g))
+            .collect()
+    };
+    let (final_amplitudes, current, output) = if best <= 1.0 {
+        let (_, c, o) = load(&amplitudes, seed)?;
+        (amplitudes.clone(), c, o)
+    } else {
+        let top = amplitudes
+            .iter()
+            .zip(&current_gain)
+            .map(|(a, g)| a * g)
+            .fold(0.0f64, f64::max);
+        let (mut lo, mut hi) = (0.0, top);
+        for _ in 0..30 {
+            let mid = 0.5 * (lo + hi);
+            if load(&capped(mid), seed)?.0 > 1.0 {
+                hi = mid;
+            } else {
+                lo = mid;
+            }
+            if hi - lo < 1e-3 * top {
+                break;
+            }
+        }
+        let a = capped(lo);
+        let (_, c, o) = load(&a, seed)?;
+        (a, c, o)
+    };
+    let rel_sigma: Vec<f64> = amplitudes
+        .iter()
+        .zip(&final_amplitudes)
+        .map(|(a, b)| target_rel_sigma * a / b)
+        .collect();
+    Ok(LinePlan {
+        pass,
+        sample_rate_hz: fs,
+        period,
+        amplitudes_um: final_amplitudes,
+        bins,
+        phase_seed: seed,
+        settle_periods,
+        record_periods,
+        target_rel_sigma,
+        expected_rel_sigma: rel_sigma,
+        peak_current_a: current,
+        peak_output_um: output,
+        purpose,
+    })
+}
+
+/// The configured plant without its modes: the first pass's sizing model.
+pub fn mode_free_plant(settings: &Settings) -> Plant {
+    Plant {
+        modes: Vec::new(),
+        ..settings.plant()
+    }
+}
+
+/// The first pass: log-spaced lines over the band, sized on the mode-free
+/// plant.
+pub fn first_pass(
+    settings: &Settings,
+    c60: &DiscreteController,
+    config: &IdentConfig,
+) -> Result<LinePlan, IdentError> {
+    let fp = &config.first_pass;
+    let spec = MultisineSpec {
+        sample_rate_hz: settings.sampling.fs_hz,
+        record_len: fp.period,
+        f_lo_hz: config.band_hz[0],
+        f_hi_hz: config.band_hz[1],
+        lines: fp.lines,
+        phases: Phases::Schroeder,
+    };
+    let bins = Multisine::bins(&spec).map_err(|e| IdentError::Plan(e.to_string()))?;
+    let purpose = vec![None; bins.len()];
+    sized_plan(
+        settings,
+        c60,
+        config,
+        &mode_free_plant(settings),
+        0,
+        fp.period,
+        bins,
+        purpose,
+        fp.settle_periods,
+        fp.record_periods,
+        fp.target_rel_sigma,
+    )
+}
+
+/// A mode of the preliminary fit with the 1σ of its frequency (Hz).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct ModeToResolve {
+    /// The mode.
+    pub mode: ModalPair,
+    /// 1σ of its frequency (Hz) from the preliminary fit.
+    pub freq_sigma_hz: f64,
+}
+
+/// The bins of a refining pass: for every mode, `0` and `±u·ζf` for each
+/// configured offset `u`, the dense part (|u| ≤ 1) widened to cover ±3σ of
+/// the frequency at the same spacing; plus the log-spaced background.
+/// Returns the bins and each one's purpose (the first mode that asked for
+/// it, or the background).
+pub fn refine_bins(
+    modes: &[ModeToResolve],
+    config: &IdentConfig,
+    period: usize,
+    sample_rate_hz: f64,
+) -> (Vec<usize>, Vec<Option<usize>>) {
+    let df = sample_rate_hz / period as f64;
+    let [lo, hi] = config.band_hz;
+    let to_bin = |f: f64| (f / df).round() as usize;
+    let (lo_bin, hi_bin) = (to_bin(lo).max(1), to_bin(hi).min((period - 1) / 2));
+    let mut wanted: Vec<(usize, Option<usize>)> = Vec::new();
+    let rp = &config.refine_pass;
+    let nb = rp.background_lines;
+    for i in 0..nb {
+        let f = if nb == 1 {
+            lo
+        } else {
+            lo * (hi / lo).powf(i as f64 / (nb - 1) as f64)
+        };
+        wanted.push((to_bin(f), None));
+    }
+    for (index, m) in modes.iter().enumerate() {
+        let f0 = m.mode.freq_hz;
+        let hw = m.mode.zeta * f0;
+        let mut offsets_hz: Vec<f64> = vec![0.0];
+        for &u in &rp.offsets {
+            offsets_hz.push(u * hw);
+            offsets_hz.push(-u * hw);
+        }
+        // Widen the dense part to ±3σ of the frequency, at the spacing of
+        // the dense offsets.
+        let dense_step = rp
+            .offsets
+            .iter()
+            .copied()
+            .filter(|&u| u <= 1.0)
+            .fold(1.0f64, f64::min)
+            * hw;
+        let reach = 3.0 * m.freq_sigma_hz;
+        if reach > hw && dense_step > 0.0 {
+            let steps = (reach / dense_step).ceil() as i64;
+            let steps = steps.min(200);
+            for k in -steps..=steps {
+                offsets_hz.push(k as f64 * dense_step);
+            }
+        }
+        for o in offsets_hz {
+            wanted.push((to_bin(f0 + o), Some(index)));
+        }
+    }
+    wanted.retain(|&(b, _)| (lo_bin..=hi_bin).contains(&b));
+    // Sort by bin; a mode's claim wins over the background's.
+    wanted.sort_by_key(|&(b, p)| (b, p.is_none(), p));
+    wanted.dedup_by_key(|w| w.0);
+    wanted.into_iter().unzip()
+}
+
+/// A refining pass around `modes`, sized on the preliminary model, over
+/// the remaining budget (`remaining_s`). `None` if fewer than
+/// `refine_pass.min_record_periods` periods fit.
+pub fn refine_pass(
+    settings: &Settings,
+    c60: &DiscreteController,
+    config: &IdentConfig,
+    pass: usize,
+    preliminary: &ModelParams,
+    modes: &[ModeToResolve],
+    remaining_s: f64,
+) -> Result<Option<LinePlan>, IdentError> {
+    let rp = &config.refine_pass;
+    let fs = settings.sampling.fs_hz;
+    // Lengthen the period (whole multiples) until the narrowest mode's ζf
+    // holds `min_bins_per_half_width` bins.
+    let narrowest = modes
+        .iter()
+        .map(|m| m.mode.zeta * m.mode.freq_hz)
+        .fold(f64::INFINITY, f64::min);
+    let mut period = rp.period;
+    while narrowest.is_finite() && narrowest < rp.min_bins_per_half_width * fs / period as f64 {
+        period += rp.period;
+        if period > 16 * rp.period {
+            break;
+        }
+    }
+    let period_s = period as f64 / fs;
+    let available = (remaining_s / period_s).floor() as usize;
+    if available < rp.settle_periods + rp.min_record_periods {
+        return Ok(None);
+    }
+    let record_periods = available - rp.settle_periods;
+    let (bins, purpose) = refine_bins(modes, config, period, fs);
+    sized_plan(
+        settings,
+        c60,
+        config,
+        &preliminary.plant(),
+        pass,
+        period,
+        bins,
+        purpose,
+        rp.settle_periods,
+        record_periods,
+        rp.target_rel_sigma,
+    )
+    .map(Some)
+}
