@@ -361,21 +361,19 @@ impl Multisine {
         peak_of(&table)
     }
 
-    /// A multisine on explicitly given bins of a `record_len`-sample period
-    /// (e.g. lines concentrated around a plant's resonances, planned from a
-    /// first measurement): line `i` sits on bin `bins[i]`, i.e. at
-    /// `bins[i] · f_s / record_len` Hz, with peak amplitude `amplitudes[i]`.
-    /// The bins must be strictly increasing, above DC and below Nyquist.
-    /// Phases as in [`Multisine::new`]: Schroeder's rule over the given bins,
-    /// or seeded random phases drawn in bin order from the same stream (the
-    /// same bins and seed give the same signal as `new`). Periodic in
+    /// A multisine of explicitly given lines on the bins of a
+    /// `record_len`-sample period (e.g. lines concentrated around a plant's
+    /// resonances, planned from a first measurement, with phases chosen for
+    /// a low crest factor): each line's `bin`, `amplitude` and `phase_rad`
+    /// as given, its `freq_hz` recomputed as `bin · f_s / record_len`. The
+    /// bins must be strictly increasing, above DC and below Nyquist; the
+    /// amplitudes finite and ≥ 0, the phases finite. Periodic in
     /// `record_len` like every multisine: no leakage over whole periods.
-    pub fn on_bins(
+    /// `Multisine::from_lines(f_s, m.period(), m.lines())` rebuilds `m`.
+    pub fn from_lines(
         sample_rate_hz: f64,
         record_len: usize,
-        bins: &[usize],
-        amplitudes: &[f64],
-        phases: Phases,
+        lines: &[MultisineLine],
     ) -> Result<Self, ExcitationError> {
         check_rate(sample_rate_hz)?;
         if record_len < 4 {
@@ -384,41 +382,34 @@ impl Multisine {
                 format!("must be at least 4 samples (got {record_len})"),
             ));
         }
-        if bins.is_empty() {
-            return Err(invalid("bins", "at least one line"));
+        if lines.is_empty() {
+            return Err(invalid("lines", "at least one line"));
         }
-        if bins.len() != amplitudes.len() {
+        let nyquist_bin = (record_len - 1) / 2;
+        if let Some(w) = lines.windows(2).find(|w| w[1].bin <= w[0].bin) {
             return Err(invalid(
-                "amplitudes",
+                "lines",
                 format!(
-                    "one amplitude per bin ({} bins, {} amplitudes)",
-                    bins.len(),
-                    amplitudes.len()
+                    "bins must be strictly increasing (got {} then {})",
+                    w[0].bin, w[1].bin
                 ),
             ));
         }
-        let nyquist_bin = (record_len - 1) / 2;
-        if let Some(w) = bins.windows(2).find(|w| w[1] <= w[0]) {
+        if let Some(bad) = lines.iter().find(|l| l.bin == 0 || l.bin > nyquist_bin) {
             return Err(invalid(
-                "bins",
-                format!("must be strictly increasing (got {} then {})", w[0], w[1]),
-            ));
-        }
-        if let Some(&bad) = bins.iter().find(|&&b| b == 0 || b > nyquist_bin) {
-            return Err(invalid(
-                "bins",
-                format!("bin {bad} is not in 1..={nyquist_bin} (above DC, below Nyquist)"),
+                "lines",
+                format!(
+                    "bin {} is not in 1..={nyquist_bin} (above DC, below Nyquist)",
+                    bad.bin
+                ),
             ));
         }
         let resolution = sample_rate_hz / record_len as f64;
-        let mut lines: Vec<MultisineLine> = bins
+        let lines: Vec<MultisineLine> = lines
             .iter()
-            .zip(amplitudes)
-            .map(|(&bin, &amplitude)| MultisineLine {
-                bin,
-                freq_hz: bin as f64 * resolution,
-                amplitude,
-                phase_rad: 0.0,
+            .map(|l| MultisineLine {
+                freq_hz: l.bin as f64 * resolution,
+                ..*l
             })
             .collect();
         if let Some(bad) = lines
@@ -433,33 +424,14 @@ impl Multisine {
                 ),
             ));
         }
-        match phases {
-            Phases::Schroeder => {
-                let total: f64 = lines.iter().map(|l| l.amplitude * l.amplitude).sum();
-                let count = lines.len() as f64;
-                let powers: Vec<f64> = lines
-                    .iter()
-                    .map(|l| {
-                        if total > 0.0 {
-                            l.amplitude * l.amplitude / total
-                        } else {
-                            1.0 / count
-                        }
-                    })
-                    .collect();
-                for i in 0..lines.len() {
-                    let s: f64 = (0..i)
-                        .map(|j| (lines[i].bin - lines[j].bin) as f64 * powers[j])
-                        .sum();
-                    lines[i].phase_rad = (-TAU * s).rem_euclid(TAU);
-                }
-            }
-            Phases::Random { seed } => {
-                let mut rng = component_rng(seed, STREAM_MULTISINE_PHASES);
-                for line in &mut lines {
-                    line.phase_rad = rng.random::<f64>() * TAU;
-                }
-            }
+        if let Some(bad) = lines.iter().find(|l| !l.phase_rad.is_finite()) {
+            return Err(invalid(
+                "phase_rad",
+                format!(
+                    "line at {} Hz: phase must be finite (got {})",
+                    bad.freq_hz, bad.phase_rad
+                ),
+            ));
         }
         let mut table = vec![0.0; record_len];
         tabulate(&lines, &mut table);
@@ -818,34 +790,40 @@ mod tests {
     }
 
     #[test]
-    fn a_multisine_on_given_bins_is_the_same_signal_as_the_spec_one() {
+    fn a_multisine_from_its_lines_is_the_same_signal() {
         let s = spec(12, Phases::Random { seed: 5 });
         let from_spec = Multisine::new(&s, |f| 1e-3 * f.sqrt()).unwrap();
-        let bins: Vec<usize> = from_spec.lines().iter().map(|l| l.bin).collect();
-        let amplitudes: Vec<f64> = from_spec.lines().iter().map(|l| l.amplitude).collect();
-        let on_bins = Multisine::on_bins(
-            FS,
-            s.record_len,
-            &bins,
-            &amplitudes,
-            Phases::Random { seed: 5 },
-        )
-        .unwrap();
-        assert_eq!(on_bins, from_spec);
-        let schroeder = Multisine::on_bins(
+        let rebuilt = Multisine::from_lines(FS, s.record_len, from_spec.lines()).unwrap();
+        assert_eq!(rebuilt, from_spec);
+        let line = |bin: usize, amplitude: f64, phase_rad: f64| MultisineLine {
+            bin,
+            freq_hz: 0.0,
+            amplitude,
+            phase_rad,
+        };
+        let m = Multisine::from_lines(
             FS,
             20_000,
-            &[4500, 4503, 4507],
-            &[1.0; 3],
-            Phases::Schroeder,
+            &[
+                line(4500, 1.0, 0.0),
+                line(4503, 0.5, 1.0),
+                line(4507, 0.2, 2.0),
+            ],
         )
         .unwrap();
-        assert_eq!(schroeder.lines()[1].freq_hz, 4503.0);
-        assert!(Multisine::on_bins(FS, 20_000, &[10, 10], &[1.0; 2], Phases::Schroeder).is_err());
-        assert!(Multisine::on_bins(FS, 20_000, &[0, 10], &[1.0; 2], Phases::Schroeder).is_err());
-        assert!(Multisine::on_bins(FS, 20_000, &[10_000], &[1.0], Phases::Schroeder).is_err());
-        assert!(Multisine::on_bins(FS, 20_000, &[10], &[1.0; 2], Phases::Schroeder).is_err());
-        assert!(Multisine::on_bins(FS, 20_000, &[10], &[f64::NAN], Phases::Schroeder).is_err());
+        assert_eq!(m.lines()[1].freq_hz, 4503.0);
+        assert!(
+            (m.peak_amplitude() - 1.7).abs() < 0.2,
+            "{}",
+            m.peak_amplitude()
+        );
+        let bad = |lines: &[MultisineLine]| Multisine::from_lines(FS, 20_000, lines).is_err();
+        assert!(bad(&[line(10, 1.0, 0.0), line(10, 1.0, 0.0)]));
+        assert!(bad(&[line(0, 1.0, 0.0)]));
+        assert!(bad(&[line(10_000, 1.0, 0.0)]));
+        assert!(bad(&[line(10, f64::NAN, 0.0)]));
+        assert!(bad(&[line(10, 1.0, f64::INFINITY)]));
+        assert!(bad(&[]));
     }
 
     #[test]

@@ -32,12 +32,8 @@ pub struct IdentConfig {
     /// fit with its weight). 0.5: the noise carries as much power as the
     /// excitation's response in one period.
     pub poor_coherence: f64,
-    /// Random multisine phases: seeds `phase_seed .. phase_seed +
-    /// phase_trials` are tried and the one with the lowest peak (current and
-    /// sensor, relative to their limits) is kept.
+    /// Seed of the random phases the crest-factor reduction starts from.
     pub phase_seed: u64,
-    /// Number of phase seeds tried per pass (at least 1).
-    pub phase_trials: usize,
     /// How the model is fitted.
     pub fit: FitConfig,
 }
@@ -152,11 +148,10 @@ impl Default for IdentConfig {
                 max_passes: 1,
                 min_record_periods: 10,
             },
-            current_fraction: 0.7,
+            current_fraction: 0.8,
             output_fraction: 0.4,
             poor_coherence: 0.5,
             phase_seed: 7,
-            phase_trials: 6,
             fit: FitConfig {
                 low_pass: LowPassFit::ScaledWithPrior,
                 low_pass_prior_sigma: 0.2,

@@ -468,7 +468,6 @@ struct Solution {
     layout: Layout,
     theta: DVector<f64>,
     chi2: f64,
-    jacobian: DMatrix<f64>,
     iterations: usize,
 }
 
@@ -500,7 +499,6 @@ impl Fitter<'_> {
                 layout,
                 theta: out.theta,
                 chi2: out.chi2,
-                jacobian: out.jacobian,
                 iterations: out.iterations,
             },
             valid,
@@ -683,27 +681,99 @@ impl Fitter<'_> {
         )
     }
 
-    /// The starting model from the data: background, then a pole pair at
-    /// every peak, refined.
+    /// A structure's starting point: the background, the given pairs at
+    /// their features' frequencies (ζ from the width or the height), then
+    /// each pair placed again by grid search over its feature's bracket
+    /// with all the others in place (two sweeps), then refined.
+    fn start_structure(&self, pairs: &[(PairKind, &Feature)]) -> Option<(Solution, bool)> {
+        let (background, theta0) = self.background();
+        let mut layout = background.clone();
+        let mut theta = theta0;
+        for &(kind, feature) in pairs {
+            layout = layout.with_mode(kind);
+            let zeta = feature
+                .zeta_from_width
+                .unwrap_or(feature.zeta_from_height)
+                .clamp(2e-4, 0.5);
+            let n = theta.len();
+            theta = theta.resize_vertically(n + 2, 0.0);
+            theta[n] = feature.f_hz.ln();
+            theta[n + 1] = logit_zeta(zeta);
+        }
+        let m0 = layout.first_mode();
+        for _sweep in 0..2 {
+            for (i, &(kind, feature)) in pairs.iter().enumerate() {
+                let mut without = layout.clone();
+                without.kinds.remove(i);
+                let rest = theta.clone().remove_rows(m0 + 2 * i, 2);
+                let (_, t) = self.place(&without, &rest, kind, feature.bracket_hz, None);
+                // Back into position i.
+                let n = t.len();
+                let (f, u) = (t[n - 2], t[n - 1]);
+                let mut back = t.remove_rows(n - 2, 2).insert_rows(m0 + 2 * i, 2, 0.0);
+                back[m0 + 2 * i] = f;
+                back[m0 + 2 * i + 1] = u;
+                if layout.chi2(&back, &self.prepared) < layout.chi2(&theta, &self.prepared) {
+                    theta = back;
+                }
+            }
+        }
+        self.optimise(layout, theta, self.config.max_iterations)
+    }
+
+    /// The starting model from the data: a pole pair at every peak, and at
+    /// each of the (at most three most prominent) dips no pair, an LHP or
+    /// an RHP zero pair: every combination is started and refined; the best
+    /// valid one wins, each zero pair having to pay for itself by
+    /// `candidate_acceptance` times the residual variance (a dip that is
+    /// only the valley between two resonances does not).
     fn start(&self, features: &[Feature]) -> Option<Solution> {
-        let (mut layout, mut theta) = self.background();
-        let background = self.refine(layout.clone(), theta.clone());
-        if let Some(s) = &background {
-            // Only gain and delay (and the scale) are free here.
-            theta = s.theta.clone();
+        let peaks: Vec<&Feature> = features
+            .iter()
+            .filter(|x| x.kind == FeatureKind::Peak)
+            .collect();
+        let dips: Vec<&Feature> = features
+            .iter()
+            .filter(|x| x.kind == FeatureKind::Dip)
+            .take(3)
+            .collect();
+        let mut tried: Vec<(Solution, usize)> = Vec::new();
+        let mut fallback: Option<Solution> = None;
+        for code in 0..3usize.pow(dips.len() as u32) {
+            let mut pairs: Vec<(PairKind, &Feature)> =
+                peaks.iter().map(|&p| (PairKind::Pole, p)).collect();
+            let mut c = code;
+            let mut zeros = 0;
+            for &dip in &dips {
+                match c % 3 {
+                    1 => pairs.push((PairKind::LhpZero, dip)),
+                    2 => pairs.push((PairKind::RhpZero, dip)),
+                    _ => {}
+                }
+                zeros += usize::from(c % 3 != 0);
+                c /= 3;
+            }
+            let Some((sol, valid)) = self.start_structure(&pairs) else {
+                continue;
+            };
+            if valid {
+                tried.push((sol, zeros));
+            } else if fallback.as_ref().is_none_or(|f| sol.chi2 < f.chi2) {
+                fallback = Some(sol);
+            }
         }
-        for peak in features.iter().filter(|x| x.kind == FeatureKind::Peak) {
-            let hint = peak.zeta_from_width.or(Some(peak.zeta_from_height));
-            (layout, theta) = self.place(&layout, &theta, PairKind::Pole, peak.bracket_hz, hint);
-        }
-        self.refine(layout.clone(), theta.clone())
-            .or(Some(Solution {
-                chi2: layout.chi2(&theta, &self.prepared),
-                jacobian: DMatrix::zeros(0, 0),
-                layout,
-                theta,
-                iterations: 0,
-            }))
+        let best_chi2 = tried.iter().map(|t| t.0.chi2).fold(f64::INFINITY, f64::min);
+        let Some(first) = tried.first() else {
+            return fallback;
+        };
+        let variance = (best_chi2 / self.dof(&first.0.layout) as f64).max(1.0);
+        let penalised = |t: &(Solution, usize)| {
+            t.0.chi2 / variance + self.config.candidate_acceptance * t.1 as f64
+        };
+        tried
+            .into_iter()
+            .min_by(|a, b| penalised(a).total_cmp(&penalised(b)))
+            .map(|t| t.0)
     }
 
     /// Zero and pole candidates for the forward selection: every dip, and
@@ -972,7 +1042,17 @@ fn report(
     let n = layout.len();
     let dof = fitter.dof(layout);
     let s2 = best.chi2 / dof as f64;
-    let jtj = best.jacobian.transpose() * &best.jacobian;
+    // The Jacobian at the optimum (afresh: the search may end on a
+    // solution that was not refined).
+    let jacobian = {
+        let data = &fitter.prepared;
+        let res = |t: &DVector<f64>| layout.residuals(t, data);
+        match res(&best.theta) {
+            Some(r0) => lm::jacobian(&res, &best.theta, &r0),
+            None => DMatrix::from_element(1, n, f64::NAN),
+        }
+    };
+    let jtj = jacobian.transpose() * &jacobian;
     let cov = jtj
         .clone()
         .cholesky()

@@ -29,7 +29,9 @@
 //! The design must respect the limits: the exact peak current through C·S
 //! (`Multisine::peak_through`) within `current_fraction` of the current
 //! limit and the peak at the sensor (through T) within `output_fraction` of
-//! half the range. The phases are the best of `phase_trials` seeds; if the
+//! half the range. The phases are chosen for a low peak of the current
+//! (crest-factor reduction by clipping, Van der Ouderaa et al.: about 2.5
+//! instead of the 3.5-4 of random phases on these sparse lines); if the
 //! design is still over a limit, the current amplitude `|C S| a` of the
 //! dearest lines (the top of the band, where |T| is small and |C S| about
 //! 1.6 A/µm) is capped at a common level found by bisection: the cheap lines
@@ -43,10 +45,11 @@ use crate::config::IdentConfig;
 use crate::model::{ModalPair, ModelParams};
 use control::analysis::DiscreteLoop;
 use control::disturbance::output_noise_density;
-use control::excitation::{Multisine, MultisineSpec, Phases};
+use control::excitation::{Multisine, MultisineLine, MultisineSpec, Phases};
 use control::{DiscreteController, Plant, Settings};
 use num_complex::Complex64;
 use serde::Serialize;
+use std::f64::consts::TAU;
 
 /// What a pass excites.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -61,8 +64,8 @@ pub struct LinePlan {
     pub bins: Vec<usize>,
     /// Peak amplitude per line (µm, added to the reference).
     pub amplitudes_um: Vec<f64>,
-    /// Seed of the random phases.
-    pub phase_seed: u64,
+    /// Phase per line (rad), chosen for a low peak current.
+    pub phases_rad: Vec<f64>,
     /// Periods to let pass before recording.
     pub settle_periods: usize,
     /// Periods to record.
@@ -96,16 +99,20 @@ impl LinePlan {
 
     /// The excitation to add to the reference (identify mode, C_60).
     pub fn multisine(&self) -> Result<Multisine, IdentError> {
-        Multisine::on_bins(
-            self.sample_rate_hz,
-            self.period,
-            &self.bins,
-            &self.amplitudes_um,
-            Phases::Random {
-                seed: self.phase_seed,
-            },
-        )
-        .map_err(|e| IdentError::Plan(e.to_string()))
+        let lines: Vec<MultisineLine> = self
+            .bins
+            .iter()
+            .zip(&self.amplitudes_um)
+            .zip(&self.phases_rad)
+            .map(|((&bin, &amplitude), &phase_rad)| MultisineLine {
+                bin,
+                freq_hz: 0.0,
+                amplitude,
+                phase_rad,
+            })
+            .collect();
+        Multisine::from_lines(self.sample_rate_hz, self.period, &lines)
+            .map_err(|e| IdentError::Plan(e.to_string()))
     }
 
     /// Samples to let pass after the excitation starts.
@@ -161,8 +168,98 @@ impl<'a> Sizing<'a> {
     }
 }
 
-/// Sizes the amplitudes of `bins`, tries the phase seeds, applies the
-/// limits.
+/// Sums of cosines on the bins of one period, by table: the peaks of the
+/// excitation's current and sensor signals for given amplitudes and phases,
+/// and the phases' crest-factor reduction. Allocates its tables once.
+struct Synth {
+    n: usize,
+    cos: Vec<f64>,
+    sin: Vec<f64>,
+    bins: Vec<usize>,
+    buffer: Vec<f64>,
+}
+
+impl Synth {
+    fn new(period: usize, bins: &[usize]) -> Self {
+        let step = TAU / period as f64;
+        Self {
+            n: period,
+            cos: (0..period).map(|m| (step * m as f64).cos()).collect(),
+            sin: (0..period).map(|m| (step * m as f64).sin()).collect(),
+            bins: bins.to_vec(),
+            buffer: vec![0.0; period],
+        }
+    }
+
+    /// `x[k] = Σ c_i cos(2π b_i k/N + ψ_i)` into the buffer; its peak.
+    fn synthesise(&mut self, c: &[f64], psi: &[f64]) -> f64 {
+        self.buffer.fill(0.0);
+        for (i, &b) in self.bins.iter().enumerate() {
+            let (ci, si) = (c[i] * psi[i].cos(), c[i] * psi[i].sin());
+            let mut m = 0usize;
+            for v in self.buffer.iter_mut() {
+                *v += ci * self.cos[m] - si * self.sin[m];
+                m += b;
+                if m >= self.n {
+                    m -= self.n;
+                }
+            }
+        }
+        self.buffer.iter().fold(0.0f64, |p, v| p.max(v.abs()))
+    }
+
+    /// Phases for a low peak of `Σ c_i cos(2π b_i k/N + ψ_i)`: the clipping
+    /// algorithm of Van der Ouderaa, Schoukens and Renneboog (1988): clip
+    /// the signal a little below its peak, keep the clipped signal's phases
+    /// at the lines, repeat; the best phases seen are returned. From
+    /// seeded random phases.
+    fn low_crest_phases(&mut self, c: &[f64], seed: u64, iterations: usize) -> Vec<f64> {
+        let mut state = seed ^ 0x9e37_79b9_7f4a_7c15;
+        let mut uniform = || {
+            // splitmix64
+            state = state.wrapping_add(0x9e37_79b9_7f4a_7c15);
+            let mut z = state;
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut psi: Vec<f64> = c.iter().map(|_| TAU * uniform()).collect();
+        let mut peak = self.synthesise(c, &psi);
+        let mut best = (peak, psi.clone());
+        let rms = (c.iter().map(|v| v * v).sum::<f64>() / 2.0).sqrt();
+        for _ in 0..iterations {
+            let level = (0.9 * peak).max(1.2 * rms);
+            for v in &mut self.buffer {
+                *v = v.clamp(-level, level);
+            }
+            for (i, &b) in self.bins.iter().enumerate() {
+                let (mut re, mut im) = (0.0, 0.0);
+                let mut m = 0usize;
+                for v in &self.buffer {
+                    re += v * self.cos[m];
+                    im -= v * self.sin[m];
+                    m += b;
+                    if m >= self.n {
+                        m -= self.n;
+                    }
+                }
+                if re != 0.0 || im != 0.0 {
+                    psi[i] = im.atan2(re);
+                }
+            }
+            peak = self.synthesise(c, &psi);
+            if peak < best.0 {
+                best = (peak, psi.clone());
+            }
+        }
+        best.1
+    }
+}
+
+/// Iterations of the crest-factor reduction.
+const CREST_ITERATIONS: usize = 40;
+
+/// Sizes the amplitudes of `bins`, chooses the phases, applies the limits.
 #[allow(clippy::too_many_arguments)]
 fn sized_plan(
     settings: &Settings,
@@ -181,61 +278,71 @@ fn sized_plan(
     let sizing = Sizing::new(settings, c60, sizing_plant);
     let df = fs / period as f64;
     let record_s = (record_periods * period) as f64 / fs;
-    let amplitudes: Vec<f64> = bins
+    let design: Vec<f64> = bins
         .iter()
         .map(|&b| sizing.amplitude(b as f64 * df, record_s, target_rel_sigma))
         .collect();
     let current_limit = config.current_fraction * settings.actuator.current_limit_a;
     let output_limit = config.output_fraction * settings.sensor.range_um / 2.0;
-    let current_gain: Vec<f64> = bins
+    let current_gain: Vec<Complex64> = bins
         .iter()
-        .map(|&b| sizing.current_gain(b as f64 * df).norm())
+        .map(|&b| sizing.current_gain(b as f64 * df))
         .collect();
-    // The load of a set of amplitudes with a seed: the larger of the peak
-    // current and the peak output, each relative to its limit.
-    let load = |amplitudes: &[f64], seed: u64| -> Result<(f64, f64, f64), IdentError> {
-        let m = Multisine::on_bins(fs, period, &bins, amplitudes, Phases::Random { seed })
-            .map_err(|e| IdentError::Plan(e.to_string()))?;
-        let current = m.peak_through(|f| sizing.current_gain(f));
-        let output = m.peak_through(|f| sizing.t(f));
-        Ok((
-            (current / current_limit).max(output / output_limit),
-            current,
-            output,
-        ))
-    };
-    // The phases: the seed with the lowest load at the design amplitudes.
-    let mut seed = config.phase_seed;
-    let mut best = f64::INFINITY;
-    for k in 0..config.phase_trials.max(1) as u64 {
-        let l = load(&amplitudes, config.phase_seed + k)?.0;
-        if l < best {
-            (best, seed) = (l, config.phase_seed + k);
-        }
-    }
-    // Over the limits: cap the current amplitude of the dearest lines (the
-    // high ones, where |T| is small and |C S| large) at a common level found
-    // by bisection, so the cheap lines keep their design accuracy.
-    let capped = |cap: f64| -> Vec<f64> {
-        amplitudes
+    let output_gain: Vec<Complex64> = bins.iter().map(|&b| sizing.t(b as f64 * df)).collect();
+    let mut synth = Synth::new(period, &bins);
+    // Phases for a low peak of the current (the binding limit): chosen on
+    // the current signal, then shifted back by ∠(C S) to the reference.
+    let phases_for = |synth: &mut Synth, amplitudes: &[f64]| -> Vec<f64> {
+        let c: Vec<f64> = amplitudes
             .iter()
             .zip(&current_gain)
-            .map(|(&a, &g)| a.min(cap / g))
+            .map(|(a, g)| a * g.norm())
+            .collect();
+        synth
+            .low_crest_phases(&c, config.phase_seed, CREST_ITERATIONS)
+            .iter()
+            .zip(&current_gain)
+            .map(|(psi, g)| (psi - g.arg()).rem_euclid(TAU))
             .collect()
     };
-    let (final_amplitudes, current, output) = if best <= 1.0 {
-        let (_, c, o) = load(&amplitudes, seed)?;
-        (amplitudes.clone(), c, o)
-    } else {
-        let top = amplitudes
+    // The load: the larger of the peak current and the peak output, each
+    // relative to its limit.
+    let load = |synth: &mut Synth, amplitudes: &[f64], phases: &[f64]| -> f64 {
+        let through = |synth: &mut Synth, gain: &[Complex64]| {
+            let c: Vec<f64> = amplitudes
+                .iter()
+                .zip(gain)
+                .map(|(a, g)| a * g.norm())
+                .collect();
+            let psi: Vec<f64> = phases.iter().zip(gain).map(|(p, g)| p + g.arg()).collect();
+            synth.synthesise(&c, &psi)
+        };
+        (through(synth, &current_gain) / current_limit)
+            .max(through(synth, &output_gain) / output_limit)
+    };
+    let mut amplitudes = design.clone();
+    let mut phases = phases_for(&mut synth, &amplitudes);
+    if load(&mut synth, &amplitudes, &phases) > 1.0 {
+        // Over the limits: cap the current amplitude |C S| a of the
+        // dearest lines at a common level found by bisection (the phases
+        // kept), so the cheap lines keep their design accuracy; then the
+        // phases again for the capped amplitudes.
+        let capped = |cap: f64| -> Vec<f64> {
+            design
+                .iter()
+                .zip(&current_gain)
+                .map(|(&a, g)| a.min(cap / g.norm()))
+                .collect()
+        };
+        let top = design
             .iter()
             .zip(&current_gain)
-            .map(|(a, g)| a * g)
+            .map(|(a, g)| a * g.norm())
             .fold(0.0f64, f64::max);
         let (mut lo, mut hi) = (0.0, top);
-        for _ in 0..30 {
+        for _ in 0..40 {
             let mid = 0.5 * (lo + hi);
-            if load(&capped(mid), seed)?.0 > 1.0 {
+            if load(&mut synth, &capped(mid), &phases) > 1.0 {
                 hi = mid;
             } else {
                 lo = mid;
@@ -244,30 +351,39 @@ fn sized_plan(
                 break;
             }
         }
-        let a = capped(lo);
-        let (_, c, o) = load(&a, seed)?;
-        (a, c, o)
-    };
-    let rel_sigma: Vec<f64> = amplitudes
-        .iter()
-        .zip(&final_amplitudes)
-        .map(|(a, b)| target_rel_sigma * a / b)
-        .collect();
-    Ok(LinePlan {
+        amplitudes = capped(lo);
+        phases = phases_for(&mut synth, &amplitudes);
+    }
+    // The new phases may land a little above 1: scale the rest off.
+    let l = load(&mut synth, &amplitudes, &phases);
+    if l > 1.0 {
+        amplitudes.iter_mut().for_each(|a| *a /= l);
+    }
+    let mut plan = LinePlan {
         pass,
         sample_rate_hz: fs,
         period,
-        amplitudes_um: final_amplitudes,
+        amplitudes_um: amplitudes,
         bins,
-        phase_seed: seed,
+        phases_rad: phases,
         settle_periods,
         record_periods,
         target_rel_sigma,
-        expected_rel_sigma: rel_sigma,
-        peak_current_a: current,
-        peak_output_um: output,
+        expected_rel_sigma: Vec::new(),
+        peak_current_a: 0.0,
+        peak_output_um: 0.0,
         purpose,
-    })
+    };
+    plan.expected_rel_sigma = design
+        .iter()
+        .zip(&plan.amplitudes_um)
+        .map(|(a, b)| target_rel_sigma * a / b)
+        .collect();
+    // The exact peaks of the multisine itself through C·S and T.
+    let m = plan.multisine()?;
+    plan.peak_current_a = m.peak_through(|f| sizing.current_gain(f));
+    plan.peak_output_um = m.peak_through(|f| sizing.t(f));
+    Ok(plan)
 }
 
 /// The configured plant without its modes: the first pass's sizing model.
