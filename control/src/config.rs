@@ -364,6 +364,26 @@ impl Settings {
         Ok(settings)
     }
 
+    /// These settings with `[plant]` replaced by a settings fragment (a
+    /// TOML text whose only table is `[plant]`, e.g. an identified model),
+    /// validated as a whole. Every key of `[plant]` is required, unknown
+    /// keys and other tables are refused; nothing is changed on error.
+    pub fn with_plant_toml(&self, fragment: &str) -> Result<Self, ConfigError> {
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct PlantFragment {
+            plant: PlantSettings,
+        }
+        let parsed: PlantFragment =
+            toml::from_str(fragment).map_err(|e| ConfigError::Parse(e.to_string()))?;
+        let settings = Self {
+            plant: parsed.plant,
+            ..self.clone()
+        };
+        settings.validate()?;
+        Ok(settings)
+    }
+
     /// The paper's configuration.
     pub fn paper() -> Self {
         Self::from_toml_str(PAPER_TOML).expect("config/paper.toml is valid")
@@ -672,6 +692,41 @@ impl<T> ControllerSet<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_plant_fragment_replaces_the_plant_only() {
+        let paper = Settings::paper();
+        #[derive(Serialize)]
+        struct Fragment {
+            plant: PlantSettings,
+        }
+        let fragment_of = |plant: PlantSettings| toml::to_string(&Fragment { plant }).unwrap();
+        let fragment = fragment_of(PlantSettings {
+            gain_um_per_a_s2: 0.2e6,
+            ..paper.plant.clone()
+        });
+        let loaded = paper.with_plant_toml(&fragment).unwrap();
+        assert_eq!(loaded.plant.gain_um_per_a_s2, 0.2e6);
+        assert_eq!(loaded.plant.modes, paper.plant.modes);
+        assert_eq!(loaded.tracking, paper.tracking);
+        // Another table, a missing key, an invalid value: refused.
+        assert!(
+            paper
+                .with_plant_toml(&(fragment.clone() + "[sensor]\nrange_um = 1.0\n"))
+                .is_err()
+        );
+        let without_delay: String = fragment
+            .lines()
+            .filter(|l| !l.starts_with("delay_s"))
+            .map(|l| format!("{l}\n"))
+            .collect();
+        assert!(paper.with_plant_toml(&without_delay).is_err());
+        let negative_gain = fragment_of(PlantSettings {
+            gain_um_per_a_s2: -1.0,
+            ..paper.plant.clone()
+        });
+        assert!(paper.with_plant_toml(&negative_gain).is_err());
+    }
 
     fn with(replace: &str, by: &str) -> Result<Settings, ConfigError> {
         assert!(PAPER_TOML.contains(replace), "{replace}");

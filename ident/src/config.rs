@@ -36,6 +36,45 @@ pub struct IdentConfig {
     pub phase_seed: u64,
     /// How the model is fitted.
     pub fit: FitConfig,
+    /// How notches are proposed from the fitted modes.
+    pub notch_rule: NotchRuleConfig,
+}
+
+/// The notch rule of Sec. IV-A calibrated on Table II against Table I
+/// (`crate::notches`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NotchRuleConfig {
+    /// Only resonances above this multiple of the crossover of the
+    /// configured C_m (on the fitted plant) are notched: the parasitic
+    /// dynamics "beyond 2 kHz" of a 270-290 Hz loop.
+    pub above_crossover_ratio: f64,
+    /// A resonance with ζ below this gets a notch of its own (Table I:
+    /// 4500 Hz, ζ 0.003; the 0.02-0.03 modes are grouped).
+    pub sharp_zeta: f64,
+    /// Other resonances within this ratio of a group's lowest are one
+    /// group (Table I: 2750/2250 = 1.22).
+    pub cluster_ratio: f64,
+    /// A group's notch is at least this many times as wide (ζ_n) as the
+    /// group's farthest resonance's relative distance from its centre.
+    pub cluster_cover: f64,
+    /// A group's notch at this factor times the geometric mean of its
+    /// lowest and highest resonance (Table II: 2550/√(2250·2750) = 1.025).
+    pub cluster_centre_factor: f64,
+    /// ζ_n of a group's notch (Table II: 0.2).
+    pub cluster_zeta: f64,
+    /// η_n of a group's notch (Table II: 0.05).
+    pub cluster_eta: f64,
+    /// A lone resonance's notch at this factor times its frequency (Table
+    /// II: 5000/4500).
+    pub single_centre_factor: f64,
+    /// ζ_n of a lone resonance's notch (Table II: 0.5).
+    pub single_zeta: f64,
+    /// η_n of a lone resonance's notch (Table II: 0.1).
+    pub single_eta: f64,
+    /// The modulus-margin floor of a proposal; `None`: the settings'
+    /// `peak_design.min_modulus_margin`.
+    pub min_modulus_margin: Option<f64>,
 }
 
 /// The first pass: log-spaced lines over the band.
@@ -81,6 +120,11 @@ pub struct RefinePassConfig {
     pub min_bins_per_half_width: f64,
     /// Design relative standard error of T̂ per line.
     pub target_rel_sigma: f64,
+    /// Where the limits cap the lines, none is left above this relative
+    /// standard error of T̂ (the fit is judged to 1 dB / 5° against every
+    /// line of this pass: 0.03 is 0.26 dB / 1.7°); the others' common cap
+    /// pays for it.
+    pub max_rel_sigma: f64,
     /// Further refining passes at most (the first is always planned if the
     /// budget allows).
     pub max_passes: usize,
@@ -145,6 +189,7 @@ impl Default for IdentConfig {
                 min_lines_in_half_power: 3,
                 min_bins_per_half_width: 2.0,
                 target_rel_sigma: 0.0125,
+                max_rel_sigma: 0.03,
                 max_passes: 1,
                 min_record_periods: 10,
             },
@@ -159,6 +204,19 @@ impl Default for IdentConfig {
                 min_prominence_sigmas: 5.0,
                 candidate_acceptance: 30.0,
                 max_iterations: 100,
+            },
+            notch_rule: NotchRuleConfig {
+                above_crossover_ratio: 3.0,
+                sharp_zeta: 0.01,
+                cluster_ratio: 1.6,
+                cluster_cover: 1.2,
+                cluster_centre_factor: 2550.0 / (2250.0f64 * 2750.0).sqrt(),
+                cluster_zeta: 0.2,
+                cluster_eta: 0.05,
+                single_centre_factor: 5000.0 / 4500.0,
+                single_zeta: 0.5,
+                single_eta: 0.1,
+                min_modulus_margin: None,
             },
         }
     }

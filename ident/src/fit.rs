@@ -445,8 +445,6 @@ pub struct FitReport {
     pub lines: usize,
     /// Levenberg–Marquardt iterations of the final refinement.
     pub iterations: usize,
-    /// Wall time of the whole fit, structure search included (s).
-    pub elapsed_s: f64,
     /// The deviation from the fitted lines over the band.
     pub deviation: Deviation,
     /// Every zero pair's side test.
@@ -961,7 +959,6 @@ pub fn fit(
     config: &FitConfig,
     start: Option<&ModelParams>,
 ) -> Result<FitReport, IdentError> {
-    let started = std::time::Instant::now();
     let data = FitData::from_points(points);
     if data.len() < 8 {
         return Err(IdentError::Fit(format!(
@@ -1017,7 +1014,7 @@ pub fn fit(
         .map(|s| fitter.select(s, &features, &mut trials))
         .ok_or_else(|| IdentError::Fit("no structure could be fitted".into()))?;
     let (best, zero_sign_tests) = fitter.test_zero_sides(best);
-    let report = report(&fitter, best, zero_sign_tests, trials, band_hz, started);
+    let report = report(&fitter, best, zero_sign_tests, trials, band_hz);
     Ok(report)
 }
 
@@ -1036,7 +1033,6 @@ fn report(
     zero_sign_tests: Vec<ZeroSignTest>,
     candidates: Vec<CandidateTrial>,
     band_hz: [f64; 2],
-    started: std::time::Instant,
 ) -> FitReport {
     let layout = &best.layout;
     let n = layout.len();
@@ -1146,7 +1142,6 @@ fn report(
         residual_scale: s2.sqrt(),
         lines: data.len(),
         iterations: best.iterations,
-        elapsed_s: started.elapsed().as_secs_f64(),
         deviation,
         zero_sign_tests,
         candidates,

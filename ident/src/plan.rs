@@ -36,7 +36,10 @@
 //! dearest lines (the top of the band, where |T| is small and |C S| about
 //! 1.6 A/µm) is capped at a common level found by bisection: the cheap lines
 //! keep the design accuracy, the capped ones get what the current allows
-//! (`LinePlan::expected_rel_sigma`). A uniform scale would instead spend the
+//! (`LinePlan::expected_rel_sigma`), but in a refining pass never less
+//! than `refine_pass.max_rel_sigma` allows (the band-edge line at 5 kHz,
+//! the dearest, would otherwise keep a 1σ of 5° when the 4.5 kHz mode that
+//! lifts |T| there has moved away). A uniform scale would instead spend the
 //! whole shortfall on every line (in the first pass it took the 200 Hz
 //! lines from 2 % to 10 %).
 
@@ -273,6 +276,7 @@ fn sized_plan(
     settle_periods: usize,
     record_periods: usize,
     target_rel_sigma: f64,
+    max_rel_sigma: f64,
 ) -> Result<LinePlan, IdentError> {
     let fs = settings.sampling.fs_hz;
     let sizing = Sizing::new(settings, c60, sizing_plant);
@@ -327,11 +331,18 @@ fn sized_plan(
         // dearest lines at a common level found by bisection (the phases
         // kept), so the cheap lines keep their design accuracy; then the
         // phases again for the capped amplitudes.
+        // No line is capped below the amplitude of `max_rel_sigma`: a line
+        // at the band's edge, where |T| is smallest, would otherwise be
+        // left with a 1σ of several degrees, more than the fit is judged
+        // by; the current it keeps comes off the common cap of the others.
         let capped = |cap: f64| -> Vec<f64> {
             design
                 .iter()
                 .zip(&current_gain)
-                .map(|(&a, g)| a.min(cap / g.norm()))
+                .map(|(&a, g)| {
+                    a.min(cap / g.norm())
+                        .max(a * target_rel_sigma / max_rel_sigma)
+                })
                 .collect()
         };
         let top = design
@@ -424,6 +435,7 @@ pub fn first_pass(
         fp.settle_periods,
         fp.record_periods,
         fp.target_rel_sigma,
+        f64::INFINITY,
     )
 }
 
@@ -544,6 +556,7 @@ pub fn refine_pass(
         rp.settle_periods,
         record_periods,
         rp.target_rel_sigma,
+        rp.max_rel_sigma,
     )
     .map(Some)
 }

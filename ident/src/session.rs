@@ -35,6 +35,10 @@ pub struct IdentReport {
     pub plans: Vec<LinePlan>,
     /// Sample time used, settling included (s).
     pub sample_time_s: f64,
+    /// Samples the passes took, settling included.
+    pub total_samples: usize,
+    /// The band the fit is judged over (Hz).
+    pub band_hz: [f64; 2],
     /// Every measured line (all passes).
     pub points: Vec<LinePoint>,
     /// The fit after each pass but the last (what the next pass was
@@ -217,6 +221,8 @@ impl Identification {
         let coverage_met = self.coverage_met(&fit);
         Ok(IdentReport {
             sample_time_s: self.planned_s(),
+            total_samples: self.plans.iter().map(LinePlan::total_samples).sum(),
+            band_hz: self.config.band_hz,
             plans: self.plans,
             points: self.points,
             preliminary: self.preliminary,

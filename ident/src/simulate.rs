@@ -99,8 +99,9 @@ impl ClosedLoop {
     }
 }
 /// The whole identification in process on `plant`: every pass the
-/// [`Identification`] plans, run through [`ClosedLoop`], then the final fit
-/// and the notch proposal. Also returns each pass's record statistics.
+/// [`Identification`] plans, run through [`ClosedLoop`], then the final
+/// fit (`IdentSummary::new` adds the notch proposal). Also returns each
+/// pass's record statistics.
 pub fn identify_in_process(
     settings: &Settings,
     plant: &Plant,
