@@ -370,6 +370,90 @@ impl Multisine {
         tabulate(&lines, &mut table);
         peak_of(&table)
     }
+
+    /// A multisine of explicitly given lines on the bins of a
+    /// `record_len`-sample period (e.g. lines concentrated around a plant's
+    /// resonances, planned from a first measurement, with phases chosen for
+    /// a low crest factor): each line's `bin`, `amplitude` and `phase_rad`
+    /// as given, its `freq_hz` recomputed as `bin · f_s / record_len`. The
+    /// bins must be strictly increasing, above DC and below Nyquist; the
+    /// amplitudes finite and ≥ 0, the phases finite. Periodic in
+    /// `record_len` like every multisine: no leakage over whole periods.
+    /// `Multisine::from_lines(f_s, m.period(), m.lines())` rebuilds `m`.
+    pub fn from_lines(
+        sample_rate_hz: f64,
+        record_len: usize,
+        lines: &[MultisineLine],
+    ) -> Result<Self, ExcitationError> {
+        check_rate(sample_rate_hz)?;
+        if record_len < 4 {
+            return Err(invalid(
+                "record_len",
+                format!("must be at least 4 samples (got {record_len})"),
+            ));
+        }
+        if lines.is_empty() {
+            return Err(invalid("lines", "at least one line"));
+        }
+        let nyquist_bin = (record_len - 1) / 2;
+        if let Some(w) = lines.windows(2).find(|w| w[1].bin <= w[0].bin) {
+            return Err(invalid(
+                "lines",
+                format!(
+                    "bins must be strictly increasing (got {} then {})",
+                    w[0].bin, w[1].bin
+                ),
+            ));
+        }
+        if let Some(bad) = lines.iter().find(|l| l.bin == 0 || l.bin > nyquist_bin) {
+            return Err(invalid(
+                "lines",
+                format!(
+                    "bin {} is not in 1..={nyquist_bin} (above DC, below Nyquist)",
+                    bad.bin
+                ),
+            ));
+        }
+        let resolution = sample_rate_hz / record_len as f64;
+        let lines: Vec<MultisineLine> = lines
+            .iter()
+            .map(|l| MultisineLine {
+                freq_hz: l.bin as f64 * resolution,
+                ..*l
+            })
+            .collect();
+        if let Some(bad) = lines
+            .iter()
+            .find(|l| !(l.amplitude.is_finite() && l.amplitude >= 0.0))
+        {
+            return Err(invalid(
+                "amplitude",
+                format!(
+                    "line at {} Hz: amplitude must be finite and >= 0 (got {})",
+                    bad.freq_hz, bad.amplitude
+                ),
+            ));
+        }
+        if let Some(bad) = lines.iter().find(|l| !l.phase_rad.is_finite()) {
+            return Err(invalid(
+                "phase_rad",
+                format!(
+                    "line at {} Hz: phase must be finite (got {})",
+                    bad.freq_hz, bad.phase_rad
+                ),
+            ));
+        }
+        let mut table = vec![0.0; record_len];
+        tabulate(&lines, &mut table);
+        let peak = peak_of(&table);
+        Ok(Self {
+            lines,
+            table,
+            position: 0,
+            peak,
+            sample_rate_hz,
+        })
+    }
 }
 
 /// `table[k] = Σ A cos(2π m k/N + φ)` over one period.
@@ -732,6 +816,43 @@ mod tests {
         s.f_hi_hz = 10_000.0;
         assert!(Multisine::flat(&s, 1.0).is_err());
         assert!(Multisine::new(&spec(5, Phases::Schroeder), |_| f64::NAN).is_err());
+    }
+
+    #[test]
+    fn a_multisine_from_its_lines_is_the_same_signal() {
+        let s = spec(12, Phases::Random { seed: 5 });
+        let from_spec = Multisine::new(&s, |f| 1e-3 * f.sqrt()).unwrap();
+        let rebuilt = Multisine::from_lines(FS, s.record_len, from_spec.lines()).unwrap();
+        assert_eq!(rebuilt, from_spec);
+        let line = |bin: usize, amplitude: f64, phase_rad: f64| MultisineLine {
+            bin,
+            freq_hz: 0.0,
+            amplitude,
+            phase_rad,
+        };
+        let m = Multisine::from_lines(
+            FS,
+            20_000,
+            &[
+                line(4500, 1.0, 0.0),
+                line(4503, 0.5, 1.0),
+                line(4507, 0.2, 2.0),
+            ],
+        )
+        .unwrap();
+        assert_eq!(m.lines()[1].freq_hz, 4503.0);
+        assert!(
+            (m.peak_amplitude() - 1.7).abs() < 0.2,
+            "{}",
+            m.peak_amplitude()
+        );
+        let bad = |lines: &[MultisineLine]| Multisine::from_lines(FS, 20_000, lines).is_err();
+        assert!(bad(&[line(10, 1.0, 0.0), line(10, 1.0, 0.0)]));
+        assert!(bad(&[line(0, 1.0, 0.0)]));
+        assert!(bad(&[line(10_000, 1.0, 0.0)]));
+        assert!(bad(&[line(10, f64::NAN, 0.0)]));
+        assert!(bad(&[line(10, 1.0, f64::INFINITY)]));
+        assert!(bad(&[]));
     }
 
     #[test]
