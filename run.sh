@@ -52,6 +52,8 @@
 #   3  the machine: fewer than half of a tracking window's blocks were clean
 #      (the host took the time), or core 1 is held by another tuned run
 #   5  the set stopped running during the experiment (no telemetry)
+#   6  the experiment was stopped by a signal (the loop left in analyze,
+#      the excitation off); run.sh itself exits 130/143 on SIGINT/SIGTERM
 #
 # Every process the set starts dies with this script (SIGTERM when its
 # parent dies: NANOTRACK_PARENT_PID, realtime::launcher), so a SIGKILLed
