@@ -11,6 +11,7 @@
 pub mod analysis;
 pub mod biquad;
 pub mod blocks;
+pub mod build;
 pub mod config;
 pub mod controller;
 pub mod discretise;

@@ -4,7 +4,8 @@
 //! in-process simulation runs the very same code, which is what makes the
 //! cross-process determinism test meaningful.
 
-use crate::biquad::CascadeFilter;
+use crate::biquad::{Cascade, CascadeFilter};
+use crate::build::BuiltSettings;
 use crate::config::{ControllerSet, Settings};
 use crate::controller::BlockError;
 use crate::excitation::Excitation;
@@ -107,7 +108,8 @@ pub const TRANSFER_DECAY_S: f64 = 1e-3;
 
 impl LoopController {
     /// Builds every controller of the settings (allocates: start-up only).
-    /// Starts in `off`.
+    /// Starts in `off`. It does not prove the loops: a process that drives
+    /// the actuator builds from [`Settings::build`] ([`LoopController::from_built`]).
     pub fn new(settings: &Settings) -> Result<Self, BlockError> {
         let ControllerSet {
             c_30,
@@ -115,9 +117,35 @@ impl LoopController {
             c_m,
             c_mp,
         } = settings.discrete_controllers()?;
-        let filters =
-            [c_60.cascade, c_30.cascade, c_m.cascade, c_mp.cascade].map(CascadeFilter::new);
-        Ok(Self {
+        Ok(Self::with_cascades(
+            settings,
+            [c_60.cascade, c_30.cascade, c_m.cascade, c_mp.cascade],
+        ))
+    }
+
+    /// The controller of settings built and proven by [`Settings::build`]
+    /// (the same discretisation the start-up checks proved). Starts in `off`.
+    pub fn from_built(settings: &Settings, built: &BuiltSettings) -> Self {
+        let cascade = |mode| {
+            built
+                .for_mode(mode)
+                .map(|l| l.controller.cascade.clone())
+                .expect("every mode but off runs a built loop")
+        };
+        Self::with_cascades(
+            settings,
+            [
+                cascade(Mode::Identify),
+                cascade(Mode::Analyze),
+                cascade(Mode::Track),
+                cascade(Mode::TrackPeaks),
+            ],
+        )
+    }
+
+    fn with_cascades(settings: &Settings, cascades: [Cascade; 4]) -> Self {
+        let filters = cascades.map(CascadeFilter::new);
+        Self {
             filters,
             mode: Mode::Off,
             excitation: Excitation::Off,
@@ -131,7 +159,7 @@ impl LoopController {
             transfer_decay: (-settings.sample_period_s() / TRANSFER_DECAY_S).exp(),
             saturations: 0,
             last_trip: None,
-        })
+        }
     }
 
     /// The running mode.

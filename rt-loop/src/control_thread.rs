@@ -10,7 +10,7 @@ use bus::{
     LoopEvent, ModeRequest, ModeResponse, ModeServer, ReasonCode, RtLoopStatus, TimingStats,
     stall_flags,
 };
-use control::analysis::DiscreteLoop;
+use control::build::{BuiltLoop, BuiltSettings};
 use control::disturbance::output_noise_density;
 use control::excitation::{
     BandNoise, BandNoiseSpec, Chirp, ChirpSpec, Excitation, Multisine, MultisineSpec, Phases, Sweep,
@@ -51,50 +51,29 @@ fn refuse(code: ReasonCode, message: impl Into<String>) -> Refusal {
 #[derive(Debug)]
 pub struct RequestValidator {
     settings: Settings,
-    /// Sampled loops of C_60, C_30, C_m, C_mp, to bound the current an
-    /// excitation causes.
-    loops: [DiscreteLoop; 4],
-    controllers: [control::DiscreteController; 4],
-}
-
-fn mode_index(mode: Mode) -> Option<usize> {
-    match mode {
-        Mode::Off => None,
-        Mode::Identify => Some(0),
-        Mode::Analyze => Some(1),
-        Mode::Track => Some(2),
-        Mode::TrackPeaks => Some(3),
-    }
+    /// The loops as built and proven at start-up (`Settings::build`), to
+    /// bound the current an excitation causes in the mode it runs in.
+    built: BuiltSettings,
 }
 
 impl RequestValidator {
-    /// Builds the validator (start-up).
-    pub fn new(settings: &Settings) -> Result<Self, control::controller::BlockError> {
-        let plant = settings.plant();
-        let set = settings.discrete_controllers()?;
-        let controllers = [set.c_60, set.c_30, set.c_m, set.c_mp];
-        let loops = [
-            DiscreteLoop::new(&controllers[0], &plant),
-            DiscreteLoop::new(&controllers[1], &plant),
-            DiscreteLoop::new(&controllers[2], &plant),
-            DiscreteLoop::new(&controllers[3], &plant),
-        ];
-        Ok(Self {
+    /// The validator of the loops rt-loop runs (start-up).
+    pub fn new(settings: &Settings, built: &BuiltSettings) -> Self {
+        Self {
             settings: settings.clone(),
-            loops,
-            controllers,
-        })
+            built: built.clone(),
+        }
     }
 
     /// The largest |C S| (A/µm) over a band: the current per µm of
     /// excitation at the reference.
-    fn current_gain(&self, index: usize, lo_hz: f64, hi_hz: f64) -> f64 {
+    fn current_gain(built: &BuiltLoop, lo_hz: f64, hi_hz: f64) -> f64 {
         let n = 400;
         (0..=n)
             .map(|i| lo_hz * (hi_hz / lo_hz).powf(i as f64 / n as f64))
             .map(|f| {
-                let l: Complex64 = self.loops[index].response(f);
-                (self.controllers[index].response(f) / (1.0 + l)).norm()
+                let l: Complex64 = built.sampled.response(f);
+                (built.controller.response(f) / (1.0 + l)).norm()
             })
             .fold(0.0, f64::max)
     }
@@ -157,8 +136,11 @@ impl RequestValidator {
             ExcitationKind::IdentificationMultisine => {
                 // Sized per line for equal relative accuracy of T (Sec.
                 // III-B): amplitude k·√G_y/|T| on the loop of this mode.
-                let index = mode_index(mode).unwrap_or(0);
-                let sampled = &self.loops[index];
+                let sampled = &self
+                    .built
+                    .for_mode(mode)
+                    .unwrap_or(&self.built.loops().c_60)
+                    .sampled;
                 let spec = MultisineSpec {
                     record_len: IDENTIFICATION_RECORD,
                     ..spec
@@ -193,15 +175,15 @@ impl RequestValidator {
             ExcitationKind::None => unreachable!("handled above"),
         }
         .map_err(|err| refuse(ReasonCode::InvalidExcitation, err.to_string()))?;
-        if let Some(index) = mode_index(mode) {
+        if let Some(built) = self.built.for_mode(mode) {
             let peak_current = match &excitation {
                 // Exact: the multisine's lines through C·S of this loop.
                 Excitation::Multisine(m) => m.peak_through(|f| {
-                    let l: Complex64 = self.loops[index].response(f);
-                    self.controllers[index].response(f) / (1.0 + l)
+                    let l: Complex64 = built.sampled.response(f);
+                    built.controller.response(f) / (1.0 + l)
                 }),
                 other => {
-                    other.peak_amplitude() * self.current_gain(index, e.band_lo_hz, e.band_hi_hz)
+                    other.peak_amplitude() * Self::current_gain(built, e.band_lo_hz, e.band_hi_hz)
                 }
             };
             let limit = self.settings.actuator.current_limit_a;

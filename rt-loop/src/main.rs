@@ -5,7 +5,6 @@
 
 use clap::{Parser, ValueEnum};
 use control::Settings;
-use control::analysis;
 use control::loop_controller::{LoopController, Mode, ModeChange};
 use realtime::clock::monotonic_ns;
 use realtime::pacing::WaitStrategy;
@@ -158,39 +157,13 @@ fn main() -> ExitCode {
         return fail(2, "--duration must be a positive number of seconds");
     }
 
-    // The design must be stable before anything drives the actuator.
-    let designs = settings.controller_designs();
-    let discrete = match settings.discrete_controllers() {
-        Ok(d) => d,
+    // The design must be proven before anything drives the actuator: every
+    // sampled loop stable, its modulus margin at the configured floor
+    // (`Settings::build`, the one discretisation everything below uses).
+    let built = match settings.build() {
+        Ok(b) => b,
         Err(e) => return fail(1, e),
     };
-    let plant = settings.plant();
-    let floor = settings.peak_design.min_modulus_margin;
-    for ((name, design), (_, sampled)) in designs.iter().zip(discrete.iter()) {
-        let figures = analysis::DiscreteLoop::new(sampled, &plant);
-        let (stable, worst) = figures.stability();
-        if !stable {
-            return fail(
-                1,
-                format!(
-                    "design refused: the sampled loop with {name} is unstable (closed-loop pole |z| = {worst:.6})"
-                ),
-            );
-        }
-        // The configured floor of the vector margin min |1 + L| holds for
-        // every loop that may run, not only for the peak-filter design.
-        let margin = analysis::analyse(design, sampled, &plant).discrete;
-        if margin.modulus_margin < floor {
-            return fail(
-                1,
-                format!(
-                    "design refused: the sampled loop with {name} has a modulus margin of {:.3} \
-                     (at {:.0} Hz), below peak_design.min_modulus_margin = {floor}",
-                    margin.modulus_margin, margin.modulus_margin_hz
-                ),
-            );
-        }
-    }
 
     let bus = match bus::Bus::open(&cli.instance, bus::Role::RtLoop) {
         Ok(b) => b,
@@ -247,20 +220,14 @@ fn main() -> ExitCode {
         std::thread::sleep(std::time::Duration::from_millis(5));
     }
 
-    let mut controller = match LoopController::new(&settings) {
-        Ok(c) => c,
-        Err(e) => return fail(1, e),
-    };
+    let mut controller = LoopController::from_built(&settings, &built);
     if initial_mode != Mode::Off {
         controller.change_mode(ModeChange {
             mode: initial_mode,
             excitation: control::excitation::Excitation::Off,
         });
     }
-    let validator = match RequestValidator::new(&settings) {
-        Ok(v) => v,
-        Err(e) => return fail(1, e),
-    };
+    let validator = RequestValidator::new(&settings, &built);
 
     let template = match TimingSet::from_names(&TIMING_NAMES) {
         Ok(t) => t,

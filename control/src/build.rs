@@ -1,0 +1,247 @@
+//! One build step from settings to what runs (issue 14, item 3).
+//!
+//! [`Settings::build`] designs the four controllers (eq. (4)-(7), (10),
+//! (15)), discretises each once by the configured method (pole-zero
+//! matching, Sec. III), closes each sampled loop on the design plant
+//! (eq. (1)) and proves it before anything may drive the actuator: the
+//! sampled closed loop must be stable, and its modulus margin min |1 + L|
+//! must reach `peak_design.min_modulus_margin` for every loop that may run,
+//! not only for the peak-filter design. The result is indexed by mode, so
+//! the controller, the request validator and the start-up checks of rt-loop
+//! all read the same built loops instead of discretising the settings again
+//! each. A refusal names the controller and the reason; nothing is built.
+
+use crate::analysis::{self, DiscreteLoop};
+use crate::config::{ControllerSet, Settings};
+use crate::controller::{BlockError, ControllerDesign, DiscreteController};
+use crate::loop_controller::Mode;
+use crate::plant::Plant;
+
+/// One controller as it runs: its design, its discretisation, its sampled
+/// loop on the design plant and that loop's proven figures.
+#[derive(Clone, Debug)]
+pub struct BuiltLoop {
+    /// `C_30`, `C_60`, `C_m` or `C_mp`.
+    pub name: &'static str,
+    /// The continuous design.
+    pub design: ControllerDesign,
+    /// The discretised controller (the biquad cascade that runs).
+    pub controller: DiscreteController,
+    /// The sampled loop: controller, one-sample delay, ZOH plant.
+    pub sampled: DiscreteLoop,
+    /// min |1 + L| of the sampled loop (the vector margin).
+    pub modulus_margin: f64,
+    /// Where that minimum is (Hz).
+    pub modulus_margin_hz: f64,
+}
+
+/// The settings built: every loop proven, indexed by mode.
+#[derive(Clone, Debug)]
+pub struct BuiltSettings {
+    loops: ControllerSet<BuiltLoop>,
+    plant: Plant,
+}
+
+/// Why [`Settings::build`] refused the settings.
+#[derive(Clone, Debug, PartialEq)]
+pub enum BuildRefusal {
+    /// A block of a controller cannot be discretised.
+    Discretisation(BlockError),
+    /// The sampled closed loop is unstable.
+    Unstable {
+        /// The controller.
+        controller: &'static str,
+        /// The largest closed-loop pole magnitude |z|.
+        worst_pole: f64,
+    },
+    /// The sampled loop's modulus margin is below the configured floor.
+    ModulusMargin {
+        /// The controller.
+        controller: &'static str,
+        /// min |1 + L|.
+        margin: f64,
+        /// Where (Hz).
+        at_hz: f64,
+        /// `peak_design.min_modulus_margin`.
+        floor: f64,
+    },
+}
+
+impl std::fmt::Display for BuildRefusal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Discretisation(e) => write!(f, "design refused: {e}"),
+            Self::Unstable {
+                controller,
+                worst_pole,
+            } => write!(
+                f,
+                "design refused: the sampled loop with {controller} is unstable \
+                 (closed-loop pole |z| = {worst_pole:.6})"
+            ),
+            Self::ModulusMargin {
+                controller,
+                margin,
+                at_hz,
+                floor,
+            } => write!(
+                f,
+                "design refused: the sampled loop with {controller} has a modulus margin of \
+                 {margin:.3} (at {at_hz:.0} Hz), below peak_design.min_modulus_margin = {floor}"
+            ),
+        }
+    }
+}
+
+impl std::error::Error for BuildRefusal {}
+
+impl From<BlockError> for BuildRefusal {
+    fn from(e: BlockError) -> Self {
+        Self::Discretisation(e)
+    }
+}
+
+impl Settings {
+    /// Designs, discretises and proves every controller once (module doc).
+    /// Allocates: start-up only.
+    ///
+    /// ```
+    /// use control::Settings;
+    /// use control::loop_controller::Mode;
+    /// let built = Settings::paper().build().expect("the paper's design is proven");
+    /// assert_eq!(built.for_mode(Mode::TrackPeaks).unwrap().name, "C_mp");
+    /// assert!(built.for_mode(Mode::Off).is_none());
+    /// ```
+    pub fn build(&self) -> Result<BuiltSettings, BuildRefusal> {
+        let designs = self.controller_designs();
+        let discrete = self.discrete_controllers()?;
+        let plant = self.plant();
+        let floor = self.peak_design.min_modulus_margin;
+        let prove = |name: &'static str,
+                     design: ControllerDesign,
+                     controller: DiscreteController|
+         -> Result<BuiltLoop, BuildRefusal> {
+            let sampled = DiscreteLoop::new(&controller, &plant);
+            let (stable, worst_pole) = sampled.stability();
+            if !stable {
+                return Err(BuildRefusal::Unstable {
+                    controller: name,
+                    worst_pole,
+                });
+            }
+            let figures = analysis::analyse(&design, &controller, &plant).discrete;
+            if figures.modulus_margin < floor {
+                return Err(BuildRefusal::ModulusMargin {
+                    controller: name,
+                    margin: figures.modulus_margin,
+                    at_hz: figures.modulus_margin_hz,
+                    floor,
+                });
+            }
+            Ok(BuiltLoop {
+                name,
+                design,
+                controller,
+                sampled,
+                modulus_margin: figures.modulus_margin,
+                modulus_margin_hz: figures.modulus_margin_hz,
+            })
+        };
+        // Report order (C_30, C_60, C_m, C_mp): the first refused is named.
+        let c_30 = prove("C_30", designs.c_30, discrete.c_30)?;
+        let c_60 = prove("C_60", designs.c_60, discrete.c_60)?;
+        let c_m = prove("C_m", designs.c_m, discrete.c_m)?;
+        let c_mp = prove("C_mp", designs.c_mp, discrete.c_mp)?;
+        Ok(BuiltSettings {
+            loops: ControllerSet {
+                c_30,
+                c_60,
+                c_m,
+                c_mp,
+            },
+            plant,
+        })
+    }
+}
+
+impl BuiltSettings {
+    /// The loop a mode runs (`None` for `off`): identification C_60,
+    /// vibration analysis C_30, tracking C_m, tracking with peak filters C_mp.
+    pub fn for_mode(&self, mode: Mode) -> Option<&BuiltLoop> {
+        match mode {
+            Mode::Off => None,
+            Mode::Identify => Some(&self.loops.c_60),
+            Mode::Analyze => Some(&self.loops.c_30),
+            Mode::Track => Some(&self.loops.c_m),
+            Mode::TrackPeaks => Some(&self.loops.c_mp),
+        }
+    }
+
+    /// The four built loops.
+    pub fn loops(&self) -> &ControllerSet<BuiltLoop> {
+        &self.loops
+    }
+
+    /// The design plant the loops were proven on.
+    pub fn plant(&self) -> &Plant {
+        &self.plant
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_paper_builds_and_every_mode_finds_its_controller() {
+        let s = Settings::paper();
+        let built = s.build().unwrap();
+        let discrete = s.discrete_controllers().unwrap();
+        for (mode, name, expected) in [
+            (Mode::Identify, "C_60", &discrete.c_60),
+            (Mode::Analyze, "C_30", &discrete.c_30),
+            (Mode::Track, "C_m", &discrete.c_m),
+            (Mode::TrackPeaks, "C_mp", &discrete.c_mp),
+        ] {
+            let l = built.for_mode(mode).unwrap();
+            assert_eq!(l.name, name);
+            assert_eq!(&l.controller, expected, "{name}: one discretisation");
+            assert!(l.modulus_margin >= s.peak_design.min_modulus_margin);
+        }
+    }
+
+    #[test]
+    fn a_margin_floor_above_the_design_is_refused_with_its_reason() {
+        let mut s = Settings::paper();
+        s.peak_design.min_modulus_margin = 0.99;
+        match s.build() {
+            Err(BuildRefusal::ModulusMargin {
+                controller, floor, ..
+            }) => {
+                assert_eq!(controller, "C_30");
+                assert_eq!(floor, 0.99);
+            }
+            other => panic!("expected a modulus-margin refusal, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn the_printed_integral_gain_is_refused_as_unstable() {
+        // The paper prints K_i = 1.38e4 for C_m's PID (a typo, paper-notes):
+        // its sampled loop is unstable and must never run.
+        let mut s = Settings::paper();
+        s.tracking.pid.ki = 1.38e4;
+        let refusal = s.build().unwrap_err();
+        assert!(
+            matches!(
+                refusal,
+                BuildRefusal::Unstable {
+                    controller: "C_m",
+                    ..
+                }
+            ),
+            "{refusal:?}"
+        );
+        assert!(refusal.to_string().contains("unstable"), "{refusal}");
+    }
+}
