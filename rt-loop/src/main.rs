@@ -42,8 +42,12 @@ SAFETY
   No sensor sample for rt_loop.sensor_timeout_periods periods: a 0 A command (SAFE_STATE) is
   published, reported on stderr; samples back within rt_loop.sensor_loss_trip_periods: resumed,
   later: the loop trips to off (latched). A reading out of the sensor range, flagged
-  OUT_OF_RANGE or not finite trips to off in the same step (its answer is already 0 A). Samples
-  whose seq is not above the last one answered are not answered.
+  OUT_OF_RANGE or not finite trips to off in the same step (its answer is already 0 A); one
+  flagged SENSOR_FAULT likewise. More than 4 samples missing from the sensor stream (a stall
+  longer than the 2048-sample queue) trips too: the filters cannot run over samples never
+  seen. Samples whose seq is not above the last one answered are not answered. Trip causes
+  (status, events): out-of-range, invalid-sample, sensor-lost, sensor-gap, sensor-fault; a
+  trip latches mode off until `supervisor arm`.
 
 EXIT STATUS
   0  clean stop: SIGINT, SIGTERM, SIGHUP, SIGQUIT or --duration (timing files written; a
