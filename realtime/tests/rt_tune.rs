@@ -340,3 +340,37 @@ fn holders_share_rt_throttling_and_a_shielded_core_or_instance_is_refused() {
     assert_eq!(rt_runtime(&root), "950000");
     std::fs::remove_dir_all(root).unwrap();
 }
+
+#[test]
+fn help_after_a_command_is_the_usage_and_after_the_separator_is_the_commands() {
+    for command in ["report", "hold", "restore"] {
+        let out = Command::new(BIN)
+            .args([command, "--help"])
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert_eq!(out.status.code(), Some(0), "rt-tune {command} --help");
+        assert!(stdout.contains("rt-tune restore [--root DIR]"), "{stdout}");
+    }
+    // After `--` it is CMD's: hold runs CMD with it and changes nothing else.
+    let root = fake_root("helpcmd");
+    let out = Command::new(BIN)
+        .arg("hold")
+        .arg("--root")
+        .arg(&root)
+        .args([
+            "--quiet",
+            "--",
+            "sh",
+            "-c",
+            "echo \"cmd got $1\"",
+            "sh",
+            "--help",
+        ])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(0));
+    assert_eq!(String::from_utf8_lossy(&out.stdout), "cmd got --help\n");
+    assert_eq!(rt_runtime(&root), "950000");
+    std::fs::remove_dir_all(root).unwrap();
+}

@@ -60,6 +60,12 @@ fn usage_error(msg: &str) -> ExitCode {
 
 fn main() -> ExitCode {
     let args: Vec<String> = std::env::args().skip(1).collect();
+    // `--help` anywhere before `--` (after it, it belongs to CMD): the usage.
+    let own_args = args.iter().take_while(|a| a.as_str() != "--");
+    if args.len() > 1 && own_args.into_iter().any(|a| a == "-h" || a == "--help") {
+        println!("{USAGE}");
+        return ExitCode::SUCCESS;
+    }
     match args.first().map(String::as_str) {
         Some("report") => report(&args[1..]),
         Some("hold") => hold(&args[1..]),
