@@ -385,9 +385,7 @@ impl ControlThread {
             if validated.is_ok()
                 && let Some(servo) = request.requested_robot_servo()
             {
-                self.shared
-                    .servo_request
-                    .store(if servo { 2 } else { 1 }, Relaxed);
+                self.shared.request_servo(servo);
             }
             let response = match validated {
                 Err(refusal) => {

@@ -61,11 +61,53 @@ pub struct SharedStatus {
     pub io_refused: AtomicBool,
     /// Ask the RT thread to stop.
     pub stop: AtomicBool,
-    /// Robot servo request (simulation): 0 follow the I/O process, 1 off, 2 on.
-    pub servo_request: AtomicU32,
+    /// Robot servo request (simulation): a [`ServoRequest`] as `u32`
+    /// ([`SharedStatus::servo_request`], [`SharedStatus::request_servo`]).
+    servo_request: AtomicU32,
+}
+
+/// What the operator asked of the robot servo (a simulated disturbance
+/// source: the command's `SERVO_ON` flag switches it in plant-sim).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[repr(u32)]
+pub enum ServoRequest {
+    /// Nothing asked: the command follows the I/O process's `SERVO_ON`.
+    #[default]
+    FollowIo = 0,
+    /// Servo off.
+    Off = 1,
+    /// Servo on.
+    On = 2,
+}
+
+impl ServoRequest {
+    /// The value stored; anything else reads as [`ServoRequest::FollowIo`].
+    const fn from_u32(value: u32) -> Self {
+        match value {
+            1 => Self::Off,
+            2 => Self::On,
+            _ => Self::FollowIo,
+        }
+    }
 }
 
 impl SharedStatus {
+    /// The robot servo request (RT thread, every command).
+    #[inline]
+    pub fn servo_request(&self) -> ServoRequest {
+        ServoRequest::from_u32(self.servo_request.load(Relaxed))
+    }
+
+    /// Records an accepted servo request (control thread, its one writer).
+    pub fn request_servo(&self, on: bool) {
+        let request = if on {
+            ServoRequest::On
+        } else {
+            ServoRequest::Off
+        };
+        self.servo_request.store(request as u32, Relaxed);
+    }
+
     /// The last command in A.
     pub fn actuator_current_a(&self) -> f64 {
         f64::from_bits(self.actuator_current_bits.load(Relaxed))
@@ -150,5 +192,23 @@ impl Drop for RtThreadExit {
             self.0.rt_failed.store(true, Relaxed);
         }
         self.0.finished.store(true, Relaxed);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_servo_follows_the_io_process_until_a_request_switches_it() {
+        let shared = SharedStatus::default();
+        assert_eq!(shared.servo_request(), ServoRequest::FollowIo);
+        shared.request_servo(true);
+        assert_eq!(shared.servo_request(), ServoRequest::On);
+        shared.request_servo(false);
+        assert_eq!(shared.servo_request(), ServoRequest::Off);
+        // A stored value of no request reads as "follow the I/O process".
+        shared.servo_request.store(7, Relaxed);
+        assert_eq!(shared.servo_request(), ServoRequest::FollowIo);
     }
 }

@@ -4,7 +4,7 @@
 //! and, with `sleep-spin`, the sleep of the wait strategy.
 
 use crate::handoff::{Applied, RtEnd};
-use crate::shared::SharedStatus;
+use crate::shared::{ServoRequest, SharedStatus};
 use bus::stall::{StallInput, StallTracker};
 use bus::{
     ActuatorCommand, BusPublisher, BusSubscriber, EventKind, LoopEvent, SensorSample,
@@ -262,10 +262,10 @@ impl RtTask {
     }
 
     fn servo_flag(&self, sample_flags: u32) -> u32 {
-        let on = match self.shared.servo_request.load(Relaxed) {
-            1 => false,
-            2 => true,
-            _ => sample_flags & sensor_flags::SERVO_ON != 0,
+        let on = match self.shared.servo_request() {
+            ServoRequest::Off => false,
+            ServoRequest::On => true,
+            ServoRequest::FollowIo => sample_flags & sensor_flags::SERVO_ON != 0,
         };
         if on { command_flags::SERVO_ON } else { 0 }
     }
