@@ -3,8 +3,8 @@
 //! A hardware I/O driver of nanotrack is an [`IoBackend`]: per sample it
 //! writes the actuator current (a DAC feeding the current amplifier) and
 //! reads the distance sensor (an ADC). Everything else the contract asks for
-//! (docs/io-driver.md) is done by [`plant_sim::IoLoop`] and
-//! [`plant_sim::process::run_io_process`], which this template uses:
+//! (docs/io-driver.md) is done by [`nanotrack_io::IoLoop`] and
+//! [`nanotrack_io::process::run_io_process`], which this template uses:
 //!
 //! * the sample clock at absolute deadlines, sequence numbers, the heartbeat;
 //! * validation of every command (non-finite or over `actuator.current_limit_a`:
@@ -36,7 +36,7 @@ pub mod device;
 pub use device::{AdcReading, Daq, LoopbackDaq, Scaling};
 
 use bus::sensor_flags;
-use plant_sim::{IoBackend, Reading};
+use nanotrack_io::{IoBackend, Reading};
 
 /// An [`IoBackend`] around a [`Daq`]: unit conversion, range and fault flags.
 #[derive(Debug)]

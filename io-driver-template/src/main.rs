@@ -1,19 +1,19 @@
 //! `io-driver-template`: a hardware I/O driver's process, with the loopback
 //! demo device. Copy the crate, replace [`LoopbackDaq`] with your card's
 //! [`io_driver_template::Daq`], keep the rest: start-up, loop, safety duties
-//! and shutdown are `plant_sim::process::run_io_process`.
+//! and shutdown are `nanotrack_io::process::run_io_process`.
 
 use std::process::ExitCode;
 
 use clap::{Parser, ValueEnum};
 use io_driver_template::{DaqBackend, LoopbackDaq, Scaling};
-use plant_sim::process::{
+use nanotrack_io::process::{
     EXIT_STATUS_HELP, Fail, IoArgs, IoProcess, bad_input, load_settings, run_io_process,
 };
 
 const AFTER_HELP: &str = "\
 DRIVER
-  The I/O contract (docs/io-driver.md) is implemented by plant_sim::IoLoop: sample
+  The I/O contract (docs/io-driver.md) is implemented by nanotrack_io::IoLoop: sample
   clock, command validation, hold, timeout -> 0 A and SAFE_STATE, 0 A at shutdown,
   heartbeat. This binary adds a Daq: write_dac (current amplifier), read_adc
   (distance sensor), read_current_monitor (applied current), scaled with

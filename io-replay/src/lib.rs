@@ -1,7 +1,7 @@
 //! # io-replay: the loop against recorded vibration
 //!
 //! A second I/O process (the first is `plant-sim`): it runs
-//! [`plant_sim::IoLoop`] (the whole I/O contract: sample clock, command choice
+//! [`nanotrack_io::IoLoop`] (the whole I/O contract: sample clock, command choice
 //! and validation, hold, timeout → 0 A, flags, heartbeat) around a
 //! [`ReplayBackend`]. Sample `k` of the replay reads
 //!
@@ -40,7 +40,7 @@ pub mod trace;
 use bus::sensor_flags;
 use control::disturbance::DisturbanceSample;
 use control::plant_sim::PlantSimulator;
-use plant_sim::{IoBackend, Reading};
+use nanotrack_io::{IoBackend, Reading};
 
 /// What happens at the end of a trace.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

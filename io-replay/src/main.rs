@@ -1,6 +1,6 @@
 //! `io-replay`: an I/O process that replays a recorded disturbance or sensor
 //! trace through the plant model (see the library doc). CLI and the trace;
-//! start-up, loop and shutdown are `plant_sim::process::run_io_process`.
+//! start-up, loop and shutdown are `nanotrack_io::process::run_io_process`.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -9,7 +9,7 @@ use clap::{Parser, ValueEnum};
 use control::plant_sim::PlantSimulator;
 use io_replay::trace::{self, Trace};
 use io_replay::{AtEnd, ReplayBackend};
-use plant_sim::process::{
+use nanotrack_io::process::{
     EXIT_STATUS_HELP, Fail, IoArgs, IoProcess, bad_input, load_settings, run_io_process,
 };
 

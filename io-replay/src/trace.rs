@@ -5,7 +5,7 @@
 //!
 //! | file | layout | default column |
 //! |---|---|---|
-//! | `plant-sim --record` (`.npy`, shape `(N, 6)`) | [`plant_sim::record::COLUMNS`] | `disturbance_um` |
+//! | `plant-sim --record` (`.npy`, shape `(N, 6)`) | [`nanotrack_io::record::COLUMNS`] | `disturbance_um` |
 //! | `analyzer record` (`.npy` shape `(N, 7)`, or `.csv` with its header) | [`ANALYZER_COLUMNS`] | `measurement_um` |
 //! | one-column `.npy` (`(N,)` or `(N, 1)`) or `.csv` (header optional) | `value` / the header's name | that column |
 //! | `.csv` with a header line naming the columns | the header | `disturbance_um`, else `measurement_um`, else the only column |
@@ -139,12 +139,12 @@ pub fn read_table(
     match ext.as_deref() {
         Some("npy") => {
             let bytes = std::fs::read(path).map_err(|e| err(format!("cannot read it: {e}")))?;
-            let ((rows, cols), start) = plant_sim::record::npy_f64_layout(&bytes)
+            let ((rows, cols), start) = nanotrack_io::record::npy_f64_layout(&bytes)
                 .map_err(|e| err(format!("{e} (need NPY v1, '<f8', C order)")))?;
             let (names, kind): (Vec<String>, &'static str) = match cols {
                 1 => (vec!["value".into()], "one-column NPY"),
-                c if c == plant_sim::record::COLUMNS.len() => (
-                    plant_sim::record::COLUMNS.map(String::from).to_vec(),
+                c if c == nanotrack_io::record::COLUMNS.len() => (
+                    nanotrack_io::record::COLUMNS.map(String::from).to_vec(),
                     "plant-sim --record",
                 ),
                 c if c == ANALYZER_COLUMNS.len() => (
@@ -155,15 +155,15 @@ pub fn read_table(
                     return Err(err(format!(
                         "{rows} × 5 columns is plant-sim's record without the disturbance_um \
                          column; record it again with this plant-sim (columns {})",
-                        plant_sim::record::COLUMNS.join(", ")
+                        nanotrack_io::record::COLUMNS.join(", ")
                     )));
                 }
                 c => {
                     return Err(err(format!(
                         "{rows} × {c} columns: expected 1 column, plant-sim --record's {} ({}) \
                          or analyzer record's {} ({})",
-                        plant_sim::record::COLUMNS.len(),
-                        plant_sim::record::COLUMNS.join(", "),
+                        nanotrack_io::record::COLUMNS.len(),
+                        nanotrack_io::record::COLUMNS.join(", "),
                         ANALYZER_COLUMNS.len(),
                         ANALYZER_COLUMNS.join(", ")
                     )));
@@ -436,7 +436,7 @@ mod tests {
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join(name);
         let mut bytes = Vec::new();
-        plant_sim::record::write_npy(&mut bytes, rows).unwrap();
+        nanotrack_io::record::write_npy(&mut bytes, rows).unwrap();
         std::fs::write(&p, bytes).unwrap();
         p
     }

@@ -1,15 +1,15 @@
 //! `plant-sim`: the I/O process of nanotrack with the simulated plant.
 //! CLI and the simulator; start-up, loop and shutdown are
-//! `plant_sim::process::run_io_process` (shared with every I/O process).
+//! `nanotrack_io::process::run_io_process` (shared with every I/O process).
 
 use std::process::ExitCode;
 
 use clap::Parser;
 use control::plant_sim::PlantSimulator;
-use plant_sim::SimBackend;
-use plant_sim::process::{
+use nanotrack_io::process::{
     EXIT_STATUS_HELP, Fail, IoArgs, IoProcess, bad_input, load_settings, run_io_process,
 };
+use plant_sim::SimBackend;
 
 const AFTER_HELP: &str = "\
 PACING

@@ -10,9 +10,10 @@ use std::time::Duration;
 use bus::{ActuatorCommand, Bus, Role, sensor_flags};
 use control::Settings;
 use control::plant_sim::PlantSimulator;
-use plant_sim::record::Recorder;
-use plant_sim::timing::create_hlogs;
-use plant_sim::{IoConfig, IoLoop, IoPorts, RunEnd, SimBackend};
+use nanotrack_io::record::Recorder;
+use nanotrack_io::timing::create_hlogs;
+use nanotrack_io::{IoConfig, IoLoop, IoPorts, RunEnd};
+use plant_sim::SimBackend;
 use realtime::pacing::WaitStrategy;
 use testkit::alloc::{CountingAllocator, start_counting, stop_counting};
 

@@ -6,7 +6,7 @@ use bus::{
     ActuatorCommand, Bus, BusPublisher, BusSubscriber, IoStatus, Role, SensorSample, command_flags,
     sensor_flags,
 };
-use plant_sim::{Answer, IoBackend, IoConfig, IoLoop, IoPorts, Reading};
+use nanotrack_io::{Answer, IoBackend, IoConfig, IoLoop, IoPorts, Reading};
 
 /// Records what it was given; out of range above 1 A.
 #[derive(Debug, Default)]
@@ -390,7 +390,7 @@ fn lockstep_applies_the_first_answer() {
     let end = io.run_lockstep(2_000_000_000, Some(500), &never);
     done.store(true, Ordering::Relaxed);
     controller.join().unwrap();
-    assert_eq!(end, plant_sim::RunEnd::Samples);
+    assert_eq!(end, nanotrack_io::RunEnd::Samples);
     let given = &io.backend().given;
     assert_eq!(given.len(), 500);
     assert!(given[1..].iter().all(|g| g.0 == 0.1), "{given:?}");

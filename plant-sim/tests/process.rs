@@ -7,7 +7,7 @@ use std::time::{Duration, Instant};
 
 use bus::{command_flags, sensor_flags};
 use common::{Controller, PlantSim, Scratch, turn};
-use plant_sim::record::read_npy_f64;
+use nanotrack_io::record::read_npy_f64;
 
 const T: Duration = Duration::from_secs(10);
 

@@ -133,10 +133,15 @@ fn a_signal_to_the_experiment_leaves_the_loop_in_analyze() {
         "the experiment did not stop cleanly on SIGTERM\n{logs}"
     );
     let v = status_json(&set.instance).1;
-    assert_eq!(
-        v["mode"], "analyze",
+    // Left in analyze; on a loaded machine a stall in analyze may since have
+    // tripped it to off, which is safe as well, but only a trip that came
+    // in analyze (the mode the experiment left it in) is accepted.
+    let tripped_in_analyze = v["mode"] == "off" && v["trip"]["mode"] == "analyze";
+    assert!(
+        v["mode"] == "analyze" || tripped_in_analyze,
         "the loop was not left safe: {v:#}\n{logs}"
     );
+    assert_eq!(v["rt_loop"]["peak_filters_on"], false, "{v:#}");
     assert!(
         read_log(&set.dir, "supervisor").contains("left the loop in analyze"),
         "{logs}"

@@ -1,0 +1,54 @@
+//! The physical side of the I/O process: what a hardware driver replaces.
+//!
+//! [`crate::IoLoop`] implements the whole bus contract (sample clock, choice
+//! and validation of the command, hold, command timeout and safe state, flags,
+//! status, timing); the backend only applies a current and samples the sensor.
+//! plant-sim's `SimBackend` does this with the exact-ZOH plant simulator of
+//! `control`; a hardware driver implements [`IoBackend`] with its DAC write and
+//! ADC read and runs behind the same loop, so rt-loop cannot tell them apart
+//! (except for [`bus::sensor_flags::SIMULATED`]).
+
+#[cfg(doc)]
+use bus::sensor_flags;
+
+/// One sensor sample as the backend reports it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reading {
+    /// The sensor's reading (µm), clamped to its range.
+    pub measured_um: f64,
+    /// The distance is outside the sensor's range (`measured_um` is clamped).
+    pub out_of_range: bool,
+    /// The current actually applied over this sample period (A), read back.
+    pub applied_a: f64,
+    /// The true position (µm) where the backend knows it (the simulator), NaN otherwise.
+    pub z_um: f64,
+    /// The output disturbance at the sensor (µm) where the backend knows it, NaN
+    /// otherwise: what the sensor would read with the plant at rest and 0 A,
+    /// before range and quantisation (the simulator: `d + n`, vibration plus
+    /// sensor noise). Recorded by `--record` so that `io-replay` can play it back.
+    pub disturbance_um: f64,
+}
+
+/// Applies the actuator current and samples the sensor, once per tick.
+///
+/// Must not allocate, block or fail: it runs on the real-time path. Faults are
+/// reported through [`IoBackend::extra_flags`] (e.g. `SENSOR_FAULT`).
+pub trait IoBackend {
+    /// Applies `command_a` (held until the next call) with the robot servo
+    /// switched `servo_on` and returns this sample's reading.
+    ///
+    /// The contract of call `k` is the one of
+    /// [`PlantSimulator::step`](control::plant_sim::PlantSimulator::step): the
+    /// command given is the controller's answer to reading `k − 1`; it acts from
+    /// this sample on and first shows in reading `k + 1`.
+    fn sample(&mut self, command_a: f64, servo_on: bool) -> Reading;
+
+    /// Drives the actuator to 0 A at once (shutdown, fault). The simulator has
+    /// nothing to do (the current is only applied at the next `sample`); a
+    /// hardware driver writes 0 to its DAC here.
+    fn drive_zero(&mut self);
+
+    /// Flags every sample of this backend carries ([`sensor_flags::SIMULATED`]
+    /// for the simulator) plus any fault flags of the last sample.
+    fn extra_flags(&self) -> u32;
+}
