@@ -14,6 +14,7 @@ use std::time::Duration;
 use bus::iceoryx2::prelude::*;
 use bus::iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use serde_json::Value;
+use testkit::set::{plant_sim_args, rt_loop_args};
 use testkit::{
     Proc, ProcessSet, clean_up_instance, leftovers, read_log, run, serial, status_json, temp_dir,
     unique_instance, wait_for, workspace,
@@ -770,27 +771,11 @@ fn rt_loop_refuses_an_io_process_of_another_rate_or_current_limit() {
         let instance = unique_instance("iocfg");
         let config = dir.join("io.toml");
         std::fs::write(&config, edited(from, to)).unwrap();
-        let io_args = [
-            "--config",
-            config.to_str().unwrap(),
-            "--instance",
+        let io_args = plant_sim_args(
             &instance,
-            "--sched",
-            "other",
-            "--wait",
-            "sleep-spin",
-            "--duration",
-            "60",
-        ];
-        let rt_args = [
-            "--instance",
-            &instance,
-            "--sched",
-            "other",
-            "--wait",
-            "sleep-spin",
-            "--no-mlock",
-        ];
+            &["--config", config.to_str().unwrap(), "--duration", "60"],
+        );
+        let rt_args = rt_loop_args(&instance, &[]);
         let io_first = what.ends_with("I/O process first");
         let mut io = None;
         if io_first {

@@ -13,6 +13,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use testkit::set::{plant_sim_args, rt_loop_args};
 use testkit::{
     CleanOnDrop, Proc, read_log, serial, status_json, temp_dir, unique_instance, wait_for,
 };
@@ -42,22 +43,14 @@ impl Set {
 fn start_in_tracking(tag: &str) -> Set {
     let instance = unique_instance(tag);
     let dir = temp_dir(tag);
-    let common = [
-        "--instance",
-        &instance,
-        "--sched",
-        "other",
-        "--wait",
-        "sleep-spin",
-    ];
     let rt = Proc::spawn(
         "rt-loop",
-        &[&common[..], &["--no-mlock", "--mode", "analyze"]].concat(),
+        &rt_loop_args(&instance, &["--mode", "analyze"]),
         &dir,
     );
     let io = Proc::spawn(
         "plant-sim",
-        &[&common[..], &["--duration", "600"]].concat(),
+        &plant_sim_args(&instance, &["--duration", "600"]),
         &dir,
     );
     assert!(

@@ -14,6 +14,7 @@ use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
+use testkit::set::plant_sim_args;
 use testkit::{
     CleanOnDrop, Proc, bin, clean_up_instance, read_log, run, serial, status_json, temp_dir,
     unique_instance, wait_for, workspace,
@@ -47,16 +48,7 @@ fn provoke(hook: &str) {
     let mut rt = rt_loop_with_hook(hook, &instance, &out, &dir);
     let mut io = Proc::spawn(
         "plant-sim",
-        &[
-            "--instance",
-            &instance,
-            "--sched",
-            "other",
-            "--wait",
-            "sleep-spin",
-            "--duration",
-            "120",
-        ],
+        &plant_sim_args(&instance, &["--duration", "120"]),
         &dir,
     );
     assert!(

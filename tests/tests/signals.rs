@@ -15,6 +15,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
+use testkit::set::{plant_sim_args, rt_loop_args};
 use testkit::{
     CleanOnDrop, Proc, clean_up_instance, read_log, read_npy_f64, serial, status_json, temp_dir,
     unique_instance, wait_for,
@@ -37,37 +38,22 @@ fn start(tag: &str) -> Set {
     let p = |rel: &str| dir.join(rel).to_str().unwrap().to_owned();
     let rt = Proc::spawn(
         "rt-loop",
-        &[
-            "--instance",
-            &instance,
-            "--sched",
-            "other",
-            "--wait",
-            "sleep-spin",
-            "--no-mlock",
-            "--mode",
-            "analyze",
-            "--out",
-            &p("rt"),
-        ],
+        &rt_loop_args(&instance, &["--mode", "analyze", "--out", &p("rt")]),
         &dir,
     );
     let io = Proc::spawn(
         "plant-sim",
-        &[
-            "--instance",
+        &plant_sim_args(
             &instance,
-            "--sched",
-            "other",
-            "--wait",
-            "sleep-spin",
-            "--duration",
-            "60",
-            "--record",
-            &p("io/record.npy"),
-            "--out",
-            &p("io"),
-        ],
+            &[
+                "--duration",
+                "60",
+                "--record",
+                &p("io/record.npy"),
+                "--out",
+                &p("io"),
+            ],
+        ),
         &dir,
     );
     let an = Proc::spawn(
