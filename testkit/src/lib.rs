@@ -13,7 +13,8 @@
 //! * [`set`]: [`ProcessSet`], the set of one test (rt-loop, plant-sim, analyzer, ...) on its
 //!   own instance, and the arguments the process tests start the loops with.
 //! * [`alloc`]: the counting global allocator (per thread) of the allocation tests.
-//! * [`peers`]: fake peers on the bus (the I/O side, a tool) for in-process tests.
+//! * [`peers`]: fake peers on the bus (the I/O side, a tool) for in-process tests;
+//!   [`io_peer`]: the test as the I/O process of a real rt-loop.
 //! * [`machine`]: processes by identity (`/proc`), the machine lock, the machine's
 //!   real-time tuning as a test can see it.
 //! * [`npy`], [`text`]: reading what the processes wrote; [`compare`]: against the
@@ -23,6 +24,7 @@ pub mod alloc;
 pub mod bins;
 pub mod compare;
 pub mod instance;
+pub mod io_peer;
 pub mod machine;
 pub mod names;
 pub mod npy;

@@ -14,6 +14,7 @@
 use std::time::{Duration, Instant};
 
 use bus::{ActuatorCommand, Bus, Mode, Role, SensorSample, command_flags, sensor_flags};
+use testkit::io_peer::{IoPeer, assert_answers_of_an_in_process_controller};
 use testkit::set::plant_sim_args;
 use testkit::{
     CleanOnDrop, Proc, clean_up_instance, number_after, read_log, read_npy_f64, serial, temp_dir,
@@ -23,60 +24,24 @@ use testkit::{
 /// The test as the I/O process of one rt-loop (started in `analyze`), in
 /// lockstep: each sample is answered before the next goes out, so no
 /// timing is involved and rt-loop applies no sensor timeout.
-struct FakeIo {
-    instance: String,
-    dir: std::path::PathBuf,
-    rt: Proc,
-    sensor: bus::BusPublisher<SensorSample>,
-    commands: bus::BusSubscriber<ActuatorCommand>,
-    seq: u64,
-    /// Every reading answered, with its answer, in order.
-    answered: Vec<(f64, ActuatorCommand)>,
-    _bus: Bus,
-    _clean: CleanOnDrop,
+struct FakeIo(IoPeer);
+
+impl std::ops::Deref for FakeIo {
+    type Target = IoPeer;
+    fn deref(&self) -> &IoPeer {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for FakeIo {
+    fn deref_mut(&mut self) -> &mut IoPeer {
+        &mut self.0
+    }
 }
 
 impl FakeIo {
     fn start(tag: &str) -> Self {
-        let instance = unique_instance(tag);
-        let dir = temp_dir(tag);
-        let bus = Bus::open(&instance, Role::PlantSim).expect("open as the I/O process");
-        let sensor = bus.sensor_publisher().expect("sensor publisher");
-        let commands = bus.command_subscriber().expect("command subscriber");
-        let rt = Proc::spawn(
-            "rt-loop",
-            &[
-                "--instance",
-                &instance,
-                "--mode",
-                "analyze",
-                "--sched",
-                "other",
-                "--no-mlock",
-            ],
-            &dir,
-        );
-        let io = Self {
-            instance: instance.clone(),
-            dir,
-            rt,
-            sensor,
-            commands,
-            seq: 0,
-            answered: Vec::new(),
-            _bus: bus,
-            _clean: CleanOnDrop(instance.clone()),
-        };
-        assert!(
-            wait_for(Duration::from_secs(20), || read_log(&io.dir, "rt-loop")
-                .contains(", started")),
-            "rt-loop did not start:\n{}",
-            read_log(&io.dir, "rt-loop")
-        );
-        // rt-loop's subscriber exists now (it opens its ports before it says
-        // "started"); connect to it
-        io.sensor.update_connections().expect("update connections");
-        io
+        Self(IoPeer::start(tag, &[]))
     }
 
     /// Publishes a sample with `seq` and waits up to `timeout` for the
@@ -89,71 +54,33 @@ impl FakeIo {
         timeout: Duration,
     ) -> Option<ActuatorCommand> {
         let now = bus::monotonic_ns();
-        self.sensor
-            .publish(SensorSample {
-                seq,
-                sample_time_ns: now,
-                published_ns: now,
-                distance_um,
-                flags: flags | sensor_flags::LOCKSTEP | sensor_flags::SIMULATED,
-                ..SensorSample::default()
-            })
-            .expect("publish");
-        let end = Instant::now() + timeout;
-        while Instant::now() < end {
-            while let Ok(Some(c)) = self.commands.receive() {
-                if c.answers_seq == seq {
-                    return Some(c);
-                }
-            }
-            std::hint::spin_loop();
-        }
-        None
+        let sample = SensorSample {
+            seq,
+            sample_time_ns: now,
+            published_ns: now,
+            distance_um,
+            flags: flags | sensor_flags::LOCKSTEP | sensor_flags::SIMULATED,
+            ..SensorSample::default()
+        };
+        self.0.exchange(sample, timeout, |c| c.answers_seq == seq)
     }
 
     /// The next sample in sequence; it must be answered.
     fn next(&mut self, distance_um: f64, flags: u32) -> ActuatorCommand {
-        self.seq += 1;
-        let seq = self.seq;
+        let seq = self.0.next_seq();
         let c = self
             .send(seq, distance_um, flags, Duration::from_secs(2))
-            .unwrap_or_else(|| {
-                panic!(
-                    "sample {seq} not answered\n{}",
-                    read_log(&self.dir, "rt-loop")
-                )
-            });
-        self.answered.push((distance_um, c));
+            .unwrap_or_else(|| panic!("sample {seq} not answered\n{}", self.log()));
+        self.0.answered(distance_um, c);
         c
     }
 
-    /// The answers are those of an in-process controller (the same
-    /// `LoopController`, the same settings, started in analyze as rt-loop
-    /// is) stepped over exactly the answered readings, bit for bit: a
-    /// reading that reached rt-loop's controller without being answered
-    /// would have changed its state, and every answer after it.
+    /// The answers are those of an in-process controller stepped over
+    /// exactly the answered readings, bit for bit (a reading that reached
+    /// rt-loop's controller without being answered would have changed its
+    /// state, and every answer after it).
     fn assert_controller_saw_only_the_answered_readings(&self) {
-        let text = std::fs::read_to_string(testkit::workspace().join("config/paper.toml"))
-            .expect("config/paper.toml");
-        let settings = control::config::Settings::from_toml_str(&text).expect("settings");
-        let mut controller =
-            control::loop_controller::LoopController::new(&settings).expect("controller");
-        controller.change_mode(control::loop_controller::ModeChange {
-            mode: control::loop_controller::Mode::Analyze,
-            excitation: control::excitation::Excitation::Off,
-        });
-        assert!(!self.answered.is_empty());
-        for (k, (distance_um, c)) in self.answered.iter().enumerate() {
-            let out = controller.step(control::loop_controller::Reading::Valid(*distance_um));
-            assert_eq!(
-                out.command_a.to_bits(),
-                c.current_a.to_bits(),
-                "answer {k} (sample {}, reading {distance_um} µm): rt-loop {} A, in-process {} A",
-                c.answers_seq,
-                c.current_a,
-                out.command_a
-            );
-        }
+        assert_answers_of_an_in_process_controller(&self.answered);
     }
 
     /// 2 000 samples of a small in-range disturbance: the loop runs in analyze.
@@ -169,14 +96,8 @@ impl FakeIo {
         c
     }
 
-    fn finish(mut self) {
-        self.rt.terminate(Duration::from_secs(5));
-        let instance = self.instance.clone();
-        let dir = self.dir.clone();
-        drop(self);
-        let left = clean_up_instance(&instance);
-        assert!(left.is_empty(), "left: {left:?}");
-        let _ = std::fs::remove_dir_all(dir);
+    fn finish(self) {
+        self.0.finish();
     }
 }
 

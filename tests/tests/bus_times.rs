@@ -14,70 +14,29 @@
 
 use std::time::{Duration, Instant};
 
-use bus::{ActuatorCommand, Bus, Mode, Role, SensorSample, command_flags, sensor_flags};
-use testkit::{
-    CleanOnDrop, Proc, clean_up_instance, read_log, serial, status_json, temp_dir, unique_instance,
-    wait_for,
-};
+use bus::{ActuatorCommand, Mode, SensorSample, command_flags, sensor_flags};
+use testkit::io_peer::{IoPeer, assert_answers_of_an_in_process_controller};
+use testkit::{serial, status_json, wait_for};
 
-struct RealTimeIo {
-    instance: String,
-    dir: std::path::PathBuf,
-    rt: Proc,
-    sensor: bus::BusPublisher<SensorSample>,
-    commands: bus::BusSubscriber<ActuatorCommand>,
-    seq: u64,
-    /// Every reading answered in order (with its answer).
-    answered: Vec<(f64, ActuatorCommand)>,
-    _bus: Bus,
-    _clean: CleanOnDrop,
+/// The test as the I/O process of one rt-loop in real time.
+struct RealTimeIo(IoPeer);
+
+impl std::ops::Deref for RealTimeIo {
+    type Target = IoPeer;
+    fn deref(&self) -> &IoPeer {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for RealTimeIo {
+    fn deref_mut(&mut self) -> &mut IoPeer {
+        &mut self.0
+    }
 }
 
 impl RealTimeIo {
     fn start(tag: &str, wait: &str) -> Self {
-        let instance = unique_instance(tag);
-        let dir = temp_dir(tag);
-        let bus = Bus::open(&instance, Role::PlantSim).expect("open as the I/O process");
-        let sensor = bus.sensor_publisher().expect("sensor publisher");
-        let commands = bus.command_subscriber().expect("command subscriber");
-        let rt = Proc::spawn(
-            "rt-loop",
-            &[
-                "--instance",
-                &instance,
-                "--mode",
-                "analyze",
-                "--sched",
-                "other",
-                "--no-mlock",
-                "--wait",
-                wait,
-            ],
-            &dir,
-        );
-        let io = Self {
-            instance: instance.clone(),
-            dir,
-            rt,
-            sensor,
-            commands,
-            seq: 0,
-            answered: Vec::new(),
-            _bus: bus,
-            _clean: CleanOnDrop(instance.clone()),
-        };
-        assert!(
-            wait_for(Duration::from_secs(20), || read_log(&io.dir, "rt-loop")
-                .contains(", started")),
-            "rt-loop did not start:\n{}",
-            read_log(&io.dir, "rt-loop")
-        );
-        io.sensor.update_connections().expect("update connections");
-        io
-    }
-
-    fn log(&self) -> String {
-        read_log(&self.dir, "rt-loop")
+        Self(IoPeer::start(tag, &["--wait", wait]))
     }
 
     /// Publishes a sample stamped `sample_time_ns` and waits up to
@@ -91,33 +50,23 @@ impl RealTimeIo {
         distance_um: f64,
         timeout: Duration,
     ) -> Option<ActuatorCommand> {
-        self.sensor
-            .publish(SensorSample {
-                seq,
-                sample_time_ns,
-                published_ns: bus::monotonic_ns(),
-                distance_um,
-                flags: sensor_flags::SIMULATED,
-                ..SensorSample::default()
-            })
-            .expect("publish");
-        let end = Instant::now() + timeout;
-        while Instant::now() < end {
-            while let Ok(Some(c)) = self.commands.receive() {
-                // the answer to the sample itself echoes its time
-                if c.answers_seq == seq && c.sample_time_ns == sample_time_ns {
-                    return Some(c);
-                }
-            }
-            std::hint::spin_loop();
-        }
-        None
+        let sample = SensorSample {
+            seq,
+            sample_time_ns,
+            published_ns: bus::monotonic_ns(),
+            distance_um,
+            flags: sensor_flags::SIMULATED,
+            ..SensorSample::default()
+        };
+        // the answer to the sample itself echoes its time
+        self.0.exchange(sample, timeout, |c| {
+            c.answers_seq == seq && c.sample_time_ns == sample_time_ns
+        })
     }
 
     /// The next sample, stamped now; it must be answered.
     fn next(&mut self, distance_um: f64) -> ActuatorCommand {
-        self.seq += 1;
-        let seq = self.seq;
+        let seq = self.0.next_seq();
         let c = self
             .send_at(
                 seq,
@@ -126,7 +75,7 @@ impl RealTimeIo {
                 Duration::from_secs(2),
             )
             .unwrap_or_else(|| panic!("sample {seq} not answered\n{}", self.log()));
-        self.answered.push((distance_um, c));
+        self.0.answered(distance_um, c);
         c
     }
 
@@ -144,20 +93,14 @@ impl RealTimeIo {
         last.expect("n > 0")
     }
 
-    fn finish(mut self) {
-        let status = self.rt.terminate(Duration::from_secs(5));
+    fn finish(self) {
+        let log = self.log();
+        let status = self.0.finish();
         assert_eq!(
             status.and_then(|s| s.code()),
             Some(0),
-            "rt-loop did not stop cleanly on SIGTERM ({status:?})\n{}",
-            self.log()
+            "rt-loop did not stop cleanly on SIGTERM ({status:?})\n{log}"
         );
-        let instance = self.instance.clone();
-        let dir = self.dir.clone();
-        drop(self);
-        let left = clean_up_instance(&instance);
-        assert!(left.is_empty(), "left: {left:?}");
-        let _ = std::fs::remove_dir_all(dir);
     }
 }
 
@@ -234,26 +177,7 @@ fn a_short_sensor_loss_is_resumed_as_is_and_a_long_one_trips() {
     let v = status_json(&io.instance).1;
     assert!(v["rt_loop"]["trip"].is_null(), "tripped: {v:#}");
     // resumed as is: the controller's state carried over the gap
-    let text = std::fs::read_to_string(testkit::workspace().join("config/paper.toml"))
-        .expect("config/paper.toml");
-    let settings = control::config::Settings::from_toml_str(&text).expect("settings");
-    let mut controller =
-        control::loop_controller::LoopController::new(&settings).expect("controller");
-    controller.change_mode(control::loop_controller::ModeChange {
-        mode: control::loop_controller::Mode::Analyze,
-        excitation: control::excitation::Excitation::Off,
-    });
-    for (k, (d, c)) in io.answered.iter().enumerate() {
-        let out = controller.step(control::loop_controller::Reading::Valid(*d));
-        assert_eq!(
-            out.command_a.to_bits(),
-            c.current_a.to_bits(),
-            "answer {k} (sample {}): rt-loop {} A, a controller that saw no gap {} A",
-            c.answers_seq,
-            c.current_a,
-            out.command_a
-        );
-    }
+    assert_answers_of_an_in_process_controller(&io.answered);
 
     // long loss: 300 ms without a sample
     std::thread::sleep(Duration::from_millis(300));
