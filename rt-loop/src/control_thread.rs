@@ -470,6 +470,18 @@ impl ControlThread {
         result
     }
 
+    /// After a stop was asked (a refused I/O process, a panic): waits up to
+    /// 1 s for the RT thread to finish, then keeps what was measured and
+    /// hands on the last events. No further heartbeat follows.
+    fn wind_down_after_stop(&mut self) {
+        let end = monotonic_ns() + 1_000_000_000;
+        while !self.shared.finished.load(Relaxed) && monotonic_ns() < end {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let _ = self.collect_timing();
+        self.publish_events();
+    }
+
     fn collect_timing(&mut self) -> Option<realtime::timing::PercentileTable> {
         let mut last = None;
         while let Some(snapshot) = self.collector.try_recv() {
@@ -601,12 +613,7 @@ impl ControlThread {
                 self.shared.stop.store(true, Relaxed);
             }
             if self.shared.io_refused.load(Relaxed) {
-                let end = monotonic_ns() + 1_000_000_000;
-                while !self.shared.finished.load(Relaxed) && monotonic_ns() < end {
-                    std::thread::sleep(Duration::from_millis(1));
-                }
-                let _ = self.collect_timing();
-                self.publish_events();
+                self.wind_down_after_stop();
                 break;
             }
             self.serve_requests();
@@ -636,12 +643,7 @@ impl ControlThread {
                 // thread if it still runs, keep what was measured, publish
                 // no further heartbeat (its mode would be stale).
                 self.shared.stop.store(true, Relaxed);
-                let end = monotonic_ns() + 1_000_000_000;
-                while !self.shared.finished.load(Relaxed) && monotonic_ns() < end {
-                    std::thread::sleep(Duration::from_millis(1));
-                }
-                let _ = self.collect_timing();
-                self.publish_events();
+                self.wind_down_after_stop();
                 break;
             }
             if self.shared.finished.load(Relaxed) && self.collector.is_done() {
