@@ -60,6 +60,59 @@ pub fn sleep_until_ns(deadline_ns: u64) {
     }
 }
 
+/// A source of `CLOCK_MONOTONIC`-like time (ns), passed into the real-time
+/// task so that the task reads time only through it: [`MonotonicClock`] in
+/// the processes, a [`ManualClock`] in tests that step time sample by sample
+/// (the task's timeouts then act at exact, repeatable instants instead of
+/// whenever the test thread happens to be descheduled).
+pub trait Clock {
+    /// The current time in nanoseconds; never decreasing.
+    fn now_ns(&self) -> u64;
+}
+
+/// The host's `CLOCK_MONOTONIC` ([`monotonic_ns`]).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct MonotonicClock;
+
+impl Clock for MonotonicClock {
+    #[inline]
+    fn now_ns(&self) -> u64 {
+        monotonic_ns()
+    }
+}
+
+/// A clock that stands still until it is set: shared handles (clones) see
+/// the same time, so a test keeps one and the task under test the other.
+#[derive(Clone, Debug, Default)]
+pub struct ManualClock(std::sync::Arc<std::sync::atomic::AtomicU64>);
+
+impl ManualClock {
+    /// A clock reading `start_ns`.
+    pub fn starting_at(start_ns: u64) -> Self {
+        Self(std::sync::Arc::new(std::sync::atomic::AtomicU64::new(
+            start_ns,
+        )))
+    }
+
+    /// Sets the time (ns).
+    pub fn set(&self, now_ns: u64) {
+        self.0.store(now_ns, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// Moves the time on by `step_ns`.
+    pub fn advance(&self, step_ns: u64) {
+        self.0
+            .fetch_add(step_ns, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+impl Clock for ManualClock {
+    #[inline]
+    fn now_ns(&self) -> u64 {
+        self.0.load(std::sync::atomic::Ordering::Relaxed)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -11,7 +11,7 @@ use bus::{
     TelemetryBatch, TelemetrySample, command_flags, sensor_flags, telemetry_flags,
 };
 use control::loop_controller::{LoopController, LoopOutput, Mode, Reading, TripReason};
-use realtime::clock::{monotonic_ns, sleep_until_ns};
+use realtime::clock::{Clock, MonotonicClock, sleep_until_ns};
 use realtime::pacing::WaitStrategy;
 use realtime::timing::{IntervalRecorder, TimingId, TimingSet};
 use std::sync::Arc;
@@ -80,9 +80,12 @@ pub struct RtParams {
     pub test_panic_on_request: bool,
 }
 
-/// The task.
+/// The task. It reads time only through its clock `C` (the host's
+/// `CLOCK_MONOTONIC` in the process; a [`realtime::clock::ManualClock`] in
+/// tests, which then run with the real timeouts at exact instants).
 #[derive(Debug)]
-pub struct RtTask {
+pub struct RtTask<C: Clock = MonotonicClock> {
+    clock: C,
     controller: LoopController,
     ports: RtPorts,
     handoff: RtEnd,
@@ -128,8 +131,9 @@ pub enum PollOutcome {
     SensorLost,
 }
 
-impl RtTask {
-    /// Builds the task; everything it will use is created here.
+impl RtTask<MonotonicClock> {
+    /// Builds the task on the host's clock; everything it will use is
+    /// created here.
     pub fn new(
         controller: LoopController,
         ports: RtPorts,
@@ -138,9 +142,33 @@ impl RtTask {
         timing: IntervalRecorder,
         params: RtParams,
     ) -> Self {
+        RtTask::with_clock(
+            controller,
+            ports,
+            handoff,
+            shared,
+            timing,
+            params,
+            MonotonicClock,
+        )
+    }
+}
+
+impl<C: Clock> RtTask<C> {
+    /// Builds the task on `clock`; everything it will use is created here.
+    pub fn with_clock(
+        controller: LoopController,
+        ports: RtPorts,
+        handoff: RtEnd,
+        shared: Arc<SharedStatus>,
+        timing: IntervalRecorder,
+        params: RtParams,
+        clock: C,
+    ) -> Self {
         let ids = TimingIds::of(timing.active());
         shared.mode.store(controller.mode().as_u32(), Relaxed);
         Self {
+            clock,
             controller,
             ports,
             handoff,
@@ -417,7 +445,7 @@ impl RtTask {
         let Some(mut stepped) = self.step_sample(&sample, received_ns) else {
             return;
         };
-        let published_ns = monotonic_ns();
+        let published_ns = self.clock.now_ns();
         let late = !self.lockstep
             && published_ns > sample.sample_time_ns.saturating_add(self.params.period_ns);
         if late {
@@ -437,7 +465,7 @@ impl RtTask {
         // the last one and, after its timeout, drives 0 A by itself.
         let _ = self.ports.command.publish(command);
 
-        let done_ns = monotonic_ns();
+        let done_ns = self.clock.now_ns();
         if self.last_receive_ns != 0 {
             self.timing.record(
                 self.ids.period,
@@ -495,16 +523,17 @@ impl RtTask {
         true
     }
 
-    /// One poll: runs the controller over every queued sample, oldest first,
-    /// and answers the newest ([`Self::catch_up`] for the older ones); if
-    /// none arrived, checks the sensor timeout and pending requests. Never
-    /// waits.
+    /// One poll at time `now_ns` (the clock read just before it: the
+    /// samples' receive time, and the time the sensor timeout is judged at):
+    /// runs the controller over every queued sample, oldest first, and
+    /// answers the newest ([`Self::catch_up`] for the older ones); if none
+    /// arrived, checks the sensor timeout and pending requests. Never waits.
     #[inline]
-    pub fn poll(&mut self) -> PollOutcome {
+    pub fn poll(&mut self, now_ns: u64) -> PollOutcome {
         let first = self.ports.sensor.receive();
+        let now = now_ns;
         match first {
             Ok(Some(mut newest)) => {
-                let now = monotonic_ns();
                 // One sample of look-ahead: a sample is answered only if no
                 // newer one is queued behind it.
                 while let Ok(Some(next)) = self.ports.sensor.receive() {
@@ -515,7 +544,6 @@ impl RtTask {
                 PollOutcome::Answered
             }
             Ok(None) | Err(_) => {
-                let now = monotonic_ns();
                 if self.last_receive_ns == 0 || self.sensor_lost {
                     // Not running: requests take effect from the next sample.
                     self.apply_pending(self.last_seq.saturating_add(1));
@@ -542,7 +570,7 @@ impl RtTask {
             // Bounded by one period from now: a sample time far in the future
             // (a driver whose clock is not this host's CLOCK_MONOTONIC) must
             // not put the thread to sleep beyond the next sample.
-            let now = monotonic_ns();
+            let now = self.clock.now_ns();
             let due = self
                 .last_sample_time_ns
                 .saturating_add(self.params.period_ns)
@@ -553,7 +581,7 @@ impl RtTask {
             }
         }
         loop {
-            let outcome = self.poll();
+            let outcome = self.poll(self.clock.now_ns());
             if outcome != PollOutcome::Idle || self.shared.stop.load(Relaxed) {
                 return outcome;
             }
@@ -575,7 +603,7 @@ impl RtTask {
                 && (self.last_receive_ns == 0 || self.sensor_lost)
             {
                 // Not running: poll at a relaxed pace (100 µs) to spare the core.
-                sleep_until_ns(monotonic_ns() + 100_000);
+                sleep_until_ns(self.clock.now_ns() + 100_000);
             }
         }
         self
@@ -583,7 +611,7 @@ impl RtTask {
 
     /// Ends the timing record (hands the last interval to the collector).
     pub fn finish(self) {
-        let now = monotonic_ns();
+        let now = self.clock.now_ns();
         self.shared.finished.store(true, Relaxed);
         self.timing.finish(now);
     }

@@ -71,7 +71,7 @@ fn extreme_sample_numbers_and_times_neither_panic_nor_hang_the_rt_task() {
     };
     let mut send = |task: &mut RtTask, s: SensorSample| {
         peers.sensor_out.publish(s).unwrap();
-        let outcome = task.poll();
+        let outcome = task.poll(monotonic_ns());
         drain(&mut answered);
         outcome
     };

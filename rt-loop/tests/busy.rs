@@ -11,7 +11,7 @@ use control::Settings;
 use control::excitation::Excitation;
 use control::loop_controller::{LoopController, Mode, ModeChange};
 use control::plant_sim::PlantSimulator;
-use realtime::clock::monotonic_ns;
+use realtime::clock::{Clock, ManualClock};
 use realtime::timing::{TimingSet, interval_channel};
 use rt_loop::handoff::{self, Submitted};
 use rt_loop::shared::SharedStatus;
@@ -39,26 +39,28 @@ fn a_request_answered_busy_is_never_applied_when_the_rt_thread_comes_back() {
     let (mut control, rt_end) = handoff::channel();
     let shared = Arc::new(SharedStatus::default());
     let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
-    let (recorder, _collector) = interval_channel(&template, 1_000_000_000, monotonic_ns());
-    let mut task = RtTask::new(
+    let clock = common::clock();
+    let (recorder, _collector) = interval_channel(&template, 1_000_000_000, clock.now_ns());
+    let mut task = RtTask::with_clock(
         LoopController::new(&settings).unwrap(),
         ports,
         rt_end,
         Arc::clone(&shared),
         recorder,
-        common::params_without_timeouts(),
+        common::paper_params(),
+        clock.clone(),
     );
     let mut sim = PlantSimulator::new(&settings).unwrap();
     let mut seq = 0u64;
-    let mut step = |task: &mut RtTask, n: usize| {
+    let mut step = |task: &mut RtTask<ManualClock>, n: usize| {
         for _ in 0..n {
             seq += 1;
             let reading = sim.step(0.0);
             peers
                 .sensor_out
-                .publish(common::sample(seq, &reading, monotonic_ns()))
+                .publish(common::sample(seq, &reading, common::tick(&clock)))
                 .unwrap();
-            assert_eq!(task.poll(), PollOutcome::Answered);
+            assert_eq!(task.poll(clock.now_ns()), PollOutcome::Answered);
             while peers.command_in.receive().unwrap().is_some() {}
             peers.telemetry_in.drain(|_| {}).unwrap();
         }

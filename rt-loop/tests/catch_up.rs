@@ -11,7 +11,7 @@ use bus::{TelemetrySample, command_flags, telemetry_flags};
 use control::Settings;
 use control::loop_controller::Mode;
 use control::plant_sim::PlantSimulator;
-use realtime::clock::monotonic_ns;
+use realtime::clock::Clock;
 use realtime::timing::{TimingSet, interval_channel};
 use rt_loop::handoff;
 use rt_loop::shared::SharedStatus;
@@ -38,15 +38,17 @@ fn a_stalled_controller_runs_over_every_missed_sample_and_answers_the_newest() {
     let (_control_end, rt_end) = handoff::channel();
     let shared = Arc::new(SharedStatus::default());
     let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
-    let (recorder, _collector) = interval_channel(&template, 1_000_000_000, monotonic_ns());
-    let params = common::params_without_timeouts();
-    let mut task = RtTask::new(
+    let clock = common::clock();
+    let (recorder, _collector) = interval_channel(&template, 1_000_000_000, clock.now_ns());
+    let params = common::paper_params();
+    let mut task = RtTask::with_clock(
         common::controller_in(&settings, Mode::TrackPeaks),
         ports,
         rt_end,
         Arc::clone(&shared),
         recorder,
         params,
+        clock.clone(),
     );
     // The same controller, stepped over every reading in order: what the
     // task's controller must equal after each answer.
@@ -62,7 +64,7 @@ fn a_stalled_controller_runs_over_every_missed_sample_and_answers_the_newest() {
     for seq in 1..=SAMPLES {
         let reading = sim.step(applied_a);
         sensor_out
-            .publish(common::sample(seq, &reading, monotonic_ns()))
+            .publish(common::sample(seq, &reading, common::tick(&clock)))
             .unwrap();
         let expected = reference.step(reading.reading());
         // Stalled: the sample stays queued, the I/O side holds the current.
@@ -74,7 +76,7 @@ fn a_stalled_controller_runs_over_every_missed_sample_and_answers_the_newest() {
             catch_up_polls += 1;
             start_counting();
         }
-        let outcome = task.poll();
+        let outcome = task.poll(clock.now_ns());
         if catching_up {
             allocations += stop_counting().allocations;
         }
@@ -112,10 +114,11 @@ fn a_stalled_controller_runs_over_every_missed_sample_and_answers_the_newest() {
     for (i, sample) in telemetry.iter().enumerate() {
         let seq = i as u64 + 1;
         assert_eq!(sample.seq, seq);
-        // (An answered sample may carry the flag too, if this test thread was
-        // preempted: that is timing, not asserted.)
+        // On the test's clock an answered sample is on time, always.
         if stalled(seq) {
             assert_ne!(sample.flags & late_flag, 0, "sample {seq}");
+        } else {
+            assert_eq!(sample.flags & late_flag, 0, "sample {seq}");
         }
     }
 }
@@ -144,14 +147,16 @@ fn a_stall_during_which_the_io_side_drives_zero_is_caught_up_exactly() {
     let (_control_end, rt_end) = handoff::channel();
     let shared = Arc::new(SharedStatus::default());
     let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
-    let (recorder, _collector) = interval_channel(&template, 1_000_000_000, monotonic_ns());
-    let mut task = RtTask::new(
+    let clock = common::clock();
+    let (recorder, _collector) = interval_channel(&template, 1_000_000_000, clock.now_ns());
+    let mut task = RtTask::with_clock(
         common::controller_in(&settings, Mode::TrackPeaks),
         ports,
         rt_end,
         Arc::clone(&shared),
         recorder,
-        common::params_without_timeouts(),
+        common::paper_params(),
+        clock.clone(),
     );
     let mut reference = common::controller_in(&settings, Mode::TrackPeaks);
     let mut sim = PlantSimulator::new(&settings).unwrap();
@@ -161,7 +166,7 @@ fn a_stall_during_which_the_io_side_drives_zero_is_caught_up_exactly() {
         // the I/O side: the answer to seq - 1, held, or 0 A after the timeout
         let safe = unanswered >= TIMEOUT;
         let reading = sim.step(if safe { 0.0 } else { applied_a });
-        let mut sample = common::sample(seq, &reading, monotonic_ns());
+        let mut sample = common::sample(seq, &reading, common::tick(&clock));
         if unanswered > 0 {
             sample.flags |= bus::sensor_flags::COMMAND_LATE;
             sample.applied_command_seq = seq - 1 - unanswered;
@@ -177,7 +182,11 @@ fn a_stall_during_which_the_io_side_drives_zero_is_caught_up_exactly() {
             unanswered += 1;
             continue;
         }
-        assert_eq!(task.poll(), PollOutcome::Answered, "sample {seq}");
+        assert_eq!(
+            task.poll(clock.now_ns()),
+            PollOutcome::Answered,
+            "sample {seq}"
+        );
         let command = peers.command_in.receive().unwrap().expect("one command");
         assert_eq!(command.answers_seq, seq);
         assert_eq!(
@@ -214,14 +223,16 @@ fn the_sensor_queue_holds_a_full_stall_and_a_longer_one_trips() {
     let (_control_end, rt_end) = handoff::channel();
     let shared = Arc::new(SharedStatus::default());
     let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
-    let (recorder, _collector) = interval_channel(&template, 1_000_000_000, monotonic_ns());
-    let mut task = RtTask::new(
+    let clock = common::clock();
+    let (recorder, _collector) = interval_channel(&template, 1_000_000_000, clock.now_ns());
+    let mut task = RtTask::with_clock(
         common::controller_in(&settings, Mode::Analyze),
         ports,
         rt_end,
         Arc::clone(&shared),
         recorder,
-        common::params_without_timeouts(),
+        common::paper_params(),
+        clock.clone(),
     );
     let mut reference = common::controller_in(&settings, Mode::Analyze);
     let mut sim = PlantSimulator::new(&settings).unwrap();
@@ -232,7 +243,7 @@ fn the_sensor_queue_holds_a_full_stall_and_a_longer_one_trips() {
         let reading = sim.step(applied_a);
         peers
             .sensor_out
-            .publish(common::sample(seq, &reading, monotonic_ns()))
+            .publish(common::sample(seq, &reading, common::tick(&clock)))
             .unwrap();
         reference.step(reading.reading())
     };
@@ -240,7 +251,7 @@ fn the_sensor_queue_holds_a_full_stall_and_a_longer_one_trips() {
     for _ in 0..1000 {
         seq += 1;
         let expected = publish(seq, applied_a);
-        assert_eq!(task.poll(), PollOutcome::Answered);
+        assert_eq!(task.poll(clock.now_ns()), PollOutcome::Answered);
         let c = peers.command_in.receive().unwrap().expect("command");
         assert_eq!(c.current_a.to_bits(), expected.command_a.to_bits());
         applied_a = c.current_a;
@@ -255,7 +266,7 @@ fn the_sensor_queue_holds_a_full_stall_and_a_longer_one_trips() {
         seq += 1;
         expected = Some(publish(seq, io_current(k, applied_a)));
     }
-    assert_eq!(task.poll(), PollOutcome::Answered);
+    assert_eq!(task.poll(clock.now_ns()), PollOutcome::Answered);
     let c = peers.command_in.receive().unwrap().expect("command");
     assert!(peers.command_in.receive().unwrap().is_none());
     assert_eq!(c.answers_seq, seq);
@@ -274,7 +285,7 @@ fn the_sensor_queue_holds_a_full_stall_and_a_longer_one_trips() {
         seq += 1;
         let _ = publish(seq, io_current(k, applied_a));
     }
-    assert_eq!(task.poll(), PollOutcome::Answered);
+    assert_eq!(task.poll(clock.now_ns()), PollOutcome::Answered);
     let c = peers.command_in.receive().unwrap().expect("command");
     assert_eq!(c.answers_seq, seq);
     assert_eq!(shared.sensor_gaps.load(Relaxed), 10, "the lost samples");

@@ -9,7 +9,7 @@ use control::Settings;
 use control::excitation::{Multisine, MultisineSpec, Phases};
 use control::loop_controller::{Mode, ModeChange};
 use control::plant_sim::PlantSimulator;
-use realtime::clock::monotonic_ns;
+use realtime::clock::Clock;
 use realtime::timing::{TimingSet, interval_channel};
 use rt_loop::handoff;
 use rt_loop::shared::SharedStatus;
@@ -42,7 +42,8 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
     let shared = Arc::new(SharedStatus::default());
     let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
     // Short intervals so the hand-off of timing intervals is exercised too.
-    let (recorder, mut collector) = interval_channel(&template, 10_000_000, monotonic_ns());
+    let clock = common::clock();
+    let (recorder, mut collector) = interval_channel(&template, 10_000_000, clock.now_ns());
     let done = Arc::new(AtomicBool::new(false));
     let collector_done = Arc::clone(&done);
     let collector_thread = std::thread::spawn(move || {
@@ -56,14 +57,15 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
         }
         intervals
     });
-    let params = common::params_without_timeouts();
-    let mut task = RtTask::new(
+    let params = common::paper_params();
+    let mut task = RtTask::with_clock(
         controller,
         ports,
         rt_end,
         Arc::clone(&shared),
         recorder,
         params,
+        clock.clone(),
     );
     let mut sim = PlantSimulator::new(&settings).unwrap();
     sim.set_servo(true);
@@ -100,13 +102,13 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
         }
         let reading = sim.step(command_a);
         sensor_out
-            .publish(common::sample(k, &reading, monotonic_ns()))
+            .publish(common::sample(k, &reading, common::tick(&clock)))
             .unwrap();
         let counting = k > warm_up;
         if counting {
             start_counting();
         }
-        let outcome = task.poll();
+        let outcome = task.poll(clock.now_ns());
         if counting {
             let stats = stop_counting();
             allocations += stats.allocations;

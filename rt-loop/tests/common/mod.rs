@@ -1,12 +1,14 @@
 //! The in-process harness of the RT-task tests: the three peers of a set
-//! (I/O side, tool, rt-loop) on one instance, the task's ports, parameters
-//! without timeouts, and sensor samples built from the plant simulator.
+//! (I/O side, tool, rt-loop) on one instance, the task's ports, the paper's
+//! parameters on a manual clock, and sensor samples built from the plant
+//! simulator.
 
 use bus::{Bus, Role, SensorSample, sensor_flags};
 use control::Settings;
 use control::excitation::Excitation;
 use control::loop_controller::{LoopController, Mode, ModeChange};
 use control::plant_sim::SensorReading;
+use realtime::clock::{Clock, ManualClock};
 use realtime::pacing::WaitStrategy;
 use rt_loop::task::{RtParams, RtPorts};
 use testkit::peers::IoAndTool;
@@ -37,15 +39,35 @@ pub fn open(instance: &str) -> (Peers, RtPorts) {
     (Peers { peers, _rt: rt }, ports)
 }
 
-/// 20 kHz, spinning, with sensor timeout and trip out of the way.
-pub fn params_without_timeouts() -> RtParams {
+/// T of the paper's loop (ns).
+pub const PERIOD_NS: u64 = 50_000;
+
+/// 20 kHz, spinning, with the paper's timeouts (`config/paper.toml`): no
+/// sample for 4 periods → 0 A, for 2000 periods → trip. The tests run the
+/// task on a [`ManualClock`] stepped a period per sample, so these act only
+/// where a test makes them act, never because the test thread was
+/// descheduled.
+pub fn paper_params() -> RtParams {
+    let settings = Settings::paper();
     RtParams {
-        period_ns: 50_000,
-        sensor_timeout_ns: u64::MAX / 4,
-        sensor_trip_ns: u64::MAX / 4,
+        period_ns: PERIOD_NS,
+        sensor_timeout_ns: PERIOD_NS * u64::from(settings.rt_loop.sensor_timeout_periods),
+        sensor_trip_ns: PERIOD_NS * u64::from(settings.rt_loop.sensor_loss_trip_periods),
         wait: WaitStrategy::Spin,
         test_panic_on_request: false,
     }
+}
+
+/// The tests' clock: it starts at 1 s and moves only when a test moves it.
+pub fn clock() -> ManualClock {
+    ManualClock::starting_at(1_000_000_000)
+}
+
+/// Moves `clock` on by one period and returns the new time: the time of the
+/// next sample.
+pub fn tick(clock: &ManualClock) -> u64 {
+    clock.advance(PERIOD_NS);
+    clock.now_ns()
 }
 
 /// The paper's controller, already in `mode`.
