@@ -4,6 +4,9 @@
 //!
 //! Tick `k` (`k` = 1, 2, ...) publishes sensor sample `seq = k`:
 //!
+//! Steps 1 and 2 are the [`CommandArbiter`]'s (pure, unit-tested in
+//! [`crate::arbiter`]); this loop counts, times and reports its outcomes.
+//!
 //! 1. the command subscriber is drained; of the commands answering sample
 //!    `k − 1` the newest *valid* one is kept (in lockstep the first one,
 //!    valid or not, decides, so that no timing can change the result; further
@@ -61,13 +64,15 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use bus::iceoryx2::service::port_factory::PortFactory as _;
 use bus::{
     ActuatorCommand, Bus, BusError, BusPublisher, BusSubscriber, IoStatus, PortError, SensorSample,
-    command_flags, sensor_flags,
+    sensor_flags,
 };
 use control::Settings;
 use realtime::clock::sleep_until_ns;
 use realtime::monotonic_ns;
 use realtime::pacing::{Pacer, Tick, WaitStrategy};
 
+pub use crate::arbiter::Answer;
+use crate::arbiter::{ArbiterConfig, CommandArbiter, Offered, Refusal};
 use crate::backend::IoBackend;
 use crate::record::Recorder;
 use crate::report::report;
@@ -215,32 +220,6 @@ pub enum RunEnd {
     },
 }
 
-/// State of the answer to the last published sample.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Answer {
-    /// Nothing (valid or refused) has arrived yet.
-    Waiting,
-    /// A valid answer is held and will be applied at the next tick.
-    Held(ActuatorCommand),
-    /// Only refused answers arrived: the next tick treats it as missing.
-    Refused,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-enum Refusal {
-    NonFinite,
-    OverLimit,
-    Unpublished,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Applied {
-    current_a: f64,
-    command_seq: u64,
-    servo: bool,
-    safe_requested: bool,
-}
-
 #[derive(Debug, Default)]
 struct Reports {
     safe_entered: Option<u64>,
@@ -268,21 +247,12 @@ pub struct IoLoop<B: IoBackend> {
     recent_deadlines: [(u64, u64); REACTION_RING],
     /// The oldest published sample no command has reacted to yet: `(seq, grid deadline)`.
     awaiting_reaction: Option<(u64, u64)>,
-    answer: Answer,
-    /// A safe-state command answering the sample not yet published (the
-    /// controller's sensor timeout): the answer to that sample once it is out.
-    early_safe: Option<ActuatorCommand>,
+    /// Which command drives the actuator (choice, validation, hold, timeout).
+    arbiter: CommandArbiter,
     /// The previous tick had its answer (the controller is keeping up).
     last_answered: bool,
-    /// Of several valid answers to one sample the first is applied (lockstep),
-    /// not the newest (realtime).
-    first_answer_wins: bool,
     /// Flags of the pace: [`sensor_flags::LOCKSTEP`] in lockstep.
     pace_flags: u32,
-    applied: Applied,
-    missing_streak: u32,
-    timed_out: bool,
-    timed_out_since: u64,
     counters: Counters,
     reports: Reports,
     timing: LoopTiming,
@@ -294,12 +264,11 @@ pub struct IoLoop<B: IoBackend> {
 impl<B: IoBackend> IoLoop<B> {
     /// A loop that has published nothing yet; allocates every buffer.
     pub fn new(backend: B, ports: IoPorts, cfg: IoConfig) -> Self {
-        let applied = Applied {
-            current_a: 0.0,
-            command_seq: 0,
-            servo: cfg.initial_servo,
-            safe_requested: false,
-        };
+        let arbiter = CommandArbiter::new(ArbiterConfig {
+            command_timeout_periods: cfg.command_timeout_periods,
+            current_limit_a: cfg.current_limit_a,
+            initial_servo: cfg.initial_servo,
+        });
         Self {
             backend,
             ports,
@@ -309,15 +278,9 @@ impl<B: IoBackend> IoLoop<B> {
             tick_deadline_ns: 0,
             recent_deadlines: [(0, 0); REACTION_RING],
             awaiting_reaction: None,
-            answer: Answer::Waiting,
-            early_safe: None,
+            arbiter,
             last_answered: false,
-            first_answer_wins: false,
             pace_flags: 0,
-            applied,
-            missing_streak: 0,
-            timed_out: false,
-            timed_out_since: 0,
             counters: Counters::default(),
             reports: Reports::default(),
             timing: LoopTiming::new(),
@@ -356,8 +319,9 @@ impl<B: IoBackend> IoLoop<B> {
 
     // ---- the contract ------------------------------------------------------------------
 
-    /// Receives every queued command (see the module doc for which one is kept)
-    /// and returns the state of the answer to the last published sample.
+    /// Receives every queued command (the [`CommandArbiter`] keeps one; see
+    /// the module doc), counts and times what became of each, and returns the
+    /// state of the answer to the last published sample.
     pub fn poll_commands(&mut self) -> Answer {
         loop {
             let cmd = match self.ports.command.receive() {
@@ -370,45 +334,27 @@ impl<B: IoBackend> IoLoop<B> {
             };
             let now = monotonic_ns();
             self.counters.commands_received += 1;
-            if self.seq > 0
-                && cmd.answers_seq == self.seq + 1
-                && cmd.flags & command_flags::SAFE_STATE != 0
-            {
-                // The controller saw no sample after `self.seq` for its sensor
-                // timeout: 0 A for the next sample unless it answers that one.
-                self.counters.early_safe_requests += 1;
-                self.early_safe = Some(cmd);
-            } else if self.seq == 0 || cmd.answers_seq > self.seq {
-                self.refuse(Refusal::Unpublished, cmd);
-            } else if cmd.answers_seq < self.seq {
-                self.counters.commands_late += 1;
-                self.note_reaction(&cmd);
-            } else if self.first_answer_wins && self.answer != Answer::Waiting {
-                // Lockstep: the first answer (valid or refused) decides; what
-                // arrives later could depend on timing and is ignored.
-                self.counters.commands_duplicate += 1;
-            } else if let Err(why) = self.check(&cmd) {
-                self.refuse(why, cmd);
-                if self.answer == Answer::Waiting {
-                    self.answer = Answer::Refused;
+            match self.arbiter.offer(&cmd) {
+                Offered::EarlySafe => self.counters.early_safe_requests += 1,
+                Offered::Refused(why) => self.refuse(why, cmd),
+                Offered::Late => {
+                    self.counters.commands_late += 1;
+                    self.note_reaction(&cmd);
                 }
-            } else if matches!(self.answer, Answer::Held(_)) {
-                // Realtime: another valid answer to the same sample replaces it.
-                self.counters.commands_duplicate += 1;
-                self.answer = Answer::Held(cmd);
-            } else {
-                // The first valid answer to this sample: the round trip is measured here.
-                self.note_reaction(&cmd);
-                let round_trip = now.saturating_sub(self.last_sample.sample_time_ns);
-                let latency = now.saturating_sub(cmd.published_ns);
-                self.timing.record(Quantity::RoundTrip, round_trip);
-                self.timing.record(Quantity::Latency, latency);
-                self.status.record(StatusQuantity::RoundTrip, round_trip);
-                self.status.record(StatusQuantity::Latency, latency);
-                self.answer = Answer::Held(cmd);
+                Offered::Duplicate | Offered::Replaced => self.counters.commands_duplicate += 1,
+                Offered::Accepted => {
+                    // The first valid answer to this sample: the round trip is measured here.
+                    self.note_reaction(&cmd);
+                    let round_trip = now.saturating_sub(self.last_sample.sample_time_ns);
+                    let latency = now.saturating_sub(cmd.published_ns);
+                    self.timing.record(Quantity::RoundTrip, round_trip);
+                    self.timing.record(Quantity::Latency, latency);
+                    self.status.record(StatusQuantity::RoundTrip, round_trip);
+                    self.status.record(StatusQuantity::Latency, latency);
+                }
             }
         }
-        self.answer
+        self.arbiter.answer()
     }
 
     /// Records the controller's reaction against the sample clock's grid
@@ -444,20 +390,6 @@ impl<B: IoBackend> IoLoop<B> {
         };
     }
 
-    #[inline]
-    fn check(&self, cmd: &ActuatorCommand) -> Result<(), Refusal> {
-        if cmd.flags & command_flags::SAFE_STATE != 0 {
-            // 0 A is applied whatever current_a says.
-            Ok(())
-        } else if !cmd.current_a.is_finite() {
-            Err(Refusal::NonFinite)
-        } else if cmd.current_a.abs() > self.cfg.current_limit_a {
-            Err(Refusal::OverLimit)
-        } else {
-            Ok(())
-        }
-    }
-
     fn refuse(&mut self, why: Refusal, cmd: ActuatorCommand) {
         self.counters.commands_refused += 1;
         if !self.reports.refusal_reported && self.reports.refusal.is_none() {
@@ -469,53 +401,29 @@ impl<B: IoBackend> IoLoop<B> {
     pub fn tick(&mut self, sample_time_ns: u64) -> SensorSample {
         self.poll_commands();
         let seq = self.seq + 1;
-        let mut flags = 0;
-        let answer = core::mem::replace(&mut self.answer, Answer::Waiting);
-        if self.seq > 0 {
-            if let Answer::Held(cmd) = answer {
-                self.missing_streak = 0;
-                if self.timed_out {
-                    self.timed_out = false;
-                    self.reports.safe_left = Some((seq, seq - self.timed_out_since));
-                }
-                let safe_requested = cmd.flags & command_flags::SAFE_STATE != 0;
-                self.applied = Applied {
-                    current_a: if safe_requested { 0.0 } else { cmd.current_a },
-                    command_seq: cmd.answers_seq,
-                    servo: cmd.flags & command_flags::SERVO_ON != 0,
-                    safe_requested,
-                };
+        let decision = self.arbiter.decide(seq);
+        if seq > 1 {
+            self.last_answered = decision.answered;
+            if decision.answered {
                 self.counters.commands_applied += 1;
-                self.last_answered = true;
             } else {
                 self.counters.commands_missing += 1;
-                self.missing_streak = self.missing_streak.saturating_add(1);
-                self.last_answered = false;
-                flags |= sensor_flags::COMMAND_LATE;
-                if !self.timed_out && self.missing_streak >= self.cfg.command_timeout_periods {
-                    self.timed_out = true;
-                    self.timed_out_since = seq;
-                    self.counters.safe_state_entries += 1;
-                    self.reports.safe_entered = Some(seq);
-                }
             }
         }
-        let (current_a, command_seq) = if self.timed_out {
-            (0.0, 0)
-        } else {
-            (self.applied.current_a, self.applied.command_seq)
-        };
-        let servo = self.applied.servo;
+        if decision.entered_safe {
+            self.counters.safe_state_entries += 1;
+            self.reports.safe_entered = Some(seq);
+        }
+        if let Some(samples) = decision.left_safe_after {
+            self.reports.safe_left = Some((seq, samples));
+        }
+        let (current_a, command_seq, servo) =
+            (decision.current_a, decision.command_seq, decision.servo);
+        let mut flags = decision.flags;
         let reading = self.backend.sample(current_a, servo);
         flags |= self.backend.extra_flags() | self.pace_flags;
         if reading.out_of_range {
             flags |= sensor_flags::OUT_OF_RANGE;
-        }
-        if servo {
-            flags |= sensor_flags::SERVO_ON;
-        }
-        if self.timed_out || self.applied.safe_requested {
-            flags |= sensor_flags::SAFE_STATE;
         }
         let init = SensorSample {
             seq,
@@ -546,13 +454,7 @@ impl<B: IoBackend> IoLoop<B> {
         }
         self.seq = seq;
         self.last_sample = sample;
-        // Sample `seq` is out: a safe request made for it (only ever for the
-        // next sample) is its answer until a regular one arrives, which
-        // replaces it (the newest valid wins).
-        if let Some(early) = self.early_safe.take() {
-            debug_assert_eq!(early.answers_seq, seq);
-            self.answer = Answer::Held(early);
-        }
+        self.arbiter.published(seq);
         let deadline = core::mem::take(&mut self.tick_deadline_ns);
         if deadline != 0 {
             self.recent_deadlines[(seq % REACTION_RING as u64) as usize] = (seq, deadline);
@@ -700,7 +602,7 @@ impl<B: IoBackend> IoLoop<B> {
         max_samples: Option<u64>,
         stop: &AtomicBool,
     ) -> RunEnd {
-        self.first_answer_wins = false;
+        self.arbiter.set_first_answer_wins(false);
         self.pace_flags = 0;
         let mut pacer = Pacer::new(self.cfg.period_ns, strategy);
         loop {
@@ -790,7 +692,7 @@ impl<B: IoBackend> IoLoop<B> {
         max_samples: Option<u64>,
         stop: &AtomicBool,
     ) -> RunEnd {
-        self.first_answer_wins = true;
+        self.arbiter.set_first_answer_wins(true);
         // Tells the controller there is no sample clock (no sensor timeout).
         self.pace_flags = sensor_flags::LOCKSTEP;
         loop {
@@ -825,7 +727,7 @@ impl<B: IoBackend> IoLoop<B> {
     /// interval logs are closed. Returns that heartbeat. Not real-time.
     pub fn shutdown(&mut self) -> IoStatus {
         self.backend.drive_zero();
-        self.applied.current_a = 0.0;
+        self.arbiter.drive_zero();
         self.last_sample.applied_current_a = 0.0;
         self.last_sample.flags |= sensor_flags::SAFE_STATE;
         while self.emit_one_report() {}
@@ -856,7 +758,7 @@ impl<B: IoBackend> IoLoop<B> {
     }
     /// Whether the command timeout currently forces 0 A.
     pub fn in_safe_state(&self) -> bool {
-        self.timed_out
+        self.arbiter.in_safe_state()
     }
     /// Whole-run timing.
     pub fn timing(&self) -> &LoopTiming {

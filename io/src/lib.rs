@@ -9,9 +9,11 @@
 //! hardware driver implements [`IoBackend`] (DAC write, ADC read) and runs
 //! behind the same loop, ports, flags, timeout and heartbeat.
 //!
-//! * [`io_loop`]: the contract (command choice and validation, hold, timeout →
-//!   0 A and `SAFE_STATE`, robot servo, flags), the `realtime` and `lockstep`
-//!   run loops and the clean shutdown;
+//! * [`arbiter`]: the pure [`CommandArbiter`] — which command drives the
+//!   actuator (choice and validation, hold, timeout → 0 A and `SAFE_STATE`,
+//!   robot servo); no ports, no clock, unit-tested without a bus;
+//! * [`io_loop`]: the ports, the sample clock and the flags around the
+//!   arbiter, the `realtime` and `lockstep` run loops and the clean shutdown;
 //! * [`status`]: the `IoStatus` heartbeat, built in slices between ticks;
 //! * [`timing`]: whole-run HDR histograms and the `--out` interval logs;
 //! * [`record`]: the preallocated `--record` buffer and the NPY writer;
@@ -24,6 +26,7 @@
 //! Everything the loop touches is allocated before it starts. The contract is
 //! written down in `docs/io-driver.md`.
 
+pub mod arbiter;
 pub mod backend;
 pub mod io_loop;
 pub mod process;
@@ -32,5 +35,6 @@ pub mod report;
 pub mod status;
 pub mod timing;
 
+pub use arbiter::{CommandArbiter, Decision, Offered, Refusal};
 pub use backend::{IoBackend, Reading};
 pub use io_loop::{Answer, Counters, IoConfig, IoLoop, IoPorts, RunEnd, STATUS_EVERY};
