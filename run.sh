@@ -178,7 +178,7 @@ if [ -n "$io_cmd" ]; then
   # A driver may take a while to open its device (io-replay: to load its
   # traces); the experiment starts when its heartbeat is there.
   for _ in $(seq 600); do
-    "$bin/supervisor" --instance "$instance" status 2>/dev/null | grep -Eq '^plant-sim +running' && break
+    "$bin/supervisor" --instance "$instance" status 2>/dev/null | grep -Eq '^io +running' && break
     if ! kill -0 "$io_pid" 2>/dev/null; then
       echo "run.sh: the I/O process '$io_cmd' exited; its stderr:" >&2
       cat "$out/io.log" >&2

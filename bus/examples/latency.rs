@@ -206,7 +206,7 @@ fn main() {
             "RtIpc Bus publish (alloc-free)",
             n,
             move || {
-                let bus = Bus::open(&i1, Role::PlantSim).unwrap();
+                let bus = Bus::open(&i1, Role::Io).unwrap();
                 let tx = bus.sensor_publisher().unwrap();
                 Box::new(move |s| {
                     let _ = &bus;

@@ -124,7 +124,7 @@ pub enum Role {
     /// The 20 kHz control loop.
     RtLoop,
     /// The I/O process (plant simulator or hardware driver).
-    PlantSim,
+    Io,
     /// Telemetry analysis.
     Analyzer,
     /// Supervision / operator front end.
@@ -137,7 +137,7 @@ impl Role {
     /// All roles.
     pub const ALL: [Role; 5] = [
         Role::RtLoop,
-        Role::PlantSim,
+        Role::Io,
         Role::Analyzer,
         Role::Supervisor,
         Role::Tool,
@@ -147,7 +147,7 @@ impl Role {
     pub fn as_str(self) -> &'static str {
         match self {
             Role::RtLoop => "rt-loop",
-            Role::PlantSim => "plant-sim",
+            Role::Io => "io",
             Role::Analyzer => "analyzer",
             Role::Supervisor => "supervisor",
             Role::Tool => "tool",
@@ -295,7 +295,7 @@ mod tests {
         assert_eq!(s.status_rt_loop, "nanotrack/lab1/status/rt-loop");
         assert_eq!(s.status_io, "nanotrack/lab1/status/io");
         assert_eq!(s.mode, "nanotrack/lab1/mode");
-        assert_eq!(Role::from_name("plant-sim"), Some(Role::PlantSim));
+        assert_eq!(Role::from_name("io"), Some(Role::Io));
     }
 }
 

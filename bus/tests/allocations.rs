@@ -147,7 +147,7 @@ fn plain_ipc_loan_allocates_once_per_sample() {
 #[test]
 fn rt_ipc_cycle_is_allocation_free() {
     let instance = unique_instance("af");
-    let io = Bus::open(&instance, Role::PlantSim).unwrap();
+    let io = Bus::open(&instance, Role::Io).unwrap();
     let rt = Bus::open(&instance, Role::RtLoop).unwrap();
     let sensor_pub = io.sensor_publisher().unwrap();
     let command_sub = io.command_subscriber().unwrap();

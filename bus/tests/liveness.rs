@@ -52,7 +52,7 @@ fn own_role_is_alive_with_pid() {
             pid: Some(std::process::id() as i32)
         }
     );
-    assert_eq!(rt.liveness(Role::PlantSim).unwrap(), Liveness::Absent);
+    assert_eq!(rt.liveness(Role::Io).unwrap(), Liveness::Absent);
 }
 
 #[test]
@@ -71,7 +71,7 @@ fn sigkilled_peer_is_detected_cleaned_up_and_can_rejoin() {
     };
     assert_eq!(child_pid as u32, child.0.id());
     assert_eq!(
-        rt.liveness(Role::PlantSim).unwrap(),
+        rt.liveness(Role::Io).unwrap(),
         Liveness::Alive {
             pid: Some(child_pid)
         }
@@ -84,7 +84,7 @@ fn sigkilled_peer_is_detected_cleaned_up_and_can_rejoin() {
     child.0.wait().unwrap();
 
     wait_for("the dead node", || {
-        rt.liveness(Role::PlantSim).unwrap()
+        rt.liveness(Role::Io).unwrap()
             == Liveness::Dead {
                 pid: Some(child_pid),
             }
@@ -98,9 +98,9 @@ fn sigkilled_peer_is_detected_cleaned_up_and_can_rejoin() {
 
     // the restarted I/O process: Bus::open cleans up the dead node of its instance, so the
     // single sensor-publisher slot is free again
-    let restarted = Bus::open(&instance, Role::PlantSim).unwrap();
+    let restarted = Bus::open(&instance, Role::Io).unwrap();
     assert_eq!(
-        rt.liveness(Role::PlantSim).unwrap(),
+        rt.liveness(Role::Io).unwrap(),
         Liveness::Alive {
             pid: Some(std::process::id() as i32)
         }
@@ -136,11 +136,11 @@ fn explicit_cleanup_reports_removed_nodes() {
     child.0.kill().unwrap();
     child.0.wait().unwrap();
     wait_for("the dead node", || {
-        matches!(rt.liveness(Role::PlantSim).unwrap(), Liveness::Dead { .. })
+        matches!(rt.liveness(Role::Io).unwrap(), Liveness::Dead { .. })
     });
     let report = rt.cleanup_dead_nodes().unwrap();
     assert_eq!(report.removed.len(), 1, "{report:?}");
-    assert_eq!(report.removed[0].role, Some(Role::PlantSim));
+    assert_eq!(report.removed[0].role, Some(Role::Io));
     assert!(report.failed.is_empty());
-    assert_eq!(rt.liveness(Role::PlantSim).unwrap(), Liveness::Absent);
+    assert_eq!(rt.liveness(Role::Io).unwrap(), Liveness::Absent);
 }

@@ -43,7 +43,7 @@ fn shared_memory_and_files_are_owner_only_even_with_umask_000() {
 
     let instance = unique_instance("pm");
     let rt = Bus::open(&instance, Role::RtLoop).unwrap();
-    let io = Bus::open(&instance, Role::PlantSim).unwrap();
+    let io = Bus::open(&instance, Role::Io).unwrap();
     let _ports = (
         io.sensor_publisher().unwrap(),
         rt.sensor_subscriber().unwrap(),

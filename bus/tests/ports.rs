@@ -7,7 +7,7 @@ use testkit::unique_instance;
 fn pair(tag: &str) -> (Bus, Bus) {
     let instance = unique_instance(tag);
     (
-        Bus::open(&instance, Role::PlantSim).unwrap(),
+        Bus::open(&instance, Role::Io).unwrap(),
         Bus::open(&instance, Role::RtLoop).unwrap(),
     )
 }
@@ -178,8 +178,8 @@ fn mode_request_response_round_trip() {
 
 #[test]
 fn instances_are_isolated() {
-    let a = Bus::open(&unique_instance("ia"), Role::PlantSim).unwrap();
-    let b = Bus::open(&unique_instance("ib"), Role::PlantSim).unwrap();
+    let a = Bus::open(&unique_instance("ia"), Role::Io).unwrap();
+    let b = Bus::open(&unique_instance("ib"), Role::Io).unwrap();
     let a_rt = Bus::open(a.instance().as_str(), Role::RtLoop).unwrap();
     let b_rt = Bus::open(b.instance().as_str(), Role::RtLoop).unwrap();
     let a_tx = a.sensor_publisher().unwrap();
@@ -218,7 +218,7 @@ fn instances_are_isolated() {
 fn second_writer_is_refused() {
     let (io, _rt) = pair("sw");
     let _first = io.sensor_publisher().unwrap();
-    let other = Bus::open(io.instance().as_str(), Role::PlantSim).unwrap();
+    let other = Bus::open(io.instance().as_str(), Role::Io).unwrap();
     let err = other.sensor_publisher().unwrap_err();
     assert!(
         matches!(

@@ -344,7 +344,7 @@ fn io_nodes_of(bus: &Bus) -> Vec<String> {
         .map(|peers| {
             peers
                 .into_iter()
-                .filter(|p| p.role == Some(Role::PlantSim))
+                .filter(|p| p.role == Some(Role::Io))
                 .map(|p| format!("{} ({:?}, pid {:?})", p.node_name, p.state, p.pid))
                 .collect()
         })

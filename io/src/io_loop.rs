@@ -101,7 +101,7 @@ pub struct IoPorts {
 }
 
 impl IoPorts {
-    /// Creates the ports on `bus` (opened as [`bus::Role::PlantSim`]).
+    /// Creates the ports on `bus` (opened as [`bus::Role::Io`]).
     pub fn open(bus: &Bus) -> Result<Self, BusError> {
         Ok(Self {
             sensor: bus.sensor_publisher()?,

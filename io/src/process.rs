@@ -282,13 +282,12 @@ pub fn run_io_process<B: IoBackend>(
     }
 
     // ---- bus and loop -------------------------------------------------------------------
-    let bus =
-        bus::Bus::open(&cli.instance, bus::Role::PlantSim).map_err(|e| bad_input(e.to_string()))?;
+    let bus = bus::Bus::open(&cli.instance, bus::Role::Io).map_err(|e| bad_input(e.to_string()))?;
     let ports = IoPorts::open(&bus).map_err(|e| {
         let me = std::process::id() as i32;
         let other = bus.peers().ok().and_then(|peers| {
             peers.into_iter().find(|p| {
-                p.role == Some(bus::Role::PlantSim)
+                p.role == Some(bus::Role::Io)
                     && p.state == bus::PeerState::Alive
                     && p.pid != Some(me)
             })

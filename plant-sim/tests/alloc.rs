@@ -37,7 +37,7 @@ fn new_loop(bus: &Bus, samples: u64) -> IoLoop<SimBackend> {
 #[test]
 fn ticks_heartbeats_reports_and_refusals_do_not_allocate() {
     let inst = testkit::unique_instance("psatick");
-    let io_bus = Bus::open(&inst, Role::PlantSim).unwrap();
+    let io_bus = Bus::open(&inst, Role::Io).unwrap();
     let ctl = Bus::open(&inst, Role::RtLoop).unwrap();
     let sensor = ctl.sensor_subscriber().unwrap();
     let command = ctl.command_publisher().unwrap();
@@ -126,7 +126,7 @@ fn spawn_controller(inst: String, stop: Arc<AtomicBool>) -> std::thread::JoinHan
 #[test]
 fn run_loops_do_not_allocate() {
     let inst = testkit::unique_instance("psarun");
-    let io_bus = Bus::open(&inst, Role::PlantSim).unwrap();
+    let io_bus = Bus::open(&inst, Role::Io).unwrap();
     let mut io = new_loop(&io_bus, 30_000);
     let stop_ctl = Arc::new(AtomicBool::new(false));
     let controller = spawn_controller(inst.clone(), Arc::clone(&stop_ctl));

@@ -58,7 +58,7 @@ fn config(initial_servo: bool) -> IoConfig {
 impl Harness {
     fn new(tag: &str, cfg: IoConfig) -> Self {
         let instance = format!("psu-{}-{tag}", std::process::id());
-        let io_bus = Bus::open(&instance, Role::PlantSim).unwrap();
+        let io_bus = Bus::open(&instance, Role::Io).unwrap();
         let ctl_bus = Bus::open(&instance, Role::RtLoop).unwrap();
         let ports = IoPorts::open(&io_bus).unwrap();
         let sensor = ctl_bus.sensor_subscriber().unwrap();
@@ -361,7 +361,7 @@ fn lockstep_applies_the_first_answer() {
     use std::sync::Arc;
     use std::sync::atomic::{AtomicBool, Ordering};
     let instance = format!("psu-{}-first", std::process::id());
-    let io_bus = Bus::open(&instance, Role::PlantSim).unwrap();
+    let io_bus = Bus::open(&instance, Role::Io).unwrap();
     let ports = IoPorts::open(&io_bus).unwrap();
     let mut io = IoLoop::new(Mock::default(), ports, config(false));
     let done = Arc::new(AtomicBool::new(false));

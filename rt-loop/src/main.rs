@@ -202,10 +202,7 @@ fn main() -> ExitCode {
     };
     // A running I/O process hands its last heartbeat to a new subscriber
     // with its next publish (10 Hz): wait that long for it.
-    let io_running = matches!(
-        bus.liveness(bus::Role::PlantSim),
-        Ok(bus::Liveness::Alive { .. })
-    );
+    let io_running = matches!(bus.liveness(bus::Role::Io), Ok(bus::Liveness::Alive { .. }));
     let wait_until = monotonic_ns() + if io_running { 300_000_000 } else { 0 };
     loop {
         let (mut seen, mut io_mismatch) = (false, None);

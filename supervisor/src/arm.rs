@@ -104,7 +104,7 @@ pub fn arm(sup: &mut Supervisor, given: Option<Mode>, wait: Duration) -> Result<
     let give_up = Instant::now() + wait;
     loop {
         let st = sup.status();
-        if !st.plant_sim.alive()
+        if !st.io_process.alive()
             || st
                 .io_heartbeat_age()
                 .is_none_or(|a| a > crate::guard::IO_FRESH)

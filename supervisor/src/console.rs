@@ -241,7 +241,7 @@ pub fn watch(instance: &str, interval: Duration, stop: &AtomicBool) -> u8 {
                 SafeAction::CommandOff => command_off(&mut sup, &st, &mut log),
                 SafeAction::IoForcesZero => {
                     log.say(
-                        "  no command reaches the loop now: plant-sim forces 0 A by itself after io.command_timeout_periods (4 in config/paper.toml) periods without a command; waiting for its heartbeat to confirm",
+                        "  no command reaches the loop now: the I/O process forces 0 A by itself after io.command_timeout_periods (4 in config/paper.toml) periods without a command; waiting for its heartbeat to confirm",
                     );
                     awaiting_zero = Some(st.taken_ns);
                 }
@@ -250,18 +250,18 @@ pub fn watch(instance: &str, interval: Duration, stop: &AtomicBool) -> u8 {
         if let Some(since_ns) = awaiting_zero {
             match st.io {
                 Some(io)
-                    if st.plant_sim.state == ProcessState::Running
+                    if st.io_process.state == ProcessState::Running
                         && io.published_ns >= since_ns
                         && st.io_safe_state() =>
                 {
                     log.say(format!(
-                        "  confirmed: plant-sim reports SAFE_STATE, applied current {:+.4} A",
+                        "  confirmed: the I/O process reports SAFE_STATE, applied current {:+.4} A",
                         io.actuator_current_a
                     ));
                     awaiting_zero = None;
                 }
                 _ if st.taken_ns.saturating_sub(since_ns) > 2_000_000_000 => {
-                    log.say("  WARNING: no plant-sim heartbeat with SAFE_STATE within 2 s of the rt-loop's death");
+                    log.say("  WARNING: no I/O heartbeat with SAFE_STATE within 2 s of the rt-loop's death");
                     awaiting_zero = None;
                 }
                 _ => {}

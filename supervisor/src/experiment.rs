@@ -730,7 +730,7 @@ fn run_sequence(
     let mut capture = Capture::new(sup, PERIOD_NS)?;
     capture.stop = stop.clone();
     let status = sup.wait_for_heartbeats(Duration::from_secs(5));
-    if !status.rt_loop.alive() || !status.plant_sim.alive() {
+    if !status.rt_loop.alive() || !status.io_process.alive() {
         return Err(ExperimentError::Telemetry(
             "rt-loop and the I/O process must both be running".into(),
         ));

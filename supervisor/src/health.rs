@@ -39,7 +39,7 @@ impl HealthEvent {
             return SafeAction::None;
         }
         match self.role {
-            Role::PlantSim => SafeAction::CommandOff,
+            Role::Io => SafeAction::CommandOff,
             Role::RtLoop => SafeAction::IoForcesZero,
             _ => SafeAction::None,
         }
@@ -82,7 +82,7 @@ impl HealthMonitor {
     /// ones).
     pub fn update(&mut self, st: &SystemStatus) -> Vec<HealthEvent> {
         let mut events = Vec::new();
-        let procs: [&ProcessStatus; 3] = [&st.rt_loop, &st.plant_sim, &st.analyzer];
+        let procs: [&ProcessStatus; 3] = [&st.rt_loop, &st.io_process, &st.analyzer];
         for (slot, p) in self.last.iter_mut().zip(procs) {
             let now = (p.state, p.pid());
             let restarted = slot.is_some_and(|(s, pid)| {
@@ -127,7 +127,7 @@ mod tests {
             rt: None,
             io: None,
             rt_loop: p(Role::RtLoop, rt),
-            plant_sim: p(Role::PlantSim, io),
+            io_process: p(Role::Io, io),
             analyzer: p(Role::Analyzer, Some(Liveness::Absent)),
             mode_epoch: None,
             liveness_error: None,
@@ -151,7 +151,7 @@ mod tests {
 
         let e = m.update(&status(A, D));
         assert_eq!(e.len(), 1);
-        assert_eq!(e[0].role, Role::PlantSim);
+        assert_eq!(e[0].role, Role::Io);
         assert!(e[0].is_death());
         assert_eq!(e[0].action(), SafeAction::CommandOff);
         assert_eq!(e[0].pid, Some(7));

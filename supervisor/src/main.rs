@@ -31,7 +31,7 @@ enum Command {
     /// Mode, currents, counters, timing and process health (exit 3 if rt-loop is not running).
     Status {
         /// One JSON object (mode, actuator_current_a, deadline_misses, telemetry_drops,
-        /// processes.{rt_loop,plant_sim,analyzer}.{alive,pid,state,heartbeat_age_ms}, ...).
+        /// processes.{rt_loop,io,analyzer}.{alive,pid,state,heartbeat_age_ms}, ...).
         #[arg(long)]
         json: bool,
     },

@@ -167,7 +167,7 @@ impl Supervisor {
                     l
                 };
                 (
-                    Some([of(Role::RtLoop), of(Role::PlantSim), of(Role::Analyzer)]),
+                    Some([of(Role::RtLoop), of(Role::Io), of(Role::Analyzer)]),
                     None,
                 )
             }
@@ -192,7 +192,7 @@ impl Supervisor {
             ProcessStatus::new(role, l, cleaned_up, heartbeat, now)
         };
         let rt_loop = process(0, Role::RtLoop, rt_heartbeat);
-        let plant_sim = process(1, Role::PlantSim, io_heartbeat);
+        let io_process = process(1, Role::Io, io_heartbeat);
         let analyzer = process(2, Role::Analyzer, None);
         SystemStatus {
             instance: self.instance().to_owned(),
@@ -200,7 +200,7 @@ impl Supervisor {
             rt: self.rt,
             io: self.io,
             rt_loop,
-            plant_sim,
+            io_process,
             analyzer,
             mode_epoch: self.tracker.epoch(),
             liveness_error: error,
@@ -232,7 +232,7 @@ impl Supervisor {
     pub fn wait_for_heartbeats(&mut self, timeout: Duration) -> SystemStatus {
         use crate::status::ProcessState::Starting;
         match self.wait_for(
-            |s| s.rt_loop.state != Starting && s.plant_sim.state != Starting,
+            |s| s.rt_loop.state != Starting && s.io_process.state != Starting,
             timeout,
         ) {
             Ok(s) => s,
@@ -245,7 +245,7 @@ impl Supervisor {
     fn decision_status(&mut self) -> SystemStatus {
         use crate::status::ProcessState::Starting;
         let st = self.status();
-        if st.rt_loop.state == Starting || st.plant_sim.state == Starting {
+        if st.rt_loop.state == Starting || st.io_process.state == Starting {
             self.wait_for_heartbeats(ANSWER_TIMEOUT)
         } else {
             st

@@ -121,7 +121,7 @@ pub struct SystemStatus {
     /// rt-loop.
     pub rt_loop: ProcessStatus,
     /// The I/O process.
-    pub plant_sim: ProcessStatus,
+    pub io_process: ProcessStatus,
     /// The analyzer (no heartbeat: liveness only).
     pub analyzer: ProcessStatus,
     /// Since when the loop has been in its current mode.
@@ -168,7 +168,7 @@ impl ProcessStatus {
         heartbeat: Option<(u64, u32)>,
         now_ns: u64,
     ) -> Self {
-        let has_service = matches!(role, Role::RtLoop | Role::PlantSim);
+        let has_service = matches!(role, Role::RtLoop | Role::Io);
         // A heartbeat of an earlier process with this role (history of the status service) does
         // not count for the live one.
         let heartbeat_age = heartbeat.and_then(|(published, pid)| match liveness {
@@ -273,7 +273,7 @@ impl SystemStatus {
 
     /// Age of the newest I/O heartbeat of the live I/O process.
     pub fn io_heartbeat_age(&self) -> Option<Duration> {
-        self.plant_sim.heartbeat_age
+        self.io_process.heartbeat_age
     }
 
     /// The guards' view of this status (`None` if the rt-loop is not running).
@@ -283,7 +283,7 @@ impl SystemStatus {
             mode,
             in_mode_for: self.in_mode_for().unwrap_or_default(),
             in_mode_samples: Some(self.in_mode_samples().unwrap_or(0)),
-            io_heartbeat_age: if self.plant_sim.alive() {
+            io_heartbeat_age: if self.io_process.alive() {
                 self.io_heartbeat_age()
             } else {
                 None
@@ -388,7 +388,7 @@ impl SystemStatus {
             "io_deadline_misses": self.io.map(|s| s.deadline_misses),
             "processes": {
                 "rt_loop": self.rt_loop.to_json(),
-                "plant_sim": self.plant_sim.to_json(),
+                "io": self.io_process.to_json(),
                 "analyzer": self.analyzer.to_json(),
             },
             "rt_loop": rt,
@@ -441,7 +441,7 @@ impl SystemStatus {
         format!(
             "mode {mode} | {current} | {} | {} | {} | {counters}{}",
             proc(&self.rt_loop),
-            proc(&self.plant_sim),
+            proc(&self.io_process),
             proc(&self.analyzer),
             if flags.is_empty() {
                 String::new()
@@ -470,7 +470,7 @@ impl SystemStatus {
             (None, _) => "unknown (rt-loop not running)".to_owned(),
         };
         line(format!("mode         {mode}"));
-        for p in [&self.rt_loop, &self.plant_sim, &self.analyzer] {
+        for p in [&self.rt_loop, &self.io_process, &self.analyzer] {
             let pid = p.pid().map_or(String::new(), |pid| format!(" pid {pid}"));
             let hb = p.heartbeat_age.map_or(String::new(), |a| {
                 format!(", heartbeat {:.0} ms ago", ms(a))
@@ -771,9 +771,9 @@ mod tests {
             ProcessState::Unknown
         );
         // a heartbeat of an earlier process with the role does not count
-        let p = ProcessStatus::new(Role::PlantSim, alive, false, Some((S, 6)), S + 1000);
+        let p = ProcessStatus::new(Role::Io, alive, false, Some((S, 6)), S + 1000);
         assert_eq!((p.heartbeat_age, p.state), (None, ProcessState::Starting));
-        let p = ProcessStatus::new(Role::PlantSim, alive, false, Some((S, 7)), S + 1000);
+        let p = ProcessStatus::new(Role::Io, alive, false, Some((S, 7)), S + 1000);
         assert_eq!(p.state, ProcessState::Running);
     }
 

@@ -138,7 +138,7 @@ fn without_an_rt_loop_nothing_is_sent_and_the_exit_status_is_3() {
     assert_eq!(code, 3, "{err}");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert_eq!(v["mode"], serde_json::Value::Null);
-    for p in ["rt_loop", "plant_sim", "analyzer"] {
+    for p in ["rt_loop", "io", "analyzer"] {
         assert_eq!(v["processes"][p]["alive"], false, "{v}");
         assert_eq!(v["processes"][p]["state"], "absent", "{v}");
     }

@@ -57,7 +57,7 @@ fn fake_set(instance: &str) -> FakeSet {
             (Arc::clone(&script), Arc::clone(&stop), instance.to_owned());
         std::thread::spawn(move || {
             let rt = Bus::open(&instance, Role::RtLoop).unwrap();
-            let io = Bus::open(&instance, Role::PlantSim).unwrap();
+            let io = Bus::open(&instance, Role::Io).unwrap();
             let server = rt.mode_server().unwrap();
             let rt_status = rt.rt_status_publisher().unwrap();
             let io_status = io.io_status_publisher().unwrap();
@@ -132,7 +132,7 @@ fn fake_set(instance: &str) -> FakeSet {
 fn connected(instance: &str) -> Supervisor {
     let mut sup = Supervisor::connect(instance).unwrap();
     sup.wait_for(
-        |s| s.rt_loop.state == ProcessState::Running && s.plant_sim.state == ProcessState::Running,
+        |s| s.rt_loop.state == ProcessState::Running && s.io_process.state == ProcessState::Running,
         Duration::from_secs(10),
     )
     .unwrap_or_else(|s| panic!("the fake set never showed up: {}", s.report()));
@@ -312,11 +312,11 @@ fn no_io_heartbeat_refuses_switching_a_controller_on_but_not_off() {
     fake.script.lock().unwrap().io_silent = true;
     let st = sup
         .wait_for(
-            |s| s.plant_sim.state == ProcessState::Stalled,
+            |s| s.io_process.state == ProcessState::Stalled,
             Duration::from_secs(3),
         )
         .unwrap_or_else(|s| panic!("{}", s.report()));
-    assert!(st.plant_sim.alive());
+    assert!(st.io_process.alive());
     let e = sup.request(Mode::Analyze).unwrap_err();
     assert_eq!(e.code, RefusalCode::IoNotRunning, "{e}");
     assert!(sup.request(Mode::Off).is_ok());

@@ -30,12 +30,12 @@ fn status_json_against_a_running_set() {
     assert_eq!(p["rt_loop"]["alive"], true);
     assert_eq!(p["rt_loop"]["pid"], set.rt.pid());
     assert_eq!(p["rt_loop"]["state"], "running");
-    assert_eq!(p["plant_sim"]["alive"], true);
-    assert_eq!(p["plant_sim"]["pid"], set.io.pid());
-    assert_eq!(p["plant_sim"]["state"], "running");
+    assert_eq!(p["io"]["alive"], true);
+    assert_eq!(p["io"]["pid"], set.io.pid());
+    assert_eq!(p["io"]["state"], "running");
     assert_eq!(p["analyzer"]["alive"], false);
     assert_eq!(p["analyzer"]["pid"], serde_json::Value::Null);
-    for who in ["rt_loop", "plant_sim"] {
+    for who in ["rt_loop", "io"] {
         let age = p[who]["heartbeat_age_ms"].as_f64().unwrap();
         assert!((0.0..=500.0).contains(&age), "{who} heartbeat {age} ms old");
     }
@@ -56,7 +56,7 @@ fn status_json_against_a_running_set() {
     let (code, out, _) = run_supervisor(&["--instance", &set.instance, "status"]);
     assert_eq!(code, 0);
     assert!(out.contains("rt-loop      running pid"), "{out}");
-    assert!(out.contains("plant-sim    running pid"), "{out}");
+    assert!(out.contains("io           running pid"), "{out}");
 }
 
 #[test]
@@ -189,7 +189,7 @@ fn a_killed_plant_sim_is_reported_dead_by_status() {
     let mut set = RealSet::start("dd");
     let mut sup = set.supervisor();
     sup.wait_for(
-        |s| s.plant_sim.state == ProcessState::Running && s.rt_loop.state == ProcessState::Running,
+        |s| s.io_process.state == ProcessState::Running && s.rt_loop.state == ProcessState::Running,
         Duration::from_secs(5),
     )
     .unwrap_or_else(|s| panic!("{}", s.report()));
@@ -198,17 +198,17 @@ fn a_killed_plant_sim_is_reported_dead_by_status() {
     let t0 = Instant::now();
     set.io.kill();
     let st = sup
-        .wait_for(|s| !s.plant_sim.alive(), Duration::from_secs(5))
+        .wait_for(|s| !s.io_process.alive(), Duration::from_secs(5))
         .unwrap_or_else(|s| panic!("still alive after 5 s: {}", s.report()));
     let latency = t0.elapsed();
     println!(
         "plant-sim SIGKILLed: reported {} by Supervisor::status after {:.1} ms",
-        st.plant_sim.state.name(),
+        st.io_process.state.name(),
         latency.as_secs_f64() * 1e3
     );
     set.io.reap();
-    assert_eq!(st.plant_sim.state, ProcessState::Dead, "{}", st.report());
-    assert_eq!(st.plant_sim.pid(), Some(pid as i32));
+    assert_eq!(st.io_process.state, ProcessState::Dead, "{}", st.report());
+    assert_eq!(st.io_process.pid(), Some(pid as i32));
     assert!(st.rt_loop.alive());
     assert!(
         latency <= Duration::from_millis(250),
@@ -217,9 +217,9 @@ fn a_killed_plant_sim_is_reported_dead_by_status() {
     // a fresh supervisor (which cleans up dead nodes on connect) still names it
     let (code, out, _) = run_supervisor(&["--instance", &set.instance, "status", "--json"]);
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
-    assert_eq!(v["processes"]["plant_sim"]["state"], "dead", "{v}");
-    assert_eq!(v["processes"]["plant_sim"]["pid"], pid);
-    assert_eq!(v["processes"]["plant_sim"]["alive"], false);
+    assert_eq!(v["processes"]["io"]["state"], "dead", "{v}");
+    assert_eq!(v["processes"]["io"]["pid"], pid);
+    assert_eq!(v["processes"]["io"]["alive"], false);
     assert_eq!(code, 0, "rt-loop still runs");
 }
 
@@ -229,14 +229,14 @@ fn watch_reports_a_dead_plant_sim_and_commands_off() {
     let mut set = RealSet::start("wp");
     let mut watch = Watcher::spawn(&["--instance", &set.instance, "watch", "--interval-ms", "200"]);
     watch.expect(
-        &["mode off", "rt-loop running", "plant-sim running"],
+        &["mode off", "rt-loop running", "io running"],
         Duration::from_secs(10),
     );
     let pid = set.io.pid().to_string();
 
     let t0 = Instant::now();
     set.io.kill();
-    let seen = watch.expect(&["plant-sim (pid", &pid, "DIED"], Duration::from_secs(5));
+    let seen = watch.expect(&["io (pid", &pid, "DIED"], Duration::from_secs(5));
     let latency = seen.saturating_duration_since(t0);
     println!(
         "plant-sim SIGKILLed: watch printed its death after {:.1} ms",
@@ -245,7 +245,7 @@ fn watch_reports_a_dead_plant_sim_and_commands_off() {
     set.io.reap();
     watch.expect(&["commanding off to rt-loop"], Duration::from_secs(2));
     watch.expect(&["rt-loop acknowledged off"], Duration::from_secs(5));
-    watch.expect(&["plant-sim dead pid", &pid], Duration::from_secs(2));
+    watch.expect(&["io dead pid", &pid], Duration::from_secs(2));
     assert_eq!(watch.interrupt(), Some(0), "watch exit status on Ctrl-C");
     println!("{}", watch.seen.join("\n"));
     assert!(latency <= Duration::from_millis(250), "{latency:?}");
@@ -256,10 +256,7 @@ fn watch_reports_a_dead_rt_loop_and_the_io_safe_state() {
     let _serial = serial();
     let mut set = RealSet::start("wr");
     let mut watch = Watcher::spawn(&["--instance", &set.instance, "watch", "--interval-ms", "200"]);
-    watch.expect(
-        &["rt-loop running", "plant-sim running"],
-        Duration::from_secs(10),
-    );
+    watch.expect(&["rt-loop running", "io running"], Duration::from_secs(10));
     let pid = set.rt.pid().to_string();
 
     let t0 = Instant::now();
@@ -271,9 +268,9 @@ fn watch_reports_a_dead_rt_loop_and_the_io_safe_state() {
         latency.as_secs_f64() * 1e3
     );
     set.rt.reap();
-    watch.expect(&["plant-sim forces 0 A"], Duration::from_secs(2));
+    watch.expect(&["I/O process forces 0 A"], Duration::from_secs(2));
     watch.expect(
-        &["confirmed: plant-sim reports SAFE_STATE, applied current +0.0000 A"],
+        &["confirmed: the I/O process reports SAFE_STATE, applied current +0.0000 A"],
         Duration::from_secs(3),
     );
     // with the rt-loop gone a mode request is not sent: exit 3

@@ -50,7 +50,7 @@ impl IoPeer {
     pub fn start(tag: &str, rt_extra: &[&str]) -> Self {
         let instance = unique_instance(tag);
         let dir = temp_dir(tag);
-        let bus = Bus::open(&instance, Role::PlantSim).expect("open as the I/O process");
+        let bus = Bus::open(&instance, Role::Io).expect("open as the I/O process");
         let sensor = bus.sensor_publisher().expect("sensor publisher");
         let commands = bus.command_subscriber().expect("command subscriber");
         let args: Vec<&str> = [

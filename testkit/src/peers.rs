@@ -19,7 +19,7 @@ pub struct IoAndTool {
 impl IoAndTool {
     /// Opens both on `instance`.
     pub fn open(instance: &str) -> Self {
-        let io = Bus::open(instance, Role::PlantSim).unwrap();
+        let io = Bus::open(instance, Role::Io).unwrap();
         let tool = Bus::open(instance, Role::Tool).unwrap();
         Self {
             sensor_out: io.sensor_publisher().unwrap(),

@@ -418,7 +418,7 @@ impl RunningSet {
             wait_for(Duration::from_secs(30), || {
                 let v = status_json(&set.instance).1;
                 v["processes"]["rt_loop"]["alive"] == true
-                    && v["processes"]["plant_sim"]["alive"] == true
+                    && v["processes"]["io"]["alive"] == true
                     && v["io"]["samples_published"].as_u64() > Some(0)
             }),
             "the set did not come up"

@@ -70,9 +70,7 @@ impl FaultSet for ProcessSet {
 
     fn wait_running(&self) -> Value {
         self.status_until(Duration::from_secs(30), |v| {
-            alive(v, "rt_loop")
-                && alive(v, "plant_sim")
-                && v["rt_loop"]["cycles"].as_u64() > Some(0)
+            alive(v, "rt_loop") && alive(v, "io") && v["rt_loop"]["cycles"].as_u64() > Some(0)
         })
     }
 }
@@ -230,7 +228,7 @@ fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_t
     // restarted rt-loop back to tracking: analyze, then track once settled.
     let io2 = set.plant_sim_recorded("plant-sim-rehomed", 60);
     set.status_until(Duration::from_secs(20), |v| {
-        v["processes"]["plant_sim"]["pid"].as_u64() == Some(set.pid(io2))
+        v["processes"]["io"]["pid"].as_u64() == Some(set.pid(io2))
             && v["io"]["commands_received"].as_u64() > Some(1000)
     });
     analyze(&set);
@@ -315,8 +313,8 @@ fn killed_plant_sim_rt_loop_commands_0_a_and_the_supervisor_shows_it() {
         "{rt_log}"
     );
     let v = status_json(&set.instance).1;
-    assert_eq!(v["processes"]["plant_sim"]["state"], "dead", "{v:#}");
-    assert_eq!(v["processes"]["plant_sim"]["alive"], false, "{v:#}");
+    assert_eq!(v["processes"]["io"]["state"], "dead", "{v:#}");
+    assert_eq!(v["processes"]["io"]["alive"], false, "{v:#}");
     assert_eq!(v["processes"]["rt_loop"]["alive"], true, "{v:#}");
     assert_eq!(v["rt_loop"]["actuator_current_a"], 0.0, "{v:#}");
     drop((commands, sensor, tool));
@@ -325,9 +323,9 @@ fn killed_plant_sim_rt_loop_commands_0_a_and_the_supervisor_shows_it() {
     // trip time (100 ms), so rt-loop latched the safe state: mode off.
     let io2 = set.plant_sim_recorded("plant-sim-restarted", 60);
     let v = set.status_until(Duration::from_secs(20), |v| {
-        v["processes"]["plant_sim"]["pid"].as_u64() == Some(set.pid(io2)) && v["mode"] == "off"
+        v["processes"]["io"]["pid"].as_u64() == Some(set.pid(io2)) && v["mode"] == "off"
     });
-    assert_eq!(v["processes"]["plant_sim"]["alive"], true);
+    assert_eq!(v["processes"]["io"]["alive"], true);
     let rt_log = read_log(&set.dir, "rt-loop");
     assert!(
         rt_log.contains("sensor lost for longer than the trip time: safe state (0 A, mode off)"),
@@ -566,7 +564,7 @@ fn a_restarted_plant_sim_is_answered_from_its_first_sample() {
     set.proc_mut(io).kill_now();
     let io2 = set.plant_sim_recorded("plant-sim-restarted", 60);
     let v = set.status_until(Duration::from_secs(20), |v| {
-        v["processes"]["plant_sim"]["pid"].as_u64() == Some(set.pid(io2))
+        v["processes"]["io"]["pid"].as_u64() == Some(set.pid(io2))
             && v["io"]["commands_received"].as_u64() > Some(1000)
     });
     let published = v["io"]["samples_published"].as_u64().unwrap();

@@ -24,7 +24,7 @@ fn start(tag: &str) -> (ProcessSet, usize) {
     set.plant_sim("plant-sim", &["--servo", "on", "--duration", "120"]);
     set.status_until(Duration::from_secs(30), |v| {
         v["processes"]["rt_loop"]["alive"] == true
-            && v["processes"]["plant_sim"]["alive"] == true
+            && v["processes"]["io"]["alive"] == true
             && v["rt_loop"]["cycles"].as_u64() > Some(2_000)
     });
     (set, rt_loop)

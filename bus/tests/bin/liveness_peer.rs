@@ -11,7 +11,7 @@ fn main() {
     let instance = std::env::args()
         .nth(1)
         .expect("usage: bus-liveness-peer INSTANCE");
-    let bus = Bus::open(&instance, Role::PlantSim).expect("open the bus as plant-sim");
+    let bus = Bus::open(&instance, Role::Io).expect("open the bus as plant-sim");
     let tx = bus.sensor_publisher().expect("sensor publisher");
     tx.publish(SensorSample {
         seq: 1,

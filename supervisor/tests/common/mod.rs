@@ -57,7 +57,7 @@ impl RealSet {
         if let Err(st) = sup.wait_for(
             |s| {
                 s.rt_loop.state == ProcessState::Running
-                    && s.plant_sim.state == ProcessState::Running
+                    && s.io_process.state == ProcessState::Running
             },
             Duration::from_secs(60),
         ) {
