@@ -98,8 +98,6 @@ impl<D: Daq> IoBackend for DaqBackend<D> {
             // too, for controllers that only look at the range.
             out_of_range: at_rail || adc.fault,
             applied_a,
-            z_um: f64::NAN,
-            disturbance_um: f64::NAN,
         }
     }
 

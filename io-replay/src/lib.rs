@@ -40,7 +40,7 @@ pub mod trace;
 use bus::sensor_flags;
 use control::disturbance::DisturbanceSample;
 use control::plant_sim::PlantSimulator;
-use nanotrack_io::{IoBackend, Reading};
+use nanotrack_io::{IoBackend, ModelTruth, Reading};
 
 /// What happens at the end of a trace.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -91,6 +91,8 @@ pub struct ReplayBackend {
     servo_on: Option<Cursor>,
     samples: u64,
     wraps: u64,
+    /// The model's position and the disturbance of the last sample.
+    truth: ModelTruth,
 }
 
 impl ReplayBackend {
@@ -121,6 +123,7 @@ impl ReplayBackend {
             servo_on: servo_on.map(|values| Cursor { values, next: 0 }),
             samples: 0,
             wraps: 0,
+            truth: ModelTruth::UNKNOWN,
         })
     }
 
@@ -167,13 +170,21 @@ impl IoBackend for ReplayBackend {
                 ..DisturbanceSample::default()
             },
         );
+        self.truth = ModelTruth {
+            z_um: r.z_um,
+            disturbance_um: d_um,
+        };
         Reading {
             measured_um: r.measured_um,
             out_of_range: r.out_of_range,
             applied_a: r.applied_a,
-            z_um: r.z_um,
-            disturbance_um: d_um,
         }
+    }
+
+    /// The model's position and the disturbance played back.
+    #[inline]
+    fn model_truth(&self) -> ModelTruth {
+        self.truth
     }
 
     /// Nothing to do: the model applies the current only at the next sample.
@@ -240,7 +251,10 @@ mod tests {
         assert_eq!(b.samples_until_end(), 3);
         let got: Vec<f64> = [false, true, false, true, true]
             .iter()
-            .map(|&servo| b.sample(0.0, servo).disturbance_um)
+            .map(|&servo| {
+                b.sample(0.0, servo);
+                b.model_truth().disturbance_um
+            })
             .collect();
         assert_eq!(got, [0.1, -0.2, 0.3, -0.4, -0.1]);
         assert_eq!(b.wraps(), 2);

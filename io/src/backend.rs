@@ -11,7 +11,8 @@
 #[cfg(doc)]
 use bus::sensor_flags;
 
-/// One sensor sample as the backend reports it.
+/// One sensor sample as the backend reports it: what every backend, hardware
+/// or simulated, knows.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Reading {
     /// The sensor's reading (µm), clamped to its range.
@@ -20,13 +21,27 @@ pub struct Reading {
     pub out_of_range: bool,
     /// The current actually applied over this sample period (A), read back.
     pub applied_a: f64,
-    /// The true position (µm) where the backend knows it (the simulator), NaN otherwise.
+}
+
+/// What only a model of the plant knows about the last sample (the simulator,
+/// a replay): recorded by `--record` beside the reading, NaN for hardware.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ModelTruth {
+    /// The true position (µm).
     pub z_um: f64,
-    /// The output disturbance at the sensor (µm) where the backend knows it, NaN
-    /// otherwise: what the sensor would read with the plant at rest and 0 A,
-    /// before range and quantisation (the simulator: `d + n`, vibration plus
-    /// sensor noise). Recorded by `--record` so that `io-replay` can play it back.
+    /// The output disturbance at the sensor (µm): what the sensor would read
+    /// with the plant at rest and 0 A, before range and quantisation (the
+    /// simulator: `d + n`, vibration plus sensor noise). `io-replay` plays it
+    /// back.
     pub disturbance_um: f64,
+}
+
+impl ModelTruth {
+    /// Nothing known (a hardware backend).
+    pub const UNKNOWN: Self = Self {
+        z_um: f64::NAN,
+        disturbance_um: f64::NAN,
+    };
 }
 
 /// Applies the actuator current and samples the sensor, once per tick.
@@ -51,4 +66,11 @@ pub trait IoBackend {
     /// Flags every sample of this backend carries ([`sensor_flags::SIMULATED`]
     /// for the simulator) plus any fault flags of the last sample.
     fn extra_flags(&self) -> u32;
+
+    /// What a model knows about the last sample beyond the reading; a
+    /// hardware driver knows nothing of it and keeps the default.
+    #[inline]
+    fn model_truth(&self) -> ModelTruth {
+        ModelTruth::UNKNOWN
+    }
 }

@@ -461,13 +461,14 @@ impl<B: IoBackend> IoLoop<B> {
             self.awaiting_reaction.get_or_insert((seq, deadline));
         }
         if let Some(r) = &mut self.record {
+            let truth = self.backend.model_truth();
             r.push([
                 seq as f64,
                 reading.measured_um,
                 reading.applied_a,
-                reading.z_um,
+                truth.z_um,
                 flags as f64,
-                reading.disturbance_um,
+                truth.disturbance_um,
             ]);
         }
         if seq.is_multiple_of(self.cfg.status_every) {

@@ -36,5 +36,5 @@ pub mod status;
 pub mod timing;
 
 pub use arbiter::{CommandArbiter, Decision, Offered, Refusal};
-pub use backend::{IoBackend, Reading};
+pub use backend::{IoBackend, ModelTruth, Reading};
 pub use io_loop::{Answer, Counters, IoConfig, IoLoop, IoPorts, RunEnd, STATUS_EVERY};

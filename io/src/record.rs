@@ -4,7 +4,7 @@
 use std::io::{self, Write};
 
 /// Columns of a recorded row, in order. `disturbance_um` is the output
-/// disturbance at the sensor ([`crate::Reading::disturbance_um`]: what the
+/// disturbance at the sensor ([`crate::ModelTruth::disturbance_um`]: what the
 /// sensor reads at 0 A with the plant at rest, before range and quantisation);
 /// it was added after the first five, which keep their positions.
 pub const COLUMNS: [&str; 6] = [

@@ -6,18 +6,23 @@
 
 use bus::sensor_flags;
 use control::plant_sim::PlantSimulator;
-use nanotrack_io::{IoBackend, Reading};
+use nanotrack_io::{IoBackend, ModelTruth, Reading};
 
 /// The plant simulator as I/O backend.
 #[derive(Debug, Clone)]
 pub struct SimBackend {
     sim: PlantSimulator,
+    /// The true position and disturbance of the last sample.
+    truth: ModelTruth,
 }
 
 impl SimBackend {
     /// Wraps a simulator.
     pub fn new(sim: PlantSimulator) -> Self {
-        Self { sim }
+        Self {
+            sim,
+            truth: ModelTruth::UNKNOWN,
+        }
     }
 
     /// The simulator.
@@ -31,13 +36,20 @@ impl IoBackend for SimBackend {
     fn sample(&mut self, command_a: f64, servo_on: bool) -> Reading {
         self.sim.set_servo(servo_on);
         let r = self.sim.step(command_a);
+        self.truth = ModelTruth {
+            z_um: r.z_um,
+            disturbance_um: r.disturbance.d_um + r.disturbance.noise_um,
+        };
         Reading {
             measured_um: r.measured_um,
             out_of_range: r.out_of_range,
             applied_a: r.applied_a,
-            z_um: r.z_um,
-            disturbance_um: r.disturbance.d_um + r.disturbance.noise_um,
         }
+    }
+
+    #[inline]
+    fn model_truth(&self) -> ModelTruth {
+        self.truth
     }
 
     fn drive_zero(&mut self) {}

@@ -22,8 +22,6 @@ impl IoBackend for Mock {
             measured_um: self.given.len() as f64 * 1e-3,
             out_of_range: command_a.abs() > 1.0,
             applied_a: command_a,
-            z_um: 0.0,
-            disturbance_um: f64::NAN,
         }
     }
     fn drive_zero(&mut self) {
