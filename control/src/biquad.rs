@@ -75,16 +75,44 @@ impl Biquad {
     }
 }
 
+/// The most sections a [`Cascade`] has: the paper's C_mp has six (the
+/// tamed PID's two, two notches, two peak filters); the rest is room for
+/// the notches and peak filters that identification and automatic peak
+/// filters add. It sizes [`CascadeState`], so that any state fits any cascade.
+pub const MAX_SECTIONS: usize = 16;
+
+/// A cascade of more than [`MAX_SECTIONS`] sections was asked for.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct TooManySections {
+    /// Sections asked for.
+    pub sections: usize,
+}
+
+impl std::fmt::Display for TooManySections {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "a cascade of {} sections (at most {MAX_SECTIONS})",
+            self.sections
+        )
+    }
+}
+
+impl std::error::Error for TooManySections {}
+
 /// A cascade of biquads, e.g. C_mp = PID · notch₁ · notch₂ · peak₁ · peak₂.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Cascade {
     sections: Vec<Biquad>,
 }
 
-/// The state of a [`Cascade`], allocated once at build time.
-#[derive(Clone, Debug, PartialEq)]
+/// The state of a [`Cascade`]: [`MAX_SECTIONS`] sections' registers in a
+/// fixed array, so that it cannot have the wrong length for any cascade
+/// (the registers beyond a cascade's sections stay zero), costs no
+/// allocation and is `Copy`.
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
 pub struct CascadeState {
-    sections: Vec<BiquadState>,
+    sections: [BiquadState; MAX_SECTIONS],
 }
 
 impl CascadeState {
@@ -93,16 +121,31 @@ impl CascadeState {
         self.sections.fill(BiquadState::default());
     }
 
-    /// The per-section states.
+    /// The per-section states (all [`MAX_SECTIONS`]; a cascade of `n`
+    /// sections uses the first `n`).
     pub fn sections(&self) -> &[BiquadState] {
         &self.sections
     }
 }
 
 impl Cascade {
-    /// A cascade of the given sections, in signal order.
-    pub fn new(sections: Vec<Biquad>) -> Self {
-        Self { sections }
+    /// A cascade of the given sections, in signal order; at most
+    /// [`MAX_SECTIONS`].
+    ///
+    /// ```
+    /// use control::{Biquad, Cascade};
+    /// let cascade = Cascade::new(vec![Biquad::IDENTITY; 2]).unwrap();
+    /// let mut state = cascade.new_state();
+    /// assert_eq!(cascade.step(&mut state, 1.5), 1.5);
+    /// assert!(Cascade::new(vec![Biquad::IDENTITY; 17]).is_err());
+    /// ```
+    pub fn new(sections: Vec<Biquad>) -> Result<Self, TooManySections> {
+        if sections.len() > MAX_SECTIONS {
+            return Err(TooManySections {
+                sections: sections.len(),
+            });
+        }
+        Ok(Self { sections })
     }
 
     /// The sections in signal order.
@@ -110,16 +153,12 @@ impl Cascade {
         &self.sections
     }
 
-    /// A zeroed state sized for this cascade. Allocates: call at start-up.
+    /// A zeroed state. No allocation: it fits every cascade.
     pub fn new_state(&self) -> CascadeState {
-        CascadeState {
-            sections: vec![BiquadState::default(); self.sections.len()],
-        }
+        CascadeState::default()
     }
 
     /// One sample through every section. No allocation, no branch on data.
-    /// `state` must come from [`Cascade::new_state`] of a cascade with the
-    /// same number of sections (extra or missing sections are not stepped).
     #[inline]
     pub fn step(&self, state: &mut CascadeState, x: f64) -> f64 {
         let mut y = x;
@@ -147,7 +186,7 @@ impl Cascade {
     /// Without an integrating section the last section does. Each section is
     /// then set with [`Biquad::initialise`]. No allocation.
     pub fn initialise_for_output(&self, state: &mut CascadeState, input: f64, output: f64) {
-        let n = self.sections.len().min(state.sections.len());
+        let n = self.sections.len();
         if n == 0 {
             return;
         }
@@ -183,10 +222,10 @@ impl Cascade {
     }
 }
 
-/// A cascade and its state, made together so that the state always fits the cascade: what
-/// the loop controller runs. The coefficients stay immutable ([`Cascade`]), the state
-/// separate ([`CascadeState`]); this only pairs them, so that no state of another cascade
-/// (with another number of sections) can be stepped with these coefficients.
+/// A cascade and its state, made together: what the loop controller runs. The
+/// coefficients stay immutable ([`Cascade`]), the state separate ([`CascadeState`],
+/// which fits any cascade); this pairs them so that a controller's state is never
+/// stepped with another controller's coefficients.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CascadeFilter {
     cascade: Cascade,
@@ -234,7 +273,7 @@ mod tests {
 
     #[test]
     fn a_filter_steps_as_its_cascade_with_a_fresh_state() {
-        let cascade = Cascade::new(vec![lowpass(), integrator()]);
+        let cascade = Cascade::new(vec![lowpass(), integrator()]).unwrap();
         let mut state = cascade.new_state();
         let mut filter = CascadeFilter::new(cascade.clone());
         for k in 0..50 {
@@ -283,7 +322,7 @@ mod tests {
 
     #[test]
     fn initialise_gives_a_bumpless_continuation() {
-        let cascade = Cascade::new(vec![lowpass(), integrator(), lowpass()]);
+        let cascade = Cascade::new(vec![lowpass(), integrator(), lowpass()]).unwrap();
         let mut state = cascade.new_state();
         cascade.initialise_for_output(&mut state, 0.3, 1.7);
         // Same input held: the next output is the target itself (y + b0·(x −
@@ -302,7 +341,7 @@ mod tests {
 
     #[test]
     fn stationary_initialisation_without_integrator() {
-        let cascade = Cascade::new(vec![lowpass(), lowpass()]);
+        let cascade = Cascade::new(vec![lowpass(), lowpass()]).unwrap();
         let mut state = cascade.new_state();
         cascade.initialise_for_output(&mut state, 2.0, 2.0);
         for _ in 0..20 {
@@ -312,7 +351,7 @@ mod tests {
 
     #[test]
     fn reset_zeroes() {
-        let cascade = Cascade::new(vec![lowpass()]);
+        let cascade = Cascade::new(vec![lowpass()]).unwrap();
         let mut state = cascade.new_state();
         cascade.step(&mut state, 1.0);
         state.reset();

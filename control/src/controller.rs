@@ -89,10 +89,15 @@ impl ControllerDesign {
                 })
             })
             .collect::<Result<Vec<_>, _>>()?;
+        let cascade = Cascade::new(sections).map_err(|_| BlockError {
+            controller: self.name.clone(),
+            block: self.blocks[crate::MAX_SECTIONS].name.clone(),
+            error: DiscretiseError::BeyondMaxSections,
+        })?;
         Ok(DiscreteController {
             name: self.name.clone(),
             block_names: self.blocks.iter().map(|b| b.name.clone()).collect(),
-            cascade: Cascade::new(sections),
+            cascade,
             sample_period_s,
             method,
         })
@@ -118,5 +123,38 @@ impl DiscreteController {
     /// C(e^{jωT}) at `f_hz`.
     pub fn response(&self, f_hz: f64) -> Complex64 {
         self.cascade.response(f_hz, self.sample_period_s)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::blocks::notch;
+
+    fn notches(n: usize) -> ControllerDesign {
+        ControllerDesign {
+            name: "C_many".into(),
+            blocks: (0..n)
+                .map(|i| Block {
+                    name: format!("notch{}", i + 1),
+                    section: notch(1000.0 + 100.0 * i as f64, 0.2, 0.05),
+                })
+                .collect(),
+        }
+    }
+
+    #[test]
+    fn a_controller_beyond_the_most_sections_is_refused_naming_the_first_block_too_many() {
+        let t = 1.0 / 20_000.0;
+        let fits = notches(crate::MAX_SECTIONS)
+            .discretise(t, Method::PoleZeroMatching)
+            .unwrap();
+        assert_eq!(fits.cascade.sections().len(), crate::MAX_SECTIONS);
+        let err = notches(crate::MAX_SECTIONS + 1)
+            .discretise(t, Method::PoleZeroMatching)
+            .unwrap_err();
+        assert_eq!(err.error, DiscretiseError::BeyondMaxSections);
+        assert_eq!(err.block, format!("notch{}", crate::MAX_SECTIONS + 1));
+        assert!(err.to_string().contains("(16)"), "{err}");
     }
 }

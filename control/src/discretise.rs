@@ -44,6 +44,9 @@ pub enum DiscretiseError {
     BadSamplePeriod,
     /// More than one pole at the origin (not a block of this design).
     DoubleIntegrator,
+    /// The block would be section number [`crate::MAX_SECTIONS`] + 1 of its
+    /// controller's cascade.
+    BeyondMaxSections,
 }
 
 impl std::fmt::Display for DiscretiseError {
@@ -54,6 +57,13 @@ impl std::fmt::Display for DiscretiseError {
             Self::AboveNyquist => "a pole or zero lies at or above the Nyquist frequency",
             Self::BadSamplePeriod => "sample period must be positive and finite",
             Self::DoubleIntegrator => "a section may have at most one pole at s = 0",
+            Self::BeyondMaxSections => {
+                return write!(
+                    f,
+                    "it is beyond the most sections a controller has ({})",
+                    crate::MAX_SECTIONS
+                );
+            }
         })
     }
 }

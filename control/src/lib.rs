@@ -25,7 +25,9 @@ pub mod section;
 pub mod simulation;
 pub mod state_space;
 
-pub use biquad::{Biquad, BiquadState, Cascade, CascadeFilter, CascadeState};
+pub use biquad::{
+    Biquad, BiquadState, Cascade, CascadeFilter, CascadeState, MAX_SECTIONS, TooManySections,
+};
 pub use blocks::{PeakZeros, PidGains};
 pub use config::{ConfigError, Settings};
 pub use controller::{Block, ControllerDesign, DiscreteController};

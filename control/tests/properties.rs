@@ -268,7 +268,7 @@ proptest! {
         let (n, n_scale) = eval_in(&num, zinv);
         let (d, d_scale) = eval_in(&den, zinv);
         let want = n / d;
-        let got = Cascade::new(biquads).response(f, T);
+        let got = Cascade::new(biquads).unwrap().response(f, T);
         // forward error of a sum of k terms: k·ε·Σ|terms|, relative to N and D
         let k = num.len() as f64;
         let tol = 4.0 * k * f64::EPSILON * (n_scale / n.norm() + d_scale / d.norm()) + 1e-12;
@@ -287,7 +287,7 @@ proptest! {
             .collect();
         let b = multiply_out(biquads.iter().map(|q| q.b));
         let a = multiply_out(biquads.iter().map(|q| [1.0, q.a[0], q.a[1]]));
-        let cascade = Cascade::new(biquads);
+        let cascade = Cascade::new(biquads).unwrap();
         let mut state = cascade.new_state();
         // y[k] = Σ b_i x[k−i] − Σ_{i≥1} a_i y[k−i], direct form I, and the
         // rounding scale of each output: Σ |b_i x[k−i]| + Σ |a_i y[k−i]|

@@ -52,7 +52,8 @@ fn h1_of_filtered_white_noise_matches_the_biquads_and_the_coherence_theory() {
             Method::PoleZeroMatching,
         )
         .unwrap(),
-    ]);
+    ])
+    .unwrap();
     let mut state = cascade.new_state();
     let mut g = Gaussian(42);
     let n = 400_000;
