@@ -37,8 +37,8 @@ use crate::recording::{
 use bus::ports::AnalysisServer;
 use bus::stall::StallSummary;
 use bus::{
-    Bus, BusError, BusSubscriber, EventKind, IoStatus, LoopEvent, Role, RtLoopStatus,
-    TelemetryBatch, TelemetrySample, command_flags, sensor_flags, telemetry_flags,
+    Bus, BusError, BusSubscriber, CommandFlags, EventKind, IoStatus, LoopEvent, Role, RtLoopStatus,
+    SensorFlags, TelemetryBatch, TelemetryFlags, TelemetrySample,
 };
 use spectra::{SpectraError, WelchAccumulator, WelchConfig, Window};
 use std::fmt;
@@ -422,7 +422,7 @@ impl LiveState {
             self.restart_psd();
         }
         self.mode = Some(s.mode);
-        self.flags = s.flags;
+        self.flags = s.flags.bits();
         self.ring.push(s);
         self.welch.push(s.measurement_um);
         self.last_y = s.measurement_um;
@@ -628,16 +628,16 @@ impl fmt::Display for RecordSummary {
 /// [`crate::recording`]): saturated from the command, out of range from the
 /// sensor, tripped when the command carries the safe state and the previous
 /// sample's mode was not off, gap when samples are missing before it.
-pub fn recording_flags(flags: u32, prev_mode: Option<u32>, gap: bool) -> u32 {
-    let command = flags >> telemetry_flags::COMMAND_SHIFT;
+pub fn recording_flags(flags: TelemetryFlags, prev_mode: Option<u32>, gap: bool) -> u32 {
+    let (sensor, command) = (flags.sensor(), flags.command());
     let mut out = 0;
-    if command & command_flags::SATURATED != 0 {
+    if command.intersects(CommandFlags::SATURATED) {
         out |= FLAG_SATURATED;
     }
-    if flags & sensor_flags::OUT_OF_RANGE != 0 {
+    if sensor.intersects(SensorFlags::OUT_OF_RANGE) {
         out |= FLAG_OUT_OF_RANGE;
     }
-    if command & command_flags::SAFE_STATE != 0 && prev_mode.is_some_and(|m| m != 0) {
+    if command.intersects(CommandFlags::SAFE_STATE) && prev_mode.is_some_and(|m| m != 0) {
         out |= FLAG_TRIPPED;
     }
     if gap {
@@ -888,7 +888,7 @@ impl LiveSession {
                     self.stalls.total_ns += e.duration_ns;
                     self.stalls.max_ns = self.stalls.max_ns.max(e.duration_ns);
                     self.stalls.io_zero +=
-                        u64::from(e.detail & bus::stall_flags::IO_ZERO_CURRENT != 0);
+                        u64::from(e.stall_flags().intersects(bus::StallFlags::IO_ZERO_CURRENT));
                 }
                 Ok(EventKind::Trip) => {
                     self.trips += 1;
@@ -1157,14 +1157,14 @@ mod tests {
 
     #[test]
     fn flags_map_to_the_recording_bits() {
-        let sat = telemetry_flags::combine(0, command_flags::SATURATED);
+        let sat = TelemetryFlags::combine(SensorFlags::empty(), CommandFlags::SATURATED);
         assert_eq!(recording_flags(sat, Some(3), false), FLAG_SATURATED);
-        let oor = telemetry_flags::combine(sensor_flags::OUT_OF_RANGE, 0);
+        let oor = TelemetryFlags::combine(SensorFlags::OUT_OF_RANGE, CommandFlags::empty());
         assert_eq!(
             recording_flags(oor, None, true),
             FLAG_OUT_OF_RANGE | FLAG_GAP
         );
-        let safe = telemetry_flags::combine(0, command_flags::SAFE_STATE);
+        let safe = TelemetryFlags::combine(SensorFlags::empty(), CommandFlags::SAFE_STATE);
         assert_eq!(recording_flags(safe, Some(3), false), FLAG_TRIPPED);
         assert_eq!(recording_flags(safe, Some(0), false), 0);
     }

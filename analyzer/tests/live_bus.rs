@@ -6,6 +6,7 @@
 
 use analyzer::live::{LiveConfig, LiveSession, POLL_INTERVAL};
 use analyzer::results::{self, QueryError, ResultsClient};
+use bus::TelemetryFlags;
 use bus::{
     AnalysisKind, AnalysisRequest, AnalysisSignal, AnalysisStatus, Bus, FrfOutput, Role,
     TELEMETRY_BATCH_LEN, TelemetryBatch, TelemetrySample,
@@ -140,7 +141,7 @@ fn batch_from(first_seq: u64, rng: &mut XorShift, out: &mut Vec<f64>) -> Telemet
             command_a: -0.1 * y,
             excitation_um: r,
             mode: bus::Mode::Identify.into(),
-            flags: 0,
+            flags: TelemetryFlags::from_bits_retain(0),
         }));
     }
     b

@@ -4,7 +4,8 @@
 //!
 //! * Payloads are flat `#[repr(C)]`, `Copy`, contain no pointers, `String`, `Vec`, `bool` or
 //!   Rust enums (a peer with a different build could write any bit pattern, so enumerations
-//!   travel as `u32` and are decoded with `TryFrom`, booleans travel as `u32` 0/1).
+//!   travel as `u32` and are decoded with `TryFrom`, booleans travel as `u32` 0/1). Flag words
+//!   are typed bit sets over a `u32` ([`crate::flags`]): every bit pattern is a value.
 //! * Padding is explicit (`_reserved*` fields), so the layout is the same for every compiler
 //!   and no uninitialised bytes are ever copied into shared memory.
 //! * Every payload derives iceoryx2's `ZeroCopySend` with an explicit
@@ -29,6 +30,8 @@
 //! and a mismatch would be found only after the first sample instead of at start-up.
 
 use iceoryx2::prelude::ZeroCopySend;
+
+pub use crate::flags::{CommandFlags, SensorFlags, StallFlags, TelemetryFlags};
 
 /// Version of this contract. Bump it on **any** change of a payload's layout or meaning
 /// (fields, flag bits, enum values, units) and update the `.vN` suffix of every type name.
@@ -126,20 +129,6 @@ u32_enum! {
     }
 }
 
-/// Bits of [`LoopEvent::detail`] for [`EventKind::Stall`].
-pub mod stall_flags {
-    /// The I/O side drove 0 A during the stall (its command timeout, or the controller's
-    /// sensor-timeout safe state): samples flagged `SAFE_STATE` while the loop ran.
-    pub const IO_ZERO_CURRENT: u32 = 1 << 0;
-    /// The I/O side held an earlier command (samples flagged `COMMAND_LATE`).
-    pub const IO_HELD: u32 = 1 << 1;
-    /// The sample clock itself stopped: a gap between sample times of two or more periods
-    /// (the I/O process was descheduled).
-    pub const CLOCK_GAP: u32 = 1 << 2;
-    /// Samples were lost (a gap in `seq`).
-    pub const SAMPLES_LOST: u32 = 1 << 3;
-}
-
 /// An event of the loop, published by rt-loop on `nanotrack/<instance>/events` as it happens
 /// (stalls when they end, trips, mode changes). Rare: at most a few per second on a noisy
 /// machine; a reader detects its own losses from gaps in `event_seq`.
@@ -165,63 +154,17 @@ pub struct LoopEvent {
     pub caught_up: u64,
     /// `sample_time_ns` of `first_seq`.
     pub time_ns: u64,
-    /// Stall: [`stall_flags`]; trip: [`TripReason`] as `u32`; mode change: 0.
+    /// Stall: [`StallFlags`] bits; trip: [`TripReason`] as `u32`; mode change: 0.
     pub detail: u32,
     /// Explicit padding, always 0.
     pub _reserved: u32,
 }
 
-/// Flag bits of [`SensorSample::flags`].
-pub mod sensor_flags {
-    /// The distance is outside the sensor's measuring range; `distance_um` is clamped.
-    pub const OUT_OF_RANGE: u32 = 1 << 0;
-    /// The I/O stage is in safe state: the actuator current is forced to 0 A.
-    pub const SAFE_STATE: u32 = 1 << 1;
-    /// The robot servo is on.
-    pub const SERVO_ON: u32 = 1 << 2;
-    /// The sensor reported a fault; `distance_um` is not valid.
-    pub const SENSOR_FAULT: u32 = 1 << 3;
-    /// The sample comes from the plant simulator, not from hardware.
-    pub const SIMULATED: u32 = 1 << 4;
-    /// The previous command arrived too late and was not applied.
-    pub const COMMAND_LATE: u32 = 1 << 5;
-    /// The I/O process runs in lockstep (a simulation as fast as it can go,
-    /// waiting for each command): there is no sample clock, so the
-    /// controller applies no sensor timeout and counts no deadline misses.
-    /// A hardware driver never sets it.
-    pub const LOCKSTEP: u32 = 1 << 6;
-}
-
-/// Flag bits of [`ActuatorCommand::flags`].
-pub mod command_flags {
-    /// Safe state requested: the I/O stage must apply 0 A whatever `current_a` says.
-    pub const SAFE_STATE: u32 = 1 << 0;
-    /// The controller output was saturated to the current limit.
-    pub const SATURATED: u32 = 1 << 1;
-    /// The robot servo shall be on.
-    pub const SERVO_ON: u32 = 1 << 2;
-    /// An excitation is added to the controller's reference (`excitation_um` of the
-    /// telemetry), so `current_a` carries the loop's response to it.
-    pub const EXCITATION_ACTIVE: u32 = 1 << 3;
-    /// The controller runs with its peak filters (eq. 11): mode `track-peaks` (C_mp).
-    pub const PEAK_FILTERS_ON: u32 = 1 << 4;
-    /// The controller missed its deadline for this sample (command is late).
-    pub const DEADLINE_MISSED: u32 = 1 << 5;
-    /// Telemetry only: no command was published for this sample, because a newer sample was
-    /// already queued when the controller ran over it (it caught up after a stall; see
-    /// rt-loop's task). Always together with [`DEADLINE_MISSED`].
-    pub const CAUGHT_UP: u32 = 1 << 6;
-}
-
-/// Flag bits of [`TelemetrySample::flags`]: the union of the sample's [`sensor_flags`] (low 16
-/// bits) and the answering command's [`command_flags`] (shifted by 16).
-pub mod telemetry_flags {
-    /// Shift applied to [`super::command_flags`] inside a telemetry flag word.
-    pub const COMMAND_SHIFT: u32 = 16;
-
-    /// Combines sensor and command flags into one telemetry flag word.
-    pub const fn combine(sensor: u32, command: u32) -> u32 {
-        (sensor & 0xffff) | (command << COMMAND_SHIFT)
+impl LoopEvent {
+    /// `detail` read as the flags of a [`EventKind::Stall`] event (meaningless for
+    /// the other kinds).
+    pub const fn stall_flags(&self) -> StallFlags {
+        StallFlags::from_bits_retain(self.detail)
     }
 }
 
@@ -243,8 +186,8 @@ pub struct SensorSample {
     pub applied_current_a: f64,
     /// Sequence number of the command that was applied while sampling (0 = none yet).
     pub applied_command_seq: u64,
-    /// [`sensor_flags`] bits.
-    pub flags: u32,
+    /// What the I/O side says about this sample.
+    pub flags: SensorFlags,
     /// Explicit padding, always 0.
     pub _reserved: u32,
 }
@@ -263,8 +206,8 @@ pub struct ActuatorCommand {
     pub published_ns: u64,
     /// Requested actuator current, A.
     pub current_a: f64,
-    /// [`command_flags`] bits.
-    pub flags: u32,
+    /// What the controller says about this command.
+    pub flags: CommandFlags,
     /// Current [`Mode`] as `u32`.
     pub mode: u32,
 }
@@ -286,8 +229,8 @@ pub struct TelemetrySample {
     pub excitation_um: f64,
     /// [`Mode`] as `u32`.
     pub mode: u32,
-    /// [`telemetry_flags`] word.
-    pub flags: u32,
+    /// The sample's and its command's flags.
+    pub flags: TelemetryFlags,
 }
 
 /// [`TELEMETRY_BATCH_LEN`] consecutive cycles, published by rt-loop once per millisecond on
@@ -379,8 +322,8 @@ pub struct RtLoopStatus {
     pub pid: u32,
     /// Current [`Mode`] as `u32`.
     pub mode: u32,
-    /// [`command_flags`] of the last command.
-    pub flags: u32,
+    /// The flags of the last command.
+    pub flags: CommandFlags,
     /// Explicit padding, always 0.
     pub _reserved: u32,
     /// Cycle period (time between successive sensor samples as seen by the loop).
@@ -446,8 +389,8 @@ pub struct IoStatus {
     pub actuator_current_a: f64,
     /// Process id.
     pub pid: u32,
-    /// [`sensor_flags`] of the last sample.
-    pub flags: u32,
+    /// The flags of the last sample.
+    pub flags: SensorFlags,
     /// Sampling period.
     pub period: TimingStats,
     /// rt-loop command publish → I/O receive.

@@ -4,6 +4,8 @@
 //! exchange over iceoryx2 shared memory:
 //!
 //! * [`contract`]: the flat `#[repr(C)]` payloads and [`CONTRACT_VERSION`];
+//! * [`flags`]: the flag words as typed bit sets ([`SensorFlags`], [`CommandFlags`],
+//!   [`TelemetryFlags`], [`StallFlags`]);
 //! * [`names`]: instance names (`--instance NAME`), roles and service names;
 //! * [`Bus`]: one iceoryx2 node per process and typed ports with the QoS of each service,
 //!   contract-version checking, liveness and dead-node clean-up;
@@ -15,6 +17,7 @@
 
 pub mod contract;
 pub mod error;
+pub mod flags;
 pub mod names;
 pub mod ports;
 pub mod service;

@@ -30,8 +30,7 @@
 //! No allocation, no system call: [`StallTracker::observe`] is a few compares per sample.
 
 use crate::contract::{
-    EventKind, LoopEvent, TelemetrySample, command_flags, sensor_flags, stall_flags,
-    telemetry_flags,
+    CommandFlags, EventKind, LoopEvent, SensorFlags, StallFlags, TelemetrySample,
 };
 
 /// What the tracker reads of one sample, in the order the controller ran over them.
@@ -41,11 +40,11 @@ pub struct StallInput {
     pub seq: u64,
     /// Its `sample_time_ns` (`CLOCK_MONOTONIC`).
     pub sample_time_ns: u64,
-    /// Its [`sensor_flags`] (what the I/O side did while sampling it).
-    pub sensor_flags: u32,
-    /// The [`command_flags`] of the controller's answer to it ([`command_flags::CAUGHT_UP`]
-    /// when no answer was published).
-    pub command_flags: u32,
+    /// What the I/O side did while sampling it.
+    pub sensor_flags: SensorFlags,
+    /// The flags of the controller's answer to it ([`CommandFlags::CAUGHT_UP`] when no
+    /// answer was published).
+    pub command_flags: CommandFlags,
     /// The loop ran a controller at this sample (mode other than `off`): while it is off the
     /// I/O side is at 0 A by design, which is no stall.
     pub running: bool,
@@ -57,8 +56,8 @@ impl StallInput {
         Self {
             seq: sample.seq,
             sample_time_ns: sample.time_ns,
-            sensor_flags: sample.flags & 0xffff,
-            command_flags: sample.flags >> telemetry_flags::COMMAND_SHIFT,
+            sensor_flags: sample.flags.sensor(),
+            command_flags: sample.flags.command(),
             running: sample.mode != 0,
         }
     }
@@ -81,14 +80,14 @@ pub struct Stall {
     pub periods: u64,
     /// Samples the controller ran over late, without publishing their command.
     pub caught_up: u64,
-    /// [`stall_flags`].
-    pub flags: u32,
+    /// What the stall was.
+    pub flags: StallFlags,
 }
 
 impl Stall {
     /// The I/O side drove 0 A during it.
     pub fn io_zero_current(&self) -> bool {
-        self.flags & stall_flags::IO_ZERO_CURRENT != 0
+        self.flags.intersects(StallFlags::IO_ZERO_CURRENT)
     }
 
     /// Whether it touches the samples `[from, to)` or the `settle` samples before them (a
@@ -108,7 +107,7 @@ impl Stall {
             duration_ns: self.duration_ns,
             caught_up: self.caught_up,
             time_ns: self.start_ns,
-            detail: self.flags,
+            detail: self.flags.bits(),
             _reserved: 0,
         }
     }
@@ -150,32 +149,32 @@ impl StallTracker {
     /// The next sample; returns the stall that this sample ends, if any.
     #[inline]
     pub fn observe(&mut self, s: &StallInput) -> Option<Stall> {
-        let lockstep = s.sensor_flags & sensor_flags::LOCKSTEP != 0;
+        let lockstep = s.sensor_flags.intersects(SensorFlags::LOCKSTEP);
         // Wall-clock gaps stop a real plant's loop, not a simulated one's.
-        let wall_clock = !lockstep && s.sensor_flags & sensor_flags::SIMULATED == 0;
-        let mut flags = 0;
+        let wall_clock = !lockstep && !s.sensor_flags.intersects(SensorFlags::SIMULATED);
+        let mut flags = StallFlags::empty();
         let mut start_ns = s.sample_time_ns;
         if let Some((last_seq, last_ns)) = self.last {
             if s.seq > last_seq.saturating_add(1) {
-                flags |= stall_flags::SAMPLES_LOST;
+                flags |= StallFlags::SAMPLES_LOST;
                 start_ns = last_ns.saturating_add(self.period_ns);
             }
             if wall_clock && s.sample_time_ns >= last_ns.saturating_add(2 * self.period_ns) {
-                flags |= stall_flags::CLOCK_GAP;
+                flags |= StallFlags::CLOCK_GAP;
                 start_ns = last_ns.saturating_add(self.period_ns);
             }
         }
         if s.running && !lockstep {
-            if s.sensor_flags & sensor_flags::SAFE_STATE != 0 {
-                flags |= stall_flags::IO_ZERO_CURRENT;
+            if s.sensor_flags.intersects(SensorFlags::SAFE_STATE) {
+                flags |= StallFlags::IO_ZERO_CURRENT;
             }
-            if s.sensor_flags & sensor_flags::COMMAND_LATE != 0 {
-                flags |= stall_flags::IO_HELD;
+            if s.sensor_flags.intersects(SensorFlags::COMMAND_LATE) {
+                flags |= StallFlags::IO_HELD;
             }
         }
-        let caught_up = u64::from(s.command_flags & command_flags::CAUGHT_UP != 0);
+        let caught_up = u64::from(s.command_flags.intersects(CommandFlags::CAUGHT_UP));
         self.last = Some((s.seq, s.sample_time_ns));
-        if flags != 0 {
+        if !flags.is_empty() {
             match &mut self.open {
                 Some(open) => {
                     open.flags |= flags;
@@ -255,10 +254,11 @@ impl StallSummary {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::contract::TelemetryFlags;
 
     const T: u64 = 50_000;
 
-    fn sample(seq: u64, sensor: u32, command: u32) -> StallInput {
+    fn sample(seq: u64, sensor: SensorFlags, command: CommandFlags) -> StallInput {
         StallInput {
             seq,
             sample_time_ns: 1_000_000_000 + seq * T,
@@ -277,7 +277,9 @@ mod tests {
 
     #[test]
     fn a_loop_that_keeps_up_has_no_stall() {
-        let samples: Vec<_> = (1..=1000).map(|k| sample(k, 0, 0)).collect();
+        let samples: Vec<_> = (1..=1000)
+            .map(|k| sample(k, SensorFlags::empty(), CommandFlags::empty()))
+            .collect();
         assert!(run(&samples).is_empty());
     }
 
@@ -289,14 +291,14 @@ mod tests {
         let mut samples = Vec::new();
         for k in 1..=30u64 {
             let command = if (10..20).contains(&k) {
-                command_flags::CAUGHT_UP | command_flags::DEADLINE_MISSED
+                CommandFlags::CAUGHT_UP | CommandFlags::DEADLINE_MISSED
             } else {
-                0
+                CommandFlags::empty()
             };
             let sensor = match k {
-                11..=14 => sensor_flags::COMMAND_LATE,
-                15..=20 => sensor_flags::COMMAND_LATE | sensor_flags::SAFE_STATE,
-                _ => 0,
+                11..=14 => SensorFlags::COMMAND_LATE,
+                15..=20 => SensorFlags::COMMAND_LATE | SensorFlags::SAFE_STATE,
+                _ => SensorFlags::empty(),
             };
             samples.push(sample(k, sensor, command));
         }
@@ -310,7 +312,7 @@ mod tests {
         assert!(s.io_zero_current());
         assert_eq!(
             s.flags,
-            stall_flags::IO_HELD | stall_flags::IO_ZERO_CURRENT,
+            StallFlags::IO_HELD | StallFlags::IO_ZERO_CURRENT,
             "no clock gap, nothing lost"
         );
     }
@@ -322,7 +324,7 @@ mod tests {
         let mut tracker = StallTracker::new(T);
         let mut stalls = Vec::new();
         for k in 1..=20u64 {
-            let mut s = sample(k, 0, 0);
+            let mut s = sample(k, SensorFlags::empty(), CommandFlags::empty());
             if k > 10 {
                 s.sample_time_ns += 39 * T;
             }
@@ -331,7 +333,7 @@ mod tests {
         assert_eq!(stalls.len(), 1, "{stalls:?}");
         let s = stalls[0];
         assert_eq!((s.first_seq, s.end_seq), (11, 12));
-        assert_eq!(s.flags, stall_flags::CLOCK_GAP);
+        assert_eq!(s.flags, StallFlags::CLOCK_GAP);
         // From one period after sample 10 to sample 12: the 39 periods of the gap plus the
         // period of sample 11.
         assert_eq!(s.duration_ns, 40 * T);
@@ -345,7 +347,7 @@ mod tests {
     fn a_simulators_clock_gap_is_no_stall() {
         let mut tracker = StallTracker::new(T);
         for k in 1..=20u64 {
-            let mut s = sample(k, sensor_flags::SIMULATED, 0);
+            let mut s = sample(k, SensorFlags::SIMULATED, CommandFlags::empty());
             if k > 10 {
                 s.sample_time_ns += 39 * T;
             }
@@ -358,14 +360,14 @@ mod tests {
     fn jitter_below_two_periods_is_no_stall_and_lockstep_has_none() {
         let mut tracker = StallTracker::new(T);
         for k in 1..=100u64 {
-            let mut s = sample(k, 0, 0);
+            let mut s = sample(k, SensorFlags::empty(), CommandFlags::empty());
             s.sample_time_ns += (k % 3) * (T * 9 / 10);
             assert_eq!(tracker.observe(&s), None);
         }
         // Lockstep: arbitrary time between samples, no stall.
         let mut tracker = StallTracker::new(T);
         for k in 1..=100u64 {
-            let mut s = sample(k, sensor_flags::LOCKSTEP, 0);
+            let mut s = sample(k, SensorFlags::LOCKSTEP, CommandFlags::empty());
             s.sample_time_ns = 1_000 + k * k * T;
             assert_eq!(tracker.observe(&s), None);
         }
@@ -377,7 +379,7 @@ mod tests {
         let samples: Vec<_> = (1..=100)
             .map(|k| StallInput {
                 running: false,
-                ..sample(k, sensor_flags::SAFE_STATE, command_flags::SAFE_STATE)
+                ..sample(k, SensorFlags::SAFE_STATE, CommandFlags::SAFE_STATE)
             })
             .collect();
         assert!(run(&samples).is_empty());
@@ -385,15 +387,18 @@ mod tests {
 
     #[test]
     fn lost_samples_and_a_stall_at_the_end_of_the_record() {
-        let mut samples: Vec<_> = (1..=10).map(|k| sample(k, 0, 0)).collect();
-        samples.extend((15..=20).map(|k| sample(k, 0, 0)));
-        samples.extend((21..=25).map(|k| sample(k, sensor_flags::COMMAND_LATE, 0)));
+        let mut samples: Vec<_> = (1..=10)
+            .map(|k| sample(k, SensorFlags::empty(), CommandFlags::empty()))
+            .collect();
+        samples.extend((15..=20).map(|k| sample(k, SensorFlags::empty(), CommandFlags::empty())));
+        samples
+            .extend((21..=25).map(|k| sample(k, SensorFlags::COMMAND_LATE, CommandFlags::empty())));
         let stalls = run(&samples);
         assert_eq!(stalls.len(), 2, "{stalls:?}");
         assert_eq!((stalls[0].first_seq, stalls[0].end_seq), (15, 16));
         assert_eq!(
             stalls[0].flags,
-            stall_flags::SAMPLES_LOST | stall_flags::CLOCK_GAP
+            StallFlags::SAMPLES_LOST | StallFlags::CLOCK_GAP
         );
         assert_eq!(stalls[0].periods, 5);
         // Still open at the end: closed one period after the last sample.
@@ -409,14 +414,14 @@ mod tests {
         let mut b = Vec::new();
         for k in 1..=40u64 {
             let sensor = if (5..9).contains(&k) {
-                sensor_flags::COMMAND_LATE
+                SensorFlags::COMMAND_LATE
             } else {
-                0
+                SensorFlags::empty()
             };
             let command = if (4..8).contains(&k) {
-                command_flags::CAUGHT_UP | command_flags::DEADLINE_MISSED
+                CommandFlags::CAUGHT_UP | CommandFlags::DEADLINE_MISSED
             } else {
-                0
+                CommandFlags::empty()
             };
             let input = sample(k, sensor, command);
             a.extend(tracker.observe(&input));
@@ -424,7 +429,7 @@ mod tests {
                 seq: k,
                 time_ns: input.sample_time_ns,
                 mode: 3,
-                flags: telemetry_flags::combine(sensor, command),
+                flags: TelemetryFlags::combine(sensor, command),
                 ..TelemetrySample::default()
             };
             b.extend(from_telemetry.observe(&StallInput::from_telemetry(&t)));

@@ -8,6 +8,7 @@
 
 use bus::iceoryx2::prelude::*;
 use bus::{ActuatorCommand, Bus, Mode, ModeRequest, ModeResponse, Role, SensorSample};
+use bus::{CommandFlags, TelemetryFlags};
 use bus::{RtLoopStatus, TelemetryBatch, TelemetrySample};
 use testkit::alloc::CountingAllocator;
 use testkit::unique_instance;
@@ -178,7 +179,7 @@ fn rt_ipc_cycle_is_allocation_free() {
             sample_time_ns: s.sample_time_ns,
             published_ns: bus::monotonic_ns(),
             current_a: -s.distance_um,
-            flags: 0,
+            flags: CommandFlags::empty(),
             mode: Mode::Track.into(),
         };
         command_pub.publish(cmd).unwrap();
@@ -189,7 +190,7 @@ fn rt_ipc_cycle_is_allocation_free() {
             command_a: cmd.current_a,
             excitation_um: 0.0,
             mode: cmd.mode,
-            flags: 0,
+            flags: TelemetryFlags::from_bits_retain(0),
         });
         if batch.is_full() {
             telemetry_pub.publish(batch).unwrap();

@@ -24,7 +24,7 @@ fn sensor_round_trip() {
         distance_um: 12.5,
         applied_current_a: -0.25,
         applied_command_seq: 41,
-        flags: sensor_flags::SERVO_ON | sensor_flags::SIMULATED,
+        flags: SensorFlags::SERVO_ON | SensorFlags::SIMULATED,
         _reserved: 0,
     };
     assert_eq!(tx.publish(s).unwrap(), 1);
@@ -41,7 +41,7 @@ fn command_round_trip_and_latest_only() {
         tx.publish(ActuatorCommand {
             answers_seq: seq,
             current_a: seq as f64,
-            flags: command_flags::SERVO_ON,
+            flags: CommandFlags::SERVO_ON,
             mode: Mode::Track.into(),
             ..Default::default()
         })
@@ -70,10 +70,7 @@ fn telemetry_round_trip() {
             command_a: -(i as f64),
             excitation_um: 0.5,
             mode: Mode::Identify.into(),
-            flags: telemetry_flags::combine(
-                sensor_flags::SERVO_ON,
-                command_flags::EXCITATION_ACTIVE,
-            ),
+            flags: TelemetryFlags::combine(SensorFlags::SERVO_ON, CommandFlags::EXCITATION_ACTIVE),
         });
     }
     for k in 0..5u64 {

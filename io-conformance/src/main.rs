@@ -2,6 +2,7 @@
 //! controller and prints one PASS/FAIL line per check of the I/O contract
 //! (the phases and checks are in the library doc).
 
+use bus::CommandFlags;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitCode, Stdio};
 use std::time::Duration;
@@ -10,7 +11,7 @@ use bus::iceoryx2::prelude::*;
 use bus::iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use bus::{
     ActuatorCommand, Bus, BusPublisher, BusSubscriber, CONTRACT_ATTRIBUTE_KEY, CONTRACT_VERSION,
-    Instance, IoStatus, Role, SensorSample, sensor_flags,
+    Instance, IoStatus, Role, SensorFlags, SensorSample,
 };
 use clap::Parser;
 use control::Settings;
@@ -217,7 +218,7 @@ impl Observer {
             last_seq: msg.last_seq,
             samples_published: msg.samples_published,
             actuator_current_a: msg.actuator_current_a,
-            flags: msg.flags,
+            flags: msg.flags.bits(),
             period_p50_ns: msg.period.p50_ns,
             period_p99_ns: msg.period.p99_ns,
             pid: msg.pid,
@@ -236,7 +237,7 @@ impl Observer {
                 distance_um: s.distance_um,
                 applied_current_a: s.applied_current_a,
                 applied_command_seq: s.applied_command_seq,
-                flags: s.flags,
+                flags: s.flags.bits(),
                 received_ns: monotonic_ns(),
             });
             let current = match answer {
@@ -261,7 +262,7 @@ impl Observer {
                 sample_time_ns: s.sample_time_ns,
                 published_ns: monotonic_ns(),
                 current_a: current,
-                flags: 0,
+                flags: CommandFlags::empty(),
                 mode: 0,
             };
             if c.command.publish(cmd).is_ok() {
@@ -440,14 +441,14 @@ impl Suite {
                 last_answered,
                 timeout_periods,
                 self.cli.echo_tolerance_a,
-                sensor_flags::SAFE_STATE,
+                SensorFlags::SAFE_STATE.bits(),
             );
             let observed = timeout_observed(
                 silent,
                 last_answered,
                 timeout_periods,
                 self.cli.echo_tolerance_a,
-                sensor_flags::SAFE_STATE,
+                SensorFlags::SAFE_STATE.bits(),
             );
             o.detail = format!("attempt {attempt} of {TIMEOUT_ATTEMPTS}: {}", o.detail);
             // A violation (a sample due at 0 A that is not) ends it too.
@@ -456,7 +457,7 @@ impl Suite {
                 last_answered,
                 timeout_periods,
                 self.cli.echo_tolerance_a,
-                sensor_flags::SAFE_STATE,
+                SensorFlags::SAFE_STATE.bits(),
             );
             let done = o.pass
                 || (observed && silent.len() >= 100)
@@ -476,7 +477,8 @@ impl Suite {
         let current = self.cli.oor_current_a;
         obs.run_for(&c, Answer::Constant(current), 10_000_000_000, |o| {
             o.seen[start..].iter().rev().take(4).any(|s| {
-                s.applied_command_seq > drive_from && s.flags & sensor_flags::OUT_OF_RANGE != 0
+                s.applied_command_seq > drive_from
+                    && SensorFlags::from_bits_retain(s.flags).intersects(SensorFlags::OUT_OF_RANGE)
             })
         });
         let drive_end = obs.seen.len();
@@ -486,7 +488,7 @@ impl Suite {
         self.record(check_sample_clock(
             answer,
             period_ns,
-            sensor_flags::LOCKSTEP,
+            SensorFlags::LOCKSTEP.bits(),
         ));
         self.record(check_host_clock(answer));
         self.record(check_heartbeat(
@@ -513,7 +515,7 @@ impl Suite {
             &drive,
             current,
             self.settings.sensor.range_um / 2.0,
-            sensor_flags::OUT_OF_RANGE,
+            SensorFlags::OUT_OF_RANGE.bits(),
             period_ns,
         ));
 
@@ -560,7 +562,7 @@ impl Suite {
             },
             limit_ns,
             self.cli.echo_tolerance_a,
-            sensor_flags::SAFE_STATE,
+            SensorFlags::SAFE_STATE.bits(),
         );
         self.record(outcome);
         if self.outcomes.iter().any(|o| !o.pass) {

@@ -35,7 +35,7 @@ pub mod device;
 
 pub use device::{AdcReading, Daq, LoopbackDaq, Scaling};
 
-use bus::sensor_flags;
+use bus::SensorFlags;
 use nanotrack_io::{IoBackend, Reading};
 
 /// An [`IoBackend`] around a [`Daq`]: unit conversion, range and fault flags.
@@ -106,13 +106,13 @@ impl<D: Daq> IoBackend for DaqBackend<D> {
     }
 
     #[inline]
-    fn extra_flags(&self) -> u32 {
-        let mut flags = 0;
+    fn extra_flags(&self) -> SensorFlags {
+        let mut flags = SensorFlags::empty();
         if self.fault {
-            flags |= sensor_flags::SENSOR_FAULT;
+            flags |= SensorFlags::SENSOR_FAULT;
         }
         if self.daq.is_simulated() {
-            flags |= sensor_flags::SIMULATED;
+            flags |= SensorFlags::SIMULATED;
         }
         flags
     }
@@ -141,7 +141,7 @@ mod tests {
         }
         b.drive_zero();
         assert_eq!(b.daq().dac_code(), 0);
-        assert_ne!(b.extra_flags() & sensor_flags::SIMULATED, 0);
+        assert!(b.extra_flags().intersects(SensorFlags::SIMULATED));
     }
 
     /// A card whose sensor reports a fault on every conversion.
@@ -170,7 +170,7 @@ mod tests {
         let mut b = DaqBackend::new(FaultyDaq::default(), Scaling::new(5.0, 2.5));
         let r = b.sample(0.1, false);
         assert!(r.out_of_range);
-        assert_eq!(b.extra_flags(), sensor_flags::SENSOR_FAULT);
+        assert_eq!(b.extra_flags(), SensorFlags::SENSOR_FAULT);
     }
 
     #[test]

@@ -24,7 +24,7 @@
 //!
 //! A trace is recorded with the robot servo off or on. With one trace it is
 //! replayed whatever the servo; with a second one (`--trace-servo-on`) the
-//! servo of the applied command (`command_flags::SERVO_ON`) chooses which one
+//! servo of the applied command (`CommandFlags::SERVO_ON`) chooses which one
 //! is read. Both advance together, one sample per tick (as the disturbance
 //! model's streams run on in plant-sim when the servo switches), so switching
 //! continues the other trace at the same time index.
@@ -37,7 +37,7 @@
 
 pub mod trace;
 
-use bus::sensor_flags;
+use bus::SensorFlags;
 use control::disturbance::DisturbanceSample;
 use control::plant_sim::PlantSimulator;
 use nanotrack_io::{IoBackend, ModelTruth, Reading};
@@ -190,10 +190,10 @@ impl IoBackend for ReplayBackend {
     /// Nothing to do: the model applies the current only at the next sample.
     fn drive_zero(&mut self) {}
 
-    /// [`sensor_flags::SIMULATED`]: the plant's response is the model's.
+    /// [`SensorFlags::SIMULATED`]: the plant's response is the model's.
     #[inline]
-    fn extra_flags(&self) -> u32 {
-        sensor_flags::SIMULATED
+    fn extra_flags(&self) -> SensorFlags {
+        SensorFlags::SIMULATED
     }
 }
 

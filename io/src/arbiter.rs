@@ -8,7 +8,7 @@
 //! Every rule of the contract that a hardware driver relies on (choose,
 //! validate, hold, time out to 0 A) is here, unit-tested without a bus.
 
-use bus::{ActuatorCommand, command_flags, sensor_flags};
+use bus::{ActuatorCommand, CommandFlags, SensorFlags};
 
 /// The arbiter's parameters (from `io.command_timeout_periods` and
 /// `actuator.current_limit_a` of the settings).
@@ -74,9 +74,9 @@ pub struct Decision {
     pub command_seq: u64,
     /// The robot servo.
     pub servo: bool,
-    /// [`sensor_flags`] the sample carries for this decision
+    /// The sample flags of this decision
     /// (`COMMAND_LATE`, `SAFE_STATE`, `SERVO_ON`).
-    pub flags: u32,
+    pub flags: SensorFlags,
     /// A valid answer to the previous sample was applied (else it was
     /// missing: held, or 0 A after the timeout). `false` at the first tick.
     pub answered: bool,
@@ -142,7 +142,7 @@ impl CommandArbiter {
     /// Validates a command's current: a `SAFE_STATE` command is 0 A whatever
     /// `current_a` says; otherwise it must be finite and within the limit.
     pub fn check(&self, command: &ActuatorCommand) -> Result<(), Refusal> {
-        if command.flags & command_flags::SAFE_STATE != 0 {
+        if command.flags.intersects(CommandFlags::SAFE_STATE) {
             Ok(())
         } else if !command.current_a.is_finite() {
             Err(Refusal::NonFinite)
@@ -158,7 +158,7 @@ impl CommandArbiter {
         let last = self.published;
         if last > 0
             && command.answers_seq == last + 1
-            && command.flags & command_flags::SAFE_STATE != 0
+            && command.flags.intersects(CommandFlags::SAFE_STATE)
         {
             self.early_safe = Some(*command);
             Offered::EarlySafe
@@ -193,13 +193,13 @@ impl CommandArbiter {
     /// valid answer comes.
     pub fn decide(&mut self, seq: u64) -> Decision {
         let answer = core::mem::replace(&mut self.answer, Answer::Waiting);
-        let mut flags = 0;
+        let mut flags = SensorFlags::empty();
         let (mut answered, mut entered_safe, mut left_safe_after) = (false, false, None);
         if seq > 1 {
             if let Answer::Held(command) = answer {
                 self.missing_streak = 0;
                 left_safe_after = self.timed_out_since.take().map(|since| seq - since);
-                let safe_requested = command.flags & command_flags::SAFE_STATE != 0;
+                let safe_requested = command.flags.intersects(CommandFlags::SAFE_STATE);
                 self.applied = Applied {
                     current_a: if safe_requested {
                         0.0
@@ -207,13 +207,13 @@ impl CommandArbiter {
                         command.current_a
                     },
                     command_seq: command.answers_seq,
-                    servo: command.flags & command_flags::SERVO_ON != 0,
+                    servo: command.flags.intersects(CommandFlags::SERVO_ON),
                     safe_requested,
                 };
                 answered = true;
             } else {
                 self.missing_streak = self.missing_streak.saturating_add(1);
-                flags |= sensor_flags::COMMAND_LATE;
+                flags |= SensorFlags::COMMAND_LATE;
                 if self.timed_out_since.is_none()
                     && self.missing_streak >= self.cfg.command_timeout_periods
                 {
@@ -229,10 +229,10 @@ impl CommandArbiter {
             (self.applied.current_a, self.applied.command_seq)
         };
         if self.applied.servo {
-            flags |= sensor_flags::SERVO_ON;
+            flags |= SensorFlags::SERVO_ON;
         }
         if timed_out || self.applied.safe_requested {
-            flags |= sensor_flags::SAFE_STATE;
+            flags |= SensorFlags::SAFE_STATE;
         }
         Decision {
             current_a,
@@ -285,7 +285,7 @@ mod tests {
         ActuatorCommand {
             answers_seq: seq,
             current_a,
-            flags: command_flags::SERVO_ON,
+            flags: CommandFlags::SERVO_ON,
             ..ActuatorCommand::default()
         }
     }
@@ -303,12 +303,12 @@ mod tests {
         let first = tick(&mut a, 1);
         assert_eq!((first.current_a, first.command_seq), (0.0, 0));
         assert!(!first.answered);
-        assert_eq!(first.flags, sensor_flags::SERVO_ON);
+        assert_eq!(first.flags, SensorFlags::SERVO_ON);
         assert_eq!(a.offer(&answer(1, 0.25)), Offered::Accepted);
         let second = tick(&mut a, 2);
         assert_eq!((second.current_a, second.command_seq), (0.25, 1));
         assert!(second.answered);
-        assert_eq!(second.flags & sensor_flags::COMMAND_LATE, 0);
+        assert!(!second.flags.intersects(SensorFlags::COMMAND_LATE));
     }
 
     #[test]
@@ -330,14 +330,14 @@ mod tests {
         // held, flagged late: the refused current never reaches the actuator
         let d = tick(&mut a, 3);
         assert_eq!((d.current_a, d.command_seq), (0.5, 1));
-        assert_ne!(d.flags & sensor_flags::COMMAND_LATE, 0);
+        assert!(d.flags.intersects(SensorFlags::COMMAND_LATE));
         // a SAFE_STATE command is 0 A whatever its current says
         let mut safe = answer(3, f64::NAN);
-        safe.flags |= command_flags::SAFE_STATE;
+        safe.flags |= CommandFlags::SAFE_STATE;
         assert_eq!(a.offer(&safe), Offered::Accepted);
         let d = tick(&mut a, 4);
         assert_eq!(d.current_a, 0.0);
-        assert_ne!(d.flags & sensor_flags::SAFE_STATE, 0);
+        assert!(d.flags.intersects(SensorFlags::SAFE_STATE));
     }
 
     #[test]
@@ -380,13 +380,13 @@ mod tests {
             let d = tick(&mut a, seq);
             assert_eq!(d.current_a, 0.4, "tick {seq}");
             assert!(!d.entered_safe && !a.in_safe_state());
-            assert_eq!(d.flags & sensor_flags::SAFE_STATE, 0);
+            assert!(!d.flags.intersects(SensorFlags::SAFE_STATE));
         }
         // the fourth: 0 A, SAFE_STATE, no command applied
         let d = tick(&mut a, 6);
         assert!(d.entered_safe && a.in_safe_state());
         assert_eq!((d.current_a, d.command_seq), (0.0, 0));
-        assert_ne!(d.flags & sensor_flags::SAFE_STATE, 0);
+        assert!(d.flags.intersects(SensorFlags::SAFE_STATE));
         let d = tick(&mut a, 7);
         assert!(!d.entered_safe, "entered once");
         assert_eq!(d.current_a, 0.0);
@@ -395,7 +395,7 @@ mod tests {
         let d = tick(&mut a, 8);
         assert_eq!(d.left_safe_after, Some(2));
         assert_eq!((d.current_a, d.command_seq), (-0.2, 7));
-        assert_eq!(d.flags & sensor_flags::SAFE_STATE, 0);
+        assert!(!d.flags.intersects(SensorFlags::SAFE_STATE));
         assert!(!a.in_safe_state());
     }
 
@@ -406,7 +406,7 @@ mod tests {
         assert_eq!(a.offer(&answer(1, 0.4)), Offered::Accepted);
         tick(&mut a, 2);
         let mut safe = answer(3, 0.0);
-        safe.flags |= command_flags::SAFE_STATE;
+        safe.flags |= CommandFlags::SAFE_STATE;
         assert_eq!(a.offer(&safe), Offered::EarlySafe);
         // sample 3 goes out still with the held answer to 2 missing ...
         let d = tick(&mut a, 3);
@@ -415,7 +415,7 @@ mod tests {
         assert!(matches!(a.answer(), Answer::Held(c) if c.answers_seq == 3));
         let d = tick(&mut a, 4);
         assert_eq!(d.current_a, 0.0);
-        assert_ne!(d.flags & sensor_flags::SAFE_STATE, 0);
+        assert!(d.flags.intersects(SensorFlags::SAFE_STATE));
         // unless the regular answer to 3 arrives and replaces it
         let mut b = arbiter();
         tick(&mut b, 1);

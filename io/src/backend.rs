@@ -6,10 +6,9 @@
 //! plant-sim's `SimBackend` does this with the exact-ZOH plant simulator of
 //! `control`; a hardware driver implements [`IoBackend`] with its DAC write and
 //! ADC read and runs behind the same loop, so rt-loop cannot tell them apart
-//! (except for [`bus::sensor_flags::SIMULATED`]).
+//! (except for [`bus::SensorFlags::SIMULATED`]).
 
-#[cfg(doc)]
-use bus::sensor_flags;
+use bus::SensorFlags;
 
 /// One sensor sample as the backend reports it: what every backend, hardware
 /// or simulated, knows.
@@ -63,9 +62,9 @@ pub trait IoBackend {
     /// hardware driver writes 0 to its DAC here.
     fn drive_zero(&mut self);
 
-    /// Flags every sample of this backend carries ([`sensor_flags::SIMULATED`]
+    /// Flags every sample of this backend carries ([`SensorFlags::SIMULATED`]
     /// for the simulator) plus any fault flags of the last sample.
-    fn extra_flags(&self) -> u32;
+    fn extra_flags(&self) -> SensorFlags;
 
     /// What a model knows about the last sample beyond the reading; a
     /// hardware driver knows nothing of it and keeps the default.

@@ -14,14 +14,14 @@
 //!    is stale (`commands_late`); one answering a sample not yet published, a
 //!    non-finite current or `|current_a|` above `actuator.current_limit_a` is
 //!    refused (`commands_refused`, the first one reported on stderr) and
-//!    treated as missing. The one exception: a [`command_flags::SAFE_STATE`]
+//!    treated as missing. The one exception: a [`CommandFlags::SAFE_STATE`]
 //!    command answering the *next* sample `k` is the controller's sensor
 //!    timeout ("no sample came after `k − 1`"): it is kept as the answer to
 //!    sample `k` from its publication on, and applied at tick `k + 1` unless
 //!    a regular answer to `k` replaces it (`early_safe_requests`);
 //! 2. with the answer to `k − 1`: it is applied (0 A if it carries
-//!    [`command_flags::SAFE_STATE`]), and the robot servo follows its
-//!    [`command_flags::SERVO_ON`]. Without it (`commands_missing`, sample flag
+//!    [`CommandFlags::SAFE_STATE`]), and the robot servo follows its
+//!    [`CommandFlags::SERVO_ON`]. Without it (`commands_missing`, sample flag
 //!    `COMMAND_LATE`) the last applied command is held; after
 //!    `io.command_timeout_periods` consecutive periods without a valid command
 //!    the current is forced to 0 A and the samples carry `SAFE_STATE` until a
@@ -30,7 +30,7 @@
 //!    ([`IoBackend::sample`]: the plant simulator's `step`, i.e. the command
 //!    answering reading `k − 1` acts from sample `k` on; no extra delay);
 //! 4. the [`SensorSample`] is published (`sample_time_ns` = the tick's wake-up;
-//!    in lockstep every sample carries [`sensor_flags::LOCKSTEP`]);
+//!    in lockstep every sample carries [`SensorFlags::LOCKSTEP`]);
 //!    every `status_every` samples an [`IoStatus`] heartbeat is started.
 //!
 //! After a tick the next one is at least half a period away
@@ -63,8 +63,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use bus::iceoryx2::service::port_factory::PortFactory as _;
 use bus::{
-    ActuatorCommand, Bus, BusError, BusPublisher, BusSubscriber, IoStatus, PortError, SensorSample,
-    sensor_flags,
+    ActuatorCommand, Bus, BusError, BusPublisher, BusSubscriber, IoStatus, PortError, SensorFlags,
+    SensorSample,
 };
 use control::Settings;
 use realtime::clock::sleep_until_ns;
@@ -251,8 +251,8 @@ pub struct IoLoop<B: IoBackend> {
     arbiter: CommandArbiter,
     /// The previous tick had its answer (the controller is keeping up).
     last_answered: bool,
-    /// Flags of the pace: [`sensor_flags::LOCKSTEP`] in lockstep.
-    pace_flags: u32,
+    /// Flags of the pace: [`SensorFlags::LOCKSTEP`] in lockstep.
+    pace_flags: SensorFlags,
     counters: Counters,
     reports: Reports,
     timing: LoopTiming,
@@ -280,7 +280,7 @@ impl<B: IoBackend> IoLoop<B> {
             awaiting_reaction: None,
             arbiter,
             last_answered: false,
-            pace_flags: 0,
+            pace_flags: SensorFlags::empty(),
             counters: Counters::default(),
             reports: Reports::default(),
             timing: LoopTiming::new(),
@@ -423,7 +423,7 @@ impl<B: IoBackend> IoLoop<B> {
         let reading = self.backend.sample(current_a, servo);
         flags |= self.backend.extra_flags() | self.pace_flags;
         if reading.out_of_range {
-            flags |= sensor_flags::OUT_OF_RANGE;
+            flags |= SensorFlags::OUT_OF_RANGE;
         }
         let init = SensorSample {
             seq,
@@ -467,7 +467,7 @@ impl<B: IoBackend> IoLoop<B> {
                 reading.measured_um,
                 reading.applied_a,
                 truth.z_um,
-                flags as f64,
+                f64::from(flags.bits()),
                 truth.disturbance_um,
             ]);
         }
@@ -604,7 +604,7 @@ impl<B: IoBackend> IoLoop<B> {
         stop: &AtomicBool,
     ) -> RunEnd {
         self.arbiter.set_first_answer_wins(false);
-        self.pace_flags = 0;
+        self.pace_flags = SensorFlags::empty();
         let mut pacer = Pacer::new(self.cfg.period_ns, strategy);
         loop {
             let deadline = pacer.next_deadline_ns();
@@ -695,7 +695,7 @@ impl<B: IoBackend> IoLoop<B> {
     ) -> RunEnd {
         self.arbiter.set_first_answer_wins(true);
         // Tells the controller there is no sample clock (no sensor timeout).
-        self.pace_flags = sensor_flags::LOCKSTEP;
+        self.pace_flags = SensorFlags::LOCKSTEP;
         loop {
             if stop.load(Ordering::Relaxed) {
                 return RunEnd::Signal;
@@ -730,7 +730,7 @@ impl<B: IoBackend> IoLoop<B> {
         self.backend.drive_zero();
         self.arbiter.drive_zero();
         self.last_sample.applied_current_a = 0.0;
-        self.last_sample.flags |= sensor_flags::SAFE_STATE;
+        self.last_sample.flags |= SensorFlags::SAFE_STATE;
         while self.emit_one_report() {}
         if let Some(msg) = self.status.finish() {
             let _ = self.publish_status(msg);

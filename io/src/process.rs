@@ -104,7 +104,7 @@ pub struct IoArgs {
     #[arg(long, value_name = "SECONDS")]
     pub duration: Option<f64>,
 
-    /// Robot servo until the first command is applied (then command_flags::SERVO_ON rules).
+    /// Robot servo until the first command is applied (then CommandFlags::SERVO_ON rules).
     #[arg(long, value_enum, default_value_t = OnOff::Off)]
     pub servo: OnOff,
 

@@ -4,7 +4,7 @@
 //! native byte order (both ends are on one host), in their `#[repr(C)]` field
 //! order; encoding costs a few ns, far below a socket hop.
 
-use bus::{ActuatorCommand, SensorSample};
+use bus::{ActuatorCommand, CommandFlags, SensorFlags, SensorSample};
 
 /// Encoded size of a [`SensorSample`] (six 8-byte fields, two 4-byte fields).
 pub const SAMPLE_BYTES: usize = 56;
@@ -31,7 +31,7 @@ pub fn encode_sample(s: &SensorSample) -> [u8; SAMPLE_BYTES] {
     b[24..32].copy_from_slice(&s.distance_um.to_ne_bytes());
     b[32..40].copy_from_slice(&s.applied_current_a.to_ne_bytes());
     b[40..48].copy_from_slice(&s.applied_command_seq.to_ne_bytes());
-    b[48..52].copy_from_slice(&s.flags.to_ne_bytes());
+    b[48..52].copy_from_slice(&s.flags.bits().to_ne_bytes());
     b[52..56].copy_from_slice(&s._reserved.to_ne_bytes());
     b
 }
@@ -45,7 +45,7 @@ pub fn decode_sample(b: &[u8]) -> SensorSample {
         distance_um: f64::from_bits(u64_at(b, 24)),
         applied_current_a: f64::from_bits(u64_at(b, 32)),
         applied_command_seq: u64_at(b, 40),
-        flags: u32_at(b, 48),
+        flags: SensorFlags::from_bits_retain(u32_at(b, 48)),
         _reserved: u32_at(b, 52),
     }
 }
@@ -57,7 +57,7 @@ pub fn encode_command(c: &ActuatorCommand) -> [u8; COMMAND_BYTES] {
     b[8..16].copy_from_slice(&c.sample_time_ns.to_ne_bytes());
     b[16..24].copy_from_slice(&c.published_ns.to_ne_bytes());
     b[24..32].copy_from_slice(&c.current_a.to_ne_bytes());
-    b[32..36].copy_from_slice(&c.flags.to_ne_bytes());
+    b[32..36].copy_from_slice(&c.flags.bits().to_ne_bytes());
     b[36..40].copy_from_slice(&c.mode.to_ne_bytes());
     b
 }
@@ -69,7 +69,7 @@ pub fn decode_command(b: &[u8]) -> ActuatorCommand {
         sample_time_ns: u64_at(b, 8),
         published_ns: u64_at(b, 16),
         current_a: f64::from_bits(u64_at(b, 24)),
-        flags: u32_at(b, 32),
+        flags: CommandFlags::from_bits_retain(u32_at(b, 32)),
         mode: u32_at(b, 36),
     }
 }
@@ -93,7 +93,7 @@ mod tests {
             distance_um: -1.25,
             applied_current_a: 0.5,
             applied_command_seq: 6,
-            flags: 0x30,
+            flags: SensorFlags::from_bits_retain(0x30),
             _reserved: 0,
         };
         assert_eq!(decode_sample(&encode_sample(&s)), s);
@@ -102,7 +102,7 @@ mod tests {
             sample_time_ns: 11,
             published_ns: 17,
             current_a: -0.75,
-            flags: 4,
+            flags: CommandFlags::from_bits_retain(4),
             mode: 3,
         };
         assert_eq!(decode_command(&encode_command(&c)), c);

@@ -4,7 +4,7 @@
 //! [`nanotrack_io::IoBackend`]; everything else of the I/O contract is
 //! `nanotrack_io`'s.
 
-use bus::sensor_flags;
+use bus::SensorFlags;
 use control::plant_sim::PlantSimulator;
 use nanotrack_io::{IoBackend, ModelTruth, Reading};
 
@@ -55,7 +55,7 @@ impl IoBackend for SimBackend {
     fn drive_zero(&mut self) {}
 
     #[inline]
-    fn extra_flags(&self) -> u32 {
-        sensor_flags::SIMULATED
+    fn extra_flags(&self) -> SensorFlags {
+        SensorFlags::SIMULATED
     }
 }

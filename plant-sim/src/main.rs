@@ -30,13 +30,13 @@ PACING
 COMMANDS
   Every command is validated before use: a non-finite current or |current_a| above
   actuator.current_limit_a is refused (counted, treated as missing, first one
-  reported on stderr) and never applied. A command with command_flags::SAFE_STATE
+  reported on stderr) and never applied. A command with CommandFlags::SAFE_STATE
   applies 0 A. The robot servo starts as --servo and then follows
-  command_flags::SERVO_ON of the applied command. Stale commands (answering an older
+  CommandFlags::SERVO_ON of the applied command. Stale commands (answering an older
   sample) are ignored and counted late. Of several answers to one sample the newest
   valid one is applied in realtime pace, the first one in lockstep.
 
-SAMPLE FLAGS (sensor_flags)
+SAMPLE FLAGS (bus::SensorFlags)
   1 OUT_OF_RANGE  the plant is outside the sensor range (reading clamped)
   2 SAFE_STATE    0 A forced (command timeout, or requested by the command)
   4 SERVO_ON      robot servo on
@@ -61,7 +61,7 @@ OUTPUT
                  DIR/plant-sim-timing.txt (p50, p90, p99, p99.9, p99.99, max).
   --record FILE  NPY v1.0 file, float64 ('<f8'), C order, shape (N, 6); columns:
                  seq, measured_um, applied_current_a, z_um (true position), flags
-                 (sensor_flags bits), disturbance_um (the output disturbance at the
+                 (bus::SensorFlags bits), disturbance_um (the output disturbance at the
                  sensor: what it reads at 0 A with the plant at rest, vibration plus
                  sensor noise, before range and quantisation; io-replay plays it
                  back). The buffer is allocated at start-up for --samples (or

@@ -7,7 +7,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
-use bus::{ActuatorCommand, Bus, Role, sensor_flags};
+use bus::{ActuatorCommand, Bus, Role, SensorFlags};
 use control::Settings;
 use control::plant_sim::PlantSimulator;
 use nanotrack_io::record::Recorder;
@@ -156,7 +156,7 @@ fn run_loops_do_not_allocate() {
     );
     assert_eq!(stats.allocations, 0, "{stats:?}");
     assert_eq!(io.seq(), 30_000);
-    assert_ne!(io.last_sample().flags & sensor_flags::SIMULATED, 0);
+    assert!(io.last_sample().flags.intersects(SensorFlags::SIMULATED));
     // Most answers arrive in time on an idle machine; under load many are late,
     // which exercises the hold / safe-state path instead (also counted above).
     assert!(

@@ -3,8 +3,8 @@
 //! timing involved).
 
 use bus::{
-    ActuatorCommand, Bus, BusPublisher, BusSubscriber, IoStatus, Role, SensorSample, command_flags,
-    sensor_flags,
+    ActuatorCommand, Bus, BusPublisher, BusSubscriber, CommandFlags, IoStatus, Role, SensorFlags,
+    SensorSample,
 };
 use nanotrack_io::{Answer, IoBackend, IoConfig, IoLoop, IoPorts, Reading};
 
@@ -27,8 +27,8 @@ impl IoBackend for Mock {
     fn drive_zero(&mut self) {
         self.zeroed = true;
     }
-    fn extra_flags(&self) -> u32 {
-        sensor_flags::SIMULATED
+    fn extra_flags(&self) -> SensorFlags {
+        SensorFlags::SIMULATED
     }
 }
 
@@ -87,7 +87,7 @@ impl Harness {
         got
     }
 
-    fn send(&self, answers_seq: u64, current_a: f64, flags: u32) {
+    fn send(&self, answers_seq: u64, current_a: f64, flags: CommandFlags) {
         self.command
             .publish(ActuatorCommand {
                 answers_seq,
@@ -116,18 +116,18 @@ fn seq_starts_at_one_and_commands_act_one_sample_later() {
     assert_eq!(s1.applied_current_a, 0.0);
     assert_eq!(
         s1.flags,
-        sensor_flags::SIMULATED,
+        SensorFlags::SIMULATED,
         "no command expected before sample 1"
     );
     for k in 1..=50u64 {
         let current = 0.01 * k as f64;
-        h.send(k, current, 0);
+        h.send(k, current, CommandFlags::empty());
         assert!(matches!(h.io.poll_commands(), Answer::Held(c) if c.answers_seq == k));
         let s = h.tick();
         assert_eq!(s.seq, k + 1);
         assert_eq!(s.applied_command_seq, k);
         assert_eq!(s.applied_current_a, current);
-        assert_eq!(s.flags & sensor_flags::COMMAND_LATE, 0);
+        assert!(!s.flags.intersects(SensorFlags::COMMAND_LATE));
         assert!(s.published_ns >= s.sample_time_ns || s.sample_time_ns < 10_000_000);
     }
     // The backend got exactly the applied currents, in order, one sample late.
@@ -141,7 +141,7 @@ fn seq_starts_at_one_and_commands_act_one_sample_later() {
 fn missing_commands_are_held_then_time_out_to_zero_and_recover() {
     let mut h = Harness::new("timeout", config(false));
     h.tick();
-    h.send(1, 0.5, 0);
+    h.send(1, 0.5, CommandFlags::empty());
     let s = h.tick();
     assert_eq!(s.applied_current_a, 0.5);
     // Answers to samples 2, 3, 4 missing: hold 0.5 A, flagged late, no safe state.
@@ -150,31 +150,31 @@ fn missing_commands_are_held_then_time_out_to_zero_and_recover() {
         assert_eq!(s.seq, seq);
         assert_eq!(s.applied_current_a, 0.5, "held at seq {seq}");
         assert_eq!(s.applied_command_seq, 1);
-        assert_ne!(s.flags & sensor_flags::COMMAND_LATE, 0);
-        assert_eq!(s.flags & sensor_flags::SAFE_STATE, 0);
+        assert!(s.flags.intersects(SensorFlags::COMMAND_LATE));
+        assert!(!s.flags.intersects(SensorFlags::SAFE_STATE));
     }
     // Fourth consecutive period without a command: 0 A and SAFE_STATE.
     let s = h.tick();
     assert_eq!(s.seq, 6);
     assert_eq!(s.applied_current_a, 0.0);
     assert_eq!(s.applied_command_seq, 0);
-    assert_ne!(s.flags & sensor_flags::SAFE_STATE, 0);
+    assert!(s.flags.intersects(SensorFlags::SAFE_STATE));
     assert!(h.io.in_safe_state());
     for _ in 0..10 {
         let s = h.tick();
         assert_eq!(s.applied_current_a, 0.0);
-        assert_ne!(s.flags & sensor_flags::SAFE_STATE, 0);
+        assert!(s.flags.intersects(SensorFlags::SAFE_STATE));
     }
     assert_eq!(h.io.counters().safe_state_entries, 1);
     // A command answering the last sample brings it back.
     let last = h.io.seq();
-    h.send(last, -0.25, 0);
+    h.send(last, -0.25, CommandFlags::empty());
     let s = h.tick();
     assert_eq!(s.applied_current_a, -0.25);
     assert_eq!(s.applied_command_seq, last);
-    assert_eq!(
-        s.flags & (sensor_flags::SAFE_STATE | sensor_flags::COMMAND_LATE),
-        0
+    assert!(
+        !s.flags
+            .intersects(SensorFlags::SAFE_STATE | SensorFlags::COMMAND_LATE)
     );
     assert!(!h.io.in_safe_state());
     assert_eq!(h.io.counters().commands_missing, 14);
@@ -186,32 +186,32 @@ fn missing_commands_are_held_then_time_out_to_zero_and_recover() {
 fn invalid_commands_are_refused_and_treated_as_missing() {
     let mut h = Harness::new("refuse", config(false));
     h.tick();
-    h.send(1, 0.1, 0);
+    h.send(1, 0.1, CommandFlags::empty());
     h.tick();
     // Three refusals in a row (the fourth would time out): the last valid one is held.
     for bad in [f64::NAN, f64::INFINITY, 5.0001] {
         let seq = h.io.seq();
-        h.send(seq, bad, 0);
+        h.send(seq, bad, CommandFlags::empty());
         assert_eq!(h.io.poll_commands(), Answer::Refused);
         let s = h.tick();
         assert_eq!(s.applied_current_a, 0.1, "{bad} must not be applied");
-        assert_ne!(s.flags & sensor_flags::COMMAND_LATE, 0);
+        assert!(s.flags.intersects(SensorFlags::COMMAND_LATE));
     }
     let seq = h.io.seq();
-    h.send(seq, -0.1, 0);
+    h.send(seq, -0.1, CommandFlags::empty());
     assert_eq!(h.tick().applied_current_a, -0.1);
     let seq = h.io.seq();
-    h.send(seq, -7.0, 0);
+    h.send(seq, -7.0, CommandFlags::empty());
     assert_eq!(h.tick().applied_current_a, -0.1);
     // Exactly at the limit is fine; a refused one followed by a valid one: the valid one wins.
     let seq = h.io.seq();
-    h.send(seq, f64::NAN, 0);
-    h.send(seq, 5.0, 0);
+    h.send(seq, f64::NAN, CommandFlags::empty());
+    h.send(seq, 5.0, CommandFlags::empty());
     let s = h.tick();
     assert_eq!(s.applied_current_a, 5.0);
     // Answering a sample that was not published is refused too.
     let seq = h.io.seq();
-    h.send(seq + 1, 0.2, 0);
+    h.send(seq + 1, 0.2, CommandFlags::empty());
     let s = h.tick();
     assert_eq!(s.applied_current_a, 5.0);
     let c = *h.io.counters();
@@ -219,12 +219,12 @@ fn invalid_commands_are_refused_and_treated_as_missing() {
     assert_eq!(c.commands_missing, 5);
     // SAFE_STATE command: 0 A whatever current_a says, flagged.
     let seq = h.io.seq();
-    h.send(seq, f64::NAN, command_flags::SAFE_STATE);
+    h.send(seq, f64::NAN, CommandFlags::SAFE_STATE);
     let s = h.tick();
     assert_eq!(s.applied_current_a, 0.0);
     assert_eq!(s.applied_command_seq, seq);
-    assert_ne!(s.flags & sensor_flags::SAFE_STATE, 0);
-    assert_eq!(s.flags & sensor_flags::COMMAND_LATE, 0);
+    assert!(s.flags.intersects(SensorFlags::SAFE_STATE));
+    assert!(!s.flags.intersects(SensorFlags::COMMAND_LATE));
     while h.io.background(0, u64::MAX) {}
 }
 
@@ -235,30 +235,29 @@ fn invalid_commands_are_refused_and_treated_as_missing() {
 #[test]
 fn a_safe_request_for_the_next_sample_acts_unless_that_sample_is_answered() {
     let mut h = Harness::new("early-safe", config(false));
-    let servo_on = command_flags::SERVO_ON;
+    let servo_on = CommandFlags::SERVO_ON;
     h.tick();
     let seq = h.io.seq();
     h.send(seq, 0.3, servo_on);
-    h.send(seq + 1, 0.0, command_flags::SAFE_STATE | servo_on);
+    h.send(seq + 1, 0.0, CommandFlags::SAFE_STATE | servo_on);
     // tick seq+1 applies the answer to seq; the safe request waits for seq+1
     let s = h.tick();
     assert_eq!((s.seq, s.applied_current_a), (seq + 1, 0.3));
-    assert_eq!(s.flags & sensor_flags::SAFE_STATE, 0);
+    assert!(!s.flags.intersects(SensorFlags::SAFE_STATE));
     // nothing answers seq+1: the safe request does, at once
     let s = h.tick();
     assert_eq!(s.applied_current_a, 0.0);
     assert_eq!(s.applied_command_seq, seq + 1);
-    assert_ne!(s.flags & sensor_flags::SAFE_STATE, 0);
-    assert_eq!(s.flags & sensor_flags::COMMAND_LATE, 0);
-    assert_ne!(
-        s.flags & sensor_flags::SERVO_ON,
-        0,
+    assert!(s.flags.intersects(SensorFlags::SAFE_STATE));
+    assert!(!s.flags.intersects(SensorFlags::COMMAND_LATE));
+    assert!(
+        s.flags.intersects(SensorFlags::SERVO_ON),
         "the servo is left as it was"
     );
     // A regular answer to the sample the request was made for replaces it.
     let seq = h.io.seq();
     h.send(seq, 0.2, servo_on);
-    h.send(seq + 1, 0.0, command_flags::SAFE_STATE | servo_on);
+    h.send(seq + 1, 0.0, CommandFlags::SAFE_STATE | servo_on);
     assert_eq!(h.tick().applied_current_a, 0.2);
     h.send(seq + 1, 0.25, servo_on);
     let s = h.tick();
@@ -266,14 +265,14 @@ fn a_safe_request_for_the_next_sample_acts_unless_that_sample_is_answered() {
         (s.applied_current_a, s.applied_command_seq),
         (0.25, seq + 1)
     );
-    assert_eq!(s.flags & sensor_flags::SAFE_STATE, 0);
+    assert!(!s.flags.intersects(SensorFlags::SAFE_STATE));
     let c = *h.io.counters();
     assert_eq!(c.early_safe_requests, 2, "{c:?}");
     assert_eq!(c.commands_refused, 0, "{c:?}");
     // Without SAFE_STATE, or further ahead than the next sample, it is refused.
     let seq = h.io.seq();
-    h.send(seq + 1, 0.0, 0);
-    h.send(seq + 2, 0.0, command_flags::SAFE_STATE);
+    h.send(seq + 1, 0.0, CommandFlags::empty());
+    h.send(seq + 2, 0.0, CommandFlags::SAFE_STATE);
     h.tick();
     let c = *h.io.counters();
     assert_eq!((c.commands_refused, c.early_safe_requests), (2, 2), "{c:?}");
@@ -283,12 +282,12 @@ fn a_safe_request_for_the_next_sample_acts_unless_that_sample_is_answered() {
 fn stale_commands_are_late_and_the_newest_answer_wins() {
     let mut h = Harness::new("stale", config(false));
     h.tick();
-    h.send(1, 0.1, 0);
+    h.send(1, 0.1, CommandFlags::empty());
     h.tick();
-    h.send(1, 0.9, 0); // stale: answers sample 1, sample 2 is out
-    h.send(2, 0.2, 0);
+    h.send(1, 0.9, CommandFlags::empty()); // stale: answers sample 1, sample 2 is out
+    h.send(2, 0.2, CommandFlags::empty());
     h.io.poll_commands();
-    h.send(2, 0.3, 0); // newest answer to 2
+    h.send(2, 0.3, CommandFlags::empty()); // newest answer to 2
     let s = h.tick();
     assert_eq!(s.applied_current_a, 0.3);
     assert_eq!(h.io.counters().commands_late, 1);
@@ -299,16 +298,19 @@ fn stale_commands_are_late_and_the_newest_answer_wins() {
 fn servo_follows_the_applied_command() {
     let mut h = Harness::new("servo", config(true));
     let s = h.tick();
-    assert_ne!(s.flags & sensor_flags::SERVO_ON, 0, "initial --servo on");
-    h.send(1, 0.0, 0);
+    assert!(
+        s.flags.intersects(SensorFlags::SERVO_ON),
+        "initial --servo on"
+    );
+    h.send(1, 0.0, CommandFlags::empty());
     let s = h.tick();
-    assert_eq!(s.flags & sensor_flags::SERVO_ON, 0);
-    h.send(2, 0.0, command_flags::SERVO_ON);
+    assert!(!s.flags.intersects(SensorFlags::SERVO_ON));
+    h.send(2, 0.0, CommandFlags::SERVO_ON);
     let s = h.tick();
-    assert_ne!(s.flags & sensor_flags::SERVO_ON, 0);
+    assert!(s.flags.intersects(SensorFlags::SERVO_ON));
     // Held while commands are missing.
     let s = h.tick();
-    assert_ne!(s.flags & sensor_flags::SERVO_ON, 0);
+    assert!(s.flags.intersects(SensorFlags::SERVO_ON));
     let given: Vec<bool> = h.io.backend().given.iter().map(|g| g.1).collect();
     assert_eq!(given, [true, false, true, true]);
 }
@@ -323,7 +325,7 @@ fn heartbeat_and_shutdown() {
     assert_eq!(first[0].pid, 42);
     for _ in 0..250 {
         let s = h.tick();
-        h.send(s.seq, 0.5, 0);
+        h.send(s.seq, 0.5, CommandFlags::empty());
         h.io.poll_commands();
         while h.io.background(0, u64::MAX) {}
     }
@@ -346,7 +348,7 @@ fn heartbeat_and_shutdown() {
     let last = h.io.shutdown();
     assert!(h.io.backend().zeroed);
     assert_eq!(last.actuator_current_a, 0.0);
-    assert_ne!(last.flags & sensor_flags::SAFE_STATE, 0);
+    assert!(last.flags.intersects(SensorFlags::SAFE_STATE));
     let st = h.statuses();
     assert_eq!(st.last(), Some(&last));
     assert_eq!(last.last_seq, 250);

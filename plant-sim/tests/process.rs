@@ -5,7 +5,7 @@ mod common;
 
 use std::time::{Duration, Instant};
 
-use bus::{command_flags, sensor_flags};
+use bus::{CommandFlags, SensorFlags};
 use common::{Controller, PlantSim, Scratch, turn};
 use nanotrack_io::record::read_npy_f64;
 
@@ -27,9 +27,9 @@ fn lockstep_echoes_each_command_one_sample_later() {
     for expected in 1..=n {
         let sample = ctl.next_sample(T).expect("sample");
         assert_eq!(sample.seq, expected, "no gaps, starting at 1");
-        assert_ne!(sample.flags & sensor_flags::SIMULATED, 0);
-        assert_ne!(sample.flags & sensor_flags::LOCKSTEP, 0);
-        assert_eq!(sample.flags & sensor_flags::COMMAND_LATE, 0);
+        assert!(sample.flags.intersects(SensorFlags::SIMULATED));
+        assert!(sample.flags.intersects(SensorFlags::LOCKSTEP));
+        assert!(!sample.flags.intersects(SensorFlags::COMMAND_LATE));
         if expected == 1 {
             assert_eq!(sample.applied_command_seq, 0);
             assert_eq!(sample.applied_current_a, 0.0);
@@ -37,7 +37,7 @@ fn lockstep_echoes_each_command_one_sample_later() {
             assert_eq!(sample.applied_command_seq, expected - 1);
             assert_eq!(sample.applied_current_a, current(expected - 1));
         }
-        ctl.answer(&sample, current(sample.seq), 0);
+        ctl.answer(&sample, current(sample.seq), CommandFlags::empty());
         if expected == 2500 {
             // Connect the status subscriber while plant-sim is alive (see the SIGTERM test).
             assert!(!ctl.statuses().is_empty());
@@ -51,7 +51,7 @@ fn lockstep_echoes_each_command_one_sample_later() {
     assert_eq!(last.samples_published, n);
     assert_eq!(last.commands_missing, 0);
     assert_eq!(last.actuator_current_a, 0.0, "0 A at exit");
-    assert_ne!(last.flags & sensor_flags::SAFE_STATE, 0);
+    assert!(last.flags.intersects(SensorFlags::SAFE_STATE));
 }
 
 /// Realtime: without commands the samples keep coming every ~50 µs, and from
@@ -77,15 +77,18 @@ fn realtime_times_out_to_safe_state_and_recovers() {
         }
     }
     assert!(seen.len() > 100, "only {} samples seen in 3 s", seen.len());
-    assert!(seen.iter().all(|x| x.flags & sensor_flags::LOCKSTEP == 0));
+    assert!(
+        seen.iter()
+            .all(|x| !x.flags.intersects(SensorFlags::LOCKSTEP))
+    );
     for x in &seen {
         if x.seq >= 5 {
-            assert_ne!(x.flags & sensor_flags::SAFE_STATE, 0, "{x:?}");
+            assert!(x.flags.intersects(SensorFlags::SAFE_STATE), "{x:?}");
             assert_eq!(x.applied_current_a, 0.0);
             assert_eq!(x.applied_command_seq, 0);
         } else if x.seq > 1 {
-            assert_eq!(x.flags & sensor_flags::SAFE_STATE, 0, "{x:?}");
-            assert_ne!(x.flags & sensor_flags::COMMAND_LATE, 0, "{x:?}");
+            assert!(!x.flags.intersects(SensorFlags::SAFE_STATE), "{x:?}");
+            assert!(x.flags.intersects(SensorFlags::COMMAND_LATE), "{x:?}");
         }
     }
     let mut periods: Vec<u64> = seen
@@ -130,13 +133,13 @@ fn realtime_times_out_to_safe_state_and_recovers() {
                 x.applied_command_seq, seq,
                 "a timely answer not applied: {x:?}"
             );
-            assert_eq!(x.flags & sensor_flags::SAFE_STATE, 0, "{x:?}");
+            assert!(!x.flags.intersects(SensorFlags::SAFE_STATE), "{x:?}");
         }
-        if x.flags & sensor_flags::SAFE_STATE == 0 {
+        if !x.flags.intersects(SensorFlags::SAFE_STATE) {
             // Whatever was applied is one of ours (answers never pass the limit).
             assert_eq!(x.applied_current_a, 0.02, "{x:?}");
             assert_eq!(
-                x.flags & sensor_flags::SERVO_ON == 0,
+                !x.flags.intersects(SensorFlags::SERVO_ON),
                 x.applied_command_seq % 2 == 1
             );
             if x.applied_command_seq == x.seq - 1 {
@@ -144,9 +147,9 @@ fn realtime_times_out_to_safe_state_and_recovers() {
             }
         }
         let servo = if x.seq % 2 == 0 {
-            command_flags::SERVO_ON
+            CommandFlags::SERVO_ON
         } else {
-            0
+            CommandFlags::empty()
         };
         ctl.answer(&x, 0.02, servo);
         // taken after the publish: later than it, so never flatters it
@@ -164,7 +167,7 @@ fn realtime_times_out_to_safe_state_and_recovers() {
     let mut back_in_safe_state = false;
     while t0.elapsed() < Duration::from_secs(2) {
         if let Some(x) = ctl.next_sample(T)
-            && x.flags & sensor_flags::SAFE_STATE != 0
+            && x.flags.intersects(SensorFlags::SAFE_STATE)
         {
             assert_eq!(x.applied_current_a, 0.0);
             back_in_safe_state = true;
@@ -194,11 +197,11 @@ fn large_current_drives_the_plant_out_of_range() {
     for _ in 0..2000 {
         let x = ctl.next_sample(T).expect("sample");
         assert!(x.distance_um.abs() <= 1.25 + 1e-9, "clamped: {x:?}");
-        if x.flags & sensor_flags::OUT_OF_RANGE != 0 {
+        if x.flags.intersects(SensorFlags::OUT_OF_RANGE) {
             first_out.get_or_insert(x.seq);
             assert_eq!(x.distance_um.abs(), 1.25);
         }
-        ctl.answer(&x, 1.0, 0);
+        ctl.answer(&x, 1.0, CommandFlags::empty());
     }
     assert!(child.wait(T).success());
     let first_out = first_out.expect("OUT_OF_RANGE never set");
@@ -232,9 +235,9 @@ fn recorded_run(s: &Scratch, name: &str, seed: &str) -> Vec<u8> {
         let x = ctl.next_sample(T).expect("sample");
         let current = (-0.3 * x.distance_um).clamp(-1.0, 1.0);
         let servo = if x.seq >= 1000 {
-            command_flags::SERVO_ON
+            CommandFlags::SERVO_ON
         } else {
-            0
+            CommandFlags::empty()
         };
         ctl.answer(&x, current, servo);
     }
@@ -263,16 +266,23 @@ fn lockstep_record_is_bit_identical_for_a_seed() {
         let seq = i as u64 + 1;
         assert_eq!(row[0], seq as f64);
         let flags = row[4] as u32;
-        assert_ne!(flags & sensor_flags::SIMULATED, 0);
-        assert_ne!(flags & sensor_flags::LOCKSTEP, 0);
+        assert!(SensorFlags::from_bits_retain(flags).intersects(SensorFlags::SIMULATED));
+        assert!(SensorFlags::from_bits_retain(flags).intersects(SensorFlags::LOCKSTEP));
         // The servo switch answered sample 1000, so it acts from sample 1001.
-        assert_eq!(flags & sensor_flags::SERVO_ON != 0, seq > 1000, "seq {seq}");
+        assert_eq!(
+            SensorFlags::from_bits_retain(flags).intersects(SensorFlags::SERVO_ON),
+            seq > 1000,
+            "seq {seq}"
+        );
         let (measured, z, disturbance) = (row[1], row[3], row[5]);
         assert!(z.is_finite() && disturbance.is_finite(), "row {row:?}");
         // The reading is z plus the sensor noise, quantised: within 6 σ of
         // the noise and half a step of z on every sample (the P loop keeps
         // it in range)
-        assert_eq!(flags & sensor_flags::OUT_OF_RANGE, 0, "seq {seq}");
+        assert!(
+            !SensorFlags::from_bits_retain(flags).intersects(SensorFlags::OUT_OF_RANGE),
+            "seq {seq}"
+        );
         assert!(
             (measured - z).abs() <= 6.0 * NOISE_UM + STEP_UM / 2.0,
             "seq {seq}: measured {measured} against z {z}"
@@ -384,7 +394,7 @@ fn sigterm_shuts_down_cleanly_and_writes_the_out_files() {
     let mut answered = 0;
     while answered < 4000 && t0.elapsed() < Duration::from_secs(3) {
         if let Some(x) = ctl.next_sample(T) {
-            ctl.answer(&x, 0.0, 0);
+            ctl.answer(&x, 0.0, CommandFlags::empty());
             answered += 1;
         }
     }
@@ -425,6 +435,6 @@ fn sigterm_shuts_down_cleanly_and_writes_the_out_files() {
     }
     let last = *ctl.statuses().last().expect("final heartbeat");
     assert_eq!(last.actuator_current_a, 0.0);
-    assert_ne!(last.flags & sensor_flags::SAFE_STATE, 0);
+    assert!(last.flags.intersects(SensorFlags::SAFE_STATE));
     assert!(last.samples_published > 1000);
 }

@@ -5,10 +5,11 @@
 
 use crate::handoff::{ControlEnd, Submitted};
 use crate::shared::SharedStatus;
+use bus::CommandFlags;
 use bus::{
     BusPublisher, BusSubscriber, EventKind, ExcitationKind, ExcitationSettings, IoStatus,
-    LoopEvent, ModeRequest, ModeResponse, ModeServer, ReasonCode, RtLoopStatus, TimingStats,
-    stall_flags,
+    LoopEvent, ModeRequest, ModeResponse, ModeServer, ReasonCode, RtLoopStatus, StallFlags,
+    TimingStats,
 };
 use control::build::{BuiltLoop, BuiltSettings};
 use control::disturbance::output_noise_density;
@@ -523,7 +524,7 @@ impl ControlThread {
             actuator_current_a: s.actuator_current_a(),
             pid: std::process::id(),
             mode: s.mode.load(Relaxed),
-            flags: s.flags.load(Relaxed),
+            flags: CommandFlags::from_bits_retain(s.flags.load(Relaxed)),
             _reserved: 0,
             period: stats(row("period")),
             latency: stats(row("transport")),
@@ -577,12 +578,12 @@ impl ControlThread {
                             event.duration_ns as f64 * 1e-6,
                             mode(event.mode),
                             event.caught_up,
-                            if event.detail & stall_flags::IO_ZERO_CURRENT != 0 {
+                            if event.stall_flags().intersects(StallFlags::IO_ZERO_CURRENT) {
                                 ", the I/O side drove 0 A"
                             } else {
                                 ""
                             },
-                            if event.detail & stall_flags::CLOCK_GAP != 0 {
+                            if event.stall_flags().intersects(StallFlags::CLOCK_GAP) {
                                 ", the sample clock stopped"
                             } else {
                                 ""

@@ -30,7 +30,7 @@ pub struct SharedStatus {
     pub actuator_current_bits: AtomicU64,
     /// Current mode (`control::loop_controller::Mode` as u32).
     pub mode: AtomicU32,
-    /// `command_flags` of the last command.
+    /// [`bus::CommandFlags`] bits of the last command.
     pub flags: AtomicU32,
     /// The latched trip's reason (0 none, else `TripReason` as u32).
     pub trip_reason: AtomicU32,

@@ -7,8 +7,8 @@ use crate::handoff::{Applied, RtEnd};
 use crate::shared::{ServoRequest, SharedStatus};
 use bus::stall::{StallInput, StallTracker};
 use bus::{
-    ActuatorCommand, BusPublisher, BusSubscriber, EventKind, LoopEvent, SensorSample,
-    TelemetryBatch, TelemetrySample, command_flags, sensor_flags, telemetry_flags,
+    ActuatorCommand, BusPublisher, BusSubscriber, CommandFlags, EventKind, LoopEvent, SensorFlags,
+    SensorSample, TelemetryBatch, TelemetryFlags, TelemetrySample,
 };
 use control::loop_controller::{LoopController, LoopOutput, Mode, Reading, TripReason};
 use realtime::clock::{Clock, MonotonicClock, sleep_until_ns};
@@ -97,10 +97,10 @@ pub struct RtTask<C: Clock = MonotonicClock> {
     last_seq: u64,
     last_receive_ns: u64,
     last_sample_time_ns: u64,
-    /// `command_flags::SERVO_ON` of the last command: the sensor-timeout
+    /// `CommandFlags::SERVO_ON` of the last command: the sensor-timeout
     /// command keeps the robot's servo as it was (0 A is the safe state of
     /// the actuator; the robot is not this loop's to switch).
-    last_servo_flag: u32,
+    last_servo_flag: CommandFlags,
     sensor_lost: bool,
     /// The I/O process said it runs in lockstep: no sample clock, so no
     /// sensor timeout and no deadline misses.
@@ -116,7 +116,7 @@ pub struct RtTask<C: Clock = MonotonicClock> {
 #[derive(Clone, Copy, Debug)]
 struct Stepped {
     out: LoopOutput,
-    flags: u32,
+    flags: CommandFlags,
     ran: Mode,
 }
 
@@ -180,7 +180,7 @@ impl<C: Clock> RtTask<C> {
             last_seq: 0,
             last_receive_ns: 0,
             last_sample_time_ns: 0,
-            last_servo_flag: 0,
+            last_servo_flag: CommandFlags::empty(),
             sensor_lost: false,
             lockstep: false,
             stalls: StallTracker::new(params.period_ns),
@@ -289,13 +289,17 @@ impl<C: Clock> RtTask<C> {
         }
     }
 
-    fn servo_flag(&self, sample_flags: u32) -> u32 {
+    fn servo_flag(&self, sample_flags: SensorFlags) -> CommandFlags {
         let on = match self.shared.servo_request() {
             ServoRequest::Off => false,
             ServoRequest::On => true,
-            ServoRequest::FollowIo => sample_flags & sensor_flags::SERVO_ON != 0,
+            ServoRequest::FollowIo => sample_flags.intersects(SensorFlags::SERVO_ON),
         };
-        if on { command_flags::SERVO_ON } else { 0 }
+        if on {
+            CommandFlags::SERVO_ON
+        } else {
+            CommandFlags::empty()
+        }
     }
 
     /// Steps the controller over one sample (validation, gap accounting, the
@@ -340,35 +344,35 @@ impl<C: Clock> RtTask<C> {
         let ran = self.controller.mode();
         // A reading the I/O process flags as a sensor fault is no reading: the
         // controller trips on it with its own cause (`SensorFault`).
-        let reading = if sample.flags & sensor_flags::SENSOR_FAULT != 0 {
+        let reading = if sample.flags.intersects(SensorFlags::SENSOR_FAULT) {
             Reading::Fault
         } else {
             Reading::of(
                 sample.distance_um,
-                sample.flags & sensor_flags::OUT_OF_RANGE != 0,
+                sample.flags.intersects(SensorFlags::OUT_OF_RANGE),
             )
         };
         let out = self.controller.step(reading);
         let mut flags = self.servo_flag(sample.flags);
-        self.last_servo_flag = flags & command_flags::SERVO_ON;
+        self.last_servo_flag = flags & CommandFlags::SERVO_ON;
         if out.saturated {
-            flags |= command_flags::SATURATED;
+            flags |= CommandFlags::SATURATED;
         }
         if out.mode == Mode::Off {
-            flags |= command_flags::SAFE_STATE;
+            flags |= CommandFlags::SAFE_STATE;
         }
         if out.excitation_um != 0.0 {
-            flags |= command_flags::EXCITATION_ACTIVE;
+            flags |= CommandFlags::EXCITATION_ACTIVE;
         }
         // From the controller's output alone: after a trip the loop is off,
         // whatever ran before.
         if out.mode == Mode::TrackPeaks {
-            flags |= command_flags::PEAK_FILTERS_ON;
+            flags |= CommandFlags::PEAK_FILTERS_ON;
         }
         if let Some(reason) = out.tripped {
             self.note_trip(reason, ran, sample.seq);
         }
-        self.lockstep = sample.flags & sensor_flags::LOCKSTEP != 0;
+        self.lockstep = sample.flags.intersects(SensorFlags::LOCKSTEP);
         self.last_seq = sample.seq;
         self.last_sample_time_ns = sample.sample_time_ns;
         Some(Stepped { out, flags, ran })
@@ -407,7 +411,7 @@ impl<C: Clock> RtTask<C> {
         let Some(mut stepped) = self.step_sample(&sample, received_ns) else {
             return;
         };
-        stepped.flags |= command_flags::DEADLINE_MISSED | command_flags::CAUGHT_UP;
+        stepped.flags |= CommandFlags::DEADLINE_MISSED | CommandFlags::CAUGHT_UP;
         if !self.lockstep {
             self.shared.deadline_misses.fetch_add(1, Relaxed);
         }
@@ -419,7 +423,7 @@ impl<C: Clock> RtTask<C> {
     /// Adds one sample to the telemetry batch; publishes the batch when full
     /// (a subscriber that fell behind costs a counted drop, never a wait).
     #[inline]
-    fn push_telemetry(&mut self, sample: &SensorSample, out: &LoopOutput, flags: u32) {
+    fn push_telemetry(&mut self, sample: &SensorSample, out: &LoopOutput, flags: CommandFlags) {
         self.batch.push(TelemetrySample {
             seq: sample.seq,
             time_ns: sample.sample_time_ns,
@@ -427,7 +431,7 @@ impl<C: Clock> RtTask<C> {
             command_a: out.command_a,
             excitation_um: out.excitation_um,
             mode: out.mode.as_u32(),
-            flags: telemetry_flags::combine(sample.flags, flags),
+            flags: TelemetryFlags::combine(sample.flags, flags),
         });
         if self.batch.is_full() {
             if self.ports.telemetry.publish(self.batch).is_err() {
@@ -449,7 +453,7 @@ impl<C: Clock> RtTask<C> {
         let late = !self.lockstep
             && published_ns > sample.sample_time_ns.saturating_add(self.params.period_ns);
         if late {
-            stepped.flags |= command_flags::DEADLINE_MISSED;
+            stepped.flags |= CommandFlags::DEADLINE_MISSED;
             self.shared.deadline_misses.fetch_add(1, Relaxed);
         }
         let Stepped { out, flags, .. } = stepped;
@@ -492,7 +496,7 @@ impl<C: Clock> RtTask<C> {
         self.shared.last_seq.store(sample.seq, Relaxed);
         self.shared.set_actuator_current_a(out.command_a);
         self.shared.mode.store(out.mode.as_u32(), Relaxed);
-        self.shared.flags.store(flags, Relaxed);
+        self.shared.flags.store(flags.bits(), Relaxed);
         self.timing.maybe_rotate(done_ns);
     }
 
@@ -515,7 +519,7 @@ impl<C: Clock> RtTask<C> {
             sample_time_ns: self.last_sample_time_ns,
             published_ns: now_ns,
             current_a: 0.0,
-            flags: command_flags::SAFE_STATE | self.last_servo_flag,
+            flags: CommandFlags::SAFE_STATE | self.last_servo_flag,
             mode: self.controller.mode().as_u32(),
         });
         self.shared.sensor_losses.fetch_add(1, Relaxed);

@@ -8,7 +8,7 @@
 #[allow(dead_code)]
 mod common;
 
-use bus::{SensorSample, sensor_flags};
+use bus::{SensorFlags, SensorSample};
 use control::Settings;
 use control::loop_controller::Mode;
 use realtime::clock::monotonic_ns;
@@ -29,7 +29,8 @@ fn sample(seq: u64, sample_time_ns: u64, published_ns: u64, flags: u32) -> Senso
         distance_um: 0.01,
         applied_current_a: 0.0,
         applied_command_seq: seq.saturating_sub(1),
-        flags,
+        // every bit pattern a peer may write, unknown bits included
+        flags: SensorFlags::from_bits_retain(flags),
         _reserved: 0,
     }
 }
@@ -85,7 +86,7 @@ fn extreme_sample_numbers_and_times_neither_panic_nor_hang_the_rt_task() {
     }
     // the I/O side says it drove 0 A, at time 0: a stall opens at time 0
     assert_eq!(
-        send(&mut task, sample(101, 0, 0, sensor_flags::SAFE_STATE)),
+        send(&mut task, sample(101, 0, 0, SensorFlags::SAFE_STATE.bits())),
         PollOutcome::Answered
     );
     // the largest sample number, stamped at the end of time
@@ -132,7 +133,7 @@ fn extreme_sample_numbers_and_times_neither_panic_nor_hang_the_rt_task() {
         PollOutcome::Answered
     );
     assert_eq!(
-        send(&mut task, sample(3, 1, 1, sensor_flags::LOCKSTEP)),
+        send(&mut task, sample(3, 1, 1, SensorFlags::LOCKSTEP.bits())),
         PollOutcome::Answered
     );
     assert_eq!(

@@ -135,7 +135,14 @@ fn busy_and_applied_answers_agree_with_what_the_rt_thread_did() {
     });
     let (mut busy, mut accepted) = (BTreeSet::new(), BTreeSet::new());
     for id in 1..=REQUESTS {
-        let timeout = Duration::from_micros((id * 37) % 300);
+        // around the RT side's delay, and every 16th long enough to be taken
+        // even when this VM's sleeps overshoot by milliseconds (so that both
+        // answers occur however loaded the machine is)
+        let timeout = if id % 16 == 0 {
+            Duration::from_millis(50)
+        } else {
+            Duration::from_micros((id * 37) % 300)
+        };
         match control.submit(id, change(Mode::Analyze), timeout) {
             Submitted::Applied { .. } => accepted.insert(id),
             Submitted::Busy => busy.insert(id),

@@ -7,7 +7,7 @@
 
 mod common;
 
-use bus::{TelemetrySample, command_flags, telemetry_flags};
+use bus::{CommandFlags, TelemetrySample};
 use control::Settings;
 use control::loop_controller::Mode;
 use control::plant_sim::PlantSimulator;
@@ -109,16 +109,16 @@ fn a_stalled_controller_runs_over_every_missed_sample_and_answers_the_newest() {
     assert_eq!(allocations, 0, "the catch-up allocated on the RT thread");
     // Every sample is in the telemetry, in order; the caught-up ones are
     // flagged as having missed their deadline.
-    let late_flag = telemetry_flags::combine(0, command_flags::DEADLINE_MISSED);
+    let late = CommandFlags::DEADLINE_MISSED;
     assert_eq!(telemetry.len(), SAMPLES as usize);
     for (i, sample) in telemetry.iter().enumerate() {
         let seq = i as u64 + 1;
         assert_eq!(sample.seq, seq);
         // On the test's clock an answered sample is on time, always.
         if stalled(seq) {
-            assert_ne!(sample.flags & late_flag, 0, "sample {seq}");
+            assert!(sample.flags.command().intersects(late), "sample {seq}");
         } else {
-            assert_eq!(sample.flags & late_flag, 0, "sample {seq}");
+            assert!(!sample.flags.command().intersects(late), "sample {seq}");
         }
     }
 }
@@ -168,11 +168,11 @@ fn a_stall_during_which_the_io_side_drives_zero_is_caught_up_exactly() {
         let reading = sim.step(if safe { 0.0 } else { applied_a });
         let mut sample = common::sample(seq, &reading, common::tick(&clock));
         if unanswered > 0 {
-            sample.flags |= bus::sensor_flags::COMMAND_LATE;
+            sample.flags |= bus::SensorFlags::COMMAND_LATE;
             sample.applied_command_seq = seq - 1 - unanswered;
         }
         if safe {
-            sample.flags |= bus::sensor_flags::SAFE_STATE;
+            sample.flags |= bus::SensorFlags::SAFE_STATE;
             sample.applied_command_seq = 0;
             zero_samples += 1;
         }
@@ -194,7 +194,10 @@ fn a_stall_during_which_the_io_side_drives_zero_is_caught_up_exactly() {
             expected.command_a.to_bits(),
             "sample {seq}: after a stall at 0 A the state is not the one of an on-time run"
         );
-        assert_eq!(command.flags & command_flags::SAFE_STATE, 0, "sample {seq}");
+        assert!(
+            !command.flags.intersects(CommandFlags::SAFE_STATE),
+            "sample {seq}"
+        );
         unanswered = 0;
         applied_a = command.current_a;
     }
@@ -296,6 +299,6 @@ fn the_sensor_queue_holds_a_full_stall_and_a_longer_one_trips() {
     );
     assert_eq!(shared.mode.load(Relaxed), Mode::Off.as_u32());
     assert_eq!(c.current_a, 0.0);
-    assert_ne!(c.flags & command_flags::SAFE_STATE, 0);
+    assert!(c.flags.intersects(CommandFlags::SAFE_STATE));
     task.finish();
 }

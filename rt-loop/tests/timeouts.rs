@@ -8,7 +8,7 @@
 
 mod common;
 
-use bus::command_flags;
+use bus::CommandFlags;
 use control::Settings;
 use control::loop_controller::{Mode, TripReason};
 use control::plant_sim::PlantSimulator;
@@ -79,8 +79,8 @@ fn the_sensor_timeout_and_the_loss_trip_act_at_their_periods() {
         .unwrap()
         .expect("the 0 A command");
     assert_eq!((zero.answers_seq, zero.current_a), (last_seq + 1, 0.0));
-    assert_ne!(zero.flags & command_flags::SAFE_STATE, 0);
-    assert_ne!(zero.flags & command_flags::SERVO_ON, 0);
+    assert!(zero.flags.intersects(CommandFlags::SAFE_STATE));
+    assert!(zero.flags.intersects(CommandFlags::SERVO_ON));
     clock.advance(10 * common::PERIOD_NS);
     assert_eq!(task.poll(clock.now_ns()), PollOutcome::Idle, "0 A once");
     assert!(peers.command_in.receive().unwrap().is_none());
@@ -90,8 +90,8 @@ fn the_sensor_timeout_and_the_loss_trip_act_at_their_periods() {
     clock.set(last_answer_ns + trip_periods * common::PERIOD_NS);
     let resumed = exchange(&mut task, clock.now_ns(), 0.0);
     assert_eq!(resumed.mode, Mode::TrackPeaks.as_u32());
-    assert_eq!(resumed.flags & command_flags::SAFE_STATE, 0);
-    assert_ne!(resumed.flags & command_flags::PEAK_FILTERS_ON, 0);
+    assert!(!resumed.flags.intersects(CommandFlags::SAFE_STATE));
+    assert!(resumed.flags.intersects(CommandFlags::PEAK_FILTERS_ON));
     assert_eq!(shared.trip_reason.load(Relaxed), 0);
     applied_a = resumed.current_a;
     for _ in 0..100 {
@@ -111,13 +111,13 @@ fn the_sensor_timeout_and_the_loss_trip_act_at_their_periods() {
     let tripped = exchange(&mut task, clock.now_ns(), 0.0);
     assert_eq!(tripped.mode, Mode::Off.as_u32());
     assert_eq!(tripped.current_a, 0.0);
-    assert_ne!(tripped.flags & command_flags::SAFE_STATE, 0);
+    assert!(tripped.flags.intersects(CommandFlags::SAFE_STATE));
     assert_eq!(
         shared.trip_reason.load(Relaxed),
         TripReason::SensorLost.as_u32()
     );
     assert_eq!(shared.sensor_losses.load(Relaxed), 2);
     // the flags say what the loop does now, not what ran before the trip
-    assert_eq!(tripped.flags & command_flags::PEAK_FILTERS_ON, 0);
+    assert!(!tripped.flags.intersects(CommandFlags::PEAK_FILTERS_ON));
     task.finish();
 }

@@ -10,7 +10,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use bus::stall::{Stall, StallInput, StallTracker};
-use bus::{BusSubscriber, TelemetryBatch, sensor_flags};
+use bus::{BusSubscriber, SensorFlags, TelemetryBatch};
 
 /// Why a stretch could not be read.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -176,11 +176,11 @@ impl Capture {
                         if record.measurement.is_empty() {
                             record.first_seq = s.seq;
                             record.mode = s.mode;
-                            record.lockstep = s.flags & sensor_flags::LOCKSTEP != 0;
+                            record.lockstep = s.flags.sensor().intersects(SensorFlags::LOCKSTEP);
                         } else if s.mode != record.mode && record.left_mode.is_none() {
                             record.left_mode = Some((s.seq, s.mode));
                         }
-                        if s.flags & sensor_flags::OUT_OF_RANGE != 0
+                        if s.flags.sensor().intersects(SensorFlags::OUT_OF_RANGE)
                             || !s.measurement_um.is_finite()
                         {
                             record.out_of_range += 1;

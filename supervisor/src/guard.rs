@@ -25,7 +25,7 @@
 
 use core::time::Duration;
 
-use bus::{ExcitationKind, Mode, sensor_flags};
+use bus::{ExcitationKind, Mode, SensorFlags};
 
 use crate::request::{Refusal, RefusalCode, Request};
 
@@ -203,8 +203,8 @@ pub struct Conditions {
     pub in_mode_samples: Option<u64>,
     /// Age of the newest I/O heartbeat (`None`: none received).
     pub io_heartbeat_age: Option<Duration>,
-    /// [`sensor_flags`] of the newest I/O heartbeat.
-    pub io_flags: u32,
+    /// The flags of the newest I/O heartbeat.
+    pub io_flags: SensorFlags,
 }
 
 impl Conditions {
@@ -268,13 +268,13 @@ fn check_guard(
                 );
             }
             let mut bad = Vec::new();
-            if c.io_flags & sensor_flags::OUT_OF_RANGE != 0 {
+            if c.io_flags.intersects(SensorFlags::OUT_OF_RANGE) {
                 bad.push("OUT_OF_RANGE");
             }
-            if c.io_flags & sensor_flags::SAFE_STATE != 0 {
+            if c.io_flags.intersects(SensorFlags::SAFE_STATE) {
                 bad.push("SAFE_STATE");
             }
-            if c.io_flags & sensor_flags::SENSOR_FAULT != 0 {
+            if c.io_flags.intersects(SensorFlags::SENSOR_FAULT) {
                 bad.push("SENSOR_FAULT");
             }
             if bad.is_empty() {

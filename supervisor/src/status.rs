@@ -3,7 +3,7 @@
 
 use core::time::Duration;
 
-use bus::{IoStatus, Liveness, Mode, Role, RtLoopStatus, TimingStats, command_flags, sensor_flags};
+use bus::{CommandFlags, IoStatus, Liveness, Mode, Role, RtLoopStatus, SensorFlags, TimingStats};
 use serde_json::{Value, json};
 
 use crate::guard::Conditions;
@@ -201,38 +201,14 @@ fn timing_json(t: &TimingStats) -> Value {
     json!({"p50_ns": t.p50_ns, "p99_ns": t.p99_ns, "p999_ns": t.p999_ns, "max_ns": t.max_ns})
 }
 
-/// Names of the set [`sensor_flags`] bits.
-pub fn sensor_flag_names(flags: u32) -> Vec<&'static str> {
-    [
-        (sensor_flags::OUT_OF_RANGE, "OUT_OF_RANGE"),
-        (sensor_flags::SAFE_STATE, "SAFE_STATE"),
-        (sensor_flags::SERVO_ON, "SERVO_ON"),
-        (sensor_flags::SENSOR_FAULT, "SENSOR_FAULT"),
-        (sensor_flags::SIMULATED, "SIMULATED"),
-        (sensor_flags::COMMAND_LATE, "COMMAND_LATE"),
-        (sensor_flags::LOCKSTEP, "LOCKSTEP"),
-    ]
-    .into_iter()
-    .filter(|(bit, _)| flags & bit != 0)
-    .map(|(_, n)| n)
-    .collect()
+/// Names of the set [`SensorFlags`] bits (bits this build does not know are left out).
+pub fn sensor_flag_names(flags: SensorFlags) -> Vec<&'static str> {
+    flags.iter_names().map(|(name, _)| name).collect()
 }
 
-/// Names of the set [`command_flags`] bits.
-pub fn command_flag_names(flags: u32) -> Vec<&'static str> {
-    [
-        (command_flags::SAFE_STATE, "SAFE_STATE"),
-        (command_flags::SATURATED, "SATURATED"),
-        (command_flags::SERVO_ON, "SERVO_ON"),
-        (command_flags::EXCITATION_ACTIVE, "EXCITATION_ACTIVE"),
-        (command_flags::PEAK_FILTERS_ON, "PEAK_FILTERS_ON"),
-        (command_flags::DEADLINE_MISSED, "DEADLINE_MISSED"),
-        (command_flags::CAUGHT_UP, "CAUGHT_UP"),
-    ]
-    .into_iter()
-    .filter(|(bit, _)| flags & bit != 0)
-    .map(|(_, n)| n)
-    .collect()
+/// Names of the set [`CommandFlags`] bits (bits this build does not know are left out).
+pub fn command_flag_names(flags: CommandFlags) -> Vec<&'static str> {
+    flags.iter_names().map(|(name, _)| name).collect()
 }
 
 impl SystemStatus {
@@ -288,7 +264,7 @@ impl SystemStatus {
             } else {
                 None
             },
-            io_flags: self.io.map_or(0, |s| s.flags),
+            io_flags: self.io.map_or(SensorFlags::empty(), |s| s.flags),
         })
     }
 
@@ -297,14 +273,16 @@ impl SystemStatus {
         self.conditions().is_some_and(|c| {
             c.settled()
                 && c.io_running()
-                && c.io_flags & (sensor_flags::OUT_OF_RANGE | sensor_flags::SAFE_STATE) == 0
+                && !c
+                    .io_flags
+                    .intersects(SensorFlags::OUT_OF_RANGE | SensorFlags::SAFE_STATE)
         })
     }
 
     /// Whether the I/O process shows the safe state (0 A forced).
     pub fn io_safe_state(&self) -> bool {
         self.io
-            .is_some_and(|s| s.flags & sensor_flags::SAFE_STATE != 0)
+            .is_some_and(|s| s.flags.intersects(SensorFlags::SAFE_STATE))
     }
 
     /// The `status --json` object.
@@ -323,10 +301,10 @@ impl SystemStatus {
                 "mode_requests_accepted": s.mode_requests_accepted,
                 "mode_requests_rejected": s.mode_requests_rejected,
                 "actuator_current_a": s.actuator_current_a,
-                "flags": s.flags,
+                "flags": s.flags.bits(),
                 "flag_names": command_flag_names(s.flags),
-                "peak_filters_on": s.flags & command_flags::PEAK_FILTERS_ON != 0,
-                "robot_servo_on": s.flags & command_flags::SERVO_ON != 0,
+                "peak_filters_on": s.flags.intersects(CommandFlags::PEAK_FILTERS_ON),
+                "robot_servo_on": s.flags.intersects(CommandFlags::SERVO_ON),
                 "stalls": {
                     "count": s.stalls,
                     "total_ms": s.stall_total_ns as f64 * 1e-6,
@@ -360,11 +338,11 @@ impl SystemStatus {
                 "commands_late": s.commands_late,
                 "deadline_misses": s.deadline_misses,
                 "actuator_current_a": s.actuator_current_a,
-                "flags": s.flags,
+                "flags": s.flags.bits(),
                 "flag_names": sensor_flag_names(s.flags),
-                "out_of_range": s.flags & sensor_flags::OUT_OF_RANGE != 0,
-                "safe_state": s.flags & sensor_flags::SAFE_STATE != 0,
-                "robot_servo_on": s.flags & sensor_flags::SERVO_ON != 0,
+                "out_of_range": s.flags.intersects(SensorFlags::OUT_OF_RANGE),
+                "safe_state": s.flags.intersects(SensorFlags::SAFE_STATE),
+                "robot_servo_on": s.flags.intersects(SensorFlags::SERVO_ON),
                 "timing": {
                     "period": timing_json(&s.period),
                     "latency": timing_json(&s.latency),
@@ -436,7 +414,7 @@ impl SystemStatus {
         };
         let flags = self
             .io
-            .map(|s| sensor_flag_names(s.flags & !sensor_flags::SIMULATED).join(","))
+            .map(|s| sensor_flag_names(s.flags & !SensorFlags::SIMULATED).join(","))
             .unwrap_or_default();
         format!(
             "mode {mode} | {current} | {} | {} | {} | {counters}{}",
@@ -780,11 +758,11 @@ mod tests {
     #[test]
     fn flag_names() {
         assert_eq!(
-            sensor_flag_names(sensor_flags::OUT_OF_RANGE | sensor_flags::SIMULATED),
+            sensor_flag_names(SensorFlags::OUT_OF_RANGE | SensorFlags::SIMULATED),
             ["OUT_OF_RANGE", "SIMULATED"]
         );
         assert_eq!(
-            command_flag_names(command_flags::PEAK_FILTERS_ON | command_flags::SERVO_ON),
+            command_flag_names(CommandFlags::PEAK_FILTERS_ON | CommandFlags::SERVO_ON),
             ["SERVO_ON", "PEAK_FILTERS_ON"]
         );
     }

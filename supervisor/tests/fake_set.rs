@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use bus::{
     Bus, ExcitationKind, ExcitationSettings, IoStatus, Mode, ModeRequest, ModeResponse, ReasonCode,
-    Role, RtLoopStatus, sensor_flags,
+    Role, RtLoopStatus, SensorFlags,
 };
 use supervisor::{ProcessState, RefusalCode, Request, Supervisor};
 use testkit::unique_instance;
@@ -18,7 +18,7 @@ use testkit::unique_instance;
 #[derive(Debug, Default)]
 struct Script {
     mode: u32,
-    io_flags: u32,
+    io_flags: SensorFlags,
     /// Refuse the next request with this.
     refuse: Option<(ReasonCode, String)>,
     /// Every request served, in order.
@@ -47,7 +47,7 @@ impl Drop for FakeSet {
 
 fn fake_set(instance: &str) -> FakeSet {
     let script = Arc::new(Mutex::new(Script {
-        io_flags: sensor_flags::SIMULATED,
+        io_flags: SensorFlags::SIMULATED,
         ..Script::default()
     }));
     let stop = Arc::new(AtomicBool::new(false));
@@ -173,16 +173,16 @@ fn tracking_waits_for_a_settled_loop_with_the_sensor_in_range() {
     assert!(st.in_mode_for().unwrap() >= supervisor::SETTLE_TIME);
 
     // but not with the sensor out of range
-    fake.script.lock().unwrap().io_flags |= sensor_flags::OUT_OF_RANGE;
+    fake.script.lock().unwrap().io_flags |= SensorFlags::OUT_OF_RANGE;
     let st = sup
         .wait_for(|s| !s.settled(), Duration::from_secs(2))
         .unwrap();
-    assert!(st.io.unwrap().flags & sensor_flags::OUT_OF_RANGE != 0);
+    assert!(st.io.unwrap().flags.intersects(SensorFlags::OUT_OF_RANGE));
     let e = sup.request(Mode::Track).unwrap_err();
     assert_eq!(e.code, RefusalCode::SensorNotInRange, "{e}");
     assert!(e.message.contains("OUT_OF_RANGE"), "{e}");
 
-    fake.script.lock().unwrap().io_flags &= !sensor_flags::OUT_OF_RANGE;
+    fake.script.lock().unwrap().io_flags &= !SensorFlags::OUT_OF_RANGE;
     sup.wait_for(|s| s.settled(), Duration::from_secs(2))
         .unwrap();
     let ack = sup.request(Mode::Track).unwrap();

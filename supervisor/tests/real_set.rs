@@ -169,7 +169,8 @@ fn mode_round_trip() {
             |s| {
                 s.mode() == Some(Mode::Off)
                     && s.rt.is_some_and(|r| {
-                        r.published_ns > after_off && r.flags & bus::command_flags::SERVO_ON != 0
+                        r.published_ns > after_off
+                            && r.flags.intersects(bus::CommandFlags::SERVO_ON)
                     })
             },
             Duration::from_secs(2),

@@ -4,7 +4,7 @@
 
 use core::time::Duration;
 
-use bus::{ExcitationKind, ExcitationSettings, Mode, sensor_flags};
+use bus::{ExcitationKind, ExcitationSettings, Mode, SensorFlags};
 use supervisor::guard::{self, Action, Conditions, Guard, Rule};
 use supervisor::{RefusalCode, Request};
 
@@ -100,7 +100,7 @@ fn good(mode: Mode) -> Conditions {
         in_mode_for: Duration::from_secs(5),
         in_mode_samples: Some(100_000),
         io_heartbeat_age: Some(Duration::from_millis(50)),
-        io_flags: sensor_flags::SIMULATED,
+        io_flags: SensorFlags::SIMULATED,
     }
 }
 
@@ -179,7 +179,7 @@ fn every_pair_fails_on_each_of_its_guards() {
                         RefusalCode::NotSettled
                     }
                     Guard::SensorInRange => {
-                        c.io_flags |= sensor_flags::OUT_OF_RANGE;
+                        c.io_flags |= SensorFlags::OUT_OF_RANGE;
                         RefusalCode::SensorNotInRange
                     }
                     Guard::ExcitationRequired => {
@@ -200,13 +200,13 @@ fn every_pair_fails_on_each_of_its_guards() {
 #[test]
 fn sensor_in_range_also_refuses_safe_state_and_a_stale_io_status() {
     let mut c = good(Mode::Track);
-    c.io_flags |= sensor_flags::SAFE_STATE;
+    c.io_flags |= SensorFlags::SAFE_STATE;
     let r = guard::check(&Request::peak_filters(true), &c).unwrap_err();
     assert_eq!(r.code, RefusalCode::SensorNotInRange);
     assert!(r.message.contains("SAFE_STATE"), "{}", r.message);
 
     let mut c = good(Mode::Analyze);
-    c.io_flags |= sensor_flags::OUT_OF_RANGE | sensor_flags::SAFE_STATE;
+    c.io_flags |= SensorFlags::OUT_OF_RANGE | SensorFlags::SAFE_STATE;
     let r = guard::check(&Request::mode(Mode::Track), &c).unwrap_err();
     assert!(
         r.message.contains("OUT_OF_RANGE and SAFE_STATE"),

@@ -13,7 +13,7 @@
 
 use std::time::{Duration, Instant};
 
-use bus::{ActuatorCommand, Bus, Mode, Role, SensorSample, command_flags, sensor_flags};
+use bus::{ActuatorCommand, Bus, CommandFlags, Mode, Role, SensorFlags, SensorSample};
 use testkit::io_peer::{IoPeer, assert_answers_of_an_in_process_controller};
 use testkit::set::plant_sim_args;
 use testkit::{
@@ -50,7 +50,7 @@ impl FakeIo {
         &mut self,
         seq: u64,
         distance_um: f64,
-        flags: u32,
+        flags: SensorFlags,
         timeout: Duration,
     ) -> Option<ActuatorCommand> {
         let now = bus::monotonic_ns();
@@ -59,14 +59,14 @@ impl FakeIo {
             sample_time_ns: now,
             published_ns: now,
             distance_um,
-            flags: flags | sensor_flags::LOCKSTEP | sensor_flags::SIMULATED,
+            flags: flags | SensorFlags::LOCKSTEP | SensorFlags::SIMULATED,
             ..SensorSample::default()
         };
         self.0.exchange(sample, timeout, |c| c.answers_seq == seq)
     }
 
     /// The next sample in sequence; it must be answered.
-    fn next(&mut self, distance_um: f64, flags: u32) -> ActuatorCommand {
+    fn next(&mut self, distance_um: f64, flags: SensorFlags) -> ActuatorCommand {
         let seq = self.0.next_seq();
         let c = self
             .send(seq, distance_um, flags, Duration::from_secs(2))
@@ -88,7 +88,7 @@ impl FakeIo {
         let mut last = None;
         for k in 0..2000 {
             let d = 0.05 * (k as f64 * 0.01).sin();
-            last = Some(self.next(d, 0));
+            last = Some(self.next(d, SensorFlags::empty()));
         }
         let c = last.unwrap();
         assert_eq!(Mode::try_from(c.mode), Ok(Mode::Analyze), "{c:?}");
@@ -104,18 +104,21 @@ impl FakeIo {
 /// The answer to a bad reading is already the safe state: 0 A, flagged,
 /// mode off. The I/O process applies it from the next sample, so the
 /// actuator is safe within one period of the reading; the loop stays off.
-fn assert_trips(name: &str, distance_um: f64, flags: u32, message: &str) {
+fn assert_trips(name: &str, distance_um: f64, flags: SensorFlags, message: &str) {
     let _serial = serial();
     let mut io = FakeIo::start(name);
     io.warm_up();
     let c = io.next(distance_um, flags);
-    println!("{name}: reading {distance_um} flags {flags:#x} answered with {c:?}");
+    println!("{name}: reading {distance_um} flags {flags:?} answered with {c:?}");
     assert_eq!(c.current_a, 0.0, "{name}: {c:?}");
-    assert_ne!(c.flags & command_flags::SAFE_STATE, 0, "{name}: {c:?}");
+    assert!(
+        c.flags.intersects(CommandFlags::SAFE_STATE),
+        "{name}: {c:?}"
+    );
     assert_eq!(Mode::try_from(c.mode), Ok(Mode::Off), "{name}: {c:?}");
     // latched: good readings afterwards stay at 0 A in off
     for _ in 0..100 {
-        let c = io.next(0.0, 0);
+        let c = io.next(0.0, SensorFlags::empty());
         assert_eq!(c.current_a, 0.0);
         assert_eq!(Mode::try_from(c.mode), Ok(Mode::Off));
     }
@@ -131,8 +134,18 @@ fn assert_trips(name: &str, distance_um: f64, flags: u32, message: &str) {
 #[test]
 fn a_reading_beyond_the_range_trips_within_the_same_step() {
     // the sensor range is 2.5 µm: ±1.25 µm around the working point
-    assert_trips("oor", 1.3, 0, "sensor out of range: safe state");
-    assert_trips("oorn", -1.26, 0, "sensor out of range: safe state");
+    assert_trips(
+        "oor",
+        1.3,
+        SensorFlags::empty(),
+        "sensor out of range: safe state",
+    );
+    assert_trips(
+        "oorn",
+        -1.26,
+        SensorFlags::empty(),
+        "sensor out of range: safe state",
+    );
 }
 
 #[test]
@@ -140,30 +153,35 @@ fn a_reading_flagged_out_of_range_trips_within_the_same_step() {
     assert_trips(
         "oorf",
         0.5,
-        sensor_flags::OUT_OF_RANGE,
+        SensorFlags::OUT_OF_RANGE,
         "sensor out of range: safe state",
     );
 }
 
 #[test]
 fn nan_and_infinite_readings_trip_within_the_same_step() {
-    assert_trips("nan", f64::NAN, 0, "invalid sensor reading: safe state");
+    assert_trips(
+        "nan",
+        f64::NAN,
+        SensorFlags::empty(),
+        "invalid sensor reading: safe state",
+    );
     assert_trips(
         "inf",
         f64::NEG_INFINITY,
-        0,
+        SensorFlags::empty(),
         "invalid sensor reading: safe state",
     );
 }
 
-/// `sensor_flags::SENSOR_FAULT` says the reading is not valid: rt-loop trips
+/// `SensorFlags::SENSOR_FAULT` says the reading is not valid: rt-loop trips
 /// on it, whatever the value, with its own cause (`SensorFault`).
 #[test]
 fn a_reading_flagged_as_a_sensor_fault_trips_within_the_same_step() {
     assert_trips(
         "fault",
         0.1,
-        sensor_flags::SENSOR_FAULT,
+        SensorFlags::SENSOR_FAULT,
         "sensor fault reported by the I/O process: safe state",
     );
 }
@@ -177,29 +195,29 @@ fn repeated_and_older_sample_numbers_are_not_answered() {
     // the same number again, an older one, and 0: none is answered (a
     // controller answering a sample twice would step its state twice)
     for seq in [last, last - 10, 0] {
-        let c = io.send(seq, 1.0, 0, Duration::from_millis(200));
+        let c = io.send(seq, 1.0, SensorFlags::empty(), Duration::from_millis(200));
         assert!(c.is_none(), "sample {seq} answered again: {c:?}");
     }
     // and the loop goes on in analyze with the next number
-    let c = io.next(0.0, 0);
+    let c = io.next(0.0, SensorFlags::empty());
     assert_eq!(Mode::try_from(c.mode), Ok(Mode::Analyze), "{c:?}");
     // a short jump ahead (a publish the I/O side failed) is a gap, counted
     // and answered in analyze ...
     io.seq += 3;
-    let c = io.next(0.0, 0);
+    let c = io.next(0.0, SensorFlags::empty());
     assert_eq!(Mode::try_from(c.mode), Ok(Mode::Analyze), "{c:?}");
     for k in 0..200 {
-        io.next(0.05 * (k as f64 * 0.01).cos(), 0);
+        io.next(0.05 * (k as f64 * 0.01).cos(), SensorFlags::empty());
     }
     // the bogus readings of 1.0 µm did not reach the controller
     io.assert_controller_saw_only_the_answered_readings();
     // ... a longer one leaves the difference equations out of phase: the
     // loop trips (`SensorGap`) and answers with 0 A in the safe state
     io.seq += 100;
-    let c = io.next(0.0, 0);
+    let c = io.next(0.0, SensorFlags::empty());
     assert_eq!(Mode::try_from(c.mode), Ok(Mode::Off), "{c:?}");
     assert_eq!(c.current_a, 0.0, "{c:?}");
-    assert_ne!(c.flags & command_flags::SAFE_STATE, 0, "{c:?}");
+    assert!(c.flags.intersects(CommandFlags::SAFE_STATE), "{c:?}");
     io.finish();
 }
 
@@ -280,7 +298,7 @@ fn plant_sim_never_applies_a_nan_or_over_limit_current() {
                     sample_time_ns: s.sample_time_ns,
                     published_ns: now,
                     current_a,
-                    flags: 0,
+                    flags: CommandFlags::empty(),
                     mode: Mode::Track as u32,
                 })
                 .expect("publish the command");

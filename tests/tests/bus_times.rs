@@ -14,7 +14,7 @@
 
 use std::time::{Duration, Instant};
 
-use bus::{ActuatorCommand, Mode, SensorSample, command_flags, sensor_flags};
+use bus::{ActuatorCommand, CommandFlags, Mode, SensorFlags, SensorSample};
 use testkit::io_peer::{IoPeer, assert_answers_of_an_in_process_controller};
 use testkit::{serial, status_json, wait_for};
 
@@ -55,7 +55,7 @@ impl RealTimeIo {
             sample_time_ns,
             published_ns: bus::monotonic_ns(),
             distance_um,
-            flags: sensor_flags::SIMULATED,
+            flags: SensorFlags::SIMULATED,
             ..SensorSample::default()
         };
         // the answer to the sample itself echoes its time
@@ -164,11 +164,11 @@ fn a_short_sensor_loss_is_resumed_as_is_and_a_long_one_trips() {
         "{c:?}\n{}",
         io.log()
     );
-    assert_eq!(c.flags & command_flags::SAFE_STATE, 0, "{c:?}");
+    assert!(!c.flags.intersects(CommandFlags::SAFE_STATE), "{c:?}");
     assert!(
         io.answered
             .iter()
-            .all(|(_, c)| c.flags & command_flags::SAFE_STATE == 0),
+            .all(|(_, c)| !c.flags.intersects(CommandFlags::SAFE_STATE)),
         "an answer in the safe state\n{}",
         io.log()
     );
@@ -184,7 +184,7 @@ fn a_short_sensor_loss_is_resumed_as_is_and_a_long_one_trips() {
     let c = io.next(0.01);
     assert_eq!(Mode::try_from(c.mode), Ok(Mode::Off), "{c:?}\n{}", io.log());
     assert_eq!(c.current_a, 0.0, "{c:?}");
-    assert_ne!(c.flags & command_flags::SAFE_STATE, 0, "{c:?}");
+    assert!(c.flags.intersects(CommandFlags::SAFE_STATE), "{c:?}");
     let c = io.run(200);
     assert_eq!(Mode::try_from(c.mode), Ok(Mode::Off), "not latched: {c:?}");
     assert_eq!(c.current_a, 0.0, "{c:?}");

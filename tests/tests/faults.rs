@@ -11,7 +11,7 @@
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
-use bus::{command_flags, sensor_flags};
+use bus::{CommandFlags, SensorFlags};
 use serde_json::Value;
 use testkit::{
     ProcessSet, leftovers, read_log, read_npy_f64, read_stdout, run, serial, status_json, wait_for,
@@ -95,7 +95,7 @@ fn longest_late_run(data: &[f64], rows: usize, cols: usize) -> (usize, usize) {
     let (mut best, mut start, mut len) = ((0, 0), 0, 0);
     for r in 0..rows {
         let flags = data[r * cols + 4] as u32;
-        if flags & sensor_flags::COMMAND_LATE != 0 {
+        if SensorFlags::from_bits_retain(flags).intersects(SensorFlags::COMMAND_LATE) {
             if len == 0 {
                 start = r;
             }
@@ -209,7 +209,11 @@ fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_t
             assert_eq!(current, held, "row {r}");
         } else {
             assert_eq!(current, 0.0, "sample {} not at 0 A", seq_of(r));
-            assert_ne!(flags & sensor_flags::SAFE_STATE, 0, "sample {}", seq_of(r));
+            assert!(
+                SensorFlags::from_bits_retain(flags).intersects(SensorFlags::SAFE_STATE),
+                "sample {}",
+                seq_of(r)
+            );
         }
     }
     let reported = format!(
@@ -270,7 +274,7 @@ fn killed_plant_sim_rt_loop_commands_0_a_and_the_supervisor_shows_it() {
         while let Ok(Some(c)) = commands.receive() {
             before = Some(c);
         }
-        before.is_some_and(|c| c.current_a != 0.0 && c.flags & command_flags::SAFE_STATE == 0)
+        before.is_some_and(|c| c.current_a != 0.0 && !c.flags.intersects(CommandFlags::SAFE_STATE))
     });
     let before = before.expect("commands flow before the kill");
     assert!(driving, "the loop never drove a current: last {before:?}");
@@ -294,10 +298,10 @@ fn killed_plant_sim_rt_loop_commands_0_a_and_the_supervisor_shows_it() {
         last_sample.seq, last.answers_seq, last.current_a, last.flags
     );
     assert_eq!(last.current_a, 0.0, "{last:?}");
-    assert_ne!(last.flags & command_flags::SAFE_STATE, 0, "{last:?}");
+    assert!(last.flags.intersects(CommandFlags::SAFE_STATE), "{last:?}");
     assert_eq!(
-        last.flags & command_flags::SERVO_ON,
-        before.flags & command_flags::SERVO_ON,
+        last.flags & CommandFlags::SERVO_ON,
+        before.flags & CommandFlags::SERVO_ON,
         "the robot's servo is left as it was: {last:?} after {before:?}"
     );
     assert_eq!(

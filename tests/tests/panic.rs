@@ -92,7 +92,7 @@ fn provoke(hook: &str) {
             v["io"]["actuator_current_a"].as_f64() == Some(0.0)
                 && v["io"]["flags"]
                     .as_u64()
-                    .is_some_and(|f| f & u64::from(bus::sensor_flags::SAFE_STATE) != 0)
+                    .is_some_and(|f| f & u64::from(bus::SensorFlags::SAFE_STATE.bits()) != 0)
         }),
         "plant-sim did not drive 0 A: {:#}",
         status_json(&instance).1

@@ -3,7 +3,7 @@
 //! processes count is visible in their histograms (and the other way round),
 //! and the loop tracks.
 
-use bus::sensor_flags;
+use bus::SensorFlags;
 use std::time::Duration;
 use testkit::{Proc, number_after, read_log, read_npy_f64, temp_dir, unique_instance};
 
@@ -139,7 +139,10 @@ fn realtime_run_writes_histograms_and_counts_every_miss() {
     let (rows, cols, data) = read_npy_f64(&record);
     assert_eq!(rows, 80_000);
     let flags = |r: usize| data[r * cols + 4] as u32;
-    let dirty = |r: usize| flags(r) & (sensor_flags::SAFE_STATE | sensor_flags::OUT_OF_RANGE) != 0;
+    let dirty = |r: usize| {
+        SensorFlags::from_bits_retain(flags(r))
+            .intersects(SensorFlags::SAFE_STATE | SensorFlags::OUT_OF_RANGE)
+    };
     const TRIP: &str = "safe state (0 A, mode off) at sample ";
     let trip_sample = rt_log.find(TRIP).map(|at| {
         let digits: String = rt_log[at + TRIP.len()..]
@@ -154,7 +157,7 @@ fn realtime_run_writes_histograms_and_counts_every_miss() {
             "a trip other than out of range:\n{rt_log}"
         );
         let zero_a_before = (trip.saturating_sub(3_000)..trip.min(rows))
-            .any(|r| flags(r) & sensor_flags::SAFE_STATE != 0);
+            .any(|r| SensorFlags::from_bits_retain(flags(r)).intersects(SensorFlags::SAFE_STATE));
         assert!(
             zero_a_before,
             "the loop tripped at sample {trip} with no 0 A stall of the I/O side before it\n{rt_log}"

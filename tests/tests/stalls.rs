@@ -13,7 +13,7 @@
 
 use std::time::{Duration, Instant};
 
-use bus::{EventKind, LoopEvent, TripReason, stall_flags};
+use bus::{EventKind, LoopEvent, StallFlags, TripReason};
 use testkit::{Proc, ProcessSet, read_log, serial, status_json, wait_for};
 
 /// A set of plant-sim (real time, servo on) and rt-loop, both `sleep-spin`, running
@@ -103,7 +103,7 @@ fn a_stopped_rt_loop_shows_as_one_stall_of_the_stopped_length() {
         longest.caught_up
     );
     assert!(
-        longest.detail & stall_flags::IO_ZERO_CURRENT != 0,
+        StallFlags::from_bits_retain(longest.detail).intersects(StallFlags::IO_ZERO_CURRENT),
         "{longest:?}"
     );
     assert_eq!(longest.mode, u32::from(bus::Mode::Analyze));

@@ -3,6 +3,7 @@
 
 #![allow(dead_code)]
 
+use bus::CommandFlags;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::{Mutex, MutexGuard};
@@ -171,7 +172,7 @@ impl Controller {
         }
     }
 
-    pub fn answer(&self, sample: &SensorSample, current_a: f64, flags: u32) {
+    pub fn answer(&self, sample: &SensorSample, current_a: f64, flags: CommandFlags) {
         self.command
             .publish(ActuatorCommand {
                 answers_seq: sample.seq,

@@ -3,7 +3,7 @@
 //! parameters on a manual clock, and sensor samples built from the plant
 //! simulator.
 
-use bus::{Bus, Role, SensorSample, sensor_flags};
+use bus::{Bus, Role, SensorFlags, SensorSample};
 use control::Settings;
 use control::excitation::Excitation;
 use control::loop_controller::{LoopController, Mode, ModeChange};
@@ -82,9 +82,9 @@ pub fn controller_in(settings: &Settings, mode: Mode) -> LoopController {
 
 /// Sample `seq` of a simulated reading, robot servo on, stamped `now_ns`.
 pub fn sample(seq: u64, reading: &SensorReading, now_ns: u64) -> SensorSample {
-    let mut flags = sensor_flags::SERVO_ON | sensor_flags::SIMULATED;
+    let mut flags = SensorFlags::SERVO_ON | SensorFlags::SIMULATED;
     if reading.out_of_range {
-        flags |= sensor_flags::OUT_OF_RANGE;
+        flags |= SensorFlags::OUT_OF_RANGE;
     }
     SensorSample {
         seq,
