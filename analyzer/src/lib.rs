@@ -4,6 +4,5 @@
 pub mod design;
 pub mod live;
 pub mod offline;
-pub mod recording;
 pub mod results;
 pub mod tui;

@@ -31,15 +31,14 @@
 //! restarts the estimate instead); a change of the loop mode restarts the
 //! estimate as well, so the PSD always describes one mode.
 
-use crate::recording::{
-    self, FLAG_GAP, FLAG_OUT_OF_RANGE, FLAG_SATURATED, FLAG_TRIPPED, RecordingWriter,
-};
 use bus::ports::AnalysisServer;
 use bus::stall::StallSummary;
 use bus::{
     Bus, BusError, BusSubscriber, EventKind, IoStatus, LoopEvent, Role, RtLoopStatus,
     TelemetryBatch, TelemetrySample, command_flags, sensor_flags, telemetry_flags,
 };
+use recfile::recording::{FLAG_GAP, FLAG_OUT_OF_RANGE, FLAG_SATURATED, FLAG_TRIPPED};
+use recfile::{RECORDING, StreamWriter};
 use spectra::{SpectraError, WelchAccumulator, WelchConfig, Window};
 use std::fmt;
 use std::path::PathBuf;
@@ -102,8 +101,8 @@ impl From<SpectraError> for LiveError {
     }
 }
 
-impl From<recording::RecordingError> for LiveError {
-    fn from(e: recording::RecordingError) -> Self {
+impl From<recfile::RecfileError> for LiveError {
+    fn from(e: recfile::RecfileError) -> Self {
         Self::Recording(e.to_string())
     }
 }
@@ -625,7 +624,7 @@ impl fmt::Display for RecordSummary {
 }
 
 /// The recording's flag bits for one telemetry sample (see
-/// [`crate::recording`]): saturated from the command, out of range from the
+/// [`recfile::recording`]): saturated from the command, out of range from the
 /// sensor, tripped when the command carries the safe state and the previous
 /// sample's mode was not off, gap when samples are missing before it.
 pub fn recording_flags(flags: u32, prev_mode: Option<u32>, gap: bool) -> u32 {
@@ -647,8 +646,8 @@ pub fn recording_flags(flags: u32, prev_mode: Option<u32>, gap: bool) -> u32 {
 }
 
 /// One telemetry sample as a recording row (`time_s = seq / fs`).
-pub fn to_row(s: &TelemetrySample, fs_hz: f64, flags: u32) -> recording::Sample {
-    recording::Sample {
+pub fn to_row(s: &TelemetrySample, fs_hz: f64, flags: u32) -> recfile::Sample {
+    recfile::Sample {
         seq: s.seq,
         time_s: s.seq as f64 / fs_hz,
         measurement_um: s.measurement_um,
@@ -658,6 +657,10 @@ pub fn to_row(s: &TelemetrySample, fs_hz: f64, flags: u32) -> recording::Sample 
         flags,
     }
 }
+
+/// How often `analyzer record` flushes its file (and the NPY header's row
+/// count): what a SIGKILL can lose at most.
+pub const FLUSH_EVERY: Duration = Duration::from_millis(250);
 
 /// Runs `analyzer record` until the limit or `stop`; the file is finished
 /// on every path (also on an error after it was created).
@@ -679,10 +682,10 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
         }
         _ => {}
     }
-    recording::Format::from_path(&options.out)?;
+    recfile::Format::from_path(&options.out)?;
     let bus = Bus::open(&options.instance, Role::Analyzer)?;
     let reader = TelemetryReader::new(&bus)?;
-    let mut writer = RecordingWriter::create(&options.out)?;
+    let mut writer = StreamWriter::create(&options.out, &RECORDING)?;
     let cpu = CpuMeter::new();
     let start = Instant::now();
     let mut tracker = SeqTracker::default();
@@ -715,7 +718,7 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
                     SeqEvent::Restart => true,
                 };
                 let flags = recording_flags(s.flags, prev_mode, gap);
-                if let Err(e) = writer.write(&to_row(s, options.fs_hz, flags)) {
+                if let Err(e) = writer.write_row(&to_row(s, options.fs_hz, flags).row()) {
                     write_error = Some(e);
                     return;
                 }
@@ -727,7 +730,7 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
         if write_error.is_some() || writer.rows() >= target || stop.load(Ordering::Relaxed) {
             break;
         }
-        if last_flush.elapsed() >= recording::FLUSH_EVERY {
+        if last_flush.elapsed() >= FLUSH_EVERY {
             last_flush = Instant::now();
             if let Err(e) = writer.flush() {
                 write_error = Some(e);

@@ -64,14 +64,16 @@ enum Command {
     /// as scipy.signal.welch: the rms and the largest lines, or the PSD and
     /// its cumulative sum as JSON, and optionally the PSD/CPSD figure.
     Psd {
-        /// Recording (.npy or .csv) or one-column signal file.
+        /// Recording (.npy or .csv: analyzer record, plant-sim --record, a
+        /// CSV with a header) or one-column signal file.
         #[arg(long)]
         input: PathBuf,
         /// Sample rate (Hz).
         #[arg(long, allow_negative_numbers = true)]
         fs: f64,
-        /// Column to analyse (default: measurement_um of a recording, the
-        /// only column of a signal; error_um = excitation − measurement).
+        /// Column to analyse (default: disturbance_um of a plant-sim record,
+        /// measurement_um of a recording, the only column of a signal;
+        /// error_um = excitation − measurement).
         #[arg(long)]
         column: Option<String>,
         /// Segment length (default: the largest power of two giving at least

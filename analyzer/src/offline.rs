@@ -7,11 +7,12 @@
 //! command exits 2); a report that is computed but must not be trusted (a
 //! saturated identification run) says so in [`FrfReport::refusal`] (exit 1).
 
-use crate::recording::{self, Column, Loaded, Recording};
 use control::analysis::DiscreteLoop;
 use control::loop_controller::Mode;
 use control::{Complex64, DiscreteController, Settings};
 use plot::{self, Figure, Panel, Scale, Series};
+use recfile::recording::{FLAG_OUT_OF_RANGE, FLAG_SATURATED, FLAG_TRIPPED};
+use recfile::{Column, Recording};
 use serde::Serialize;
 use spectra::frf::{self, Frf};
 use spectra::{self, Psd, SpectralLine, WelchConfig, Window};
@@ -34,8 +35,8 @@ fn bad(message: impl Into<String>) -> OfflineError {
     OfflineError(message.into())
 }
 
-impl From<recording::RecordingError> for OfflineError {
-    fn from(e: recording::RecordingError) -> Self {
+impl From<recfile::RecfileError> for OfflineError {
+    fn from(e: recfile::RecfileError) -> Self {
         bad(e.to_string())
     }
 }
@@ -140,14 +141,21 @@ pub fn psd(request: &PsdRequest) -> Result<PsdReport, OfflineError> {
             request.overlap
         )));
     }
-    let loaded = recording::read(&request.input)?;
-    let column = request
+    let table = recfile::read(&request.input)?;
+    let Some(column) = request
         .column
         .clone()
-        .unwrap_or_else(|| loaded.default_column().to_owned());
-    let x = loaded
-        .column(&column)
-        .map_err(|e| bad(format!("--column: {}: {e}", request.input.display())))?;
+        .or_else(|| table.default_column().map(str::to_owned))
+    else {
+        return Err(bad(format!(
+            "{}: which column? the file has {}: name one with --column",
+            request.input.display(),
+            table.value_names().join(", ")
+        )));
+    };
+    let x = table
+        .values(&column)
+        .map_err(|e| bad(format!("--column: {e}")))?;
     if let Some(i) = x.iter().position(|v| !v.is_finite()) {
         return Err(bad(format!(
             "{}: row {} of column `{column}` is not a finite number ({})",
@@ -581,16 +589,8 @@ fn longest_mode_run(modes: &[f64]) -> Option<(usize, usize, f64)> {
 /// Runs `analyzer frf` on a recording with the settings of `--config`.
 pub fn frf(request: &FrfRequest, settings: &Settings) -> Result<FrfReport, OfflineError> {
     let input = &request.input;
-    let rec: Recording = match recording::read(input)? {
-        Loaded::Recording(r) => r,
-        Loaded::Signal { .. } => {
-            return Err(bad(format!(
-                "{}: a single column; frf needs a recording with the columns {}",
-                input.display(),
-                recording::COLUMNS.join(", ")
-            )));
-        }
-    };
+    let rec = Recording::from_table(recfile::read(input)?)
+        .map_err(|e| bad(format!("{e}; frf needs a recording")))?;
     let mut warnings = Vec::new();
 
     // The run to analyse.
@@ -837,13 +837,7 @@ pub fn frf(request: &FrfRequest, settings: &Settings) -> Result<FrfReport, Offli
     let flags = &rec.column(Column::Flags)[start + skip..start + skip + used];
     let flagged_rows = flags
         .iter()
-        .filter(|&&f| {
-            (f as u32)
-                & (recording::FLAG_SATURATED
-                    | recording::FLAG_OUT_OF_RANGE
-                    | recording::FLAG_TRIPPED)
-                != 0
-        })
+        .filter(|&&f| (f as u32) & (FLAG_SATURATED | FLAG_OUT_OF_RANGE | FLAG_TRIPPED) != 0)
         .count();
     let refusal = (flagged_rows > 0).then(|| {
         format!(

@@ -9,8 +9,8 @@
 //! the reader; with `--pace realtime` on a loaded 2-core machine rt-loop
 //! itself misses sensor samples, and those gaps would (rightly) be counted.
 
-use analyzer::recording::{self, Column};
 use bus::{AnalysisKind, AnalysisRequest};
+use recfile::{Column, Recording};
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -154,7 +154,7 @@ fn record_and_live_against_a_real_set() {
         "{}",
         diagnostics()
     );
-    let rec = recording::read_recording(&out).unwrap();
+    let rec = Recording::from_table(recfile::read(&out).unwrap()).unwrap();
     assert_eq!(rec.len(), 40_000);
     let seq = rec.column(Column::Seq);
     assert!(

@@ -3,12 +3,13 @@
 //! recording made in process and analysed by the binary, and bad input
 //! rejected with exit status 2 and a message naming the problem.
 
-use analyzer::recording::{self, FLAG_SATURATED, RecordingWriter, Sample};
 use control::analysis::DiscreteLoop;
 use control::excitation::{Excitation, Multisine, MultisineSpec, Phases};
 use control::loop_controller::{LoopController, Mode, ModeChange};
 use control::plant_sim::PlantSimulator;
 use control::{Complex64, Settings};
+use recfile::recording::{FLAG_OUT_OF_RANGE, FLAG_SATURATED};
+use recfile::{RECORDING, SIGNAL, Sample, StreamWriter};
 use serde_json::Value;
 use std::f64::consts::FRAC_1_SQRT_2;
 use std::path::{Path, PathBuf};
@@ -149,18 +150,21 @@ fn psd_text_names_the_100_hz_line_and_the_plot_is_written() {
 fn psd_of_recording_columns_and_of_a_one_column_csv() {
     let dir = temp_dir();
     let path = dir.join("small.csv");
-    let mut w = RecordingWriter::create(&path).unwrap();
+    let mut w = StreamWriter::create(&path, &RECORDING).unwrap();
     for k in 0..4096u64 {
         let t = k as f64 / 1000.0;
-        w.write(&Sample {
-            seq: k + 1,
-            time_s: t,
-            measurement_um: 0.1 * (std::f64::consts::TAU * 125.0 * t).sin(),
-            command_a: 2.0 * (std::f64::consts::TAU * 250.0 * t).sin(),
-            excitation_um: 0.0,
-            mode: Mode::Track.as_u32(),
-            flags: 0,
-        })
+        w.write_row(
+            &Sample {
+                seq: k + 1,
+                time_s: t,
+                measurement_um: 0.1 * (std::f64::consts::TAU * 125.0 * t).sin(),
+                command_a: 2.0 * (std::f64::consts::TAU * 250.0 * t).sin(),
+                excitation_um: 0.0,
+                mode: Mode::Track.as_u32(),
+                flags: 0,
+            }
+            .row(),
+        )
         .unwrap();
     }
     w.finish().unwrap();
@@ -344,7 +348,7 @@ fn record_identification(path: &Path) -> u64 {
     .unwrap();
     let mut plant = PlantSimulator::new(&settings).unwrap();
     let mut controller = LoopController::new(&settings).unwrap();
-    let mut writer = RecordingWriter::create(path).unwrap();
+    let mut writer = StreamWriter::create(path, &RECORDING).unwrap();
     let mut command = 0.0;
     let mut excitation = Some(Excitation::from(multisine));
     let total = 200 + 102 * 4000;
@@ -363,18 +367,21 @@ fn record_identification(path: &Path) -> u64 {
             flags |= FLAG_SATURATED;
         }
         if reading.out_of_range {
-            flags |= recording::FLAG_OUT_OF_RANGE;
+            flags |= FLAG_OUT_OF_RANGE;
         }
         writer
-            .write(&Sample {
-                seq: k + 1,
-                time_s: k as f64 / FS,
-                measurement_um: reading.measured_um,
-                command_a: out.command_a,
-                excitation_um: out.excitation_um,
-                mode: out.mode.as_u32(),
-                flags,
-            })
+            .write_row(
+                &Sample {
+                    seq: k + 1,
+                    time_s: k as f64 / FS,
+                    measurement_um: reading.measured_um,
+                    command_a: out.command_a,
+                    excitation_um: out.excitation_um,
+                    mode: out.mode.as_u32(),
+                    flags,
+                }
+                .row(),
+            )
             .unwrap();
     }
     writer.finish().unwrap()
@@ -459,7 +466,7 @@ fn frf_of_an_identification_recording_recovers_the_plant() {
 
 /// A small synthetic recording: a 3-line periodic excitation, y = r/2.
 fn synthetic(path: &Path, mode: Mode, excitation_on: bool, saturated_row: Option<u64>) {
-    let mut w = RecordingWriter::create(path).unwrap();
+    let mut w = StreamWriter::create(path, &RECORDING).unwrap();
     let n = 1000u64;
     for k in 0..6 * n {
         let phase = std::f64::consts::TAU * (k % n) as f64 / n as f64;
@@ -468,19 +475,22 @@ fn synthetic(path: &Path, mode: Mode, excitation_on: bool, saturated_row: Option
         } else {
             0.0
         };
-        w.write(&Sample {
-            seq: k,
-            time_s: k as f64 / FS,
-            measurement_um: 0.5 * r,
-            command_a: 0.0,
-            excitation_um: r,
-            mode: mode.as_u32(),
-            flags: if saturated_row == Some(k) {
-                FLAG_SATURATED
-            } else {
-                0
-            },
-        })
+        w.write_row(
+            &Sample {
+                seq: k,
+                time_s: k as f64 / FS,
+                measurement_um: 0.5 * r,
+                command_a: 0.0,
+                excitation_um: r,
+                mode: mode.as_u32(),
+                flags: if saturated_row == Some(k) {
+                    FLAG_SATURATED
+                } else {
+                    0
+                },
+            }
+            .row(),
+        )
         .unwrap();
     }
     w.finish().unwrap();
@@ -525,7 +535,7 @@ fn frf_refuses_a_saturated_run_and_rejects_bad_input() {
     let constant = dir.join("constant.npy");
     synthetic(&constant, Mode::Identify, false, None);
     let one = dir.join("one.npy");
-    recording::write_signal_npy(&one, &[0.0, 1.0, 2.0]).unwrap();
+    recfile::write_rows(&one, &SIGNAL, [[0.0], [1.0], [2.0]]).unwrap();
     let cases: Vec<(Vec<&str>, &str)> = vec![
         (vec!["--input", one.to_str().unwrap()], "a single column"),
         (vec!["--input", off.to_str().unwrap()], "mode off"),

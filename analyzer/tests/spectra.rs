@@ -2,7 +2,6 @@
 //! tools/reference/generate.py), the rms from the integrated PSD against the
 //! time domain, and the streaming accumulator against the batch estimate.
 
-use analyzer::recording::{self, Loaded};
 use serde_json::Value;
 use spectra::{Psd, WelchAccumulator, WelchConfig, Window, rms_detrended, welch};
 use std::path::PathBuf;
@@ -21,12 +20,13 @@ fn reference() -> Value {
 /// default float parser is not always correctly rounded, so the JSON copy
 /// `x` can be one ulp off).
 fn signal() -> Vec<f64> {
-    let Loaded::Signal { values, .. } =
-        recording::read(&fixtures().join("welch_input.npy")).unwrap()
-    else {
-        panic!("welch_input.npy is one column");
-    };
-    values
+    let mut t = recfile::read(&fixtures().join("welch_input.npy")).unwrap();
+    assert_eq!(
+        t.schema(),
+        Some(&recfile::SIGNAL),
+        "welch_input.npy is one column"
+    );
+    t.take("value").unwrap()
 }
 
 #[test]

@@ -3,17 +3,16 @@
 //!
 //! # Accepted files
 //!
-//! | file | layout | default column |
-//! |---|---|---|
-//! | `plant-sim --record` (`.npy`, shape `(N, 6)`) | [`nanotrack_io::record::COLUMNS`] | `disturbance_um` |
-//! | `analyzer record` (`.npy` shape `(N, 7)`, or `.csv` with its header) | [`ANALYZER_COLUMNS`] | `measurement_um` |
-//! | one-column `.npy` (`(N,)` or `(N, 1)`) or `.csv` (header optional) | `value` / the header's name | that column |
-//! | `.csv` with a header line naming the columns | the header | `disturbance_um`, else `measurement_um`, else the only column |
+//! Whatever `recfile` reads (its rules: NPY of any version, byte order and
+//! order, CSV with comments and an optional header), replayed from:
 //!
-//! NPY files must be version 1, little-endian float64 in C order (what
-//! nanotrack writes and `numpy.save` writes by default). CSV: comma
-//! separated, blank lines and lines starting with `#` are skipped, the first
-//! remaining line is a header if any of its fields is not a number.
+//! | file | default column |
+//! |---|---|
+//! | `plant-sim --record` (`.npy`, shape `(N, 6)`, [`recfile::IO_RECORD`]) | `disturbance_um` |
+//! | `analyzer record` (`.npy` shape `(N, 7)`, or `.csv` with its header, [`recfile::RECORDING`]) | `measurement_um` |
+//! | one-column `.npy` (`(N,)` or `(N, 1)`) or `.csv` (header optional) | `value` / the header's name |
+//! | `.csv` with a header line naming the columns | `disturbance_um`, else `measurement_um`, else the only column |
+//!
 //! `plant-sim`'s record written before the `disturbance_um` column existed
 //! (5 columns) is refused with a message saying so.
 //!
@@ -33,21 +32,6 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-/// The columns of `analyzer record`'s files (`analyzer::recording::COLUMNS`;
-/// a test keeps the two in step).
-pub const ANALYZER_COLUMNS: [&str; 7] = [
-    "seq",
-    "time_s",
-    "measurement_um",
-    "command_a",
-    "excitation_um",
-    "mode",
-    "flags",
-];
-
-/// The columns of `plant-sim --record` before `disturbance_um` was added.
-const OLD_PLANT_SIM_COLUMNS: usize = 5;
-
 /// A trace that cannot be replayed: the file and what is wrong.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct TraceError {
@@ -65,40 +49,13 @@ impl fmt::Display for TraceError {
 
 impl std::error::Error for TraceError {}
 
-/// A file's columns, by name, as read.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Table {
-    /// Column names, in file order.
-    pub names: Vec<String>,
-    /// Values, one `Vec` per column (empty for a column not read).
-    pub columns: Vec<Vec<f64>>,
-    /// What kind of file it is, for messages.
-    pub kind: &'static str,
-}
-
-impl Table {
-    /// The column called `name`.
-    pub fn column(&self, name: &str) -> Option<&[f64]> {
-        self.names
-            .iter()
-            .position(|n| n == name)
-            .map(|i| self.columns[i].as_slice())
+impl From<recfile::RecfileError> for TraceError {
+    fn from(e: recfile::RecfileError) -> Self {
+        Self {
+            path: e.path,
+            reason: e.kind.to_string(),
+        }
     }
-
-    /// The column replayed when none is asked for (see the module doc).
-    pub fn default_column(&self) -> Option<&str> {
-        default_column(&self.names)
-    }
-}
-
-fn default_column(names: &[String]) -> Option<&str> {
-    ["disturbance_um", "measurement_um"]
-        .into_iter()
-        .find(|n| names.iter().any(|m| m == n))
-        .or(match names {
-            [only] => Some(only.as_str()),
-            _ => None,
-        })
 }
 
 /// The columns [`load`] looks at besides the one replayed.
@@ -121,144 +78,14 @@ pub struct Trace {
     pub recorded_in_closed_loop: bool,
 }
 
-/// Reads `path` into columns (NPY or CSV by extension). Of an NPY file only
-/// the columns `wanted` says yes to are read (a 2.2 M-row recording is
-/// 100 MB; the replay needs one column of it).
-pub fn read_table(
-    path: &Path,
-    wanted: &dyn Fn(&[String], &str) -> bool,
-) -> Result<Table, TraceError> {
-    let err = |reason: String| TraceError {
-        path: path.to_owned(),
-        reason,
-    };
-    let ext = path
-        .extension()
-        .and_then(|e| e.to_str())
-        .map(str::to_ascii_lowercase);
-    match ext.as_deref() {
-        Some("npy") => {
-            let bytes = std::fs::read(path).map_err(|e| err(format!("cannot read it: {e}")))?;
-            let ((rows, cols), start) = nanotrack_io::record::npy_f64_layout(&bytes)
-                .map_err(|e| err(format!("{e} (need NPY v1, '<f8', C order)")))?;
-            let (names, kind): (Vec<String>, &'static str) = match cols {
-                1 => (vec!["value".into()], "one-column NPY"),
-                c if c == nanotrack_io::record::COLUMNS.len() => (
-                    nanotrack_io::record::COLUMNS.map(String::from).to_vec(),
-                    "plant-sim --record",
-                ),
-                c if c == ANALYZER_COLUMNS.len() => (
-                    ANALYZER_COLUMNS.map(String::from).to_vec(),
-                    "analyzer record",
-                ),
-                OLD_PLANT_SIM_COLUMNS => {
-                    return Err(err(format!(
-                        "{rows} × 5 columns is plant-sim's record without the disturbance_um \
-                         column; record it again with this plant-sim (columns {})",
-                        nanotrack_io::record::COLUMNS.join(", ")
-                    )));
-                }
-                c => {
-                    return Err(err(format!(
-                        "{rows} × {c} columns: expected 1 column, plant-sim --record's {} ({}) \
-                         or analyzer record's {} ({})",
-                        nanotrack_io::record::COLUMNS.len(),
-                        nanotrack_io::record::COLUMNS.join(", "),
-                        ANALYZER_COLUMNS.len(),
-                        ANALYZER_COLUMNS.join(", ")
-                    )));
-                }
-            };
-            let data = &bytes[start..];
-            let columns = names
-                .iter()
-                .enumerate()
-                .map(|(c, name)| {
-                    if !wanted(&names, name) {
-                        return Vec::new();
-                    }
-                    (0..rows)
-                        .map(|r| {
-                            let at = 8 * (r * cols + c);
-                            f64::from_le_bytes(data[at..at + 8].try_into().expect("8 bytes"))
-                        })
-                        .collect()
-                })
-                .collect();
-            Ok(Table {
-                names,
-                columns,
-                kind,
-            })
-        }
-        Some("csv") => {
-            let text =
-                std::fs::read_to_string(path).map_err(|e| err(format!("cannot read it: {e}")))?;
-            parse_csv(&text).map_err(err)
-        }
-        _ => Err(err(
-            "unknown file type: the name must end in .npy or .csv".into()
-        )),
-    }
-}
-
-/// Parses CSV text (module doc); errors name the line.
-pub fn parse_csv(text: &str) -> Result<Table, String> {
-    let mut names: Option<Vec<String>> = None;
-    let mut columns: Vec<Vec<f64>> = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let line = line.trim();
-        if line.is_empty() || line.starts_with('#') {
-            continue;
-        }
-        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
-        if names.is_none() && columns.is_empty() {
-            if fields.iter().any(|f| f.parse::<f64>().is_err()) {
-                names = Some(fields.iter().map(|f| f.to_string()).collect());
-                columns = vec![Vec::new(); fields.len()];
-                continue;
-            }
-            columns = vec![Vec::new(); fields.len()];
-        }
-        if fields.len() != columns.len() {
-            return Err(format!(
-                "line {}: {} fields, the first row has {}",
-                i + 1,
-                fields.len(),
-                columns.len()
-            ));
-        }
-        for (c, f) in fields.iter().enumerate() {
-            let v = f
-                .parse::<f64>()
-                .map_err(|_| format!("line {}: {f:?} is not a number", i + 1))?;
-            columns[c].push(v);
-        }
-    }
-    let names = match names {
-        Some(n) => n,
-        None if columns.len() <= 1 => vec!["value".into()],
-        None => {
-            return Err(format!(
-                "{} columns but no header line naming them (e.g. disturbance_um)",
-                columns.len()
-            ));
-        }
-    };
-    Ok(Table {
-        names,
-        columns,
-        kind: "CSV",
-    })
-}
-
 /// Loads the trace `column` (or the default column) of `path` and checks it
 /// (module doc), except for the sample rate ([`check_rate`]).
 pub fn load(path: &Path, column: Option<&str>) -> Result<Trace, TraceError> {
+    // Of a 2.2 M-row recording (100 MB) only the columns looked at are kept.
     let wanted = |names: &[String], name: &str| {
-        CHECKED_COLUMNS.contains(&name) || Some(name) == column.or(default_column(names))
+        CHECKED_COLUMNS.contains(&name) || Some(name) == column.or(recfile::default_column(names))
     };
-    let table = read_table(path, &wanted)?;
+    let table = recfile::read_only(path, wanted)?;
     let err = |reason: String| TraceError {
         path: path.to_owned(),
         reason,
@@ -268,21 +95,18 @@ pub fn load(path: &Path, column: Option<&str>) -> Result<Trace, TraceError> {
         None => table.default_column().ok_or_else(|| {
             err(format!(
                 "which column? {} has {}: name one with --column",
-                table.kind,
-                table.names.join(", ")
+                table.kind(),
+                table.names().join(", ")
             ))
         })?,
     };
     let values = table.column(name).ok_or_else(|| {
         err(format!(
             "no column {name:?}; {} has {}",
-            table.kind,
-            table.names.join(", ")
+            table.kind(),
+            table.names().join(", ")
         ))
     })?;
-    if values.is_empty() {
-        return Err(err("no samples".into()));
-    }
     if let Some(row) = values.iter().position(|v| !v.is_finite()) {
         return Err(err(format!(
             "{name} of sample {} (row {}) is {}: a trace must be finite everywhere",
@@ -360,22 +184,6 @@ pub fn check_rate(
 mod tests {
     use super::*;
 
-    #[test]
-    fn csv_with_and_without_header() {
-        let t = parse_csv("# comment\n\n0.5\n-0.25\n").unwrap();
-        assert_eq!(t.names, ["value"]);
-        assert_eq!(t.columns[0], [0.5, -0.25]);
-        let t = parse_csv("seq,disturbance_um\n1,0.1\n2,0.2\n").unwrap();
-        assert_eq!(t.default_column(), Some("disturbance_um"));
-        assert_eq!(t.column("seq").unwrap(), [1.0, 2.0]);
-        let e = parse_csv("1,2\n3,4\n").unwrap_err();
-        assert!(e.contains("no header"), "{e}");
-        let e = parse_csv("a,b\n1,2\n3\n").unwrap_err();
-        assert!(e.contains("line 3"), "{e}");
-        let e = parse_csv("a\n1\nx1\n").unwrap_err();
-        assert!(e.contains("line 3") && e.contains("not a number"), "{e}");
-    }
-
     fn write(name: &str, text: &str) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("io-replay-unit-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -431,44 +239,46 @@ mod tests {
         assert!(check_rate(&one, Some(10_000.0), 20_000.0).is_err());
     }
 
-    fn write_npy<const N: usize>(name: &str, rows: &[[f64; N]]) -> PathBuf {
+    fn write_npy<const N: usize>(
+        name: &str,
+        schema: &'static recfile::Schema,
+        rows: &[[f64; N]],
+    ) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("io-replay-unit-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join(name);
-        let mut bytes = Vec::new();
-        nanotrack_io::record::write_npy(&mut bytes, rows).unwrap();
-        std::fs::write(&p, bytes).unwrap();
+        recfile::write_rows(&p, schema, rows).unwrap();
         p
     }
 
+    /// The layouts themselves (and the refusal of the 5-column record of an
+    /// older plant-sim) are `recfile`'s tests; here, what is replayed of them.
     #[test]
     fn npy_layouts() {
         let rows: Vec<[f64; 6]> = (1..=4)
             .map(|k| [k as f64, 0.0, 0.0, 0.0, 16.0, 0.01 * k as f64])
             .collect();
-        let t = load(&write_npy("rec.npy", &rows), None).unwrap();
+        let t = load(&write_npy("rec.npy", &recfile::IO_RECORD, &rows), None).unwrap();
         assert_eq!(t.column, "disturbance_um");
         assert_eq!(t.values, [0.01, 0.02, 0.03, 0.04]);
         assert_eq!(t.file_fs_hz, None);
-        let old: Vec<[f64; 5]> = vec![[1.0, 0.0, 0.0, 0.0, 0.0]];
-        let e = load(&write_npy("old.npy", &old), None).unwrap_err();
-        assert!(e.reason.contains("without the disturbance_um"), "{e}");
         let one: Vec<[f64; 1]> = vec![[0.5], [0.25]];
         assert_eq!(
-            load(&write_npy("one.npy", &one), None).unwrap().values,
+            load(&write_npy("one.npy", &recfile::SIGNAL, &one), None)
+                .unwrap()
+                .values,
             [0.5, 0.25]
         );
-        let odd: Vec<[f64; 3]> = vec![[0.5, 0.0, 1.0]];
-        let e = load(&write_npy("odd.npy", &odd), None).unwrap_err();
-        assert!(e.reason.contains("1 × 3 columns"), "{e}");
         let mut gap = rows.clone();
         gap[2][0] = 7.0;
-        let e = load(&write_npy("gap.npy", &gap), None).unwrap_err();
+        let e = load(&write_npy("gap.npy", &recfile::IO_RECORD, &gap), None).unwrap_err();
         assert!(e.reason.contains("seq jumps from 2 to 7"), "{e}");
-    }
-
-    #[test]
-    fn analyzer_columns_are_the_analyzers() {
-        assert_eq!(ANALYZER_COLUMNS, analyzer::recording::COLUMNS);
+        let rec: Vec<[f64; 7]> = (1..=3)
+            .map(|k| [k as f64, k as f64 / 20_000.0, 0.1, 0.0, 0.0, 2.0, 0.0])
+            .collect();
+        let t = load(&write_npy("analyzer.npy", &recfile::RECORDING, &rec), None).unwrap();
+        assert_eq!(t.column, "measurement_um");
+        assert!(!t.recorded_in_closed_loop);
+        assert!((t.file_fs_hz.unwrap() - 20_000.0).abs() < 1e-6);
     }
 }

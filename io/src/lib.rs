@@ -14,7 +14,7 @@
 //!   run loops and the clean shutdown;
 //! * [`status`]: the `IoStatus` heartbeat, built in slices between ticks;
 //! * [`timing`]: whole-run HDR histograms and the `--out` interval logs;
-//! * [`record`]: the preallocated `--record` buffer and the NPY writer;
+//! * [`record`]: the preallocated `--record` buffer (written by `recfile`);
 //! * [`report`]: allocation-free one-time stderr reports;
 //! * [`process`]: the start-up (bus, ports, real-time set-up), run and
 //!   shutdown of an I/O process around any backend, with the common

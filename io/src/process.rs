@@ -141,7 +141,7 @@ pub struct IoArgs {
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
 
-    /// Record every sample into FILE (NPY, layout in --help); needs --samples or --duration.
+    /// Record every sample into FILE (.npy or .csv, layout in --help); needs --samples or --duration.
     #[arg(long, value_name = "FILE.npy")]
     pub record: Option<PathBuf>,
 
@@ -270,6 +270,10 @@ pub fn run_io_process<B: IoBackend>(
             Some(Recorder::with_capacity(n).map_err(|e| bad_input(e.to_string()))?)
         }
     };
+    if let Some(path) = &cli.record {
+        // refused at start-up, not after the run
+        recfile::Format::from_path(path).map_err(|e| bad_input(format!("--record {e}")))?;
+    }
     if let Some(path) = &cli.record
         && let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty())
         && !dir.is_dir()
@@ -477,7 +481,7 @@ fn write_outputs<B: IoBackend>(
             c.deadline_misses,
         );
         let path = table_path(dir);
-        if let Err(e) = realtime::files::write_atomically(&path, text) {
+        if let Err(e) = recfile::files::write_atomically(&path, text) {
             first_err.get_or_insert(format!("writing {}: {e}", path.display()));
         }
     }
@@ -504,6 +508,7 @@ fn write_outputs<B: IoBackend>(
 /// The record is written under a temporary name and renamed: a reader finds
 /// the whole file or none.
 fn write_record(path: &Path, rec: &Recorder) -> Result<(), String> {
-    realtime::files::write_atomically_with(path, |w| rec.write_npy(w))
-        .map_err(|e| format!("writing {}: {e}", path.display()))
+    rec.write(path)
+        .map(|_| ())
+        .map_err(|e| format!("writing {e}"))
 }

@@ -28,11 +28,11 @@ use std::path::{Path, PathBuf};
 use std::thread::JoinHandle;
 use std::time::{Duration, SystemTime};
 
-use realtime::files::PartialFile;
 use realtime::timing::{
     HlogWriter, IntervalRecorder, PercentileTable, TimingId, TimingSet, interval_channel,
     spawn_hlog_logger,
 };
+use recfile::files::PartialFile;
 
 /// Names of the whole-run histograms, in table order.
 pub const NAMES: [&str; 5] = ["lateness", "period", "round_trip", "latency", "reaction"];

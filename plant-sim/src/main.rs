@@ -59,7 +59,8 @@ OUTPUT
                  DIR/plant-sim-latency.hlog
                  (HdrHistogram interval logs, 1 s intervals, values in ns) and
                  DIR/plant-sim-timing.txt (p50, p90, p99, p99.9, p99.99, max).
-  --record FILE  NPY v1.0 file, float64 ('<f8'), C order, shape (N, 6); columns:
+  --record FILE  FILE.npy: NPY v1.0, float64 ('<f8'), C order, shape (N, 6); or
+                 FILE.csv with a header line naming the columns; columns:
                  seq, measured_um, applied_current_a, z_um (true position), flags
                  (sensor_flags bits), disturbance_um (the output disturbance at the
                  sensor: what it reads at 0 A with the plant at rest, vibration plus

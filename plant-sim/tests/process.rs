@@ -7,7 +7,6 @@ use std::time::{Duration, Instant};
 
 use bus::{command_flags, sensor_flags};
 use common::{Controller, PlantSim, Scratch, turn};
-use nanotrack_io::record::read_npy_f64;
 
 const T: Duration = Duration::from_secs(10);
 
@@ -253,22 +252,26 @@ fn lockstep_record_is_bit_identical_for_a_seed() {
     let c = recorded_run(&s, "c.npy", "8");
     assert_eq!(a, b, "same seed, same commands: identical files");
     assert_ne!(a, c);
-    let ((rows, cols), v) = read_npy_f64(&a).unwrap();
-    assert_eq!((rows, cols), (4000, 6));
+    let t = recfile::read(&s.path("a.npy")).unwrap();
+    assert_eq!((t.rows(), t.schema()), (4000, Some(&recfile::IO_RECORD)));
+    let rows = t.rows();
+    let col = |name| t.require(name).unwrap();
+    let (seqs, flags_c) = (col("seq"), col("flags"));
+    let (measured_c, z_c, disturbance_c) = (col("measured_um"), col("z_um"), col("disturbance_um"));
     // config/paper.toml: white sensor noise 2 nm rms, 2 nm quantisation step
     const NOISE_UM: f64 = 0.002;
     const STEP_UM: f64 = 0.002;
     let mut reading_error_sq = 0.0;
-    for (i, row) in v.chunks(6).enumerate() {
+    for i in 0..rows {
         let seq = i as u64 + 1;
-        assert_eq!(row[0], seq as f64);
-        let flags = row[4] as u32;
+        assert_eq!(seqs[i], seq as f64);
+        let flags = flags_c[i] as u32;
         assert_ne!(flags & sensor_flags::SIMULATED, 0);
         assert_ne!(flags & sensor_flags::LOCKSTEP, 0);
         // The servo switch answered sample 1000, so it acts from sample 1001.
         assert_eq!(flags & sensor_flags::SERVO_ON != 0, seq > 1000, "seq {seq}");
-        let (measured, z, disturbance) = (row[1], row[3], row[5]);
-        assert!(z.is_finite() && disturbance.is_finite(), "row {row:?}");
+        let (measured, z, disturbance) = (measured_c[i], z_c[i], disturbance_c[i]);
+        assert!(z.is_finite() && disturbance.is_finite(), "row {i}");
         // The reading is z plus the sensor noise, quantised: within 6 σ of
         // the noise and half a step of z on every sample (the P loop keeps
         // it in range)

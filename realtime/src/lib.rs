@@ -68,7 +68,6 @@
 
 pub mod clock;
 pub mod environment;
-pub mod files;
 pub mod launcher;
 pub mod pacing;
 pub mod records;

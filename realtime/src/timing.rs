@@ -676,14 +676,14 @@ impl<W: Write> HlogWriter<W> {
         })
     }
 
-    /// Creates `path`'s temporary file (`realtime::files::PartialFile`,
+    /// Creates `path`'s temporary file (`recfile::files::PartialFile`,
     /// renamed to `path` by [`HlogWriter::commit`]) and writes the header,
     /// with `now` as the start.
     pub fn create(
         path: &Path,
         comment: Option<&str>,
-    ) -> io::Result<HlogWriter<crate::files::PartialFile>> {
-        let f = crate::files::PartialFile::create(path)?;
+    ) -> io::Result<HlogWriter<recfile::files::PartialFile>> {
+        let f = recfile::files::PartialFile::create(path)?;
         HlogWriter::new(f, crate::clock::monotonic_ns(), SystemTime::now(), comment)
     }
 
@@ -721,7 +721,7 @@ impl<W: Write> HlogWriter<W> {
     }
 }
 
-impl HlogWriter<crate::files::PartialFile> {
+impl HlogWriter<recfile::files::PartialFile> {
     /// Flushes the log and gives it its own name (until then it is
     /// `.NAME.partial`, complete up to its last interval).
     pub fn commit(self) -> io::Result<()> {

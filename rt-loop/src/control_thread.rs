@@ -663,7 +663,7 @@ impl ControlThread {
 /// after every interval. Each gets its own name when the control thread
 /// ends, also by a panic (the drop): what was measured until then is kept.
 #[derive(Debug, Default)]
-pub struct Hlogs(pub Vec<(String, HlogWriter<realtime::files::PartialFile>)>);
+pub struct Hlogs(pub Vec<(String, HlogWriter<recfile::files::PartialFile>)>);
 
 impl Hlogs {
     /// Gives every log its own name (`realtime::files`); a failure is

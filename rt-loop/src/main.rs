@@ -248,7 +248,7 @@ fn main() -> ExitCode {
         for name in TIMING_NAMES {
             let path = dir.join(format!("rt-loop-{name}.hlog"));
             // Written as .NAME.partial, renamed when the log is complete.
-            let file = match realtime::files::PartialFile::create(&path) {
+            let file = match recfile::files::PartialFile::create(&path) {
                 Ok(f) => f,
                 Err(e) => return fail(2, format!("{}: {e}", path.display())),
             };
@@ -488,7 +488,7 @@ fn main() -> ExitCode {
     eprint!("{table}");
     if let Some(dir) = &cli.out {
         let path = dir.join("rt-loop-timing.txt");
-        if let Err(e) = realtime::files::write_atomically(&path, table.to_string()) {
+        if let Err(e) = recfile::files::write_atomically(&path, table.to_string()) {
             return fail(1, format!("{}: {e}", path.display()));
         }
     }

@@ -1400,7 +1400,7 @@ pub fn write_report(
         let _ = writeln!(md, "![{caption}]({stem}.png)\n\n{caption}\n");
     }
     let path = dir.join("report.md");
-    realtime::files::write_atomically(&path, md)
+    recfile::files::write_atomically(&path, md)
         .map_err(|e| ExperimentError::Report(format!("{}: {e}", path.display())))?;
     Ok(path)
 }

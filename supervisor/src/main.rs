@@ -365,7 +365,7 @@ fn experiment(
     print!("{}", experiment::render_table(&outcome.results));
     if let Some(path) = json {
         let text = serde_json::to_string_pretty(&outcome.results).unwrap_or_default();
-        if let Err(e) = realtime::files::write_atomically(path, text + "\n") {
+        if let Err(e) = recfile::files::write_atomically(path, text + "\n") {
             eprintln!("supervisor: {}: {e}", path.display());
             return exit::BAD_INPUT;
         }

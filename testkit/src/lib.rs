@@ -17,8 +17,8 @@
 //!   [`io_peer`]: the test as the I/O process of a real rt-loop.
 //! * [`machine`]: processes by identity (`/proc`), the machine lock, the machine's
 //!   real-time tuning as a test can see it.
-//! * [`npy`], [`text`]: reading what the processes wrote; [`compare`]: against the
-//!   reference fixtures.
+//! * [`text`]: reading what the processes wrote (their recordings: `recfile::read`);
+//!   [`compare`]: against the reference fixtures.
 
 pub mod alloc;
 pub mod bins;
@@ -27,7 +27,6 @@ pub mod instance;
 pub mod io_peer;
 pub mod machine;
 pub mod names;
-pub mod npy;
 pub mod peers;
 pub mod process;
 pub mod set;
@@ -36,7 +35,6 @@ pub mod text;
 pub use bins::{bin, bin_dir, workspace};
 pub use instance::{CleanOnDrop, clean_up_instance, leftovers, status_json};
 pub use names::{temp_dir, unique_instance};
-pub use npy::read_npy_f64;
 pub use process::{Proc, read_log, read_stdout, run, serial, wait_for};
 pub use set::ProcessSet;
 pub use text::{number_after, rss_kib};

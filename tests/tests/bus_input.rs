@@ -17,7 +17,7 @@ use bus::{ActuatorCommand, Bus, Mode, Role, SensorSample, command_flags, sensor_
 use testkit::io_peer::{IoPeer, assert_answers_of_an_in_process_controller};
 use testkit::set::plant_sim_args;
 use testkit::{
-    CleanOnDrop, Proc, clean_up_instance, number_after, read_log, read_npy_f64, serial, temp_dir,
+    CleanOnDrop, Proc, clean_up_instance, number_after, read_log, serial, temp_dir,
     unique_instance, wait_for,
 };
 
@@ -345,15 +345,20 @@ fn plant_sim_never_applies_a_nan_or_over_limit_current() {
         "applied {applied} > {sent_valid} valid sent"
     );
 
-    let (rows, cols, data) = read_npy_f64(&record);
+    let t = recfile::read(&record).unwrap();
+    let rows = t.rows();
     assert_eq!(rows, 20_000, "record rows");
+    let (seq, applied_a) = (
+        t.require("seq").unwrap(),
+        t.require("applied_current_a").unwrap(),
+    );
     let (mut refused_rows, mut valid_rows) = (0, 0);
     for r in 0..rows {
-        let applied = data[r * cols + 2];
+        let applied = applied_a[r];
         assert!(
             applied.is_finite() && applied.abs() <= LIMIT_A,
             "sample {} applied {applied} A\n{log}",
-            data[r * cols]
+            seq[r]
         );
         // the refused values are never applied: only 0.01 A (held) or 0 A
         assert!(applied == VALID_A || applied == 0.0, "row {r}: {applied}");

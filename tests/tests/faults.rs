@@ -13,9 +13,7 @@ use std::time::{Duration, Instant};
 
 use bus::{command_flags, sensor_flags};
 use serde_json::Value;
-use testkit::{
-    ProcessSet, leftovers, read_log, read_npy_f64, read_stdout, run, serial, status_json, wait_for,
-};
+use testkit::{ProcessSet, leftovers, read_log, read_stdout, run, serial, status_json, wait_for};
 
 /// What these tests start in a [`ProcessSet`] beside rt-loop, and wait for.
 trait FaultSet {
@@ -93,10 +91,10 @@ fn analyze(set: &ProcessSet) {
 
 /// The longest run of consecutive samples flagged `COMMAND_LATE` in a
 /// plant-sim record: (first row, length).
-fn longest_late_run(data: &[f64], rows: usize, cols: usize) -> (usize, usize) {
+fn longest_late_run(flag_column: &[f64]) -> (usize, usize) {
     let (mut best, mut start, mut len) = ((0, 0), 0, 0);
-    for r in 0..rows {
-        let flags = data[r * cols + 4] as u32;
+    for (r, flags) in flag_column.iter().enumerate() {
+        let flags = *flags as u32;
         if flags & sensor_flags::COMMAND_LATE != 0 {
             if len == 0 {
                 start = r;
@@ -191,9 +189,14 @@ fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_t
     // flagged SAFE_STATE, until the restarted rt-loop's commands came.
     set.proc_mut(io).terminate(Duration::from_secs(10));
     let io_log = read_log(&set.dir, "plant-sim");
-    let (rows, cols, data) = read_npy_f64(&set.record("plant-sim"));
-    let (start, len) = longest_late_run(&data, rows, cols);
-    let seq_of = |r: usize| data[r * cols] as u64;
+    let t = recfile::read(&set.record("plant-sim")).unwrap();
+    let (seq, applied, flag_column) = (
+        t.require("seq").unwrap(),
+        t.require("applied_current_a").unwrap(),
+        t.require("flags").unwrap(),
+    );
+    let (start, len) = longest_late_run(flag_column);
+    let seq_of = |r: usize| seq[r] as u64;
     println!(
         "kill gap: samples {}..{} ({len} periods without a command)",
         seq_of(start),
@@ -203,9 +206,9 @@ fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_t
         len > 1000,
         "the longest gap ({len} samples) is not the kill\n{io_log}"
     );
-    let held = data[(start - 1) * cols + 2];
+    let held = applied[start - 1];
     for r in start..start + len {
-        let (current, flags) = (data[r * cols + 2], data[r * cols + 4] as u32);
+        let (current, flags) = (applied[r], flag_column[r] as u32);
         if r < start + 3 {
             // periods 1-3 without a command: the last command is held
             assert_eq!(current, held, "row {r}");
@@ -223,7 +226,7 @@ fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_t
         "plant-sim did not report the safe state ({reported}):\n{io_log}"
     );
     // and the samples after the gap carry the restarted rt-loop's commands
-    assert!(start + len < rows, "commands never came back");
+    assert!(start + len < t.rows(), "commands never came back");
 
     // Re-homed (a new I/O process, whose numbering starts at 1 again: the
     // restarted rt-loop follows it at once), the supervisor brings the

@@ -47,13 +47,19 @@ fn fingerprint(name: &str, mode: &str, servo: &str) -> String {
     let instance = unique_instance("fp");
     let record = dir.join("record.npy");
     lockstep_run(name, &instance, &dir, mode, servo, SAMPLES, &record);
-    let bytes = std::fs::read(&record).expect("record");
-    // NPY v1.0: magic (6), version (2), header length (2, little-endian), header, data.
-    let header_len = usize::from(u16::from_le_bytes([bytes[8], bytes[9]]));
-    let data = &bytes[10 + header_len..];
-    assert_eq!(data.len() as u64 % SAMPLES, 0, "{name}: whole rows");
+    // The data as the file holds it: little-endian float64, row after row.
+    let table = recfile::read(&record).expect("record");
+    assert_eq!(table.rows() as u64, SAMPLES, "{name}: whole rows");
+    let columns: Vec<&[f64]> = table
+        .names()
+        .iter()
+        .map(|n| table.require(n).unwrap())
+        .collect();
+    let data: Vec<u8> = (0..table.rows())
+        .flat_map(|r| columns.iter().flat_map(move |c| c[r].to_le_bytes()))
+        .collect();
     let _ = std::fs::remove_dir_all(&dir);
-    format!("{:016x} {} bytes", fnv1a(data), data.len())
+    format!("{:016x} {} bytes", fnv1a(&data), data.len())
 }
 
 #[test]

@@ -7,7 +7,7 @@ use std::process::{Command, Output};
 use std::sync::Mutex;
 use std::time::Duration;
 
-use testkit::{Proc, bin, read_log, read_npy_f64, temp_dir, unique_instance, workspace};
+use testkit::{Proc, bin, read_log, temp_dir, unique_instance, workspace};
 
 /// Each suite run busy-polls a core and so does its driver: one at a time.
 static TURN: Mutex<()> = Mutex::new(());
@@ -87,12 +87,16 @@ fn io_replay_of_a_plant_sim_recording_passes() {
         .wait_timeout(Duration::from_secs(30))
         .expect("recording ends");
     assert!(status.success(), "{}", read_log(&dir, "plant-sim"));
-    let (rows, cols, data) = read_npy_f64(&trace);
-    assert_eq!((rows, cols), (20_000, 6));
+    let t = recfile::read(&trace).unwrap();
+    assert_eq!((t.rows(), t.schema()), (20_000, Some(&recfile::IO_RECORD)));
+    let (measured, disturbance) = (
+        t.require("measured_um").unwrap(),
+        t.require("disturbance_um").unwrap(),
+    );
     // With no controller the plant is at rest at 0 A: the reading is the
     // recorded disturbance at the sensor, quantised (2 nm).
-    for r in 100..rows {
-        let (measured, disturbance) = (data[r * cols + 1], data[r * cols + 5]);
+    for r in 100..t.rows() {
+        let (measured, disturbance) = (measured[r], disturbance[r]);
         assert!((measured - disturbance).abs() <= 0.001 + 1e-9, "row {r}");
     }
     let driver = format!("{} --trace {}", bin("io-replay").display(), trace.display());

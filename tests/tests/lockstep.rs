@@ -7,7 +7,7 @@ use control::Settings;
 use control::loop_controller::Mode;
 use control::simulation;
 use testkit::set::lockstep_run;
-use testkit::{read_npy_f64, temp_dir, unique_instance};
+use testkit::{temp_dir, unique_instance};
 
 const SAMPLES: u64 = 200_000; // 10 s at 20 kHz
 
@@ -17,17 +17,13 @@ fn run(tag: &str) -> Vec<f64> {
     let instance = unique_instance(tag);
     let record = dir.join("record.npy");
     lockstep_run(tag, &instance, &dir, "track-peaks", "on", SAMPLES, &record);
-    let (rows, cols, data) = read_npy_f64(&record);
-    assert_eq!(rows as u64, SAMPLES);
-    assert!(cols >= 2);
+    let mut t = recfile::read(&record).unwrap();
+    assert_eq!(t.rows() as u64, SAMPLES);
     let _ = std::fs::remove_dir_all(&dir);
-    // Columns: seq, measured_um, ...
-    (0..rows)
-        .map(|r| {
-            assert_eq!(data[r * cols], (r + 1) as f64, "seq of row {r}");
-            data[r * cols + 1]
-        })
-        .collect()
+    for (r, seq) in t.require("seq").unwrap().iter().enumerate() {
+        assert_eq!(*seq, (r + 1) as f64, "seq of row {r}");
+    }
+    t.take("measured_um").expect("measured_um")
 }
 
 #[test]

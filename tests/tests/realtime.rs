@@ -5,7 +5,7 @@
 
 use bus::sensor_flags;
 use std::time::Duration;
-use testkit::{Proc, number_after, read_log, read_npy_f64, temp_dir, unique_instance};
+use testkit::{Proc, number_after, read_log, temp_dir, unique_instance};
 
 fn count_line(log: &str, key: &str) -> u64 {
     // "..., deadline misses 12, ..." → 12
@@ -136,9 +136,14 @@ fn realtime_run_writes_histograms_and_counts_every_miss() {
     // a trip) must be a tracking loop's; at least half the blocks after the
     // first second must be clean; and a trip must be one the machine
     // explains (out of range, within 150 ms after the I/O side drove 0 A).
-    let (rows, cols, data) = read_npy_f64(&record);
+    let t = recfile::read(&record).unwrap();
+    let rows = t.rows();
     assert_eq!(rows, 80_000);
-    let flags = |r: usize| data[r * cols + 4] as u32;
+    let (flag_column, measured) = (
+        t.require("flags").unwrap(),
+        t.require("measured_um").unwrap(),
+    );
+    let flags = |r: usize| flag_column[r] as u32;
     let dirty = |r: usize| flags(r) & (sensor_flags::SAFE_STATE | sensor_flags::OUT_OF_RANGE) != 0;
     const TRIP: &str = "safe state (0 A, mode off) at sample ";
     let trip_sample = rt_log.find(TRIP).map(|at| {
@@ -171,8 +176,7 @@ fn realtime_run_writes_histograms_and_counts_every_miss() {
             continue;
         }
         clean_blocks += 1;
-        for r in start..end {
-            let y = data[r * cols + 1];
+        for y in &measured[start..end] {
             sum_sq += y * y;
             n += 1;
         }

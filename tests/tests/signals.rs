@@ -17,8 +17,8 @@ use std::time::Duration;
 
 use testkit::set::{plant_sim_args, rt_loop_args};
 use testkit::{
-    CleanOnDrop, Proc, clean_up_instance, read_log, read_npy_f64, serial, status_json, temp_dir,
-    unique_instance, wait_for,
+    CleanOnDrop, Proc, clean_up_instance, read_log, serial, status_json, temp_dir, unique_instance,
+    wait_for,
 };
 
 struct Set {
@@ -90,12 +90,22 @@ fn start(tag: &str) -> Set {
 /// is left.
 fn assert_outputs_complete(set: &Set, what: &str) {
     let dir = &set.dir;
-    let (rows, cols, _) = read_npy_f64(&dir.join("io/record.npy"));
-    println!("{what}: plant-sim record {rows} x {cols}");
-    assert!(rows > 40_000, "{what}: plant-sim recorded {rows} rows");
-    let (rows, cols, _) = read_npy_f64(&dir.join("analyzer.npy"));
-    println!("{what}: analyzer record {rows} x {cols}");
-    assert!(rows > 20_000, "{what}: the analyzer recorded {rows} rows");
+    let t = recfile::read(&dir.join("io/record.npy")).unwrap();
+    println!("{what}: plant-sim record {} rows", t.rows());
+    assert_eq!(t.schema(), Some(&recfile::IO_RECORD), "{what}");
+    assert!(
+        t.rows() > 40_000,
+        "{what}: plant-sim recorded {} rows",
+        t.rows()
+    );
+    let t = recfile::read(&dir.join("analyzer.npy")).unwrap();
+    println!("{what}: analyzer record {} rows", t.rows());
+    assert_eq!(t.schema(), Some(&recfile::RECORDING), "{what}");
+    assert!(
+        t.rows() > 20_000,
+        "{what}: the analyzer recorded {} rows",
+        t.rows()
+    );
     for (sub, program, names) in [
         (
             "rt",
@@ -194,23 +204,6 @@ fn sigquit_stops_every_binary_cleanly() {
     stop_with("sigquit", &[libc::SIGQUIT]);
 }
 
-/// The NPY header's row count and the data bytes after the header.
-fn npy_rows_and_data_len(path: &Path) -> (usize, usize, usize) {
-    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    assert_eq!(&bytes[..6], b"\x93NUMPY", "{} is not NPY", path.display());
-    assert_eq!(bytes[6], 1, "NPY version");
-    let header_len = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
-    let header = std::str::from_utf8(&bytes[10..10 + header_len]).expect("ascii header");
-    let shape = &header[header.find("'shape': (").expect("shape") + 10..];
-    let shape = &shape[..shape.find(')').expect("shape end")];
-    let dims: Vec<usize> = shape
-        .split(',')
-        .filter_map(|d| d.trim().parse().ok())
-        .collect();
-    assert_eq!(dims.len(), 2, "{header}");
-    (dims[0], dims[1], bytes.len() - 10 - header_len)
-}
-
 /// A SIGKILL cannot be handled: what it leaves must still be readable. The
 /// analyzer's recording is `.analyzer.npy.partial` until it is finished, and
 /// its header counts rows that are on disk (it is rewritten at every flush,
@@ -230,17 +223,12 @@ fn a_sigkill_leaves_readable_partial_files() {
         !dir.join("analyzer.npy").exists(),
         "a killed recording has its own name"
     );
+    // The reader refuses a header that counts rows the file does not hold,
+    // and a file of no rows.
     let partial = dir.join(".analyzer.npy.partial");
-    let (rows, cols, data_len) = npy_rows_and_data_len(&partial);
-    println!("sigkill: analyzer partial header {rows} x {cols}, {data_len} data bytes");
-    assert!(
-        rows > 0,
-        "the header of the killed recording says {rows} rows"
-    );
-    assert!(
-        data_len >= rows * cols * 8,
-        "the header says {rows} rows, the file holds {data_len} bytes"
-    );
+    let t = recfile::read(&partial).unwrap_or_else(|e| panic!("the killed recording: {e}"));
+    println!("sigkill: analyzer partial file {} rows", t.rows());
+    assert_eq!(t.schema(), Some(&recfile::RECORDING));
     for name in ["period", "transport", "compute", "sample_to_command"] {
         let own = dir.join(format!("rt/rt-loop-{name}.hlog"));
         assert!(!own.exists(), "{} exists after a SIGKILL", own.display());
