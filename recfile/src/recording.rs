@@ -14,7 +14,7 @@
 
 use crate::{ErrorKind, RECORDING, RecfileError, Table};
 
-/// The column names, in file order ([`RECORDING`]'s).
+/// The column names, in file order (those of [`RECORDING`], which are these).
 pub const COLUMNS: [&str; 7] = [
     "seq",
     "time_s",

@@ -16,15 +16,7 @@ pub struct Schema {
 /// `mode` and `flags` are integers, exact in float64.
 pub const RECORDING: Schema = Schema {
     name: "analyzer record",
-    columns: &[
-        "seq",
-        "time_s",
-        "measurement_um",
-        "command_a",
-        "excitation_um",
-        "mode",
-        "flags",
-    ],
+    columns: &crate::recording::COLUMNS,
 };
 
 /// The I/O process's `--record` (plant-sim, io-replay, a driver): one row
