@@ -5,7 +5,7 @@
 
 use bus::SensorFlags;
 use std::time::Duration;
-use testkit::{Proc, number_after, read_log, read_npy_f64, temp_dir, unique_instance};
+use testkit::{Proc, number_after, read_log, temp_dir, unique_instance};
 
 fn count_line(log: &str, key: &str) -> u64 {
     // "..., deadline misses 12, ..." → 12
@@ -136,13 +136,15 @@ fn realtime_run_writes_histograms_and_counts_every_miss() {
     // a trip) must be a tracking loop's; at least half the blocks after the
     // first second must be clean; and a trip must be one the machine
     // explains (out of range, within 150 ms after the I/O side drove 0 A).
-    let (rows, cols, data) = read_npy_f64(&record);
+    let t = recfile::read(&record).unwrap();
+    let rows = t.rows();
     assert_eq!(rows, 80_000);
-    let flags = |r: usize| data[r * cols + 4] as u32;
-    let dirty = |r: usize| {
-        SensorFlags::from_bits_retain(flags(r))
-            .intersects(SensorFlags::SAFE_STATE | SensorFlags::OUT_OF_RANGE)
-    };
+    let (flag_column, measured) = (
+        t.require("flags").unwrap(),
+        t.require("measured_um").unwrap(),
+    );
+    let flags = |r: usize| SensorFlags::from_bits_retain(flag_column[r] as u32);
+    let dirty = |r: usize| flags(r).intersects(SensorFlags::SAFE_STATE | SensorFlags::OUT_OF_RANGE);
     const TRIP: &str = "safe state (0 A, mode off) at sample ";
     let trip_sample = rt_log.find(TRIP).map(|at| {
         let digits: String = rt_log[at + TRIP.len()..]
@@ -156,8 +158,9 @@ fn realtime_run_writes_histograms_and_counts_every_miss() {
             rt_log.contains("sensor out of range: safe state"),
             "a trip other than out of range:\n{rt_log}"
         );
-        let zero_a_before = (trip.saturating_sub(3_000)..trip.min(rows))
-            .any(|r| SensorFlags::from_bits_retain(flags(r)).intersects(SensorFlags::SAFE_STATE));
+        let zero_a_before = (trip.saturating_sub(3_000)..trip.min(rows)).any(|r| {
+            SensorFlags::from_bits_retain(flags(r).bits()).intersects(SensorFlags::SAFE_STATE)
+        });
         assert!(
             zero_a_before,
             "the loop tripped at sample {trip} with no 0 A stall of the I/O side before it\n{rt_log}"
@@ -174,8 +177,7 @@ fn realtime_run_writes_histograms_and_counts_every_miss() {
             continue;
         }
         clean_blocks += 1;
-        for r in start..end {
-            let y = data[r * cols + 1];
+        for y in &measured[start..end] {
             sum_sq += y * y;
             n += 1;
         }
