@@ -1,19 +1,18 @@
 //! `analyzer`: the command-line shell around the analyzer library.
 //!
-//! Exit status: 0 success; 1 refused (an unstable design; an identification
-//! run whose loop saturated; a results query the live analyzer refused); 2
-//! bad input (unreadable or invalid config or recording, bad arguments, no
-//! bus / no live analyzer to ask).
+//! Exit status (`app::Exit`): 0 success; 1 refused (an unstable design; an
+//! identification run whose loop saturated; a results query the live analyzer
+//! refused); 2 bad input (unreadable or invalid config or recording, bad
+//! arguments); 4 the bus failed; 5 no live analyzer to ask (or no answer).
 
 use analyzer::design;
 use analyzer::live::{self, LiveConfig, LiveOptions, RecordLimit, RecordOptions};
 use analyzer::offline::{self, ControllerName, FrfRequest, PsdRequest};
 use analyzer::results;
+use app::{ConfigArg, Exit, Fail, InstanceArg};
 use clap::{Parser, Subcommand};
-use control::Settings;
 use spectra::Window;
 use std::path::PathBuf;
-use std::process::ExitCode;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -27,7 +26,9 @@ EXIT STATUS
      modulus margin is below peak_design.min_modulus_margin; an identification run whose
      loop saturated; a results query the live analyzer refused
   2  bad input: unreadable or invalid config or recording, bad arguments, instance name,
-     contract version mismatch, no bus / no live analyzer to ask"
+     contract version mismatch
+  4  the bus failed (an iceoryx2 node, service or port could not be created)
+  5  query: no live analyzer serves the instance, or it did not answer in time"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -40,9 +41,8 @@ enum Command {
     /// loop), |S| at 50/100/150 Hz, the discrete biquads; optionally the
     /// peak-filter design for added disturbance lines.
     Design {
-        /// Config file (TOML).
-        #[arg(long, default_value = "config/paper.toml")]
-        config: PathBuf,
+        #[command(flatten)]
+        config: ConfigArg,
         /// Print one JSON object instead of text.
         #[arg(long)]
         json: bool,
@@ -105,9 +105,8 @@ enum Command {
         /// mode): C_60, C_30, C_m or C_mp.
         #[arg(long, value_parser = parse_controller)]
         controller: Option<ControllerName>,
-        /// Config file (TOML) of the controllers and the plant model.
-        #[arg(long, default_value = "config/paper.toml")]
-        config: PathBuf,
+        #[command(flatten)]
+        config: ConfigArg,
         /// Segment length for an aperiodic excitation (a periodic one is
         /// analysed over its period).
         #[arg(long)]
@@ -130,9 +129,8 @@ enum Command {
         /// The file (.npy or .csv).
         #[arg(long)]
         out: PathBuf,
-        /// Instance name: services are nanotrack/<instance>/...
-        #[arg(long, default_value = bus::DEFAULT_INSTANCE)]
-        instance: String,
+        #[command(flatten)]
+        instance: InstanceArg,
         /// Stop after this many seconds.
         #[arg(long, conflicts_with = "samples", allow_negative_numbers = true)]
         duration: Option<f64>,
@@ -147,9 +145,8 @@ enum Command {
     /// rms, mode, lost samples, timing percentiles; serves the results
     /// service nanotrack/<instance>/analysis while it runs. q / Ctrl-C quits.
     Live {
-        /// Instance name: services are nanotrack/<instance>/...
-        #[arg(long, default_value = bus::DEFAULT_INSTANCE)]
-        instance: String,
+        #[command(flatten)]
+        instance: InstanceArg,
         /// Segment length of the live PSD (2..=4096).
         #[arg(long, default_value_t = live::DEFAULT_NPERSEG)]
         nperseg: usize,
@@ -175,9 +172,8 @@ enum Command {
     /// Ask a running `analyzer live` (results service) for the rms, PSD,
     /// cumulative PSD or frequency response over a window it holds.
     Query {
-        /// Instance name: services are nanotrack/<instance>/...
-        #[arg(long, default_value = bus::DEFAULT_INSTANCE)]
-        instance: String,
+        #[command(flatten)]
+        instance: InstanceArg,
         /// What to compute: rms, psd, cpsd or frf.
         #[arg(long, default_value = "rms", value_parser = parse_kind)]
         kind: bus::AnalysisKind,
@@ -273,8 +269,8 @@ fn parse_controller(name: &str) -> Result<ControllerName, String> {
     })
 }
 
-fn write_plot(figure: &plot::Figure, path: &std::path::Path) -> Result<(), String> {
-    let written = offline::write_plot(figure, path).map_err(|e| e.to_string())?;
+fn write_plot(figure: &plot::Figure, path: &std::path::Path) -> Result<(), Fail> {
+    let written = offline::write_plot(figure, path).map_err(bad)?;
     let names: Vec<String> = written.iter().map(|p| p.display().to_string()).collect();
     eprintln!("analyzer: wrote {}", names.join(", "));
     Ok(())
@@ -287,10 +283,30 @@ fn print_stdout(text: &str) {
     let _ = out.write_all(text.as_bytes()).and_then(|()| out.flush());
 }
 
-fn load_settings(path: &PathBuf) -> Result<Settings, String> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| format!("cannot read config {}: {e}", path.display()))?;
-    Settings::from_toml_str(&text).map_err(|e| format!("{}: {e}", path.display()))
+/// Bad input (status 2) with this message.
+fn bad(e: impl std::fmt::Display) -> Fail {
+    Fail::bad_input(e.to_string())
+}
+
+/// The status of a live or record failure: a bus that failed is 4, a setting
+/// or the recording's path 2, the terminal 1.
+fn live_fail(e: live::LiveError) -> Fail {
+    match e {
+        live::LiveError::Bus(e) => e.into(),
+        live::LiveError::Receive(m) => Fail::bus(m),
+        live::LiveError::Config(m) | live::LiveError::Recording(m) => Fail::bad_input(m),
+        live::LiveError::Terminal(m) => Fail::failed(m),
+    }
+}
+
+/// The status of a query that got no answer: no live analyzer or no answer
+/// in time is 5 (not running), a bus that failed 4.
+fn query_fail(e: results::QueryError) -> Fail {
+    match e {
+        results::QueryError::Bus(e) => e.into(),
+        results::QueryError::NotServed(m) | results::QueryError::Timeout(m) => Fail::not_running(m),
+        results::QueryError::Transport(m) => Fail::bus(m),
+    }
 }
 
 fn run_query(
@@ -298,16 +314,16 @@ fn run_query(
     request: &bus::AnalysisRequest,
     timeout: f64,
     json: bool,
-) -> Result<ExitCode, String> {
+) -> Result<Exit, Fail> {
     if !(timeout.is_finite() && timeout > 0.0) {
-        return Err(format!("--timeout: must be > 0 s (got {timeout})"));
+        return Err(bad(format!("--timeout: must be > 0 s (got {timeout})")));
     }
     let r = results::query(
         instance,
         request,
         std::time::Duration::from_secs_f64(timeout),
     )
-    .map_err(|e| e.to_string())?;
+    .map_err(query_fail)?;
     let status = r
         .status()
         .map_or_else(|e| e.to_string(), |s| format!("{s:?}"));
@@ -348,14 +364,10 @@ fn run_query(
         }
         print_stdout(&(text + "\n"));
     }
-    Ok(if r.is_ok() {
-        ExitCode::SUCCESS
-    } else {
-        ExitCode::from(1)
-    })
+    Ok(if r.is_ok() { Exit::Ok } else { Exit::Failed })
 }
 
-fn run(cli: Cli) -> Result<ExitCode, String> {
+fn run(cli: Cli) -> Result<Exit, Fail> {
     match cli.command {
         Command::Record {
             out,
@@ -369,19 +381,19 @@ fn run(cli: Cli) -> Result<ExitCode, String> {
                 (None, Some(n)) => RecordLimit::Samples(n),
                 (None, None) => RecordLimit::Unlimited,
             };
-            let stop = live::stop_on_signals().map_err(|e| e.to_string())?;
+            let stop = live::stop_on_signals().map_err(live_fail)?;
             let summary = live::record(
                 &RecordOptions {
                     out,
-                    instance,
+                    instance: instance.instance,
                     limit,
                     fs_hz: fs,
                 },
                 &stop,
             )
-            .map_err(|e| e.to_string())?;
+            .map_err(live_fail)?;
             print_stdout(&format!("analyzer: {summary}\n"));
-            Ok(ExitCode::SUCCESS)
+            Ok(Exit::Ok)
         }
         Command::Live {
             instance,
@@ -395,7 +407,7 @@ fn run(cli: Cli) -> Result<ExitCode, String> {
         } => {
             let options = LiveOptions {
                 config: LiveConfig {
-                    instance,
+                    instance: instance.instance,
                     fs_hz: fs,
                     ring_seconds,
                     nperseg,
@@ -406,11 +418,11 @@ fn run(cli: Cli) -> Result<ExitCode, String> {
                 no_tui,
                 duration,
             };
-            options.config.validate().map_err(|e| e.to_string())?;
-            let stop = live::stop_on_signals().map_err(|e| e.to_string())?;
-            let summary = live::run_live(&options, &stop).map_err(|e| e.to_string())?;
+            options.config.validate().map_err(live_fail)?;
+            let stop = live::stop_on_signals().map_err(live_fail)?;
+            let summary = live::run_live(&options, &stop).map_err(live_fail)?;
             print_stdout(&format!("analyzer: {summary}\n"));
-            Ok(ExitCode::SUCCESS)
+            Ok(Exit::Ok)
         }
         Command::Query {
             instance,
@@ -436,7 +448,7 @@ fn run(cli: Cli) -> Result<ExitCode, String> {
                 (None, Some(s)) => request.with_last_seconds(s),
                 (None, None) => request.with_last_seconds(1.0),
             };
-            run_query(&instance, &request, timeout, json)
+            run_query(&instance.instance, &request, timeout, json)
         }
         Command::Psd {
             input,
@@ -456,18 +468,18 @@ fn run(cli: Cli) -> Result<ExitCode, String> {
                 window,
                 overlap,
             })
-            .map_err(|e| e.to_string())?;
+            .map_err(bad)?;
             // Plot first: a bad --plot is bad input, reported before output.
             if let Some(path) = plot {
                 write_plot(&report.figure(), &path)?;
             }
             let text = if json {
-                serde_json::to_string(&report.json()).map_err(|e| e.to_string())? + "\n"
+                serde_json::to_string(&report.json()).map_err(bad)? + "\n"
             } else {
                 report.render_text()
             };
             print_stdout(&text);
-            Ok(ExitCode::SUCCESS)
+            Ok(Exit::Ok)
         }
         Command::Frf {
             input,
@@ -479,7 +491,7 @@ fn run(cli: Cli) -> Result<ExitCode, String> {
             json,
             plot,
         } => {
-            let settings = load_settings(&config)?;
+            let settings = app::load_settings(&config.config)?;
             let report = offline::frf(
                 &FrfRequest {
                     input,
@@ -490,12 +502,12 @@ fn run(cli: Cli) -> Result<ExitCode, String> {
                 },
                 &settings,
             )
-            .map_err(|e| e.to_string())?;
+            .map_err(bad)?;
             if let Some(path) = plot {
                 write_plot(&report.figure(&settings), &path)?;
             }
             let text = if json {
-                serde_json::to_string_pretty(&report).map_err(|e| e.to_string())? + "\n"
+                serde_json::to_string_pretty(&report).map_err(bad)? + "\n"
             } else {
                 report.render_text()
             };
@@ -503,9 +515,9 @@ fn run(cli: Cli) -> Result<ExitCode, String> {
             match &report.refusal {
                 Some(why) => {
                     eprintln!("analyzer: refused: {why}");
-                    Ok(ExitCode::from(1))
+                    Ok(Exit::Failed)
                 }
-                None => Ok(ExitCode::SUCCESS),
+                None => Ok(Exit::Ok),
             }
         }
         Command::Design {
@@ -516,36 +528,38 @@ fn run(cli: Cli) -> Result<ExitCode, String> {
             d_p,
             zeta_p,
         } => {
-            let settings = load_settings(&config)?;
+            let settings = app::load_settings(&config.config)?;
             if let Some(bad) = peak
                 .iter()
                 .find(|f| !(f.is_finite() && **f > 0.0 && **f < settings.sampling.fs_hz / 2.0))
             {
-                return Err(format!(
+                return Err(Fail::bad_input(format!(
                     "--peak: {bad} Hz is not a frequency between 0 and the Nyquist frequency"
-                ));
+                )));
             }
             if let Some(d) = d_p
                 && !(d.is_finite() && d > 1.0)
             {
-                return Err(format!("--d-p: the peak height must be > 1 (got {d})"));
+                return Err(bad(format!("--d-p: the peak height must be > 1 (got {d})")));
             }
             if let Some(z) = zeta_p
                 && !(z.is_finite() && z > 0.0)
             {
-                return Err(format!("--zeta-p: the peak width must be > 0 (got {z})"));
+                return Err(bad(format!(
+                    "--zeta-p: the peak width must be > 0 (got {z})"
+                )));
             }
             let requests = design::peak_requests(&settings, &peak, d_p, zeta_p);
-            let report = design::build_report(&settings, &requests).map_err(|e| e.to_string())?;
+            let report = design::build_report(&settings, &requests).map_err(bad)?;
             let text = if json {
-                serde_json::to_string_pretty(&report).map_err(|e| e.to_string())? + "\n"
+                serde_json::to_string_pretty(&report).map_err(bad)? + "\n"
             } else {
                 design::render_text(&report)
             };
             print_stdout(&text);
             if let Some(dir) = plots {
                 let written = plot::figures::write_design_figures(&settings, &dir)
-                    .map_err(|e| format!("--plots {}: {e}", dir.display()))?;
+                    .map_err(|e| bad(format!("--plots {}: {e}", dir.display())))?;
                 eprintln!(
                     "analyzer: wrote {} figure files to {}",
                     written.len(),
@@ -558,37 +572,33 @@ fn run(cli: Cli) -> Result<ExitCode, String> {
                     "analyzer: unstable design refused: {} (worst poles in the report)",
                     report.unstable.join(", ")
                 );
-                Ok(ExitCode::from(1))
+                Ok(Exit::Failed)
             } else if let Some((name, margin)) = report.below_modulus_margin.first() {
                 eprintln!(
                     "analyzer: design refused: the sampled loop with {name} has a modulus margin \
                      of {margin:.3}, below peak_design.min_modulus_margin = {}",
                     report.min_modulus_margin
                 );
-                Ok(ExitCode::from(1))
+                Ok(Exit::Failed)
             } else if peaks_refused {
                 eprintln!(
                     "analyzer: no acceptable peak filter for at least one requested frequency"
                 );
-                Ok(ExitCode::from(1))
+                Ok(Exit::Failed)
             } else {
-                Ok(ExitCode::SUCCESS)
+                Ok(Exit::Ok)
             }
         }
     }
 }
 
-fn main() -> ExitCode {
+fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
-    // Started by a launcher (run.sh): die with it.
-    if !realtime::launcher::die_with_parent_or_exit("analyzer") {
-        return ExitCode::from(1);
-    }
-    match run(cli) {
-        Ok(code) => code,
-        Err(message) => {
-            eprintln!("analyzer: {message}");
-            ExitCode::from(2)
+    app::run("analyzer", || {
+        // Started by a launcher (run.sh): die with it.
+        if !realtime::launcher::die_with_parent_or_exit("analyzer") {
+            return Ok(Exit::Failed);
         }
-    }
+        run(cli)
+    })
 }

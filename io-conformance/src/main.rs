@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitCode, Stdio};
 use std::time::Duration;
 
+use app::{ConfigArg, Exit, Fail};
 use bus::iceoryx2::prelude::*;
 use bus::iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use bus::{
@@ -60,9 +61,9 @@ struct Cli {
     #[arg(long, value_name = "COMMAND")]
     driver: String,
 
-    /// The settings the driver runs with (period, timeout, current limit, range).
-    #[arg(long, value_name = "PATH", default_value = "config/paper.toml")]
-    config: PathBuf,
+    // --config: the settings the driver runs with (period, timeout, current limit, range).
+    #[command(flatten)]
+    config: ConfigArg,
 
     /// Largest |applied - sent| current accepted as an echo (A): the DAC's step.
     #[arg(long, value_name = "A", default_value_t = 1e-4)]
@@ -616,9 +617,12 @@ impl Suite {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     set_log_level(LogLevel::Error);
+    app::run("io-conformance", || run(cli))
+}
+
+fn run(cli: Cli) -> Result<Exit, Fail> {
     if cli.driver.trim().is_empty() {
-        eprintln!("io-conformance: --driver needs a command");
-        return ExitCode::from(2);
+        return Err(Fail::bad_input("--driver needs a command"));
     }
     for (name, v) in [
         ("echo-tolerance-a", cli.echo_tolerance_a),
@@ -626,31 +630,22 @@ fn main() -> ExitCode {
         ("shutdown-timeout", cli.shutdown_timeout),
     ] {
         if !(v.is_finite() && v > 0.0) {
-            eprintln!("io-conformance: --{name} must be a positive number (got {v})");
-            return ExitCode::from(2);
+            return Err(Fail::bad_input(format!(
+                "--{name} must be a positive number (got {v})"
+            )));
         }
     }
     if !(cli.oor_current_a.is_finite() && cli.kp.is_finite() && cli.kd.is_finite()) {
-        eprintln!("io-conformance: --oor-current-a, --kp and --kd must be finite");
-        return ExitCode::from(2);
+        return Err(Fail::bad_input(
+            "--oor-current-a, --kp and --kd must be finite",
+        ));
     }
-    let settings = match std::fs::read_to_string(&cli.config)
-        .map_err(|e| format!("cannot read config {}: {e}", cli.config.display()))
-        .and_then(|t| {
-            Settings::from_toml_str(&t).map_err(|e| format!("{}: {e}", cli.config.display()))
-        }) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("io-conformance: {e}");
-            return ExitCode::from(2);
-        }
-    };
+    let settings = app::load_settings(&cli.config.config)?;
     if cli.oor_current_a.abs() > settings.actuator.current_limit_a {
-        eprintln!(
-            "io-conformance: --oor-current-a {} A is above actuator.current_limit_a {} A (the driver would refuse it)",
+        return Err(Fail::bad_input(format!(
+            "--oor-current-a {} A is above actuator.current_limit_a {} A (the driver would refuse it)",
             cli.oor_current_a, settings.actuator.current_limit_a
-        );
-        return ExitCode::from(2);
+        )));
     }
     let instance = format!("conf{}", std::process::id());
     let log = std::env::temp_dir().join(format!("io-conformance-{instance}.log"));
@@ -682,9 +677,5 @@ fn main() -> ExitCode {
         suite.outcomes.len() - failed,
         suite.outcomes.len()
     );
-    if failed == 0 {
-        ExitCode::SUCCESS
-    } else {
-        ExitCode::from(1)
-    }
+    Ok(if failed == 0 { Exit::Ok } else { Exit::Failed })
 }

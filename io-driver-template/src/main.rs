@@ -3,13 +3,10 @@
 //! [`io_driver_template::Daq`], keep the rest: start-up, loop, safety duties
 //! and shutdown are `nanotrack_io::process::run_io_process`.
 
-use std::process::ExitCode;
-
+use app::{Exit, Fail};
 use clap::{Parser, ValueEnum};
 use io_driver_template::{DaqBackend, LoopbackDaq, Scaling};
-use nanotrack_io::process::{
-    EXIT_STATUS_HELP, Fail, IoArgs, IoProcess, bad_input, load_settings, run_io_process,
-};
+use nanotrack_io::process::{EXIT_STATUS_HELP, IoArgs, IoProcess, bad_input, run_io_process};
 
 const AFTER_HELP: &str = "\
 DRIVER
@@ -47,8 +44,8 @@ struct Cli {
     loopback_vibration_um: f64,
 }
 
-fn run(cli: Cli) -> Result<u8, Fail> {
-    let settings = load_settings(&cli.io.config)?;
+fn run(cli: Cli) -> Result<Exit, Fail> {
+    let settings = app::load_settings(&cli.io.config.config)?;
     if !(cli.loopback_vibration_um.is_finite() && cli.loopback_vibration_um >= 0.0) {
         return Err(bad_input(format!(
             "--loopback-vibration-um must be a finite amplitude >= 0 (got {})",
@@ -77,14 +74,8 @@ fn run(cli: Cli) -> Result<u8, Fail> {
     run_io_process(process, &cli.io, &settings, backend)
 }
 
-fn main() -> ExitCode {
+fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     bus::iceoryx2::prelude::set_log_level(bus::iceoryx2::prelude::LogLevel::Error);
-    match run(cli) {
-        Ok(code) => ExitCode::from(code),
-        Err(Fail(code, msg)) => {
-            eprintln!("io-driver-template: {msg}");
-            ExitCode::from(code)
-        }
-    }
+    app::run("io-driver-template", || run(cli))
 }

@@ -2,16 +2,13 @@
 //! trace through the plant model (see the library doc). CLI and the trace;
 //! start-up, loop and shutdown are `nanotrack_io::process::run_io_process`.
 
-use std::path::PathBuf;
-use std::process::ExitCode;
-
+use app::{Exit, Fail};
 use clap::{Parser, ValueEnum};
 use control::plant_sim::PlantSimulator;
 use io_replay::trace::{self, Trace};
 use io_replay::{AtEnd, ReplayBackend};
-use nanotrack_io::process::{
-    EXIT_STATUS_HELP, Fail, IoArgs, IoProcess, bad_input, load_settings, run_io_process,
-};
+use nanotrack_io::process::{EXIT_STATUS_HELP, IoArgs, IoProcess, bad_input, run_io_process};
+use std::path::PathBuf;
 
 const AFTER_HELP: &str = "\
 REPLAY
@@ -96,8 +93,8 @@ fn load_trace(cli: &Cli, path: &std::path::Path, fs_hz: f64) -> Result<Trace, Fa
     Ok(t)
 }
 
-fn run(cli: Cli) -> Result<u8, Fail> {
-    let settings = load_settings(&cli.io.config)?;
+fn run(cli: Cli) -> Result<Exit, Fail> {
+    let settings = app::load_settings(&cli.io.config.config)?;
     if let Some(fs) = cli.trace_fs
         && !(fs.is_finite() && fs > 0.0)
     {
@@ -114,7 +111,7 @@ fn run(cli: Cli) -> Result<u8, Fail> {
     let plant = PlantSimulator::new(&settings).map_err(|e| {
         bad_input(format!(
             "{}: cannot build the plant model: {e}",
-            cli.io.config.display()
+            cli.io.config.config.display()
         ))
     })?;
     let describe = |t: &Trace| {
@@ -149,14 +146,8 @@ fn run(cli: Cli) -> Result<u8, Fail> {
     run_io_process(process, &cli.io, &settings, backend)
 }
 
-fn main() -> ExitCode {
+fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     bus::iceoryx2::prelude::set_log_level(bus::iceoryx2::prelude::LogLevel::Error);
-    match run(cli) {
-        Ok(code) => ExitCode::from(code),
-        Err(Fail(code, msg)) => {
-            eprintln!("io-replay: {msg}");
-            ExitCode::from(code)
-        }
-    }
+    app::run("io-replay", || run(cli))
 }

@@ -4,10 +4,11 @@
 //!
 //! [`IoArgs`] are the common command-line options (flatten them into the
 //! binary's clap parser); [`run_io_process`] loads nothing itself: the caller
-//! loads the settings ([`load_settings`]), builds its backend (a refused file
-//! or device is an exit-2 [`Fail`] before anything is opened on the bus), and
-//! hands both over. Then, in this order: bus and ports (a contract version
-//! mismatch or a second I/O process of the instance is refused, exit 2), the
+//! loads the settings ([`app::load_settings`]), builds its backend (a refused
+//! file or device is an exit-2 [`Fail`] before anything is opened on the bus),
+//! and hands both over. Then, in this order: bus and ports (a contract version
+//! mismatch or a second I/O process of the instance is refused, exit 2; a bus
+//! that fails otherwise, exit 4), the
 //! loop with everything preallocated, the `--out` loggers, the real-time set-up
 //! (pinning, policy, `mlockall`), the initial heartbeat, the loop
 //! (`realtime` or `lockstep`), and the clean shutdown ([`IoLoop::shutdown`]:
@@ -19,6 +20,7 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
+use app::{ConfigArg, Exit, Fail, InstanceArg};
 use clap::ValueEnum;
 use control::Settings;
 use realtime::environment::{EnvReport, Plan};
@@ -42,8 +44,9 @@ EXIT STATUS
      that launcher dies, and does not start if it is gone already
   1  lockstep controller timeout, or writing an output file failed
   2  bad command line, config (the message names the field), input file or
-     device, bus (invalid instance name, contract version mismatch, a second I/O
-     process) or output path";
+     device, instance name, contract version mismatch, a second I/O process of the
+     instance, or output path
+  4  the bus failed (an iceoryx2 node, service or port could not be created)";
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 /// How the sample clock runs.
@@ -84,13 +87,13 @@ pub enum Wait {
 /// The command-line options every I/O process shares (`#[command(flatten)]`).
 #[derive(Debug, Clone, clap::Args)]
 pub struct IoArgs {
-    /// Settings file (TOML; every key required).
-    #[arg(long, value_name = "PATH", default_value = "config/paper.toml")]
-    pub config: PathBuf,
+    // --config
+    #[command(flatten)]
+    pub config: ConfigArg,
 
-    /// Bus instance name (1-32 characters [A-Za-z0-9_-], starting with a letter or digit).
-    #[arg(long, value_name = "NAME", default_value = bus::DEFAULT_INSTANCE)]
-    pub instance: String,
+    // --instance
+    #[command(flatten)]
+    pub instance: InstanceArg,
 
     /// Sample clock: real time at f_s, or lockstep with the controller (details in --help).
     #[arg(long, value_enum, default_value_t = Pace::Realtime)]
@@ -150,13 +153,9 @@ pub struct IoArgs {
     pub quiet: bool,
 }
 
-/// A start-up failure: exit status and message.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct Fail(pub u8, pub String);
-
 /// An exit-2 failure (bad input).
 pub fn bad_input(msg: impl Into<String>) -> Fail {
-    Fail(2, msg.into())
+    Fail::bad_input(msg)
 }
 
 fn seconds_ns(name: &str, s: f64) -> Result<u64, Fail> {
@@ -166,13 +165,6 @@ fn seconds_ns(name: &str, s: f64) -> Result<u64, Fail> {
         )));
     }
     Ok((s * 1e9) as u64)
-}
-
-/// Reads and validates the settings file (exit 2 naming the file and field).
-pub fn load_settings(path: &Path) -> Result<Settings, Fail> {
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| bad_input(format!("cannot read config {}: {e}", path.display())))?;
-    Settings::from_toml_str(&text).map_err(|e| bad_input(format!("{}: {e}", path.display())))
 }
 
 /// Samples to run: the smaller of `--samples` and `--duration` × f_s.
@@ -203,7 +195,7 @@ pub fn sample_limit(cli: &IoArgs, settings: &Settings) -> Result<Option<u64>, Fa
 /// after a Ctrl-C's SIGINT) still waits for the files, a third cuts.
 fn register_signals() -> Result<realtime::signals::StopSignals, Fail> {
     realtime::signals::StopSignals::install(false)
-        .map_err(|e| Fail(1, format!("cannot install the signal handlers: {e}")))
+        .map_err(|e| Fail::failed(format!("cannot install the signal handlers: {e}")))
 }
 
 /// What a binary tells [`run_io_process`] besides its options and backend.
@@ -230,14 +222,14 @@ pub fn run_io_process<B: IoBackend>(
     cli: &IoArgs,
     settings: &Settings,
     backend: B,
-) -> Result<u8, Fail> {
+) -> Result<Exit, Fail> {
     let start_ns = realtime::monotonic_ns();
     set_program_name(process.program);
     let program = process.program;
     // Started by a launcher (run.sh): die with it (SIGTERM: the clean stop).
     let binding = realtime::launcher::die_with_parent();
     if let realtime::launcher::ParentBinding::LauncherGone { .. } = binding {
-        return Err(Fail(1, binding.message().unwrap_or_default()));
+        return Err(Fail::failed(binding.message().unwrap_or_default()));
     }
     if let Some(m) = binding.message() {
         eprintln!("{program}: {m}");
@@ -282,27 +274,11 @@ pub fn run_io_process<B: IoBackend>(
     }
 
     // ---- bus and loop -------------------------------------------------------------------
-    let bus =
-        bus::Bus::open(&cli.instance, bus::Role::PlantSim).map_err(|e| bad_input(e.to_string()))?;
-    let ports = IoPorts::open(&bus).map_err(|e| {
-        let me = std::process::id() as i32;
-        let other = bus.peers().ok().and_then(|peers| {
-            peers.into_iter().find(|p| {
-                p.role == Some(bus::Role::PlantSim)
-                    && p.state == bus::PeerState::Alive
-                    && p.pid != Some(me)
-            })
-        });
-        match other {
-            Some(p) => bad_input(format!(
-                "instance {} already has an I/O process (pid {}): {e}",
-                cli.instance,
-                p.pid.map_or("?".to_string(), |pid| pid.to_string())
-            )),
-            None => bad_input(e.to_string()),
-        }
-    })?;
-    ports.warm_up().map_err(|e| bad_input(e.to_string()))?;
+    let instance = cli.instance.instance.as_str();
+    let bus = bus::Bus::open(instance, bus::Role::PlantSim)?;
+    let ports = IoPorts::open(&bus)
+        .map_err(|e| app::taken_by_peer(&bus, bus::Role::PlantSim, "an I/O process", e))?;
+    ports.warm_up()?;
     let cfg = IoConfig {
         start_ns,
         ..IoConfig::from_settings(settings, cli.servo == OnOff::On)
@@ -322,7 +298,7 @@ pub fn run_io_process<B: IoBackend>(
             .map_err(|e| bad_input(format!("--out {}: {e}", dir.display())))?;
         let comment = format!(
             "[{program} instance {}, pace {:?}, wait {:?}, {}]",
-            cli.instance, cli.pace, cli.wait, process.backend_summary
+            instance, cli.pace, cli.wait, process.backend_summary
         );
         let (recorders, loggers) = create_hlogs(dir, &comment, Duration::from_secs(1))
             .map_err(|e| bad_input(format!("--out {}: {e}", dir.display())))?;
@@ -360,7 +336,7 @@ pub fn run_io_process<B: IoBackend>(
         }
         eprintln!(
             "{program}: instance {}, pace {}, {} Hz, {}, servo {}, {}, {}, pid {}",
-            cli.instance,
+            instance,
             match cli.pace {
                 Pace::Realtime => format!("realtime ({strategy})"),
                 Pace::Lockstep => "lockstep".to_string(),
@@ -388,7 +364,7 @@ pub fn run_io_process<B: IoBackend>(
             } else {
                 eprintln!(
                     "{program}: lockstep: no controller connected to instance {} within {} s",
-                    cli.instance, cli.connect_timeout
+                    instance, cli.connect_timeout
                 );
                 RunEnd::ControllerTimeout { seq: 0 }
             }
@@ -409,12 +385,12 @@ pub fn run_io_process<B: IoBackend>(
     // 0 A is driven: from here a third signal may cut the file writing short.
     signals.allow_cut();
     let mut status = match end {
-        RunEnd::Samples | RunEnd::Signal => 0,
-        RunEnd::ControllerTimeout { .. } => 1,
+        RunEnd::Samples | RunEnd::Signal => Exit::Ok,
+        RunEnd::ControllerTimeout { .. } => Exit::Failed,
     };
     if let Err(e) = write_outputs(program, cli, &io, outputs) {
         eprintln!("{program}: {e}");
-        status = 1;
+        status = Exit::Failed;
     }
     if !cli.quiet {
         let c = io.counters();
@@ -466,7 +442,7 @@ fn write_outputs<B: IoBackend>(
              # round_trip = command received - sample time; latency = command received - published;\n\
              # reaction = command published - grid deadline of the oldest sample it first reacts to\n\
              # commands received {} applied {} missing {} late {} refused {} early-safe {}; deadline misses {}\n{table}",
-            cli.instance,
+            cli.instance.instance,
             io.seq(),
             c.commands_received,
             c.commands_applied,

@@ -1,8 +1,9 @@
 //! `latency-bench`: the stages of `bench/latency.sh` (see the crate docs).
 //!
-//! Exit status: 0 done; 1 a stage failed (its message on stderr); 2 bad
-//! command line.
+//! Exit status (`app::Exit`): 0 done; 1 a stage failed (its message on
+//! stderr); 2 bad command line.
 
+use app::{Exit, Fail};
 use clap::{Parser, Subcommand, ValueEnum};
 use latency_bench::stages::{LoopSetup, run_pacing, run_ping, run_pong};
 use latency_bench::transport::Transport;
@@ -254,27 +255,11 @@ fn run(cli: Cli) -> Result<(), String> {
 }
 
 fn main() -> ExitCode {
-    let cli = match Cli::try_parse() {
-        Ok(c) => c,
-        Err(e) => {
-            let _ = e.print();
-            return if e.use_stderr() {
-                ExitCode::from(2)
-            } else {
-                ExitCode::SUCCESS
-            };
-        }
-    };
+    let cli = Cli::parse();
     bus::iceoryx2::prelude::set_log_level(bus::iceoryx2::prelude::LogLevel::Error);
-    if let Err(e) = latency_bench::stages::install_stop_handler() {
-        eprintln!("latency-bench: {e}");
-        return ExitCode::from(1);
-    }
-    match run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("latency-bench: {e}");
-            ExitCode::from(1)
-        }
-    }
+    app::run("latency-bench", || {
+        latency_bench::stages::install_stop_handler().map_err(Fail::failed)?;
+        run(cli).map_err(Fail::failed)?;
+        Ok(Exit::Ok)
+    })
 }

@@ -2,13 +2,10 @@
 //! CLI and the simulator; start-up, loop and shutdown are
 //! `nanotrack_io::process::run_io_process` (shared with every I/O process).
 
-use std::process::ExitCode;
-
+use app::{Exit, Fail};
 use clap::Parser;
 use control::plant_sim::PlantSimulator;
-use nanotrack_io::process::{
-    EXIT_STATUS_HELP, Fail, IoArgs, IoProcess, bad_input, load_settings, run_io_process,
-};
+use nanotrack_io::process::{EXIT_STATUS_HELP, IoArgs, IoProcess, bad_input, run_io_process};
 use plant_sim::SimBackend;
 
 const AFTER_HELP: &str = "\
@@ -83,15 +80,15 @@ struct Cli {
     seed: Option<u64>,
 }
 
-fn run(cli: Cli) -> Result<u8, Fail> {
-    let mut settings = load_settings(&cli.io.config)?;
+fn run(cli: Cli) -> Result<Exit, Fail> {
+    let mut settings = app::load_settings(&cli.io.config.config)?;
     if let Some(seed) = cli.seed {
         settings.disturbance.seed = seed;
     }
     let sim = PlantSimulator::new(&settings).map_err(|e| {
         bad_input(format!(
             "{}: cannot build the plant simulator: {e}",
-            cli.io.config.display()
+            cli.io.config.config.display()
         ))
     })?;
     let process = IoProcess {
@@ -102,15 +99,9 @@ fn run(cli: Cli) -> Result<u8, Fail> {
     run_io_process(process, &cli.io, &settings, SimBackend::new(sim))
 }
 
-fn main() -> ExitCode {
+fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     // iceoryx2 warns at start-up that no config file was loaded (defaults are used).
     bus::iceoryx2::prelude::set_log_level(bus::iceoryx2::prelude::LogLevel::Error);
-    match run(cli) {
-        Ok(code) => ExitCode::from(code),
-        Err(Fail(code, msg)) => {
-            eprintln!("plant-sim: {msg}");
-            ExitCode::from(code)
-        }
-    }
+    app::run("plant-sim", || run(cli))
 }

@@ -1,10 +1,11 @@
 //! `rt-loop`: start-up (config, ports, RT setup), then the RT thread and the
-//! control thread. Exit status: 0 on a clean stop (SIGINT, SIGTERM, SIGHUP, SIGQUIT,
-//! --duration), 2 on bad input (config, instance name, contract version), 1
-//! when the design is refused (unstable) or start-up fails.
+//! control thread. Exit status (`app::Exit`): 0 on a clean stop (SIGINT, SIGTERM,
+//! SIGHUP, SIGQUIT, --duration), 2 on bad input (config, instance name, contract
+//! version), 1 when the design is refused (unstable) or start-up fails, 4 when the
+//! bus fails.
 
+use app::{ConfigArg, Exit, Fail, InstanceArg};
 use clap::{Parser, ValueEnum};
-use control::Settings;
 use control::loop_controller::{LoopController, Mode, ModeChange};
 use realtime::clock::monotonic_ns;
 use realtime::pacing::WaitStrategy;
@@ -15,7 +16,6 @@ use rt_loop::handoff;
 use rt_loop::shared::SharedStatus;
 use rt_loop::task::{RtParams, RtPorts, RtTask, TIMING_NAMES};
 use std::path::PathBuf;
-use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering::Relaxed};
 use std::time::SystemTime;
@@ -60,7 +60,8 @@ EXIT STATUS
      any thread stops the process with a message naming the thread (the timing logs written
      so far are kept; the I/O process drives 0 A after its command timeout)
   2  bad input: command line, config (the message names the field), instance name, contract
-     version mismatch or another rt-loop on the instance, --out path";
+     version mismatch or another rt-loop on the instance, --out path
+  4  the bus failed (an iceoryx2 node, service or port could not be created)";
 
 #[derive(Parser, Debug)]
 #[command(
@@ -73,12 +74,10 @@ EXIT STATUS
     after_help = AFTER_HELP
 )]
 struct Cli {
-    /// Config file (TOML).
-    #[arg(long, default_value = "config/paper.toml")]
-    config: PathBuf,
-    /// Instance name: services are nanotrack/<instance>/...
-    #[arg(long, default_value = bus::DEFAULT_INSTANCE)]
-    instance: String,
+    #[command(flatten)]
+    config: ConfigArg,
+    #[command(flatten)]
+    instance: InstanceArg,
     /// Mode at start (the loop always starts in `off` unless told).
     #[arg(long, default_value = "off")]
     mode: String,
@@ -108,57 +107,47 @@ struct Cli {
     no_mlock: bool,
 }
 
-fn fail(code: u8, message: impl std::fmt::Display) -> ExitCode {
-    eprintln!("rt-loop: {message}");
-    ExitCode::from(code)
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    app::run("rt-loop", || run(cli))
 }
 
-fn main() -> ExitCode {
-    let cli = Cli::parse();
+/// "another rt-loop" when a port of the role is held by a live one.
+fn port_fail(bus: &bus::Bus, e: bus::BusError) -> Fail {
+    app::taken_by_peer(bus, bus::Role::RtLoop, "an rt-loop", e)
+}
+
+fn run(cli: Cli) -> Result<Exit, Fail> {
     // A panic on any thread stops the process (exit 1) with a message that
     // names the thread; the loop never runs on without its RT thread.
     rt_loop::shared::install_panic_hook();
     let test_panic = rt_loop::shared::PanicHook::from_env();
     // Started by a launcher (run.sh): die with it (SIGTERM: the clean stop).
     if !realtime::launcher::die_with_parent_or_exit("rt-loop") {
-        return ExitCode::from(1);
+        return Ok(Exit::Failed);
     }
-    let text = match std::fs::read_to_string(&cli.config) {
-        Ok(t) => t,
-        Err(e) => {
-            return fail(
-                2,
-                format!("cannot read config {}: {e}", cli.config.display()),
-            );
-        }
-    };
-    let settings = match Settings::from_toml_str(&text) {
-        Ok(s) => s,
-        Err(e) => return fail(2, format!("{}: {e}", cli.config.display())),
-    };
+    let settings = app::load_settings(&cli.config.config)?;
     let Some(initial_mode) = Mode::parse(&cli.mode) else {
-        return fail(
-            2,
-            format!(
-                "--mode: unknown mode `{}` (off, identify, analyze, track, track-peaks)",
-                cli.mode
-            ),
-        );
+        return Err(Fail::bad_input(format!(
+            "--mode: unknown mode `{}` (off, identify, analyze, track, track-peaks)",
+            cli.mode
+        )));
     };
     if initial_mode == Mode::Identify {
-        return fail(
-            2,
+        return Err(Fail::bad_input(
             "--mode identify needs an excitation: start in off and request it from the supervisor",
-        );
+        ));
     }
     if cli.priority == 0 || cli.priority > 99 {
-        return fail(
-            2,
-            format!("--priority must be 1..=99 (got {})", cli.priority),
-        );
+        return Err(Fail::bad_input(format!(
+            "--priority must be 1..=99 (got {})",
+            cli.priority
+        )));
     }
     if cli.duration.is_some_and(|d| !(d.is_finite() && d > 0.0)) {
-        return fail(2, "--duration must be a positive number of seconds");
+        return Err(Fail::bad_input(
+            "--duration must be a positive number of seconds",
+        ));
     }
 
     // The design must be proven before anything drives the actuator: every
@@ -166,13 +155,10 @@ fn main() -> ExitCode {
     // (`Settings::build`, the one discretisation everything below uses).
     let built = match settings.build() {
         Ok(b) => b,
-        Err(e) => return fail(1, e),
+        Err(e) => return Err(Fail::failed(e.to_string())),
     };
 
-    let bus = match bus::Bus::open(&cli.instance, bus::Role::RtLoop) {
-        Ok(b) => b,
-        Err(e) => return fail(2, e),
-    };
+    let bus = bus::Bus::open(&cli.instance.instance, bus::Role::RtLoop)?;
     match bus.cleanup_dead_nodes() {
         Ok(report) if !report.removed.is_empty() => {
             eprintln!(
@@ -189,17 +175,14 @@ fn main() -> ExitCode {
         bus.event_publisher(),
     ) {
         (Ok(s), Ok(p), Ok(e)) => (s, p, e),
-        (Err(e), _, _) | (_, Err(e), _) | (_, _, Err(e)) => return fail(2, e),
+        (Err(e), _, _) | (_, Err(e), _) | (_, _, Err(e)) => return Err(port_fail(&bus, e)),
     };
     // An I/O process of another sample rate or current limit: refused
     // before the RT thread answers a single sample (its last heartbeat is
     // the service's history); one that starts later is refused by the
     // control thread within 10 ms.
     let io_expectation = rt_loop::control_thread::IoExpectation::from_settings(&settings);
-    let io_status = match bus.io_status_subscriber() {
-        Ok(s) => s,
-        Err(e) => return fail(2, e),
-    };
+    let io_status = bus.io_status_subscriber()?;
     // A running I/O process hands its last heartbeat to a new subscriber
     // with its next publish (10 Hz): wait that long for it.
     let io_running = matches!(
@@ -216,7 +199,7 @@ fn main() -> ExitCode {
             }
         });
         if let Some(why) = io_mismatch {
-            return fail(1, why);
+            return Err(Fail::failed(why));
         }
         if seen || monotonic_ns() >= wait_until {
             break;
@@ -235,7 +218,7 @@ fn main() -> ExitCode {
 
     let template = match TimingSet::from_names(&TIMING_NAMES) {
         Ok(t) => t,
-        Err(e) => return fail(1, format!("timing: {e:?}")),
+        Err(e) => return Err(Fail::failed(format!("timing: {e:?}"))),
     };
     let start_ns = monotonic_ns();
     let start_wall = SystemTime::now();
@@ -243,14 +226,14 @@ fn main() -> ExitCode {
     let mut hlogs = Vec::new();
     if let Some(dir) = &cli.out {
         if let Err(e) = std::fs::create_dir_all(dir) {
-            return fail(2, format!("--out {}: {e}", dir.display()));
+            return Err(Fail::bad_input(format!("--out {}: {e}", dir.display())));
         }
         for name in TIMING_NAMES {
             let path = dir.join(format!("rt-loop-{name}.hlog"));
             // Written as .NAME.partial, renamed when the log is complete.
             let file = match realtime::files::PartialFile::create(&path) {
                 Ok(f) => f,
-                Err(e) => return fail(2, format!("{}: {e}", path.display())),
+                Err(e) => return Err(Fail::bad_input(format!("{}: {e}", path.display()))),
             };
             match HlogWriter::new(
                 file,
@@ -259,7 +242,7 @@ fn main() -> ExitCode {
                 Some(&format!("[rt-loop {name}, ns]")),
             ) {
                 Ok(w) => hlogs.push((name.to_owned(), w)),
-                Err(e) => return fail(2, format!("{}: {e}", path.display())),
+                Err(e) => return Err(Fail::bad_input(format!("{}: {e}", path.display()))),
             }
         }
     }
@@ -269,7 +252,9 @@ fn main() -> ExitCode {
     // waits for the timing files, a third cuts (`realtime::signals`).
     let stop = Arc::new(AtomicBool::new(false));
     if let Err(e) = realtime::signals::StopSignals::install_with(Arc::clone(&stop), true) {
-        return fail(1, format!("cannot install the signal handler: {e}"));
+        return Err(Fail::failed(format!(
+            "cannot install the signal handler: {e}"
+        )));
     }
     let (control_end, rt_end) = handoff::channel();
     let period_ns = (settings.sample_period_s() * 1e9).round() as u64;
@@ -307,8 +292,8 @@ fn main() -> ExitCode {
     // made them: the RT thread opens its own node and ports, then reports
     // whether start-up succeeded before it enters the loop.
     let rt_shared = Arc::clone(&shared);
-    let instance = cli.instance.clone();
-    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
+    let instance = cli.instance.instance.clone();
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), bus::BusError>>();
     let rt_thread = std::thread::Builder::new()
         // its own name: the main thread (the control thread) carries the
         // process name `rt-loop`, and `strace -p` / `chrt -p` need this one
@@ -329,7 +314,7 @@ fn main() -> ExitCode {
             let (sensor, command, telemetry, _rt_bus) = match opened {
                 Ok(p) => p,
                 Err(e) => {
-                    let _ = ready_tx.send(Err(e.to_string()));
+                    let _ = ready_tx.send(Err(e));
                     return;
                 }
             };
@@ -362,19 +347,19 @@ fn main() -> ExitCode {
         });
     let rt_thread = match rt_thread {
         Ok(t) => t,
-        Err(e) => return fail(1, format!("cannot start the RT thread: {e}")),
+        Err(e) => return Err(Fail::failed(format!("cannot start the RT thread: {e}"))),
     };
     match ready_rx.recv() {
         Ok(Ok(())) => {}
         Ok(Err(e)) => {
             let _ = rt_thread.join();
-            return fail(2, e);
+            return Err(port_fail(&bus, e));
         }
-        Err(_) => return fail(1, "the RT thread died during start-up"),
+        Err(_) => return Err(Fail::failed("the RT thread died during start-up")),
     }
     eprintln!(
         "rt-loop: instance {}, mode {}, {} Hz, wait {}, started",
-        cli.instance,
+        cli.instance.instance,
         initial_mode.as_str(),
         settings.sampling.fs_hz,
         params.wait
@@ -402,7 +387,7 @@ fn main() -> ExitCode {
         });
     let watcher = match watcher {
         Ok(w) => w,
-        Err(e) => return fail(1, format!("cannot start the stop watcher: {e}")),
+        Err(e) => return Err(Fail::failed(format!("cannot start the stop watcher: {e}"))),
     };
 
     let control = ControlThread {
@@ -447,7 +432,7 @@ fn main() -> ExitCode {
             "rt-loop: stopped by an internal error on the control thread (reported above); \
              the timing logs hold what was measured until then"
         );
-        return ExitCode::from(1);
+        return Ok(Exit::Failed);
     };
     if failed && !shared.io_refused.load(Relaxed) {
         eprintln!(
@@ -489,11 +474,11 @@ fn main() -> ExitCode {
     if let Some(dir) = &cli.out {
         let path = dir.join("rt-loop-timing.txt");
         if let Err(e) = realtime::files::write_atomically(&path, table.to_string()) {
-            return fail(1, format!("{}: {e}", path.display()));
+            return Err(Fail::failed(format!("{}: {e}", path.display())));
         }
     }
     if failed {
-        return ExitCode::from(1);
+        return Ok(Exit::Failed);
     }
-    ExitCode::SUCCESS
+    Ok(Exit::Ok)
 }

@@ -1,34 +1,18 @@
 //! The operator console: the commands behind the `supervisor` binary, argument checks, and
-//! the exit statuses.
+//! the exit statuses (`app::Exit`, the table every nanotrack binary shares).
 
 use core::time::Duration;
 use std::io::Write;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
-use bus::{ExcitationKind, ExcitationSettings, Instance, Mode};
+use app::Exit;
+use bus::{ExcitationKind, ExcitationSettings, Mode};
 
 use crate::health::{HealthMonitor, SafeAction};
 use crate::request::{Refusal, RefusalCode, Request};
 use crate::session::Supervisor;
 use crate::status::{ProcessState, SystemStatus};
-
-/// Exit statuses of the `supervisor` binary.
-pub mod exit {
-    /// Done: accepted, status printed with rt-loop running, watch ended by Ctrl-C.
-    pub const OK: u8 = 0;
-    /// Refused: by the supervisor's state machine (nothing sent) or by the rt-loop (nothing
-    /// changed).
-    pub const REFUSED: u8 = 1;
-    /// Bad input (instance name, mode, number, option combination, contract version
-    /// mismatch): nothing sent.
-    pub const BAD_INPUT: u8 = 2;
-    /// rt-loop not running (nothing sent), or no answer within 2 s (outcome unknown). For
-    /// `status`: printed, but the rt-loop is not running.
-    pub const NOT_RUNNING: u8 = 3;
-    /// The bus failed (iceoryx2 node, service or port).
-    pub const BUS: u8 = 4;
-}
 
 /// The exit status table for `--help`.
 pub const EXIT_STATUS_HELP: &str = "\
@@ -37,14 +21,17 @@ EXIT STATUS
      status printed and rt-loop running; watch ended by Ctrl-C
   1  refused: by the supervisor's state machine (nothing sent) or by the rt-loop
      (its reason passed on verbatim; nothing changed)
+  1  also: the signal handler or the status output failed
   2  bad input: instance name, mode, number or option combination, contract version
      mismatch (nothing sent)
-  3  rt-loop not running (nothing sent) or no answer within 2 s (outcome unknown);
-     for status: printed, but rt-loop is not running
   4  bus failure (iceoryx2 node, service or port)
+  5  rt-loop not running (nothing sent) or no answer within 2 s (outcome unknown);
+     for status: printed, but rt-loop is not running
   experiment: 0 every figure within tolerance; 1 a judged figure out of tolerance or a
      step failed (the controller or the software); 3 the machine gave the loop too
-     little clean time to judge a tracking row; 5 the set is not running
+     little clean time to judge a tracking row; 5 the set is not running; 6 stopped by
+     a signal
+  The statuses mean the same in every nanotrack binary (README, `app::Exit`).
   arm: 1 also when the trip's cause persists (the message says which) or nothing is tripped
 
 STATE MACHINE (checked before sending, from the live status)
@@ -55,13 +42,6 @@ STATE MACHINE (checked before sending, from the live status)
   tracking modes with the sensor in range; peaks on|off only while tracking. A fresh
   supervisor process has not seen how long the loop has been in analyze: `mode track`
   watches it for up to --settle-timeout-ms before deciding.";
-
-/// Validates an instance name (for `--instance`).
-pub fn parse_instance(s: &str) -> Result<String, String> {
-    Instance::new(s)
-        .map(|i| i.as_str().to_owned())
-        .map_err(|e| e.to_string())
-}
 
 /// Parses an excitation amplitude in µm: a finite number > 0.
 pub fn parse_amplitude(s: &str) -> Result<f64, String> {
@@ -114,15 +94,15 @@ pub fn excitation(
     ExcitationSettings::new(kind, amplitude_um, band_hz, seed)
 }
 
-fn connect(instance: &str) -> Result<Supervisor, u8> {
+fn connect(instance: &str) -> Result<Supervisor, Exit> {
     Supervisor::connect(instance).map_err(|e| {
         eprintln!("supervisor: {e}");
-        e.exit_code()
+        e.exit()
     })
 }
 
 /// `supervisor status [--json]`: prints the status; 0 if the rt-loop runs, else 3.
-pub fn status(instance: &str, json: bool) -> u8 {
+pub fn status(instance: &str, json: bool) -> Exit {
     let mut sup = match connect(instance) {
         Ok(s) => s,
         Err(code) => return code,
@@ -136,17 +116,17 @@ pub fn status(instance: &str, json: bool) -> u8 {
     };
     if let Err(e) = written.and_then(|()| out.flush()) {
         eprintln!("supervisor: cannot write the status: {e}");
-        return exit::BUS;
+        return Exit::Failed;
     }
     if st.rt_loop.state == ProcessState::Running {
-        exit::OK
+        Exit::Ok
     } else {
-        exit::NOT_RUNNING
+        Exit::NotRunning
     }
 }
 
 /// Prints the outcome of a request; returns the exit status.
-fn report_outcome(request: &Request, outcome: Result<crate::request::Ack, Refusal>) -> u8 {
+fn report_outcome(request: &Request, outcome: Result<crate::request::Ack, Refusal>) -> Exit {
     match outcome {
         Ok(ack) => {
             println!(
@@ -154,11 +134,11 @@ fn report_outcome(request: &Request, outcome: Result<crate::request::Ack, Refusa
                 ack.mode.as_str(),
                 ack.effective_seq
             );
-            exit::OK
+            Exit::Ok
         }
         Err(r) => {
             eprintln!("supervisor: {r}");
-            r.code.exit_code()
+            r.code.exit()
         }
     }
 }
@@ -166,10 +146,10 @@ fn report_outcome(request: &Request, outcome: Result<crate::request::Ack, Refusa
 /// `supervisor mode|peaks|servo ...`: checks `request` against the state machine, sends it,
 /// prints the acknowledgement (or the refusal). `settle_timeout`: how long to watch a loop
 /// in analyze/identify that this process has not yet seen for [`crate::SETTLE_TIME`].
-pub fn request(instance: &str, request: Request, settle_timeout: Duration) -> u8 {
+pub fn request(instance: &str, request: Request, settle_timeout: Duration) -> Exit {
     if let Err(r) = request.validate_fields() {
         eprintln!("supervisor: {r}");
-        return r.code.exit_code();
+        return r.code.exit();
     }
     let mut sup = match connect(instance) {
         Ok(s) => s,
@@ -181,7 +161,7 @@ pub fn request(instance: &str, request: Request, settle_timeout: Duration) -> u8
             .err()
             .unwrap_or_else(|| Refusal::new(RefusalCode::RtLoopNotRunning, "rt-loop not running"));
         eprintln!("supervisor: {r}");
-        return r.code.exit_code();
+        return r.code.exit();
     }
     let outcome = sup.request_when_settled(request, settle_timeout);
     report_outcome(&request, outcome)
@@ -211,7 +191,7 @@ impl Log {
 /// `supervisor watch`: a status line every `interval`, health events as they happen, until
 /// `stop` is set (Ctrl-C). A dead I/O process makes it command `off`; a dead rt-loop is
 /// reported together with the I/O process's own 0 A safe state, confirmed from its heartbeat.
-pub fn watch(instance: &str, interval: Duration, stop: &AtomicBool) -> u8 {
+pub fn watch(instance: &str, interval: Duration, stop: &AtomicBool) -> Exit {
     let mut sup = match connect(instance) {
         Ok(s) => s,
         Err(code) => return code,
@@ -277,7 +257,7 @@ pub fn watch(instance: &str, interval: Duration, stop: &AtomicBool) -> u8 {
         }
     }
     log.say("watch ended");
-    exit::OK
+    Exit::Ok
 }
 
 fn command_off(sup: &mut Supervisor, st: &SystemStatus, log: &mut Log) {

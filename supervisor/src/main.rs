@@ -1,26 +1,23 @@
 //! `supervisor`: the operator console of nanotrack (a thin CLI over the `supervisor`
-//! library; the exit statuses are listed in `--help` and in `supervisor::console::exit`).
+//! library; the exit statuses are `app::Exit`, listed in `--help`).
 
-use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
+use app::{Exit, Fail, InstanceArg};
 use bus::{ExcitationKind, Mode};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use supervisor::Request;
-use supervisor::console::{self, EXIT_STATUS_HELP, exit};
+use supervisor::console::{self, EXIT_STATUS_HELP};
 
 /// nanotrack supervisor: sends mode requests to the rt-loop through a guarded state
 /// machine, shows the status and health of rt-loop, plant-sim and analyzer.
 #[derive(Debug, Parser)]
 #[command(name = "supervisor", version, after_long_help = EXIT_STATUS_HELP)]
 struct Cli {
-    /// Instance name: services are nanotrack/<instance>/... (1-32 characters
-    /// [A-Za-z0-9_-], starting with a letter or digit).
-    #[arg(long, global = true, value_name = "NAME", default_value = bus::DEFAULT_INSTANCE,
-          value_parser = console::parse_instance)]
-    instance: String,
+    #[command(flatten)]
+    instance: InstanceArg,
 
     #[command(subcommand)]
     command: Command,
@@ -28,7 +25,7 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Mode, currents, counters, timing and process health (exit 3 if rt-loop is not running).
+    /// Mode, currents, counters, timing and process health (exit 5 if rt-loop is not running).
     Status {
         /// One JSON object (mode, actuator_current_a, deadline_misses, telemetry_drops,
         /// processes.{rt_loop,plant_sim,analyzer}.{alive,pid,state,heartbeat_age_ms}, ...).
@@ -175,15 +172,19 @@ enum OnOff {
     Off,
 }
 
-fn main() -> ExitCode {
+fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
+    app::run("supervisor", || run(cli))
+}
+
+fn run(cli: Cli) -> Result<Exit, Fail> {
     // Started by a launcher (run.sh): die with it.
     if !realtime::launcher::die_with_parent_or_exit("supervisor") {
-        return ExitCode::from(1);
+        return Ok(Exit::Failed);
     }
     // iceoryx2's own warnings (e.g. "no config file loaded") only with IOX2_LOG_LEVEL set.
     bus::iceoryx2::prelude::set_log_level_from_env_or(bus::iceoryx2::prelude::LogLevel::Error);
-    let instance = cli.instance.as_str();
+    let instance = cli.instance.instance.as_str();
     let code = match cli.command {
         Command::Status { json } => console::status(instance, json),
         Command::Mode {
@@ -221,10 +222,8 @@ fn main() -> ExitCode {
         ),
         Command::Watch { interval_ms } => {
             let stop = Arc::new(AtomicBool::new(false));
-            if let Err(e) = realtime::signals::StopSignals::install_with(Arc::clone(&stop), true) {
-                eprintln!("supervisor: cannot install the signal handler: {e}");
-                return ExitCode::from(exit::BUS);
-            }
+            realtime::signals::StopSignals::install_with(Arc::clone(&stop), true)
+                .map_err(|e| Fail::failed(format!("cannot install the signal handler: {e}")))?;
             console::watch(instance, Duration::from_millis(interval_ms), &stop)
         }
         Command::Arm { mode, wait_ms } => arm(
@@ -237,18 +236,22 @@ fn main() -> ExitCode {
             config,
             json,
             report,
-        } => experiment(instance, &config, json.as_deref(), report.as_deref()),
-        Command::Cleanup => cleanup(instance),
+        } => experiment(instance, &config, json.as_deref(), report.as_deref())?,
+        Command::Cleanup => cleanup(instance)?,
     };
-    ExitCode::from(code)
+    Ok(code)
 }
 
-fn arm(instance: &str, mode: Option<Mode>, wait: Duration) -> u8 {
+fn connect(instance: &str) -> Result<supervisor::Supervisor, Fail> {
+    supervisor::Supervisor::connect(instance).map_err(|e| Fail::new(e.exit(), e.to_string()))
+}
+
+fn arm(instance: &str, mode: Option<Mode>, wait: Duration) -> Exit {
     let mut sup = match supervisor::Supervisor::connect(instance) {
         Ok(s) => s,
         Err(e) => {
             eprintln!("supervisor: {e}");
-            return e.exit_code();
+            return e.exit();
         }
     };
     match supervisor::arm::arm(&mut sup, mode, wait) {
@@ -268,37 +271,27 @@ fn arm(instance: &str, mode: Option<Mode>, wait: Duration) -> u8 {
                 armed.mode.as_str(),
                 armed.effective_seq
             );
-            exit::OK
+            Exit::Ok
         }
         Err(refusal) => {
             eprintln!("supervisor: arm: {refusal}");
-            refusal.code.exit_code()
+            refusal.code.exit()
         }
     }
 }
 
-fn cleanup(instance: &str) -> u8 {
-    match bus::Bus::open(instance, bus::Role::Tool) {
-        Ok(b) => match b.cleanup_dead_nodes() {
-            Ok(report) => {
-                if !report.removed.is_empty() {
-                    eprintln!(
-                        "supervisor: removed {} dead node(s) of instance {instance} and their shared memory",
-                        report.removed.len()
-                    );
-                }
-                exit::OK
-            }
-            Err(e) => {
-                eprintln!("supervisor: cleanup failed: {e}");
-                exit::BUS
-            }
-        },
-        Err(e) => {
-            eprintln!("supervisor: {e}");
-            exit::BAD_INPUT
-        }
+fn cleanup(instance: &str) -> Result<Exit, Fail> {
+    let b = bus::Bus::open(instance, bus::Role::Tool)?;
+    let report = b
+        .cleanup_dead_nodes()
+        .map_err(|e| Fail::bus(format!("cleanup failed: {e}")))?;
+    if !report.removed.is_empty() {
+        eprintln!(
+            "supervisor: removed {} dead node(s) of instance {instance} and their shared memory",
+            report.removed.len()
+        );
     }
+    Ok(Exit::Ok)
 }
 
 fn experiment(
@@ -306,35 +299,14 @@ fn experiment(
     config: &std::path::Path,
     json: Option<&std::path::Path>,
     report: Option<&std::path::Path>,
-) -> u8 {
+) -> Result<Exit, Fail> {
     use supervisor::experiment;
-    let settings = match std::fs::read_to_string(config)
-        .map_err(|e| format!("cannot read config {}: {e}", config.display()))
-        .and_then(|t| {
-            control::Settings::from_toml_str(&t).map_err(|e| format!("{}: {e}", config.display()))
-        }) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("supervisor: {e}");
-            return exit::BAD_INPUT;
-        }
-    };
-    let mut sup = match supervisor::Supervisor::connect(instance) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("supervisor: {e}");
-            return e.exit_code();
-        }
-    };
+    let settings = app::load_settings(config)?;
+    let mut sup = connect(instance)?;
     // A stop signal ends the sequence at its next wait; the loop is then left in a safe
     // mode before the process ends (a second signal waits for that, a third cuts).
-    let signals = match realtime::signals::StopSignals::install(false) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("supervisor: cannot install the signal handlers: {e}");
-            return exit::BUS;
-        }
-    };
+    let signals = realtime::signals::StopSignals::install(false)
+        .map_err(|e| Fail::failed(format!("cannot install the signal handlers: {e}")))?;
     let started = std::time::Instant::now();
     let mut log = |line: &str| {
         eprintln!(
@@ -352,12 +324,12 @@ fn experiment(
         Ok(o) => o,
         Err(e) => {
             signals.allow_cut();
-            eprintln!("supervisor: experiment stopped: {e}");
-            return match e {
-                experiment::ExperimentError::Telemetry(_) => EXPERIMENT_NOT_RUNNING,
-                experiment::ExperimentError::Interrupted(_) => EXPERIMENT_INTERRUPTED,
-                _ => exit::REFUSED,
+            let exit = match e {
+                experiment::ExperimentError::Telemetry(_) => Exit::NotRunning,
+                experiment::ExperimentError::Interrupted(_) => Exit::Interrupted,
+                _ => Exit::Failed,
             };
+            return Err(Fail::new(exit, format!("experiment stopped: {e}")));
         }
     };
     // the loop is in analyze: from here a third signal may cut the report
@@ -365,34 +337,21 @@ fn experiment(
     print!("{}", experiment::render_table(&outcome.results));
     if let Some(path) = json {
         let text = serde_json::to_string_pretty(&outcome.results).unwrap_or_default();
-        if let Err(e) = realtime::files::write_atomically(path, text + "\n") {
-            eprintln!("supervisor: {}: {e}", path.display());
-            return exit::BAD_INPUT;
-        }
+        realtime::files::write_atomically(path, text + "\n")
+            .map_err(|e| Fail::bad_input(format!("{}: {e}", path.display())))?;
     }
     if let Some(dir) = report {
         let extra = format!(
             "Instance `{instance}`, {:.0} s of wall-clock time; every duration of the sequence is counted in samples at 20 kHz.",
             started.elapsed().as_secs_f64()
         );
-        match experiment::write_report(&outcome, &settings, dir, &extra) {
-            Ok(path) => eprintln!("supervisor: report written to {}", path.display()),
-            Err(e) => {
-                eprintln!("supervisor: {e}");
-                return exit::REFUSED;
-            }
-        }
+        let path = experiment::write_report(&outcome, &settings, dir, &extra)
+            .map_err(|e| Fail::failed(e.to_string()))?;
+        eprintln!("supervisor: report written to {}", path.display());
     }
-    match outcome.results.verdict {
-        experiment::Verdict::Pass => exit::OK,
-        experiment::Verdict::OutOfTolerance => exit::REFUSED,
-        experiment::Verdict::Machine => EXPERIMENT_MACHINE,
-    }
+    Ok(match outcome.results.verdict {
+        experiment::Verdict::Pass => Exit::Ok,
+        experiment::Verdict::OutOfTolerance => Exit::Failed,
+        experiment::Verdict::Machine => Exit::Machine,
+    })
 }
-
-/// `experiment`: the machine gave the loop too little clean time to judge a tracking row.
-const EXPERIMENT_MACHINE: u8 = 3;
-/// `experiment`: the set is not running (or its telemetry stopped).
-const EXPERIMENT_NOT_RUNNING: u8 = 5;
-/// `experiment`: stopped by a signal (the loop left in a safe mode).
-const EXPERIMENT_INTERRUPTED: u8 = 6;

@@ -303,14 +303,14 @@ impl RefusalCode {
         }
     }
 
-    /// Exit status of the CLI: 1 refused, 2 bad input, 3 rt-loop not running / no answer,
-    /// 4 bus failure.
-    pub fn exit_code(self) -> u8 {
+    /// Exit status of the CLI: 1 refused, 2 bad input, 4 bus failure, 5 rt-loop not
+    /// running / no answer.
+    pub fn exit(self) -> app::Exit {
         match self {
-            RefusalCode::InvalidValue => 2,
-            RefusalCode::RtLoopNotRunning | RefusalCode::NoAnswer => 3,
-            RefusalCode::Bus => 4,
-            _ => 1,
+            RefusalCode::InvalidValue => app::Exit::BadInput,
+            RefusalCode::RtLoopNotRunning | RefusalCode::NoAnswer => app::Exit::NotRunning,
+            RefusalCode::Bus => app::Exit::Bus,
+            _ => app::Exit::Failed,
         }
     }
 

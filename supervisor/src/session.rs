@@ -19,37 +19,26 @@ use crate::status::{ModeTracker, ProcessStatus, SystemStatus, conditions_or_refu
 pub const ANSWER_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Why [`Supervisor::connect`] failed.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ConnectError {
     /// The instance name is not valid (nothing was opened).
+    #[error("{0}")]
     InvalidInstance(String),
     /// The bus could not be opened (node, services, contract version).
+    #[error("{0}")]
     Bus(BusError),
 }
 
 impl ConnectError {
     /// Exit status of the CLI: 2 for an invalid instance name or a contract mismatch, 4 for
-    /// other bus failures.
-    pub fn exit_code(&self) -> u8 {
+    /// other bus failures ([`app::bus_exit`]).
+    pub fn exit(&self) -> app::Exit {
         match self {
-            ConnectError::InvalidInstance(_)
-            | ConnectError::Bus(BusError::InvalidInstance { .. })
-            | ConnectError::Bus(BusError::ContractMismatch { .. }) => 2,
-            ConnectError::Bus(_) => 4,
+            ConnectError::InvalidInstance(_) => app::Exit::BadInput,
+            ConnectError::Bus(e) => app::bus_exit(e),
         }
     }
 }
-
-impl core::fmt::Display for ConnectError {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        match self {
-            ConnectError::InvalidInstance(m) => f.write_str(m),
-            ConnectError::Bus(e) => write!(f, "{e}"),
-        }
-    }
-}
-
-impl std::error::Error for ConnectError {}
 
 /// A connection to one nanotrack instance as [`Role::Supervisor`].
 ///

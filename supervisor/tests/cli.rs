@@ -1,5 +1,5 @@
 //! The command line without a process set: bad input is refused with a message naming what is
-//! wrong and exit status 2 (nothing sent), a missing rt-loop gives exit status 3.
+//! wrong and exit status 2 (nothing sent), a missing rt-loop gives exit status 5 (not running).
 
 mod common;
 
@@ -127,7 +127,7 @@ fn without_an_rt_loop_nothing_is_sent_and_the_exit_status_is_3() {
         let mut all = vec!["--instance", i.as_str()];
         all.extend(args.iter().copied());
         let (code, out, err) = run_supervisor(&all);
-        assert_eq!(code, 3, "{all:?}: {out}{err}");
+        assert_eq!(code, 5, "{all:?}: {out}{err}");
         assert!(
             err.contains("rt-loop") && err.contains("not running"),
             "{err}"
@@ -135,7 +135,7 @@ fn without_an_rt_loop_nothing_is_sent_and_the_exit_status_is_3() {
         assert!(err.contains("nothing sent"), "{err}");
     }
     let (code, out, err) = run_supervisor(&["--instance", &i, "status", "--json"]);
-    assert_eq!(code, 3, "{err}");
+    assert_eq!(code, 5, "{err}");
     let v: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
     assert_eq!(v["mode"], serde_json::Value::Null);
     for p in ["rt_loop", "plant_sim", "analyzer"] {

@@ -269,7 +269,7 @@ fn the_rt_loops_refusal_is_passed_on_verbatim() {
     let e = sup.request(request).unwrap_err();
     assert_eq!(e.code, RefusalCode::RtLoop(ReasonCode::InvalidExcitation));
     assert_eq!(e.message, text);
-    assert_eq!(e.code.exit_code(), 1);
+    assert_eq!(e.code.exit(), app::Exit::Failed);
     assert!(e.to_string().contains(text));
 }
 

@@ -276,9 +276,9 @@ fn watch_reports_a_dead_rt_loop_and_the_io_safe_state() {
         &["confirmed: plant-sim reports SAFE_STATE, applied current +0.0000 A"],
         Duration::from_secs(3),
     );
-    // with the rt-loop gone a mode request is not sent: exit 3
+    // with the rt-loop gone a mode request is not sent: exit 5
     let (code, _, err) = run_supervisor(&["--instance", &set.instance, "mode", "analyze"]);
-    assert_eq!(code, 3, "{err}");
+    assert_eq!(code, 5, "{err}");
     assert!(
         err.contains("rt-loop") && err.contains("not running"),
         "{err}"

@@ -191,7 +191,7 @@ fn every_pair_fails_on_each_of_its_guards() {
                     .expect_err(&format!("{from:?} {action:?} without {g:?}"));
                 assert_eq!(r.code, expected, "{from:?} {action:?} without {g:?}: {r}");
                 assert!(r.code.by_supervisor());
-                assert_eq!(r.code.exit_code(), 1);
+                assert_eq!(r.code.exit(), app::Exit::Failed);
             }
         }
     }
@@ -297,7 +297,7 @@ fn undecodable_raw_requests_are_invalid_input() {
     raw.mode = 42;
     let e = guard::check(&Request::from(raw), &good(Mode::Off)).unwrap_err();
     assert_eq!(e.code, RefusalCode::InvalidValue);
-    assert_eq!(e.code.exit_code(), 2);
+    assert_eq!(e.code.exit(), app::Exit::BadInput);
     assert!(e.message.contains("42"), "{}", e.message);
 
     let mut exc = excitation();

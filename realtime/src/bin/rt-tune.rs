@@ -1,18 +1,22 @@
 //! `rt-tune`: apply the real-time tuning for the duration of a command, put
 //! back what a killed holder left, or report the real-time environment.
 //!
-//! See [`USAGE`] (`rt-tune --help`) and `realtime::tune` for the rules.
+//! See [`OVERVIEW`] (`rt-tune --help`) and `realtime::tune` for the rules.
 
+use app::Exit;
+use clap::{Parser, Subcommand};
 use realtime::environment::{Plan, read_environment};
 use realtime::tune::{TuneGuard, TuneOptions, restore_at};
 use realtime::{Outcome, StepOutcome};
 use std::io::Read;
 use std::os::unix::process::{CommandExt, ExitStatusExt};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, ExitCode, Stdio};
 use std::time::{Duration, Instant};
 
-const USAGE: &str = "\
+/// The overview every `--help` ends with (`rt-tune --help`, and after a
+/// command: `rt-tune hold --help`).
+const OVERVIEW: &str = "\
 usage:
   rt-tune report  [--root DIR] [--fifo-spin] [--sleeps] [--core N]
   rt-tune hold    [--root DIR] [--instance NAME] [--keep-throttling] [--no-dma-latency]
@@ -48,62 +52,139 @@ since a killed holder could not be restored).
 --instance NAME  the holder's name (default pid<PID>; run.sh passes its instance)
 --root DIR       a fake root tree instead of / (tests)
 
-exit status (hold): CMD's status; 2 bad usage; 3 refused (another holder); 127 CMD
+exit status (app::Exit): 0 done; 1 restore refused a step or could not read the
+records; 2 bad usage; (hold) CMD's status; 3 refused (another holder); 127 CMD
 not started.";
 
 const FORWARDED: [libc::c_int; 4] = [libc::SIGINT, libc::SIGTERM, libc::SIGHUP, libc::SIGQUIT];
 
-fn usage_error(msg: &str) -> ExitCode {
-    eprintln!("rt-tune: {msg}\n{USAGE}");
-    ExitCode::from(2)
+/// The real-time environment: apply the tuning for the duration of a command,
+/// put back what a killed holder left, or report.
+#[derive(Debug, Parser)]
+#[command(name = "rt-tune", version, after_help = OVERVIEW)]
+struct Cli {
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Print the real-time environment and a warning for each setting that costs jitter.
+    #[command(after_help = OVERVIEW)]
+    Report {
+        /// A fake root tree instead of / (tests).
+        #[arg(long, value_name = "DIR", default_value = "/")]
+        root: PathBuf,
+        /// Warn as for a SCHED_FIFO thread that spins.
+        #[arg(long)]
+        fifo_spin: bool,
+        /// Warn as for a thread that sleeps between samples.
+        #[arg(long)]
+        sleeps: bool,
+        /// The RT core.
+        #[arg(long, value_name = "N")]
+        core: Option<usize>,
+    },
+    /// Apply the tuning, run CMD, restore the tuning when CMD exits.
+    #[command(after_help = OVERVIEW)]
+    Hold {
+        /// A fake root tree instead of / (tests).
+        #[arg(long, value_name = "DIR", default_value = "/")]
+        root: PathBuf,
+        /// The holder's name (default pid<PID>; run.sh passes its instance).
+        #[arg(long, value_name = "NAME", value_parser = parse_holder)]
+        instance: Option<String>,
+        /// Leave RT throttling (sched_rt_runtime_us) as it is.
+        #[arg(long)]
+        keep_throttling: bool,
+        /// Do not hold /dev/cpu_dma_latency at 0.
+        #[arg(long)]
+        no_dma_latency: bool,
+        /// Keep every other task and movable IRQ off core N.
+        #[arg(long, value_name = "N")]
+        shield_core: Option<usize>,
+        /// Say only what was refused.
+        #[arg(short, long)]
+        quiet: bool,
+        /// The command to run (after --).
+        #[arg(last = true, required = true, value_name = "CMD [ARGS...]")]
+        cmd: Vec<String>,
+    },
+    /// Put back what holders that are gone left changed.
+    #[command(after_help = OVERVIEW)]
+    Restore {
+        /// A fake root tree instead of / (tests).
+        #[arg(long, value_name = "DIR", default_value = "/")]
+        root: PathBuf,
+        /// Say only what was refused.
+        #[arg(short, long)]
+        quiet: bool,
+        /// Internal: started by `hold`, restores when the holder's pipe on
+        /// stdin closes (the holder ended or was killed).
+        #[arg(long, value_name = "PID", hide = true)]
+        guardian_of: Option<u32>,
+    },
+}
+
+fn parse_holder(name: &str) -> Result<String, String> {
+    if realtime::records::valid_instance(name) {
+        Ok(name.to_owned())
+    } else {
+        Err("a holder name is 1-64 of A-Z a-z 0-9 _ - ., not starting with .".to_owned())
+    }
 }
 
 fn main() -> ExitCode {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    // `--help` anywhere before `--` (after it, it belongs to CMD): the usage.
-    let own_args = args.iter().take_while(|a| a.as_str() != "--");
-    if args.len() > 1 && own_args.into_iter().any(|a| a == "-h" || a == "--help") {
-        println!("{USAGE}");
-        return ExitCode::SUCCESS;
-    }
-    match args.first().map(String::as_str) {
-        Some("report") => report(&args[1..]),
-        Some("hold") => hold(&args[1..]),
-        Some("restore") => restore(&args[1..]),
-        Some("-h" | "--help") => {
-            println!("{USAGE}");
-            ExitCode::SUCCESS
-        }
-        Some(other) => usage_error(&format!("unknown command {other:?}")),
-        None => usage_error("missing command"),
-    }
+    let cli = Cli::parse();
+    app::run("rt-tune", || {
+        Ok(match cli.command {
+            Cmd::Report {
+                root,
+                fifo_spin,
+                sleeps,
+                core,
+            } => report(
+                &root,
+                &Plan {
+                    fifo_spin,
+                    sleeps,
+                    rt_core: core,
+                },
+            ),
+            Cmd::Hold {
+                root,
+                instance,
+                keep_throttling,
+                no_dma_latency,
+                shield_core,
+                quiet,
+                cmd,
+            } => {
+                let opts = TuneOptions {
+                    instance,
+                    unthrottle_rt: !keep_throttling,
+                    hold_cpu_dma_latency: !no_dma_latency,
+                    shield_core,
+                    ..TuneOptions::default()
+                };
+                hold(&root, opts, quiet, &cmd)
+            }
+            Cmd::Restore {
+                root,
+                quiet,
+                guardian_of,
+            } => restore(&root, quiet, guardian_of),
+        })
+    })
 }
 
-fn report(args: &[String]) -> ExitCode {
-    let mut root = PathBuf::from("/");
-    let mut plan = Plan::default();
-    let mut it = args.iter();
-    while let Some(a) = it.next() {
-        match a.as_str() {
-            "--root" => match it.next() {
-                Some(r) => root = PathBuf::from(r),
-                None => return usage_error("--root needs a directory"),
-            },
-            "--fifo-spin" => plan.fifo_spin = true,
-            "--sleeps" => plan.sleeps = true,
-            "--core" => match it.next().and_then(|c| c.parse().ok()) {
-                Some(c) => plan.rt_core = Some(c),
-                None => return usage_error("--core needs a CPU number"),
-            },
-            other => return usage_error(&format!("unknown option {other:?}")),
-        }
-    }
-    let env = read_environment(&root);
+fn report(root: &Path, plan: &Plan) -> Exit {
+    let env = read_environment(root);
     print!("{env}");
-    for w in env.warnings(&plan) {
+    for w in env.warnings(plan) {
         println!("warning: {w}");
     }
-    ExitCode::SUCCESS
+    Exit::Ok
 }
 
 /// Prints restore steps: refused ones always, applied ones unless quiet,
@@ -119,33 +200,13 @@ fn print_steps(prefix: &str, steps: &[StepOutcome], quiet: bool, all: bool) {
     }
 }
 
-fn restore(args: &[String]) -> ExitCode {
-    let mut root = PathBuf::from("/");
-    let mut quiet = false;
-    let mut guardian: Option<u32> = None;
-    let mut it = args.iter();
-    while let Some(a) = it.next() {
-        match a.as_str() {
-            "--root" => match it.next() {
-                Some(r) => root = PathBuf::from(r),
-                None => return usage_error("--root needs a directory"),
-            },
-            "--quiet" | "-q" => quiet = true,
-            // Internal: started by `hold`, restores when the holder's pipe
-            // on stdin closes (the holder ended or was killed).
-            "--guardian-of" => match it.next().and_then(|p| p.parse().ok()) {
-                Some(p) => guardian = Some(p),
-                None => return usage_error("--guardian-of needs a pid"),
-            },
-            other => return usage_error(&format!("unknown option {other:?}")),
-        }
-    }
+fn restore(root: &Path, quiet: bool, guardian: Option<u32>) -> Exit {
     if let Some(holder) = guardian {
         let mut buf = [0u8; 64];
         let mut stdin = std::io::stdin();
         // Nothing is ever written: read returns 0 (EOF) when the holder is gone.
         while matches!(stdin.read(&mut buf), Ok(n) if n > 0) {}
-        return match restore_at(&root) {
+        return match restore_at(root) {
             Ok(steps) => {
                 // Only when the holder did not restore itself (it was killed).
                 if steps
@@ -159,15 +220,15 @@ fn restore(args: &[String]) -> ExitCode {
                         false,
                     );
                 }
-                ExitCode::SUCCESS
+                Exit::Ok
             }
             Err(e) => {
                 eprintln!("rt-tune (guardian of pid {holder}): {e}");
-                ExitCode::from(1)
+                Exit::Failed
             }
         };
     }
-    match restore_at(&root) {
+    match restore_at(root) {
         Ok(steps) => {
             for s in &steps {
                 if s.is_refused() {
@@ -177,14 +238,14 @@ fn restore(args: &[String]) -> ExitCode {
                 }
             }
             if steps.iter().any(StepOutcome::is_refused) {
-                ExitCode::from(1)
+                Exit::Failed
             } else {
-                ExitCode::SUCCESS
+                Exit::Ok
             }
         }
         Err(e) => {
             eprintln!("rt-tune: cannot read the tuning records: {e}");
-            ExitCode::from(1)
+            Exit::Failed
         }
     }
 }
@@ -210,7 +271,7 @@ fn block_signals() -> libc::sigset_t {
 /// Starts the guardian: `rt-tune restore --guardian-of PID` reading the
 /// other end of a pipe only this process holds (close-on-exec, so CMD does
 /// not), so that its read returns at this process's death, however it dies.
-fn start_guardian(root: &PathBuf) -> Option<(std::process::Child, std::io::PipeWriter)> {
+fn start_guardian(root: &Path) -> Option<(std::process::Child, std::io::PipeWriter)> {
     let exe = std::env::current_exe().ok()?;
     let (reader, writer) = std::io::pipe().ok()?;
     let child = Command::new(exe)
@@ -285,47 +346,10 @@ fn end_leftovers(guardian: Option<u32>) -> usize {
     left.len()
 }
 
-fn hold(args: &[String]) -> ExitCode {
-    let mut root = PathBuf::from("/");
-    let mut opts = TuneOptions::default();
-    let mut quiet = false;
-    let mut it = args.iter();
-    let mut cmd: Vec<String> = Vec::new();
-    while let Some(a) = it.next() {
-        match a.as_str() {
-            "--root" => match it.next() {
-                Some(r) => root = PathBuf::from(r),
-                None => return usage_error("--root needs a directory"),
-            },
-            "--instance" => match it.next() {
-                Some(i) if realtime::records::valid_instance(i) => opts.instance = Some(i.clone()),
-                _ => {
-                    return usage_error(
-                        "--instance needs a name (1-64 of A-Z a-z 0-9 _ - ., not starting with .)",
-                    );
-                }
-            },
-            "--keep-throttling" => opts.unthrottle_rt = false,
-            "--no-dma-latency" => opts.hold_cpu_dma_latency = false,
-            "--shield-core" => match it.next().and_then(|c| c.parse().ok()) {
-                Some(c) => opts.shield_core = Some(c),
-                None => return usage_error("--shield-core needs a CPU number"),
-            },
-            "--quiet" | "-q" => quiet = true,
-            "--" => {
-                cmd = it.by_ref().cloned().collect();
-                break;
-            }
-            other => return usage_error(&format!("unknown option {other:?} (CMD goes after --)")),
-        }
-    }
-    if cmd.is_empty() {
-        return usage_error("hold needs -- CMD [ARGS...]");
-    }
-
+fn hold(root: &Path, mut opts: TuneOptions, quiet: bool, cmd: &[String]) -> Exit {
     let set = block_signals();
     // The guardian first: from the first change on, our death is seen.
-    let guardian = start_guardian(&root);
+    let guardian = start_guardian(root);
     if guardian.is_none() {
         eprintln!(
             "rt-tune: warning: no guardian (if this process is killed, the next hold or \
@@ -333,11 +357,11 @@ fn hold(args: &[String]) -> ExitCode {
         );
     }
     opts.guardian_pid = guardian.as_ref().map(|(c, _)| c.id());
-    let guard = match TuneGuard::apply_at(&root, &opts) {
+    let guard = match TuneGuard::apply_at(root, &opts) {
         Ok(g) => g,
         Err(conflict) => {
             eprintln!("rt-tune: refused: {conflict}");
-            return ExitCode::from(3);
+            return Exit::Machine;
         }
     };
     for s in guard.steps() {
@@ -387,7 +411,7 @@ fn hold(args: &[String]) -> ExitCode {
         Err(e) => {
             eprintln!("rt-tune: cannot run {:?}: {e}", cmd[0]);
             report_restore(guard, quiet);
-            return ExitCode::from(127);
+            return Exit::NotStarted;
         }
     };
     let pid = child.id() as libc::pid_t;
@@ -423,13 +447,13 @@ fn hold(args: &[String]) -> ExitCode {
     drop(guardian);
     match status {
         Ok(st) => match (st.code(), st.signal()) {
-            (Some(code), _) => ExitCode::from(code as u8),
-            (None, Some(sig)) => ExitCode::from((128 + sig) as u8),
-            _ => ExitCode::from(1),
+            (Some(code), _) => Exit::Passed(code as u8),
+            (None, Some(sig)) => Exit::Passed((128 + sig) as u8),
+            _ => Exit::Failed,
         },
         Err(e) => {
             eprintln!("rt-tune: waiting for {:?}: {e}", cmd[0]);
-            ExitCode::from(1)
+            Exit::Failed
         }
     }
 }
