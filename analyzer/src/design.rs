@@ -62,21 +62,12 @@ pub struct DesignReport {
 }
 
 /// Errors of the design command.
-#[derive(Debug)]
+#[derive(Debug, thiserror::Error)]
 pub enum DesignError {
     /// A block could not be discretised.
+    #[error("{0}")]
     Block(control::controller::BlockError),
 }
-
-impl std::fmt::Display for DesignError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::Block(e) => e.fmt(f),
-        }
-    }
-}
-
-impl std::error::Error for DesignError {}
 
 impl From<control::controller::BlockError> for DesignError {
     fn from(e: control::controller::BlockError) -> Self {

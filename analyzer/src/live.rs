@@ -63,32 +63,24 @@ pub const DEFAULT_NPERSEG: usize = 4096;
 pub const DEFAULT_SEGMENTS: usize = 16;
 
 /// A live command that cannot run.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LiveError {
     /// A setting is out of range.
+    #[error("{0}")]
     Config(String),
     /// The bus could not be opened.
+    #[error("{0}")]
     Bus(BusError),
     /// Receiving failed.
+    #[error("{0}")]
     Receive(String),
     /// The recording could not be written.
+    #[error("{0}")]
     Recording(String),
     /// The terminal could not be set up or drawn.
+    #[error("{0}")]
     Terminal(String),
 }
-
-impl fmt::Display for LiveError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Self::Config(m) | Self::Receive(m) | Self::Recording(m) | Self::Terminal(m) => {
-                f.write_str(m)
-            }
-            Self::Bus(e) => write!(f, "{e}"),
-        }
-    }
-}
-
-impl std::error::Error for LiveError {}
 
 impl From<BusError> for LiveError {
     fn from(e: BusError) -> Self {

@@ -15,20 +15,12 @@ use plot::{self, Figure, Panel, Scale, Series};
 use serde::Serialize;
 use spectra::frf::{self, Frf};
 use spectra::{self, Psd, SpectralLine, WelchConfig, Window};
-use std::fmt;
 use std::path::{Path, PathBuf};
 
 /// Bad input of an offline command (exit status 2).
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("{0}")]
 pub struct OfflineError(pub String);
-
-impl fmt::Display for OfflineError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for OfflineError {}
 
 fn bad(message: impl Into<String>) -> OfflineError {
     OfflineError(message.into())

@@ -36,7 +36,6 @@ use bus::{
 };
 use spectra::frf;
 use spectra::{self, WelchConfig, Window};
-use std::fmt;
 use std::time::{Duration, Instant};
 
 /// The analysis window of spectra.
@@ -368,28 +367,21 @@ pub fn serve(server: &AnalysisServer, state: &LiveState) -> u64 {
 }
 
 /// Why a results query got no answer.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum QueryError {
     /// The bus or the client port could not be opened.
+    #[error("{0}")]
     Bus(BusError),
     /// No live analyzer serves the instance.
+    #[error("{0}")]
     NotServed(String),
     /// No answer within the timeout.
+    #[error("{0}")]
     Timeout(String),
     /// Sending or receiving failed.
+    #[error("{0}")]
     Transport(String),
 }
-
-impl fmt::Display for QueryError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Self::Bus(e) => write!(f, "{e}"),
-            Self::NotServed(m) | Self::Timeout(m) | Self::Transport(m) => f.write_str(m),
-        }
-    }
-}
-
-impl std::error::Error for QueryError {}
 
 impl From<BusError> for QueryError {
     fn from(e: BusError) -> Self {

@@ -530,7 +530,8 @@ pub mod request_limits {
 }
 
 /// A count or size of a request above its bound ([`request_limits`]).
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("{} = {} is above the bound {}", .field, .value, .bound)]
 pub struct SizeLimitError {
     /// The field (`excitation.lines`).
     pub field: &'static str,
@@ -539,18 +540,6 @@ pub struct SizeLimitError {
     /// The largest value allowed.
     pub bound: u64,
 }
-
-impl core::fmt::Display for SizeLimitError {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        write!(
-            f,
-            "{} = {} is above the bound {}",
-            self.field, self.value, self.bound
-        )
-    }
-}
-
-impl std::error::Error for SizeLimitError {}
 
 /// Bits of [`ModeRequest::changes`]: which parts of the request are to be applied.
 pub mod mode_changes {

@@ -35,9 +35,10 @@ impl fmt::Display for SeenContract {
 }
 
 /// Set-up errors of [`crate::Bus`] (these allocate; they never occur on the per-cycle path).
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum BusError {
     /// The instance name was refused.
+    #[error("invalid instance name {name:?}: {reason}")]
     InvalidInstance {
         /// The refused name.
         name: String,
@@ -45,6 +46,7 @@ pub enum BusError {
         reason: InstanceNameError,
     },
     /// A service of this instance was created by a binary with another contract version.
+    #[error("contract version mismatch on service {service}: this binary speaks v{ours}, {theirs}")]
     ContractMismatch {
         /// Service name.
         service: String,
@@ -54,6 +56,7 @@ pub enum BusError {
         theirs: SeenContract,
     },
     /// The iceoryx2 node could not be created.
+    #[error("cannot create iceoryx2 node {node}: {detail}")]
     Node {
         /// Node name.
         node: String,
@@ -61,6 +64,7 @@ pub enum BusError {
         detail: String,
     },
     /// A service could not be opened or created.
+    #[error("cannot open or create service {service}: {detail}")]
     Service {
         /// Service name.
         service: String,
@@ -68,6 +72,7 @@ pub enum BusError {
         detail: String,
     },
     /// A port could not be created.
+    #[error("cannot create {port} on service {service}: {detail}")]
     Port {
         /// Service name.
         service: String,
@@ -79,6 +84,11 @@ pub enum BusError {
     /// An existing service is not configured as the contract's: e.g. a tool created it
     /// first allowing two publishers, so a second writer could drive the actuator beside
     /// the set's. Refused on open.
+    #[error(
+        "service {service} allows {limit} = {theirs} where the contract allows {ours}: \
+                 it was not created by a nanotrack set (one writer per service); stop what \
+                 created it, then `supervisor cleanup`"
+    )]
     LimitMismatch {
         /// Service name.
         service: String,
@@ -90,77 +100,26 @@ pub enum BusError {
         theirs: usize,
     },
     /// Listing or cleaning up nodes failed.
+    #[error("cannot list or clean up nodes: {detail}")]
     Nodes {
         /// iceoryx2's error.
         detail: String,
     },
 }
 
-impl fmt::Display for BusError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            BusError::InvalidInstance { name, reason } => {
-                write!(f, "invalid instance name {name:?}: {reason}")
-            }
-            BusError::ContractMismatch {
-                service,
-                ours,
-                theirs,
-            } => write!(
-                f,
-                "contract version mismatch on service {service}: this binary speaks v{ours}, {theirs}"
-            ),
-            BusError::Node { node, detail } => {
-                write!(f, "cannot create iceoryx2 node {node}: {detail}")
-            }
-            BusError::Service { service, detail } => {
-                write!(f, "cannot open or create service {service}: {detail}")
-            }
-            BusError::Port {
-                service,
-                port,
-                detail,
-            } => write!(f, "cannot create {port} on service {service}: {detail}"),
-            BusError::LimitMismatch {
-                service,
-                limit,
-                ours,
-                theirs,
-            } => write!(
-                f,
-                "service {service} allows {limit} = {theirs} where the contract allows {ours}: \
-                 it was not created by a nanotrack set (one writer per service); stop what \
-                 created it, then `supervisor cleanup`"
-            ),
-            BusError::Nodes { detail } => write!(f, "cannot list or clean up nodes: {detail}"),
-        }
-    }
-}
-
-impl std::error::Error for BusError {}
-
 /// Per-cycle port errors: `Copy`, no allocation.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum PortError {
     /// No sample could be loaned (all loaned samples in use, out of shared memory, ...).
+    #[error("loan failed: {0:?}")]
     Loan(LoanError),
     /// Delivery failed.
+    #[error("send failed: {0:?}")]
     Send(SendError),
     /// Receiving failed.
+    #[error("receive failed: {0:?}")]
     Receive(ReceiveError),
 }
-
-impl fmt::Display for PortError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            PortError::Loan(e) => write!(f, "loan failed: {e:?}"),
-            PortError::Send(e) => write!(f, "send failed: {e:?}"),
-            PortError::Receive(e) => write!(f, "receive failed: {e:?}"),
-        }
-    }
-}
-
-impl std::error::Error for PortError {}
 
 impl From<LoanError> for PortError {
     fn from(e: LoanError) -> Self {

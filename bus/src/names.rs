@@ -12,16 +12,21 @@ pub const MAX_INSTANCE_LEN: usize = 32;
 pub const NAME_PREFIX: &str = "nanotrack";
 
 /// Why an instance name was refused.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum InstanceNameError {
     /// The name is empty.
+    #[error("the instance name is empty")]
     Empty,
     /// The name is longer than [`MAX_INSTANCE_LEN`] bytes.
+    #[error("the instance name is {len} bytes long, at most {MAX_INSTANCE_LEN} are allowed")]
     TooLong {
         /// Length of the refused name in bytes.
         len: usize,
     },
     /// The name contains a character outside `[A-Za-z0-9_-]`.
+    #[error(
+        "the instance name contains {ch:?} at byte {pos}; only ASCII letters, digits, '-' and '_' are allowed"
+    )]
     InvalidChar {
         /// The offending character.
         ch: char,
@@ -29,33 +34,12 @@ pub enum InstanceNameError {
         pos: usize,
     },
     /// The name does not start with an ASCII letter or digit.
+    #[error("the instance name starts with {ch:?}; it must start with an ASCII letter or digit")]
     BadFirstChar {
         /// The offending first character.
         ch: char,
     },
 }
-
-impl fmt::Display for InstanceNameError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Self::Empty => write!(f, "the instance name is empty"),
-            Self::TooLong { len } => write!(
-                f,
-                "the instance name is {len} bytes long, at most {MAX_INSTANCE_LEN} are allowed"
-            ),
-            Self::InvalidChar { ch, pos } => write!(
-                f,
-                "the instance name contains {ch:?} at byte {pos}; only ASCII letters, digits, '-' and '_' are allowed"
-            ),
-            Self::BadFirstChar { ch } => write!(
-                f,
-                "the instance name starts with {ch:?}; it must start with an ASCII letter or digit"
-            ),
-        }
-    }
-}
-
-impl std::error::Error for InstanceNameError {}
 
 /// A validated instance name: 1 to [`MAX_INSTANCE_LEN`] characters from `[A-Za-z0-9_-]`,
 /// starting with a letter or digit. Every accepted name yields valid iceoryx2 service and node

@@ -43,11 +43,16 @@ pub struct BuiltSettings {
 }
 
 /// Why [`Settings::build`] refused the settings.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum BuildRefusal {
     /// A block of a controller cannot be discretised.
+    #[error("design refused: {0}")]
     Discretisation(BlockError),
     /// The sampled closed loop is unstable.
+    #[error(
+        "design refused: the sampled loop with {controller} is unstable \
+                 (closed-loop pole |z| = {worst_pole:.6})"
+    )]
     Unstable {
         /// The controller.
         controller: &'static str,
@@ -55,6 +60,10 @@ pub enum BuildRefusal {
         worst_pole: f64,
     },
     /// The sampled loop's modulus margin is below the configured floor.
+    #[error(
+        "design refused: the sampled loop with {controller} has a modulus margin of \
+                 {margin:.3} (at {at_hz:.0} Hz), below peak_design.min_modulus_margin = {floor}"
+    )]
     ModulusMargin {
         /// The controller.
         controller: &'static str,
@@ -66,34 +75,6 @@ pub enum BuildRefusal {
         floor: f64,
     },
 }
-
-impl std::fmt::Display for BuildRefusal {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::Discretisation(e) => write!(f, "design refused: {e}"),
-            Self::Unstable {
-                controller,
-                worst_pole,
-            } => write!(
-                f,
-                "design refused: the sampled loop with {controller} is unstable \
-                 (closed-loop pole |z| = {worst_pole:.6})"
-            ),
-            Self::ModulusMargin {
-                controller,
-                margin,
-                at_hz,
-                floor,
-            } => write!(
-                f,
-                "design refused: the sampled loop with {controller} has a modulus margin of \
-                 {margin:.3} (at {at_hz:.0} Hz), below peak_design.min_modulus_margin = {floor}"
-            ),
-        }
-    }
-}
-
-impl std::error::Error for BuildRefusal {}
 
 impl From<BlockError> for BuildRefusal {
     fn from(e: BlockError) -> Self {

@@ -13,12 +13,14 @@ use serde::{Deserialize, Serialize};
 use std::f64::consts::TAU;
 
 /// Why a config was refused.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum ConfigError {
     /// Not valid TOML, an unknown or a missing key, or a wrong type; the
     /// message is the parser's and names the key and line.
+    #[error("invalid config: {}", .0.trim_end())]
     Parse(String),
     /// A value outside its domain.
+    #[error("invalid config: `{field}`: {reason}")]
     Invalid {
         /// Dotted path of the field, e.g. `tracking.notches[1].zeta`.
         field: String,
@@ -26,17 +28,6 @@ pub enum ConfigError {
         reason: String,
     },
 }
-
-impl std::fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::Parse(message) => write!(f, "invalid config: {}", message.trim_end()),
-            Self::Invalid { field, reason } => write!(f, "invalid config: `{field}`: {reason}"),
-        }
-    }
-}
-
-impl std::error::Error for ConfigError {}
 
 /// `[sampling]`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

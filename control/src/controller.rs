@@ -26,7 +26,8 @@ pub struct ControllerDesign {
 }
 
 /// A block that failed to discretise, and why.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("{} block `{}` cannot be discretised: {}", .controller, .block, .error)]
 pub struct BlockError {
     /// Controller name.
     pub controller: String,
@@ -35,18 +36,6 @@ pub struct BlockError {
     /// The reason.
     pub error: DiscretiseError,
 }
-
-impl std::fmt::Display for BlockError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "{} block `{}` cannot be discretised: {}",
-            self.controller, self.block, self.error
-        )
-    }
-}
-
-impl std::error::Error for BlockError {}
 
 impl ControllerDesign {
     /// C(jω) at `f_hz`.

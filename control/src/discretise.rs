@@ -31,34 +31,25 @@ impl Method {
 }
 
 /// Why a section cannot be discretised.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
 pub enum DiscretiseError {
     /// More zeros than poles: no causal discrete equivalent.
+    #[error("section is improper (more zeros than poles)")]
     Improper,
     /// A coefficient is NaN or infinite.
+    #[error("section has a NaN or infinite coefficient")]
     NonFinite,
     /// A resonant pole or zero pair lies at or above the Nyquist frequency,
     /// or the gain cannot be matched.
+    #[error("a pole or zero lies at or above the Nyquist frequency")]
     AboveNyquist,
     /// The sample period is not positive and finite.
+    #[error("sample period must be positive and finite")]
     BadSamplePeriod,
     /// More than one pole at the origin (not a block of this design).
+    #[error("a section may have at most one pole at s = 0")]
     DoubleIntegrator,
 }
-
-impl std::fmt::Display for DiscretiseError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Self::Improper => "section is improper (more zeros than poles)",
-            Self::NonFinite => "section has a NaN or infinite coefficient",
-            Self::AboveNyquist => "a pole or zero lies at or above the Nyquist frequency",
-            Self::BadSamplePeriod => "sample period must be positive and finite",
-            Self::DoubleIntegrator => "a section may have at most one pole at s = 0",
-        })
-    }
-}
-
-impl std::error::Error for DiscretiseError {}
 
 /// Discretises one section with the chosen method.
 pub fn discretise(

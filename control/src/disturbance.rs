@@ -58,11 +58,13 @@ pub fn component_rng(seed: u64, stream: u64) -> ChaCha8Rng {
 }
 
 /// Why a disturbance model (or a shaped noise) cannot be built.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum DisturbanceError {
     /// The settings are invalid.
+    #[error("{0}")]
     Config(ConfigError),
     /// A shaping filter cannot be built.
+    #[error("disturbance component `{component}`: {reason}")]
     Filter {
         /// `floor`, `broadband`, ...
         component: String,
@@ -70,19 +72,6 @@ pub enum DisturbanceError {
         reason: String,
     },
 }
-
-impl std::fmt::Display for DisturbanceError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::Config(e) => e.fmt(f),
-            Self::Filter { component, reason } => {
-                write!(f, "disturbance component `{component}`: {reason}")
-            }
-        }
-    }
-}
-
-impl std::error::Error for DisturbanceError {}
 
 impl From<ConfigError> for DisturbanceError {
     fn from(e: ConfigError) -> Self {

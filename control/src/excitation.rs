@@ -19,21 +19,14 @@ pub const STREAM_BAND_NOISE: u64 = 16;
 pub const STREAM_MULTISINE_PHASES: u64 = 17;
 
 /// An excitation spec that cannot be realised.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+#[error("invalid excitation: `{}`: {}", .field, .reason)]
 pub struct ExcitationError {
     /// The offending field.
     pub field: &'static str,
     /// Why.
     pub reason: String,
 }
-
-impl std::fmt::Display for ExcitationError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(f, "invalid excitation: `{}`: {}", self.field, self.reason)
-    }
-}
-
-impl std::error::Error for ExcitationError {}
 
 fn invalid(field: &'static str, reason: impl Into<String>) -> ExcitationError {
     ExcitationError {

@@ -36,24 +36,15 @@ use crate::disturbance::{DisturbanceError, DisturbanceModel, DisturbanceSample, 
 use crate::state_space::StateSpace;
 
 /// Why a simulator cannot be built.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum SimulatorError {
     /// The disturbance model (or the settings) was refused.
+    #[error("{0}")]
     Disturbance(DisturbanceError),
     /// The discrete plant has a non-finite entry.
+    #[error("plant simulator: {0}")]
     Plant(String),
 }
-
-impl std::fmt::Display for SimulatorError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::Disturbance(e) => e.fmt(f),
-            Self::Plant(reason) => write!(f, "plant simulator: {reason}"),
-        }
-    }
-}
-
-impl std::error::Error for SimulatorError {}
 
 impl From<DisturbanceError> for SimulatorError {
     fn from(e: DisturbanceError) -> Self {

@@ -21,24 +21,15 @@ pub struct Record {
 }
 
 /// Why a simulation could not run.
-#[derive(Debug)]
+#[derive(Debug, thiserror::Error)]
 pub enum SimulationError {
     /// The plant or its disturbance could not be built.
+    #[error("{0}")]
     Simulator(SimulatorError),
     /// A controller could not be built.
+    #[error("{0}")]
     Controller(BlockError),
 }
-
-impl std::fmt::Display for SimulationError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::Simulator(e) => e.fmt(f),
-            Self::Controller(e) => e.fmt(f),
-        }
-    }
-}
-
-impl std::error::Error for SimulationError {}
 
 /// Runs `samples` samples with `mode` from the first sample on, the robot
 /// servo as given.

@@ -25,39 +25,30 @@ pub use session::{IdentReport, Identification};
 pub use summary::IdentSummary;
 
 /// Why an identification step failed.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum IdentError {
     /// The settings' controllers could not be built.
+    #[error("identification: settings: {0}")]
     Settings(String),
     /// A plan could not be made into an excitation.
+    #[error("identification: plan: {0}")]
     Plan(String),
     /// The record could not be analysed.
+    #[error("identification: estimate: {0}")]
     Estimate(String),
     /// The fit failed.
+    #[error("identification: fit: {0}")]
     Fit(String),
     /// The in-process simulation failed.
+    #[error("identification: simulation: {0}")]
     Simulation(String),
     /// No notches could be proposed (or analysed).
+    #[error("identification: notches: {0}")]
     Notch(String),
     /// Calls out of order.
+    #[error("identification: {0}")]
     Sequence(String),
 }
-
-impl std::fmt::Display for IdentError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::Settings(m) => write!(f, "identification: settings: {m}"),
-            Self::Plan(m) => write!(f, "identification: plan: {m}"),
-            Self::Estimate(m) => write!(f, "identification: estimate: {m}"),
-            Self::Fit(m) => write!(f, "identification: fit: {m}"),
-            Self::Simulation(m) => write!(f, "identification: simulation: {m}"),
-            Self::Notch(m) => write!(f, "identification: notches: {m}"),
-            Self::Sequence(m) => write!(f, "identification: {m}"),
-        }
-    }
-}
-
-impl std::error::Error for IdentError {}
 
 /// Serialises a complex number as `[re, im]`.
 pub(crate) fn serialize_complex<S: serde::Serializer>(

@@ -20,21 +20,14 @@
 use serde::{Deserialize, Serialize};
 
 /// A `u32` from shared memory that is no value of the enumeration it was decoded into.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("unknown {} value {}", .field, .value)]
 pub struct UnknownValue {
     /// Which enumeration was decoded.
     pub field: &'static str,
     /// The value found.
     pub value: u32,
 }
-
-impl core::fmt::Display for UnknownValue {
-    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        write!(f, "unknown {} value {}", self.field, self.value)
-    }
-}
-
-impl std::error::Error for UnknownValue {}
 
 /// Operating modes of the loop (Sec. III-B, III-C, IV of the paper).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]

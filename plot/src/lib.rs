@@ -188,33 +188,17 @@ pub fn default_size(n_panels: usize, columns: usize) -> (u32, u32) {
 }
 
 /// Error of [`write_figure`].
-#[derive(Debug)]
+#[derive(Debug, thiserror::Error)]
 pub enum PlotError {
     /// Creating the directory or writing a file failed.
-    Io(std::io::Error, PathBuf),
+    #[error("cannot write {path}: {0}", path = .1.display())]
+    Io(#[source] std::io::Error, PathBuf),
     /// The plotting backend failed (or the figure is unusable, e.g. too large).
+    #[error("drawing failed: {0}")]
     Draw(String),
     /// Nothing to draw: no panels, or no finite data point in any series.
+    #[error("empty figure: {0}")]
     EmptyFigure(String),
-}
-
-impl fmt::Display for PlotError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            PlotError::Io(e, path) => write!(f, "cannot write {}: {e}", path.display()),
-            PlotError::Draw(msg) => write!(f, "drawing failed: {msg}"),
-            PlotError::EmptyFigure(msg) => write!(f, "empty figure: {msg}"),
-        }
-    }
-}
-
-impl std::error::Error for PlotError {
-    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
-        match self {
-            PlotError::Io(e, _) => Some(e),
-            _ => None,
-        }
-    }
 }
 
 /// Writes `DIR/STEM.svg` and `DIR/STEM.png` (creating `DIR`), returns both

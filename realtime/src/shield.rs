@@ -76,14 +76,16 @@ pub const SYSTEM_CPUSET: &str = "nanotrack-system";
 pub const PARTITION_PREFIX: &str = "nanotrack-rt";
 
 /// Why the shield could not be raised.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ShieldError {
     /// No cpuset hierarchy this code can use.
+    #[error("no usable cpuset hierarchy: {detail}")]
     NoCpuset {
         /// What was found instead.
         detail: String,
     },
     /// The core is not one of the CPUs the shield works with.
+    #[error("core {core} is not in the root cpuset's CPUs {cpus:?}")]
     NoSuchCore {
         /// Requested core.
         core: usize,
@@ -91,11 +93,13 @@ pub enum ShieldError {
         cpus: Vec<usize>,
     },
     /// Shielding the core would leave no CPU for the rest of the system.
+    #[error("shielding core {core} would leave no CPU for the system")]
     NothingLeft {
         /// Requested core.
         core: usize,
     },
     /// A cgroup or procfs file could not be read or written.
+    #[error("{}: {detail}", .path.display())]
     Io {
         /// The file.
         path: PathBuf,
@@ -103,6 +107,7 @@ pub enum ShieldError {
         detail: String,
     },
     /// The kernel refused the cpuset partition (cgroup v2).
+    #[error("the kernel refused the cpuset partition {}: {detail}", .path.display())]
     Partition {
         /// The partition's cgroup.
         path: PathBuf,
@@ -110,39 +115,12 @@ pub enum ShieldError {
         detail: String,
     },
     /// The record could not be saved: nothing was changed.
+    #[error("cannot record the shield before raising it ({detail}): nothing changed")]
     Record {
         /// Why.
         detail: String,
     },
 }
-
-impl std::fmt::Display for ShieldError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::NoCpuset { detail } => write!(f, "no usable cpuset hierarchy: {detail}"),
-            Self::NoSuchCore { core, cpus } => {
-                write!(f, "core {core} is not in the root cpuset's CPUs {cpus:?}")
-            }
-            Self::NothingLeft { core } => {
-                write!(f, "shielding core {core} would leave no CPU for the system")
-            }
-            Self::Io { path, detail } => write!(f, "{}: {detail}", path.display()),
-            Self::Partition { path, detail } => write!(
-                f,
-                "the kernel refused the cpuset partition {}: {detail}",
-                path.display()
-            ),
-            Self::Record { detail } => {
-                write!(
-                    f,
-                    "cannot record the shield before raising it ({detail}): nothing changed"
-                )
-            }
-        }
-    }
-}
-
-impl std::error::Error for ShieldError {}
 
 /// One IRQ's affinity before the first change.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]

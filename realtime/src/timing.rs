@@ -140,26 +140,15 @@ impl TimingId {
 }
 
 /// Error building a [`TimingSet`].
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum TimingError {
     /// The name is empty or contains ',', ' ', '\r' or '\n' (it becomes an hlog tag).
+    #[error("invalid histogram name {0:?}: must be non-empty without ',', ' ', CR or LF")]
     InvalidName(String),
     /// The name is already in the set.
+    #[error("duplicate histogram name {0:?}")]
     Duplicate(String),
 }
-
-impl fmt::Display for TimingError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            TimingError::InvalidName(n) => write!(
-                f,
-                "invalid histogram name {n:?}: must be non-empty without ',', ' ', CR or LF"
-            ),
-            TimingError::Duplicate(n) => write!(f, "duplicate histogram name {n:?}"),
-        }
-    }
-}
-impl std::error::Error for TimingError {}
 
 /// A set of named [`TimingHistogram`]s (names are hlog tags).
 #[derive(Debug, Clone, Default)]
@@ -730,26 +719,18 @@ impl HlogWriter<crate::files::PartialFile> {
 }
 
 /// Error reading an hlog.
-#[derive(Debug)]
+#[derive(Debug, thiserror::Error)]
 pub enum HlogError {
     /// Reading the file failed.
+    #[error("reading hlog: {0}")]
     Io(io::Error),
     /// A line could not be parsed (byte offset).
+    #[error("hlog parse error at byte {0}")]
     Parse(usize),
     /// An interval's histogram could not be decoded.
+    #[error("hlog histogram decode error: {0}")]
     Decode(String),
 }
-
-impl fmt::Display for HlogError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            HlogError::Io(e) => write!(f, "reading hlog: {e}"),
-            HlogError::Parse(o) => write!(f, "hlog parse error at byte {o}"),
-            HlogError::Decode(e) => write!(f, "hlog histogram decode error: {e}"),
-        }
-    }
-}
-impl std::error::Error for HlogError {}
 
 /// Decodes an hlog into one merged histogram per tag (`""` for untagged), with
 /// the number of intervals merged.

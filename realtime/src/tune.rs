@@ -71,19 +71,12 @@ impl Default for TuneOptions {
 }
 
 /// Why a holder is refused outright (nothing changed).
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{reason}")]
 pub struct Conflict {
     /// Why, naming the other holder.
     pub reason: String,
 }
-
-impl std::fmt::Display for Conflict {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.reason)
-    }
-}
-
-impl std::error::Error for Conflict {}
 
 const STEP_RT: &str = "rt-throttling";
 const STEP_DMA: &str = "cpu-dma-latency";

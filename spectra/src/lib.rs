@@ -39,9 +39,10 @@ use std::fmt;
 use std::sync::Arc;
 
 /// A spectral analysis that cannot be done as asked.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum SpectraError {
     /// A configuration value is out of range.
+    #[error("{field}: {reason}")]
     Config {
         /// The offending field.
         field: &'static str,
@@ -49,6 +50,7 @@ pub enum SpectraError {
         reason: String,
     },
     /// The signal is shorter than one segment.
+    #[error("the signal has {len} samples, fewer than one segment (nperseg = {nperseg})")]
     TooShort {
         /// Samples available.
         len: usize,
@@ -56,11 +58,13 @@ pub enum SpectraError {
         nperseg: usize,
     },
     /// A sample is NaN or infinite.
+    #[error("sample {index} is not a finite number")]
     NonFinite {
         /// Its index.
         index: usize,
     },
     /// Input and output of a cross-spectrum differ in length.
+    #[error("the two signals differ in length ({first} and {second} samples)")]
     LengthMismatch {
         /// Length of the first signal.
         first: usize,
@@ -68,27 +72,6 @@ pub enum SpectraError {
         second: usize,
     },
 }
-
-impl fmt::Display for SpectraError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            Self::Config { field, reason } => write!(f, "{field}: {reason}"),
-            Self::TooShort { len, nperseg } => write!(
-                f,
-                "the signal has {len} samples, fewer than one segment (nperseg = {nperseg})"
-            ),
-            Self::NonFinite { index } => {
-                write!(f, "sample {index} is not a finite number")
-            }
-            Self::LengthMismatch { first, second } => write!(
-                f,
-                "the two signals differ in length ({first} and {second} samples)"
-            ),
-        }
-    }
-}
-
-impl std::error::Error for SpectraError {}
 
 fn config_error(field: &'static str, reason: impl Into<String>) -> SpectraError {
     SpectraError::Config {

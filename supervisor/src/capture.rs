@@ -13,16 +13,9 @@ use bus::stall::{Stall, StallInput, StallTracker};
 use bus::{BusSubscriber, TelemetryBatch, sensor_flags};
 
 /// Why a stretch could not be read.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
 pub struct CaptureError(pub String);
-
-impl std::fmt::Display for CaptureError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(&self.0)
-    }
-}
-
-impl std::error::Error for CaptureError {}
 
 /// A stretch of telemetry.
 #[derive(Clone, Debug, Default)]

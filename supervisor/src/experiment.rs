@@ -114,19 +114,25 @@ impl Default for Durations {
 }
 
 /// Why the experiment stopped.
-#[derive(Debug)]
+#[derive(Debug, thiserror::Error)]
 pub enum ExperimentError {
     /// A request was refused or not answered.
+    #[error("{0}: {message}", message = .1.message)]
     Refused(&'static str, Refusal),
     /// The telemetry stopped or could not be read.
+    #[error("telemetry: {0}")]
     Telemetry(String),
     /// An estimate could not be computed.
+    #[error("analysis: {0}")]
     Analysis(String),
     /// Writing the report failed.
+    #[error("report: {0}")]
     Report(String),
     /// A stop signal (SIGINT, SIGTERM, SIGHUP, SIGQUIT) ended the experiment.
+    #[error("interrupted: {0}")]
     Interrupted(String),
     /// The loop tripped to the safe state during a step (at this sample).
+    #[error("{step}: the loop tripped to the safe state at sample {seq} (see rt-loop's log)")]
     Tripped {
         /// The step.
         step: String,
@@ -134,24 +140,6 @@ pub enum ExperimentError {
         seq: u64,
     },
 }
-
-impl std::fmt::Display for ExperimentError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        match self {
-            Self::Refused(step, r) => write!(f, "{step}: {}", r.message),
-            Self::Telemetry(m) => write!(f, "telemetry: {m}"),
-            Self::Analysis(m) => write!(f, "analysis: {m}"),
-            Self::Report(m) => write!(f, "report: {m}"),
-            Self::Interrupted(m) => write!(f, "interrupted: {m}"),
-            Self::Tripped { step, seq } => write!(
-                f,
-                "{step}: the loop tripped to the safe state at sample {seq} (see rt-loop's log)"
-            ),
-        }
-    }
-}
-
-impl std::error::Error for ExperimentError {}
 
 impl From<CaptureError> for ExperimentError {
     fn from(e: CaptureError) -> Self {
