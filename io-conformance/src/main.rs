@@ -21,6 +21,7 @@ use io_conformance::{
     check_version, shm_entry_pid, timeout_observed, timeout_violated,
 };
 use realtime::monotonic_ns;
+use rustix::process::{Pid, Signal, kill_process};
 
 const AFTER_HELP: &str = "\
 THE DRIVER
@@ -130,12 +131,12 @@ impl Driver {
         }
     }
 
-    fn signal(&self, sig: i32) {
-        if let Some(c) = &self.child {
-            // SAFETY: kill(2) on our own child's pid; no memory is touched.
-            unsafe {
-                libc::kill(c.id() as i32, sig);
-            }
+    fn signal(&self, sig: Signal) {
+        if let Some(c) = &self.child
+            && let Some(pid) = Pid::from_raw(c.id() as i32)
+        {
+            // our own child's pid, not reaped yet
+            let _ = kill_process(pid, sig);
         }
     }
 
@@ -522,7 +523,7 @@ impl Suite {
         obs.run_for(&c, Answer::Constant(current), 20_000_000, |_| false);
         let beats_before = obs.beats.len();
         let term_ns = monotonic_ns();
-        driver.signal(libc::SIGTERM);
+        driver.signal(Signal::TERM);
         let limit_ns = secs_ns(self.cli.shutdown_timeout);
         let mut exit = None;
         while monotonic_ns() < term_ns + limit_ns {
@@ -541,7 +542,7 @@ impl Suite {
             .find(|b| b.pid == driver_pid || driver_pid == 0)
             .copied();
         if exit.is_none() {
-            driver.signal(libc::SIGKILL);
+            driver.signal(Signal::KILL);
             std::thread::sleep(Duration::from_millis(100));
             let _ = driver.exited();
         }

@@ -174,9 +174,9 @@ impl ChildGuard {
     /// Sends SIGTERM and waits (SIGKILL after `grace`); returns the exit code.
     pub fn stop(&mut self, grace: Duration) -> Option<i32> {
         let mut child = self.child.take()?;
-        // SAFETY: kill(2) on our own child's pid; it is not reaped yet.
-        unsafe {
-            libc::kill(child.id() as libc::pid_t, libc::SIGTERM);
+        // our own child's pid: it is not reaped yet
+        if let Some(pid) = rustix::process::Pid::from_raw(child.id() as i32) {
+            let _ = rustix::process::kill_process(pid, rustix::process::Signal::TERM);
         }
         let t0 = std::time::Instant::now();
         loop {

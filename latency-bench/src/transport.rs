@@ -377,14 +377,12 @@ impl PongEnd for UdsEnd {
         if !self.wait_in_poll || self.have >= SAMPLE_BYTES {
             return;
         }
-        let mut fd = libc::pollfd {
-            fd: std::os::fd::AsRawFd::as_raw_fd(&self.stream),
-            events: libc::POLLIN,
-            revents: 0,
+        use rustix::event::{PollFd, PollFlags, Timespec, poll};
+        let mut fds = [PollFd::new(&self.stream, PollFlags::IN)];
+        let timeout = Timespec {
+            tv_sec: i64::from(timeout_ms / 1000),
+            tv_nsec: i64::from(timeout_ms % 1000) * 1_000_000,
         };
-        // SAFETY: one valid pollfd for the duration of the call.
-        unsafe {
-            libc::poll(&mut fd, 1, timeout_ms);
-        }
+        let _ = poll(&mut fds, (timeout_ms >= 0).then_some(&timeout));
     }
 }

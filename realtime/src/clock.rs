@@ -1,8 +1,13 @@
 //! `CLOCK_MONOTONIC` in nanoseconds and absolute sleeps on it.
 //!
 //! `clock_gettime(CLOCK_MONOTONIC)` is served by the vDSO on Linux/x86-64 (no
-//! kernel entry), which makes it the one "syscall" the RT path may make. Neither
-//! function here allocates.
+//! kernel entry), which makes it the one "syscall" the RT path may make. Both
+//! calls go through rustix (its own vDSO lookup, done once, then a plain call;
+//! `examples/clock_cost.rs` times it against glibc's). Neither function here
+//! allocates.
+
+use rustix::thread::{ClockId as SleepClock, clock_nanosleep_absolute};
+use rustix::time::{ClockId, Timespec, clock_gettime};
 
 /// Nanoseconds per second.
 pub const NS_PER_SEC: u64 = 1_000_000_000;
@@ -12,14 +17,8 @@ pub const NS_PER_SEC: u64 = 1_000_000_000;
 /// Monotonic, unaffected by wall-clock steps, starts at an arbitrary point (boot).
 #[inline]
 pub fn monotonic_ns() -> u64 {
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: `ts` is a valid, writable `timespec` that lives for the call;
-    // CLOCK_MONOTONIC is always supported on Linux, so the call cannot fail.
-    let rc = unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    debug_assert_eq!(rc, 0, "clock_gettime(CLOCK_MONOTONIC) failed");
+    // CLOCK_MONOTONIC is always supported on Linux: the call cannot fail.
+    let ts = clock_gettime(ClockId::Monotonic);
     (ts.tv_sec as u64)
         .wrapping_mul(NS_PER_SEC)
         .wrapping_add(ts.tv_nsec as u64)
@@ -27,10 +26,10 @@ pub fn monotonic_ns() -> u64 {
 
 /// Converts a nanosecond count into a `timespec`.
 #[inline]
-pub fn ns_to_timespec(ns: u64) -> libc::timespec {
-    libc::timespec {
-        tv_sec: (ns / NS_PER_SEC) as libc::time_t,
-        tv_nsec: (ns % NS_PER_SEC) as libc::c_long,
+pub fn ns_to_timespec(ns: u64) -> Timespec {
+    Timespec {
+        tv_sec: (ns / NS_PER_SEC) as _,
+        tv_nsec: (ns % NS_PER_SEC) as _,
     }
 }
 
@@ -42,22 +41,7 @@ pub fn ns_to_timespec(ns: u64) -> libc::timespec {
 #[inline]
 pub fn sleep_until_ns(deadline_ns: u64) {
     let ts = ns_to_timespec(deadline_ns);
-    loop {
-        // SAFETY: `ts` is a valid `timespec`; the remaining-time pointer may be null
-        // for TIMER_ABSTIME sleeps. clock_nanosleep returns an error number instead
-        // of setting errno and touches no other memory.
-        let rc = unsafe {
-            libc::clock_nanosleep(
-                libc::CLOCK_MONOTONIC,
-                libc::TIMER_ABSTIME,
-                &ts,
-                core::ptr::null_mut(),
-            )
-        };
-        if rc != libc::EINTR {
-            return;
-        }
-    }
+    while let Err(rustix::io::Errno::INTR) = clock_nanosleep_absolute(SleepClock::Monotonic, &ts) {}
 }
 
 #[cfg(test)]

@@ -74,25 +74,16 @@ pub fn die_with_parent() -> ParentBinding {
     let Ok(launcher) = value.trim().parse::<u32>() else {
         return ParentBinding::Invalid(format!("{value:?} is not a pid"));
     };
-    // SAFETY: PR_SET_PDEATHSIG takes a signal number; no memory is passed.
-    let rc = unsafe {
-        libc::prctl(
-            libc::PR_SET_PDEATHSIG,
-            libc::SIGTERM as libc::c_ulong,
-            0,
-            0,
-            0,
-        )
-    };
-    if rc != 0 {
+    if let Err(e) =
+        rustix::process::set_parent_process_death_signal(Some(rustix::process::Signal::TERM))
+    {
         return ParentBinding::Invalid(format!(
             "prctl(PR_SET_PDEATHSIG): {}",
-            std::io::Error::last_os_error()
+            std::io::Error::from(e)
         ));
     }
     // Checked after the request: a launcher that died before it is seen here.
-    // SAFETY: getppid has no preconditions.
-    let parent = unsafe { libc::getppid() } as u32;
+    let parent = rustix::process::getppid().map_or(0, |p| p.as_raw_nonzero().get() as u32);
     if parent == launcher {
         return ParentBinding::Bound { launcher };
     }

@@ -27,7 +27,6 @@
 
 use std::fs::{self, File, OpenOptions};
 use std::io::Write;
-use std::os::fd::AsRawFd;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -185,8 +184,7 @@ impl Records {
         let dir = Self::dir_at(root);
         fs::create_dir_all(&dir).map_err(|e| json_err(&dir, e))?;
         let meta = fs::metadata(&dir).map_err(|e| json_err(&dir, e))?;
-        // SAFETY: geteuid has no preconditions.
-        let me = unsafe { libc::geteuid() };
+        let me = rustix::process::geteuid().as_raw();
         if !meta.is_dir() || meta.uid() != me || meta.mode() & 0o022 != 0 {
             return Err(format!(
                 "{} is not a directory of uid {me} writable by it alone (uid {}, mode {:o}):                  not trusted",
@@ -202,10 +200,9 @@ impl Records {
             .write(true)
             .open(&path)
             .map_err(|e| json_err(&path, e))?;
-        // SAFETY: flock on an fd we own; it blocks until the lock is ours.
-        if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX) } != 0 {
-            return Err(json_err(&path, std::io::Error::last_os_error()));
-        }
+        // Blocks until the lock is ours.
+        rustix::fs::flock(&file, rustix::fs::FlockOperation::LockExclusive)
+            .map_err(|e| json_err(&path, std::io::Error::from(e)))?;
         Ok(Self {
             root: root.to_path_buf(),
             dir,

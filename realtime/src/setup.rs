@@ -195,27 +195,18 @@ impl RtSetup {
 /// by [`RtSetup::apply`]; it only affects this thread's sleeps.
 pub fn set_min_timer_slack() -> StepOutcome {
     const STEP: &str = "timer-slack";
-    // SAFETY: PR_SET_TIMERSLACK takes an integer argument and touches no memory of
-    // ours; the unused trailing arguments are passed as 0.
-    let rc = unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) };
-    if rc == 0 {
-        StepOutcome::applied(STEP, "1 ns (default 50 µs)")
-    } else {
-        StepOutcome::refused(
+    match rustix::thread::set_current_timer_slack(core::num::NonZeroU64::new(1)) {
+        Ok(()) => StepOutcome::applied(STEP, "1 ns (default 50 µs)"),
+        Err(e) => StepOutcome::refused(
             STEP,
-            format!(
-                "prctl(PR_SET_TIMERSLACK): {}",
-                std::io::Error::last_os_error()
-            ),
-        )
+            format!("prctl(PR_SET_TIMERSLACK): {}", std::io::Error::from(e)),
+        ),
     }
 }
 
 /// Current thread's timer slack in ns.
 pub fn timer_slack_ns() -> Option<u64> {
-    // SAFETY: PR_GET_TIMERSLACK takes no pointer arguments and returns the value.
-    let rc = unsafe { libc::prctl(libc::PR_GET_TIMERSLACK, 0, 0, 0, 0) };
-    (rc >= 0).then_some(rc as u64)
+    rustix::thread::current_timer_slack().ok()
 }
 
 /// Pins the current thread to `core` (core_affinity). `None` → skipped.
@@ -257,30 +248,30 @@ pub fn keep_off_core(core: Option<usize>) -> StepOutcome {
     let Some(core) = core else {
         return StepOutcome::skipped(STEP, "no RT core configured");
     };
-    // SAFETY: `set` is a plain bit set, zero-initialised; sched_getaffinity and
-    // sched_setaffinity read/write at most size_of::<cpu_set_t>() bytes of it.
-    unsafe {
-        let mut set: libc::cpu_set_t = core::mem::zeroed();
-        let size = core::mem::size_of::<libc::cpu_set_t>();
-        if libc::sched_getaffinity(0, size, &mut set) != 0 {
+    // core_affinity pins to one core; removing one from the allowed set is
+    // sched_getaffinity / sched_setaffinity on the calling thread (rustix).
+    use rustix::thread::{CpuSet, sched_getaffinity, sched_setaffinity};
+    let mut set = match sched_getaffinity(None) {
+        Ok(s) => s,
+        Err(e) => {
             return StepOutcome::refused(
                 STEP,
-                format!("sched_getaffinity: {}", std::io::Error::last_os_error()),
+                format!("sched_getaffinity: {}", std::io::Error::from(e)),
             );
         }
-        if core >= libc::CPU_SETSIZE as usize || !libc::CPU_ISSET(core, &set) {
-            return StepOutcome::skipped(STEP, format!("core {core} not allowed anyway"));
-        }
-        libc::CPU_CLR(core, &mut set);
-        if libc::CPU_COUNT(&set) == 0 {
-            return StepOutcome::skipped(STEP, format!("core {core} is the only CPU allowed"));
-        }
-        if libc::sched_setaffinity(0, size, &set) != 0 {
-            return StepOutcome::refused(
-                STEP,
-                format!("sched_setaffinity: {}", std::io::Error::last_os_error()),
-            );
-        }
+    };
+    if core >= CpuSet::MAX_CPU || !set.is_set(core) {
+        return StepOutcome::skipped(STEP, format!("core {core} not allowed anyway"));
+    }
+    set.unset(core);
+    if set.count() == 0 {
+        return StepOutcome::skipped(STEP, format!("core {core} is the only CPU allowed"));
+    }
+    if let Err(e) = sched_setaffinity(None, &set) {
+        return StepOutcome::refused(
+            STEP,
+            format!("sched_setaffinity: {}", std::io::Error::from(e)),
+        );
     }
     StepOutcome::applied(STEP, format!("off core {core}"))
 }
@@ -341,9 +332,8 @@ fn set_other() -> StepOutcome {
     let rc =
         unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_OTHER, &param) };
     if rc == 0 {
-        // SAFETY: getpriority only reads the calling thread's nice value
-        // (PRIO_PROCESS with who = 0 is the calling thread on Linux).
-        let nice = unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) };
+        // PRIO_PROCESS with who = 0 is the calling thread on Linux.
+        let nice = rustix::process::getpriority_process(None).unwrap_or(0);
         StepOutcome::applied(STEP, format!("{} (nice {nice}, as started)", Policy::Other))
     } else {
         StepOutcome::refused(
@@ -368,26 +358,25 @@ fn describe_tp_error(e: &thread_priority::Error) -> String {
 /// and future mappings are populated when they are made (not on first touch).
 pub fn lock_memory() -> StepOutcome {
     const STEP: &str = "lock-memory";
-    // SAFETY: mlockall takes only flags and has no memory-safety preconditions.
-    let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
-    if rc == 0 {
-        StepOutcome::applied(STEP, "mlockall(MCL_CURRENT|MCL_FUTURE)")
-    } else {
-        let err = std::io::Error::last_os_error();
-        let hint = match err.raw_os_error() {
-            Some(libc::EPERM) => " (needs root / CAP_IPC_LOCK)",
-            Some(libc::ENOMEM) => " (RLIMIT_MEMLOCK too small: raise `ulimit -l`)",
-            _ => "",
-        };
-        StepOutcome::refused(STEP, format!("mlockall failed: {err}{hint}"))
+    use rustix::io::Errno;
+    use rustix::mm::{MlockAllFlags, mlockall};
+    match mlockall(MlockAllFlags::CURRENT | MlockAllFlags::FUTURE) {
+        Ok(()) => StepOutcome::applied(STEP, "mlockall(MCL_CURRENT|MCL_FUTURE)"),
+        Err(e) => {
+            let hint = match e {
+                Errno::PERM => " (needs root / CAP_IPC_LOCK)",
+                Errno::NOMEM => " (RLIMIT_MEMLOCK too small: raise `ulimit -l`)",
+                _ => "",
+            };
+            let err = std::io::Error::from(e);
+            StepOutcome::refused(STEP, format!("mlockall failed: {err}{hint}"))
+        }
     }
 }
 
-/// Page size in bytes (4096 if sysconf fails).
+/// Page size in bytes (from the auxiliary vector).
 pub fn page_size() -> usize {
-    // SAFETY: sysconf only reads a configuration value.
-    let ps = unsafe { libc::sysconf(libc::_SC_PAGESIZE) };
-    if ps > 0 { ps as usize } else { 4096 }
+    rustix::param::page_size()
 }
 
 /// Bytes of stack available below the current frame of the current thread, if

@@ -288,7 +288,7 @@ fn move_ids(from: &Path, to: &Path, file: &str) -> Result<(usize, usize), Shield
     for id in list.split_whitespace() {
         match write_control(&target, id) {
             Ok(()) => moved += 1,
-            Err(e) if e.raw_os_error() == Some(libc::ESRCH) => {}
+            Err(e) if e.raw_os_error() == Some(rustix::io::Errno::SRCH.raw_os_error()) => {}
             Err(_) => refused += 1,
         }
     }

@@ -336,8 +336,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
                 eprintln!("rt-loop: warning: {warning}");
             }
             // For the outside witness of stolen time (/proc/<pid>/task/<tid>).
-            // SAFETY: gettid has no preconditions.
-            let tid = unsafe { libc::gettid() };
+            let tid = rustix::thread::gettid().as_raw_nonzero().get();
             rt_shared
                 .rt_tid
                 .store(u32::try_from(tid).unwrap_or(0), Relaxed);

@@ -45,9 +45,9 @@ pub struct Taken {
 }
 
 fn clock_ticks_per_s() -> u64 {
-    // SAFETY: sysconf has no preconditions.
-    let ticks = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
-    u64::try_from(ticks).ok().filter(|t| *t > 0).unwrap_or(100)
+    Some(rustix::param::clock_ticks_per_second())
+        .filter(|t| *t > 0)
+        .unwrap_or(100)
 }
 
 /// The `steal` value of `cpu<core>` in a `/proc/stat` text.

@@ -8,6 +8,7 @@ use clap::{Parser, Subcommand};
 use realtime::environment::{Plan, read_environment};
 use realtime::tune::{TuneGuard, TuneOptions, restore_at};
 use realtime::{Outcome, StepOutcome};
+use rustix::process::{Pid, Signal, WaitOptions, kill_process, waitpid};
 use std::io::Read;
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::{Path, PathBuf};
@@ -311,6 +312,13 @@ fn children(except: Option<u32>) -> Vec<u32> {
         .collect()
 }
 
+/// Sends `sig` to process `pid` (ignoring a process already gone).
+fn signal(pid: u32, sig: Signal) {
+    if let Some(pid) = Pid::from_raw(pid as i32) {
+        let _ = kill_process(pid, sig);
+    }
+}
+
 /// Ends what CMD left running below us: SIGTERM, SIGKILL after 3 s, and
 /// reaps it. Returns how many there were.
 fn end_leftovers(guardian: Option<u32>) -> usize {
@@ -319,25 +327,23 @@ fn end_leftovers(guardian: Option<u32>) -> usize {
         return 0;
     }
     for &pid in &left {
-        // SAFETY: kill(2) on our own (reparented) child.
-        unsafe { libc::kill(pid as libc::pid_t, libc::SIGTERM) };
+        // our own (reparented) child
+        signal(pid, Signal::TERM);
     }
     let end = Instant::now() + Duration::from_secs(3);
     let mut waiting = left.clone();
     while !waiting.is_empty() {
+        // still running: WNOHANG finds nothing to reap
         waiting.retain(|&pid| {
-            // SAFETY: waitpid on our own child with WNOHANG; status is a local.
-            let mut status = 0;
-            unsafe { libc::waitpid(pid as libc::pid_t, &mut status, libc::WNOHANG) == 0 }
+            matches!(
+                waitpid(Pid::from_raw(pid as i32), WaitOptions::NOHANG),
+                Ok(None)
+            )
         });
         if Instant::now() >= end {
             for &pid in &waiting {
-                // SAFETY: kill(2) and a blocking waitpid on our own child.
-                unsafe {
-                    libc::kill(pid as libc::pid_t, libc::SIGKILL);
-                    let mut status = 0;
-                    libc::waitpid(pid as libc::pid_t, &mut status, 0);
-                }
+                signal(pid, Signal::KILL);
+                let _ = waitpid(Pid::from_raw(pid as i32), WaitOptions::empty());
             }
             break;
         }
@@ -374,9 +380,8 @@ fn hold(root: &Path, mut opts: TuneOptions, quiet: bool, cmd: &[String]) -> Exit
 
     // Orphans of CMD (e.g. the processes of a SIGKILLed run.sh) come to us,
     // so that none outlives the tuning.
-    // SAFETY: PR_SET_CHILD_SUBREAPER takes an integer; no memory is passed.
-    unsafe { libc::prctl(libc::PR_SET_CHILD_SUBREAPER, 1 as libc::c_ulong, 0, 0, 0) };
-    let me = std::process::id() as libc::pid_t;
+    let _ = rustix::process::set_child_subreaper(Some(rustix::process::getpid()));
+    let me = rustix::process::getpid();
     let mut command = Command::new(&cmd[0]);
     command.args(&cmd[1..]);
     command.env_remove("NANOTRACK_RT_CPUSET");
@@ -384,23 +389,17 @@ fn hold(root: &Path, mut opts: TuneOptions, quiet: bool, cmd: &[String]) -> Exit
         command.env("NANOTRACK_RT_CPUSET", cpuset);
     }
     // SAFETY: the hook runs in the forked child before exec and only calls
-    // async-signal-safe functions (sigemptyset, pthread_sigmask, prctl,
-    // getppid) on locals: CMD starts with an empty signal mask instead of
-    // inheriting ours, and gets SIGTERM when this process dies (checked
-    // against a death before the request).
+    // async-signal-safe functions on locals (sigemptyset, pthread_sigmask, and
+    // rustix's raw prctl and getppid syscalls): CMD starts with an empty signal
+    // mask instead of inheriting ours, and gets SIGTERM when this process dies
+    // (checked against a death before the request).
     unsafe {
         command.pre_exec(move || {
             let mut empty: libc::sigset_t = core::mem::zeroed();
             libc::sigemptyset(&mut empty);
             libc::pthread_sigmask(libc::SIG_SETMASK, &empty, core::ptr::null_mut());
-            libc::prctl(
-                libc::PR_SET_PDEATHSIG,
-                libc::SIGTERM as libc::c_ulong,
-                0,
-                0,
-                0,
-            );
-            if libc::getppid() != me {
+            let _ = rustix::process::set_parent_process_death_signal(Some(Signal::TERM));
+            if rustix::process::getppid() != Some(me) {
                 return Err(std::io::Error::other("rt-tune died before CMD started"));
             }
             Ok(())
@@ -414,7 +413,7 @@ fn hold(root: &Path, mut opts: TuneOptions, quiet: bool, cmd: &[String]) -> Exit
             return Exit::NotStarted;
         }
     };
-    let pid = child.id() as libc::pid_t;
+    let pid = child.id();
 
     std::thread::Builder::new()
         .name("rt-tune-signals".into())
@@ -427,9 +426,11 @@ fn hold(root: &Path, mut opts: TuneOptions, quiet: bool, cmd: &[String]) -> Exit
                 if rc != 0 {
                     continue;
                 }
-                // SAFETY: kill has no memory-safety preconditions. The child is not
-                // reaped until the main thread's wait returns, so `pid` still names it.
-                unsafe { libc::kill(pid, sig) };
+                // The child is not reaped until the main thread's wait returns,
+                // so `pid` still names it.
+                if let Some(sig) = Signal::from_named_raw(sig) {
+                    signal(pid, sig);
+                }
             }
         })
         .ok();
