@@ -5,11 +5,12 @@ use bus::{Bus, BusError, Instance, PeerState, Role};
 use crate::{Exit, Fail};
 
 /// Validates an instance name (the `--instance` value parser): 1-32
-/// characters `[A-Za-z0-9_-]`, starting with a letter or digit.
+/// characters `[A-Za-z0-9_-]`, starting with a letter or digit. The refusal
+/// reads as the bus's (`invalid instance name "a/b": ...`).
 pub fn parse_instance(s: &str) -> Result<String, String> {
     Instance::new(s)
         .map(|i| i.as_str().to_owned())
-        .map_err(|e| e.to_string())
+        .map_err(|e| format!("invalid instance name {s:?}: {e}"))
 }
 
 /// `--instance NAME` (default `nanotrack`), checked when the command line is
@@ -69,7 +70,11 @@ mod tests {
 
     #[test]
     fn bad_names_and_contract_mismatches_are_bad_input_the_rest_the_bus() {
-        assert!(parse_instance("a/b").unwrap_err().contains("instance name"));
+        assert!(
+            parse_instance("a/b")
+                .unwrap_err()
+                .starts_with("invalid instance name \"a/b\": ")
+        );
         assert_eq!(parse_instance("set-1").unwrap(), "set-1");
         let mismatch = BusError::ContractMismatch {
             service: "s".into(),
