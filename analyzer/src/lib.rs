@@ -1,5 +1,7 @@
 //! The nanotrack analyzer: the design report of the paper's controllers,
-//! and (with the live process set) spectra and frequency responses.
+//! spectra and frequency responses of recordings (`psd`, `frf`), and the
+//! live side of a running set (telemetry intake, `analyzer record`, the
+//! `analysis` results service, the terminal view).
 
 pub mod design;
 pub mod live;

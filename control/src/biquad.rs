@@ -82,23 +82,12 @@ impl Biquad {
 pub const MAX_SECTIONS: usize = 16;
 
 /// A cascade of more than [`MAX_SECTIONS`] sections was asked for.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("a cascade of {sections} sections (at most {MAX_SECTIONS})")]
 pub struct TooManySections {
     /// Sections asked for.
     pub sections: usize,
 }
-
-impl std::fmt::Display for TooManySections {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "a cascade of {} sections (at most {MAX_SECTIONS})",
-            self.sections
-        )
-    }
-}
-
-impl std::error::Error for TooManySections {}
 
 /// A cascade of biquads, e.g. C_mp = PID · notch₁ · notch₂ · peak₁ · peak₂.
 #[derive(Clone, Debug, PartialEq)]

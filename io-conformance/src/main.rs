@@ -7,6 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitCode, Stdio};
 use std::time::Duration;
 
+use app::{ConfigArg, Exit, Fail};
 use bus::iceoryx2::prelude::*;
 use bus::iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use bus::{
@@ -21,6 +22,7 @@ use io_conformance::{
     check_version, shm_entry_pid, timeout_observed, timeout_violated,
 };
 use realtime::monotonic_ns;
+use rustix::process::{Pid, Signal, kill_process};
 
 const AFTER_HELP: &str = "\
 THE DRIVER
@@ -61,9 +63,9 @@ struct Cli {
     #[arg(long, value_name = "COMMAND")]
     driver: String,
 
-    /// The settings the driver runs with (period, timeout, current limit, range).
-    #[arg(long, value_name = "PATH", default_value = "config/paper.toml")]
-    config: PathBuf,
+    // --config: the settings the driver runs with (period, timeout, current limit, range).
+    #[command(flatten)]
+    config: ConfigArg,
 
     /// Largest |applied - sent| current accepted as an echo (A): the DAC's step.
     #[arg(long, value_name = "A", default_value_t = 1e-4)]
@@ -130,12 +132,12 @@ impl Driver {
         }
     }
 
-    fn signal(&self, sig: i32) {
-        if let Some(c) = &self.child {
-            // SAFETY: kill(2) on our own child's pid; no memory is touched.
-            unsafe {
-                libc::kill(c.id() as i32, sig);
-            }
+    fn signal(&self, sig: Signal) {
+        if let Some(c) = &self.child
+            && let Some(pid) = Pid::from_raw(c.id() as i32)
+        {
+            // our own child's pid, not reaped yet
+            let _ = kill_process(pid, sig);
         }
     }
 
@@ -523,7 +525,7 @@ impl Suite {
         obs.run_for(&c, Answer::Constant(current), 20_000_000, |_| false);
         let beats_before = obs.beats.len();
         let term_ns = monotonic_ns();
-        driver.signal(libc::SIGTERM);
+        driver.signal(Signal::TERM);
         let limit_ns = secs_ns(self.cli.shutdown_timeout);
         let mut exit = None;
         while monotonic_ns() < term_ns + limit_ns {
@@ -542,7 +544,7 @@ impl Suite {
             .find(|b| b.pid == driver_pid || driver_pid == 0)
             .copied();
         if exit.is_none() {
-            driver.signal(libc::SIGKILL);
+            driver.signal(Signal::KILL);
             std::thread::sleep(Duration::from_millis(100));
             let _ = driver.exited();
         }
@@ -618,9 +620,12 @@ impl Suite {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     set_log_level(LogLevel::Error);
+    app::run("io-conformance", || run(cli))
+}
+
+fn run(cli: Cli) -> Result<Exit, Fail> {
     if cli.driver.trim().is_empty() {
-        eprintln!("io-conformance: --driver needs a command");
-        return ExitCode::from(2);
+        return Err(Fail::bad_input("--driver needs a command"));
     }
     for (name, v) in [
         ("echo-tolerance-a", cli.echo_tolerance_a),
@@ -628,31 +633,22 @@ fn main() -> ExitCode {
         ("shutdown-timeout", cli.shutdown_timeout),
     ] {
         if !(v.is_finite() && v > 0.0) {
-            eprintln!("io-conformance: --{name} must be a positive number (got {v})");
-            return ExitCode::from(2);
+            return Err(Fail::bad_input(format!(
+                "--{name} must be a positive number (got {v})"
+            )));
         }
     }
     if !(cli.oor_current_a.is_finite() && cli.kp.is_finite() && cli.kd.is_finite()) {
-        eprintln!("io-conformance: --oor-current-a, --kp and --kd must be finite");
-        return ExitCode::from(2);
+        return Err(Fail::bad_input(
+            "--oor-current-a, --kp and --kd must be finite",
+        ));
     }
-    let settings = match std::fs::read_to_string(&cli.config)
-        .map_err(|e| format!("cannot read config {}: {e}", cli.config.display()))
-        .and_then(|t| {
-            Settings::from_toml_str(&t).map_err(|e| format!("{}: {e}", cli.config.display()))
-        }) {
-        Ok(s) => s,
-        Err(e) => {
-            eprintln!("io-conformance: {e}");
-            return ExitCode::from(2);
-        }
-    };
+    let settings = app::load_settings(&cli.config.config)?;
     if cli.oor_current_a.abs() > settings.actuator.current_limit_a {
-        eprintln!(
-            "io-conformance: --oor-current-a {} A is above actuator.current_limit_a {} A (the driver would refuse it)",
+        return Err(Fail::bad_input(format!(
+            "--oor-current-a {} A is above actuator.current_limit_a {} A (the driver would refuse it)",
             cli.oor_current_a, settings.actuator.current_limit_a
-        );
-        return ExitCode::from(2);
+        )));
     }
     let instance = format!("conf{}", std::process::id());
     let log = std::env::temp_dir().join(format!("io-conformance-{instance}.log"));
@@ -684,9 +680,5 @@ fn main() -> ExitCode {
         suite.outcomes.len() - failed,
         suite.outcomes.len()
     );
-    if failed == 0 {
-        ExitCode::SUCCESS
-    } else {
-        ExitCode::from(1)
-    }
+    Ok(if failed == 0 { Exit::Ok } else { Exit::Failed })
 }

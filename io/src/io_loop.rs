@@ -55,7 +55,7 @@
 //! Everything is allocated by [`IoLoop::new`] and the set-up calls
 //! ([`IoPorts::warm_up`] fills the bus's per-thread loan cache). [`IoLoop::tick`],
 //! [`IoLoop::poll_commands`], [`IoLoop::background`] and the run loops do not
-//! allocate (`tests/alloc.rs` counts them). The one-time stderr reports are
+//! allocate (`plant-sim/tests/alloc.rs` counts them). The one-time stderr reports are
 //! formatted into a stack buffer ([`crate::report`]) and cost one `write(2)`
 //! each, made between ticks; they happen on state changes only.
 

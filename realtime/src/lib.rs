@@ -1,6 +1,6 @@
 //! Real-time plumbing for nanotrack's 20 kHz (50 µs period) loops.
 //!
-//! This crate is shared by `rt-loop` and `plant-sim`. It contains no iceoryx2 and
+//! This crate is shared by every process of the set (rt-loop, the I/O processes, the supervisor, the analyzer) and the benchmarks. It contains no iceoryx2 and
 //! no control mathematics: only what a periodic real-time thread on Linux needs to
 //! start, keep time, measure itself and report on its environment.
 //!

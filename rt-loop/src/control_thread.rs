@@ -667,7 +667,7 @@ impl ControlThread {
 pub struct Hlogs(pub Vec<(String, HlogWriter<recfile::files::PartialFile>)>);
 
 impl Hlogs {
-    /// Gives every log its own name (`realtime::files`); a failure is
+    /// Gives every log its own name (`recfile::files`); a failure is
     /// reported and leaves that log under its temporary name.
     pub fn commit(&mut self) {
         for (name, writer) in self.0.drain(..) {

@@ -6,7 +6,7 @@
 //!   rt-loop's answer: an [`Ack`] naming the sensor sample at which the change took effect, or
 //!   a [`Refusal`] (the rt-loop's own refusals are passed on verbatim; on a refusal nothing
 //!   changes). [`Supervisor::status`] gives a [`SystemStatus`]: the latest rt-loop and I/O
-//!   heartbeats, the liveness of rt-loop, plant-sim and analyzer (iceoryx2 node liveness, so
+//!   heartbeats, the liveness of rt-loop, the I/O process and analyzer (iceoryx2 node liveness, so
 //!   a SIGKILLed process shows as dead on the next call), heartbeat ages, and since when the
 //!   loop has been in its mode. [`Supervisor::wait_for`] polls it until a predicate holds.
 //! * [`guard`]: the transition table as data ([`guard::TABLE`]) and its guards (settled,
@@ -15,7 +15,7 @@
 //! * [`arm`]: bringing a tripped loop back, once its cause is gone; [`capture`]: reading
 //!   stretches of telemetry (with the loop's stalls) for it and for the experiment.
 //! * [`console`]: the `supervisor` commands (`status`, `mode`, `peaks`, `servo`, `watch`) and
-//!   their exit statuses ([`console::exit`]).
+//!   their exit statuses (`app::Exit`).
 //!
 //! ```no_run
 //! use core::time::Duration;

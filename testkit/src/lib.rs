@@ -17,7 +17,7 @@
 //!   [`io_peer`]: the test as the I/O process of a real rt-loop.
 //! * [`machine`]: processes by identity (`/proc`), the machine lock, the machine's
 //!   real-time tuning as a test can see it.
-//! * [`text`]: reading what the processes wrote (their recordings: `recfile::read`);
+//! * [`text`]: reading what the processes wrote (logs and text outputs; recordings are read with `recfile::read`);
 //!   [`compare`]: against the reference fixtures.
 
 pub mod alloc;
