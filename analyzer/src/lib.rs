@@ -7,4 +7,6 @@ pub mod design;
 pub mod live;
 pub mod offline;
 pub mod results;
+pub mod run;
+pub mod session;
 pub mod tui;

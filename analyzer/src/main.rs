@@ -6,9 +6,10 @@
 //! arguments); 4 the bus failed; 5 no live analyzer to ask (or no answer).
 
 use analyzer::design;
-use analyzer::live::{self, LiveConfig, LiveOptions, RecordLimit, RecordOptions};
+use analyzer::live::{self, LiveConfig, RecordLimit, RecordOptions};
 use analyzer::offline::{self, ControllerName, FrfRequest, PsdRequest};
 use analyzer::results;
+use analyzer::run::{LiveOptions, run_live};
 use app::{ConfigArg, Exit, Fail, InstanceArg};
 use clap::{Parser, Subcommand};
 use spectra::Window;
@@ -422,7 +423,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             };
             options.config.validate().map_err(live_fail)?;
             let stop = live::stop_on_signals().map_err(live_fail)?;
-            let summary = live::run_live(&options, &stop).map_err(live_fail)?;
+            let summary = run_live(&options, &stop).map_err(live_fail)?;
             print_stdout(&format!("analyzer: {summary}\n"));
             Ok(Exit::Ok)
         }

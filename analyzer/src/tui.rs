@@ -5,7 +5,8 @@
 //! analyzer's own CPU use. Redrawn every [`REFRESH`]; `q`, `Esc` or Ctrl-C
 //! quits and the terminal is restored (also on an error or a panic).
 
-use crate::live::{CpuMeter, LiveConfig, LiveError, LiveSession, mode_name};
+use crate::live::{CpuMeter, LiveConfig, LiveError};
+use crate::session::{LiveSession, mode_name};
 use bus::TimingStats;
 use ratatui::crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
 use ratatui::layout::{Constraint, Direction, Layout};

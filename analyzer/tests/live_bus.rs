@@ -4,8 +4,9 @@
 //! [`LiveSession`] on its own thread (ports are `!Send`), as `analyzer live`
 //! does.
 
-use analyzer::live::{LiveConfig, LiveSession, POLL_INTERVAL};
+use analyzer::live::{LiveConfig, POLL_INTERVAL};
 use analyzer::results::{self, QueryError, ResultsClient};
+use analyzer::session::LiveSession;
 use bus::TelemetryFlags;
 use bus::{
     AnalysisKind, AnalysisRequest, AnalysisSignal, AnalysisStatus, Bus, FrfOutput, Role,

@@ -1,7 +1,8 @@
 //! The terminal view rendered into ratatui's `TestBackend` from a live
 //! session fed with synthetic telemetry.
 
-use analyzer::live::{CpuMeter, LiveConfig, LiveSession};
+use analyzer::live::{CpuMeter, LiveConfig};
+use analyzer::session::LiveSession;
 use analyzer::tui::LiveView;
 use bus::{TELEMETRY_BATCH_LEN, TelemetryBatch, TelemetrySample};
 use ratatui::Terminal;

@@ -12,11 +12,7 @@ use control::Settings;
 use control::loop_controller::Mode;
 use control::plant_sim::PlantSimulator;
 use realtime::clock::Clock;
-use realtime::timing::{TimingSet, interval_channel};
-use rt_loop::handoff;
-use rt_loop::shared::SharedStatus;
-use rt_loop::task::{PollOutcome, RtTask, TIMING_NAMES};
-use std::sync::Arc;
+use rt_loop::task::PollOutcome;
 use std::sync::atomic::Ordering::Relaxed;
 use testkit::alloc::{CountingAllocator, start_counting, stop_counting};
 
@@ -31,25 +27,19 @@ const STALL_LEN: u64 = 20;
 #[test]
 fn a_stalled_controller_runs_over_every_missed_sample_and_answers_the_newest() {
     let settings = Settings::paper();
-    let instance = format!("rtcatch{}", std::process::id());
-    let (peers, ports) = common::open(&instance);
+    let common::TaskUnderTest {
+        peers,
+        mut task,
+        shared,
+        clock,
+        control: _control,
+        collector: _collector,
+    } = common::task_under_test(
+        "rtcatch",
+        common::controller_in(&settings, Mode::TrackPeaks),
+    );
     let (sensor_out, command_in, telemetry_in) =
         (&peers.sensor_out, &peers.command_in, &peers.telemetry_in);
-    let (_control_end, rt_end) = handoff::channel();
-    let shared = Arc::new(SharedStatus::default());
-    let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
-    let clock = common::clock();
-    let (recorder, _collector) = interval_channel(&template, 1_000_000_000, clock.now_ns());
-    let params = common::paper_params();
-    let mut task = RtTask::with_clock(
-        common::controller_in(&settings, Mode::TrackPeaks),
-        ports,
-        rt_end,
-        Arc::clone(&shared),
-        recorder,
-        params,
-        clock.clone(),
-    );
     // The same controller, stepped over every reading in order: what the
     // task's controller must equal after each answer.
     let mut reference = common::controller_in(&settings, Mode::TrackPeaks);
@@ -142,21 +132,16 @@ fn a_stall_during_which_the_io_side_drives_zero_is_caught_up_exactly() {
     const TIMEOUT: u64 = 4;
     let settings = Settings::paper();
     assert_eq!(u64::from(settings.io.command_timeout_periods), TIMEOUT);
-    let instance = format!("rtcatch0{}", std::process::id());
-    let (peers, ports) = common::open(&instance);
-    let (_control_end, rt_end) = handoff::channel();
-    let shared = Arc::new(SharedStatus::default());
-    let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
-    let clock = common::clock();
-    let (recorder, _collector) = interval_channel(&template, 1_000_000_000, clock.now_ns());
-    let mut task = RtTask::with_clock(
+    let common::TaskUnderTest {
+        peers,
+        mut task,
+        shared,
+        clock,
+        control: _control,
+        collector: _collector,
+    } = common::task_under_test(
+        "rtcatch0",
         common::controller_in(&settings, Mode::TrackPeaks),
-        ports,
-        rt_end,
-        Arc::clone(&shared),
-        recorder,
-        common::paper_params(),
-        clock.clone(),
     );
     let mut reference = common::controller_in(&settings, Mode::TrackPeaks);
     let mut sim = PlantSimulator::new(&settings).unwrap();
@@ -221,22 +206,14 @@ fn a_stall_during_which_the_io_side_drives_zero_is_caught_up_exactly() {
 #[test]
 fn the_sensor_queue_holds_a_full_stall_and_a_longer_one_trips() {
     let settings = Settings::paper();
-    let instance = format!("rtqueue{}", std::process::id());
-    let (peers, ports) = common::open(&instance);
-    let (_control_end, rt_end) = handoff::channel();
-    let shared = Arc::new(SharedStatus::default());
-    let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
-    let clock = common::clock();
-    let (recorder, _collector) = interval_channel(&template, 1_000_000_000, clock.now_ns());
-    let mut task = RtTask::with_clock(
-        common::controller_in(&settings, Mode::Analyze),
-        ports,
-        rt_end,
-        Arc::clone(&shared),
-        recorder,
-        common::paper_params(),
-        clock.clone(),
-    );
+    let common::TaskUnderTest {
+        peers,
+        mut task,
+        shared,
+        clock,
+        control: _control,
+        collector: _collector,
+    } = common::task_under_test("rtqueue", common::controller_in(&settings, Mode::Analyze));
     let mut reference = common::controller_in(&settings, Mode::Analyze);
     let mut sim = PlantSimulator::new(&settings).unwrap();
     let depth = bus::SENSOR_QUEUE_DEPTH as u64;

@@ -3,6 +3,7 @@
 //! no deallocation) over 100 000 control cycles, a mode switch with a new
 //! excitation included. The counting allocator sees only this thread.
 
+#[allow(dead_code)]
 mod common;
 
 use control::Settings;

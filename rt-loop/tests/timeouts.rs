@@ -13,11 +13,7 @@ use control::Settings;
 use control::loop_controller::{Mode, TripReason};
 use control::plant_sim::PlantSimulator;
 use realtime::clock::Clock;
-use realtime::timing::{TimingSet, interval_channel};
-use rt_loop::handoff;
-use rt_loop::shared::SharedStatus;
-use rt_loop::task::{PollOutcome, RtTask, TIMING_NAMES};
-use std::sync::Arc;
+use rt_loop::task::{PollOutcome, RtTask};
 use std::sync::atomic::Ordering::Relaxed;
 
 #[test]
@@ -26,21 +22,16 @@ fn the_sensor_timeout_and_the_loss_trip_act_at_their_periods() {
     let timeout_periods = u64::from(settings.rt_loop.sensor_timeout_periods);
     let trip_periods = u64::from(settings.rt_loop.sensor_loss_trip_periods);
     assert_eq!((timeout_periods, trip_periods), (4, 2000));
-    let instance = format!("rttimeout{}", std::process::id());
-    let (peers, ports) = common::open(&instance);
-    let (_control_end, rt_end) = handoff::channel();
-    let shared = Arc::new(SharedStatus::default());
-    let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
-    let clock = common::clock();
-    let (recorder, _collector) = interval_channel(&template, 1_000_000_000, clock.now_ns());
-    let mut task = RtTask::with_clock(
+    let common::TaskUnderTest {
+        peers,
+        mut task,
+        shared,
+        clock,
+        control: _control,
+        collector: _collector,
+    } = common::task_under_test(
+        "rttimeout",
         common::controller_in(&settings, Mode::TrackPeaks),
-        ports,
-        rt_end,
-        Arc::clone(&shared),
-        recorder,
-        common::paper_params(),
-        clock.clone(),
     );
     let mut sim = PlantSimulator::new(&settings).unwrap();
     sim.set_servo(true);

@@ -10,7 +10,11 @@ use control::loop_controller::{LoopController, Mode, ModeChange};
 use control::plant_sim::SensorReading;
 use realtime::clock::{Clock, ManualClock};
 use realtime::pacing::WaitStrategy;
-use rt_loop::task::{RtParams, RtPorts};
+use realtime::timing::{IntervalCollector, TimingSet, interval_channel};
+use rt_loop::handoff::{self, ControlEnd};
+use rt_loop::shared::SharedStatus;
+use rt_loop::task::{RtParams, RtPorts, RtTask, TIMING_NAMES};
+use std::sync::Arc;
 use testkit::peers::IoAndTool;
 
 /// The peers' ports (the I/O side and a tool); the buses stay open as long as this lives.
@@ -95,5 +99,53 @@ pub fn sample(seq: u64, reading: &SensorReading, now_ns: u64) -> SensorSample {
         applied_command_seq: seq - 1,
         flags,
         _reserved: 0,
+    }
+}
+
+/// An RT task under test and everything around it: its peers on a bus of
+/// its own, the control thread's end of the hand-off, the shared status the
+/// test reads, and the manual clock it steps. Keep the whole value alive for
+/// the test (the collector drains the task's timing intervals).
+pub struct TaskUnderTest {
+    /// The I/O side and a tool.
+    pub peers: Peers,
+    /// The task, with the paper's parameters on [`Self::clock`].
+    pub task: RtTask<ManualClock>,
+    /// The control thread's end of the hand-off.
+    pub control: ControlEnd,
+    /// What the task publishes to the other threads.
+    pub shared: Arc<SharedStatus>,
+    /// The task's clock (a shared handle).
+    pub clock: ManualClock,
+    /// The other end of the task's timing intervals.
+    pub collector: IntervalCollector,
+}
+
+/// `controller` as the RT task on instance `<tag><pid>`, with the paper's
+/// parameters, on a manual clock starting at 1 s, with 1 s timing intervals.
+pub fn task_under_test(tag: &str, controller: LoopController) -> TaskUnderTest {
+    let instance = format!("{tag}{}", std::process::id());
+    let (peers, ports) = open(&instance);
+    let (control, rt_end) = handoff::channel();
+    let shared = Arc::new(SharedStatus::default());
+    let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
+    let clock = clock();
+    let (recorder, collector) = interval_channel(&template, 1_000_000_000, clock.now_ns());
+    let task = RtTask::with_clock(
+        controller,
+        ports,
+        rt_end,
+        Arc::clone(&shared),
+        recorder,
+        paper_params(),
+        clock.clone(),
+    );
+    TaskUnderTest {
+        peers,
+        task,
+        control,
+        shared,
+        clock,
+        collector,
     }
 }

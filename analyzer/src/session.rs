@@ -1,0 +1,232 @@
+//! The open live analyzer: its ports (telemetry, heartbeats, events) and the
+//! results service it serves from the telemetry [`crate::live`] keeps. Above
+//! `live` and `results`, below the terminal view and the run loop.
+
+use crate::live::{CpuMeter, LiveConfig, LiveError, LiveState, TelemetryReader};
+use bus::ports::AnalysisServer;
+use bus::stall::StallSummary;
+use bus::{Bus, BusSubscriber, EventKind, IoStatus, LoopEvent, Role, RtLoopStatus};
+use std::time::Instant;
+
+/// An open live analyzer: its ports and its state. Everything runs on the
+/// thread that opened it (the ports are `!Send`): call [`poll`](Self::poll)
+/// every [`crate::live::POLL_INTERVAL`].
+#[derive(Debug)]
+pub struct LiveSession {
+    bus: Bus,
+    reader: TelemetryReader,
+    rt_status: BusSubscriber<RtLoopStatus>,
+    io_status: BusSubscriber<IoStatus>,
+    events: BusSubscriber<LoopEvent>,
+    server: Option<AnalysisServer>,
+    /// Why the results service is not served, if it is not.
+    pub server_note: Option<String>,
+    /// Received telemetry.
+    pub state: LiveState,
+    /// The newest rt-loop heartbeat.
+    pub rt: Option<RtLoopStatus>,
+    /// The newest I/O heartbeat.
+    pub io: Option<IoStatus>,
+    /// Results requests answered.
+    pub requests_served: u64,
+    /// When the session was opened.
+    pub started: Instant,
+    started_ns: u64,
+    rt_gaps_base: Option<u64>,
+    /// The loop's stalls seen on `events` since the session opened.
+    pub stalls: StallSummary,
+    /// Trips seen on `events`.
+    pub trips: u64,
+    /// The newest trip event.
+    pub last_trip: Option<LoopEvent>,
+    /// Events this session missed (gaps in `event_seq`).
+    pub events_lost: u64,
+    last_event_seq: Option<u64>,
+}
+
+impl LiveSession {
+    /// Opens the bus as the analyzer, subscribes and (if configured) creates
+    /// the results server. A results service already served by another
+    /// analyzer of the instance is noted in `server_note`, not an error.
+    pub fn open(config: &LiveConfig) -> Result<Self, LiveError> {
+        let state = LiveState::new(config)?;
+        let bus = Bus::open(&config.instance, Role::Analyzer)?;
+        let reader = TelemetryReader::new(&bus)?;
+        let rt_status = bus.rt_status_subscriber()?;
+        let io_status = bus.io_status_subscriber()?;
+        let events = bus.event_subscriber()?;
+        let (server, server_note) = if config.serve_results {
+            match bus.analysis_server() {
+                Ok(s) => (Some(s), None),
+                Err(e) => (None, Some(format!("not serving the results service: {e}"))),
+            }
+        } else {
+            (None, Some("results service off".to_owned()))
+        };
+        Ok(Self {
+            bus,
+            reader,
+            rt_status,
+            io_status,
+            events,
+            server,
+            server_note,
+            state,
+            rt: None,
+            io: None,
+            requests_served: 0,
+            started: Instant::now(),
+            started_ns: bus::monotonic_ns(),
+            rt_gaps_base: None,
+            stalls: StallSummary::default(),
+            trips: 0,
+            last_trip: None,
+            events_lost: 0,
+            last_event_seq: None,
+        })
+    }
+
+    /// The bus.
+    pub fn bus(&self) -> &Bus {
+        &self.bus
+    }
+
+    /// Whether this session serves the results service.
+    pub fn serving(&self) -> bool {
+        self.server.is_some()
+    }
+
+    /// One poll: drains the telemetry, reads the heartbeats, answers pending
+    /// results requests. Returns the batches received.
+    pub fn poll(&mut self) -> Result<usize, LiveError> {
+        let state = &mut self.state;
+        let n = self.reader.drain(|b| state.ingest(b))?;
+        if let Ok(Some((s, _))) = self.rt_status.receive_latest() {
+            if self.rt_gaps_base.is_none_or(|b| s.sensor_gaps < b) {
+                self.rt_gaps_base = Some(s.sensor_gaps);
+            }
+            self.rt = Some(s);
+        }
+        if let Ok(Some((s, _))) = self.io_status.receive_latest() {
+            self.io = Some(s);
+        }
+        let started_ns = self.started_ns;
+        let _ = self.events.drain(|e| {
+            // The service's history brings events from before this session: skip them.
+            if e.time_ns < started_ns {
+                return;
+            }
+            if let Some(last) = self.last_event_seq
+                && e.event_seq > last + 1
+            {
+                self.events_lost += e.event_seq - last - 1;
+            }
+            self.last_event_seq = Some(e.event_seq);
+            match EventKind::try_from(e.kind) {
+                Ok(EventKind::Stall) => {
+                    self.stalls.count += 1;
+                    self.stalls.total_ns += e.duration_ns;
+                    self.stalls.max_ns = self.stalls.max_ns.max(e.duration_ns);
+                    self.stalls.io_zero +=
+                        u64::from(e.stall_flags().intersects(bus::StallFlags::IO_ZERO_CURRENT));
+                }
+                Ok(EventKind::Trip) => {
+                    self.trips += 1;
+                    self.last_trip = Some(*e);
+                }
+                Ok(EventKind::ModeChange) | Err(_) => {}
+            }
+        });
+        if let Some(server) = &self.server {
+            self.requests_served += crate::results::serve(server, &self.state);
+        }
+        Ok(n)
+    }
+
+    /// Sensor samples rt-loop itself never saw since this session's first
+    /// heartbeat from it (its `sensor_gaps` counter): they are part of the
+    /// lost samples (rt-loop cannot publish what it did not receive), the
+    /// rest were lost between rt-loop and the analyzer. Approximate: the
+    /// heartbeat comes at 10 Hz.
+    pub fn loop_gaps(&self) -> Option<u64> {
+        Some(self.rt?.sensor_gaps.saturating_sub(self.rt_gaps_base?))
+    }
+
+    /// The one-line status of `--no-tui`.
+    pub fn status_line(&mut self, cpu: &CpuMeter) -> String {
+        status_line(self, cpu)
+    }
+}
+
+/// The mode's name from its wire value.
+pub fn mode_name(mode: Option<u32>) -> String {
+    mode.map_or_else(|| "-".to_owned(), bus::Mode::name_of)
+}
+
+fn us(ns: u64) -> f64 {
+    ns as f64 / 1000.0
+}
+
+fn status_line(s: &mut LiveSession, cpu: &CpuMeter) -> String {
+    use std::fmt::Write as _;
+    let mut line = String::new();
+    let t = s.started.elapsed().as_secs_f64();
+    let mode = mode_name(s.state.mode);
+    let rms = s.state.welch.rms();
+    let st = &s.state;
+    let _ = write!(line, "t {t:.1} s mode {mode} ");
+    match rms {
+        Some(r) => {
+            let _ = write!(
+                line,
+                "rms {:.3} nm ({} seg) ",
+                r * 1000.0,
+                st.welch.segments()
+            );
+        }
+        None => line.push_str("rms - nm "),
+    }
+    let _ = write!(
+        line,
+        "received {} lost {} gaps {} restarts {}",
+        st.tracker.received, st.tracker.lost, st.tracker.gaps, st.tracker.restarts
+    );
+    if let Some(g) = s.loop_gaps() {
+        let _ = write!(line, " (rt-loop missed ~{g})");
+    }
+    if let Some(rt) = &s.rt {
+        let _ = write!(
+            line,
+            " | rt period p99 {:.1} max {:.1} us, round trip p99 {:.1} us, misses {}",
+            us(rt.period.p99_ns),
+            us(rt.period.max_ns),
+            us(rt.round_trip.p99_ns),
+            rt.deadline_misses
+        );
+    }
+    let _ = write!(
+        line,
+        " | stalls {} (longest {:.1} ms, 0 A in {}) trips {}",
+        s.stalls.count,
+        s.stalls.max_ns as f64 * 1e-6,
+        s.stalls.io_zero,
+        s.trips
+    );
+    if let Some(io) = &s.io {
+        let _ = write!(
+            line,
+            " | io period p99 {:.1} us, round trip p99 {:.1} us",
+            us(io.period.p99_ns),
+            us(io.round_trip.p99_ns)
+        );
+    }
+    let _ = write!(
+        line,
+        " | served {} | cpu {} % (avg {:.1} %)",
+        s.requests_served,
+        cpu.recent_percent()
+            .map_or_else(|| "-".to_owned(), |p| format!("{p:.1}")),
+        cpu.average_percent()
+    );
+    line
+}
