@@ -7,7 +7,7 @@
 use app::{ConfigArg, Exit, Fail, InstanceArg};
 use clap::{Parser, ValueEnum};
 use control::loop_controller::{LoopController, Mode, ModeChange};
-use realtime::clock::monotonic_ns;
+use realtime::clock::{MonotonicClock, monotonic_ns};
 use realtime::pacing::WaitStrategy;
 use realtime::setup::{Policy, RtSetup};
 use realtime::timing::{HlogWriter, TimingSet, interval_channel};
@@ -254,18 +254,15 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
         )));
     }
     let (control_end, rt_end) = handoff::channel();
-    let period_ns = (settings.sample_period_s() * 1e9).round() as u64;
-    let params = RtParams {
-        period_ns,
-        sensor_timeout_ns: period_ns * u64::from(settings.rt_loop.sensor_timeout_periods),
-        sensor_trip_ns: period_ns * u64::from(settings.rt_loop.sensor_loss_trip_periods),
-        wait: match cli.wait {
-            Wait::Spin => WaitStrategy::Spin,
-            Wait::SleepSpin => WaitStrategy::SleepSpin {
-                spin_margin_ns: cli.spin_margin_us.saturating_mul(1000),
-            },
+    let wait = match cli.wait {
+        Wait::Spin => WaitStrategy::Spin,
+        Wait::SleepSpin => WaitStrategy::SleepSpin {
+            spin_margin_ns: cli.spin_margin_us.saturating_mul(1000),
         },
+    };
+    let params = RtParams {
         test_panic_on_request: test_panic.rt_on_request,
+        ..RtParams::from_settings(&settings, wait)
     };
     let setup = RtSetup {
         core: cli.core,
@@ -327,6 +324,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
                 Arc::clone(&rt_shared),
                 recorder,
                 params,
+                MonotonicClock,
             );
             let report = setup.apply();
             for warning in report.warnings() {

@@ -10,6 +10,7 @@ use bus::{
     ActuatorCommand, BusPublisher, BusSubscriber, CommandFlags, EventKind, LoopEvent, SensorFlags,
     SensorSample, TelemetryBatch, TelemetryFlags, TelemetrySample,
 };
+use control::Settings;
 use control::loop_controller::{LoopController, LoopOutput, Mode, Reading, TripReason};
 use realtime::clock::{Clock, MonotonicClock, sleep_until_ns};
 use realtime::pacing::WaitStrategy;
@@ -80,6 +81,22 @@ pub struct RtParams {
     pub test_panic_on_request: bool,
 }
 
+impl RtParams {
+    /// The parameters of `settings` (`sampling.fs_hz`,
+    /// `rt_loop.sensor_timeout_periods`, `rt_loop.sensor_loss_trip_periods`)
+    /// with the wait strategy `wait`; the test hook off.
+    pub fn from_settings(settings: &Settings, wait: WaitStrategy) -> Self {
+        let period_ns = (settings.sample_period_s() * 1e9).round() as u64;
+        Self {
+            period_ns,
+            sensor_timeout_ns: period_ns * u64::from(settings.rt_loop.sensor_timeout_periods),
+            sensor_trip_ns: period_ns * u64::from(settings.rt_loop.sensor_loss_trip_periods),
+            wait,
+            test_panic_on_request: false,
+        }
+    }
+}
+
 /// The task. It reads time only through its clock `C` (the host's
 /// `CLOCK_MONOTONIC` in the process; a [`realtime::clock::ManualClock`] in
 /// tests, which then run with the real timeouts at exact instants).
@@ -131,32 +148,10 @@ pub enum PollOutcome {
     SensorLost,
 }
 
-impl RtTask<MonotonicClock> {
-    /// Builds the task on the host's clock; everything it will use is
-    /// created here.
-    pub fn new(
-        controller: LoopController,
-        ports: RtPorts,
-        handoff: RtEnd,
-        shared: Arc<SharedStatus>,
-        timing: IntervalRecorder,
-        params: RtParams,
-    ) -> Self {
-        RtTask::with_clock(
-            controller,
-            ports,
-            handoff,
-            shared,
-            timing,
-            params,
-            MonotonicClock,
-        )
-    }
-}
-
 impl<C: Clock> RtTask<C> {
-    /// Builds the task on `clock`; everything it will use is created here.
-    pub fn with_clock(
+    /// Builds the task on `clock` ([`realtime::clock::MonotonicClock`] in the
+    /// process); everything it will use is created here.
+    pub fn new(
         controller: LoopController,
         ports: RtPorts,
         handoff: RtEnd,

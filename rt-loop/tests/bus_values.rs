@@ -11,7 +11,7 @@ mod common;
 use bus::{SensorFlags, SensorSample};
 use control::Settings;
 use control::loop_controller::Mode;
-use realtime::clock::monotonic_ns;
+use realtime::clock::{MonotonicClock, monotonic_ns};
 use realtime::pacing::WaitStrategy;
 use realtime::timing::{TimingSet, interval_channel};
 use rt_loop::handoff;
@@ -62,6 +62,7 @@ fn extreme_sample_numbers_and_times_neither_panic_nor_hang_the_rt_task() {
         Arc::clone(&shared),
         recorder,
         params,
+        MonotonicClock,
     );
     let mut answered = Vec::new();
     let drain = |answered: &mut Vec<u64>| {

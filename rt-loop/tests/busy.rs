@@ -41,7 +41,7 @@ fn a_request_answered_busy_is_never_applied_when_the_rt_thread_comes_back() {
     let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
     let clock = common::clock();
     let (recorder, _collector) = interval_channel(&template, 1_000_000_000, clock.now_ns());
-    let mut task = RtTask::with_clock(
+    let mut task = RtTask::new(
         LoopController::new(&settings).unwrap(),
         ports,
         rt_end,

@@ -59,7 +59,7 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
         intervals
     });
     let params = common::paper_params();
-    let mut task = RtTask::with_clock(
+    let mut task = RtTask::new(
         controller,
         ports,
         rt_end,

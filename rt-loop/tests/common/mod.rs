@@ -52,14 +52,9 @@ pub const PERIOD_NS: u64 = 50_000;
 /// where a test makes them act, never because the test thread was
 /// descheduled.
 pub fn paper_params() -> RtParams {
-    let settings = Settings::paper();
-    RtParams {
-        period_ns: PERIOD_NS,
-        sensor_timeout_ns: PERIOD_NS * u64::from(settings.rt_loop.sensor_timeout_periods),
-        sensor_trip_ns: PERIOD_NS * u64::from(settings.rt_loop.sensor_loss_trip_periods),
-        wait: WaitStrategy::Spin,
-        test_panic_on_request: false,
-    }
+    let params = RtParams::from_settings(&Settings::paper(), WaitStrategy::Spin);
+    assert_eq!(params.period_ns, PERIOD_NS);
+    params
 }
 
 /// The tests' clock: it starts at 1 s and moves only when a test moves it.
@@ -131,7 +126,7 @@ pub fn task_under_test(tag: &str, controller: LoopController) -> TaskUnderTest {
     let template = TimingSet::from_names(&TIMING_NAMES).unwrap();
     let clock = clock();
     let (recorder, collector) = interval_channel(&template, 1_000_000_000, clock.now_ns());
-    let task = RtTask::with_clock(
+    let task = RtTask::new(
         controller,
         ports,
         rt_end,
