@@ -30,6 +30,16 @@
 #                            killed by SIGKILL is restored by rt-tune's guardian
 #                            or the next run (`target/release/rt-tune restore`)
 #   --no-tune                leave the system as it is; rt-loop SCHED_OTHER
+#   --experiment NAME        which experiment: paper (the default: the table
+#                            above, out/paper.json, out/report.md) or identify
+#                            (only the identification with C_60, the fit of
+#                            the plant's modes and the notch proposal:
+#                            out/identify.json, out/identify.md, out/plant.toml
+#                            with the fitted [plant], Fig. 4, each pass's
+#                            record out/identify-pass-K.npy)
+#   --config FILE            the settings the set runs with (default
+#                            config/paper.toml): rt-loop, plant-sim and the
+#                            experiment all read it
 #   --instance NAME          iceoryx2 instance (default nanotrack)
 #   --out DIR                where results go (default out); one run at a time:
 #                            DIR/.run.lock is held while this run or anything
@@ -64,6 +74,7 @@ set -euo pipefail
 cd "$(dirname "$0")"
 
 lockstep=0 interactive=0 headless=0 instance=nanotrack out=out io_cmd=""
+experiment=paper config=config/paper.toml
 tune=auto tuned=0
 args=("$@")
 while [ $# -gt 0 ]; do
@@ -77,11 +88,20 @@ while [ $# -gt 0 ]; do
     --instance) instance="$2"; shift ;;
     --out) out="$2"; shift ;;
     --io) io_cmd="$2"; shift ;;
+    --experiment) experiment="$2"; shift ;;
+    --config) config="$2"; shift ;;
     -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; exit 0 ;;
     *) echo "run.sh: unknown argument '$1' (see ./run.sh --help)" >&2; exit 2 ;;
   esac
   shift
 done
+case "$experiment" in
+  paper|identify) ;;
+  *) echo "run.sh: unknown experiment '$experiment' (paper or identify)" >&2; exit 2 ;;
+esac
+if [ ! -r "$config" ]; then
+  echo "run.sh: cannot read the config '$config'" >&2; exit 2
+fi
 if [ $interactive -eq 1 ] && [ $headless -eq 1 ]; then
   echo "run.sh: --interactive and --headless exclude each other" >&2; exit 2
 fi
@@ -144,7 +164,8 @@ if command -v flock >/dev/null; then
 else
   echo "run.sh: warning: no flock(1): $out is not protected against a concurrent run" >&2
 fi
-rm -f "$out/paper.json" "$out/report.md" "$out"/*.hlog "$out"/.*.partial
+rm -f "$out/paper.json" "$out/report.md" "$out/identify.json" "$out/identify.md" \
+  "$out/plant.toml" "$out"/identify-pass-*.npy "$out"/*.hlog "$out"/.*.partial
 # Every process started from here gets SIGTERM when this script dies.
 export NANOTRACK_PARENT_PID=$$
 if [ $tuned -eq 1 ]; then
@@ -164,7 +185,7 @@ pace=realtime
     echo "$BASHPID" >"$NANOTRACK_RT_CPUSET/cgroup.procs" ||
       echo "run.sh: warning: cannot move rt-loop to $NANOTRACK_RT_CPUSET" >&2
   fi
-  exec "$bin/rt-loop" --instance "$instance" --core 1 --sched "$sched" --out "$out"
+  exec "$bin/rt-loop" --instance "$instance" --config "$config" --core 1 --sched "$sched" --out "$out"
 ) 2>"$out/rt-loop.log" &
 pids+=($!)
 sleep 0.3
@@ -187,7 +208,7 @@ if [ -n "$io_cmd" ]; then
     sleep 0.1
   done
 else
-  "$bin/plant-sim" --instance "$instance" --pace "$pace" --core 0 --sched "$io_sched" --out "$out" 2>"$out/plant-sim.log" &
+  "$bin/plant-sim" --instance "$instance" --config "$config" --pace "$pace" --core 0 --sched "$io_sched" --out "$out" 2>"$out/plant-sim.log" &
   pids+=($!)
 fi
 if [ $interactive -eq 1 ]; then
@@ -228,7 +249,8 @@ supervisor_nice=19
 [ $lockstep -eq 1 ] && supervisor_nice=0
 # In the background and waited for, so that a signal (the parent-death
 # SIGTERM from rt-tune, a SIGTERM) ends the run at once.
-nice -n "$supervisor_nice" "$bin/supervisor" --instance "$instance" experiment paper --json "$out/paper.json" --report "$out" &
+nice -n "$supervisor_nice" "$bin/supervisor" --instance "$instance" experiment "$experiment" \
+  --config "$config" --json "$out/$experiment.json" --report "$out" &
 pids+=($!)
 wait $!
 rc=$?

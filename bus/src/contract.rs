@@ -35,7 +35,7 @@ pub use crate::flags::{CommandFlags, SensorFlags, StallFlags, TelemetryFlags};
 
 /// Version of this contract. Bump it on **any** change of a payload's layout or meaning
 /// (fields, flag bits, enum values, units) and update the `.vN` suffix of every type name.
-pub const CONTRACT_VERSION: u32 = 3;
+pub const CONTRACT_VERSION: u32 = 4;
 
 /// Service attribute key that carries [`CONTRACT_VERSION`] (decimal).
 pub const CONTRACT_ATTRIBUTE_KEY: &str = "nanotrack.contract";
@@ -93,6 +93,13 @@ u32_enum! {
         /// modelled output noise density, so every line gets the same
         /// relative accuracy `1/(k·√T_rec)` over a record of T_rec seconds.
         IdentificationMultisine = 4,
+        /// A multisine of explicitly given lines
+        /// ([`ExcitationSettings::line_table`]): the bins of a period of
+        /// `line_table.period` samples, each line's peak amplitude (µm) and
+        /// phase, as planned by the identification (lines concentrated
+        /// around the modes found by a first pass; issue 15). `amplitude_um`,
+        /// the band, `lines` and `seed` are not used.
+        Lines = 5,
     }
 }
 
@@ -133,7 +140,7 @@ u32_enum! {
 /// (stalls when they end, trips, mode changes). Rare: at most a few per second on a noisy
 /// machine; a reader detects its own losses from gaps in `event_seq`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.LoopEvent.v3")]
+#[type_name("nanotrack.LoopEvent.v4")]
 #[repr(C)]
 pub struct LoopEvent {
     /// +1 per event, from 1.
@@ -171,7 +178,7 @@ impl LoopEvent {
 /// One distance measurement, published by the I/O process (plant-sim or hardware) every 50 µs
 /// on `nanotrack/<instance>/sensor`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.SensorSample.v3")]
+#[type_name("nanotrack.SensorSample.v4")]
 #[repr(C)]
 pub struct SensorSample {
     /// Sample number, +1 per sample, starting at 1. Gaps mean lost samples.
@@ -195,7 +202,7 @@ pub struct SensorSample {
 /// The controller's answer to one [`SensorSample`], published by rt-loop on
 /// `nanotrack/<instance>/command`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ActuatorCommand.v3")]
+#[type_name("nanotrack.ActuatorCommand.v4")]
 #[repr(C)]
 pub struct ActuatorCommand {
     /// `seq` of the [`SensorSample`] this command answers.
@@ -214,7 +221,7 @@ pub struct ActuatorCommand {
 
 /// One control cycle as recorded for the analyzer.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TelemetrySample.v3")]
+#[type_name("nanotrack.TelemetrySample.v4")]
 #[repr(C)]
 pub struct TelemetrySample {
     /// Sensor sample number.
@@ -236,7 +243,7 @@ pub struct TelemetrySample {
 /// [`TELEMETRY_BATCH_LEN`] consecutive cycles, published by rt-loop once per millisecond on
 /// `nanotrack/<instance>/telemetry`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TelemetryBatch.v3")]
+#[type_name("nanotrack.TelemetryBatch.v4")]
 #[repr(C)]
 pub struct TelemetryBatch {
     /// `seq` of `samples[0]`.
@@ -278,7 +285,7 @@ impl TelemetryBatch {
 
 /// p50 / p99 / p99.9 / max of one timing quantity over the status interval, ns (0 = no data).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("nanotrack.TimingStats.v3")]
+#[type_name("nanotrack.TimingStats.v4")]
 #[repr(C)]
 pub struct TimingStats {
     /// Median, ns.
@@ -293,7 +300,7 @@ pub struct TimingStats {
 
 /// Heartbeat of the rt-loop process on `nanotrack/<instance>/status/rt-loop` (about 10 Hz).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.RtLoopStatus.v3")]
+#[type_name("nanotrack.RtLoopStatus.v4")]
 #[repr(C)]
 pub struct RtLoopStatus {
     /// Heartbeat counter, +1 per status message.
@@ -364,7 +371,7 @@ pub struct RtLoopStatus {
 
 /// Heartbeat of the I/O process (plant-sim or hardware) on `nanotrack/<instance>/status/io`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.IoStatus.v3")]
+#[type_name("nanotrack.IoStatus.v4")]
 #[repr(C)]
 pub struct IoStatus {
     /// Heartbeat counter, +1 per status message.
@@ -411,7 +418,7 @@ pub struct IoStatus {
 
 /// Excitation settings of a [`ModeRequest`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ExcitationSettings.v3")]
+#[type_name("nanotrack.ExcitationSettings.v4")]
 #[repr(C)]
 pub struct ExcitationSettings {
     /// [`ExcitationKind`] as `u32`.
@@ -427,6 +434,102 @@ pub struct ExcitationSettings {
     pub band_hi_hz: f64,
     /// Seed for noise / random phases.
     pub seed: u64,
+    /// The lines of an [`ExcitationKind::Lines`] multisine (ignored by the other kinds).
+    pub line_table: LineTable,
+}
+
+/// One line of a [`LineTable`]: `amplitude_um · cos(2π bin k / period + phase_rad)`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.ExcitationLine.v4")]
+#[repr(C)]
+pub struct ExcitationLine {
+    /// The bin of the period (1 ..= (period − 1)/2: above DC, below Nyquist).
+    pub bin: u32,
+    /// Padding, zero.
+    pub _reserved: u32,
+    /// Peak amplitude at the reference, µm (finite, ≥ 0).
+    pub amplitude_um: f64,
+    /// Phase, rad (finite).
+    pub phase_rad: f64,
+}
+
+/// An explicit line table: a bounded, flat list of [`ExcitationLine`]s (the first `count`
+/// are valid, the rest zero) on the bins of a `period`-sample period. Bounded so that the
+/// request stays one flat payload (6 KiB) and rt-loop's tabulation (`period × count`
+/// cosines on its control thread) stays bounded ([`request_limits`]).
+#[derive(Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.LineTable.v4")]
+#[repr(C)]
+pub struct LineTable {
+    /// The multisine's period (samples); its bins are `f_s / period` apart.
+    pub period: u32,
+    /// Number of valid entries of `lines`.
+    pub count: u32,
+    /// The lines, bins strictly increasing; entries from `count` on are zero.
+    pub lines: [ExcitationLine; request_limits::MAX_TABLE_LINES as usize],
+}
+
+impl Default for LineTable {
+    fn default() -> Self {
+        Self {
+            period: 0,
+            count: 0,
+            lines: [ExcitationLine::default(); request_limits::MAX_TABLE_LINES as usize],
+        }
+    }
+}
+
+impl core::fmt::Debug for LineTable {
+    /// The valid lines only (the zero tail would fill a log with 256 entries).
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("LineTable")
+            .field("period", &self.period)
+            .field("count", &self.count)
+            .field("lines", &self.valid())
+            .finish()
+    }
+}
+
+impl LineTable {
+    /// A table of `lines` on a `period`-sample period; refuses more than
+    /// [`request_limits::MAX_TABLE_LINES`] lines or a period above
+    /// [`request_limits::MAX_TABLE_PERIOD`] (the values themselves are checked by rt-loop,
+    /// which builds the multisine).
+    pub fn new(period: u32, lines: &[ExcitationLine]) -> Result<Self, SizeLimitError> {
+        let mut table = Self {
+            period,
+            count: u32::try_from(lines.len()).unwrap_or(u32::MAX),
+            ..Self::default()
+        };
+        table.check_sizes()?;
+        table.lines[..lines.len()].copy_from_slice(lines);
+        Ok(table)
+    }
+
+    /// The valid lines (at most [`request_limits::MAX_TABLE_LINES`], whatever `count` says).
+    pub fn valid(&self) -> &[ExcitationLine] {
+        let n = (self.count as usize).min(self.lines.len());
+        &self.lines[..n]
+    }
+
+    /// Checks `count` and `period` against [`request_limits`].
+    pub fn check_sizes(&self) -> Result<(), SizeLimitError> {
+        if self.count > request_limits::MAX_TABLE_LINES {
+            return Err(SizeLimitError {
+                field: "excitation.line_table.count",
+                value: u64::from(self.count),
+                bound: u64::from(request_limits::MAX_TABLE_LINES),
+            });
+        }
+        if self.period > request_limits::MAX_TABLE_PERIOD {
+            return Err(SizeLimitError {
+                field: "excitation.line_table.period",
+                value: u64::from(self.period),
+                bound: u64::from(request_limits::MAX_TABLE_PERIOD),
+            });
+        }
+        Ok(())
+    }
 }
 
 impl ExcitationSettings {
@@ -439,6 +542,17 @@ impl ExcitationSettings {
             band_lo_hz: band_hz.0,
             band_hi_hz: band_hz.1,
             seed,
+            line_table: LineTable::default(),
+        }
+    }
+
+    /// An [`ExcitationKind::Lines`] excitation of the given table.
+    pub fn from_table(line_table: LineTable) -> Self {
+        Self {
+            kind: ExcitationKind::Lines.into(),
+            lines: line_table.count,
+            line_table,
+            ..Self::default()
         }
     }
 
@@ -457,7 +571,7 @@ impl ExcitationSettings {
                 bound: u64::from(request_limits::MAX_EXCITATION_LINES),
             });
         }
-        Ok(())
+        self.line_table.check_sizes()
     }
 }
 
@@ -470,6 +584,13 @@ pub mod request_limits {
     /// control thread (1000 lines: about 0.1 s), and a record of 20 000 samples has no more
     /// than 9 999 bins below Nyquist anyway.
     pub const MAX_EXCITATION_LINES: u32 = 1000;
+    /// Most lines of a [`super::LineTable`]: the identification's refining pass plans about
+    /// 90 lines, the first pass 60; 256 leaves room and keeps a request at 6 KiB.
+    pub const MAX_TABLE_LINES: u32 = 256;
+    /// Longest period of a [`super::LineTable`] (samples): 10 s at 20 kHz (0.1 Hz bins). The
+    /// table of one period is `8 × period` bytes (1.6 MB) tabulated from `period × count`
+    /// cosines (about 0.3 s at the bound) on rt-loop's control thread.
+    pub const MAX_TABLE_PERIOD: u32 = 200_000;
 }
 
 /// A count or size of a request above its bound ([`request_limits`]).
@@ -500,7 +621,7 @@ pub mod mode_changes {
 ///
 /// Only the parts flagged in `changes` are applied; build it with the `with_*` methods.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ModeRequest.v3")]
+#[type_name("nanotrack.ModeRequest.v4")]
 #[repr(C)]
 pub struct ModeRequest {
     /// Chosen by the client, echoed in the response.
@@ -588,7 +709,7 @@ impl ModeRequest {
 
 /// Response to a [`ModeRequest`].
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ModeResponse.v3")]
+#[type_name("nanotrack.ModeResponse.v4")]
 #[repr(C)]
 pub struct ModeResponse {
     /// [`ModeRequest::request_id`] echoed.
@@ -784,7 +905,7 @@ u32_enum! {
 ///
 /// Build it with [`AnalysisRequest::new`] and the `with_*` / window methods.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.AnalysisRequest.v3")]
+#[type_name("nanotrack.AnalysisRequest.v4")]
 #[repr(C)]
 pub struct AnalysisRequest {
     /// Chosen by the client, echoed in the response.
@@ -909,7 +1030,7 @@ impl Default for AnalysisRequest {
 /// | psd, cpsd | bin frequency, Hz | PSD, unit²/Hz | cumulative PSD, unit² | – |
 /// | frf | bin frequency, Hz | Re Ĥ | Im Ĥ | coherence γ² |
 #[derive(Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.AnalysisResponse.v3")]
+#[type_name("nanotrack.AnalysisResponse.v4")]
 #[repr(C)]
 pub struct AnalysisResponse {
     /// [`AnalysisRequest::request_id`] echoed.
@@ -1128,6 +1249,8 @@ mod tests {
             type_name::<RtLoopStatus>(),
             type_name::<IoStatus>(),
             type_name::<ExcitationSettings>(),
+            type_name::<ExcitationLine>(),
+            type_name::<LineTable>(),
             type_name::<ModeRequest>(),
             type_name::<ModeResponse>(),
             type_name::<LoopEvent>(),
@@ -1154,8 +1277,13 @@ mod tests {
         );
         assert_eq!(size_of::<LoopEvent>(), 8 + 8 + 5 * 8 + 8);
         assert_eq!(size_of::<IoStatus>(), 10 * 8 + 8 + 3 * 32 + 2 * 8 + 8);
-        assert_eq!(size_of::<ExcitationSettings>(), 40);
-        assert_eq!(size_of::<ModeRequest>(), 8 + 16 + 40);
+        assert_eq!(size_of::<ExcitationLine>(), 24);
+        assert_eq!(size_of::<LineTable>(), 8 + 256 * 24);
+        assert_eq!(size_of::<ExcitationSettings>(), 40 + size_of::<LineTable>());
+        assert_eq!(
+            size_of::<ModeRequest>(),
+            8 + 16 + size_of::<ExcitationSettings>()
+        );
         assert_eq!(size_of::<ModeResponse>(), 16 + 16 + MESSAGE_LEN);
     }
 
@@ -1194,6 +1322,39 @@ mod tests {
         assert_eq!(r.message().len(), MESSAGE_LEN);
         r.message[0] = 0xff;
         assert_eq!(r.message(), "");
+    }
+
+    #[test]
+    fn a_line_table_keeps_its_lines_and_refuses_what_is_beyond_its_bounds() {
+        let lines: Vec<ExcitationLine> = (1..=3)
+            .map(|bin| ExcitationLine {
+                bin,
+                amplitude_um: 0.01 * f64::from(bin),
+                phase_rad: 0.5,
+                ..ExcitationLine::default()
+            })
+            .collect();
+        let table = LineTable::new(20_000, &lines).unwrap();
+        assert_eq!(table.valid(), &lines[..]);
+        assert!(
+            table.lines[3..]
+                .iter()
+                .all(|l| *l == ExcitationLine::default())
+        );
+        let e = ExcitationSettings::from_table(table);
+        assert_eq!(e.kind(), Ok(ExcitationKind::Lines));
+        assert_eq!(e.check_sizes(), Ok(()));
+        let too_many = vec![ExcitationLine::default(); 257];
+        let err = LineTable::new(20_000, &too_many).unwrap_err();
+        assert_eq!(err.field, "excitation.line_table.count");
+        assert_eq!((err.value, err.bound), (257, 256));
+        let err = LineTable::new(request_limits::MAX_TABLE_PERIOD + 1, &lines).unwrap_err();
+        assert_eq!(err.field, "excitation.line_table.period");
+        // A count beyond the array (a peer's bad bytes) is refused, and `valid` stays in it.
+        let mut bad = table;
+        bad.count = u32::MAX;
+        assert!(ExcitationSettings::from_table(bad).check_sizes().is_err());
+        assert_eq!(bad.valid().len(), 256);
     }
 
     #[test]

@@ -14,7 +14,8 @@ use bus::{
 use control::build::{BuiltLoop, BuiltSettings};
 use control::disturbance::output_noise_density;
 use control::excitation::{
-    BandNoise, BandNoiseSpec, Chirp, ChirpSpec, Excitation, Multisine, MultisineSpec, Phases, Sweep,
+    BandNoise, BandNoiseSpec, Chirp, ChirpSpec, Excitation, Multisine, MultisineLine,
+    MultisineSpec, Phases, Sweep,
 };
 use control::loop_controller::{Mode, ModeChange};
 use control::{Complex64, Settings};
@@ -95,6 +96,29 @@ impl RequestValidator {
             return Ok(Excitation::Off);
         }
         let fs = self.settings.sampling.fs_hz;
+        if kind == ExcitationKind::Lines {
+            // The identification's own plan (issue 15): the lines as given, checked by
+            // `Multisine::from_lines` (bins increasing within the period, amplitudes and
+            // phases finite), then bounded by the current like every multisine.
+            let table = &e.line_table;
+            let lines: Vec<MultisineLine> = table
+                .valid()
+                .iter()
+                .map(|l| MultisineLine {
+                    bin: l.bin as usize,
+                    freq_hz: 0.0,
+                    amplitude: l.amplitude_um,
+                    phase_rad: l.phase_rad,
+                })
+                .collect();
+            let multisine =
+                Multisine::from_lines(fs, table.period as usize, &lines).map_err(|err| {
+                    refuse(ReasonCode::InvalidExcitation, format!("line table: {err}"))
+                })?;
+            let excitation = Excitation::from(multisine);
+            self.check_current(mode, &excitation, e)?;
+            return Ok(excitation);
+        }
         let nyquist = fs / 2.0;
         if !(e.amplitude_um.is_finite() && e.amplitude_um > 0.0) {
             return Err(refuse(
@@ -173,11 +197,24 @@ impl RequestValidator {
                 crest_factor: 4.0,
             })
             .map(Into::into),
-            ExcitationKind::None => unreachable!("handled above"),
+            ExcitationKind::None | ExcitationKind::Lines => unreachable!("handled above"),
         }
         .map_err(|err| refuse(ReasonCode::InvalidExcitation, err.to_string()))?;
+        self.check_current(mode, &excitation, e)?;
+        Ok(excitation)
+    }
+
+    /// Refuses an excitation whose peak current in the loop of `mode` would exceed the
+    /// actuator's limit: exact for a multisine (its lines through C·S), bounded by the
+    /// largest |C S| over the band otherwise.
+    fn check_current(
+        &self,
+        mode: Mode,
+        excitation: &Excitation,
+        e: &ExcitationSettings,
+    ) -> Result<(), Refusal> {
         if let Some(built) = self.built.for_mode(mode) {
-            let peak_current = match &excitation {
+            let peak_current = match excitation {
                 // Exact: the multisine's lines through C·S of this loop.
                 Excitation::Multisine(m) => m.peak_through(|f| {
                     let l: Complex64 = built.sampled.response(f);
@@ -198,7 +235,7 @@ impl RequestValidator {
                 ));
             }
         }
-        Ok(excitation)
+        Ok(())
     }
 
     /// Turns a request into the change to apply, or refuses it.

@@ -10,7 +10,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use bus::stall::{Stall, StallInput, StallTracker};
-use bus::{BusSubscriber, SensorFlags, TelemetryBatch};
+use bus::{BusSubscriber, SensorFlags, TelemetryBatch, TelemetryFlags};
 
 /// Why a stretch could not be read.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -32,6 +32,8 @@ pub struct Record {
     pub excitation: Vec<f64>,
     /// Command (A).
     pub command: Vec<f64>,
+    /// The flags of each sample and its command.
+    pub flags: Vec<TelemetryFlags>,
     /// Samples lost inside the stretch (telemetry the reader did not get).
     pub lost: u64,
     /// The mode of the first sample, and the first sample (seq, mode) that
@@ -137,6 +139,7 @@ impl Capture {
         record.measurement.reserve(wanted);
         record.excitation.reserve(wanted);
         record.command.reserve(wanted);
+        record.flags.reserve(wanted);
         record.seq.reserve(wanted);
         let mut stalls = StallTracker::new(self.period_ns);
         let mut expected = from_seq;
@@ -185,6 +188,7 @@ impl Capture {
                         record.measurement.push(s.measurement_um);
                         record.excitation.push(s.excitation_um);
                         record.command.push(s.command_a);
+                        record.flags.push(s.flags);
                         expected = s.seq + 1;
                     }
                 })

@@ -49,6 +49,9 @@ use bus::stall::Stall;
 use bus::{ExcitationKind, ExcitationSettings, Mode, TripReason};
 use control::analysis::DiscreteLoop;
 use control::{Complex64, Settings};
+use ident::IdentConfig;
+use ident::fit::{Deviation, FitData};
+use ident::model::ModelParams;
 use plot::{self as plot, Figure, Panel, Scale, Series};
 use serde::Serialize;
 use spectra::frf;
@@ -153,7 +156,7 @@ impl From<CaptureError> for ExperimentError {
 
 /// Fails when a record did not run entirely in `mode`; a record that went to `off` reports
 /// the trip.
-fn expect_mode(record: &Record, mode: Mode, step: &str) -> Result<(), ExperimentError> {
+pub(crate) fn expect_mode(record: &Record, mode: Mode, step: &str) -> Result<(), ExperimentError> {
     let off = u32::from(Mode::Off);
     if record.mode == off && mode != Mode::Off {
         return Err(ExperimentError::Tripped {
@@ -297,7 +300,13 @@ pub struct Row {
 }
 
 impl Row {
-    fn plain(quantity: &str, paper: &str, measured: f64, tolerance: &str, ok: bool) -> Self {
+    pub(crate) fn plain(
+        quantity: &str,
+        paper: &str,
+        measured: f64,
+        tolerance: &str,
+        ok: bool,
+    ) -> Self {
         Self {
             quantity: quantity.into(),
             paper: paper.into(),
@@ -414,6 +423,19 @@ pub struct PaperResults {
     pub machine: Option<String>,
     /// The table.
     pub rows: Vec<Row>,
+    /// The identification's fitted mode pairs ({`freq_hz`, `zeta`, `p`}, p = +1 pole pair,
+    /// −1 zero pair, as in the settings).
+    pub fitted_modes: Vec<ident::summary::ModeEntry>,
+    /// The fitted total delay τ (s).
+    pub fitted_delay_s: f64,
+    /// The fitted model against the measured P̂ (last pass, 200 Hz–5 kHz), max |dB|.
+    pub fit_max_db: f64,
+    /// Likewise, max |deg|.
+    pub fit_max_deg: f64,
+    /// Lines measured over every pass.
+    pub lines: usize,
+    /// The notches proposed from the fitted modes (never switched in).
+    pub proposed_notches: Vec<control::config::NotchSettings>,
 }
 
 fn within(measured: f64, paper: f64, fraction: f64) -> bool {
@@ -444,9 +466,6 @@ fn periodic_h1(input: &[f64], output: &[f64], period: usize) -> Result<frf::Frf,
     frf::h1(input, output, &config).map_err(|e| ExperimentError::Analysis(e.to_string()))
 }
 
-/// The identification's lines: frequencies, T_rz, P̂ and the model P.
-type Identification = (Vec<f64>, Vec<Complex64>, Vec<Complex64>, Vec<Complex64>);
-
 /// The results and the records behind the figures.
 #[derive(Debug)]
 pub struct Outcome {
@@ -454,16 +473,16 @@ pub struct Outcome {
     pub results: PaperResults,
     records: Vec<(String, Record)>,
     s_broadband: Vec<(String, Vec<f64>, Vec<Complex64>)>,
-    identification: Option<Identification>,
+    identification: Option<crate::identify::Identified>,
 }
 
 /// The experiment's connection to the set: requests, telemetry, the trips seen.
-struct Runner<'a> {
-    sup: &'a mut Supervisor,
-    capture: Capture,
-    durations: Durations,
-    log: &'a mut dyn FnMut(&str),
-    trips: Vec<TripReport>,
+pub(crate) struct Runner<'a> {
+    pub(crate) sup: &'a mut Supervisor,
+    pub(crate) capture: Capture,
+    pub(crate) durations: Durations,
+    pub(crate) log: &'a mut dyn FnMut(&str),
+    pub(crate) trips: Vec<TripReport>,
     stop: Option<Arc<AtomicBool>>,
 }
 
@@ -483,14 +502,18 @@ impl Runner<'_> {
 
     /// A request, naming the step on refusal; refused because the loop has tripped, it
     /// reports the trip.
-    fn ask(&mut self, step: &'static str, request: Request) -> Result<u64, ExperimentError> {
+    pub(crate) fn ask(
+        &mut self,
+        step: &'static str,
+        request: Request,
+    ) -> Result<u64, ExperimentError> {
         self.check_stop(step)?;
         let answer = self.sup.request(request);
         self.answer(step, answer)
     }
 
     /// [`Runner::ask`], waiting (up to 10 s) for the loop to be seen settled.
-    fn ask_when_settled(
+    pub(crate) fn ask_when_settled(
         &mut self,
         step: &'static str,
         request: Request,
@@ -522,11 +545,15 @@ impl Runner<'_> {
         }
     }
 
-    fn record(&mut self, from_seq: u64, samples: u64) -> Result<Record, ExperimentError> {
+    pub(crate) fn record(
+        &mut self,
+        from_seq: u64,
+        samples: u64,
+    ) -> Result<Record, ExperimentError> {
         Ok(self.capture.record(from_seq, samples)?)
     }
 
-    fn record_contiguous(
+    pub(crate) fn record_contiguous(
         &mut self,
         from_seq: u64,
         samples: u64,
@@ -570,7 +597,7 @@ impl Runner<'_> {
 
     /// Runs a phase; when the loop trips during it, reports the trip, re-arms the loop to
     /// `arm_to` and runs the phase again (at most [`MAX_PHASE_RETRIES`] times).
-    fn phase<T>(
+    pub(crate) fn phase<T>(
         &mut self,
         name: &str,
         arm_to: Mode,
@@ -659,10 +686,11 @@ pub fn run(
     sup: &mut Supervisor,
     settings: &Settings,
     durations: &Durations,
+    ident_config: &IdentConfig,
     stop: Option<Arc<AtomicBool>>,
     log: &mut dyn FnMut(&str),
 ) -> Result<Outcome, ExperimentError> {
-    let result = run_sequence(sup, settings, durations, stop, log);
+    let result = run_sequence(sup, settings, durations, ident_config, stop, log);
     if let Err(e) = &result {
         log(&format!("stopping ({e})"));
         log(&leave_safe(sup));
@@ -702,13 +730,16 @@ pub fn leave_safe(sup: &mut Supervisor) -> String {
     }
 }
 
-fn run_sequence(
+/// Connects the experiment's runner to the set (telemetry, heartbeats of rt-loop and the I/O
+/// process) and runs `body` with it.
+pub(crate) fn with_runner<T>(
     sup: &mut Supervisor,
     settings: &Settings,
     durations: &Durations,
     stop: Option<Arc<AtomicBool>>,
     log: &mut dyn FnMut(&str),
-) -> Result<Outcome, ExperimentError> {
+    body: impl FnOnce(&mut Runner<'_>) -> Result<T, ExperimentError>,
+) -> Result<T, ExperimentError> {
     if (settings.sampling.fs_hz - FS_HZ).abs() > 1e-9 {
         return Err(ExperimentError::Analysis(format!(
             "the experiment is laid out for {FS_HZ} Hz, the config says {} Hz",
@@ -723,11 +754,6 @@ fn run_sequence(
             "rt-loop and the I/O process must both be running".into(),
         ));
     }
-    let controllers = settings
-        .discrete_controllers()
-        .map_err(|e| ExperimentError::Analysis(e.to_string()))?;
-    let settle_cm = settle_samples(&controllers.c_m, settings);
-    let settle_cmp = settle_samples(&controllers.c_mp, settings);
     let mut run = Runner {
         sup,
         capture,
@@ -736,7 +762,33 @@ fn run_sequence(
         trips: Vec::new(),
         stop,
     };
-    let d = *durations;
+    body(&mut run)
+}
+
+fn run_sequence(
+    sup: &mut Supervisor,
+    settings: &Settings,
+    durations: &Durations,
+    ident_config: &IdentConfig,
+    stop: Option<Arc<AtomicBool>>,
+    log: &mut dyn FnMut(&str),
+) -> Result<Outcome, ExperimentError> {
+    with_runner(sup, settings, durations, stop, log, |run| {
+        paper_sequence(run, settings, ident_config)
+    })
+}
+
+fn paper_sequence(
+    run: &mut Runner<'_>,
+    settings: &Settings,
+    ident_config: &IdentConfig,
+) -> Result<Outcome, ExperimentError> {
+    let controllers = settings
+        .discrete_controllers()
+        .map_err(|e| ExperimentError::Analysis(e.to_string()))?;
+    let settle_cm = settle_samples(&controllers.c_m, settings);
+    let settle_cmp = settle_samples(&controllers.c_mp, settings);
+    let d = run.durations;
 
     // 1. Vibration analysis with C_30 (Sec. III-C).
     (run.log)("vibration analysis: C_30, robot servo off");
@@ -834,69 +886,32 @@ fn run_sequence(
             })
     });
 
-    // 4. Closed-loop identification with C_60 (Sec. III-B, Fig. 4).
-    (run.log)("identification: C_60 with a multisine, 200 Hz .. 5 kHz");
-    let record_s = durations.identification as f64 / FS_HZ;
-    let scale = 60.0 / record_s.sqrt();
-    let id_excitation = multisine(
-        ExcitationKind::IdentificationMultisine,
-        scale,
-        (200.0, 5000.0),
-        24,
-        7,
+    // 4. Closed-loop identification with C_60 (Sec. III-B, Fig. 4), resolving the modes
+    //    (issue 15): P̂ against the configured model over the whole band, resonances
+    //    included (the last pass's lines: 1 Hz bins, dense around every mode), and the
+    //    fitted model.
+    (run.log)("identification: C_60, a first pass and passes dense around the modes found");
+    let identified = crate::identify::measure(run, settings, ident_config)?;
+    let configured = ModelParams::from_plant(&settings.plant());
+    let last_pass = identified.report.plans.len().saturating_sub(1);
+    let last: Vec<_> = identified
+        .report
+        .points
+        .iter()
+        .filter(|p| p.pass == last_pass)
+        .copied()
+        .collect();
+    let against_model = Deviation::of(
+        &configured,
+        &FitData::from_points(&last),
+        identified.report.band_hz,
+        settings.sample_period_s(),
     );
-    let id = run.phase("identification", Mode::Analyze, |run| {
-        let mode = run.sup.status().mode();
-        if matches!(mode, Some(Mode::Track | Mode::TrackPeaks)) {
-            // Leave the excitation in tracking first, then hand over to C_30.
-            let quiet = run.ask("track", Request::mode(Mode::Track))?;
-            run.record(quiet + d.settle / 4, 1)?;
-        }
-        let analyzing = run.ask("analyze", Request::mode(Mode::Analyze))?;
-        // C_30 settles for `settle` samples before the excitation starts: the
-        // guard's settled check reads a 10 Hz heartbeat, which in lockstep is
-        // thousands of samples old, and the multisine on top of the transfer
-        // transient can leave the sensor range.
-        run.record(analyzing + d.settle, 1)?;
-        let effective = run.ask_when_settled(
-            "identify",
-            Request::mode(Mode::Identify).with_excitation(id_excitation),
-        )?;
-        let id = run.record_contiguous(effective + d.settle, d.identification)?;
-        expect_mode(&id, Mode::Identify, "identification")?;
-        Ok(id)
-    })?;
-    let h = periodic_h1(&id.excitation, &id.measurement, 4_000)?;
-    let points = h.at_bins(&h.excited_bins(1e-6));
-    let plant = settings.plant();
-    let sampled = DiscreteLoop::new(&controllers.c_60, &plant);
-    let mut fit_db = 0.0f64;
-    let mut fit_deg = 0.0f64;
-    let (mut f_id, mut t_id, mut p_hat, mut p_model) =
-        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-    for p in &points {
-        let estimate = frf::remove_delay(
-            frf::plant_from_t(p.h, controllers.c_60.response(p.f_hz)),
-            p.f_hz,
-            FS_HZ,
-            1.0,
-        );
-        let model = sampled.plant_response(p.f_hz);
-        if (200.0..=5000.0).contains(&p.f_hz) {
-            let (d_db, d_deg) = frf::deviation(estimate, model);
-            fit_db = fit_db.max(d_db.abs());
-            fit_deg = fit_deg.max(d_deg.abs());
-        }
-        f_id.push(p.f_hz);
-        t_id.push(p.h);
-        p_hat.push(estimate);
-        p_model.push(model);
-    }
+    let (fit_db, fit_deg) = (against_model.max_db, against_model.max_deg);
     (run.log)(&format!(
-        "  P̂ within {fit_db:.2} dB and {fit_deg:.2}° of the model (200 Hz .. 5 kHz, {} lines)",
-        points.len()
+        "  P̂ within {fit_db:.2} dB and {fit_deg:.2}° of the model (200 Hz .. 5 kHz, {} lines of the last pass, resonances included)",
+        against_model.lines
     ));
-    run.ask("analyze", Request::mode(Mode::Analyze))?;
 
     let s_drop_100_db = sensitivity_db[0][0] - sensitivity_db[1][0];
     let s_drop_150_db = sensitivity_db[0][1] - sensitivity_db[1][1];
@@ -932,20 +947,21 @@ fn run_sequence(
             s_drop_150_db >= 18.0,
         ),
         Row::plain(
-            "P̂ vs model, 200 Hz–5 kHz, max |dB|",
+            "P̂ vs model, 200 Hz–5 kHz incl. modes, max |dB|",
             "fit (Fig. 4)",
             fit_db,
             "≤ 1 dB",
             fit_db <= 1.0,
         ),
         Row::plain(
-            "P̂ vs model, 200 Hz–5 kHz, max |deg|",
+            "P̂ vs model, 200 Hz–5 kHz incl. modes, max |deg|",
             "fit (Fig. 4)",
             fit_deg,
             "≤ 5°",
             fit_deg <= 5.0,
         ),
     ];
+    rows.extend(crate::identify::rows(&identified.summary));
     if let Some(f) = s_unity_cm_hz {
         rows.push(Row::plain(
             "|S| = 0 dB crossing, C_m (Hz)",
@@ -955,8 +971,11 @@ fn run_sequence(
             true,
         ));
     }
-    let design =
-        control::analysis::analyse(&settings.controller_designs().c_m, &controllers.c_m, &plant);
+    let design = control::analysis::analyse(
+        &settings.controller_designs().c_m,
+        &controllers.c_m,
+        &settings.plant(),
+    );
     if let Some(fc) = design.discrete.crossover_hz {
         rows.push(Row::plain(
             "crossover of C_m (model, Hz)",
@@ -998,6 +1017,12 @@ fn run_sequence(
         verdict,
         machine,
         rows,
+        fitted_modes: identified.summary.fitted_modes.clone(),
+        fitted_delay_s: identified.summary.fitted_delay_s,
+        fit_max_db: identified.summary.fit_max_db,
+        fit_max_deg: identified.summary.fit_max_deg,
+        lines: identified.summary.lines,
+        proposed_notches: identified.summary.proposed_notches.clone(),
     };
     let records = vec![
         ("C_30, servo off".to_owned(), c30_off),
@@ -1009,7 +1034,7 @@ fn run_sequence(
         results,
         records,
         s_broadband,
-        identification: Some((f_id, t_id, p_hat, p_model)),
+        identification: Some(identified),
     })
 }
 
@@ -1049,15 +1074,15 @@ pub fn verdict(rows: &[Row], windows: &[(&str, &WindowFigures)]) -> (Verdict, Op
     )
 }
 
-/// The table as text.
-pub fn render_table(results: &PaperResults) -> String {
+/// The rows as a text table (the judged figure marked `*`).
+pub fn render_rows(rows: &[Row]) -> String {
     let mut out = String::new();
     let _ = writeln!(
         out,
-        "{:<40} {:>14} {:>10} {:>16} {:>10} {:>4}",
+        "{:<48} {:>14} {:>10} {:>16} {:>10} {:>4}",
         "quantity", "paper", "measured", "clean blocks", "tolerance", "ok"
     );
-    for r in &results.rows {
+    for r in rows {
         let mark = |judged: bool| if judged { "*" } else { " " };
         let clean = match (r.clean, r.clean_fraction) {
             (Some(v), Some(f)) => {
@@ -1066,18 +1091,30 @@ pub fn render_table(results: &PaperResults) -> String {
             (None, Some(f)) => format!("– ({:.0} %)", f * 100.0),
             _ => String::new(),
         };
+        // Damping ratios and the like need their digits; nm and dB do not.
+        let measured = if r.measured.abs() < 1.0 {
+            format!("{:.4}", r.measured)
+        } else {
+            format!("{:.2}", r.measured)
+        };
         let _ = writeln!(
             out,
-            "{:<40} {:>14} {:>9.2}{} {:>16} {:>10} {:>4}",
+            "{:<48} {:>14} {:>9}{} {:>16} {:>10} {:>4}",
             r.quantity,
             r.paper,
-            r.measured,
+            measured,
             mark(r.judged == "measured"),
             clean,
             r.tolerance,
             if r.ok { "yes" } else { "NO" }
         );
     }
+    out
+}
+
+/// The table as text.
+pub fn render_table(results: &PaperResults) -> String {
+    let mut out = render_rows(&results.rows);
     let _ = writeln!(
         out,
         "* the figure judged. Tracking rows are judged on their clean blocks: 100 ms blocks that no stall of \
@@ -1277,73 +1314,11 @@ pub fn write_report(
     );
     plot::write_figure(&fig, dir, "fig10a_sensitivity_measured").map_err(err)?;
     figures.push(("fig10a_sensitivity_measured", "Fig. 10a: sensitivity measured with a multisine (C_m, C_mp) against the model of the sampled loop."));
-    if let Some((f, t, p_hat, _)) = &outcome.identification {
-        // The model on a dense grid (its phase unwraps cleanly); the
-        // measured lines are drawn as markers-like segments, their phase
-        // unwrapped onto the model's branch at each line.
-        let sampled = DiscreteLoop::new(&controllers.c_60, &plant);
-        let dense: Vec<f64> = (0..2000)
-            .map(|i| 200.0 * 25f64.powf(f64::from(i) / 1999.0))
-            .collect();
-        let t_model: Vec<Complex64> = dense
-            .iter()
-            .map(|&x| {
-                let l = sampled.response(x);
-                l / (1.0 + l)
-            })
-            .collect();
-        let p_dense: Vec<Complex64> = dense.iter().map(|&x| sampled.plant_response(x)).collect();
-        let mut fig = plot::bode_figure(
-            "Fig. 4 — closed-loop identification with C_60 (lines measured, curves model)",
-            &dense,
-            &[
-                ("T_rz model".to_owned(), t_model),
-                ("P model (ZOH)".to_owned(), p_dense),
-            ],
-        );
-        let model_phase = |points: &Series, x: f64| {
-            points
-                .points
-                .iter()
-                .min_by(|a, b| (a.0 - x).abs().total_cmp(&(b.0 - x).abs()))
-                .map_or(0.0, |p| p.1)
-        };
-        for (name, values, model_index) in [
-            ("T_rz measured", t, 0usize),
-            ("P̂ = T/(C(1−T)) measured", p_hat, 1),
-        ] {
-            let magnitude: Vec<(f64, f64)> = f
-                .iter()
-                .zip(values)
-                .map(|(x, h)| (*x, 20.0 * h.norm().log10()))
-                .collect();
-            let branch = fig.panels[1].series[model_index].clone();
-            let phase: Vec<(f64, f64)> = f
-                .iter()
-                .zip(values)
-                .map(|(x, h)| {
-                    let reference = model_phase(&branch, *x);
-                    let mut deg = h.arg().to_degrees();
-                    while deg - reference > 180.0 {
-                        deg -= 360.0;
-                    }
-                    while deg - reference < -180.0 {
-                        deg += 360.0;
-                    }
-                    (*x, deg)
-                })
-                .collect();
-            fig.panels[0]
-                .series
-                .push(Series::new(name, magnitude).with_dashes());
-            fig.panels[1]
-                .series
-                .push(Series::new("", phase).with_dashes());
-        }
-        plot::write_figure(&fig, dir, "fig4_identification").map_err(err)?;
+    if let Some(identified) = &outcome.identification {
+        write_identification_figure(&identified.report, settings, dir)?;
         figures.push((
             "fig4_identification",
-            "Fig. 4: T_rz measured at the multisine's lines, the plant estimate P̂ and the model.",
+            "Fig. 4: the identification with C_60: T̂_rz and P̂ measured at every line of every pass (points, with the ±2σ band of P̂), the configured model and the fitted one.",
         ));
     }
     // Fig. 9 and the model figures.
@@ -1391,4 +1366,63 @@ pub fn write_report(
     recfile::files::write_atomically(&path, md)
         .map_err(|e| ExperimentError::Report(format!("{}: {e}", path.display())))?;
     Ok(path)
+}
+
+/// Fig. 4 of an identification: T̂_rz and P̂ at every measured line against the configured
+/// model (the sampled ZOH plant) on a dense grid. Written as `fig4_identification` (SVG and
+/// PNG) into `dir`; returns the files.
+pub fn write_identification_figure(
+    report: &ident::IdentReport,
+    settings: &Settings,
+    dir: &Path,
+) -> Result<Vec<PathBuf>, ExperimentError> {
+    let err = |e: plot::PlotError| ExperimentError::Report(e.to_string());
+    let plant = settings.plant();
+    let controllers = settings
+        .discrete_controllers()
+        .map_err(|e| ExperimentError::Report(e.to_string()))?;
+    let sampled = DiscreteLoop::new(&controllers.c_60, &plant);
+    let dense: Vec<f64> = (0..2000)
+        .map(|i| 200.0 * 25f64.powf(f64::from(i) / 1999.0))
+        .collect();
+    let t_model: Vec<Complex64> = dense
+        .iter()
+        .map(|&x| {
+            let l = sampled.response(x);
+            l / (1.0 + l)
+        })
+        .collect();
+    let p_dense: Vec<Complex64> = dense.iter().map(|&x| sampled.plant_response(x)).collect();
+    let mut fig = plot::bode_figure(
+        "Fig. 4 — closed-loop identification with C_60 (lines measured, curves model)",
+        &dense,
+        &[
+            ("T_rz model".to_owned(), t_model),
+            ("P model (ZOH)".to_owned(), p_dense),
+        ],
+    );
+    let mut points = report.points.clone();
+    points.sort_by(|a, b| a.f_hz.total_cmp(&b.f_hz));
+    let f: Vec<f64> = points.iter().map(|p| p.f_hz).collect();
+    let t: Vec<Complex64> = points.iter().map(|p| p.t).collect();
+    let p_hat: Vec<Complex64> = points.iter().map(|p| p.p_hat).collect();
+    for (name, values) in [("T_rz measured", &t), ("P̂ measured", &p_hat)] {
+        let magnitude: Vec<(f64, f64)> = f
+            .iter()
+            .zip(values)
+            .map(|(x, h)| (*x, 20.0 * h.norm().log10()))
+            .collect();
+        let phase: Vec<(f64, f64)> = f
+            .iter()
+            .zip(plot::unwrap_phase_deg(values))
+            .map(|(x, deg)| (*x, deg))
+            .collect();
+        fig.panels[0]
+            .series
+            .push(Series::new(name, magnitude).with_dashes());
+        fig.panels[1]
+            .series
+            .push(Series::new("", phase).with_dashes());
+    }
+    plot::write_figure(&fig, dir, "fig4_identification").map_err(err)
 }

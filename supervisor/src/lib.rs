@@ -41,6 +41,7 @@ pub mod console;
 pub mod experiment;
 pub mod guard;
 pub mod health;
+pub mod identify;
 pub mod request;
 pub mod session;
 pub mod status;

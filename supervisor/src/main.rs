@@ -86,18 +86,29 @@ enum Command {
     /// stopped by SIGINT, SIGTERM, SIGHUP or SIGQUIT. Every wait has a deadline, and
     /// every stop (error, deadline, signal) leaves the loop in analyze (C_30, excitation
     /// off), or off (0 A) where analyze is refused; a second signal waits for that.
+    ///
+    /// `experiment identify` runs only the identification with C_60 (issue 15): a
+    /// log-spaced first pass, then passes dense around every mode the preliminary fit
+    /// found (at most 60 s of sample time), P̂ with its uncertainty at every line, the
+    /// fit of eq. (1)-(2), and notches proposed from the fitted modes (never switched in);
+    /// prints each fitted mode against the config's plant (Table I) and the fitted table
+    /// with 95 % intervals. Exit 0: every mode, the delay and the fit within the targets
+    /// (1 %, 25 %, 10 %, 1 dB / 5°); 1: one is not; 5 and 6 as for `paper`.
     Experiment {
-        /// Which experiment (only `paper`).
+        /// Which experiment.
         #[arg(value_enum)]
         which: ExperimentArg,
         /// Config the set runs with (for the models the estimates are compared to).
         #[arg(long, default_value = "config/paper.toml")]
         config: std::path::PathBuf,
-        /// Write the table as JSON here (c30_off_nm, c30_on_nm, cm_nm, cmp_nm,
-        /// s_drop_100_db, s_drop_150_db, plant_fit_max_db, ...).
+        /// Write the table as JSON here (paper: c30_off_nm, c30_on_nm, cm_nm, cmp_nm,
+        /// s_drop_100_db, s_drop_150_db, plant_fit_max_db, ...; both: fitted_modes,
+        /// fitted_delay_s, fit_max_db, fit_max_deg, lines, proposed_notches).
         #[arg(long, value_name = "FILE")]
         json: Option<std::path::PathBuf>,
-        /// Write report.md and the measured figures (Fig. 4, 5, 9, 10) here.
+        /// Write the report and the measured figures here (paper: report.md, Fig. 4, 5,
+        /// 9, 10; identify: identify.md, Fig. 4, plant.toml with the fitted `[plant]`,
+        /// and each pass's record identify-pass-K.npy for `analyzer identify`).
         #[arg(long, value_name = "DIR")]
         report: Option<std::path::PathBuf>,
     },
@@ -110,6 +121,8 @@ enum Command {
 enum ExperimentArg {
     /// The sequence of the paper (Sec. III-B, III-C, V).
     Paper,
+    /// Only the identification with C_60, the fit and the notch proposal (issue 15).
+    Identify,
 }
 
 #[derive(Debug, Args)]
@@ -232,11 +245,11 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             Duration::from_millis(wait_ms),
         ),
         Command::Experiment {
-            which: ExperimentArg::Paper,
+            which,
             config,
             json,
             report,
-        } => experiment(instance, &config, json.as_deref(), report.as_deref())?,
+        } => experiment(instance, which, &config, json.as_deref(), report.as_deref())?,
         Command::Cleanup => cleanup(instance)?,
     };
     Ok(code)
@@ -296,12 +309,14 @@ fn cleanup(instance: &str) -> Result<Exit, Fail> {
 
 fn experiment(
     instance: &str,
+    which: ExperimentArg,
     config: &std::path::Path,
     json: Option<&std::path::Path>,
     report: Option<&std::path::Path>,
 ) -> Result<Exit, Fail> {
     use supervisor::experiment;
     let settings = app::load_settings(config)?;
+    let ident_config = ident::IdentConfig::default();
     let mut sup = connect(instance)?;
     // A stop signal ends the sequence at its next wait; the loop is then left in a safe
     // mode before the process ends (a second signal waits for that, a third cuts).
@@ -314,31 +329,58 @@ fn experiment(
             started.elapsed().as_secs_f64()
         )
     };
-    let outcome = match experiment::run(
+    let stopped = |e: experiment::ExperimentError| {
+        signals.allow_cut();
+        let exit = match e {
+            experiment::ExperimentError::Telemetry(_) => Exit::NotRunning,
+            experiment::ExperimentError::Interrupted(_) => Exit::Interrupted,
+            _ => Exit::Failed,
+        };
+        Fail::new(exit, format!("experiment stopped: {e}"))
+    };
+    if let ExperimentArg::Identify = which {
+        let outcome = supervisor::identify::run(
+            &mut sup,
+            &settings,
+            &ident_config,
+            Some(std::sync::Arc::clone(signals.flag())),
+            &mut log,
+        )
+        .map_err(stopped)?;
+        signals.allow_cut();
+        let text = supervisor::identify::render(&outcome.results);
+        print!("{text}");
+        if let Some(path) = json {
+            write_json(path, &outcome.results)?;
+        }
+        if let Some(dir) = report {
+            supervisor::identify::write_report(&outcome.identified, &text, &settings, dir)
+                .map_err(|e| Fail::failed(e.to_string()))?;
+            eprintln!(
+                "supervisor: identification report written to {}",
+                dir.join("identify.md").display()
+            );
+        }
+        return Ok(if outcome.results.all_ok {
+            Exit::Ok
+        } else {
+            Exit::Failed
+        });
+    }
+    let outcome = experiment::run(
         &mut sup,
         &settings,
         &experiment::Durations::default(),
+        &ident_config,
         Some(std::sync::Arc::clone(signals.flag())),
         &mut log,
-    ) {
-        Ok(o) => o,
-        Err(e) => {
-            signals.allow_cut();
-            let exit = match e {
-                experiment::ExperimentError::Telemetry(_) => Exit::NotRunning,
-                experiment::ExperimentError::Interrupted(_) => Exit::Interrupted,
-                _ => Exit::Failed,
-            };
-            return Err(Fail::new(exit, format!("experiment stopped: {e}")));
-        }
-    };
+    )
+    .map_err(stopped)?;
     // the loop is in analyze: from here a third signal may cut the report
     signals.allow_cut();
     print!("{}", experiment::render_table(&outcome.results));
     if let Some(path) = json {
-        let text = serde_json::to_string_pretty(&outcome.results).unwrap_or_default();
-        recfile::files::write_atomically(path, text + "\n")
-            .map_err(|e| Fail::bad_input(format!("{}: {e}", path.display())))?;
+        write_json(path, &outcome.results)?;
     }
     if let Some(dir) = report {
         let extra = format!(
@@ -354,4 +396,12 @@ fn experiment(
         experiment::Verdict::OutOfTolerance => Exit::Failed,
         experiment::Verdict::Machine => Exit::Machine,
     })
+}
+
+/// Writes `value` as pretty JSON (atomically: a reader never sees half a file).
+fn write_json(path: &std::path::Path, value: &impl serde::Serialize) -> Result<(), Fail> {
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|e| Fail::failed(format!("{}: {e}", path.display())))?;
+    recfile::files::write_atomically(path, text + "\n")
+        .map_err(|e| Fail::bad_input(format!("{}: {e}", path.display())))
 }

@@ -204,6 +204,7 @@ pub fn excitation_kind_name(kind: ExcitationKind) -> String {
         (ExcitationKind::Multisine, "multisine"),
         (ExcitationKind::Chirp, "chirp"),
         (ExcitationKind::Noise, "noise"),
+        (ExcitationKind::Lines, "lines"),
     ]
     .into_iter()
     .find(|(k, _)| *k == kind)
@@ -213,6 +214,16 @@ pub fn excitation_kind_name(kind: ExcitationKind) -> String {
 fn excitation_text(e: &ExcitationSettings) -> String {
     match e.kind() {
         Ok(ExcitationKind::None) => "no excitation".to_owned(),
+        Ok(ExcitationKind::Lines) => {
+            let lines = e.line_table.valid();
+            format!(
+                "excitation of {} planned lines, bins {}..{} of a {}-sample period",
+                lines.len(),
+                lines.first().map_or(0, |l| l.bin),
+                lines.last().map_or(0, |l| l.bin),
+                e.line_table.period
+            )
+        }
         Ok(kind) => {
             let what = if kind == ExcitationKind::Multisine {
                 " µm per line"
