@@ -120,6 +120,20 @@ u32_enum! {
         Busy = 5,
         /// Internal error in the real-time loop.
         Internal = 6,
+        /// A peak-filter design ([`ModeRequest::peak_design`]) whose sampled loop rt-loop
+        /// could not prove (unstable, or its modulus margin below the floor): the loop keeps
+        /// the controller it has.
+        DesignRefused = 7,
+    }
+}
+
+u32_enum! {
+    /// Where a peak filter's zeros are (Sec. IV-B to IV-D).
+    PeakZerosKind {
+        /// Left-half-plane zeros: for lines below or near the crossover.
+        Lhp = 0,
+        /// Right-half-plane zeros: for lines well above the crossover.
+        Rhp = 1,
     }
 }
 
@@ -591,6 +605,9 @@ pub mod request_limits {
     /// table of one period is `8 × period` bytes (1.6 MB) tabulated from `period × count`
     /// cosines (about 0.3 s at the bound) on rt-loop's control thread.
     pub const MAX_TABLE_PERIOD: u32 = 200_000;
+    /// Most peak filters of a [`super::PeakDesign`]: the paper uses two, the automatic design
+    /// up to four lines between 40 and 300 Hz; eight leaves room for harmonics.
+    pub const MAX_PEAK_FILTERS: u32 = 8;
 }
 
 /// A count or size of a request above its bound ([`request_limits`]).
@@ -615,6 +632,72 @@ pub mod mode_changes {
     pub const ROBOT_SERVO: u32 = 1 << 2;
     /// Apply [`super::ModeRequest::excitation`].
     pub const EXCITATION: u32 = 1 << 3;
+    /// Replace the peak filters of track-peaks with [`super::ModeRequest::peak_design`].
+    pub const PEAK_DESIGN: u32 = 1 << 4;
+}
+
+/// One peak filter of eq. (11) in a [`PeakDesign`].
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.PeakFilterSpec.v4")]
+#[repr(C)]
+pub struct PeakFilterSpec {
+    /// ω_p/2π (Hz).
+    pub freq_hz: f64,
+    /// d_p, the height.
+    pub d_p: f64,
+    /// ζ_p, the width.
+    pub zeta_p: f64,
+    /// [`PeakZerosKind`] as `u32`.
+    pub zeros: u32,
+    /// Padding, zero.
+    pub _reserved: u32,
+}
+
+/// The peak filters of a new C_mp = C_m · Π C_pf,i (eq. (15)): up to
+/// [`request_limits::MAX_PEAK_FILTERS`] filters, the first `count` valid. rt-loop builds
+/// and proves the loop before it replaces anything (`Settings::build`), and switches it in
+/// bumplessly; an empty design (count 0) is C_m itself.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.PeakDesign.v4")]
+#[repr(C)]
+pub struct PeakDesign {
+    /// Number of valid entries of `filters`.
+    pub count: u32,
+    /// Padding, zero.
+    pub _reserved: u32,
+    /// The filters; entries from `count` on are zero.
+    pub filters: [PeakFilterSpec; request_limits::MAX_PEAK_FILTERS as usize],
+}
+
+impl PeakDesign {
+    /// A design of `filters`; refuses more than [`request_limits::MAX_PEAK_FILTERS`].
+    pub fn new(filters: &[PeakFilterSpec]) -> Result<Self, SizeLimitError> {
+        let mut design = Self {
+            count: u32::try_from(filters.len()).unwrap_or(u32::MAX),
+            ..Self::default()
+        };
+        design.check_sizes()?;
+        design.filters[..filters.len()].copy_from_slice(filters);
+        Ok(design)
+    }
+
+    /// The valid filters (at most the array, whatever `count` says).
+    pub fn valid(&self) -> &[PeakFilterSpec] {
+        let n = (self.count as usize).min(self.filters.len());
+        &self.filters[..n]
+    }
+
+    /// Checks `count` against [`request_limits::MAX_PEAK_FILTERS`].
+    pub fn check_sizes(&self) -> Result<(), SizeLimitError> {
+        if self.count > request_limits::MAX_PEAK_FILTERS {
+            return Err(SizeLimitError {
+                field: "peak_design.count",
+                value: u64::from(self.count),
+                bound: u64::from(request_limits::MAX_PEAK_FILTERS),
+            });
+        }
+        Ok(())
+    }
 }
 
 /// Request on `nanotrack/<instance>/mode` (request-response; rt-loop is the server).
@@ -636,6 +719,8 @@ pub struct ModeRequest {
     pub robot_servo_on: u32,
     /// Excitation to use from now on.
     pub excitation: ExcitationSettings,
+    /// The peak filters of track-peaks from now on ([`mode_changes::PEAK_DESIGN`]).
+    pub peak_design: PeakDesign,
 }
 
 impl ModeRequest {
@@ -675,6 +760,18 @@ impl ModeRequest {
         self
     }
 
+    /// Replaces the peak filters of track-peaks (C_mp) with `design`.
+    pub fn with_peak_design(mut self, design: PeakDesign) -> Self {
+        self.changes |= mode_changes::PEAK_DESIGN;
+        self.peak_design = design;
+        self
+    }
+
+    /// The requested peak-filter design, if requested.
+    pub fn requested_peak_design(&self) -> Option<&PeakDesign> {
+        (self.changes & mode_changes::PEAK_DESIGN != 0).then_some(&self.peak_design)
+    }
+
     /// The requested mode, if a mode change is requested.
     pub fn requested_mode(&self) -> Result<Option<Mode>, UnknownValue> {
         if self.changes & mode_changes::MODE == 0 {
@@ -700,8 +797,11 @@ impl ModeRequest {
 
     /// Checks the counts and sizes of the parts requested ([`request_limits`]).
     pub fn check_sizes(&self) -> Result<(), SizeLimitError> {
-        match self.requested_excitation() {
-            Some(e) => e.check_sizes(),
+        if let Some(e) = self.requested_excitation() {
+            e.check_sizes()?;
+        }
+        match self.requested_peak_design() {
+            Some(d) => d.check_sizes(),
             None => Ok(()),
         }
     }
@@ -1251,6 +1351,8 @@ mod tests {
             type_name::<ExcitationSettings>(),
             type_name::<ExcitationLine>(),
             type_name::<LineTable>(),
+            type_name::<PeakFilterSpec>(),
+            type_name::<PeakDesign>(),
             type_name::<ModeRequest>(),
             type_name::<ModeResponse>(),
             type_name::<LoopEvent>(),
@@ -1282,8 +1384,10 @@ mod tests {
         assert_eq!(size_of::<ExcitationSettings>(), 40 + size_of::<LineTable>());
         assert_eq!(
             size_of::<ModeRequest>(),
-            8 + 16 + size_of::<ExcitationSettings>()
+            8 + 16 + size_of::<ExcitationSettings>() + size_of::<PeakDesign>()
         );
+        assert_eq!(size_of::<PeakFilterSpec>(), 32);
+        assert_eq!(size_of::<PeakDesign>(), 8 + 8 * 32);
         assert_eq!(size_of::<ModeResponse>(), 16 + 16 + MESSAGE_LEN);
     }
 
@@ -1294,6 +1398,9 @@ mod tests {
         }
         for &k in ExcitationKind::ALL {
             assert_eq!(ExcitationKind::try_from(u32::from(k)), Ok(k));
+        }
+        for &z in PeakZerosKind::ALL {
+            assert_eq!(PeakZerosKind::try_from(u32::from(z)), Ok(z));
         }
         for &r in ReasonCode::ALL {
             assert_eq!(ReasonCode::try_from(u32::from(r)), Ok(r));

@@ -208,10 +208,18 @@ pub struct BroadbandSettings {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct LineSettings {
-    /// Frequency (Hz).
+    /// Frequency (Hz); where the line starts when it sweeps.
     pub freq_hz: f64,
     /// rms of the sinusoid (µm).
     pub rms_um: f64,
+    /// A line that moves (another joint speed): its frequency goes linearly from `freq_hz`
+    /// to this over `sweep_s` seconds of robot motion (samples with the servo on), then
+    /// stays. The phase is continuous: the frequency changes, the sinusoid does not jump.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sweep_to_hz: Option<f64>,
+    /// Duration of the sweep (s); given together with `sweep_to_hz`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sweep_s: Option<f64>,
 }
 
 /// `[disturbance]`: the notes' model, d at the plant output.
@@ -526,6 +534,21 @@ impl Settings {
                 nyquist,
             );
             c.non_negative(&format!("disturbance.robot_lines[{i}].rms_um"), l.rms_um);
+            match (l.sweep_to_hz, l.sweep_s) {
+                (None, None) => {}
+                (Some(to), Some(s)) => {
+                    c.frequency(
+                        &format!("disturbance.robot_lines[{i}].sweep_to_hz"),
+                        to,
+                        nyquist,
+                    );
+                    c.positive(&format!("disturbance.robot_lines[{i}].sweep_s"), s);
+                }
+                (Some(_), None) | (None, Some(_)) => c.fail(
+                    &format!("disturbance.robot_lines[{i}]"),
+                    "sweep_to_hz and sweep_s go together".to_owned(),
+                ),
+            }
         }
         c.positive("actuator.current_limit_a", self.actuator.current_limit_a);
         // The timeouts bound how long the actuator is driven by a command

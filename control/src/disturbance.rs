@@ -305,8 +305,25 @@ struct Line {
     amplitude_um: f64,
     /// f·T in cycles per sample.
     increment: f64,
+    /// A sweeping line: f·T where the sweep ends (`increment` when it does not sweep).
+    increment_end: f64,
+    /// What `increment` changes by on each sample with the servo on.
+    increment_step: f64,
     /// Current phase in cycles, in [0, 1).
     phase: f64,
+}
+
+impl Line {
+    /// The next step of a sweep: the frequency moves linearly while the robot moves,
+    /// then stays at its end; the phase integrates it, so the sinusoid never jumps.
+    #[inline]
+    fn sweep(&mut self) {
+        if self.increment != self.increment_end {
+            let next = self.increment + self.increment_step;
+            let passed = (next - self.increment_end) * self.increment_step >= 0.0;
+            self.increment = if passed { self.increment_end } else { next };
+        }
+    }
 }
 
 /// The whole disturbance model; one [`DisturbanceModel::next`] per
@@ -369,10 +386,19 @@ impl DisturbanceModel {
             .robot_lines
             .iter()
             .zip(&initial_phases_rad)
-            .map(|(l, &phi)| Line {
-                amplitude_um: SQRT_2 * l.rms_um,
-                increment: l.freq_hz * t,
-                phase: phi / TAU,
+            .map(|(l, &phi)| {
+                let increment = l.freq_hz * t;
+                let (increment_end, increment_step) = match (l.sweep_to_hz, l.sweep_s) {
+                    (Some(to), Some(s)) => (to * t, (to - l.freq_hz) * t / (s / t).max(1.0)),
+                    _ => (increment, 0.0),
+                };
+                Line {
+                    amplitude_um: SQRT_2 * l.rms_um,
+                    increment,
+                    increment_end,
+                    increment_step,
+                    phase: phi / TAU,
+                }
             })
             .collect();
         Ok(Self {
@@ -406,6 +432,15 @@ impl DisturbanceModel {
         self.samples
     }
 
+    /// The frequency of each robot line now (Hz), in config order: a sweeping line's
+    /// moves while the servo is on.
+    pub fn line_frequencies_hz(&self, sample_period_s: f64) -> Vec<f64> {
+        self.lines
+            .iter()
+            .map(|l| l.increment / sample_period_s)
+            .collect()
+    }
+
     /// φ of each robot line (rad), drawn from the seed, in config order.
     pub fn line_phases_rad(&self) -> &[f64] {
         &self.initial_phases_rad
@@ -436,6 +471,9 @@ impl DisturbanceModel {
             lines_sum += line.amplitude_um * (TAU * line.phase).sin();
             line.phase += line.increment;
             line.phase -= line.phase.floor();
+            if self.servo {
+                line.sweep();
+            }
         }
         let lines_um = if self.servo { lines_sum } else { 0.0 };
         let noise_um = self.noise_rms_um * self.noise_rng.sample::<f64, _>(StandardNormal);
@@ -537,6 +575,48 @@ mod tests {
             let sum = impulse_energy(&sections, 130_000);
             assert!((lyap / sum - 1.0).abs() < 1e-9, "{lyap} vs {sum}");
         }
+    }
+
+    #[test]
+    fn a_sweeping_line_moves_while_the_robot_moves_then_stays_and_never_jumps() {
+        let mut settings = Settings::paper();
+        settings.disturbance.robot_lines = vec![crate::config::LineSettings {
+            freq_hz: 100.0,
+            rms_um: 0.05,
+            sweep_to_hz: Some(120.0),
+            sweep_s: Some(10.0),
+        }];
+        let mut model = DisturbanceModel::new(&settings).unwrap();
+        let freq = |m: &DisturbanceModel| m.line_frequencies_hz(T)[0];
+        // Servo off: the robot does not move, neither does the line.
+        for _ in 0..20_000 {
+            model.next();
+        }
+        assert_eq!(freq(&model), 100.0);
+        model.set_servo(true);
+        let amplitude = SQRT_2 * 0.05;
+        let mut last = model.next().lines_um;
+        let mut largest_step: f64 = 0.0;
+        for k in 1..(12 * 20_000) {
+            let now = model.next().lines_um;
+            largest_step = largest_step.max((now - last).abs());
+            last = now;
+            if k == 5 * 20_000 {
+                assert!((freq(&model) - 110.0).abs() < 0.01, "{}", freq(&model));
+            }
+        }
+        assert_eq!(freq(&model), 120.0, "stays at the end of the sweep");
+        // Continuous phase: no step beyond the largest slope of the sinusoid.
+        let bound = amplitude * TAU * 120.0 * T;
+        assert!(largest_step <= bound * 1.001, "{largest_step} vs {bound}");
+        // Half-given sweeps are refused, naming the line.
+        let mut bad = settings.clone();
+        bad.disturbance.robot_lines[0].sweep_s = None;
+        let err = DisturbanceModel::new(&bad).unwrap_err().to_string();
+        assert!(
+            err.contains("robot_lines[0]") && err.contains("sweep_s"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -215,6 +215,22 @@ impl LoopController {
         }
     }
 
+    /// Replaces the track-peaks controller C_mp with `filter` (a new set of peak filters,
+    /// eq. (15), built and proven off the real-time thread). If track-peaks is running the
+    /// switch is bumpless as in [`LoopController::change_mode`]: the new controller's state
+    /// is initialised so that its output continues from the low-passed command, and the
+    /// rest of the last command decays as an offset. The two are swapped in place: `filter`
+    /// holds the old controller afterwards, so the caller can drop it (and the box it came
+    /// in) off the real-time thread. No allocation, no deallocation.
+    pub fn replace_track_peaks(&mut self, filter: &mut CascadeFilter) {
+        let index = controller_index(Mode::TrackPeaks).expect("track-peaks runs a controller");
+        std::mem::swap(&mut self.filters[index], filter);
+        if self.mode == Mode::TrackPeaks {
+            self.filters[index].initialise_for_output(self.last_error_um, self.command_low_a);
+            self.transfer_offset_a = self.last_command_a - self.command_low_a;
+        }
+    }
+
     /// Continues the running mode from `command_a` (the current the actuator
     /// actually had, e.g. 0 A after a sensor gap): the controller's state is
     /// initialised so that its output continues from there. No allocation.

@@ -3,15 +3,19 @@
 //! through the wait-free rings, publishes the status heartbeat, writes the
 //! timing logs. It may allocate and block; the RT thread never waits on it.
 
-use crate::handoff::{ControlEnd, Submitted};
+use crate::handoff::{Change, ControlEnd, Submitted};
 use crate::shared::SharedStatus;
 use bus::CommandFlags;
+use bus::PeakZerosKind;
 use bus::{
     BusPublisher, BusSubscriber, EventKind, ExcitationKind, ExcitationSettings, IoStatus,
     LoopEvent, ModeRequest, ModeResponse, ModeServer, ReasonCode, RtLoopStatus, StallFlags,
     TimingStats,
 };
+use control::PeakZeros;
+use control::biquad::CascadeFilter;
 use control::build::{BuiltLoop, BuiltSettings};
+use control::config::PeakSettings;
 use control::disturbance::output_noise_density;
 use control::excitation::{
     BandNoise, BandNoiseSpec, Chirp, ChirpSpec, Excitation, Multisine, MultisineLine,
@@ -46,6 +50,35 @@ fn refuse(code: ReasonCode, message: impl Into<String>) -> Refusal {
     Refusal {
         code,
         message: message.into(),
+    }
+}
+
+/// A peak-filter design rt-loop has proven ([`RequestValidator::validate_peak_design`]).
+#[derive(Debug)]
+pub struct ProvenPeaks {
+    /// The settings with the new `tracking.peak_filters`.
+    pub settings: Settings,
+    /// Their loops, every one proven.
+    pub built: BuiltSettings,
+}
+
+impl ProvenPeaks {
+    /// The new track-peaks controller, ready for the RT thread (allocates: control thread).
+    pub fn track_peaks_filter(&self) -> Box<CascadeFilter> {
+        let built = self
+            .built
+            .for_mode(Mode::TrackPeaks)
+            .expect("track-peaks runs a built loop");
+        Box::new(CascadeFilter::new(built.controller.cascade.clone()))
+    }
+
+    /// The design's sampled loop: its modulus margin and where it is.
+    pub fn modulus_margin(&self) -> (f64, f64) {
+        let built = self
+            .built
+            .for_mode(Mode::TrackPeaks)
+            .expect("track-peaks runs a built loop");
+        (built.modulus_margin, built.modulus_margin_hz)
     }
 }
 
@@ -238,6 +271,64 @@ impl RequestValidator {
         Ok(())
     }
 
+    /// The peak-filter design of a request, built and proven: the candidate C_mp = C_m ·
+    /// Π C_pf,i (eq. (15)) is discretised and its sampled loop must be stable with a modulus
+    /// margin of at least `peak_design.min_modulus_margin` (`Settings::build`, the same proof
+    /// as at start-up), or the request is refused with the reason and nothing changes.
+    /// `None` when the request carries no design.
+    pub fn validate_peak_design(
+        &self,
+        request: &ModeRequest,
+    ) -> Result<Option<ProvenPeaks>, Refusal> {
+        let Some(design) = request.requested_peak_design() else {
+            return Ok(None);
+        };
+        design
+            .check_sizes()
+            .map_err(|err| refuse(ReasonCode::InvalidValue, err.to_string()))?;
+        let peak_filters = design
+            .valid()
+            .iter()
+            .enumerate()
+            .map(|(i, spec)| {
+                let zeros = match PeakZerosKind::try_from(spec.zeros) {
+                    Ok(PeakZerosKind::Lhp) => PeakZeros::Lhp,
+                    Ok(PeakZerosKind::Rhp) => PeakZeros::Rhp,
+                    Err(v) => {
+                        return Err(refuse(
+                            ReasonCode::InvalidValue,
+                            format!("peak_design.filters[{i}].zeros: unknown value {}", v.value),
+                        ));
+                    }
+                };
+                Ok(PeakSettings {
+                    freq_hz: spec.freq_hz,
+                    d_p: spec.d_p,
+                    zeta_p: spec.zeta_p,
+                    zeros,
+                })
+            })
+            .collect::<Result<Vec<_>, Refusal>>()?;
+        let mut settings = self.settings.clone();
+        settings.tracking.peak_filters = peak_filters;
+        // The names in the settings' own messages (tracking.peak_filters[i]) are those of
+        // the request's filters, in order.
+        settings
+            .validate()
+            .map_err(|err| refuse(ReasonCode::InvalidValue, format!("peak design: {err}")))?;
+        let built = settings
+            .build()
+            .map_err(|err| refuse(ReasonCode::DesignRefused, err.to_string()))?;
+        Ok(Some(ProvenPeaks { settings, built }))
+    }
+
+    /// Adopts a design the RT thread has switched in: later requests are checked against
+    /// its loop (the current an excitation causes in track-peaks).
+    pub fn adopt(&mut self, proven: ProvenPeaks) {
+        self.settings = proven.settings;
+        self.built = proven.built;
+    }
+
     /// Turns a request into the change to apply, or refuses it.
     pub fn validate(
         &self,
@@ -417,7 +508,63 @@ impl ControlThread {
                 );
             }
             let current = Mode::from_u32(self.shared.mode.load(Relaxed)).unwrap_or(Mode::Off);
+            // A new peak design first: proven before anything of the request is applied.
+            let peaks = match self.validator.validate_peak_design(&request) {
+                Ok(peaks) => peaks,
+                Err(refusal) => {
+                    self.rejected += 1;
+                    let response = ModeResponse::rejected(
+                        request.request_id,
+                        refusal.code,
+                        to_bus(current),
+                        &refusal.message,
+                    );
+                    if let Err(e) = active.send_copy(response) {
+                        eprintln!(
+                            "rt-loop: cannot answer mode request {}: {e:?}",
+                            request.request_id
+                        );
+                    }
+                    continue;
+                }
+            };
             let validated = self.validator.validate(&request, current);
+            let validated = match (validated, peaks) {
+                (Ok(change), Some(peaks)) => {
+                    let filter = peaks.track_peaks_filter();
+                    let (margin, at_hz) = peaks.modulus_margin();
+                    match self.submit(request.request_id, Change::TrackPeaks(filter)) {
+                        Ok(effective_seq) => {
+                            eprintln!(
+                                "rt-loop: new peak filters ({} of them, modulus margin {margin:.3} at {at_hz:.0} Hz) in track-peaks from sample {effective_seq}",
+                                peaks.settings.tracking.peak_filters.len()
+                            );
+                            self.validator.adopt(peaks);
+                            if change.is_none() {
+                                self.accepted += 1;
+                                let response = ModeResponse::accepted(
+                                    request.request_id,
+                                    effective_seq,
+                                    to_bus(current),
+                                );
+                                if let Err(e) = active.send_copy(response) {
+                                    eprintln!(
+                                        "rt-loop: cannot answer mode request {}: {e:?}",
+                                        request.request_id
+                                    );
+                                }
+                                continue;
+                            }
+                            Ok(change)
+                        }
+                        Err(_) => Err(refuse(
+                            ReasonCode::Busy,
+                            "the real-time loop did not take the new peak filters within 1 s; withdrawn, nothing changed",
+                        )),
+                    }
+                }
+                (validated, _) => validated,
+            };
             // The servo switch takes effect only with an accepted request:
             // on a refusal nothing changes.
             if validated.is_ok()
@@ -487,7 +634,7 @@ impl ControlThread {
     /// Hands a change to the RT thread and waits for its acknowledgement
     /// (up to 1 s); `Err(Busy)` when it was not taken in time: then it has
     /// been withdrawn and is never applied ([`crate::handoff`]).
-    fn submit(&mut self, request_id: u64, change: ModeChange) -> Result<u64, Submitted> {
+    fn submit(&mut self, request_id: u64, change: impl Into<Change>) -> Result<u64, Submitted> {
         match self
             .handoff
             .submit(request_id, change, Duration::from_secs(1))

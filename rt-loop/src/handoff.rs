@@ -24,10 +24,28 @@
 //! and answers with it. The claim is one compare-exchange: wait-free.
 
 use bus::LoopEvent;
+use control::biquad::CascadeFilter;
 use control::loop_controller::ModeChange;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
+
+/// What a request changes on the RT thread.
+#[derive(Debug)]
+pub enum Change {
+    /// A mode with its excitation.
+    Mode(ModeChange),
+    /// A new track-peaks controller C_mp (new peak filters, eq. (15)), built and proven on
+    /// the control thread; applied bumplessly (`LoopController::replace_track_peaks`),
+    /// swapped in place so the box comes back holding the old one.
+    TrackPeaks(Box<CascadeFilter>),
+}
+
+impl From<ModeChange> for Change {
+    fn from(change: ModeChange) -> Self {
+        Self::Mode(change)
+    }
+}
 
 /// A request on its way to the RT thread.
 #[derive(Debug)]
@@ -38,7 +56,7 @@ pub struct Request {
     /// RT thread before it applies the request.
     pub ticket: u64,
     /// What to switch to.
-    pub change: ModeChange,
+    pub change: Change,
 }
 
 /// The RT thread's acknowledgement; carries the replaced change back (or,
@@ -54,7 +72,7 @@ pub struct Applied {
     pub effective_seq: u64,
     /// The change it replaced, or the withdrawn change (dropped by the
     /// control thread).
-    pub replaced: ModeChange,
+    pub replaced: Change,
 }
 
 impl Applied {
@@ -146,7 +164,8 @@ impl ControlEnd {
     /// Offers a change to the RT thread without waiting; `Err` gives it back
     /// when the ring is full. The offer replaces any earlier one that was not
     /// claimed (that one will come back unapplied). Returns the ticket.
-    pub fn offer(&mut self, request_id: u64, change: ModeChange) -> Result<u64, ModeChange> {
+    pub fn offer(&mut self, request_id: u64, change: impl Into<Change>) -> Result<u64, Change> {
+        let change = change.into();
         if self.requests.slots() == 0 {
             return Err(change);
         }
@@ -180,7 +199,12 @@ impl ControlEnd {
     /// applied later) and the answer is [`Submitted::Busy`]. Acknowledgements
     /// of other requests that come back meanwhile are dropped here (off the
     /// RT thread), as are withdrawn requests returned unapplied.
-    pub fn submit(&mut self, request_id: u64, change: ModeChange, timeout: Duration) -> Submitted {
+    pub fn submit(
+        &mut self,
+        request_id: u64,
+        change: impl Into<Change>,
+        timeout: Duration,
+    ) -> Submitted {
         let Ok(ticket) = self.offer(request_id, change) else {
             return Submitted::Busy;
         };

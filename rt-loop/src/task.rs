@@ -3,7 +3,7 @@
 //! never allocates, blocks or locks; its only syscalls are the clock read
 //! and, with `sleep-spin`, the sleep of the wait strategy.
 
-use crate::handoff::{Applied, RtEnd};
+use crate::handoff::{Applied, Change, RtEnd};
 use crate::shared::{ServoRequest, SharedStatus};
 use bus::stall::{StallInput, StallTracker};
 use bus::{
@@ -198,18 +198,29 @@ impl<C: Clock> RtTask<C> {
                     request.request_id
                 );
             }
-            let mode = request.change.mode;
-            let replaced = self.controller.change_mode(request.change);
-            self.shared.mode.store(mode.as_u32(), Relaxed);
-            self.shared.trip_reason.store(0, Relaxed);
-            self.shared.trip_seq.store(0, Relaxed);
+            let (replaced, new_mode) = match request.change {
+                Change::Mode(change) => {
+                    let mode = change.mode;
+                    let replaced = self.controller.change_mode(change);
+                    self.shared.mode.store(mode.as_u32(), Relaxed);
+                    self.shared.trip_reason.store(0, Relaxed);
+                    self.shared.trip_seq.store(0, Relaxed);
+                    (Change::Mode(replaced), Some(mode))
+                }
+                Change::TrackPeaks(mut filter) => {
+                    self.controller.replace_track_peaks(&mut filter);
+                    (Change::TrackPeaks(filter), None)
+                }
+            };
             self.handoff.acknowledge(Applied {
                 request_id: request.request_id,
                 ticket: request.ticket,
                 effective_seq,
                 replaced,
             });
-            self.send_event(EventKind::ModeChange, mode, effective_seq, 0);
+            if let Some(mode) = new_mode {
+                self.send_event(EventKind::ModeChange, mode, effective_seq, 0);
+            }
         }
     }
 

@@ -1,7 +1,7 @@
 //! Proof of the real-time path: the RT task, fed by a plant simulator in
 //! this process through real iceoryx2 ports, makes no heap allocation (and
-//! no deallocation) over 100 000 control cycles, a mode switch with a new
-//! excitation included. The counting allocator sees only this thread.
+//! no deallocation) over 100 000 control cycles, a switch to new peak filters
+//! in track-peaks and a mode switch with a new excitation included. The counting allocator sees only this thread.
 
 #[allow(dead_code)]
 mod common;
@@ -76,8 +76,24 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
     let mut deallocations = 0;
     let mut sum_sq = 0.0;
     let mut counted = 0u64;
+    let mut acknowledged = Vec::new();
     let warm_up = 1_000;
+    // New peak filters (120/180 Hz), built here, off the RT path.
+    let mut moved = settings.clone();
+    moved.tracking.peak_filters[0].freq_hz = 120.0;
+    moved.tracking.peak_filters[1].freq_hz = 180.0;
+    let mut new_peaks = Some(Box::new(control::biquad::CascadeFilter::new(
+        moved.discrete_controllers().unwrap().c_mp.cascade,
+    )));
     for k in 1..=CYCLES + warm_up {
+        if k == CYCLES / 4 {
+            let filter = new_peaks.take().unwrap();
+            assert!(
+                control_end
+                    .offer(8, handoff::Change::TrackPeaks(filter))
+                    .is_ok()
+            );
+        }
         if k == CYCLES / 2 {
             // A mode switch with an excitation built here, off the RT path.
             let spec = MultisineSpec {
@@ -121,8 +137,12 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
         command_a = command.current_a;
         telemetry_in.drain(|_| {}).unwrap();
         while let Ok(applied) = control_end.applied.pop() {
-            assert_eq!(applied.request_id, 7);
-            assert_eq!(applied.effective_seq, CYCLES / 2);
+            match applied.request_id {
+                8 => assert_eq!(applied.effective_seq, CYCLES / 4),
+                7 => assert_eq!(applied.effective_seq, CYCLES / 2),
+                other => panic!("request {other}"),
+            }
+            acknowledged.push(applied.request_id);
             drop(applied.replaced);
         }
         if k > 20_000 {
@@ -142,6 +162,7 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
         intervals >= 2,
         "timing intervals were handed over ({intervals})"
     );
+    assert_eq!(acknowledged, [8, 7], "both changes applied, in order");
     assert_eq!(task_mode(&shared), Mode::Track);
     // The loop really controls: tracking error in the tens of nm.
     let rms_nm = (sum_sq / counted as f64).sqrt() * 1e3;

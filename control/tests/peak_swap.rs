@@ -1,0 +1,93 @@
+//! New peak filters switched into a running track-peaks loop
+//! (`LoopController::replace_track_peaks`, issue 22): bumpless. Two identical loops on
+//! the simulated plant (same seed, same history) run C_mp; at one sample one of them gets
+//! a C_mp with its peak filters moved to 120/180 Hz. The command of that sample must not
+//! step beyond what the old controller produced on the same sample, and the loop runs on
+//! without a trip, now with the new filters.
+
+use control::Settings;
+use control::biquad::CascadeFilter;
+use control::excitation::Excitation;
+use control::loop_controller::{LoopController, Mode, ModeChange};
+use control::plant_sim::PlantSimulator;
+
+struct Loop {
+    plant: PlantSimulator,
+    controller: LoopController,
+    command_a: f64,
+}
+
+impl Loop {
+    fn new(settings: &Settings) -> Self {
+        let mut plant = PlantSimulator::new(settings).unwrap();
+        plant.set_servo(true);
+        let mut controller = LoopController::new(settings).unwrap();
+        controller.change_mode(ModeChange {
+            mode: Mode::TrackPeaks,
+            excitation: Excitation::Off,
+        });
+        Self {
+            plant,
+            controller,
+            command_a: 0.0,
+        }
+    }
+
+    /// One sample; the command and whether it tripped.
+    fn step(&mut self) -> (f64, bool) {
+        let reading = self.plant.step(self.command_a);
+        let out = self.controller.step(reading.reading());
+        self.command_a = out.command_a;
+        (out.command_a, out.tripped.is_some())
+    }
+}
+
+#[test]
+fn new_peak_filters_switch_in_without_a_command_step() {
+    let settings = Settings::paper();
+    let mut moved = settings.clone();
+    moved.tracking.peak_filters[0].freq_hz = 120.0;
+    moved.tracking.peak_filters[1].freq_hz = 180.0;
+    let mut new_cmp = CascadeFilter::new(moved.discrete_controllers().unwrap().c_mp.cascade);
+
+    let (mut kept, mut switched) = (Loop::new(&settings), Loop::new(&settings));
+    let mut command_rms = 0.0;
+    let mut largest_step_before = 0.0f64;
+    let mut last = 0.0;
+    for k in 0..20_000 {
+        let (a, _) = kept.step();
+        let (b, _) = switched.step();
+        assert_eq!(a, b, "identical loops, sample {k}");
+        if k >= 10_000 {
+            command_rms += a * a;
+            largest_step_before = largest_step_before.max((a - last).abs());
+        }
+        last = a;
+    }
+    let command_rms = (command_rms / 10_000.0).sqrt();
+    switched.controller.replace_track_peaks(&mut new_cmp);
+    // The swap hands back the old C_mp.
+    assert_eq!(
+        new_cmp.cascade(),
+        &settings.discrete_controllers().unwrap().c_mp.cascade
+    );
+    let (kept_a, _) = kept.step();
+    let (switched_a, _) = switched.step();
+    let step = (switched_a - kept_a).abs();
+    println!(
+        "command rms {command_rms:.3} A, largest sample-to-sample step before {largest_step_before:.3} A, \
+         switched against kept at the switch {step:.4} A"
+    );
+    // Bumpless: the switched command differs from the old controller's on that sample by
+    // a small part of the command's own sample-to-sample motion.
+    assert!(step < 0.25 * largest_step_before, "{step} A");
+    // The loop runs on with the new filters: no trip, and its command now differs.
+    let mut differs = 0.0f64;
+    for _ in 0..20_000 {
+        let (a, _) = kept.step();
+        let (b, tripped) = switched.step();
+        assert!(!tripped);
+        differs = differs.max((a - b).abs());
+    }
+    assert!(differs > 1e-3, "the new filters act ({differs} A)");
+}

@@ -1,0 +1,121 @@
+//! A new peak-filter design in a mode request (`ModeRequest::peak_design`, issue 22):
+//! rt-loop builds and proves the candidate C_mp (stable sampled loop, modulus margin at
+//! least `peak_design.min_modulus_margin`) before anything changes, and refuses a design
+//! it cannot prove or whose values are wrong, naming why.
+
+use bus::{ModeRequest, PeakDesign, PeakFilterSpec, PeakZerosKind, ReasonCode};
+use control::Settings;
+use control::loop_controller::Mode;
+use rt_loop::control_thread::RequestValidator;
+
+fn validator() -> RequestValidator {
+    let settings = Settings::paper();
+    let built = settings.build().expect("the paper's loops build");
+    RequestValidator::new(&settings, &built)
+}
+
+fn spec(freq_hz: f64, d_p: f64, zeta_p: f64, zeros: PeakZerosKind) -> PeakFilterSpec {
+    PeakFilterSpec {
+        freq_hz,
+        d_p,
+        zeta_p,
+        zeros: zeros.into(),
+        _reserved: 0,
+    }
+}
+
+fn request(filters: &[PeakFilterSpec]) -> ModeRequest {
+    ModeRequest::new(1).with_peak_design(PeakDesign::new(filters).unwrap())
+}
+
+#[test]
+fn a_design_on_the_lines_is_proven_and_carries_the_new_controller() {
+    let validator = validator();
+    let design = [
+        spec(120.0, 10.0, 0.005, PeakZerosKind::Lhp),
+        spec(180.0, 10.0, 0.005, PeakZerosKind::Lhp),
+    ];
+    let proven = validator
+        .validate_peak_design(&request(&design))
+        .expect("proven")
+        .expect("a design");
+    let filters = &proven.settings.tracking.peak_filters;
+    assert_eq!(filters.len(), 2);
+    assert_eq!((filters[0].freq_hz, filters[1].freq_hz), (120.0, 180.0));
+    let (margin, _) = proven.modulus_margin();
+    assert!(margin >= 0.4, "{margin}");
+    // The controller handed to the RT thread is the proven loop's.
+    let built = proven.built.for_mode(Mode::TrackPeaks).unwrap();
+    assert_eq!(
+        proven.track_peaks_filter().cascade(),
+        &built.controller.cascade
+    );
+    // A request without a design has none.
+    assert!(
+        validator
+            .validate_peak_design(&ModeRequest::new(2))
+            .unwrap()
+            .is_none()
+    );
+}
+
+#[test]
+fn a_design_the_loop_cannot_carry_is_refused_with_the_reason() {
+    let validator = validator();
+    // LHP zeros far above the ~280 Hz crossover, and very high: the rule says RHP there
+    // (Sec. IV-C); the sampled loop loses its modulus margin or its stability.
+    let wrong = [spec(600.0, 40.0, 0.05, PeakZerosKind::Lhp)];
+    let refusal = validator
+        .validate_peak_design(&request(&wrong))
+        .expect_err("refused");
+    assert_eq!(
+        refusal.code,
+        ReasonCode::DesignRefused,
+        "{}",
+        refusal.message
+    );
+    assert!(
+        refusal.message.contains("C_mp")
+            && (refusal.message.contains("modulus margin") || refusal.message.contains("unstable")),
+        "{}",
+        refusal.message
+    );
+}
+
+#[test]
+fn bad_values_are_refused_naming_the_filter() {
+    let validator = validator();
+    let negative_width = [
+        spec(100.0, 10.0, 0.005, PeakZerosKind::Lhp),
+        spec(150.0, 10.0, -0.1, PeakZerosKind::Lhp),
+    ];
+    let refusal = validator
+        .validate_peak_design(&request(&negative_width))
+        .expect_err("refused");
+    assert_eq!(refusal.code, ReasonCode::InvalidValue);
+    assert!(
+        refusal.message.contains("tracking.peak_filters[1].zeta_p"),
+        "{}",
+        refusal.message
+    );
+    let mut unknown_zeros = spec(100.0, 10.0, 0.005, PeakZerosKind::Lhp);
+    unknown_zeros.zeros = 9;
+    let refusal = validator
+        .validate_peak_design(&request(&[unknown_zeros]))
+        .expect_err("refused");
+    assert!(
+        refusal.message.contains("peak_design.filters[0].zeros"),
+        "{}",
+        refusal.message
+    );
+    let mut too_many = request(&[]);
+    too_many.peak_design.count = 9;
+    let refusal = validator
+        .validate_peak_design(&too_many)
+        .expect_err("refused");
+    assert!(
+        refusal.message.contains("peak_design.count"),
+        "{}",
+        refusal.message
+    );
+}
