@@ -1,17 +1,19 @@
 //! `analyzer`: the command-line shell around the analyzer library.
 //!
 //! Exit status (`app::Exit`): 0 success; 1 refused (an unstable design; an
-//! identification run whose loop saturated; a results query the live analyzer
-//! refused); 2 bad input (unreadable or invalid config or recording, bad
-//! arguments); 4 the bus failed; 5 no live analyzer to ask (or no answer).
+//! identification run or pass whose loop saturated; a results query the live
+//! analyzer refused); 2 bad input (unreadable or invalid config or recording,
+//! a pass without identify-mode rows or periodic excitation, bad arguments); 4 the bus failed; 5 no live analyzer to ask (or no answer).
 
 use analyzer::design;
+use analyzer::identify;
 use analyzer::live::{self, LiveConfig, RecordLimit, RecordOptions};
 use analyzer::offline::{self, ControllerName, FrfRequest, PsdRequest};
 use analyzer::results;
 use analyzer::run::{LiveOptions, run_live};
 use app::{ConfigArg, Exit, Fail, InstanceArg};
 use clap::{Parser, Subcommand};
+use ident::IdentConfig;
 use spectra::Window;
 use std::path::PathBuf;
 
@@ -24,10 +26,12 @@ use std::path::PathBuf;
 EXIT STATUS
   0  success
   1  refused: an unstable design (e.g. the printed K_i = 1.38e4) or one whose sampled loop's
-     modulus margin is below peak_design.min_modulus_margin; an identification run whose
-     loop saturated; a results query the live analyzer refused
-  2  bad input: unreadable or invalid config or recording, bad arguments, instance name,
-     contract version mismatch
+     modulus margin is below peak_design.min_modulus_margin; an identification run or pass
+     whose loop saturated, left the sensor range or tripped; a results query the live
+     analyzer refused
+  2  bad input: unreadable or invalid config or recording, a pass without identify-mode
+     rows or without a periodic excitation, bad arguments, instance name, contract
+     version mismatch
   4  the bus failed (an iceoryx2 node, service or port could not be created)
   5  query: no live analyzer serves the instance, or it did not answer in time"
 )]
@@ -124,6 +128,33 @@ enum Command {
         /// Write the T / P̂ / S / coherence figure to FILE.png (and FILE.svg).
         #[arg(long, value_name = "FILE.png")]
         plot: Option<PathBuf>,
+    },
+    /// Identify the plant from recorded identification passes (issue 15):
+    /// the identify-mode rows of each, the multisine read back from the
+    /// excitation (period and lines), P̂ with its uncertainty at every line,
+    /// eq. (1)-(2) fitted to all lines of all passes, the fitted table beside
+    /// the configured plant (Table I) with 95 % intervals, and notches
+    /// proposed by the rule of Sec. IV-A (never switched in).
+    Identify {
+        /// One recorded pass (.npy or .csv, the columns of `analyzer
+        /// record`, e.g. the supervisor's identify-pass-K.npy); repeat for
+        /// every pass, in the order they ran (the first is pass 0).
+        #[arg(long, required = true)]
+        input: Vec<PathBuf>,
+        #[command(flatten)]
+        config: ConfigArg,
+        /// Write the summary as JSON (fitted_modes, fitted_delay_s,
+        /// fit_max_db, fit_max_deg, lines, proposed_notches, and the rest).
+        #[arg(long, value_name = "FILE")]
+        json: Option<PathBuf>,
+        /// Write the fitted model as a [plant] settings fragment.
+        #[arg(long, value_name = "FILE")]
+        plant_toml: Option<PathBuf>,
+        /// Write Fig. 4 (measured P̂ and T̂ with their ±2σ band, the
+        /// configured and the fitted model) into this directory as
+        /// fig4_identification.svg and .png.
+        #[arg(long, value_name = "DIR")]
+        plots: Option<PathBuf>,
     },
     /// Record the telemetry of a running set to a recording (.npy or .csv,
     /// the format of `psd` / `frf`); prints the samples lost at the end.
@@ -522,6 +553,47 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
                 }
                 None => Ok(Exit::Ok),
             }
+        }
+        Command::Identify {
+            input,
+            config,
+            json,
+            plant_toml,
+            plots,
+        } => {
+            let settings = app::load_settings(&config.config)?;
+            let identified = identify::identify(&settings, &IdentConfig::default(), &input)
+                .map_err(|e| match e {
+                    identify::IdentifyError::BadInput(m) => Fail::bad_input(m),
+                    refused @ identify::IdentifyError::Refused(_) => {
+                        Fail::failed(refused.to_string())
+                    }
+                })?;
+            let write = |path: &std::path::Path, what: &str, text: &str| {
+                recfile::files::write_atomically(path, text)
+                    .map_err(|e| bad(format!("--{what} {}: {e}", path.display())))?;
+                eprintln!("analyzer: wrote {}", path.display());
+                Ok::<(), Fail>(())
+            };
+            if let Some(path) = &json {
+                let text = serde_json::to_string_pretty(&identified.summary).map_err(bad)? + "\n";
+                write(path, "json", &text)?;
+            }
+            if let Some(path) = &plant_toml {
+                write(path, "plant-toml", &identified.summary.plant_toml)?;
+            }
+            if let Some(dir) = &plots {
+                let plots_fail =
+                    |e: plot::PlotError| bad(format!("--plots {}: {e}", dir.display()));
+                let figure = plot::identification::figure_4(&settings, &identified.report)
+                    .map_err(plots_fail)?;
+                let written =
+                    plot::write_figure(&figure, dir, "fig4_identification").map_err(plots_fail)?;
+                let names: Vec<String> = written.iter().map(|p| p.display().to_string()).collect();
+                eprintln!("analyzer: wrote {}", names.join(", "));
+            }
+            print_stdout(&identified.render_text());
+            Ok(Exit::Ok)
         }
         Command::Design {
             config,

@@ -21,7 +21,7 @@ pub mod simulate;
 pub mod summary;
 
 pub use config::IdentConfig;
-pub use session::{IdentReport, Identification};
+pub use session::{IdentReport, Identification, RecordedPass};
 pub use summary::IdentSummary;
 
 /// Why an identification step failed.

@@ -89,6 +89,45 @@ pub struct LinePlan {
 }
 
 impl LinePlan {
+    /// The plan of a pass read back from its record (`analyzer identify`):
+    /// what the excitation itself tells — the period, the lines' bins,
+    /// amplitudes and phases (the phases relative to the record's first
+    /// sample) and the whole periods recorded — and nothing the record
+    /// cannot tell. The settling before the record is not in it
+    /// (`settle_periods` 0, so `duration_s` is the recorded time only); the
+    /// design figures of the sizing plant were never recorded:
+    /// `target_rel_sigma`, `peak_current_a` and `peak_output_um` are NaN,
+    /// `expected_rel_sigma` is empty, and every line's `purpose` is `None`
+    /// (why a line was placed is not recorded). The estimate and the fit
+    /// use only the pass index, the sample rate, the period and the bins,
+    /// so a plan read back gives the same lines as the plan that ran.
+    /// `Multisine::from_lines` validates the lines (`multisine`).
+    pub fn from_record(
+        pass: usize,
+        sample_rate_hz: f64,
+        period: usize,
+        lines: &[MultisineLine],
+        record_periods: usize,
+    ) -> Result<Self, IdentError> {
+        let plan = Self {
+            pass,
+            sample_rate_hz,
+            period,
+            bins: lines.iter().map(|l| l.bin).collect(),
+            amplitudes_um: lines.iter().map(|l| l.amplitude).collect(),
+            phases_rad: lines.iter().map(|l| l.phase_rad).collect(),
+            settle_periods: 0,
+            record_periods,
+            target_rel_sigma: f64::NAN,
+            expected_rel_sigma: Vec::new(),
+            peak_current_a: f64::NAN,
+            peak_output_um: f64::NAN,
+            purpose: vec![None; lines.len()],
+        };
+        plan.multisine()?;
+        Ok(plan)
+    }
+
     /// Line frequencies (Hz).
     pub fn frequencies_hz(&self) -> Vec<f64> {
         let df = self.bin_hz();

@@ -54,6 +54,19 @@ pub struct IdentReport {
     pub coverage_met: bool,
 }
 
+/// One pass as it was recorded: its plan (e.g. [`LinePlan::from_record`])
+/// with the excitation `r` as added to the reference and the sensor
+/// reading `y`, from the end of its settling on.
+#[derive(Clone, Copy, Debug)]
+pub struct RecordedPass<'a> {
+    /// What the pass excited.
+    pub plan: &'a LinePlan,
+    /// The excitation (µm).
+    pub r: &'a [f64],
+    /// The sensor reading (µm).
+    pub y: &'a [f64],
+}
+
 impl Identification {
     /// A new identification with the C_60 loop of `settings`.
     pub fn new(settings: &Settings, config: IdentConfig) -> Result<Self, IdentError> {
@@ -192,6 +205,44 @@ impl Identification {
         self.latest = None;
         self.pending = false;
         Ok(())
+    }
+
+    /// The identification of passes recorded elsewhere (`analyzer
+    /// identify` on the supervisor's `identify-pass-K` files): each pass's
+    /// lines estimated from its record as [`add_record`](Self::add_record)
+    /// does, the fit of the passes before each one as
+    /// [`next_plan`](Self::next_plan) makes it (the preliminary fits, each
+    /// started from the one before, the first from the data alone), and the
+    /// final fit of every line as [`finish`](Self::finish) makes it. The same
+    /// records give the same report as the session that planned them; no
+    /// pass is planned here, so the budget and the coverage do not decide
+    /// how many passes there are. `passes[k].plan.pass` must be `k`.
+    pub fn from_records(
+        settings: &Settings,
+        config: IdentConfig,
+        passes: &[RecordedPass<'_>],
+    ) -> Result<IdentReport, IdentError> {
+        if passes.is_empty() {
+            return Err(IdentError::Sequence("no pass recorded".into()));
+        }
+        let mut id = Self::new(settings, config)?;
+        for (k, pass) in passes.iter().enumerate() {
+            if pass.plan.pass != k {
+                return Err(IdentError::Sequence(format!(
+                    "record {k} is of pass {}; the passes must come in order",
+                    pass.plan.pass
+                )));
+            }
+            if k > 0 {
+                let preliminary = id.fit_now(id.preliminary.last().map(|p| &p.model))?;
+                id.preliminary.push(preliminary);
+            }
+            id.plans.push(pass.plan.clone());
+            id.pending = true;
+            id.add_record(pass.plan, pass.r, pass.y)?;
+        }
+        id.done = true;
+        id.finish()
     }
 
     /// The final fit on every line and the report.

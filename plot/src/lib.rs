@@ -19,6 +19,7 @@
 //!   100k-point series draw quickly and keep the SVG small.
 
 pub mod figures;
+pub mod identification;
 
 use std::f64::consts::{PI, TAU};
 use std::fmt;
@@ -58,13 +59,60 @@ pub enum Scale {
 pub struct Series {
     /// Legend text; an empty label keeps the series out of the legend.
     pub label: String,
-    /// `(x, y)` data points, drawn as a polyline in the given order.
-    /// Non-finite points break the line.
+    /// `(x, y)` data points, drawn as a polyline in the given order
+    /// (or as separate points, see `style`). Non-finite points break the
+    /// line.
     pub points: Vec<(f64, f64)>,
     /// RGB colour; `None` takes the next colour of the fixed palette.
     pub color: Option<(u8, u8, u8)>,
-    /// Draw with dashes.
+    /// Draw with dashes (lines only).
     pub dashed: bool,
+    /// A line through the points, or the points alone.
+    pub style: SeriesStyle,
+}
+
+/// How a series is drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SeriesStyle {
+    /// A polyline through the points (split at gaps, clipped, decimated).
+    #[default]
+    Line,
+    /// Every point on its own, as this shape, nothing between them:
+    /// measurements at discrete frequencies, where a segment would claim
+    /// values that were not measured. Points outside the axes are left out;
+    /// none is decimated.
+    Points(PointShape),
+}
+
+/// The shape of a point of a [`SeriesStyle::Points`] series.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PointShape {
+    /// A filled circle.
+    Circle,
+    /// A circle outline (e.g. a line of poor coherence).
+    OpenCircle,
+    /// A filled square.
+    Square,
+}
+
+/// A shaded region between two curves over the same x values (e.g. a ±2σ
+/// band around measured points), drawn behind the series. It does not
+/// take part in the automatic axis ranges (a line of poor coherence has a
+/// band of tens of dB), and is clipped to the axes.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Band {
+    /// Legend text; empty keeps the band out of the legend.
+    pub label: String,
+    /// The x values, in order.
+    pub x: Vec<f64>,
+    /// The lower edge at each x.
+    pub lower: Vec<f64>,
+    /// The upper edge at each x.
+    pub upper: Vec<f64>,
+    /// RGB colour of the fill.
+    pub color: (u8, u8, u8),
+    /// Opacity of the fill, 0 to 1.
+    pub opacity: f64,
 }
 
 impl Series {
@@ -75,7 +123,15 @@ impl Series {
             points,
             color: None,
             dashed: false,
+            style: SeriesStyle::Line,
         }
+    }
+
+    /// Draws the points alone, as `shape`.
+    #[must_use]
+    pub fn with_points(mut self, shape: PointShape) -> Self {
+        self.style = SeriesStyle::Points(shape);
+        self
     }
 
     /// Sets an explicit colour.
@@ -128,6 +184,8 @@ pub struct Panel {
     pub y_range: Option<(f64, f64)>,
     pub series: Vec<Series>,
     pub markers: Vec<Marker>,
+    /// Shaded regions, drawn behind the series.
+    pub bands: Vec<Band>,
     /// Same data units per pixel on both axes (Nyquist plots). The ranges are
     /// widened, never narrowed, to achieve it.
     pub equal_aspect: bool,
@@ -211,19 +269,16 @@ pub fn write_figure(figure: &Figure, dir: &Path, stem: &str) -> Result<Vec<PathB
     let svg_path = dir.join(format!("{stem}.svg"));
     let png_path = dir.join(format!("{stem}.png"));
 
-    // Each file is written under a temporary name and renamed: a figure
-    // under its own name is always a whole one, whenever the process stops.
+    // Each file is written under a temporary name and renamed, as every
+    // output file of the set (`recfile::files`): a figure under its own name
+    // is always a whole one, whenever the process stops.
     let svg = render_svg(figure, w, h)?;
-    let svg_partial = dir.join(format!(".{stem}.partial.svg"));
-    std::fs::write(&svg_partial, svg)
-        .and_then(|()| std::fs::rename(&svg_partial, &svg_path))
+    recfile::files::write_atomically(&svg_path, svg)
         .map_err(|e| PlotError::Io(e, svg_path.clone()))?;
 
     let rgb = render_rgb(figure, w, h)?;
-    // the extension tells the encoder the format: keep `.png` last
-    let png_partial = dir.join(format!(".{stem}.partial.png"));
-    save_png(&png_partial, &rgb, w, h)?;
-    std::fs::rename(&png_partial, &png_path).map_err(|e| PlotError::Io(e, png_path.clone()))?;
+    recfile::files::write_atomically_with(&png_path, |out| encode_png(out, &rgb, w, h))
+        .map_err(|e| PlotError::Io(e, png_path.clone()))?;
     Ok(vec![svg_path, png_path])
 }
 
@@ -299,6 +354,7 @@ pub fn nyquist_panel(
         y_range,
         series,
         markers: vec![Marker::new(-1.0, 0.0, "−1")],
+        bands: Vec::new(),
         equal_aspect: true,
     }
 }
@@ -694,16 +750,14 @@ impl DrawingBackend for TextBitmap<'_> {
     }
 }
 
-fn save_png(path: &Path, rgb: &[u8], w: u32, h: u32) -> Result<(), PlotError> {
-    // Surface permission / path problems as I/O errors with the path.
-    std::fs::File::create(path).map_err(|e| PlotError::Io(e, path.to_path_buf()))?;
-    let mut backend = BitMapBackend::new(path, (w, h));
-    backend
-        .blit_bitmap((0, 0), (w, h), rgb)
-        .map_err(|e| PlotError::Draw(format!("{}: {e}", path.display())))?;
-    backend
-        .present()
-        .map_err(|e| PlotError::Draw(format!("{}: {e}", path.display())))
+/// Encodes `rgb` (`w` x `h`, 8-bit RGB) as PNG into `out`, with the encoder
+/// and settings plotters' `BitMapBackend` saves with (`image`'s PNG
+/// encoder), so a figure's PNG is what it was when plotters wrote it.
+fn encode_png(out: &mut impl std::io::Write, rgb: &[u8], w: u32, h: u32) -> std::io::Result<()> {
+    use image::ImageEncoder;
+    image::codecs::png::PngEncoder::new(out)
+        .write_image(rgb, w, h, image::ColorType::Rgb8)
+        .map_err(std::io::Error::other)
 }
 
 // ---------------------------------------------------------------------------
@@ -986,11 +1040,32 @@ fn draw_panel<DB: DrawingBackend>(
         .map_err(err)?;
 
     // Series.
-    let labelled = panel.series.iter().filter(|x| !x.label.is_empty()).count();
-    let show_legend = labelled >= 1 && panel.series.len() > 1;
+    let labelled = panel.series.iter().filter(|x| !x.label.is_empty()).count()
+        + panel.bands.iter().filter(|b| !b.label.is_empty()).count();
+    let show_legend = labelled >= 1 && panel.series.len() + panel.bands.len() > 1;
     let line_w = upx(s, LINE_W);
     let dash = (DASH * s, DASH_GAP * s);
     let sample_len = px(s, 30.0);
+
+    // Bands, behind everything else.
+    for band in &panel.bands {
+        let polygon = band_polygon(panel, band, rect);
+        if polygon.len() < 3 {
+            continue;
+        }
+        let opacity = band.opacity.clamp(0.0, 1.0);
+        let fill = rgb(band.color).mix(opacity).filled();
+        let anno = chart
+            .draw_series(std::iter::once(Polygon::new(polygon, fill)))
+            .map_err(err)?;
+        if show_legend && !band.label.is_empty() {
+            let half = px(s, 6.0);
+            anno.label(band.label.as_str()).legend(move |(x, y)| {
+                Rectangle::new([(x, y - half), (x + sample_len, y + half)], fill)
+            });
+        }
+    }
+
     let mut auto_color = 0usize;
     let mut all_runs: Vec<Vec<(f64, f64)>> = Vec::new();
     for (ser, pts) in panel.series.iter().zip(&lay.data) {
@@ -1001,6 +1076,27 @@ fn draw_panel<DB: DrawingBackend>(
                 PALETTE[(auto_color - 1) % PALETTE.len()]
             }
         };
+        if let SeriesStyle::Points(shape) = ser.style {
+            let inside: Vec<(f64, f64)> = pts
+                .iter()
+                .flatten()
+                .copied()
+                .filter(|&(u, v)| {
+                    (rect.x0..=rect.x1).contains(&u) && (rect.y0..=rect.y1).contains(&v)
+                })
+                .collect();
+            let point = PointStyle::new(shape, rgb(color), s);
+            let anno = chart
+                .draw_series(inside.iter().map(|&at| point.at(at)))
+                .map_err(err)?;
+            if show_legend && !ser.label.is_empty() {
+                let centre = sample_len / 2;
+                anno.label(ser.label.as_str())
+                    .legend(move |(x, y)| point.at((x + centre, y)));
+            }
+            all_runs.extend(inside.into_iter().map(|p| vec![p]));
+            continue;
+        }
         let style = rgb(color).stroke_width(line_w);
         let dashes = ser.dashed.then_some(dash);
         let runs = build_runs(pts, rect, unit);
@@ -1063,12 +1159,16 @@ fn draw_panel<DB: DrawingBackend>(
         let legend_font = font(s, LEGEND_PT);
         let mut label_w = 0.0f64;
         let mut n = 0usize;
-        for ser in panel.series.iter().filter(|x| !x.label.is_empty()) {
+        let labels = panel
+            .series
+            .iter()
+            .map(|x| &x.label)
+            .chain(panel.bands.iter().map(|b| &b.label))
+            .filter(|l| !l.is_empty());
+        for label in labels {
             n += 1;
             label_w = label_w.max(f64::from(
-                area.estimate_text_size(&ser.label, &legend_font)
-                    .map_err(err)?
-                    .0,
+                area.estimate_text_size(label, &legend_font).map_err(err)?.0,
             ));
         }
         let margin = px(s, 10.0);
@@ -1090,6 +1190,119 @@ fn draw_panel<DB: DrawingBackend>(
             .map_err(err)?;
     }
     Ok(())
+}
+
+/// The outline of `band` in transformed coordinates: the upper edge
+/// forward, the lower edge back, every vertex clamped into `rect` (a band
+/// over the x values of its points, so clamping each vertex is its clip
+/// but for the slivers where an edge leaves the axes between two x
+/// values). Points that are not drawable on the axes' scales are left out.
+fn band_polygon(panel: &Panel, band: &Band, rect: Rect) -> Vec<(f64, f64)> {
+    let clamp = |u: f64, v: f64| (u.clamp(rect.x0, rect.x1), v.clamp(rect.y0, rect.y1));
+    let edge = |ys: &[f64]| -> Vec<(f64, f64)> {
+        band.x
+            .iter()
+            .zip(ys)
+            .filter_map(|(&x, &y)| {
+                let (u, v) = (tf(panel.x_scale, x)?, tf(panel.y_scale, y)?);
+                Some(clamp(u, v))
+            })
+            .collect()
+    };
+    let upper = edge(&band.upper);
+    let lower = edge(&band.lower);
+    if upper.len() != lower.len() {
+        // An edge value not drawable (≤ 0 on a log axis): drop the
+        // x values where either edge is missing.
+        let both: Vec<((f64, f64), (f64, f64))> = band
+            .x
+            .iter()
+            .zip(band.upper.iter().zip(&band.lower))
+            .filter_map(|(&x, (&hi, &lo))| {
+                let u = tf(panel.x_scale, x)?;
+                Some((
+                    clamp(u, tf(panel.y_scale, hi)?),
+                    clamp(u, tf(panel.y_scale, lo)?),
+                ))
+            })
+            .collect();
+        let mut out: Vec<(f64, f64)> = both.iter().map(|p| p.0).collect();
+        out.extend(both.iter().rev().map(|p| p.1));
+        return out;
+    }
+    let mut out = upper;
+    out.extend(lower.into_iter().rev());
+    out
+}
+
+/// How a point of a [`SeriesStyle::Points`] series is drawn: its shape,
+/// colour and size in backend pixels.
+#[derive(Debug, Clone, Copy)]
+struct PointStyle {
+    shape: PointShape,
+    color: RGBColor,
+    radius: i32,
+    stroke: u32,
+}
+
+impl PointStyle {
+    /// Radius 4 px at 1x, outlines 1.5 px.
+    fn new(shape: PointShape, color: RGBColor, s: f64) -> Self {
+        Self {
+            shape,
+            color,
+            radius: px(s, 4.0).max(1),
+            stroke: upx(s, 1.5).max(1),
+        }
+    }
+
+    /// The point at `at` (in the coordinate system it is drawn in).
+    fn at<C>(self, at: C) -> PointMark<C> {
+        PointMark { at, style: self }
+    }
+}
+
+/// One point of a [`SeriesStyle::Points`] series, an element of its own
+/// (one `<circle>` or `<rect>` in the SVG).
+struct PointMark<C> {
+    at: C,
+    style: PointStyle,
+}
+
+impl<'a, C: 'a> PointCollection<'a, C> for &'a PointMark<C> {
+    type Point = &'a C;
+    type IntoIter = std::iter::Once<&'a C>;
+    fn point_iter(self) -> Self::IntoIter {
+        std::iter::once(&self.at)
+    }
+}
+
+impl<C, DB: DrawingBackend> Drawable<DB> for PointMark<C> {
+    fn draw<I: Iterator<Item = BackendCoord>>(
+        &self,
+        mut points: I,
+        backend: &mut DB,
+        _parent_dim: (u32, u32),
+    ) -> Result<(), DrawingErrorKind<DB::ErrorType>> {
+        let Some((x, y)) = points.next() else {
+            return Ok(());
+        };
+        let PointStyle {
+            shape,
+            color,
+            radius: r,
+            stroke,
+        } = self.style;
+        match shape {
+            PointShape::Circle => backend.draw_circle((x, y), r as u32, &color.filled(), true),
+            PointShape::OpenCircle => {
+                backend.draw_circle((x, y), r as u32, &color.stroke_width(stroke), false)
+            }
+            PointShape::Square => {
+                backend.draw_rect((x - r, y - r), (x + r, y + r), &color.filled(), true)
+            }
+        }
+    }
 }
 
 /// A polyline in any coordinate system, optionally dashed. On the bitmap it
