@@ -200,6 +200,11 @@ impl Identification {
                 "a record must answer the last plan returned by next_plan".into(),
             ));
         }
+        self.estimate(plan, r, y)
+    }
+
+    /// The lines of `plan` from its record, added to those measured.
+    fn estimate(&mut self, plan: &LinePlan, r: &[f64], y: &[f64]) -> Result<(), IdentError> {
         let points = estimate_lines(plan, r, y, &self.c60, self.config.poor_coherence)?;
         self.points.extend(points);
         self.latest = None;
@@ -237,9 +242,11 @@ impl Identification {
                 let preliminary = id.fit_now(id.preliminary.last().map(|p| &p.model))?;
                 id.preliminary.push(preliminary);
             }
+            // Not through add_record's check that the record answers the
+            // plan returned last: a plan read back has NaN fields and is not
+            // equal to itself.
             id.plans.push(pass.plan.clone());
-            id.pending = true;
-            id.add_record(pass.plan, pass.r, pass.y)?;
+            id.estimate(pass.plan, pass.r, pass.y)?;
         }
         id.done = true;
         id.finish()

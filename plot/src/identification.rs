@@ -81,6 +81,14 @@ fn on_branch(measured: Complex64, model: Complex64, model_deg: f64) -> f64 {
     model_deg + (measured / model).arg().to_degrees()
 }
 
+fn lines_text(n: usize) -> String {
+    if n == 1 {
+        "1 line".into()
+    } else {
+        format!("{n} lines")
+    }
+}
+
 fn db(z: Complex64) -> f64 {
     20.0 * z.norm().log10()
 }
@@ -226,7 +234,7 @@ pub fn figure_4(settings: &Settings, report: &IdentReport) -> Result<Figure, Plo
                 .map(|(p, &v)| (p.f_hz, v))
                 .collect()
         };
-        let label = format!("P̂ measured, pass {pass} ({} lines)", lines.len());
+        let label = format!("P̂ measured, pass {pass} ({})", lines_text(lines.len()));
         magnitude.series.push(
             Series::new(label, good(&mag))
                 .with_color(color)
@@ -242,7 +250,7 @@ pub fn figure_4(settings: &Settings, report: &IdentReport) -> Result<Figure, Plo
     if !poor.is_empty() {
         magnitude.series.push(
             Series::new(
-                format!("P̂, poor coherence ({} lines)", poor.len()),
+                format!("P̂, poor coherence ({})", lines_text(poor.len())),
                 poor.iter().map(|p| (p.f_hz, db(p.p_hat))).collect(),
             )
             .with_color(RED)
