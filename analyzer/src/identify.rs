@@ -20,6 +20,13 @@
 //! clearly above numerical zero ([`LINE_THRESHOLD`] of the largest), and
 //! the multisine rebuilt from them must give the recorded period back.
 //!
+//! The identify-mode rows are taken as the pass's record after its
+//! settling, as the supervisor writes them: a recording that also holds the
+//! loop's transient after the switch to identify mode (a raw `analyzer
+//! record` of the switch) has it in its first periods, and it biases the
+//! lines; nothing in the record tells a transient from the steady state
+//! for certain, so it is not guessed at.
+//!
 //! Every function returns an [`IdentifyError`]: `BadInput` (exit 2: the file,
 //! its columns, no identify-mode rows, no periodic excitation, too few lines
 //! to fit) or `Refused` (exit 1: a pass whose loop saturated, left the
@@ -124,7 +131,7 @@ pub fn lines_of_period(period: &[f64], sample_rate_hz: f64) -> Result<Vec<Multis
             spectrum[0].re / n as f64
         ));
     }
-    if n % 2 == 0 && spectrum[n / 2].norm() / n as f64 > threshold {
+    if n.is_multiple_of(2) && spectrum[n / 2].norm() / n as f64 > threshold {
         return Err("the excitation has a component at the Nyquist frequency".into());
     }
     let df = sample_rate_hz / n as f64;

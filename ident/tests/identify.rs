@@ -336,3 +336,52 @@ fn the_summary_json_carries_the_keys_of_the_issue() {
         "{text}"
     );
 }
+
+#[test]
+fn passes_recorded_elsewhere_give_the_report_of_the_session_that_planned_them() {
+    use control::excitation::MultisineLine;
+    use ident::plan::LinePlan;
+    use ident::simulate::ClosedLoop;
+    use ident::{Identification, RecordedPass};
+    let settings = Settings::paper();
+    let config = IdentConfig::default();
+    let mut closed_loop = ClosedLoop::new(&settings, &settings.simulated_plant()).unwrap();
+    let mut id = Identification::new(&settings, config.clone()).unwrap();
+    let mut records = Vec::new();
+    while let Some(plan) = id.next_plan().unwrap() {
+        let record = closed_loop.run(&plan).unwrap();
+        id.add_record(&plan, &record.r, &record.y).unwrap();
+        // The plan as a record tells it: the lines, not the design.
+        let lines: Vec<MultisineLine> = plan.multisine().unwrap().lines().to_vec();
+        let read_back = LinePlan::from_record(
+            plan.pass,
+            plan.sample_rate_hz,
+            plan.period,
+            &lines,
+            plan.record_periods,
+        )
+        .unwrap();
+        assert_eq!(read_back.bins, plan.bins);
+        assert!(read_back.peak_current_a.is_nan() && read_back.expected_rel_sigma.is_empty());
+        records.push((read_back, record));
+    }
+    let session = id.finish().unwrap();
+    let passes: Vec<RecordedPass<'_>> = records
+        .iter()
+        .map(|(plan, record)| RecordedPass {
+            plan,
+            r: &record.r,
+            y: &record.y,
+        })
+        .collect();
+    let replayed = Identification::from_records(&settings, config.clone(), &passes).unwrap();
+    assert_eq!(replayed.points, session.points);
+    assert_eq!(replayed.preliminary, session.preliminary);
+    assert_eq!(replayed.fit, session.fit);
+    assert_eq!(replayed.deviation_last_pass, session.deviation_last_pass);
+    assert_eq!(replayed.coverage_met, session.coverage_met);
+    // Out of order or none: refused.
+    let swapped = [passes[1], passes[0]];
+    assert!(Identification::from_records(&settings, config.clone(), &swapped).is_err());
+    assert!(Identification::from_records(&settings, config, &[]).is_err());
+}
