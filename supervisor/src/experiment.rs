@@ -1368,61 +1368,16 @@ pub fn write_report(
     Ok(path)
 }
 
-/// Fig. 4 of an identification: T̂_rz and P̂ at every measured line against the configured
-/// model (the sampled ZOH plant) on a dense grid. Written as `fig4_identification` (SVG and
-/// PNG) into `dir`; returns the files.
+/// Fig. 4 of an identification (`plot::identification::figure_4`): T̂_rz and P̂ at every
+/// measured line of every pass as points, P̂'s ±2σ band, the configured model (the sampled
+/// ZOH plant) and the fitted one. Written as `fig4_identification` (SVG and PNG) into
+/// `dir`; returns the files.
 pub fn write_identification_figure(
     report: &ident::IdentReport,
     settings: &Settings,
     dir: &Path,
 ) -> Result<Vec<PathBuf>, ExperimentError> {
     let err = |e: plot::PlotError| ExperimentError::Report(e.to_string());
-    let plant = settings.plant();
-    let controllers = settings
-        .discrete_controllers()
-        .map_err(|e| ExperimentError::Report(e.to_string()))?;
-    let sampled = DiscreteLoop::new(&controllers.c_60, &plant);
-    let dense: Vec<f64> = (0..2000)
-        .map(|i| 200.0 * 25f64.powf(f64::from(i) / 1999.0))
-        .collect();
-    let t_model: Vec<Complex64> = dense
-        .iter()
-        .map(|&x| {
-            let l = sampled.response(x);
-            l / (1.0 + l)
-        })
-        .collect();
-    let p_dense: Vec<Complex64> = dense.iter().map(|&x| sampled.plant_response(x)).collect();
-    let mut fig = plot::bode_figure(
-        "Fig. 4 — closed-loop identification with C_60 (lines measured, curves model)",
-        &dense,
-        &[
-            ("T_rz model".to_owned(), t_model),
-            ("P model (ZOH)".to_owned(), p_dense),
-        ],
-    );
-    let mut points = report.points.clone();
-    points.sort_by(|a, b| a.f_hz.total_cmp(&b.f_hz));
-    let f: Vec<f64> = points.iter().map(|p| p.f_hz).collect();
-    let t: Vec<Complex64> = points.iter().map(|p| p.t).collect();
-    let p_hat: Vec<Complex64> = points.iter().map(|p| p.p_hat).collect();
-    for (name, values) in [("T_rz measured", &t), ("P̂ measured", &p_hat)] {
-        let magnitude: Vec<(f64, f64)> = f
-            .iter()
-            .zip(values)
-            .map(|(x, h)| (*x, 20.0 * h.norm().log10()))
-            .collect();
-        let phase: Vec<(f64, f64)> = f
-            .iter()
-            .zip(plot::unwrap_phase_deg(values))
-            .map(|(x, deg)| (*x, deg))
-            .collect();
-        fig.panels[0]
-            .series
-            .push(Series::new(name, magnitude).with_dashes());
-        fig.panels[1]
-            .series
-            .push(Series::new("", phase).with_dashes());
-    }
-    plot::write_figure(&fig, dir, "fig4_identification").map_err(err)
+    let figure = plot::identification::figure_4(settings, report).map_err(err)?;
+    plot::write_figure(&figure, dir, "fig4_identification").map_err(err)
 }

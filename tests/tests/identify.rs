@@ -143,5 +143,44 @@ fn run_sh_identify_fits_a_plant_with_moved_modes_within_the_targets() {
         assert!(table.rows() > 0, "{}", pass.display());
     }
     assert!(out.join("fig4_identification.svg").is_file());
+
+    // `analyzer identify` on the passes the experiment recorded finds the same model.
+    let passes = json["passes"].as_array().unwrap().len();
+    let mut args = vec!["identify".to_owned()];
+    for k in 0..passes {
+        args.push("--input".into());
+        args.push(
+            out.join(format!("identify-pass-{k}.npy"))
+                .display()
+                .to_string(),
+        );
+    }
+    let offline = dir.join("offline.json");
+    args.extend([
+        "--config".into(),
+        config.display().to_string(),
+        "--json".into(),
+        offline.display().to_string(),
+    ]);
+    let output = std::process::Command::new(testkit::bin("analyzer"))
+        .args(&args)
+        .output()
+        .expect("analyzer runs");
+    assert!(
+        output.status.success(),
+        "analyzer identify: {}\n{}",
+        String::from_utf8_lossy(&output.stdout),
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let again: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&offline).unwrap()).unwrap();
+    assert_eq!(again["lines"], json["lines"]);
+    for (a, b) in again["fitted_modes"].as_array().unwrap().iter().zip(fitted) {
+        let (fa, fb) = (
+            a["freq_hz"].as_f64().unwrap(),
+            b["freq_hz"].as_f64().unwrap(),
+        );
+        assert!((fa / fb - 1.0).abs() < 1e-9, "{a} vs {b}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }
