@@ -32,6 +32,7 @@
 //! `√(Σ psd · Δf)`: the last value of the cumulative PSD, square-rooted.
 
 pub mod frf;
+pub mod lines;
 
 use num_complex::Complex64;
 use realfft::{RealFftPlanner, RealToComplex};
