@@ -9,6 +9,7 @@
 #![forbid(unsafe_code)]
 
 pub mod analysis;
+pub mod auto_peaks;
 pub mod biquad;
 pub mod blocks;
 pub mod build;

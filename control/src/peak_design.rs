@@ -136,23 +136,10 @@ pub fn design_peak_filters(
         let before_loop = DiscreteLoop::new(&before, plant);
         let base_analysis = analysis::analyse(&current, &before, plant);
         let crossover_hz = base_analysis.discrete.crossover_hz.unwrap_or(f64::NAN);
-        let limit = rules.lhp_up_to_crossover_ratio * crossover_hz;
-        let rule_zeros = if request.freq_hz <= limit {
-            PeakZeros::Lhp
-        } else {
-            PeakZeros::Rhp
-        };
-        let rule = format!(
-            "{:.1} Hz is {} {:.2} × f_c = {:.1} Hz: {} zeros (Sec. IV-B)",
+        let (rule_zeros, rule) = zeros_by_rule(
             request.freq_hz,
-            if rule_zeros == PeakZeros::Lhp {
-                "at or below"
-            } else {
-                "above"
-            },
+            crossover_hz,
             rules.lhp_up_to_crossover_ratio,
-            limit,
-            rule_zeros.as_str().to_uppercase(),
         );
         let mut candidates = Vec::new();
         let mut chosen = None;
@@ -226,6 +213,187 @@ pub fn design_peak_filters(
         accepted,
         design: current,
     })
+}
+
+/// The zero location of Sec. IV-B for a line at `freq_hz` in a loop that
+/// crosses over at `crossover_hz`: LHP zeros "below or slightly above ω_c"
+/// (up to `lhp_up_to_crossover_ratio · f_c`), RHP zeros above; with the rule
+/// in words. A NaN crossover (a loop without one) gives RHP.
+pub fn zeros_by_rule(
+    freq_hz: f64,
+    crossover_hz: f64,
+    lhp_up_to_crossover_ratio: f64,
+) -> (PeakZeros, String) {
+    let limit = lhp_up_to_crossover_ratio * crossover_hz;
+    let zeros = if freq_hz <= limit {
+        PeakZeros::Lhp
+    } else {
+        PeakZeros::Rhp
+    };
+    let rule = format!(
+        "{:.1} Hz is {} {:.2} × f_c = {:.1} Hz: {} zeros (Sec. IV-B)",
+        freq_hz,
+        if zeros == PeakZeros::Lhp {
+            "at or below"
+        } else {
+            "above"
+        },
+        lhp_up_to_crossover_ratio,
+        limit,
+        zeros.as_str().to_uppercase(),
+    );
+    (zeros, rule)
+}
+
+/// What a sampled loop must show before it may run (issue 22, item 3):
+/// the limits of [`gate_sampled_loop`].
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct GateLimits {
+    /// min |1 + L| at least this (`peak_design.min_modulus_margin`).
+    pub min_modulus_margin: f64,
+    /// max |S| at most this (dB).
+    pub max_s_peak_db: f64,
+    /// Every phase crossover at least this far from 0 dB (|GM|, dB).
+    pub min_gain_margin_db: f64,
+}
+
+impl GateLimits {
+    /// The limits a modulus margin `m` implies: |S| ≤ 1/m, and, since
+    /// |1 + L| ≥ m where L is real and negative, |GM| ≥ 20 log10(1 + m)
+    /// (the smaller of the two sides' bounds, −20 log10(1 − m) above and
+    /// 20 log10(1 + m) below). With these defaults the modulus margin is the
+    /// check that decides; a caller may tighten the other two.
+    pub fn from_modulus_margin(min_modulus_margin: f64) -> Self {
+        Self {
+            min_modulus_margin,
+            max_s_peak_db: -20.0 * min_modulus_margin.log10(),
+            min_gain_margin_db: 20.0 * (1.0 + min_modulus_margin).log10(),
+        }
+    }
+}
+
+/// The figures of a gated sampled loop, and which checks it failed.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct GateReport {
+    /// All closed-loop poles inside the unit circle.
+    pub stable: bool,
+    /// The largest closed-loop pole magnitude |z|.
+    pub worst_pole: f64,
+    /// min |1 + L|.
+    pub modulus_margin: f64,
+    /// Where (Hz).
+    pub modulus_margin_hz: f64,
+    /// max 20 log10 |S| (dB).
+    pub s_peak_db: f64,
+    /// The phase crossover's gain margin closest to 0 dB (dB), if any.
+    pub gain_margin_db: Option<f64>,
+    /// Where (Hz).
+    pub gain_margin_hz: Option<f64>,
+    /// The gain crossover with the smallest phase margin (Hz).
+    pub crossover_hz: Option<f64>,
+    /// Its phase margin (°).
+    pub phase_margin_deg: Option<f64>,
+    /// Each failed check, naming it and by how much; empty if it passed.
+    pub failed: Vec<String>,
+}
+
+impl GateReport {
+    /// No check failed.
+    pub fn passed(&self) -> bool {
+        self.failed.is_empty()
+    }
+}
+
+/// Gates the sampled loop of `design` on `plant` (controller, one-sample
+/// delay, ZOH plant: what runs; the same loop [`crate::Settings::build`]
+/// proves): stable, modulus margin, |S| peak and gain margins against
+/// `limits`, on the analysis grid refined at every resonance of the loop
+/// (and at `features`, e.g. the lines a peak filter is placed on).
+pub fn gate_sampled_loop(
+    design: &ControllerDesign,
+    plant: &Plant,
+    sample_period_s: f64,
+    method: Method,
+    limits: &GateLimits,
+    features: &[f64],
+) -> Result<(GateReport, DiscreteLoop), BlockError> {
+    let discrete = design.discretise(sample_period_s, method)?;
+    let sampled = DiscreteLoop::new(&discrete, plant);
+    let (stable, worst_pole) = sampled.stability();
+    let mut all_features = loop_features(design, plant);
+    all_features.extend_from_slice(features);
+    let grid = analysis_grid(
+        analysis::F_MIN_HZ,
+        0.5 / sample_period_s * 0.9999,
+        &all_features,
+    );
+    // The plant's response on the grid once (a complex LU per point is most
+    // of the cost); crossings refined between grid points compute theirs.
+    let plant_on_grid: Vec<num_complex::Complex64> =
+        grid.iter().map(|&f| sampled.plant_response(f)).collect();
+    let loop_gain = |f: f64| match grid.binary_search_by(|g| g.total_cmp(&f)) {
+        Ok(i) => {
+            let z = num_complex::Complex64::from_polar(
+                1.0,
+                std::f64::consts::TAU * f * sample_period_s,
+            );
+            discrete.response(f) * plant_on_grid[i] / z
+        }
+        Err(_) => sampled.response(f),
+    };
+    let figures = analysis::frequency_figures(loop_gain, &grid);
+    let mut failed = Vec::new();
+    if !stable {
+        failed.push(format!(
+            "sampled loop unstable: worst closed-loop pole |z| = {worst_pole:.6} (must be < 1, \
+             over by {:.2e})",
+            worst_pole - 1.0
+        ));
+    }
+    if figures.modulus_margin < limits.min_modulus_margin {
+        failed.push(format!(
+            "modulus margin {:.3} at {:.1} Hz below the minimum {:.3} (short by {:.3})",
+            figures.modulus_margin,
+            figures.modulus_margin_hz,
+            limits.min_modulus_margin,
+            limits.min_modulus_margin - figures.modulus_margin
+        ));
+    }
+    if figures.s_peak_db > limits.max_s_peak_db {
+        failed.push(format!(
+            "|S| peak {:.2} dB at {:.1} Hz above the maximum {:.2} dB (over by {:.2} dB)",
+            figures.s_peak_db,
+            figures.modulus_margin_hz,
+            limits.max_s_peak_db,
+            figures.s_peak_db - limits.max_s_peak_db
+        ));
+    }
+    for crossing in &figures.phase_crossovers {
+        if crossing.gain_margin_db.abs() < limits.min_gain_margin_db {
+            failed.push(format!(
+                "gain margin {:.2} dB at {:.1} Hz within ±{:.2} dB of 0 dB (short by {:.2} dB)",
+                crossing.gain_margin_db,
+                crossing.hz,
+                limits.min_gain_margin_db,
+                limits.min_gain_margin_db - crossing.gain_margin_db.abs()
+            ));
+        }
+    }
+    Ok((
+        GateReport {
+            stable,
+            worst_pole,
+            modulus_margin: figures.modulus_margin,
+            modulus_margin_hz: figures.modulus_margin_hz,
+            s_peak_db: figures.s_peak_db,
+            gain_margin_db: figures.gain_margin_db,
+            gain_margin_hz: figures.gain_margin_hz,
+            crossover_hz: figures.crossover_hz,
+            phase_margin_deg: figures.phase_margin_deg,
+            failed,
+        },
+        sampled,
+    ))
 }
 
 fn base_peak_count(base: &ControllerDesign) -> usize {
