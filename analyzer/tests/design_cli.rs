@@ -4,10 +4,8 @@
 use serde_json::Value;
 use std::path::PathBuf;
 use std::process::Command;
-
-fn workspace() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
+use testkit::compare::fixture_json;
+use testkit::workspace;
 
 fn analyzer() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_analyzer"));
@@ -16,9 +14,7 @@ fn analyzer() -> Command {
 }
 
 fn reference() -> Value {
-    let text =
-        std::fs::read_to_string(workspace().join("control/tests/fixtures/reference.json")).unwrap();
-    serde_json::from_str(&text).unwrap()
+    fixture_json("reference.json")
 }
 
 fn temp_config(name: &str, from: &str, to: &str) -> PathBuf {

@@ -14,16 +14,13 @@ use serde_json::Value;
 use std::f64::consts::FRAC_1_SQRT_2;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
-use testkit::compare::{floats, max_rel_error};
+use testkit::compare::{fixture, fixture_json, floats, max_rel_error};
+use testkit::workspace;
 
 const FS: f64 = 20_000.0;
 
-fn workspace() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
 fn input_npy() -> PathBuf {
-    workspace().join("control/tests/fixtures/welch_input.npy")
+    fixture("welch_input.npy")
 }
 
 fn temp_dir() -> PathBuf {
@@ -51,10 +48,7 @@ fn json_of(out: &Output) -> Value {
 
 #[test]
 fn psd_json_matches_scipy_for_every_fixture_case() {
-    let text =
-        std::fs::read_to_string(workspace().join("control/tests/fixtures/welch_reference.json"))
-            .unwrap();
-    let reference: Value = serde_json::from_str(&text).unwrap();
+    let reference = fixture_json("welch_reference.json");
     for case in reference["cases"].as_array().unwrap() {
         let window = case["window"].as_str().unwrap();
         let nperseg = case["nperseg"].as_u64().unwrap();

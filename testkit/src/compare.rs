@@ -1,6 +1,22 @@
 //! Comparing computed numbers with reference values (the scipy / python-control fixtures).
 
+use std::path::PathBuf;
+
 use serde_json::Value;
+
+/// `name` in the reference fixtures, `control/tests/fixtures/` (where
+/// `tools/reference/generate.py` writes them; the crates that test against them, `control`,
+/// `spectra` and `analyzer`, all read them there).
+pub fn fixture(name: &str) -> PathBuf {
+    crate::workspace().join("control/tests/fixtures").join(name)
+}
+
+/// The JSON fixture `name` (see [`fixture`]), parsed; panics naming the file.
+pub fn fixture_json(name: &str) -> Value {
+    let path = fixture(name);
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
 
 /// A JSON array of numbers as `f64`s; panics on anything else.
 pub fn floats(v: &Value) -> Vec<f64> {

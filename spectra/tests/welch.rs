@@ -4,29 +4,34 @@
 
 use serde_json::Value;
 use spectra::{Psd, WelchAccumulator, WelchConfig, Window, rms_detrended, welch};
-use std::path::PathBuf;
-use testkit::compare::{floats, max_rel_error};
-
-fn fixtures() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../control/tests/fixtures")
-}
+use testkit::compare::{fixture, fixture_json, floats, max_rel_error};
 
 fn reference() -> Value {
-    let text = std::fs::read_to_string(fixtures().join("welch_reference.json")).unwrap();
-    serde_json::from_str(&text).unwrap()
+    fixture_json("welch_reference.json")
 }
 
 /// The input signal, from the committed NPY (bit-exact: serde_json's
 /// default float parser is not always correctly rounded, so the JSON copy
 /// `x` can be one ulp off).
 fn signal() -> Vec<f64> {
-    let mut t = recfile::read(&fixtures().join("welch_input.npy")).unwrap();
+    let mut t = recfile::read(&fixture("welch_input.npy")).unwrap();
     assert_eq!(
         t.schema(),
         Some(&recfile::SIGNAL),
         "welch_input.npy is one column"
     );
     t.take("value").unwrap()
+}
+
+/// The Welch configuration of one fixture case (its window, segment length
+/// and overlap) at the fixture's sample rate `fs_hz`.
+fn config_of(case: &Value, fs_hz: f64) -> WelchConfig {
+    WelchConfig {
+        fs_hz,
+        nperseg: case["nperseg"].as_u64().unwrap() as usize,
+        noverlap: case["noverlap"].as_u64().unwrap() as usize,
+        window: Window::parse(case["window"].as_str().unwrap()).unwrap(),
+    }
 }
 
 #[test]
@@ -37,13 +42,8 @@ fn welch_matches_scipy_for_every_fixture_case() {
     let cases = r["cases"].as_array().unwrap();
     assert_eq!(cases.len(), 3);
     for case in cases {
-        let window = Window::parse(case["window"].as_str().unwrap()).unwrap();
-        let cfg = WelchConfig {
-            fs_hz: fs,
-            nperseg: case["nperseg"].as_u64().unwrap() as usize,
-            noverlap: case["noverlap"].as_u64().unwrap() as usize,
-            window,
-        };
+        let cfg = config_of(case, fs);
+        let window = cfg.window;
         let psd = welch(&x, &cfg).unwrap();
         let f = floats(&case["f"]);
         let want = floats(&case["psd"]);
@@ -132,13 +132,8 @@ fn rms_from_the_integrated_psd_equals_the_time_domain_rms() {
     let cases = r["cases"].as_array().unwrap();
     assert_eq!(cases.len(), 3);
     for case in cases {
-        let window = Window::parse(case["window"].as_str().unwrap()).unwrap();
-        let cfg = WelchConfig {
-            fs_hz: fs,
-            nperseg: case["nperseg"].as_u64().unwrap() as usize,
-            noverlap: case["noverlap"].as_u64().unwrap() as usize,
-            window,
-        };
+        let cfg = config_of(case, fs);
+        let window = cfg.window;
         let rel = welch(&x, &cfg).unwrap().rms() / own_time_rms - 1.0;
         println!("{window}/{}: {rel:+.2e}", cfg.nperseg);
         assert!(rel.abs() < 0.01, "{window}/{}: {rel}", cfg.nperseg);
