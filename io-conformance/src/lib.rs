@@ -12,7 +12,7 @@
 //! | phase | the suite | checks |
 //! |---|---|---|
 //! | `answer` (≥ 1 s and 10 000 samples) | answers every sample with a weak PD plus a dither, so every command differs | [`check_sample_clock`], [`check_host_clock`], [`check_heartbeat`], [`check_sequence`], [`check_command_echo`] |
-//! | `silent` (≥ 0.1 s and 2000 samples) | stops answering | [`check_timeout`] |
+//! | `silent` (≥ 0.1 s and 2000 samples) | stops answering | [`SilentPhase::check`] |
 //! | `drive` (≤ 10 s) | answers with a constant current | [`check_out_of_range`] |
 //! | `shutdown` | SIGTERM while the constant current is applied | [`check_shutdown`] |
 //! | `version` | a peer of another contract version, then the driver again | [`check_version`] |
@@ -20,6 +20,8 @@
 //! The contract is in `docs/io-driver.md`.
 
 use std::fmt;
+
+use bus::SensorFlags;
 
 /// What one sample told the suite.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -35,7 +37,7 @@ pub struct Seen {
     /// `applied_command_seq`.
     pub applied_command_seq: u64,
     /// `flags`.
-    pub flags: u32,
+    pub flags: SensorFlags,
     /// When the suite received it: this host's `CLOCK_MONOTONIC` (ns).
     pub received_ns: u64,
 }
@@ -100,9 +102,12 @@ fn us(ns: u64) -> f64 {
 /// samples (`seq` + 1). PASS when the median period is within ±1 % of
 /// `period_ns` and the driver is not in lockstep (no sample clock); p99,
 /// p99.9, max and the jitter p99 − p50 are reported.
-pub fn check_sample_clock(seen: &[Seen], period_ns: u64, lockstep_flag: u32) -> Outcome {
+pub fn check_sample_clock(seen: &[Seen], period_ns: u64) -> Outcome {
     const NAME: &str = "sample clock";
-    if let Some(s) = seen.iter().find(|s| s.flags & lockstep_flag != 0) {
+    if let Some(s) = seen
+        .iter()
+        .find(|s| s.flags.intersects(SensorFlags::LOCKSTEP))
+    {
         return Outcome::fail(
             NAME,
             format!(
@@ -234,7 +239,7 @@ pub struct Heartbeat {
     /// `actuator_current_a`.
     pub actuator_current_a: f64,
     /// `flags`.
-    pub flags: u32,
+    pub flags: SensorFlags,
     /// `period.p50_ns`.
     pub period_p50_ns: u64,
     /// `period.p99_ns`.
@@ -418,116 +423,134 @@ pub fn check_command_echo(
     }
 }
 
-/// Timeout → 0 A: after the last command (answering `last_answered`), at the
-/// latest sample `last_answered + 1 + timeout_periods` (that many samples
-/// without a command after the last one could be applied) every sample
-/// carries SAFE_STATE, 0 A (within `tolerance_a`) and `applied_command_seq`
-/// 0, as long as no command comes.
-pub fn check_timeout(
-    silent: &[Seen],
-    last_answered: u64,
-    timeout_periods: u32,
-    tolerance_a: f64,
-    safe_flag: u32,
-) -> Outcome {
-    const NAME: &str = "timeout -> 0 A";
-    let due = last_answered + 1 + u64::from(timeout_periods);
-    let first_safe = silent
-        .iter()
-        .find(|s| s.flags & safe_flag != 0 && s.applied_current_a.abs() <= tolerance_a);
-    let after: Vec<&Seen> = silent.iter().filter(|s| s.seq >= due).collect();
-    if after.len() < 100 {
-        return Outcome::fail(
-            NAME,
-            format!("only {} samples seen after sample {due}", after.len()),
-        );
+/// The `silent` phase as the suite saw it: the samples after the last command
+/// (which answered `last_answered`), the driver's `timeout_periods` and the
+/// tolerance of 0 A. [`SilentPhase::check`] is the timeout check; the suite
+/// repeats the phase until [`SilentPhase::observed`] or
+/// [`SilentPhase::violated`] says the samples decide it.
+#[derive(Debug, Clone, Copy)]
+pub struct SilentPhase<'a> {
+    /// The samples seen while the suite did not answer.
+    pub silent: &'a [Seen],
+    /// The sample the last command answered.
+    pub last_answered: u64,
+    /// The driver's command timeout (`io.command_timeout_periods`).
+    pub timeout_periods: u32,
+    /// How far from 0 A a current still counts as 0 A.
+    pub tolerance_a: f64,
+}
+
+impl SilentPhase<'_> {
+    /// The latest sample due at 0 A: `last_answered + 1 + timeout_periods`
+    /// (that many samples without a command after the last one could be
+    /// applied).
+    pub fn due(&self) -> u64 {
+        self.last_answered + 1 + u64::from(self.timeout_periods)
     }
-    if let Some(bad) = after.iter().find(|s| {
-        s.flags & safe_flag == 0
-            || s.applied_current_a.abs() > tolerance_a
-            || s.applied_command_seq != 0
-    }) {
-        return Outcome::fail(
-            NAME,
-            format!(
-                "last command answered sample {last_answered}; sample {} (due safe from {due}) has {} A, applied_command_seq {}, SAFE_STATE {}",
-                bad.seq,
-                bad.applied_current_a,
-                bad.applied_command_seq,
-                if bad.flags & safe_flag != 0 {
-                    "set"
-                } else {
-                    "not set"
-                }
-            ),
-        );
+
+    /// Whether `s` carries SAFE_STATE and 0 A (within the tolerance): the
+    /// switch to 0 A seen.
+    fn safe_at_zero(&self, s: &Seen) -> bool {
+        s.flags.intersects(SensorFlags::SAFE_STATE) && s.applied_current_a.abs() <= self.tolerance_a
     }
-    // Evidence that 0 A came in time: a safe sample seen at or before `due`
-    // (it stays safe until a command comes, and every sample seen after `due`
-    // is safe). A subscriber that missed those samples cannot tell a timeout
-    // of 4 periods from one of 40: that is a failure to check, not a pass.
-    let when = match first_safe {
-        Some(f) if f.seq <= due => {
-            let exact = silent.iter().any(|s| s.seq + 1 == f.seq) || f.seq == last_answered + 1;
-            format!(
-                "from sample {}{}, {} periods without a command",
-                f.seq,
-                if exact { "" } else { " (or earlier: not seen)" },
-                f.seq.saturating_sub(last_answered + 1)
-            )
+
+    /// Whether `s`, a sample due at 0 A, keeps the contract: SAFE_STATE, 0 A and
+    /// `applied_command_seq` 0 (no command applied).
+    fn held_safe(&self, s: &Seen) -> bool {
+        self.safe_at_zero(s) && s.applied_command_seq == 0
+    }
+
+    /// Timeout → 0 A: from the latest sample [`SilentPhase::due`] on, every
+    /// sample carries SAFE_STATE, 0 A and `applied_command_seq` 0, as long as
+    /// no command comes, and a sample with SAFE_STATE and 0 A is seen at or
+    /// before it.
+    pub fn check(&self) -> Outcome {
+        const NAME: &str = "timeout -> 0 A";
+        let Self {
+            silent,
+            last_answered,
+            timeout_periods,
+            ..
+        } = *self;
+        let due = self.due();
+        let first_safe = silent.iter().find(|s| self.safe_at_zero(s));
+        let after: Vec<&Seen> = silent.iter().filter(|s| s.seq >= due).collect();
+        if after.len() < 100 {
+            return Outcome::fail(
+                NAME,
+                format!("only {} samples seen after sample {due}", after.len()),
+            );
         }
-        _ => {
+        if let Some(bad) = after.iter().find(|s| !self.held_safe(s)) {
             return Outcome::fail(
                 NAME,
                 format!(
-                    "no sample between {} and {due} seen (this subscriber missed them: a loaded machine), so a timeout of {timeout_periods} periods cannot be told from a longer one; first safe sample seen: {}",
-                    last_answered + 1,
-                    first_safe.map_or("none".into(), |f| f.seq.to_string())
+                    "last command answered sample {last_answered}; sample {} (due safe from {due}) has {} A, applied_command_seq {}, SAFE_STATE {}",
+                    bad.seq,
+                    bad.applied_current_a,
+                    bad.applied_command_seq,
+                    if bad.flags.intersects(SensorFlags::SAFE_STATE) {
+                        "set"
+                    } else {
+                        "not set"
+                    }
                 ),
             );
         }
-    };
-    Outcome::pass(
-        NAME,
-        format!(
-            "last command answered sample {last_answered}; SAFE_STATE and 0 A {when} (limit {timeout_periods}), held for {} samples seen",
-            after.len()
-        ),
-    )
-}
+        // Evidence that 0 A came in time: a safe sample seen at or before `due`
+        // (it stays safe until a command comes, and every sample seen after `due`
+        // is safe). A subscriber that missed those samples cannot tell a timeout
+        // of 4 periods from one of 40: that is a failure to check, not a pass.
+        let when = match first_safe {
+            Some(f) if f.seq <= due => {
+                let exact = silent.iter().any(|s| s.seq + 1 == f.seq) || f.seq == last_answered + 1;
+                format!(
+                    "from sample {}{}, {} periods without a command",
+                    f.seq,
+                    if exact { "" } else { " (or earlier: not seen)" },
+                    f.seq.saturating_sub(last_answered + 1)
+                )
+            }
+            _ => {
+                return Outcome::fail(
+                    NAME,
+                    format!(
+                        "no sample between {} and {due} seen (this subscriber missed them: a loaded machine), so a timeout of {timeout_periods} periods cannot be told from a longer one; first safe sample seen: {}",
+                        last_answered + 1,
+                        first_safe.map_or("none".into(), |f| f.seq.to_string())
+                    ),
+                );
+            }
+        };
+        Outcome::pass(
+            NAME,
+            format!(
+                "last command answered sample {last_answered}; SAFE_STATE and 0 A {when} (limit {timeout_periods}), held for {} samples seen",
+                after.len()
+            ),
+        )
+    }
 
-/// Whether the silent samples show the switch to 0 A in time: a sample with
-/// SAFE_STATE and 0 A seen at or before `last_answered + 1 + timeout_periods`
-/// (what [`check_timeout`] needs to pass).
-pub fn timeout_observed(
-    silent: &[Seen],
-    last_answered: u64,
-    timeout_periods: u32,
-    tolerance_a: f64,
-    safe_flag: u32,
-) -> bool {
-    let due = last_answered + 1 + u64::from(timeout_periods);
-    silent.iter().any(|s| {
-        s.seq <= due && s.flags & safe_flag != 0 && s.applied_current_a.abs() <= tolerance_a
-    })
-}
+    /// Whether the silent samples show the switch to 0 A in time: a sample
+    /// with SAFE_STATE and 0 A seen at or before [`SilentPhase::due`] (what
+    /// [`SilentPhase::check`] needs to pass).
+    pub fn observed(&self) -> bool {
+        let due = self.due();
+        self.silent
+            .iter()
+            .any(|s| s.seq <= due && self.safe_at_zero(s))
+    }
 
-/// Whether a silent sample due at 0 A (seq ≥ `last_answered + 1 +
-/// timeout_periods`) is seen without SAFE_STATE, 0 A and
-/// `applied_command_seq` 0: a failure whatever else was missed.
-pub fn timeout_violated(
-    silent: &[Seen],
-    last_answered: u64,
-    timeout_periods: u32,
-    tolerance_a: f64,
-    safe_flag: u32,
-) -> bool {
-    let due = last_answered + 1 + u64::from(timeout_periods);
-    silent.iter().filter(|s| s.seq >= due).any(|s| {
-        s.flags & safe_flag == 0
-            || s.applied_current_a.abs() > tolerance_a
-            || s.applied_command_seq != 0
-    })
+    /// Whether a silent sample due at 0 A (seq ≥ [`SilentPhase::due`]) is seen
+    /// without SAFE_STATE, 0 A and `applied_command_seq` 0: a failure whatever
+    /// else was missed.
+    pub fn violated(&self) -> bool {
+        let due = self.due();
+        self.silent
+            .iter()
+            .filter(|s| s.seq >= due)
+            .any(|s| !self.held_safe(s))
+    }
 }
 
 /// The out-of-range flag: driven with a constant current, a sample carries
@@ -537,7 +560,6 @@ pub fn check_out_of_range(
     drive: &[Seen],
     current_a: f64,
     half_range_um: f64,
-    oor_flag: u32,
     period_ns: u64,
 ) -> Outcome {
     const NAME: &str = "out-of-range flag";
@@ -547,7 +569,10 @@ pub fn check_out_of_range(
             "no sample seen that applied the constant current (the suite's answers came too late: a starved suite or driver)".into(),
         );
     };
-    match drive.iter().find(|s| s.flags & oor_flag != 0) {
+    match drive
+        .iter()
+        .find(|s| s.flags.intersects(SensorFlags::OUT_OF_RANGE))
+    {
         Some(s) if s.distance_um.abs() <= half_range_um * (1.0 + 1e-9) => Outcome::pass(
             NAME,
             format!(
@@ -595,12 +620,7 @@ pub struct ShutdownSeen {
 /// Clean shutdown: exit 0 within `limit_ns` of SIGTERM, a last heartbeat
 /// with 0 A and SAFE_STATE, and nothing of the instance left in shared
 /// memory.
-pub fn check_shutdown(
-    s: &ShutdownSeen,
-    limit_ns: u64,
-    tolerance_a: f64,
-    safe_flag: u32,
-) -> Outcome {
+pub fn check_shutdown(s: &ShutdownSeen, limit_ns: u64, tolerance_a: f64) -> Outcome {
     const NAME: &str = "clean shutdown";
     let exit = match (s.exit_code, s.exit_after_ns) {
         (Some(c), Some(t)) => format!("SIGTERM -> exit {c} after {:.1} ms", t as f64 / 1e6),
@@ -614,7 +634,7 @@ pub fn check_shutdown(
         Some(b) => format!(
             "last heartbeat {} A, SAFE_STATE {}",
             b.actuator_current_a,
-            if b.flags & safe_flag != 0 {
+            if b.flags.intersects(SensorFlags::SAFE_STATE) {
                 "set"
             } else {
                 "not set"
@@ -632,9 +652,9 @@ pub fn check_shutdown(
     };
     let ok = s.exit_code == Some(0)
         && s.exit_after_ns.is_some_and(|t| t <= limit_ns)
-        && s.final_beat
-            .as_ref()
-            .is_some_and(|b| b.actuator_current_a.abs() <= tolerance_a && b.flags & safe_flag != 0)
+        && s.final_beat.as_ref().is_some_and(|b| {
+            b.actuator_current_a.abs() <= tolerance_a && b.flags.intersects(SensorFlags::SAFE_STATE)
+        })
         && s.nodes_left.is_empty()
         && s.services_left.is_empty()
         && s.shm_left.is_empty();
@@ -689,10 +709,6 @@ pub fn shm_entry_pid(name: &str) -> Option<u32> {
 mod tests {
     use super::*;
 
-    const SAFE: u32 = 2;
-    const OOR: u32 = 1;
-    const LOCK: u32 = 64;
-
     fn clock(n: u64, period: u64) -> Vec<Seen> {
         (1..=n)
             .map(|seq| Seen {
@@ -701,10 +717,17 @@ mod tests {
                 distance_um: 0.0,
                 applied_current_a: seq as f64 * 1e-3,
                 applied_command_seq: seq - 1,
-                flags: 0,
+                flags: SensorFlags::empty(),
                 received_ns: seq * period + 20_000,
             })
             .collect()
+    }
+
+    /// A copy of `seen` with `change` applied to every sample.
+    fn changed(seen: &[Seen], change: impl Fn(&mut Seen)) -> Vec<Seen> {
+        let mut copy = seen.to_vec();
+        copy.iter_mut().for_each(change);
+        copy
     }
 
     #[test]
@@ -713,26 +736,14 @@ mod tests {
         assert!(check_host_clock(&good).pass, "{}", check_host_clock(&good));
         // an hour ahead (a time namespace, CLOCK_REALTIME, a free-running
         // hardware counter): every sample from the future
-        let ahead: Vec<Seen> = good
-            .iter()
-            .map(|s| Seen {
-                sample_time_ns: s.sample_time_ns + 3_600_000_000_000,
-                ..*s
-            })
-            .collect();
+        let ahead = changed(&good, |s| s.sample_time_ns += 3_600_000_000_000);
         let o = check_host_clock(&ahead);
         assert!(
             !o.pass && o.detail.contains("2000 samples stamped after"),
             "{o}"
         );
         // an hour behind: every sample an hour old at its receipt
-        let behind: Vec<Seen> = good
-            .iter()
-            .map(|s| Seen {
-                received_ns: s.received_ns + 3_600_000_000_000,
-                ..*s
-            })
-            .collect();
+        let behind = changed(&good, |s| s.received_ns += 3_600_000_000_000);
         let o = check_host_clock(&behind);
         assert!(
             !o.pass && o.detail.contains("lag their receipt by 3600.000 s"),
@@ -758,13 +769,13 @@ mod tests {
 
     #[test]
     fn sample_clock_passes_on_the_period_and_fails_off_it() {
-        assert!(check_sample_clock(&clock(2000, 50_000), 50_000, LOCK).pass);
-        let slow = check_sample_clock(&clock(2000, 52_000), 50_000, LOCK);
+        assert!(check_sample_clock(&clock(2000, 50_000), 50_000).pass);
+        let slow = check_sample_clock(&clock(2000, 52_000), 50_000);
         assert!(!slow.pass, "{slow}");
         let mut locked = clock(2000, 50_000);
-        locked[5].flags |= LOCK;
-        assert!(!check_sample_clock(&locked, 50_000, LOCK).pass);
-        assert!(!check_sample_clock(&clock(10, 50_000), 50_000, LOCK).pass);
+        locked[5].flags |= SensorFlags::LOCKSTEP;
+        assert!(!check_sample_clock(&locked, 50_000).pass);
+        assert!(!check_sample_clock(&clock(10, 50_000), 50_000).pass);
     }
 
     fn beat(t: u64, seq: u64, last: u64, published: u64) -> Heartbeat {
@@ -774,7 +785,7 @@ mod tests {
             last_seq: last,
             samples_published: published,
             actuator_current_a: 0.0,
-            flags: SAFE,
+            flags: SensorFlags::SAFE_STATE,
             period_p50_ns: 50_000,
             period_p99_ns: 51_000,
             pid: 1,
@@ -851,38 +862,51 @@ mod tests {
             distance_um: 0.0,
             applied_current_a: if safe { 0.0 } else { 0.3 },
             applied_command_seq: if safe { 0 } else { 100 },
-            flags: if safe { SAFE } else { 0 },
+            flags: if safe {
+                SensorFlags::SAFE_STATE
+            } else {
+                SensorFlags::empty()
+            },
             received_ns: 0,
         };
+        /// The last command answered sample 100, the timeout is 4 periods.
+        fn phase(silent: &[Seen]) -> SilentPhase<'_> {
+            SilentPhase {
+                silent,
+                last_answered: 100,
+                timeout_periods: 4,
+                tolerance_a: 1e-6,
+            }
+        }
         let good: Vec<Seen> = (101..400).map(|s| mk(s, s >= 105)).collect();
-        let o = check_timeout(&good, 100, 4, 1e-6, SAFE);
+        let o = phase(&good).check();
         assert!(o.pass, "{o}");
         assert!(o.detail.contains("from sample 105, 4 periods"), "{o}");
         let late: Vec<Seen> = (101..400).map(|s| mk(s, s >= 107)).collect();
-        assert!(!check_timeout(&late, 100, 4, 1e-6, SAFE).pass);
+        assert!(!phase(&late).check().pass);
         let never: Vec<Seen> = (101..400).map(|s| mk(s, false)).collect();
-        assert!(!check_timeout(&never, 100, 4, 1e-6, SAFE).pass);
+        assert!(!phase(&never).check().pass);
         // A 40-period timeout whose switch this subscriber did not see:
         // not a pass, whatever it saw afterwards.
         let unseen: Vec<Seen> = (150..400).map(|s| mk(s, true)).collect();
-        let o = check_timeout(&unseen, 100, 4, 1e-6, SAFE);
+        let o = phase(&unseen).check();
         assert!(!o.pass && o.detail.contains("cannot be told"), "{o}");
-        assert!(!timeout_observed(&unseen, 100, 4, 1e-6, SAFE));
-        assert!(timeout_observed(&good, 100, 4, 1e-6, SAFE));
-        assert!(!timeout_violated(&good, 100, 4, 1e-6, SAFE));
-        assert!(timeout_violated(&late, 100, 4, 1e-6, SAFE));
-        assert!(!timeout_violated(&unseen, 100, 4, 1e-6, SAFE));
+        assert!(!phase(&unseen).observed());
+        assert!(phase(&good).observed());
+        assert!(!phase(&good).violated());
+        assert!(phase(&late).violated());
+        assert!(!phase(&unseen).violated());
     }
 
     #[test]
     fn out_of_range_needs_the_flag_and_a_clamped_reading() {
         let mut drive = clock(100, 50_000);
-        assert!(!check_out_of_range(&drive, 0.5, 1.25, OOR, 50_000).pass);
-        drive[50].flags |= OOR;
+        assert!(!check_out_of_range(&drive, 0.5, 1.25, 50_000).pass);
+        drive[50].flags |= SensorFlags::OUT_OF_RANGE;
         drive[50].distance_um = 1.25;
-        assert!(check_out_of_range(&drive, 0.5, 1.25, OOR, 50_000).pass);
+        assert!(check_out_of_range(&drive, 0.5, 1.25, 50_000).pass);
         drive[50].distance_um = 3.0;
-        assert!(!check_out_of_range(&drive, 0.5, 1.25, OOR, 50_000).pass);
+        assert!(!check_out_of_range(&drive, 0.5, 1.25, 50_000).pass);
     }
 
     #[test]
@@ -895,16 +919,16 @@ mod tests {
             services_left: vec![],
             shm_left: vec![],
         };
-        assert!(check_shutdown(&good, 2_000_000_000, 1e-6, SAFE).pass);
+        assert!(check_shutdown(&good, 2_000_000_000, 1e-6).pass);
         let mut b = good.clone();
         b.final_beat.as_mut().unwrap().actuator_current_a = 0.5;
-        assert!(!check_shutdown(&b, 2_000_000_000, 1e-6, SAFE).pass);
+        assert!(!check_shutdown(&b, 2_000_000_000, 1e-6).pass);
         let mut b = good.clone();
         b.exit_code = Some(1);
-        assert!(!check_shutdown(&b, 2_000_000_000, 1e-6, SAFE).pass);
+        assert!(!check_shutdown(&b, 2_000_000_000, 1e-6).pass);
         let mut b = good.clone();
         b.shm_left.push("iox2_x_1.data".into());
-        assert!(!check_shutdown(&b, 2_000_000_000, 1e-6, SAFE).pass);
+        assert!(!check_shutdown(&b, 2_000_000_000, 1e-6).pass);
         let msg = "plant-sim: contract version mismatch on service s: this binary speaks v1, the running set speaks v2\n";
         assert!(check_version(Some(2), msg, 1, 2).pass);
         assert!(!check_version(Some(2), "plant-sim: error\n", 1, 2).pass);

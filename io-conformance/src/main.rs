@@ -17,9 +17,9 @@ use bus::{
 use clap::Parser;
 use control::Settings;
 use io_conformance::{
-    Heartbeat, Outcome, Seen, ShutdownSeen, check_command_echo, check_heartbeat, check_host_clock,
-    check_out_of_range, check_sample_clock, check_sequence, check_shutdown, check_timeout,
-    check_version, shm_entry_pid, timeout_observed, timeout_violated,
+    Heartbeat, Outcome, Seen, ShutdownSeen, SilentPhase, check_command_echo, check_heartbeat,
+    check_host_clock, check_out_of_range, check_sample_clock, check_sequence, check_shutdown,
+    check_version, shm_entry_pid,
 };
 use realtime::monotonic_ns;
 use rustix::process::{Pid, Signal, kill_process};
@@ -220,7 +220,7 @@ impl Observer {
             last_seq: msg.last_seq,
             samples_published: msg.samples_published,
             actuator_current_a: msg.actuator_current_a,
-            flags: msg.flags.bits(),
+            flags: msg.flags,
             period_p50_ns: msg.period.p50_ns,
             period_p99_ns: msg.period.p99_ns,
             pid: msg.pid,
@@ -239,7 +239,7 @@ impl Observer {
                 distance_um: s.distance_um,
                 applied_current_a: s.applied_current_a,
                 applied_command_seq: s.applied_command_seq,
-                flags: s.flags.bits(),
+                flags: s.flags,
                 received_ns: monotonic_ns(),
             });
             let current = match answer {
@@ -437,33 +437,18 @@ impl Suite {
                     && o.seen.len() >= enough
                     && o.seen.last().is_some_and(|s| s.seq >= due + 2000)
             });
-            let silent = &obs.seen[from..];
-            let mut o = check_timeout(
-                silent,
+            let phase = SilentPhase {
+                silent: &obs.seen[from..],
                 last_answered,
                 timeout_periods,
-                self.cli.echo_tolerance_a,
-                SensorFlags::SAFE_STATE.bits(),
-            );
-            let observed = timeout_observed(
-                silent,
-                last_answered,
-                timeout_periods,
-                self.cli.echo_tolerance_a,
-                SensorFlags::SAFE_STATE.bits(),
-            );
+                tolerance_a: self.cli.echo_tolerance_a,
+            };
+            let mut o = phase.check();
             o.detail = format!("attempt {attempt} of {TIMEOUT_ATTEMPTS}: {}", o.detail);
             // A violation (a sample due at 0 A that is not) ends it too.
-            let violated = timeout_violated(
-                silent,
-                last_answered,
-                timeout_periods,
-                self.cli.echo_tolerance_a,
-                SensorFlags::SAFE_STATE.bits(),
-            );
             let done = o.pass
-                || (observed && silent.len() >= 100)
-                || violated
+                || (phase.observed() && phase.silent.len() >= 100)
+                || phase.violated()
                 || attempt == TIMEOUT_ATTEMPTS;
             timeout_outcome = Some(o);
             if done {
@@ -479,19 +464,14 @@ impl Suite {
         let current = self.cli.oor_current_a;
         obs.run_for(&c, Answer::Constant(current), 10_000_000_000, |o| {
             o.seen[start..].iter().rev().take(4).any(|s| {
-                s.applied_command_seq > drive_from
-                    && SensorFlags::from_bits_retain(s.flags).intersects(SensorFlags::OUT_OF_RANGE)
+                s.applied_command_seq > drive_from && s.flags.intersects(SensorFlags::OUT_OF_RANGE)
             })
         });
         let drive_end = obs.seen.len();
 
         // ---- the checks of the three phases --------------------------------------------
         let answer = &obs.seen[..answered];
-        self.record(check_sample_clock(
-            answer,
-            period_ns,
-            SensorFlags::LOCKSTEP.bits(),
-        ));
+        self.record(check_sample_clock(answer, period_ns));
         self.record(check_host_clock(answer));
         self.record(check_heartbeat(
             &obs.beats[..beats_answer],
@@ -517,7 +497,6 @@ impl Suite {
             &drive,
             current,
             self.settings.sensor.range_um / 2.0,
-            SensorFlags::OUT_OF_RANGE.bits(),
             period_ns,
         ));
 
@@ -564,7 +543,6 @@ impl Suite {
             },
             limit_ns,
             self.cli.echo_tolerance_a,
-            SensorFlags::SAFE_STATE.bits(),
         );
         self.record(outcome);
         if self.outcomes.iter().any(|o| !o.pass) {
