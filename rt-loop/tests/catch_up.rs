@@ -27,17 +27,11 @@ const STALL_LEN: u64 = 20;
 #[test]
 fn a_stalled_controller_runs_over_every_missed_sample_and_answers_the_newest() {
     let settings = Settings::paper();
-    let common::TaskUnderTest {
-        peers,
-        mut task,
-        shared,
-        clock,
-        control: _control,
-        collector: _collector,
-    } = common::task_under_test(
+    let mut rt = common::task_under_test(
         "rtcatch",
         common::controller_in(&settings, Mode::TrackPeaks),
     );
+    let (peers, shared, clock) = (&rt.peers, &rt.shared, &rt.clock);
     let (sensor_out, command_in, telemetry_in) =
         (&peers.sensor_out, &peers.command_in, &peers.telemetry_in);
     // The same controller, stepped over every reading in order: what the
@@ -54,7 +48,7 @@ fn a_stalled_controller_runs_over_every_missed_sample_and_answers_the_newest() {
     for seq in 1..=SAMPLES {
         let reading = sim.step(applied_a);
         sensor_out
-            .publish(common::sample(seq, &reading, common::tick(&clock)))
+            .publish(common::sample(seq, &reading, common::tick(clock)))
             .unwrap();
         let expected = reference.step(reading.reading());
         // Stalled: the sample stays queued, the I/O side holds the current.
@@ -66,7 +60,7 @@ fn a_stalled_controller_runs_over_every_missed_sample_and_answers_the_newest() {
             catch_up_polls += 1;
             start_counting();
         }
-        let outcome = task.poll(clock.now_ns());
+        let outcome = rt.task.poll(clock.now_ns());
         if catching_up {
             allocations += stop_counting().allocations;
         }
@@ -88,7 +82,7 @@ fn a_stalled_controller_runs_over_every_missed_sample_and_answers_the_newest() {
             .drain(|batch| telemetry.extend_from_slice(batch.valid()))
             .unwrap();
     }
-    task.finish();
+    rt.task.finish();
 
     let stalls = SAMPLES / STALL_EVERY - 1;
     let missed = stalls * STALL_LEN;
@@ -132,17 +126,11 @@ fn a_stall_during_which_the_io_side_drives_zero_is_caught_up_exactly() {
     const TIMEOUT: u64 = 4;
     let settings = Settings::paper();
     assert_eq!(u64::from(settings.io.command_timeout_periods), TIMEOUT);
-    let common::TaskUnderTest {
-        peers,
-        mut task,
-        shared,
-        clock,
-        control: _control,
-        collector: _collector,
-    } = common::task_under_test(
+    let mut rt = common::task_under_test(
         "rtcatch0",
         common::controller_in(&settings, Mode::TrackPeaks),
     );
+    let (peers, shared, clock) = (&rt.peers, &rt.shared, &rt.clock);
     let mut reference = common::controller_in(&settings, Mode::TrackPeaks);
     let mut sim = PlantSimulator::new(&settings).unwrap();
     sim.set_servo(true);
@@ -151,7 +139,7 @@ fn a_stall_during_which_the_io_side_drives_zero_is_caught_up_exactly() {
         // the I/O side: the answer to seq - 1, held, or 0 A after the timeout
         let safe = unanswered >= TIMEOUT;
         let reading = sim.step(if safe { 0.0 } else { applied_a });
-        let mut sample = common::sample(seq, &reading, common::tick(&clock));
+        let mut sample = common::sample(seq, &reading, common::tick(clock));
         if unanswered > 0 {
             sample.flags |= bus::SensorFlags::COMMAND_LATE;
             sample.applied_command_seq = seq - 1 - unanswered;
@@ -168,7 +156,7 @@ fn a_stall_during_which_the_io_side_drives_zero_is_caught_up_exactly() {
             continue;
         }
         assert_eq!(
-            task.poll(clock.now_ns()),
+            rt.task.poll(clock.now_ns()),
             PollOutcome::Answered,
             "sample {seq}"
         );
@@ -186,7 +174,7 @@ fn a_stall_during_which_the_io_side_drives_zero_is_caught_up_exactly() {
         unanswered = 0;
         applied_a = command.current_a;
     }
-    task.finish();
+    rt.task.finish();
     let stalls = SAMPLES / STALL_EVERY - 1;
     // 20 samples not answered: the samples after the first three of them
     // hold it (late), from the fourth on 0 A, up to and with the first
@@ -206,14 +194,9 @@ fn a_stall_during_which_the_io_side_drives_zero_is_caught_up_exactly() {
 #[test]
 fn the_sensor_queue_holds_a_full_stall_and_a_longer_one_trips() {
     let settings = Settings::paper();
-    let common::TaskUnderTest {
-        peers,
-        mut task,
-        shared,
-        clock,
-        control: _control,
-        collector: _collector,
-    } = common::task_under_test("rtqueue", common::controller_in(&settings, Mode::Analyze));
+    let mut rt =
+        common::task_under_test("rtqueue", common::controller_in(&settings, Mode::Analyze));
+    let (peers, shared, clock) = (&rt.peers, &rt.shared, &rt.clock);
     let mut reference = common::controller_in(&settings, Mode::Analyze);
     let mut sim = PlantSimulator::new(&settings).unwrap();
     let depth = bus::SENSOR_QUEUE_DEPTH as u64;
@@ -223,7 +206,7 @@ fn the_sensor_queue_holds_a_full_stall_and_a_longer_one_trips() {
         let reading = sim.step(applied_a);
         peers
             .sensor_out
-            .publish(common::sample(seq, &reading, common::tick(&clock)))
+            .publish(common::sample(seq, &reading, common::tick(clock)))
             .unwrap();
         reference.step(reading.reading())
     };
@@ -231,7 +214,7 @@ fn the_sensor_queue_holds_a_full_stall_and_a_longer_one_trips() {
     for _ in 0..1000 {
         seq += 1;
         let expected = publish(seq, applied_a);
-        assert_eq!(task.poll(clock.now_ns()), PollOutcome::Answered);
+        assert_eq!(rt.task.poll(clock.now_ns()), PollOutcome::Answered);
         let c = peers.command_in.receive().unwrap().expect("command");
         assert_eq!(c.current_a.to_bits(), expected.command_a.to_bits());
         applied_a = c.current_a;
@@ -246,7 +229,7 @@ fn the_sensor_queue_holds_a_full_stall_and_a_longer_one_trips() {
         seq += 1;
         expected = Some(publish(seq, io_current(k, applied_a)));
     }
-    assert_eq!(task.poll(clock.now_ns()), PollOutcome::Answered);
+    assert_eq!(rt.task.poll(clock.now_ns()), PollOutcome::Answered);
     let c = peers.command_in.receive().unwrap().expect("command");
     assert!(peers.command_in.receive().unwrap().is_none());
     assert_eq!(c.answers_seq, seq);
@@ -265,7 +248,7 @@ fn the_sensor_queue_holds_a_full_stall_and_a_longer_one_trips() {
         seq += 1;
         let _ = publish(seq, io_current(k, applied_a));
     }
-    assert_eq!(task.poll(clock.now_ns()), PollOutcome::Answered);
+    assert_eq!(rt.task.poll(clock.now_ns()), PollOutcome::Answered);
     let c = peers.command_in.receive().unwrap().expect("command");
     assert_eq!(c.answers_seq, seq);
     assert_eq!(shared.sensor_gaps.load(Relaxed), 10, "the lost samples");
@@ -277,5 +260,5 @@ fn the_sensor_queue_holds_a_full_stall_and_a_longer_one_trips() {
     assert_eq!(shared.mode.load(Relaxed), Mode::Off.as_u32());
     assert_eq!(c.current_a, 0.0);
     assert!(c.flags.intersects(CommandFlags::SAFE_STATE));
-    task.finish();
+    rt.task.finish();
 }

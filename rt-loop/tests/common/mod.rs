@@ -98,22 +98,24 @@ pub fn sample(seq: u64, reading: &SensorReading, now_ns: u64) -> SensorSample {
 }
 
 /// An RT task under test and everything around it: its peers on a bus of
-/// its own, the control thread's end of the hand-off, the shared status the
-/// test reads, and the manual clock it steps. Keep the whole value alive for
-/// the test (the collector drains the task's timing intervals).
+/// its own, the shared status the test reads, the manual clock it steps, and
+/// the other ends of the task's hand-off and timing rings. Keep the whole
+/// value alive for the test (a test may move `task` out to finish it).
 pub struct TaskUnderTest {
     /// The I/O side and a tool.
     pub peers: Peers,
     /// The task, with the paper's parameters on [`Self::clock`].
     pub task: RtTask<ManualClock>,
-    /// The control thread's end of the hand-off.
-    pub control: ControlEnd,
+    /// The control thread's end of the hand-off, held so that the task runs as
+    /// beside a live control thread (no test sends a request through it).
+    _control: ControlEnd,
     /// What the task publishes to the other threads.
     pub shared: Arc<SharedStatus>,
     /// The task's clock (a shared handle).
     pub clock: ManualClock,
-    /// The other end of the task's timing intervals.
-    pub collector: IntervalCollector,
+    /// The other end of the task's timing intervals, held for the same reason
+    /// (it takes the intervals the task hands over).
+    _collector: IntervalCollector,
 }
 
 /// `controller` as the RT task on instance `<tag><pid>`, with the paper's
@@ -138,9 +140,9 @@ pub fn task_under_test(tag: &str, controller: LoopController) -> TaskUnderTest {
     TaskUnderTest {
         peers,
         task,
-        control,
+        _control: control,
         shared,
         clock,
-        collector,
+        _collector: collector,
     }
 }
