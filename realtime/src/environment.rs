@@ -807,26 +807,24 @@ mod tests {
     fn kernel_version() {
         let this_vm = "Linux version 6.18.44-fc-v1607 (builder@sandboxing) (gcc (GCC) 16.2.0) \
                        #1 SMP PREEMPT_DYNAMIC @0";
-        assert_eq!(
-            parse_kernel_version_preempt(this_vm),
-            (PreemptModel::DynamicUnknown, true)
-        );
-        assert_eq!(
-            parse_kernel_version_preempt("#1 SMP PREEMPT_RT Thu Jan 1 00:00:00 UTC 2025"),
-            (PreemptModel::Rt, false)
-        );
-        assert_eq!(
-            parse_kernel_version_preempt("#1 SMP PREEMPT_DYNAMIC PREEMPT_RT Thu"),
-            (PreemptModel::Rt, true)
-        );
-        assert_eq!(
-            parse_kernel_version_preempt("#1 SMP PREEMPT Fri"),
-            (PreemptModel::Full, false)
-        );
-        assert_eq!(
-            parse_kernel_version_preempt("#1 SMP Debian 6.1.0"),
-            (PreemptModel::NoneOrVoluntary, false)
-        );
+        for (version, expected) in [
+            (this_vm, (PreemptModel::DynamicUnknown, true)),
+            (
+                "#1 SMP PREEMPT_RT Thu Jan 1 00:00:00 UTC 2025",
+                (PreemptModel::Rt, false),
+            ),
+            (
+                "#1 SMP PREEMPT_DYNAMIC PREEMPT_RT Thu",
+                (PreemptModel::Rt, true),
+            ),
+            ("#1 SMP PREEMPT Fri", (PreemptModel::Full, false)),
+            (
+                "#1 SMP Debian 6.1.0",
+                (PreemptModel::NoneOrVoluntary, false),
+            ),
+        ] {
+            assert_eq!(parse_kernel_version_preempt(version), expected, "{version}");
+        }
     }
 
     #[test]

@@ -18,6 +18,15 @@ fn bad(args: &[&str], expected: &[&str]) {
     assert!(out.is_empty(), "{args:?} printed {out}");
 }
 
+/// [`bad`] on `instance`: `--instance INSTANCE ARGS...`.
+fn bad_on(instance: &str, args: &[&str], expected: &[&str]) {
+    let all: Vec<&str> = ["--instance", instance]
+        .into_iter()
+        .chain(args.iter().copied())
+        .collect();
+    bad(&all, expected);
+}
+
 #[test]
 fn bad_input_exits_2_and_names_the_problem() {
     let i = unique_instance("cli");
@@ -30,67 +39,54 @@ fn bad_input_exits_2_and_names_the_problem() {
         &["--instance", &"x".repeat(33), "mode", "off"],
         &["33 bytes long"],
     );
-    bad(
-        &["--instance", &i, "mode", "tracking"],
-        &["tracking", "track-peaks"],
-    );
-    bad(&["--instance", &i, "mode"], &["<MODE>"]);
-    bad(
-        &["--instance", &i, "peaks", "maybe"],
-        &["maybe", "on", "off"],
-    );
-    bad(&["--instance", &i, "servo"], &["<STATE>"]);
-    let exc = |amp: &str, band: &str| {
-        vec![
-            "--instance".to_owned(),
-            i.clone(),
-            "mode".into(),
-            "identify".into(),
-            "--excitation".into(),
-            "multisine".into(),
-            "--amplitude-um".into(),
-            amp.into(),
-            "--band".into(),
-            band.into(),
-        ]
-    };
-    let run = |v: Vec<String>, expected: &[&str]| {
-        let args: Vec<&str> = v.iter().map(String::as_str).collect();
-        bad(&args, expected);
-    };
-    run(exc("-1", "10,2000"), &["--amplitude-um", "> 0 µm"]);
-    run(
-        exc("abc", "10,2000"),
-        &["--amplitude-um", "`abc` is not a number"],
-    );
-    run(exc("inf", "10,2000"), &["--amplitude-um", "finite"]);
-    run(exc("0.1", "2000,10"), &["--band", "0 < LO < HI"]);
-    run(exc("0.1", "10"), &["--band", "LO,HI"]);
-    run(exc("0.1", "10,x"), &["--band", "upper band edge `x`"]);
-    run(exc("0.1", "0,100"), &["--band", "0 < LO < HI"]);
-    bad(
-        &["--instance", &i, "mode", "identify", "--excitation", "sine"],
-        &["sine", "multisine"],
-    );
-    bad(
-        &[
-            "--instance",
-            &i,
+    bad_on(&i, &["mode", "tracking"], &["tracking", "track-peaks"]);
+    bad_on(&i, &["mode"], &["<MODE>"]);
+    bad_on(&i, &["peaks", "maybe"], &["maybe", "on", "off"]);
+    bad_on(&i, &["servo"], &["<STATE>"]);
+    // a multisine of amplitude `amp` over `band`
+    for (amp, band, expected) in [
+        ("-1", "10,2000", ["--amplitude-um", "> 0 µm"]),
+        (
+            "abc",
+            "10,2000",
+            ["--amplitude-um", "`abc` is not a number"],
+        ),
+        ("inf", "10,2000", ["--amplitude-um", "finite"]),
+        ("0.1", "2000,10", ["--band", "0 < LO < HI"]),
+        ("0.1", "10", ["--band", "LO,HI"]),
+        ("0.1", "10,x", ["--band", "upper band edge `x`"]),
+        ("0.1", "0,100", ["--band", "0 < LO < HI"]),
+    ] {
+        let args = [
             "mode",
             "identify",
             "--excitation",
-            "chirp",
-        ],
+            "multisine",
+            "--amplitude-um",
+            amp,
+            "--band",
+            band,
+        ];
+        bad_on(&i, &args, &expected);
+    }
+    bad_on(
+        &i,
+        &["mode", "identify", "--excitation", "sine"],
+        &["sine", "multisine"],
+    );
+    bad_on(
+        &i,
+        &["mode", "identify", "--excitation", "chirp"],
         &["--amplitude-um", "--band"],
     );
-    bad(
-        &["--instance", &i, "mode", "analyze", "--amplitude-um", "0.1"],
+    bad_on(
+        &i,
+        &["mode", "analyze", "--amplitude-um", "0.1"],
         &["--excitation"],
     );
-    bad(
+    bad_on(
+        &i,
         &[
-            "--instance",
-            &i,
             "mode",
             "identify",
             "--excitation",
@@ -104,15 +100,9 @@ fn bad_input_exits_2_and_names_the_problem() {
         ],
         &["--seed"],
     );
-    bad(
-        &["--instance", &i, "watch", "--interval-ms", "0"],
-        &["--interval-ms"],
-    );
-    bad(
-        &["--instance", &i, "watch", "--interval-ms", "x"],
-        &["--interval-ms"],
-    );
-    bad(&["--instance", &i, "frobnicate"], &["frobnicate"]);
+    bad_on(&i, &["watch", "--interval-ms", "0"], &["--interval-ms"]);
+    bad_on(&i, &["watch", "--interval-ms", "x"], &["--interval-ms"]);
+    bad_on(&i, &["frobnicate"], &["frobnicate"]);
 }
 
 #[test]

@@ -8,6 +8,20 @@ use bus::{ExcitationKind, ExcitationSettings, Mode, SensorFlags};
 use supervisor::guard::{self, Action, Conditions, Guard, Rule};
 use supervisor::{RefusalCode, Request};
 
+/// The expected row of identify and of analyze: the two measuring modes allow the same
+/// actions under the same guards (tracking only on a settled loop in range).
+const FROM_A_MEASURING_MODE: [&str; 9] = [
+    "ok",
+    "io exc",
+    "io",
+    "io settled range",
+    "io settled range",
+    "-",
+    "-",
+    "io",
+    "ok",
+];
+
 /// The expected table, written out independently of `guard::TABLE`: "-" refused, otherwise
 /// the guards (`io`, `settled`, `range`, `exc`), "ok" for none.
 const EXPECTED: [(Mode, [&str; 9]); 5] = [
@@ -16,34 +30,8 @@ const EXPECTED: [(Mode, [&str; 9]); 5] = [
         Mode::Off,
         ["ok", "io exc", "io", "-", "-", "-", "-", "-", "ok"],
     ),
-    (
-        Mode::Identify,
-        [
-            "ok",
-            "io exc",
-            "io",
-            "io settled range",
-            "io settled range",
-            "-",
-            "-",
-            "io",
-            "ok",
-        ],
-    ),
-    (
-        Mode::Analyze,
-        [
-            "ok",
-            "io exc",
-            "io",
-            "io settled range",
-            "io settled range",
-            "-",
-            "-",
-            "io",
-            "ok",
-        ],
-    ),
+    (Mode::Identify, FROM_A_MEASURING_MODE),
+    (Mode::Analyze, FROM_A_MEASURING_MODE),
     (
         Mode::Track,
         [
