@@ -16,6 +16,8 @@ use std::sync::{Arc, Barrier};
 use std::thread;
 
 use bus::iceoryx2::prelude::*;
+use bus::iceoryx2::service::Service;
+use bus::iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use bus::{Bus, Role, SensorSample, monotonic_ns};
 
 const PERIOD_NS: u64 = 50_000;
@@ -98,12 +100,9 @@ where
     stats(name, "publish call", cost);
 }
 
-/// Same-thread publish → receive with identical settings for any service flavour.
-fn same_thread<S: bus::iceoryx2::service::Service>(
-    name: &str,
-    rounds: usize,
-    n: usize,
-) -> Vec<u64> {
+/// A node of flavour `S` and the sensor service `name` on it without `Bus` (no contract
+/// check, no limits beyond these): the same settings for every flavour compared.
+fn plain_service<S: Service>(name: &str) -> (Node<S>, PubSubFactory<S, SensorSample, ()>) {
     let node = NodeBuilder::new().create::<S>().unwrap();
     let service = node
         .service_builder(&ServiceName::new(name).unwrap())
@@ -114,6 +113,12 @@ fn same_thread<S: bus::iceoryx2::service::Service>(
         .enable_safe_overflow(true)
         .open_or_create()
         .unwrap();
+    (node, service)
+}
+
+/// Same-thread publish → receive with identical settings for any service flavour.
+fn same_thread<S: Service>(name: &str, rounds: usize, n: usize) -> Vec<u64> {
+    let (_node, service) = plain_service::<S>(name);
     let tx = service
         .publisher_builder()
         .max_loaned_samples(2)
@@ -225,19 +230,7 @@ fn main() {
     }
 
     let plain = format!("nanotrack/{instance}/plain");
-    let open_plain = |name: &str| {
-        let node = NodeBuilder::new().create::<ipc::Service>().unwrap();
-        let service = node
-            .service_builder(&ServiceName::new(name).unwrap())
-            .publish_subscribe::<SensorSample>()
-            .history_size(0)
-            .subscriber_max_buffer_size(2)
-            .subscriber_max_borrowed_samples(2)
-            .enable_safe_overflow(true)
-            .open_or_create()
-            .unwrap();
-        (node, service)
-    };
+    let open_plain = plain_service::<ipc::Service>;
     {
         let (p1, p2) = (plain.clone(), plain.clone());
         run(

@@ -10,6 +10,7 @@ use iceoryx2::port::server::Server as IoxServer;
 use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
+use iceoryx2::service::builder::Builder as ServiceBuilder;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 use iceoryx2::service::port_factory::request_response::PortFactory as ReqResFactory;
 
@@ -372,11 +373,7 @@ impl Bus {
             .max_loaned_samples(qos.max_loaned)
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
-            .map_err(|e| BusError::Port {
-                service: name.to_owned(),
-                port: "publisher",
-                detail: format!("{e:?}"),
-            })?;
+            .map_err(port_error(name, "publisher"))?;
         Ok(BusPublisher { inner, service })
     }
 
@@ -390,11 +387,7 @@ impl Bus {
             .subscriber_builder()
             .buffer_size(qos.buffer)
             .create()
-            .map_err(|e| BusError::Port {
-                service: name.to_owned(),
-                port: "subscriber",
-                detail: format!("{e:?}"),
-            })?;
+            .map_err(port_error(name, "subscriber"))?;
         Ok(BusSubscriber { inner, service })
     }
 
@@ -406,32 +399,18 @@ impl Bus {
         name: &str,
         qos: &Qos,
     ) -> Result<PubSubFactory<RtIpc, T, ()>, BusError> {
-        let service_name = service_name(name)?;
-        check_contract(
-            &service_name,
-            MessagingPattern::PublishSubscribe,
-            self.node.config(),
-        )?;
-        let service = self
-            .node
-            .service_builder(&service_name)
-            .publish_subscribe::<T>()
-            .history_size(qos.history)
-            .subscriber_max_buffer_size(qos.buffer)
-            .subscriber_max_borrowed_samples(qos.max_borrowed)
-            .enable_safe_overflow(qos.safe_overflow)
-            .max_publishers(qos.max_publishers)
-            .max_subscribers(qos.max_subscribers)
-            .max_nodes(qos.max_nodes)
-            .open_or_create_with_attributes(&contract_verifier())
-            .map_err(|e| {
-                open_failure(
-                    &service_name,
-                    MessagingPattern::PublishSubscribe,
-                    self.node.config(),
-                    format!("{e:?}"),
-                )
-            })?;
+        let service = self.open_checked(name, MessagingPattern::PublishSubscribe, |builder| {
+            builder
+                .publish_subscribe::<T>()
+                .history_size(qos.history)
+                .subscriber_max_buffer_size(qos.buffer)
+                .subscriber_max_borrowed_samples(qos.max_borrowed)
+                .enable_safe_overflow(qos.safe_overflow)
+                .max_publishers(qos.max_publishers)
+                .max_subscribers(qos.max_subscribers)
+                .max_nodes(qos.max_nodes)
+                .open_or_create_with_attributes(&contract_verifier())
+        })?;
         // iceoryx2 opens an existing service that allows *at least* what is asked; the
         // set's services allow exactly the contract's limits, so anything else was created
         // by someone else (e.g. with two publishers: a second writer beside the set's).
@@ -460,6 +439,23 @@ impl Bus {
         Ok(service)
     }
 
+    /// Opens (or creates) the service `name` of this instance with `open`, which configures
+    /// iceoryx2's builder and opens: refused first if an existing service of `pattern`
+    /// carries another contract version, and an open that fails is reported as that
+    /// mismatch when it is one (a service created meanwhile), else as the service's error.
+    /// The callers check the limits of what was opened.
+    fn open_checked<S, E: Debug>(
+        &self,
+        name: &str,
+        pattern: MessagingPattern,
+        open: impl FnOnce(ServiceBuilder<RtIpc>) -> Result<S, E>,
+    ) -> Result<S, BusError> {
+        let service_name = service_name(name)?;
+        check_contract(&service_name, pattern, self.node.config())?;
+        open(self.node.service_builder(&service_name))
+            .map_err(|e| open_failure(&service_name, pattern, self.node.config(), format!("{e:?}")))
+    }
+
     // ---- request-response --------------------------------------------------------------
 
     /// Opens (or creates) a request-response service with the contract
@@ -474,37 +470,22 @@ impl Bus {
         Req: Debug + ZeroCopySend,
         Res: Debug + ZeroCopySend,
     {
-        let service_name = service_name(name)?;
-        check_contract(
-            &service_name,
-            MessagingPattern::RequestResponse,
-            self.node.config(),
-        )?;
-        let mut builder = self
-            .node
-            .service_builder(&service_name)
-            .request_response::<Req, Res>()
-            .max_servers(qos.servers)
-            .max_clients(qos.clients)
-            .max_active_requests_per_client(qos.active_requests_per_client)
-            .max_response_buffer_size(qos.response_buffer)
-            .max_nodes(qos.nodes)
-            .enable_safe_overflow_for_requests(false)
-            .enable_safe_overflow_for_responses(true)
-            .enable_fire_and_forget_requests(false);
-        if let Some(borrowed) = qos.borrowed_responses {
-            builder = builder.max_borrowed_responses_per_pending_response(borrowed);
-        }
-        let service = builder
-            .open_or_create_with_attributes(&contract_verifier())
-            .map_err(|e| {
-                open_failure(
-                    &service_name,
-                    MessagingPattern::RequestResponse,
-                    self.node.config(),
-                    format!("{e:?}"),
-                )
-            })?;
+        let service = self.open_checked(name, MessagingPattern::RequestResponse, |builder| {
+            let mut builder = builder
+                .request_response::<Req, Res>()
+                .max_servers(qos.servers)
+                .max_clients(qos.clients)
+                .max_active_requests_per_client(qos.active_requests_per_client)
+                .max_response_buffer_size(qos.response_buffer)
+                .max_nodes(qos.nodes)
+                .enable_safe_overflow_for_requests(false)
+                .enable_safe_overflow_for_responses(true)
+                .enable_fire_and_forget_requests(false);
+            if let Some(borrowed) = qos.borrowed_responses {
+                builder = builder.max_borrowed_responses_per_pending_response(borrowed);
+            }
+            builder.open_or_create_with_attributes(&contract_verifier())
+        })?;
         // As for publish-subscribe: exactly the contract's limits (one server).
         let c = service.static_config();
         let mut limits = vec![
@@ -556,11 +537,7 @@ impl Bus {
             .server_builder()
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
-            .map_err(|e| BusError::Port {
-                service: self.names.mode.clone(),
-                port: "server",
-                detail: format!("{e:?}"),
-            })
+            .map_err(port_error(&self.names.mode, "server"))
     }
 
     /// Client of the mode service (supervisor, tools).
@@ -568,11 +545,7 @@ impl Bus {
         self.mode_service()?
             .client_builder()
             .create()
-            .map_err(|e| BusError::Port {
-                service: self.names.mode.clone(),
-                port: "client",
-                detail: format!("{e:?}"),
-            })
+            .map_err(port_error(&self.names.mode, "client"))
     }
 
     /// The results service `nanotrack/<instance>/analysis` (request-response; see
@@ -600,11 +573,7 @@ impl Bus {
             .max_loaned_responses_per_request(analysis_qos::MAX_LOANED_RESPONSES)
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
-            .map_err(|e| BusError::Port {
-                service: self.instance.analysis_service_name(),
-                port: "server",
-                detail: format!("{e:?}"),
-            })
+            .map_err(port_error(&self.instance.analysis_service_name(), "server"))
     }
 
     /// Client of the results service (supervisor, tools).
@@ -612,11 +581,7 @@ impl Bus {
         self.analysis_service()?
             .client_builder()
             .create()
-            .map_err(|e| BusError::Port {
-                service: self.instance.analysis_service_name(),
-                port: "client",
-                detail: format!("{e:?}"),
-            })
+            .map_err(port_error(&self.instance.analysis_service_name(), "client"))
     }
 
     // ---- liveness ----------------------------------------------------------------------
@@ -693,6 +658,17 @@ fn list_instance_nodes(
 }
 
 /// Refuses a service whose limits are not the contract's: `(limit, ours, theirs)`.
+/// The error of a port of `service` (`port`: "publisher", "server", ...) that could not be
+/// created.
+fn port_error<E: Debug>(service: &str, port: &'static str) -> impl FnOnce(E) -> BusError {
+    let service = service.to_owned();
+    move |e| BusError::Port {
+        service,
+        port,
+        detail: format!("{e:?}"),
+    }
+}
+
 fn check_limits(service: &str, limits: &[(&'static str, usize, usize)]) -> Result<(), BusError> {
     match limits.iter().find(|(_, ours, theirs)| ours != theirs) {
         Some(&(limit, ours, theirs)) => Err(BusError::LimitMismatch {
