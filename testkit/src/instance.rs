@@ -1,6 +1,9 @@
 //! What a test asks of an instance: its status, what is left of it in shared memory, the
 //! clean-up of what killed processes left.
 
+use std::path::PathBuf;
+
+use crate::names::{temp_dir, unique_instance};
 use crate::process::run;
 
 /// `supervisor --instance INSTANCE status --json`, parsed (`Null` if it did
@@ -69,5 +72,41 @@ pub struct CleanOnDrop(pub String);
 impl Drop for CleanOnDrop {
     fn drop(&mut self) {
         let _ = clean_up_instance(&self.0);
+    }
+}
+
+/// One test's own instance and scratch directory, for a test that starts its processes
+/// itself (a [`crate::ProcessSet`] has its own). Declare it before the children so that it
+/// drops after them: it then removes what their killed processes left of the instance in
+/// shared memory, and the directory unless the test failed (its logs stay then).
+#[derive(Debug)]
+pub struct Scratch {
+    /// The instance ([`unique_instance`]).
+    pub instance: String,
+    /// The directory for logs and outputs ([`temp_dir`]).
+    pub dir: PathBuf,
+}
+
+impl Scratch {
+    /// A fresh instance and directory, both named after `tag`.
+    pub fn new(tag: &str) -> Self {
+        Self {
+            instance: unique_instance(tag),
+            dir: temp_dir(tag),
+        }
+    }
+
+    /// `<dir>/<name>`.
+    pub fn path(&self, name: &str) -> PathBuf {
+        self.dir.join(name)
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = clean_up_instance(&self.instance);
+        if !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.dir);
+        }
     }
 }

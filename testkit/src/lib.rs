@@ -9,7 +9,8 @@
 //!   assertion fails) and that never signals anything but its own child; running a binary to
 //!   completion; its logs; [`wait_for`]; [`serial`].
 //! * [`instance`]: what a test asks of an instance: `supervisor status --json`, what is left
-//!   in shared memory, the clean-up of what killed processes left.
+//!   in shared memory, the clean-up of what killed processes left; [`Scratch`], a test's own
+//!   instance and directory.
 //! * [`set`]: [`ProcessSet`], the set of one test (rt-loop, plant-sim, analyzer, ...) on its
 //!   own instance, and the arguments the process tests start the loops with.
 //! * [`alloc`]: the counting global allocator (per thread) of the allocation tests.
@@ -33,7 +34,7 @@ pub mod set;
 pub mod text;
 
 pub use bins::{bin, bin_dir, workspace};
-pub use instance::{CleanOnDrop, clean_up_instance, leftovers, status_json};
+pub use instance::{CleanOnDrop, Scratch, clean_up_instance, leftovers, status_json};
 pub use names::{temp_dir, unique_instance};
 pub use process::{Proc, read_log, read_stdout, run, serial, wait_for};
 pub use set::ProcessSet;

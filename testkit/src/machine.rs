@@ -90,6 +90,32 @@ pub fn signal_proc(p: &ProcInfo, signal: i32) {
     }
 }
 
+/// The processes `run.sh --headless` starts, by command name, as a test finds them below
+/// its launcher.
+pub const HEADLESS_SET: [&str; 3] = ["rt-loop", "plant-sim", "analyzer"];
+
+/// Whether, within 60 s, every process of [`HEADLESS_SET`] runs below `launcher` and
+/// rt-loop reports itself running on `instance` (`supervisor status` exits 0).
+pub fn headless_set_came_up(launcher: u32, instance: &str) -> bool {
+    crate::wait_for(std::time::Duration::from_secs(60), || {
+        let below = descendants(launcher);
+        HEADLESS_SET
+            .iter()
+            .all(|name| below.iter().any(|p| p.comm == *name))
+            && crate::status_json(instance).0 == 0
+    })
+}
+
+/// SIGKILLs whatever of `procs` still runs (a failed test leaves nothing spinning) and
+/// returns what had to be killed.
+pub fn kill_leftovers(procs: &[ProcInfo]) -> Vec<ProcInfo> {
+    let left: Vec<ProcInfo> = procs.iter().filter(|p| !has_ended(p)).cloned().collect();
+    for p in &left {
+        signal_proc(p, libc::SIGKILL);
+    }
+    left
+}
+
 /// The nice value of every thread of `pid`: (thread name, nice).
 pub fn thread_nices(pid: u32) -> Vec<(String, i32)> {
     let Ok(dir) = std::fs::read_dir(format!("/proc/{pid}/task")) else {
@@ -152,6 +178,23 @@ pub fn run_sh(label: &str, args: &[&str], log_dir: &Path) -> Proc {
         .current_dir(workspace())
         .env("NANOTRACK_BIN_DIR", bin_dir());
     Proc::spawn_command(label, command, log_dir)
+}
+
+/// [`run_sh`] of one set: `./run.sh OPTIONS --instance INSTANCE --out OUT`.
+pub fn run_sh_on(
+    label: &str,
+    options: &[&str],
+    instance: &str,
+    out: &Path,
+    log_dir: &Path,
+) -> Proc {
+    let out = out.to_str().expect("utf-8 path");
+    let args: Vec<&str> = options
+        .iter()
+        .copied()
+        .chain(["--instance", instance, "--out", out])
+        .collect();
+    run_sh(label, &args, log_dir)
 }
 
 /// What of the machine's real-time tuning a test can see and must leave as

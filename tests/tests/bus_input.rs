@@ -17,8 +17,8 @@ use bus::{ActuatorCommand, Bus, CommandFlags, Mode, Role, SensorFlags, SensorSam
 use testkit::io_peer::{IoPeer, assert_answers_of_an_in_process_controller};
 use testkit::set::plant_sim_args;
 use testkit::{
-    CleanOnDrop, Proc, clean_up_instance, number_after, read_log, serial, temp_dir,
-    unique_instance, wait_for,
+    CleanOnDrop, Proc, Scratch, clean_up_instance, number_after, read_log, serial, unique_instance,
+    wait_for,
 };
 
 /// The test as the I/O process of one rt-loop (started in `analyze`), in
@@ -253,19 +253,18 @@ fn a_second_writer_is_refused_on_every_service_of_a_running_instance() {
 #[test]
 fn plant_sim_never_applies_a_nan_or_over_limit_current() {
     let _serial = serial();
-    let instance = unique_instance("cmd");
-    let _clean = CleanOnDrop(instance.clone());
-    let dir = temp_dir("cmd");
+    let scratch = Scratch::new("cmd");
+    let (instance, dir) = (&scratch.instance, &scratch.dir);
     // The test as the controller: it answers every sample at once.
-    let bus = Bus::open(&instance, Role::RtLoop).expect("open as rt-loop");
+    let bus = Bus::open(instance, Role::RtLoop).expect("open as rt-loop");
     let commands = bus.command_publisher().expect("command publisher");
     let sensor = bus.sensor_subscriber().expect("sensor subscriber");
     let record = dir.join("record.npy");
     let args = plant_sim_args(
-        &instance,
+        instance,
         &["--samples", "20000", "--record", record.to_str().unwrap()],
     );
-    let mut io = Proc::spawn("plant-sim", &args, &dir);
+    let mut io = Proc::spawn("plant-sim", &args, dir);
     const VALID_A: f64 = 0.01;
     const LIMIT_A: f64 = 5.0; // actuator.current_limit_a
     // what the rogue controller sends for sample k
@@ -310,7 +309,7 @@ fn plant_sim_never_applies_a_nan_or_over_limit_current() {
         }
         std::hint::spin_loop();
     };
-    let log = read_log(&dir, "plant-sim");
+    let log = read_log(dir, "plant-sim");
     assert!(exit.success(), "plant-sim: {exit}\n{log}");
     assert!(last > 0, "no sample arrived");
     assert!(sent_bad >= 40, "only {sent_bad} bad commands sent\n{log}");
@@ -408,8 +407,7 @@ fn plant_sim_never_applies_a_nan_or_over_limit_current() {
     assert!(refused_rows > 0, "no sample at 0 A after start-up\n{log}");
     drop((commands, sensor, bus));
     io.terminate(Duration::from_secs(5));
-    assert!(clean_up_instance(&instance).is_empty());
-    let _ = std::fs::remove_dir_all(&dir);
+    assert!(clean_up_instance(instance).is_empty());
 }
 
 /// Issue 13, item 7: "one writer per service" held only when the set created

@@ -5,31 +5,25 @@
 //! find no stall and the table must not print a real-time witness.
 
 use std::time::Duration;
-use testkit::machine::run_sh;
-use testkit::{CleanOnDrop, read_log, serial, temp_dir, unique_instance};
+use testkit::machine::run_sh_on;
+use testkit::{Scratch, read_log, serial};
 
 #[test]
 fn run_sh_lockstep_reproduces_the_paper_table_and_exits_0() {
     let _serial = serial();
-    let instance = unique_instance("paper");
-    let _clean = CleanOnDrop(instance.clone());
-    let dir = temp_dir("paper");
+    let scratch = Scratch::new("paper");
+    let dir = &scratch.dir;
     let out = dir.join("out");
-    let mut run = run_sh(
+    let mut run = run_sh_on(
         "run.sh",
-        &[
-            "--lockstep",
-            "--no-tune",
-            "--instance",
-            &instance,
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        &dir,
+        &["--lockstep", "--no-tune"],
+        &scratch.instance,
+        &out,
+        dir,
     );
     let status = run.wait_timeout(Duration::from_secs(600));
     let table = std::fs::read_to_string(dir.join("run.sh.stdout")).unwrap_or_default();
-    let log = read_log(&dir, "run.sh");
+    let log = read_log(dir, "run.sh");
     assert!(
         status.is_some_and(|s| s.success()),
         "run.sh --lockstep: {status:?}\n{table}\n{log}"
@@ -85,5 +79,4 @@ fn run_sh_lockstep_reproduces_the_paper_table_and_exits_0() {
     assert!(figure("s_drop_100_db") >= 18.0 && figure("s_drop_150_db") >= 18.0);
     assert!(figure("plant_fit_max_db") <= 1.0 && figure("plant_fit_max_deg") <= 5.0);
     assert!(out.join("report.md").is_file(), "out/report.md");
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -11,73 +11,43 @@
 //!   the analyzer and the supervisor at nice 19): `Policy::Other` used to
 //!   reset it to 0 as root.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
-use testkit::machine::{ProcInfo, descendants, has_ended, run_sh, signal_proc, thread_nices};
+use testkit::machine::{
+    HEADLESS_SET, ProcInfo, descendants, has_ended, headless_set_came_up, kill_leftovers,
+    run_sh_on, thread_nices,
+};
 use testkit::set::rt_loop_args;
 use testkit::{
-    CleanOnDrop, clean_up_instance, read_log, serial, status_json, temp_dir, unique_instance,
-    wait_for,
+    CleanOnDrop, Scratch, clean_up_instance, read_log, serial, temp_dir, unique_instance, wait_for,
 };
 
-/// The processes of a set below `launcher` (by command name).
-const SET: [&str; 3] = ["rt-loop", "plant-sim", "analyzer"];
+/// run.sh's options in these tests: the headless set in lockstep, untuned.
+const HEADLESS: [&str; 3] = ["--headless", "--lockstep", "--no-tune"];
 
-fn set_of(launcher: u32) -> Vec<ProcInfo> {
-    descendants(launcher)
-        .into_iter()
-        .filter(|p| SET.contains(&p.comm.as_str()))
-        .collect()
-}
-
-/// Waits until rt-loop, plant-sim and the analyzer run below `launcher`
-/// and rt-loop reports itself running on `instance`.
+/// Waits until the headless set runs below `launcher` on `instance`
+/// (panics with the launcher's log `label` in `dir` if not) and returns it.
 fn wait_for_set(launcher: u32, instance: &str, dir: &Path, label: &str) -> Vec<ProcInfo> {
-    let up = wait_for(Duration::from_secs(60), || {
-        let set = set_of(launcher);
-        SET.iter().all(|w| set.iter().any(|p| p.comm == *w)) && status_json(instance).0 == 0
-    });
     assert!(
-        up,
+        headless_set_came_up(launcher, instance),
         "the set of {label} never came up: {:?}\n{}",
         descendants(launcher),
         read_log(dir, label)
     );
-    set_of(launcher)
-}
-
-/// SIGKILLs whatever of `procs` still runs (a failed test leaves nothing
-/// spinning) and returns what had to be killed.
-fn kill_leftovers(procs: &[ProcInfo]) -> Vec<ProcInfo> {
-    let left: Vec<ProcInfo> = procs.iter().filter(|p| !has_ended(p)).cloned().collect();
-    for p in &left {
-        signal_proc(p, libc::SIGKILL);
-    }
-    left
+    descendants(launcher)
+        .into_iter()
+        .filter(|p| HEADLESS_SET.contains(&p.comm.as_str()))
+        .collect()
 }
 
 #[test]
 fn a_sigkilled_run_sh_takes_its_whole_set_with_it() {
     let _serial = serial();
-    let instance = unique_instance("rkill");
-    let _clean = CleanOnDrop(instance.clone());
-    let dir = temp_dir("rkill");
-    let out = dir.join("out");
-    let mut run = run_sh(
-        "run.sh",
-        &[
-            "--headless",
-            "--lockstep",
-            "--no-tune",
-            "--instance",
-            &instance,
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        &dir,
-    );
-    let set = wait_for_set(run.pid(), &instance, &dir, "run.sh");
+    let scratch = Scratch::new("rkill");
+    let (instance, dir) = (&scratch.instance, &scratch.dir);
+    let mut run = run_sh_on("run.sh", &HEADLESS, instance, &dir.join("out"), dir);
+    let set = wait_for_set(run.pid(), instance, dir, "run.sh");
     run.kill_now();
     let ended = wait_for(Duration::from_secs(5), || set.iter().all(has_ended));
     let left = kill_leftovers(&set);
@@ -86,12 +56,11 @@ fn a_sigkilled_run_sh_takes_its_whole_set_with_it() {
         "5 s after run.sh was SIGKILLed these still ran (now SIGKILLed): {left:?}"
     );
     assert!(
-        wait_for(Duration::from_secs(5), || clean_up_instance(&instance)
+        wait_for(Duration::from_secs(5), || clean_up_instance(instance)
             .is_empty()),
         "instance {instance} left in shared memory: {:?}",
-        clean_up_instance(&instance)
+        clean_up_instance(instance)
     );
-    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// `(file name, inode)` of every `*.hlog` in `dir`, with those still
@@ -118,20 +87,6 @@ fn hlogs(dir: &Path) -> Vec<(String, u64)> {
     v
 }
 
-fn headless(instance: &str, out: &Path) -> Vec<String> {
-    [
-        "--headless",
-        "--lockstep",
-        "--no-tune",
-        "--instance",
-        instance,
-        "--out",
-        out.to_str().unwrap(),
-    ]
-    .map(String::from)
-    .to_vec()
-}
-
 #[test]
 fn a_second_run_on_the_same_out_dir_is_refused_and_wipes_nothing() {
     let _serial = serial();
@@ -139,13 +94,8 @@ fn a_second_run_on_the_same_out_dir_is_refused_and_wipes_nothing() {
     let _clean_a = CleanOnDrop(a_instance.clone());
     let _clean_b = CleanOnDrop(b_instance.clone());
     let dir = temp_dir("outdir");
-    let out: PathBuf = dir.join("out");
-    let args = headless(&a_instance, &out);
-    let mut a = run_sh(
-        "a",
-        &args.iter().map(String::as_str).collect::<Vec<_>>(),
-        &dir,
-    );
+    let out = dir.join("out");
+    let mut a = run_sh_on("a", &HEADLESS, &a_instance, &out, &dir);
     let a_set = wait_for_set(a.pid(), &a_instance, &dir, "a");
     assert!(
         wait_for(Duration::from_secs(10), || hlogs(&out).len() >= 2),
@@ -155,12 +105,7 @@ fn a_second_run_on_the_same_out_dir_is_refused_and_wipes_nothing() {
     );
     let before = hlogs(&out);
 
-    let args = headless(&b_instance, &out);
-    let mut b = run_sh(
-        "b",
-        &args.iter().map(String::as_str).collect::<Vec<_>>(),
-        &dir,
-    );
+    let mut b = run_sh_on("b", &HEADLESS, &b_instance, &out, &dir);
     let status = b.wait_timeout(Duration::from_secs(10));
     // Only while it runs: a reaped pid may be another process's by now.
     let b_set = if status.is_none() {
@@ -190,11 +135,7 @@ fn a_second_run_on_the_same_out_dir_is_refused_and_wipes_nothing() {
     let a_ended = wait_for(Duration::from_secs(5), || a_set.iter().all(has_ended));
     let a_left = kill_leftovers(&a_set);
     assert!(a_ended, "run a's set outlived it: {a_left:?}");
-    let mut c = run_sh(
-        "c",
-        &args.iter().map(String::as_str).collect::<Vec<_>>(),
-        &dir,
-    );
+    let mut c = run_sh_on("c", &HEADLESS, &b_instance, &out, &dir);
     let c_set = wait_for_set(c.pid(), &b_instance, &dir, "c");
     c.terminate(Duration::from_secs(10));
     let c_ended = wait_for(Duration::from_secs(5), || c_set.iter().all(has_ended));
@@ -301,29 +242,28 @@ fn the_analyzer_and_the_supervisor_started_at_nice_19_keep_it() {
 #[test]
 fn a_second_stop_signal_does_not_skip_the_io_process_zero_current() {
     let _serial = serial();
-    let instance = unique_instance("zero");
-    let _clean = CleanOnDrop(instance.clone());
-    let dir = temp_dir("zero");
+    let scratch = Scratch::new("zero");
+    let dir = &scratch.dir;
     let mut io = testkit::Proc::spawn(
         "io-driver-template",
         &[
             "--instance",
-            &instance,
+            &scratch.instance,
             "--pace",
             "realtime",
             "--wait",
             "sleep-spin",
         ],
-        &dir,
+        dir,
     );
     assert!(
         wait_for(Duration::from_secs(20), || read_log(
-            &dir,
+            dir,
             "io-driver-template"
         )
         .contains("pid ")),
         "{}",
-        read_log(&dir, "io-driver-template")
+        read_log(dir, "io-driver-template")
     );
     std::thread::sleep(Duration::from_millis(200));
     // Both pending when it runs again: it sees them back to back, however
@@ -333,12 +273,11 @@ fn a_second_stop_signal_does_not_skip_the_io_process_zero_current() {
     io.signal(libc::SIGTERM);
     io.signal(libc::SIGCONT);
     let status = io.wait_timeout(Duration::from_secs(10));
-    let log = read_log(&dir, "io-driver-template");
+    let log = read_log(dir, "io-driver-template");
     assert_eq!(
         status.and_then(|s| s.code()),
         Some(0),
         "SIGINT then SIGTERM: a clean stop (exit 0) with 0 A driven:\n{log}"
     );
     assert!(log.contains("actuator 0 A"), "{log}");
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -16,8 +16,7 @@ use std::time::{Duration, Instant};
 
 use testkit::set::plant_sim_args;
 use testkit::{
-    CleanOnDrop, Proc, bin, clean_up_instance, read_log, run, serial, status_json, temp_dir,
-    unique_instance, wait_for, workspace,
+    Proc, Scratch, bin, clean_up_instance, read_log, run, serial, status_json, wait_for, workspace,
 };
 
 fn rt_loop_with_hook(hook: &str, instance: &str, out: &Path, dir: &Path) -> Proc {
@@ -41,34 +40,33 @@ fn rt_loop_with_hook(hook: &str, instance: &str, out: &Path, dir: &Path) -> Proc
 
 fn provoke(hook: &str) {
     let _serial = serial();
-    let instance = unique_instance(&format!("panic{hook}"));
-    let _clean = CleanOnDrop(instance.clone());
-    let dir = temp_dir(&format!("panic{hook}"));
+    let scratch = Scratch::new(&format!("panic{hook}"));
+    let (instance, dir) = (&scratch.instance, &scratch.dir);
     let out = dir.join("out");
-    let mut rt = rt_loop_with_hook(hook, &instance, &out, &dir);
+    let mut rt = rt_loop_with_hook(hook, instance, &out, dir);
     let mut io = Proc::spawn(
         "plant-sim",
-        &plant_sim_args(&instance, &["--duration", "120"]),
-        &dir,
+        &plant_sim_args(instance, &["--duration", "120"]),
+        dir,
     );
     assert!(
         wait_for(Duration::from_secs(30), || {
-            let v = status_json(&instance).1;
+            let v = status_json(instance).1;
             v["rt_loop"]["last_seq"].as_u64() > Some(20_000)
         }),
         "the set did not come up\n{}",
-        read_log(&dir, "rt-loop")
+        read_log(dir, "rt-loop")
     );
     // rt-loop has handed at least one timing interval (1 s) to its logs
     std::thread::sleep(Duration::from_millis(1500));
 
-    let (code, _, err) = run("supervisor", &["--instance", &instance, "mode", "analyze"]);
+    let (code, _, err) = run("supervisor", &["--instance", instance, "mode", "analyze"]);
     println!("supervisor mode analyze: exit {code}: {}", err.trim());
     assert_ne!(code, 0, "the request was accepted: {err}");
 
     let started = Instant::now();
     let status = rt.wait_timeout(Duration::from_secs(10));
-    let log = read_log(&dir, "rt-loop");
+    let log = read_log(dir, "rt-loop");
     let Some(status) = status else {
         panic!("rt-loop still runs 10 s after the panic (a zombie)\n{log}");
     };
@@ -88,19 +86,19 @@ fn provoke(hook: &str) {
     // the I/O process, without commands, drives 0 A and says so
     assert!(
         wait_for(Duration::from_secs(5), || {
-            let v = status_json(&instance).1;
+            let v = status_json(instance).1;
             v["io"]["actuator_current_a"].as_f64() == Some(0.0)
                 && v["io"]["flags"]
                     .as_u64()
                     .is_some_and(|f| f & u64::from(bus::SensorFlags::SAFE_STATE.bits()) != 0)
         }),
         "plant-sim did not drive 0 A: {:#}",
-        status_json(&instance).1
+        status_json(instance).1
     );
     assert!(
         io.running(),
         "plant-sim stopped\n{}",
-        read_log(&dir, "plant-sim")
+        read_log(dir, "plant-sim")
     );
 
     // what rt-loop measured until then is complete and parseable
@@ -119,8 +117,7 @@ fn provoke(hook: &str) {
     }
 
     io.terminate(Duration::from_secs(5));
-    assert!(clean_up_instance(&instance).is_empty());
-    let _ = std::fs::remove_dir_all(&dir);
+    assert!(clean_up_instance(instance).is_empty());
 }
 
 #[test]

@@ -14,12 +14,10 @@ use std::process::Command;
 use std::time::Duration;
 
 use testkit::machine::{
-    MachineLock, ProcInfo, TuningSnapshot, descendants, has_ended, is_root, machine_lock, run_sh,
-    signal_proc, tuning_snapshot,
+    MachineLock, ProcInfo, TuningSnapshot, descendants, has_ended, headless_set_came_up, is_root,
+    kill_leftovers, machine_lock, run_sh_on, signal_proc, tuning_snapshot,
 };
-use testkit::{
-    CleanOnDrop, Proc, bin, read_log, serial, status_json, temp_dir, unique_instance, wait_for,
-};
+use testkit::{CleanOnDrop, Proc, bin, read_log, serial, temp_dir, unique_instance, wait_for};
 
 const RT_RUNTIME: &str = "/proc/sys/kernel/sched_rt_runtime_us";
 const CPUSET: &str = "/sys/fs/cgroup/cpuset";
@@ -303,9 +301,7 @@ fn a_sigkilled_rt_tune_is_restored_by_its_guardian_and_its_command_ends() {
     a.kill_now(); // rt-tune alone
     let restored = wait_for(Duration::from_secs(5), || tuning_snapshot() == m.before);
     let ended = wait_for(Duration::from_secs(5), || below.iter().all(has_ended));
-    for p in below.iter().filter(|p| !has_ended(p)) {
-        signal_proc(p, libc::SIGKILL);
-    }
+    kill_leftovers(&below);
     assert!(
         ended,
         "5 s after rt-tune hold was SIGKILLed its command still ran: {below:?}"
@@ -468,30 +464,18 @@ fn a_stale_shield_cpuset_without_a_record_is_released_by_the_next_hold() {
 
 // ---- a tuned run.sh whose launcher is SIGKILLed (item 2) --------------------
 
-const SET: [&str; 3] = ["rt-loop", "plant-sim", "analyzer"];
-
 /// Starts `run.sh --headless` tuned (real time, rt-loop SCHED_FIFO on the
 /// shielded core 1) and waits for its set: (rt-tune, the set below it).
 fn tuned_run(m: &Machine, instance: &str) -> (Proc, Vec<ProcInfo>) {
-    let out = m.dir.join("out");
-    let run = run_sh(
+    let run = run_sh_on(
         "run.sh",
-        &[
-            "--headless",
-            "--tune",
-            "--instance",
-            instance,
-            "--out",
-            out.to_str().unwrap(),
-        ],
+        &["--headless", "--tune"],
+        instance,
+        &m.dir.join("out"),
         &m.dir,
     );
-    let up = wait_for(Duration::from_secs(60), || {
-        let d = descendants(run.pid());
-        SET.iter().all(|w| d.iter().any(|p| p.comm == *w)) && status_json(instance).0 == 0
-    });
     assert!(
-        up,
+        headless_set_came_up(run.pid(), instance),
         "the tuned set never came up: {:?}\n{}",
         descendants(run.pid()),
         m.log("run.sh")
@@ -507,10 +491,7 @@ fn tuned_run(m: &Machine, instance: &str) -> (Proc, Vec<ProcInfo>) {
 
 fn assert_all_ended_and_untuned(m: &Machine, below: &[ProcInfo], what: &str) {
     let ended = wait_for(Duration::from_secs(8), || below.iter().all(has_ended));
-    let left: Vec<&ProcInfo> = below.iter().filter(|p| !has_ended(p)).collect();
-    for p in &left {
-        signal_proc(p, libc::SIGKILL);
-    }
+    let left = kill_leftovers(below);
     assert!(
         ended,
         "8 s after {what} these still ran (now SIGKILLed): {left:?}\n{}",
