@@ -36,7 +36,11 @@
 #                            the plant's modes and the notch proposal:
 #                            out/identify.json, out/identify.md, out/plant.toml
 #                            with the fitted [plant], Fig. 4, each pass's
-#                            record out/identify-pass-K.npy)
+#                            record out/identify-pass-K.npy) or auto-peaks
+#                            (robot servo on: C_m, the configured C_mp, then
+#                            peak filters designed for the lines found in
+#                            0.5 s of C_m's error, gated and switched in:
+#                            out/auto-peaks.json, out/auto-peaks.md)
 #   --config FILE            the settings the set runs with (default
 #                            config/paper.toml): rt-loop, plant-sim and the
 #                            experiment all read it
@@ -96,8 +100,8 @@ while [ $# -gt 0 ]; do
   shift
 done
 case "$experiment" in
-  paper|identify) ;;
-  *) echo "run.sh: unknown experiment '$experiment' (paper or identify)" >&2; exit 2 ;;
+  paper|identify|auto-peaks) ;;
+  *) echo "run.sh: unknown experiment '$experiment' (paper, identify or auto-peaks)" >&2; exit 2 ;;
 esac
 if [ ! -r "$config" ]; then
   echo "run.sh: cannot read the config '$config'" >&2; exit 2
@@ -165,6 +169,7 @@ else
   echo "run.sh: warning: no flock(1): $out is not protected against a concurrent run" >&2
 fi
 rm -f "$out/paper.json" "$out/report.md" "$out/identify.json" "$out/identify.md" \
+  "$out/auto-peaks.json" "$out/auto-peaks.md" \
   "$out/plant.toml" "$out"/identify-pass-*.npy "$out"/*.hlog "$out"/.*.partial
 # Every process started from here gets SIGTERM when this script dies.
 export NANOTRACK_PARENT_PID=$$

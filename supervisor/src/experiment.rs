@@ -68,6 +68,9 @@ const FS_HZ: f64 = 20_000.0;
 /// The sample period (ns) at [`FS_HZ`].
 const PERIOD_NS: u64 = 50_000;
 
+/// How long an experiment waits for rt-loop and the I/O process to be there at its start.
+pub const PROCESSES_WAIT: Duration = Duration::from_secs(10);
+
 /// Samples per block of a tracking window (100 ms).
 pub const BLOCK_SAMPLES: u64 = 2_000;
 
@@ -748,6 +751,12 @@ pub(crate) fn with_runner<T>(
     }
     let mut capture = Capture::new(sup, PERIOD_NS)?;
     capture.stop = stop.clone();
+    // A set started just now (run.sh starts the supervisor half a second after rt-loop,
+    // whose start-up proves every loop first): wait for both nodes, then their heartbeats.
+    let _ = sup.wait_for(
+        |s| s.rt_loop.alive() && s.io_process.alive(),
+        PROCESSES_WAIT,
+    );
     let status = sup.wait_for_heartbeats(Duration::from_secs(5));
     if !status.rt_loop.alive() || !status.io_process.alive() {
         return Err(ExperimentError::Telemetry(

@@ -36,6 +36,7 @@
 //! ```
 
 pub mod arm;
+pub mod auto_peaks;
 pub mod capture;
 pub mod console;
 pub mod experiment;

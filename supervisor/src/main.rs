@@ -45,10 +45,18 @@ enum Command {
               value_parser = clap::value_parser!(u64).range(0..=60_000))]
         settle_timeout_ms: u64,
     },
-    /// Peak filters on (track → track-peaks) or off (track-peaks → track).
+    /// Peak filters on (track → track-peaks) or off (track-peaks → track), or `auto`: find
+    /// the disturbance's lines in 0.5 s of the tracking error under C_m (40-300 Hz), design
+    /// peak filters for them by the paper's rule, gate the candidate (stable sampled loop,
+    /// modulus margin ≥ peak_design.min_modulus_margin), print the lines, the filters and
+    /// the predicted rms, and switch the design in (rt-loop proves it again; a refused
+    /// design changes nothing). `auto` needs the loop tracking.
     Peaks {
         #[arg(value_enum)]
-        state: OnOff,
+        state: PeaksArg,
+        /// Config the set runs with (auto: the loop the design is made on).
+        #[arg(long, default_value = "config/paper.toml")]
+        config: std::path::PathBuf,
     },
     /// Robot servo on or off (simulation: a flag rt-loop passes to plant-sim).
     Servo {
@@ -121,6 +129,9 @@ enum Command {
 enum ExperimentArg {
     /// The sequence of the paper (Sec. III-B, III-C, V).
     Paper,
+    /// Automatic peak filters (issue 22), robot servo on: C_m, the configured C_mp, then
+    /// the lines found in 0.5 s of C_m's error, designed, gated and switched in.
+    AutoPeaks,
     /// Only the identification with C_60, the fit and the notch proposal (issue 15).
     Identify,
 }
@@ -180,6 +191,13 @@ enum KindArg {
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
+enum PeaksArg {
+    On,
+    Off,
+    Auto,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
 enum OnOff {
     On,
     Off,
@@ -223,9 +241,13 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             }
             console::request(instance, request, Duration::from_millis(settle_timeout_ms))
         }
-        Command::Peaks { state } => console::request(
+        Command::Peaks {
+            state: PeaksArg::Auto,
+            config,
+        } => peaks_auto(instance, &config)?,
+        Command::Peaks { state, .. } => console::request(
             instance,
-            Request::peak_filters(matches!(state, OnOff::On)),
+            Request::peak_filters(matches!(state, PeaksArg::On)),
             console::DEFAULT_SETTLE_TIMEOUT,
         ),
         Command::Servo { state } => console::request(
@@ -338,6 +360,29 @@ fn experiment(
         };
         Fail::new(exit, format!("experiment stopped: {e}"))
     };
+    if let ExperimentArg::AutoPeaks = which {
+        let outcome = supervisor::auto_peaks::run(
+            &mut sup,
+            &settings,
+            Some(std::sync::Arc::clone(signals.flag())),
+            &mut log,
+        )
+        .map_err(stopped)?;
+        signals.allow_cut();
+        let results = &outcome.results;
+        print!("{}", supervisor::auto_peaks::render(results));
+        if let Some(path) = json {
+            write_json(path, results)?;
+        }
+        if let Some(dir) = report {
+            supervisor::auto_peaks::write_report(&outcome, &settings, dir)
+                .map_err(|e| Fail::failed(e.to_string()))?;
+        }
+        // The design must help and be what it predicted.
+        let ok = results.auto_nm <= results.baseline_nm
+            && (results.auto_nm / results.predicted_nm - 1.0).abs() <= 0.1;
+        return Ok(if ok { Exit::Ok } else { Exit::Failed });
+    }
     if let ExperimentArg::Identify = which {
         let outcome = supervisor::identify::run(
             &mut sup,
@@ -404,4 +449,27 @@ fn write_json(path: &std::path::Path, value: &impl serde::Serialize) -> Result<(
         .map_err(|e| Fail::failed(format!("{}: {e}", path.display())))?;
     recfile::files::write_atomically(path, text + "\n")
         .map_err(|e| Fail::bad_input(format!("{}: {e}", path.display())))
+}
+
+/// `supervisor peaks auto`.
+fn peaks_auto(instance: &str, config: &std::path::Path) -> Result<Exit, Fail> {
+    let settings = app::load_settings(config)?;
+    let mut sup = connect(instance)?;
+    let mode = sup
+        .wait_for_heartbeats(std::time::Duration::from_secs(2))
+        .mode();
+    if !matches!(mode, Some(bus::Mode::Track | bus::Mode::TrackPeaks)) {
+        return Err(Fail::failed(format!(
+            "peaks auto finds the lines under C_m: the loop must be tracking (it is in {})",
+            mode.map_or("an unknown mode", bus::Mode::as_str)
+        )));
+    }
+    let mut log = |line: &str| eprintln!("peaks auto: {line}");
+    let designed = supervisor::auto_peaks::peaks_auto(&mut sup, &settings, &mut log)
+        .map_err(|e| Fail::failed(e.to_string()))?;
+    println!(
+        "{}",
+        serde_json::to_string_pretty(&designed).unwrap_or_default()
+    );
+    Ok(Exit::Ok)
 }

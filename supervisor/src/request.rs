@@ -2,7 +2,7 @@
 
 use core::fmt;
 
-use bus::{ExcitationKind, ExcitationSettings, Mode, ModeRequest, ReasonCode};
+use bus::{ExcitationKind, ExcitationSettings, Mode, ModeRequest, PeakDesign, ReasonCode};
 
 /// A change for the rt-loop: any combination of a mode, the peak filters, the robot servo
 /// (simulation) and excitation settings. Build it with [`Request::mode`] and the `with_*`
@@ -18,6 +18,9 @@ pub struct Request {
     pub robot_servo: Option<bool>,
     /// Excitation from now on (`kind` none = no excitation).
     pub excitation: Option<ExcitationSettings>,
+    /// New peak filters for track-peaks (C_mp), proven by rt-loop before it switches them in
+    /// (any mode: the design is a controller's coefficients, not a transition of the table).
+    pub peak_design: Option<PeakDesign>,
     /// Set when converted from a [`ModeRequest`] with an undecodable field.
     invalid: Option<InvalidField>,
 }
@@ -73,9 +76,18 @@ impl Request {
         self
     }
 
+    /// Adds new peak filters for track-peaks.
+    pub fn with_peak_design(mut self, design: PeakDesign) -> Self {
+        self.peak_design = Some(design);
+        self
+    }
+
     /// Whether the request carries anything besides the robot servo switch.
     pub fn changes_loop(&self) -> bool {
-        self.mode.is_some() || self.peak_filters.is_some() || self.excitation.is_some()
+        self.mode.is_some()
+            || self.peak_filters.is_some()
+            || self.excitation.is_some()
+            || self.peak_design.is_some()
     }
 
     /// The excitation kind, if the request carries excitation settings.
@@ -110,6 +122,11 @@ impl Request {
         {
             return Err(Refusal::new(RefusalCode::InvalidValue, err.to_string()));
         }
+        if let Some(d) = &self.peak_design
+            && let Err(err) = d.check_sizes()
+        {
+            return Err(Refusal::new(RefusalCode::InvalidValue, err.to_string()));
+        }
         Ok(())
     }
 
@@ -127,6 +144,9 @@ impl Request {
         }
         if let Some(e) = self.excitation {
             r = r.with_excitation(e);
+        }
+        if let Some(d) = self.peak_design {
+            r = r.with_peak_design(d);
         }
         r
     }
@@ -161,6 +181,7 @@ impl From<ModeRequest> for Request {
             peak_filters: r.requested_peak_filters(),
             robot_servo: r.requested_robot_servo(),
             excitation: r.requested_excitation().copied(),
+            peak_design: r.requested_peak_design().copied(),
             invalid,
         }
     }
@@ -177,6 +198,14 @@ impl fmt::Display for Request {
         }
         if let Some(e) = self.excitation {
             parts.push(excitation_text(&e));
+        }
+        if let Some(d) = &self.peak_design {
+            let freqs: Vec<String> = d
+                .valid()
+                .iter()
+                .map(|p| format!("{:.2}", p.freq_hz))
+                .collect();
+            parts.push(format!("peak filters at [{}] Hz", freqs.join(", ")));
         }
         if let Some(s) = self.robot_servo {
             parts.push(format!("robot servo {}", on_off(s)));

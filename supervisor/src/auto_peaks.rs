@@ -1,0 +1,480 @@
+//! Automatic peak filters (issue 22): find the disturbance's lines in the live error under
+//! C_m, design the peak filters by the paper's rule (Sec. IV-B to IV-D), gate the candidate
+//! on its sampled loop, predict its rms, and switch it in. `supervisor peaks auto` and
+//! `supervisor experiment auto-peaks`.
+//!
+//! The lines are found in d̂ = e / S (S of C_m's sampled loop on the model plant) by
+//! `spectra::lines` from [`LOCK_SAMPLES`] of the tracking error (one Hann segment: its 2 Hz
+//! bins are refined below the bin width), between [`BAND_HZ`]. `control::auto_peaks`
+//! designs and gates the filters and predicts the error from d̂ without its lines plus each
+//! line at its own frequency. rt-loop proves the design again (`Settings::build`) before it
+//! swaps C_mp, bumplessly; a design either refuses is not switched in and the loop keeps
+//! what it has.
+
+use crate::capture::Record;
+use crate::experiment::{ExperimentError, Runner, TripReport, expect_mode};
+use crate::{Request, Supervisor};
+use bus::{Mode, PeakDesign, PeakFilterSpec, PeakZerosKind};
+use control::analysis::DiscreteLoop;
+use control::auto_peaks::{AutoPeakDesign, AutoPeakRules, DisturbanceSpectrum, LineSpec};
+use control::{PeakZeros, Settings};
+use serde::Serialize;
+use spectra::lines::{
+    DetectedLine, LineDetectConfig, detect_disturbance_lines, disturbance_psd, without_lines,
+};
+use spectra::{WelchConfig, Window, welch};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+/// Samples of tracking error the lines are found in before the switch (0.5 s at 20 kHz:
+/// the issue's `lock_s` ≤ 0.5 s).
+pub const LOCK_SAMPLES: u64 = 10_000;
+
+/// The band searched for lines (Hz): the issue's 40 to 300 Hz (up to four lines there are
+/// the target). 0.4·f_c (114 Hz for the paper's C_m) would leave out the paper's own
+/// 150 Hz line.
+pub const BAND_HZ: [f64; 2] = [40.0, 300.0];
+
+/// What was found and designed.
+#[derive(Debug, Clone)]
+pub struct AutoDesigned {
+    /// The lines of d̂, strongest first.
+    pub lines: Vec<DetectedLine>,
+    /// The design, its gate and its prediction.
+    pub design: AutoPeakDesign,
+    /// Seconds of data the lines were found in.
+    pub lock_s: f64,
+}
+
+/// Finds the lines in `record` (tracking error under C_m, no excitation) and designs the
+/// peak filters for them.
+pub fn design_from_record(
+    settings: &Settings,
+    record: &Record,
+) -> Result<AutoDesigned, ExperimentError> {
+    let analysis = |e: String| ExperimentError::Analysis(format!("automatic peak filters: {e}"));
+    let fs = settings.sampling.fs_hz;
+    let error = record.error();
+    let config = WelchConfig::new(fs, error.len(), Window::Hann);
+    let psd = welch(&error, &config).map_err(|e| analysis(e.to_string()))?;
+    let controllers = settings
+        .discrete_controllers()
+        .map_err(|e| analysis(e.to_string()))?;
+    let sampled = DiscreteLoop::new(&controllers.c_m, &settings.plant());
+    let s_mag_sq: Vec<f64> = psd
+        .f_hz
+        .iter()
+        // At DC the integrator makes |L| infinite: |S|² is 0 there, and d̂ = e/S is not
+        // defined; the bin is far below the band searched, so a frequency just above it
+        // stands in.
+        .map(|&f| (1.0 / (1.0 + sampled.response(f.max(1e-3)))).norm_sqr())
+        .collect();
+    let mut detect = LineDetectConfig::new(BAND_HZ[1]);
+    detect.band_lo_hz = BAND_HZ[0];
+    let lines =
+        detect_disturbance_lines(&psd, &s_mag_sq, &detect).map_err(|e| analysis(e.to_string()))?;
+    let d_hat = disturbance_psd(&psd, &s_mag_sq).map_err(|e| analysis(e.to_string()))?;
+    let floor = without_lines(&d_hat, &lines);
+    let spectrum =
+        DisturbanceSpectrum::new(floor.f_hz, floor.psd).map_err(|e| analysis(e.to_string()))?;
+    // The frequency is known to its 1σ; twice that is what the filter's band must cover.
+    let specs: Vec<LineSpec> = lines
+        .iter()
+        .map(|l| LineSpec {
+            width_hz: l.width_hz,
+            drift_hz: 2.0 * l.f_sigma_hz,
+            ..LineSpec::steady(l.f_hz, l.rms)
+        })
+        .collect();
+    let rules = AutoPeakRules::from_settings(settings);
+    let design = control::auto_peaks::design_auto_peaks(settings, &specs, &spectrum, &rules)
+        .map_err(|e| analysis(e.to_string()))?;
+    Ok(AutoDesigned {
+        lines,
+        design,
+        lock_s: error.len() as f64 / fs,
+    })
+}
+
+/// The design as the mode request carries it.
+pub fn peak_design(design: &AutoPeakDesign) -> Result<PeakDesign, ExperimentError> {
+    let specs: Vec<PeakFilterSpec> = design
+        .filters
+        .iter()
+        .map(|f| PeakFilterSpec {
+            freq_hz: f.freq_hz,
+            d_p: f.d_p,
+            zeta_p: f.zeta_p,
+            zeros: match f.zeros {
+                PeakZeros::Lhp => PeakZerosKind::Lhp,
+                PeakZeros::Rhp => PeakZerosKind::Rhp,
+            }
+            .into(),
+            _reserved: 0,
+        })
+        .collect();
+    PeakDesign::new(&specs).map_err(|e| ExperimentError::Analysis(e.to_string()))
+}
+
+/// One filter as the JSON reports it.
+#[derive(Debug, Clone, Serialize)]
+pub struct FilterEntry {
+    /// ω_p/2π (Hz).
+    pub freq_hz: f64,
+    /// `lhp` or `rhp`.
+    pub zeros: &'static str,
+    /// d_p.
+    pub d_p: f64,
+    /// ζ_p.
+    pub zeta_p: f64,
+}
+
+/// The gate's figures as the JSON reports them.
+#[derive(Debug, Clone, Serialize)]
+pub struct GateEntry {
+    /// The sampled loop is stable.
+    pub stable: bool,
+    /// min |1 + L|.
+    pub modulus_margin: f64,
+    /// The largest closed-loop pole modulus |z|.
+    pub worst_pole: f64,
+    /// Every check the candidate failed (empty: passed).
+    pub failed: Vec<String>,
+}
+
+/// A line the design refused.
+#[derive(Debug, Clone, Serialize)]
+pub struct RefusedEntry {
+    /// The line (Hz).
+    pub freq_hz: f64,
+    /// Why.
+    pub reason: String,
+}
+
+/// `auto-peaks.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct AutoPeaksResults {
+    /// C_m, robot servo on (nm rms).
+    pub baseline_nm: f64,
+    /// The configured C_mp (nm rms).
+    pub fixed_nm: f64,
+    /// The automatic design, switched in (nm rms).
+    pub auto_nm: f64,
+    /// The design's predicted rms (nm).
+    pub predicted_nm: f64,
+    /// The lines found (Hz), strongest first.
+    pub found_hz: Vec<f64>,
+    /// The filters switched in.
+    pub filters: Vec<FilterEntry>,
+    /// The gate of the final design.
+    pub gate: GateEntry,
+    /// The lines refused, with the reason.
+    pub refused: Vec<RefusedEntry>,
+    /// Seconds of data used before the switch.
+    pub lock_s: f64,
+    /// Every trip, in order (each interrupted phase repeated after re-arming).
+    pub trips: Vec<TripReport>,
+    /// The set ran in lockstep.
+    pub lockstep: bool,
+    /// Samples lost in the telemetry over the run.
+    pub lost_samples: u64,
+}
+
+impl AutoPeaksResults {
+    fn new(designed: &AutoDesigned, [baseline_nm, fixed_nm, auto_nm]: [f64; 3]) -> Self {
+        let design = &designed.design;
+        Self {
+            baseline_nm,
+            fixed_nm,
+            auto_nm,
+            predicted_nm: design.predicted_nm,
+            found_hz: designed.lines.iter().map(|l| l.f_hz).collect(),
+            filters: design
+                .filters
+                .iter()
+                .map(|f| FilterEntry {
+                    freq_hz: f.freq_hz,
+                    zeros: match f.zeros {
+                        PeakZeros::Lhp => "lhp",
+                        PeakZeros::Rhp => "rhp",
+                    },
+                    d_p: f.d_p,
+                    zeta_p: f.zeta_p,
+                })
+                .collect(),
+            gate: GateEntry {
+                stable: design.gate.stable,
+                modulus_margin: design.gate.modulus_margin,
+                worst_pole: design.gate.worst_pole,
+                failed: design.gate.failed.clone(),
+            },
+            refused: design
+                .refused
+                .iter()
+                .map(|r| RefusedEntry {
+                    freq_hz: r.freq_hz,
+                    reason: r.reason.clone(),
+                })
+                .collect(),
+            lock_s: designed.lock_s,
+            trips: Vec::new(),
+            lockstep: false,
+            lost_samples: 0,
+        }
+    }
+}
+
+/// A tracking window in `mode` after the settling.
+fn window(
+    run: &mut Runner<'_>,
+    step: &'static str,
+    mode: Mode,
+    request: Request,
+) -> Result<Record, ExperimentError> {
+    let settle = run.durations.settle;
+    let samples = run.durations.record;
+    run.phase(step, Mode::Track, |run| {
+        let effective = run.ask_when_settled(step, request)?;
+        let record = run.record(effective + settle, samples)?;
+        expect_mode(&record, mode, step)?;
+        Ok(record)
+    })
+}
+
+/// Finds the lines under C_m (the loop must be tracking), designs, and switches the
+/// design in (track-peaks). Returns what was designed and the sample it took effect at.
+pub(crate) fn lock_and_switch(
+    run: &mut Runner<'_>,
+    settings: &Settings,
+) -> Result<(AutoDesigned, u64), ExperimentError> {
+    let settle = run.durations.settle;
+    let designed = run.phase("automatic peak filters", Mode::Track, |run| {
+        let effective = run.ask_when_settled("track", Request::mode(Mode::Track))?;
+        let lock = run.record_contiguous(effective + settle, LOCK_SAMPLES)?;
+        expect_mode(&lock, Mode::Track, "automatic peak filters")?;
+        design_from_record(settings, &lock)
+    })?;
+    (run.log)(&format!(
+        "  found {} line(s) in {:.2} s: {}; designed {} filter(s), predicted {:.1} nm (C_m {:.1}, configured C_mp {:.1}); gate: stable {}, modulus margin {:.3}{}",
+        designed.lines.len(),
+        designed.lock_s,
+        designed
+            .lines
+            .iter()
+            .map(|l| format!("{:.2} Hz", l.f_hz))
+            .collect::<Vec<_>>()
+            .join(", "),
+        designed.design.filters.len(),
+        designed.design.predicted_nm,
+        designed.design.baseline_nm,
+        designed.design.configured_nm,
+        designed.design.gate.stable,
+        designed.design.gate.modulus_margin,
+        designed
+            .design
+            .refused
+            .iter()
+            .map(|r| format!("; refused {:.1} Hz: {}", r.freq_hz, r.reason))
+            .collect::<String>()
+    ));
+    let request = Request::peak_filters(true).with_peak_design(peak_design(&designed.design)?);
+    let effective = run.ask("automatic peak filters on", request)?;
+    Ok((designed, effective))
+}
+
+/// `supervisor experiment auto-peaks`, robot servo on throughout: C_m, the configured C_mp,
+/// then the lines found in 0.5 s of C_m's error, the design switched in, and its window.
+pub fn run(
+    sup: &mut Supervisor,
+    settings: &Settings,
+    stop: Option<Arc<AtomicBool>>,
+    log: &mut dyn FnMut(&str),
+) -> Result<AutoPeaksOutcome, ExperimentError> {
+    let durations = crate::experiment::Durations::default();
+    let result = crate::experiment::with_runner(sup, settings, &durations, stop, log, |run| {
+        run.ask("servo on", Request::robot_servo(true))?;
+        let analyzing = run.ask("analyze", Request::mode(Mode::Analyze))?;
+        run.record(analyzing + run.durations.settle, 1)?;
+        (run.log)("C_m, robot servo on");
+        let cm = window(run, "C_m", Mode::Track, Request::mode(Mode::Track))?;
+        (run.log)(&format!("  {:.2} nm rms", cm.rms_nm()));
+        (run.log)("the configured C_mp (peak filters on), robot servo on");
+        let fixed = window(
+            run,
+            "configured C_mp",
+            Mode::TrackPeaks,
+            Request::peak_filters(true),
+        )?;
+        (run.log)(&format!("  {:.2} nm rms", fixed.rms_nm()));
+        (run.log)("automatic peak filters: lines found under C_m, designed, gated, switched in");
+        let (designed, effective) = lock_and_switch(run, settings)?;
+        let settle = run.durations.settle;
+        let samples = run.durations.record;
+        let auto = run.record(effective + settle, samples)?;
+        expect_mode(&auto, Mode::TrackPeaks, "automatic C_mp")?;
+        (run.log)(&format!("  {:.2} nm rms", auto.rms_nm()));
+        run.ask("analyze", Request::mode(Mode::Analyze))?;
+        let mut results =
+            AutoPeaksResults::new(&designed, [cm.rms_nm(), fixed.rms_nm(), auto.rms_nm()]);
+        results.trips = std::mem::take(&mut run.trips);
+        results.lockstep = cm.lockstep;
+        results.lost_samples = run.capture.lost_total;
+        Ok(AutoPeaksOutcome {
+            results,
+            designed,
+            records: [cm, fixed, auto],
+        })
+    });
+    if let Err(e) = &result {
+        log(&format!("stopping ({e})"));
+        log(&crate::experiment::leave_safe(sup));
+    }
+    result
+}
+
+/// What `supervisor experiment auto-peaks` measured.
+#[derive(Debug)]
+pub struct AutoPeaksOutcome {
+    /// The JSON.
+    pub results: AutoPeaksResults,
+    /// The lines and the design.
+    pub designed: AutoDesigned,
+    /// The windows: C_m, the configured C_mp, the automatic C_mp.
+    pub records: [Record; 3],
+}
+
+/// `supervisor peaks auto`: finds the lines under C_m, designs and switches the design in;
+/// the loop must be tracking. Returns what was designed (lines, filters, gate, prediction).
+pub fn peaks_auto(
+    sup: &mut Supervisor,
+    settings: &Settings,
+    log: &mut dyn FnMut(&str),
+) -> Result<AutoPeaksResults, ExperimentError> {
+    let durations = crate::experiment::Durations::default();
+    crate::experiment::with_runner(sup, settings, &durations, None, log, |run| {
+        let (designed, effective) = lock_and_switch(run, settings)?;
+        (run.log)(&format!("switched in from sample {effective}"));
+        let mut results = AutoPeaksResults::new(&designed, [f64::NAN; 3]);
+        results.trips = std::mem::take(&mut run.trips);
+        Ok(results)
+    })
+}
+
+/// Writes `auto-peaks.md` and its figure into `dir`: the error PSD of C_m, the configured
+/// C_mp and the automatic one, the lines found, and |S| of C_m and of the chosen design.
+pub fn write_report(
+    outcome: &AutoPeaksOutcome,
+    settings: &Settings,
+    dir: &std::path::Path,
+) -> Result<(), ExperimentError> {
+    use plot::{Figure, Panel, Scale, Series};
+    let report = |e: String| ExperimentError::Report(e);
+    std::fs::create_dir_all(dir).map_err(|e| report(format!("{}: {e}", dir.display())))?;
+    let fs = settings.sampling.fs_hz;
+    let mut psd_panel = Panel::new("tracking error PSD", "Frequency (Hz)", "PSD (nm²/Hz)");
+    psd_panel.x_scale = Scale::Log;
+    psd_panel.y_scale = Scale::Log;
+    psd_panel.x_range = Some((10.0, 1000.0));
+    for (name, record) in ["C_m", "configured C_mp", "automatic C_mp"]
+        .iter()
+        .zip(&outcome.records)
+    {
+        let nm: Vec<f64> = record.measurement.iter().map(|y| y * 1e3).collect();
+        let config = WelchConfig::new(fs, 20_000, Window::Hann).with_overlap_fraction(0.5);
+        let psd = welch(&nm, &config).map_err(|e| report(e.to_string()))?;
+        psd_panel.series.push(Series::new(
+            format!("{name}: {:.1} nm rms", record.rms_nm()),
+            psd.f_hz
+                .iter()
+                .zip(&psd.psd)
+                .skip(1)
+                .map(|(f, v)| (*f, *v))
+                .collect(),
+        ));
+    }
+    let mut s_panel = Panel::new("sensitivity (model)", "Frequency (Hz)", "|S| (dB)");
+    s_panel.x_scale = Scale::Log;
+    let grid: Vec<f64> = (0..2000)
+        .map(|i| 10.0 * 100f64.powf(f64::from(i) / 1999.0))
+        .collect();
+    let controllers = settings
+        .discrete_controllers()
+        .map_err(|e| report(e.to_string()))?;
+    let chosen = outcome
+        .designed
+        .design
+        .apply_to(settings)
+        .discrete_controllers()
+        .map_err(|e| report(e.to_string()))?
+        .c_mp;
+    for (name, c) in [("C_m", &controllers.c_m), ("automatic C_mp", &chosen)] {
+        let l = DiscreteLoop::new(c, &settings.plant());
+        s_panel.series.push(Series::new(
+            name,
+            grid.iter()
+                .map(|&f| (f, -20.0 * (1.0 + l.response(f)).norm().log10()))
+                .collect(),
+        ));
+    }
+    let figure = Figure::new(
+        "Automatic peak filters: error PSD before and after, |S| of the chosen design",
+        vec![psd_panel, s_panel],
+        1,
+    );
+    plot::write_figure(&figure, dir, "auto_peaks").map_err(|e| report(e.to_string()))?;
+    let md = format!(
+        "# nanotrack — automatic peak filters\n\n```\n{}```\n\n![auto peaks](auto_peaks.png)\n",
+        render(&outcome.results)
+    );
+    let path = dir.join("auto-peaks.md");
+    recfile::files::write_atomically(&path, md)
+        .map_err(|e| report(format!("{}: {e}", path.display())))
+}
+
+/// The results as a text table.
+pub fn render(results: &AutoPeaksResults) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    let _ = writeln!(out, "{:<44} {:>10}", "quantity", "nm rms");
+    for (name, v) in [
+        ("C_m, robot servo on", results.baseline_nm),
+        ("configured C_mp (Table III)", results.fixed_nm),
+        ("automatic C_mp", results.auto_nm),
+        ("automatic C_mp, predicted", results.predicted_nm),
+    ] {
+        let _ = writeln!(out, "{name:<44} {v:>10.2}");
+    }
+    let found: Vec<String> = results.found_hz.iter().map(|f| format!("{f:.2}")).collect();
+    let _ = writeln!(
+        out,
+        "lines found in {:.2} s of C_m's error: {} Hz",
+        results.lock_s,
+        found.join(", ")
+    );
+    for f in &results.filters {
+        let _ = writeln!(
+            out,
+            "filter {:.2} Hz, {} zeros, d_p {}, ζ_p {:.4}",
+            f.freq_hz, f.zeros, f.d_p, f.zeta_p
+        );
+    }
+    let _ = writeln!(
+        out,
+        "gate: stable {}, modulus margin {:.3}, worst pole |z| {:.6}",
+        results.gate.stable, results.gate.modulus_margin, results.gate.worst_pole
+    );
+    for r in &results.refused {
+        let _ = writeln!(out, "refused {:.2} Hz: {}", r.freq_hz, r.reason);
+    }
+    if results.trips.is_empty() {
+        let _ = writeln!(out, "trips: none");
+    }
+    for t in &results.trips {
+        let _ = writeln!(
+            out,
+            "trip: {} at sample {} in {} ({}); re-armed and repeated",
+            t.cause, t.seq, t.mode, t.phase
+        );
+    }
+    out
+}
