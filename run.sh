@@ -40,7 +40,11 @@
 #                            (robot servo on: C_m, the configured C_mp, then
 #                            peak filters designed for the lines found in
 #                            0.5 s of C_m's error, gated and switched in:
-#                            out/auto-peaks.json, out/auto-peaks.md)
+#                            out/auto-peaks.json, out/auto-peaks.md) or
+#                            autotune (the crossover and γ of eq. (4)-(7)
+#                            chosen for the measured disturbance under the
+#                            margin floors, switched in, measured, reverted
+#                            if worse: out/autotune.json, out/autotune.md)
 #   --config FILE            the settings the set runs with (default
 #                            config/paper.toml): rt-loop, plant-sim and the
 #                            experiment all read it
@@ -100,8 +104,8 @@ while [ $# -gt 0 ]; do
   shift
 done
 case "$experiment" in
-  paper|identify|auto-peaks) ;;
-  *) echo "run.sh: unknown experiment '$experiment' (paper, identify or auto-peaks)" >&2; exit 2 ;;
+  paper|identify|auto-peaks|autotune) ;;
+  *) echo "run.sh: unknown experiment '$experiment' (paper, identify, auto-peaks or autotune)" >&2; exit 2 ;;
 esac
 if [ ! -r "$config" ]; then
   echo "run.sh: cannot read the config '$config'" >&2; exit 2
@@ -169,7 +173,7 @@ else
   echo "run.sh: warning: no flock(1): $out is not protected against a concurrent run" >&2
 fi
 rm -f "$out/paper.json" "$out/report.md" "$out/identify.json" "$out/identify.md" \
-  "$out/auto-peaks.json" "$out/auto-peaks.md" \
+  "$out/auto-peaks.json" "$out/auto-peaks.md" "$out/autotune.json" "$out/autotune.md" \
   "$out/plant.toml" "$out"/identify-pass-*.npy "$out"/*.hlog "$out"/.*.partial
 # Every process started from here gets SIGTERM when this script dies.
 export NANOTRACK_PARENT_PID=$$

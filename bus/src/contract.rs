@@ -634,6 +634,24 @@ pub mod mode_changes {
     pub const EXCITATION: u32 = 1 << 3;
     /// Replace the peak filters of track-peaks with [`super::ModeRequest::peak_design`].
     pub const PEAK_DESIGN: u32 = 1 << 4;
+    /// Replace the PID of track-peaks' controller with [`super::ModeRequest::tracking_pid`].
+    pub const TRACKING_PID: u32 = 1 << 5;
+}
+
+/// The tamed PID gains of eq. (3) for the controller of track-peaks (an autotuned design,
+/// issue 20): C_mp = C_pid · Π notches · Π C_pf,i with these gains.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.PidSpec.v4")]
+#[repr(C)]
+pub struct PidSpec {
+    /// K_p (A/µm).
+    pub kp: f64,
+    /// K_i (A/(µm s)).
+    pub ki: f64,
+    /// K_d (A s/µm).
+    pub kd: f64,
+    /// K_t (s).
+    pub kt: f64,
 }
 
 /// One peak filter of eq. (11) in a [`PeakDesign`].
@@ -721,6 +739,8 @@ pub struct ModeRequest {
     pub excitation: ExcitationSettings,
     /// The peak filters of track-peaks from now on ([`mode_changes::PEAK_DESIGN`]).
     pub peak_design: PeakDesign,
+    /// The PID of track-peaks' controller from now on ([`mode_changes::TRACKING_PID`]).
+    pub tracking_pid: PidSpec,
 }
 
 impl ModeRequest {
@@ -765,6 +785,18 @@ impl ModeRequest {
         self.changes |= mode_changes::PEAK_DESIGN;
         self.peak_design = design;
         self
+    }
+
+    /// Replaces the PID gains of track-peaks' controller with `pid`.
+    pub fn with_tracking_pid(mut self, pid: PidSpec) -> Self {
+        self.changes |= mode_changes::TRACKING_PID;
+        self.tracking_pid = pid;
+        self
+    }
+
+    /// The requested PID gains of track-peaks, if requested.
+    pub fn requested_tracking_pid(&self) -> Option<&PidSpec> {
+        (self.changes & mode_changes::TRACKING_PID != 0).then_some(&self.tracking_pid)
     }
 
     /// The requested peak-filter design, if requested.
@@ -1353,6 +1385,7 @@ mod tests {
             type_name::<LineTable>(),
             type_name::<PeakFilterSpec>(),
             type_name::<PeakDesign>(),
+            type_name::<PidSpec>(),
             type_name::<ModeRequest>(),
             type_name::<ModeResponse>(),
             type_name::<LoopEvent>(),
@@ -1384,7 +1417,7 @@ mod tests {
         assert_eq!(size_of::<ExcitationSettings>(), 40 + size_of::<LineTable>());
         assert_eq!(
             size_of::<ModeRequest>(),
-            8 + 16 + size_of::<ExcitationSettings>() + size_of::<PeakDesign>()
+            8 + 16 + size_of::<ExcitationSettings>() + size_of::<PeakDesign>() + 32
         );
         assert_eq!(size_of::<PeakFilterSpec>(), 32);
         assert_eq!(size_of::<PeakDesign>(), 8 + 8 * 32);

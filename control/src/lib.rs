@@ -10,6 +10,7 @@
 
 pub mod analysis;
 pub mod auto_peaks;
+pub mod autotune;
 pub mod biquad;
 pub mod blocks;
 pub mod build;

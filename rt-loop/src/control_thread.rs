@@ -271,8 +271,9 @@ impl RequestValidator {
         Ok(())
     }
 
-    /// The peak-filter design of a request, built and proven: the candidate C_mp = C_m ·
-    /// Π C_pf,i (eq. (15)) is discretised and its sampled loop must be stable with a modulus
+    /// The peak-filter design of a request (with the PID gains it was tuned with, if the
+    /// request carries them: an autotuned controller), built and proven: the candidate
+    /// C_mp = C_pid · Π notches · Π C_pf,i (eq. (15)) is discretised and its sampled loop must be stable with a modulus
     /// margin of at least `peak_design.min_modulus_margin` (`Settings::build`, the same proof
     /// as at start-up), or the request is refused with the reason and nothing changes.
     /// `None` when the request carries no design.
@@ -280,7 +281,14 @@ impl RequestValidator {
         &self,
         request: &ModeRequest,
     ) -> Result<Option<ProvenPeaks>, Refusal> {
+        let pid = request.requested_tracking_pid();
         let Some(design) = request.requested_peak_design() else {
+            if pid.is_some() {
+                return Err(refuse(
+                    ReasonCode::InvalidValue,
+                    "tracking_pid comes with the peak_design it was tuned with",
+                ));
+            }
             return Ok(None);
         };
         design
@@ -311,6 +319,14 @@ impl RequestValidator {
             .collect::<Result<Vec<_>, Refusal>>()?;
         let mut settings = self.settings.clone();
         settings.tracking.peak_filters = peak_filters;
+        if let Some(pid) = pid {
+            settings.tracking.pid = control::config::PidGainSettings {
+                kp: pid.kp,
+                ki: pid.ki,
+                kd: pid.kd,
+                kt: pid.kt,
+            };
+        }
         // The names in the settings' own messages (tracking.peak_filters[i]) are those of
         // the request's filters, in order.
         settings

@@ -119,3 +119,48 @@ fn bad_values_are_refused_naming_the_filter() {
         refusal.message
     );
 }
+
+#[test]
+fn an_autotuned_pid_comes_with_its_peak_design_and_is_proven_with_it() {
+    let validator = validator();
+    let pid = bus::PidSpec {
+        kp: 2.1251,
+        ki: 52.606,
+        kd: 8.5844e-3,
+        kt: 4.0396e-5,
+    };
+    let design = [
+        spec(100.0, 10.0, 0.005, PeakZerosKind::Lhp),
+        spec(150.0, 10.0, 0.005, PeakZerosKind::Lhp),
+    ];
+    let proven = validator
+        .validate_peak_design(&request(&design).with_tracking_pid(pid))
+        .expect("proven")
+        .expect("a design");
+    let tracking = &proven.settings.tracking.pid;
+    assert_eq!(
+        (tracking.kp, tracking.ki, tracking.kd, tracking.kt),
+        (pid.kp, pid.ki, pid.kd, pid.kt)
+    );
+    // Alone, a PID is refused: it is tuned together with its peak filters.
+    let refusal = validator
+        .validate_peak_design(&ModeRequest::new(3).with_tracking_pid(pid))
+        .expect_err("refused");
+    assert_eq!(refusal.code, ReasonCode::InvalidValue);
+    assert!(
+        refusal.message.contains("tracking_pid"),
+        "{}",
+        refusal.message
+    );
+    // A PID the loop cannot carry (ten times the gain) is refused by the proof.
+    let wild = bus::PidSpec { kp: 56.4, ..pid };
+    let refusal = validator
+        .validate_peak_design(&request(&design).with_tracking_pid(wild))
+        .expect_err("refused");
+    assert_eq!(
+        refusal.code,
+        ReasonCode::DesignRefused,
+        "{}",
+        refusal.message
+    );
+}

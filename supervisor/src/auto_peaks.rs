@@ -17,6 +17,7 @@ use crate::{Request, Supervisor};
 use bus::{Mode, PeakDesign, PeakFilterSpec, PeakZerosKind};
 use control::analysis::DiscreteLoop;
 use control::auto_peaks::{AutoPeakDesign, AutoPeakRules, DisturbanceSpectrum, LineSpec};
+use control::config::PeakSettings;
 use control::{PeakZeros, Settings};
 use serde::Serialize;
 use spectra::lines::{
@@ -46,13 +47,26 @@ pub struct AutoDesigned {
     pub lock_s: f64,
 }
 
-/// Finds the lines in `record` (tracking error under C_m, no excitation) and designs the
-/// peak filters for them.
-pub fn design_from_record(
+/// The disturbance as measured under C_m: its lines (strongest first) and, for the
+/// designs, each line as a [`LineSpec`] and d̂ without its lines.
+#[derive(Debug, Clone)]
+pub struct MeasuredDisturbance {
+    /// The lines of d̂.
+    pub lines: Vec<DetectedLine>,
+    /// The lines as the designs take them (width, and 2σ of the frequency as drift).
+    pub specs: Vec<LineSpec>,
+    /// d̂ = e/S without its lines.
+    pub spectrum: DisturbanceSpectrum,
+    /// Seconds of data.
+    pub lock_s: f64,
+}
+
+/// Finds the lines of d̂ = e/S in `record` (tracking error under C_m, no excitation).
+pub fn measure_disturbance(
     settings: &Settings,
     record: &Record,
-) -> Result<AutoDesigned, ExperimentError> {
-    let analysis = |e: String| ExperimentError::Analysis(format!("automatic peak filters: {e}"));
+) -> Result<MeasuredDisturbance, ExperimentError> {
+    let analysis = |e: String| ExperimentError::Analysis(format!("the disturbance: {e}"));
     let fs = settings.sampling.fs_hz;
     let error = record.error();
     let config = WelchConfig::new(fs, error.len(), Window::Hann);
@@ -86,20 +100,44 @@ pub fn design_from_record(
             ..LineSpec::steady(l.f_hz, l.rms)
         })
         .collect();
-    let rules = AutoPeakRules::from_settings(settings);
-    let design = control::auto_peaks::design_auto_peaks(settings, &specs, &spectrum, &rules)
-        .map_err(|e| analysis(e.to_string()))?;
-    Ok(AutoDesigned {
+    Ok(MeasuredDisturbance {
         lines,
-        design,
+        specs,
+        spectrum,
         lock_s: error.len() as f64 / fs,
+    })
+}
+
+/// Finds the lines in `record` (tracking error under C_m, no excitation) and designs the
+/// peak filters for them.
+pub fn design_from_record(
+    settings: &Settings,
+    record: &Record,
+) -> Result<AutoDesigned, ExperimentError> {
+    let measured = measure_disturbance(settings, record)?;
+    let rules = AutoPeakRules::from_settings(settings);
+    let design = control::auto_peaks::design_auto_peaks(
+        settings,
+        &measured.specs,
+        &measured.spectrum,
+        &rules,
+    )
+    .map_err(|e| ExperimentError::Analysis(format!("automatic peak filters: {e}")))?;
+    Ok(AutoDesigned {
+        lines: measured.lines,
+        design,
+        lock_s: measured.lock_s,
     })
 }
 
 /// The design as the mode request carries it.
 pub fn peak_design(design: &AutoPeakDesign) -> Result<PeakDesign, ExperimentError> {
-    let specs: Vec<PeakFilterSpec> = design
-        .filters
+    peak_design_of(&design.filters)
+}
+
+/// Peak filters as the mode request carries them.
+pub fn peak_design_of(filters: &[PeakSettings]) -> Result<PeakDesign, ExperimentError> {
+    let specs: Vec<PeakFilterSpec> = filters
         .iter()
         .map(|f| PeakFilterSpec {
             freq_hz: f.freq_hz,
@@ -225,7 +263,7 @@ impl AutoPeaksResults {
 }
 
 /// A tracking window in `mode` after the settling.
-fn window(
+pub(crate) fn window(
     run: &mut Runner<'_>,
     step: &'static str,
     mode: Mode,

@@ -37,6 +37,7 @@
 
 pub mod arm;
 pub mod auto_peaks;
+pub mod autotune;
 pub mod capture;
 pub mod console;
 pub mod experiment;

@@ -132,6 +132,11 @@ enum ExperimentArg {
     /// Automatic peak filters (issue 22), robot servo on: C_m, the configured C_mp, then
     /// the lines found in 0.5 s of C_m's error, designed, gated and switched in.
     AutoPeaks,
+    /// Disturbance-aware autotuning (issue 20), robot servo on: the configured C_mp, the
+    /// disturbance under C_m, the search over the crossover and γ of eq. (4)-(7) with
+    /// peak filters on the lines, the chosen controller switched in (reverted if worse
+    /// than predicted by more than 10 % or worse than the configured one).
+    Autotune,
     /// Only the identification with C_60, the fit and the notch proposal (issue 15).
     Identify,
 }
@@ -360,6 +365,37 @@ fn experiment(
         };
         Fail::new(exit, format!("experiment stopped: {e}"))
     };
+    if let ExperimentArg::Autotune = which {
+        let results = supervisor::autotune::run(
+            &mut sup,
+            &settings,
+            &control::autotune::AutotuneRules::default(),
+            Some(std::sync::Arc::clone(signals.flag())),
+            &mut log,
+        )
+        .map_err(stopped)?;
+        signals.allow_cut();
+        let text = supervisor::autotune::render(&results, &settings);
+        print!("{text}");
+        if let Some(path) = json {
+            write_json(path, &results)?;
+        }
+        if let Some(dir) = report {
+            std::fs::create_dir_all(dir)
+                .map_err(|e| Fail::failed(format!("{}: {e}", dir.display())))?;
+            let path = dir.join("autotune.md");
+            recfile::files::write_atomically(
+                &path,
+                format!("# nanotrack — autotuning\n\n```\n{text}```\n"),
+            )
+            .map_err(|e| Fail::failed(format!("{}: {e}", path.display())))?;
+        }
+        return Ok(if results.reverted {
+            Exit::Failed
+        } else {
+            Exit::Ok
+        });
+    }
     if let ExperimentArg::AutoPeaks = which {
         let outcome = supervisor::auto_peaks::run(
             &mut sup,

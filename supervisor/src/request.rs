@@ -2,7 +2,7 @@
 
 use core::fmt;
 
-use bus::{ExcitationKind, ExcitationSettings, Mode, ModeRequest, PeakDesign, ReasonCode};
+use bus::{ExcitationKind, ExcitationSettings, Mode, ModeRequest, PeakDesign, PidSpec, ReasonCode};
 
 /// A change for the rt-loop: any combination of a mode, the peak filters, the robot servo
 /// (simulation) and excitation settings. Build it with [`Request::mode`] and the `with_*`
@@ -21,6 +21,8 @@ pub struct Request {
     /// New peak filters for track-peaks (C_mp), proven by rt-loop before it switches them in
     /// (any mode: the design is a controller's coefficients, not a transition of the table).
     pub peak_design: Option<PeakDesign>,
+    /// The PID gains the peak design was tuned with (an autotuned controller; track-peaks).
+    pub tracking_pid: Option<PidSpec>,
     /// Set when converted from a [`ModeRequest`] with an undecodable field.
     invalid: Option<InvalidField>,
 }
@@ -79,6 +81,12 @@ impl Request {
     /// Adds new peak filters for track-peaks.
     pub fn with_peak_design(mut self, design: PeakDesign) -> Self {
         self.peak_design = Some(design);
+        self
+    }
+
+    /// Adds the PID gains of an autotuned track-peaks controller (with its peak design).
+    pub fn with_tracking_pid(mut self, pid: PidSpec) -> Self {
+        self.tracking_pid = Some(pid);
         self
     }
 
@@ -148,6 +156,9 @@ impl Request {
         if let Some(d) = self.peak_design {
             r = r.with_peak_design(d);
         }
+        if let Some(p) = self.tracking_pid {
+            r = r.with_tracking_pid(p);
+        }
         r
     }
 
@@ -182,6 +193,7 @@ impl From<ModeRequest> for Request {
             robot_servo: r.requested_robot_servo(),
             excitation: r.requested_excitation().copied(),
             peak_design: r.requested_peak_design().copied(),
+            tracking_pid: r.requested_tracking_pid().copied(),
             invalid,
         }
     }
@@ -206,6 +218,12 @@ impl fmt::Display for Request {
                 .map(|p| format!("{:.2}", p.freq_hz))
                 .collect();
             parts.push(format!("peak filters at [{}] Hz", freqs.join(", ")));
+        }
+        if let Some(p) = &self.tracking_pid {
+            parts.push(format!(
+                "tracking PID K_p {} K_i {} K_d {} K_t {}",
+                p.kp, p.ki, p.kd, p.kt
+            ));
         }
         if let Some(s) = self.robot_servo {
             parts.push(format!("robot servo {}", on_off(s)));

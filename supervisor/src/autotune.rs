@@ -1,0 +1,263 @@
+//! `supervisor experiment autotune` (issue 20): with the robot servo on, the configured
+//! C_mp's error (the baseline), then 0.5 s of C_m's error gives d̂ = e/S and its lines
+//! ([`crate::auto_peaks::measure_disturbance`]); `control::autotune` searches the
+//! crossover and γ of eq. (4)-(7), with the configured notches and peak filters on the
+//! lines, for the smallest predicted rms under the margin floors; the chosen controller
+//! passes the full gate, is sent to rt-loop (which proves it again and swaps track-peaks'
+//! controller bumplessly), and its error is measured. Worse than predicted by more than
+//! 10 %, or worse than the baseline, and the configured controller comes back.
+
+use crate::auto_peaks::{LOCK_SAMPLES, measure_disturbance, peak_design_of, window};
+use crate::experiment::{ExperimentError, TripReport, expect_mode};
+use crate::{Request, Supervisor};
+use bus::{Mode, PidSpec};
+use control::Settings;
+use control::autotune::{AutotuneRules, Autotuned, autotune};
+use control::config::{NotchSettings, PeakSettings, PidGainSettings};
+use serde::Serialize;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+/// The chosen design as the JSON reports it.
+#[derive(Debug, Clone, Serialize)]
+pub struct DesignEntry {
+    /// The crossover of eq. (4)-(7) (Hz).
+    pub crossover_hz: f64,
+    /// γ of eq. (4)-(7).
+    pub gamma: f64,
+    /// K_p (A/µm).
+    pub kp: f64,
+    /// K_i (A/(µm s)).
+    pub ki: f64,
+    /// K_d (A s/µm).
+    pub kd: f64,
+    /// K_t (s).
+    pub kt: f64,
+    /// The notches (kept from the settings).
+    pub notches: Vec<NotchSettings>,
+    /// The peak filters on the measured lines.
+    pub peak_filters: Vec<PeakSettings>,
+}
+
+/// The gate of the chosen design.
+#[derive(Debug, Clone, Serialize)]
+pub struct GateEntry {
+    /// The sampled loop is stable.
+    pub stable: bool,
+    /// min |1 + L|.
+    pub modulus_margin: f64,
+    /// The smallest gain margin (dB).
+    pub gain_margin_db: Option<f64>,
+    /// The phase margin (degrees).
+    pub phase_margin_deg: Option<f64>,
+}
+
+/// `autotune.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct AutotuneResults {
+    /// The configured C_mp, robot servo on (nm rms).
+    pub baseline_nm: f64,
+    /// The tuned controller, switched in (nm rms).
+    pub tuned_nm: f64,
+    /// Its predicted rms (nm).
+    pub predicted_nm: f64,
+    /// The configured C_mp under the same prediction (nm).
+    pub baseline_predicted_nm: f64,
+    /// The chosen design.
+    pub design: DesignEntry,
+    /// Its gate.
+    pub gate: GateEntry,
+    /// The configured controller came back (the tuned one was worse than predicted by
+    /// more than 10 %, or worse than the baseline).
+    pub reverted: bool,
+    /// The lines the peak filters were placed on (Hz).
+    pub found_hz: Vec<f64>,
+    /// Candidates the search evaluated.
+    pub evaluated: usize,
+    /// Seconds the search took.
+    pub search_s: f64,
+    /// Every trip, in order.
+    pub trips: Vec<TripReport>,
+    /// The set ran in lockstep.
+    pub lockstep: bool,
+}
+
+fn pid_spec(pid: &PidGainSettings) -> PidSpec {
+    PidSpec {
+        kp: pid.kp,
+        ki: pid.ki,
+        kd: pid.kd,
+        kt: pid.kt,
+    }
+}
+
+/// Runs the experiment; every exit leaves the loop safe (`experiment::leave_safe`).
+pub fn run(
+    sup: &mut Supervisor,
+    settings: &Settings,
+    rules: &AutotuneRules,
+    stop: Option<Arc<AtomicBool>>,
+    log: &mut dyn FnMut(&str),
+) -> Result<AutotuneResults, ExperimentError> {
+    let durations = crate::experiment::Durations::default();
+    let result = crate::experiment::with_runner(sup, settings, &durations, stop, log, |run| {
+        run.ask("servo on", Request::robot_servo(true))?;
+        let analyzing = run.ask("analyze", Request::mode(Mode::Analyze))?;
+        run.record(analyzing + run.durations.settle, 1)?;
+        run.ask_when_settled("track", Request::mode(Mode::Track))?;
+        (run.log)("the configured C_mp, robot servo on");
+        let baseline = window(
+            run,
+            "configured C_mp",
+            Mode::TrackPeaks,
+            Request::peak_filters(true),
+        )?;
+        (run.log)(&format!("  {:.2} nm rms", baseline.rms_nm()));
+        (run.log)("the disturbance under C_m (0.5 s), then the search");
+        let settle = run.durations.settle;
+        let measured = run.phase("disturbance", Mode::Track, |run| {
+            let effective = run.ask("track", Request::mode(Mode::Track))?;
+            let lock = run.record_contiguous(effective + settle, LOCK_SAMPLES)?;
+            expect_mode(&lock, Mode::Track, "disturbance")?;
+            measure_disturbance(settings, &lock)
+        })?;
+        let started = std::time::Instant::now();
+        let tuned: Autotuned = autotune(settings, &measured.specs, &measured.spectrum, rules)
+            .map_err(|e| ExperimentError::Analysis(e.to_string()))?;
+        let search_s = started.elapsed().as_secs_f64();
+        let chosen = &tuned.chosen;
+        (run.log)(&format!(
+            "  lines {:?} Hz; chosen f_c {:.1} Hz, γ {:.2} ({} candidates, {search_s:.1} s): predicted {:.2} nm at modulus margin {:.3} (the configured C_mp: {:.2} nm at {:.3})",
+            measured
+                .lines
+                .iter()
+                .map(|l| (l.f_hz * 100.0).round() / 100.0)
+                .collect::<Vec<_>>(),
+            chosen.crossover_hz,
+            chosen.gamma,
+            tuned.evaluated,
+            chosen.predicted_nm,
+            tuned.gate.modulus_margin,
+            tuned.configured.predicted_nm,
+            tuned.configured.modulus_margin
+        ));
+        let request = Request::peak_filters(true)
+            .with_peak_design(peak_design_of(&chosen.peak_filters)?)
+            .with_tracking_pid(pid_spec(&chosen.pid));
+        let effective = run.ask("tuned controller", request)?;
+        let samples = run.durations.record;
+        let tuned_record = run.record(effective + settle, samples)?;
+        expect_mode(&tuned_record, Mode::TrackPeaks, "tuned controller")?;
+        let tuned_nm = tuned_record.rms_nm();
+        (run.log)(&format!("  {tuned_nm:.2} nm rms"));
+        let reverted = tuned_nm > 1.1 * chosen.predicted_nm || tuned_nm > baseline.rms_nm();
+        if reverted {
+            (run.log)(
+                "  worse than predicted or than the baseline: the configured C_mp comes back",
+            );
+            let back = Request::peak_filters(true)
+                .with_peak_design(peak_design_of(&settings.tracking.peak_filters)?)
+                .with_tracking_pid(pid_spec(&settings.tracking.pid));
+            run.ask("configured controller back", back)?;
+        }
+        run.ask("analyze", Request::mode(Mode::Analyze))?;
+        Ok(AutotuneResults {
+            baseline_nm: baseline.rms_nm(),
+            tuned_nm,
+            predicted_nm: chosen.predicted_nm,
+            baseline_predicted_nm: tuned.configured.predicted_nm,
+            design: DesignEntry {
+                crossover_hz: chosen.crossover_hz,
+                gamma: chosen.gamma,
+                kp: chosen.pid.kp,
+                ki: chosen.pid.ki,
+                kd: chosen.pid.kd,
+                kt: chosen.pid.kt,
+                notches: settings.tracking.notches.clone(),
+                peak_filters: chosen.peak_filters.clone(),
+            },
+            gate: GateEntry {
+                stable: tuned.gate.stable,
+                modulus_margin: tuned.gate.modulus_margin,
+                gain_margin_db: tuned.gate.gain_margin_db,
+                phase_margin_deg: tuned.gate.phase_margin_deg,
+            },
+            reverted,
+            found_hz: measured.lines.iter().map(|l| l.f_hz).collect(),
+            evaluated: tuned.evaluated,
+            search_s,
+            trips: std::mem::take(&mut run.trips),
+            lockstep: baseline.lockstep,
+        })
+    });
+    if let Err(e) = &result {
+        log(&format!("stopping ({e})"));
+        log(&crate::experiment::leave_safe(sup));
+    }
+    result
+}
+
+/// The results as text: the chosen parameters beside the paper's, predicted and measured.
+pub fn render(results: &AutotuneResults, settings: &Settings) -> String {
+    use std::fmt::Write as _;
+    let mut out = String::new();
+    let p = &settings.tracking.pid;
+    let d = &results.design;
+    let _ = writeln!(out, "{:<34} {:>14} {:>14}", "", "paper (C_mp)", "autotuned");
+    for (name, a, b) in [
+        ("K_p (A/µm)", p.kp, d.kp),
+        ("K_i (A/(µm s))", p.ki, d.ki),
+        ("K_d (A s/µm)", p.kd, d.kd),
+        ("K_t (s)", p.kt, d.kt),
+        ("γ", settings.pid_design.gamma, d.gamma),
+        (
+            "predicted error (nm rms)",
+            results.baseline_predicted_nm,
+            results.predicted_nm,
+        ),
+        (
+            "measured error (nm rms)",
+            results.baseline_nm,
+            results.tuned_nm,
+        ),
+    ] {
+        let _ = writeln!(out, "{name:<34} {a:>14.4e} {b:>14.4e}");
+    }
+    let _ = writeln!(
+        out,
+        "design crossover {:.1} Hz; gate: stable {}, modulus margin {:.3}, gain margin {} dB, phase margin {}°",
+        d.crossover_hz,
+        results.gate.stable,
+        results.gate.modulus_margin,
+        results
+            .gate
+            .gain_margin_db
+            .map_or_else(|| "–".into(), |g| format!("{g:.1}")),
+        results
+            .gate
+            .phase_margin_deg
+            .map_or_else(|| "–".into(), |g| format!("{g:.1}"))
+    );
+    let _ = writeln!(
+        out,
+        "peak filters at {:?} Hz; reverted: {}; {} candidates in {:.1} s",
+        d.peak_filters
+            .iter()
+            .map(|f| (f.freq_hz * 100.0).round() / 100.0)
+            .collect::<Vec<_>>(),
+        results.reverted,
+        results.evaluated,
+        results.search_s
+    );
+    if results.trips.is_empty() {
+        let _ = writeln!(out, "trips: none");
+    }
+    for t in &results.trips {
+        let _ = writeln!(
+            out,
+            "trip: {} at sample {} in {} ({}); re-armed and repeated",
+            t.cause, t.seq, t.mode, t.phase
+        );
+    }
+    out
+}
