@@ -328,46 +328,49 @@ pub fn run(
     stop: Option<Arc<AtomicBool>>,
     log: &mut dyn FnMut(&str),
 ) -> Result<AutoPeaksOutcome, ExperimentError> {
-    let durations = crate::experiment::Durations::default();
-    let result = crate::experiment::with_runner(sup, settings, &durations, stop, log, |run| {
-        run.ask("servo on", Request::robot_servo(true))?;
-        let analyzing = run.ask("analyze", Request::mode(Mode::Analyze))?;
-        run.record(analyzing + run.durations.settle, 1)?;
-        (run.log)("C_m, robot servo on");
-        let cm = window(run, "C_m", Mode::Track, Request::mode(Mode::Track))?;
-        (run.log)(&format!("  {:.2} nm rms", cm.rms_nm()));
-        (run.log)("the configured C_mp (peak filters on), robot servo on");
-        let fixed = window(
-            run,
-            "configured C_mp",
-            Mode::TrackPeaks,
-            Request::peak_filters(true),
-        )?;
-        (run.log)(&format!("  {:.2} nm rms", fixed.rms_nm()));
-        (run.log)("automatic peak filters: lines found under C_m, designed, gated, switched in");
-        let (designed, effective) = lock_and_switch(run, settings)?;
-        let settle = run.durations.settle;
-        let samples = run.durations.record;
-        let auto = run.record(effective + settle, samples)?;
-        expect_mode(&auto, Mode::TrackPeaks, "automatic C_mp")?;
-        (run.log)(&format!("  {:.2} nm rms", auto.rms_nm()));
-        run.ask("analyze", Request::mode(Mode::Analyze))?;
-        let mut results =
-            AutoPeaksResults::new(&designed, [cm.rms_nm(), fixed.rms_nm(), auto.rms_nm()]);
-        results.trips = std::mem::take(&mut run.trips);
-        results.lockstep = cm.lockstep;
-        results.lost_samples = run.capture.lost_total;
-        Ok(AutoPeaksOutcome {
-            results,
-            designed,
-            records: [cm, fixed, auto],
-        })
-    });
-    if let Err(e) = &result {
-        log(&format!("stopping ({e})"));
-        log(&crate::experiment::leave_safe(sup));
-    }
-    result
+    crate::experiment::run_safely(
+        sup,
+        settings,
+        &crate::experiment::Durations::default(),
+        stop,
+        log,
+        |run| {
+            run.ask("servo on", Request::robot_servo(true))?;
+            let analyzing = run.ask("analyze", Request::mode(Mode::Analyze))?;
+            run.record(analyzing + run.durations.settle, 1)?;
+            (run.log)("C_m, robot servo on");
+            let cm = window(run, "C_m", Mode::Track, Request::mode(Mode::Track))?;
+            (run.log)(&format!("  {:.2} nm rms", cm.rms_nm()));
+            (run.log)("the configured C_mp (peak filters on), robot servo on");
+            let fixed = window(
+                run,
+                "configured C_mp",
+                Mode::TrackPeaks,
+                Request::peak_filters(true),
+            )?;
+            (run.log)(&format!("  {:.2} nm rms", fixed.rms_nm()));
+            (run.log)(
+                "automatic peak filters: lines found under C_m, designed, gated, switched in",
+            );
+            let (designed, effective) = lock_and_switch(run, settings)?;
+            let settle = run.durations.settle;
+            let samples = run.durations.record;
+            let auto = run.record(effective + settle, samples)?;
+            expect_mode(&auto, Mode::TrackPeaks, "automatic C_mp")?;
+            (run.log)(&format!("  {:.2} nm rms", auto.rms_nm()));
+            run.ask("analyze", Request::mode(Mode::Analyze))?;
+            let mut results =
+                AutoPeaksResults::new(&designed, [cm.rms_nm(), fixed.rms_nm(), auto.rms_nm()]);
+            results.trips = std::mem::take(&mut run.trips);
+            results.lockstep = cm.lockstep;
+            results.lost_samples = run.capture.lost_total;
+            Ok(AutoPeaksOutcome {
+                results,
+                designed,
+                records: [cm, fixed, auto],
+            })
+        },
+    )
 }
 
 /// What `supervisor experiment auto-peaks` measured.
@@ -504,15 +507,6 @@ pub fn render(results: &AutoPeaksResults) -> String {
     for r in &results.refused {
         let _ = writeln!(out, "refused {:.2} Hz: {}", r.freq_hz, r.reason);
     }
-    if results.trips.is_empty() {
-        let _ = writeln!(out, "trips: none");
-    }
-    for t in &results.trips {
-        let _ = writeln!(
-            out,
-            "trip: {} at sample {} in {} ({}); re-armed and repeated",
-            t.cause, t.seq, t.mode, t.phase
-        );
-    }
+    out.push_str(&crate::experiment::render_trips(&results.trips));
     out
 }

@@ -693,12 +693,9 @@ pub fn run(
     stop: Option<Arc<AtomicBool>>,
     log: &mut dyn FnMut(&str),
 ) -> Result<Outcome, ExperimentError> {
-    let result = run_sequence(sup, settings, durations, ident_config, stop, log);
-    if let Err(e) = &result {
-        log(&format!("stopping ({e})"));
-        log(&leave_safe(sup));
-    }
-    result
+    run_safely(sup, settings, durations, stop, log, |run| {
+        paper_sequence(run, settings, ident_config)
+    })
 }
 
 /// What the loop is left in after the experiment stopped: analyze (C_30, excitation off)
@@ -774,17 +771,23 @@ pub(crate) fn with_runner<T>(
     body(&mut run)
 }
 
-fn run_sequence(
+/// [`with_runner`], and on any error the loop left in a safe mode ([`leave_safe`]), as
+/// every experiment must (the paper's, the identification, automatic peak filters,
+/// autotuning).
+pub(crate) fn run_safely<T>(
     sup: &mut Supervisor,
     settings: &Settings,
     durations: &Durations,
-    ident_config: &IdentConfig,
     stop: Option<Arc<AtomicBool>>,
     log: &mut dyn FnMut(&str),
-) -> Result<Outcome, ExperimentError> {
-    with_runner(sup, settings, durations, stop, log, |run| {
-        paper_sequence(run, settings, ident_config)
-    })
+    body: impl FnOnce(&mut Runner<'_>) -> Result<T, ExperimentError>,
+) -> Result<T, ExperimentError> {
+    let result = with_runner(sup, settings, durations, stop, &mut *log, body);
+    if let Err(e) = &result {
+        log(&format!("stopping ({e})"));
+        log(&leave_safe(sup));
+    }
+    result
 }
 
 fn paper_sequence(
@@ -1083,6 +1086,22 @@ pub fn verdict(rows: &[Row], windows: &[(&str, &WindowFigures)]) -> (Verdict, Op
     )
 }
 
+/// The trips of a run as text lines (`trips: none` without one).
+pub fn render_trips(trips: &[TripReport]) -> String {
+    if trips.is_empty() {
+        return "trips: none\n".to_owned();
+    }
+    trips
+        .iter()
+        .map(|t| {
+            format!(
+                "trip: {} at sample {} in {} ({}); re-armed and repeated\n",
+                t.cause, t.seq, t.mode, t.phase
+            )
+        })
+        .collect()
+}
+
 /// The rows as a text table (the judged figure marked `*`).
 pub fn render_rows(rows: &[Row]) -> String {
     let mut out = String::new();
@@ -1171,17 +1190,7 @@ pub fn render_table(results: &PaperResults) -> String {
             ms(delay)
         );
     }
-    if results.trips.is_empty() {
-        let _ = writeln!(out, "trips: none");
-    } else {
-        for t in &results.trips {
-            let _ = writeln!(
-                out,
-                "trip: {} at sample {} in {} ({}); re-armed and repeated",
-                t.cause, t.seq, t.mode, t.phase
-            );
-        }
-    }
+    out.push_str(&render_trips(&results.trips));
     let _ = writeln!(out, "telemetry samples lost: {}", results.lost_samples);
     if let Some(line) = &results.machine {
         let _ = writeln!(out, "{line}");

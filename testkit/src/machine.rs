@@ -197,6 +197,42 @@ pub fn run_sh_on(
     run_sh(label, &args, log_dir)
 }
 
+/// `./run.sh --lockstep --no-tune OPTIONS` on a fresh instance and directory, which must
+/// exit 0 within `timeout`: the scratch (the run's results are in `scratch.path("out")`)
+/// and the table it printed. A failure shows the table and run.sh's log.
+pub fn lockstep_run(
+    tag: &str,
+    options: &[&str],
+    timeout: std::time::Duration,
+) -> (crate::Scratch, String) {
+    let scratch = crate::Scratch::new(tag);
+    let args: Vec<&str> = ["--lockstep", "--no-tune"]
+        .into_iter()
+        .chain(options.iter().copied())
+        .collect();
+    let mut run = run_sh_on(
+        "run.sh",
+        &args,
+        &scratch.instance,
+        &scratch.path("out"),
+        &scratch.dir,
+    );
+    let status = run.wait_timeout(timeout);
+    let table = std::fs::read_to_string(scratch.path("run.sh.stdout")).unwrap_or_default();
+    let log = crate::read_log(&scratch.dir, "run.sh");
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "run.sh {args:?}: {status:?}\n{table}\n{log}"
+    );
+    (scratch, table)
+}
+
+/// A JSON file a run wrote.
+pub fn read_json(path: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
 /// What of the machine's real-time tuning a test can see and must leave as
 /// it found it: RT throttling, the nanotrack cpusets, every IRQ's affinity,
 /// the tuning records.

@@ -5,43 +5,24 @@
 //! predicted.
 
 use std::time::Duration;
-use testkit::machine::run_sh;
-use testkit::{CleanOnDrop, read_log, serial, temp_dir, unique_instance};
+use testkit::machine::{lockstep_run, read_json};
+use testkit::serial;
 
 #[test]
 fn run_sh_auto_peaks_finds_moved_lines_and_switches_in_a_design_that_rejects_them() {
     let _serial = serial();
-    let instance = unique_instance("autopeaks");
-    let _clean = CleanOnDrop(instance.clone());
-    let dir = temp_dir("autopeaks");
-    let out = dir.join("out");
-    let mut run = run_sh(
-        "run.sh",
+    let (scratch, _) = lockstep_run(
+        "autopeaks",
         &[
-            "--lockstep",
-            "--no-tune",
             "--experiment",
             "auto-peaks",
             "--config",
             "config/scenarios/lines-120-180.toml",
-            "--instance",
-            &instance,
-            "--out",
-            out.to_str().unwrap(),
         ],
-        &dir,
+        Duration::from_secs(300),
     );
-    let status = run.wait_timeout(Duration::from_secs(300));
-    let table = std::fs::read_to_string(dir.join("run.sh.stdout")).unwrap_or_default();
-    let log = read_log(&dir, "run.sh");
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "run.sh --experiment auto-peaks: {status:?}\n{table}\n{log}"
-    );
-    let json: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(out.join("auto-peaks.json")).expect("out/auto-peaks.json"),
-    )
-    .expect("auto-peaks.json is JSON");
+    let out = scratch.path("out");
+    let json = read_json(&out.join("auto-peaks.json"));
     let figure = |key: &str| {
         json[key]
             .as_f64()
@@ -86,5 +67,4 @@ fn run_sh_auto_peaks_finds_moved_lines_and_switches_in_a_design_that_rejects_the
     assert_eq!(json["trips"].as_array().map(Vec::len), Some(0));
     assert!(json["refused"].is_array());
     assert!(out.join("auto-peaks.md").is_file());
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -4,41 +4,19 @@
 //! error is what was predicted.
 
 use std::time::Duration;
-use testkit::machine::run_sh;
-use testkit::{CleanOnDrop, read_log, serial, temp_dir, unique_instance};
+use testkit::machine::{lockstep_run, read_json};
+use testkit::serial;
 
 #[test]
 fn run_sh_autotune_beats_the_paper_with_a_better_margin() {
     let _serial = serial();
-    let instance = unique_instance("autotune");
-    let _clean = CleanOnDrop(instance.clone());
-    let dir = temp_dir("autotune");
-    let out = dir.join("out");
-    let mut run = run_sh(
-        "run.sh",
-        &[
-            "--lockstep",
-            "--no-tune",
-            "--experiment",
-            "autotune",
-            "--instance",
-            &instance,
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        &dir,
+    let (scratch, _) = lockstep_run(
+        "autotune",
+        &["--experiment", "autotune"],
+        Duration::from_secs(300),
     );
-    let status = run.wait_timeout(Duration::from_secs(300));
-    let table = std::fs::read_to_string(dir.join("run.sh.stdout")).unwrap_or_default();
-    let log = read_log(&dir, "run.sh");
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "run.sh --experiment autotune: {status:?}\n{table}\n{log}"
-    );
-    let json: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(out.join("autotune.json")).expect("out/autotune.json"),
-    )
-    .expect("autotune.json is JSON");
+    let out = scratch.path("out");
+    let json = read_json(&out.join("autotune.json"));
     let figure = |v: &serde_json::Value, key: &str| {
         v[key]
             .as_f64()
@@ -77,5 +55,4 @@ fn run_sh_autotune_beats_the_paper_with_a_better_margin() {
     }
     assert_eq!(design["notches"].as_array().map(Vec::len), Some(2));
     assert!(out.join("autotune.md").is_file());
-    let _ = std::fs::remove_dir_all(&dir);
 }

@@ -7,8 +7,8 @@
 
 use control::Settings;
 use std::time::Duration;
-use testkit::machine::run_sh;
-use testkit::{CleanOnDrop, read_log, serial, temp_dir, unique_instance};
+use testkit::machine::{lockstep_run, read_json};
+use testkit::serial;
 
 /// Mode `i` of Table I at `FACTORS[i]` times its frequency (pole 2250, RHP zero 2350, pole
 /// 2750, pole 4500 Hz → 1980, 2115, 3080, 4050 Hz): every mode moved, all inside the band.
@@ -46,44 +46,26 @@ fn moved_config() -> (Settings, String) {
 fn run_sh_identify_fits_a_plant_with_moved_modes_within_the_targets() {
     let _serial = serial();
     let (settings, text) = moved_config();
-    let instance = unique_instance("identify");
-    let _clean = CleanOnDrop(instance.clone());
-    let dir = temp_dir("identify");
-    let config = dir.join("moved.toml");
+    let config_dir = testkit::temp_dir("identify-config");
+    let config = config_dir.join("moved.toml");
     std::fs::write(&config, text).unwrap();
-    let out = dir.join("out");
-    let mut run = run_sh(
-        "run.sh",
+    let (scratch, table) = lockstep_run(
+        "identify",
         &[
-            "--lockstep",
-            "--no-tune",
             "--experiment",
             "identify",
             "--config",
             config.to_str().unwrap(),
-            "--instance",
-            &instance,
-            "--out",
-            out.to_str().unwrap(),
         ],
-        &dir,
+        Duration::from_secs(300),
     );
-    let status = run.wait_timeout(Duration::from_secs(300));
-    let table = std::fs::read_to_string(dir.join("run.sh.stdout")).unwrap_or_default();
-    let log = read_log(&dir, "run.sh");
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "run.sh --experiment identify: {status:?}\n{table}\n{log}"
-    );
+    let dir = &scratch.dir;
+    let out = scratch.path("out");
     assert!(
         !table.lines().any(|l| l.trim_end().ends_with(" NO")),
         "a row out of its target:\n{table}"
     );
-
-    let json: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(out.join("identify.json")).expect("out/identify.json"),
-    )
-    .expect("identify.json is JSON");
+    let json = read_json(&out.join("identify.json"));
     for key in [
         "fitted_modes",
         "fitted_delay_s",
@@ -182,5 +164,5 @@ fn run_sh_identify_fits_a_plant_with_moved_modes_within_the_targets() {
         );
         assert!((fa / fb - 1.0).abs() < 1e-9, "{a} vs {b}");
     }
-    let _ = std::fs::remove_dir_all(&dir);
+    let _ = std::fs::remove_dir_all(&config_dir);
 }
