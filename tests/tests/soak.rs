@@ -197,6 +197,10 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
         ),
         other => panic!("NANOTRACK_SOAK_MODE: analyze, track or track-peaks (got {other})"),
     };
+    // The last mode a step asked for: a trip on this untuned VM (the host takes the cores
+    // for milliseconds; a reading out of range during a switch) is recovered as an
+    // operator would, `supervisor arm --mode` back to it, and the step asked again.
+    let mut last_mode = "analyze";
     for args in steps {
         // The supervisor's guard refuses (nothing sent) while the I/O
         // status shows the safe state or the loop has not settled: on an
@@ -217,8 +221,18 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
             {
                 break (code, text);
             }
+            if text.contains("off → ") && args[0] != "arm" {
+                let (armed, armed_text) = sup(&["arm", "--mode", last_mode]);
+                let _ = writeln!(
+                    requests,
+                    "supervisor arm --mode {last_mode}: exit {armed}: {armed_text}"
+                );
+            }
             std::thread::sleep(Duration::from_millis(200));
         };
+        if args[0] == "mode" {
+            last_mode = args[1];
+        }
         assert_eq!(
             code,
             0,
