@@ -121,9 +121,12 @@ pub struct RefinePassConfig {
     /// Design relative standard error of T̂ per line.
     pub target_rel_sigma: f64,
     /// Where the limits cap the lines, none is left above this relative
-    /// standard error of T̂ (the fit is judged to 1 dB / 5° against every
-    /// line of this pass: 0.03 is 0.26 dB / 1.7°); the others' common cap
-    /// pays for it.
+    /// standard error of T̂; the others' common cap pays for it. The fit is
+    /// judged to 1 dB / 5° against every line of this pass, some 90 lines,
+    /// so against the largest of ~180 noisy components, which lands near
+    /// 3σ: 0.03 (1.7°) put that at 5° and failed about one run in eight
+    /// (6.0° seen in CI); 0.02 (0.17 dB / 1.15°) puts 5° at 4.3σ (study:
+    /// `cargo run --release -p ident --example fit_spread`).
     pub max_rel_sigma: f64,
     /// Further refining passes at most (the first is always planned if the
     /// budget allows).
@@ -189,7 +192,7 @@ impl Default for IdentConfig {
                 min_lines_in_half_power: 3,
                 min_bins_per_half_width: 2.0,
                 target_rel_sigma: 0.0125,
-                max_rel_sigma: 0.03,
+                max_rel_sigma: 0.02,
                 max_passes: 1,
                 min_record_periods: 10,
             },
