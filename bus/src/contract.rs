@@ -35,7 +35,7 @@ pub use crate::flags::{CommandFlags, SensorFlags, StallFlags, TelemetryFlags};
 
 /// Version of this contract. Bump it on **any** change of a payload's layout or meaning
 /// (fields, flag bits, enum values, units) and update the `.vN` suffix of every type name.
-pub const CONTRACT_VERSION: u32 = 4;
+pub const CONTRACT_VERSION: u32 = 5;
 
 /// Service attribute key that carries [`CONTRACT_VERSION`] (decimal).
 pub const CONTRACT_ATTRIBUTE_KEY: &str = "nanotrack.contract";
@@ -154,7 +154,7 @@ u32_enum! {
 /// (stalls when they end, trips, mode changes). Rare: at most a few per second on a noisy
 /// machine; a reader detects its own losses from gaps in `event_seq`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.LoopEvent.v4")]
+#[type_name("nanotrack.LoopEvent.v5")]
 #[repr(C)]
 pub struct LoopEvent {
     /// +1 per event, from 1.
@@ -192,7 +192,7 @@ impl LoopEvent {
 /// One distance measurement, published by the I/O process (plant-sim or hardware) every 50 µs
 /// on `nanotrack/<instance>/sensor`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.SensorSample.v4")]
+#[type_name("nanotrack.SensorSample.v5")]
 #[repr(C)]
 pub struct SensorSample {
     /// Sample number, +1 per sample, starting at 1. Gaps mean lost samples.
@@ -216,7 +216,7 @@ pub struct SensorSample {
 /// The controller's answer to one [`SensorSample`], published by rt-loop on
 /// `nanotrack/<instance>/command`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ActuatorCommand.v4")]
+#[type_name("nanotrack.ActuatorCommand.v5")]
 #[repr(C)]
 pub struct ActuatorCommand {
     /// `seq` of the [`SensorSample`] this command answers.
@@ -235,7 +235,7 @@ pub struct ActuatorCommand {
 
 /// One control cycle as recorded for the analyzer.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TelemetrySample.v4")]
+#[type_name("nanotrack.TelemetrySample.v5")]
 #[repr(C)]
 pub struct TelemetrySample {
     /// Sensor sample number.
@@ -257,7 +257,7 @@ pub struct TelemetrySample {
 /// [`TELEMETRY_BATCH_LEN`] consecutive cycles, published by rt-loop once per millisecond on
 /// `nanotrack/<instance>/telemetry`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TelemetryBatch.v4")]
+#[type_name("nanotrack.TelemetryBatch.v5")]
 #[repr(C)]
 pub struct TelemetryBatch {
     /// `seq` of `samples[0]`.
@@ -274,7 +274,7 @@ pub struct TelemetryBatch {
 impl TelemetryBatch {
     /// The valid samples.
     pub fn valid(&self) -> &[TelemetrySample] {
-        &self.samples[..(self.count as usize).min(TELEMETRY_BATCH_LEN)]
+        valid_prefix(&self.samples, self.count)
     }
 
     /// Appends a sample; returns `false` if the batch is already full.
@@ -299,7 +299,7 @@ impl TelemetryBatch {
 
 /// p50 / p99 / p99.9 / max of one timing quantity over the status interval, ns (0 = no data).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("nanotrack.TimingStats.v4")]
+#[type_name("nanotrack.TimingStats.v5")]
 #[repr(C)]
 pub struct TimingStats {
     /// Median, ns.
@@ -314,7 +314,7 @@ pub struct TimingStats {
 
 /// Heartbeat of the rt-loop process on `nanotrack/<instance>/status/rt-loop` (about 10 Hz).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.RtLoopStatus.v4")]
+#[type_name("nanotrack.RtLoopStatus.v5")]
 #[repr(C)]
 pub struct RtLoopStatus {
     /// Heartbeat counter, +1 per status message.
@@ -381,11 +381,45 @@ pub struct RtLoopStatus {
     pub events_published: u64,
     /// Events the RT thread could not hand over (its ring was full): not published.
     pub events_dropped: u64,
+    /// The peak filters of track-peaks that follow their lines, as the RT thread last
+    /// stored them (every 10 ms).
+    pub tracking: TrackingStatus,
+}
+
+/// The tracked peak filters of the running C_mp ([`PeakFilterSpec::tracks`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.TrackingStatus.v5")]
+#[repr(C)]
+pub struct TrackingStatus {
+    /// Tracked filters (entries from `count` on are zero).
+    pub count: u32,
+    /// Bit i: filter i's estimator hears its line.
+    pub locked: u32,
+    /// Each filter's frequency now (Hz).
+    pub filter_hz: [f64; request_limits::MAX_PEAK_FILTERS as usize],
+    /// Each line's estimated frequency (Hz).
+    pub estimate_hz: [f64; request_limits::MAX_PEAK_FILTERS as usize],
+    /// Each line's amplitude in the command (A).
+    pub amplitude_a: [f64; request_limits::MAX_PEAK_FILTERS as usize],
+}
+
+impl TrackingStatus {
+    /// The valid filters' (filter_hz, estimate_hz, amplitude_a, locked).
+    pub fn filters(&self) -> impl Iterator<Item = (f64, f64, f64, bool)> + '_ {
+        (0..(self.count as usize).min(self.filter_hz.len())).map(|i| {
+            (
+                self.filter_hz[i],
+                self.estimate_hz[i],
+                self.amplitude_a[i],
+                self.locked & (1 << i) != 0,
+            )
+        })
+    }
 }
 
 /// Heartbeat of the I/O process (plant-sim or hardware) on `nanotrack/<instance>/status/io`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.IoStatus.v4")]
+#[type_name("nanotrack.IoStatus.v5")]
 #[repr(C)]
 pub struct IoStatus {
     /// Heartbeat counter, +1 per status message.
@@ -432,7 +466,7 @@ pub struct IoStatus {
 
 /// Excitation settings of a [`ModeRequest`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ExcitationSettings.v4")]
+#[type_name("nanotrack.ExcitationSettings.v5")]
 #[repr(C)]
 pub struct ExcitationSettings {
     /// [`ExcitationKind`] as `u32`.
@@ -454,7 +488,7 @@ pub struct ExcitationSettings {
 
 /// One line of a [`LineTable`]: `amplitude_um · cos(2π bin k / period + phase_rad)`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ExcitationLine.v4")]
+#[type_name("nanotrack.ExcitationLine.v5")]
 #[repr(C)]
 pub struct ExcitationLine {
     /// The bin of the period (1 ..= (period − 1)/2: above DC, below Nyquist).
@@ -472,7 +506,7 @@ pub struct ExcitationLine {
 /// request stays one flat payload (6 KiB) and rt-loop's tabulation (`period × count`
 /// cosines on its control thread) stays bounded ([`request_limits`]).
 #[derive(Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.LineTable.v4")]
+#[type_name("nanotrack.LineTable.v5")]
 #[repr(C)]
 pub struct LineTable {
     /// The multisine's period (samples); its bins are `f_s / period` apart.
@@ -512,7 +546,7 @@ impl LineTable {
     pub fn new(period: u32, lines: &[ExcitationLine]) -> Result<Self, SizeLimitError> {
         let mut table = Self {
             period,
-            count: u32::try_from(lines.len()).unwrap_or(u32::MAX),
+            count: count_of(lines.len()),
             ..Self::default()
         };
         table.check_sizes()?;
@@ -522,27 +556,21 @@ impl LineTable {
 
     /// The valid lines (at most [`request_limits::MAX_TABLE_LINES`], whatever `count` says).
     pub fn valid(&self) -> &[ExcitationLine] {
-        let n = (self.count as usize).min(self.lines.len());
-        &self.lines[..n]
+        valid_prefix(&self.lines, self.count)
     }
 
     /// Checks `count` and `period` against [`request_limits`].
     pub fn check_sizes(&self) -> Result<(), SizeLimitError> {
-        if self.count > request_limits::MAX_TABLE_LINES {
-            return Err(SizeLimitError {
-                field: "excitation.line_table.count",
-                value: u64::from(self.count),
-                bound: u64::from(request_limits::MAX_TABLE_LINES),
-            });
-        }
-        if self.period > request_limits::MAX_TABLE_PERIOD {
-            return Err(SizeLimitError {
-                field: "excitation.line_table.period",
-                value: u64::from(self.period),
-                bound: u64::from(request_limits::MAX_TABLE_PERIOD),
-            });
-        }
-        Ok(())
+        SizeLimitError::check(
+            "excitation.line_table.count",
+            self.count,
+            request_limits::MAX_TABLE_LINES,
+        )?;
+        SizeLimitError::check(
+            "excitation.line_table.period",
+            self.period,
+            request_limits::MAX_TABLE_PERIOD,
+        )
     }
 }
 
@@ -578,13 +606,11 @@ impl ExcitationSettings {
     /// Checks every count and size against [`request_limits`] (before anything is built from
     /// it: `lines` sizes the multisine's tables).
     pub fn check_sizes(&self) -> Result<(), SizeLimitError> {
-        if self.lines > request_limits::MAX_EXCITATION_LINES {
-            return Err(SizeLimitError {
-                field: "excitation.lines",
-                value: u64::from(self.lines),
-                bound: u64::from(request_limits::MAX_EXCITATION_LINES),
-            });
-        }
+        SizeLimitError::check(
+            "excitation.lines",
+            self.lines,
+            request_limits::MAX_EXCITATION_LINES,
+        )?;
         self.line_table.check_sizes()
     }
 }
@@ -622,6 +648,31 @@ pub struct SizeLimitError {
     pub bound: u64,
 }
 
+impl SizeLimitError {
+    /// `Err` naming `field` if `value` is above `bound`.
+    pub fn check(field: &'static str, value: u32, bound: u32) -> Result<(), Self> {
+        if value > bound {
+            return Err(Self {
+                field,
+                value: u64::from(value),
+                bound: u64::from(bound),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// The first `count` entries of a fixed array of a payload (all of it if `count` says more:
+/// a corrupt count never reads past the array).
+fn valid_prefix<T>(entries: &[T], count: u32) -> &[T] {
+    &entries[..(count as usize).min(entries.len())]
+}
+
+/// A payload's count field for `len` entries (saturated: the size check then refuses it).
+fn count_of(len: usize) -> u32 {
+    u32::try_from(len).unwrap_or(u32::MAX)
+}
+
 /// Bits of [`ModeRequest::changes`]: which parts of the request are to be applied.
 pub mod mode_changes {
     /// Apply [`super::ModeRequest::mode`].
@@ -641,7 +692,7 @@ pub mod mode_changes {
 /// The tamed PID gains of eq. (3) for the controller of track-peaks (an autotuned design,
 /// issue 20): C_mp = C_pid · Π notches · Π C_pf,i with these gains.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.PidSpec.v4")]
+#[type_name("nanotrack.PidSpec.v5")]
 #[repr(C)]
 pub struct PidSpec {
     /// K_p (A/µm).
@@ -656,7 +707,7 @@ pub struct PidSpec {
 
 /// One peak filter of eq. (11) in a [`PeakDesign`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.PeakFilterSpec.v4")]
+#[type_name("nanotrack.PeakFilterSpec.v5")]
 #[repr(C)]
 pub struct PeakFilterSpec {
     /// ω_p/2π (Hz).
@@ -669,6 +720,46 @@ pub struct PeakFilterSpec {
     pub zeros: u32,
     /// Padding, zero.
     pub _reserved: u32,
+    /// Lower end of the range the filter may follow its line in (Hz); with
+    /// `track_hi_hz` above it the filter tracks (control::tracking), rt-loop proving the
+    /// loop over the whole range before it switches anything in. Both 0: a fixed filter.
+    pub track_lo_hz: f64,
+    /// Upper end of the tracking range (Hz).
+    pub track_hi_hz: f64,
+    /// A tracked filter's estimator holds its frequency while the line's amplitude in the
+    /// command is below this (A).
+    pub min_amplitude_a: f64,
+}
+
+impl PeakFilterSpec {
+    /// A fixed filter.
+    pub fn fixed(freq_hz: f64, d_p: f64, zeta_p: f64, zeros: PeakZerosKind) -> Self {
+        Self {
+            freq_hz,
+            d_p,
+            zeta_p,
+            zeros: zeros.into(),
+            _reserved: 0,
+            track_lo_hz: 0.0,
+            track_hi_hz: 0.0,
+            min_amplitude_a: 0.0,
+        }
+    }
+
+    /// The same filter following its line within `range_hz`, held below `min_amplitude_a`.
+    pub fn tracking(self, range_hz: [f64; 2], min_amplitude_a: f64) -> Self {
+        Self {
+            track_lo_hz: range_hz[0],
+            track_hi_hz: range_hz[1],
+            min_amplitude_a,
+            ..self
+        }
+    }
+
+    /// The filter tracks (its range is not empty).
+    pub fn tracks(&self) -> bool {
+        self.track_hi_hz > self.track_lo_hz
+    }
 }
 
 /// The peak filters of a new C_mp = C_m · Π C_pf,i (eq. (15)): up to
@@ -676,7 +767,7 @@ pub struct PeakFilterSpec {
 /// and proves the loop before it replaces anything (`Settings::build`), and switches it in
 /// bumplessly; an empty design (count 0) is C_m itself.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.PeakDesign.v4")]
+#[type_name("nanotrack.PeakDesign.v5")]
 #[repr(C)]
 pub struct PeakDesign {
     /// Number of valid entries of `filters`.
@@ -691,7 +782,7 @@ impl PeakDesign {
     /// A design of `filters`; refuses more than [`request_limits::MAX_PEAK_FILTERS`].
     pub fn new(filters: &[PeakFilterSpec]) -> Result<Self, SizeLimitError> {
         let mut design = Self {
-            count: u32::try_from(filters.len()).unwrap_or(u32::MAX),
+            count: count_of(filters.len()),
             ..Self::default()
         };
         design.check_sizes()?;
@@ -701,20 +792,16 @@ impl PeakDesign {
 
     /// The valid filters (at most the array, whatever `count` says).
     pub fn valid(&self) -> &[PeakFilterSpec] {
-        let n = (self.count as usize).min(self.filters.len());
-        &self.filters[..n]
+        valid_prefix(&self.filters, self.count)
     }
 
     /// Checks `count` against [`request_limits::MAX_PEAK_FILTERS`].
     pub fn check_sizes(&self) -> Result<(), SizeLimitError> {
-        if self.count > request_limits::MAX_PEAK_FILTERS {
-            return Err(SizeLimitError {
-                field: "peak_design.count",
-                value: u64::from(self.count),
-                bound: u64::from(request_limits::MAX_PEAK_FILTERS),
-            });
-        }
-        Ok(())
+        SizeLimitError::check(
+            "peak_design.count",
+            self.count,
+            request_limits::MAX_PEAK_FILTERS,
+        )
     }
 }
 
@@ -722,7 +809,7 @@ impl PeakDesign {
 ///
 /// Only the parts flagged in `changes` are applied; build it with the `with_*` methods.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ModeRequest.v4")]
+#[type_name("nanotrack.ModeRequest.v5")]
 #[repr(C)]
 pub struct ModeRequest {
     /// Chosen by the client, echoed in the response.
@@ -841,7 +928,7 @@ impl ModeRequest {
 
 /// Response to a [`ModeRequest`].
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ModeResponse.v4")]
+#[type_name("nanotrack.ModeResponse.v5")]
 #[repr(C)]
 pub struct ModeResponse {
     /// [`ModeRequest::request_id`] echoed.
@@ -1037,7 +1124,7 @@ u32_enum! {
 ///
 /// Build it with [`AnalysisRequest::new`] and the `with_*` / window methods.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.AnalysisRequest.v4")]
+#[type_name("nanotrack.AnalysisRequest.v5")]
 #[repr(C)]
 pub struct AnalysisRequest {
     /// Chosen by the client, echoed in the response.
@@ -1162,7 +1249,7 @@ impl Default for AnalysisRequest {
 /// | psd, cpsd | bin frequency, Hz | PSD, unit²/Hz | cumulative PSD, unit² | – |
 /// | frf | bin frequency, Hz | Re Ĥ | Im Ĥ | coherence γ² |
 #[derive(Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.AnalysisResponse.v4")]
+#[type_name("nanotrack.AnalysisResponse.v5")]
 #[repr(C)]
 pub struct AnalysisResponse {
     /// [`AnalysisRequest::request_id`] echoed.
@@ -1408,8 +1495,9 @@ mod tests {
         assert_eq!(size_of::<TimingStats>(), 32);
         assert_eq!(
             size_of::<RtLoopStatus>(),
-            11 * 8 + 16 + 4 * 32 + 7 * 8 + 16 + 2 * 8
+            11 * 8 + 16 + 4 * 32 + 7 * 8 + 16 + 2 * 8 + size_of::<TrackingStatus>()
         );
+        assert_eq!(size_of::<TrackingStatus>(), 8 + 3 * 8 * 8);
         assert_eq!(size_of::<LoopEvent>(), 8 + 8 + 5 * 8 + 8);
         assert_eq!(size_of::<IoStatus>(), 10 * 8 + 8 + 3 * 32 + 2 * 8 + 8);
         assert_eq!(size_of::<ExcitationLine>(), 24);
@@ -1419,8 +1507,8 @@ mod tests {
             size_of::<ModeRequest>(),
             8 + 16 + size_of::<ExcitationSettings>() + size_of::<PeakDesign>() + 32
         );
-        assert_eq!(size_of::<PeakFilterSpec>(), 32);
-        assert_eq!(size_of::<PeakDesign>(), 8 + 8 * 32);
+        assert_eq!(size_of::<PeakFilterSpec>(), 56);
+        assert_eq!(size_of::<PeakDesign>(), 8 + 8 * 56);
         assert_eq!(size_of::<ModeResponse>(), 16 + 16 + MESSAGE_LEN);
     }
 

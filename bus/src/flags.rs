@@ -1,7 +1,7 @@
 //! The flag words of the contract as typed bit sets.
 //!
 //! Each is a `#[repr(transparent)]` `u32` in shared memory (the layout and
-//! bit values of contract v3 are unchanged in v4). Every bit pattern is a valid
+//! bit values of contract v3 are unchanged in v4 and v5). Every bit pattern is a valid
 //! value: a peer of another build may set bits this one does not know, and
 //! they are kept as they are (`from_bits_retain`), never a reason to panic.
 //! A sensor flag cannot be tested against a command flag: the compiler

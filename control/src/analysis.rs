@@ -354,16 +354,23 @@ pub fn analyse(
     continuous.stable = continuous.worst_pole < 0.0;
 
     let sampled = DiscreteLoop::new(discrete, plant);
-    let nyquist = 0.5 / discrete.sample_period_s;
-    let grid_d = analysis_grid(F_MIN_HZ, nyquist * 0.9999, &features);
+    LoopAnalysis {
+        continuous,
+        discrete: discrete_figures(&sampled, &features),
+    }
+}
+
+/// The figures of the sampled loop alone (the `discrete` part of [`analyse`]), on the grid
+/// refined at `features` ([`loop_features`]): for the proofs that need no continuous
+/// figures (`Settings::build`).
+pub fn discrete_figures(sampled: &DiscreteLoop, features: &[f64]) -> LoopFigures {
+    let nyquist = 0.5 / sampled.sample_period_s;
+    let grid_d = analysis_grid(F_MIN_HZ, nyquist * 0.9999, features);
     let mut figures = frequency_figures(|f| sampled.response(f), &grid_d);
     let (stable, worst) = sampled.stability();
     figures.stable = stable;
     figures.worst_pole = worst;
-    LoopAnalysis {
-        continuous,
-        discrete: figures,
-    }
+    figures
 }
 
 /// |S| in dB at `f_hz` for a loop gain.

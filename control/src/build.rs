@@ -98,36 +98,7 @@ impl Settings {
         let discrete = self.discrete_controllers()?;
         let plant = self.plant();
         let floor = self.peak_design.min_modulus_margin;
-        let prove = |name: &'static str,
-                     design: ControllerDesign,
-                     controller: DiscreteController|
-         -> Result<BuiltLoop, BuildRefusal> {
-            let sampled = DiscreteLoop::new(&controller, &plant);
-            let (stable, worst_pole) = sampled.stability();
-            if !stable {
-                return Err(BuildRefusal::Unstable {
-                    controller: name,
-                    worst_pole,
-                });
-            }
-            let figures = analysis::analyse(&design, &controller, &plant).discrete;
-            if figures.modulus_margin < floor {
-                return Err(BuildRefusal::ModulusMargin {
-                    controller: name,
-                    margin: figures.modulus_margin,
-                    at_hz: figures.modulus_margin_hz,
-                    floor,
-                });
-            }
-            Ok(BuiltLoop {
-                name,
-                design,
-                controller,
-                sampled,
-                modulus_margin: figures.modulus_margin,
-                modulus_margin_hz: figures.modulus_margin_hz,
-            })
-        };
+        let prove = |name, design, controller| prove_loop(name, design, controller, &plant, floor);
         // Report order (C_30, C_60, C_m, C_mp): the first refused is named.
         let c_30 = prove("C_30", designs.c_30, discrete.c_30)?;
         let c_60 = prove("C_60", designs.c_60, discrete.c_60)?;
@@ -143,6 +114,58 @@ impl Settings {
             plant,
         })
     }
+}
+
+impl Settings {
+    /// Designs, discretises and proves track-peaks' C_mp alone, as [`Settings::build`]
+    /// proves it: for a change of its peak filters only (rt-loop proves a tracking filter's
+    /// range with it, point by point), where the other loops are unchanged.
+    pub fn prove_c_mp(&self) -> Result<BuiltLoop, BuildRefusal> {
+        let design = self.controller_designs().c_mp;
+        let controller = self.discrete_controllers()?.c_mp;
+        prove_loop(
+            "C_mp",
+            design,
+            controller,
+            &self.plant(),
+            self.peak_design.min_modulus_margin,
+        )
+    }
+}
+
+/// One loop proven: the sampled loop stable, its modulus margin at least `floor`.
+fn prove_loop(
+    name: &'static str,
+    design: ControllerDesign,
+    controller: DiscreteController,
+    plant: &Plant,
+    floor: f64,
+) -> Result<BuiltLoop, BuildRefusal> {
+    let sampled = DiscreteLoop::new(&controller, plant);
+    let (stable, worst_pole) = sampled.stability();
+    if !stable {
+        return Err(BuildRefusal::Unstable {
+            controller: name,
+            worst_pole,
+        });
+    }
+    let figures = analysis::discrete_figures(&sampled, &analysis::loop_features(&design, plant));
+    if figures.modulus_margin < floor {
+        return Err(BuildRefusal::ModulusMargin {
+            controller: name,
+            margin: figures.modulus_margin,
+            at_hz: figures.modulus_margin_hz,
+            floor,
+        });
+    }
+    Ok(BuiltLoop {
+        name,
+        design,
+        controller,
+        sampled,
+        modulus_margin: figures.modulus_margin,
+        modulus_margin_hz: figures.modulus_margin_hz,
+    })
 }
 
 impl BuiltSettings {

@@ -35,6 +35,23 @@ fn invalid(field: &'static str, reason: impl Into<String>) -> ExcitationError {
     }
 }
 
+/// Every line's amplitude finite and ≥ 0, or the first that is not, named.
+fn check_amplitudes(lines: &[MultisineLine]) -> Result<(), ExcitationError> {
+    match lines
+        .iter()
+        .find(|l| !(l.amplitude.is_finite() && l.amplitude >= 0.0))
+    {
+        Some(bad) => Err(invalid(
+            "amplitude",
+            format!(
+                "line at {} Hz: amplitude must be finite and >= 0 (got {})",
+                bad.freq_hz, bad.amplitude
+            ),
+        )),
+        None => Ok(()),
+    }
+}
+
 fn check_rate(sample_rate_hz: f64) -> Result<(), ExcitationError> {
     if sample_rate_hz.is_finite() && sample_rate_hz > 0.0 {
         Ok(())
@@ -232,18 +249,7 @@ impl Multisine {
                 }
             })
             .collect();
-        if let Some(bad) = lines
-            .iter()
-            .find(|l| !(l.amplitude.is_finite() && l.amplitude >= 0.0))
-        {
-            return Err(invalid(
-                "amplitude",
-                format!(
-                    "line at {} Hz: amplitude must be finite and >= 0 (got {})",
-                    bad.freq_hz, bad.amplitude
-                ),
-            ));
-        }
+        check_amplitudes(&lines)?;
         match spec.phases {
             Phases::Schroeder => {
                 let total: f64 = lines.iter().map(|l| l.amplitude * l.amplitude).sum();
@@ -415,18 +421,7 @@ impl Multisine {
                 ..*l
             })
             .collect();
-        if let Some(bad) = lines
-            .iter()
-            .find(|l| !(l.amplitude.is_finite() && l.amplitude >= 0.0))
-        {
-            return Err(invalid(
-                "amplitude",
-                format!(
-                    "line at {} Hz: amplitude must be finite and >= 0 (got {})",
-                    bad.freq_hz, bad.amplitude
-                ),
-            ));
-        }
+        check_amplitudes(&lines)?;
         if let Some(bad) = lines.iter().find(|l| !l.phase_rad.is_finite()) {
             return Err(invalid(
                 "phase_rad",

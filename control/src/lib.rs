@@ -26,6 +26,7 @@ pub mod plant_sim;
 pub mod section;
 pub mod simulation;
 pub mod state_space;
+pub mod tracking;
 
 pub use biquad::{
     Biquad, BiquadState, Cascade, CascadeFilter, CascadeState, MAX_SECTIONS, TooManySections,

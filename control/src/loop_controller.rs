@@ -9,17 +9,21 @@ use crate::build::BuiltSettings;
 use crate::config::{ControllerSet, Settings};
 use crate::controller::BlockError;
 use crate::excitation::Excitation;
+use crate::tracking::TrackingBank;
 
 pub use modes::{Mode, TripReason};
 
 /// Index of the controller a mode runs (C_60, C_30, C_m, C_mp); `None` for `off`.
+/// The index of track-peaks' controller C_mp in [`LoopController`]'s filters.
+const TRACK_PEAKS_INDEX: usize = 3;
+
 fn controller_index(mode: Mode) -> Option<usize> {
     match mode {
         Mode::Off => None,
         Mode::Identify => Some(0),
         Mode::Analyze => Some(1),
         Mode::Track => Some(2),
-        Mode::TrackPeaks => Some(3),
+        Mode::TrackPeaks => Some(TRACK_PEAKS_INDEX),
     }
 }
 
@@ -95,6 +99,10 @@ pub struct LoopController {
     transfer_decay: f64,
     saturations: u64,
     last_trip: Option<TripReason>,
+    /// Peak filters of track-peaks that follow their lines
+    /// ([`crate::tracking`]), after `filters[TrackPeaks]` (then the PID, the
+    /// notches and any fixed peak filters); empty: C_mp is the cascade alone.
+    tracking: TrackingBank,
 }
 
 /// Time constant of the command low-pass whose value a switched-in
@@ -159,6 +167,7 @@ impl LoopController {
             transfer_decay: (-settings.sample_period_s() / TRANSFER_DECAY_S).exp(),
             saturations: 0,
             last_trip: None,
+            tracking: TrackingBank::EMPTY,
         }
     }
 
@@ -197,7 +206,7 @@ impl LoopController {
     pub fn change_mode(&mut self, change: ModeChange) -> ModeChange {
         let ModeChange { mode, excitation } = change;
         if let Some(index) = controller_index(mode) {
-            self.filters[index].initialise_for_output(self.last_error_um, self.command_low_a);
+            self.initialise(index, self.last_error_um, self.command_low_a);
             self.transfer_offset_a = self.last_command_a - self.command_low_a;
         } else {
             self.last_command_a = 0.0;
@@ -223,11 +232,40 @@ impl LoopController {
     /// holds the old controller afterwards, so the caller can drop it (and the box it came
     /// in) off the real-time thread. No allocation, no deallocation.
     pub fn replace_track_peaks(&mut self, filter: &mut CascadeFilter) {
+        let mut none = TrackingBank::EMPTY;
+        self.replace_track_peaks_tracking(filter, &mut none);
+    }
+
+    /// [`LoopController::replace_track_peaks`] with peak filters that follow their lines:
+    /// C_mp becomes `filter` (the PID, the notches, the fixed peak filters) followed by
+    /// `tracking`. Bumpless in the same way (the tracking filters start at rest at the
+    /// low-passed command, where their gain is 1). Both are swapped in place; no
+    /// allocation.
+    pub fn replace_track_peaks_tracking(
+        &mut self,
+        filter: &mut CascadeFilter,
+        tracking: &mut TrackingBank,
+    ) {
         let index = controller_index(Mode::TrackPeaks).expect("track-peaks runs a controller");
         std::mem::swap(&mut self.filters[index], filter);
+        std::mem::swap(&mut self.tracking, tracking);
         if self.mode == Mode::TrackPeaks {
-            self.filters[index].initialise_for_output(self.last_error_um, self.command_low_a);
+            self.initialise(index, self.last_error_um, self.command_low_a);
             self.transfer_offset_a = self.last_command_a - self.command_low_a;
+        }
+    }
+
+    /// The tracking peak filters of track-peaks (empty when its peak filters are fixed).
+    pub fn tracking(&self) -> &TrackingBank {
+        &self.tracking
+    }
+
+    /// Controller `index`'s state set so that its output continues from `output` with
+    /// `error` at its input (track-peaks: the tracking filters at rest at `output`).
+    fn initialise(&mut self, index: usize, error: f64, output: f64) {
+        self.filters[index].initialise_for_output(error, output);
+        if index == TRACK_PEAKS_INDEX {
+            self.tracking.settle(output);
         }
     }
 
@@ -236,7 +274,7 @@ impl LoopController {
     /// initialised so that its output continues from there. No allocation.
     pub fn resume_from(&mut self, command_a: f64) {
         if let Some(index) = controller_index(self.mode) {
-            self.filters[index].initialise_for_output(self.last_error_um, command_a);
+            self.initialise(index, self.last_error_um, command_a);
         }
         self.last_command_a = command_a;
     }
@@ -298,17 +336,23 @@ impl LoopController {
         };
         let reference = self.excitation.next();
         let error = reference - measured_um;
-        let filter = &mut self.filters[index];
         let offset = self.transfer_offset_a;
         self.transfer_offset_a *= self.transfer_decay;
-        let mut command = filter.step(error) + offset;
+        let mut output = self.filters[index].step(error);
+        if index == TRACK_PEAKS_INDEX && !self.tracking.is_empty() {
+            output = self.tracking.filter(output);
+            // The estimators listen to the command (≈ −d/P below crossover: no notch
+            // of the filters' own in it, crate::tracking).
+            self.tracking.follow(output);
+        }
+        let mut command = output + offset;
         let saturated = command.abs() > self.current_limit_a;
         if saturated {
             // Anti-windup by back-calculation: the state is set so that the
             // controller's output is the limited command, so the integrator
             // does not run away while the actuator is saturated.
             command = command.clamp(-self.current_limit_a, self.current_limit_a);
-            filter.initialise_for_output(error, command - offset);
+            self.initialise(index, error, command - offset);
             self.saturations += 1;
         }
         self.last_error_um = error;

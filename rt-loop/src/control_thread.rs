@@ -3,25 +3,27 @@
 //! through the wait-free rings, publishes the status heartbeat, writes the
 //! timing logs. It may allocate and block; the RT thread never waits on it.
 
-use crate::handoff::{Change, ControlEnd, Submitted};
+use crate::handoff::{Change, ControlEnd, Submitted, TrackPeaks};
 use crate::shared::SharedStatus;
 use bus::CommandFlags;
 use bus::PeakZerosKind;
 use bus::{
     BusPublisher, BusSubscriber, EventKind, ExcitationKind, ExcitationSettings, IoStatus,
-    LoopEvent, ModeRequest, ModeResponse, ModeServer, ReasonCode, RtLoopStatus, StallFlags,
-    TimingStats,
+    LoopEvent, ModeRequest, ModeResponse, ModeServer, PeakFilterSpec, ReasonCode, RtLoopStatus,
+    StallFlags, TimingStats,
 };
 use control::PeakZeros;
-use control::biquad::CascadeFilter;
+use control::biquad::{Cascade, CascadeFilter};
 use control::build::{BuiltLoop, BuiltSettings};
 use control::config::PeakSettings;
+use control::discretise::Method;
 use control::disturbance::output_noise_density;
 use control::excitation::{
     BandNoise, BandNoiseSpec, Chirp, ChirpSpec, Excitation, Multisine, MultisineLine,
     MultisineSpec, Phases, Sweep,
 };
 use control::loop_controller::{Mode, ModeChange};
+use control::tracking::{TrackingBank, TrackingConfig, TrackingPeak, TrackingSpec};
 use control::{Complex64, Settings};
 use realtime::clock::monotonic_ns;
 use realtime::timing::{HlogWriter, IntervalCollector, Percentiles, TimingSet};
@@ -60,16 +62,31 @@ pub struct ProvenPeaks {
     pub settings: Settings,
     /// Their loops, every one proven.
     pub built: BuiltSettings,
+    /// The filters that follow their lines (empty: every filter fixed); each one's range
+    /// proven.
+    pub tracking: TrackingBank,
+    /// With tracking filters: C_mp's cascade without them (the PID, the notches, the fixed
+    /// peak filters), which they follow on the RT thread.
+    pub cascade_without_tracked: Option<Cascade>,
 }
 
 impl ProvenPeaks {
     /// The new track-peaks controller, ready for the RT thread (allocates: control thread).
-    pub fn track_peaks_filter(&self) -> Box<CascadeFilter> {
-        let built = self
-            .built
-            .for_mode(Mode::TrackPeaks)
-            .expect("track-peaks runs a built loop");
-        Box::new(CascadeFilter::new(built.controller.cascade.clone()))
+    pub fn track_peaks_filter(&self) -> Box<TrackPeaks> {
+        let cascade = match &self.cascade_without_tracked {
+            Some(cascade) => cascade.clone(),
+            None => self
+                .built
+                .for_mode(Mode::TrackPeaks)
+                .expect("track-peaks runs a built loop")
+                .controller
+                .cascade
+                .clone(),
+        };
+        Box::new(TrackPeaks {
+            cascade: CascadeFilter::new(cascade),
+            tracking: self.tracking,
+        })
     }
 
     /// The design's sampled loop: its modulus margin and where it is.
@@ -80,6 +97,104 @@ impl ProvenPeaks {
             .expect("track-peaks runs a built loop");
         (built.modulus_margin, built.modulus_margin_hz)
     }
+}
+
+/// Points of a tracking range at which the loop is proven (ends included).
+pub const TRACKING_RANGE_POINTS: usize = 9;
+
+/// The tracking filters of `settings`' C_mp (`tracked`: their index among its peak filters
+/// and their spec), each proven over its range before anything is switched in: the loop is
+/// built and checked (`Settings::build`: stable, modulus margin above the floor) with each
+/// filter at [`TRACKING_RANGE_POINTS`] frequencies across its range, the others where they
+/// start, and with all of them at the low ends and at the high ends together (C_mp alone,
+/// `Settings::prove_c_mp`: the other loops do not change). Returns the
+/// bank and C_mp's cascade without the tracked filters (they run after it). Control
+/// thread: allocates.
+fn prove_tracking(
+    settings: &Settings,
+    tracked: &[(usize, &PeakFilterSpec)],
+) -> Result<(TrackingBank, Cascade), Refusal> {
+    if settings.sampling.discretisation != Method::PoleZeroMatching {
+        return Err(refuse(
+            ReasonCode::DesignRefused,
+            "tracking peak filters are realised pole-zero matched (eq. (11)); these settings discretise otherwise",
+        ));
+    }
+    let config = TrackingConfig::default();
+    let sample_period_s = settings.sample_period_s();
+    let mut filters = Vec::with_capacity(tracked.len());
+    for &(i, spec) in tracked {
+        let peak = &settings.tracking.peak_filters[i];
+        let tracking_spec = TrackingSpec {
+            freq_hz: peak.freq_hz,
+            d_p: peak.d_p,
+            zeta_p: peak.zeta_p,
+            zeros: peak.zeros,
+            range_hz: [spec.track_lo_hz, spec.track_hi_hz],
+            min_amplitude_a: spec.min_amplitude_a,
+        };
+        let filter = TrackingPeak::new(tracking_spec, &config, sample_period_s).map_err(|err| {
+            refuse(
+                ReasonCode::InvalidValue,
+                format!("peak_design.filters[{i}]: {err}"),
+            )
+        })?;
+        filters.push(filter);
+    }
+    let at = |moves: &[(usize, f64)]| -> Result<(), String> {
+        let mut moved = settings.clone();
+        for &(i, f) in moves {
+            moved.tracking.peak_filters[i].freq_hz = f;
+        }
+        moved
+            .prove_c_mp()
+            .map(|_| ())
+            .map_err(|err| err.to_string())
+    };
+    for &(i, spec) in tracked {
+        let [lo, hi] = [spec.track_lo_hz, spec.track_hi_hz];
+        for k in 0..TRACKING_RANGE_POINTS {
+            let f = lo + (hi - lo) * k as f64 / (TRACKING_RANGE_POINTS - 1) as f64;
+            at(&[(i, f)]).map_err(|err| {
+                refuse(
+                    ReasonCode::DesignRefused,
+                    format!(
+                        "peak_design.filters[{i}]: tracking range {lo:.1}-{hi:.1} Hz not proven: at {f:.2} Hz, {err}"
+                    ),
+                )
+            })?;
+        }
+    }
+    for (end, name) in [(0, "low"), (1, "high")] {
+        let moves: Vec<(usize, f64)> = tracked
+            .iter()
+            .map(|&(i, spec)| (i, [spec.track_lo_hz, spec.track_hi_hz][end]))
+            .collect();
+        at(&moves).map_err(|err| {
+            refuse(
+                ReasonCode::DesignRefused,
+                format!("tracking ranges not proven with every filter at its {name} end: {err}"),
+            )
+        })?;
+    }
+    let mut fixed = settings.clone();
+    let tracked_index: Vec<usize> = tracked.iter().map(|&(i, _)| i).collect();
+    fixed.tracking.peak_filters = settings
+        .tracking
+        .peak_filters
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| !tracked_index.contains(i))
+        .map(|(_, p)| p.clone())
+        .collect();
+    let cascade = fixed
+        .discrete_controllers()
+        .map_err(|err| refuse(ReasonCode::DesignRefused, err.to_string()))?
+        .c_mp
+        .cascade;
+    let bank = TrackingBank::new(&filters)
+        .map_err(|err| refuse(ReasonCode::InvalidValue, err.to_string()))?;
+    Ok((bank, cascade))
 }
 
 /// Validates requests against the loop's designs.
@@ -335,7 +450,27 @@ impl RequestValidator {
         let built = settings
             .build()
             .map_err(|err| refuse(ReasonCode::DesignRefused, err.to_string()))?;
-        Ok(Some(ProvenPeaks { settings, built }))
+        let tracked: Vec<(usize, &PeakFilterSpec)> = design
+            .valid()
+            .iter()
+            .enumerate()
+            .filter(|(_, spec)| spec.tracks())
+            .collect();
+        if tracked.is_empty() {
+            return Ok(Some(ProvenPeaks {
+                settings,
+                built,
+                tracking: TrackingBank::EMPTY,
+                cascade_without_tracked: None,
+            }));
+        }
+        let (tracking, cascade) = prove_tracking(&settings, &tracked)?;
+        Ok(Some(ProvenPeaks {
+            settings,
+            built,
+            tracking,
+            cascade_without_tracked: Some(cascade),
+        }))
     }
 
     /// Adopts a design the RT thread has switched in: later requests are checked against
@@ -743,6 +878,7 @@ impl ControlThread {
             rt_core: self.rt_core,
             events_published: self.events_published,
             events_dropped: s.events_dropped.load(Relaxed),
+            tracking: s.tracking_status(),
         };
         let _ = self.status.publish(status);
     }

@@ -26,6 +26,7 @@
 use bus::LoopEvent;
 use control::biquad::CascadeFilter;
 use control::loop_controller::ModeChange;
+use control::tracking::TrackingBank;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -36,9 +37,19 @@ pub enum Change {
     /// A mode with its excitation.
     Mode(ModeChange),
     /// A new track-peaks controller C_mp (new peak filters, eq. (15)), built and proven on
-    /// the control thread; applied bumplessly (`LoopController::replace_track_peaks`),
+    /// the control thread; applied bumplessly (`LoopController::replace_track_peaks_tracking`),
     /// swapped in place so the box comes back holding the old one.
-    TrackPeaks(Box<CascadeFilter>),
+    TrackPeaks(Box<TrackPeaks>),
+}
+
+/// Track-peaks' controller: the cascade (PID, notches, fixed peak filters) and the peak
+/// filters that follow their lines (empty when every filter is fixed).
+#[derive(Debug)]
+pub struct TrackPeaks {
+    /// The cascade.
+    pub cascade: CascadeFilter,
+    /// The tracking filters after it.
+    pub tracking: TrackingBank,
 }
 
 impl From<ModeChange> for Change {

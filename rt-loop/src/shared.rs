@@ -2,6 +2,8 @@
 //! atomics, written with `Relaxed` stores by one writer (wait-free), read
 //! for status and health.
 
+use bus::TrackingStatus;
+use control::tracking::{MAX_TRACKED, TrackingBank};
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering::Relaxed};
 
 /// Shared between the RT thread and the control thread. Each field has one
@@ -64,6 +66,11 @@ pub struct SharedStatus {
     /// Robot servo request (simulation): a [`ServoRequest`] as `u32`
     /// ([`SharedStatus::servo_request`], [`SharedStatus::request_servo`]).
     servo_request: AtomicU32,
+    /// The tracking filters of track-peaks ([`SharedStatus::store_tracking`]): how many,
+    /// which are locked, and each one's filter frequency, estimate and amplitude as bits.
+    tracking_count: AtomicU32,
+    tracking_locked: AtomicU32,
+    tracking: [[AtomicU64; 3]; MAX_TRACKED],
 }
 
 /// What the operator asked of the robot servo (a simulated disturbance
@@ -117,6 +124,40 @@ impl SharedStatus {
     #[inline]
     pub fn set_actuator_current_a(&self, a: f64) {
         self.actuator_current_bits.store(a.to_bits(), Relaxed);
+    }
+
+    /// Stores the tracking filters' state (RT thread, every
+    /// [`crate::task::TRACKING_STATUS_EVERY`] samples; plain stores, no allocation).
+    /// The fields are stored one by one: a reader may see one filter from this store and
+    /// another from the last, 10 ms apart, which the status can live with.
+    #[inline]
+    pub fn store_tracking(&self, bank: &TrackingBank) {
+        let mut locked = 0u32;
+        for (i, (slot, f)) in self.tracking.iter().zip(bank.filters()).enumerate() {
+            slot[0].store(f.filter_hz().to_bits(), Relaxed);
+            slot[1].store(f.estimate_hz().to_bits(), Relaxed);
+            slot[2].store(f.amplitude_a().to_bits(), Relaxed);
+            if f.locked() {
+                locked |= 1 << i;
+            }
+        }
+        self.tracking_locked.store(locked, Relaxed);
+        self.tracking_count.store(bank.len() as u32, Relaxed);
+    }
+
+    /// The tracking filters as the status carries them.
+    pub fn tracking_status(&self) -> TrackingStatus {
+        let mut status = TrackingStatus {
+            count: self.tracking_count.load(Relaxed),
+            locked: self.tracking_locked.load(Relaxed),
+            ..TrackingStatus::default()
+        };
+        for (i, slot) in self.tracking.iter().enumerate() {
+            status.filter_hz[i] = f64::from_bits(slot[0].load(Relaxed));
+            status.estimate_hz[i] = f64::from_bits(slot[1].load(Relaxed));
+            status.amplitude_a[i] = f64::from_bits(slot[2].load(Relaxed));
+        }
+        status
     }
 }
 

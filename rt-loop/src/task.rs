@@ -3,7 +3,7 @@
 //! never allocates, blocks or locks; its only syscalls are the clock read
 //! and, with `sleep-spin`, the sleep of the wait strategy.
 
-use crate::handoff::{Applied, Change, RtEnd};
+use crate::handoff::{Applied, Change, RtEnd, TrackPeaks};
 use crate::shared::{ServoRequest, SharedStatus};
 use bus::stall::{StallInput, StallTracker};
 use bus::{
@@ -23,6 +23,10 @@ use std::sync::atomic::Ordering::Relaxed;
 /// (`io.command_timeout_periods` of the paper's config), a phase error of
 /// at most 11° of the 150 Hz peak filter. A longer gap trips (`SensorGap`).
 pub const MAX_SKIPPED_SAMPLES: u64 = 4;
+
+/// The tracking filters' frequencies are stored for the status every this many samples
+/// (10 ms at 20 kHz; the status goes out at about 10 Hz).
+pub const TRACKING_STATUS_EVERY: u64 = 200;
 
 /// Names of rt-loop's histograms (ns), in [`TimingSet`] order.
 pub const TIMING_NAMES: [&str; 4] = ["period", "transport", "compute", "sample_to_command"];
@@ -207,9 +211,11 @@ impl<C: Clock> RtTask<C> {
                     self.shared.trip_seq.store(0, Relaxed);
                     (Change::Mode(replaced), Some(mode))
                 }
-                Change::TrackPeaks(mut filter) => {
-                    self.controller.replace_track_peaks(&mut filter);
-                    (Change::TrackPeaks(filter), None)
+                Change::TrackPeaks(mut peaks) => {
+                    let TrackPeaks { cascade, tracking } = &mut *peaks;
+                    self.controller
+                        .replace_track_peaks_tracking(cascade, tracking);
+                    (Change::TrackPeaks(peaks), None)
                 }
             };
             self.handoff.acknowledge(Applied {
@@ -503,6 +509,9 @@ impl<C: Clock> RtTask<C> {
         self.shared.set_actuator_current_a(out.command_a);
         self.shared.mode.store(out.mode.as_u32(), Relaxed);
         self.shared.flags.store(flags.bits(), Relaxed);
+        if sample.seq.is_multiple_of(TRACKING_STATUS_EVERY) {
+            self.shared.store_tracking(self.controller.tracking());
+        }
         self.timing.maybe_rotate(done_ns);
     }
 

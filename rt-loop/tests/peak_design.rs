@@ -15,13 +15,7 @@ fn validator() -> RequestValidator {
 }
 
 fn spec(freq_hz: f64, d_p: f64, zeta_p: f64, zeros: PeakZerosKind) -> PeakFilterSpec {
-    PeakFilterSpec {
-        freq_hz,
-        d_p,
-        zeta_p,
-        zeros: zeros.into(),
-        _reserved: 0,
-    }
+    PeakFilterSpec::fixed(freq_hz, d_p, zeta_p, zeros)
 }
 
 fn request(filters: &[PeakFilterSpec]) -> ModeRequest {
@@ -46,9 +40,11 @@ fn a_design_on_the_lines_is_proven_and_carries_the_new_controller() {
     assert!(margin >= 0.4, "{margin}");
     // The controller handed to the RT thread is the proven loop's.
     let built = proven.built.for_mode(Mode::TrackPeaks).unwrap();
-    assert_eq!(
-        proven.track_peaks_filter().cascade(),
-        &built.controller.cascade
+    let handed = proven.track_peaks_filter();
+    assert_eq!(handed.cascade.cascade(), &built.controller.cascade);
+    assert!(
+        handed.tracking.is_empty(),
+        "fixed filters: no tracking bank"
     );
     // A request without a design has none.
     assert!(
@@ -160,6 +156,74 @@ fn an_autotuned_pid_comes_with_its_peak_design_and_is_proven_with_it() {
     assert_eq!(
         refusal.code,
         ReasonCode::DesignRefused,
+        "{}",
+        refusal.message
+    );
+}
+
+#[test]
+fn a_tracking_design_is_proven_over_its_range_and_runs_after_c_m() {
+    let validator = validator();
+    let design = [
+        spec(100.0, 10.0, 0.005, PeakZerosKind::Lhp).tracking([80.0, 125.0], 0.02),
+        spec(150.0, 10.0, 0.005, PeakZerosKind::Lhp),
+    ];
+    let started = std::time::Instant::now();
+    let proven = validator
+        .validate_peak_design(&request(&design))
+        .expect("proven")
+        .expect("a design");
+    println!("proven in {:?}", started.elapsed());
+    let handed = proven.track_peaks_filter();
+    // One tracked filter, at its start; the cascade is C_mp without it (the PID's two
+    // sections, the two notches, the fixed 150 Hz filter).
+    let tracked: Vec<_> = handed.tracking.filters().collect();
+    assert_eq!(tracked.len(), 1);
+    assert_eq!(tracked[0].filter_hz(), 100.0);
+    assert_eq!(tracked[0].spec().range_hz, [80.0, 125.0]);
+    let full = proven.built.for_mode(Mode::TrackPeaks).unwrap();
+    assert_eq!(
+        handed.cascade.cascade().sections().len() + 1,
+        full.controller.cascade.sections().len()
+    );
+}
+
+#[test]
+fn a_tracking_range_the_loop_cannot_carry_is_refused_naming_where() {
+    let validator = validator();
+    // From 100 Hz up to 600 Hz, past the ~280 Hz crossover with LHP zeros: the loop at the
+    // top of the range is below the margin floor or unstable.
+    let design = [spec(100.0, 10.0, 0.005, PeakZerosKind::Lhp).tracking([90.0, 600.0], 0.02)];
+    let refusal = validator
+        .validate_peak_design(&request(&design))
+        .expect_err("refused");
+    assert_eq!(
+        refusal.code,
+        ReasonCode::DesignRefused,
+        "{}",
+        refusal.message
+    );
+    assert!(
+        refusal.message.contains("peak_design.filters[0]")
+            && refusal
+                .message
+                .contains("tracking range 90.0-600.0 Hz not proven: at"),
+        "{}",
+        refusal.message
+    );
+    // A range that does not hold the start is refused as a bad value.
+    let design = [spec(100.0, 10.0, 0.005, PeakZerosKind::Lhp).tracking([110.0, 130.0], 0.02)];
+    let refusal = validator
+        .validate_peak_design(&request(&design))
+        .expect_err("refused");
+    assert_eq!(
+        refusal.code,
+        ReasonCode::InvalidValue,
+        "{}",
+        refusal.message
+    );
+    assert!(
+        refusal.message.contains("range_hz[0]"),
         "{}",
         refusal.message
     );

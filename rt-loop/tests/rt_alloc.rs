@@ -78,13 +78,25 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
     let mut counted = 0u64;
     let mut acknowledged = Vec::new();
     let warm_up = 1_000;
-    // New peak filters (120/180 Hz), built here, off the RT path.
-    let mut moved = settings.clone();
-    moved.tracking.peak_filters[0].freq_hz = 120.0;
-    moved.tracking.peak_filters[1].freq_hz = 180.0;
-    let mut new_peaks = Some(Box::new(control::biquad::CascadeFilter::new(
-        moved.discrete_controllers().unwrap().c_mp.cascade,
-    )));
+    // New peak filters that follow their lines, started off them at 105/155 Hz (the lines
+    // are at 100/150 Hz): proven by rt-loop's validator and built here, off the RT path.
+    // On the RT thread they lock, slew to the lines and follow them, recomputing their
+    // coefficients sample by sample: all of it under the counting allocator.
+    let tracked = |f: f64| {
+        bus::PeakFilterSpec::fixed(f, 10.0, 0.005, bus::PeakZerosKind::Lhp)
+            .tracking([0.85 * f, 1.15 * f], 0.02)
+    };
+    let validator =
+        rt_loop::control_thread::RequestValidator::new(&settings, &settings.build().unwrap());
+    let proven = validator
+        .validate_peak_design(
+            &bus::ModeRequest::new(8)
+                .with_peak_design(bus::PeakDesign::new(&[tracked(105.0), tracked(155.0)]).unwrap()),
+        )
+        .expect("proven")
+        .expect("a design");
+    let mut new_peaks = Some(proven.track_peaks_filter());
+    let mut tracking_seen = None;
     for k in 1..=CYCLES + warm_up {
         if k == CYCLES / 4 {
             let filter = new_peaks.take().unwrap();
@@ -93,6 +105,9 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
                     .offer(8, handoff::Change::TrackPeaks(filter))
                     .is_ok()
             );
+        }
+        if k == CYCLES / 2 - 1 {
+            tracking_seen = Some(shared.tracking_status());
         }
         if k == CYCLES / 2 {
             // A mode switch with an excitation built here, off the RT path.
@@ -163,6 +178,14 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
         "timing intervals were handed over ({intervals})"
     );
     assert_eq!(acknowledged, [8, 7], "both changes applied, in order");
+    // The tracking filters found their lines from 5 Hz off within the 1.25 s they ran
+    // (status stored by the RT thread; the type-2 loop may still overshoot a little).
+    let seen = tracking_seen.unwrap();
+    let filters: Vec<_> = seen.filters().collect();
+    assert_eq!(filters.len(), 2, "{seen:?}");
+    for ((filter_hz, _, _, locked), line_hz) in filters.iter().zip([100.0, 150.0]) {
+        assert!(*locked && (filter_hz - line_hz).abs() < 0.5, "{filters:?}");
+    }
     assert_eq!(task_mode(&shared), Mode::Track);
     // The loop really controls: tracking error in the tens of nm.
     let rms_nm = (sum_sq / counted as f64).sqrt() * 1e3;

@@ -139,16 +139,12 @@ pub fn peak_design(design: &AutoPeakDesign) -> Result<PeakDesign, ExperimentErro
 pub fn peak_design_of(filters: &[PeakSettings]) -> Result<PeakDesign, ExperimentError> {
     let specs: Vec<PeakFilterSpec> = filters
         .iter()
-        .map(|f| PeakFilterSpec {
-            freq_hz: f.freq_hz,
-            d_p: f.d_p,
-            zeta_p: f.zeta_p,
-            zeros: match f.zeros {
+        .map(|f| {
+            let zeros = match f.zeros {
                 PeakZeros::Lhp => PeakZerosKind::Lhp,
                 PeakZeros::Rhp => PeakZerosKind::Rhp,
-            }
-            .into(),
-            _reserved: 0,
+            };
+            PeakFilterSpec::fixed(f.freq_hz, f.d_p, f.zeta_p, zeros)
         })
         .collect();
     PeakDesign::new(&specs).map_err(|e| ExperimentError::Analysis(e.to_string()))
@@ -328,49 +324,38 @@ pub fn run(
     stop: Option<Arc<AtomicBool>>,
     log: &mut dyn FnMut(&str),
 ) -> Result<AutoPeaksOutcome, ExperimentError> {
-    crate::experiment::run_safely(
-        sup,
-        settings,
-        &crate::experiment::Durations::default(),
-        stop,
-        log,
-        |run| {
-            run.ask("servo on", Request::robot_servo(true))?;
-            let analyzing = run.ask("analyze", Request::mode(Mode::Analyze))?;
-            run.record(analyzing + run.durations.settle, 1)?;
-            (run.log)("C_m, robot servo on");
-            let cm = window(run, "C_m", Mode::Track, Request::mode(Mode::Track))?;
-            (run.log)(&format!("  {:.2} nm rms", cm.rms_nm()));
-            (run.log)("the configured C_mp (peak filters on), robot servo on");
-            let fixed = window(
-                run,
-                "configured C_mp",
-                Mode::TrackPeaks,
-                Request::peak_filters(true),
-            )?;
-            (run.log)(&format!("  {:.2} nm rms", fixed.rms_nm()));
-            (run.log)(
-                "automatic peak filters: lines found under C_m, designed, gated, switched in",
-            );
-            let (designed, effective) = lock_and_switch(run, settings)?;
-            let settle = run.durations.settle;
-            let samples = run.durations.record;
-            let auto = run.record(effective + settle, samples)?;
-            expect_mode(&auto, Mode::TrackPeaks, "automatic C_mp")?;
-            (run.log)(&format!("  {:.2} nm rms", auto.rms_nm()));
-            run.ask("analyze", Request::mode(Mode::Analyze))?;
-            let mut results =
-                AutoPeaksResults::new(&designed, [cm.rms_nm(), fixed.rms_nm(), auto.rms_nm()]);
-            results.trips = std::mem::take(&mut run.trips);
-            results.lockstep = cm.lockstep;
-            results.lost_samples = run.capture.lost_total;
-            Ok(AutoPeaksOutcome {
-                results,
-                designed,
-                records: [cm, fixed, auto],
-            })
-        },
-    )
+    crate::experiment::run_with_default_durations(sup, settings, stop, log, |run| {
+        run.servo_on_and_analyze()?;
+        (run.log)("C_m, robot servo on");
+        let cm = window(run, "C_m", Mode::Track, Request::mode(Mode::Track))?;
+        (run.log)(&format!("  {:.2} nm rms", cm.rms_nm()));
+        (run.log)("the configured C_mp (peak filters on), robot servo on");
+        let fixed = window(
+            run,
+            "configured C_mp",
+            Mode::TrackPeaks,
+            Request::peak_filters(true),
+        )?;
+        (run.log)(&format!("  {:.2} nm rms", fixed.rms_nm()));
+        (run.log)("automatic peak filters: lines found under C_m, designed, gated, switched in");
+        let (designed, effective) = lock_and_switch(run, settings)?;
+        let settle = run.durations.settle;
+        let samples = run.durations.record;
+        let auto = run.record(effective + settle, samples)?;
+        expect_mode(&auto, Mode::TrackPeaks, "automatic C_mp")?;
+        (run.log)(&format!("  {:.2} nm rms", auto.rms_nm()));
+        run.ask("analyze", Request::mode(Mode::Analyze))?;
+        let mut results =
+            AutoPeaksResults::new(&designed, [cm.rms_nm(), fixed.rms_nm(), auto.rms_nm()]);
+        results.trips = std::mem::take(&mut run.trips);
+        results.lockstep = cm.lockstep;
+        results.lost_samples = run.capture.lost_total;
+        Ok(AutoPeaksOutcome {
+            results,
+            designed,
+            records: [cm, fixed, auto],
+        })
+    })
 }
 
 /// What `supervisor experiment auto-peaks` measured.

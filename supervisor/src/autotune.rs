@@ -99,103 +99,94 @@ pub fn run(
     stop: Option<Arc<AtomicBool>>,
     log: &mut dyn FnMut(&str),
 ) -> Result<AutotuneResults, ExperimentError> {
-    crate::experiment::run_safely(
-        sup,
-        settings,
-        &crate::experiment::Durations::default(),
-        stop,
-        log,
-        |run| {
-            run.ask("servo on", Request::robot_servo(true))?;
-            let analyzing = run.ask("analyze", Request::mode(Mode::Analyze))?;
-            run.record(analyzing + run.durations.settle, 1)?;
-            run.ask_when_settled("track", Request::mode(Mode::Track))?;
-            (run.log)("the configured C_mp, robot servo on");
-            let baseline = window(
-                run,
-                "configured C_mp",
-                Mode::TrackPeaks,
-                Request::peak_filters(true),
-            )?;
-            (run.log)(&format!("  {:.2} nm rms", baseline.rms_nm()));
-            (run.log)("the disturbance under C_m (0.5 s), then the search");
-            let settle = run.durations.settle;
-            let measured = run.phase("disturbance", Mode::Track, |run| {
-                let effective = run.ask("track", Request::mode(Mode::Track))?;
-                let lock = run.record_contiguous(effective + settle, LOCK_SAMPLES)?;
-                expect_mode(&lock, Mode::Track, "disturbance")?;
-                measure_disturbance(settings, &lock)
-            })?;
-            let started = std::time::Instant::now();
-            let tuned: Autotuned = autotune(settings, &measured.specs, &measured.spectrum, rules)
-                .map_err(|e| ExperimentError::Analysis(e.to_string()))?;
-            let search_s = started.elapsed().as_secs_f64();
-            let chosen = &tuned.chosen;
-            (run.log)(&format!(
-                "  lines {:?} Hz; chosen f_c {:.1} Hz, γ {:.2} ({} candidates, {search_s:.1} s): predicted {:.2} nm at modulus margin {:.3} (the configured C_mp: {:.2} nm at {:.3})",
-                measured
-                    .lines
-                    .iter()
-                    .map(|l| (l.f_hz * 100.0).round() / 100.0)
-                    .collect::<Vec<_>>(),
-                chosen.crossover_hz,
-                chosen.gamma,
-                tuned.evaluated,
-                chosen.predicted_nm,
-                tuned.gate.modulus_margin,
-                tuned.configured.predicted_nm,
-                tuned.configured.modulus_margin
-            ));
-            let request = Request::peak_filters(true)
-                .with_peak_design(peak_design_of(&chosen.peak_filters)?)
-                .with_tracking_pid(pid_spec(&chosen.pid));
-            let effective = run.ask("tuned controller", request)?;
-            let samples = run.durations.record;
-            let tuned_record = run.record(effective + settle, samples)?;
-            expect_mode(&tuned_record, Mode::TrackPeaks, "tuned controller")?;
-            let tuned_nm = tuned_record.rms_nm();
-            (run.log)(&format!("  {tuned_nm:.2} nm rms"));
-            let reverted = tuned_nm > 1.1 * chosen.predicted_nm || tuned_nm > baseline.rms_nm();
-            if reverted {
-                (run.log)(
-                    "  worse than predicted or than the baseline: the configured C_mp comes back",
-                );
-                let back = Request::peak_filters(true)
-                    .with_peak_design(peak_design_of(&settings.tracking.peak_filters)?)
-                    .with_tracking_pid(pid_spec(&settings.tracking.pid));
-                run.ask("configured controller back", back)?;
-            }
-            run.ask("analyze", Request::mode(Mode::Analyze))?;
-            Ok(AutotuneResults {
-                baseline_nm: baseline.rms_nm(),
-                tuned_nm,
-                predicted_nm: chosen.predicted_nm,
-                baseline_predicted_nm: tuned.configured.predicted_nm,
-                design: DesignEntry {
-                    crossover_hz: chosen.crossover_hz,
-                    gamma: chosen.gamma,
-                    kp: chosen.pid.kp,
-                    ki: chosen.pid.ki,
-                    kd: chosen.pid.kd,
-                    kt: chosen.pid.kt,
-                    notches: settings.tracking.notches.clone(),
-                    peak_filters: chosen.peak_filters.clone(),
-                },
-                gate: GateEntry {
-                    stable: tuned.gate.stable,
-                    modulus_margin: tuned.gate.modulus_margin,
-                    gain_margin_db: tuned.gate.gain_margin_db,
-                    phase_margin_deg: tuned.gate.phase_margin_deg,
-                },
-                reverted,
-                found_hz: measured.lines.iter().map(|l| l.f_hz).collect(),
-                evaluated: tuned.evaluated,
-                search_s,
-                trips: std::mem::take(&mut run.trips),
-                lockstep: baseline.lockstep,
-            })
-        },
-    )
+    crate::experiment::run_with_default_durations(sup, settings, stop, log, |run| {
+        run.servo_on_and_analyze()?;
+        run.ask_when_settled("track", Request::mode(Mode::Track))?;
+        (run.log)("the configured C_mp, robot servo on");
+        let baseline = window(
+            run,
+            "configured C_mp",
+            Mode::TrackPeaks,
+            Request::peak_filters(true),
+        )?;
+        (run.log)(&format!("  {:.2} nm rms", baseline.rms_nm()));
+        (run.log)("the disturbance under C_m (0.5 s), then the search");
+        let settle = run.durations.settle;
+        let measured = run.phase("disturbance", Mode::Track, |run| {
+            let effective = run.ask("track", Request::mode(Mode::Track))?;
+            let lock = run.record_contiguous(effective + settle, LOCK_SAMPLES)?;
+            expect_mode(&lock, Mode::Track, "disturbance")?;
+            measure_disturbance(settings, &lock)
+        })?;
+        let started = std::time::Instant::now();
+        let tuned: Autotuned = autotune(settings, &measured.specs, &measured.spectrum, rules)
+            .map_err(|e| ExperimentError::Analysis(e.to_string()))?;
+        let search_s = started.elapsed().as_secs_f64();
+        let chosen = &tuned.chosen;
+        (run.log)(&format!(
+            "  lines {:?} Hz; chosen f_c {:.1} Hz, γ {:.2} ({} candidates, {search_s:.1} s): predicted {:.2} nm at modulus margin {:.3} (the configured C_mp: {:.2} nm at {:.3})",
+            measured
+                .lines
+                .iter()
+                .map(|l| (l.f_hz * 100.0).round() / 100.0)
+                .collect::<Vec<_>>(),
+            chosen.crossover_hz,
+            chosen.gamma,
+            tuned.evaluated,
+            chosen.predicted_nm,
+            tuned.gate.modulus_margin,
+            tuned.configured.predicted_nm,
+            tuned.configured.modulus_margin
+        ));
+        let request = Request::peak_filters(true)
+            .with_peak_design(peak_design_of(&chosen.peak_filters)?)
+            .with_tracking_pid(pid_spec(&chosen.pid));
+        let effective = run.ask("tuned controller", request)?;
+        let samples = run.durations.record;
+        let tuned_record = run.record(effective + settle, samples)?;
+        expect_mode(&tuned_record, Mode::TrackPeaks, "tuned controller")?;
+        let tuned_nm = tuned_record.rms_nm();
+        (run.log)(&format!("  {tuned_nm:.2} nm rms"));
+        let reverted = tuned_nm > 1.1 * chosen.predicted_nm || tuned_nm > baseline.rms_nm();
+        if reverted {
+            (run.log)(
+                "  worse than predicted or than the baseline: the configured C_mp comes back",
+            );
+            let back = Request::peak_filters(true)
+                .with_peak_design(peak_design_of(&settings.tracking.peak_filters)?)
+                .with_tracking_pid(pid_spec(&settings.tracking.pid));
+            run.ask("configured controller back", back)?;
+        }
+        run.ask("analyze", Request::mode(Mode::Analyze))?;
+        Ok(AutotuneResults {
+            baseline_nm: baseline.rms_nm(),
+            tuned_nm,
+            predicted_nm: chosen.predicted_nm,
+            baseline_predicted_nm: tuned.configured.predicted_nm,
+            design: DesignEntry {
+                crossover_hz: chosen.crossover_hz,
+                gamma: chosen.gamma,
+                kp: chosen.pid.kp,
+                ki: chosen.pid.ki,
+                kd: chosen.pid.kd,
+                kt: chosen.pid.kt,
+                notches: settings.tracking.notches.clone(),
+                peak_filters: chosen.peak_filters.clone(),
+            },
+            gate: GateEntry {
+                stable: tuned.gate.stable,
+                modulus_margin: tuned.gate.modulus_margin,
+                gain_margin_db: tuned.gate.gain_margin_db,
+                phase_margin_deg: tuned.gate.phase_margin_deg,
+            },
+            reverted,
+            found_hz: measured.lines.iter().map(|l| l.f_hz).collect(),
+            evaluated: tuned.evaluated,
+            search_s,
+            trips: std::mem::take(&mut run.trips),
+            lockstep: baseline.lockstep,
+        })
+    })
 }
 
 /// The results as text: the chosen parameters beside the paper's, predicted and measured.

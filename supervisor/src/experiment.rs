@@ -490,6 +490,15 @@ pub(crate) struct Runner<'a> {
 }
 
 impl Runner<'_> {
+    /// The robot's servo on, the loop in analyze (C_30), and the settling recorded past:
+    /// where the experiments on the robot's disturbance start.
+    pub(crate) fn servo_on_and_analyze(&mut self) -> Result<(), ExperimentError> {
+        self.ask("servo on", Request::robot_servo(true))?;
+        let analyzing = self.ask("analyze", Request::mode(Mode::Analyze))?;
+        self.record(analyzing + self.durations.settle, 1)?;
+        Ok(())
+    }
+
     fn check_stop(&self, step: &str) -> Result<(), ExperimentError> {
         if self
             .stop
@@ -788,6 +797,18 @@ pub(crate) fn run_safely<T>(
         log(&leave_safe(sup));
     }
     result
+}
+
+/// [`run_safely`] with the default [`Durations`] (the experiments other than the paper's,
+/// whose phases are sized by what they measure).
+pub(crate) fn run_with_default_durations<T>(
+    sup: &mut Supervisor,
+    settings: &Settings,
+    stop: Option<Arc<AtomicBool>>,
+    log: &mut dyn FnMut(&str),
+    body: impl FnOnce(&mut Runner<'_>) -> Result<T, ExperimentError>,
+) -> Result<T, ExperimentError> {
+    run_safely(sup, settings, &Durations::default(), stop, log, body)
 }
 
 fn paper_sequence(

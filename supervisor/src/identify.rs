@@ -293,31 +293,24 @@ pub fn run(
     stop: Option<Arc<AtomicBool>>,
     log: &mut dyn FnMut(&str),
 ) -> Result<IdentifyOutcome, ExperimentError> {
-    crate::experiment::run_safely(
-        sup,
-        settings,
-        &crate::experiment::Durations::default(),
-        stop,
-        log,
-        |run| {
-            let identified = measure(run, settings, config)?;
-            let rows = rows(&identified.summary);
-            let all_ok = rows.iter().all(|r| r.ok);
-            let lockstep = identified.passes.iter().any(|p| p.record.lockstep);
-            Ok(IdentifyOutcome {
-                results: IdentifyResults {
-                    summary: identified.summary.clone(),
-                    passes: identified.passes.iter().map(|p| p.plan.clone()).collect(),
-                    rows,
-                    all_ok,
-                    lost_samples: run.capture.lost_total,
-                    lockstep,
-                    trips: std::mem::take(&mut run.trips),
-                },
-                identified,
-            })
-        },
-    )
+    crate::experiment::run_with_default_durations(sup, settings, stop, log, |run| {
+        let identified = measure(run, settings, config)?;
+        let rows = rows(&identified.summary);
+        let all_ok = rows.iter().all(|r| r.ok);
+        let lockstep = identified.passes.iter().any(|p| p.record.lockstep);
+        Ok(IdentifyOutcome {
+            results: IdentifyResults {
+                summary: identified.summary.clone(),
+                passes: identified.passes.iter().map(|p| p.plan.clone()).collect(),
+                rows,
+                all_ok,
+                lost_samples: run.capture.lost_total,
+                lockstep,
+                trips: std::mem::take(&mut run.trips),
+            },
+            identified,
+        })
+    })
 }
 
 /// The table of an identification: the rows, then the fitted table beside the configured

@@ -18,6 +18,10 @@ use crate::status::{ModeTracker, ProcessStatus, SystemStatus, conditions_or_refu
 /// How long [`Supervisor::request`] waits for the rt-loop's answer.
 pub const ANSWER_TIMEOUT: Duration = Duration::from_secs(2);
 
+/// How long a request with tracking peak filters may take to be answered: rt-loop proves
+/// the loop at every point of each filter's range first.
+pub const TRACKING_PROOF_TIMEOUT: Duration = Duration::from_secs(15);
+
 /// Why [`Supervisor::connect`] failed.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 pub enum ConnectError {
@@ -329,7 +333,17 @@ impl Supervisor {
                 ),
             ));
         }
-        let end = Instant::now() + self.answer_timeout;
+        // rt-loop proves a tracking design's loop across each filter's range before it
+        // answers (about 0.1 s per point on this machine class, ~2 s for two filters).
+        let tracks = request
+            .peak_design
+            .is_some_and(|d| d.valid().iter().any(|f| f.tracks()));
+        let timeout = if tracks {
+            self.answer_timeout.max(TRACKING_PROOF_TIMEOUT)
+        } else {
+            self.answer_timeout
+        };
+        let end = Instant::now() + timeout;
         let response = loop {
             let connected = pending.is_connected();
             match pending.receive() {
@@ -354,7 +368,7 @@ impl Supervisor {
                     RefusalCode::NoAnswer,
                     format!(
                         "no answer from rt-loop within {:.1} s; the outcome is unknown (see `supervisor status`)",
-                        self.answer_timeout.as_secs_f64()
+                        timeout.as_secs_f64()
                     ),
                 ));
             }
