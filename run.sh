@@ -40,11 +40,16 @@
 #                            (robot servo on: C_m, the configured C_mp, then
 #                            peak filters designed for the lines found in
 #                            0.5 s of C_m's error, gated and switched in:
-#                            out/auto-peaks.json, out/auto-peaks.md) or
+#                            out/auto-peaks.json, out/auto-peaks.md; with
+#                            --track the filters follow lines that move) or
 #                            autotune (the crossover and γ of eq. (4)-(7)
 #                            chosen for the measured disturbance under the
 #                            margin floors, switched in, measured, reverted
 #                            if worse: out/autotune.json, out/autotune.md)
+#   --track                  with --experiment auto-peaks: the filters go in
+#                            tracked (their frequency follows the line within
+#                            a range rt-loop proves first), the error followed
+#                            to 1 s past a configured sweep's end
 #   --config FILE            the settings the set runs with (default
 #                            config/paper.toml): rt-loop, plant-sim and the
 #                            experiment all read it
@@ -82,7 +87,7 @@ set -euo pipefail
 cd "$(dirname "$0")"
 
 lockstep=0 interactive=0 headless=0 instance=nanotrack out=out io_cmd=""
-experiment=paper config=config/paper.toml
+experiment=paper config=config/paper.toml track=()
 tune=auto tuned=0
 args=("$@")
 while [ $# -gt 0 ]; do
@@ -98,6 +103,7 @@ while [ $# -gt 0 ]; do
     --io) io_cmd="$2"; shift ;;
     --experiment) experiment="$2"; shift ;;
     --config) config="$2"; shift ;;
+    --track) track=(--track) ;;
     -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; exit 0 ;;
     *) echo "run.sh: unknown argument '$1' (see ./run.sh --help)" >&2; exit 2 ;;
   esac
@@ -107,6 +113,9 @@ case "$experiment" in
   paper|identify|auto-peaks|autotune) ;;
   *) echo "run.sh: unknown experiment '$experiment' (paper, identify, auto-peaks or autotune)" >&2; exit 2 ;;
 esac
+if [ "${#track[@]}" -gt 0 ] && [ "$experiment" != auto-peaks ]; then
+  echo "run.sh: --track goes with --experiment auto-peaks only" >&2; exit 2
+fi
 if [ ! -r "$config" ]; then
   echo "run.sh: cannot read the config '$config'" >&2; exit 2
 fi
@@ -259,7 +268,7 @@ supervisor_nice=19
 # In the background and waited for, so that a signal (the parent-death
 # SIGTERM from rt-tune, a SIGTERM) ends the run at once.
 nice -n "$supervisor_nice" "$bin/supervisor" --instance "$instance" experiment "$experiment" \
-  --config "$config" --json "$out/$experiment.json" --report "$out" &
+  --config "$config" --json "$out/$experiment.json" --report "$out" "${track[@]}" &
 pids+=($!)
 wait $!
 rc=$?

@@ -220,6 +220,10 @@ pub struct LineSettings {
     /// Duration of the sweep (s); given together with `sweep_to_hz`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub sweep_s: Option<f64>,
+    /// Seconds of robot motion at `freq_hz` before the sweep begins (the robot at one
+    /// speed, then changing it); 0 when not given. Only with a sweep.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sweep_start_s: Option<f64>,
 }
 
 /// `[disturbance]`: the notes' model, d at the plant output.
@@ -548,6 +552,18 @@ impl Settings {
                     &format!("disturbance.robot_lines[{i}]"),
                     "sweep_to_hz and sweep_s go together".to_owned(),
                 ),
+            }
+            if let Some(start) = l.sweep_start_s {
+                c.non_negative(
+                    &format!("disturbance.robot_lines[{i}].sweep_start_s"),
+                    start,
+                );
+                if l.sweep_to_hz.is_none() {
+                    c.fail(
+                        &format!("disturbance.robot_lines[{i}].sweep_start_s"),
+                        "given without a sweep (sweep_to_hz and sweep_s)".to_owned(),
+                    );
+                }
             }
         }
         c.positive("actuator.current_limit_a", self.actuator.current_limit_a);

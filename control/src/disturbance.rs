@@ -309,6 +309,8 @@ struct Line {
     increment_end: f64,
     /// What `increment` changes by on each sample with the servo on.
     increment_step: f64,
+    /// Samples with the servo on left before the sweep begins.
+    sweep_delay: u64,
     /// Current phase in cycles, in [0, 1).
     phase: f64,
 }
@@ -318,7 +320,9 @@ impl Line {
     /// then stays at its end; the phase integrates it, so the sinusoid never jumps.
     #[inline]
     fn sweep(&mut self) {
-        if self.increment != self.increment_end {
+        if self.sweep_delay > 0 {
+            self.sweep_delay -= 1;
+        } else if self.increment != self.increment_end {
             let next = self.increment + self.increment_step;
             let passed = (next - self.increment_end) * self.increment_step >= 0.0;
             self.increment = if passed { self.increment_end } else { next };
@@ -397,6 +401,7 @@ impl DisturbanceModel {
                     increment,
                     increment_end,
                     increment_step,
+                    sweep_delay: (l.sweep_start_s.unwrap_or(0.0) / t).round() as u64,
                     phase: phi / TAU,
                 }
             })
@@ -585,6 +590,7 @@ mod tests {
             rms_um: 0.05,
             sweep_to_hz: Some(120.0),
             sweep_s: Some(10.0),
+            sweep_start_s: None,
         }];
         let mut model = DisturbanceModel::new(&settings).unwrap();
         let freq = |m: &DisturbanceModel| m.line_frequencies_hz(T)[0];
@@ -617,6 +623,39 @@ mod tests {
             err.contains("robot_lines[0]") && err.contains("sweep_s"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn a_delayed_sweep_holds_its_frequency_for_its_start_then_sweeps() {
+        let mut settings = Settings::paper();
+        settings.disturbance.robot_lines = vec![crate::config::LineSettings {
+            freq_hz: 100.0,
+            rms_um: 0.05,
+            sweep_to_hz: Some(120.0),
+            sweep_s: Some(10.0),
+            sweep_start_s: Some(3.0),
+        }];
+        let mut model = DisturbanceModel::new(&settings).unwrap();
+        model.set_servo(true);
+        let freq = |m: &DisturbanceModel| m.line_frequencies_hz(T)[0];
+        for _ in 0..3 * 20_000 {
+            model.next();
+        }
+        assert_eq!(freq(&model), 100.0, "3 s of motion at the first speed");
+        for _ in 0..5 * 20_000 {
+            model.next();
+        }
+        assert!((freq(&model) - 110.0).abs() < 0.01, "{}", freq(&model));
+        // A start without a sweep is refused, naming the field.
+        let mut bad = settings.clone();
+        bad.disturbance.robot_lines[0].sweep_to_hz = None;
+        bad.disturbance.robot_lines[0].sweep_s = None;
+        let err = bad.validate().unwrap_err().to_string();
+        assert!(err.contains("robot_lines[0].sweep_start_s"), "{err}");
+        bad = settings.clone();
+        bad.disturbance.robot_lines[0].sweep_start_s = Some(-1.0);
+        let err = bad.validate().unwrap_err().to_string();
+        assert!(err.contains("robot_lines[0].sweep_start_s"), "{err}");
     }
 
     #[test]

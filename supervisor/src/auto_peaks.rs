@@ -212,10 +212,14 @@ pub struct AutoPeaksResults {
     pub lockstep: bool,
     /// Samples lost in the telemetry over the run.
     pub lost_samples: u64,
+    /// With `--track`: the tracked filters, their ranges and how they followed
+    /// (`auto_nm` is then the rms over the follow window).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tracking: Option<crate::tracking::TrackingReport>,
 }
 
 impl AutoPeaksResults {
-    fn new(designed: &AutoDesigned, [baseline_nm, fixed_nm, auto_nm]: [f64; 3]) -> Self {
+    pub(crate) fn new(designed: &AutoDesigned, [baseline_nm, fixed_nm, auto_nm]: [f64; 3]) -> Self {
         let design = &designed.design;
         Self {
             baseline_nm,
@@ -254,6 +258,7 @@ impl AutoPeaksResults {
             trips: Vec::new(),
             lockstep: false,
             lost_samples: 0,
+            tracking: None,
         }
     }
 }
@@ -401,10 +406,16 @@ pub fn write_report(
     psd_panel.x_scale = Scale::Log;
     psd_panel.y_scale = Scale::Log;
     psd_panel.x_range = Some((10.0, 1000.0));
-    for (name, record) in ["C_m", "configured C_mp", "automatic C_mp"]
-        .iter()
-        .zip(&outcome.records)
-    {
+    let names = if outcome.results.tracking.is_some() {
+        [
+            "C_m, lines at rest",
+            "configured C_mp, lines at rest",
+            "tracked C_mp, followed",
+        ]
+    } else {
+        ["C_m", "configured C_mp", "automatic C_mp"]
+    };
+    for (name, record) in names.iter().zip(&outcome.records) {
         let nm: Vec<f64> = record.measurement.iter().map(|y| y * 1e3).collect();
         let config = WelchConfig::new(fs, 20_000, Window::Hann).with_overlap_fraction(0.5);
         let psd = welch(&nm, &config).map_err(|e| report(e.to_string()))?;
@@ -462,12 +473,30 @@ pub fn render(results: &AutoPeaksResults) -> String {
     use std::fmt::Write as _;
     let mut out = String::new();
     let _ = writeln!(out, "{:<44} {:>10}", "quantity", "nm rms");
-    for (name, v) in [
-        ("C_m, robot servo on", results.baseline_nm),
-        ("configured C_mp (Table III)", results.fixed_nm),
-        ("automatic C_mp", results.auto_nm),
-        ("automatic C_mp, predicted", results.predicted_nm),
-    ] {
+    let rows = match &results.tracking {
+        None => [
+            ("C_m, robot servo on".to_owned(), results.baseline_nm),
+            ("configured C_mp (Table III)".to_owned(), results.fixed_nm),
+            ("automatic C_mp".to_owned(), results.auto_nm),
+            ("automatic C_mp, predicted".to_owned(), results.predicted_nm),
+        ],
+        Some(t) => [
+            (
+                format!("tracked C_mp, the {:.1} s followed", t.run_s),
+                t.run_nm,
+            ),
+            ("C_m, the lines at rest".to_owned(), results.baseline_nm),
+            (
+                "configured C_mp, the lines at rest".to_owned(),
+                results.fixed_nm,
+            ),
+            (
+                "automatic C_mp, predicted at the lock".to_owned(),
+                results.predicted_nm,
+            ),
+        ],
+    };
+    for (name, v) in rows {
         let _ = writeln!(out, "{name:<44} {v:>10.2}");
     }
     let found: Vec<String> = results.found_hz.iter().map(|f| format!("{f:.2}")).collect();
@@ -491,6 +520,46 @@ pub fn render(results: &AutoPeaksResults) -> String {
     );
     for r in &results.refused {
         let _ = writeln!(out, "refused {:.2} Hz: {}", r.freq_hz, r.reason);
+    }
+    if let Some(t) = &results.tracking {
+        let ranges: Vec<String> = t
+            .design
+            .ranges_hz
+            .iter()
+            .map(|r| format!("{:.1}-{:.1}", r[0], r[1]))
+            .collect();
+        let _ = writeln!(
+            out,
+            "tracked within ±{:.0} % (proven by rt-loop): {} Hz",
+            t.design.range_fraction * 100.0,
+            ranges.join(", ")
+        );
+        if let Some(nm) = t.sweep_nm {
+            let _ = writeln!(
+                out,
+                "{:<44} {nm:>10.2}",
+                "tracked C_mp, the sweep and 1 s after"
+            );
+        }
+        for refused in &t.design.refused_ranges {
+            let _ = writeln!(out, "ranges refused: {refused}");
+        }
+        let finals: Vec<String> = t
+            .final_filter_hz
+            .iter()
+            .map(|f| format!("{f:.2}"))
+            .collect();
+        let _ = writeln!(
+            out,
+            "filters at the end: {} Hz; spectrum within {:.2} Hz of the estimates{}",
+            finals.join(", "),
+            t.max_spectrum_disagreement_hz,
+            if t.sweep_began_before {
+                "; the configured sweep began before the filters were in"
+            } else {
+                ""
+            }
+        );
     }
     out.push_str(&crate::experiment::render_trips(&results.trips));
     out

@@ -10,7 +10,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 use bus::stall::{Stall, StallInput, StallTracker};
-use bus::{BusSubscriber, SensorFlags, TelemetryBatch, TelemetryFlags};
+use bus::{BusSubscriber, SensorFlags, TelemetryBatch, TelemetryFlags, TelemetrySample};
 
 /// Why a stretch could not be read.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
@@ -71,6 +71,30 @@ impl Record {
     pub fn end_seq(&self) -> u64 {
         self.first_seq + self.measurement.len() as u64 + self.lost
     }
+
+    /// `next`, read after this one, appended: a gap between them counts as lost; a mode
+    /// `next` changed to (or left for) is this record's `left_mode` if it had none.
+    pub fn append(&mut self, next: Record) {
+        if self.measurement.is_empty() && self.lost == 0 {
+            *self = next;
+            return;
+        }
+        self.lost += next.first_seq.saturating_sub(self.end_seq()) + next.lost;
+        if self.left_mode.is_none() {
+            self.left_mode = if next.mode != self.mode && !next.measurement.is_empty() {
+                Some((next.first_seq, next.mode))
+            } else {
+                next.left_mode
+            };
+        }
+        self.seq.extend(next.seq);
+        self.measurement.extend(next.measurement);
+        self.excitation.extend(next.excitation);
+        self.command.extend(next.command);
+        self.flags.extend(next.flags);
+        self.stalls.extend(next.stalls);
+        self.out_of_range += next.out_of_range;
+    }
 }
 
 /// rms of `y` (µm) in nm.
@@ -90,6 +114,83 @@ pub struct Capture {
     pub lost_total: u64,
     /// Give up when this is set (the experiment's stop signals).
     pub stop: Option<Arc<AtomicBool>>,
+    /// Samples a stretch read past its end (the rest of its last batch), for the next one.
+    carried: Vec<TelemetrySample>,
+}
+
+/// A stretch being read.
+struct Stretch {
+    record: Record,
+    wanted: usize,
+    expected: u64,
+    stalls: StallTracker,
+}
+
+impl Stretch {
+    fn new(from_seq: u64, samples: u64, period_ns: u64) -> Self {
+        let wanted = samples as usize;
+        let mut record = Record {
+            first_seq: from_seq,
+            ..Record::default()
+        };
+        record.measurement.reserve(wanted);
+        record.excitation.reserve(wanted);
+        record.command.reserve(wanted);
+        record.flags.reserve(wanted);
+        record.seq.reserve(wanted);
+        Self {
+            record,
+            wanted,
+            expected: from_seq,
+            stalls: StallTracker::new(period_ns),
+        }
+    }
+
+    fn full(&self) -> bool {
+        self.record.measurement.len() >= self.wanted
+    }
+
+    /// Takes `s` into the stretch: skipped before its start, kept in `past_end` after it.
+    fn take(&mut self, s: &TelemetrySample, past_end: &mut Vec<TelemetrySample>) {
+        if s.seq < self.expected {
+            return;
+        }
+        if self.full() {
+            past_end.push(*s);
+            return;
+        }
+        let record = &mut self.record;
+        if s.seq > self.expected && !record.measurement.is_empty() {
+            // Inside the record a gap is a loss of this reader, not of the loop: the stall
+            // tracker starts again after it.
+            record.lost += s.seq - self.expected;
+            record.stalls.extend(self.stalls.restart());
+        }
+        if record.measurement.is_empty() {
+            record.first_seq = s.seq;
+            record.mode = s.mode;
+            record.lockstep = s.flags.sensor().intersects(SensorFlags::LOCKSTEP);
+        } else if s.mode != record.mode && record.left_mode.is_none() {
+            record.left_mode = Some((s.seq, s.mode));
+        }
+        if s.flags.sensor().intersects(SensorFlags::OUT_OF_RANGE) || !s.measurement_um.is_finite() {
+            record.out_of_range += 1;
+        }
+        record
+            .stalls
+            .extend(self.stalls.observe(&StallInput::from_telemetry(s)));
+        record.seq.push(s.seq);
+        record.measurement.push(s.measurement_um);
+        record.excitation.push(s.excitation_um);
+        record.command.push(s.command_a);
+        record.flags.push(s.flags);
+        self.expected = s.seq + 1;
+    }
+
+    fn finish(mut self) -> Record {
+        self.record.stalls.extend(self.stalls.finish());
+        self.record
+    }
 }
 
 /// The overall deadline of [`Capture::record`]: twice the stretch's own
@@ -119,6 +220,7 @@ impl Capture {
             silence_timeout: Duration::from_secs(5),
             lost_total: 0,
             stop: None,
+            carried: Vec::new(),
         })
     }
 
@@ -131,65 +233,32 @@ impl Capture {
         samples: u64,
         deadline: Option<Instant>,
     ) -> Result<Record, CaptureError> {
-        let mut record = Record {
-            first_seq: from_seq,
-            ..Record::default()
-        };
-        let wanted = samples as usize;
-        record.measurement.reserve(wanted);
-        record.excitation.reserve(wanted);
-        record.command.reserve(wanted);
-        record.flags.reserve(wanted);
-        record.seq.reserve(wanted);
-        let mut stalls = StallTracker::new(self.period_ns);
-        let mut expected = from_seq;
+        let mut stretch = Stretch::new(from_seq, samples, self.period_ns);
+        // What the last stretch read past its end (the rest of its last batch) comes first:
+        // consecutive stretches lose nothing between them.
+        let carried = std::mem::take(&mut self.carried);
+        for s in &carried {
+            stretch.take(s, &mut self.carried);
+        }
         let mut last_data = Instant::now();
-        while record.measurement.len() < wanted {
+        while !stretch.full() {
             if self
                 .stop
                 .as_ref()
                 .is_some_and(|s| s.load(std::sync::atomic::Ordering::Relaxed))
             {
                 return Err(CaptureError(format!(
-                    "stopped by a signal (have {} of {wanted} samples from {from_seq})",
-                    record.measurement.len()
+                    "stopped by a signal (have {} of {samples} samples from {from_seq})",
+                    stretch.record.measurement.len()
                 )));
             }
             let mut got = false;
+            let carried = &mut self.carried;
             self.subscriber
                 .drain(|batch| {
                     got = true;
                     for s in batch.valid() {
-                        if s.seq < expected || record.measurement.len() >= wanted {
-                            continue;
-                        }
-                        if s.seq > expected && !record.measurement.is_empty() {
-                            // Inside the record a gap is a loss of this reader, not of the
-                            // loop: the stall tracker starts again after it.
-                            record.lost += s.seq - expected;
-                            record.stalls.extend(stalls.restart());
-                        }
-                        if record.measurement.is_empty() {
-                            record.first_seq = s.seq;
-                            record.mode = s.mode;
-                            record.lockstep = s.flags.sensor().intersects(SensorFlags::LOCKSTEP);
-                        } else if s.mode != record.mode && record.left_mode.is_none() {
-                            record.left_mode = Some((s.seq, s.mode));
-                        }
-                        if s.flags.sensor().intersects(SensorFlags::OUT_OF_RANGE)
-                            || !s.measurement_um.is_finite()
-                        {
-                            record.out_of_range += 1;
-                        }
-                        record
-                            .stalls
-                            .extend(stalls.observe(&StallInput::from_telemetry(s)));
-                        record.seq.push(s.seq);
-                        record.measurement.push(s.measurement_um);
-                        record.excitation.push(s.excitation_um);
-                        record.command.push(s.command_a);
-                        record.flags.push(s.flags);
-                        expected = s.seq + 1;
+                        stretch.take(s, carried);
                     }
                 })
                 .map_err(|e| CaptureError(format!("{e:?}")))?;
@@ -197,20 +266,20 @@ impl Capture {
                 last_data = Instant::now();
             } else if last_data.elapsed() > self.silence_timeout {
                 return Err(CaptureError(format!(
-                    "no telemetry for {:.0} s (have {} of {wanted} samples from {from_seq}); is rt-loop running?",
+                    "no telemetry for {:.0} s (have {} of {samples} samples from {from_seq}); is rt-loop running?",
                     self.silence_timeout.as_secs_f64(),
-                    record.measurement.len()
+                    stretch.record.measurement.len()
                 )));
             } else if deadline.is_some_and(|d| Instant::now() >= d) {
                 return Err(CaptureError(format!(
-                    "the telemetry did not bring {wanted} samples from {from_seq} in time (have {})",
-                    record.measurement.len()
+                    "the telemetry did not bring {samples} samples from {from_seq} in time (have {})",
+                    stretch.record.measurement.len()
                 )));
             } else {
                 std::thread::sleep(Duration::from_millis(10));
             }
         }
-        record.stalls.extend(stalls.finish());
+        let record = stretch.finish();
         self.lost_total += record.lost;
         Ok(record)
     }
@@ -232,5 +301,43 @@ impl Capture {
             return Ok(first);
         }
         self.record(first.end_seq(), samples)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn stretch(first: u64, n: u64, mode: u32) -> Record {
+        Record {
+            first_seq: first,
+            seq: (first..first + n).collect(),
+            measurement: vec![0.001; n as usize],
+            excitation: vec![0.0; n as usize],
+            command: vec![0.0; n as usize],
+            flags: vec![TelemetryFlags::default(); n as usize],
+            mode,
+            ..Record::default()
+        }
+    }
+
+    #[test]
+    fn appended_stretches_count_the_gap_between_them_and_a_change_of_mode() {
+        let mut whole = Record::default();
+        whole.append(stretch(100, 10, 3));
+        assert_eq!((whole.first_seq, whole.end_seq()), (100, 110));
+        whole.append(stretch(110, 10, 3));
+        assert_eq!((whole.lost, whole.left_mode), (0, None));
+        whole.append(stretch(125, 5, 3));
+        assert_eq!(whole.lost, 5, "samples 120..125 were not read");
+        assert_eq!(whole.end_seq(), 130);
+        whole.append(stretch(130, 5, 0));
+        assert_eq!(
+            whole.left_mode,
+            Some((130, 0)),
+            "the loop left mode 3 at 130"
+        );
+        assert_eq!(whole.measurement.len(), 30);
+        assert_eq!(whole.seq.len(), 30);
     }
 }

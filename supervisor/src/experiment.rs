@@ -491,12 +491,13 @@ pub(crate) struct Runner<'a> {
 
 impl Runner<'_> {
     /// The robot's servo on, the loop in analyze (C_30), and the settling recorded past:
-    /// where the experiments on the robot's disturbance start.
-    pub(crate) fn servo_on_and_analyze(&mut self) -> Result<(), ExperimentError> {
-        self.ask("servo on", Request::robot_servo(true))?;
+    /// where the experiments on the robot's disturbance start. Returns the sample the
+    /// servo came on at.
+    pub(crate) fn servo_on_and_analyze(&mut self) -> Result<u64, ExperimentError> {
+        let servo_on = self.ask("servo on", Request::robot_servo(true))?;
         let analyzing = self.ask("analyze", Request::mode(Mode::Analyze))?;
         self.record(analyzing + self.durations.settle, 1)?;
-        Ok(())
+        Ok(servo_on)
     }
 
     fn check_stop(&self, step: &str) -> Result<(), ExperimentError> {

@@ -47,6 +47,7 @@ pub mod identify;
 pub mod request;
 pub mod session;
 pub mod status;
+pub mod tracking;
 pub mod witness;
 
 pub use guard::{Action, Conditions, Guard, Rule, SETTLE_TIME, TABLE};

@@ -51,12 +51,21 @@ enum Command {
     /// modulus margin ≥ peak_design.min_modulus_margin), print the lines, the filters and
     /// the predicted rms, and switch the design in (rt-loop proves it again; a refused
     /// design changes nothing). `auto` needs the loop tracking.
+    ///
+    /// `track`: as `auto`, then each filter goes in tracked (its frequency follows its
+    /// line, estimated by a frequency-locked loop on the command) within a range rt-loop
+    /// proves first (±25 %, narrowed to ±12, 6, 3 % where it refuses; never past halfway
+    /// to a neighbour); with `--watch S` the filters are followed for S seconds and printed
+    /// beside the spectrum's peaks. `supervisor status` shows them afterwards.
     Peaks {
         #[arg(value_enum)]
         state: PeaksArg,
-        /// Config the set runs with (auto: the loop the design is made on).
+        /// Config the set runs with (auto, track: the loop the design is made on).
         #[arg(long, default_value = "config/paper.toml")]
         config: std::path::PathBuf,
+        /// track: follow the filters for this many seconds (of sample time) after the switch.
+        #[arg(long, value_name = "S", default_value_t = 0.0)]
+        watch: f64,
     },
     /// Robot servo on or off (simulation: a flag rt-loop passes to plant-sim).
     Servo {
@@ -119,6 +128,11 @@ enum Command {
         /// and each pass's record identify-pass-K.npy for `analyzer identify`).
         #[arg(long, value_name = "DIR")]
         report: Option<std::path::PathBuf>,
+        /// auto-peaks: switch the filters in tracked and follow the lines (a window to 1 s
+        /// past the end of a configured sweep), then C_m and the configured C_mp where the
+        /// lines came to rest; the JSON gains `tracking`.
+        #[arg(long)]
+        track: bool,
     },
     /// Removes what dead processes of this instance left in shared memory
     /// (iceoryx2 dead-node cleanup); run before starting a set.
@@ -200,6 +214,7 @@ enum PeaksArg {
     On,
     Off,
     Auto,
+    Track,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -249,7 +264,13 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
         Command::Peaks {
             state: PeaksArg::Auto,
             config,
-        } => peaks_auto(instance, &config)?,
+            ..
+        } => peaks_auto(instance, &config, None)?,
+        Command::Peaks {
+            state: PeaksArg::Track,
+            config,
+            watch,
+        } => peaks_auto(instance, &config, Some(watch))?,
         Command::Peaks { state, .. } => console::request(
             instance,
             Request::peak_filters(matches!(state, PeaksArg::On)),
@@ -276,7 +297,22 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             config,
             json,
             report,
-        } => experiment(instance, which, &config, json.as_deref(), report.as_deref())?,
+            track,
+        } => {
+            if track && !matches!(which, ExperimentArg::AutoPeaks) {
+                return Err(Fail::bad_input(
+                    "--track goes with `experiment auto-peaks` only".to_owned(),
+                ));
+            }
+            experiment(
+                instance,
+                which,
+                &config,
+                json.as_deref(),
+                report.as_deref(),
+                track,
+            )?
+        }
         Command::Cleanup => cleanup(instance)?,
     };
     Ok(code)
@@ -340,6 +376,7 @@ fn experiment(
     config: &std::path::Path,
     json: Option<&std::path::Path>,
     report: Option<&std::path::Path>,
+    track: bool,
 ) -> Result<Exit, Fail> {
     use supervisor::experiment;
     let settings = app::load_settings(config)?;
@@ -397,12 +434,12 @@ fn experiment(
         });
     }
     if let ExperimentArg::AutoPeaks = which {
-        let outcome = supervisor::auto_peaks::run(
-            &mut sup,
-            &settings,
-            Some(std::sync::Arc::clone(signals.flag())),
-            &mut log,
-        )
+        let flag = Some(std::sync::Arc::clone(signals.flag()));
+        let outcome = if track {
+            supervisor::tracking::run(&mut sup, &settings, flag, &mut log)
+        } else {
+            supervisor::auto_peaks::run(&mut sup, &settings, flag, &mut log)
+        }
         .map_err(stopped)?;
         signals.allow_cut();
         let results = &outcome.results;
@@ -414,9 +451,15 @@ fn experiment(
             supervisor::auto_peaks::write_report(&outcome, &settings, dir)
                 .map_err(|e| Fail::failed(e.to_string()))?;
         }
-        // The design must help and be what it predicted.
-        let ok = results.auto_nm <= results.baseline_nm
-            && (results.auto_nm / results.predicted_nm - 1.0).abs() <= 0.1;
+        // The design must help and be what it predicted; tracked, it must have followed
+        // the lines from before a configured sweep began and beaten C_m at rest.
+        let ok = match &results.tracking {
+            Some(t) => !t.sweep_began_before && results.auto_nm <= results.baseline_nm,
+            None => {
+                results.auto_nm <= results.baseline_nm
+                    && (results.auto_nm / results.predicted_nm - 1.0).abs() <= 0.1
+            }
+        };
         return Ok(if ok { Exit::Ok } else { Exit::Failed });
     }
     if let ExperimentArg::Identify = which {
@@ -487,8 +530,19 @@ fn write_json(path: &std::path::Path, value: &impl serde::Serialize) -> Result<(
         .map_err(|e| Fail::bad_input(format!("{}: {e}", path.display())))
 }
 
-/// `supervisor peaks auto`.
-fn peaks_auto(instance: &str, config: &std::path::Path) -> Result<Exit, Fail> {
+/// `supervisor peaks auto`, and `peaks track` (`watch_s` given).
+fn peaks_auto(
+    instance: &str,
+    config: &std::path::Path,
+    watch_s: Option<f64>,
+) -> Result<Exit, Fail> {
+    if let Some(watch) = watch_s
+        && !(watch.is_finite() && (0.0..=3600.0).contains(&watch))
+    {
+        return Err(Fail::bad_input(format!(
+            "--watch {watch}: seconds from 0 to 3600"
+        )));
+    }
     let settings = app::load_settings(config)?;
     let mut sup = connect(instance)?;
     let mode = sup
@@ -499,6 +553,17 @@ fn peaks_auto(instance: &str, config: &std::path::Path) -> Result<Exit, Fail> {
             "peaks auto finds the lines under C_m: the loop must be tracking (it is in {})",
             mode.map_or("an unknown mode", bus::Mode::as_str)
         )));
+    }
+    if let Some(watch) = watch_s {
+        let mut log = |line: &str| eprintln!("peaks track: {line}");
+        let samples = (watch * settings.sampling.fs_hz).round() as u64;
+        let report = supervisor::tracking::peaks_track(&mut sup, &settings, samples, &mut log)
+            .map_err(|e| Fail::failed(e.to_string()))?;
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&report).unwrap_or_default()
+        );
+        return Ok(Exit::Ok);
     }
     let mut log = |line: &str| eprintln!("peaks auto: {line}");
     let designed = supervisor::auto_peaks::peaks_auto(&mut sup, &settings, &mut log)

@@ -313,6 +313,12 @@ impl SystemStatus {
                 },
                 "caught_up": s.caught_up,
                 "sensor_losses": s.sensor_losses,
+                "tracked_filters": s.tracking.filters().map(|(filter_hz, estimate_hz, amplitude_a, locked)| json!({
+                    "filter_hz": filter_hz,
+                    "estimate_hz": estimate_hz,
+                    "amplitude_a": amplitude_a,
+                    "locked": locked,
+                })).collect::<Vec<_>>(),
                 "trip": trip_json(&s),
                 "events_published": s.events_published,
                 "events_dropped": s.events_dropped,
@@ -492,6 +498,15 @@ impl SystemStatus {
                     t["mode"].as_str().unwrap_or("?")
                 ))
             ));
+            for (i, (filter_hz, estimate_hz, amplitude_a, locked)) in
+                r.tracking.filters().enumerate()
+            {
+                line(format!(
+                    "tracked {i}    filter {filter_hz:.2} Hz, line {estimate_hz:.2} Hz, {:.1} mA in the command, {}",
+                    amplitude_a * 1e3,
+                    if locked { "locked" } else { "holding" }
+                ));
+            }
             line(format!(
                 "rt timing    p99: period {}, latency {}, compute {}, round trip {} (max {})",
                 us(r.period.p99_ns),

@@ -68,3 +68,63 @@ fn run_sh_auto_peaks_finds_moved_lines_and_switches_in_a_design_that_rejects_the
     assert!(json["refused"].is_array());
     assert!(out.join("auto-peaks.md").is_file());
 }
+
+/// `--track` on a line that dwells at 100 Hz, then sweeps to 120 Hz in 10 s: the filters
+/// are found and proven over their ranges during the dwell, follow the sweep without a
+/// trip, and the error over the whole follow window stays at the paper's level.
+#[test]
+fn run_sh_auto_peaks_track_follows_a_line_that_sweeps_100_to_120_hz() {
+    let _serial = serial();
+    let (scratch, _) = lockstep_run(
+        "autotrack",
+        &[
+            "--experiment",
+            "auto-peaks",
+            "--track",
+            "--config",
+            "config/scenarios/track-sweep-100-120.toml",
+        ],
+        Duration::from_secs(300),
+    );
+    let json = read_json(&scratch.path("out").join("auto-peaks.json"));
+    let tracking = &json["tracking"];
+    let number = |v: &serde_json::Value| v.as_f64().unwrap_or_else(|| panic!("{json:#}"));
+    let numbers = |v: &serde_json::Value| -> Vec<f64> {
+        v.as_array()
+            .unwrap_or_else(|| panic!("{json:#}"))
+            .iter()
+            .map(number)
+            .collect()
+    };
+    assert_eq!(json["trips"].as_array().map(Vec::len), Some(0), "{json:#}");
+    assert_eq!(tracking["sweep_began_before"], false, "{tracking:#}");
+    let run_nm = number(&tracking["run_nm"]);
+    assert_eq!(number(&json["auto_nm"]), run_nm);
+    // The window covers the dwell's end, the whole sweep and 1 s after it.
+    assert!(number(&tracking["run_s"]) >= 11.0, "{tracking:#}");
+    assert!(run_nm <= 18.0, "tracked {run_nm} nm over the window");
+    let sweep_nm = number(&tracking["sweep_nm"]);
+    assert!(
+        sweep_nm <= 18.0,
+        "tracked {sweep_nm} nm over the sweep and 1 s after"
+    );
+    // C_m with the line at rest at 120 Hz is far worse.
+    assert!(number(&json["baseline_nm"]) > run_nm + 5.0, "{json:#}");
+    let finals = numbers(&tracking["final_filter_hz"]);
+    for truth in [120.0, 150.0] {
+        assert!(
+            finals.iter().any(|f| (f - truth).abs() <= 0.5),
+            "a filter on {truth} Hz at the end: {finals:?}"
+        );
+    }
+    assert!(
+        number(&tracking["max_spectrum_disagreement_hz"]) <= 1.0,
+        "{tracking:#}"
+    );
+    let trajectory = tracking["trajectory"].as_array().unwrap();
+    assert!(trajectory.len() >= 10, "{trajectory:?}");
+    for range in tracking["design"]["ranges_hz"].as_array().unwrap() {
+        let r = numbers(range);
+        assert!(r[0] < r[1], "{r:?}");
+    }
+}

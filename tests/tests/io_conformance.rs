@@ -140,7 +140,8 @@ fn a_driver_with_a_long_command_timeout_fails() {
 
 /// A driver whose sample times are not this host's `CLOCK_MONOTONIC`:
 /// plant-sim itself, run in a time namespace whose monotonic clock is an
-/// hour ahead or behind (`unshare --time --monotonic`, root only). Its
+/// hour ahead, or half the uptime (at most an hour) behind (`unshare --time
+/// --monotonic`, root only). Its
 /// sample clock is perfect, its times are not ours: the host clock check
 /// fails (rt-loop would bound its waits and time its stalls by them), every
 /// other check passes, the suite exits 1.
@@ -151,7 +152,22 @@ fn a_driver_on_another_clock_fails_the_host_clock_check() {
         return;
     }
     let _turn = TURN.lock().unwrap_or_else(|p| p.into_inner());
-    for offset_s in ["3600", "-3600"] {
+    // The kernel refuses an offset that would take the namespace's monotonic clock below
+    // zero ("Numerical result out of range"): on a machine up for less than an hour, an
+    // hour behind is impossible, so behind is half the uptime (at most an hour).
+    let uptime_s: f64 = std::fs::read_to_string("/proc/uptime")
+        .ok()
+        .and_then(|t| t.split_whitespace().next()?.parse().ok())
+        .unwrap_or(0.0);
+    let behind_s = (uptime_s / 2.0).min(3600.0).floor();
+    let behind = format!("-{behind_s:.0}");
+    let mut offsets = vec!["3600"];
+    if behind_s >= 10.0 {
+        offsets.push(behind.as_str());
+    } else {
+        eprintln!("the machine is up {uptime_s:.0} s: no room for a clock behind ours");
+    }
+    for offset_s in offsets {
         let driver = format!(
             "unshare --time --monotonic {offset_s} {}",
             bin("plant-sim").display()

@@ -1,0 +1,583 @@
+//! Peak filters that follow lines that move (issue 22, item 4): `supervisor peaks track`
+//! and `supervisor experiment auto-peaks --track`.
+//!
+//! The lines are found and the filters designed as for a fixed design
+//! ([`crate::auto_peaks::design_from_record`], from 0.5 s of C_m's error); each filter then
+//! goes to rt-loop as a tracked one (`control::tracking`: eq. (11) with its frequency a
+//! parameter, driven by a frequency-locked loop on the command) with the range it may move
+//! in. rt-loop proves the loop over every range before it switches anything in; a range it
+//! refuses is narrowed ([`RANGE_FRACTIONS`]) and asked again. A filter's range never
+//! reaches past the midpoint to its neighbour's frequency, so two filters never chase the
+//! same line, nor outside the band lines are searched in ([`crate::auto_peaks::BAND_HZ`]).
+//! Each filter holds its frequency while its line is below [`MIN_AMPLITUDE_FRACTION`] of
+//! the amplitude it had in the command at the lock: a filter never chases its own notch
+//! once the line has gone.
+//!
+//! While it follows, the experiment cross-checks every filter against the spectrum: each
+//! 0.5 s of the command, the frequency of the largest peak near the filter (Hann-windowed
+//! DTFT), against the filter's estimate; the largest disagreement is reported.
+
+use crate::auto_peaks::{AutoDesigned, AutoPeaksOutcome, AutoPeaksResults, BAND_HZ, LOCK_SAMPLES};
+use crate::capture::Record;
+use crate::experiment::{ExperimentError, Runner, expect_mode};
+use crate::{Refusal, RefusalCode, Request, Supervisor};
+use bus::{Mode, PeakDesign, ReasonCode, TrackingStatus};
+use control::Settings;
+use serde::Serialize;
+use std::f64::consts::TAU;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+/// The half-widths of the tracking ranges tried, as fractions of each filter's frequency,
+/// widest first: a range rt-loop cannot prove is narrowed and asked again.
+pub const RANGE_FRACTIONS: [f64; 4] = [0.25, 0.12, 0.06, 0.03];
+
+/// A filter holds its frequency while its line's amplitude in the command is below this
+/// fraction of what it was at the lock.
+pub const MIN_AMPLITUDE_FRACTION: f64 = 0.2;
+
+/// The stretch the follow window is read in, and the spectrum cross-checked over (0.5 s).
+pub const CHUNK_SAMPLES: u64 = 10_000;
+
+/// How far from a filter the cross-check looks for its line (Hz).
+pub const CROSS_CHECK_SPAN_HZ: f64 = 3.0;
+
+/// The periodic Hann window of `n` samples and its sum.
+fn hann(n: usize) -> (Vec<f64>, f64) {
+    let weights: Vec<f64> = (0..n)
+        .map(|k| 0.5 - 0.5 * (TAU * k as f64 / n.max(1) as f64).cos())
+        .collect();
+    let sum = weights.iter().sum();
+    (weights, sum)
+}
+
+/// |Σ w_k x_k e^{−jωk}| scaled to a sinusoid's amplitude, by a rotating phasor (one complex
+/// multiply a sample, no trigonometry: the phasor's rounding drifts ~1e-12 over a record).
+fn windowed_amplitude(signal: &[f64], weights: &[f64], weight_sum: f64, omega: f64) -> f64 {
+    let (step_re, step_im) = (omega.cos(), -omega.sin());
+    let (mut z_re, mut z_im) = (1.0, 0.0);
+    let (mut re, mut im) = (0.0, 0.0);
+    for (x, w) in signal.iter().zip(weights) {
+        let wx = w * x;
+        re += wx * z_re;
+        im += wx * z_im;
+        let next_re = z_re * step_re - z_im * step_im;
+        z_im = z_re * step_im + z_im * step_re;
+        z_re = next_re;
+    }
+    2.0 * (re * re + im * im).sqrt() / weight_sum
+}
+
+/// The amplitude (A) of the sinusoid at `freq_hz` in `signal`: the Hann-windowed DTFT at
+/// that frequency, scaled so that a sinusoid of amplitude A gives A (the window's other
+/// lines leak in at under -31 dB and fall as 1/Δf³).
+pub fn line_amplitude(signal: &[f64], fs_hz: f64, freq_hz: f64) -> f64 {
+    if signal.len() < 2 {
+        return 0.0;
+    }
+    let (weights, sum) = hann(signal.len());
+    windowed_amplitude(signal, &weights, sum, TAU * freq_hz / fs_hz)
+}
+
+/// The frequency (Hz) of the largest [`line_amplitude`] of `signal` within `span_hz` of
+/// `near_hz`: a grid of a twentieth of the Hann main lobe, refined by a parabola through
+/// the best point and its neighbours.
+pub fn spectrum_peak_near(signal: &[f64], fs_hz: f64, near_hz: f64, span_hz: f64) -> f64 {
+    if signal.len() < 2 {
+        return near_hz;
+    }
+    let duration_s = signal.len() as f64 / fs_hz;
+    let step = (2.0 / duration_s) / 20.0;
+    let points = ((2.0 * span_hz / step).ceil() as usize).max(2);
+    let lo = near_hz - span_hz;
+    let (weights, sum) = hann(signal.len());
+    let amplitude: Vec<f64> = (0..=points)
+        .map(|i| windowed_amplitude(signal, &weights, sum, TAU * (lo + i as f64 * step) / fs_hz))
+        .collect();
+    let best = amplitude
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .map_or(0, |(i, _)| i);
+    let mut f = lo + best as f64 * step;
+    if best > 0 && best < points {
+        let (a, b, c) = (amplitude[best - 1], amplitude[best], amplitude[best + 1]);
+        let curvature = a - 2.0 * b + c;
+        if curvature < 0.0 {
+            f += 0.5 * (a - c) / curvature * step;
+        }
+    }
+    f
+}
+
+/// The range each filter may move in: ±`fraction` of its frequency, within `band_hz`, and
+/// never past the midpoint to a neighbouring filter. `freqs_hz` in any order; the ranges in
+/// the same order.
+pub fn tracking_ranges(freqs_hz: &[f64], fraction: f64, band_hz: [f64; 2]) -> Vec<[f64; 2]> {
+    freqs_hz
+        .iter()
+        .map(|&f| {
+            let mut lo = (f * (1.0 - fraction)).max(band_hz[0]);
+            let mut hi = (f * (1.0 + fraction)).min(band_hz[1]);
+            for &other in freqs_hz {
+                let mid = 0.5 * (f + other);
+                if other < f {
+                    lo = lo.max(mid);
+                } else if other > f {
+                    hi = hi.min(mid);
+                }
+            }
+            [lo, hi]
+        })
+        .collect()
+}
+
+/// A design made tracked: what rt-loop was asked and took.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrackedDesign {
+    /// The half-width of the ranges rt-loop proved, as a fraction of each frequency.
+    pub range_fraction: f64,
+    /// Each filter's range (Hz), in the design's order.
+    pub ranges_hz: Vec<[f64; 2]>,
+    /// Each filter holds below this amplitude of its line in the command (A).
+    pub min_amplitude_a: Vec<f64>,
+    /// Each line's amplitude in the command at the lock (A).
+    pub line_amplitude_a: Vec<f64>,
+    /// The wider ranges rt-loop refused, with its reason.
+    pub refused_ranges: Vec<String>,
+}
+
+/// One look at the tracked filters while they follow.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrajectoryPoint {
+    /// The last sample rt-loop had run when it wrote the status.
+    pub seq: u64,
+    /// Seconds since the tracked design took effect.
+    pub t_s: f64,
+    /// Each filter's frequency (Hz).
+    pub filter_hz: Vec<f64>,
+    /// Each line's estimated frequency (Hz).
+    pub estimate_hz: Vec<f64>,
+    /// Each line's amplitude in the command (A).
+    pub amplitude_a: Vec<f64>,
+    /// Each estimator hears its line.
+    pub locked: Vec<bool>,
+    /// The largest peak of the last 0.5 s of the command near each filter (Hz).
+    pub spectrum_hz: Vec<f64>,
+}
+
+/// The `tracking` object of `auto-peaks.json` with `--track`.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrackingReport {
+    /// What rt-loop took.
+    pub design: TrackedDesign,
+    /// rms over the whole follow window (nm).
+    pub run_nm: f64,
+    /// Its length (s).
+    pub run_s: f64,
+    /// rms over a configured sweep and the second after it (nm; simulation scenarios).
+    pub sweep_nm: Option<f64>,
+    /// The sample the tracked design took effect at.
+    pub effective_seq: u64,
+    /// A configured sweep (simulation scenario) had begun before the follow window: the
+    /// set took longer to switch in than the scenario's `sweep_start_s` allows.
+    pub sweep_began_before: bool,
+    /// Each filter's frequency at the end (Hz).
+    pub final_filter_hz: Vec<f64>,
+    /// Each line's estimate at the end (Hz).
+    pub final_estimate_hz: Vec<f64>,
+    /// The largest |spectrum − estimate| of a locked filter over the window (Hz).
+    pub max_spectrum_disagreement_hz: f64,
+    /// The filters as they moved.
+    pub trajectory: Vec<TrajectoryPoint>,
+}
+
+/// Switches `designed` in as tracked filters: the widest of [`RANGE_FRACTIONS`] rt-loop
+/// proves. `lock` is the record the lines were found in (their amplitude in the command).
+pub(crate) fn switch_tracked(
+    run: &mut Runner<'_>,
+    settings: &Settings,
+    designed: &AutoDesigned,
+    lock: &Record,
+) -> Result<(TrackedDesign, u64), ExperimentError> {
+    let filters = &designed.design.filters;
+    if filters.is_empty() {
+        return Err(ExperimentError::Analysis(
+            "no line to track: the design has no peak filter".into(),
+        ));
+    }
+    let fs = settings.sampling.fs_hz;
+    let freqs: Vec<f64> = filters.iter().map(|f| f.freq_hz).collect();
+    let line_amplitude_a: Vec<f64> = freqs
+        .iter()
+        .map(|&f| line_amplitude(&lock.command, fs, f))
+        .collect();
+    let min_amplitude_a: Vec<f64> = line_amplitude_a
+        .iter()
+        .map(|a| MIN_AMPLITUDE_FRACTION * a)
+        .collect();
+    let fixed = crate::auto_peaks::peak_design(&designed.design)?;
+    let mut refused_ranges = Vec::new();
+    for &fraction in &RANGE_FRACTIONS {
+        let ranges_hz = tracking_ranges(&freqs, fraction, BAND_HZ);
+        let design = tracked(&fixed, &ranges_hz, &min_amplitude_a);
+        let request = Request::peak_filters(true).with_peak_design(design);
+        match run.ask("tracked peak filters on", request) {
+            Ok(effective) => {
+                return Ok((
+                    TrackedDesign {
+                        range_fraction: fraction,
+                        ranges_hz,
+                        min_amplitude_a,
+                        line_amplitude_a,
+                        refused_ranges,
+                    },
+                    effective,
+                ));
+            }
+            Err(ExperimentError::Refused(
+                _,
+                Refusal {
+                    code: RefusalCode::RtLoop(ReasonCode::DesignRefused),
+                    message,
+                },
+            )) => {
+                (run.log)(&format!(
+                    "  ranges of ±{:.0} % refused by rt-loop: {message}",
+                    fraction * 100.0
+                ));
+                refused_ranges.push(format!("±{:.0} %: {message}", fraction * 100.0));
+            }
+            Err(e) => return Err(e),
+        }
+    }
+    Err(ExperimentError::Analysis(format!(
+        "rt-loop proved none of the tracking ranges: {}",
+        refused_ranges.join("; ")
+    )))
+}
+
+/// `fixed` with filter i tracking within `ranges_hz[i]`, held below `min_amplitude_a[i]`.
+fn tracked(fixed: &PeakDesign, ranges_hz: &[[f64; 2]], min_amplitude_a: &[f64]) -> PeakDesign {
+    let mut design = *fixed;
+    for ((spec, range), &amplitude) in design
+        .filters
+        .iter_mut()
+        .zip(ranges_hz)
+        .zip(min_amplitude_a)
+    {
+        *spec = spec.tracking(*range, amplitude);
+    }
+    design
+}
+
+/// Finds the lines under C_m (the loop tracking), designs the filters and switches them in
+/// tracked. Returns the design, what rt-loop took, and the sample it took effect at.
+pub(crate) fn lock_and_track(
+    run: &mut Runner<'_>,
+    settings: &Settings,
+) -> Result<(AutoDesigned, TrackedDesign, u64), ExperimentError> {
+    let settle = run.durations.settle;
+    let (designed, lock) = run.phase("tracked peak filters", Mode::Track, |run| {
+        let effective = run.ask_when_settled("track", Request::mode(Mode::Track))?;
+        let lock = run.record_contiguous(effective + settle, LOCK_SAMPLES)?;
+        expect_mode(&lock, Mode::Track, "tracked peak filters")?;
+        let designed = crate::auto_peaks::design_from_record(settings, &lock)?;
+        Ok((designed, lock))
+    })?;
+    (run.log)(&format!(
+        "  found {} line(s) in {:.2} s: {}; designed {} filter(s)",
+        designed.lines.len(),
+        designed.lock_s,
+        designed
+            .lines
+            .iter()
+            .map(|l| format!("{:.2} Hz", l.f_hz))
+            .collect::<Vec<_>>()
+            .join(", "),
+        designed.design.filters.len(),
+    ));
+    let (tracked, effective) = switch_tracked(run, settings, &designed, &lock)?;
+    (run.log)(&format!(
+        "  tracked from sample {effective} within ±{:.0} %: {}",
+        tracked.range_fraction * 100.0,
+        tracked
+            .ranges_hz
+            .iter()
+            .map(|r| format!("{:.1}-{:.1} Hz", r[0], r[1]))
+            .collect::<Vec<_>>()
+            .join(", ")
+    ));
+    Ok((designed, tracked, effective))
+}
+
+/// The tracked filters as rt-loop's newest heartbeat gives them.
+fn tracking_status(run: &mut Runner<'_>) -> Option<(u64, TrackingStatus)> {
+    run.sup.status().rt.map(|rt| (rt.last_seq, rt.tracking))
+}
+
+/// Reads `samples` from `from_seq` in [`CHUNK_SAMPLES`] stretches, the loop in
+/// track-peaks, looking at the tracked filters and cross-checking them against the
+/// command's spectrum after each. `effective` is where the design took effect.
+pub(crate) fn follow(
+    run: &mut Runner<'_>,
+    settings: &Settings,
+    from_seq: u64,
+    samples: u64,
+    effective: u64,
+) -> Result<(Record, Vec<TrajectoryPoint>, f64), ExperimentError> {
+    let fs = settings.sampling.fs_hz;
+    let mut whole = Record::default();
+    let mut trajectory = Vec::new();
+    let mut disagreement = 0.0f64;
+    let mut seq = from_seq;
+    let end = from_seq + samples;
+    while seq < end {
+        let n = CHUNK_SAMPLES.min(end - seq);
+        let chunk = run.record(seq, n)?;
+        expect_mode(&chunk, Mode::TrackPeaks, "tracked peak filters")?;
+        seq = chunk.end_seq();
+        whole.append(chunk);
+        let Some((status_seq, status)) = tracking_status(run) else {
+            continue;
+        };
+        // The spectrum of the 0.5 s of the command that ends where the status was written
+        // (a heartbeat lags the telemetry, by seconds of sample time in lockstep).
+        let upto = whole.seq.partition_point(|&s| s <= status_seq);
+        if upto < CHUNK_SAMPLES as usize {
+            continue;
+        }
+        let command = &whole.command[upto - CHUNK_SAMPLES as usize..upto];
+        let filters: Vec<_> = status.filters().collect();
+        let spectrum_hz: Vec<f64> = filters
+            .iter()
+            .map(|&(filter_hz, ..)| spectrum_peak_near(command, fs, filter_hz, CROSS_CHECK_SPAN_HZ))
+            .collect();
+        for (&(_, estimate, _, locked), &spectrum) in filters.iter().zip(&spectrum_hz) {
+            if locked {
+                disagreement = disagreement.max((spectrum - estimate).abs());
+            }
+        }
+        trajectory.push(TrajectoryPoint {
+            seq: status_seq,
+            t_s: status_seq.saturating_sub(effective) as f64 / fs,
+            filter_hz: filters.iter().map(|f| f.0).collect(),
+            estimate_hz: filters.iter().map(|f| f.1).collect(),
+            amplitude_a: filters.iter().map(|f| f.2).collect(),
+            locked: filters.iter().map(|f| f.3).collect(),
+            spectrum_hz,
+        });
+    }
+    Ok((whole, trajectory, disagreement))
+}
+
+/// Where the configured sweeps begin and end, in seconds of robot motion (the simulation's
+/// scenarios: `disturbance.robot_lines[].sweep_*`); `None` without one.
+pub fn sweep_span_s(settings: &Settings) -> Option<(f64, f64)> {
+    settings
+        .disturbance
+        .robot_lines
+        .iter()
+        .filter_map(|l| {
+            let start = l.sweep_start_s.unwrap_or(0.0);
+            l.sweep_s.map(|s| (start, start + s))
+        })
+        .reduce(|a, b| (a.0.min(b.0), a.1.max(b.1)))
+}
+
+/// `supervisor experiment auto-peaks --track`, robot servo on throughout: the lines found
+/// under C_m, the filters switched in tracked, the follow window (to 1 s past the end of a
+/// configured sweep, at least one rms record), then C_m and the configured C_mp where the
+/// lines have come to rest.
+pub fn run(
+    sup: &mut Supervisor,
+    settings: &Settings,
+    stop: Option<Arc<AtomicBool>>,
+    log: &mut dyn FnMut(&str),
+) -> Result<AutoPeaksOutcome, ExperimentError> {
+    crate::experiment::run_with_default_durations(sup, settings, stop, log, |run| {
+        let fs = settings.sampling.fs_hz;
+        let servo_on = run.servo_on_and_analyze()?;
+        (run.log)(
+            "tracked peak filters: lines found under C_m, designed, proven over their ranges, switched in",
+        );
+        let (designed, tracked, effective) = lock_and_track(run, settings)?;
+        let from = effective + run.durations.settle;
+        let sweep = sweep_span_s(settings);
+        let mut samples = run.durations.record;
+        let mut sweep_began_before = false;
+        let mut sweep_seqs = None;
+        if let Some((start_s, end_s)) = sweep {
+            let sweep_start = servo_on + (start_s * fs) as u64;
+            let sweep_end = servo_on + ((end_s + 1.0) * fs) as u64;
+            sweep_seqs = Some(sweep_start..sweep_end);
+            sweep_began_before = from > sweep_start;
+            samples = samples.max(sweep_end.saturating_sub(from));
+            (run.log)(&format!(
+                "  the configured sweep runs {start_s:.1}-{end_s:.1} s after the servo came on (sample {servo_on}); following from sample {from} for {:.1} s{}",
+                samples as f64 / fs,
+                if sweep_began_before {
+                    " (the sweep had already begun)"
+                } else {
+                    ""
+                }
+            ));
+        }
+        let (record, trajectory, disagreement) = follow(run, settings, from, samples, effective)?;
+        let sweep_nm = sweep_seqs.map(|range| {
+            let during: Vec<f64> = record
+                .seq
+                .iter()
+                .zip(&record.measurement)
+                .filter(|(s, _)| range.contains(s))
+                .map(|(_, y)| *y)
+                .collect();
+            crate::capture::rms_nm(&during)
+        });
+        if let Some(nm) = sweep_nm {
+            (run.log)(&format!(
+                "  {nm:.2} nm rms over the sweep and the second after it"
+            ));
+        }
+        let final_point = trajectory.last().cloned();
+        (run.log)(&format!(
+            "  {:.2} nm rms over {:.1} s; filters now {} Hz; spectrum within {disagreement:.2} Hz of the estimates",
+            record.rms_nm(),
+            record.measurement.len() as f64 / fs,
+            final_point.as_ref().map_or_else(String::new, |p| p
+                .filter_hz
+                .iter()
+                .map(|f| format!("{f:.2}"))
+                .collect::<Vec<_>>()
+                .join(", "))
+        ));
+        (run.log)("C_m, robot servo on (the lines at rest)");
+        let cm = crate::auto_peaks::window(run, "C_m", Mode::Track, Request::mode(Mode::Track))?;
+        (run.log)(&format!("  {:.2} nm rms", cm.rms_nm()));
+        (run.log)("the configured C_mp (its peak filters sent again), robot servo on");
+        // rt-loop's track-peaks runs the tracked design now: the configured one goes back
+        // by name.
+        let configured = crate::auto_peaks::peak_design_of(&settings.tracking.peak_filters)?;
+        let fixed = crate::auto_peaks::window(
+            run,
+            "configured C_mp",
+            Mode::TrackPeaks,
+            Request::peak_filters(true).with_peak_design(configured),
+        )?;
+        (run.log)(&format!("  {:.2} nm rms", fixed.rms_nm()));
+        run.ask("analyze", Request::mode(Mode::Analyze))?;
+        let mut results =
+            AutoPeaksResults::new(&designed, [cm.rms_nm(), fixed.rms_nm(), record.rms_nm()]);
+        results.tracking = Some(TrackingReport {
+            design: tracked,
+            run_nm: record.rms_nm(),
+            run_s: record.measurement.len() as f64 / fs,
+            sweep_nm,
+            effective_seq: effective,
+            sweep_began_before,
+            final_filter_hz: final_point
+                .as_ref()
+                .map_or_else(Vec::new, |p| p.filter_hz.clone()),
+            final_estimate_hz: final_point.map_or_else(Vec::new, |p| p.estimate_hz),
+            max_spectrum_disagreement_hz: disagreement,
+            trajectory,
+        });
+        results.trips = std::mem::take(&mut run.trips);
+        results.lockstep = cm.lockstep;
+        results.lost_samples = run.capture.lost_total;
+        Ok(AutoPeaksOutcome {
+            results,
+            designed,
+            records: [cm, fixed, record],
+        })
+    })
+}
+
+/// `supervisor peaks track`: finds the lines under C_m (the loop must be tracking),
+/// switches the filters in tracked, and, for `watch_samples`, follows them.
+pub fn peaks_track(
+    sup: &mut Supervisor,
+    settings: &Settings,
+    watch_samples: u64,
+    log: &mut dyn FnMut(&str),
+) -> Result<TrackingReport, ExperimentError> {
+    let durations = crate::experiment::Durations::default();
+    crate::experiment::with_runner(sup, settings, &durations, None, log, |run| {
+        let (_, tracked, effective) = lock_and_track(run, settings)?;
+        let (record, trajectory, disagreement) = if watch_samples > 0 {
+            follow(run, settings, effective, watch_samples, effective)?
+        } else {
+            (Record::default(), Vec::new(), 0.0)
+        };
+        for p in &trajectory {
+            (run.log)(&format!(
+                "  t {:6.2} s: filters {} Hz, estimates {} Hz, spectrum {} Hz",
+                p.t_s,
+                join(&p.filter_hz),
+                join(&p.estimate_hz),
+                join(&p.spectrum_hz)
+            ));
+        }
+        let last = trajectory.last().cloned();
+        Ok(TrackingReport {
+            design: tracked,
+            run_nm: record.rms_nm(),
+            run_s: record.measurement.len() as f64 / settings.sampling.fs_hz,
+            sweep_nm: None,
+            effective_seq: effective,
+            sweep_began_before: false,
+            final_filter_hz: last.as_ref().map_or_else(Vec::new, |p| p.filter_hz.clone()),
+            final_estimate_hz: last.map_or_else(Vec::new, |p| p.estimate_hz),
+            max_spectrum_disagreement_hz: disagreement,
+            trajectory,
+        })
+    })
+}
+
+fn join(values: &[f64]) -> String {
+    values
+        .iter()
+        .map(|v| format!("{v:.2}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sine(amplitude: f64, freq_hz: f64, phase: f64, n: usize, fs: f64) -> Vec<f64> {
+        (0..n)
+            .map(|k| amplitude * (TAU * freq_hz * k as f64 / fs + phase).sin())
+            .collect()
+    }
+
+    #[test]
+    fn a_line_amplitude_and_frequency_are_read_from_a_short_record() {
+        let fs = 20_000.0;
+        let n = 10_000;
+        let mut x = sine(0.12, 100.7, 0.3, n, fs);
+        for (a, b) in x.iter_mut().zip(sine(0.05, 150.2, 1.1, n, fs)) {
+            *a += b;
+        }
+        let a100 = line_amplitude(&x, fs, 100.7);
+        let a150 = line_amplitude(&x, fs, 150.2);
+        assert!((a100 / 0.12 - 1.0).abs() < 0.01, "{a100}");
+        assert!((a150 / 0.05 - 1.0).abs() < 0.01, "{a150}");
+        let f = spectrum_peak_near(&x, fs, 100.0, 3.0);
+        assert!((f - 100.7).abs() < 0.02, "{f}");
+        let f = spectrum_peak_near(&x, fs, 151.0, 3.0);
+        assert!((f - 150.2).abs() < 0.02, "{f}");
+    }
+
+    #[test]
+    fn ranges_stop_at_the_band_and_halfway_to_a_neighbour() {
+        let ranges = tracking_ranges(&[150.0, 100.0, 45.0], 0.25, [40.0, 300.0]);
+        assert_eq!(ranges[0], [125.0, 187.5]);
+        assert_eq!(ranges[1], [75.0, 125.0]);
+        assert_eq!(ranges[2], [40.0, 56.25]);
+        for (r, f) in ranges.iter().zip([150.0, 100.0, 45.0]) {
+            assert!(r[0] < f && f < r[1], "{r:?} holds {f}");
+        }
+    }
+}
