@@ -91,3 +91,63 @@ fn new_peak_filters_switch_in_without_a_command_step() {
     }
     assert!(differs > 1e-3, "the new filters act ({differs} A)");
 }
+
+/// The same switch to tracked filters (`replace_track_peaks_tracking`: C_m's cascade and a
+/// `TrackingBank` on 120/180 Hz lines' frequencies): bumpless, and the loop runs on.
+#[test]
+fn tracked_peak_filters_switch_in_without_a_command_step() {
+    use control::tracking::{TrackingBank, TrackingConfig, TrackingPeak, TrackingSpec};
+    let settings = Settings::paper();
+    let mut no_peaks = settings.clone();
+    no_peaks.tracking.peak_filters.clear();
+    let mut cascade = CascadeFilter::new(no_peaks.discrete_controllers().unwrap().c_mp.cascade);
+    let filters: Vec<TrackingPeak> = [120.0, 180.0]
+        .iter()
+        .zip(&settings.tracking.peak_filters)
+        .map(|(&freq_hz, p)| {
+            TrackingPeak::new(
+                TrackingSpec {
+                    freq_hz,
+                    d_p: p.d_p,
+                    zeta_p: p.zeta_p,
+                    zeros: p.zeros,
+                    range_hz: [0.9 * freq_hz, 1.1 * freq_hz],
+                    min_amplitude_a: 0.02,
+                },
+                &TrackingConfig::default(),
+                settings.sample_period_s(),
+            )
+            .unwrap()
+        })
+        .collect();
+    let mut bank = TrackingBank::new(&filters).unwrap();
+
+    let (mut kept, mut switched) = (Loop::new(&settings), Loop::new(&settings));
+    let mut largest_step_before = 0.0f64;
+    let mut last = 0.0;
+    for k in 0..20_000 {
+        let (a, _) = kept.step();
+        let (b, _) = switched.step();
+        assert_eq!(a, b, "identical loops, sample {k}");
+        if k >= 10_000 {
+            largest_step_before = largest_step_before.max((a - last).abs());
+        }
+        last = a;
+    }
+    switched
+        .controller
+        .replace_track_peaks_tracking(&mut cascade, &mut bank);
+    assert_eq!(switched.controller.tracking().len(), 2);
+    assert!(bank.is_empty(), "the swap hands back the old (empty) bank");
+    let (kept_a, _) = kept.step();
+    let (switched_a, _) = switched.step();
+    let step = (switched_a - kept_a).abs();
+    println!(
+        "tracked: largest step before {largest_step_before:.3} A, switched against kept at the switch {step:.4} A"
+    );
+    assert!(step < 0.25 * largest_step_before, "{step} A");
+    for _ in 0..20_000 {
+        let (_, tripped) = switched.step();
+        assert!(!tripped);
+    }
+}
