@@ -31,7 +31,8 @@
 //!    answering reading `k − 1` acts from sample `k` on; no extra delay);
 //! 4. the [`SensorSample`] is published (`sample_time_ns` = the tick's wake-up;
 //!    in lockstep every sample carries [`SensorFlags::LOCKSTEP`]);
-//!    every `status_every` samples an [`IoStatus`] heartbeat is started.
+//!    every `status_every` samples (or [`STATUS_MAX_INTERVAL_NS`] after the
+//!    last, whichever comes first) an [`IoStatus`] heartbeat is started.
 //!
 //! After a tick the next one is at least half a period away
 //! ([`Pacer::defer_next_to`]): a tick that woke late would otherwise be
@@ -81,6 +82,13 @@ use crate::timing::{HlogRecorders, LoopTiming, Quantity};
 
 /// Samples between two [`IoStatus`] heartbeats (10 Hz at 20 kHz).
 pub const STATUS_EVERY: u64 = 2000;
+
+/// A heartbeat is also started when this long (ns of the host clock) has passed since the
+/// last one: in lockstep the samples come as fast as the controller answers, and on a
+/// loaded machine 2000 of them can take seconds, which the supervisor would take for an
+/// I/O process gone (it switches nothing on without a heartbeat in the last 0.5 s). Twice
+/// the real-time interval, so that paced at the sample clock the count comes first.
+pub const STATUS_MAX_INTERVAL_NS: u64 = 200_000_000;
 
 /// A background slice runs only if at least this much time is left before the
 /// next deadline (the slowest slice, a percentile scan, takes a few µs).
@@ -243,6 +251,8 @@ pub struct IoLoop<B: IoBackend> {
     last_sample: SensorSample,
     /// Grid deadline of the tick now being served (set by [`Self::note_tick`]; 0 in lockstep).
     tick_deadline_ns: u64,
+    /// When the last heartbeat was started (host clock, ns).
+    status_started_ns: u64,
     /// `(seq, grid deadline)` of the last [`REACTION_RING`] samples, at `seq % REACTION_RING`.
     recent_deadlines: [(u64, u64); REACTION_RING],
     /// The oldest published sample no command has reacted to yet: `(seq, grid deadline)`.
@@ -276,6 +286,7 @@ impl<B: IoBackend> IoLoop<B> {
             seq: 0,
             last_sample: SensorSample::default(),
             tick_deadline_ns: 0,
+            status_started_ns: 0,
             recent_deadlines: [(0, 0); REACTION_RING],
             awaiting_reaction: None,
             arbiter,
@@ -471,9 +482,14 @@ impl<B: IoBackend> IoLoop<B> {
                 truth.disturbance_um,
             ]);
         }
-        if seq.is_multiple_of(self.cfg.status_every) {
+        if seq.is_multiple_of(self.cfg.status_every)
+            || (published_ns.saturating_sub(self.status_started_ns) >= STATUS_MAX_INTERVAL_NS
+                && !self.status.pending())
+        {
             let msg = self.status_counters();
-            self.status.begin(msg);
+            if self.status.begin(msg) {
+                self.status_started_ns = published_ns;
+            }
         }
         sample
     }

@@ -8,10 +8,12 @@
 //! 10 %, or worse than the baseline, and the configured controller comes back.
 
 use crate::auto_peaks::{LOCK_SAMPLES, measure_disturbance, peak_design_of, window};
+use crate::capture::Record;
 use crate::experiment::{ExperimentError, TripReport, expect_mode};
 use crate::{Request, Supervisor};
 use bus::{Mode, PidSpec};
 use control::Settings;
+use control::auto_peaks::DisturbanceSpectrum;
 use control::autotune::{AutotuneRules, Autotuned, autotune};
 use control::config::{NotchSettings, PeakSettings, PidGainSettings};
 use serde::Serialize;
@@ -91,6 +93,19 @@ fn pid_spec(pid: &PidGainSettings) -> PidSpec {
     }
 }
 
+/// What `supervisor experiment autotune` measured, for the report.
+#[derive(Debug)]
+pub struct AutotuneOutcome {
+    /// The JSON.
+    pub results: AutotuneResults,
+    /// The windows: the configured C_mp, the tuned controller.
+    pub records: [Record; 2],
+    /// The settings with the tuned PID and peak filters.
+    pub tuned_settings: Settings,
+    /// d̂ = e/S measured under C_m, without its lines.
+    pub disturbance: DisturbanceSpectrum,
+}
+
 /// Runs the experiment; every exit leaves the loop safe (`experiment::leave_safe`).
 pub fn run(
     sup: &mut Supervisor,
@@ -98,7 +113,7 @@ pub fn run(
     rules: &AutotuneRules,
     stop: Option<Arc<AtomicBool>>,
     log: &mut dyn FnMut(&str),
-) -> Result<AutotuneResults, ExperimentError> {
+) -> Result<AutotuneOutcome, ExperimentError> {
     crate::experiment::run_with_default_durations(sup, settings, stop, log, |run| {
         run.servo_on_and_analyze()?;
         run.ask_when_settled("track", Request::mode(Mode::Track))?;
@@ -158,7 +173,7 @@ pub fn run(
             run.ask("configured controller back", back)?;
         }
         run.ask("analyze", Request::mode(Mode::Analyze))?;
-        Ok(AutotuneResults {
+        let results = AutotuneResults {
             baseline_nm: baseline.rms_nm(),
             tuned_nm,
             predicted_nm: chosen.predicted_nm,
@@ -185,8 +200,122 @@ pub fn run(
             search_s,
             trips: std::mem::take(&mut run.trips),
             lockstep: baseline.lockstep,
+        };
+        Ok(AutotuneOutcome {
+            results,
+            records: [baseline, tuned_record],
+            tuned_settings: tuned.settings,
+            disturbance: measured.spectrum,
         })
     })
+}
+
+/// Writes `autotune.md` and its figure into `dir`: the error PSD under the configured C_mp
+/// and under the tuned controller, measured, beside the tuned one's prediction
+/// (|S|²·d̂ of its sampled loop on the model plant, the lines left out), and |S| of both.
+pub fn write_report(
+    outcome: &AutotuneOutcome,
+    settings: &Settings,
+    text: &str,
+    dir: &std::path::Path,
+) -> Result<(), ExperimentError> {
+    use control::analysis::DiscreteLoop;
+    use plot::{Figure, Panel, Scale, Series};
+    use spectra::{WelchConfig, Window, welch};
+    let report = |e: String| ExperimentError::Report(e);
+    std::fs::create_dir_all(dir).map_err(|e| report(format!("{}: {e}", dir.display())))?;
+    let fs = settings.sampling.fs_hz;
+    let configured = settings
+        .discrete_controllers()
+        .map_err(|e| report(e.to_string()))?
+        .c_mp;
+    let tuned = outcome
+        .tuned_settings
+        .discrete_controllers()
+        .map_err(|e| report(e.to_string()))?
+        .c_mp;
+    let plant = settings.plant();
+    let configured_loop = DiscreteLoop::new(&configured, &plant);
+    let tuned_loop = DiscreteLoop::new(&tuned, &plant);
+    let s_sq = |l: &DiscreteLoop, f: f64| (1.0 / (1.0 + l.response(f))).norm_sqr();
+
+    let mut psd_panel = Panel::new("tracking error PSD", "Frequency (Hz)", "PSD (nm²/Hz)");
+    psd_panel.x_scale = Scale::Log;
+    psd_panel.y_scale = Scale::Log;
+    psd_panel.x_range = Some((10.0, 2000.0));
+    psd_panel.y_range = Some((1e-5, 10.0));
+    for (name, record) in ["configured C_mp", "tuned"].iter().zip(&outcome.records) {
+        let nm: Vec<f64> = record.measurement.iter().map(|y| y * 1e3).collect();
+        let config = WelchConfig::new(fs, 20_000, Window::Hann).with_overlap_fraction(0.5);
+        let psd = welch(&nm, &config).map_err(|e| report(e.to_string()))?;
+        psd_panel.series.push(Series::new(
+            format!("{name}, measured: {:.2} nm rms", record.rms_nm()),
+            psd.f_hz
+                .iter()
+                .zip(&psd.psd)
+                .skip(1)
+                .map(|(f, v)| (*f, *v))
+                .collect(),
+        ));
+    }
+    // d̂ comes from one 0.5 s segment (2 Hz bins, two degrees of freedom each): averaged
+    // over sixth-octave bands for the eye.
+    let d = &outcome.disturbance;
+    let mut bands: Vec<(f64, f64)> = Vec::new();
+    let mut lo = 10.0f64;
+    while lo < 2000.0 {
+        let hi = lo * 2f64.powf(1.0 / 6.0);
+        let inside: Vec<f64> = d
+            .f_hz
+            .iter()
+            .zip(&d.density)
+            .filter(|(f, _)| (lo..hi).contains(*f))
+            .map(|(&f, &density)| s_sq(&tuned_loop, f) * density * 1e6)
+            .collect();
+        if !inside.is_empty() {
+            bands.push((
+                (lo * hi).sqrt(),
+                inside.iter().sum::<f64>() / inside.len() as f64,
+            ));
+        }
+        lo = hi;
+    }
+    let mut predicted = Series::new(
+        format!(
+            "tuned, predicted |S|²·d̂, ⅙-octave means (lines left out; {:.2} nm rms with them)",
+            outcome.results.predicted_nm
+        ),
+        bands,
+    );
+    predicted.dashed = true;
+    psd_panel.series.push(predicted);
+
+    let mut s_panel = Panel::new("sensitivity (model)", "Frequency (Hz)", "|S| (dB)");
+    s_panel.x_scale = Scale::Log;
+    let grid: Vec<f64> = (0..2000)
+        .map(|i| 10.0 * 500f64.powf(f64::from(i) / 1999.0))
+        .collect();
+    for (name, l) in [
+        ("configured C_mp", &configured_loop),
+        ("tuned", &tuned_loop),
+    ] {
+        s_panel.series.push(Series::new(
+            name,
+            grid.iter()
+                .map(|&f| (f, 10.0 * s_sq(l, f).log10()))
+                .collect(),
+        ));
+    }
+    let figure = Figure::new(
+        "Autotuning: error PSD before and after, predicted against measured, |S| of both",
+        vec![psd_panel, s_panel],
+        1,
+    );
+    plot::write_figure(&figure, dir, "autotune").map_err(|e| report(e.to_string()))?;
+    let md = format!("# nanotrack — autotuning\n\n```\n{text}```\n\n![autotune](autotune.png)\n");
+    let path = dir.join("autotune.md");
+    recfile::files::write_atomically(&path, md)
+        .map_err(|e| report(format!("{}: {e}", path.display())))
 }
 
 /// The results as text: the chosen parameters beside the paper's, predicted and measured.

@@ -403,7 +403,7 @@ fn experiment(
         Fail::new(exit, format!("experiment stopped: {e}"))
     };
     if let ExperimentArg::Autotune = which {
-        let results = supervisor::autotune::run(
+        let outcome = supervisor::autotune::run(
             &mut sup,
             &settings,
             &control::autotune::AutotuneRules::default(),
@@ -412,20 +412,15 @@ fn experiment(
         )
         .map_err(stopped)?;
         signals.allow_cut();
-        let text = supervisor::autotune::render(&results, &settings);
+        let results = &outcome.results;
+        let text = supervisor::autotune::render(results, &settings);
         print!("{text}");
         if let Some(path) = json {
-            write_json(path, &results)?;
+            write_json(path, results)?;
         }
         if let Some(dir) = report {
-            std::fs::create_dir_all(dir)
-                .map_err(|e| Fail::failed(format!("{}: {e}", dir.display())))?;
-            let path = dir.join("autotune.md");
-            recfile::files::write_atomically(
-                &path,
-                format!("# nanotrack — autotuning\n\n```\n{text}```\n"),
-            )
-            .map_err(|e| Fail::failed(format!("{}: {e}", path.display())))?;
+            supervisor::autotune::write_report(&outcome, &settings, &text, dir)
+                .map_err(|e| Fail::failed(e.to_string()))?;
         }
         return Ok(if results.reverted {
             Exit::Failed

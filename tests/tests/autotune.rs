@@ -55,4 +55,9 @@ fn run_sh_autotune_beats_the_paper_with_a_better_margin() {
     }
     assert_eq!(design["notches"].as_array().map(Vec::len), Some(2));
     assert!(out.join("autotune.md").is_file());
+    // The report draws the error PSD before and after (measured, and the prediction) and
+    // |S| of both.
+    assert!(out.join("autotune.png").is_file());
+    let md = std::fs::read_to_string(out.join("autotune.md")).unwrap();
+    assert!(md.contains("autotune.png"), "{md}");
 }

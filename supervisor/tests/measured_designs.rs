@@ -1,16 +1,21 @@
-//! Issue 22's third target: for any set of up to four lines between 40 and 300 Hz, the
-//! automatic design (lines found in 0.5 s of C_m's error, designed by the paper's rule)
-//! gives within 10 % of the rms that filters placed by hand at the true frequencies give.
+//! Designs made from a measured lock record, judged on the simulated plant in one process
+//! (the supervisor sees the same telemetry from the processes):
 //!
-//! Seeded sets of one to four lines (at least 10 Hz apart, 10-50 nm rms each, the paper's
-//! floor and broadband disturbance kept) on the simulated plant in one process: C_m runs
-//! 1 s, its next 0.5 s are the lock record `design_from_record` sees (as the supervisor
-//! sees the telemetry); then the automatic C_mp and the hand-placed one (the same rule at
-//! the true frequencies and amplitudes) each run 11 s over the same disturbance, the
-//! last 10 s counted.
+//! * issue 22's third target: for any set of up to four lines between 40 and 300 Hz, the
+//!   automatic design (lines found in 0.5 s of C_m's error, designed by the paper's rule)
+//!   gives within 10 % of the rms that filters placed by hand at the true frequencies give.
+//!   Seeded sets of one to four lines (at least 10 Hz apart, 10-50 nm rms each, the
+//!   paper's floor and broadband disturbance kept): C_m runs 1 s, its next 0.5 s are the
+//!   lock record `design_from_record` sees; then the automatic C_mp and the hand-placed
+//!   one (the same rule at the true frequencies and amplitudes) each run 11 s over the
+//!   same disturbance, the last 10 s counted;
+//! * issue 20's second target: with lines the configuration does not name (120/180 Hz),
+//!   the autotuned controller gives at most 0.92 × the rms of the paper's controller with
+//!   peak filters placed by hand on the true lines.
 
 use control::Settings;
 use control::auto_peaks::{AutoPeakRules, LineSpec, design_auto_peaks};
+use control::autotune::{AutotuneRules, autotune};
 use control::config::{LineSettings, PeakSettings};
 use control::excitation::Excitation;
 use control::loop_controller::{LoopController, Mode, ModeChange};
@@ -168,4 +173,49 @@ fn for_any_set_of_up_to_four_lines_the_automatic_design_is_within_10_percent_of_
         );
     }
     println!("worst automatic / by hand: {worst:.3}");
+}
+
+#[test]
+fn with_lines_the_configuration_does_not_name_autotuning_beats_hand_placed_filters_by_8_percent() {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../config/scenarios/lines-120-180.toml"
+    );
+    let settings = Settings::from_toml_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let record = lock_record(&settings);
+    let measured = measure_disturbance(&settings, &record).unwrap();
+    let tuned = autotune(
+        &settings,
+        &measured.specs,
+        &measured.spectrum,
+        &AutotuneRules::default(),
+    )
+    .unwrap();
+    // By hand: the paper's controller with the rule's filters on the true lines.
+    let specs: Vec<LineSpec> = settings
+        .disturbance
+        .robot_lines
+        .iter()
+        .map(|l| LineSpec::steady(l.freq_hz, l.rms_um))
+        .collect();
+    let hand = design_auto_peaks(
+        &settings,
+        &specs,
+        &measured.spectrum,
+        &AutoPeakRules::from_settings(&settings),
+    )
+    .unwrap();
+    let (skip, count) = (FS as usize, 10 * FS as usize);
+    let hand_nm = Loop::new(&settings, &hand.filters).rms_nm(skip, count);
+    let tuned_nm = Loop::new(&tuned.settings, &tuned.chosen.peak_filters).rms_nm(skip, count);
+    println!(
+        "lines at 120/180 Hz: the paper's controller with filters by hand {hand_nm:.2} nm; autotuned (f_c {:.0} Hz, γ {:.1}, modulus margin {:.2}) {tuned_nm:.2} nm, predicted {:.2}; ratio {:.3}",
+        tuned.chosen.crossover_hz,
+        tuned.chosen.gamma,
+        tuned.gate.modulus_margin,
+        tuned.chosen.predicted_nm,
+        tuned_nm / hand_nm
+    );
+    assert!(tuned_nm <= 0.92 * hand_nm, "{tuned_nm} vs {hand_nm}");
+    assert!((tuned.chosen.predicted_nm / tuned_nm - 1.0).abs() <= 0.1);
 }
