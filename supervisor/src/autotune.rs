@@ -9,7 +9,10 @@
 
 use crate::auto_peaks::{LOCK_SAMPLES, measure_disturbance, peak_design_of, window};
 use crate::capture::Record;
-use crate::experiment::{ExperimentError, TripReport, expect_mode};
+use crate::experiment::{
+    ExperimentError, MIN_CLEAN_FRACTION, TripReport, WindowFigures, expect_mode, settle_samples,
+    window_figures,
+};
 use crate::{Request, Supervisor};
 use bus::{Mode, PidSpec};
 use control::Settings;
@@ -69,8 +72,15 @@ pub struct AutotuneResults {
     pub design: DesignEntry,
     /// Its gate.
     pub gate: GateEntry,
+    /// The configured C_mp's window told apart into the blocks no stall touched (real
+    /// time on a shared machine: `clean_nm` is what the controller did, `whole_nm` what the
+    /// machine let it do).
+    pub baseline_window: WindowFigures,
+    /// The tuned controller's window, likewise.
+    pub tuned_window: WindowFigures,
     /// The configured controller came back (the tuned one was worse than predicted by
-    /// more than 10 %, or worse than the baseline).
+    /// more than 10 %, or worse than the baseline; judged on the clean blocks when both
+    /// windows have at least half of theirs clean).
     pub reverted: bool,
     /// The lines the peak filters were placed on (Hz).
     pub found_hz: Vec<f64>,
@@ -161,8 +171,32 @@ pub fn run(
         let tuned_record = run.record(effective + settle, samples)?;
         expect_mode(&tuned_record, Mode::TrackPeaks, "tuned controller")?;
         let tuned_nm = tuned_record.rms_nm();
-        (run.log)(&format!("  {tuned_nm:.2} nm rms"));
-        let reverted = tuned_nm > 1.1 * chosen.predicted_nm || tuned_nm > baseline.rms_nm();
+        let controllers = |s: &Settings| {
+            s.discrete_controllers()
+                .map_err(|e| ExperimentError::Analysis(e.to_string()))
+        };
+        let baseline_window = window_figures(
+            &baseline,
+            settle_samples(&controllers(settings)?.c_mp, settings),
+        );
+        let tuned_window = window_figures(
+            &tuned_record,
+            settle_samples(&controllers(&tuned.settings)?.c_mp, settings),
+        );
+        let judged = |w: &WindowFigures| match w.clean_nm {
+            Some(clean)
+                if baseline_window.clean_fraction >= MIN_CLEAN_FRACTION
+                    && tuned_window.clean_fraction >= MIN_CLEAN_FRACTION =>
+            {
+                clean
+            }
+            _ => w.whole_nm,
+        };
+        let (baseline_judged, tuned_judged) = (judged(&baseline_window), judged(&tuned_window));
+        (run.log)(&format!(
+            "  {tuned_nm:.2} nm rms ({tuned_judged:.2} judged; the configured C_mp {baseline_judged:.2})"
+        ));
+        let reverted = tuned_judged > 1.1 * chosen.predicted_nm || tuned_judged > baseline_judged;
         if reverted {
             (run.log)(
                 "  worse than predicted or than the baseline: the configured C_mp comes back",
@@ -194,6 +228,8 @@ pub fn run(
                 gain_margin_db: tuned.gate.gain_margin_db,
                 phase_margin_deg: tuned.gate.phase_margin_deg,
             },
+            baseline_window,
+            tuned_window,
             reverted,
             found_hz: measured.lines.iter().map(|l| l.f_hz).collect(),
             evaluated: tuned.evaluated,
@@ -344,6 +380,23 @@ pub fn render(results: &AutotuneResults, settings: &Settings) -> String {
     ] {
         let _ = writeln!(out, "{name:<34} {a:>14.4e} {b:>14.4e}");
     }
+    let clean = |w: &WindowFigures| {
+        w.clean_nm.map_or_else(
+            || "no clean block".to_owned(),
+            |nm| {
+                format!(
+                    "{nm:.2} nm over {:.0} % clean blocks",
+                    w.clean_fraction * 100.0
+                )
+            },
+        )
+    };
+    let _ = writeln!(
+        out,
+        "judged on the blocks no stall touched: configured C_mp {}, tuned {}",
+        clean(&results.baseline_window),
+        clean(&results.tuned_window)
+    );
     let _ = writeln!(
         out,
         "design crossover {:.1} Hz; gate: stable {}, modulus margin {:.3}, gain margin {} dB, phase margin {}°",

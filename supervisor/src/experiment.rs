@@ -665,7 +665,7 @@ impl Runner<'_> {
 }
 
 /// The samples of a stall's settling time in the sampled loop of `controller`.
-fn settle_samples(controller: &control::DiscreteController, settings: &Settings) -> u64 {
+pub(crate) fn settle_samples(controller: &control::DiscreteController, settings: &Settings) -> u64 {
     let settle_s =
         DiscreteLoop::new(controller, &settings.plant()).stall_settling_s(SETTLE_FRACTION, 2.0);
     (settle_s * FS_HZ).ceil() as u64
