@@ -582,16 +582,23 @@ mod tests {
         }
     }
 
-    #[test]
-    fn a_sweeping_line_moves_while_the_robot_moves_then_stays_and_never_jumps() {
+    /// The paper's settings with one line, 50 nm rms, sweeping 100 → 120 Hz in 10 s after
+    /// `start_s` of robot motion.
+    fn one_sweeping_line(start_s: Option<f64>) -> Settings {
         let mut settings = Settings::paper();
         settings.disturbance.robot_lines = vec![crate::config::LineSettings {
             freq_hz: 100.0,
             rms_um: 0.05,
             sweep_to_hz: Some(120.0),
             sweep_s: Some(10.0),
-            sweep_start_s: None,
+            sweep_start_s: start_s,
         }];
+        settings
+    }
+
+    #[test]
+    fn a_sweeping_line_moves_while_the_robot_moves_then_stays_and_never_jumps() {
+        let settings = one_sweeping_line(None);
         let mut model = DisturbanceModel::new(&settings).unwrap();
         let freq = |m: &DisturbanceModel| m.line_frequencies_hz(T)[0];
         // Servo off: the robot does not move, neither does the line.
@@ -627,14 +634,7 @@ mod tests {
 
     #[test]
     fn a_delayed_sweep_holds_its_frequency_for_its_start_then_sweeps() {
-        let mut settings = Settings::paper();
-        settings.disturbance.robot_lines = vec![crate::config::LineSettings {
-            freq_hz: 100.0,
-            rms_um: 0.05,
-            sweep_to_hz: Some(120.0),
-            sweep_s: Some(10.0),
-            sweep_start_s: Some(3.0),
-        }];
+        let settings = one_sweeping_line(Some(3.0));
         let mut model = DisturbanceModel::new(&settings).unwrap();
         model.set_servo(true);
         let freq = |m: &DisturbanceModel| m.line_frequencies_hz(T)[0];

@@ -7,39 +7,42 @@
 
 use control::Settings;
 use control::biquad::CascadeFilter;
-use control::excitation::Excitation;
-use control::loop_controller::{LoopController, Mode, ModeChange};
-use control::plant_sim::PlantSimulator;
+use control::loop_controller::Mode;
+use control::simulation::ClosedLoop;
 
-struct Loop {
-    plant: PlantSimulator,
-    controller: LoopController,
-    command_a: f64,
-}
+/// The loop in track-peaks, robot servo on.
+struct Loop(ClosedLoop);
 
 impl Loop {
     fn new(settings: &Settings) -> Self {
-        let mut plant = PlantSimulator::new(settings).unwrap();
-        plant.set_servo(true);
-        let mut controller = LoopController::new(settings).unwrap();
-        controller.change_mode(ModeChange {
-            mode: Mode::TrackPeaks,
-            excitation: Excitation::Off,
-        });
-        Self {
-            plant,
-            controller,
-            command_a: 0.0,
-        }
+        Self(ClosedLoop::new(settings, Mode::TrackPeaks, true).unwrap())
     }
 
     /// One sample; the command and whether it tripped.
     fn step(&mut self) -> (f64, bool) {
-        let reading = self.plant.step(self.command_a);
-        let out = self.controller.step(reading.reading());
-        self.command_a = out.command_a;
-        (out.command_a, out.tripped.is_some())
+        let step = self.0.step();
+        (step.record.command_a, step.tripped)
     }
+}
+
+/// Two identical loops run 1 s side by side (checked equal); then the command's rms and
+/// its largest sample-to-sample step over the last 0.5 s.
+fn two_identical_loops(settings: &Settings) -> (Loop, Loop, f64, f64) {
+    let (mut kept, mut switched) = (Loop::new(settings), Loop::new(settings));
+    let mut command_sq = 0.0;
+    let mut largest_step = 0.0f64;
+    let mut last = 0.0;
+    for k in 0..20_000 {
+        let (a, _) = kept.step();
+        let (b, _) = switched.step();
+        assert_eq!(a, b, "identical loops, sample {k}");
+        if k >= 10_000 {
+            command_sq += a * a;
+            largest_step = largest_step.max((a - last).abs());
+        }
+        last = a;
+    }
+    (kept, switched, (command_sq / 10_000.0).sqrt(), largest_step)
 }
 
 #[test]
@@ -50,22 +53,8 @@ fn new_peak_filters_switch_in_without_a_command_step() {
     moved.tracking.peak_filters[1].freq_hz = 180.0;
     let mut new_cmp = CascadeFilter::new(moved.discrete_controllers().unwrap().c_mp.cascade);
 
-    let (mut kept, mut switched) = (Loop::new(&settings), Loop::new(&settings));
-    let mut command_rms = 0.0;
-    let mut largest_step_before = 0.0f64;
-    let mut last = 0.0;
-    for k in 0..20_000 {
-        let (a, _) = kept.step();
-        let (b, _) = switched.step();
-        assert_eq!(a, b, "identical loops, sample {k}");
-        if k >= 10_000 {
-            command_rms += a * a;
-            largest_step_before = largest_step_before.max((a - last).abs());
-        }
-        last = a;
-    }
-    let command_rms = (command_rms / 10_000.0).sqrt();
-    switched.controller.replace_track_peaks(&mut new_cmp);
+    let (mut kept, mut switched, command_rms, largest_step_before) = two_identical_loops(&settings);
+    switched.0.controller.replace_track_peaks(&mut new_cmp);
     // The swap hands back the old C_mp.
     assert_eq!(
         new_cmp.cascade(),
@@ -122,22 +111,12 @@ fn tracked_peak_filters_switch_in_without_a_command_step() {
         .collect();
     let mut bank = TrackingBank::new(&filters).unwrap();
 
-    let (mut kept, mut switched) = (Loop::new(&settings), Loop::new(&settings));
-    let mut largest_step_before = 0.0f64;
-    let mut last = 0.0;
-    for k in 0..20_000 {
-        let (a, _) = kept.step();
-        let (b, _) = switched.step();
-        assert_eq!(a, b, "identical loops, sample {k}");
-        if k >= 10_000 {
-            largest_step_before = largest_step_before.max((a - last).abs());
-        }
-        last = a;
-    }
+    let (mut kept, mut switched, _, largest_step_before) = two_identical_loops(&settings);
     switched
+        .0
         .controller
         .replace_track_peaks_tracking(&mut cascade, &mut bank);
-    assert_eq!(switched.controller.tracking().len(), 2);
+    assert_eq!(switched.0.controller.tracking().len(), 2);
     assert!(bank.is_empty(), "the swap hands back the old (empty) bank");
     let (kept_a, _) = kept.step();
     let (switched_a, _) = switched.step();

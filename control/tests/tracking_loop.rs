@@ -10,57 +10,46 @@
 use control::Settings;
 use control::biquad::CascadeFilter;
 use control::blocks::PeakZeros;
-use control::excitation::Excitation;
-use control::loop_controller::{LoopController, Mode, ModeChange};
-use control::plant_sim::PlantSimulator;
+use control::loop_controller::Mode;
+use control::simulation::ClosedLoop;
 use control::tracking::{TrackingBank, TrackingConfig, TrackingPeak, TrackingSpec};
 
 const FS: f64 = 20_000.0;
 
 struct Loop {
-    plant: PlantSimulator,
-    controller: LoopController,
-    command_a: f64,
+    closed: ClosedLoop,
     sum_sq: f64,
     counted: usize,
 }
 
 impl Loop {
     fn new(settings: &Settings, tracking: Option<TrackingBank>) -> Self {
-        let mut plant = PlantSimulator::new(settings).unwrap();
-        plant.set_servo(true);
-        let mut controller = LoopController::new(settings).unwrap();
+        let mut closed = ClosedLoop::new(settings, Mode::TrackPeaks, true).unwrap();
         if let Some(mut bank) = tracking {
             // C_mp without its peak filters (the PID and the notches), then the bank.
             let mut no_peaks = settings.clone();
             no_peaks.tracking.peak_filters.clear();
             let mut cascade =
                 CascadeFilter::new(no_peaks.discrete_controllers().unwrap().c_mp.cascade);
-            controller.replace_track_peaks_tracking(&mut cascade, &mut bank);
+            closed
+                .controller
+                .replace_track_peaks_tracking(&mut cascade, &mut bank);
         }
-        controller.change_mode(ModeChange {
-            mode: Mode::TrackPeaks,
-            excitation: Excitation::Off,
-        });
         Self {
-            plant,
-            controller,
-            command_a: 0.0,
+            closed,
             sum_sq: 0.0,
             counted: 0,
         }
     }
 
     fn step(&mut self, counted: bool) -> f64 {
-        let reading = self.plant.step(self.command_a);
-        let out = self.controller.step(reading.reading());
-        assert!(out.tripped.is_none(), "tripped at {}", reading.seq);
-        self.command_a = out.command_a;
+        let step = self.closed.step();
+        assert!(!step.tripped, "tripped at {}", step.record.seq);
         if counted {
-            self.sum_sq += reading.measured_um * reading.measured_um;
+            self.sum_sq += step.record.measured_um * step.record.measured_um;
             self.counted += 1;
         }
-        out.command_a
+        step.record.command_a
     }
 
     fn rms_nm(&self) -> f64 {
@@ -147,6 +136,7 @@ fn sweep(to_hz: f64, sweep_s: f64) -> ([f64; 3], Vec<(f64, f64, bool)>) {
         tracking.step(counted);
     }
     let filters = tracking
+        .closed
         .controller
         .tracking()
         .filters()

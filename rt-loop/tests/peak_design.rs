@@ -22,6 +22,20 @@ fn request(filters: &[PeakFilterSpec]) -> ModeRequest {
     ModeRequest::new(1).with_peak_design(PeakDesign::new(filters).unwrap())
 }
 
+/// The refusal of `filters`, which must be refused as a design the loop cannot carry.
+fn design_refusal(validator: &RequestValidator, filters: &[PeakFilterSpec]) -> String {
+    let refusal = validator
+        .validate_peak_design(&request(filters))
+        .expect_err("refused");
+    assert_eq!(
+        refusal.code,
+        ReasonCode::DesignRefused,
+        "{}",
+        refusal.message
+    );
+    refusal.message.to_string()
+}
+
 #[test]
 fn a_design_on_the_lines_is_proven_and_carries_the_new_controller() {
     let validator = validator();
@@ -61,20 +75,11 @@ fn a_design_the_loop_cannot_carry_is_refused_with_the_reason() {
     // LHP zeros far above the ~280 Hz crossover, and very high: the rule says RHP there
     // (Sec. IV-C); the sampled loop loses its modulus margin or its stability.
     let wrong = [spec(600.0, 40.0, 0.05, PeakZerosKind::Lhp)];
-    let refusal = validator
-        .validate_peak_design(&request(&wrong))
-        .expect_err("refused");
-    assert_eq!(
-        refusal.code,
-        ReasonCode::DesignRefused,
-        "{}",
-        refusal.message
-    );
+    let message = design_refusal(&validator, &wrong);
     assert!(
-        refusal.message.contains("C_mp")
-            && (refusal.message.contains("modulus margin") || refusal.message.contains("unstable")),
-        "{}",
-        refusal.message
+        message.contains("C_mp")
+            && (message.contains("modulus margin") || message.contains("unstable")),
+        "{message}"
     );
 }
 
@@ -194,22 +199,11 @@ fn a_tracking_range_the_loop_cannot_carry_is_refused_naming_where() {
     // From 100 Hz up to 600 Hz, past the ~280 Hz crossover with LHP zeros: the loop at the
     // top of the range is below the margin floor or unstable.
     let design = [spec(100.0, 10.0, 0.005, PeakZerosKind::Lhp).tracking([90.0, 600.0], 0.02)];
-    let refusal = validator
-        .validate_peak_design(&request(&design))
-        .expect_err("refused");
-    assert_eq!(
-        refusal.code,
-        ReasonCode::DesignRefused,
-        "{}",
-        refusal.message
-    );
+    let message = design_refusal(&validator, &design);
     assert!(
-        refusal.message.contains("peak_design.filters[0]")
-            && refusal
-                .message
-                .contains("tracking range 90.0-600.0 Hz not proven: at"),
-        "{}",
-        refusal.message
+        message.contains("peak_design.filters[0]")
+            && message.contains("tracking range 90.0-600.0 Hz not proven: at"),
+        "{message}"
     );
     // A range that does not hold the start is refused as a bad value.
     let design = [spec(100.0, 10.0, 0.005, PeakZerosKind::Lhp).tracking([110.0, 130.0], 0.02)];

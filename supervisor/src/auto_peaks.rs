@@ -350,17 +350,34 @@ pub fn run(
         expect_mode(&auto, Mode::TrackPeaks, "automatic C_mp")?;
         (run.log)(&format!("  {:.2} nm rms", auto.rms_nm()));
         run.ask("analyze", Request::mode(Mode::Analyze))?;
-        let mut results =
+        let results =
             AutoPeaksResults::new(&designed, [cm.rms_nm(), fixed.rms_nm(), auto.rms_nm()]);
-        results.trips = std::mem::take(&mut run.trips);
-        results.lockstep = cm.lockstep;
-        results.lost_samples = run.capture.lost_total;
-        Ok(AutoPeaksOutcome {
+        Ok(AutoPeaksOutcome::of_run(
+            run,
             results,
             designed,
-            records: [cm, fixed, auto],
-        })
+            [cm, fixed, auto],
+        ))
     })
+}
+
+impl AutoPeaksOutcome {
+    /// The outcome of a run: `results` completed with the run's trips, pace and losses.
+    pub(crate) fn of_run(
+        run: &mut Runner<'_>,
+        mut results: AutoPeaksResults,
+        designed: AutoDesigned,
+        records: [Record; 3],
+    ) -> Self {
+        results.trips = std::mem::take(&mut run.trips);
+        results.lockstep = records[0].lockstep;
+        results.lost_samples = run.capture.lost_total;
+        Self {
+            results,
+            designed,
+            records,
+        }
+    }
 }
 
 /// What `supervisor experiment auto-peaks` measured.
@@ -416,18 +433,11 @@ pub fn write_report(
         ["C_m", "configured C_mp", "automatic C_mp"]
     };
     for (name, record) in names.iter().zip(&outcome.records) {
-        let nm: Vec<f64> = record.measurement.iter().map(|y| y * 1e3).collect();
-        let config = WelchConfig::new(fs, 20_000, Window::Hann).with_overlap_fraction(0.5);
-        let psd = welch(&nm, &config).map_err(|e| report(e.to_string()))?;
-        psd_panel.series.push(Series::new(
+        psd_panel.series.push(error_psd_series(
             format!("{name}: {:.1} nm rms", record.rms_nm()),
-            psd.f_hz
-                .iter()
-                .zip(&psd.psd)
-                .skip(1)
-                .map(|(f, v)| (*f, *v))
-                .collect(),
-        ));
+            record,
+            fs,
+        )?);
     }
     let mut s_panel = Panel::new("sensitivity (model)", "Frequency (Hz)", "|S| (dB)");
     s_panel.x_scale = Scale::Log;
@@ -466,6 +476,27 @@ pub fn write_report(
     let path = dir.join("auto-peaks.md");
     recfile::files::write_atomically(&path, md)
         .map_err(|e| report(format!("{}: {e}", path.display())))
+}
+
+/// The tracking error's PSD (nm²/Hz) of `record` as a figure's series: Welch, 1 s Hann
+/// segments overlapping by half, DC left out.
+pub(crate) fn error_psd_series(
+    label: String,
+    record: &Record,
+    fs: f64,
+) -> Result<plot::Series, ExperimentError> {
+    let nm: Vec<f64> = record.measurement.iter().map(|y| y * 1e3).collect();
+    let config = WelchConfig::new(fs, 20_000, Window::Hann).with_overlap_fraction(0.5);
+    let psd = welch(&nm, &config).map_err(|e| ExperimentError::Report(e.to_string()))?;
+    Ok(plot::Series::new(
+        label,
+        psd.f_hz
+            .iter()
+            .zip(&psd.psd)
+            .skip(1)
+            .map(|(f, v)| (*f, *v))
+            .collect(),
+    ))
 }
 
 /// The results as a text table.

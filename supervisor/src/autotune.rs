@@ -257,7 +257,6 @@ pub fn write_report(
 ) -> Result<(), ExperimentError> {
     use control::analysis::DiscreteLoop;
     use plot::{Figure, Panel, Scale, Series};
-    use spectra::{WelchConfig, Window, welch};
     let report = |e: String| ExperimentError::Report(e);
     std::fs::create_dir_all(dir).map_err(|e| report(format!("{}: {e}", dir.display())))?;
     let fs = settings.sampling.fs_hz;
@@ -281,18 +280,11 @@ pub fn write_report(
     psd_panel.x_range = Some((10.0, 2000.0));
     psd_panel.y_range = Some((1e-5, 10.0));
     for (name, record) in ["configured C_mp", "tuned"].iter().zip(&outcome.records) {
-        let nm: Vec<f64> = record.measurement.iter().map(|y| y * 1e3).collect();
-        let config = WelchConfig::new(fs, 20_000, Window::Hann).with_overlap_fraction(0.5);
-        let psd = welch(&nm, &config).map_err(|e| report(e.to_string()))?;
-        psd_panel.series.push(Series::new(
+        psd_panel.series.push(crate::auto_peaks::error_psd_series(
             format!("{name}, measured: {:.2} nm rms", record.rms_nm()),
-            psd.f_hz
-                .iter()
-                .zip(&psd.psd)
-                .skip(1)
-                .map(|(f, v)| (*f, *v))
-                .collect(),
-        ));
+            record,
+            fs,
+        )?);
     }
     // d̂ comes from one 0.5 s segment (2 Hz bins, two degrees of freedom each): averaged
     // over sixth-octave bands for the eye.

@@ -482,14 +482,12 @@ pub fn run(
             max_spectrum_disagreement_hz: disagreement,
             trajectory,
         });
-        results.trips = std::mem::take(&mut run.trips);
-        results.lockstep = cm.lockstep;
-        results.lost_samples = run.capture.lost_total;
-        Ok(AutoPeaksOutcome {
+        Ok(AutoPeaksOutcome::of_run(
+            run,
             results,
             designed,
-            records: [cm, fixed, record],
-        })
+            [cm, fixed, record],
+        ))
     })
 }
 

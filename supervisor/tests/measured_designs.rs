@@ -14,12 +14,13 @@
 //!   peak filters placed by hand on the true lines.
 
 use control::Settings;
-use control::auto_peaks::{AutoPeakRules, LineSpec, design_auto_peaks};
+use control::auto_peaks::{
+    AutoPeakDesign, AutoPeakRules, DisturbanceSpectrum, LineSpec, design_auto_peaks,
+};
 use control::autotune::{AutotuneRules, autotune};
 use control::config::{LineSettings, PeakSettings};
-use control::excitation::Excitation;
-use control::loop_controller::{LoopController, Mode, ModeChange};
-use control::plant_sim::PlantSimulator;
+use control::loop_controller::Mode;
+use control::simulation::ClosedLoop;
 use supervisor::auto_peaks::{design_from_record, measure_disturbance};
 use supervisor::capture::Record;
 
@@ -56,62 +57,52 @@ fn line_set(seed: u64) -> Vec<LineSettings> {
 }
 
 /// The loop with `peak_filters` in track-peaks (none: C_m), robot servo on.
-struct Loop {
-    plant: PlantSimulator,
-    controller: LoopController,
-    command_a: f64,
+fn closed_loop(settings: &Settings, peak_filters: &[PeakSettings]) -> ClosedLoop {
+    let mut settings = settings.clone();
+    settings.tracking.peak_filters = peak_filters.to_vec();
+    ClosedLoop::new(&settings, Mode::TrackPeaks, true).unwrap()
 }
 
-impl Loop {
-    fn new(settings: &Settings, peak_filters: &[PeakSettings]) -> Self {
-        let mut settings = settings.clone();
-        settings.tracking.peak_filters = peak_filters.to_vec();
-        let mut plant = PlantSimulator::new(&settings).unwrap();
-        plant.set_servo(true);
-        let mut controller = LoopController::new(&settings).unwrap();
-        controller.change_mode(ModeChange {
-            mode: Mode::TrackPeaks,
-            excitation: Excitation::Off,
-        });
-        Self {
-            plant,
-            controller,
-            command_a: 0.0,
-        }
-    }
+/// rms of y (nm) over 10 s after 1 s with `peak_filters`; the loop must not trip.
+fn rms_nm(settings: &Settings, peak_filters: &[PeakSettings]) -> f64 {
+    let mut closed = closed_loop(settings, peak_filters);
+    let nm = closed.rms_nm(FS as usize, 10 * FS as usize);
+    assert_eq!(closed.controller.mode(), Mode::TrackPeaks, "tripped");
+    nm
+}
 
-    /// One sample: (y in µm, the command in A).
-    fn step(&mut self) -> (f64, f64) {
-        let reading = self.plant.step(self.command_a);
-        let out = self.controller.step(reading.reading());
-        assert!(out.tripped.is_none(), "tripped at {}", reading.seq);
-        self.command_a = out.command_a;
-        (reading.measured_um, out.command_a)
-    }
-
-    /// rms of y (nm) over `counted` samples after `skipped`.
-    fn rms_nm(&mut self, skipped: usize, counted: usize) -> f64 {
-        for _ in 0..skipped {
-            self.step();
-        }
-        let sum: f64 = (0..counted).map(|_| self.step().0.powi(2)).sum();
-        (sum / counted as f64).sqrt() * 1e3
-    }
+/// Filters placed by the paper's rule at the configured (true) lines' frequencies and
+/// amplitudes, over the measured floor `floor`.
+fn by_hand(settings: &Settings, floor: &DisturbanceSpectrum) -> AutoPeakDesign {
+    let specs: Vec<LineSpec> = settings
+        .disturbance
+        .robot_lines
+        .iter()
+        .map(|l| LineSpec::steady(l.freq_hz, l.rms_um))
+        .collect();
+    design_auto_peaks(
+        settings,
+        &specs,
+        floor,
+        &AutoPeakRules::from_settings(settings),
+    )
+    .unwrap()
 }
 
 /// 0.5 s of C_m's telemetry after 1 s, as the supervisor records it.
 fn lock_record(settings: &Settings) -> Record {
-    let mut cm = Loop::new(settings, &[]);
+    let mut cm = closed_loop(settings, &[]);
     for _ in 0..FS as usize {
         cm.step();
     }
     let mut record = Record::default();
-    for k in 0..(FS / 2.0) as u64 {
-        let (y, u) = cm.step();
-        record.seq.push(k);
-        record.measurement.push(y);
+    for _ in 0..(FS / 2.0) as u64 {
+        let step = cm.step();
+        assert!(!step.tripped);
+        record.seq.push(step.record.seq);
+        record.measurement.push(step.record.measured_um);
         record.excitation.push(0.0);
-        record.command.push(u);
+        record.command.push(step.record.command_a);
     }
     record
 }
@@ -142,23 +133,10 @@ fn for_any_set_of_up_to_four_lines_the_automatic_design_is_within_10_percent_of_
         }
         // By hand: the same rule, at the true frequencies and amplitudes.
         let floor = measure_disturbance(&settings, &record).unwrap().spectrum;
-        let specs: Vec<LineSpec> = settings
-            .disturbance
-            .robot_lines
-            .iter()
-            .map(|l| LineSpec::steady(l.freq_hz, l.rms_um))
-            .collect();
-        let hand = design_auto_peaks(
-            &settings,
-            &specs,
-            &floor,
-            &AutoPeakRules::from_settings(&settings),
-        )
-        .unwrap();
-        let (skip, count) = (FS as usize, 10 * FS as usize);
-        let auto_nm = Loop::new(&settings, &auto.design.filters).rms_nm(skip, count);
-        let hand_nm = Loop::new(&settings, &hand.filters).rms_nm(skip, count);
-        let cm_nm = Loop::new(&settings, &[]).rms_nm(skip, count);
+        let hand = by_hand(&settings, &floor);
+        let auto_nm = rms_nm(&settings, &auto.design.filters);
+        let hand_nm = rms_nm(&settings, &hand.filters);
+        let cm_nm = rms_nm(&settings, &[]);
         let ratio = auto_nm / hand_nm;
         println!(
             "seed {seed}: lines {truth:?} Hz: C_m {cm_nm:.2} nm, by hand {hand_nm:.2} nm ({} filters), automatic {auto_nm:.2} nm ({} filters, predicted {:.2}), ratio {ratio:.3}",
@@ -192,22 +170,9 @@ fn with_lines_the_configuration_does_not_name_autotuning_beats_hand_placed_filte
     )
     .unwrap();
     // By hand: the paper's controller with the rule's filters on the true lines.
-    let specs: Vec<LineSpec> = settings
-        .disturbance
-        .robot_lines
-        .iter()
-        .map(|l| LineSpec::steady(l.freq_hz, l.rms_um))
-        .collect();
-    let hand = design_auto_peaks(
-        &settings,
-        &specs,
-        &measured.spectrum,
-        &AutoPeakRules::from_settings(&settings),
-    )
-    .unwrap();
-    let (skip, count) = (FS as usize, 10 * FS as usize);
-    let hand_nm = Loop::new(&settings, &hand.filters).rms_nm(skip, count);
-    let tuned_nm = Loop::new(&tuned.settings, &tuned.chosen.peak_filters).rms_nm(skip, count);
+    let hand = by_hand(&settings, &measured.spectrum);
+    let hand_nm = rms_nm(&settings, &hand.filters);
+    let tuned_nm = rms_nm(&tuned.settings, &tuned.chosen.peak_filters);
     println!(
         "lines at 120/180 Hz: the paper's controller with filters by hand {hand_nm:.2} nm; autotuned (f_c {:.0} Hz, γ {:.1}, modulus margin {:.2}) {tuned_nm:.2} nm, predicted {:.2}; ratio {:.3}",
         tuned.chosen.crossover_hz,
