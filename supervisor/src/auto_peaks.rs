@@ -289,7 +289,7 @@ pub(crate) fn lock_and_switch(
     let settle = run.durations.settle;
     let designed = run.phase("automatic peak filters", Mode::Track, |run| {
         let effective = run.ask_when_settled("track", Request::mode(Mode::Track))?;
-        let lock = run.record_contiguous(effective + settle, LOCK_SAMPLES)?;
+        let lock = run.record_clean(effective + settle, LOCK_SAMPLES)?;
         expect_mode(&lock, Mode::Track, "automatic peak filters")?;
         design_from_record(settings, &lock)
     })?;

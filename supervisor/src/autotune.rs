@@ -139,7 +139,7 @@ pub fn run(
         let settle = run.durations.settle;
         let measured = run.phase("disturbance", Mode::Track, |run| {
             let effective = run.ask("track", Request::mode(Mode::Track))?;
-            let lock = run.record_contiguous(effective + settle, LOCK_SAMPLES)?;
+            let lock = run.record_clean(effective + settle, LOCK_SAMPLES)?;
             expect_mode(&lock, Mode::Track, "disturbance")?;
             measure_disturbance(settings, &lock)
         })?;

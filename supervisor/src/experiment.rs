@@ -88,6 +88,9 @@ pub const MIN_CLEAN_FRACTION: f64 = 0.5;
 /// peak.
 pub const SETTLE_FRACTION: f64 = 0.02;
 
+/// How many records [`Runner::record_clean`] takes before it gives up.
+pub const CLEAN_RECORD_ATTEMPTS: usize = 20;
+
 /// A phase a trip interrupted is repeated at most this many times.
 pub const MAX_PHASE_RETRIES: usize = 2;
 
@@ -572,6 +575,39 @@ impl Runner<'_> {
         samples: u64,
     ) -> Result<Record, ExperimentError> {
         Ok(self.capture.record_contiguous(from_seq, samples)?)
+    }
+
+    /// A record of `samples` from `from_seq` with no sample lost and no stall of
+    /// [`STALL_MIN_PERIODS`] or more in it: the disturbance's lines and d̂ are found in
+    /// such a record, and a stall's transient (the I/O side holding a command, then 0 A)
+    /// is not the disturbance. A spoiled one is taken again 100 ms (C_m's settling is
+    /// 13 ms) after its end, at most [`CLEAN_RECORD_ATTEMPTS`] times.
+    pub(crate) fn record_clean(
+        &mut self,
+        from_seq: u64,
+        samples: u64,
+    ) -> Result<Record, ExperimentError> {
+        let mut from = from_seq;
+        for _ in 0..CLEAN_RECORD_ATTEMPTS {
+            let record = self.record(from, samples)?;
+            let stalls = record
+                .stalls
+                .iter()
+                .filter(|s| s.periods >= STALL_MIN_PERIODS)
+                .count();
+            if record.lost == 0 && stalls == 0 {
+                return Ok(record);
+            }
+            (self.log)(&format!(
+                "  the record from sample {} was spoiled ({stalls} stall(s) of the loop, {} sample(s) lost): taking another",
+                record.first_seq, record.lost
+            ));
+            from = record.end_seq() + BLOCK_SAMPLES;
+        }
+        Err(ExperimentError::Analysis(format!(
+            "the machine gave the loop no {:.1} s free of stalls in {CLEAN_RECORD_ATTEMPTS} tries (the host takes the RT core: see BENCHMARKS.md)",
+            samples as f64 / FS_HZ
+        )))
     }
 
     /// The RT thread, for the outside witness.

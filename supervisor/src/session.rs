@@ -18,6 +18,10 @@ use crate::status::{ModeTracker, ProcessStatus, SystemStatus, conditions_or_refu
 /// How long [`Supervisor::request`] waits for the rt-loop's answer.
 pub const ANSWER_TIMEOUT: Duration = Duration::from_secs(2);
 
+/// How long a request waits for a live rt-loop's late heartbeat before it is refused as
+/// not running (see `decision_status`).
+pub const STALLED_HEARTBEAT_WAIT: Duration = Duration::from_secs(5);
+
 /// How long a request with tracking peak filters may take to be answered: rt-loop proves
 /// the loop at every point of each filter's range first.
 pub const TRACKING_PROOF_TIMEOUT: Duration = Duration::from_secs(15);
@@ -236,10 +240,17 @@ impl Supervisor {
     /// The status for a decision: right after connecting, waits (up to [`ANSWER_TIMEOUT`])
     /// for the first heartbeats of the live rt-loop and I/O process.
     fn decision_status(&mut self) -> SystemStatus {
-        use crate::status::ProcessState::Starting;
+        use crate::status::ProcessState::{Stalled, Starting};
         let st = self.status();
         if st.rt_loop.state == Starting || st.io_process.state == Starting {
             self.wait_for_heartbeats(ANSWER_TIMEOUT)
+        } else if st.rt_loop.state == Stalled && st.rt_loop.alive() {
+            // rt-loop's control thread proves a design before it answers a request, and
+            // publishes no heartbeat meanwhile (a tracked design's ranges: a second or two
+            // on a busy core); a live rt-loop whose heartbeat is late gets that long before
+            // a request is refused for it.
+            self.wait_for(|s| s.rt_loop.state != Stalled, STALLED_HEARTBEAT_WAIT)
+                .unwrap_or_else(|s| *s)
         } else {
             st
         }

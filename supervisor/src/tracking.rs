@@ -280,7 +280,7 @@ pub(crate) fn lock_and_track(
     let settle = run.durations.settle;
     let (designed, lock) = run.phase("tracked peak filters", Mode::Track, |run| {
         let effective = run.ask_when_settled("track", Request::mode(Mode::Track))?;
-        let lock = run.record_contiguous(effective + settle, LOCK_SAMPLES)?;
+        let lock = run.record_clean(effective + settle, LOCK_SAMPLES)?;
         expect_mode(&lock, Mode::Track, "tracked peak filters")?;
         let designed = crate::auto_peaks::design_from_record(settings, &lock)?;
         Ok((designed, lock))
