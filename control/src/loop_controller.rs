@@ -203,11 +203,26 @@ impl LoopController {
     /// the command has no step, and the new controller does not hold the
     /// old one's fast content. Returns the previous change (its excitation)
     /// so the caller can drop it off the real-time thread. No allocation.
+    ///
+    /// Two exceptions, both about an excitation's fast current (up to the identification's
+    /// 4 A peaks at 0.2-5 kHz): the rest of the command is *not* carried as the decaying
+    /// offset when the old mode ran an excitation, since a 1 ms pulse of that instant's
+    /// value (up to 4 A, one sign) kicks the mover by micrometres, out of the sensor's
+    /// range (seen in lockstep, 6-17 ms after one in five such switches); the excitation's
+    /// content simply stops. And a change that keeps the mode (the next identification
+    /// pass: a new excitation, the same C_60) leaves the controller's state as it is.
     pub fn change_mode(&mut self, change: ModeChange) -> ModeChange {
         let ModeChange { mode, excitation } = change;
-        if let Some(index) = controller_index(mode) {
+        let excited = !matches!(self.excitation, Excitation::Off);
+        if mode == self.mode && controller_index(mode).is_some() {
+            // The same controller runs on; only the excitation changes.
+        } else if let Some(index) = controller_index(mode) {
             self.initialise(index, self.last_error_um, self.command_low_a);
-            self.transfer_offset_a = self.last_command_a - self.command_low_a;
+            self.transfer_offset_a = if excited {
+                0.0
+            } else {
+                self.last_command_a - self.command_low_a
+            };
         } else {
             self.last_command_a = 0.0;
             self.command_low_a = 0.0;

@@ -286,7 +286,8 @@ impl<B: IoBackend> IoLoop<B> {
             seq: 0,
             last_sample: SensorSample::default(),
             tick_deadline_ns: 0,
-            status_started_ns: 0,
+            // The start-up heartbeat is published as the loop is made.
+            status_started_ns: monotonic_ns(),
             recent_deadlines: [(0, 0); REACTION_RING],
             awaiting_reaction: None,
             arbiter,

@@ -280,19 +280,31 @@ pub(crate) fn window(
     })
 }
 
+/// The loop in track (C_m), [`LOCK_SAMPLES`] of its error no stall touched after the
+/// settling, and the filters designed for the lines found in them; a trip re-arms and
+/// repeats. Returns the design and the record.
+pub(crate) fn lock_and_design(
+    run: &mut Runner<'_>,
+    settings: &Settings,
+    step: &'static str,
+) -> Result<(AutoDesigned, Record), ExperimentError> {
+    let settle = run.durations.settle;
+    run.phase(step, Mode::Track, |run| {
+        let effective = run.ask_when_settled("track", Request::mode(Mode::Track))?;
+        let lock = run.record_clean(effective + settle, LOCK_SAMPLES)?;
+        expect_mode(&lock, Mode::Track, step)?;
+        let designed = design_from_record(settings, &lock)?;
+        Ok((designed, lock))
+    })
+}
+
 /// Finds the lines under C_m (the loop must be tracking), designs, and switches the
 /// design in (track-peaks). Returns what was designed and the sample it took effect at.
 pub(crate) fn lock_and_switch(
     run: &mut Runner<'_>,
     settings: &Settings,
 ) -> Result<(AutoDesigned, u64), ExperimentError> {
-    let settle = run.durations.settle;
-    let designed = run.phase("automatic peak filters", Mode::Track, |run| {
-        let effective = run.ask_when_settled("track", Request::mode(Mode::Track))?;
-        let lock = run.record_clean(effective + settle, LOCK_SAMPLES)?;
-        expect_mode(&lock, Mode::Track, "automatic peak filters")?;
-        design_from_record(settings, &lock)
-    })?;
+    let (designed, _) = lock_and_design(run, settings, "automatic peak filters")?;
     (run.log)(&format!(
         "  found {} line(s) in {:.2} s: {}; designed {} filter(s), predicted {:.1} nm (C_m {:.1}, configured C_mp {:.1}); gate: stable {}, modulus margin {:.3}{}",
         designed.lines.len(),

@@ -17,7 +17,7 @@
 //! 0.5 s of the command, the frequency of the largest peak near the filter (Hann-windowed
 //! DTFT), against the filter's estimate; the largest disagreement is reported.
 
-use crate::auto_peaks::{AutoDesigned, AutoPeaksOutcome, AutoPeaksResults, BAND_HZ, LOCK_SAMPLES};
+use crate::auto_peaks::{AutoDesigned, AutoPeaksOutcome, AutoPeaksResults, BAND_HZ};
 use crate::capture::Record;
 use crate::experiment::{ExperimentError, Runner, expect_mode};
 use crate::{Refusal, RefusalCode, Request, Supervisor};
@@ -277,14 +277,8 @@ pub(crate) fn lock_and_track(
     run: &mut Runner<'_>,
     settings: &Settings,
 ) -> Result<(AutoDesigned, TrackedDesign, u64), ExperimentError> {
-    let settle = run.durations.settle;
-    let (designed, lock) = run.phase("tracked peak filters", Mode::Track, |run| {
-        let effective = run.ask_when_settled("track", Request::mode(Mode::Track))?;
-        let lock = run.record_clean(effective + settle, LOCK_SAMPLES)?;
-        expect_mode(&lock, Mode::Track, "tracked peak filters")?;
-        let designed = crate::auto_peaks::design_from_record(settings, &lock)?;
-        Ok((designed, lock))
-    })?;
+    let (designed, lock) =
+        crate::auto_peaks::lock_and_design(run, settings, "tracked peak filters")?;
     (run.log)(&format!(
         "  found {} line(s) in {:.2} s: {}; designed {} filter(s)",
         designed.lines.len(),
