@@ -192,6 +192,33 @@ pub struct TrackingReport {
     pub trajectory: Vec<TrajectoryPoint>,
 }
 
+impl TrackingReport {
+    /// What a follow window (`record`, `trajectory`) gave for `design`, switched in at
+    /// `effective`; no sweep judged.
+    fn of_follow(
+        design: TrackedDesign,
+        record: &Record,
+        trajectory: Vec<TrajectoryPoint>,
+        disagreement: f64,
+        effective: u64,
+        fs: f64,
+    ) -> Self {
+        let last = trajectory.last();
+        Self {
+            design,
+            run_nm: record.rms_nm(),
+            run_s: record.measurement.len() as f64 / fs,
+            sweep_nm: None,
+            effective_seq: effective,
+            sweep_began_before: false,
+            final_filter_hz: last.map_or_else(Vec::new, |p| p.filter_hz.clone()),
+            final_estimate_hz: last.map_or_else(Vec::new, |p| p.estimate_hz.clone()),
+            max_spectrum_disagreement_hz: disagreement,
+            trajectory,
+        }
+    }
+}
+
 /// Switches `designed` in as tracked filters: the widest of [`RANGE_FRACTIONS`] rt-loop
 /// proves. `lock` is the record the lines were found in (their amplitude in the command).
 pub(crate) fn switch_tracked(
@@ -433,17 +460,13 @@ pub fn run(
                 "  {nm:.2} nm rms over the sweep and the second after it"
             ));
         }
-        let final_point = trajectory.last().cloned();
         (run.log)(&format!(
             "  {:.2} nm rms over {:.1} s; filters now {} Hz; spectrum within {disagreement:.2} Hz of the estimates",
             record.rms_nm(),
             record.measurement.len() as f64 / fs,
-            final_point.as_ref().map_or_else(String::new, |p| p
-                .filter_hz
-                .iter()
-                .map(|f| format!("{f:.2}"))
-                .collect::<Vec<_>>()
-                .join(", "))
+            trajectory
+                .last()
+                .map_or_else(String::new, |p| join(&p.filter_hz))
         ));
         (run.log)("C_m, robot servo on (the lines at rest)");
         let cm = crate::auto_peaks::window(run, "C_m", Mode::Track, Request::mode(Mode::Track))?;
@@ -463,18 +486,9 @@ pub fn run(
         let mut results =
             AutoPeaksResults::new(&designed, [cm.rms_nm(), fixed.rms_nm(), record.rms_nm()]);
         results.tracking = Some(TrackingReport {
-            design: tracked,
-            run_nm: record.rms_nm(),
-            run_s: record.measurement.len() as f64 / fs,
             sweep_nm,
-            effective_seq: effective,
             sweep_began_before,
-            final_filter_hz: final_point
-                .as_ref()
-                .map_or_else(Vec::new, |p| p.filter_hz.clone()),
-            final_estimate_hz: final_point.map_or_else(Vec::new, |p| p.estimate_hz),
-            max_spectrum_disagreement_hz: disagreement,
-            trajectory,
+            ..TrackingReport::of_follow(tracked, &record, trajectory, disagreement, effective, fs)
         });
         Ok(AutoPeaksOutcome::of_run(
             run,
@@ -510,19 +524,14 @@ pub fn peaks_track(
                 join(&p.spectrum_hz)
             ));
         }
-        let last = trajectory.last().cloned();
-        Ok(TrackingReport {
-            design: tracked,
-            run_nm: record.rms_nm(),
-            run_s: record.measurement.len() as f64 / settings.sampling.fs_hz,
-            sweep_nm: None,
-            effective_seq: effective,
-            sweep_began_before: false,
-            final_filter_hz: last.as_ref().map_or_else(Vec::new, |p| p.filter_hz.clone()),
-            final_estimate_hz: last.map_or_else(Vec::new, |p| p.estimate_hz),
-            max_spectrum_disagreement_hz: disagreement,
+        Ok(TrackingReport::of_follow(
+            tracked,
+            &record,
             trajectory,
-        })
+            disagreement,
+            effective,
+            settings.sampling.fs_hz,
+        ))
     })
 }
 
