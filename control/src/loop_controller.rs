@@ -103,6 +103,14 @@ pub struct LoopController {
     /// ([`crate::tracking`]), after `filters[TrackPeaks]` (then the PID, the
     /// notches and any fixed peak filters); empty: C_mp is the cascade alone.
     tracking: TrackingBank,
+    /// A change away from an excited mode, waiting for the quiet
+    /// ([`EXCITATION_QUIET_S`]): the excitation has stopped, the old controller still
+    /// runs. Also kept through a trip (its excitation is handed back by the next
+    /// `change_mode`, not dropped on the real-time thread).
+    pending: Option<ModeChange>,
+    /// Samples of the quiet still to run before `pending` is switched in.
+    quiet_left: u32,
+    quiet_samples: u32,
 }
 
 /// Time constant of the command low-pass whose value a switched-in
@@ -113,6 +121,14 @@ pub struct LoopController {
 pub const TRANSFER_LOW_PASS_S: f64 = 5e-3;
 /// Decay time constant of the transfer offset (s).
 pub const TRANSFER_DECAY_S: f64 = 1e-3;
+/// How long the old controller runs on, with the excitation stopped, before a change away
+/// from an excited mode switches the new controller in (s). The identification's
+/// excitation leaves the mover moving; C_30 taking over that motion from C_60 at once
+/// drove it out of the ±1.25 µm range after 1 in 10 such switches (in process: 20 of 200
+/// switches at the end of the last pass); with C_60 left 20 ms to bring the mover to rest
+/// first, none of 200 did (largest |y| 0.42 µm). C_60 settles in a few milliseconds
+/// (crossover 60 Hz).
+pub const EXCITATION_QUIET_S: f64 = 20e-3;
 
 impl LoopController {
     /// Builds every controller of the settings (allocates: start-up only).
@@ -168,6 +184,9 @@ impl LoopController {
             saturations: 0,
             last_trip: None,
             tracking: TrackingBank::EMPTY,
+            pending: None,
+            quiet_left: 0,
+            quiet_samples: (EXCITATION_QUIET_S / settings.sample_period_s()).round() as u32,
         }
     }
 
@@ -211,9 +230,30 @@ impl LoopController {
     /// range (seen in lockstep, 6-17 ms after one in five such switches); the excitation's
     /// content simply stops. And a change that keeps the mode (the next identification
     /// pass: a new excitation, the same C_60) leaves the controller's state as it is.
+    /// A change to another running mode from an excited one stops the excitation at once
+    /// and switches the new controller in [`EXCITATION_QUIET_S`] later
+    /// ([`LoopController::switch_delay`]); a change to `off` is never delayed.
     pub fn change_mode(&mut self, change: ModeChange) -> ModeChange {
-        let ModeChange { mode, excitation } = change;
+        // A change that arrives during a quiet replaces the waiting one; the quiet runs on.
+        let superseded = self.pending.take();
         let excited = !matches!(self.excitation, Excitation::Off);
+        let quiet_first = (excited || superseded.is_some())
+            && change.mode != self.mode
+            && controller_index(change.mode).is_some()
+            && controller_index(self.mode).is_some()
+            && self.quiet_samples > 0;
+        if quiet_first {
+            if superseded.is_none() {
+                self.quiet_left = self.quiet_samples;
+            }
+            let stopped = std::mem::replace(&mut self.excitation, Excitation::Off);
+            self.pending = Some(change);
+            return ModeChange {
+                mode: self.mode,
+                excitation: superseded.map_or(stopped, |waiting| waiting.excitation),
+            };
+        }
+        let ModeChange { mode, excitation } = change;
         if mode == self.mode && controller_index(mode).is_some() {
             // The same controller runs on; only the excitation changes.
         } else if let Some(index) = controller_index(mode) {
@@ -235,7 +275,19 @@ impl LoopController {
         let old_excitation = std::mem::replace(&mut self.excitation, excitation);
         ModeChange {
             mode: old_mode,
-            excitation: old_excitation,
+            // While a change waited, the running excitation was already off.
+            excitation: superseded.map_or(old_excitation, |waiting| waiting.excitation),
+        }
+    }
+
+    /// Samples until the last change takes effect: 0, or the rest of the quiet
+    /// ([`EXCITATION_QUIET_S`]) when it left an excited mode. The new mode's first sample
+    /// is the one `switch_delay()` samples after the next step.
+    pub fn switch_delay(&self) -> u32 {
+        if self.pending.is_some() {
+            self.quiet_left
+        } else {
+            0
         }
     }
 
@@ -294,8 +346,8 @@ impl LoopController {
         self.last_command_a = command_a;
     }
 
-    /// Goes to the safe state now: mode `off`, 0 A. The excitation stays
-    /// owned here until the next `change_mode` hands it back.
+    /// Goes to the safe state now: mode `off`, 0 A. The excitation (or a change waiting
+    /// for its quiet) stays owned here until the next `change_mode` hands it back.
     pub fn trip(&mut self, reason: TripReason) {
         self.mode = Mode::Off;
         self.last_command_a = 0.0;
@@ -349,6 +401,19 @@ impl LoopController {
                 tripped: None,
             };
         };
+        let index = if self.pending.is_some() {
+            if self.quiet_left == 0 {
+                let waiting = self.pending.take().expect("checked");
+                // The running excitation is off: what comes back holds no heap.
+                let _off = self.change_mode(waiting);
+                controller_index(self.mode).expect("a waiting change runs a controller")
+            } else {
+                self.quiet_left -= 1;
+                index
+            }
+        } else {
+            index
+        };
         let reference = self.excitation.next();
         let error = reference - measured_um;
         let offset = self.transfer_offset_a;
@@ -397,6 +462,113 @@ mod tests {
             mode,
             excitation: Excitation::Off,
         }
+    }
+
+    fn multisine() -> Excitation {
+        use crate::excitation::{Multisine, MultisineSpec, Phases};
+        let spec = MultisineSpec {
+            sample_rate_hz: 20_000.0,
+            record_len: 2_000,
+            f_lo_hz: 100.0,
+            f_hi_hz: 2_000.0,
+            lines: 8,
+            phases: Phases::Schroeder,
+        };
+        Excitation::from(Multisine::flat(&spec, 0.05).unwrap())
+    }
+
+    #[test]
+    fn leaving_an_excited_mode_stops_the_excitation_then_switches_after_the_quiet() {
+        let mut c = controller();
+        c.change_mode(ModeChange {
+            mode: Mode::Identify,
+            excitation: multisine(),
+        });
+        assert_eq!(c.switch_delay(), 0, "off -> identify is at once");
+        for _ in 0..2_000 {
+            assert_eq!(c.step(Reading::Valid(0.0)).mode, Mode::Identify);
+        }
+        let back = c.change_mode(change(Mode::Analyze));
+        // The stopped excitation comes back at once (dropped by the caller, off the RT thread).
+        assert!(matches!(back.excitation, Excitation::Multisine(_)));
+        assert_eq!(back.mode, Mode::Identify);
+        let quiet = c.switch_delay();
+        assert_eq!(quiet, 400, "20 ms at 20 kHz");
+        for k in 0..quiet {
+            let out = c.step(Reading::Valid(0.0));
+            assert_eq!(out.mode, Mode::Identify, "sample {k} of the quiet");
+            assert_eq!(
+                out.excitation_um, 0.0,
+                "the excitation stopped at the request"
+            );
+        }
+        assert_eq!(c.step(Reading::Valid(0.0)).mode, Mode::Analyze);
+        assert_eq!(c.switch_delay(), 0);
+    }
+
+    #[test]
+    fn off_is_never_delayed_and_a_trip_keeps_a_waiting_change_for_the_caller() {
+        let mut c = controller();
+        c.change_mode(ModeChange {
+            mode: Mode::Identify,
+            excitation: multisine(),
+        });
+        c.step(Reading::Valid(0.0));
+        c.change_mode(change(Mode::Off));
+        assert_eq!(c.switch_delay(), 0);
+        assert_eq!(c.step(Reading::Valid(0.0)).command_a, 0.0);
+        assert_eq!(c.mode(), Mode::Off);
+
+        // A change waiting for its quiet, then a trip: nothing is dropped on the RT
+        // thread; the next change hands the waiting one's excitation back.
+        c.change_mode(ModeChange {
+            mode: Mode::Identify,
+            excitation: multisine(),
+        });
+        c.step(Reading::Valid(0.0));
+        c.change_mode(ModeChange {
+            mode: Mode::Analyze,
+            excitation: multisine(),
+        });
+        assert_eq!(
+            c.step(Reading::Valid(2.0)).tripped,
+            Some(TripReason::OutOfRange)
+        );
+        for _ in 0..1_000 {
+            assert_eq!(
+                c.step(Reading::Valid(0.0)).mode,
+                Mode::Off,
+                "no switch after a trip"
+            );
+        }
+        let back = c.change_mode(change(Mode::Analyze));
+        assert!(matches!(back.excitation, Excitation::Multisine(_)));
+        assert_eq!(c.switch_delay(), 0);
+        assert_eq!(c.step(Reading::Valid(0.0)).mode, Mode::Analyze);
+    }
+
+    #[test]
+    fn a_change_during_the_quiet_replaces_the_waiting_one_and_the_quiet_runs_on() {
+        let mut c = controller();
+        c.change_mode(ModeChange {
+            mode: Mode::Identify,
+            excitation: multisine(),
+        });
+        c.step(Reading::Valid(0.0));
+        c.change_mode(change(Mode::Analyze));
+        for _ in 0..100 {
+            c.step(Reading::Valid(0.0));
+        }
+        let back = c.change_mode(ModeChange {
+            mode: Mode::Track,
+            excitation: Excitation::Off,
+        });
+        assert_eq!(back.mode, Mode::Identify);
+        assert_eq!(c.switch_delay(), 300, "the quiet is not restarted");
+        for _ in 0..300 {
+            assert_eq!(c.step(Reading::Valid(0.0)).mode, Mode::Identify);
+        }
+        assert_eq!(c.step(Reading::Valid(0.0)).mode, Mode::Track);
     }
 
     #[test]

@@ -202,20 +202,23 @@ impl<C: Clock> RtTask<C> {
                     request.request_id
                 );
             }
-            let (replaced, new_mode) = match request.change {
+            let (replaced, new_mode, effective_seq) = match request.change {
                 Change::Mode(change) => {
                     let mode = change.mode;
                     let replaced = self.controller.change_mode(change);
+                    // Leaving an excited mode, the new controller runs after the quiet
+                    // (control::loop_controller::EXCITATION_QUIET_S).
+                    let effective_seq = effective_seq + u64::from(self.controller.switch_delay());
                     self.shared.mode.store(mode.as_u32(), Relaxed);
                     self.shared.trip_reason.store(0, Relaxed);
                     self.shared.trip_seq.store(0, Relaxed);
-                    (Change::Mode(replaced), Some(mode))
+                    (Change::Mode(replaced), Some(mode), effective_seq)
                 }
                 Change::TrackPeaks(mut peaks) => {
                     let TrackPeaks { cascade, tracking } = &mut *peaks;
                     self.controller
                         .replace_track_peaks_tracking(cascade, tracking);
-                    (Change::TrackPeaks(peaks), None)
+                    (Change::TrackPeaks(peaks), None, effective_seq)
                 }
             };
             self.handoff.acknowledge(Applied {
