@@ -236,7 +236,7 @@ if [ $interactive -eq 1 ]; then
   echo "  $bin/supervisor --instance $instance experiment paper --report $out" >&2
   sleep 2
   # The live view in this terminal; quitting it stops the set.
-  nice -n 19 "$bin/analyzer" live --instance "$instance" 2>"$out/analyzer.log"
+  nice -n 19 "$bin/analyzer" live --instance "$instance" --config "$config" --flight-dir "$out/events" 2>"$out/analyzer.log"
   exit 0
 fi
 if [ "${NANOTRACK_NO_ANALYZER:-0}" != 1 ]; then
@@ -245,7 +245,10 @@ if [ "${NANOTRACK_NO_ANALYZER:-0}" != 1 ]; then
   # 20x real time, so it runs at the loops' priority.
   analyzer_nice=19
   [ $lockstep -eq 1 ] && analyzer_nice=0
-  nice -n "$analyzer_nice" "$bin/analyzer" live --instance "$instance" --no-tui >"$out/analyzer.log" 2>&1 &
+  # Its flight recorder writes the seconds around a trip, a burst of misses, a sensor
+  # loss or `supervisor snapshot` to $out/events/<UTC>-<cause>.mcap (docs/recording.md).
+  nice -n "$analyzer_nice" "$bin/analyzer" live --instance "$instance" --no-tui \
+    --config "$config" --flight-dir "$out/events" >"$out/analyzer.log" 2>&1 &
   pids+=($!)
 fi
 if [ $headless -eq 1 ]; then

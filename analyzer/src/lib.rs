@@ -8,6 +8,8 @@ pub mod design;
 pub mod identify;
 pub mod live;
 pub mod offline;
+pub mod recorder;
+pub mod replay;
 pub mod results;
 pub mod run;
 pub mod session;

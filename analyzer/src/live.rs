@@ -36,7 +36,6 @@ use bus::{
     TelemetrySample,
 };
 use recfile::recording::{FLAG_GAP, FLAG_OUT_OF_RANGE, FLAG_SATURATED, FLAG_TRIPPED};
-use recfile::{RECORDING, StreamWriter};
 use spectra::{SpectraError, WelchAccumulator, WelchConfig, Window};
 use std::fmt;
 use std::path::PathBuf;
@@ -267,6 +266,8 @@ pub struct LiveConfig {
     pub segments: usize,
     /// Serve the results service.
     pub serve_results: bool,
+    /// The flight recorder (`None`: off).
+    pub flight: Option<crate::recorder::FlightConfig>,
 }
 
 impl Default for LiveConfig {
@@ -279,6 +280,7 @@ impl Default for LiveConfig {
             window: Window::Hann,
             segments: DEFAULT_SEGMENTS,
             serve_results: true,
+            flight: None,
         }
     }
 }
@@ -559,8 +561,10 @@ pub enum RecordLimit {
 /// What `analyzer record` is asked.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RecordOptions {
-    /// The file (`.npy` or `.csv`).
-    pub out: PathBuf,
+    /// The files (`.npy`, `.csv` or `.mcap`), all of the same samples.
+    pub out: Vec<PathBuf>,
+    /// What an MCAP file's settings record says (the config the set runs with).
+    pub header: recfile::mcap::RecordingHeader,
     /// Instance name.
     pub instance: String,
     /// When to stop.
@@ -572,8 +576,12 @@ pub struct RecordOptions {
 /// What a recording run did.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RecordSummary {
-    /// The file.
-    pub out: PathBuf,
+    /// The files.
+    pub out: Vec<PathBuf>,
+    /// Events and timing snapshots written to the MCAP files.
+    pub events: u64,
+    /// Timing snapshots written to the MCAP files.
+    pub snapshots: u64,
     /// Rows written.
     pub rows: u64,
     /// Sample numbers of the first and last row.
@@ -596,13 +604,21 @@ impl fmt::Display for RecordSummary {
         if let Some((a, b)) = self.seq_range {
             write!(f, " (seq {a}..={b})")?;
         }
+        let files: Vec<String> = self.out.iter().map(|p| p.display().to_string()).collect();
         write!(
             f,
             " to {} in {:.1} s; lost {} samples",
-            self.out.display(),
+            files.join(", "),
             self.seconds,
             self.lost
         )?;
+        if self.events > 0 || self.snapshots > 0 {
+            write!(
+                f,
+                "; {} events, {} timing snapshots",
+                self.events, self.snapshots
+            )?;
+        }
         if self.restarts > 0 {
             write!(f, "; the set restarted {} time(s)", self.restarts)?;
         }
@@ -652,6 +668,14 @@ pub fn to_row(s: &TelemetrySample, fs_hz: f64, flags: u32) -> recfile::Sample {
 /// count): what a SIGKILL can lose at most.
 pub const FLUSH_EVERY: Duration = Duration::from_millis(250);
 
+/// Runs `f` on every sink; the first error.
+fn write_all(
+    sinks: &mut [crate::recorder::RecordSink],
+    mut f: impl FnMut(&mut crate::recorder::RecordSink) -> Result<(), recfile::RecfileError>,
+) -> Result<(), recfile::RecfileError> {
+    sinks.iter_mut().try_for_each(&mut f)
+}
+
 /// Runs `analyzer record` until the limit or `stop`; the file is finished
 /// on every path (also on an error after it was created).
 pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummary, LiveError> {
@@ -672,12 +696,31 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
         }
         _ => {}
     }
-    recfile::Format::from_path(&options.out)?;
+    if options.out.is_empty() {
+        return Err(LiveError::Config("--out: at least one file".into()));
+    }
+    for out in &options.out {
+        recfile::Format::from_path(out)?;
+    }
     let bus = Bus::open(&options.instance, Role::Analyzer)?;
     let reader = TelemetryReader::new(&bus)?;
-    let mut writer = StreamWriter::create(&options.out, &RECORDING)?;
+    let rt_status = bus.rt_status_subscriber()?;
+    let events = bus.event_subscriber()?;
+    let mut sinks = Vec::with_capacity(options.out.len());
+    for out in &options.out {
+        match crate::recorder::RecordSink::create(out, &options.header) {
+            Ok(sink) => sinks.push(sink),
+            Err(e) => {
+                for sink in sinks {
+                    let _ = sink.finish();
+                }
+                return Err(e.into());
+            }
+        }
+    }
     let cpu = CpuMeter::new();
     let start = Instant::now();
+    let started_ns = bus::monotonic_ns();
     let mut tracker = SeqTracker::default();
     let mut first_seq = None;
     let mut last_seq = None;
@@ -685,6 +728,10 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
     let mut write_error = None;
     let mut warned = false;
     let mut last_flush = Instant::now();
+    let mut rows = 0u64;
+    let mut block = Vec::with_capacity(bus::TELEMETRY_BATCH_LEN);
+    let mut last_status_seq = None;
+    let (mut event_count, mut snapshots) = (0u64, 0u64);
     let target = match options.limit {
         RecordLimit::Samples(n) => n,
         _ => u64::MAX,
@@ -696,9 +743,13 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
     loop {
         let poll = Instant::now();
         reader.drain(|batch| {
+            if write_error.is_some() {
+                return;
+            }
+            block.clear();
             for s in batch.valid() {
-                if writer.rows() >= target || write_error.is_some() {
-                    return;
+                if rows >= target {
+                    break;
                 }
                 let event = tracker.observe(s.seq);
                 let gap = match event {
@@ -708,21 +759,44 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
                     SeqEvent::Restart => true,
                 };
                 let flags = recording_flags(s.flags, prev_mode, gap);
-                if let Err(e) = writer.write_row(&to_row(s, options.fs_hz, flags).row()) {
-                    write_error = Some(e);
-                    return;
-                }
+                block.push(crate::recorder::sample_record(s, flags));
+                rows += 1;
                 first_seq.get_or_insert(s.seq);
                 last_seq = Some(s.seq);
                 prev_mode = Some(s.mode);
             }
+            if let Err(e) = write_all(&mut sinks, |sink| sink.write_block(&block, options.fs_hz)) {
+                write_error = Some(e);
+            }
         })?;
-        if write_error.is_some() || writer.rows() >= target || stop.load(Ordering::Relaxed) {
+        // The service's history brings events from before the recording: skipped.
+        let _ = events.drain(|e| {
+            if e.time_ns < started_ns || write_error.is_some() {
+                return;
+            }
+            let record = crate::recorder::event_record(e);
+            event_count += 1;
+            if let Err(err) = write_all(&mut sinks, |sink| sink.write_event(&record)) {
+                write_error = Some(err);
+            }
+        });
+        if let Ok(Some((status, _))) = rt_status.receive_latest()
+            && last_status_seq != Some(status.status_seq)
+            && status.published_ns >= started_ns
+            && write_error.is_none()
+        {
+            last_status_seq = Some(status.status_seq);
+            snapshots += 1;
+            if let Err(e) = write_all(&mut sinks, |sink| sink.write_timing(&status)) {
+                write_error = Some(e);
+            }
+        }
+        if write_error.is_some() || rows >= target || stop.load(Ordering::Relaxed) {
             break;
         }
         if last_flush.elapsed() >= FLUSH_EVERY {
             last_flush = Instant::now();
-            if let Err(e) = writer.flush() {
+            if let Err(e) = write_all(&mut sinks, |sink| sink.flush()) {
                 write_error = Some(e);
                 break;
             }
@@ -741,12 +815,19 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
         sleep_rest_of(POLL_INTERVAL, poll);
     }
     let interrupted = stop.load(Ordering::Relaxed);
-    let rows = writer.finish()?;
-    if let Some(e) = write_error {
+    let mut finish_error = None;
+    for sink in sinks {
+        if let Err(e) = sink.finish() {
+            finish_error.get_or_insert(e);
+        }
+    }
+    if let Some(e) = write_error.or(finish_error) {
         return Err(e.into());
     }
     Ok(RecordSummary {
         out: options.out.clone(),
+        events: event_count,
+        snapshots,
         rows,
         seq_range: first_seq.zip(last_seq),
         lost: tracker.lost,

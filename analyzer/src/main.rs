@@ -160,11 +160,17 @@ enum Command {
     /// the format of `psd` / `frf`); prints the samples lost at the end.
     /// SIGINT / SIGTERM end it with the file finished.
     Record {
-        /// The file (.npy or .csv).
-        #[arg(long)]
-        out: PathBuf,
+        /// The file: .npy or .csv (one row per sample), or .mcap (every stream: telemetry,
+        /// sensor, commands, events, timing; docs/recording.md). Repeat for several files of
+        /// the same samples.
+        #[arg(long, required = true)]
+        out: Vec<PathBuf>,
         #[command(flatten)]
         instance: InstanceArg,
+        /// The settings the set runs with (an MCAP file carries them, for its replay).
+        /// Default: config/paper.toml if it is there, else none.
+        #[arg(long, value_name = "PATH")]
+        config: Option<PathBuf>,
         /// Stop after this many seconds.
         #[arg(long, conflicts_with = "samples", allow_negative_numbers = true)]
         duration: Option<f64>,
@@ -174,6 +180,19 @@ enum Command {
         /// Sample rate for the time_s column (time_s = seq / fs).
         #[arg(long, default_value_t = live::DEFAULT_FS_HZ, allow_negative_numbers = true)]
         fs: f64,
+    },
+    /// Replay an MCAP recording: the controller of the settings it carries (or of
+    /// --config) over the recorded sensor stream and mode events; says "identical over N
+    /// samples" or the first sample whose recomputed command differs (status 1).
+    Replay {
+        /// The recording (.mcap, from analyzer record or the flight recorder).
+        file: PathBuf,
+        /// Replay with these settings instead of the recorded ones.
+        #[arg(long, value_name = "PATH")]
+        config: Option<PathBuf>,
+        /// Print the report as one JSON object.
+        #[arg(long)]
+        json: bool,
     },
     /// Live view of a running set: PSD and cumulative PSD of the measurement,
     /// rms, mode, lost samples, timing percentiles; serves the results
@@ -202,6 +221,28 @@ enum Command {
         /// Stop after this many seconds.
         #[arg(long, allow_negative_numbers = true)]
         duration: Option<f64>,
+        /// The flight recorder's directory: on a trip, a burst of deadline misses or
+        /// stalls, a sensor loss or `supervisor snapshot`, the seconds around it go to
+        /// DIR/<UTC>-<cause>.mcap.
+        #[arg(long, value_name = "DIR", default_value = "out/events")]
+        flight_dir: PathBuf,
+        /// Seconds of every stream the flight recorder keeps.
+        #[arg(long, default_value_t = 10.0, allow_negative_numbers = true)]
+        flight_seconds: f64,
+        /// Of those, the seconds after the event.
+        #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
+        flight_after: f64,
+        /// Deadline misses, short sensor losses and stalls within one second that make a
+        /// burst (a file at most every --flight-seconds).
+        #[arg(long, default_value_t = analyzer::recorder::DEFAULT_MISS_BURST)]
+        miss_burst: u64,
+        /// No flight recorder.
+        #[arg(long)]
+        no_flight: bool,
+        /// The settings the set runs with (the flight recorder's files carry them, for
+        /// their replay). Default: config/paper.toml if it is there, else none.
+        #[arg(long, value_name = "PATH")]
+        config: Option<PathBuf>,
     },
     /// Ask a running `analyzer live` (results service) for the rms, PSD,
     /// cumulative PSD or frequency response over a window it holds.
@@ -401,15 +442,127 @@ fn run_query(
     Ok(if r.is_ok() { Exit::Ok } else { Exit::Failed })
 }
 
+/// The settings record of an MCAP file: the config's text, validated as rt-loop loads it
+/// (a config that does not load is bad input, nothing recorded).
+fn recording_header(
+    config: &std::path::Path,
+    instance: &str,
+    fs_hz: f64,
+) -> Result<recfile::mcap::RecordingHeader, Fail> {
+    app::load_settings(config)?;
+    let settings_toml = std::fs::read_to_string(config)
+        .map_err(|e| Fail::bad_input(format!("cannot read config {}: {e}", config.display())))?;
+    Ok(recfile::mcap::RecordingHeader {
+        sample_rate_hz: fs_hz,
+        settings_toml,
+        settings_path: config.display().to_string(),
+        instance: instance.to_owned(),
+        writer: "analyzer record".into(),
+        cause: String::new(),
+    })
+}
+
+/// `analyzer replay`.
+fn replay_command(
+    file: &std::path::Path,
+    config: Option<&std::path::Path>,
+    json: bool,
+) -> Result<Exit, Fail> {
+    if recfile::Format::from_path(file).ok() != Some(recfile::Format::Mcap) {
+        return Err(Fail::bad_input(format!(
+            "{}: a replay reads an MCAP recording (.mcap: analyzer record --out FILE.mcap)",
+            file.display()
+        )));
+    }
+    let recording = recfile::mcap::read_mcap(file).map_err(|e| Fail::bad_input(e.to_string()))?;
+    let (settings, source) = match config {
+        Some(path) => (app::load_settings(path)?, path.display().to_string()),
+        None => {
+            if recording.header.settings_toml.is_empty() {
+                return Err(Fail::bad_input(format!(
+                    "{}: the recording carries no settings; give them with --config",
+                    file.display()
+                )));
+            }
+            let settings = control::Settings::from_toml_str(&recording.header.settings_toml)
+                .map_err(|e| {
+                    Fail::bad_input(format!("{}: its recorded settings: {e}", file.display()))
+                })?;
+            (
+                settings,
+                format!("recorded ({})", recording.header.settings_path),
+            )
+        }
+    };
+    let report = analyzer::replay::replay(&recording, &settings)
+        .map_err(|e| Fail::bad_input(format!("{}: {e}", file.display())))?;
+    if json {
+        let d = report.divergence.as_ref();
+        print_stdout(&format!(
+            "{}\n",
+            serde_json::json!({
+                "file": file.display().to_string(),
+                "settings": source,
+                "identical": report.identical(),
+                "compared": report.compared,
+                "recorded": report.recorded,
+                "first_seq": report.first_seq,
+                "mode_changes": report.mode_changes,
+                "divergence_seq": d.map(|d| d.seq),
+                "recorded_a": d.map(|d| d.recorded_a),
+                "replayed_a": d.map(|d| d.replayed_a),
+                "ended_early": report.ended_early,
+            })
+        ));
+    } else {
+        print_stdout(&format!(
+            "analyzer: replay of {} with the {source} settings: {report}\n",
+            file.display()
+        ));
+    }
+    Ok(if report.identical() {
+        Exit::Ok
+    } else {
+        Exit::Failed
+    })
+}
+
+/// The settings record of `--config`, or of config/paper.toml where it is and no
+/// `--config` was given (else none, said on stderr: `what` is replayed with `--config`).
+fn header_for(
+    config: Option<&std::path::Path>,
+    instance: &str,
+    fs_hz: f64,
+    what: &str,
+) -> Result<recfile::mcap::RecordingHeader, Fail> {
+    if let Some(path) = config {
+        return recording_header(path, instance, fs_hz);
+    }
+    recording_header(std::path::Path::new("config/paper.toml"), instance, fs_hz).or_else(|_| {
+        eprintln!(
+            "analyzer: no --config and no config/paper.toml here: {what} carry no settings \
+             (replay them with --config)"
+        );
+        Ok(recfile::mcap::RecordingHeader {
+            sample_rate_hz: fs_hz,
+            instance: instance.to_owned(),
+            ..Default::default()
+        })
+    })
+}
+
 fn run(cli: Cli) -> Result<Exit, Fail> {
     match cli.command {
+        Command::Replay { file, config, json } => replay_command(&file, config.as_deref(), json),
         Command::Record {
             out,
             instance,
+            config,
             duration,
             samples,
             fs,
         } => {
+            let header = header_for(config.as_deref(), &instance.instance, fs, "its MCAP files")?;
             let limit = match (duration, samples) {
                 (Some(d), _) => RecordLimit::Seconds(d),
                 (None, Some(n)) => RecordLimit::Samples(n),
@@ -419,6 +572,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             let summary = live::record(
                 &RecordOptions {
                     out,
+                    header,
                     instance: instance.instance,
                     limit,
                     fs_hz: fs,
@@ -438,7 +592,31 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             fs,
             no_tui,
             duration,
+            flight_dir,
+            flight_seconds,
+            flight_after,
+            miss_burst,
+            no_flight,
+            config,
         } => {
+            let flight = if no_flight {
+                None
+            } else {
+                let header = header_for(
+                    config.as_deref(),
+                    &instance.instance,
+                    fs,
+                    "the flight recorder's files",
+                )?;
+                Some(analyzer::recorder::FlightConfig {
+                    seconds: flight_seconds,
+                    after_seconds: flight_after,
+                    miss_burst,
+                    dir: flight_dir,
+                    fs_hz: fs,
+                    header,
+                })
+            };
             let options = LiveOptions {
                 config: LiveConfig {
                     instance: instance.instance,
@@ -448,6 +626,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
                     window,
                     segments,
                     serve_results: true,
+                    flight,
                 },
                 no_tui,
                 duration,

@@ -117,6 +117,13 @@ pub fn answer(
     let Ok(kind) = request.kind() else {
         return refuse(out, invalid, &format!("unknown kind {}", request.kind));
     };
+    if kind == AnalysisKind::Snapshot {
+        return refuse(
+            out,
+            AnalysisStatus::Internal,
+            "this analyzer runs no flight recorder (analyzer live without --no-flight)",
+        );
+    }
     let Ok(window_kind) = request.window() else {
         return refuse(out, invalid, &format!("unknown window {}", request.window));
     };
@@ -263,7 +270,7 @@ pub fn answer(
     }
     let config = WelchConfig::new(fs_hz, nperseg, window_of(sw));
     match kind {
-        AnalysisKind::Rms => unreachable!("answered above"),
+        AnalysisKind::Rms | AnalysisKind::Snapshot => unreachable!("answered above"),
         AnalysisKind::Psd | AnalysisKind::Cpsd => {
             let psd = match spectra::welch(&x, &config) {
                 Ok(p) => p,
@@ -335,7 +342,14 @@ pub fn answer_boxed(
 
 /// Answers every pending request of `server` from `state`; returns how many
 /// were answered. Never blocks; failures are reported on stderr.
-pub fn serve(server: &AnalysisServer, state: &LiveState) -> u64 {
+///
+/// A [`AnalysisKind::Snapshot`] request goes to `snapshot` (the flight recorder): the file
+/// it will write and the sample it is centred on, or why not.
+pub fn serve(
+    server: &AnalysisServer,
+    state: &LiveState,
+    snapshot: &mut dyn FnMut() -> Option<(String, u64)>,
+) -> u64 {
     let mut served = 0;
     loop {
         let active = match server.receive() {
@@ -349,7 +363,20 @@ pub fn serve(server: &AnalysisServer, state: &LiveState) -> u64 {
         let request = *active.payload();
         match active.loan() {
             Ok(mut response) => {
-                answer(&state.ring, state.fs_hz, &request, response.payload_mut());
+                if request.kind() == Ok(AnalysisKind::Snapshot) {
+                    let out = response.payload_mut();
+                    match snapshot() {
+                        Some((file, seq)) => {
+                            *out = AnalysisResponse::refused(&request, AnalysisStatus::Ok, "");
+                            out.last_seq = seq;
+                            out.first_seq = seq;
+                            out.set_message(&file);
+                        }
+                        None => answer(&state.ring, state.fs_hz, &request, out),
+                    }
+                } else {
+                    answer(&state.ring, state.fs_hz, &request, response.payload_mut());
+                }
                 match response.send() {
                     Ok(()) => served += 1,
                     Err(e) => eprintln!(

@@ -114,6 +114,7 @@ pub fn run_live(options: &LiveOptions, stop: &AtomicBool) -> Result<LiveSummary,
     if let Some(t) = terminal {
         t.stop();
     }
+    session.finish_flight();
     result?;
     Ok(LiveSummary {
         received: session.state.tracker.received,

@@ -42,6 +42,12 @@ pub struct LiveSession {
     /// Events this session missed (gaps in `event_seq`).
     pub events_lost: u64,
     last_event_seq: Option<u64>,
+    /// The flight recorder, if on.
+    pub flight: Option<crate::recorder::FlightRecorder>,
+    flight_prev_mode: Option<u32>,
+    flight_tracker: crate::live::SeqTracker,
+    last_telemetry: Instant,
+    loss_noted: bool,
 }
 
 impl LiveSession {
@@ -50,6 +56,23 @@ impl LiveSession {
     /// analyzer of the instance is noted in `server_note`, not an error.
     pub fn open(config: &LiveConfig) -> Result<Self, LiveError> {
         let state = LiveState::new(config)?;
+        let flight = match &config.flight {
+            Some(f) => {
+                Some(crate::recorder::FlightRecorder::new(f.clone()).map_err(LiveError::Config)?)
+            }
+            None => None,
+        };
+        if let (Some(f), Some(c)) = (&flight, &config.flight) {
+            eprintln!(
+                "analyzer: flight recorder: the last {} s of every stream ({:.1} MB, allocated \
+                 now) -> {}/<UTC>-<cause>.mcap on a trip, a burst of {} misses/stalls in 1 s, \
+                 a sensor loss or `supervisor snapshot`",
+                c.seconds,
+                f.bytes() as f64 / 1e6,
+                c.dir.display(),
+                c.miss_burst
+            );
+        }
         let bus = Bus::open(&config.instance, Role::Analyzer)?;
         let reader = TelemetryReader::new(&bus)?;
         let rt_status = bus.rt_status_subscriber()?;
@@ -83,6 +106,11 @@ impl LiveSession {
             last_trip: None,
             events_lost: 0,
             last_event_seq: None,
+            flight,
+            flight_prev_mode: None,
+            flight_tracker: crate::live::SeqTracker::default(),
+            last_telemetry: Instant::now(),
+            loss_noted: false,
         })
     }
 
@@ -100,8 +128,62 @@ impl LiveSession {
     /// results requests. Returns the batches received.
     pub fn poll(&mut self) -> Result<usize, LiveError> {
         let state = &mut self.state;
-        let n = self.reader.drain(|b| state.ingest(b))?;
+        let (flight, prev_mode, tracker) = (
+            &mut self.flight,
+            &mut self.flight_prev_mode,
+            &mut self.flight_tracker,
+        );
+        let n = self.reader.drain(|b| {
+            state.ingest(b);
+            if let Some(flight) = flight.as_mut() {
+                for s in b.valid() {
+                    let gap = match tracker.observe(s.seq) {
+                        crate::live::SeqEvent::Duplicate => continue,
+                        crate::live::SeqEvent::First => false,
+                        crate::live::SeqEvent::Next { lost } => lost > 0,
+                        crate::live::SeqEvent::Restart => true,
+                    };
+                    let flags = crate::live::recording_flags(s.flags, *prev_mode, gap);
+                    *prev_mode = Some(s.mode);
+                    if let Some(written) =
+                        flight.push_sample(crate::recorder::sample_record(s, flags))
+                    {
+                        report_written(&written);
+                    }
+                }
+            }
+        })?;
+        if n > 0 {
+            self.last_telemetry = Instant::now();
+            self.loss_noted = false;
+        } else if let Some(flight) = self.flight.as_mut() {
+            let silent = self.last_telemetry.elapsed();
+            let rt_alive = self
+                .rt
+                .is_some_and(|s| bus::monotonic_ns().saturating_sub(s.published_ns) < 500_000_000);
+            if silent > crate::recorder::SENSOR_LOSS_AFTER
+                && rt_alive
+                && !self.loss_noted
+                && self.state.tracker.last().is_some()
+            {
+                // rt-loop runs but no sample comes: the sensor stream stopped.
+                self.loss_noted = true;
+                flight.trigger(crate::recorder::Cause::SensorLoss, 0);
+            }
+            if flight.pending().is_some()
+                && silent > std::time::Duration::from_secs(1)
+                && let Some(written) = flight.write_pending()
+            {
+                // The telemetry stopped (a sensor loss, the set ended): what came is written.
+                report_written(&written);
+            }
+        }
         if let Ok(Some((s, _))) = self.rt_status.receive_latest() {
+            if let Some(flight) = self.flight.as_mut()
+                && s.published_ns >= self.started_ns
+            {
+                flight.push_status(&s);
+            }
             if self.rt_gaps_base.is_none_or(|b| s.sensor_gaps < b) {
                 self.rt_gaps_base = Some(s.sensor_gaps);
             }
@@ -122,6 +204,9 @@ impl LiveSession {
                 self.events_lost += e.event_seq - last - 1;
             }
             self.last_event_seq = Some(e.event_seq);
+            if let Some(flight) = self.flight.as_mut() {
+                flight.push_event(e);
+            }
             match EventKind::try_from(e.kind) {
                 Ok(EventKind::Stall) => {
                     self.stalls.count += 1;
@@ -134,11 +219,18 @@ impl LiveSession {
                     self.trips += 1;
                     self.last_trip = Some(*e);
                 }
-                Ok(EventKind::ModeChange) | Err(_) => {}
+                Ok(EventKind::ModeChange | EventKind::PeaksReplaced) | Err(_) => {}
             }
         });
         if let Some(server) = &self.server {
-            self.requests_served += crate::results::serve(server, &self.state);
+            let flight = &mut self.flight;
+            let mut snapshot = || {
+                flight.as_mut().map(|f| {
+                    let (path, seq) = f.trigger(crate::recorder::Cause::Snapshot, 0);
+                    (path.display().to_string(), seq)
+                })
+            };
+            self.requests_served += crate::results::serve(server, &self.state, &mut snapshot);
         }
         Ok(n)
     }
@@ -152,9 +244,33 @@ impl LiveSession {
         Some(self.rt?.sensor_gaps.saturating_sub(self.rt_gaps_base?))
     }
 
+    /// Writes what the flight recorder waits for now (the set is stopping).
+    pub fn finish_flight(&mut self) {
+        if let Some(written) = self.flight.as_mut().and_then(|f| f.write_pending()) {
+            report_written(&written);
+        }
+    }
+
     /// The one-line status of `--no-tui`.
     pub fn status_line(&mut self, cpu: &CpuMeter) -> String {
         status_line(self, cpu)
+    }
+}
+
+/// Says on stderr what the flight recorder wrote.
+fn report_written(written: &crate::recorder::Written) {
+    match &written.result {
+        Ok(n) => eprintln!(
+            "analyzer: flight recorder: {} at seq {}: wrote {} ({n} samples)",
+            written.cause.name(),
+            written.event_seq,
+            written.path.display()
+        ),
+        Err(e) => eprintln!(
+            "analyzer: flight recorder: {} at seq {}: not written: {e}",
+            written.cause.name(),
+            written.event_seq
+        ),
     }
 }
 
@@ -212,6 +328,17 @@ fn status_line(s: &mut LiveSession, cpu: &CpuMeter) -> String {
         s.stalls.io_zero,
         s.trips
     );
+    if let Some(flight) = &s.flight {
+        match (&flight.pending(), &flight.last_note) {
+            (Some(cause), _) => {
+                let _ = write!(line, " | flight recorder: {} pending", cause.name());
+            }
+            (None, Some(note)) => {
+                let _ = write!(line, " | {note}");
+            }
+            (None, None) => {}
+        }
+    }
     if let Some(io) = &s.io {
         let _ = write!(
             line,

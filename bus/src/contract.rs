@@ -35,7 +35,7 @@ pub use crate::flags::{CommandFlags, SensorFlags, StallFlags, TelemetryFlags};
 
 /// Version of this contract. Bump it on **any** change of a payload's layout or meaning
 /// (fields, flag bits, enum values, units) and update the `.vN` suffix of every type name.
-pub const CONTRACT_VERSION: u32 = 5;
+pub const CONTRACT_VERSION: u32 = 6;
 
 /// Service attribute key that carries [`CONTRACT_VERSION`] (decimal).
 pub const CONTRACT_ATTRIBUTE_KEY: &str = "nanotrack.contract";
@@ -145,16 +145,26 @@ u32_enum! {
         Stall = 1,
         /// The loop tripped to the safe state (`detail` = [`TripReason`]).
         Trip = 2,
-        /// A mode change took effect (`mode` = the new mode).
+        /// A mode change took effect (`mode` = the new mode; `periods` = the samples between
+        /// the request's application and `first_seq`, the quiet after an excited mode;
+        /// `detail` = [`MODE_CHANGE_EXCITED`] when the new mode carries an excitation).
         ModeChange = 3,
+        /// The peak filters of track-peaks were replaced (a new design or tracked filters,
+        /// `first_seq` = the first sample computed with them). Their coefficients are not in
+        /// the event: a replay of a recording stops here.
+        PeaksReplaced = 4,
     }
 }
+
+/// [`LoopEvent::detail`] bit of an [`EventKind::ModeChange`]: the new mode runs with an
+/// excitation (the replay of a recording plays the recorded one back).
+pub const MODE_CHANGE_EXCITED: u32 = 1;
 
 /// An event of the loop, published by rt-loop on `nanotrack/<instance>/events` as it happens
 /// (stalls when they end, trips, mode changes). Rare: at most a few per second on a noisy
 /// machine; a reader detects its own losses from gaps in `event_seq`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.LoopEvent.v5")]
+#[type_name("nanotrack.LoopEvent.v6")]
 #[repr(C)]
 pub struct LoopEvent {
     /// +1 per event, from 1.
@@ -166,7 +176,9 @@ pub struct LoopEvent {
     /// The first sample concerned (stall: the first sample not driven by a fresh answer;
     /// trip: the sample that tripped; mode change: the first sample computed in the new mode).
     pub first_seq: u64,
-    /// Stall: its length in sample periods (rounded `duration_ns / T`).
+    /// Stall: its length in sample periods (rounded `duration_ns / T`); mode change: the
+    /// samples from the request's application to `first_seq` (0 unless it left an excited
+    /// mode: `control::loop_controller::EXCITATION_QUIET_S`).
     pub periods: u64,
     /// Stall: its length in ns, from the first affected sample to the first sample driven
     /// again by a fresh answer (sample times, `CLOCK_MONOTONIC`).
@@ -175,7 +187,8 @@ pub struct LoopEvent {
     pub caught_up: u64,
     /// `sample_time_ns` of `first_seq`.
     pub time_ns: u64,
-    /// Stall: [`StallFlags`] bits; trip: [`TripReason`] as `u32`; mode change: 0.
+    /// Stall: [`StallFlags`] bits; trip: [`TripReason`] as `u32`; mode change:
+    /// [`MODE_CHANGE_EXCITED`] or 0; peaks replaced: 0.
     pub detail: u32,
     /// Explicit padding, always 0.
     pub _reserved: u32,
@@ -192,7 +205,7 @@ impl LoopEvent {
 /// One distance measurement, published by the I/O process (plant-sim or hardware) every 50 µs
 /// on `nanotrack/<instance>/sensor`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.SensorSample.v5")]
+#[type_name("nanotrack.SensorSample.v6")]
 #[repr(C)]
 pub struct SensorSample {
     /// Sample number, +1 per sample, starting at 1. Gaps mean lost samples.
@@ -216,7 +229,7 @@ pub struct SensorSample {
 /// The controller's answer to one [`SensorSample`], published by rt-loop on
 /// `nanotrack/<instance>/command`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ActuatorCommand.v5")]
+#[type_name("nanotrack.ActuatorCommand.v6")]
 #[repr(C)]
 pub struct ActuatorCommand {
     /// `seq` of the [`SensorSample`] this command answers.
@@ -235,7 +248,7 @@ pub struct ActuatorCommand {
 
 /// One control cycle as recorded for the analyzer.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TelemetrySample.v5")]
+#[type_name("nanotrack.TelemetrySample.v6")]
 #[repr(C)]
 pub struct TelemetrySample {
     /// Sensor sample number.
@@ -257,7 +270,7 @@ pub struct TelemetrySample {
 /// [`TELEMETRY_BATCH_LEN`] consecutive cycles, published by rt-loop once per millisecond on
 /// `nanotrack/<instance>/telemetry`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TelemetryBatch.v5")]
+#[type_name("nanotrack.TelemetryBatch.v6")]
 #[repr(C)]
 pub struct TelemetryBatch {
     /// `seq` of `samples[0]`.
@@ -299,7 +312,7 @@ impl TelemetryBatch {
 
 /// p50 / p99 / p99.9 / max of one timing quantity over the status interval, ns (0 = no data).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("nanotrack.TimingStats.v5")]
+#[type_name("nanotrack.TimingStats.v6")]
 #[repr(C)]
 pub struct TimingStats {
     /// Median, ns.
@@ -314,7 +327,7 @@ pub struct TimingStats {
 
 /// Heartbeat of the rt-loop process on `nanotrack/<instance>/status/rt-loop` (about 10 Hz).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.RtLoopStatus.v5")]
+#[type_name("nanotrack.RtLoopStatus.v6")]
 #[repr(C)]
 pub struct RtLoopStatus {
     /// Heartbeat counter, +1 per status message.
@@ -388,7 +401,7 @@ pub struct RtLoopStatus {
 
 /// The tracked peak filters of the running C_mp ([`PeakFilterSpec::tracks`]).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TrackingStatus.v5")]
+#[type_name("nanotrack.TrackingStatus.v6")]
 #[repr(C)]
 pub struct TrackingStatus {
     /// Tracked filters (entries from `count` on are zero).
@@ -419,7 +432,7 @@ impl TrackingStatus {
 
 /// Heartbeat of the I/O process (plant-sim or hardware) on `nanotrack/<instance>/status/io`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.IoStatus.v5")]
+#[type_name("nanotrack.IoStatus.v6")]
 #[repr(C)]
 pub struct IoStatus {
     /// Heartbeat counter, +1 per status message.
@@ -466,7 +479,7 @@ pub struct IoStatus {
 
 /// Excitation settings of a [`ModeRequest`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ExcitationSettings.v5")]
+#[type_name("nanotrack.ExcitationSettings.v6")]
 #[repr(C)]
 pub struct ExcitationSettings {
     /// [`ExcitationKind`] as `u32`.
@@ -488,7 +501,7 @@ pub struct ExcitationSettings {
 
 /// One line of a [`LineTable`]: `amplitude_um · cos(2π bin k / period + phase_rad)`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ExcitationLine.v5")]
+#[type_name("nanotrack.ExcitationLine.v6")]
 #[repr(C)]
 pub struct ExcitationLine {
     /// The bin of the period (1 ..= (period − 1)/2: above DC, below Nyquist).
@@ -506,7 +519,7 @@ pub struct ExcitationLine {
 /// request stays one flat payload (6 KiB) and rt-loop's tabulation (`period × count`
 /// cosines on its control thread) stays bounded ([`request_limits`]).
 #[derive(Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.LineTable.v5")]
+#[type_name("nanotrack.LineTable.v6")]
 #[repr(C)]
 pub struct LineTable {
     /// The multisine's period (samples); its bins are `f_s / period` apart.
@@ -692,7 +705,7 @@ pub mod mode_changes {
 /// The tamed PID gains of eq. (3) for the controller of track-peaks (an autotuned design,
 /// issue 20): C_mp = C_pid · Π notches · Π C_pf,i with these gains.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.PidSpec.v5")]
+#[type_name("nanotrack.PidSpec.v6")]
 #[repr(C)]
 pub struct PidSpec {
     /// K_p (A/µm).
@@ -707,7 +720,7 @@ pub struct PidSpec {
 
 /// One peak filter of eq. (11) in a [`PeakDesign`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.PeakFilterSpec.v5")]
+#[type_name("nanotrack.PeakFilterSpec.v6")]
 #[repr(C)]
 pub struct PeakFilterSpec {
     /// ω_p/2π (Hz).
@@ -767,7 +780,7 @@ impl PeakFilterSpec {
 /// and proves the loop before it replaces anything (`Settings::build`), and switches it in
 /// bumplessly; an empty design (count 0) is C_m itself.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.PeakDesign.v5")]
+#[type_name("nanotrack.PeakDesign.v6")]
 #[repr(C)]
 pub struct PeakDesign {
     /// Number of valid entries of `filters`.
@@ -809,7 +822,7 @@ impl PeakDesign {
 ///
 /// Only the parts flagged in `changes` are applied; build it with the `with_*` methods.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ModeRequest.v5")]
+#[type_name("nanotrack.ModeRequest.v6")]
 #[repr(C)]
 pub struct ModeRequest {
     /// Chosen by the client, echoed in the response.
@@ -928,7 +941,7 @@ impl ModeRequest {
 
 /// Response to a [`ModeRequest`].
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ModeResponse.v5")]
+#[type_name("nanotrack.ModeResponse.v6")]
 #[repr(C)]
 pub struct ModeResponse {
     /// [`ModeRequest::request_id`] echoed.
@@ -1047,6 +1060,10 @@ u32_enum! {
         /// H1 frequency response from the excitation to [`FrfOutput`] with coherence
         /// (arrays: `f_hz`, Re Ĥ, Im Ĥ, γ²).
         Frf = 3,
+        /// Not an analysis: the flight recorder writes the window around now to its event
+        /// directory (`message`: the file; `last_seq`: the sample it is centred on). No
+        /// window, no arrays.
+        Snapshot = 4,
     }
 }
 
@@ -1124,7 +1141,7 @@ u32_enum! {
 ///
 /// Build it with [`AnalysisRequest::new`] and the `with_*` / window methods.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.AnalysisRequest.v5")]
+#[type_name("nanotrack.AnalysisRequest.v6")]
 #[repr(C)]
 pub struct AnalysisRequest {
     /// Chosen by the client, echoed in the response.
@@ -1249,7 +1266,7 @@ impl Default for AnalysisRequest {
 /// | psd, cpsd | bin frequency, Hz | PSD, unit²/Hz | cumulative PSD, unit² | – |
 /// | frf | bin frequency, Hz | Re Ĥ | Im Ĥ | coherence γ² |
 #[derive(Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.AnalysisResponse.v5")]
+#[type_name("nanotrack.AnalysisResponse.v6")]
 #[repr(C)]
 pub struct AnalysisResponse {
     /// [`AnalysisRequest::request_id`] echoed.

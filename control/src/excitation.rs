@@ -682,6 +682,47 @@ pub enum Excitation {
     Chirp(Chirp),
     /// Band-limited noise (boxed: its generator state is large).
     BandNoise(Box<BandNoise>),
+    /// A recorded excitation played back sample for sample (the replay of a recording:
+    /// the controller sees the reference it saw in the loop).
+    Playback(Playback),
+}
+
+/// A recorded excitation (µm per sample), played back in order; 0 after its end.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Playback {
+    values: Vec<f64>,
+    position: usize,
+    peak: f64,
+}
+
+impl Playback {
+    /// From the recorded values; every one must be finite.
+    pub fn new(values: Vec<f64>) -> Result<Self, ExcitationError> {
+        if let Some(&bad) = values.iter().find(|v| !v.is_finite()) {
+            return Err(invalid(
+                "playback",
+                format!("a recorded value is not finite ({bad})"),
+            ));
+        }
+        let peak = values.iter().fold(0.0_f64, |m, v| m.max(v.abs()));
+        Ok(Self {
+            values,
+            position: 0,
+            peak,
+        })
+    }
+
+    /// The next recorded value (0 after the end). No allocation.
+    #[inline]
+    #[allow(
+        clippy::should_implement_trait,
+        reason = "an endless stream: 0 after the recording's end, not None"
+    )]
+    pub fn next(&mut self) -> f64 {
+        let v = self.values.get(self.position).copied().unwrap_or(0.0);
+        self.position += 1;
+        v
+    }
 }
 
 impl Excitation {
@@ -697,6 +738,7 @@ impl Excitation {
             Self::Multisine(m) => m.next(),
             Self::Chirp(c) => c.next(),
             Self::BandNoise(b) => b.next(),
+            Self::Playback(p) => p.next(),
         }
     }
 
@@ -707,6 +749,7 @@ impl Excitation {
             Self::Multisine(m) => m.peak_amplitude(),
             Self::Chirp(c) => c.peak_amplitude(),
             Self::BandNoise(b) => b.peak_amplitude(),
+            Self::Playback(p) => p.peak,
         }
     }
 }

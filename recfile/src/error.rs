@@ -25,9 +25,13 @@ pub enum ErrorKind {
     /// The file cannot be created or written.
     #[error("cannot write: {0}")]
     Write(#[source] std::io::Error),
-    /// Neither `.npy` nor `.csv` (nor `.NAME.npy.partial` / `.NAME.csv.partial`).
-    #[error("unknown file type: expected a .npy or .csv extension")]
+    /// Neither `.npy`, `.csv` nor `.mcap` (nor `.NAME.npy.partial` / `.NAME.csv.partial`).
+    #[error("unknown file type: expected a .npy, .csv or .mcap extension")]
     UnknownExtension,
+    /// An MCAP file the `mcap` crate cannot read or write, or one whose nanotrack channels
+    /// do not decode (the layout of docs/recording.md).
+    #[error("MCAP: {0}")]
+    Mcap(String),
     /// No NPY header could be read.
     #[error("not an NPY file ({0})")]
     NotNpy(String),

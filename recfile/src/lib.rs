@@ -42,6 +42,7 @@
 
 mod error;
 pub mod files;
+pub mod mcap;
 mod read;
 pub mod recording;
 mod schema;

@@ -37,6 +37,8 @@ pub enum Format {
     Npy,
     /// CSV with a header line.
     Csv,
+    /// An MCAP recording ([`crate::mcap`]): its telemetry as [`crate::RECORDING`]'s columns.
+    Mcap,
 }
 
 impl Format {
@@ -56,6 +58,7 @@ impl Format {
         {
             Some("npy") => Ok(Self::Npy),
             Some("csv") => Ok(Self::Csv),
+            Some("mcap") => Ok(Self::Mcap),
             _ => Err(RecfileError::new(path, ErrorKind::UnknownExtension)),
         }
     }
@@ -74,6 +77,24 @@ pub struct Table {
 }
 
 impl Table {
+    /// A table of `schema`'s columns (`None`: not kept), `rows` long.
+    pub(crate) fn from_parts(
+        path: &Path,
+        kind: &'static str,
+        schema: &'static Schema,
+        columns: Vec<Option<Vec<f64>>>,
+        rows: usize,
+    ) -> Self {
+        Self {
+            path: path.to_path_buf(),
+            kind,
+            schema: Some(schema),
+            names: schema.columns.iter().map(|c| (*c).to_owned()).collect(),
+            columns,
+            rows,
+        }
+    }
+
     /// The file.
     pub fn path(&self) -> &Path {
         &self.path
@@ -197,6 +218,15 @@ pub fn read_only(
     let table = match Format::from_path(path)? {
         Format::Npy => read_npy(path, &wanted)?,
         Format::Csv => read_csv(path, &wanted)?,
+        Format::Mcap => {
+            let mut table = crate::mcap::read_mcap(path)?.to_table(path);
+            for (name, column) in table.names.iter().zip(table.columns.iter_mut()) {
+                if !wanted(&table.names, name) {
+                    *column = None;
+                }
+            }
+            table
+        }
     };
     if table.rows == 0 {
         return Err(RecfileError::new(path, ErrorKind::NoSamples));

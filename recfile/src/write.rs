@@ -108,6 +108,16 @@ impl StreamWriter {
     /// line of the schema's columns.
     pub fn create(path: &Path, schema: &'static Schema) -> Result<Self, RecfileError> {
         let format = Format::from_path(path)?;
+        if format == Format::Mcap {
+            return Err(RecfileError::new(
+                path,
+                ErrorKind::Mcap(
+                    "a table writer writes .npy or .csv; an MCAP recording is written by \
+                     recfile::mcap::McapWriter (analyzer record --out FILE.mcap)"
+                        .into(),
+                ),
+            ));
+        }
         let err = |e| RecfileError::new(path, ErrorKind::Write(e));
         let mut out = PartialFile::create(path).map_err(err)?;
         let encoder = match format {
@@ -118,6 +128,7 @@ impl StreamWriter {
                     value: f64::writer(&f8()).expect("f64 is <f8"),
                 }
             }
+            Format::Mcap => unreachable!("refused above"),
             Format::Csv => {
                 let mut header = csv::Writer::from_writer(Vec::new());
                 header

@@ -373,5 +373,10 @@ fn errors_name_the_file_and_what_is_wrong() {
     );
     let path: &Path = &temp("x.npy");
     let e = StreamWriter::create(&path.with_extension("dat"), &SIGNAL).unwrap_err();
-    assert!(e.to_string().contains("expected a .npy or .csv"), "{e}");
+    assert!(
+        e.to_string().contains("expected a .npy, .csv or .mcap"),
+        "{e}"
+    );
+    let e = StreamWriter::create(&path.with_extension("mcap"), &SIGNAL).unwrap_err();
+    assert!(e.to_string().contains("McapWriter"), "{e}");
 }

@@ -928,7 +928,7 @@ impl ControlThread {
                         );
                     }
                 }
-                Ok(EventKind::ModeChange) | Err(_) => {}
+                Ok(EventKind::ModeChange | EventKind::PeaksReplaced) | Err(_) => {}
             }
         }
     }

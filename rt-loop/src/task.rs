@@ -202,9 +202,12 @@ impl<C: Clock> RtTask<C> {
                     request.request_id
                 );
             }
-            let (replaced, new_mode, effective_seq) = match request.change {
+            let applied_seq = effective_seq;
+            let (replaced, event, effective_seq) = match request.change {
                 Change::Mode(change) => {
                     let mode = change.mode;
+                    let excited =
+                        !matches!(change.excitation, control::excitation::Excitation::Off);
                     let replaced = self.controller.change_mode(change);
                     // Leaving an excited mode, the new controller runs after the quiet
                     // (control::loop_controller::EXCITATION_QUIET_S).
@@ -212,13 +215,23 @@ impl<C: Clock> RtTask<C> {
                     self.shared.mode.store(mode.as_u32(), Relaxed);
                     self.shared.trip_reason.store(0, Relaxed);
                     self.shared.trip_seq.store(0, Relaxed);
-                    (Change::Mode(replaced), Some(mode), effective_seq)
+                    let detail = if excited { bus::MODE_CHANGE_EXCITED } else { 0 };
+                    (
+                        Change::Mode(replaced),
+                        (EventKind::ModeChange, mode, detail),
+                        effective_seq,
+                    )
                 }
                 Change::TrackPeaks(mut peaks) => {
                     let TrackPeaks { cascade, tracking } = &mut *peaks;
                     self.controller
                         .replace_track_peaks_tracking(cascade, tracking);
-                    (Change::TrackPeaks(peaks), None, effective_seq)
+                    let mode = self.controller.mode();
+                    (
+                        Change::TrackPeaks(peaks),
+                        (EventKind::PeaksReplaced, mode, 0),
+                        effective_seq,
+                    )
                 }
             };
             self.handoff.acknowledge(Applied {
@@ -227,22 +240,36 @@ impl<C: Clock> RtTask<C> {
                 effective_seq,
                 replaced,
             });
-            if let Some(mode) = new_mode {
-                self.send_event(EventKind::ModeChange, mode, effective_seq, 0);
-            }
+            let (kind, mode, detail) = event;
+            // `periods`: the quiet, from the request's application at `applied_seq`.
+            self.send_event(
+                kind,
+                mode,
+                effective_seq,
+                detail,
+                effective_seq - applied_seq,
+            );
         }
     }
 
     /// Hands an event to the control thread (dropped and counted if its ring
     /// is full: the RT thread never waits).
     #[inline]
-    fn send_event(&mut self, kind: EventKind, mode: Mode, first_seq: u64, detail: u32) {
+    fn send_event(
+        &mut self,
+        kind: EventKind,
+        mode: Mode,
+        first_seq: u64,
+        detail: u32,
+        periods: u64,
+    ) {
         self.event_seq += 1;
         let event = LoopEvent {
             event_seq: self.event_seq,
             kind: kind.into(),
             mode: mode.as_u32(),
             first_seq,
+            periods,
             time_ns: self.last_sample_time_ns,
             detail,
             ..LoopEvent::default()
@@ -259,7 +286,7 @@ impl<C: Clock> RtTask<C> {
         self.shared.trip_reason.store(reason as u32, Relaxed);
         self.shared.trip_seq.store(seq, Relaxed);
         self.shared.trip_mode.store(ran.as_u32(), Relaxed);
-        self.send_event(EventKind::Trip, ran, seq, reason as u32);
+        self.send_event(EventKind::Trip, ran, seq, reason as u32, 0);
     }
 
     /// Trips the running controller to the safe state (no-op when off).

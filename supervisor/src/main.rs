@@ -137,6 +137,10 @@ enum Command {
     /// Removes what dead processes of this instance left in shared memory
     /// (iceoryx2 dead-node cleanup); run before starting a set.
     Cleanup,
+    /// Asks the live analyzer's flight recorder to write the seconds around now to its
+    /// event directory (<UTC>-snapshot.mcap); prints the file (exit 5: no live analyzer,
+    /// 1: it runs no flight recorder).
+    Snapshot,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -314,6 +318,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             )?
         }
         Command::Cleanup => cleanup(instance)?,
+        Command::Snapshot => snapshot(instance)?,
     };
     Ok(code)
 }
@@ -353,6 +358,50 @@ fn arm(instance: &str, mode: Option<Mode>, wait: Duration) -> Exit {
             eprintln!("supervisor: arm: {refusal}");
             refusal.code.exit()
         }
+    }
+}
+
+/// `supervisor snapshot`: one request on the analyzer's results service.
+fn snapshot(instance: &str) -> Result<Exit, Fail> {
+    let b = bus::Bus::open(instance, bus::Role::Tool)?;
+    let client = b
+        .analysis_client()
+        .map_err(|e| Fail::bus(format!("results service: {e}")))?;
+    let id = u64::from(std::process::id()) << 20 | u64::from(bus::monotonic_ns() as u32 >> 12);
+    let request = bus::AnalysisRequest::new(id, bus::AnalysisKind::Snapshot);
+    let pending = client
+        .send_copy(request)
+        .map_err(|e| Fail::bus(format!("cannot send the snapshot request: {e:?}")))?;
+    if pending.number_of_server_connections() == 0 {
+        return Err(Fail::not_running(format!(
+            "no live analyzer serves {} (start `analyzer live`)",
+            b.instance().analysis_service_name()
+        )));
+    }
+    let end = std::time::Instant::now() + Duration::from_secs(2);
+    loop {
+        match pending.receive() {
+            Ok(Some(r)) if r.payload().request_id == id => {
+                let r = *r.payload();
+                if r.status() == Ok(bus::AnalysisStatus::Ok) {
+                    println!(
+                        "supervisor: the flight recorder writes the window around seq {} to {}",
+                        r.last_seq,
+                        r.message()
+                    );
+                    return Ok(Exit::Ok);
+                }
+                return Err(Fail::failed(format!("snapshot refused: {}", r.message())));
+            }
+            Ok(_) => {}
+            Err(e) => return Err(Fail::bus(format!("receiving the answer failed: {e:?}"))),
+        }
+        if std::time::Instant::now() >= end {
+            return Err(Fail::not_running(
+                "no answer from the analyzer within 2 s (outcome unknown)",
+            ));
+        }
+        std::thread::sleep(Duration::from_millis(1));
     }
 }
 

@@ -1,0 +1,623 @@
+//! Recordings of a running set (issue 16): the streams as MCAP records
+//! ([`recfile::mcap`]), the sinks `analyzer record` writes, and the flight recorder that
+//! `analyzer live` keeps of the last seconds of every stream and writes around an event.
+//!
+//! Nothing here runs on rt-loop's real-time thread: the analyzer reads what rt-loop
+//! publishes (telemetry batches, events, heartbeats) in its own process.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+
+use bus::{EventKind, LoopEvent, Mode, RtLoopStatus, TelemetrySample, TimingStats, TripReason};
+use recfile::mcap::{EventRecord, McapWriter, RecordingHeader, SampleRecord};
+use recfile::{RECORDING, RecfileError, StreamWriter};
+use serde_json::json;
+
+/// One telemetry sample as an MCAP record (`recording_flags`: the NPY's flag bits).
+pub fn sample_record(s: &TelemetrySample, recording_flags: u32) -> SampleRecord {
+    SampleRecord {
+        seq: s.seq,
+        time_ns: s.time_ns,
+        measurement_um: s.measurement_um,
+        command_a: s.command_a,
+        excitation_um: s.excitation_um,
+        mode: s.mode,
+        flags: s.flags.bits(),
+        recording_flags,
+    }
+}
+
+/// An event of the loop as recorded.
+pub fn event_record(e: &LoopEvent) -> EventRecord {
+    let kind = match EventKind::try_from(e.kind) {
+        Ok(EventKind::Stall) => "stall",
+        Ok(EventKind::Trip) => "trip",
+        Ok(EventKind::ModeChange) => "mode_change",
+        Ok(EventKind::PeaksReplaced) => "peaks_replaced",
+        Err(_) => "unknown",
+    };
+    let trip = EventKind::try_from(e.kind) == Ok(EventKind::Trip);
+    EventRecord {
+        kind: kind.into(),
+        event_seq: e.event_seq,
+        mode: Mode::name_of(e.mode),
+        first_seq: e.first_seq,
+        time_ns: e.time_ns,
+        periods: e.periods,
+        duration_ns: e.duration_ns,
+        caught_up: e.caught_up,
+        detail: e.detail,
+        reason: trip.then(|| {
+            TripReason::try_from(e.detail).map_or_else(
+                |_| format!("unknown ({})", e.detail),
+                |r| r.as_str().to_owned(),
+            )
+        }),
+        excited: EventKind::try_from(e.kind) == Ok(EventKind::ModeChange)
+            && e.detail & bus::MODE_CHANGE_EXCITED != 0,
+    }
+}
+
+fn percentiles(t: &TimingStats) -> serde_json::Value {
+    json!({"p50_ns": t.p50_ns, "p99_ns": t.p99_ns, "p999_ns": t.p999_ns, "max_ns": t.max_ns})
+}
+
+/// rt-loop's heartbeat as a timing snapshot (the JSON of
+/// [`recfile::mcap::TIMING_JSON_SCHEMA`]): the percentiles of its HDR interval histograms
+/// over the status interval and its counters.
+pub fn timing_snapshot(s: &RtLoopStatus) -> serde_json::Value {
+    json!({
+        "status_seq": s.status_seq,
+        "published_ns": s.published_ns,
+        "cycles": s.cycles,
+        "last_seq": s.last_seq,
+        "deadline_misses": s.deadline_misses,
+        "stalls": s.stalls,
+        "caught_up": s.caught_up,
+        "sensor_losses": s.sensor_losses,
+        "mode": Mode::name_of(s.mode),
+        "period": percentiles(&s.period),
+        "transport": percentiles(&s.latency),
+        "compute": percentiles(&s.compute),
+        "sample_to_command": percentiles(&s.round_trip),
+    })
+}
+
+/// Where a recording goes: a table file (`.npy`, `.csv`) or an MCAP file.
+#[derive(Debug)]
+pub enum RecordSink {
+    /// NPY or CSV, one row per sample ([`RECORDING`]).
+    Table(StreamWriter),
+    /// MCAP: every stream (boxed: its writer is large).
+    Mcap(Box<McapWriter>),
+}
+
+impl RecordSink {
+    /// Creates the sink of `path` by its extension.
+    pub fn create(path: &Path, header: &RecordingHeader) -> Result<Self, RecfileError> {
+        Ok(match recfile::Format::from_path(path)? {
+            recfile::Format::Mcap => Self::Mcap(Box::new(McapWriter::create(path, header)?)),
+            _ => Self::Table(StreamWriter::create(path, &RECORDING)?),
+        })
+    }
+
+    /// Writes one block of consecutive samples (`fs_hz` for the table's `time_s`).
+    pub fn write_block(&mut self, block: &[SampleRecord], fs_hz: f64) -> Result<(), RecfileError> {
+        match self {
+            Self::Table(w) => {
+                for s in block {
+                    w.write_row(&[
+                        s.seq as f64,
+                        s.seq as f64 / fs_hz,
+                        s.measurement_um,
+                        s.command_a,
+                        s.excitation_um,
+                        f64::from(s.mode),
+                        f64::from(s.recording_flags),
+                    ])?;
+                }
+                Ok(())
+            }
+            Self::Mcap(w) => w.write_block(block),
+        }
+    }
+
+    /// Writes an event (MCAP only).
+    pub fn write_event(&mut self, event: &EventRecord) -> Result<(), RecfileError> {
+        match self {
+            Self::Table(_) => Ok(()),
+            Self::Mcap(w) => w.write_event(event),
+        }
+    }
+
+    /// Writes a timing snapshot (MCAP only).
+    pub fn write_timing(&mut self, status: &RtLoopStatus) -> Result<(), RecfileError> {
+        match self {
+            Self::Table(_) => Ok(()),
+            Self::Mcap(w) => w.write_timing(status.published_ns, &timing_snapshot(status)),
+        }
+    }
+
+    /// Makes what is written readable after a kill.
+    pub fn flush(&mut self) -> Result<(), RecfileError> {
+        match self {
+            Self::Table(w) => w.flush(),
+            Self::Mcap(w) => w.flush(),
+        }
+    }
+
+    /// Finishes the file; its samples.
+    pub fn finish(self) -> Result<u64, RecfileError> {
+        match self {
+            Self::Table(w) => w.finish(),
+            Self::Mcap(w) => w.finish(),
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------
+// The flight recorder
+// ---------------------------------------------------------------------------
+
+/// Why the flight recorder wrote a file.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Cause {
+    /// rt-loop tripped to the safe state.
+    Trip,
+    /// Deadline misses, short sensor losses or stalls above the configured burst within
+    /// a second.
+    MissBurst,
+    /// The sensor stream stopped: rt-loop runs (its heartbeat comes) but no sample came
+    /// for [`SENSOR_LOSS_AFTER`].
+    SensorLoss,
+    /// Asked for (`supervisor snapshot`, the results service's snapshot request).
+    Snapshot,
+}
+
+impl Cause {
+    /// The name in the file's name and the status.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Trip => "trip",
+            Self::MissBurst => "miss-burst",
+            Self::SensorLoss => "sensor-loss",
+            Self::Snapshot => "snapshot",
+        }
+    }
+}
+
+/// The flight recorder's settings.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FlightConfig {
+    /// Seconds of every stream kept (default 10).
+    pub seconds: f64,
+    /// Seconds after the event written with it (of the `seconds` kept before).
+    pub after_seconds: f64,
+    /// Deadline misses plus stalls within one second that count as a burst.
+    pub miss_burst: u64,
+    /// Directory of the event files (`out/events`).
+    pub dir: PathBuf,
+    /// The sample rate (Hz).
+    pub fs_hz: f64,
+    /// What the files' settings record says.
+    pub header: RecordingHeader,
+}
+
+impl Default for FlightConfig {
+    fn default() -> Self {
+        Self {
+            seconds: 10.0,
+            after_seconds: 2.0,
+            miss_burst: DEFAULT_MISS_BURST,
+            dir: PathBuf::from("out/events"),
+            fs_hz: 20_000.0,
+            header: RecordingHeader::default(),
+        }
+    }
+}
+
+/// Silence of the telemetry, with rt-loop alive, that is a sensor loss.
+pub const SENSOR_LOSS_AFTER: std::time::Duration = std::time::Duration::from_millis(500);
+
+/// Deadline misses, short sensor losses and stalls within a second that make a burst: 5 % of
+/// the samples. One vCPU steal of this project's 2-core VMs (1-7 ms, several in 10 s:
+/// BENCHMARKS.md) costs 20-140 misses; a file for each would say nothing the timing
+/// histograms do not.
+pub const DEFAULT_MISS_BURST: u64 = 1_000;
+
+/// Events and heartbeats kept (far more than 10 s of them on a healthy set; on a noisy one
+/// the oldest go first).
+pub const FLIGHT_EVENTS: usize = 4096;
+/// Heartbeats kept (10 Hz: 100 s).
+pub const FLIGHT_STATUSES: usize = 1024;
+
+/// A file the flight recorder wrote, or why it could not.
+#[derive(Debug)]
+pub struct Written {
+    /// The cause.
+    pub cause: Cause,
+    /// The file.
+    pub path: PathBuf,
+    /// The event's sample.
+    pub event_seq: u64,
+    /// Samples in it, or the error.
+    pub result: Result<u64, RecfileError>,
+}
+
+/// The last seconds of every stream, in memory allocated once ([`FlightRecorder::bytes`]),
+/// and the pending event: when its `after_seconds` have come in, the window around it goes
+/// to `<dir>/<UTC>-<cause>.mcap`.
+#[derive(Debug)]
+pub struct FlightRecorder {
+    config: FlightConfig,
+    samples: VecDeque<SampleRecord>,
+    capacity: usize,
+    events: VecDeque<LoopEvent>,
+    statuses: VecDeque<RtLoopStatus>,
+    /// (cause, event sample, last sample of the window, the file).
+    pending: Option<(Cause, u64, u64, PathBuf)>,
+    /// (time of a miss or stall, count) within the last second.
+    misses: VecDeque<(u64, u64)>,
+    last_status: Option<RtLoopStatus>,
+    /// Files written.
+    pub written: Vec<PathBuf>,
+    /// The last file's line for the status.
+    pub last_note: Option<String>,
+    /// The newest sample when a file of each cause was last asked for (a burst or a loss
+    /// again within `seconds` of it is part of what that file showed: not written again).
+    last_trigger: [Option<u64>; 4],
+}
+
+impl FlightRecorder {
+    /// Allocates the rings.
+    pub fn new(config: FlightConfig) -> Result<Self, String> {
+        if !(config.seconds.is_finite() && config.seconds > 0.0 && config.seconds <= 600.0) {
+            return Err(format!(
+                "--flight-seconds: between 0 and 600 s (got {})",
+                config.seconds
+            ));
+        }
+        if !(config.after_seconds.is_finite()
+            && config.after_seconds >= 0.0
+            && config.after_seconds < config.seconds)
+        {
+            return Err(format!(
+                "--flight-after: at least 0 and less than --flight-seconds (got {})",
+                config.after_seconds
+            ));
+        }
+        let capacity = (config.seconds * config.fs_hz).ceil() as usize;
+        Ok(Self {
+            samples: VecDeque::with_capacity(capacity),
+            capacity,
+            events: VecDeque::with_capacity(FLIGHT_EVENTS),
+            statuses: VecDeque::with_capacity(FLIGHT_STATUSES),
+            pending: None,
+            misses: VecDeque::with_capacity(256),
+            last_status: None,
+            written: Vec::new(),
+            last_note: None,
+            last_trigger: [None; 4],
+            config,
+        })
+    }
+
+    /// The bytes its rings hold at most (fixed at start).
+    pub fn bytes(&self) -> usize {
+        self.capacity * std::mem::size_of::<SampleRecord>()
+            + FLIGHT_EVENTS * std::mem::size_of::<LoopEvent>()
+            + FLIGHT_STATUSES * std::mem::size_of::<RtLoopStatus>()
+    }
+
+    /// Whether an event waits for its after-window.
+    pub fn pending(&self) -> Option<Cause> {
+        self.pending.as_ref().map(|(c, _, _, _)| *c)
+    }
+
+    /// Keeps one sample; writes a pending event's file when its window is complete.
+    pub fn push_sample(&mut self, s: SampleRecord) -> Option<Written> {
+        if self.samples.len() == self.capacity {
+            self.samples.pop_front();
+        }
+        let seq = s.seq;
+        self.samples.push_back(s);
+        match &self.pending {
+            Some((_, _, until, _)) if seq >= *until => self.write_pending(),
+            _ => None,
+        }
+    }
+
+    fn push_bounded<T>(ring: &mut VecDeque<T>, cap: usize, value: T) {
+        if ring.len() == cap {
+            ring.pop_front();
+        }
+        ring.push_back(value);
+    }
+
+    /// Keeps one event; a trip, or a burst of stalls, triggers a file.
+    pub fn push_event(&mut self, e: &LoopEvent) {
+        Self::push_bounded(&mut self.events, FLIGHT_EVENTS, *e);
+        match EventKind::try_from(e.kind) {
+            Ok(EventKind::Trip) => {
+                self.trigger(Cause::Trip, e.first_seq);
+            }
+            Ok(EventKind::Stall) => self.note_misses(e.time_ns, 1, e.first_seq),
+            _ => {}
+        }
+    }
+
+    fn note_misses(&mut self, time_ns: u64, count: u64, seq: u64) {
+        Self::push_bounded(&mut self.misses, 256, (time_ns, count));
+        while self
+            .misses
+            .front()
+            .is_some_and(|(t, _)| time_ns.saturating_sub(*t) > 1_000_000_000)
+        {
+            self.misses.pop_front();
+        }
+        let total: u64 = self.misses.iter().map(|(_, n)| n).sum();
+        if total >= self.config.miss_burst {
+            self.misses.clear();
+            self.trigger(Cause::MissBurst, seq);
+        }
+    }
+
+    /// Keeps one heartbeat; its deadline misses and short sensor losses (a sensor timeout:
+    /// 0 A for a few periods) count towards a burst.
+    pub fn push_status(&mut self, s: &RtLoopStatus) {
+        if let Some(last) = self.last_status {
+            if s.status_seq == last.status_seq {
+                return;
+            }
+            let missed = s.deadline_misses.saturating_sub(last.deadline_misses)
+                + s.sensor_losses.saturating_sub(last.sensor_losses);
+            if missed > 0 {
+                self.note_misses(s.published_ns, missed, s.last_seq);
+            }
+        }
+        self.last_status = Some(*s);
+        Self::push_bounded(&mut self.statuses, FLIGHT_STATUSES, *s);
+    }
+
+    /// Asks for a file around `seq` (the newest sample if 0); returns the file and the
+    /// sample it is centred on. An event while one waits is part of the same window (the
+    /// first cause names the file).
+    pub fn trigger(&mut self, cause: Cause, seq: u64) -> (PathBuf, u64) {
+        if let Some((_, seq, _, path)) = &self.pending {
+            return (path.clone(), *seq);
+        }
+        let seq = if seq == 0 {
+            self.samples.back().map_or(0, |s| s.seq)
+        } else {
+            seq
+        };
+        let held_off = matches!(cause, Cause::MissBurst | Cause::SensorLoss)
+            && self.last_trigger[cause as usize].is_some_and(|last| {
+                seq.saturating_sub(last) < (self.config.seconds * self.config.fs_hz) as u64
+            });
+        if held_off {
+            return (PathBuf::new(), seq);
+        }
+        self.last_trigger[cause as usize] = Some(seq);
+        let after = (self.config.after_seconds * self.config.fs_hz).round() as u64;
+        let path = self
+            .config
+            .dir
+            .join(format!("{}-{}.mcap", utc_stamp(), cause.name()));
+        self.pending = Some((cause, seq, seq + after, path.clone()));
+        (path, seq)
+    }
+
+    /// Writes the pending event's window now (also when its after-window is not complete:
+    /// the set stopped).
+    pub fn write_pending(&mut self) -> Option<Written> {
+        let (cause, event_seq, _, path) = self.pending.take()?;
+        let result = self.write_window(&path, cause, event_seq);
+        self.last_note = Some(match &result {
+            Ok(n) => format!(
+                "flight recorder: {} (seq {event_seq}) -> {} ({n} samples)",
+                cause.name(),
+                path.display()
+            ),
+            Err(e) => format!("flight recorder: {} not written: {e}", cause.name()),
+        });
+        if result.is_ok() {
+            self.written.push(path.clone());
+        }
+        Some(Written {
+            cause,
+            path,
+            event_seq,
+            result,
+        })
+    }
+
+    fn write_window(&self, path: &Path, cause: Cause, event_seq: u64) -> Result<u64, RecfileError> {
+        std::fs::create_dir_all(&self.config.dir).map_err(|e| RecfileError {
+            path: path.to_path_buf(),
+            kind: recfile::ErrorKind::Write(e),
+        })?;
+        let mut header = self.config.header.clone();
+        header.writer = "analyzer flight recorder".into();
+        header.cause = format!("{} at seq {event_seq}", cause.name());
+        let mut w = McapWriter::create(path, &header)?;
+        let first_time = self.samples.front().map_or(0, |s| s.time_ns);
+        let (a, b) = self.samples.as_slices();
+        let mut block = Vec::with_capacity(bus::TELEMETRY_BATCH_LEN);
+        for s in a.iter().chain(b) {
+            block.push(*s);
+            if block.len() == bus::TELEMETRY_BATCH_LEN {
+                w.write_block(&block)?;
+                block.clear();
+            }
+        }
+        w.write_block(&block)?;
+        for e in &self.events {
+            if e.time_ns >= first_time {
+                w.write_event(&event_record(e))?;
+            }
+        }
+        if cause == Cause::Snapshot || cause == Cause::SensorLoss || cause == Cause::MissBurst {
+            w.write_event(&EventRecord {
+                kind: if cause == Cause::Snapshot {
+                    "snapshot".into()
+                } else {
+                    cause.name().replace('-', "_")
+                },
+                first_seq: event_seq,
+                time_ns: self
+                    .samples
+                    .iter()
+                    .find(|s| s.seq >= event_seq)
+                    .map_or(0, |s| s.time_ns),
+                ..EventRecord::default()
+            })?;
+        }
+        for s in &self.statuses {
+            if s.published_ns >= first_time {
+                w.write_timing(s.published_ns, &timing_snapshot(s))?;
+            }
+        }
+        w.finish()
+    }
+}
+
+/// The wall-clock time as `YYYYMMDDTHHMMSS.mmmZ` (UTC), for file names.
+pub fn utc_stamp() -> String {
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap_or_default();
+    let secs = now.as_secs();
+    let (days, rest) = (secs / 86_400, secs % 86_400);
+    // Civil date from days since 1970-01-01 (H. Hinnant's algorithm).
+    let z = days as i64 + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}{month:02}{day:02}T{:02}{:02}{:02}.{:03}Z",
+        rest / 3600,
+        rest / 60 % 60,
+        rest % 60,
+        now.subsec_millis()
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sample(seq: u64) -> SampleRecord {
+        SampleRecord {
+            seq,
+            time_ns: seq * 50_000,
+            measurement_um: seq as f64 * 1e-3,
+            mode: 2,
+            ..SampleRecord::default()
+        }
+    }
+
+    #[test]
+    fn the_stamp_is_a_utc_time() {
+        let s = utc_stamp();
+        assert_eq!(s.len(), "20261224T031500.123Z".len(), "{s}");
+        assert!(
+            s.starts_with("20") && s.ends_with('Z') && s.as_bytes()[8] == b'T',
+            "{s}"
+        );
+    }
+
+    #[test]
+    fn a_trip_writes_the_window_around_it_once_the_after_part_came() {
+        let dir = std::env::temp_dir().join(format!("flight-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let config = FlightConfig {
+            seconds: 0.05,
+            after_seconds: 0.01,
+            fs_hz: 20_000.0,
+            dir: dir.clone(),
+            header: RecordingHeader {
+                sample_rate_hz: 20_000.0,
+                ..RecordingHeader::default()
+            },
+            ..FlightConfig::default()
+        };
+        let mut fr = FlightRecorder::new(config).unwrap();
+        assert_eq!(fr.capacity, 1000);
+        for seq in 1..=3000 {
+            assert!(fr.push_sample(sample(seq)).is_none());
+        }
+        fr.push_event(&LoopEvent {
+            event_seq: 1,
+            kind: EventKind::Trip.into(),
+            mode: 2,
+            first_seq: 3000,
+            time_ns: 3000 * 50_000,
+            detail: TripReason::OutOfRange as u32,
+            ..LoopEvent::default()
+        });
+        assert_eq!(fr.pending(), Some(Cause::Trip));
+        for seq in 3001..3200 {
+            assert!(fr.push_sample(sample(seq)).is_none());
+        }
+        let written = fr
+            .push_sample(sample(3200))
+            .expect("the after-window is complete");
+        assert_eq!(written.result.as_ref().unwrap(), &1000);
+        assert!(written.path.to_str().unwrap().ends_with("-trip.mcap"));
+        let back = recfile::mcap::read_mcap(&written.path).unwrap();
+        assert_eq!(back.samples.first().unwrap().seq, 2201);
+        assert_eq!(back.samples.last().unwrap().seq, 3200);
+        assert!(back.samples.iter().any(|s| s.seq == 3000));
+        assert_eq!(back.events.len(), 1);
+        assert_eq!(back.events[0].reason.as_deref(), Some("out-of-range"));
+        assert!(back.header.cause.contains("trip at seq 3000"));
+        // Memory is what was allocated at the start.
+        assert!(fr.samples.capacity() >= 1000 && fr.samples.len() == 1000);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_burst_of_stalls_triggers_and_single_ones_do_not() {
+        let config = FlightConfig {
+            miss_burst: 3,
+            dir: std::env::temp_dir(),
+            ..FlightConfig::default()
+        };
+        let mut fr = FlightRecorder::new(config).unwrap();
+        let stall = |seq: u64, time_ns: u64| LoopEvent {
+            kind: EventKind::Stall.into(),
+            first_seq: seq,
+            time_ns,
+            ..LoopEvent::default()
+        };
+        fr.push_event(&stall(10, 0));
+        fr.push_event(&stall(20, 2_000_000_000));
+        fr.push_event(&stall(30, 4_000_000_000));
+        assert_eq!(fr.pending(), None);
+        fr.push_event(&stall(40, 4_100_000_000));
+        fr.push_event(&stall(50, 4_200_000_000));
+        assert_eq!(fr.pending(), Some(Cause::MissBurst));
+    }
+
+    #[test]
+    fn bad_settings_are_refused_naming_the_flag() {
+        let e = FlightRecorder::new(FlightConfig {
+            seconds: 0.0,
+            ..FlightConfig::default()
+        })
+        .unwrap_err();
+        assert!(e.contains("--flight-seconds"), "{e}");
+        let e = FlightRecorder::new(FlightConfig {
+            after_seconds: 20.0,
+            ..FlightConfig::default()
+        })
+        .unwrap_err();
+        assert!(e.contains("--flight-after"), "{e}");
+    }
+}
