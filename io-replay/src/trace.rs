@@ -10,6 +10,7 @@
 //! |---|---|
 //! | `plant-sim --record` (`.npy`, shape `(N, 6)`, [`recfile::IO_RECORD`]) | `disturbance_um` |
 //! | `analyzer record` (`.npy` shape `(N, 7)`, or `.csv` with its header, [`recfile::RECORDING`]) | `measurement_um` |
+//! | `analyzer record --out X.mcap` or a flight recorder's event file (`.mcap`, its telemetry as [`recfile::RECORDING`]'s columns) | `measurement_um` |
 //! | one-column `.npy` (`(N,)` or `(N, 1)`) or `.csv` (header optional) | `value` / the header's name |
 //! | `.csv` with a header line naming the columns | `disturbance_um`, else `measurement_um`, else the only column |
 //!
@@ -214,7 +215,7 @@ mod tests {
         let e = load(Path::new("/nonexistent/trace.npy"), None).unwrap_err();
         assert!(e.reason.contains("cannot read"), "{e}");
         let e = load(&write("x.txt", "1\n"), None).unwrap_err();
-        assert!(e.reason.contains(".npy or .csv"), "{e}");
+        assert!(e.reason.contains(".npy, .csv or .mcap"), "{e}");
     }
 
     #[test]
@@ -249,6 +250,38 @@ mod tests {
         let p = dir.join(name);
         recfile::write_rows(&p, schema, rows).unwrap();
         p
+    }
+
+    /// An MCAP recording is replayed from its telemetry's `measurement_um`, at the rate
+    /// its `time_s` (`seq / f_s` of the recorded sample rate) says.
+    #[test]
+    fn an_mcap_recording_is_replayed_from_its_measurement() {
+        use recfile::mcap::{McapWriter, RecordingHeader, SampleRecord};
+        let dir = std::env::temp_dir().join(format!("io-replay-unit-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("rec.mcap");
+        let header = RecordingHeader {
+            sample_rate_hz: 20_000.0,
+            ..RecordingHeader::default()
+        };
+        let mut w = McapWriter::create(&path, &header).unwrap();
+        let samples: Vec<SampleRecord> = (1..=50)
+            .map(|seq| SampleRecord {
+                seq,
+                measurement_um: 0.001 * seq as f64,
+                ..SampleRecord::default()
+            })
+            .collect();
+        for block in samples.chunks(20) {
+            w.write_block(block).unwrap();
+        }
+        w.finish().unwrap();
+        let t = load(&path, None).unwrap();
+        assert_eq!(t.column, "measurement_um");
+        assert_eq!(t.values.len(), 50);
+        assert_eq!(t.values[49], 0.05);
+        assert!(check_rate(&t, None, 20_000.0).is_ok());
+        assert!(check_rate(&t, None, 10_000.0).is_err());
     }
 
     /// The layouts themselves (and the refusal of the 5-column record of an

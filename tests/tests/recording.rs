@@ -1,0 +1,443 @@
+//! Recordings of a running set (issue 16): an MCAP recording of a lockstep run read back
+//! by Python's `mcap` package and replayed bit for bit by `analyzer replay` (and a
+//! divergence found where the test plants one), and the flight recorder's event file
+//! around a forced trip.
+
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+use bus::{Mode, SensorFlags, SensorSample};
+use recfile::mcap::read_mcap;
+use testkit::io_peer::IoPeer;
+use testkit::set::{ProcessSet, args_on};
+use testkit::{Proc, read_log, run, serial, wait_for, workspace};
+
+/// Samples recorded of the lockstep run (30 s of loop time; the lockstep runs at several
+/// times real time, so the mode changes the test makes 0.35 s apart land in them).
+const SAMPLES: u64 = 600_000;
+
+fn config() -> String {
+    workspace()
+        .join("config/paper.toml")
+        .to_str()
+        .expect("utf-8 path")
+        .to_owned()
+}
+
+/// The opt-out where Python's `mcap` package cannot be installed.
+const SKIP_PYTHON_MCAP: &str = "NANOTRACK_SKIP_PYTHON_MCAP";
+
+/// Whether `python3` with the `mcap` package is here (`.ci/run` installs it). Where it is
+/// missing the test fails, unless `NANOTRACK_SKIP_PYTHON_MCAP=1`: then the Python
+/// read-back is skipped with a note (as `realtime/tests/hlog_java.rs` does for Java).
+fn python_mcap() -> bool {
+    let ok = Command::new("python3")
+        .args(["-c", "import mcap.reader"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !ok {
+        assert_eq!(
+            std::env::var(SKIP_PYTHON_MCAP).as_deref(),
+            Ok("1"),
+            "python3 with the mcap package missing: pip install mcap (.ci/run does), or set \
+             {SKIP_PYTHON_MCAP}=1 to skip the Python read-back"
+        );
+        eprintln!("note: python3's mcap missing, {SKIP_PYTHON_MCAP}=1: not read back");
+    }
+    ok
+}
+
+fn replay_json(file: &Path, extra: &[&str]) -> (i32, serde_json::Value, String) {
+    let mut args = vec!["replay", file.to_str().unwrap(), "--json"];
+    args.extend_from_slice(extra);
+    let (code, out, err) = run("analyzer", &args);
+    let value = serde_json::from_str(out.trim()).unwrap_or(serde_json::Value::Null);
+    (code, value, format!("{out}{err}"))
+}
+
+#[test]
+fn a_lockstep_recording_reads_back_in_python_replays_identically_and_a_planted_change_diverges() {
+    let _serial = serial();
+    let mut set = ProcessSet::new("rec");
+    set.spawn(
+        "rt-loop",
+        "rt-loop",
+        &args_on(
+            &set.instance.clone(),
+            &["--mode", "off", "--sched", "other", "--no-mlock"],
+            &["--config", &config()],
+        ),
+    );
+    assert!(
+        wait_for(Duration::from_secs(20), || read_log(&set.dir, "rt-loop")
+            .contains(", started")),
+        "{}",
+        set.logs()
+    );
+    let (mcap, npy) = (set.path("run.mcap"), set.path("run.npy"));
+    let samples = SAMPLES.to_string();
+    let io_samples = (10 * SAMPLES).to_string();
+    let record_args = [
+        "record",
+        "--instance",
+        &set.instance,
+        "--samples",
+        &samples,
+        "--config",
+        &config(),
+        "--out",
+        mcap.to_str().unwrap(),
+        "--out",
+        npy.to_str().unwrap(),
+    ]
+    .map(str::to_owned);
+    let record = set.spawn("record", "analyzer", &record_args);
+    std::thread::sleep(Duration::from_millis(500));
+    let io = set.spawn(
+        "plant-sim",
+        "plant-sim",
+        &args_on(
+            &set.instance.clone(),
+            &[
+                "--pace",
+                "lockstep",
+                "--samples",
+                &io_samples,
+                "--servo",
+                "on",
+            ],
+            &["--sched", "other", "--quiet", "--config", &config()],
+        ),
+    );
+    // Mode changes while the loop runs (lockstep: about 2 x real time here): analyze,
+    // identification with an excitation, analyze again (the quiet after an excited mode),
+    // tracking where the supervisor's guard allows it.
+    let mut accepted = Vec::new();
+    for args in [
+        &["mode", "analyze"][..],
+        &[
+            "mode",
+            "identify",
+            "--excitation",
+            "multisine",
+            "--amplitude-um",
+            "0.02",
+            "--band",
+            "20,2000",
+        ],
+        &["mode", "analyze"],
+        &["mode", "track"],
+        &["peaks", "on"],
+        &["mode", "analyze"],
+    ] {
+        std::thread::sleep(Duration::from_millis(350));
+        let (code, out) = set.supervisor(args);
+        println!("supervisor {}: {code}: {}", args.join(" "), out.trim());
+        if code == 0 {
+            accepted.push(args[1]);
+        }
+    }
+    let status = set.proc_mut(record).wait_timeout(Duration::from_secs(120));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "record {status:?}\n{}",
+        set.logs()
+    );
+    let recorded = read_log(&set.dir, "record");
+    println!("{recorded}");
+    assert!(
+        set.proc_mut(io).wait_timeout(Duration::ZERO).is_none(),
+        "plant-sim ran past the recording\n{}",
+        set.logs()
+    );
+
+    // Read back by this project's reader: every stream there.
+    let rec = read_mcap(&mcap).unwrap();
+    assert_eq!(rec.samples.len() as u64, SAMPLES);
+    assert_eq!(rec.samples[0].seq, 1);
+    assert!(!rec.header.settings_toml.is_empty());
+    assert!(!rec.timing.is_empty(), "timing snapshots");
+    let changes: Vec<_> = rec
+        .events
+        .iter()
+        .filter(|e| e.kind == "mode_change")
+        .collect();
+    println!("accepted: {accepted:?}; recorded mode changes: {changes:?}");
+    assert!(
+        changes.len() >= 3 && changes.len() <= accepted.len(),
+        "the recording needs an identification pass and the switches around it: {:?}",
+        rec.events
+    );
+    let identify = changes
+        .iter()
+        .find(|e| e.mode == "identify")
+        .expect("the identification's mode change");
+    assert!(identify.excited, "{identify:?}");
+    let after_identify = changes
+        .iter()
+        .find(|e| e.first_seq > identify.first_seq)
+        .expect("the switch after the identification");
+    assert_eq!(
+        after_identify.periods, 400,
+        "the 20 ms quiet after an excited mode: {after_identify:?}"
+    );
+
+    // Replayed bit for bit with the settings the file carries.
+    let (code, report, text) = replay_json(&mcap, &[]);
+    println!("{text}");
+    assert_eq!(code, 0, "{text}");
+    assert_eq!(report["identical"], true, "{text}");
+    assert_eq!(report["compared"], SAMPLES, "{text}");
+    assert_eq!(report["mode_changes"], changes.len(), "{text}");
+
+    // One coefficient changed: the identification's C_60 (its crossover) diverges at the
+    // first sample it computes, and not before.
+    let text = std::fs::read_to_string(config()).unwrap();
+    let planted = text.replacen("crossover_hz = 60.0 ", "crossover_hz = 60.0001 ", 1);
+    assert_ne!(
+        planted, text,
+        "the identification's crossover is in the config"
+    );
+    let planted_path = set.path("planted.toml");
+    std::fs::write(&planted_path, planted).unwrap();
+    let (code, report, text) = replay_json(&mcap, &["--config", planted_path.to_str().unwrap()]);
+    println!("{text}");
+    assert_eq!(code, 1, "{text}");
+    assert_eq!(report["identical"], false, "{text}");
+    assert_eq!(report["divergence_seq"], identify.first_seq, "{text}");
+
+    // Python's mcap package, without this project: every channel, the sample count, and the
+    // values of the NPY recording of the same run.
+    if python_mcap() {
+        let out = Command::new("python3")
+            .arg(workspace().join("tools/mcap_readback.py"))
+            .arg(&mcap)
+            .arg("--npy")
+            .arg(&npy)
+            .arg("--json")
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        println!("{stdout}{}", String::from_utf8_lossy(&out.stderr));
+        assert!(out.status.success(), "{stdout}");
+        let v: serde_json::Value = serde_json::from_str(stdout.trim()).unwrap();
+        assert_eq!(v["samples"], SAMPLES);
+        assert_eq!(v["npy_rows_compared"], SAMPLES);
+        for topic in ["telemetry", "sensor", "command"] {
+            assert_eq!(
+                v["messages"][format!("/nanotrack/{topic}")],
+                SAMPLES / bus::TELEMETRY_BATCH_LEN as u64,
+                "{topic}: one message per telemetry batch"
+            );
+        }
+        assert!(v["messages"]["/nanotrack/events"].as_u64() >= Some(3));
+        assert!(v["messages"]["/nanotrack/timing"].as_u64() >= Some(1));
+    }
+    set.finish();
+}
+
+fn sample(seq: u64, distance_um: f64) -> SensorSample {
+    let now = bus::monotonic_ns();
+    SensorSample {
+        seq,
+        sample_time_ns: now,
+        published_ns: now,
+        distance_um,
+        flags: SensorFlags::LOCKSTEP | SensorFlags::SIMULATED,
+        ..SensorSample::default()
+    }
+}
+
+#[test]
+fn a_forced_trip_leaves_one_event_file_whose_window_holds_the_trip_sample() {
+    let _serial = serial();
+    let mut io = IoPeer::start("flight", &[]);
+    let events = io.dir.join("events");
+    let analyzer = Proc::spawn(
+        "analyzer",
+        &[
+            "live",
+            "--instance",
+            &io.instance,
+            "--no-tui",
+            "--flight-dir",
+            events.to_str().unwrap(),
+            "--flight-seconds",
+            "2",
+            "--flight-after",
+            "0.25",
+            "--config",
+            &config(),
+        ],
+        &io.dir,
+    );
+    let mut analyzer = analyzer;
+    assert!(
+        wait_for(Duration::from_secs(10), || read_log(&io.dir, "analyzer")
+            .contains("flight recorder: the last 2 s")),
+        "{}",
+        read_log(&io.dir, "analyzer")
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    // The loop trips on the reading out of range; then 0.5 s more (the after-window is
+    // 0.25 s).
+    let exchange = |io: &mut IoPeer, y: f64| {
+        let seq = io.next_seq();
+        io.exchange(sample(seq, y), Duration::from_secs(2), |c| {
+            c.answers_seq == seq
+        })
+        .unwrap_or_else(|| panic!("sample {seq} not answered\n{}", io.log()));
+        seq
+    };
+    // 2.5 s of a small disturbance in analyze (the ring of 2 s wraps), then a reading
+    // beyond the ±1.25 µm range.
+    for k in 0..50_000u64 {
+        exchange(&mut io, 0.05 * (k as f64 * 0.01).sin());
+    }
+    let trip_seq = exchange(&mut io, 1.4);
+    for _ in 0..10_000 {
+        exchange(&mut io, 0.0);
+    }
+    assert!(
+        wait_for(Duration::from_secs(10), || read_log(&io.dir, "analyzer")
+            .contains("flight recorder: trip")),
+        "{}",
+        read_log(&io.dir, "analyzer")
+    );
+    let files: Vec<_> = std::fs::read_dir(&events)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .collect();
+    assert_eq!(files.len(), 1, "one event file: {files:?}");
+    let name = files[0].file_name().unwrap().to_str().unwrap().to_owned();
+    assert!(name.ends_with("-trip.mcap"), "{name}");
+    let rec = read_mcap(&files[0]).unwrap();
+    let (first, last) = (rec.samples[0].seq, rec.samples.last().unwrap().seq);
+    println!(
+        "{name}: seq {first}..={last} ({} samples), trip at {trip_seq}; {}",
+        rec.samples.len(),
+        rec.header.cause
+    );
+    assert!((first..=last).contains(&trip_seq));
+    let at_trip = rec.samples.iter().find(|s| s.seq == trip_seq).unwrap();
+    assert_eq!(at_trip.mode, Mode::Off.as_u32(), "{at_trip:?}");
+    assert_eq!(at_trip.command_a, 0.0);
+    assert!(
+        last >= trip_seq + 5_000,
+        "the window holds the 0.25 s after the trip"
+    );
+    assert_eq!(
+        (first, last),
+        (trip_seq + 5_000 - 39_999, trip_seq + 5_000),
+        "the 2 s the ring holds, the last 0.25 s of them after the trip"
+    );
+    let trips: Vec<_> = rec.events.iter().filter(|e| e.kind == "trip").collect();
+    assert_eq!(trips.len(), 1, "{:?}", rec.events);
+    assert_eq!(trips[0].first_seq, trip_seq);
+    assert_eq!(trips[0].reason.as_deref(), Some("out-of-range"));
+    assert!(rec.header.settings_toml.contains("[sampling]"));
+
+    // `supervisor snapshot` asks for the window around now: a second file.
+    let (code, out, err) = run("supervisor", &["--instance", &io.instance, "snapshot"]);
+    assert_eq!(code, 0, "{out}{err}");
+    assert!(out.contains("-snapshot.mcap"), "{out}");
+    for _ in 0..10_000 {
+        exchange(&mut io, 0.0);
+    }
+    assert!(
+        wait_for(Duration::from_secs(10), || std::fs::read_dir(&events)
+            .unwrap()
+            .count()
+            == 2),
+        "{}",
+        read_log(&io.dir, "analyzer")
+    );
+    analyzer.terminate(Duration::from_secs(5));
+    io.finish();
+}
+
+#[test]
+fn a_real_time_recording_replays_identically() {
+    // In real time the loop stalls at times (SCHED_OTHER here, beside the other tests); the
+    // RT thread then runs the controller over every sample it missed (catch-up): the
+    // controller's sequence of steps is still that of every sample, so the replay of the
+    // recording is still bit for bit (BENCHMARKS.md: the machine, not the software).
+    let _serial = serial();
+    let mut set = ProcessSet::new("rrt");
+    set.rt_loop("rt-loop", &["--mode", "off", "--config", &config()]);
+    assert!(
+        wait_for(Duration::from_secs(20), || read_log(&set.dir, "rt-loop")
+            .contains(", started")),
+        "{}",
+        set.logs()
+    );
+    let mcap = set.path("rt.mcap");
+    let record_args = [
+        "record",
+        "--instance",
+        &set.instance,
+        "--duration",
+        "3",
+        "--config",
+        &config(),
+        "--out",
+        mcap.to_str().unwrap(),
+    ]
+    .map(str::to_owned);
+    let record = set.spawn("record", "analyzer", &record_args);
+    std::thread::sleep(Duration::from_millis(300));
+    set.plant_sim("plant-sim", &["--servo", "on", "--config", &config()]);
+    for args in [
+        &["mode", "analyze"][..],
+        &[
+            "mode",
+            "identify",
+            "--excitation",
+            "multisine",
+            "--amplitude-um",
+            "0.02",
+            "--band",
+            "20,2000",
+        ],
+        &["mode", "analyze"],
+    ] {
+        std::thread::sleep(Duration::from_millis(600));
+        let (code, out) = set.supervisor(args);
+        println!("supervisor {}: {code}: {}", args.join(" "), out.trim());
+    }
+    let status = set.proc_mut(record).wait_timeout(Duration::from_secs(30));
+    assert!(
+        status.is_some_and(|s| s.success()),
+        "record {status:?}\n{}",
+        set.logs()
+    );
+    println!("{}", read_log(&set.dir, "record"));
+    let rec = read_mcap(&mcap).unwrap();
+    let stalls = rec.events.iter().filter(|e| e.kind == "stall").count();
+    let caught_up: u64 = rec
+        .events
+        .iter()
+        .filter(|e| e.kind == "stall")
+        .map(|e| e.caught_up)
+        .sum();
+    let changes = rec
+        .events
+        .iter()
+        .filter(|e| e.kind == "mode_change")
+        .count();
+    println!(
+        "{} samples, {changes} mode changes, {stalls} stalls ({caught_up} samples caught up)",
+        rec.samples.len()
+    );
+    assert!(changes >= 2, "{:?}", rec.events);
+    let (code, report, text) = replay_json(&mcap, &[]);
+    println!("{text}");
+    assert_eq!(code, 0, "{text}");
+    assert_eq!(report["identical"], true, "{text}");
+    assert!(
+        report["compared"].as_u64() >= Some(20_000),
+        "at least 1 s compared: {text}"
+    );
+    set.finish();
+}

@@ -1,0 +1,181 @@
+#!/usr/bin/env python3
+"""Reads a nanotrack MCAP recording with Python's `mcap` package alone (no code of this
+project), decodes every channel from the schemas the file carries, and checks it.
+
+    python3 tools/mcap_readback.py REC.mcap [--npy SAME_RUN.npy] [--json]
+
+Checks: every nanotrack channel is there; each sample block decodes by the layout its
+schema describes (docs/recording.md); the telemetry, sensor and command channels carry the
+same samples; sequence numbers rise; events and timing snapshots are JSON objects. With
+--npy (an `analyzer record` NPY of the same run): the same sample count and, column by
+column, the same values (seq, time_s, measurement_um, command_a, excitation_um, mode, flags).
+Prints a summary (one JSON object with --json); exit 0 when every check holds, 1 otherwise,
+2 when the file cannot be read.
+"""
+
+import argparse
+import json
+import struct
+import sys
+
+from mcap.reader import make_reader
+
+TYPES = {"u64": ("Q", 8), "u32": ("I", 4), "f64": ("d", 8)}
+TOPICS = (
+    "/nanotrack/telemetry",
+    "/nanotrack/sensor",
+    "/nanotrack/command",
+    "/nanotrack/events",
+    "/nanotrack/timing",
+)
+
+
+def block_decoder(schema_data):
+    """A decoder of one block from the schema's JSON description of the layout."""
+    layout = json.loads(schema_data)
+    if layout.get("byte_order") != "little":
+        raise ValueError(f"layout {layout.get('name')}: not little-endian")
+    header = "<" + "".join(TYPES[t][0] for _, t in layout["header"])
+    record = "<" + "".join(TYPES[t][0] for _, t in layout["record"])
+    names = [n for n, _ in layout["record"]]
+    header_len = struct.calcsize(header)
+    record_len = struct.calcsize(record)
+    if record_len != layout["record_size"]:
+        raise ValueError(f"layout {layout['name']}: fields make {record_len} bytes, "
+                         f"record_size says {layout['record_size']}")
+
+    def decode(data):
+        first_seq, count, size = struct.unpack_from(header, data, 0)
+        if size != record_len or len(data) != header_len + count * size:
+            raise ValueError(f"{layout['name']}: a block of {len(data)} bytes for "
+                             f"{count} records of {size}")
+        rows = [dict(zip(names, struct.unpack_from(record, data, header_len + i * size)))
+                for i in range(count)]
+        if rows and rows[0][names[0]] != first_seq:
+            raise ValueError(f"{layout['name']}: first_seq {first_seq} but the first "
+                             f"record is {rows[0][names[0]]}")
+        return rows
+
+    return decode
+
+
+def read_npy(path):
+    """An analyzer-record NPY (float64, C order, 2-D) as a list of rows, without numpy."""
+    with open(path, "rb") as f:
+        data = f.read()
+    if data[:6] != b"\x93NUMPY":
+        raise ValueError(f"{path}: not an NPY file")
+    major = data[6]
+    if major == 1:
+        (hlen,) = struct.unpack_from("<H", data, 8)
+        start = 10
+    else:
+        (hlen,) = struct.unpack_from("<I", data, 8)
+        start = 12
+    header = data[start:start + hlen].decode("latin1")
+    meta = eval(header, {"__builtins__": {}}, {"True": True, "False": False})  # noqa: S307
+    if meta["descr"] not in ("<f8",) or meta["fortran_order"]:
+        raise ValueError(f"{path}: {meta}: expected <f8, C order")
+    rows, cols = meta["shape"]
+    values = struct.unpack_from(f"<{rows * cols}d", data, start + hlen)
+    return [values[r * cols:(r + 1) * cols] for r in range(rows)]
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("mcap")
+    parser.add_argument("--npy")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    problems = []
+    counts = {}
+    blocks = {t: [] for t in TOPICS[:3]}
+    events, timing = [], []
+    settings = None
+    try:
+        with open(args.mcap, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            decoders = {}
+            for channel in summary.channels.values():
+                schema = summary.schemas.get(channel.schema_id)
+                if channel.message_encoding == "nanotrack.flat-le":
+                    decoders[channel.topic] = block_decoder(schema.data)
+            for schema, channel, message in reader.iter_messages():
+                counts[channel.topic] = counts.get(channel.topic, 0) + 1
+                if channel.topic in decoders:
+                    rows = decoders[channel.topic](message.data)
+                    if rows and message.log_time != rows[0].get("time_ns", message.log_time):
+                        problems.append(f"{channel.topic}: log time {message.log_time} is not "
+                                        f"the first sample's time {rows[0]['time_ns']}")
+                    blocks[channel.topic].extend(rows)
+                elif channel.message_encoding == "json":
+                    obj = json.loads(message.data)
+                    (events if channel.topic == "/nanotrack/events" else timing).append(obj)
+            for metadata in reader.iter_metadata():
+                if metadata.name == "nanotrack.settings":
+                    settings = dict(metadata.metadata)
+    except (OSError, ValueError, KeyError, struct.error) as e:
+        print(f"mcap_readback: {args.mcap}: {e}", file=sys.stderr)
+        return 2
+    for topic in TOPICS:
+        if topic not in {c.topic for c in summary.channels.values()}:
+            problems.append(f"no channel {topic}")
+    if settings is None:
+        problems.append("no nanotrack.settings metadata")
+    telemetry = blocks["/nanotrack/telemetry"]
+    sensor = blocks["/nanotrack/sensor"]
+    command = blocks["/nanotrack/command"]
+    if not (len(telemetry) == len(sensor) == len(command)):
+        problems.append(f"sample counts differ: telemetry {len(telemetry)}, sensor "
+                        f"{len(sensor)}, command {len(command)}")
+    for t, s, c in zip(telemetry, sensor, command):
+        if not (t["seq"] == s["seq"] == c["answers_seq"]) or t["measurement_um"] != s[
+                "distance_um"] or t["command_a"] != c["current_a"]:
+            problems.append(f"seq {t['seq']}: the channels disagree")
+            break
+        if t["error_um"] != t["reference_um"] - t["measurement_um"]:
+            problems.append(f"seq {t['seq']}: error_um is not reference_um - measurement_um")
+            break
+    if any(b["seq"] <= a["seq"] for a, b in zip(telemetry, telemetry[1:])):
+        problems.append("telemetry seq does not rise")
+    compared = 0
+    if args.npy:
+        try:
+            rows = read_npy(args.npy)
+        except (OSError, ValueError, KeyError, struct.error) as e:
+            print(f"mcap_readback: {args.npy}: {e}", file=sys.stderr)
+            return 2
+        fs = float(settings["sample_rate_hz"]) if settings else 20000.0
+        if len(rows) != len(telemetry):
+            problems.append(f"the NPY holds {len(rows)} samples, the MCAP {len(telemetry)}")
+        for row, t in zip(rows, telemetry):
+            want = (t["seq"], t["seq"] / fs, t["measurement_um"], t["command_a"],
+                    t["reference_um"], t["mode"], t["recording_flags"])
+            if tuple(float(v) for v in want) != tuple(row):
+                problems.append(f"seq {t['seq']}: NPY row {tuple(row)} != MCAP {want}")
+                break
+            compared += 1
+    result = {
+        "file": args.mcap,
+        "messages": counts,
+        "samples": len(telemetry),
+        "first_seq": telemetry[0]["seq"] if telemetry else None,
+        "last_seq": telemetry[-1]["seq"] if telemetry else None,
+        "events": len(events),
+        "event_kinds": sorted({e.get("kind") for e in events}),
+        "timing_snapshots": len(timing),
+        "settings_toml_bytes": len(settings.get("settings_toml", "")) if settings else 0,
+        "npy_rows_compared": compared,
+        "problems": problems,
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for k, v in result.items():
+            print(f"{k}: {v}")
+    return 0 if not problems else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
