@@ -66,7 +66,7 @@ one_run() { # kind run-index
   "$bin/supervisor" --instance "$instance" cleanup >/dev/null 2>&1 || true
   local misses files
   misses=$(grep -o "deadline misses [0-9]*" "$dir/rt-loop.log" | tail -1 || true)
-  files=$(ls "$dir/events" 2>/dev/null | wc -l)
+  files=$( (ls "$dir/events" 2>/dev/null || true) | wc -l)
   awk -v k="$kind" -v i="$i" -v m="$misses" -v s="$snaps" -v f="$files" -v a="$an_hwm" -v r="$rec_hwm" '
     $1=="period" || $1=="sample_to_command" {
       printf "%-3s run %d  %-18s p50 %8s  p99 %8s  p99.9 %9s  max %10s µs  %s; analyzer VmHWM %d kB, record %d kB, %d snapshots, %d event files\n", k, i, $1, $3, $5, $6, $8, m, a, r, s, f }' \
