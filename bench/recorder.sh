@@ -36,7 +36,7 @@ one_run() { # kind run-index
   nice -n 19 "$bin/analyzer" live --instance "$instance" --no-tui "${flight[@]}" >"$dir/analyzer.log" 2>&1 &
   local an=$!; pids+=("$an")
   if [ "$kind" = on ]; then
-    nice -n 19 "$bin/analyzer" record --instance "$instance" --out "$dir/run.mcap" >"$dir/record.log" 2>&1 &
+    nice -n 19 "$bin/analyzer" record --instance "$instance" --out "$dir/run.mcap" --hlog-dir "$dir" >"$dir/record.log" 2>&1 &
     rec=$!; pids+=("$rec")
   fi
   sleep 1

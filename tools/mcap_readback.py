@@ -115,6 +115,13 @@ def main():
             for metadata in reader.iter_metadata():
                 if metadata.name == "nanotrack.settings":
                     settings = dict(metadata.metadata)
+            attachments = []
+            for attachment in reader.iter_attachments():
+                if attachment.media_type.startswith("text/plain; format=hdrhistogram"):
+                    text = bytes(attachment.data).decode("ascii", "replace")
+                    if "#[StartTime:" not in text and "#[BaseTime:" not in text:
+                        problems.append(f"attachment {attachment.name}: not an HDR interval log")
+                attachments.append(attachment.name)
     except (OSError, ValueError, KeyError, struct.error) as e:
         print(f"mcap_readback: {args.mcap}: {e}", file=sys.stderr)
         return 2
@@ -165,6 +172,7 @@ def main():
         "events": len(events),
         "event_kinds": sorted({e.get("kind") for e in events}),
         "timing_snapshots": len(timing),
+        "attachments": attachments,
         "settings_toml_bytes": len(settings.get("settings_toml", "")) if settings else 0,
         "npy_rows_compared": compared,
         "problems": problems,

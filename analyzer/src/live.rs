@@ -565,6 +565,9 @@ pub struct RecordOptions {
     pub out: Vec<PathBuf>,
     /// What an MCAP file's settings record says (the config the set runs with).
     pub header: recfile::mcap::RecordingHeader,
+    /// rt-loop's `--out` directory: its HDR interval logs (`*.hlog`) are attached to the
+    /// MCAP files at the end.
+    pub hlog_dir: Option<PathBuf>,
     /// Instance name.
     pub instance: String,
     /// When to stop.
@@ -578,8 +581,10 @@ pub struct RecordOptions {
 pub struct RecordSummary {
     /// The files.
     pub out: Vec<PathBuf>,
-    /// Events and timing snapshots written to the MCAP files.
+    /// Events written to the MCAP files.
     pub events: u64,
+    /// HDR interval logs attached to them.
+    pub attached: usize,
     /// Timing snapshots written to the MCAP files.
     pub snapshots: u64,
     /// Rows written.
@@ -618,6 +623,9 @@ impl fmt::Display for RecordSummary {
                 "; {} events, {} timing snapshots",
                 self.events, self.snapshots
             )?;
+        }
+        if self.attached > 0 {
+            write!(f, "; {} HDR interval logs attached", self.attached)?;
         }
         if self.restarts > 0 {
             write!(f, "; the set restarted {} time(s)", self.restarts)?;
@@ -816,6 +824,33 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
     }
     let interrupted = stop.load(Ordering::Relaxed);
     let mut finish_error = None;
+    let mut attached = 0;
+    if let Some(dir) = &options.hlog_dir {
+        match crate::recorder::hlog_files(dir) {
+            Ok(files) => {
+                for (name, path) in files {
+                    match std::fs::read(&path) {
+                        Ok(data) => {
+                            if let Err(e) = write_all(&mut sinks, |sink| {
+                                sink.attach(&name, crate::recorder::HLOG_MEDIA_TYPE, &data)
+                            }) {
+                                finish_error.get_or_insert(e);
+                            }
+                            attached += 1;
+                        }
+                        Err(e) => eprintln!("analyzer: cannot attach {}: {e}", path.display()),
+                    }
+                }
+            }
+            Err(e) => eprintln!("analyzer: --hlog-dir {}: {e}", dir.display()),
+        }
+        if attached == 0 {
+            eprintln!(
+                "analyzer: no rt-loop *.hlog in {} (rt-loop --out DIR writes them)",
+                dir.display()
+            );
+        }
+    }
     for sink in sinks {
         if let Err(e) = sink.finish() {
             finish_error.get_or_insert(e);
@@ -826,6 +861,7 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
     }
     Ok(RecordSummary {
         out: options.out.clone(),
+        attached,
         events: event_count,
         snapshots,
         rows,

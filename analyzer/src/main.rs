@@ -167,6 +167,10 @@ enum Command {
         out: Vec<PathBuf>,
         #[command(flatten)]
         instance: InstanceArg,
+        /// rt-loop's --out directory: its HDR interval logs (*.hlog) are attached to the
+        /// MCAP files when the recording ends.
+        #[arg(long, value_name = "DIR")]
+        hlog_dir: Option<PathBuf>,
         /// The settings the set runs with (an MCAP file carries them, for its replay).
         /// Default: config/paper.toml if it is there, else none.
         #[arg(long, value_name = "PATH")]
@@ -557,6 +561,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
         Command::Record {
             out,
             instance,
+            hlog_dir,
             config,
             duration,
             samples,
@@ -573,6 +578,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
                 &RecordOptions {
                     out,
                     header,
+                    hlog_dir,
                     instance: instance.instance,
                     limit,
                     fs_hz: fs,

@@ -138,6 +138,19 @@ impl RecordSink {
         }
     }
 
+    /// Attaches a file (MCAP only).
+    pub fn attach(
+        &mut self,
+        name: &str,
+        media_type: &str,
+        data: &[u8],
+    ) -> Result<(), RecfileError> {
+        match self {
+            Self::Table(_) => Ok(()),
+            Self::Mcap(w) => w.attach(name, media_type, data),
+        }
+    }
+
     /// Makes what is written readable after a kill.
     pub fn flush(&mut self) -> Result<(), RecfileError> {
         match self {
@@ -153,6 +166,30 @@ impl RecordSink {
             Self::Mcap(w) => w.finish(),
         }
     }
+}
+
+/// Media type of an attached HdrHistogram interval log.
+pub const HLOG_MEDIA_TYPE: &str = "text/plain; format=hdrhistogram-interval-log";
+
+/// rt-loop's HDR interval logs in `dir` (`rt-loop --out DIR`): `*.hlog`, and the
+/// `.NAME.hlog.partial` of a running rt-loop (flushed after every interval) under NAME.
+pub fn hlog_files(dir: &Path) -> std::io::Result<Vec<(String, PathBuf)>> {
+    let mut files = Vec::new();
+    for entry in std::fs::read_dir(dir)? {
+        let path = entry?.path();
+        let Some(name) = path.file_name().and_then(|n| n.to_str()) else {
+            continue;
+        };
+        let clean = name
+            .strip_prefix('.')
+            .and_then(|n| n.strip_suffix(".partial"))
+            .unwrap_or(name);
+        if clean.ends_with(".hlog") {
+            files.push((clean.to_owned(), path));
+        }
+    }
+    files.sort();
+    Ok(files)
 }
 
 // ---------------------------------------------------------------------------

@@ -66,7 +66,7 @@ fn a_lockstep_recording_reads_back_in_python_replays_identically_and_a_planted_c
         &args_on(
             &set.instance.clone(),
             &["--mode", "off", "--sched", "other", "--no-mlock"],
-            &["--config", &config()],
+            &["--config", &config(), "--out", set.dir.to_str().unwrap()],
         ),
     );
     assert!(
@@ -90,6 +90,8 @@ fn a_lockstep_recording_reads_back_in_python_replays_identically_and_a_planted_c
         mcap.to_str().unwrap(),
         "--out",
         npy.to_str().unwrap(),
+        "--hlog-dir",
+        set.dir.to_str().unwrap(),
     ]
     .map(str::to_owned);
     let record = set.spawn("record", "analyzer", &record_args);
@@ -158,6 +160,15 @@ fn a_lockstep_recording_reads_back_in_python_replays_identically_and_a_planted_c
     assert_eq!(rec.samples[0].seq, 1);
     assert!(!rec.header.settings_toml.is_empty());
     assert!(!rec.timing.is_empty(), "timing snapshots");
+    // rt-loop's HDR interval logs, attached (flushed after every interval while it runs).
+    for name in ["period", "transport", "compute", "sample_to_command"] {
+        let hlog = format!("rt-loop-{name}.hlog");
+        assert!(
+            rec.attachments.contains(&hlog),
+            "{hlog}: {:?}",
+            rec.attachments
+        );
+    }
     let changes: Vec<_> = rec
         .events
         .iter()
@@ -233,6 +244,7 @@ fn a_lockstep_recording_reads_back_in_python_replays_identically_and_a_planted_c
         }
         assert!(v["messages"]["/nanotrack/events"].as_u64() >= Some(3));
         assert!(v["messages"]["/nanotrack/timing"].as_u64() >= Some(1));
+        assert_eq!(v["attachments"].as_array().map(Vec::len), Some(4), "{v}");
     }
     set.finish();
 }
