@@ -10,7 +10,11 @@
 # analyzer's peak resident memory (VmHWM); compare the two kinds with the spread
 # within one kind.
 #   bench/recorder.sh [SECONDS] [ROUNDS] [OUT]
-# RT_SCHED=fifo runs rt-loop SCHED_FIFO (priority 80) as the tuned run.sh does.
+# RT_SCHED=fifo runs rt-loop SCHED_FIFO (priority 80) as the tuned run.sh does,
+# IO_SCHED=fifo plant-sim as well (run.sh's real-time set: both loops FIFO);
+# SNAPSHOTS=0 leaves the snapshots out (the recording and the flight recorder's
+# rings only). ANALYZER_CORE=0 pins the analyzer (and the recorder) to core 0, off rt-loop's
+# core, as `rt-tune hold --shield-core 1` does for everything but rt-loop.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 seconds=${1:-15}
@@ -23,6 +27,9 @@ pids=()
 cleanup() { for p in "${pids[@]}"; do kill -KILL "$p" 2>/dev/null || true; done; wait 2>/dev/null || true; }
 trap cleanup EXIT
 
+pin=()
+[ -n "${ANALYZER_CORE:-}" ] && pin=(taskset -c "$ANALYZER_CORE")
+
 hwm_kb() { awk '/^VmHWM/ {print $2}' "/proc/$1/status" 2>/dev/null || echo 0; }
 
 one_run() { # kind run-index
@@ -33,21 +40,21 @@ one_run() { # kind run-index
   local rt=$!; pids+=("$rt")
   local flight=(--no-flight) rec=""
   [ "$kind" = on ] && flight=(--flight-dir "$dir/events")
-  nice -n 19 "$bin/analyzer" live --instance "$instance" --no-tui "${flight[@]}" >"$dir/analyzer.log" 2>&1 &
+  "${pin[@]}" nice -n 19 "$bin/analyzer" live --instance "$instance" --no-tui "${flight[@]}" >"$dir/analyzer.log" 2>&1 &
   local an=$!; pids+=("$an")
   if [ "$kind" = on ]; then
-    nice -n 19 "$bin/analyzer" record --instance "$instance" --out "$dir/run.mcap" --hlog-dir "$dir" >"$dir/record.log" 2>&1 &
+    "${pin[@]}" nice -n 19 "$bin/analyzer" record --instance "$instance" --out "$dir/run.mcap" --hlog-dir "$dir" >"$dir/record.log" 2>&1 &
     rec=$!; pids+=("$rec")
   fi
   sleep 1
-  "$bin/plant-sim" --instance "$instance" --core 0 --sched other --servo on --duration "$seconds" --quiet 2>"$dir/plant-sim.log" &
+  "$bin/plant-sim" --instance "$instance" --core 0 --sched "${IO_SCHED:-other}" --servo on --duration "$seconds" --quiet 2>"$dir/plant-sim.log" &
   local io=$!; pids+=("$io")
   sleep 0.5
   "$bin/supervisor" --instance "$instance" mode analyze >/dev/null 2>&1 || echo "  (mode analyze refused in $kind-$i)"
   local snaps=0 an_hwm=0 rec_hwm=0
   while kill -0 "$io" 2>/dev/null; do
     sleep 3
-    if [ "$kind" = on ] && kill -0 "$io" 2>/dev/null; then
+    if [ "$kind" = on ] && [ "${SNAPSHOTS:-1}" != 0 ] && kill -0 "$io" 2>/dev/null; then
       "$bin/supervisor" --instance "$instance" snapshot >/dev/null 2>&1 && snaps=$((snaps + 1))
     fi
     an_hwm=$(hwm_kb "$an")

@@ -168,6 +168,68 @@ impl RecordSink {
     }
 }
 
+/// A ring of a fixed number of values whose memory is written once when it is made: it is
+/// resident from the start, so the process's memory does not grow as the ring fills.
+#[derive(Debug)]
+pub struct FixedRing<T> {
+    slots: Vec<T>,
+    head: usize,
+    len: usize,
+}
+
+impl<T: Copy + Default> FixedRing<T> {
+    /// `capacity` (at least 1) slots, each written.
+    pub fn new(capacity: usize) -> Self {
+        let mut slots = Vec::with_capacity(capacity.max(1));
+        slots.resize(capacity.max(1), T::default());
+        Self {
+            slots,
+            head: 0,
+            len: 0,
+        }
+    }
+
+    /// Adds `value`, dropping the oldest when full.
+    pub fn push(&mut self, value: T) {
+        let capacity = self.slots.len();
+        self.slots[self.head] = value;
+        self.head = (self.head + 1) % capacity;
+        self.len = (self.len + 1).min(capacity);
+    }
+
+    /// Values held.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// Whether it holds none.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Its slots.
+    pub fn capacity(&self) -> usize {
+        self.slots.len()
+    }
+
+    /// Oldest first.
+    pub fn iter(&self) -> impl Iterator<Item = &T> {
+        let capacity = self.slots.len();
+        let start = (self.head + capacity - self.len) % capacity;
+        (0..self.len).map(move |i| &self.slots[(start + i) % capacity])
+    }
+
+    /// The oldest.
+    pub fn front(&self) -> Option<&T> {
+        self.iter().next()
+    }
+
+    /// The newest.
+    pub fn back(&self) -> Option<&T> {
+        (self.len > 0).then(|| &self.slots[(self.head + self.slots.len() - 1) % self.slots.len()])
+    }
+}
+
 /// Media type of an attached HdrHistogram interval log.
 pub const HLOG_MEDIA_TYPE: &str = "text/plain; format=hdrhistogram-interval-log";
 
@@ -204,8 +266,8 @@ pub enum Cause {
     /// Deadline misses, short sensor losses or stalls above the configured burst within
     /// a second.
     MissBurst,
-    /// The sensor stream stopped: rt-loop runs (its heartbeat comes) but no sample came
-    /// for [`SENSOR_LOSS_AFTER`].
+    /// The sensor stream stopped: rt-loop runs (its heartbeat comes), its last sample was
+    /// in a running mode, and no sample came for [`SENSOR_LOSS_AFTER`].
     SensorLoss,
     /// Asked for (`supervisor snapshot`, the results service's snapshot request).
     Snapshot,
@@ -287,10 +349,9 @@ pub struct Written {
 #[derive(Debug)]
 pub struct FlightRecorder {
     config: FlightConfig,
-    samples: VecDeque<SampleRecord>,
-    capacity: usize,
-    events: VecDeque<LoopEvent>,
-    statuses: VecDeque<RtLoopStatus>,
+    samples: FixedRing<SampleRecord>,
+    events: FixedRing<LoopEvent>,
+    statuses: FixedRing<RtLoopStatus>,
     /// (cause, event sample, last sample of the window, the file).
     pending: Option<(Cause, u64, u64, PathBuf)>,
     /// (time of a miss or stall, count) within the last second.
@@ -325,10 +386,9 @@ impl FlightRecorder {
         }
         let capacity = (config.seconds * config.fs_hz).ceil() as usize;
         Ok(Self {
-            samples: VecDeque::with_capacity(capacity),
-            capacity,
-            events: VecDeque::with_capacity(FLIGHT_EVENTS),
-            statuses: VecDeque::with_capacity(FLIGHT_STATUSES),
+            samples: FixedRing::new(capacity),
+            events: FixedRing::new(FLIGHT_EVENTS),
+            statuses: FixedRing::new(FLIGHT_STATUSES),
             pending: None,
             misses: VecDeque::with_capacity(256),
             last_status: None,
@@ -341,7 +401,7 @@ impl FlightRecorder {
 
     /// The bytes its rings hold at most (fixed at start).
     pub fn bytes(&self) -> usize {
-        self.capacity * std::mem::size_of::<SampleRecord>()
+        self.samples.capacity() * std::mem::size_of::<SampleRecord>()
             + FLIGHT_EVENTS * std::mem::size_of::<LoopEvent>()
             + FLIGHT_STATUSES * std::mem::size_of::<RtLoopStatus>()
     }
@@ -353,27 +413,17 @@ impl FlightRecorder {
 
     /// Keeps one sample; writes a pending event's file when its window is complete.
     pub fn push_sample(&mut self, s: SampleRecord) -> Option<Written> {
-        if self.samples.len() == self.capacity {
-            self.samples.pop_front();
-        }
         let seq = s.seq;
-        self.samples.push_back(s);
+        self.samples.push(s);
         match &self.pending {
             Some((_, _, until, _)) if seq >= *until => self.write_pending(),
             _ => None,
         }
     }
 
-    fn push_bounded<T>(ring: &mut VecDeque<T>, cap: usize, value: T) {
-        if ring.len() == cap {
-            ring.pop_front();
-        }
-        ring.push_back(value);
-    }
-
     /// Keeps one event; a trip, or a burst of stalls, triggers a file.
     pub fn push_event(&mut self, e: &LoopEvent) {
-        Self::push_bounded(&mut self.events, FLIGHT_EVENTS, *e);
+        self.events.push(*e);
         match EventKind::try_from(e.kind) {
             Ok(EventKind::Trip) => {
                 self.trigger(Cause::Trip, e.first_seq);
@@ -384,7 +434,10 @@ impl FlightRecorder {
     }
 
     fn note_misses(&mut self, time_ns: u64, count: u64, seq: u64) {
-        Self::push_bounded(&mut self.misses, 256, (time_ns, count));
+        if self.misses.len() == 256 {
+            self.misses.pop_front();
+        }
+        self.misses.push_back((time_ns, count));
         while self
             .misses
             .front()
@@ -413,7 +466,7 @@ impl FlightRecorder {
             }
         }
         self.last_status = Some(*s);
-        Self::push_bounded(&mut self.statuses, FLIGHT_STATUSES, *s);
+        self.statuses.push(*s);
     }
 
     /// Asks for a file around `seq` (the newest sample if 0); returns the file and the
@@ -479,9 +532,8 @@ impl FlightRecorder {
         header.cause = format!("{} at seq {event_seq}", cause.name());
         let mut w = McapWriter::create(path, &header)?;
         let first_time = self.samples.front().map_or(0, |s| s.time_ns);
-        let (a, b) = self.samples.as_slices();
         let mut block = Vec::with_capacity(bus::TELEMETRY_BATCH_LEN);
-        for s in a.iter().chain(b) {
+        for s in self.samples.iter() {
             block.push(*s);
             if block.len() == bus::TELEMETRY_BATCH_LEN {
                 w.write_block(&block)?;
@@ -489,7 +541,7 @@ impl FlightRecorder {
             }
         }
         w.write_block(&block)?;
-        for e in &self.events {
+        for e in self.events.iter() {
             if e.time_ns >= first_time {
                 w.write_event(&event_record(e))?;
             }
@@ -510,7 +562,7 @@ impl FlightRecorder {
                 ..EventRecord::default()
             })?;
         }
-        for s in &self.statuses {
+        for s in self.statuses.iter() {
             if s.published_ns >= first_time {
                 w.write_timing(s.published_ns, &timing_snapshot(s))?;
             }
@@ -560,6 +612,23 @@ mod tests {
     }
 
     #[test]
+    fn the_fixed_ring_keeps_the_newest_in_order() {
+        let mut ring = FixedRing::<u64>::new(3);
+        assert!(ring.is_empty() && ring.front().is_none() && ring.back().is_none());
+        ring.push(1);
+        ring.push(2);
+        assert_eq!(ring.iter().copied().collect::<Vec<_>>(), [1, 2]);
+        for v in 3..=7 {
+            ring.push(v);
+        }
+        assert_eq!(ring.iter().copied().collect::<Vec<_>>(), [5, 6, 7]);
+        assert_eq!(
+            (ring.front(), ring.back(), ring.len()),
+            (Some(&5), Some(&7), 3)
+        );
+    }
+
+    #[test]
     fn the_stamp_is_a_utc_time() {
         let s = utc_stamp();
         assert_eq!(s.len(), "20261224T031500.123Z".len(), "{s}");
@@ -585,7 +654,7 @@ mod tests {
             ..FlightConfig::default()
         };
         let mut fr = FlightRecorder::new(config).unwrap();
-        assert_eq!(fr.capacity, 1000);
+        assert_eq!(fr.samples.capacity(), 1000);
         for seq in 1..=3000 {
             assert!(fr.push_sample(sample(seq)).is_none());
         }
@@ -615,7 +684,7 @@ mod tests {
         assert_eq!(back.events[0].reason.as_deref(), Some("out-of-range"));
         assert!(back.header.cause.contains("trip at seq 3000"));
         // Memory is what was allocated at the start.
-        assert!(fr.samples.capacity() >= 1000 && fr.samples.len() == 1000);
+        assert!(fr.samples.capacity() == 1000 && fr.samples.len() == 1000);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -161,12 +161,17 @@ impl LiveSession {
             let rt_alive = self
                 .rt
                 .is_some_and(|s| bus::monotonic_ns().saturating_sub(s.published_ns) < 500_000_000);
+            let running = self
+                .state
+                .mode
+                .is_some_and(|m| m != bus::Mode::Off.as_u32());
             if silent > crate::recorder::SENSOR_LOSS_AFTER
                 && rt_alive
+                && running
                 && !self.loss_noted
-                && self.state.tracker.last().is_some()
             {
-                // rt-loop runs but no sample comes: the sensor stream stopped.
+                // rt-loop runs, its controller was on, and no sample comes: the sensor
+                // stream stopped (an I/O process that ended while the loop controlled).
                 self.loss_noted = true;
                 flight.trigger(crate::recorder::Cause::SensorLoss, 0);
             }
