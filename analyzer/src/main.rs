@@ -230,16 +230,19 @@ enum Command {
         /// DIR/<UTC>-<cause>.mcap.
         #[arg(long, value_name = "DIR", default_value = "out/events")]
         flight_dir: PathBuf,
-        /// Seconds of every stream the flight recorder keeps.
-        #[arg(long, default_value_t = 10.0, allow_negative_numbers = true)]
-        flight_seconds: f64,
-        /// Of those, the seconds after the event.
-        #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
-        flight_after: f64,
+        /// Seconds of every stream the flight recorder keeps (default: the config's
+        /// recorder.flight_seconds, else 10).
+        #[arg(long, allow_negative_numbers = true)]
+        flight_seconds: Option<f64>,
+        /// Of those, the seconds after the event (default: recorder.flight_after_seconds,
+        /// else 2).
+        #[arg(long, allow_negative_numbers = true)]
+        flight_after: Option<f64>,
         /// Deadline misses, short sensor losses and stalls within one second that make a
-        /// burst (a file at most every --flight-seconds).
-        #[arg(long, default_value_t = analyzer::recorder::DEFAULT_MISS_BURST)]
-        miss_burst: u64,
+        /// burst, a file at most every --flight-seconds (default: recorder.miss_burst, else
+        /// 1000).
+        #[arg(long)]
+        miss_burst: Option<u64>,
         /// No flight recorder.
         #[arg(long)]
         no_flight: bool,
@@ -614,10 +617,21 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
                     fs,
                     "the flight recorder's files",
                 )?;
+                let defaults = analyzer::recorder::FlightConfig::default();
+                // The config's [recorder] where the header carries one (it was validated).
+                let recorded = control::Settings::from_toml_str(&header.settings_toml)
+                    .ok()
+                    .map(|s| s.recorder);
                 Some(analyzer::recorder::FlightConfig {
-                    seconds: flight_seconds,
-                    after_seconds: flight_after,
-                    miss_burst,
+                    seconds: flight_seconds
+                        .or(recorded.as_ref().map(|r| r.flight_seconds))
+                        .unwrap_or(defaults.seconds),
+                    after_seconds: flight_after
+                        .or(recorded.as_ref().map(|r| r.flight_after_seconds))
+                        .unwrap_or(defaults.after_seconds),
+                    miss_burst: miss_burst
+                        .or(recorded.as_ref().map(|r| r.miss_burst))
+                        .unwrap_or(defaults.miss_burst),
                     dir: flight_dir,
                     fs_hz: fs,
                     header,

@@ -271,6 +271,20 @@ pub struct RtLoopSettings {
     pub sensor_loss_trip_periods: u32,
 }
 
+/// `[recorder]`: the analyzer's flight recorder (issue 16, docs/recording.md). Read by the
+/// analyzer only; here so that the one settings file says it and is checked as a whole.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RecorderSettings {
+    /// Seconds of every stream kept in memory (0 < s ≤ 600).
+    pub flight_seconds: f64,
+    /// Of those, the seconds after the event written with it (0 ≤ s < `flight_seconds`).
+    pub flight_after_seconds: f64,
+    /// Deadline misses, short sensor losses and stalls within one second that make a burst
+    /// (≥ 1).
+    pub miss_burst: u64,
+}
+
 /// The whole configuration (`config/paper.toml`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -299,6 +313,8 @@ pub struct Settings {
     pub io: IoSettings,
     /// `[rt_loop]`.
     pub rt_loop: RtLoopSettings,
+    /// `[recorder]`.
+    pub recorder: RecorderSettings,
 }
 
 /// The highest sample rate accepted (`sampling.fs_hz`): a 10 µs period, about
@@ -620,6 +636,30 @@ impl Settings {
                 ),
             );
         }
+        let r = &self.recorder;
+        if !(r.flight_seconds.is_finite() && r.flight_seconds > 0.0 && r.flight_seconds <= 600.0) {
+            c.fail(
+                "recorder.flight_seconds",
+                format!(
+                    "must be above 0 and at most 600 s (got {})",
+                    r.flight_seconds
+                ),
+            );
+        } else if !(r.flight_after_seconds.is_finite()
+            && r.flight_after_seconds >= 0.0
+            && r.flight_after_seconds < r.flight_seconds)
+        {
+            c.fail(
+                "recorder.flight_after_seconds",
+                format!(
+                    "must be at least 0 and below recorder.flight_seconds ({}) (got {})",
+                    r.flight_seconds, r.flight_after_seconds
+                ),
+            );
+        }
+        if r.miss_burst == 0 {
+            c.fail("recorder.miss_burst", "must be at least 1 (got 0)".into());
+        }
         match first {
             Some(e) => Err(e),
             None => Ok(()),
@@ -926,6 +966,34 @@ mod tests {
         assert_eq!(
             invalid_field(with("current_limit_a = 5.0", "current_limit_a = inf")),
             "actuator.current_limit_a"
+        );
+    }
+
+    #[test]
+    fn the_flight_recorder_settings_are_checked() {
+        let paper = Settings::paper().recorder;
+        assert_eq!(
+            (
+                paper.flight_seconds,
+                paper.flight_after_seconds,
+                paper.miss_burst
+            ),
+            (10.0, 2.0, 1000)
+        );
+        assert_eq!(
+            invalid_field(with("flight_seconds = 10.0", "flight_seconds = 0.0")),
+            "recorder.flight_seconds"
+        );
+        assert_eq!(
+            invalid_field(with(
+                "flight_after_seconds = 2.0",
+                "flight_after_seconds = 10.0"
+            )),
+            "recorder.flight_after_seconds"
+        );
+        assert_eq!(
+            invalid_field(with("miss_burst = 1000", "miss_burst = 0")),
+            "recorder.miss_burst"
         );
     }
 

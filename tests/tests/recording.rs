@@ -17,6 +17,18 @@ use testkit::{Proc, read_log, run, serial, wait_for, workspace};
 /// times real time, so the mode changes the test makes 0.35 s apart land in them).
 const SAMPLES: u64 = 600_000;
 
+/// An identification pass: C_60 with a multisine (the excited mode whose end has the quiet).
+const IDENTIFY: &[&str] = &[
+    "mode",
+    "identify",
+    "--excitation",
+    "multisine",
+    "--amplitude-um",
+    "0.02",
+    "--band",
+    "20,2000",
+];
+
 fn config() -> String {
     workspace()
         .join("config/paper.toml")
@@ -118,16 +130,7 @@ fn a_lockstep_recording_reads_back_in_python_replays_identically_and_a_planted_c
     let mut accepted = Vec::new();
     for args in [
         &["mode", "analyze"][..],
-        &[
-            "mode",
-            "identify",
-            "--excitation",
-            "multisine",
-            "--amplitude-um",
-            "0.02",
-            "--band",
-            "20,2000",
-        ],
+        IDENTIFY,
         &["mode", "analyze"],
         &["mode", "track"],
         &["peaks", "on"],
@@ -400,20 +403,7 @@ fn a_real_time_recording_replays_identically() {
     let record = set.spawn("record", "analyzer", &record_args);
     std::thread::sleep(Duration::from_millis(300));
     set.plant_sim("plant-sim", &["--servo", "on", "--config", &config()]);
-    for args in [
-        &["mode", "analyze"][..],
-        &[
-            "mode",
-            "identify",
-            "--excitation",
-            "multisine",
-            "--amplitude-um",
-            "0.02",
-            "--band",
-            "20,2000",
-        ],
-        &["mode", "analyze"],
-    ] {
+    for args in [&["mode", "analyze"][..], IDENTIFY, &["mode", "analyze"]] {
         std::thread::sleep(Duration::from_millis(600));
         let (code, out) = set.supervisor(args);
         println!("supervisor {}: {code}: {}", args.join(" "), out.trim());
