@@ -25,6 +25,10 @@ pub type BusNode = Node<RtIpc>;
 pub type ModeClient = iceoryx2::port::client::Client<RtIpc, ModeRequest, (), ModeResponse, ()>;
 /// Raw iceoryx2 server of the mode service (owned by rt-loop).
 pub type ModeServer = IoxServer<RtIpc, ModeRequest, (), ModeResponse, ()>;
+/// A mode request received by the [`ModeServer`], to be answered (it can be kept past the
+/// receive: rt-loop answers a design request when its proof is done).
+pub type ModeActiveRequest =
+    iceoryx2::active_request::ActiveRequest<RtIpc, ModeRequest, (), ModeResponse, ()>;
 /// Raw iceoryx2 client of the results service `analysis`.
 pub type AnalysisClient =
     iceoryx2::port::client::Client<RtIpc, AnalysisRequest, (), AnalysisResponse, ()>;

@@ -386,16 +386,27 @@ impl RequestValidator {
         Ok(())
     }
 
-    /// The peak-filter design of a request (with the PID gains it was tuned with, if the
-    /// request carries them: an autotuned controller), built and proven: the candidate
-    /// C_mp = C_pid · Π notches · Π C_pf,i (eq. (15)) is discretised and its sampled loop must be stable with a modulus
-    /// margin of at least `peak_design.min_modulus_margin` (`Settings::build`, the same proof
-    /// as at start-up), or the request is refused with the reason and nothing changes.
-    /// `None` when the request carries no design.
+    /// [`prove_peak_design`] against the loop's settings.
     pub fn validate_peak_design(
         &self,
         request: &ModeRequest,
     ) -> Result<Option<ProvenPeaks>, Refusal> {
+        prove_peak_design(&self.settings, request)
+    }
+}
+
+/// The peak-filter design of a request (with the PID gains it was tuned with, if the
+/// request carries them: an autotuned controller), built and proven against `base` (the
+/// loop's settings): the candidate C_mp = C_pid · Π notches · Π C_pf,i (eq. (15)) is
+/// discretised and its sampled loop must be stable with a modulus margin of at least
+/// `peak_design.min_modulus_margin` (`Settings::build`, the same proof as at start-up), or
+/// the request is refused with the reason and nothing changes. `None` when the request
+/// carries no design. Pure: it runs on a worker thread ([`PendingProof`]).
+pub fn prove_peak_design(
+    base: &Settings,
+    request: &ModeRequest,
+) -> Result<Option<ProvenPeaks>, Refusal> {
+    {
         let pid = request.requested_tracking_pid();
         let Some(design) = request.requested_peak_design() else {
             if pid.is_some() {
@@ -432,7 +443,7 @@ impl RequestValidator {
                 })
             })
             .collect::<Result<Vec<_>, Refusal>>()?;
-        let mut settings = self.settings.clone();
+        let mut settings = base.clone();
         settings.tracking.peak_filters = peak_filters;
         if let Some(pid) = pid {
             settings.tracking.pid = control::config::PidGainSettings {
@@ -472,7 +483,9 @@ impl RequestValidator {
             cascade_without_tracked: Some(cascade),
         }))
     }
+}
 
+impl RequestValidator {
     /// Adopts a design the RT thread has switched in: later requests are checked against
     /// its loop (the current an excitation causes in track-peaks).
     pub fn adopt(&mut self, proven: ProvenPeaks) {
@@ -638,10 +651,36 @@ pub struct ControlThread {
     pub io_status: BusSubscriber<IoStatus>,
     /// What the I/O process must run with.
     pub io_expectation: IoExpectation,
+    /// A peak-filter design being proven on its worker thread, with the request it came
+    /// in (answered when the proof is done; the heartbeat goes on meanwhile).
+    pub proof: Option<PendingProof>,
+}
+
+/// The mode service's request as the control thread holds it until it answers.
+pub type ActiveModeRequest = bus::ports::ModeActiveRequest;
+
+/// A design request whose proof runs on a worker thread: proving a tracked design takes
+/// about 0.85 s per filter (`prove_tracking`), far longer than the 100 ms between
+/// heartbeats, so the control thread must not do it itself (a supervisor would see rt-loop
+/// as hung).
+pub struct PendingProof {
+    active: ActiveModeRequest,
+    request: ModeRequest,
+    worker: std::thread::JoinHandle<Result<Option<ProvenPeaks>, Refusal>>,
+}
+
+impl std::fmt::Debug for PendingProof {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PendingProof")
+            .field("request_id", &self.request.request_id)
+            .field("finished", &self.worker.is_finished())
+            .finish_non_exhaustive()
+    }
 }
 
 impl ControlThread {
     fn serve_requests(&mut self) {
+        self.finish_proof();
         loop {
             let active = match self.server.receive() {
                 Ok(Some(active)) => active,
@@ -658,9 +697,93 @@ impl ControlThread {
                     request.request_id
                 );
             }
-            let current = Mode::from_u32(self.shared.mode.load(Relaxed)).unwrap_or(Mode::Off);
-            // A new peak design first: proven before anything of the request is applied.
-            let peaks = match self.validator.validate_peak_design(&request) {
+            if let Some(proof) = &self.proof {
+                let current = Mode::from_u32(self.shared.mode.load(Relaxed)).unwrap_or(Mode::Off);
+                let message = format!(
+                    "a peak-filter design (request {}) is being proven; nothing changed",
+                    proof.request.request_id
+                );
+                self.respond(
+                    &active,
+                    ModeResponse::rejected(
+                        request.request_id,
+                        ReasonCode::Busy,
+                        to_bus(current),
+                        &message,
+                    ),
+                );
+                self.rejected += 1;
+                continue;
+            }
+            if request.requested_peak_design().is_some() {
+                // Proven off this thread; the request is answered when the proof is done.
+                let settings = self.validator.settings.clone();
+                let worker = std::thread::Builder::new()
+                    .name("rt-loop-prove".into())
+                    .spawn(move || prove_peak_design(&settings, &request));
+                match worker {
+                    Ok(worker) => {
+                        self.proof = Some(PendingProof {
+                            active,
+                            request,
+                            worker,
+                        });
+                        continue;
+                    }
+                    Err(e) => {
+                        let peaks = Err(refuse(
+                            ReasonCode::Internal,
+                            format!("cannot start the design's proof: {e}"),
+                        ));
+                        self.answer(&active, &request, peaks);
+                        continue;
+                    }
+                }
+            }
+            let peaks = self.validator.validate_peak_design(&request);
+            self.answer(&active, &request, peaks);
+        }
+    }
+
+    /// Answers the request whose design proof is done (nothing while it runs).
+    fn finish_proof(&mut self) {
+        if !self.proof.as_ref().is_some_and(|p| p.worker.is_finished()) {
+            return;
+        }
+        let PendingProof {
+            active,
+            request,
+            worker,
+        } = self.proof.take().expect("checked");
+        let peaks = worker.join().unwrap_or_else(|_| {
+            Err(refuse(
+                ReasonCode::Internal,
+                "the design's proof panicked; nothing changed",
+            ))
+        });
+        self.answer(&active, &request, peaks);
+    }
+
+    fn respond(&self, active: &ActiveModeRequest, response: ModeResponse) {
+        if let Err(e) = active.send_copy(response) {
+            eprintln!(
+                "rt-loop: cannot answer mode request {}: {e:?}",
+                response.request_id
+            );
+        }
+    }
+
+    /// Validates and applies one request whose peak design (if any) was proven: `peaks`.
+    fn answer(
+        &mut self,
+        active: &ActiveModeRequest,
+        request: &ModeRequest,
+        peaks: Result<Option<ProvenPeaks>, Refusal>,
+    ) {
+        let request = *request;
+        let current = Mode::from_u32(self.shared.mode.load(Relaxed)).unwrap_or(Mode::Off);
+        {
+            let peaks = match peaks {
                 Ok(peaks) => peaks,
                 Err(refusal) => {
                     self.rejected += 1;
@@ -670,13 +793,8 @@ impl ControlThread {
                         to_bus(current),
                         &refusal.message,
                     );
-                    if let Err(e) = active.send_copy(response) {
-                        eprintln!(
-                            "rt-loop: cannot answer mode request {}: {e:?}",
-                            request.request_id
-                        );
-                    }
-                    continue;
+                    self.respond(active, response);
+                    return;
                 }
             };
             let validated = self.validator.validate(&request, current);
@@ -704,7 +822,7 @@ impl ControlThread {
                                         request.request_id
                                     );
                                 }
-                                continue;
+                                return;
                             }
                             Ok(change)
                         }

@@ -404,6 +404,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
         test_panic_on_request: test_panic.control_on_request,
         io_status,
         io_expectation,
+        proof: None,
     };
     // A panic of the control thread (this one) is caught here so that the
     // RT thread is stopped and the process exits like for any panic; the
