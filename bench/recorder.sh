@@ -12,8 +12,9 @@
 #   bench/recorder.sh [SECONDS] [ROUNDS] [OUT]
 # RT_SCHED=fifo runs rt-loop SCHED_FIFO (priority 80) as the tuned run.sh does,
 # IO_SCHED=fifo plant-sim as well (run.sh's real-time set: both loops FIFO);
-# SNAPSHOTS=0 leaves the snapshots out (the recording and the flight recorder's
-# rings only). ANALYZER_CORE=0 pins the analyzer (and the recorder) to core 0, off rt-loop's
+# SNAPSHOTS=0 leaves the snapshots out, RECORD=0 the `analyzer record` (with
+# both: the flight recorder as a set runs it every day, its rings filled and a file
+# written only on an event). ANALYZER_CORE=0 pins the analyzer (and the recorder) to core 0, off rt-loop's
 # core, as `rt-tune hold --shield-core 1` does for everything but rt-loop.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -42,7 +43,7 @@ one_run() { # kind run-index
   [ "$kind" = on ] && flight=(--flight-dir "$dir/events")
   "${pin[@]}" nice -n 19 "$bin/analyzer" live --instance "$instance" --no-tui "${flight[@]}" >"$dir/analyzer.log" 2>&1 &
   local an=$!; pids+=("$an")
-  if [ "$kind" = on ]; then
+  if [ "$kind" = on ] && [ "${RECORD:-1}" != 0 ]; then
     "${pin[@]}" nice -n 19 "$bin/analyzer" record --instance "$instance" --out "$dir/run.mcap" --hlog-dir "$dir" >"$dir/record.log" 2>&1 &
     rec=$!; pids+=("$rec")
   fi

@@ -342,10 +342,14 @@ fn a_forced_trip_leaves_one_event_file_whose_window_holds_the_trip_sample() {
         last >= trip_seq + 5_000,
         "the window holds the 0.25 s after the trip"
     );
-    assert_eq!(
-        (first, last),
-        (trip_seq + 5_000 - 39_999, trip_seq + 5_000),
-        "the 2 s the ring holds, the last 0.25 s of them after the trip"
+    // The ring's 2 s, of which at least the 0.25 s after the trip: more when the trip's
+    // event came later than its telemetry (rt-loop's control thread hands events on every
+    // 10 ms; this test's lockstep runs at about 100 samples per ms, and sends 0.5 s of
+    // samples after the trip), so at least 1.5 s before it.
+    assert_eq!(last - first, 39_999, "the 2 s the ring holds");
+    assert!(
+        trip_seq - first >= 30_000,
+        "the seconds before the trip: {first}..={last}, trip at {trip_seq}"
     );
     let trips: Vec<_> = rec.events.iter().filter(|e| e.kind == "trip").collect();
     assert_eq!(trips.len(), 1, "{:?}", rec.events);
