@@ -14,6 +14,20 @@ use crate::instance::{CleanOnDrop, clean_up_instance};
 use crate::names::{temp_dir, unique_instance};
 use crate::process::{Proc, read_log, wait_for};
 
+/// A sample as a lockstep I/O process sends it (flags `LOCKSTEP | SIMULATED`: no sample
+/// clock, so rt-loop applies no sensor timeout), timed now.
+pub fn lockstep_sample(seq: u64, distance_um: f64) -> SensorSample {
+    let now = bus::monotonic_ns();
+    SensorSample {
+        seq,
+        sample_time_ns: now,
+        published_ns: now,
+        distance_um,
+        flags: bus::SensorFlags::LOCKSTEP | bus::SensorFlags::SIMULATED,
+        ..SensorSample::default()
+    }
+}
+
 /// One rt-loop and the test as its I/O process (module doc).
 pub struct IoPeer {
     /// The instance.

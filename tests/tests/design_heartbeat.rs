@@ -8,21 +8,8 @@
 use std::time::{Duration, Instant};
 
 use bus::{Bus, ModeRequest, PeakDesign, PeakFilterSpec, PeakZerosKind, ReasonCode, Role};
-use bus::{SensorFlags, SensorSample};
-use testkit::io_peer::IoPeer;
+use testkit::io_peer::{IoPeer, lockstep_sample as sample};
 use testkit::serial;
-
-fn sample(seq: u64, distance_um: f64) -> SensorSample {
-    let now = bus::monotonic_ns();
-    SensorSample {
-        seq,
-        sample_time_ns: now,
-        published_ns: now,
-        distance_um,
-        flags: SensorFlags::LOCKSTEP | SensorFlags::SIMULATED,
-        ..SensorSample::default()
-    }
-}
 
 #[test]
 fn the_heartbeat_goes_on_while_a_tracked_design_is_proven() {

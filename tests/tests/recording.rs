@@ -7,9 +7,9 @@ use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
-use bus::{Mode, SensorFlags, SensorSample};
+use bus::{Bus, ExcitationKind, ExcitationSettings, Mode, ModeRequest, Role};
 use recfile::mcap::read_mcap;
-use testkit::io_peer::IoPeer;
+use testkit::io_peer::{IoPeer, lockstep_sample as sample};
 use testkit::set::{ProcessSet, args_on};
 use testkit::{Proc, read_log, run, serial, wait_for, workspace};
 
@@ -124,25 +124,69 @@ fn a_lockstep_recording_reads_back_in_python_replays_identically_and_a_planted_c
             &["--sched", "other", "--quiet", "--config", &config()],
         ),
     );
-    // Mode changes while the loop runs (lockstep: about 2 x real time here): analyze,
-    // identification with an excitation, analyze again (the quiet after an excited mode),
-    // tracking where the supervisor's guard allows it.
+    // Mode changes at given samples of the loop (a lockstep runs at 0.2 to 1 M samples/s
+    // here, so they are sent from this process as the telemetry passes each sample, not
+    // from supervisor processes at wall-clock times): analyze, identification with an
+    // excitation, analyze again (the quiet after an excited mode), track, track-peaks,
+    // analyze. Straight to rt-loop: the supervisor's settling guard is not under test.
+    let tool = Bus::open(&set.instance, Role::Tool).expect("tool node");
+    let client = tool.mode_client().expect("mode client");
+    let telemetry = tool.telemetry_subscriber().expect("telemetry subscriber");
+    let mut excitation =
+        ExcitationSettings::new(ExcitationKind::Multisine, 0.02, (20.0, 2000.0), 1);
+    excitation.lines = 40;
+    let schedule = [
+        (50_000, ModeRequest::new(1).with_mode(Mode::Analyze)),
+        (
+            150_000,
+            ModeRequest::new(2)
+                .with_mode(Mode::Identify)
+                .with_excitation(excitation),
+        ),
+        (300_000, ModeRequest::new(3).with_mode(Mode::Analyze)),
+        (380_000, ModeRequest::new(4).with_mode(Mode::Track)),
+        (460_000, ModeRequest::new(5).with_mode(Mode::TrackPeaks)),
+        (530_000, ModeRequest::new(6).with_mode(Mode::Analyze)),
+    ];
     let mut accepted = Vec::new();
-    for args in [
-        &["mode", "analyze"][..],
-        IDENTIFY,
-        &["mode", "analyze"],
-        &["mode", "track"],
-        &["peaks", "on"],
-        &["mode", "analyze"],
-    ] {
-        std::thread::sleep(Duration::from_millis(350));
-        let (code, out) = set.supervisor(args);
-        println!("supervisor {}: {code}: {}", args.join(" "), out.trim());
-        if code == 0 {
-            accepted.push(args[1]);
-        }
+    let mut newest = 0u64;
+    for (at, request) in schedule {
+        assert!(
+            wait_for(Duration::from_secs(120), || {
+                while let Ok(Some(batch)) = telemetry.receive() {
+                    newest = newest.max(batch.first_seq + u64::from(batch.count));
+                }
+                newest >= at
+            }),
+            "the loop never reached sample {at}\n{}",
+            set.logs()
+        );
+        let pending = client.send_copy(request).expect("send a mode request");
+        let mut answer = None;
+        assert!(
+            wait_for(Duration::from_secs(5), || {
+                answer = pending.receive().ok().flatten().map(|r| *r.payload());
+                answer.is_some()
+            }),
+            "no answer to request {}",
+            request.request_id
+        );
+        let answer = answer.unwrap();
+        println!(
+            "at sample {newest}: request {} {}: {} from sample {}",
+            request.request_id,
+            if answer.is_accepted() {
+                "accepted"
+            } else {
+                "refused"
+            },
+            answer.message(),
+            answer.effective_seq
+        );
+        assert!(answer.is_accepted(), "{}", answer.message());
+        accepted.push(request.request_id);
     }
+    drop((telemetry, client, tool));
     let status = set.proc_mut(record).wait_timeout(Duration::from_secs(120));
     assert!(
         status.is_some_and(|s| s.success()),
@@ -178,11 +222,7 @@ fn a_lockstep_recording_reads_back_in_python_replays_identically_and_a_planted_c
         .filter(|e| e.kind == "mode_change")
         .collect();
     println!("accepted: {accepted:?}; recorded mode changes: {changes:?}");
-    assert!(
-        changes.len() >= 3 && changes.len() <= accepted.len(),
-        "the recording needs an identification pass and the switches around it: {:?}",
-        rec.events
-    );
+    assert_eq!(changes.len(), accepted.len(), "{:?}", rec.events);
     let identify = changes
         .iter()
         .find(|e| e.mode == "identify")
@@ -250,18 +290,6 @@ fn a_lockstep_recording_reads_back_in_python_replays_identically_and_a_planted_c
         assert_eq!(v["attachments"].as_array().map(Vec::len), Some(4), "{v}");
     }
     set.finish();
-}
-
-fn sample(seq: u64, distance_um: f64) -> SensorSample {
-    let now = bus::monotonic_ns();
-    SensorSample {
-        seq,
-        sample_time_ns: now,
-        published_ns: now,
-        distance_um,
-        flags: SensorFlags::LOCKSTEP | SensorFlags::SIMULATED,
-        ..SensorSample::default()
-    }
 }
 
 #[test]
