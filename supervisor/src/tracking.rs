@@ -362,24 +362,59 @@ pub(crate) fn follow(
         let Some((status_seq, status)) = tracking_status(run) else {
             continue;
         };
-        // The spectrum of the 0.5 s of the command that ends where the status was written
-        // (a heartbeat lags the telemetry, by seconds of sample time in lockstep).
-        let upto = whole.seq.partition_point(|&s| s <= status_seq);
-        if upto < CHUNK_SAMPLES as usize {
-            continue;
+        if let Some(point) = trajectory_point(&whole, status_seq, &status, fs, effective) {
+            disagreement = disagreement.max(point.1);
+            trajectory.push(point.0);
         }
-        let command = &whole.command[upto - CHUNK_SAMPLES as usize..upto];
-        let filters: Vec<_> = status.filters().collect();
-        let spectrum_hz: Vec<f64> = filters
-            .iter()
-            .map(|&(filter_hz, ..)| spectrum_peak_near(command, fs, filter_hz, CROSS_CHECK_SPAN_HZ))
-            .collect();
-        for (&(_, estimate, _, locked), &spectrum) in filters.iter().zip(&spectrum_hz) {
-            if locked {
-                disagreement = disagreement.max((spectrum - estimate).abs());
+    }
+    // The heartbeat lags the telemetry (in lockstep by up to seconds of sample time at 50 x
+    // real time): the filters at the window's end are those of the first heartbeat written
+    // after it, which comes within 100 ms of wall clock as the loop runs on.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(2);
+    while std::time::Instant::now() < deadline {
+        if let Some((status_seq, status)) = tracking_status(run)
+            && status_seq >= end
+        {
+            if let Some(point) = trajectory_point(&whole, status_seq, &status, fs, effective) {
+                disagreement = disagreement.max(point.1);
+                trajectory.push(point.0);
             }
+            break;
         }
-        trajectory.push(TrajectoryPoint {
+        std::thread::sleep(std::time::Duration::from_millis(10));
+    }
+    Ok((whole, trajectory, disagreement))
+}
+
+/// The tracked filters of the heartbeat written at `status_seq`, cross-checked against the
+/// spectrum of the 0.5 s of the command that ends there (the last 0.5 s of `whole` when
+/// the heartbeat is newer than it); with the largest disagreement of a locked filter.
+/// `None` while `whole` holds less than 0.5 s up to the heartbeat.
+fn trajectory_point(
+    whole: &Record,
+    status_seq: u64,
+    status: &TrackingStatus,
+    fs: f64,
+    effective: u64,
+) -> Option<(TrajectoryPoint, f64)> {
+    let upto = whole.seq.partition_point(|&s| s <= status_seq);
+    if upto < CHUNK_SAMPLES as usize {
+        return None;
+    }
+    let command = &whole.command[upto - CHUNK_SAMPLES as usize..upto];
+    let filters: Vec<_> = status.filters().collect();
+    let spectrum_hz: Vec<f64> = filters
+        .iter()
+        .map(|&(filter_hz, ..)| spectrum_peak_near(command, fs, filter_hz, CROSS_CHECK_SPAN_HZ))
+        .collect();
+    let mut disagreement = 0.0f64;
+    for (&(_, estimate, _, locked), &spectrum) in filters.iter().zip(&spectrum_hz) {
+        if locked {
+            disagreement = disagreement.max((spectrum - estimate).abs());
+        }
+    }
+    Some((
+        TrajectoryPoint {
             seq: status_seq,
             t_s: status_seq.saturating_sub(effective) as f64 / fs,
             filter_hz: filters.iter().map(|f| f.0).collect(),
@@ -387,9 +422,9 @@ pub(crate) fn follow(
             amplitude_a: filters.iter().map(|f| f.2).collect(),
             locked: filters.iter().map(|f| f.3).collect(),
             spectrum_hz,
-        });
-    }
-    Ok((whole, trajectory, disagreement))
+        },
+        disagreement,
+    ))
 }
 
 /// Where the configured sweeps begin and end, in seconds of robot motion (the simulation's
@@ -423,7 +458,7 @@ pub fn run(
             "tracked peak filters: lines found under C_m, designed, proven over their ranges, switched in",
         );
         let (designed, tracked, effective) = lock_and_track(run, settings)?;
-        let from = effective + run.durations.settle;
+        let mut from = effective + run.durations.settle;
         let sweep = sweep_span_s(settings);
         let mut samples = run.durations.record;
         let mut sweep_began_before = false;
@@ -433,6 +468,15 @@ pub fn run(
             let sweep_end = servo_on + ((end_s + 1.0) * fs) as u64;
             sweep_seqs = Some(sweep_start..sweep_end);
             sweep_began_before = from > sweep_start;
+            // A sweep far ahead (a lockstep at 20 to 50 x real time reaches the lock after
+            // anything from 60 to 160 s of robot motion, so a scenario's sweep starts later
+            // than that): follow from 1 s before it, not through all the time up to it. The
+            // wait is the telemetry's (no deadline but its silence timeout).
+            let lead = sweep_start.saturating_sub(fs as u64);
+            if !sweep_began_before && lead > from {
+                run.capture.record_until(lead - 1, 1, None)?;
+                from = lead;
+            }
             samples = samples.max(sweep_end.saturating_sub(from));
             (run.log)(&format!(
                 "  the configured sweep runs {start_s:.1}-{end_s:.1} s after the servo came on (sample {servo_on}); following from sample {from} for {:.1} s{}",
