@@ -45,6 +45,8 @@ pub struct AutoDesigned {
     pub design: AutoPeakDesign,
     /// Seconds of data the lines were found in.
     pub lock_s: f64,
+    /// Seconds of data d̂'s floor (the prediction's broadband part) was estimated from.
+    pub floor_s: f64,
 }
 
 /// The disturbance as measured under C_m: its lines (strongest first) and, for the
@@ -57,37 +59,111 @@ pub struct MeasuredDisturbance {
     pub specs: Vec<LineSpec>,
     /// d̂ = e/S without its lines.
     pub spectrum: DisturbanceSpectrum,
-    /// Seconds of data.
+    /// Seconds of data the lines were found in.
     pub lock_s: f64,
+    /// Seconds of data d̂'s floor was estimated from.
+    pub floor_s: f64,
 }
 
-/// Finds the lines of d̂ = e/S in `record` (tracking error under C_m, no excitation).
+/// A longer record of the same disturbance than the lock, for d̂'s floor: the tracking
+/// error under `controller` (no excitation), robot servo on as in the lock.
+///
+/// Why: the prediction is dominated by the broadband floor that the sensitivity hump
+/// amplifies (200 Hz to 1 kHz), and 0.5 s of it has a bandwidth-time product of about
+/// 400: its estimate alone moves the predicted rms by ±4 % (1σ) and by up to -10 % in
+/// one lock of thirty (CI saw 13.6 nm predicted against 15.2 measured). The lines must be
+/// found in the lock's 0.5 s; the floor need not, and an experiment that has just
+/// recorded 10 s of the same disturbance averages them (Welch, the lock's 2 Hz bins).
+#[derive(Debug, Clone, Copy)]
+pub struct FloorRecord<'a> {
+    /// The error record.
+    pub record: &'a Record,
+    /// The controller it ran under (S = 1/(1 + L) of its sampled loop turns e into d̂).
+    pub controller: &'a control::DiscreteController,
+}
+
+/// |S|² of `controller`'s sampled loop at `f_hz`. At DC the integrator makes |L| infinite:
+/// |S|² is 0 there and d̂ = e/S is not defined; the bin is far below the band searched,
+/// so a frequency just above it stands in.
+fn sensitivity_sq(
+    settings: &Settings,
+    controller: &control::DiscreteController,
+    f_hz: &[f64],
+) -> Vec<f64> {
+    let sampled = DiscreteLoop::new(controller, &settings.plant());
+    f_hz.iter()
+        .map(|&f| (1.0 / (1.0 + sampled.response(f.max(1e-3)))).norm_sqr())
+        .collect()
+}
+
+/// Welch over the clean runs of `floor` (no stall's transient in a segment), segments of
+/// `nperseg`, averaged by their count; `None` when no run holds one segment.
+fn floor_psd(
+    settings: &Settings,
+    floor: FloorRecord<'_>,
+    nperseg: usize,
+) -> Result<Option<(spectra::Psd, f64)>, ExperimentError> {
+    let analysis = |e: String| ExperimentError::Analysis(format!("the disturbance floor: {e}"));
+    let fs = settings.sampling.fs_hz;
+    let config = WelchConfig::new(fs, nperseg, Window::Hann);
+    let settle = crate::experiment::settle_samples(floor.controller, settings);
+    let error = floor.record.error();
+    let mut combined: Option<spectra::Psd> = None;
+    let mut samples = 0usize;
+    for run in crate::experiment::clean_runs(floor.record, settle) {
+        if run.len() < nperseg {
+            continue;
+        }
+        samples += run.len();
+        let psd = welch(&error[run], &config).map_err(|e| analysis(e.to_string()))?;
+        combined = Some(match combined {
+            None => psd,
+            Some(mut acc) => {
+                let total = (acc.segments + psd.segments) as f64;
+                for (a, p) in acc.psd.iter_mut().zip(&psd.psd) {
+                    *a = (*a * acc.segments as f64 + p * psd.segments as f64) / total;
+                }
+                acc.segments += psd.segments;
+                acc
+            }
+        });
+    }
+    Ok(combined.map(|psd| (psd, samples as f64 / fs)))
+}
+
+/// Finds the lines of d̂ = e/S in `lock` (tracking error under C_m, no excitation), and
+/// d̂'s floor (without the lines) in `floor` where one is given and holds a clean
+/// segment, else in the lock.
 pub fn measure_disturbance(
     settings: &Settings,
-    record: &Record,
+    lock: &Record,
+    floor: Option<FloorRecord<'_>>,
 ) -> Result<MeasuredDisturbance, ExperimentError> {
     let analysis = |e: String| ExperimentError::Analysis(format!("the disturbance: {e}"));
     let fs = settings.sampling.fs_hz;
-    let error = record.error();
+    let error = lock.error();
     let config = WelchConfig::new(fs, error.len(), Window::Hann);
     let psd = welch(&error, &config).map_err(|e| analysis(e.to_string()))?;
     let controllers = settings
         .discrete_controllers()
         .map_err(|e| analysis(e.to_string()))?;
-    let sampled = DiscreteLoop::new(&controllers.c_m, &settings.plant());
-    let s_mag_sq: Vec<f64> = psd
-        .f_hz
-        .iter()
-        // At DC the integrator makes |L| infinite: |S|² is 0 there, and d̂ = e/S is not
-        // defined; the bin is far below the band searched, so a frequency just above it
-        // stands in.
-        .map(|&f| (1.0 / (1.0 + sampled.response(f.max(1e-3)))).norm_sqr())
-        .collect();
+    let s_mag_sq = sensitivity_sq(settings, &controllers.c_m, &psd.f_hz);
     let mut detect = LineDetectConfig::new(BAND_HZ[1]);
     detect.band_lo_hz = BAND_HZ[0];
     let lines =
         detect_disturbance_lines(&psd, &s_mag_sq, &detect).map_err(|e| analysis(e.to_string()))?;
-    let d_hat = disturbance_psd(&psd, &s_mag_sq).map_err(|e| analysis(e.to_string()))?;
+    let lock_s = error.len() as f64 / fs;
+    let (d_hat, floor_s) = match floor {
+        Some(floor) => match floor_psd(settings, floor, error.len())? {
+            Some((floor_psd, floor_s)) => {
+                let s_floor = sensitivity_sq(settings, floor.controller, &floor_psd.f_hz);
+                (disturbance_psd(&floor_psd, &s_floor), floor_s)
+            }
+            None => (disturbance_psd(&psd, &s_mag_sq), lock_s),
+        },
+        None => (disturbance_psd(&psd, &s_mag_sq), lock_s),
+    };
+    let d_hat = d_hat.map_err(|e| analysis(e.to_string()))?;
     let floor = without_lines(&d_hat, &lines);
     let spectrum =
         DisturbanceSpectrum::new(floor.f_hz, floor.psd).map_err(|e| analysis(e.to_string()))?;
@@ -104,17 +180,19 @@ pub fn measure_disturbance(
         lines,
         specs,
         spectrum,
-        lock_s: error.len() as f64 / fs,
+        lock_s,
+        floor_s,
     })
 }
 
-/// Finds the lines in `record` (tracking error under C_m, no excitation) and designs the
-/// peak filters for them.
+/// Finds the lines in `lock` (tracking error under C_m, no excitation) and designs the
+/// peak filters for them, the floor from `floor` where given ([`measure_disturbance`]).
 pub fn design_from_record(
     settings: &Settings,
-    record: &Record,
+    lock: &Record,
+    floor: Option<FloorRecord<'_>>,
 ) -> Result<AutoDesigned, ExperimentError> {
-    let measured = measure_disturbance(settings, record)?;
+    let measured = measure_disturbance(settings, lock, floor)?;
     let rules = AutoPeakRules::from_settings(settings);
     let design = control::auto_peaks::design_auto_peaks(
         settings,
@@ -127,6 +205,7 @@ pub fn design_from_record(
         lines: measured.lines,
         design,
         lock_s: measured.lock_s,
+        floor_s: measured.floor_s,
     })
 }
 
@@ -204,8 +283,10 @@ pub struct AutoPeaksResults {
     pub gate: GateEntry,
     /// The lines refused, with the reason.
     pub refused: Vec<RefusedEntry>,
-    /// Seconds of data used before the switch.
+    /// Seconds of data the lines were found in before the switch.
     pub lock_s: f64,
+    /// Seconds of C_m's error d̂'s floor (the prediction's broadband part) came from.
+    pub floor_s: f64,
     /// Every trip, in order (each interrupted phase repeated after re-arming).
     pub trips: Vec<TripReport>,
     /// The set ran in lockstep.
@@ -255,6 +336,7 @@ impl AutoPeaksResults {
                 })
                 .collect(),
             lock_s: designed.lock_s,
+            floor_s: designed.floor_s,
             trips: Vec::new(),
             lockstep: false,
             lost_samples: 0,
@@ -287,13 +369,14 @@ pub(crate) fn lock_and_design(
     run: &mut Runner<'_>,
     settings: &Settings,
     step: &'static str,
+    floor: Option<FloorRecord<'_>>,
 ) -> Result<(AutoDesigned, Record), ExperimentError> {
     let settle = run.durations.settle;
     run.phase(step, Mode::Track, |run| {
         let effective = run.ask_when_settled("track", Request::mode(Mode::Track))?;
         let lock = run.record_clean(effective + settle, LOCK_SAMPLES)?;
         expect_mode(&lock, Mode::Track, step)?;
-        let designed = design_from_record(settings, &lock)?;
+        let designed = design_from_record(settings, &lock, floor)?;
         Ok((designed, lock))
     })
 }
@@ -303,10 +386,11 @@ pub(crate) fn lock_and_design(
 pub(crate) fn lock_and_switch(
     run: &mut Runner<'_>,
     settings: &Settings,
+    floor: Option<FloorRecord<'_>>,
 ) -> Result<(AutoDesigned, u64), ExperimentError> {
-    let (designed, _) = lock_and_design(run, settings, "automatic peak filters")?;
+    let (designed, _) = lock_and_design(run, settings, "automatic peak filters", floor)?;
     (run.log)(&format!(
-        "  found {} line(s) in {:.2} s: {}; designed {} filter(s), predicted {:.1} nm (C_m {:.1}, configured C_mp {:.1}); gate: stable {}, modulus margin {:.3}{}",
+        "  found {} line(s) in {:.2} s: {}; designed {} filter(s), predicted {:.1} nm from d̂ over {:.1} s (C_m {:.1}, configured C_mp {:.1}); gate: stable {}, modulus margin {:.3}{}",
         designed.lines.len(),
         designed.lock_s,
         designed
@@ -317,6 +401,7 @@ pub(crate) fn lock_and_switch(
             .join(", "),
         designed.design.filters.len(),
         designed.design.predicted_nm,
+        designed.floor_s,
         designed.design.baseline_nm,
         designed.design.configured_nm,
         designed.design.gate.stable,
@@ -355,7 +440,15 @@ pub fn run(
         )?;
         (run.log)(&format!("  {:.2} nm rms", fixed.rms_nm()));
         (run.log)("automatic peak filters: lines found under C_m, designed, gated, switched in");
-        let (designed, effective) = lock_and_switch(run, settings)?;
+        // d̂'s floor from the 10 s of C_m just recorded (FloorRecord: why).
+        let controllers = settings
+            .discrete_controllers()
+            .map_err(|e| ExperimentError::Analysis(e.to_string()))?;
+        let floor = FloorRecord {
+            record: &cm,
+            controller: &controllers.c_m,
+        };
+        let (designed, effective) = lock_and_switch(run, settings, Some(floor))?;
         let settle = run.durations.settle;
         let samples = run.durations.record;
         let auto = run.record(effective + settle, samples)?;
@@ -412,7 +505,7 @@ pub fn peaks_auto(
 ) -> Result<AutoPeaksResults, ExperimentError> {
     let durations = crate::experiment::Durations::default();
     crate::experiment::with_runner(sup, settings, &durations, None, log, |run| {
-        let (designed, effective) = lock_and_switch(run, settings)?;
+        let (designed, effective) = lock_and_switch(run, settings, None)?;
         (run.log)(&format!("switched in from sample {effective}"));
         let mut results = AutoPeaksResults::new(&designed, [f64::NAN; 3]);
         results.trips = std::mem::take(&mut run.trips);

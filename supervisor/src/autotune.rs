@@ -7,7 +7,7 @@
 //! controller bumplessly), and its error is measured. Worse than predicted by more than
 //! 10 %, or worse than the baseline, and the configured controller comes back.
 
-use crate::auto_peaks::{LOCK_SAMPLES, measure_disturbance, peak_design_of, window};
+use crate::auto_peaks::{FloorRecord, LOCK_SAMPLES, measure_disturbance, peak_design_of, window};
 use crate::capture::Record;
 use crate::experiment::{
     ExperimentError, MIN_CLEAN_FRACTION, TripReport, WindowFigures, expect_mode, settle_samples,
@@ -135,13 +135,24 @@ pub fn run(
             Request::peak_filters(true),
         )?;
         (run.log)(&format!("  {:.2} nm rms", baseline.rms_nm()));
-        (run.log)("the disturbance under C_m (0.5 s), then the search");
+        (run.log)(
+            "the lines under C_m (0.5 s), d̂ over the configured C_mp's window, then the search",
+        );
         let settle = run.durations.settle;
         let measured = run.phase("disturbance", Mode::Track, |run| {
             let effective = run.ask("track", Request::mode(Mode::Track))?;
             let lock = run.record_clean(effective + settle, LOCK_SAMPLES)?;
             expect_mode(&lock, Mode::Track, "disturbance")?;
-            measure_disturbance(settings, &lock)
+            // d̂'s floor from the 10 s under the configured C_mp just recorded, the lines
+            // from the 0.5 s under C_m (auto_peaks::FloorRecord: why).
+            let controllers = settings
+                .discrete_controllers()
+                .map_err(|e| ExperimentError::Analysis(e.to_string()))?;
+            let floor = FloorRecord {
+                record: &baseline,
+                controller: &controllers.c_mp,
+            };
+            measure_disturbance(settings, &lock, Some(floor))
         })?;
         let started = std::time::Instant::now();
         let tuned: Autotuned = autotune(settings, &measured.specs, &measured.spectrum, rules)

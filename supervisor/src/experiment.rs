@@ -247,26 +247,14 @@ pub struct WindowFigures {
 /// Splits `record` into blocks of [`BLOCK_SAMPLES`] and finds the clean ones: no stall of
 /// [`STALL_MIN_PERIODS`] or more touches the block or the `settle_samples` before it.
 pub fn window_figures(record: &Record, settle_samples: u64) -> WindowFigures {
-    let spoiling: Vec<&Stall> = record
-        .stalls
-        .iter()
-        .filter(|s| s.periods >= STALL_MIN_PERIODS)
-        .collect();
     let block = BLOCK_SAMPLES as usize;
-    let blocks = record.measurement.len() / block;
+    let clean_flags = clean_blocks_of(record, settle_samples);
+    let blocks = clean_flags.len();
     let mut clean = Vec::new();
     let mut clean_blocks = 0;
-    for b in 0..blocks {
-        let range = b * block..(b + 1) * block;
-        let from = record.seq[range.start];
-        let to = record.seq[range.end - 1] + 1;
-        if spoiling
-            .iter()
-            .all(|s| !s.touches(from, to, settle_samples))
-        {
-            clean_blocks += 1;
-            clean.extend_from_slice(&record.measurement[range]);
-        }
+    for (b, _) in clean_flags.iter().enumerate().filter(|(_, clean)| **clean) {
+        clean_blocks += 1;
+        clean.extend_from_slice(&record.measurement[b * block..(b + 1) * block]);
     }
     WindowFigures {
         whole_nm: record.rms_nm(),
@@ -282,6 +270,45 @@ pub fn window_figures(record: &Record, settle_samples: u64) -> WindowFigures {
         host_steal_ms: None,
         rt_run_delay_ms: None,
     }
+}
+
+/// For each whole block of [`BLOCK_SAMPLES`] in `record`: whether it is clean (no stall of
+/// [`STALL_MIN_PERIODS`] or more touches it or the `settle_samples` before it).
+fn clean_blocks_of(record: &Record, settle_samples: u64) -> Vec<bool> {
+    let spoiling: Vec<&Stall> = record
+        .stalls
+        .iter()
+        .filter(|s| s.periods >= STALL_MIN_PERIODS)
+        .collect();
+    let block = BLOCK_SAMPLES as usize;
+    (0..record.measurement.len() / block)
+        .map(|b| {
+            let from = record.seq[b * block];
+            let to = record.seq[(b + 1) * block - 1] + 1;
+            spoiling
+                .iter()
+                .all(|s| !s.touches(from, to, settle_samples))
+        })
+        .collect()
+}
+
+/// The index ranges of `record` made of consecutive clean blocks (see [`window_figures`]),
+/// longest first: where a spectrum may be estimated without a stall's transient in it.
+pub fn clean_runs(record: &Record, settle_samples: u64) -> Vec<std::ops::Range<usize>> {
+    let block = BLOCK_SAMPLES as usize;
+    let mut runs: Vec<std::ops::Range<usize>> = Vec::new();
+    for (b, clean) in clean_blocks_of(record, settle_samples)
+        .into_iter()
+        .enumerate()
+    {
+        match runs.last_mut() {
+            Some(run) if clean && run.end == b * block => run.end = (b + 1) * block,
+            _ if clean => runs.push(b * block..(b + 1) * block),
+            _ => {}
+        }
+    }
+    runs.sort_by_key(|run| std::cmp::Reverse(run.len()));
+    runs
 }
 
 /// One row of the table.

@@ -305,7 +305,7 @@ pub(crate) fn lock_and_track(
     settings: &Settings,
 ) -> Result<(AutoDesigned, TrackedDesign, u64), ExperimentError> {
     let (designed, lock) =
-        crate::auto_peaks::lock_and_design(run, settings, "tracked peak filters")?;
+        crate::auto_peaks::lock_and_design(run, settings, "tracked peak filters", None)?;
     (run.log)(&format!(
         "  found {} line(s) in {:.2} s: {}; designed {} filter(s)",
         designed.lines.len(),

@@ -21,7 +21,7 @@ use control::autotune::{AutotuneRules, autotune};
 use control::config::{LineSettings, PeakSettings};
 use control::loop_controller::Mode;
 use control::simulation::ClosedLoop;
-use supervisor::auto_peaks::{design_from_record, measure_disturbance};
+use supervisor::auto_peaks::{FloorRecord, design_from_record, measure_disturbance};
 use supervisor::capture::Record;
 
 const FS: f64 = 20_000.0;
@@ -95,9 +95,14 @@ fn lock_record(settings: &Settings) -> Record {
     for _ in 0..FS as usize {
         cm.step();
     }
+    record_of(&mut cm, (FS / 2.0) as u64)
+}
+
+/// The next `samples` of `closed`'s telemetry, as the supervisor records it.
+fn record_of(closed: &mut ClosedLoop, samples: u64) -> Record {
     let mut record = Record::default();
-    for _ in 0..(FS / 2.0) as u64 {
-        let step = cm.step();
+    for _ in 0..samples {
+        let step = closed.step();
         assert!(!step.tripped);
         record.seq.push(step.record.seq);
         record.measurement.push(step.record.measured_um);
@@ -105,6 +110,46 @@ fn lock_record(settings: &Settings) -> Record {
         record.command.push(step.record.command_a);
     }
     record
+}
+
+/// `experiment auto-peaks` estimates d̂'s floor from the 10 s of C_m it has just recorded,
+/// the lines from the 0.5 s lock (`FloorRecord`): the prediction of every lock is then
+/// within 5 % of the rms its design gives. From the lock alone the same locks predicted
+/// 14.3 to 16.7 nm against 15.2 (CI saw 13.6): 0.5 s of the broadband floor is too few.
+#[test]
+fn with_the_floor_from_ten_seconds_of_c_m_every_lock_predicts_its_design_within_5_percent() {
+    let path = concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../config/scenarios/lines-120-180.toml"
+    );
+    let settings = Settings::from_toml_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let controllers = settings.discrete_controllers().unwrap();
+    let mut cm = closed_loop(&settings, &[]);
+    for _ in 0..FS as usize {
+        cm.step();
+    }
+    for lock_index in 0..6 {
+        let floor = record_of(&mut cm, 10 * FS as u64);
+        let lock = record_of(&mut cm, (FS / 2.0) as u64);
+        let designed = design_from_record(
+            &settings,
+            &lock,
+            Some(FloorRecord {
+                record: &floor,
+                controller: &controllers.c_m,
+            }),
+        )
+        .unwrap();
+        assert_eq!(designed.floor_s, 10.0);
+        assert_eq!(designed.lock_s, 0.5);
+        let measured = rms_nm(&settings, &designed.design.filters);
+        let predicted = designed.design.predicted_nm;
+        println!("lock {lock_index}: predicted {predicted:.2} nm, measured {measured:.2} nm");
+        assert!(
+            (predicted / measured - 1.0).abs() <= 0.05,
+            "lock {lock_index}: predicted {predicted} vs measured {measured}"
+        );
+    }
 }
 
 #[test]
@@ -122,7 +167,7 @@ fn for_any_set_of_up_to_four_lines_the_automatic_design_is_within_10_percent_of_
             .map(|l| l.freq_hz)
             .collect();
         let record = lock_record(&settings);
-        let auto = design_from_record(&settings, &record).unwrap();
+        let auto = design_from_record(&settings, &record, None).unwrap();
         // Every line is found (within 0.2 Hz, issue 22's first target).
         for f in &truth {
             assert!(
@@ -132,7 +177,9 @@ fn for_any_set_of_up_to_four_lines_the_automatic_design_is_within_10_percent_of_
             );
         }
         // By hand: the same rule, at the true frequencies and amplitudes.
-        let floor = measure_disturbance(&settings, &record).unwrap().spectrum;
+        let floor = measure_disturbance(&settings, &record, None)
+            .unwrap()
+            .spectrum;
         let hand = by_hand(&settings, &floor);
         let auto_nm = rms_nm(&settings, &auto.design.filters);
         let hand_nm = rms_nm(&settings, &hand.filters);
@@ -161,7 +208,7 @@ fn with_lines_the_configuration_does_not_name_autotuning_beats_hand_placed_filte
     );
     let settings = Settings::from_toml_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     let record = lock_record(&settings);
-    let measured = measure_disturbance(&settings, &record).unwrap();
+    let measured = measure_disturbance(&settings, &record, None).unwrap();
     let tuned = autotune(
         &settings,
         &measured.specs,
