@@ -295,7 +295,15 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
         rss.push((started.elapsed().as_secs_f64(), row));
         if rss.len().is_multiple_of(5) {
             let v = status_json(&instance).1;
-            check_mode(&v, started.elapsed().as_secs_f64());
+            // Once plant-sim has published its last sample, rt-loop ends the session (off,
+            // from sample `seconds · 20 kHz + 1`) while plant-sim may still be writing its
+            // summary: not a mode the loop left (CI saw it at 22 s of a 20 s soak).
+            let session_over = v["rt_loop"]["last_seq"]
+                .as_u64()
+                .is_some_and(|q| q >= seconds * 20_000);
+            if !session_over {
+                check_mode(&v, started.elapsed().as_secs_f64());
+            }
             last_status = v;
         }
     }
