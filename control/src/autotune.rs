@@ -25,6 +25,7 @@
 
 use crate::analysis::DiscreteLoop;
 use crate::auto_peaks::{AutoPeakRules, DisturbanceSpectrum, LineSpec};
+use crate::biquad::z_inverse;
 use crate::blocks::PidGains;
 use crate::config::{PeakSettings, PidGainSettings, Settings};
 use crate::controller::DiscreteController;
@@ -119,23 +120,40 @@ pub struct Autotuned {
 /// A frequency grid with the plant's response on it, computed once.
 struct Grid {
     f_hz: Vec<f64>,
-    /// Integration weights (Hz) of the density grid; 0 for the margin-only points.
-    weight_hz: Vec<f64>,
-    /// The density at each point (µm²/Hz).
-    density: Vec<f64>,
+    /// The broadband power d̂ puts at each point (µm²: the density integrated over the
+    /// point's share of the band); 0 for the points that only serve the margins.
+    power: Vec<f64>,
+    /// The point is on the log grid the margins are read from.
+    margin: Vec<bool>,
     /// P(z)·z⁻¹ at each point: the plant with the computation delay.
     plant_delayed: Vec<Complex64>,
+    /// z⁻¹ at each point, computed once: every candidate's cascade is evaluated on it
+    /// (the exponentials were most of a candidate's cost).
+    zinv: Vec<Complex64>,
     /// The lines: (index into the grid, rms µm).
     lines: Vec<(usize, f64)>,
 }
 
+/// Points of the margins' log grid, from 1 Hz to just below Nyquist.
+const MARGIN_POINTS: usize = 1200;
+
 impl Grid {
+    /// The fine grid: every bin of d̂ a point of its own, beside the margins' log grid
+    /// and the lines: the prediction reported.
     fn new(settings: &Settings, spectrum: &DisturbanceSpectrum, lines: &[LineSpec]) -> Self {
         let t = settings.sample_period_s();
         let nyquist = 0.5 / t;
         let mut f_hz = Vec::new();
-        let mut weight_hz = Vec::new();
-        let mut density = Vec::new();
+        let mut power = Vec::new();
+        let mut margin = Vec::new();
+        // Margins need the loop on a log grid (the density grid is linear and coarse at
+        // low frequency).
+        let log_top = (0.999 * nyquist).log10();
+        for i in 0..MARGIN_POINTS {
+            f_hz.push(10f64.powf(log_top * i as f64 / (MARGIN_POINTS - 1) as f64));
+            power.push(0.0);
+            margin.push(true);
+        }
         let n = spectrum.f_hz.len();
         for k in 0..n {
             let f = spectrum.f_hz[k];
@@ -145,16 +163,8 @@ impl Grid {
             let lo = if k > 0 { spectrum.f_hz[k - 1] } else { f };
             let hi = if k + 1 < n { spectrum.f_hz[k + 1] } else { f };
             f_hz.push(f);
-            weight_hz.push(0.5 * (hi - lo));
-            density.push(spectrum.density[k]);
-        }
-        // Margins need the loop on a log grid too (the density grid is linear and coarse
-        // at low frequency).
-        for i in 0..1200 {
-            let f = 1.0 * (0.999 * nyquist).powf(f64::from(i) / 1199.0);
-            f_hz.push(f);
-            weight_hz.push(0.0);
-            density.push(0.0);
+            power.push(spectrum.density[k] * 0.5 * (hi - lo));
+            margin.push(false);
         }
         let mut line_points = Vec::new();
         let mut all_lines: Vec<(f64, f64)> = lines.iter().map(|l| (l.freq_hz, l.rms_um)).collect();
@@ -162,8 +172,8 @@ impl Grid {
         for (f, rms) in all_lines {
             line_points.push((f_hz.len(), rms));
             f_hz.push(f);
-            weight_hz.push(0.0);
-            density.push(0.0);
+            power.push(0.0);
+            margin.push(false);
         }
         let controllers = settings
             .discrete_controllers()
@@ -173,12 +183,48 @@ impl Grid {
             .iter()
             .map(|&f| sampled.plant_response(f) / Complex64::from_polar(1.0, TAU * f * t))
             .collect();
+        let zinv = f_hz.iter().map(|&f| z_inverse(f, t)).collect();
         Self {
             f_hz,
-            weight_hz,
-            density,
+            power,
+            margin,
             plant_delayed,
+            zinv,
             lines: line_points,
+        }
+    }
+
+    /// The coarse grid of this fine one, for ranking the candidates: its margin points
+    /// (1200, 0.8 % apart) with the density bins' power summed onto the nearest (in log
+    /// frequency), and its lines; a fifth of the points, within 0.3 % of the fine
+    /// prediction on the paper's loops (`the_coarse_grid_ranks_as_the_fine_one`). The
+    /// plant's response is not computed again.
+    fn coarse(&self) -> Self {
+        let margin_points = self.margin.iter().take_while(|m| **m).count();
+        let log_top = self.f_hz[margin_points - 1].log10();
+        let mut power = vec![0.0; margin_points];
+        let line_start = self.lines.first().map_or(self.f_hz.len(), |l| l.0);
+        for k in margin_points..line_start {
+            let i = (self.f_hz[k].log10() / log_top * (margin_points - 1) as f64)
+                .round()
+                .clamp(0.0, (margin_points - 1) as f64) as usize;
+            power[i] += self.power[k];
+        }
+        let keep: Vec<usize> = (0..margin_points)
+            .chain(line_start..self.f_hz.len())
+            .collect();
+        power.extend(std::iter::repeat_n(0.0, self.f_hz.len() - line_start));
+        Self {
+            f_hz: keep.iter().map(|&k| self.f_hz[k]).collect(),
+            power,
+            margin: keep.iter().map(|&k| self.margin[k]).collect(),
+            plant_delayed: keep.iter().map(|&k| self.plant_delayed[k]).collect(),
+            zinv: keep.iter().map(|&k| self.zinv[k]).collect(),
+            lines: self
+                .lines
+                .iter()
+                .map(|&(k, rms)| (k - line_start + margin_points, rms))
+                .collect(),
         }
     }
 
@@ -189,38 +235,45 @@ impl Grid {
         let mut modulus_margin = f64::INFINITY;
         let mut gain_margin_db: Option<f64> = None;
         let mut phase_margin_deg: Option<f64> = None;
-        let mut margin_points: Vec<(f64, Complex64)> = Vec::new();
-        for (k, &f) in self.f_hz.iter().enumerate() {
-            let c = controller.response(f);
+        let mut previous: Option<Complex64> = None;
+        let line_start = self.lines.first().map_or(self.f_hz.len(), |l| l.0);
+        for k in 0..line_start {
+            let c = controller.cascade.response_at(self.zinv[k]);
             let l = c * self.plant_delayed[k];
-            let s = 1.0 / (1.0 + l);
-            modulus_margin = modulus_margin.min((1.0 + l).norm());
-            if self.weight_hz[k] > 0.0 {
-                e2 += s.norm_sqr() * self.density[k] * self.weight_hz[k];
-                i2 += (c * s).norm_sqr() * self.density[k] * self.weight_hz[k];
-            } else if self.density[k] == 0.0 {
-                margin_points.push((f, l));
+            let one_plus_l = 1.0 + l;
+            modulus_margin = modulus_margin.min(one_plus_l.norm());
+            if self.power[k] > 0.0 {
+                let s_sq = 1.0 / one_plus_l.norm_sqr();
+                e2 += s_sq * self.power[k];
+                i2 += c.norm_sqr() * s_sq * self.power[k];
             }
+            if !self.margin[k] {
+                continue;
+            }
+            // The margin points come first, in increasing frequency.
+            if let Some(a) = previous {
+                let b = l;
+                // A gain crossover: |L| falls through 1.
+                if phase_margin_deg.is_none() && a.norm() >= 1.0 && b.norm() < 1.0 {
+                    let pm = (b.arg().to_degrees() + 180.0).rem_euclid(360.0);
+                    phase_margin_deg = Some(if pm > 180.0 { pm - 360.0 } else { pm });
+                }
+                // A phase crossover: L crosses the negative real axis.
+                if a.im.signum() != b.im.signum() && a.re < 0.0 && b.re < 0.0 {
+                    let gm = -20.0 * ((a.norm() + b.norm()) / 2.0).log10();
+                    gain_margin_db =
+                        Some(gain_margin_db.map_or(gm.abs(), |g: f64| g.min(gm.abs())));
+                }
+            }
+            previous = Some(l);
         }
         for &(k, rms) in &self.lines {
-            let c = controller.response(self.f_hz[k]);
-            let s = 1.0 / (1.0 + c * self.plant_delayed[k]);
+            let c = controller.cascade.response_at(self.zinv[k]);
+            let one_plus_l = 1.0 + c * self.plant_delayed[k];
+            modulus_margin = modulus_margin.min(one_plus_l.norm());
+            let s = 1.0 / one_plus_l;
             e2 += s.norm_sqr() * rms * rms;
             i2 += (c * s).norm_sqr() * rms * rms;
-        }
-        margin_points.sort_by(|a, b| a.0.total_cmp(&b.0));
-        for w in margin_points.windows(2) {
-            let (a, b) = (w[0].1, w[1].1);
-            // A gain crossover: |L| falls through 1.
-            if phase_margin_deg.is_none() && a.norm() >= 1.0 && b.norm() < 1.0 {
-                let pm = (b.arg().to_degrees() + 180.0).rem_euclid(360.0);
-                phase_margin_deg = Some(if pm > 180.0 { pm - 360.0 } else { pm });
-            }
-            // A phase crossover: L crosses the negative real axis.
-            if a.im.signum() != b.im.signum() && a.re < 0.0 && b.re < 0.0 {
-                let gm = -20.0 * ((a.norm() + b.norm()) / 2.0).log10();
-                gain_margin_db = Some(gain_margin_db.map_or(gm.abs(), |g: f64| g.min(gm.abs())));
-            }
         }
         Figures {
             predicted_nm: e2.sqrt() * 1e3,
@@ -299,7 +352,9 @@ pub fn autotune(
         )));
     }
     let peaks = AutoPeakRules::from_settings(settings);
-    let grid = Grid::new(settings, spectrum, lines);
+    // The search ranks on the coarse grid; what is reported comes from the fine one.
+    let fine = Grid::new(settings, spectrum, lines);
+    let grid = fine.coarse();
     let t = settings.sample_period_s();
     let method = settings.sampling.discretisation;
     let limit_a = settings.actuator.current_limit_a;
@@ -361,7 +416,7 @@ pub fn autotune(
     };
     let features: Vec<f64> = lines.iter().map(|l| l.freq_hz).collect();
     let mut last_failure = String::from("every candidate failed a margin or the current limit");
-    for (candidate, s) in candidates.into_iter().take(40) {
+    for (mut candidate, s) in candidates.into_iter().take(40) {
         let design = s.controller_designs().c_mp;
         let (gate, _) = gate_sampled_loop(&design, &plant, t, method, &limits, &features)
             .map_err(|e| AutotuneError::Build(e.to_string()))?;
@@ -369,16 +424,30 @@ pub fn autotune(
             last_failure = gate.failed.join("; ");
             continue;
         }
-        if s.build().is_err() {
+        // What rt-loop's `Settings::build` will prove of it (C_30 and C_60 do not change).
+        if s.prove_tracking().is_err() {
             continue;
         }
+        let discrete = design
+            .discretise(t, method)
+            .map_err(|e| AutotuneError::Build(e.to_string()))?;
+        let f = fine.evaluate(&discrete);
+        if !passes(&f, rules, limit_a) {
+            last_failure = "a margin or the current limit, on the fine grid".to_owned();
+            continue;
+        }
+        candidate.predicted_nm = f.predicted_nm;
+        candidate.current_rms_a = f.current_rms_a;
+        candidate.modulus_margin = f.modulus_margin;
+        candidate.gain_margin_db = f.gain_margin_db;
+        candidate.phase_margin_deg = f.phase_margin_deg;
         let configured = {
             let discrete = settings
                 .controller_designs()
                 .c_mp
                 .discretise(t, method)
                 .map_err(|e| AutotuneError::Build(e.to_string()))?;
-            let f = grid.evaluate(&discrete);
+            let f = fine.evaluate(&discrete);
             Candidate {
                 crossover_hz: f64::NAN,
                 gamma: settings.pid_design.gamma,
@@ -400,4 +469,47 @@ pub fn autotune(
         });
     }
     Err(AutotuneError::NoCandidate(last_failure))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::auto_peaks::model_lines;
+
+    /// The coarse grid the search ranks on gives the fine grid's prediction within 0.3 %,
+    /// and the same margins, for the paper's C_m and C_mp and a tuned-like candidate.
+    #[test]
+    fn the_coarse_grid_ranks_as_the_fine_one() {
+        let settings = Settings::paper();
+        let lines = model_lines(&settings);
+        let grid: Vec<f64> = (1..5_000).map(|k| 2.0 * f64::from(k)).collect();
+        let spectrum = DisturbanceSpectrum::from_model(&settings, grid).unwrap();
+        let fine = Grid::new(&settings, &spectrum, &lines);
+        let coarse = fine.coarse();
+        assert!(coarse.f_hz.len() * 4 < fine.f_hz.len());
+        let peaks = AutoPeakRules::from_settings(&settings);
+        let t = settings.sample_period_s();
+        let method = settings.sampling.discretisation;
+        let controllers = settings.discrete_controllers().unwrap();
+        let tuned = candidate_settings(&settings, 394.0, 10.0, &lines, &peaks)
+            .0
+            .controller_designs()
+            .c_mp
+            .discretise(t, method)
+            .unwrap();
+        for controller in [&controllers.c_m, &controllers.c_mp, &tuned] {
+            let (c, f) = (coarse.evaluate(controller), fine.evaluate(controller));
+            assert!(
+                (c.predicted_nm / f.predicted_nm - 1.0).abs() < 0.003,
+                "{}: coarse {} fine {}",
+                controller.name,
+                c.predicted_nm,
+                f.predicted_nm
+            );
+            assert!((c.current_rms_a / f.current_rms_a - 1.0).abs() < 0.01);
+            assert_eq!(c.phase_margin_deg, f.phase_margin_deg);
+            assert_eq!(c.gain_margin_db, f.gain_margin_db);
+            assert!((c.modulus_margin / f.modulus_margin - 1.0).abs() < 0.01);
+        }
+    }
 }

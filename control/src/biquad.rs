@@ -21,6 +21,11 @@ pub struct BiquadState {
     pub s: [f64; 2],
 }
 
+/// z⁻¹ = e^{-j 2π f T} on the unit circle at `f_hz` for the sample period `sample_period_s`.
+pub fn z_inverse(f_hz: f64, sample_period_s: f64) -> Complex64 {
+    Complex64::from_polar(1.0, -std::f64::consts::TAU * f_hz * sample_period_s)
+}
+
 impl Biquad {
     /// The identity section.
     pub const IDENTITY: Self = Self {
@@ -39,7 +44,13 @@ impl Biquad {
 
     /// Response at `f_hz` for a sample period `sample_period_s`.
     pub fn response(&self, f_hz: f64, sample_period_s: f64) -> Complex64 {
-        let zinv = Complex64::from_polar(1.0, -std::f64::consts::TAU * f_hz * sample_period_s);
+        self.response_at(z_inverse(f_hz, sample_period_s))
+    }
+
+    /// Response at the point `zinv` = z⁻¹ = e^{-jωT} (from [`z_inverse`]): a search that
+    /// evaluates many controllers on one frequency grid computes the exponentials once.
+    #[inline]
+    pub fn response_at(&self, zinv: Complex64) -> Complex64 {
         let num = self.b[0] + zinv * (self.b[1] + zinv * self.b[2]);
         let den = 1.0 + zinv * (self.a[0] + zinv * self.a[1]);
         num / den
@@ -159,10 +170,12 @@ impl Cascade {
 
     /// Response at `f_hz`.
     pub fn response(&self, f_hz: f64, sample_period_s: f64) -> Complex64 {
-        self.sections
-            .iter()
-            .map(|s| s.response(f_hz, sample_period_s))
-            .product()
+        self.response_at(z_inverse(f_hz, sample_period_s))
+    }
+
+    /// Response at z⁻¹ = `zinv` ([`Biquad::response_at`]).
+    pub fn response_at(&self, zinv: Complex64) -> Complex64 {
+        self.sections.iter().map(|s| s.response_at(zinv)).product()
     }
 
     /// Initialises `state` so that the cascade's output continues from

@@ -133,6 +133,21 @@ impl Settings {
     }
 }
 
+impl Settings {
+    /// Designs, discretises and proves the two tracking loops, C_m and C_mp, as
+    /// [`Settings::build`] proves them: for a change of the tracking PID and peak filters
+    /// only (autotuning), where C_30 and C_60 are unchanged. Half of `build`'s work.
+    pub fn prove_tracking(&self) -> Result<(), BuildRefusal> {
+        let designs = self.controller_designs();
+        let discrete = self.discrete_controllers()?;
+        let plant = self.plant();
+        let floor = self.peak_design.min_modulus_margin;
+        prove_loop("C_m", designs.c_m, discrete.c_m, &plant, floor)?;
+        prove_loop("C_mp", designs.c_mp, discrete.c_mp, &plant, floor)?;
+        Ok(())
+    }
+}
+
 /// One loop proven: the sampled loop stable, its modulus margin at least `floor`.
 fn prove_loop(
     name: &'static str,
