@@ -50,6 +50,12 @@
 #                            tracked (their frequency follows the line within
 #                            a range rt-loop proves first), the error followed
 #                            to 1 s past a configured sweep's end
+#   --web [ADDR]             also start the web view, `analyzer serve`, on ADDR
+#                            (default 127.0.0.1:8080; docs/web.md): the error
+#                            PSD, |S|, loop timing and health in a browser,
+#                            JSON under /api/; read-only
+#   --allow-control          with --web: mode changes from the page, with the
+#                            token it prints (also in DIR/web-token, 0600)
 #   --config FILE            the settings the set runs with (default
 #                            config/paper.toml): rt-loop, plant-sim and the
 #                            experiment all read it
@@ -88,7 +94,7 @@ cd "$(dirname "$0")"
 
 lockstep=0 interactive=0 headless=0 instance=nanotrack out=out io_cmd=""
 experiment=paper config=config/paper.toml track=()
-tune=auto tuned=0
+tune=auto tuned=0 web="" allow_control=0
 args=("$@")
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -104,6 +110,10 @@ while [ $# -gt 0 ]; do
     --experiment) experiment="$2"; shift ;;
     --config) config="$2"; shift ;;
     --track) track=(--track) ;;
+    --web)
+      # An optional address follows (anything that is not the next option).
+      if [ $# -gt 1 ] && [ "${2#--}" = "$2" ]; then web="$2"; shift; else web=127.0.0.1:8080; fi ;;
+    --allow-control) allow_control=1 ;;
     -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; exit 0 ;;
     *) echo "run.sh: unknown argument '$1' (see ./run.sh --help)" >&2; exit 2 ;;
   esac
@@ -118,6 +128,9 @@ if [ "${#track[@]}" -gt 0 ] && [ "$experiment" != auto-peaks ]; then
 fi
 if [ ! -r "$config" ]; then
   echo "run.sh: cannot read the config '$config'" >&2; exit 2
+fi
+if [ $allow_control -eq 1 ] && [ -z "$web" ]; then
+  echo "run.sh: --allow-control goes with --web only" >&2; exit 2
 fi
 if [ $interactive -eq 1 ] && [ $headless -eq 1 ]; then
   echo "run.sh: --interactive and --headless exclude each other" >&2; exit 2
@@ -183,7 +196,7 @@ else
 fi
 rm -f "$out/paper.json" "$out/report.md" "$out/identify.json" "$out/identify.md" \
   "$out/auto-peaks.json" "$out/auto-peaks.md" "$out/autotune.json" "$out/autotune.md" \
-  "$out/plant.toml" "$out"/identify-pass-*.npy "$out"/*.hlog "$out"/.*.partial
+  "$out/plant.toml" "$out"/identify-pass-*.npy "$out"/*.hlog "$out"/.*.partial "$out/web-token"
 # Every process started from here gets SIGTERM when this script dies.
 export NANOTRACK_PARENT_PID=$$
 if [ $tuned -eq 1 ]; then
@@ -250,6 +263,20 @@ if [ "${NANOTRACK_NO_ANALYZER:-0}" != 1 ]; then
   nice -n "$analyzer_nice" "$bin/analyzer" live --instance "$instance" --no-tui \
     --config "$config" --flight-dir "$out/events" >"$out/analyzer.log" 2>&1 &
   pids+=($!)
+fi
+if [ -n "$web" ]; then
+  control_flag=()
+  [ $allow_control -eq 1 ] && control_flag=(--allow-control)
+  # Beside the loops like the analyzer (nice 19 in real time); its stderr says the URL.
+  web_nice=19
+  [ $lockstep -eq 1 ] && web_nice=0
+  nice -n "$web_nice" "$bin/analyzer" serve --instance "$instance" --listen "$web" \
+    --config "$config" --hlog-dir "$out" --token-file "$out/web-token" "${control_flag[@]}" \
+    >"$out/web.log" 2>&1 &
+  pids+=($!)
+  for _ in $(seq 50); do grep -q "web view on" "$out/web.log" 2>/dev/null && break; sleep 0.1; done
+  grep -E "web view on|WARNING" "$out/web.log" | sed 's/^analyzer: /run.sh: /' >&2 || {
+    echo "run.sh: analyzer serve did not start; its output:" >&2; cat "$out/web.log" >&2; exit 2; }
 fi
 if [ $headless -eq 1 ]; then
   echo "run.sh: the set runs headless as instance '$instance' until SIGINT or SIGTERM" >&2

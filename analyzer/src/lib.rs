@@ -14,3 +14,4 @@ pub mod results;
 pub mod run;
 pub mod session;
 pub mod tui;
+pub mod web;

@@ -251,6 +251,50 @@ enum Command {
         #[arg(long, value_name = "PATH")]
         config: Option<PathBuf>,
     },
+    /// The live web view of a running set (docs/web.md): one page (the error PSD and its
+    /// cumulative PSD with the rms, the measured |S| against the model, the loop timing
+    /// and HDR percentile plots, mode, peak filters, servo, trips, stalls, lost samples,
+    /// process health) and its JSON under /api/ (status, psd, timing, sensitivity,
+    /// panels). Read-only unless --allow-control. SIGINT / SIGTERM end it.
+    Serve {
+        #[command(flatten)]
+        instance: InstanceArg,
+        /// Address to listen on; anything but loopback prints a warning naming what is
+        /// exposed.
+        #[arg(long, default_value = "127.0.0.1:8080")]
+        listen: std::net::SocketAddr,
+        /// Accept mode changes from the page (POST /api/mode), each with the token printed
+        /// at start in the X-Nanotrack-Token header, through the supervisor's guarded state
+        /// machine.
+        #[arg(long)]
+        allow_control: bool,
+        /// Where the token goes (created 0600).
+        #[arg(long, value_name = "PATH", default_value = "out/web-token")]
+        token_file: PathBuf,
+        /// The settings the set runs with (the model |S| of each mode). Default:
+        /// config/paper.toml if it is there, else no model curve.
+        #[arg(long, value_name = "PATH")]
+        config: Option<PathBuf>,
+        /// rt-loop's and the I/O process's .hlog interval logs (run.sh's --out): the HDR
+        /// percentile plots of the whole run.
+        #[arg(long, value_name = "DIR")]
+        hlog_dir: Option<PathBuf>,
+        /// Segment length of the live PSD (2..=4096).
+        #[arg(long, default_value_t = live::DEFAULT_NPERSEG)]
+        nperseg: usize,
+        /// Segments the live PSD averages (a sliding window, 50 % overlap).
+        #[arg(long, default_value_t = live::DEFAULT_SEGMENTS)]
+        segments: usize,
+        /// Seconds of telemetry kept (the measured sensitivity is taken from them).
+        #[arg(long, default_value_t = 30.0, allow_negative_numbers = true)]
+        ring_seconds: f64,
+        /// Sample rate of the loop (Hz).
+        #[arg(long, default_value_t = live::DEFAULT_FS_HZ, allow_negative_numbers = true)]
+        fs: f64,
+        /// Stop after this many seconds.
+        #[arg(long, allow_negative_numbers = true)]
+        duration: Option<f64>,
+    },
     /// Ask a running `analyzer live` (results service) for the rms, PSD,
     /// cumulative PSD or frequency response over a window it holds.
     Query {
@@ -654,6 +698,52 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             options.config.validate().map_err(live_fail)?;
             let stop = live::stop_on_signals().map_err(live_fail)?;
             let summary = run_live(&options, &stop).map_err(live_fail)?;
+            print_stdout(&format!("analyzer: {summary}\n"));
+            Ok(Exit::Ok)
+        }
+        Command::Serve {
+            instance,
+            listen,
+            allow_control,
+            token_file,
+            config,
+            hlog_dir,
+            nperseg,
+            segments,
+            ring_seconds,
+            fs,
+            duration,
+        } => {
+            let config_path = config.unwrap_or_else(|| PathBuf::from("config/paper.toml"));
+            let settings = match app::load_settings(&config_path) {
+                Ok(s) => Some(s),
+                Err(e) if config_path == std::path::Path::new("config/paper.toml") => {
+                    eprintln!("analyzer: no settings ({e}): the page shows no model |S|");
+                    None
+                }
+                Err(e) => return Err(e),
+            };
+            let options = analyzer::web::WebOptions {
+                config: LiveConfig {
+                    instance: instance.instance,
+                    fs_hz: fs,
+                    ring_seconds,
+                    nperseg,
+                    window: Window::Hann,
+                    segments,
+                    serve_results: false,
+                    flight: None,
+                },
+                listen,
+                allow_control,
+                token_file,
+                settings,
+                hlog_dir,
+                duration,
+            };
+            options.config.validate().map_err(live_fail)?;
+            let stop = live::stop_on_signals().map_err(live_fail)?;
+            let summary = analyzer::web::run_serve(&options, &stop).map_err(live_fail)?;
             print_stdout(&format!("analyzer: {summary}\n"));
             Ok(Exit::Ok)
         }

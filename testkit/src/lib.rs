@@ -18,12 +18,14 @@
 //!   [`io_peer`]: the test as the I/O process of a real rt-loop.
 //! * [`machine`]: processes by identity (`/proc`), the machine lock, the machine's
 //!   real-time tuning as a test can see it.
+//! * [`http`]: a minimal HTTP/1.1 client for the web view (`analyzer serve`).
 //! * [`text`]: reading what the processes wrote (logs and text outputs; recordings are read with `recfile::read`);
 //!   [`compare`]: against the reference fixtures.
 
 pub mod alloc;
 pub mod bins;
 pub mod compare;
+pub mod http;
 pub mod instance;
 pub mod io_peer;
 pub mod machine;
