@@ -50,10 +50,11 @@
 #                            tracked (their frequency follows the line within
 #                            a range rt-loop proves first), the error followed
 #                            to 1 s past a configured sweep's end
-#   --web [ADDR]             also start the web view, `analyzer serve`, on ADDR
-#                            (default 127.0.0.1:8080; docs/web.md): the error
-#                            PSD, |S|, loop timing and health in a browser,
-#                            JSON under /api/; read-only
+#   --web [ADDR]             the analyzer as the web view, `analyzer serve`, on
+#                            ADDR (default 127.0.0.1:8080; docs/web.md): the
+#                            error PSD, |S|, loop timing and health in a
+#                            browser, JSON under /api/; read-only; its log
+#                            in DIR/web.log
 #   --allow-control          with --web: mode changes from the page, with the
 #                            token it prints (also in DIR/web-token, 0600)
 #   --config FILE            the settings the set runs with (default
@@ -252,7 +253,7 @@ if [ $interactive -eq 1 ]; then
   nice -n 19 "$bin/analyzer" live --instance "$instance" --config "$config" --flight-dir "$out/events" 2>"$out/analyzer.log"
   exit 0
 fi
-if [ "${NANOTRACK_NO_ANALYZER:-0}" != 1 ]; then
+if [ "${NANOTRACK_NO_ANALYZER:-0}" != 1 ] && [ -z "$web" ]; then
   # In real time the analyzer yields to the two loops (nice 19); in lockstep
   # there is no clock to protect and it must keep up with a loop running at
   # 20x real time, so it runs at the loops' priority.
@@ -270,9 +271,11 @@ if [ -n "$web" ]; then
   # Beside the loops like the analyzer (nice 19 in real time); its stderr says the URL.
   web_nice=19
   [ $lockstep -eq 1 ] && web_nice=0
+  # It is the set's analyzer then (the same intake as `analyzer live --no-tui`, its
+  # flight recorder and results service): one intake, not two, on the loops' cores.
   nice -n "$web_nice" "$bin/analyzer" serve --instance "$instance" --listen "$web" \
-    --config "$config" --hlog-dir "$out" --token-file "$out/web-token" "${control_flag[@]}" \
-    >"$out/web.log" 2>&1 &
+    --config "$config" --flight-dir "$out/events" --hlog-dir "$out" \
+    --token-file "$out/web-token" "${control_flag[@]}" >"$out/web.log" 2>&1 &
   pids+=($!)
   for _ in $(seq 50); do grep -q "web view on" "$out/web.log" 2>/dev/null && break; sleep 0.1; done
   grep -E "web view on|WARNING" "$out/web.log" | sed 's/^analyzer: /run.sh: /' >&2 || {

@@ -12,7 +12,7 @@ use analyzer::offline::{self, ControllerName, FrfRequest, PsdRequest};
 use analyzer::results;
 use analyzer::run::{LiveOptions, run_live};
 use app::{ConfigArg, Exit, Fail, InstanceArg};
-use clap::{Parser, Subcommand};
+use clap::{Args, Parser, Subcommand};
 use ident::IdentConfig;
 use spectra::Window;
 use std::path::PathBuf;
@@ -225,37 +225,16 @@ enum Command {
         /// Stop after this many seconds.
         #[arg(long, allow_negative_numbers = true)]
         duration: Option<f64>,
-        /// The flight recorder's directory: on a trip, a burst of deadline misses or
-        /// stalls, a sensor loss or `supervisor snapshot`, the seconds around it go to
-        /// DIR/<UTC>-<cause>.mcap.
-        #[arg(long, value_name = "DIR", default_value = "out/events")]
-        flight_dir: PathBuf,
-        /// Seconds of every stream the flight recorder keeps (default: the config's
-        /// recorder.flight_seconds, else 10).
-        #[arg(long, allow_negative_numbers = true)]
-        flight_seconds: Option<f64>,
-        /// Of those, the seconds after the event (default: recorder.flight_after_seconds,
-        /// else 2).
-        #[arg(long, allow_negative_numbers = true)]
-        flight_after: Option<f64>,
-        /// Deadline misses, short sensor losses and stalls within one second that make a
-        /// burst, a file at most every --flight-seconds (default: recorder.miss_burst, else
-        /// 1000).
-        #[arg(long)]
-        miss_burst: Option<u64>,
-        /// No flight recorder.
-        #[arg(long)]
-        no_flight: bool,
-        /// The settings the set runs with (the flight recorder's files carry them, for
-        /// their replay). Default: config/paper.toml if it is there, else none.
-        #[arg(long, value_name = "PATH")]
-        config: Option<PathBuf>,
+        #[command(flatten)]
+        flight: FlightArgs,
     },
     /// The live web view of a running set (docs/web.md): one page (the error PSD and its
     /// cumulative PSD with the rms, the measured |S| against the model, the loop timing
     /// and HDR percentile plots, mode, peak filters, servo, trips, stalls, lost samples,
     /// process health) and its JSON under /api/ (status, psd, timing, sensitivity,
-    /// panels). Read-only unless --allow-control. SIGINT / SIGTERM end it.
+    /// panels). Read-only unless --allow-control. The same intake as `analyzer live
+    /// --no-tui`, its flight recorder and results service too (run.sh --web runs it
+    /// instead of `analyzer live`). SIGINT / SIGTERM end it.
     Serve {
         #[command(flatten)]
         instance: InstanceArg,
@@ -271,10 +250,8 @@ enum Command {
         /// Where the token goes (created 0600).
         #[arg(long, value_name = "PATH", default_value = "out/web-token")]
         token_file: PathBuf,
-        /// The settings the set runs with (the model |S| of each mode). Default:
-        /// config/paper.toml if it is there, else no model curve.
-        #[arg(long, value_name = "PATH")]
-        config: Option<PathBuf>,
+        #[command(flatten)]
+        flight: FlightArgs,
         /// rt-loop's and the I/O process's .hlog interval logs (run.sh's --out): the HDR
         /// percentile plots of the whole run.
         #[arg(long, value_name = "DIR")]
@@ -403,6 +380,78 @@ fn write_plot(figure: &plot::Figure, path: &std::path::Path) -> Result<(), Fail>
 }
 
 /// Prints to stdout; a closed pipe (`analyzer design | head`) is not an error.
+/// The flight recorder's options, and the settings, of `analyzer live` and `analyzer serve`.
+#[derive(Args, Debug)]
+struct FlightArgs {
+    /// The flight recorder's directory: on a trip, a burst of deadline misses or
+    /// stalls, a sensor loss or `supervisor snapshot`, the seconds around it go to
+    /// DIR/<UTC>-<cause>.mcap.
+    #[arg(long, value_name = "DIR", default_value = "out/events")]
+    flight_dir: PathBuf,
+    /// Seconds of every stream the flight recorder keeps (default: the config's
+    /// recorder.flight_seconds, else 10).
+    #[arg(long, allow_negative_numbers = true)]
+    flight_seconds: Option<f64>,
+    /// Of those, the seconds after the event (default: recorder.flight_after_seconds,
+    /// else 2).
+    #[arg(long, allow_negative_numbers = true)]
+    flight_after: Option<f64>,
+    /// Deadline misses, short sensor losses and stalls within one second that make a
+    /// burst, a file at most every --flight-seconds (default: recorder.miss_burst, else
+    /// 1000).
+    #[arg(long)]
+    miss_burst: Option<u64>,
+    /// No flight recorder.
+    #[arg(long)]
+    no_flight: bool,
+    /// The settings the set runs with (the flight recorder's files carry them, for
+    /// their replay; the web view draws each mode's model |S| from them). Default:
+    /// config/paper.toml if it is there, else none.
+    #[arg(long, value_name = "PATH")]
+    config: Option<PathBuf>,
+}
+
+impl FlightArgs {
+    /// The flight recorder these options ask for (`None`: `--no-flight`).
+    fn config(
+        &self,
+        instance: &str,
+        fs: f64,
+    ) -> Result<Option<analyzer::recorder::FlightConfig>, Fail> {
+        if self.no_flight {
+            return Ok(None);
+        }
+        let header = header_for(
+            self.config.as_deref(),
+            instance,
+            fs,
+            "the flight recorder's files",
+        )?;
+        let defaults = analyzer::recorder::FlightConfig::default();
+        // The config's [recorder] where the header carries one (it was validated).
+        let recorded = control::Settings::from_toml_str(&header.settings_toml)
+            .ok()
+            .map(|s| s.recorder);
+        Ok(Some(analyzer::recorder::FlightConfig {
+            seconds: self
+                .flight_seconds
+                .or(recorded.as_ref().map(|r| r.flight_seconds))
+                .unwrap_or(defaults.seconds),
+            after_seconds: self
+                .flight_after
+                .or(recorded.as_ref().map(|r| r.flight_after_seconds))
+                .unwrap_or(defaults.after_seconds),
+            miss_burst: self
+                .miss_burst
+                .or(recorded.as_ref().map(|r| r.miss_burst))
+                .unwrap_or(defaults.miss_burst),
+            dir: self.flight_dir.clone(),
+            fs_hz: fs,
+            header,
+        }))
+    }
+}
+
 fn print_stdout(text: &str) {
     use std::io::Write as _;
     let mut out = std::io::stdout().lock();
@@ -645,42 +694,9 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             fs,
             no_tui,
             duration,
-            flight_dir,
-            flight_seconds,
-            flight_after,
-            miss_burst,
-            no_flight,
-            config,
+            flight,
         } => {
-            let flight = if no_flight {
-                None
-            } else {
-                let header = header_for(
-                    config.as_deref(),
-                    &instance.instance,
-                    fs,
-                    "the flight recorder's files",
-                )?;
-                let defaults = analyzer::recorder::FlightConfig::default();
-                // The config's [recorder] where the header carries one (it was validated).
-                let recorded = control::Settings::from_toml_str(&header.settings_toml)
-                    .ok()
-                    .map(|s| s.recorder);
-                Some(analyzer::recorder::FlightConfig {
-                    seconds: flight_seconds
-                        .or(recorded.as_ref().map(|r| r.flight_seconds))
-                        .unwrap_or(defaults.seconds),
-                    after_seconds: flight_after
-                        .or(recorded.as_ref().map(|r| r.flight_after_seconds))
-                        .unwrap_or(defaults.after_seconds),
-                    miss_burst: miss_burst
-                        .or(recorded.as_ref().map(|r| r.miss_burst))
-                        .unwrap_or(defaults.miss_burst),
-                    dir: flight_dir,
-                    fs_hz: fs,
-                    header,
-                })
-            };
+            let flight = flight.config(&instance.instance, fs)?;
             let options = LiveOptions {
                 config: LiveConfig {
                     instance: instance.instance,
@@ -706,7 +722,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             listen,
             allow_control,
             token_file,
-            config,
+            flight,
             hlog_dir,
             nperseg,
             segments,
@@ -714,7 +730,11 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             fs,
             duration,
         } => {
-            let config_path = config.unwrap_or_else(|| PathBuf::from("config/paper.toml"));
+            let recorder = flight.config(&instance.instance, fs)?;
+            let config_path = flight
+                .config
+                .clone()
+                .unwrap_or_else(|| PathBuf::from("config/paper.toml"));
             let settings = match app::load_settings(&config_path) {
                 Ok(s) => Some(s),
                 Err(e) if config_path == std::path::Path::new("config/paper.toml") => {
@@ -731,8 +751,8 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
                     nperseg,
                     window: Window::Hann,
                     segments,
-                    serve_results: false,
-                    flight: None,
+                    serve_results: true,
+                    flight: recorder,
                 },
                 listen,
                 allow_control,

@@ -65,6 +65,10 @@ const SENSITIVITY_INTERVAL: Duration = Duration::from_secs(1);
 /// Segment length of the measured sensitivity (0.2 s at 20 kHz: 4.9 Hz bins).
 const SENSITIVITY_NPERSEG: usize = 4096;
 
+/// The measured sensitivity is estimated over at most this many of the newest excited
+/// seconds.
+const SENSITIVITY_SECONDS: f64 = 5.0;
+
 /// The measured sensitivity keeps the bins whose coherence is at least this.
 const MIN_COHERENCE: f64 = 0.8;
 
@@ -663,6 +667,7 @@ struct PanelBuilder {
     sensitivity_key: Option<(u64, u64)>,
     hdr: Value,
     hdr_at: Option<Instant>,
+    hlogs: HlogTail,
 }
 
 impl PanelBuilder {
@@ -679,6 +684,7 @@ impl PanelBuilder {
             sensitivity_key: None,
             hdr: json!({}),
             hdr_at: None,
+            hlogs: HlogTail::default(),
         }
     }
 
@@ -700,7 +706,10 @@ impl PanelBuilder {
         }
         if self.hdr_at.is_none_or(|t| t.elapsed() >= HDR_INTERVAL) {
             self.hdr_at = Some(Instant::now());
-            self.hdr = self.hlog_dir.as_deref().map_or(json!({}), hdr_curves);
+            if let Some(dir) = &self.hlog_dir {
+                self.hlogs.refresh(dir);
+                self.hdr = self.hlogs.curves();
+            }
         }
         let status = self.status(session, cpu, system, shared, rms_nm);
         let timing = timing_panel(session, &self.hdr);
@@ -789,6 +798,10 @@ impl PanelBuilder {
         if self.sensitivity_key == Some((run_first, run_last)) {
             return;
         }
+        // The newest SENSITIVITY_SECONDS of the stretch at most: the estimate's cost stays
+        // bounded (about 50 segment FFTs) however long the excitation has run.
+        let run_first =
+            run_first.max(run_last.saturating_sub((SENSITIVITY_SECONDS * st.fs_hz) as u64) + 1);
         let samples = (run_last - run_first + 1) as usize;
         if samples < 2 * SENSITIVITY_NPERSEG {
             return;
@@ -1010,41 +1023,81 @@ fn timing_panel(session: &LiveSession, hdr: &Value) -> Value {
     })
 }
 
-/// Percentile curves (percentile, µs) of every .hlog in `dir`, the whole run.
-fn hdr_curves(dir: &Path) -> Value {
-    let Ok(files) = crate::recorder::hlog_files(dir) else {
-        return json!({});
-    };
-    let mut curves = serde_json::Map::new();
-    for (name, path) in files {
-        let Ok(h) = realtime::timing::read_hlog(&path, None) else {
-            continue;
+/// The .hlog interval logs of a run, read as they grow: each file from where the last read
+/// stopped (whole lines only), its intervals merged into the run's histogram. A file that
+/// shrank (a new run) is read again from its start. The cost is the new lines' only, so a
+/// long run costs no more per refresh than a short one.
+#[derive(Debug, Default)]
+struct HlogTail {
+    files: std::collections::BTreeMap<String, (u64, hdrhistogram::Histogram<u64>)>,
+}
+
+impl HlogTail {
+    fn refresh(&mut self, dir: &Path) {
+        use std::io::{Read as _, Seek as _};
+        let Ok(files) = crate::recorder::hlog_files(dir) else {
+            return;
         };
-        if h.is_empty() {
-            continue;
-        }
-        // Percentiles 0, 90, 99, 99.9, ... in quarter decades of 1/(1-p), to the largest.
-        let mut points = Vec::new();
-        let mut k = 0.0f64;
-        loop {
-            let q = 1.0 - 10f64.powf(-k);
-            let q_clamped = q.min(1.0);
-            points.push(json!({
-                "percentile": 100.0 * q_clamped,
-                "us": h.value_at_quantile(q_clamped) as f64 / 1e3,
-            }));
-            if 10f64.powf(k) > h.len() as f64 {
-                break;
+        for (name, path) in files {
+            let Ok(mut file) = std::fs::File::open(&path) else {
+                continue;
+            };
+            let len = file.metadata().map_or(0, |m| m.len());
+            let entry = self.files.entry(name).or_insert_with(|| {
+                let mut h = hdrhistogram::Histogram::new(3).expect("3 significant figures");
+                h.auto(true);
+                (0, h)
+            });
+            if len < entry.0 {
+                entry.0 = 0;
+                entry.1.reset();
             }
-            k += 0.25;
+            let mut fresh = Vec::new();
+            if file.seek(std::io::SeekFrom::Start(entry.0)).is_err()
+                || file.read_to_end(&mut fresh).is_err()
+            {
+                continue;
+            }
+            let Some(last_newline) = fresh.iter().rposition(|&b| b == b'\n') else {
+                continue;
+            };
+            if let Ok(h) = realtime::timing::read_hlog_bytes(&fresh[..=last_newline], None)
+                && entry.1.add(&h).is_ok()
+            {
+                entry.0 += last_newline as u64 + 1;
+            }
         }
-        points.push(json!({"percentile": 100.0, "us": h.max() as f64 / 1e3}));
-        curves.insert(
-            name,
-            json!({"count": h.len(), "points": points, "max_us": h.max() as f64 / 1e3}),
-        );
     }
-    Value::Object(curves)
+
+    /// Percentile curves (percentile, µs) of every file, the whole run.
+    fn curves(&self) -> Value {
+        let mut curves = serde_json::Map::new();
+        for (name, (_, h)) in &self.files {
+            if h.is_empty() {
+                continue;
+            }
+            // Percentiles 0, 90, 99, 99.9, ... in quarter decades of 1/(1-p), to the largest.
+            let mut points = Vec::new();
+            let mut k = 0.0f64;
+            loop {
+                let q = (1.0 - 10f64.powf(-k)).min(1.0);
+                points.push(json!({
+                    "percentile": 100.0 * q,
+                    "us": h.value_at_quantile(q) as f64 / 1e3,
+                }));
+                if 10f64.powf(k) > h.len() as f64 {
+                    break;
+                }
+                k += 0.25;
+            }
+            points.push(json!({"percentile": 100.0, "us": h.max() as f64 / 1e3}));
+            curves.insert(
+                name.clone(),
+                json!({"count": h.len(), "points": points, "max_us": h.max() as f64 / 1e3}),
+            );
+        }
+        Value::Object(curves)
+    }
 }
 
 #[cfg(test)]

@@ -109,9 +109,12 @@ fn the_page_shows_what_the_api_gives_and_control_needs_the_token() {
             get(addr, "/api/status")
                 .ok()
                 .filter(|a| a.status == 200)
-                .is_some_and(|a| a.json()["rms_nm"].is_number())
+                .is_some_and(|a| {
+                    let v = a.json();
+                    v["rms_nm"].is_number() && v["processes"]["rt_loop"] == "running"
+                })
         }),
-        "no rms on /api/status within 60 s:\n{}",
+        "no rms and no running rt-loop on /api/status within 60 s:\n{}",
         testkit::read_log(&scratch.dir, "run.sh")
     );
     for path in ["/api/psd", "/api/timing", "/api/sensitivity", "/api/panels"] {
@@ -124,6 +127,17 @@ fn the_page_shows_what_the_api_gives_and_control_needs_the_token() {
     let bins = psd["f_hz"].as_array().unwrap().len();
     assert_eq!(bins, psd["psd_nm2_per_hz"].as_array().unwrap().len());
     assert!(bins > 100, "{bins} bins");
+    // The HDR curves of the run's .hlog files, read as they grow.
+    assert!(
+        wait_for(Duration::from_secs(15), || {
+            let timing = get(addr, "/api/timing").unwrap().json();
+            timing["hdr"]["rt-loop-period.hlog"]["count"]
+                .as_u64()
+                .is_some_and(|n| n > 0)
+        }),
+        "no HDR curve of rt-loop's period: {}",
+        get(addr, "/api/timing").unwrap().body
+    );
     let before = status(addr);
     assert_eq!(before["mode"], "off", "{before:#}");
     assert_eq!(before["processes"]["rt_loop"], "running", "{before:#}");
