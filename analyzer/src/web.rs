@@ -1014,11 +1014,10 @@ fn timing_panel(session: &LiveSession, hdr: &Value) -> Value {
             "commands_missing": s.commands_missing,
         })
     });
-    let stalls_by_kind = session.stalls.count;
     json!({
         "rt_loop": rt,
         "io": io,
-        "stalls": stalls_by_kind,
+        "stalls": session.stalls.count,
         "hdr": hdr,
     })
 }

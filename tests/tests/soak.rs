@@ -78,6 +78,7 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
     let ring = (seconds / 4).clamp(5, 60);
     let ring_s = ring.to_string();
     let duration = seconds.to_string();
+    let flight_dir = dir.join("events").to_str().unwrap().to_owned();
 
     let rt_sched = env_or("NANOTRACK_SOAK_SCHED", "other");
     assert!(
@@ -122,6 +123,10 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
             "--no-tui",
             "--ring-seconds",
             &ring_s,
+            // Its flight recorder's files go to this soak's directory, not the
+            // workspace's out/events.
+            "--flight-dir",
+            &flight_dir,
         ],
         &dir,
         19,
@@ -377,9 +382,13 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
         let max = rss.iter().map(|(_, r)| r[i]).max().unwrap_or(0);
         let last = rss.last().map_or(0, |(_, r)| r[i]);
         let at_warm = base.map_or(first, |b| b[i]);
+        // Only while the session runs: plant-sim publishes its last sample no earlier than
+        // `seconds` after it was started, and 0.5 s later the analyzer's flight recorder
+        // takes the silence for a sensor loss and writes its window (CI saw the analyzer
+        // 1.1 MiB larger at 21 s of a 20 s soak, plant-sim not yet exited).
         let max_after = rss
             .iter()
-            .filter(|(t, _)| *t >= warm)
+            .filter(|(t, _)| *t >= warm && *t <= seconds as f64)
             .map(|(_, r)| r[i])
             .max()
             .unwrap_or(at_warm);
