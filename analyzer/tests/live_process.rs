@@ -181,6 +181,8 @@ fn record_and_live_against_a_real_set() {
                 "--no-tui",
                 "--duration",
                 "15",
+                "--flight-dir",
+                dir.join("events").to_str().unwrap(),
             ])
             .stdout(log_file(&dir, "live.out"))
             .stderr(log_file(&dir, "live.err")),

@@ -47,6 +47,8 @@ impl FaultSet for ProcessSet {
 
     fn analyzer(&mut self, label: &str) -> usize {
         let instance = self.instance.clone();
+        // Its flight recorder's files go to this set's directory, not the workspace's.
+        let flight_dir = self.dir.join("events").display().to_string();
         let args = [
             "live",
             "--instance",
@@ -54,6 +56,8 @@ impl FaultSet for ProcessSet {
             "--no-tui",
             "--ring-seconds",
             "5",
+            "--flight-dir",
+            &flight_dir,
         ];
         self.spawn(label, "analyzer", &args)
     }
