@@ -136,8 +136,8 @@ pub struct Shared {
     clients: Mutex<HashMap<String, Instant>>,
     /// The counters.
     pub counters: WebCounters,
-    allow_control: bool,
     token: String,
+    /// The control thread's queue: `Some` exactly with `--allow-control`.
     control: Option<Mutex<mpsc::Sender<ControlJob>>>,
 }
 
@@ -302,7 +302,6 @@ pub fn run_serve(options: &WebOptions, stop: &AtomicBool) -> Result<WebSummary, 
         history: Mutex::new(VecDeque::with_capacity(STATUS_HISTORY + 1)),
         clients: Mutex::new(HashMap::new()),
         counters: WebCounters::default(),
-        allow_control: options.allow_control,
         token: token.clone(),
         control: control_tx,
     });
@@ -590,7 +589,7 @@ async fn api_mode(State(shared): State<Arc<Shared>>, headers: HeaderMap, body: S
             .fetch_add(1, Ordering::Relaxed);
         error_response(status, message)
     };
-    let Some(control) = shared.control.as_ref().filter(|_| shared.allow_control) else {
+    let Some(control) = shared.control.as_ref() else {
         return refuse(
             StatusCode::FORBIDDEN,
             "read-only: this analyzer serve was started without --allow-control",
