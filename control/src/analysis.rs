@@ -10,6 +10,7 @@ use crate::plant::Plant;
 use crate::state_space::StateSpace;
 use num_complex::Complex64;
 use serde::Serialize;
+use std::sync::Arc;
 
 /// Lowest frequency analysed (Hz).
 pub const F_MIN_HZ: f64 = 0.1;
@@ -139,12 +140,15 @@ pub fn wrap_deg(deg: f64) -> f64 {
 /// by the caller from the state matrix).
 pub fn frequency_figures(l: impl Fn(f64) -> Complex64, grid: &[f64]) -> LoopFigures {
     let values: Vec<Complex64> = grid.iter().map(|&f| l(f)).collect();
+    // |L| and |1 + L| once per point (each was computed two or three times).
+    let magnitude: Vec<f64> = values.iter().map(|v| v.norm()).collect();
+    let distance: Vec<f64> = values.iter().map(|v| (v + 1.0).norm()).collect();
     let mut gain_crossovers = Vec::new();
     let mut phase_crossovers = Vec::new();
     let mut s_unity = None;
     let (mut best_mm_index, mut best_mm) = (0, f64::INFINITY);
     for i in 0..grid.len() {
-        let d = (values[i] + 1.0).norm();
+        let d = distance[i];
         if d < best_mm {
             best_mm = d;
             best_mm_index = i;
@@ -154,7 +158,7 @@ pub fn frequency_figures(l: impl Fn(f64) -> Complex64, grid: &[f64]) -> LoopFigu
         }
         let (f0, f1) = (grid[i - 1], grid[i]);
         let (v0, v1) = (values[i - 1], values[i]);
-        if (v0.norm() - 1.0) * (v1.norm() - 1.0) < 0.0 {
+        if (magnitude[i - 1] - 1.0) * (magnitude[i] - 1.0) < 0.0 {
             gain_crossovers.push(bisect(f0, f1, |f| l(f).norm() - 1.0));
         }
         if v0.im * v1.im < 0.0 && (v0.re < 0.0 || v1.re < 0.0) {
@@ -168,8 +172,8 @@ pub fn frequency_figures(l: impl Fn(f64) -> Complex64, grid: &[f64]) -> LoopFigu
             }
         }
         // |S| = 1 ⇔ |1 + L| = 1.
-        let s0 = (v0 + 1.0).norm() - 1.0;
-        let s1 = (v1 + 1.0).norm() - 1.0;
+        let s0 = distance[i - 1] - 1.0;
+        let s1 = distance[i] - 1.0;
         if s_unity.is_none() && s0 > 0.0 && s1 <= 0.0 {
             s_unity = Some(bisect(f0, f1, |f| (l(f) + 1.0).norm() - 1.0));
         }
@@ -214,6 +218,74 @@ pub struct DiscreteLoop {
     cascade: crate::biquad::Cascade,
     plant_zoh: StateSpace,
     sample_period_s: f64,
+    /// P_zoh already evaluated on a grid (shared by the loops of one design).
+    plant_table: Option<Arc<PlantTable>>,
+}
+
+/// P_zoh(e^{jωT}) of one plant and sample period on a sorted grid, evaluated once
+/// and shared by the loops that are proven on the same grid: the C_m and C_mp of a
+/// design and its gate evaluate the plant at the same 20 000 log points and at the
+/// same points around shared features, and the plant's evaluation (an LU per point)
+/// is most of a proof's time. A frequency off the grid is evaluated as before, so a
+/// loop with a table gives the same values to the bit as one without (unit test).
+#[derive(Clone, Debug, PartialEq)]
+pub struct PlantTable {
+    sample_period_s: f64,
+    grid: Vec<f64>,
+    values: Vec<Complex64>,
+}
+
+impl PlantTable {
+    /// P_zoh of `plant` at every frequency of `grid` (sorted, as [`analysis_grid`]
+    /// returns it).
+    pub fn new(plant: &Plant, sample_period_s: f64, grid: Vec<f64>) -> Self {
+        let zoh = plant.zoh(sample_period_s);
+        let values = grid
+            .iter()
+            .map(|&f| zoh.eval(unit_circle(f, sample_period_s)))
+            .collect();
+        Self {
+            sample_period_s,
+            grid,
+            values,
+        }
+    }
+
+    /// The table for proving the loops of `designs` on `plant`: every point of
+    /// their [`discrete_figures`] grids and of a gate's with `extra_features`.
+    pub fn for_designs(
+        designs: &[&ControllerDesign],
+        plant: &Plant,
+        sample_period_s: f64,
+        extra_features: &[f64],
+    ) -> Self {
+        let mut features: Vec<f64> = designs
+            .iter()
+            .flat_map(|d| loop_features(d, plant))
+            .chain(extra_features.iter().copied())
+            .collect();
+        features.sort_by(f64::total_cmp);
+        features.dedup();
+        let nyquist = 0.5 / sample_period_s;
+        Self::new(
+            plant,
+            sample_period_s,
+            analysis_grid(F_MIN_HZ, nyquist * 0.9999, &features),
+        )
+    }
+
+    /// The tabulated value at exactly `f_hz`, if it is on the grid.
+    pub fn get(&self, f_hz: f64) -> Option<Complex64> {
+        self.grid
+            .binary_search_by(|g| g.total_cmp(&f_hz))
+            .ok()
+            .map(|i| self.values[i])
+    }
+}
+
+/// e^{j 2π f T}.
+fn unit_circle(f_hz: f64, sample_period_s: f64) -> Complex64 {
+    Complex64::from_polar(1.0, std::f64::consts::TAU * f_hz * sample_period_s)
 }
 
 impl DiscreteLoop {
@@ -224,19 +296,31 @@ impl DiscreteLoop {
             cascade: controller.cascade.clone(),
             plant_zoh: plant.zoh(controller.sample_period_s),
             sample_period_s: controller.sample_period_s,
+            plant_table: None,
         }
+    }
+
+    /// The loop with P_zoh taken from `table` where it has the frequency. A table
+    /// of another sample period is not used.
+    pub fn with_plant_table(mut self, table: Arc<PlantTable>) -> Self {
+        if table.sample_period_s == self.sample_period_s {
+            self.plant_table = Some(table);
+        }
+        self
     }
 
     /// L(e^{jωT}) = C(z) · z⁻¹ · P_zoh(z).
     pub fn response(&self, f_hz: f64) -> Complex64 {
-        let z = Complex64::from_polar(1.0, std::f64::consts::TAU * f_hz * self.sample_period_s);
-        self.cascade.response(f_hz, self.sample_period_s) * self.plant_zoh.eval(z) / z
+        let z = unit_circle(f_hz, self.sample_period_s);
+        self.cascade.response(f_hz, self.sample_period_s) * self.plant_response(f_hz) / z
     }
 
     /// P_zoh(e^{jωT}) (without the delay).
     pub fn plant_response(&self, f_hz: f64) -> Complex64 {
-        let z = Complex64::from_polar(1.0, std::f64::consts::TAU * f_hz * self.sample_period_s);
-        self.plant_zoh.eval(z)
+        if let Some(value) = self.plant_table.as_ref().and_then(|t| t.get(f_hz)) {
+            return value;
+        }
+        self.plant_zoh.eval(unit_circle(f_hz, self.sample_period_s))
     }
 
     /// Closed-loop poles (eigenvalues of the loop's state matrix).
@@ -388,6 +472,48 @@ pub fn delta_s(l_without: Complex64, l_with: Complex64) -> f64 {
 mod settling_tests {
     use super::*;
     use crate::config::Settings;
+
+    /// A loop proven with a shared plant table gives the figures of one without, to
+    /// the bit, for each of the four controllers on the table of all four (and a
+    /// frequency off the table is evaluated, not looked up).
+    #[test]
+    fn a_plant_table_changes_no_figure() {
+        let settings = Settings::paper();
+        let designs = settings.controller_designs();
+        let set = settings.discrete_controllers().unwrap();
+        let plant = settings.plant();
+        let t = settings.sample_period_s();
+        let table = Arc::new(PlantTable::for_designs(
+            &[&designs.c_30, &designs.c_60, &designs.c_m, &designs.c_mp],
+            &plant,
+            t,
+            &[123.4],
+        ));
+        for (design, controller) in [
+            (&designs.c_30, &set.c_30),
+            (&designs.c_60, &set.c_60),
+            (&designs.c_m, &set.c_m),
+            (&designs.c_mp, &set.c_mp),
+        ] {
+            let plain = DiscreteLoop::new(controller, &plant);
+            let tabled = plain.clone().with_plant_table(Arc::clone(&table));
+            assert!(tabled.plant_table.is_some());
+            let features = loop_features(design, &plant);
+            assert_eq!(
+                discrete_figures(&plain, &features),
+                discrete_figures(&tabled, &features),
+                "{}",
+                controller.name
+            );
+            let off_grid = 1_234.567_891;
+            assert!(table.get(off_grid).is_none());
+            assert_eq!(plain.response(off_grid), tabled.response(off_grid));
+        }
+        // A table of another sample period is not used.
+        let other = Arc::new(PlantTable::new(&plant, 2.0 * t, vec![100.0]));
+        let loop_c_m = DiscreteLoop::new(&set.c_m, &plant).with_plant_table(other);
+        assert!(loop_c_m.plant_table.is_none());
+    }
 
     #[test]
     fn a_stall_settles_fast_in_c_m_and_slower_in_c_mp() {

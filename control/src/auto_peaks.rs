@@ -552,7 +552,8 @@ pub fn design_auto_peaks(
     let freqs: Vec<f64> = lines.iter().map(|l| l.freq_hz).collect();
     let base_error = |e: BlockError| AutoPeakError::Base(e.to_string());
     let (base_gate, base_loop) =
-        gate_sampled_loop(&base, &plant, t, method, &rules.gate, &freqs).map_err(base_error)?;
+        gate_sampled_loop(&base, &plant, t, method, &rules.gate, &freqs, None)
+            .map_err(base_error)?;
     let crossover_hz = base_gate.crossover_hz.ok_or_else(|| {
         AutoPeakError::Base("C_m's sampled loop has no gain crossover".to_owned())
     })?;
@@ -613,10 +614,11 @@ pub fn design_auto_peaks(
                 section: peak_filter(line.freq_hz, zeta_p, d_p, zeros),
             };
             let candidate = current.with_blocks("C_auto", [block]);
-            let outcome = gate_sampled_loop(&candidate, &plant, t, method, &rules.gate, &freqs)
-                .and_then(|(gate, sampled)| {
-                    cascade_of(&candidate).map(|cascade| (gate, sampled, cascade))
-                });
+            let outcome =
+                gate_sampled_loop(&candidate, &plant, t, method, &rules.gate, &freqs, None)
+                    .and_then(|(gate, sampled)| {
+                        cascade_of(&candidate).map(|cascade| (gate, sampled, cascade))
+                    });
             let (gate, sampled, cascade) = match outcome {
                 Ok(v) => v,
                 Err(e) => {

@@ -23,7 +23,7 @@
 //! made in order of predicted rms until the best stable candidate is found. The chosen
 //! candidate then passes the full gate of `peak_design::gate_sampled_loop`.
 
-use crate::analysis::DiscreteLoop;
+use crate::analysis::{DiscreteLoop, PlantTable};
 use crate::auto_peaks::{AutoPeakRules, DisturbanceSpectrum, LineSpec};
 use crate::biquad::z_inverse;
 use crate::blocks::PidGains;
@@ -33,6 +33,7 @@ use crate::peak_design::{GateLimits, GateReport, gate_sampled_loop, zeros_by_rul
 use num_complex::Complex64;
 use serde::Serialize;
 use std::f64::consts::TAU;
+use std::sync::Arc;
 
 /// What the search may choose and the floors it must respect.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize)]
@@ -232,7 +233,9 @@ impl Grid {
     fn evaluate(&self, controller: &DiscreteController) -> Figures {
         let mut e2 = 0.0;
         let mut i2 = 0.0;
-        let mut modulus_margin = f64::INFINITY;
+        // min |1 + L|² (its square root once at the end: `norm` is libm's hypot, a
+        // quarter of a ranking's time when called at every point).
+        let mut modulus_margin_sq = f64::INFINITY;
         let mut gain_margin_db: Option<f64> = None;
         let mut phase_margin_deg: Option<f64> = None;
         let mut previous: Option<Complex64> = None;
@@ -241,9 +244,10 @@ impl Grid {
             let c = controller.cascade.response_at(self.zinv[k]);
             let l = c * self.plant_delayed[k];
             let one_plus_l = 1.0 + l;
-            modulus_margin = modulus_margin.min(one_plus_l.norm());
+            let one_plus_l_sq = one_plus_l.norm_sqr();
+            modulus_margin_sq = modulus_margin_sq.min(one_plus_l_sq);
             if self.power[k] > 0.0 {
-                let s_sq = 1.0 / one_plus_l.norm_sqr();
+                let s_sq = 1.0 / one_plus_l_sq;
                 e2 += s_sq * self.power[k];
                 i2 += c.norm_sqr() * s_sq * self.power[k];
             }
@@ -254,7 +258,7 @@ impl Grid {
             if let Some(a) = previous {
                 let b = l;
                 // A gain crossover: |L| falls through 1.
-                if phase_margin_deg.is_none() && a.norm() >= 1.0 && b.norm() < 1.0 {
+                if phase_margin_deg.is_none() && a.norm_sqr() >= 1.0 && b.norm_sqr() < 1.0 {
                     let pm = (b.arg().to_degrees() + 180.0).rem_euclid(360.0);
                     phase_margin_deg = Some(if pm > 180.0 { pm - 360.0 } else { pm });
                 }
@@ -270,7 +274,7 @@ impl Grid {
         for &(k, rms) in &self.lines {
             let c = controller.cascade.response_at(self.zinv[k]);
             let one_plus_l = 1.0 + c * self.plant_delayed[k];
-            modulus_margin = modulus_margin.min(one_plus_l.norm());
+            modulus_margin_sq = modulus_margin_sq.min(one_plus_l.norm_sqr());
             let s = 1.0 / one_plus_l;
             e2 += s.norm_sqr() * rms * rms;
             i2 += (c * s).norm_sqr() * rms * rms;
@@ -278,7 +282,7 @@ impl Grid {
         Figures {
             predicted_nm: e2.sqrt() * 1e3,
             current_rms_a: i2.sqrt(),
-            modulus_margin,
+            modulus_margin: modulus_margin_sq.sqrt(),
             gain_margin_db,
             phase_margin_deg,
         }
@@ -417,15 +421,24 @@ pub fn autotune(
     let features: Vec<f64> = lines.iter().map(|l| l.freq_hz).collect();
     let mut last_failure = String::from("every candidate failed a margin or the current limit");
     for (mut candidate, s) in candidates.into_iter().take(40) {
-        let design = s.controller_designs().c_mp;
-        let (gate, _) = gate_sampled_loop(&design, &plant, t, method, &limits, &features)
-            .map_err(|e| AutotuneError::Build(e.to_string()))?;
+        let designs = s.controller_designs();
+        // The plant on the grids of the gate and of both proofs, evaluated once for all three.
+        let table = Arc::new(PlantTable::for_designs(
+            &[&designs.c_m, &designs.c_mp],
+            &plant,
+            t,
+            &features,
+        ));
+        let design = designs.c_mp;
+        let (gate, _) =
+            gate_sampled_loop(&design, &plant, t, method, &limits, &features, Some(&table))
+                .map_err(|e| AutotuneError::Build(e.to_string()))?;
         if !gate.passed() {
             last_failure = gate.failed.join("; ");
             continue;
         }
         // What rt-loop's `Settings::build` will prove of it (C_30 and C_60 do not change).
-        if s.prove_tracking().is_err() {
+        if s.prove_tracking_on(&table).is_err() {
             continue;
         }
         let discrete = design

@@ -11,11 +11,12 @@
 //! all read the same built loops instead of discretising the settings again
 //! each. A refusal names the controller and the reason; nothing is built.
 
-use crate::analysis::{self, DiscreteLoop};
+use crate::analysis::{self, DiscreteLoop, PlantTable};
 use crate::config::{ControllerSet, Settings};
 use crate::controller::{BlockError, ControllerDesign, DiscreteController};
 use crate::loop_controller::Mode;
 use crate::plant::Plant;
+use std::sync::Arc;
 
 /// One controller as it runs: its design, its discretisation, its sampled
 /// loop on the design plant and that loop's proven figures.
@@ -98,7 +99,16 @@ impl Settings {
         let discrete = self.discrete_controllers()?;
         let plant = self.plant();
         let floor = self.peak_design.min_modulus_margin;
-        let prove = |name, design, controller| prove_loop(name, design, controller, &plant, floor);
+        // One plant table for the four loops: they share the analysis grid's points.
+        let table = Arc::new(PlantTable::for_designs(
+            &[&designs.c_30, &designs.c_60, &designs.c_m, &designs.c_mp],
+            &plant,
+            self.sample_period_s(),
+            &[],
+        ));
+        let prove = |name, design, controller| {
+            prove_loop(name, design, controller, &plant, floor, Some(&table))
+        };
         // Report order (C_30, C_60, C_m, C_mp): the first refused is named.
         let c_30 = prove("C_30", designs.c_30, discrete.c_30)?;
         let c_60 = prove("C_60", designs.c_60, discrete.c_60)?;
@@ -129,6 +139,7 @@ impl Settings {
             controller,
             &self.plant(),
             self.peak_design.min_modulus_margin,
+            None,
         )
     }
 }
@@ -139,11 +150,32 @@ impl Settings {
     /// only (autotuning), where C_30 and C_60 are unchanged. Half of `build`'s work.
     pub fn prove_tracking(&self) -> Result<(), BuildRefusal> {
         let designs = self.controller_designs();
+        let table = Arc::new(PlantTable::for_designs(
+            &[&designs.c_m, &designs.c_mp],
+            &self.plant(),
+            self.sample_period_s(),
+            &[],
+        ));
+        self.prove_tracking_on(&table)
+    }
+
+    /// [`Settings::prove_tracking`] with the plant's response from `table` where it
+    /// has the frequency (the same figures to the bit; [`PlantTable`]): the autotuning
+    /// search proves a candidate on the table its gate used.
+    pub fn prove_tracking_on(&self, table: &Arc<PlantTable>) -> Result<(), BuildRefusal> {
+        let designs = self.controller_designs();
         let discrete = self.discrete_controllers()?;
         let plant = self.plant();
         let floor = self.peak_design.min_modulus_margin;
-        prove_loop("C_m", designs.c_m, discrete.c_m, &plant, floor)?;
-        prove_loop("C_mp", designs.c_mp, discrete.c_mp, &plant, floor)?;
+        prove_loop("C_m", designs.c_m, discrete.c_m, &plant, floor, Some(table))?;
+        prove_loop(
+            "C_mp",
+            designs.c_mp,
+            discrete.c_mp,
+            &plant,
+            floor,
+            Some(table),
+        )?;
         Ok(())
     }
 }
@@ -155,8 +187,12 @@ fn prove_loop(
     controller: DiscreteController,
     plant: &Plant,
     floor: f64,
+    table: Option<&Arc<PlantTable>>,
 ) -> Result<BuiltLoop, BuildRefusal> {
-    let sampled = DiscreteLoop::new(&controller, plant);
+    let mut sampled = DiscreteLoop::new(&controller, plant);
+    if let Some(table) = table {
+        sampled = sampled.with_plant_table(Arc::clone(table));
+    }
     let (stable, worst_pole) = sampled.stability();
     if !stable {
         return Err(BuildRefusal::Unstable {

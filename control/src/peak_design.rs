@@ -316,9 +316,13 @@ pub fn gate_sampled_loop(
     method: Method,
     limits: &GateLimits,
     features: &[f64],
+    plant_table: Option<&std::sync::Arc<crate::analysis::PlantTable>>,
 ) -> Result<(GateReport, DiscreteLoop), BlockError> {
     let discrete = design.discretise(sample_period_s, method)?;
-    let sampled = DiscreteLoop::new(&discrete, plant);
+    let mut sampled = DiscreteLoop::new(&discrete, plant);
+    if let Some(table) = plant_table {
+        sampled = sampled.with_plant_table(std::sync::Arc::clone(table));
+    }
     let (stable, worst_pole) = sampled.stability();
     let mut all_features = loop_features(design, plant);
     all_features.extend_from_slice(features);

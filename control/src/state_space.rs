@@ -155,7 +155,26 @@ impl StateSpace {
 
     /// Transfer function value `C (λI − A)⁻¹ B + D` at a complex point λ
     /// (λ = jω for continuous systems, λ = e^{jωT} for discrete ones).
+    ///
+    /// Systems of up to [`STACK_ORDER`] states (every plant and loop of this
+    /// project) are solved on the stack by [`eval_on_stack`]: nalgebra's LU with
+    /// partial pivoting and its two triangular solves, the same operations in the
+    /// same order, so the value is the same to the bit (unit test) without the
+    /// heap matrix and the generic views that made this evaluation most of an
+    /// autotuning search's time (BENCHMARKS.md). Larger systems take nalgebra's path.
     pub fn eval(&self, lambda: Complex64) -> Complex64 {
+        let n = self.order();
+        if n == 0 {
+            return Complex64::new(self.d, 0.0);
+        }
+        if n <= STACK_ORDER {
+            return eval_on_stack(self, lambda);
+        }
+        self.eval_nalgebra(lambda)
+    }
+
+    /// [`Self::eval`] through nalgebra's dynamic LU (any order).
+    pub fn eval_nalgebra(&self, lambda: Complex64) -> Complex64 {
         let n = self.order();
         if n == 0 {
             return Complex64::new(self.d, 0.0);
@@ -251,10 +270,271 @@ impl StateSpace {
     }
 }
 
+/// The largest order [`StateSpace::eval`] solves on the stack.
+pub const STACK_ORDER: usize = 16;
+
+/// `C (λI − A)⁻¹ B + D` for `0 < order ≤ STACK_ORDER`, by the operations of
+/// nalgebra 0.35's `LU::new` (pivot: the first largest |re| + |im| of the column;
+/// a zero pivot column skipped), `solve_lower_triangular_with_diag_mut` (unit
+/// diagonal) and `solve_upper_triangular_mut`, each update written as nalgebra's
+/// `axpy` computes it (`a · x · 1 + 1 · y`), so that rounding is the same.
+fn eval_on_stack(system: &StateSpace, lambda: Complex64) -> Complex64 {
+    let n = system.order();
+    debug_assert!((1..=STACK_ORDER).contains(&n));
+    let zero = Complex64::new(0.0, 0.0);
+    let one = Complex64::new(1.0, 0.0);
+    let norm1 = |z: Complex64| z.re.abs() + z.im.abs();
+    let mut m = [[zero; STACK_ORDER]; STACK_ORDER];
+    for (i, row) in m.iter_mut().enumerate().take(n) {
+        for (j, entry) in row.iter_mut().enumerate().take(n) {
+            let diag = if i == j { lambda } else { zero };
+            *entry = diag - Complex64::new(system.a[(i, j)], 0.0);
+        }
+    }
+    let mut swaps = [(0usize, 0usize); STACK_ORDER];
+    let mut swap_count = 0;
+    for i in 0..n {
+        let mut pivot = i;
+        let mut largest = norm1(m[i][i]);
+        for (r, row) in m.iter().enumerate().take(n).skip(i + 1) {
+            let value = norm1(row[i]);
+            if value > largest {
+                largest = value;
+                pivot = r;
+            }
+        }
+        let diag = m[pivot][i];
+        if diag == zero {
+            continue;
+        }
+        if pivot != i {
+            swaps[swap_count] = (i, pivot);
+            swap_count += 1;
+            m.swap(i, pivot);
+        }
+        let inv_diag = one / diag;
+        for row in m.iter_mut().take(n).skip(i + 1) {
+            row[i] *= inv_diag;
+        }
+        let (upper, lower) = m.split_at_mut(i + 1);
+        let pivot_row = &upper[i];
+        for row in lower.iter_mut().take(n - i - 1) {
+            let coeff = row[i];
+            for k in i + 1..n {
+                row[k] += -pivot_row[k] * coeff;
+            }
+        }
+    }
+    let mut x = [zero; STACK_ORDER];
+    for (xi, bi) in x.iter_mut().zip(system.b.iter()) {
+        *xi = Complex64::new(*bi, 0.0);
+    }
+    for &(i, p) in &swaps[..swap_count] {
+        x.swap(i, p);
+    }
+    for i in 0..n - 1 {
+        let coeff = x[i] / one;
+        for r in i + 1..n {
+            x[r] -= coeff * m[r][i];
+        }
+    }
+    for i in (0..n).rev() {
+        let diag = m[i][i];
+        if diag == zero {
+            return Complex64::new(f64::INFINITY, 0.0);
+        }
+        let coeff = x[i] / diag;
+        x[i] = coeff;
+        for r in 0..i {
+            x[r] -= coeff * m[r][i];
+        }
+    }
+    x[..n]
+        .iter()
+        .zip(system.c.iter())
+        .map(|(xi, ci)| xi * *ci)
+        .sum::<Complex64>()
+        + system.d
+}
+
+/// A system prepared for many frequency-response evaluations: `A = Q H Qᵀ` with
+/// `H` upper Hessenberg (Householder reflections, orthogonal, so the reduction
+/// is backward stable), `b̃ = Qᵀ b`, `c̃ = Qᵀ c`. Each
+/// `C (λI − A)⁻¹ B + D = c̃ᵀ (λI − H)⁻¹ b̃ + D` is then one Hessenberg solve
+/// with partial pivoting, O(n²) instead of the O(n³) of a dense LU: the plant's
+/// response on the 20 000-point analysis grids of every proof and gate
+/// (BENCHMARKS.md, the autotuning search). Agrees with [`StateSpace::eval`]
+/// to rounding where (λI − A) is well conditioned (unit test; near a pole
+/// both lose the digits its condition number costs).
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrequencyResponse {
+    /// `H`, row-major, n × n (entries below the first subdiagonal are zero).
+    hessenberg: Vec<f64>,
+    input: Vec<f64>,
+    output: Vec<f64>,
+    feedthrough: f64,
+}
+
+impl FrequencyResponse {
+    /// Prepares `system` (allocates; O(n³) once).
+    pub fn new(system: &StateSpace) -> Self {
+        let n = system.order();
+        if n == 0 {
+            return Self {
+                hessenberg: Vec::new(),
+                input: Vec::new(),
+                output: Vec::new(),
+                feedthrough: system.d,
+            };
+        }
+        let (q, h) = system.a.clone().hessenberg().unpack();
+        let input = q.transpose() * &system.b;
+        let output = q.transpose() * &system.c;
+        Self {
+            hessenberg: (0..n * n).map(|k| h[(k / n, k % n)]).collect(),
+            input: input.iter().copied().collect(),
+            output: output.iter().copied().collect(),
+            feedthrough: system.d,
+        }
+    }
+
+    /// Number of states.
+    pub fn order(&self) -> usize {
+        self.input.len()
+    }
+
+    /// `C (λI − A)⁻¹ B + D` (∞ where λI − A is singular); no allocation for up to
+    /// [`STACK_ORDER`] states.
+    pub fn eval(&self, lambda: Complex64) -> Complex64 {
+        let n = self.order();
+        if n == 0 {
+            return Complex64::new(self.feedthrough, 0.0);
+        }
+        if n > STACK_ORDER {
+            let mut heap = vec![Complex64::new(0.0, 0.0); n * (n + 1)];
+            return self.solve(lambda, &mut heap);
+        }
+        let mut stack = [Complex64::new(0.0, 0.0); STACK_ORDER * (STACK_ORDER + 1)];
+        self.solve(lambda, &mut stack[..n * (n + 1)])
+    }
+
+    /// The Hessenberg solve in `work` (n rows of n + 1: λI − H beside b̃).
+    fn solve(&self, lambda: Complex64, work: &mut [Complex64]) -> Complex64 {
+        let n = self.order();
+        let width = n + 1;
+        for i in 0..n {
+            let row = &mut work[i * width..(i + 1) * width];
+            for (j, entry) in row.iter_mut().enumerate().take(n) {
+                let diag = if i == j {
+                    lambda
+                } else {
+                    Complex64::new(0.0, 0.0)
+                };
+                *entry = diag - self.hessenberg[i * n + j];
+            }
+            row[n] = Complex64::new(self.input[i], 0.0);
+        }
+        let norm1 = |z: Complex64| z.re.abs() + z.im.abs();
+        // Elimination: only row i + 1 has an entry below the diagonal of column i.
+        for i in 0..n.saturating_sub(1) {
+            let (upper, lower) = work.split_at_mut((i + 1) * width);
+            let pivot_row = &mut upper[i * width..];
+            let next_row = &mut lower[..width];
+            if norm1(next_row[i]) > norm1(pivot_row[i]) {
+                pivot_row[i..].swap_with_slice(&mut next_row[i..]);
+            }
+            if pivot_row[i] == Complex64::new(0.0, 0.0) {
+                continue;
+            }
+            let factor = next_row[i] / pivot_row[i];
+            for k in i + 1..width {
+                next_row[k] -= factor * pivot_row[k];
+            }
+        }
+        // Back substitution on the upper triangle; the solution overwrites b̃'s column.
+        let mut y = Complex64::new(0.0, 0.0);
+        for i in (0..n).rev() {
+            let row = &work[i * width..(i + 1) * width];
+            let mut sum = row[n];
+            for k in i + 1..n {
+                sum -= row[k] * work[k * width + n];
+            }
+            if row[i] == Complex64::new(0.0, 0.0) {
+                return Complex64::new(f64::INFINITY, 0.0);
+            }
+            let xi = sum / row[i];
+            work[i * width + n] = xi;
+            y += xi * self.output[i];
+        }
+        y + self.feedthrough
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::blocks::{low_pass, notch};
+
+    /// The stack solve is nalgebra's LU to the bit: on the paper's plant (continuous
+    /// and ZOH-sampled, which has the mover's double pole at z = 1) from 0.1 Hz to
+    /// Nyquist, on its sampled loop with C_mp, and on random systems of every
+    /// order up to [`STACK_ORDER`], with zero pivots and exact singularity included.
+    #[test]
+    fn the_stack_solve_is_nalgebras_lu_to_the_bit() {
+        use rand::{Rng, SeedableRng};
+        let settings = crate::config::Settings::paper();
+        let t = settings.sample_period_s();
+        let plant = settings.plant();
+        let continuous = plant.state_space();
+        let sampled = plant.zoh(t);
+        let c_mp = settings.discrete_controllers().unwrap().c_mp;
+        let open_loop = StateSpace::from_cascade(&c_mp.cascade)
+            .series(&StateSpace::unit_delay())
+            .series(&sampled);
+        let same = |system: &StateSpace, lambda: Complex64| {
+            let (fast, reference) = (system.eval(lambda), system.eval_nalgebra(lambda));
+            assert!(
+                fast.re.to_bits() == reference.re.to_bits()
+                    && fast.im.to_bits() == reference.im.to_bits(),
+                "order {} at {lambda}: {fast} against {reference}",
+                system.order()
+            );
+        };
+        for k in 0..4000 {
+            let f = 0.1 * (1e5_f64).powf(f64::from(k) / 4000.0);
+            let w = std::f64::consts::TAU * f;
+            same(&continuous, Complex64::new(0.0, w));
+            let z = Complex64::from_polar(1.0, w * t);
+            same(&sampled, z);
+            same(&open_loop, z);
+        }
+        same(&sampled, Complex64::new(1.0, 0.0));
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(20);
+        for order in 1..=STACK_ORDER {
+            for _ in 0..20 {
+                let sparse = rng.random_bool(0.3);
+                let a = DMatrix::from_fn(order, order, |_, _| {
+                    if sparse && rng.random_bool(0.5) {
+                        0.0
+                    } else {
+                        rng.random_range(-2.0..2.0)
+                    }
+                });
+                let system = StateSpace {
+                    a,
+                    b: DVector::from_fn(order, |_, _| rng.random_range(-1.0..1.0)),
+                    c: DVector::from_fn(order, |_, _| rng.random_range(-1.0..1.0)),
+                    d: rng.random_range(-1.0..1.0),
+                };
+                for _ in 0..10 {
+                    let lambda =
+                        Complex64::new(rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0));
+                    same(&system, lambda);
+                }
+                same(&system, Complex64::new(0.0, 0.0));
+            }
+        }
+    }
 
     #[test]
     fn section_realisation_matches_the_transfer_function() {
