@@ -57,6 +57,11 @@
 #                            in DIR/web.log
 #   --allow-control          with --web: mode changes from the page, with the
 #                            token it prints (also in DIR/web-token, 0600)
+#   --zenoh [ENDPOINT]       also start nanotrack-bridge: the set's status,
+#                            events, decimated telemetry and timing on Zenoh
+#                            under nanotrack/<instance>/, read-only, listening
+#                            on ENDPOINT (default tcp/127.0.0.1:7447;
+#                            docs/zenoh.md); its log in DIR/bridge.log
 #   --config FILE            the settings the set runs with (default
 #                            config/paper.toml): rt-loop, plant-sim and the
 #                            experiment all read it
@@ -95,7 +100,7 @@ cd "$(dirname "$0")"
 
 lockstep=0 interactive=0 headless=0 instance=nanotrack out=out io_cmd=""
 experiment=paper config=config/paper.toml track=()
-tune=auto tuned=0 web="" allow_control=0
+tune=auto tuned=0 web="" allow_control=0 zenoh=""
 args=("$@")
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -115,6 +120,9 @@ while [ $# -gt 0 ]; do
       # An optional address follows (anything that is not the next option).
       if [ $# -gt 1 ] && [ "${2#--}" = "$2" ]; then web="$2"; shift; else web=127.0.0.1:8080; fi ;;
     --allow-control) allow_control=1 ;;
+    --zenoh)
+      # An optional endpoint follows (anything that is not the next option).
+      if [ $# -gt 1 ] && [ "${2#--}" = "$2" ]; then zenoh="$2"; shift; else zenoh=tcp/127.0.0.1:7447; fi ;;
     -h|--help) awk 'NR > 1 && /^#/ { sub(/^# ?/, ""); print; next } NR > 1 { exit }' "$0"; exit 0 ;;
     *) echo "run.sh: unknown argument '$1' (see ./run.sh --help)" >&2; exit 2 ;;
   esac
@@ -280,6 +288,18 @@ if [ -n "$web" ]; then
   for _ in $(seq 50); do grep -q "web view on" "$out/web.log" 2>/dev/null && break; sleep 0.1; done
   grep -E "web view on|WARNING" "$out/web.log" | sed 's/^analyzer: /run.sh: /' >&2 || {
     echo "run.sh: analyzer serve did not start; its output:" >&2; cat "$out/web.log" >&2; exit 2; }
+fi
+if [ -n "$zenoh" ]; then
+  # Beside the loops like the analyzer (nice 19 in real time): a slow or cut network
+  # costs the bridge samples (counted in its status), never the loops.
+  bridge_nice=19
+  [ $lockstep -eq 1 ] && bridge_nice=0
+  nice -n "$bridge_nice" "$bin/nanotrack-bridge" --instance "$instance" --config "$config" \
+    --listen "$zenoh" >"$out/bridge.log" 2>&1 &
+  pids+=($!)
+  for _ in $(seq 50); do grep -q "on Zenoh under" "$out/bridge.log" 2>/dev/null && break; sleep 0.1; done
+  grep -E "on Zenoh under|warning" "$out/bridge.log" | sed 's/^nanotrack-bridge: /run.sh: /' >&2 || {
+    echo "run.sh: nanotrack-bridge did not start; its output:" >&2; cat "$out/bridge.log" >&2; exit 2; }
 fi
 if [ $headless -eq 1 ]; then
   echo "run.sh: the set runs headless as instance '$instance' until SIGINT or SIGTERM" >&2

@@ -8,80 +8,11 @@
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
-use bus::{EventKind, LoopEvent, Mode, RtLoopStatus, TelemetrySample, TimingStats, TripReason};
+use bus::{EventKind, LoopEvent, RtLoopStatus};
 use recfile::mcap::{EventRecord, McapWriter, RecordingHeader, SampleRecord};
 use recfile::{RECORDING, RecfileError, StreamWriter};
-use serde_json::json;
 
-/// One telemetry sample as an MCAP record (`recording_flags`: the NPY's flag bits).
-pub fn sample_record(s: &TelemetrySample, recording_flags: u32) -> SampleRecord {
-    SampleRecord {
-        seq: s.seq,
-        time_ns: s.time_ns,
-        measurement_um: s.measurement_um,
-        command_a: s.command_a,
-        excitation_um: s.excitation_um,
-        mode: s.mode,
-        flags: s.flags.bits(),
-        recording_flags,
-    }
-}
-
-/// An event of the loop as recorded.
-pub fn event_record(e: &LoopEvent) -> EventRecord {
-    let kind = match EventKind::try_from(e.kind) {
-        Ok(EventKind::Stall) => "stall",
-        Ok(EventKind::Trip) => "trip",
-        Ok(EventKind::ModeChange) => "mode_change",
-        Ok(EventKind::PeaksReplaced) => "peaks_replaced",
-        Err(_) => "unknown",
-    };
-    let trip = EventKind::try_from(e.kind) == Ok(EventKind::Trip);
-    EventRecord {
-        kind: kind.into(),
-        event_seq: e.event_seq,
-        mode: Mode::name_of(e.mode),
-        first_seq: e.first_seq,
-        time_ns: e.time_ns,
-        periods: e.periods,
-        duration_ns: e.duration_ns,
-        caught_up: e.caught_up,
-        detail: e.detail,
-        reason: trip.then(|| {
-            TripReason::try_from(e.detail).map_or_else(
-                |_| format!("unknown ({})", e.detail),
-                |r| r.as_str().to_owned(),
-            )
-        }),
-        excited: EventKind::try_from(e.kind) == Ok(EventKind::ModeChange)
-            && e.detail & bus::MODE_CHANGE_EXCITED != 0,
-    }
-}
-
-fn percentiles(t: &TimingStats) -> serde_json::Value {
-    json!({"p50_ns": t.p50_ns, "p99_ns": t.p99_ns, "p999_ns": t.p999_ns, "max_ns": t.max_ns})
-}
-
-/// rt-loop's heartbeat as a timing snapshot (the JSON of
-/// [`recfile::mcap::TIMING_JSON_SCHEMA`]): the percentiles of its HDR interval histograms
-/// over the status interval and its counters.
-pub fn timing_snapshot(s: &RtLoopStatus) -> serde_json::Value {
-    json!({
-        "status_seq": s.status_seq,
-        "published_ns": s.published_ns,
-        "cycles": s.cycles,
-        "last_seq": s.last_seq,
-        "deadline_misses": s.deadline_misses,
-        "stalls": s.stalls,
-        "caught_up": s.caught_up,
-        "sensor_losses": s.sensor_losses,
-        "mode": Mode::name_of(s.mode),
-        "period": percentiles(&s.period),
-        "transport": percentiles(&s.latency),
-        "compute": percentiles(&s.compute),
-        "sample_to_command": percentiles(&s.round_trip),
-    })
-}
+pub use recfile::bus_records::{event_record, sample_record, timing_snapshot};
 
 /// Where a recording goes: a table file (`.npy`, `.csv`) or an MCAP file.
 #[derive(Debug)]
@@ -600,6 +531,7 @@ pub fn utc_stamp() -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use bus::TripReason;
 
     fn sample(seq: u64) -> SampleRecord {
         SampleRecord {

@@ -113,17 +113,20 @@ pub enum Role {
     Analyzer,
     /// Supervision / operator front end.
     Supervisor,
+    /// The read-only bridge to Zenoh (`nanotrack-bridge`): subscribers only.
+    Bridge,
     /// Anything else (tests, tools).
     Tool,
 }
 
 impl Role {
     /// All roles.
-    pub const ALL: [Role; 5] = [
+    pub const ALL: [Role; 6] = [
         Role::RtLoop,
         Role::Io,
         Role::Analyzer,
         Role::Supervisor,
+        Role::Bridge,
         Role::Tool,
     ];
 
@@ -134,6 +137,7 @@ impl Role {
             Role::Io => "io",
             Role::Analyzer => "analyzer",
             Role::Supervisor => "supervisor",
+            Role::Bridge => "bridge",
             Role::Tool => "tool",
         }
     }

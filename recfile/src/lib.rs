@@ -40,6 +40,8 @@
 
 #![forbid(unsafe_code)]
 
+#[cfg(feature = "bus")]
+pub mod bus_records;
 mod error;
 pub mod files;
 pub mod mcap;

@@ -55,7 +55,8 @@ impl ConnectError {
 #[derive(Debug)]
 pub struct Supervisor {
     bus: Bus,
-    client: ModeClient,
+    /// `None` for a read-only observer ([`Supervisor::observe`]).
+    client: Option<ModeClient>,
     rt_rx: BusSubscriber<RtLoopStatus>,
     io_rx: BusSubscriber<IoStatus>,
     rt: Option<RtLoopStatus>,
@@ -92,12 +93,27 @@ impl Supervisor {
     /// Connects to `instance` (opens the bus node `nanotrack/<instance>/supervisor`, the mode
     /// client and the status subscribers). Works whether or not the processes run.
     pub fn connect(instance: &str) -> Result<Supervisor, ConnectError> {
+        Self::open(instance, Role::Supervisor, true)
+    }
+
+    /// Connects read-only as `role` (the Zenoh bridge: [`Role::Bridge`]): the status
+    /// subscribers and no mode client, so nothing this handle does can reach the loop
+    /// (every request is refused, `not-allowed`, before anything is sent).
+    pub fn observe(instance: &str, role: Role) -> Result<Supervisor, ConnectError> {
+        Self::open(instance, role, false)
+    }
+
+    fn open(instance: &str, role: Role, requests: bool) -> Result<Supervisor, ConnectError> {
         let valid = Instance::new(instance).map_err(|reason| {
             ConnectError::InvalidInstance(format!("invalid instance name {instance:?}: {reason}"))
         })?;
         let dead_at_connect = dead_nodes(&valid);
-        let bus = Bus::open(instance, Role::Supervisor).map_err(ConnectError::Bus)?;
-        let client = bus.mode_client().map_err(ConnectError::Bus)?;
+        let bus = Bus::open(instance, role).map_err(ConnectError::Bus)?;
+        let client = if requests {
+            Some(bus.mode_client().map_err(ConnectError::Bus)?)
+        } else {
+            None
+        };
         let rt_rx = bus.rt_status_subscriber().map_err(ConnectError::Bus)?;
         let io_rx = bus.io_status_subscriber().map_err(ConnectError::Bus)?;
         Ok(Supervisor {
@@ -324,17 +340,24 @@ impl Supervisor {
     }
 
     fn send(&mut self, request: &Request) -> Result<Ack, Refusal> {
+        let Some(client) = &self.client else {
+            return Err(Refusal::new(
+                RefusalCode::NotAllowed,
+                format!(
+                    "a read-only observer of instance {} ({}) sends no mode requests: nothing sent",
+                    self.instance(),
+                    self.bus.role()
+                ),
+            ));
+        };
         let id = self.next_id;
         self.next_id += 1;
-        let pending = self
-            .client
-            .send_copy(request.to_mode_request(id))
-            .map_err(|e| {
-                Refusal::new(
-                    RefusalCode::Bus,
-                    format!("cannot send the mode request: {e:?}"),
-                )
-            })?;
+        let pending = client.send_copy(request.to_mode_request(id)).map_err(|e| {
+            Refusal::new(
+                RefusalCode::Bus,
+                format!("cannot send the mode request: {e:?}"),
+            )
+        })?;
         if pending.number_of_server_connections() == 0 {
             return Err(Refusal::new(
                 RefusalCode::RtLoopNotRunning,

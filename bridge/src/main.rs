@@ -1,0 +1,296 @@
+//! `nanotrack-bridge`: publishes a running set's status, events, decimated telemetry and
+//! timing on Zenoh, read-only (the crate doc; docs/zenoh.md). A thin shell: the iceoryx2
+//! subscribers on one side, the Zenoh publishers on the other, the pure parts in the
+//! library. One plain thread polls the bus every 2 ms; Zenoh's own runtime threads send.
+
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+use app::{ConfigArg, Exit, Fail, InstanceArg};
+use bus::Role;
+use clap::Parser;
+use nanotrack_bridge::{
+    BridgeSettings, DEFAULT_LISTEN, Decimator, Keys, MissBursts, io_timing, loopback_only,
+    zenoh_config,
+};
+use recfile::bus_records::{event_record, timing_snapshot};
+use serde_json::json;
+use zenoh::Wait;
+
+const EXIT_STATUS_HELP: &str = "\
+EXIT STATUS
+  0  stopped by SIGINT/SIGTERM or --duration (the pending block sent first)
+  1  a signal handler or a Zenoh publisher could not be made
+  2  bad command line or config (the message names the option or field), instance
+     name, contract version mismatch, or a Zenoh endpoint that cannot be listened on
+  4  the bus failed (an iceoryx2 node, service or port could not be created)";
+
+/// How often the bus is polled.
+const POLL_INTERVAL: Duration = Duration::from_millis(2);
+
+/// Publishes a nanotrack set on Zenoh, read-only: `nanotrack/<instance>/status`,
+/// `/events`, `/telemetry` (decimated blocks) and `/timing`.
+#[derive(Debug, Parser)]
+#[command(name = "nanotrack-bridge", version, after_long_help = EXIT_STATUS_HELP)]
+struct Cli {
+    #[command(flatten)]
+    instance: InstanceArg,
+    #[command(flatten)]
+    config: ConfigArg,
+    /// Zenoh endpoint to listen on (repeatable); anything but loopback is warned about.
+    #[arg(long, value_name = "ENDPOINT", default_values_t = [DEFAULT_LISTEN.to_owned()])]
+    listen: Vec<String>,
+    /// Zenoh endpoint to connect to as well (repeatable; a router or a peer elsewhere).
+    #[arg(long, value_name = "ENDPOINT")]
+    connect: Vec<String>,
+    /// The decimated telemetry's rate (Hz): a whole fraction of the sample rate.
+    #[arg(long, value_name = "HZ", default_value_t = 1000.0)]
+    decimation_hz: f64,
+    /// Decimated samples per telemetry block.
+    #[arg(long, value_name = "N", default_value_t = 50)]
+    block_samples: usize,
+    /// How often the status is published (Hz, 1-10).
+    #[arg(long, value_name = "HZ", default_value_t = 2.0)]
+    status_hz: f64,
+    /// Deadline misses within one rt-loop heartbeat interval that make a burst event.
+    #[arg(long, value_name = "N", default_value_t = 20)]
+    miss_burst: u64,
+    /// Stop after this many seconds (default: until SIGINT / SIGTERM).
+    #[arg(long, value_name = "S")]
+    duration: Option<f64>,
+}
+
+/// What the bridge counts (published in `status` under `bridge`).
+#[derive(Debug, Default)]
+struct Counters {
+    blocks: u64,
+    events: u64,
+    timing: u64,
+    statuses: u64,
+    put_errors: u64,
+}
+
+fn run(cli: Cli) -> Result<Exit, Fail> {
+    let settings = app::load_settings(&cli.config.config)?;
+    let bridge = BridgeSettings {
+        sample_rate_hz: settings.sampling.fs_hz,
+        decimation_hz: cli.decimation_hz,
+        block_samples: cli.block_samples,
+        status_hz: cli.status_hz,
+        miss_burst: cli.miss_burst,
+    };
+    let factor = bridge.validate().map_err(Fail::bad_input)?;
+    if let Some(d) = cli.duration
+        && !(d.is_finite() && d > 0.0)
+    {
+        return Err(Fail::bad_input(format!("--duration {d}: must be positive")));
+    }
+    if cli.listen.is_empty() {
+        return Err(Fail::bad_input("--listen: at least one endpoint"));
+    }
+    if !loopback_only(&cli.listen) {
+        eprintln!(
+            "nanotrack-bridge: warning: listening on {:?}, not loopback only: the set's status, \
+             events, telemetry and timing of instance {} are readable from the network",
+            cli.listen, cli.instance.instance
+        );
+    }
+    let stop = realtime::signals::StopSignals::install(true)
+        .map(|s| std::sync::Arc::clone(s.flag()))
+        .map_err(|e| Fail::failed(format!("cannot install a signal handler: {e}")))?;
+    let instance = cli.instance.instance.clone();
+    let keys = Keys::of(&instance);
+
+    let mut observer = supervisor::Supervisor::observe(&instance, Role::Bridge)
+        .map_err(|e| Fail::new(e.exit(), e.to_string()))?;
+    let telemetry = observer
+        .bus()
+        .telemetry_subscriber()
+        .map_err(|e| Fail::new(app::bus_exit(&e), e.to_string()))?;
+    let events = observer
+        .bus()
+        .event_subscriber()
+        .map_err(|e| Fail::new(app::bus_exit(&e), e.to_string()))?;
+    let rt_status = observer
+        .bus()
+        .rt_status_subscriber()
+        .map_err(|e| Fail::new(app::bus_exit(&e), e.to_string()))?;
+    let io_status = observer
+        .bus()
+        .io_status_subscriber()
+        .map_err(|e| Fail::new(app::bus_exit(&e), e.to_string()))?;
+
+    let config_text = zenoh_config(&keys, &cli.listen, &cli.connect);
+    let config = zenoh::Config::from_json5(&config_text)
+        .map_err(|e| Fail::bad_input(format!("--listen / --connect: {e}")))?;
+    let session = zenoh::open(config)
+        .wait()
+        .map_err(|e| Fail::bad_input(format!("Zenoh on {:?}: {e}", cli.listen)))?;
+    let publisher = |key: &str| {
+        session
+            .declare_publisher(key.to_owned())
+            .congestion_control(zenoh::qos::CongestionControl::Drop)
+            .wait()
+            .map_err(|e| Fail::failed(format!("Zenoh publisher {key}: {e}")))
+    };
+    let status_pub = publisher(&keys.status)?;
+    let events_pub = publisher(&keys.events)?;
+    let telemetry_pub = publisher(&keys.telemetry)?;
+    let timing_pub = publisher(&keys.timing)?;
+    eprintln!(
+        "nanotrack-bridge: instance {instance} on Zenoh under nanotrack/{instance}/ \
+         (listening on {:?}; telemetry every {factor}th sample, {} per block)",
+        cli.listen, cli.block_samples
+    );
+
+    let mut counters = Counters::default();
+    let mut decimator = Decimator::new(factor, cli.block_samples, bridge.sample_rate_hz);
+    let mut bursts = MissBursts::new(cli.miss_burst);
+    let mut last_event_seq: Option<u64> = None;
+    let mut events_lost = 0u64;
+    let mut latest_io: Option<bus::IoStatus> = None;
+    let status_every = Duration::from_secs_f64(1.0 / cli.status_hz);
+    let started = Instant::now();
+    let mut next_status = started;
+    loop {
+        let poll = Instant::now();
+        let mut blocks = Vec::new();
+        telemetry
+            .drain(|batch| {
+                for s in batch.valid() {
+                    blocks.extend(decimator.push(s));
+                }
+            })
+            .map_err(|e| Fail::bus(format!("telemetry: {e:?}")))?;
+        for block in blocks {
+            put(
+                &telemetry_pub,
+                block.encode(),
+                &mut counters.blocks,
+                &mut counters.put_errors,
+            );
+        }
+        let mut loop_events = Vec::new();
+        events
+            .drain(|e| loop_events.push(*e))
+            .map_err(|e| Fail::bus(format!("events: {e:?}")))?;
+        for e in loop_events {
+            if let Some(last) = last_event_seq
+                && e.event_seq > last + 1
+            {
+                events_lost += e.event_seq - last - 1;
+            }
+            last_event_seq = Some(e.event_seq);
+            let text = serde_json::to_vec(&event_record(&e)).expect("an event record");
+            put(
+                &events_pub,
+                text,
+                &mut counters.events,
+                &mut counters.put_errors,
+            );
+        }
+        if let Ok(Some((io, _))) = io_status.receive_latest() {
+            latest_io = Some(io);
+        }
+        let mut beats = Vec::new();
+        rt_status
+            .drain(|s| beats.push(*s))
+            .map_err(|e| Fail::bus(format!("rt-loop status: {e:?}")))?;
+        for beat in beats {
+            if let Some(burst) = bursts.observe(&beat) {
+                put(
+                    &events_pub,
+                    burst.to_string().into_bytes(),
+                    &mut counters.events,
+                    &mut counters.put_errors,
+                );
+            }
+            let timing = json!({
+                "rt_loop": timing_snapshot(&beat),
+                "io": latest_io.as_ref().map(io_timing),
+            });
+            put(
+                &timing_pub,
+                timing.to_string().into_bytes(),
+                &mut counters.timing,
+                &mut counters.put_errors,
+            );
+        }
+        if poll >= next_status {
+            next_status += status_every;
+            if next_status < poll {
+                next_status = poll + status_every;
+            }
+            let mut status = observer.status().to_json();
+            status["bridge"] = json!({
+                "samples_in": decimator.samples_in,
+                "samples_lost": decimator.samples_lost,
+                "events_lost": events_lost,
+                "blocks_published": counters.blocks,
+                "events_published": counters.events,
+                "timing_published": counters.timing,
+                "statuses_published": counters.statuses,
+                "put_errors": counters.put_errors,
+                "decimation": factor,
+                "uptime_s": started.elapsed().as_secs_f64(),
+            });
+            put(
+                &status_pub,
+                status.to_string().into_bytes(),
+                &mut counters.statuses,
+                &mut counters.put_errors,
+            );
+        }
+        if stop.load(Ordering::Relaxed)
+            || cli
+                .duration
+                .is_some_and(|d| started.elapsed().as_secs_f64() >= d)
+        {
+            break;
+        }
+        if let Some(rest) = POLL_INTERVAL.checked_sub(poll.elapsed()) {
+            std::thread::sleep(rest);
+        }
+    }
+    if let Some(block) = decimator.take() {
+        put(
+            &telemetry_pub,
+            block.encode(),
+            &mut counters.blocks,
+            &mut counters.put_errors,
+        );
+    }
+    eprintln!(
+        "nanotrack-bridge: {} samples read ({} lost), {} blocks, {} events, {} timing, {} status published",
+        decimator.samples_in,
+        decimator.samples_lost,
+        counters.blocks,
+        counters.events,
+        counters.timing,
+        counters.statuses
+    );
+    let _ = session.close().wait();
+    Ok(Exit::Ok)
+}
+
+/// One message out; a refused put is counted, never waited on (congestion control
+/// `Drop`: a slow or cut network loses messages inside Zenoh, not time here).
+fn put(
+    publisher: &zenoh::pubsub::Publisher<'_>,
+    payload: Vec<u8>,
+    sent: &mut u64,
+    errors: &mut u64,
+) {
+    match publisher.put(payload).wait() {
+        Ok(()) => *sent += 1,
+        Err(_) => *errors += 1,
+    }
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    if !realtime::launcher::die_with_parent_or_exit("nanotrack-bridge") {
+        return std::process::ExitCode::from(Exit::Failed.code());
+    }
+    app::run("nanotrack-bridge", || run(cli))
+}
