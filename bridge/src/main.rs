@@ -1,7 +1,7 @@
 //! `nanotrack-bridge`: publishes a running set's status, events, decimated telemetry and
 //! timing on Zenoh, read-only (the crate doc; docs/zenoh.md). A thin shell: the iceoryx2
 //! subscribers on one side, the Zenoh publishers on the other, the pure parts in the
-//! library. One plain thread polls the bus every 2 ms; Zenoh's own runtime threads send.
+//! library. One plain thread polls the bus every 20 ms; Zenoh's own runtime threads send.
 
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
@@ -25,8 +25,11 @@ EXIT STATUS
      name, contract version mismatch, or a Zenoh endpoint that cannot be listened on
   4  the bus failed (an iceoryx2 node, service or port could not be created)";
 
-/// How often the bus is polled.
-const POLL_INTERVAL: Duration = Duration::from_millis(2);
+/// How often the bus is polled: every wake-up of the bridge on the I/O process's core
+/// delays its sample clock a little (bench/bridge.sh: polling every 2 ms doubled
+/// rt-loop's deadline misses in real time), and the telemetry queue holds 1 s
+/// (`bus::ports`), the heartbeats' 4 (0.4 s): 20 ms loses nothing.
+const POLL_INTERVAL: Duration = Duration::from_millis(20);
 
 /// Publishes a nanotrack set on Zenoh, read-only: `nanotrack/<instance>/status`,
 /// `/events`, `/telemetry` (decimated blocks) and `/timing`.
