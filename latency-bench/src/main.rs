@@ -10,7 +10,7 @@ use latency_bench::transport::Transport;
 use latency_bench::{cyclictest, process_set, report};
 use realtime::pacing::WaitStrategy;
 use realtime::setup::Policy;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
@@ -85,6 +85,9 @@ enum Cmd {
         /// Seconds to run.
         #[arg(long, default_value_t = 10.0, value_parser = parse_duration)]
         duration: f64,
+        /// The period (µs): the loop's 50 by default, another rate's for bench/rate-scan.sh.
+        #[arg(long, value_name = "US", default_value_t = 50.0)]
+        period_us: f64,
         /// Result directory.
         #[arg(long)]
         out: PathBuf,
@@ -157,6 +160,15 @@ enum Cmd {
         #[command(flatten)]
         lp: Loop,
     },
+    /// The plot of bench/rate-scan.sh: lateness percentiles against the rate.
+    RatePlot {
+        /// The scan's JSON (tools/rate_scan_report.py).
+        #[arg(long)]
+        input: PathBuf,
+        /// Output path without extension (.svg and .png are written).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// The side-by-side report of the stages in DIR.
     Report {
         /// Result directory of the stages.
@@ -192,9 +204,18 @@ fn run(cli: Cli) -> Result<(), String> {
         std::fs::create_dir_all(dir).map_err(|e| format!("--out {}: {e}", dir.display()))
     };
     match cli.command {
-        Cmd::Pacing { duration, out, lp } => {
+        Cmd::Pacing {
+            duration,
+            period_us,
+            out,
+            lp,
+        } => {
             ensure(&out)?;
-            let s = run_pacing(&lp.setup(), duration, &out)?;
+            if !(period_us.is_finite() && (1.0..=1e6).contains(&period_us)) {
+                return Err(format!("--period-us {period_us}: must be 1 to 1000000"));
+            }
+            let period_ns = (period_us * 1e3).round() as u64;
+            let s = run_pacing(&lp.setup(), duration, period_ns, &out)?;
             eprintln!("bare_pacing: {}", s.setup);
         }
         Cmd::PingPong {
@@ -235,6 +256,19 @@ fn run(cli: Cli) -> Result<(), String> {
             let controller = with_class(&lp, rt_core, rt_sched);
             let s = process_set::run(&bin, &config, &lp.setup(), &controller, duration, &out)?;
             eprintln!("process_set: {}", s.setup);
+        }
+        Cmd::RatePlot { input, out } => {
+            let dir = out
+                .parent()
+                .filter(|p| !p.as_os_str().is_empty())
+                .unwrap_or(Path::new("."));
+            let stem = out
+                .file_name()
+                .and_then(|s| s.to_str())
+                .ok_or_else(|| format!("--out {}: no file name", out.display()))?;
+            for p in report::rate_plot(&input, dir, stem)? {
+                println!("plot: {}", p.display());
+            }
         }
         Cmd::Report { dir, json, no_plot } => {
             let (r, stages) = report::build(&dir)?;

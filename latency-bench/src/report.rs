@@ -375,3 +375,51 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>, String> {
     );
     write_figure(&figure, dir, "latency-percentiles").map_err(|e| e.to_string())
 }
+
+/// The plot of `bench/rate-scan.sh` (issue 19): the I/O process's tick lateness
+/// p50/p99/p99.9 and the bare pacing loop's against the rate (kHz), medians over the
+/// rounds, from the scan's JSON (`tools/rate_scan_report.py`); written as
+/// `DIR/STEM.svg` and `.png`.
+pub fn rate_plot(json: &Path, dir: &Path, stem: &str) -> Result<Vec<PathBuf>, String> {
+    let text = std::fs::read_to_string(json).map_err(|e| format!("{}: {e}", json.display()))?;
+    let scan: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", json.display()))?;
+    let rates = scan["rates"]
+        .as_array()
+        .filter(|r| !r.is_empty())
+        .ok_or_else(|| format!("{}: no rates", json.display()))?;
+    let median = |row: &serde_json::Value, key: &str| row[key]["median"].as_f64();
+    let mut lateness = Panel::new(
+        "Lateness against the schedule, by rate (medians over the rounds)",
+        "Sample rate (kHz)",
+        "Lateness (µs)",
+    );
+    lateness.y_scale = Scale::Log;
+    for (who, prefix) in [
+        ("I/O process tick", "tick_lateness"),
+        ("bare pacing loop", "bare_lateness"),
+    ] {
+        for (label, suffix) in [("p50", "p50_us"), ("p99", "p99_us"), ("p99.9", "p999_us")] {
+            let key = format!("{prefix}_{suffix}");
+            let points: Vec<(f64, f64)> = rates
+                .iter()
+                .filter_map(|row| {
+                    Some((row["rate_hz"].as_f64()? / 1e3, median(row, &key)?.max(0.01)))
+                })
+                .collect();
+            let series =
+                Series::new(format!("{who} {label}"), points).with_points(plot::PointShape::Circle);
+            lateness.series.push(if prefix == "bare_lateness" {
+                series.with_dashes()
+            } else {
+                series
+            });
+        }
+    }
+    let figure = Figure::new(
+        "nanotrack: how fast the loop can go (bench/rate-scan.sh)",
+        vec![lateness],
+        1,
+    );
+    write_figure(&figure, dir, stem).map_err(|e| e.to_string())
+}

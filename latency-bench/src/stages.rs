@@ -90,10 +90,19 @@ fn own_cpu() -> Option<(String, u64)> {
     cpu_ticks(std::process::id())
 }
 
-/// The bare pacing loop: [`Pacer`] at 50 µs for `seconds`, nothing else.
+/// The bare pacing loop: [`Pacer`] at `period_ns` (the loop's 50 µs: [`PERIOD_NS`];
+/// `bench/rate-scan.sh` runs it at each rate it scans) for `seconds`, nothing else.
 /// Writes `DIR/bare_pacing.{hlog,json}` (histogram `lateness`: wake-up minus
 /// deadline, as cyclictest reports it).
-pub fn run_pacing(setup: &LoopSetup, seconds: f64, dir: &Path) -> Result<StageSummary, String> {
+pub fn run_pacing(
+    setup: &LoopSetup,
+    seconds: f64,
+    period_ns: u64,
+    dir: &Path,
+) -> Result<StageSummary, String> {
+    if period_ns == 0 {
+        return Err("the pacing period must be positive".into());
+    }
     let mut set = TimingSet::from_names(&["lateness"]).map_err(|e| e.to_string())?;
     let lateness = set.id("lateness").ok_or("lateness")?;
     let warnings = setup.apply("pacing");
@@ -101,7 +110,7 @@ pub fn run_pacing(setup: &LoopSetup, seconds: f64, dir: &Path) -> Result<StageSu
     let cpu0 = own_cpu();
     let t0 = monotonic_ns();
     let end = t0 + (seconds * NS_PER_SEC as f64) as u64;
-    let mut pacer = Pacer::new(PERIOD_NS, setup.wait);
+    let mut pacer = Pacer::new(period_ns, setup.wait);
     loop {
         let tick = pacer.wait_next();
         set.record(lateness, tick.lateness_ns);
@@ -120,7 +129,11 @@ pub fn run_pacing(setup: &LoopSetup, seconds: f64, dir: &Path) -> Result<StageSu
         t0,
         t1,
         wall,
-        &format!("bare pacing loop, 50 µs, {}", setup.describe()),
+        &format!(
+            "bare pacing loop, {} µs, {}",
+            period_ns as f64 / 1e3,
+            setup.describe()
+        ),
     )?;
     let mut counters = BTreeMap::new();
     counters.insert("ticks".into(), pacer.ticks());
