@@ -80,7 +80,9 @@ impl SensorReading {
 #[derive(Clone, Debug)]
 pub struct PlantSimulator {
     n: usize,
-    /// A_d, row-major n × n.
+    /// A_d, column-major n × n (column j at `j * n..`): the state update runs down the
+    /// columns, every row's sum still in the order j = 0, 1, … (the same value to the
+    /// bit as row by row), with the rows independent lanes the compiler vectorises.
     a: Vec<f64>,
     b: Vec<f64>,
     c: Vec<f64>,
@@ -115,8 +117,8 @@ impl PlantSimulator {
             return Err(SimulatorError::Plant("inconsistent dimensions".into()));
         }
         let mut a = Vec::with_capacity(n * n);
-        for i in 0..n {
-            for j in 0..n {
+        for j in 0..n {
+            for i in 0..n {
                 a.push(plant_zoh.a[(i, j)]);
             }
         }
@@ -169,13 +171,13 @@ impl PlantSimulator {
         let z_um = plant_um + disturbance.d_um;
         let (measured_um, out_of_range) = self.sensor.read(z_um + disturbance.noise_um);
         let n = self.n;
-        for (i, next) in self.x_next.iter_mut().enumerate() {
-            let row = &self.a[i * n..(i + 1) * n];
-            let mut acc = self.b[i] * u;
-            for (aij, xj) in row.iter().zip(&self.x) {
-                acc += aij * xj;
+        for (next, bi) in self.x_next.iter_mut().zip(&self.b) {
+            *next = bi * u;
+        }
+        for (column, xj) in self.a.chunks_exact(n.max(1)).zip(&self.x) {
+            for (next, aij) in self.x_next.iter_mut().zip(column) {
+                *next += aij * xj;
             }
-            *next = acc;
         }
         std::mem::swap(&mut self.x, &mut self.x_next);
         let seq = self.seq;
