@@ -106,22 +106,11 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
 
     let mut observer = supervisor::Supervisor::observe(&instance, Role::Bridge)
         .map_err(|e| Fail::new(e.exit(), e.to_string()))?;
-    let telemetry = observer
-        .bus()
-        .telemetry_subscriber()
-        .map_err(|e| Fail::new(app::bus_exit(&e), e.to_string()))?;
-    let events = observer
-        .bus()
-        .event_subscriber()
-        .map_err(|e| Fail::new(app::bus_exit(&e), e.to_string()))?;
-    let rt_status = observer
-        .bus()
-        .rt_status_subscriber()
-        .map_err(|e| Fail::new(app::bus_exit(&e), e.to_string()))?;
-    let io_status = observer
-        .bus()
-        .io_status_subscriber()
-        .map_err(|e| Fail::new(app::bus_exit(&e), e.to_string()))?;
+    let port_failed = |e: bus::BusError| Fail::new(app::bus_exit(&e), e.to_string());
+    let telemetry = observer.bus().telemetry_subscriber().map_err(port_failed)?;
+    let events = observer.bus().event_subscriber().map_err(port_failed)?;
+    let rt_status = observer.bus().rt_status_subscriber().map_err(port_failed)?;
+    let io_status = observer.bus().io_status_subscriber().map_err(port_failed)?;
 
     let config_text = zenoh_config(&keys, &cli.listen, &cli.connect);
     let config = zenoh::Config::from_json5(&config_text)

@@ -30,6 +30,7 @@ pub mod instance;
 pub mod io_peer;
 pub mod machine;
 pub mod names;
+pub mod outside;
 pub mod peers;
 pub mod process;
 pub mod set;

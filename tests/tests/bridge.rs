@@ -13,16 +13,9 @@ use std::time::{Duration, Instant};
 
 use nanotrack_bridge::TelemetryBlock;
 use testkit::machine::run_sh_on;
+use testkit::outside::{free_port, python_module};
 use testkit::{Scratch, bin, serial, wait_for};
 use zenoh::Wait;
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
 
 /// A peer session on loopback connected to `endpoints`, and everything published under
 /// `nanotrack/**` as (key, payload), through an unbounded channel (the callback never
@@ -82,27 +75,6 @@ impl Seen {
             }
         }
     }
-}
-
-const SKIP_PYTHON_ZENOH: &str = "NANOTRACK_SKIP_PYTHON_ZENOH";
-
-/// Whether `python3` with the `eclipse-zenoh` package is here (`.ci/run` installs it);
-/// missing, the test fails unless `NANOTRACK_SKIP_PYTHON_ZENOH=1` (then it says so).
-fn python_zenoh() -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", "import zenoh"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        assert_eq!(
-            std::env::var(SKIP_PYTHON_ZENOH).as_deref(),
-            Ok("1"),
-            "python3 with eclipse-zenoh missing: pip install eclipse-zenoh (.ci/run does), or \
-             set {SKIP_PYTHON_ZENOH}=1 to skip the Python subscriber"
-        );
-        eprintln!("note: python3's zenoh missing, {SKIP_PYTHON_ZENOH}=1: not run");
-    }
-    ok
 }
 
 #[test]
@@ -243,7 +215,11 @@ fn a_subscriber_sees_status_events_timing_and_the_recorded_telemetry() {
     }
 
     // The Python subscriber of tools/ prints the live rms (what README shows).
-    if python_zenoh() {
+    if python_module(
+        "zenoh",
+        "NANOTRACK_SKIP_PYTHON_ZENOH",
+        "pip install eclipse-zenoh",
+    ) {
         let python = Command::new("python3")
             .current_dir(testkit::workspace())
             .args([

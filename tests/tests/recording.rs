@@ -10,6 +10,7 @@ use std::time::Duration;
 use bus::{Bus, ExcitationKind, ExcitationSettings, Mode, ModeRequest, Role};
 use recfile::mcap::read_mcap;
 use testkit::io_peer::{IoPeer, lockstep_sample as sample};
+use testkit::outside::python_module;
 use testkit::set::{ProcessSet, args_on};
 use testkit::{Proc, read_log, run, serial, wait_for, workspace};
 
@@ -35,29 +36,6 @@ fn config() -> String {
         .to_str()
         .expect("utf-8 path")
         .to_owned()
-}
-
-/// The opt-out where Python's `mcap` package cannot be installed.
-const SKIP_PYTHON_MCAP: &str = "NANOTRACK_SKIP_PYTHON_MCAP";
-
-/// Whether `python3` with the `mcap` package is here (`.ci/run` installs it). Where it is
-/// missing the test fails, unless `NANOTRACK_SKIP_PYTHON_MCAP=1`: then the Python
-/// read-back is skipped with a note (as `realtime/tests/hlog_java.rs` does for Java).
-fn python_mcap() -> bool {
-    let ok = Command::new("python3")
-        .args(["-c", "import mcap.reader"])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if !ok {
-        assert_eq!(
-            std::env::var(SKIP_PYTHON_MCAP).as_deref(),
-            Ok("1"),
-            "python3 with the mcap package missing: pip install mcap (.ci/run does), or set \
-             {SKIP_PYTHON_MCAP}=1 to skip the Python read-back"
-        );
-        eprintln!("note: python3's mcap missing, {SKIP_PYTHON_MCAP}=1: not read back");
-    }
-    ok
 }
 
 fn replay_json(file: &Path, extra: &[&str]) -> (i32, serde_json::Value, String) {
@@ -263,7 +241,11 @@ fn a_lockstep_recording_reads_back_in_python_replays_identically_and_a_planted_c
 
     // Python's mcap package, without this project: every channel, the sample count, and the
     // values of the NPY recording of the same run.
-    if python_mcap() {
+    if python_module(
+        "mcap.reader",
+        "NANOTRACK_SKIP_PYTHON_MCAP",
+        "pip install mcap",
+    ) {
         let out = Command::new("python3")
             .arg(workspace().join("tools/mcap_readback.py"))
             .arg(&mcap)

@@ -14,15 +14,8 @@ use std::process::Command;
 use std::time::Duration;
 use testkit::http::{get, request};
 use testkit::machine::run_sh_on;
+use testkit::outside::free_port;
 use testkit::{Scratch, serial, wait_for, workspace};
-
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
 
 fn chromium() -> Option<PathBuf> {
     ["chromium", "chromium-browser", "google-chrome"]
