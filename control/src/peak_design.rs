@@ -319,11 +319,6 @@ pub fn gate_sampled_loop(
     plant_table: Option<&std::sync::Arc<crate::analysis::PlantTable>>,
 ) -> Result<(GateReport, DiscreteLoop), BlockError> {
     let discrete = design.discretise(sample_period_s, method)?;
-    let mut sampled = DiscreteLoop::new(&discrete, plant);
-    if let Some(table) = plant_table {
-        sampled = sampled.with_plant_table(std::sync::Arc::clone(table));
-    }
-    let (stable, worst_pole) = sampled.stability();
     let mut all_features = loop_features(design, plant);
     all_features.extend_from_slice(features);
     let grid = analysis_grid(
@@ -331,21 +326,22 @@ pub fn gate_sampled_loop(
         0.5 / sample_period_s * 0.9999,
         &all_features,
     );
-    // The plant's response on the grid once (a complex LU per point is most
-    // of the cost); crossings refined between grid points compute theirs.
-    let plant_on_grid: Vec<num_complex::Complex64> =
-        grid.iter().map(|&f| sampled.plant_response(f)).collect();
-    let loop_gain = |f: f64| match grid.binary_search_by(|g| g.total_cmp(&f)) {
-        Ok(i) => {
-            let z = num_complex::Complex64::from_polar(
-                1.0,
-                std::f64::consts::TAU * f * sample_period_s,
-            );
-            discrete.response(f) * plant_on_grid[i] / z
-        }
-        Err(_) => sampled.response(f),
-    };
-    let figures = analysis::frequency_figures(loop_gain, &grid);
+    // The plant's response on the grid once (a complex LU per point is most of the
+    // cost): the caller's table where it has one (its grid holds this one's points),
+    // else this grid's; crossings refined between grid points compute theirs.
+    let table = plant_table.map_or_else(
+        || {
+            std::sync::Arc::new(crate::analysis::PlantTable::new(
+                plant,
+                sample_period_s,
+                grid.clone(),
+            ))
+        },
+        std::sync::Arc::clone,
+    );
+    let sampled = DiscreteLoop::new(&discrete, plant).with_plant_table(table);
+    let (stable, worst_pole) = sampled.stability();
+    let figures = analysis::frequency_figures(|f| sampled.response(f), &grid);
     let mut failed = Vec::new();
     if !stable {
         failed.push(format!(
