@@ -13,9 +13,10 @@
 //! the amplitude it had in the command at the lock: a filter never chases its own notch
 //! once the line has gone.
 //!
-//! While it follows, the experiment cross-checks every filter against the spectrum: each
-//! 0.5 s of the command, the frequency of the largest peak near the filter (Hann-windowed
-//! DTFT), against the filter's estimate; the largest disagreement is reported.
+//! While it follows, the experiment cross-checks every filter against the spectrum: at each
+//! heartbeat, the frequency of the largest peak near the filter (Hann-windowed DTFT) in the
+//! 0.5 s of the command centred on the heartbeat, against the filter's estimate there; the
+//! largest disagreement is reported.
 
 use crate::auto_peaks::{AutoDesigned, AutoPeaksOutcome, AutoPeaksResults, BAND_HZ};
 use crate::capture::Record;
@@ -162,7 +163,9 @@ pub struct TrajectoryPoint {
     pub amplitude_a: Vec<f64>,
     /// Each estimator hears its line.
     pub locked: Vec<bool>,
-    /// The largest peak of the last 0.5 s of the command near each filter (Hz).
+    /// The largest peak near each filter of the 0.5 s of the command centred on the
+    /// heartbeat (Hz); empty where the follow window does not hold all of it (a heartbeat
+    /// in the window's last 0.25 s, or after it).
     pub spectrum_hz: Vec<f64>,
 }
 
@@ -338,8 +341,14 @@ fn tracking_status(run: &mut Runner<'_>) -> Option<(u64, TrackingStatus)> {
 }
 
 /// Reads `samples` from `from_seq` in [`CHUNK_SAMPLES`] stretches, the loop in
-/// track-peaks, looking at the tracked filters and cross-checking them against the
-/// command's spectrum after each. `effective` is where the design took effect.
+/// track-peaks, looking at the tracked filters after each and cross-checking them against
+/// the command's spectrum. `effective` is where the design took effect.
+///
+/// A heartbeat is cross-checked once the record holds the 0.5 s of the command centred on
+/// it, so the spectrum and the estimate describe the same instant: a window that ends at
+/// the heartbeat lags a line sweeping at 2 Hz/s by 0.5 Hz, and one taken before the record
+/// has reached the heartbeat (the supervisor reading behind the loop on a loaded machine)
+/// lags it by more.
 pub(crate) fn follow(
     run: &mut Runner<'_>,
     settings: &Settings,
@@ -351,6 +360,25 @@ pub(crate) fn follow(
     let mut whole = Record::default();
     let mut trajectory = Vec::new();
     let mut disagreement = 0.0f64;
+    // Heartbeats waiting for the command after them, oldest first.
+    let mut waiting: std::collections::VecDeque<(u64, TrackingStatus)> = Default::default();
+    let mut settle = |whole: &Record,
+                      waiting: &mut std::collections::VecDeque<(u64, TrackingStatus)>,
+                      trajectory: &mut Vec<TrajectoryPoint>,
+                      all: bool| {
+        while let Some(&(status_seq, status)) = waiting.front() {
+            if !all && !spectrum_window_held(whole, status_seq) {
+                break;
+            }
+            waiting.pop_front();
+            if let Some((point, checked)) =
+                trajectory_point(whole, status_seq, &status, fs, effective)
+            {
+                disagreement = disagreement.max(checked.unwrap_or(0.0));
+                trajectory.push(point);
+            }
+        }
+    };
     let mut seq = from_seq;
     let end = from_seq + samples;
     while seq < end {
@@ -359,60 +387,76 @@ pub(crate) fn follow(
         expect_mode(&chunk, Mode::TrackPeaks, "tracked peak filters")?;
         seq = chunk.end_seq();
         whole.append(chunk);
-        let Some((status_seq, status)) = tracking_status(run) else {
-            continue;
-        };
-        if let Some(point) = trajectory_point(&whole, status_seq, &status, fs, effective) {
-            disagreement = disagreement.max(point.1);
-            trajectory.push(point.0);
+        if let Some(heartbeat) = tracking_status(run) {
+            waiting.push_back(heartbeat);
         }
+        settle(&whole, &mut waiting, &mut trajectory, false);
     }
     // The heartbeat lags the telemetry (in lockstep by up to seconds of sample time at 50 x
     // real time): the filters at the window's end are those of the first heartbeat written
     // after it, which comes within 100 ms of wall clock as the loop runs on.
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(2);
     while std::time::Instant::now() < deadline {
-        if let Some((status_seq, status)) = tracking_status(run)
-            && status_seq >= end
+        if let Some(heartbeat) = tracking_status(run)
+            && heartbeat.0 >= end
         {
-            if let Some(point) = trajectory_point(&whole, status_seq, &status, fs, effective) {
-                disagreement = disagreement.max(point.1);
-                trajectory.push(point.0);
-            }
+            waiting.push_back(heartbeat);
             break;
         }
         std::thread::sleep(std::time::Duration::from_millis(10));
     }
+    // What the window's end leaves uncovered goes in unchecked.
+    settle(&whole, &mut waiting, &mut trajectory, true);
     Ok((whole, trajectory, disagreement))
 }
 
-/// The tracked filters of the heartbeat written at `status_seq`, cross-checked against the
-/// spectrum of the 0.5 s of the command that ends there (the last 0.5 s of `whole` when
-/// the heartbeat is newer than it); with the largest disagreement of a locked filter.
-/// `None` while `whole` holds less than 0.5 s up to the heartbeat.
+/// The samples of the 0.5 s of the command centred on `status_seq`.
+fn spectrum_window(status_seq: u64) -> std::ops::Range<u64> {
+    let half = CHUNK_SAMPLES / 2;
+    status_seq.saturating_sub(half)..status_seq.saturating_sub(half) + CHUNK_SAMPLES
+}
+
+/// `whole` has read past the 0.5 s centred on `status_seq` (held, or lost for good).
+fn spectrum_window_held(whole: &Record, status_seq: u64) -> bool {
+    whole.end_seq() >= spectrum_window(status_seq).end
+}
+
+/// The tracked filters of the heartbeat written at `status_seq`, with the spectrum of the
+/// 0.5 s of the command centred on it, and the largest disagreement of a locked filter
+/// (`None`, and no spectrum, where `whole` does not hold all of that 0.5 s). `None` for a
+/// heartbeat older than `whole`.
 fn trajectory_point(
     whole: &Record,
     status_seq: u64,
     status: &TrackingStatus,
     fs: f64,
     effective: u64,
-) -> Option<(TrajectoryPoint, f64)> {
-    let upto = whole.seq.partition_point(|&s| s <= status_seq);
-    if upto < CHUNK_SAMPLES as usize {
+) -> Option<(TrajectoryPoint, Option<f64>)> {
+    if whole.seq.first().is_none_or(|&first| status_seq < first) {
         return None;
     }
-    let command = &whole.command[upto - CHUNK_SAMPLES as usize..upto];
+    let window = spectrum_window(status_seq);
+    let from = whole.seq.partition_point(|&s| s < window.start);
+    let upto = whole.seq.partition_point(|&s| s < window.end);
+    let held = upto - from == CHUNK_SAMPLES as usize;
     let filters: Vec<_> = status.filters().collect();
-    let spectrum_hz: Vec<f64> = filters
-        .iter()
-        .map(|&(filter_hz, ..)| spectrum_peak_near(command, fs, filter_hz, CROSS_CHECK_SPAN_HZ))
-        .collect();
-    let mut disagreement = 0.0f64;
-    for (&(_, estimate, _, locked), &spectrum) in filters.iter().zip(&spectrum_hz) {
-        if locked {
-            disagreement = disagreement.max((spectrum - estimate).abs());
-        }
-    }
+    let spectrum_hz: Vec<f64> = if held {
+        let command = &whole.command[from..upto];
+        filters
+            .iter()
+            .map(|&(filter_hz, ..)| spectrum_peak_near(command, fs, filter_hz, CROSS_CHECK_SPAN_HZ))
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let disagreement = held.then(|| {
+        filters
+            .iter()
+            .zip(&spectrum_hz)
+            .filter(|((.., locked), _)| *locked)
+            .map(|(&(_, estimate, ..), &spectrum)| (spectrum - estimate).abs())
+            .fold(0.0f64, f64::max)
+    });
     Some((
         TrajectoryPoint {
             seq: status_seq,
@@ -613,6 +657,58 @@ mod tests {
         assert!((f - 100.7).abs() < 0.02, "{f}");
         let f = spectrum_peak_near(&x, fs, 151.0, 3.0);
         assert!((f - 150.2).abs() < 0.02, "{f}");
+    }
+
+    /// A command sweeping 100 -> 120 Hz at 2 Hz/s, samples `first..first + n`, and a
+    /// heartbeat whose estimate is the true frequency at `at`.
+    fn sweep(first: u64, n: usize, at: u64, fs: f64) -> (Record, TrackingStatus) {
+        let hz = |seq: u64| 100.0 + 2.0 * seq as f64 / fs;
+        let seq: Vec<u64> = (first..first + n as u64).collect();
+        let command = seq
+            .iter()
+            .map(|&k| 0.1 * (TAU * (100.0 * k as f64 / fs + (k as f64 / fs).powi(2))).sin())
+            .collect();
+        let record = Record {
+            first_seq: first,
+            measurement: vec![0.0; n],
+            seq,
+            command,
+            ..Record::default()
+        };
+        let mut status = TrackingStatus {
+            count: 1,
+            locked: 1,
+            ..TrackingStatus::default()
+        };
+        status.filter_hz[0] = hz(at);
+        status.estimate_hz[0] = hz(at);
+        status.amplitude_a[0] = 0.1;
+        (record, status)
+    }
+
+    #[test]
+    fn a_sweeping_line_is_cross_checked_on_the_half_second_centred_on_the_heartbeat() {
+        let fs = 20_000.0;
+        let at = 60_000;
+        // The record reaches 0.25 s past the heartbeat: the spectrum sees the estimate's
+        // instant (a window ending at the heartbeat would lag it by 0.5 Hz).
+        let (record, status) = sweep(20_000, 45_000, at, fs);
+        assert!(spectrum_window_held(&record, at));
+        let (point, disagreement) = trajectory_point(&record, at, &status, fs, 0).unwrap();
+        let disagreement = disagreement.unwrap();
+        assert!(disagreement < 0.1, "{disagreement} Hz: {point:?}");
+        assert_eq!(point.spectrum_hz.len(), 1);
+        // A heartbeat newer than the record (the supervisor reading behind the loop) is not
+        // judged against an older stretch of the command.
+        let (record, status) = sweep(20_000, 42_000, at, fs);
+        assert!(!spectrum_window_held(&record, at));
+        let (point, disagreement) = trajectory_point(&record, at, &status, fs, 0).unwrap();
+        assert_eq!(disagreement, None);
+        assert!(point.spectrum_hz.is_empty());
+        assert_eq!(point.estimate_hz, [106.0]);
+        // One older than the record gives no point.
+        let (record, status) = sweep(70_000, 20_000, at, fs);
+        assert!(trajectory_point(&record, at, &status, fs, 0).is_none());
     }
 
     #[test]

@@ -117,8 +117,11 @@ fn run_sh_auto_peaks_track_follows_a_line_that_sweeps_100_to_120_hz() {
             "a filter on {truth} Hz at the end: {finals:?}"
         );
     }
+    // Each heartbeat is judged on the 0.5 s of the command centred on it (0.16 Hz here;
+    // a window ending at the heartbeat lagged the 2 Hz/s sweep by 0.5 Hz, and by more
+    // where the supervisor read behind the loop, which failed CI at 1.08 Hz).
     assert!(
-        number(&tracking["max_spectrum_disagreement_hz"]) <= 1.0,
+        number(&tracking["max_spectrum_disagreement_hz"]) <= 0.5,
         "{tracking:#}"
     );
     let trajectory = tracking["trajectory"].as_array().unwrap();
