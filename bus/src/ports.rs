@@ -9,6 +9,7 @@ use iceoryx2::port::publisher::Publisher as IoxPublisher;
 use iceoryx2::port::server::Server as IoxServer;
 use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
 use iceoryx2::prelude::*;
+use iceoryx2::sample_mut_uninit::SampleMutUninit;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use iceoryx2::service::builder::Builder as ServiceBuilder;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
@@ -378,7 +379,11 @@ impl Bus {
             .backpressure_strategy(BackpressureStrategy::DiscardData)
             .create()
             .map_err(port_error(name, "publisher"))?;
-        Ok(BusPublisher { inner, service })
+        Ok(BusPublisher {
+            inner,
+            service,
+            ahead: LoanedAhead(core::cell::Cell::new(None)),
+        })
     }
 
     fn subscriber<T: Debug + Copy + ZeroCopySend>(
@@ -773,22 +778,61 @@ fn open_failure(
 pub struct BusPublisher<T: Debug + Copy + ZeroCopySend + 'static> {
     inner: IoxPublisher<RtIpc, T, ()>,
     service: PubSubFactory<RtIpc, T, ()>,
+    ahead: LoanedAhead<T>,
+}
+
+/// A chunk loaned before it is needed ([`BusPublisher::loan_ahead`]).
+struct LoanedAhead<T: Debug + Copy + ZeroCopySend + 'static>(
+    core::cell::Cell<Option<SampleMutUninit<RtIpc, core::mem::MaybeUninit<T>, ()>>>,
+);
+
+impl<T: Debug + Copy + ZeroCopySend + 'static> Debug for LoanedAhead<T> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        let held = self.0.take();
+        let text = if held.is_some() { "one chunk" } else { "none" };
+        self.0.set(held);
+        f.write_str(text)
+    }
 }
 
 impl<T: Debug + Copy + ZeroCopySend + 'static> BusPublisher<T> {
     /// Copies `value` into shared memory and delivers it; returns the number of subscribers
     /// reached. Never blocks (overflow replaces the oldest queued sample).
     pub fn publish(&self, value: T) -> Result<usize, PortError> {
-        let sample = self.inner.loan_uninit()?;
-        Ok(sample.write_payload(value).send()?)
+        Ok(self.loaned()?.write_payload(value).send()?)
     }
 
     /// Writes `init` into the loaned shared-memory sample, lets `fill` modify it in place,
     /// then delivers it.
     pub fn publish_with(&self, init: T, fill: impl FnOnce(&mut T)) -> Result<usize, PortError> {
-        let mut sample = self.inner.loan_uninit()?.write_payload(init);
+        let mut sample = self.loaned()?.write_payload(init);
         fill(sample.payload_mut());
         Ok(sample.send()?)
+    }
+
+    /// Loans the chunk the next publish fills, now. A loan is the largest part of a
+    /// publish (about 0.4 µs of the 0.65 µs on this machine class: the pool allocator,
+    /// reclaiming the chunks subscribers returned, the sample's bookkeeping); loaned
+    /// right after a publish, it is off the path from a tick (or a received sample) to
+    /// the next sample (or command) leaving, which is the loop's round trip
+    /// (BENCHMARKS.md, the round trip taken apart). Holds one of the publisher's
+    /// loans until then; a second call keeps the chunk it holds. Does not allocate
+    /// (see [`crate::service`]).
+    pub fn loan_ahead(&self) -> Result<(), PortError> {
+        let held = match self.ahead.0.take() {
+            Some(sample) => sample,
+            None => self.inner.loan_uninit()?,
+        };
+        self.ahead.0.set(Some(held));
+        Ok(())
+    }
+
+    /// The chunk loaned ahead, or a new loan.
+    fn loaned(&self) -> Result<SampleMutUninit<RtIpc, core::mem::MaybeUninit<T>, ()>, PortError> {
+        match self.ahead.0.take() {
+            Some(sample) => Ok(sample),
+            None => Ok(self.inner.loan_uninit()?),
+        }
     }
 
     /// Connects to subscribers that joined since the last publish and hands them the history.

@@ -4,7 +4,8 @@
 //! * `plain_ipc_loan_allocates_once_per_sample` proves the counter works: iceoryx2 0.10.0's
 //!   `ipc::Service` allocates once per loan (the `Rc::new` in `ChunkMutSharedState::new`).
 //! * `rt_ipc_cycle_is_allocation_free` proves the path the real-time thread uses
-//!   (`bus::RtIpc` ports via `Bus`) makes 0 allocations over 100 000 iterations.
+//!   (`bus::RtIpc` ports via `Bus`, the next chunk loaned ahead after each publish) makes 0
+//!   allocations over 100 000 iterations.
 
 use bus::iceoryx2::prelude::*;
 use bus::{ActuatorCommand, Bus, Mode, ModeRequest, ModeResponse, Role, SensorSample};
@@ -172,6 +173,8 @@ fn rt_ipc_cycle_is_allocation_free() {
                 ..Default::default()
             })
             .unwrap();
+        // As plant-sim and rt-loop do: the next publish's chunk loaned right after this one.
+        sensor_pub.loan_ahead().unwrap();
         let (s, _skipped) = sensor_sub.receive_latest().unwrap().unwrap();
         assert_eq!(s.seq, seq);
         let cmd = ActuatorCommand {
@@ -183,6 +186,7 @@ fn rt_ipc_cycle_is_allocation_free() {
             mode: Mode::Track.into(),
         };
         command_pub.publish(cmd).unwrap();
+        command_pub.loan_ahead().unwrap();
         batch.push(TelemetrySample {
             seq: s.seq,
             time_ns: s.sample_time_ns,

@@ -412,6 +412,14 @@ impl<B: IoBackend> IoLoop<B> {
     /// Publishes the next sample at `sample_time_ns` (see the module doc).
     pub fn tick(&mut self, sample_time_ns: u64) -> SensorSample {
         self.poll_commands();
+        self.publish_next(sample_time_ns)
+    }
+
+    /// [`IoLoop::tick`] without its first step, the command poll, for a caller that
+    /// polled just before: the real-time loop's wait ends on a poll that found the
+    /// deadline passed (a poll costs about 0.16 µs here, on the way from the tick to
+    /// the sample leaving).
+    fn publish_next(&mut self, sample_time_ns: u64) -> SensorSample {
         let seq = self.seq + 1;
         let decision = self.arbiter.decide(seq);
         if seq > 1 {
@@ -455,10 +463,19 @@ impl<B: IoBackend> IoLoop<B> {
             Ok(_) => self.counters.samples_published += 1,
             Err(_) => self.counters.publish_failures += 1,
         }
+        // The next sample's chunk is loaned now, off the path from its tick to its
+        // publish (`BusPublisher::loan_ahead`); a failure here is the next publish's.
+        let _ = self.ports.sensor.loan_ahead();
         let sample = SensorSample {
             published_ns,
             ..init
         };
+        if published_ns != 0 {
+            self.timing.record(
+                Quantity::Publish,
+                published_ns.saturating_sub(sample_time_ns),
+            );
+        }
         if self.seq > 0 {
             let period = sample_time_ns.saturating_sub(self.last_sample.sample_time_ns);
             self.timing.record(Quantity::Period, period);
@@ -632,7 +649,8 @@ impl<B: IoBackend> IoLoop<B> {
                 return RunEnd::Signal;
             }
             self.note_tick(&tick);
-            self.tick(tick.woke_ns);
+            // `wait_for_deadline` returned on a poll that found the deadline passed.
+            self.publish_next(tick.woke_ns);
             // A late tick must not be followed at once by the next one: the
             // controller gets at least half a period to answer the sample
             // just published (`Pacer::defer_next_to`), else an on-time

@@ -444,7 +444,8 @@ fn write_outputs<B: IoBackend>(
             "# {program} timing, instance {}, {} samples; values in µs\n\
              # lateness = tick wake-up - deadline; period = interval between sample times;\n\
              # round_trip = command received - sample time; latency = command received - published;\n\
-             # reaction = command published - grid deadline of the oldest sample it first reacts to\n\
+             # reaction = command published - grid deadline of the oldest sample it first reacts to;\n\
+             # publish = sample published - sample time\n\
              # commands received {} applied {} missing {} late {} refused {} early-safe {}; deadline misses {}\n{table}",
             cli.instance.instance,
             io.seq(),

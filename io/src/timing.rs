@@ -8,6 +8,11 @@
 //! * `round_trip`: command received minus the `sample_time_ns` of the sample it
 //!   answers (the whole loop as seen by the I/O side);
 //! * `latency`: command received minus its `published_ns` (the bus hop);
+//! * `publish`: a sample's `published_ns` minus its `sample_time_ns` (the I/O
+//!   side's work before the sample leaves: the command poll, the arbiter's
+//!   decision, the backend's reading, the loan). With rt-loop's `transport`
+//!   and `compute` and the `latency` above it splits the `round_trip` into its
+//!   hops (`bench/latency.sh`'s round-trip profile, BENCHMARKS.md);
 //! * `reaction`: the controller's reaction against the sample clock's grid
 //!   (`--pace realtime` only): a command's `published_ns` minus the grid
 //!   deadline of the oldest sample it is the first reaction to. It holds the
@@ -21,7 +26,7 @@
 //! written by non-real-time threads through `realtime`'s wait-free hand-off:
 //! `plant-sim-period.hlog` (tags `lateness` and `period`),
 //! `plant-sim-round_trip.hlog` (tags `round_trip` and `reaction`) and
-//! `plant-sim-latency.hlog`.
+//! `plant-sim-latency.hlog` (tags `latency` and `publish`).
 
 use std::io;
 use std::path::{Path, PathBuf};
@@ -35,7 +40,14 @@ use realtime::timing::{
 use recfile::files::PartialFile;
 
 /// Names of the whole-run histograms, in table order.
-pub const NAMES: [&str; 5] = ["lateness", "period", "round_trip", "latency", "reaction"];
+pub const NAMES: [&str; 6] = [
+    "lateness",
+    "period",
+    "round_trip",
+    "latency",
+    "reaction",
+    "publish",
+];
 
 /// Which quantity.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -50,6 +62,8 @@ pub enum Quantity {
     Latency = 3,
     /// Command published − grid deadline of the oldest sample it reacts to.
     Reaction = 4,
+    /// Sample time → sample published.
+    Publish = 5,
 }
 
 /// The interval recorders of the three `--out` logs (RT side).
@@ -63,6 +77,7 @@ pub struct HlogRecorders {
     round_trip_id: TimingId,
     reaction_id: TimingId,
     latency_id: TimingId,
+    publish_id: TimingId,
 }
 
 /// The logger threads writing the `--out` logs (non-RT side).
@@ -140,7 +155,7 @@ pub fn create_hlogs(
     };
     let (period, pt) = open("period", &["lateness", "period"])?;
     let (round_trip, rt) = open("round_trip", &["round_trip", "reaction"])?;
-    let (latency, lt) = open("latency", &["latency"])?;
+    let (latency, lt) = open("latency", &["latency", "publish"])?;
     let id = |set: &TimingSet, n: &str| set.id(n).expect("name was just added");
     Ok((
         HlogRecorders {
@@ -149,6 +164,7 @@ pub fn create_hlogs(
             round_trip_id: id(&rt, "round_trip"),
             reaction_id: id(&rt, "reaction"),
             latency_id: id(&lt, "latency"),
+            publish_id: id(&lt, "publish"),
             period,
             round_trip,
             latency,
@@ -161,7 +177,7 @@ pub fn create_hlogs(
 #[derive(Debug)]
 pub struct LoopTiming {
     whole: TimingSet,
-    ids: [TimingId; 5],
+    ids: [TimingId; NAMES.len()],
     hlogs: Option<HlogRecorders>,
 }
 
@@ -199,6 +215,7 @@ impl LoopTiming {
                 Quantity::RoundTrip => h.round_trip.record(h.round_trip_id, value_ns),
                 Quantity::Latency => h.latency.record(h.latency_id, value_ns),
                 Quantity::Reaction => h.round_trip.record(h.reaction_id, value_ns),
+                Quantity::Publish => h.latency.record(h.publish_id, value_ns),
             }
         }
     }

@@ -157,6 +157,10 @@ enum Cmd {
         /// rt-loop's scheduling class.
         #[arg(long, value_enum, default_value = "other")]
         rt_sched: Sched,
+        /// Also run the analyzer's live view (in a pseudo-terminal) and `supervisor
+        /// watch` beside the set, and measure their CPU (bench/cpu-bill.sh).
+        #[arg(long)]
+        observers: bool,
         #[command(flatten)]
         lp: Loop,
     },
@@ -250,11 +254,20 @@ fn run(cli: Cli) -> Result<(), String> {
             out,
             rt_core,
             rt_sched,
+            observers,
             lp,
         } => {
             ensure(&out)?;
             let controller = with_class(&lp, rt_core, rt_sched);
-            let s = process_set::run(&bin, &config, &lp.setup(), &controller, duration, &out)?;
+            let s = process_set::run(
+                &bin,
+                &config,
+                &lp.setup(),
+                &controller,
+                duration,
+                observers,
+                &out,
+            )?;
             eprintln!("process_set: {}", s.setup);
         }
         Cmd::RatePlot { input, out } => {

@@ -3,7 +3,11 @@
 //! binaries exactly as `run.sh` starts them (without analyzer and supervisor),
 //! measured for a duration and stopped with SIGTERM; their `--out`
 //! histograms, deadline misses and CPU (`/proc/PID/stat`) become
-//! `DIR/process_set.json`.
+//! `DIR/process_set.json`. With observers (`bench/cpu-bill.sh`) the two that
+//! watch a set on a bench run beside it as `run.sh --interactive` starts them:
+//! the analyzer's live view (its terminal view, defaults, in a pseudo-terminal
+//! from `script(1)`) and `supervisor watch`, both at nice 19; their CPU is
+//! measured over the same window.
 
 use crate::procstat::{cpu_ticks, percent};
 use crate::stages::{ChildGuard, LoopSetup, check_stop, push_setup_args, stop_flag};
@@ -17,9 +21,11 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 /// The histograms of the process set, as `(name in the summary, file, tag)`.
-pub const SOURCES: [(&str, &str, &str); 8] = [
+pub const SOURCES: [(&str, &str, &str); 10] = [
     ("reaction", "plant-sim-round_trip.hlog", "reaction"),
     ("round_trip", "plant-sim-round_trip.hlog", "round_trip"),
+    ("plant_sim.publish", "plant-sim-latency.hlog", "publish"),
+    ("plant_sim.latency", "plant-sim-latency.hlog", "latency"),
     ("tick_lateness", "plant-sim-period.hlog", "lateness"),
     ("plant_sim.period", "plant-sim-period.hlog", "period"),
     ("rt_loop.period", "rt-loop-period.hlog", "period"),
@@ -32,14 +38,15 @@ pub const SOURCES: [(&str, &str, &str); 8] = [
     ),
 ];
 
-/// Runs the set for `seconds`. `bin` holds `rt-loop` and `plant-sim`;
-/// both read the settings file `config`.
+/// Runs the set for `seconds`. `bin` holds `rt-loop` and `plant-sim` (and, with
+/// `observers`, `analyzer` and `supervisor`); all read the settings file `config`.
 pub fn run(
     bin: &Path,
     config: &Path,
     io: &LoopSetup,
     controller: &LoopSetup,
     seconds: f64,
+    observers: bool,
     dir: &Path,
 ) -> Result<StageSummary, String> {
     let out = dir.join("process_set");
@@ -94,7 +101,23 @@ pub fn run(
                 .trim()
         ));
     }
-    let pids = [("plant-sim", ps.pid()), ("rt-loop", rt.pid())];
+    let mut watching = Vec::new();
+    if observers {
+        watching = start_observers(bin, config, &instance, &out)?;
+        // Their start-up (the analyzer's first spectra, the terminal set-up) is not
+        // part of the CPU figure either.
+        std::thread::sleep(Duration::from_millis(1500));
+        for (name, guard, pid) in &mut watching {
+            if !guard.running() || *pid == 0 {
+                return Err(format!(
+                    "{name} did not start beside the set: see {}",
+                    out.join(format!("{name}.log")).display()
+                ));
+            }
+        }
+    }
+    let mut pids = vec![("plant-sim", ps.pid()), ("rt-loop", rt.pid())];
+    pids.extend(watching.iter().map(|(name, _, pid)| (*name, *pid)));
     let before: Vec<_> = pids.iter().map(|(_, p)| cpu_ticks(*p)).collect();
     let t0 = monotonic_ns();
     let end = t0 + (seconds * 1e9) as u64;
@@ -103,6 +126,9 @@ pub fn run(
     }
     let after: Vec<_> = pids.iter().map(|(_, p)| cpu_ticks(*p)).collect();
     let wall = (monotonic_ns() - t0) as f64 / 1e9;
+    for (_, guard, _) in &mut watching {
+        let _ = guard.stop(Duration::from_secs(3));
+    }
     let ps_code = ps.stop(Duration::from_secs(5));
     let rt_code = rt.stop(Duration::from_secs(5));
     check_stop()?;
@@ -155,9 +181,14 @@ pub fn run(
     let summary = StageSummary {
         stage: "process_set".into(),
         setup: format!(
-            "plant-sim {} (servo on); rt-loop track-peaks {}",
+            "plant-sim {} (servo on); rt-loop track-peaks {}{}",
             io.describe(),
-            controller.describe()
+            controller.describe(),
+            if observers {
+                "; analyzer live (terminal view) and supervisor watch at nice 19"
+            } else {
+                ""
+            }
         ),
         seconds: wall,
         histograms,
@@ -172,6 +203,80 @@ pub fn run(
     };
     summary.write(dir)?;
     Ok(summary)
+}
+
+/// Starts the analyzer's live view in a pseudo-terminal (120 x 40) and `supervisor
+/// watch` on `instance`, as `(name, guard, pid of the program itself)`.
+fn start_observers(
+    bin: &Path,
+    config: &Path,
+    instance: &str,
+    out: &Path,
+) -> Result<Vec<(&'static str, ChildGuard, u32)>, String> {
+    let log = |name: &str| -> Result<Stdio, String> {
+        let p = out.join(format!("{name}.log"));
+        File::create(&p)
+            .map(Stdio::from)
+            .map_err(|e| format!("{}: {e}", p.display()))
+    };
+    let quote = |p: &Path| format!("'{}'", p.display().to_string().replace('\'', r"'\''"));
+    // script(1) gives the view a terminal; the shell sizes it and becomes the analyzer.
+    let view = format!(
+        "stty cols 120 rows 40; exec nice -n 19 {} live --instance {instance} --config {}",
+        quote(&bin.join("analyzer")),
+        quote(config)
+    );
+    let mut analyzer = Command::new("script");
+    analyzer
+        .args(["-qefc", &view, "/dev/null"])
+        .env("TERM", "xterm-256color")
+        .stdin(Stdio::piped())
+        .stdout(log("analyzer-terminal")?)
+        .stderr(log("analyzer")?);
+    let analyzer = ChildGuard::spawn(analyzer, "analyzer (script)")?;
+    let mut watch = Command::new("nice");
+    watch
+        .args(["-n", "19"])
+        .arg(bin.join("supervisor"))
+        .args(["--instance", instance, "watch"])
+        .stdin(Stdio::null())
+        .stdout(log("supervisor")?)
+        .stderr(Stdio::null());
+    let watch = ChildGuard::spawn(watch, "supervisor watch")?;
+    let watch_pid = watch.pid();
+    // The analyzer is script's child once the shell has exec'd it.
+    let mut analyzer_pid = 0;
+    for _ in 0..100 {
+        analyzer_pid = child_named(analyzer.pid(), "analyzer").unwrap_or(0);
+        if analyzer_pid != 0 {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    Ok(vec![
+        ("analyzer", analyzer, analyzer_pid),
+        ("supervisor", watch, watch_pid),
+    ])
+}
+
+/// A child of `parent` whose `comm` is `name`.
+fn child_named(parent: u32, name: &str) -> Option<u32> {
+    std::fs::read_dir("/proc")
+        .ok()?
+        .flatten()
+        .find_map(|entry| {
+            let pid: u32 = entry.file_name().to_str()?.parse().ok()?;
+            let stat = std::fs::read_to_string(entry.path().join("stat")).ok()?;
+            let close = stat.rfind(')')?;
+            let comm = stat.get(stat.find('(')? + 1..close)?;
+            let ppid: u32 = stat
+                .get(close + 1..)?
+                .split_whitespace()
+                .nth(1)?
+                .parse()
+                .ok()?;
+            (ppid == parent && comm == name).then_some(pid)
+        })
 }
 
 /// The first integer after the first occurrence of `label` in `text`.

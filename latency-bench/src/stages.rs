@@ -390,7 +390,7 @@ pub fn run_ping(
     let pong_args = PongArgs {
         transport,
         endpoint: match transport {
-            Transport::Iceoryx2 => endpoint_name.clone(),
+            Transport::Iceoryx2 | Transport::Iceoryx2BusQos => endpoint_name.clone(),
             Transport::Uds | Transport::UdsBlocking => sock_path.display().to_string(),
         },
         setup: pong.clone(),
@@ -399,8 +399,8 @@ pub fn run_ping(
     // The ping's end exists before the child starts; the child is started
     // before this thread's RT set-up, so it inherits neither core nor class.
     match transport {
-        Transport::Iceoryx2 => {
-            let mut end = IoxPing::create(&endpoint_name)?;
+        Transport::Iceoryx2 | Transport::Iceoryx2BusQos => {
+            let mut end = IoxPing::create(&endpoint_name, transport.bus_qos())?;
             let child = ChildGuard::spawn(pong_command(&pong_args, &pong_log)?, "pong")?;
             end.wait_connected(connect_timeout)?;
             measure_ping(&mut end, child, transport, ping, pong, seconds, dir)
@@ -500,8 +500,8 @@ pub fn run_pong(transport: Transport, endpoint: &str, setup: &LoopSetup) -> Resu
     let stop = stop_flag();
     let timeout = Duration::from_secs(10);
     match transport {
-        Transport::Iceoryx2 => {
-            let mut end = IoxPong::connect(endpoint)?;
+        Transport::Iceoryx2 | Transport::Iceoryx2BusQos => {
+            let mut end = IoxPong::connect(endpoint, transport.bus_qos())?;
             setup.apply("pong");
             Ok(pong_loop(&mut end, setup.wait, stop))
         }

@@ -10,7 +10,7 @@ use bus::iceoryx2::port::subscriber::Subscriber;
 use bus::iceoryx2::prelude::*;
 use bus::iceoryx2::service::port_factory::PortFactory as _;
 use bus::iceoryx2::service::port_factory::publish_subscribe::PortFactory;
-use bus::{ActuatorCommand, SensorSample};
+use bus::{ActuatorCommand, Qos, SensorSample};
 use std::io::{ErrorKind, Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
 use std::path::{Path, PathBuf};
@@ -23,6 +23,10 @@ pub enum Transport {
     /// bus configures its sensor and command services (history 0, buffer 2,
     /// safe overflow).
     Iceoryx2,
+    /// Stock iceoryx2 with the bus's own limits (`bus::QOS_SENSOR` and
+    /// `bus::QOS_LATEST`: the sensor queue 2048 deep, up to 8 subscribers and 16
+    /// nodes): what the transport costs with the set's service settings.
+    Iceoryx2BusQos,
     /// A Unix domain stream socket, non-blocking, each payload written as
     /// bytes, busy-polled on both sides (the same loop as iceoryx2's).
     Uds,
@@ -36,6 +40,7 @@ impl Transport {
     pub fn stage(self) -> &'static str {
         match self {
             Transport::Iceoryx2 => "iceoryx2_raw",
+            Transport::Iceoryx2BusQos => "iceoryx2_bus_qos",
             Transport::Uds => "uds",
             Transport::UdsBlocking => "uds_blocking",
         }
@@ -45,9 +50,15 @@ impl Transport {
     pub fn arg(self) -> &'static str {
         match self {
             Transport::Iceoryx2 => "iceoryx2",
+            Transport::Iceoryx2BusQos => "iceoryx2-bus-qos",
             Transport::Uds => "uds",
             Transport::UdsBlocking => "uds-blocking",
         }
+    }
+
+    /// The limits of the iceoryx2 services: the bus's (`Some`) or the stock ones.
+    pub fn bus_qos(self) -> Option<(Qos, Qos)> {
+        (self == Transport::Iceoryx2BusQos).then_some((bus::QOS_SENSOR, bus::QOS_LATEST))
     }
 }
 
@@ -78,18 +89,34 @@ pub trait PongEnd {
 
 type Factory<T> = PortFactory<ipc::Service, T, ()>;
 
-fn open_service<T>(node: &Node<ipc::Service>, name: &str) -> Result<Factory<T>, String>
+/// Opens (creates) `name`: stock limits with a queue of 2 (`qos` `None`), or the bus's.
+fn open_service<T>(
+    node: &Node<ipc::Service>,
+    name: &str,
+    qos: Option<&Qos>,
+) -> Result<Factory<T>, String>
 where
     T: core::fmt::Debug + ZeroCopySend + 'static,
 {
     let service_name =
         ServiceName::new(name).map_err(|e| format!("service name {name:?}: {e:?}"))?;
-    node.service_builder(&service_name)
-        .publish_subscribe::<T>()
-        .history_size(0)
-        .subscriber_max_buffer_size(2)
-        .subscriber_max_borrowed_samples(2)
-        .enable_safe_overflow(true)
+    let builder = node.service_builder(&service_name).publish_subscribe::<T>();
+    let builder = match qos {
+        None => builder
+            .history_size(0)
+            .subscriber_max_buffer_size(2)
+            .subscriber_max_borrowed_samples(2)
+            .enable_safe_overflow(true),
+        Some(q) => builder
+            .history_size(q.history)
+            .subscriber_max_buffer_size(q.buffer)
+            .subscriber_max_borrowed_samples(q.max_borrowed)
+            .enable_safe_overflow(q.safe_overflow)
+            .max_publishers(q.max_publishers)
+            .max_subscribers(q.max_subscribers)
+            .max_nodes(q.max_nodes),
+    };
+    builder
         .open_or_create()
         .map_err(|e| format!("iceoryx2 service {name}: {e:?}"))
 }
@@ -129,15 +156,15 @@ where
     Out: core::fmt::Debug + ZeroCopySend + Copy + 'static,
     In: core::fmt::Debug + ZeroCopySend + Copy + 'static,
 {
-    fn open(out_name: &str, in_name: &str) -> Result<Self, String> {
+    fn open(out_name: &str, in_name: &str, qos: Option<(&Qos, &Qos)>) -> Result<Self, String> {
         let node = NodeBuilder::new()
             .create::<ipc::Service>()
             .map_err(|e| format!("iceoryx2 node: {e:?}"))?;
-        let out_service = open_service::<Out>(&node, out_name)?;
-        let in_service = open_service::<In>(&node, in_name)?;
+        let out_service = open_service::<Out>(&node, out_name, qos.map(|q| q.0))?;
+        let in_service = open_service::<In>(&node, in_name, qos.map(|q| q.1))?;
         let publisher = out_service
             .publisher_builder()
-            .max_loaned_samples(2)
+            .max_loaned_samples(qos.map_or(2, |q| q.0.max_loaned))
             .create()
             .map_err(|e| format!("iceoryx2 publisher {out_name}: {e:?}"))?;
         let subscriber = in_service
@@ -172,9 +199,10 @@ pub type IoxPong = IoxEnd<ActuatorCommand, SensorSample>;
 
 impl IoxPing {
     /// Opens (creates) the services of `endpoint` and the ping's ports.
-    pub fn create(endpoint: &str) -> Result<Self, String> {
+    /// `qos`: the sensor's and the command's limits (`None`: stock).
+    pub fn create(endpoint: &str, qos: Option<(Qos, Qos)>) -> Result<Self, String> {
         let (sensor, command) = service_names(endpoint);
-        Self::open(&sensor, &command)
+        Self::open(&sensor, &command, qos.as_ref().map(|(s, c)| (s, c)))
     }
 
     /// Waits until the pong's ports are connected.
@@ -195,9 +223,10 @@ impl IoxPing {
 
 impl IoxPong {
     /// Opens the services of `endpoint` and the pong's ports.
-    pub fn connect(endpoint: &str) -> Result<Self, String> {
+    /// `qos` as the ping's: the sensor's and the command's limits.
+    pub fn connect(endpoint: &str, qos: Option<(Qos, Qos)>) -> Result<Self, String> {
         let (sensor, command) = service_names(endpoint);
-        Self::open(&command, &sensor)
+        Self::open(&command, &sensor, qos.as_ref().map(|(s, c)| (c, s)))
     }
 }
 

@@ -292,11 +292,31 @@ fn every_stage_and_the_report_run_with_tiny_durations() {
         "period_p999_over_bare_pacing",
         "period_p99_over_cyclictest",
         "round_trip_p50_over_iceoryx2_raw",
+        "round_trip_p99_over_iceoryx2_raw",
+        "io_tick_p99_over_bare_pacing",
         "uds_p50_over_ours",
     ] {
         assert!(
             report["ratios"][ratio]["value"].is_number(),
             "{ratio}: {report}"
+        );
+    }
+    // The stages written flat are one round; the round trip is taken apart into hops.
+    assert_eq!(report["rounds"], 1);
+    for hop in [
+        "io_publish",
+        "transport",
+        "compute",
+        "command_hop",
+        "sum_of_hops",
+    ] {
+        let key = format!("{hop}_p50_us");
+        assert!(
+            report["round_trip_profile"][&key]["median"]
+                .as_f64()
+                .unwrap()
+                > 0.0,
+            "{key}: {report}"
         );
     }
     assert!(report["deadline_misses"].is_object());

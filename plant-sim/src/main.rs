@@ -53,7 +53,8 @@ OUTPUT
                  DIR/plant-sim-round_trip.hlog (tags round_trip = command received
                  minus sample time, reaction = command published minus the grid
                  deadline of the oldest sample it is the first reaction to),
-                 DIR/plant-sim-latency.hlog
+                 DIR/plant-sim-latency.hlog (tags latency = command received
+                 minus published, publish = sample published minus sample time)
                  (HdrHistogram interval logs, 1 s intervals, values in ns) and
                  DIR/plant-sim-timing.txt (p50, p90, p99, p99.9, p99.99, max).
   --record FILE  FILE.npy: NPY v1.0, float64 ('<f8'), C order, shape (N, 6); or

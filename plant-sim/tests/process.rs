@@ -424,6 +424,11 @@ fn sigterm_shuts_down_cleanly_and_writes_the_out_files() {
     let (reaction, _) = tags.get("reaction").expect("reaction tag");
     assert!(reaction.len() > 100, "reaction: {} values", reaction.len());
     assert!(reaction.min() > 0);
+    // The sample's hop inside the I/O process, before it leaves.
+    let bytes = std::fs::read(out.join("plant-sim-latency.hlog")).unwrap();
+    let tags = realtime::timing::read_hlog_by_tag(&bytes).unwrap();
+    let (publish, _) = tags.get("publish").expect("publish tag");
+    assert!(publish.len() > 100, "publish: {} values", publish.len());
     let table = std::fs::read_to_string(out.join("plant-sim-timing.txt")).unwrap();
     for row in [
         "lateness",
@@ -431,6 +436,7 @@ fn sigterm_shuts_down_cleanly_and_writes_the_out_files() {
         "round_trip",
         "latency",
         "reaction",
+        "publish",
         "p99.99",
     ] {
         assert!(table.contains(row), "{table}");

@@ -38,7 +38,8 @@ pub struct TimingIds {
     pub period: TimingId,
     /// Sample published (I/O side) → received here.
     pub transport: TimingId,
-    /// Received → command published (the controller and the publish).
+    /// Received → the command stamped for publishing (the controller's step; the
+    /// publish itself falls in the I/O side's `latency`, command hop).
     pub compute: TimingId,
     /// The sample's time → command published: the loop's latency.
     pub sample_to_command: TimingId,
@@ -510,6 +511,9 @@ impl<C: Clock> RtTask<C> {
         // A failed publish leaves the I/O process without a command: it holds
         // the last one and, after its timeout, drives 0 A by itself.
         let _ = self.ports.command.publish(command);
+        // The next command's chunk is loaned now, off the path from the next sample to
+        // its answer (`BusPublisher::loan_ahead`); a failure here is the next publish's.
+        let _ = self.ports.command.loan_ahead();
 
         let done_ns = self.clock.now_ns();
         if self.last_receive_ns != 0 {
