@@ -65,6 +65,36 @@ pub fn run(
         .arg(&out);
     push_setup_args(&mut rt, controller);
     rt.stdin(Stdio::null()).stderr(log("rt-loop.log")?);
+    // Under `rt-tune hold --shield-core` only this cpuset still has the RT core: rt-loop
+    // starts in it, as run.sh starts it (else its pinning to the core is refused).
+    let rt_cpuset = match std::env::var_os("NANOTRACK_RT_CPUSET") {
+        Some(dir) => {
+            let procs = Path::new(&dir).join("cgroup.procs");
+            Some(
+                std::fs::OpenOptions::new()
+                    .write(true)
+                    .open(&procs)
+                    .map_err(|e| format!("{}: {e}", procs.display()))?,
+            )
+        }
+        None => None,
+    };
+    if let Some(procs) = &rt_cpuset {
+        use std::os::fd::AsRawFd as _;
+        use std::os::unix::process::CommandExt as _;
+        let fd = procs.as_raw_fd();
+        // SAFETY: write(2) on an fd opened before the fork is async-signal-safe; the
+        // closure allocates nothing ("0" is the writer itself).
+        unsafe {
+            rt.pre_exec(move || {
+                if libc::write(fd, b"0\n".as_ptr().cast(), 2) == 2 {
+                    Ok(())
+                } else {
+                    Err(std::io::Error::last_os_error())
+                }
+            });
+        }
+    }
     let mut rt = ChildGuard::spawn(rt, "rt-loop")?;
     std::thread::sleep(Duration::from_millis(300));
     let mut io_cmd = Command::new(bin.join("plant-sim"));
@@ -126,7 +156,18 @@ pub fn run(
     }
     let after: Vec<_> = pids.iter().map(|(_, p)| cpu_ticks(*p)).collect();
     let wall = (monotonic_ns() - t0) as f64 / 1e9;
-    for (_, guard, _) in &mut watching {
+    for (_, guard, pid) in &mut watching {
+        // The analyzer under script(1) first: script does not pass SIGTERM on.
+        if *pid != guard.pid()
+            && let Some(pid) = rustix::process::Pid::from_raw(*pid as i32)
+        {
+            let _ = rustix::process::kill_process(pid, rustix::process::Signal::TERM);
+            // script reaps the analyzer and exits with it.
+            let t0 = std::time::Instant::now();
+            while guard.running() && t0.elapsed() < Duration::from_secs(3) {
+                std::thread::sleep(Duration::from_millis(10));
+            }
+        }
         let _ = guard.stop(Duration::from_secs(3));
     }
     let ps_code = ps.stop(Duration::from_secs(5));

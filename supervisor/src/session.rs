@@ -66,6 +66,29 @@ pub struct Supervisor {
     dead_at_connect: Vec<(Role, Option<i32>)>,
     next_id: u64,
     answer_timeout: Duration,
+    /// The node listing [`Supervisor::status`] last took (see [`LISTING_MAX_AGE`]).
+    listing: Option<(Instant, Vec<bus::Peer>)>,
+}
+
+/// How old the node listing [`Supervisor::status`] uses may be. iceoryx2 lists nodes by
+/// reading and parsing every node's details file on the machine (a few ms with a dozen
+/// nodes: `supervisor watch` polling at 50 Hz took a quarter of a core,
+/// `bench/cpu-bill.sh`), so `status` lists again only when the last listing is this old,
+/// or at once when a process it found alive has exited (`/proc/PID`: gone, or a zombie
+/// not reaped yet): a death is still seen at the next poll; a process that starts is
+/// seen within this age.
+pub const LISTING_MAX_AGE: Duration = Duration::from_millis(200);
+
+/// `pid` is a running process (not gone, not a zombie).
+fn process_runs(pid: i32) -> bool {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+        return false;
+    };
+    // The state follows the command name, which is in parentheses and may hold spaces.
+    let state = stat
+        .rfind(')')
+        .and_then(|close| stat[close + 1..].split_whitespace().next());
+    !matches!(state, Some("Z" | "X" | "x") | None)
 }
 
 /// Dead nodes of `instance` before `Bus::open` cleans them up, so that `status` can still
@@ -127,6 +150,7 @@ impl Supervisor {
             dead_at_connect,
             next_id: (u64::from(std::process::id()) << 32) | 1,
             answer_timeout: ANSWER_TIMEOUT,
+            listing: None,
         })
     }
 
@@ -144,6 +168,27 @@ impl Supervisor {
     /// [`ANSWER_TIMEOUT`]).
     pub fn set_answer_timeout(&mut self, timeout: Duration) {
         self.answer_timeout = timeout;
+    }
+
+    /// The peers of the last node listing, listed again when it is [`LISTING_MAX_AGE`]
+    /// old or a process it found alive has exited.
+    fn peers(&mut self) -> Result<Vec<bus::Peer>, bus::BusError> {
+        let fresh = self.listing.as_ref().is_some_and(|(taken, peers)| {
+            taken.elapsed() < LISTING_MAX_AGE
+                && peers
+                    .iter()
+                    .filter(|p| p.state == PeerState::Alive)
+                    .all(|p| p.pid.is_some_and(process_runs))
+        });
+        if !fresh {
+            let peers = self.bus.peers()?;
+            self.listing = Some((Instant::now(), peers));
+        }
+        Ok(self
+            .listing
+            .as_ref()
+            .map(|(_, p)| p.clone())
+            .unwrap_or_default())
     }
 
     fn drain_heartbeats(&mut self) {
@@ -164,7 +209,7 @@ impl Supervisor {
     pub fn status(&mut self) -> SystemStatus {
         self.drain_heartbeats();
         let now = bus::monotonic_ns();
-        let (liveness, error) = match self.bus.peers() {
+        let (liveness, error) = match self.peers() {
             Ok(peers) => {
                 // `Bus::liveness`'s rule (a live node wins over a dead one) on one listing for
                 // all three roles
