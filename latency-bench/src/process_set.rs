@@ -67,33 +67,9 @@ pub fn run(
     rt.stdin(Stdio::null()).stderr(log("rt-loop.log")?);
     // Under `rt-tune hold --shield-core` only this cpuset still has the RT core: rt-loop
     // starts in it, as run.sh starts it (else its pinning to the core is refused).
-    let rt_cpuset = match std::env::var_os("NANOTRACK_RT_CPUSET") {
-        Some(dir) => {
-            let procs = Path::new(&dir).join("cgroup.procs");
-            Some(
-                std::fs::OpenOptions::new()
-                    .write(true)
-                    .open(&procs)
-                    .map_err(|e| format!("{}: {e}", procs.display()))?,
-            )
-        }
-        None => None,
-    };
-    if let Some(procs) = &rt_cpuset {
-        use std::os::fd::AsRawFd as _;
-        use std::os::unix::process::CommandExt as _;
-        let fd = procs.as_raw_fd();
-        // SAFETY: write(2) on an fd opened before the fork is async-signal-safe; the
-        // closure allocates nothing ("0" is the writer itself).
-        unsafe {
-            rt.pre_exec(move || {
-                if libc::write(fd, b"0\n".as_ptr().cast(), 2) == 2 {
-                    Ok(())
-                } else {
-                    Err(std::io::Error::last_os_error())
-                }
-            });
-        }
+    if let Some(cpuset) = std::env::var_os("NANOTRACK_RT_CPUSET") {
+        realtime::shield::join_cpuset_at_exec(&mut rt, Path::new(&cpuset))
+            .map_err(|e| format!("rt-loop's cpuset: {e}"))?;
     }
     let mut rt = ChildGuard::spawn(rt, "rt-loop")?;
     std::thread::sleep(Duration::from_millis(300));

@@ -301,68 +301,70 @@ pub fn build(dir: &Path) -> Result<(Report, Vec<(String, StageSummary)>), String
     // Like with like, round by round: the set's round trip against the raw ping-pong's
     // (both: command received minus the tick's wake-up, on the ping's clock); the I/O
     // process's tick lateness against the bare loop's (both: wake-up minus deadline).
-    add(
-        "round_trip_p50_over_iceoryx2_raw",
-        "round trip p50 / raw iceoryx2 ping-pong p50",
-        over(
-            per(&p50, "process_set", "round_trip")?,
-            per(&p50, "iceoryx2_raw", "round_trip")?,
-        ),
-        Some(1.2),
-        None,
-    );
-    add(
-        "round_trip_p99_over_iceoryx2_raw",
-        "round trip p99 / raw iceoryx2 ping-pong p99",
-        over(
-            per(&p99, "process_set", "round_trip")?,
-            per(&p99, "iceoryx2_raw", "round_trip")?,
-        ),
-        Some(1.2),
-        None,
-    );
-    add(
-        "io_tick_p99_over_bare_pacing",
-        "I/O process tick lateness p99 / bare pacing loop p99",
-        over(
-            per(&p99, "process_set", "tick_lateness")?,
-            per(&p99, "bare_pacing", "lateness")?,
-        ),
-        Some(1.2),
-        None,
-    );
-    add(
-        "io_tick_p999_over_bare_pacing",
-        "I/O process tick lateness p99.9 / bare pacing loop p99.9",
-        over(
-            per(&p999, "process_set", "tick_lateness")?,
-            per(&p999, "bare_pacing", "lateness")?,
-        ),
-        None,
-        None,
-    );
     // The reaction holds the tick's lateness, both hops and the controller's compute: it
     // is reported beside the bare loop's lateness, not held to 1.2x of it.
-    add(
-        "period_p99_over_bare_pacing",
-        "rt-loop reaction p99 / bare pacing loop lateness p99",
-        over(
-            per(&p99, "process_set", "reaction")?,
-            per(&p99, "bare_pacing", "lateness")?,
-        ),
-        None,
-        None,
+    // (key, what, percentile, numerator, denominator, at most)
+    type Within<'a> = (
+        &'a str,
+        &'a str,
+        &'a dyn Fn(&Dist) -> u64,
+        [&'a str; 2],
+        [&'a str; 2],
+        Option<f64>,
     );
-    add(
-        "period_p999_over_bare_pacing",
-        "rt-loop reaction p99.9 / bare pacing loop lateness p99.9",
-        over(
-            per(&p999, "process_set", "reaction")?,
-            per(&p999, "bare_pacing", "lateness")?,
+    let within: [Within<'_>; 6] = [
+        (
+            "round_trip_p50_over_iceoryx2_raw",
+            "round trip p50 / raw iceoryx2 ping-pong p50",
+            &p50,
+            ["process_set", "round_trip"],
+            ["iceoryx2_raw", "round_trip"],
+            Some(1.2),
         ),
-        None,
-        None,
-    );
+        (
+            "round_trip_p99_over_iceoryx2_raw",
+            "round trip p99 / raw iceoryx2 ping-pong p99",
+            &p99,
+            ["process_set", "round_trip"],
+            ["iceoryx2_raw", "round_trip"],
+            Some(1.2),
+        ),
+        (
+            "io_tick_p99_over_bare_pacing",
+            "I/O process tick lateness p99 / bare pacing loop p99",
+            &p99,
+            ["process_set", "tick_lateness"],
+            ["bare_pacing", "lateness"],
+            Some(1.2),
+        ),
+        (
+            "io_tick_p999_over_bare_pacing",
+            "I/O process tick lateness p99.9 / bare pacing loop p99.9",
+            &p999,
+            ["process_set", "tick_lateness"],
+            ["bare_pacing", "lateness"],
+            None,
+        ),
+        (
+            "period_p99_over_bare_pacing",
+            "rt-loop reaction p99 / bare pacing loop lateness p99",
+            &p99,
+            ["process_set", "reaction"],
+            ["bare_pacing", "lateness"],
+            None,
+        ),
+        (
+            "period_p999_over_bare_pacing",
+            "rt-loop reaction p99.9 / bare pacing loop lateness p99.9",
+            &p999,
+            ["process_set", "reaction"],
+            ["bare_pacing", "lateness"],
+            None,
+        ),
+    ];
+    for (key, what, f, [ns, nh], [ds, dh], max) in within {
+        add(key, what, over(per(f, ns, nh)?, per(f, ds, dh)?), max, None);
+    }
     let cyc = hist(&references["cyclictest"], "cyclictest", "latency")?;
     let against = |values: Vec<u64>, den: u64| -> Vec<f64> {
         values.into_iter().map(|v| ratio(v, den)).collect()

@@ -254,6 +254,36 @@ fn write_control(path: &Path, text: &str) -> std::io::Result<()> {
     f.write_all(text.as_bytes())
 }
 
+/// Makes `command`'s child join the cgroup-v1 cpuset `cpuset` before it executes: the one
+/// `rt-tune hold --shield-core` names in `NANOTRACK_RT_CPUSET`, the only one that still
+/// has the RT core (else the child's pinning to that core is refused). `cgroup.procs` is
+/// opened here; the child writes "0" (itself) to it between fork and exec, as run.sh's
+/// subshell writes its own pid before it execs rt-loop.
+pub fn join_cpuset_at_exec(
+    command: &mut std::process::Command,
+    cpuset: &Path,
+) -> std::io::Result<()> {
+    use std::os::fd::AsRawFd as _;
+    use std::os::unix::process::CommandExt as _;
+    let procs = cpuset.join("cgroup.procs");
+    let file = OpenOptions::new()
+        .write(true)
+        .open(&procs)
+        .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", procs.display())))?;
+    // SAFETY: write(2) on an fd opened before the fork is async-signal-safe; the closure
+    // allocates nothing. It owns the file, so the fd lives as long as the command.
+    unsafe {
+        command.pre_exec(move || {
+            if libc::write(file.as_raw_fd(), b"0\n".as_ptr().cast(), 2) == 2 {
+                Ok(())
+            } else {
+                Err(std::io::Error::last_os_error())
+            }
+        });
+    }
+    Ok(())
+}
+
 /// Formats CPUs as a kernel cpulist (`"0,2-3"`).
 pub fn format_cpu_list(cpus: &[usize]) -> String {
     let mut out = String::new();

@@ -57,15 +57,7 @@ impl Proc {
         nice: i32,
         cpuset: Option<&Path>,
     ) -> Self {
-        use std::os::fd::AsRawFd as _;
         use std::os::unix::process::CommandExt as _;
-        // Opened here, written by the child before exec ("0" = the writer itself).
-        let cpuset_procs = cpuset.map(|c| {
-            std::fs::OpenOptions::new()
-                .write(true)
-                .open(c.join("cgroup.procs"))
-                .unwrap_or_else(|e| panic!("{}/cgroup.procs: {e}", c.display()))
-        });
         let mut command = Command::new(bin(name));
         command.args(args).current_dir(workspace());
         if nice != 0 {
@@ -78,19 +70,9 @@ impl Proc {
                 });
             }
         }
-        if let Some(procs) = &cpuset_procs {
-            let fd = procs.as_raw_fd();
-            // SAFETY: write(2) on an fd opened before the fork is
-            // async-signal-safe; the closure allocates nothing.
-            unsafe {
-                command.pre_exec(move || {
-                    if libc::write(fd, b"0\n".as_ptr().cast(), 2) == 2 {
-                        Ok(())
-                    } else {
-                        Err(std::io::Error::last_os_error())
-                    }
-                });
-            }
+        if let Some(cpuset) = cpuset {
+            realtime::shield::join_cpuset_at_exec(&mut command, cpuset)
+                .unwrap_or_else(|e| panic!("{label}: {e}"));
         }
         Self::spawn_command(label, command, log_dir)
     }
