@@ -72,7 +72,7 @@ pub struct Supervisor {
 
 /// How old the node listing [`Supervisor::status`] uses may be. iceoryx2 lists nodes by
 /// reading and parsing every node's details file on the machine (a few ms with a dozen
-/// nodes: `supervisor watch` polling at 50 Hz took a quarter of a core,
+/// nodes: `supervisor watch` polling at 50 Hz took 13-28 % of a core,
 /// `bench/cpu-bill.sh`), so `status` lists again only when the last listing is this old,
 /// or at once when a process it found alive has exited (`/proc/PID`: gone, or a zombie
 /// not reaped yet): a death is still seen at the next poll; a process that starts is
@@ -205,7 +205,9 @@ impl Supervisor {
     }
 
     /// The latest status: newest heartbeats (drained, never waits), liveness of rt-loop,
-    /// plant-sim and analyzer (one node listing), and since when the loop is in its mode.
+    /// plant-sim and analyzer (one node listing at most [`LISTING_MAX_AGE`] old, taken
+    /// again at once when a process it found alive has exited), and since when the loop
+    /// is in its mode.
     pub fn status(&mut self) -> SystemStatus {
         self.drain_heartbeats();
         let now = bus::monotonic_ns();
