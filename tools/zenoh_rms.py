@@ -15,6 +15,7 @@ samples missing between blocks. Needs only the `eclipse-zenoh` package
 import argparse
 import json
 import math
+import signal
 import struct
 import sys
 import threading
@@ -97,15 +98,17 @@ def main():
 
     session = zenoh.open(conf)
     subscriber = session.declare_subscriber(f"nanotrack/{args.instance}/telemetry", on_block)
-    try:
-        started = time.monotonic()
-        while args.seconds is None or time.monotonic() - started < args.seconds:
-            time.sleep(0.1)
-    except KeyboardInterrupt:
-        pass
-    finally:
-        subscriber.undeclare()
-        session.close()
+    # SIGINT and SIGTERM end the wait, not the close: a KeyboardInterrupt raised
+    # inside session.close() left a traceback instead of a clean exit.
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    started = time.monotonic()
+    while not stop.wait(0.1):
+        if args.seconds is not None and time.monotonic() - started >= args.seconds:
+            break
+    subscriber.undeclare()
+    session.close()
     return 0 if state["printed"] > 0 else 1
 
 

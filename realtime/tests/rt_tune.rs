@@ -75,6 +75,52 @@ fn child_starts_with_empty_signal_mask() {
     std::fs::remove_dir_all(root).unwrap();
 }
 
+/// A background job of a script starts with SIGINT ignored, and exec keeps that;
+/// the holder forwards SIGINT, so its command must start with the default action
+/// (a tuned `./run.sh --headless &` ran on after `kill -INT`: bash cannot trap a
+/// signal ignored at its entry).
+#[test]
+fn a_forwarded_sigint_reaches_a_command_started_from_a_background_job() {
+    use std::os::unix::process::CommandExt;
+    let root = fake_root("sigint-ignored");
+    let mut holder = Command::new(BIN);
+    holder.args(["hold", "--quiet", "--root"]).arg(&root).args([
+        "--",
+        "sh",
+        "-c",
+        "trap 'exit 7' INT; while :; do sleep 0.05; done",
+    ]);
+    // SAFETY: signal is async-signal-safe; the hook runs in the forked child.
+    unsafe {
+        holder.pre_exec(|| {
+            libc::signal(libc::SIGINT, libc::SIG_IGN);
+            Ok(())
+        });
+    }
+    let mut child = holder.spawn().unwrap();
+    let t0 = Instant::now();
+    while rt_runtime(&root) != "-1" {
+        assert!(t0.elapsed() < Duration::from_secs(10), "never applied");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    std::thread::sleep(Duration::from_millis(200));
+    // SAFETY: kill has no memory-safety preconditions; the pid is our child.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if t0.elapsed() > Duration::from_secs(10) {
+            let _ = child.kill();
+            panic!("the command ignored the forwarded SIGINT");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    assert_eq!(status.code(), Some(7), "the command's INT trap ran");
+    assert_eq!(rt_runtime(&root), "950000");
+    std::fs::remove_dir_all(root).unwrap();
+}
+
 #[test]
 fn hold_restores_on_sigterm_and_forwards_it() {
     let root = fake_root("sigterm");

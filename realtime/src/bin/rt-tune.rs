@@ -389,15 +389,24 @@ fn hold(root: &Path, mut opts: TuneOptions, quiet: bool, cmd: &[String]) -> Exit
         command.env("NANOTRACK_RT_CPUSET", cpuset);
     }
     // SAFETY: the hook runs in the forked child before exec and only calls
-    // async-signal-safe functions on locals (sigemptyset, pthread_sigmask, and
-    // rustix's raw prctl and getppid syscalls): CMD starts with an empty signal
-    // mask instead of inheriting ours, and gets SIGTERM when this process dies
-    // (checked against a death before the request).
+    // async-signal-safe functions on locals (sigemptyset, pthread_sigmask,
+    // signal, and rustix's raw prctl and getppid syscalls): CMD starts with an
+    // empty signal mask instead of inheriting ours, with the default action for
+    // the signals this process forwards, and gets SIGTERM when this process
+    // dies (checked against a death before the request).
+    //
+    // The default action matters: a script's background job (`./run.sh &`)
+    // starts with SIGINT and SIGQUIT ignored, exec keeps an ignored
+    // disposition, and bash cannot trap a signal ignored at its entry, so the
+    // SIGINT forwarded to a tuned run.sh was dropped and the set ran on.
     unsafe {
         command.pre_exec(move || {
             let mut empty: libc::sigset_t = core::mem::zeroed();
             libc::sigemptyset(&mut empty);
             libc::pthread_sigmask(libc::SIG_SETMASK, &empty, core::ptr::null_mut());
+            for s in FORWARDED {
+                libc::signal(s, libc::SIG_DFL);
+            }
             let _ = rustix::process::set_parent_process_death_signal(Some(Signal::TERM));
             if rustix::process::getppid() != Some(me) {
                 return Err(std::io::Error::other("rt-tune died before CMD started"));
