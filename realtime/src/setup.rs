@@ -323,6 +323,46 @@ pub fn set_policy(policy: Policy) -> StepOutcome {
     }
 }
 
+/// The calling thread at another nice value until this guard drops, then at
+/// the one it had: for a short burst of work (the autotuning search) that a
+/// process started at nice 19 beside a spinning loop would otherwise stretch
+/// over many seconds. The CPU the burst takes from the other tasks of the core
+/// is the same at either nice value; only when it is taken changes.
+#[derive(Debug)]
+pub struct NiceForScope {
+    before: i32,
+    applied: bool,
+}
+
+impl NiceForScope {
+    /// Asks for `nice` (lowering a nice value needs CAP_SYS_NICE); where it is
+    /// refused the thread keeps its own and [`NiceForScope::applied`] says so.
+    pub fn new(nice: i32) -> Self {
+        // PRIO_PROCESS with who = 0 is the calling thread on Linux.
+        let before = rustix::process::getpriority_process(None).unwrap_or(0);
+        let applied = before == nice || rustix::process::setpriority_process(None, nice).is_ok();
+        Self { before, applied }
+    }
+
+    /// Whether the thread runs at the asked nice value.
+    pub fn applied(&self) -> bool {
+        self.applied
+    }
+
+    /// The nice value the thread had before.
+    pub fn before(&self) -> i32 {
+        self.before
+    }
+}
+
+impl Drop for NiceForScope {
+    fn drop(&mut self) {
+        if self.applied {
+            let _ = rustix::process::setpriority_process(None, self.before);
+        }
+    }
+}
+
 /// SCHED_OTHER (static priority 0) for the current thread; its nice value
 /// is not touched.
 fn set_other() -> StepOutcome {
@@ -558,6 +598,29 @@ mod tests {
         .join()
         .unwrap();
         assert_eq!(slack, Some(1));
+    }
+
+    #[test]
+    fn nice_for_scope_puts_the_nice_value_back() {
+        let (before, inside, raised, after) = std::thread::spawn(|| {
+            let get = || rustix::process::getpriority_process(None).unwrap();
+            let before = get();
+            let target = (before + 3).min(19);
+            let guard = NiceForScope::new(target);
+            let inside = get();
+            let raised = guard.applied();
+            drop(guard);
+            (before, inside, raised, get())
+        })
+        .join()
+        .unwrap();
+        // Raising a nice value is allowed for everyone; lowering it back needs
+        // CAP_SYS_NICE (root here and in CI).
+        assert!(raised);
+        assert_eq!(inside, (before + 3).min(19));
+        if rustix::process::geteuid().is_root() {
+            assert_eq!(after, before);
+        }
     }
 
     #[test]

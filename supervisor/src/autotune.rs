@@ -117,6 +117,32 @@ pub struct AutotuneOutcome {
 }
 
 /// Runs the experiment; every exit leaves the loop safe (`experiment::leave_safe`).
+/// What the loop counted while the search ran: rt-loop's deadline misses and stalls
+/// between the heartbeat before it and the first one after it (real time only; the
+/// interval spans the search and up to two heartbeat periods around it).
+fn loop_cost(before: Option<bus::RtLoopStatus>, sup: &mut Supervisor) -> Option<String> {
+    let before = before?;
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(1);
+    loop {
+        let after = sup.status().rt?;
+        if after.status_seq > before.status_seq + 1 || std::time::Instant::now() > deadline {
+            if after.status_seq == before.status_seq {
+                return None;
+            }
+            return Some(format!(
+                "{} deadline misses and {} stalls in the {:.2} s between two heartbeats",
+                after.deadline_misses - before.deadline_misses,
+                after.stalls - before.stalls,
+                after.published_ns.saturating_sub(before.published_ns) as f64 / 1e9,
+            ));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
+/// The nice value the search runs at (the loops' own): see [`run`].
+const SEARCH_NICE: i32 = 0;
+
 pub fn run(
     sup: &mut Supervisor,
     settings: &Settings,
@@ -155,8 +181,24 @@ pub fn run(
             measure_disturbance(settings, &lock, Some(floor))
         })?;
         let started = std::time::Instant::now();
-        let tuned: Autotuned = autotune(settings, &measured.specs, &measured.spectrum, rules)
-            .map_err(|e| ExperimentError::Analysis(e.to_string()))?;
+        // In real time the supervisor runs at nice 19 beside the spinning I/O process
+        // and gets ~1.5 % of core 0: the search's ~0.2 s of CPU took 14-20 s. At the
+        // loops' nice value it takes the same CPU from them in well under a second,
+        // between the two measured windows (neither is being judged meanwhile).
+        let search_nice = realtime::setup::NiceForScope::new(SEARCH_NICE);
+        if !search_nice.applied() {
+            (run.log)(&format!(
+                "  (the search stays at nice {}: nice {SEARCH_NICE} refused)",
+                search_nice.before()
+            ));
+        }
+        let loop_before = run.sup.status().rt;
+        let tuned = autotune(settings, &measured.specs, &measured.spectrum, rules);
+        drop(search_nice);
+        if let Some(cost) = loop_cost(loop_before, run.sup) {
+            (run.log)(&format!("  the loop meanwhile: {cost}"));
+        }
+        let tuned: Autotuned = tuned.map_err(|e| ExperimentError::Analysis(e.to_string()))?;
         let search_s = started.elapsed().as_secs_f64();
         let chosen = &tuned.chosen;
         (run.log)(&format!(
