@@ -52,16 +52,25 @@ pub struct AutotuneRules {
     pub current_crest: f64,
 }
 
+impl AutotuneRules {
+    /// The rules of the settings' `[autotune]` section (validated with the settings).
+    pub fn from_settings(settings: &Settings) -> Self {
+        let a = &settings.autotune;
+        Self {
+            crossover_hz: a.crossover_hz,
+            gamma: a.gamma,
+            min_modulus_margin: a.min_modulus_margin,
+            min_gain_margin_db: a.min_gain_margin_db,
+            min_phase_margin_deg: a.min_phase_margin_deg,
+            current_crest: a.current_crest,
+        }
+    }
+}
+
+/// The paper's settings' `[autotune]` (config/paper.toml), for tests and benchmarks.
 impl Default for AutotuneRules {
     fn default() -> Self {
-        Self {
-            crossover_hz: [150.0, 500.0],
-            gamma: [1.5, 10.0],
-            min_modulus_margin: 0.5,
-            min_gain_margin_db: 6.0,
-            min_phase_margin_deg: 30.0,
-            current_crest: 4.0,
-        }
+        Self::from_settings(&Settings::paper())
     }
 }
 

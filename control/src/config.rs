@@ -285,6 +285,36 @@ pub struct RecorderSettings {
     pub miss_burst: u64,
 }
 
+/// `[autotune]`: what `supervisor experiment autotune` may choose and the floors its
+/// choice must respect (issue 20). Read by the supervisor only; here so that the one
+/// settings file says it and is checked as a whole.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AutotuneSettings {
+    /// The crossovers searched, `[lo, hi]` (Hz; 0 < lo < hi < f_s/2).
+    pub crossover_hz: [f64; 2],
+    /// The γ of eq. (4)-(7) searched, `[lo, hi]` (0 < lo < hi).
+    pub gamma: [f64; 2],
+    /// min |1 + L| at least this (0 < m ≤ 1; the paper's C_mp has 0.47).
+    pub min_modulus_margin: f64,
+    /// Every gain margin at least this (dB, ≥ 0).
+    pub min_gain_margin_db: f64,
+    /// The phase margin at least this (degrees, 0 ≤ φ < 90).
+    pub min_phase_margin_deg: f64,
+    /// The predicted current rms times this stays within `actuator.current_limit_a` (≥ 1).
+    pub current_crest: f64,
+    /// Measured worse than predicted by more than this fraction (0 ≤ x ≤ 1), or worse than
+    /// the configured C_mp: the configured C_mp comes back.
+    pub revert_above_predicted: f64,
+}
+
+impl Default for AutotuneSettings {
+    /// config/paper.toml's.
+    fn default() -> Self {
+        Settings::paper().autotune
+    }
+}
+
 /// The whole configuration (`config/paper.toml`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -315,6 +345,10 @@ pub struct Settings {
     pub rt_loop: RtLoopSettings,
     /// `[recorder]`.
     pub recorder: RecorderSettings,
+    /// `[autotune]`; the paper's where a file has none (the settings that recordings
+    /// written before it carry).
+    #[serde(default)]
+    pub autotune: AutotuneSettings,
 }
 
 /// The highest sample rate accepted (`sampling.fs_hz`): a 10 µs period, about
@@ -660,6 +694,66 @@ impl Settings {
         if r.miss_burst == 0 {
             c.fail("recorder.miss_burst", "must be at least 1 (got 0)".into());
         }
+        let a = &self.autotune;
+        let nyquist = self.sampling.fs_hz / 2.0;
+        let ordered = |r: [f64; 2], top: f64| {
+            r.iter().all(|v| v.is_finite()) && 0.0 < r[0] && r[0] < r[1] && r[1] < top
+        };
+        if !ordered(a.crossover_hz, nyquist) {
+            c.fail(
+                "autotune.crossover_hz",
+                format!(
+                    "must be [lo, hi] with 0 < lo < hi < f_s/2 = {nyquist} Hz (got {:?})",
+                    a.crossover_hz
+                ),
+            );
+        }
+        if !ordered(a.gamma, f64::INFINITY) {
+            c.fail(
+                "autotune.gamma",
+                format!("must be [lo, hi] with 0 < lo < hi (got {:?})", a.gamma),
+            );
+        }
+        let within = |v: f64, lo: f64, hi: f64| v.is_finite() && lo <= v && v <= hi;
+        if !(within(a.min_modulus_margin, 0.0, 1.0) && a.min_modulus_margin > 0.0) {
+            c.fail(
+                "autotune.min_modulus_margin",
+                format!(
+                    "must be above 0 and at most 1 (got {})",
+                    a.min_modulus_margin
+                ),
+            );
+        }
+        if !within(a.min_gain_margin_db, 0.0, f64::MAX) {
+            c.fail(
+                "autotune.min_gain_margin_db",
+                format!("must be at least 0 dB (got {})", a.min_gain_margin_db),
+            );
+        }
+        if !(within(a.min_phase_margin_deg, 0.0, 90.0) && a.min_phase_margin_deg < 90.0) {
+            c.fail(
+                "autotune.min_phase_margin_deg",
+                format!(
+                    "must be at least 0 and below 90 degrees (got {})",
+                    a.min_phase_margin_deg
+                ),
+            );
+        }
+        if !within(a.current_crest, 1.0, f64::MAX) {
+            c.fail(
+                "autotune.current_crest",
+                format!("must be at least 1 (got {})", a.current_crest),
+            );
+        }
+        if !within(a.revert_above_predicted, 0.0, 1.0) {
+            c.fail(
+                "autotune.revert_above_predicted",
+                format!(
+                    "must be a fraction from 0 to 1 (got {})",
+                    a.revert_above_predicted
+                ),
+            );
+        }
         match first {
             Some(e) => Err(e),
             None => Ok(()),
@@ -995,6 +1089,71 @@ mod tests {
             invalid_field(with("miss_burst = 1000", "miss_burst = 0")),
             "recorder.miss_burst"
         );
+    }
+
+    #[test]
+    fn the_autotune_settings_are_checked() {
+        let paper = Settings::paper().autotune;
+        assert_eq!(
+            (paper.crossover_hz, paper.gamma, paper.min_modulus_margin),
+            ([150.0, 500.0], [1.5, 10.0], 0.5)
+        );
+        let refused = [
+            (
+                "crossover_hz = [150.0, 500.0]",
+                "crossover_hz = [500.0, 150.0]",
+                "autotune.crossover_hz",
+            ),
+            (
+                "crossover_hz = [150.0, 500.0]",
+                "crossover_hz = [150.0, 10000.0]",
+                "autotune.crossover_hz",
+            ),
+            (
+                "gamma = [1.5, 10.0]",
+                "gamma = [0.0, 10.0]",
+                "autotune.gamma",
+            ),
+            (
+                "min_modulus_margin = 0.5",
+                "min_modulus_margin = 0.0",
+                "autotune.min_modulus_margin",
+            ),
+            (
+                "min_modulus_margin = 0.5",
+                "min_modulus_margin = 1.5",
+                "autotune.min_modulus_margin",
+            ),
+            (
+                "min_gain_margin_db = 6.0",
+                "min_gain_margin_db = -1.0",
+                "autotune.min_gain_margin_db",
+            ),
+            (
+                "min_phase_margin_deg = 30.0",
+                "min_phase_margin_deg = 90.0",
+                "autotune.min_phase_margin_deg",
+            ),
+            (
+                "current_crest = 4.0",
+                "current_crest = 0.5",
+                "autotune.current_crest",
+            ),
+            (
+                "revert_above_predicted = 0.1",
+                "revert_above_predicted = -0.1",
+                "autotune.revert_above_predicted",
+            ),
+            (
+                "revert_above_predicted = 0.1",
+                "revert_above_predicted = nan",
+                "autotune.revert_above_predicted",
+            ),
+        ];
+        for (from, to, field) in refused {
+            assert!(PAPER_TOML.contains(from), "{from}");
+            assert_eq!(invalid_field(with(from, to)), field, "{to}");
+        }
     }
 
     #[test]

@@ -5,7 +5,7 @@
 //! lines, for the smallest predicted rms under the margin floors; the chosen controller
 //! passes the full gate, is sent to rt-loop (which proves it again and swaps track-peaks'
 //! controller bumplessly), and its error is measured. Worse than predicted by more than
-//! 10 %, or worse than the baseline, and the configured controller comes back.
+//! `autotune.revert_above_predicted` (10 %), or worse than the baseline, and the configured controller comes back.
 
 use crate::auto_peaks::{FloorRecord, LOCK_SAMPLES, measure_disturbance, peak_design_of, window};
 use crate::capture::Record;
@@ -79,7 +79,7 @@ pub struct AutotuneResults {
     /// The tuned controller's window, likewise.
     pub tuned_window: WindowFigures,
     /// The configured controller came back (the tuned one was worse than predicted by
-    /// more than 10 %, or worse than the baseline; judged on the clean blocks when both
+    /// more than `autotune.revert_above_predicted` (10 %), or worse than the baseline; judged on the clean blocks when both
     /// windows have at least half of theirs clean).
     pub reverted: bool,
     /// The lines the peak filters were placed on (Hz).
@@ -117,6 +117,13 @@ pub struct AutotuneOutcome {
 }
 
 /// Runs the experiment; every exit leaves the loop safe (`experiment::leave_safe`).
+/// Whether the configured controller comes back: the tuned one measured worse than
+/// predicted by more than `tolerance` (a fraction: the prediction was wrong, so the
+/// search's choice is not to be trusted), or worse than the configured one.
+fn reverts(tuned_nm: f64, predicted_nm: f64, baseline_nm: f64, tolerance: f64) -> bool {
+    tuned_nm > (1.0 + tolerance) * predicted_nm || tuned_nm > baseline_nm
+}
+
 /// What the loop counted while the search ran: rt-loop's deadline misses and stalls
 /// between the heartbeat before it and the first one after it (real time only; the
 /// interval spans the search and up to two heartbeat periods around it).
@@ -249,7 +256,12 @@ pub fn run(
         (run.log)(&format!(
             "  {tuned_nm:.2} nm rms ({tuned_judged:.2} judged; the configured C_mp {baseline_judged:.2})"
         ));
-        let reverted = tuned_judged > 1.1 * chosen.predicted_nm || tuned_judged > baseline_judged;
+        let reverted = reverts(
+            tuned_judged,
+            chosen.predicted_nm,
+            baseline_judged,
+            settings.autotune.revert_above_predicted,
+        );
         if reverted {
             (run.log)(
                 "  worse than predicted or than the baseline: the configured C_mp comes back",
@@ -470,4 +482,22 @@ pub fn render(results: &AutotuneResults, settings: &Settings) -> String {
     );
     out.push_str(&crate::experiment::render_trips(&results.trips));
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::reverts;
+
+    #[test]
+    fn the_configured_controller_comes_back_when_the_tuned_one_disappoints() {
+        // As predicted and better than the configured: kept.
+        assert!(!reverts(13.5, 13.4, 15.1, 0.1));
+        // Worse than predicted, but within the tolerance: kept.
+        assert!(!reverts(14.7, 13.4, 15.1, 0.1));
+        // Worse than predicted by more than the tolerance, though better than before.
+        assert!(reverts(14.8, 13.4, 15.1, 0.1));
+        assert!(reverts(13.5, 13.4, 15.1, 0.0));
+        // Better than predicted, but worse than the configured controller.
+        assert!(reverts(15.2, 16.0, 15.1, 0.1));
+    }
 }

@@ -153,7 +153,7 @@ enum ExperimentArg {
     /// Disturbance-aware autotuning (issue 20), robot servo on: the configured C_mp, the
     /// disturbance under C_m, the search over the crossover and γ of eq. (4)-(7) with
     /// peak filters on the lines, the chosen controller switched in (reverted if worse
-    /// than predicted by more than 10 % or worse than the configured one).
+    /// than predicted by more than autotune.revert_above_predicted, 10 %, or worse than the configured one).
     Autotune,
     /// Only the identification with C_60, the fit and the notch proposal (issue 15).
     Identify,
@@ -455,7 +455,7 @@ fn experiment(
         let outcome = supervisor::autotune::run(
             &mut sup,
             &settings,
-            &control::autotune::AutotuneRules::default(),
+            &control::autotune::AutotuneRules::from_settings(&settings),
             Some(std::sync::Arc::clone(signals.flag())),
             &mut log,
         )

@@ -61,3 +61,50 @@ fn run_sh_autotune_beats_the_paper_with_a_better_margin() {
     let md = std::fs::read_to_string(out.join("autotune.md")).unwrap();
     assert!(md.contains("autotune.png"), "{md}");
 }
+
+/// The search honours the settings' `[autotune]` section: with the crossover and γ held to
+/// a narrow range away from the paper's optimum (f_c ≈ 395 Hz, γ 10), the chosen design
+/// lies in that range, and it still beats the configured C_mp by less.
+#[test]
+fn run_sh_autotune_searches_the_configured_range() {
+    let _serial = serial();
+    let paper =
+        std::fs::read_to_string(testkit::bins::workspace().join("config/paper.toml")).unwrap();
+    let narrowed = paper
+        .replacen(
+            "crossover_hz = [150.0, 500.0]",
+            "crossover_hz = [250.0, 260.0]",
+            1,
+        )
+        .replacen("gamma = [1.5, 10.0]", "gamma = [3.0, 3.2]", 1);
+    assert_ne!(narrowed, paper, "config/paper.toml's [autotune] changed");
+    let config = std::env::temp_dir().join(format!("autotune-range-{}.toml", std::process::id()));
+    std::fs::write(&config, narrowed).unwrap();
+    let (scratch, _) = lockstep_run(
+        "autotune-range",
+        &[
+            "--experiment",
+            "autotune",
+            "--config",
+            config.to_str().unwrap(),
+        ],
+        Duration::from_secs(300),
+    );
+    let _ = std::fs::remove_file(&config);
+    let json = read_json(&scratch.path("out").join("autotune.json"));
+    let design = &json["design"];
+    let (fc, gamma) = (
+        design["crossover_hz"].as_f64().unwrap(),
+        design["gamma"].as_f64().unwrap(),
+    );
+    assert!(
+        (250.0..=260.0).contains(&fc),
+        "crossover {fc} Hz in {json:#}"
+    );
+    assert!((3.0..=3.2).contains(&gamma), "γ {gamma} in {json:#}");
+    let tuned = json["tuned_nm"].as_f64().unwrap();
+    assert!(
+        tuned > 13.8,
+        "the narrowed range cannot reach the optimum: {tuned} nm"
+    );
+}
