@@ -654,6 +654,10 @@ pub struct ControlThread {
     /// A peak-filter design being proven on its worker thread, with the request it came
     /// in (answered when the proof is done; the heartbeat goes on meanwhile).
     pub proof: Option<PendingProof>,
+    /// Set by the stop signals (`realtime::signals::StopSignals`).
+    pub stop_requested: Arc<std::sync::atomic::AtomicBool>,
+    /// `--duration`'s end (`CLOCK_MONOTONIC` ns).
+    pub deadline_ns: Option<u64>,
 }
 
 /// The mode service's request as the control thread holds it until it answers.
@@ -1060,6 +1064,15 @@ impl ControlThread {
         let mut recent = None;
         let mut next_loss_report = 1;
         loop {
+            // A stop signal or the end of --duration stops the RT thread from here, at
+            // this thread's 10 ms pace: a watcher thread of its own woke 200 times a
+            // second on the I/O process's core and preempted its sample clock
+            // (BENCHMARKS.md, "Performance that survives the noise").
+            if self.stop_requested.load(Relaxed)
+                || self.deadline_ns.is_some_and(|d| monotonic_ns() >= d)
+            {
+                self.shared.stop.store(true, Relaxed);
+            }
             // The I/O side first: no request is served for a loop that
             // would close with an I/O process of another rate or limit.
             if let Err(why) = self.check_io() {

@@ -359,30 +359,11 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
         params.wait
     );
 
-    // This (control) thread and the watcher never run on the RT core.
+    // This (control) thread never runs on the RT core.
     let off_core = realtime::setup::keep_off_core(cli.core);
     if off_core.is_refused() {
         eprintln!("rt-loop: warning: {off_core}");
     }
-
-    // The stop watcher: signals and --duration set `shared.stop`.
-    let watcher_shared = Arc::clone(&shared);
-    let deadline = cli.duration.map(|d| start_ns + (d * 1e9) as u64);
-    let watcher = std::thread::Builder::new()
-        .name("rt-loop-stop".into())
-        .spawn(move || {
-            while !stop.load(Relaxed)
-                && !watcher_shared.finished.load(Relaxed)
-                && deadline.is_none_or(|d| monotonic_ns() < d)
-            {
-                std::thread::sleep(std::time::Duration::from_millis(5));
-            }
-            watcher_shared.stop.store(true, Relaxed);
-        });
-    let watcher = match watcher {
-        Ok(w) => w,
-        Err(e) => return Err(Fail::failed(format!("cannot start the stop watcher: {e}"))),
-    };
 
     let control = ControlThread {
         server,
@@ -405,6 +386,8 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
         io_status,
         io_expectation,
         proof: None,
+        stop_requested: stop,
+        deadline_ns: cli.duration.map(|d| start_ns + (d * 1e9) as u64),
     };
     // A panic of the control thread (this one) is caught here so that the
     // RT thread is stopped and the process exits like for any panic; the
@@ -416,7 +399,6 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
         control_shared.stop.store(true, Relaxed);
     }
     let rt_panicked = rt_thread.join().is_err();
-    let _ = watcher.join();
     let failed = rt_panicked
         || control_panicked
         || rt_loop::shared::PANICKED.load(Relaxed)

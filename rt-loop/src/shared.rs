@@ -7,7 +7,8 @@ use control::tracking::{MAX_TRACKED, TrackingBank};
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering::Relaxed};
 
 /// Shared between the RT thread and the control thread. Each field has one
-/// writer: the RT thread, except `stop` (the stop watcher) and
+/// writer: the RT thread, except `stop` (the control thread, on a stop signal or the end of
+/// `--duration`; the main thread after a panic of the control thread) and
 /// `servo_request` (the control thread, from an accepted request).
 #[derive(Debug, Default)]
 pub struct SharedStatus {
