@@ -50,6 +50,9 @@
 #                            tracked (their frequency follows the line within
 #                            a range rt-loop proves first), the error followed
 #                            to 1 s past a configured sweep's end
+#   --plant FILE             with --experiment autotune: d̂ and the predictions
+#                            on this fitted [plant] (the plant.toml of
+#                            --experiment identify) instead of the config's
 #   --web [ADDR]             the analyzer as the web view, `analyzer serve`, on
 #                            ADDR (default 127.0.0.1:8080; docs/web.md): the
 #                            error PSD, |S|, loop timing and health in a
@@ -99,7 +102,7 @@ set -euo pipefail
 cd "$(dirname "$0")"
 
 lockstep=0 interactive=0 headless=0 instance=nanotrack out=out io_cmd=""
-experiment=paper config=config/paper.toml track=()
+experiment=paper config=config/paper.toml track=() plant=()
 tune=auto tuned=0 web="" allow_control=0 zenoh=""
 args=("$@")
 while [ $# -gt 0 ]; do
@@ -116,6 +119,7 @@ while [ $# -gt 0 ]; do
     --experiment) experiment="$2"; shift ;;
     --config) config="$2"; shift ;;
     --track) track=(--track) ;;
+    --plant) plant=(--plant "$2"); shift ;;
     --web)
       # An optional address follows (anything that is not the next option).
       if [ $# -gt 1 ] && [ "${2#--}" = "$2" ]; then web="$2"; shift; else web=127.0.0.1:8080; fi ;;
@@ -134,6 +138,9 @@ case "$experiment" in
 esac
 if [ "${#track[@]}" -gt 0 ] && [ "$experiment" != auto-peaks ]; then
   echo "run.sh: --track goes with --experiment auto-peaks only" >&2; exit 2
+fi
+if [ "${#plant[@]}" -gt 0 ] && [ "$experiment" != autotune ]; then
+  echo "run.sh: --plant goes with --experiment autotune" >&2; exit 2
 fi
 if [ ! -r "$config" ]; then
   echo "run.sh: cannot read the config '$config'" >&2; exit 2
@@ -321,7 +328,7 @@ supervisor_nice=19
 # In the background and waited for, so that a signal (the parent-death
 # SIGTERM from rt-tune, a SIGTERM) ends the run at once.
 nice -n "$supervisor_nice" "$bin/supervisor" --instance "$instance" experiment "$experiment" \
-  --config "$config" --json "$out/$experiment.json" --report "$out" "${track[@]}" &
+  --config "$config" --json "$out/$experiment.json" --report "$out" "${track[@]}" "${plant[@]}" &
 pids+=($!)
 wait $!
 rc=$?

@@ -92,6 +92,11 @@ pub struct AutotuneResults {
     pub trips: Vec<TripReport>,
     /// The set ran in lockstep.
     pub lockstep: bool,
+    /// The plant d̂ and the predictions were made on: `configured`, or the fitted
+    /// `[plant]`'s file (`--plant`).
+    pub plant: String,
+    /// The notches the model's modes call for (eq. (10)'s rule), beside the running ones.
+    pub notches_from_model: Option<NotchesFromModel>,
 }
 
 fn pid_spec(pid: &PidGainSettings) -> PidSpec {
@@ -150,14 +155,108 @@ fn loop_cost(before: Option<bus::RtLoopStatus>, sup: &mut Supervisor) -> Option<
 /// The nice value the search runs at (the loops' own): see [`run`].
 const SEARCH_NICE: i32 = 0;
 
+/// The plant the disturbance is estimated with and every prediction is made on.
+#[derive(Clone, Debug)]
+pub enum PlantModel {
+    /// The settings' `[plant]`.
+    Configured,
+    /// A fitted `[plant]` (the `plant.toml` of `experiment identify --report DIR`), named by
+    /// where it came from.
+    Fitted {
+        /// The settings with the fitted `[plant]` (validated).
+        settings: Box<Settings>,
+        /// The file it was read from.
+        source: String,
+    },
+}
+
+impl PlantModel {
+    /// Reads a fitted `[plant]` TOML fragment into the settings (refused naming the field
+    /// or the parse error; the settings stay as they are).
+    pub fn fitted(settings: &Settings, fragment: &str, source: &str) -> Result<Self, String> {
+        let fitted = settings
+            .with_plant_toml(fragment)
+            .map_err(|e| format!("{source}: {e}"))?;
+        Ok(Self::Fitted {
+            settings: Box::new(fitted),
+            source: source.to_owned(),
+        })
+    }
+
+    /// The settings the estimates and predictions are made with.
+    fn settings<'a>(&'a self, configured: &'a Settings) -> &'a Settings {
+        match self {
+            Self::Configured => configured,
+            Self::Fitted { settings, .. } => settings,
+        }
+    }
+
+    /// For the JSON and the log: `configured` or the file.
+    pub fn name(&self) -> String {
+        match self {
+            Self::Configured => "configured".to_owned(),
+            Self::Fitted { source, .. } => source.clone(),
+        }
+    }
+}
+
+/// The notches the rule of eq. (10) proposes for the model's modes (issue 15's proposal,
+/// `ident::notches`), beside the running ones. They are reported, not switched in: the
+/// mode request carries the PID and the peak filters of track-peaks, not its notches.
+#[derive(Clone, Debug, Serialize)]
+pub struct NotchesFromModel {
+    /// The proposal, increasing in frequency.
+    pub proposed: Vec<control::config::NotchSettings>,
+    /// The proposal's loop is stable and above the floor.
+    pub accepted: bool,
+    /// The largest |proposed − running| centre frequency (Hz), where both have as many.
+    pub max_shift_hz: Option<f64>,
+}
+
+fn notches_from_model(configured: &Settings, model: &Settings) -> Option<NotchesFromModel> {
+    let params = ident::model::ModelParams::from_plant(&model.plant());
+    let rule = ident::IdentConfig::default().notch_rule;
+    let proposal = ident::notches::propose_notches(configured, &params, &rule).ok()?;
+    let proposed: Vec<_> = proposal.notches.iter().map(|n| n.notch.clone()).collect();
+    let running = &configured.tracking.notches;
+    let max_shift_hz = (proposed.len() == running.len()).then(|| {
+        proposed
+            .iter()
+            .zip(running)
+            .map(|(p, r)| (p.freq_hz - r.freq_hz).abs())
+            .fold(0.0, f64::max)
+    });
+    Some(NotchesFromModel {
+        proposed,
+        accepted: proposal.accepted,
+        max_shift_hz,
+    })
+}
+
 pub fn run(
     sup: &mut Supervisor,
-    settings: &Settings,
+    configured: &Settings,
+    plant: &PlantModel,
     rules: &AutotuneRules,
     stop: Option<Arc<AtomicBool>>,
     log: &mut dyn FnMut(&str),
 ) -> Result<AutotuneOutcome, ExperimentError> {
-    crate::experiment::run_with_default_durations(sup, settings, stop, log, |run| {
+    // d̂ = e/S and every prediction on the model (the fitted plant where one is given);
+    // what runs and what comes back on a revert is the configured controller.
+    let settings = plant.settings(configured);
+    let notches = notches_from_model(configured, settings);
+    crate::experiment::run_with_default_durations(sup, configured, stop, log, |run| {
+        (run.log)(&format!(
+            "the plant model: {}{}",
+            plant.name(),
+            notches
+                .as_ref()
+                .and_then(|n| n.max_shift_hz)
+                .map(|hz| format!(
+                    "; the notches its modes call for are within {hz:.1} Hz of the running ones"
+                ))
+                .unwrap_or_default()
+        ));
         run.servo_on_and_analyze()?;
         run.ask_when_settled("track", Request::mode(Mode::Track))?;
         (run.log)("the configured C_mp, robot servo on");
@@ -260,15 +359,15 @@ pub fn run(
             tuned_judged,
             chosen.predicted_nm,
             baseline_judged,
-            settings.autotune.revert_above_predicted,
+            configured.autotune.revert_above_predicted,
         );
         if reverted {
             (run.log)(
                 "  worse than predicted or than the baseline: the configured C_mp comes back",
             );
             let back = Request::peak_filters(true)
-                .with_peak_design(peak_design_of(&settings.tracking.peak_filters)?)
-                .with_tracking_pid(pid_spec(&settings.tracking.pid));
+                .with_peak_design(peak_design_of(&configured.tracking.peak_filters)?)
+                .with_tracking_pid(pid_spec(&configured.tracking.pid));
             run.ask("configured controller back", back)?;
         }
         run.ask("analyze", Request::mode(Mode::Analyze))?;
@@ -301,6 +400,8 @@ pub fn run(
             search_s,
             trips: std::mem::take(&mut run.trips),
             lockstep: baseline.lockstep,
+            plant: plant.name(),
+            notches_from_model: notches.clone(),
         };
         Ok(AutotuneOutcome {
             results,
@@ -436,6 +537,20 @@ pub fn render(results: &AutotuneResults, settings: &Settings) -> String {
         ),
     ] {
         let _ = writeln!(out, "{name:<34} {a:>14.4e} {b:>14.4e}");
+    }
+    let _ = writeln!(out, "plant model: {}", results.plant);
+    if let Some(n) = &results.notches_from_model {
+        let _ = writeln!(
+            out,
+            "notches its modes call for (eq. (10)'s rule, not switched in): {:?} Hz{}",
+            n.proposed
+                .iter()
+                .map(|n| (n.freq_hz * 10.0).round() / 10.0)
+                .collect::<Vec<_>>(),
+            n.max_shift_hz
+                .map(|hz| format!(", within {hz:.1} Hz of the running ones"))
+                .unwrap_or_default()
+        );
     }
     let clean = |w: &WindowFigures| {
         w.clean_nm.map_or_else(

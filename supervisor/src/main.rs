@@ -133,6 +133,11 @@ enum Command {
         /// lines came to rest; the JSON gains `tracking`.
         #[arg(long)]
         track: bool,
+        /// autotune: estimate d̂ = e/S and make every prediction on this fitted `[plant]`
+        /// (the plant.toml that `experiment identify --report DIR` writes) instead of the
+        /// config's; the JSON's `plant` names it.
+        #[arg(long, value_name = "FILE")]
+        plant: Option<std::path::PathBuf>,
     },
     /// Removes what dead processes of this instance left in shared memory
     /// (iceoryx2 dead-node cleanup); run before starting a set.
@@ -302,10 +307,16 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             json,
             report,
             track,
+            plant,
         } => {
             if track && !matches!(which, ExperimentArg::AutoPeaks) {
                 return Err(Fail::bad_input(
                     "--track goes with `experiment auto-peaks` only".to_owned(),
+                ));
+            }
+            if plant.is_some() && !matches!(which, ExperimentArg::Autotune) {
+                return Err(Fail::bad_input(
+                    "--plant goes with `experiment autotune` only".to_owned(),
                 ));
             }
             experiment(
@@ -315,6 +326,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
                 json.as_deref(),
                 report.as_deref(),
                 track,
+                plant.as_deref(),
             )?
         }
         Command::Cleanup => cleanup(instance)?,
@@ -426,9 +438,24 @@ fn experiment(
     json: Option<&std::path::Path>,
     report: Option<&std::path::Path>,
     track: bool,
+    plant: Option<&std::path::Path>,
 ) -> Result<Exit, Fail> {
     use supervisor::experiment;
     let settings = app::load_settings(config)?;
+    // A fitted plant that cannot be read or is invalid is refused before anything moves.
+    let plant_model = match plant {
+        None => supervisor::autotune::PlantModel::Configured,
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| Fail::bad_input(format!("--plant {}: {e}", path.display())))?;
+            supervisor::autotune::PlantModel::fitted(
+                &settings,
+                &text,
+                &format!("{}", path.display()),
+            )
+            .map_err(|e| Fail::bad_input(format!("--plant {e}")))?
+        }
+    };
     let ident_config = ident::IdentConfig::default();
     let mut sup = connect(instance)?;
     // A stop signal ends the sequence at its next wait; the loop is then left in a safe
@@ -455,6 +482,7 @@ fn experiment(
         let outcome = supervisor::autotune::run(
             &mut sup,
             &settings,
+            &plant_model,
             &control::autotune::AutotuneRules::from_settings(&settings),
             Some(std::sync::Arc::clone(signals.flag())),
             &mut log,

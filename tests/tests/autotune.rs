@@ -10,9 +10,23 @@ use testkit::serial;
 #[test]
 fn run_sh_autotune_beats_the_paper_with_a_better_margin() {
     let _serial = serial();
+    // The fitted plant first (issue 20: d̂ = e/S "with the fitted plant"): the
+    // identification's plant.toml, then autotune on it.
+    let (identified, _) = lockstep_run(
+        "autotune-identify",
+        &["--experiment", "identify"],
+        Duration::from_secs(300),
+    );
+    let plant = identified.path("out").join("plant.toml");
+    assert!(plant.is_file(), "identify wrote no plant.toml");
     let (scratch, _) = lockstep_run(
         "autotune",
-        &["--experiment", "autotune"],
+        &[
+            "--experiment",
+            "autotune",
+            "--plant",
+            plant.to_str().unwrap(),
+        ],
         Duration::from_secs(300),
     );
     let out = scratch.path("out");
@@ -28,6 +42,18 @@ fn run_sh_autotune_beats_the_paper_with_a_better_margin() {
         figure(&json, "predicted_nm"),
     );
     assert_eq!(json["reverted"], false, "{json:#}");
+    assert_eq!(json["plant"], plant.to_str().unwrap(), "{json:#}");
+    // The fitted modes call for the notches the paper runs (within a few Hz).
+    let notches = &json["notches_from_model"];
+    assert_eq!(
+        notches["proposed"].as_array().map(Vec::len),
+        Some(2),
+        "{notches}"
+    );
+    assert!(
+        notches["max_shift_hz"].as_f64().unwrap() < 10.0,
+        "{notches}"
+    );
     assert!(tuned <= 13.8, "tuned {tuned} nm (baseline {baseline})");
     assert!(tuned < baseline);
     assert!(
@@ -102,6 +128,7 @@ fn run_sh_autotune_searches_the_configured_range() {
         "crossover {fc} Hz in {json:#}"
     );
     assert!((3.0..=3.2).contains(&gamma), "γ {gamma} in {json:#}");
+    assert_eq!(json["plant"], "configured", "{json:#}");
     let tuned = json["tuned_nm"].as_f64().unwrap();
     assert!(
         tuned > 13.8,
