@@ -63,9 +63,9 @@ fn run_sh_autotune_beats_the_paper_with_a_better_margin() {
     let gate = &json["gate"];
     assert_eq!(gate["stable"], true);
     assert!(figure(gate, "modulus_margin") >= 0.55, "{gate}");
-    for key in ["gain_margin_db", "phase_margin_deg"] {
-        assert!(gate.get(key).is_some(), "{key} in {gate}");
-    }
+    // The floors of config/paper.toml's [autotune].
+    assert!(figure(gate, "gain_margin_db") >= 6.0, "{gate}");
+    assert!(figure(gate, "phase_margin_deg") >= 30.0, "{gate}");
     let design = &json["design"];
     for key in [
         "crossover_hz",
