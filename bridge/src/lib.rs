@@ -11,12 +11,14 @@
 //! - `timing`: per heartbeat interval, rt-loop's percentiles and counters and the I/O
 //!   process's.
 //!
-//! This file is the pure part (no Zenoh, no ports): the decimator and the block layout,
-//! the burst detector, the key names and the Zenoh configuration text, each unit-tested.
-//! `main.rs` is the thin shell that connects both sides. Nothing here runs in or beside
-//! rt-loop's RT thread: the bridge is its own process, and a slow or lost network costs it
-//! samples (counted and published in `status`), never the loop, which it cannot reach
-//! (it holds no mode client and declares no Zenoh subscriber or queryable).
+//! This file is the part without ports: the decimator and the block layout, the burst
+//! detector, the key names, the Zenoh configuration ([`zenoh_config`], [`session_config`])
+//! and the publishers' declaration ([`publisher`]), each tested (`tests/acl.rs` opens a
+//! session with the very configuration the binary uses and shows what its access control
+//! refuses). `main.rs` is the thin shell that connects both sides. Nothing here runs in
+//! or beside rt-loop's RT thread: the bridge is its own process, and a slow or lost
+//! network costs it samples (counted and published in `status`), never the loop, which it
+//! cannot reach (it holds no mode client and declares no Zenoh subscriber or queryable).
 
 use bus::{RtLoopStatus, TelemetrySample};
 use serde_json::{Value, json};
@@ -125,7 +127,10 @@ pub struct BlockRecord {
     pub seq: u64,
     /// Sample time, `CLOCK_MONOTONIC` ns.
     pub time_ns: u64,
-    /// The tracking error: the measured distance y (µm; the reference is 0).
+    /// The tracking error e = r − y (µm): the reference r (the telemetry's
+    /// `excitation_um`, 0 when no excitation runs) minus the measured distance y, as the
+    /// controller computes it and as the MCAP recording's `error_um` and the NPY
+    /// recording's derived `error_um` (`excitation_um − measurement_um`) carry it.
     pub error_um: f64,
     /// The commanded current (A).
     pub current_a: f64,
@@ -141,7 +146,9 @@ impl BlockRecord {
         Self {
             seq: s.seq,
             time_ns: s.time_ns,
-            error_um: s.measurement_um,
+            // The same expression as the recordings' (recfile: `excitation_um -
+            // measurement_um`), so that a block's value equals the recorded one bit for bit.
+            error_um: s.excitation_um - s.measurement_um,
             current_a: s.command_a,
             mode: s.mode,
             flags: s.flags.bits(),
@@ -447,6 +454,32 @@ pub fn zenoh_config(keys: &Keys, listen: &[String], connect: &[String]) -> Strin
     )
 }
 
+/// The Zenoh configuration the bridge opens its session with: [`zenoh_config`] parsed.
+/// One function for the binary and the tests, so that the access control a test shows
+/// working is the one the bridge runs with. The error names what Zenoh refused.
+pub fn session_config(
+    keys: &Keys,
+    listen: &[String],
+    connect: &[String],
+) -> Result<zenoh::Config, String> {
+    zenoh::Config::from_json5(&zenoh_config(keys, listen, connect)).map_err(|e| e.to_string())
+}
+
+/// A publisher of the bridge on `key`, with congestion control `Drop`: when the network
+/// is slow or cut, Zenoh drops the message after its `wait_before_drop` (1 ms by default)
+/// instead of blocking the bridge's intake thread. Such a drop is not reported to the
+/// caller: `put` still returns `Ok` (docs/zenoh.md, "What is counted").
+pub fn publisher<'a>(
+    session: &'a zenoh::Session,
+    key: &str,
+) -> zenoh::Result<zenoh::pubsub::Publisher<'a>> {
+    use zenoh::Wait;
+    session
+        .declare_publisher(key.to_owned())
+        .congestion_control(zenoh::qos::CongestionControl::Drop)
+        .wait()
+}
+
 /// Whether every endpoint is on loopback (`tcp/127.x.y.z:port`, `tcp/[::1]:port`,
 /// `tcp/localhost:port`).
 pub fn loopback_only(endpoints: &[String]) -> bool {
@@ -506,6 +539,22 @@ mod tests {
             TelemetryBlock::decode(&other),
             Err(BlockError::Magic(_))
         ));
+    }
+
+    /// The block's error is the recordings' e = r − y (recfile: `excitation_um −
+    /// measurement_um`), not y: with an excitation running the two differ by r, and
+    /// without one in sign.
+    #[test]
+    fn a_records_error_is_the_reference_minus_the_measurement() {
+        let s = TelemetrySample {
+            excitation_um: 0.25,
+            ..sample(7)
+        };
+        assert_eq!(
+            BlockRecord::of(&s).error_um,
+            s.excitation_um - s.measurement_um
+        );
+        assert_eq!(BlockRecord::of(&sample(7)).error_um, -0.007);
     }
 
     #[test]
@@ -604,6 +653,9 @@ mod tests {
         );
         assert!(text.contains(r#""key_exprs": ["nanotrack/cell-7/**"]"#));
         assert!(text.contains(r#""default_permission": "deny""#));
+        // The text is a configuration Zenoh takes (what it enforces: tests/acl.rs).
+        let config = session_config(&keys, &[DEFAULT_LISTEN.into()], &[]).expect("a config");
+        assert_eq!(config.get_json("access_control/enabled").unwrap(), "true");
         assert!(loopback_only(&[
             DEFAULT_LISTEN.into(),
             "tcp/[::1]:7448".into()

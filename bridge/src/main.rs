@@ -11,7 +11,7 @@ use bus::Role;
 use clap::Parser;
 use nanotrack_bridge::{
     BridgeSettings, DEFAULT_LISTEN, Decimator, Keys, MissBursts, io_timing, loopback_only,
-    zenoh_config,
+    session_config,
 };
 use recfile::bus_records::{event_record, timing_snapshot};
 use serde_json::json;
@@ -63,13 +63,18 @@ struct Cli {
     duration: Option<f64>,
 }
 
-/// What the bridge counts (published in `status` under `bridge`).
+/// What the bridge counts (published in `status` under `bridge`). A message counted as
+/// published is one Zenoh accepted: congestion control `Drop` may still drop it inside
+/// Zenoh when the network is slow or cut, and Zenoh 1.10's `put` does not report that
+/// (docs/zenoh.md, "What is counted").
 #[derive(Debug, Default)]
 struct Counters {
     blocks: u64,
     events: u64,
     timing: u64,
     statuses: u64,
+    /// `put` returned an error: the session or publisher is closed, or the payload could
+    /// not be handed to Zenoh at all; never a drop by congestion or by the access control.
     put_errors: u64,
 }
 
@@ -112,17 +117,13 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
     let rt_status = observer.bus().rt_status_subscriber().map_err(port_failed)?;
     let io_status = observer.bus().io_status_subscriber().map_err(port_failed)?;
 
-    let config_text = zenoh_config(&keys, &cli.listen, &cli.connect);
-    let config = zenoh::Config::from_json5(&config_text)
+    let config = session_config(&keys, &cli.listen, &cli.connect)
         .map_err(|e| Fail::bad_input(format!("--listen / --connect: {e}")))?;
     let session = zenoh::open(config)
         .wait()
         .map_err(|e| Fail::bad_input(format!("Zenoh on {:?}: {e}", cli.listen)))?;
     let publisher = |key: &str| {
-        session
-            .declare_publisher(key.to_owned())
-            .congestion_control(zenoh::qos::CongestionControl::Drop)
-            .wait()
+        nanotrack_bridge::publisher(&session, key)
             .map_err(|e| Fail::failed(format!("Zenoh publisher {key}: {e}")))
     };
     let status_pub = publisher(&keys.status)?;
@@ -266,7 +267,8 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
 }
 
 /// One message out; a refused put is counted, never waited on (congestion control
-/// `Drop`: a slow or cut network loses messages inside Zenoh, not time here).
+/// `Drop`: a slow or cut network loses messages inside Zenoh, not time here, and uncounted:
+/// Zenoh returns `Ok` for a message it then drops).
 fn put(
     publisher: &zenoh::pubsub::Publisher<'_>,
     payload: Vec<u8>,
@@ -285,4 +287,32 @@ fn main() -> std::process::ExitCode {
         return std::process::ExitCode::from(Exit::Failed.code());
     }
     app::run("nanotrack-bridge", || run(cli))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Issue 18: by default the bridge listens on loopback port 7447 only, and another
+    /// endpoint only when given: `--listen` replaces the default, it does not add to it
+    /// (a bridge told to listen on an interface is not also on 7447, and two sets on one
+    /// host can each have their own endpoint).
+    #[test]
+    fn the_default_listen_endpoint_is_loopback_7447_and_listen_replaces_it() {
+        assert_eq!(DEFAULT_LISTEN, "tcp/127.0.0.1:7447");
+        let cli = Cli::try_parse_from(["nanotrack-bridge"]).expect("no option is required");
+        assert_eq!(cli.listen, vec!["tcp/127.0.0.1:7447".to_owned()]);
+        assert!(cli.connect.is_empty(), "{:?}", cli.connect);
+        assert!(loopback_only(&cli.listen));
+
+        let cli = Cli::try_parse_from([
+            "nanotrack-bridge",
+            "--listen",
+            "tcp/127.0.0.1:7448",
+            "--listen",
+            "tcp/[::1]:7448",
+        ])
+        .unwrap();
+        assert_eq!(cli.listen, ["tcp/127.0.0.1:7448", "tcp/[::1]:7448"]);
+    }
 }

@@ -165,9 +165,10 @@ fn a_subscriber_sees_status_events_timing_and_the_recorded_telemetry() {
     );
     let table = recfile::read(&recording).expect("the recording");
     let column = |name: &str| table.column(name).expect(name).to_vec();
-    let (seq, y, i, mode) = (
+    let (seq, y, r, i, mode) = (
         column("seq"),
         column("measurement_um"),
+        column("excitation_um"),
         column("command_a"),
         column("mode"),
     );
@@ -203,11 +204,12 @@ fn a_subscriber_sees_status_events_timing_and_the_recorded_telemetry() {
         "a gap in the decimated telemetry"
     );
     assert_eq!(records.len() as u64, (last / 20) - (first - 1) / 20);
-    for r in &records {
-        let k = rows[&r.seq];
-        assert_eq!(r.error_um, y[k], "sample {}", r.seq);
-        assert_eq!(r.current_a, i[k], "sample {}", r.seq);
-        assert_eq!(f64::from(r.mode), mode[k], "sample {}", r.seq);
+    for b in &records {
+        let k = rows[&b.seq];
+        // The block's error is the recording's e = r − y (recfile's derived `error_um`).
+        assert_eq!(b.error_um, r[k] - y[k], "sample {}", b.seq);
+        assert_eq!(b.current_a, i[k], "sample {}", b.seq);
+        assert_eq!(f64::from(b.mode), mode[k], "sample {}", b.seq);
     }
     for block in &seen.blocks {
         assert!(block.records.windows(2).all(|w| w[1].seq == w[0].seq + 20));
