@@ -249,6 +249,68 @@ impl Default for FlightConfig {
 /// Silence of the telemetry, with rt-loop alive, that is a sensor loss.
 pub const SENSOR_LOSS_AFTER: std::time::Duration = std::time::Duration::from_millis(500);
 
+/// Age of rt-loop's newest heartbeat (10 Hz) below which rt-loop counts as running: five
+/// heartbeats, so that one late heartbeat of a loaded machine does not hide a loss, while an
+/// rt-loop that ended is not taken for one that waits for samples.
+pub const RT_ALIVE_WITHIN: std::time::Duration = std::time::Duration::from_millis(500);
+
+/// The sensor-loss decision of the flight recorder ([`Cause::SensorLoss`]), apart from the
+/// bus so that it can be tested with a clock the test sets: every time is a
+/// `CLOCK_MONOTONIC` nanosecond count ([`bus::monotonic_ns`], the clock rt-loop stamps its
+/// heartbeat with) passed in by the caller.
+///
+/// A loss is a silence of the telemetry longer than [`SENSOR_LOSS_AFTER`] while rt-loop's
+/// heartbeat still comes (within [`RT_ALIVE_WITHIN`]) and the last sample was in a running
+/// mode (not off): a set that stopped, or a loop that is off, is silent as well, and is no
+/// event. One loss is one file: it is reported once, and again only after samples came back.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SensorLossWatch {
+    last_sample_ns: u64,
+    noted: bool,
+}
+
+impl SensorLossWatch {
+    /// A watch that counts the silence from `now_ns` (the session's start: no sample yet).
+    pub fn new(now_ns: u64) -> Self {
+        Self {
+            last_sample_ns: now_ns,
+            noted: false,
+        }
+    }
+
+    /// Samples came at `now_ns`: the stream runs, and a later silence is a new loss.
+    pub fn samples_came(&mut self, now_ns: u64) {
+        self.last_sample_ns = now_ns;
+        self.noted = false;
+    }
+
+    /// How long no sample has come.
+    pub fn silent_ns(&self, now_ns: u64) -> u64 {
+        now_ns.saturating_sub(self.last_sample_ns)
+    }
+
+    /// Whether the silence at `now_ns` is a sensor loss not reported yet (then it is
+    /// reported: the next call says `false` until samples came again). `rt_heartbeat_ns`
+    /// is the publication time of rt-loop's newest heartbeat, `last_mode` the mode of the
+    /// newest sample (`None`: none came).
+    pub fn lost(
+        &mut self,
+        now_ns: u64,
+        rt_heartbeat_ns: Option<u64>,
+        last_mode: Option<u32>,
+    ) -> bool {
+        let silent = self.silent_ns(now_ns) > SENSOR_LOSS_AFTER.as_nanos() as u64;
+        let rt_alive = rt_heartbeat_ns
+            .is_some_and(|t| now_ns.saturating_sub(t) < RT_ALIVE_WITHIN.as_nanos() as u64);
+        let running = last_mode.is_some_and(|m| m != bus::Mode::Off.as_u32());
+        if silent && rt_alive && running && !self.noted {
+            self.noted = true;
+            return true;
+        }
+        false
+    }
+}
+
 /// Deadline misses, short sensor losses and stalls within a second that make a burst: 5 % of
 /// the samples. One vCPU steal of this project's 2-core VMs (1-7 ms, several in 10 s:
 /// BENCHMARKS.md) costs 20-140 misses; a file for each would say nothing the timing
@@ -260,6 +322,21 @@ pub const DEFAULT_MISS_BURST: u64 = 1_000;
 pub const FLIGHT_EVENTS: usize = 4096;
 /// Heartbeats kept (10 Hz: 100 s).
 pub const FLIGHT_STATUSES: usize = 1024;
+
+/// The last file the flight recorder wrote or tried to, as the status views show it (the
+/// terminal view, the web view's `/api/status`, the `--no-tui` line): the engineer looking
+/// at a trip wants the file's name without searching stderr.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LastFile {
+    /// The cause.
+    pub cause: Cause,
+    /// The file.
+    pub path: PathBuf,
+    /// The event's sample.
+    pub event_seq: u64,
+    /// Samples in it, or why it was not written.
+    pub result: Result<u64, String>,
+}
 
 /// A file the flight recorder wrote, or why it could not.
 #[derive(Debug)]
@@ -288,10 +365,13 @@ pub struct FlightRecorder {
     /// (time of a miss or stall, count) within the last second.
     misses: VecDeque<(u64, u64)>,
     last_status: Option<RtLoopStatus>,
-    /// Files written.
-    pub written: Vec<PathBuf>,
-    /// The last file's line for the status.
-    pub last_note: Option<String>,
+    /// Files written (a count, not a list: the recorder's memory stays what it was at the
+    /// start however many events come).
+    files_written: u64,
+    /// Files that could not be written.
+    files_failed: u64,
+    /// The newest file written or tried.
+    last_file: Option<LastFile>,
     /// The newest sample when a file of each cause was last asked for (a burst or a loss
     /// again within `seconds` of it is part of what that file showed: not written again).
     last_trigger: [Option<u64>; 4],
@@ -323,8 +403,9 @@ impl FlightRecorder {
             pending: None,
             misses: VecDeque::with_capacity(256),
             last_status: None,
-            written: Vec::new(),
-            last_note: None,
+            files_written: 0,
+            files_failed: 0,
+            last_file: None,
             last_trigger: [None; 4],
             config,
         })
@@ -340,6 +421,58 @@ impl FlightRecorder {
     /// Whether an event waits for its after-window.
     pub fn pending(&self) -> Option<Cause> {
         self.pending.as_ref().map(|(c, _, _, _)| *c)
+    }
+
+    /// Its settings.
+    pub fn config(&self) -> &FlightConfig {
+        &self.config
+    }
+
+    /// Event files written since the start.
+    pub fn files_written(&self) -> u64 {
+        self.files_written
+    }
+
+    /// Event files that could not be written.
+    pub fn files_failed(&self) -> u64 {
+        self.files_failed
+    }
+
+    /// The newest event file written or tried.
+    pub fn last_file(&self) -> Option<&LastFile> {
+        self.last_file.as_ref()
+    }
+
+    /// The status in one phrase, the same in the terminal view and the `--no-tui` line:
+    /// what waits, how many files were written, and the newest one (cause, sample, path).
+    pub fn status_text(&self) -> String {
+        use std::fmt::Write as _;
+        let mut text = String::from("flight recorder: ");
+        if let Some(cause) = self.pending() {
+            let _ = write!(text, "{} pending, ", cause.name());
+        }
+        let n = self.files_written;
+        let _ = write!(text, "{n} event file{}", if n == 1 { "" } else { "s" });
+        if self.files_failed > 0 {
+            let _ = write!(text, " ({} not written)", self.files_failed);
+        }
+        match &self.last_file {
+            None => {
+                let _ = write!(text, " in {}", self.config.dir.display());
+            }
+            Some(f) => {
+                let _ = write!(text, "; last: {} (seq {}) ", f.cause.name(), f.event_seq);
+                match &f.result {
+                    Ok(samples) => {
+                        let _ = write!(text, "-> {} ({samples} samples)", f.path.display());
+                    }
+                    Err(e) => {
+                        let _ = write!(text, "not written: {e}");
+                    }
+                }
+            }
+        }
+        text
     }
 
     /// Keeps one sample; writes a pending event's file when its window is complete.
@@ -434,17 +567,16 @@ impl FlightRecorder {
     pub fn write_pending(&mut self) -> Option<Written> {
         let (cause, event_seq, _, path) = self.pending.take()?;
         let result = self.write_window(&path, cause, event_seq);
-        self.last_note = Some(match &result {
-            Ok(n) => format!(
-                "flight recorder: {} (seq {event_seq}) -> {} ({n} samples)",
-                cause.name(),
-                path.display()
-            ),
-            Err(e) => format!("flight recorder: {} not written: {e}", cause.name()),
-        });
-        if result.is_ok() {
-            self.written.push(path.clone());
+        match &result {
+            Ok(_) => self.files_written += 1,
+            Err(_) => self.files_failed += 1,
         }
+        self.last_file = Some(LastFile {
+            cause,
+            path: path.clone(),
+            event_seq,
+            result: result.as_ref().map(|n| *n).map_err(ToString::to_string),
+        });
         Some(Written {
             cause,
             path,
@@ -641,6 +773,187 @@ mod tests {
         fr.push_event(&stall(40, 4_100_000_000));
         fr.push_event(&stall(50, 4_200_000_000));
         assert_eq!(fr.pending(), Some(Cause::MissBurst));
+    }
+
+    /// A heartbeat at `t_ms` with rt-loop's counters so far.
+    fn heartbeat(status_seq: u64, t_ms: u64, misses: u64, losses: u64) -> RtLoopStatus {
+        RtLoopStatus {
+            status_seq,
+            published_ns: t_ms * 1_000_000,
+            last_seq: t_ms * 20,
+            deadline_misses: misses,
+            sensor_losses: losses,
+            ..RtLoopStatus::default()
+        }
+    }
+
+    fn burst_recorder(miss_burst: u64) -> FlightRecorder {
+        FlightRecorder::new(FlightConfig {
+            miss_burst,
+            dir: std::env::temp_dir(),
+            ..FlightConfig::default()
+        })
+        .unwrap()
+    }
+
+    #[test]
+    fn deadline_misses_below_the_burst_within_a_second_do_not_trigger() {
+        let mut fr = burst_recorder(100);
+        // The first heartbeat is the base: the misses before the analyzer came are not a
+        // burst now.
+        fr.push_status(&heartbeat(1, 10_000, 5_000, 40));
+        fr.push_status(&heartbeat(2, 10_100, 5_050, 40));
+        fr.push_status(&heartbeat(3, 10_200, 5_080, 49));
+        assert_eq!(fr.pending(), None, "99 in 0.2 s, the burst is 100");
+        // rt-loop restarted: its counters start again, nothing is counted from the drop.
+        fr.push_status(&heartbeat(4, 10_300, 0, 0));
+        assert_eq!(fr.pending(), None);
+    }
+
+    #[test]
+    fn deadline_misses_and_sensor_losses_at_the_burst_trigger_a_miss_burst() {
+        let mut fr = burst_recorder(100);
+        fr.push_status(&heartbeat(1, 10_000, 0, 0));
+        fr.push_status(&heartbeat(2, 10_100, 60, 0));
+        assert_eq!(fr.pending(), None);
+        fr.push_status(&heartbeat(3, 10_200, 90, 10));
+        assert_eq!(fr.pending(), Some(Cause::MissBurst));
+        // Centred on the newest sample the burst's heartbeat names.
+        assert_eq!(fr.pending.as_ref().unwrap().1, 10_200 * 20);
+        assert!(
+            fr.pending
+                .as_ref()
+                .unwrap()
+                .3
+                .to_str()
+                .unwrap()
+                .ends_with("-miss-burst.mcap"),
+            "{:?}",
+            fr.pending
+        );
+    }
+
+    #[test]
+    fn deadline_misses_spread_over_more_than_a_second_do_not_trigger() {
+        let mut fr = burst_recorder(100);
+        fr.push_status(&heartbeat(1, 10_000, 0, 0));
+        // 60 and 60, 1.1 s apart: 120 in all, never 100 within a second.
+        fr.push_status(&heartbeat(2, 10_100, 60, 0));
+        fr.push_status(&heartbeat(3, 11_200, 120, 0));
+        assert_eq!(fr.pending(), None);
+        // Then, from 1.1 s after those, 20 every 0.3 s for 3 s: 200 in all, at most 80
+        // within any second.
+        let mut misses = 120;
+        for k in 0..10 {
+            misses += 20;
+            fr.push_status(&heartbeat(4 + k, 12_300 + 300 * k, misses, 0));
+        }
+        assert_eq!(fr.pending(), None);
+    }
+
+    #[test]
+    fn a_repeated_heartbeat_is_counted_and_kept_once() {
+        let mut fr = burst_recorder(100);
+        fr.push_status(&heartbeat(1, 10_000, 0, 0));
+        let second = heartbeat(2, 10_100, 60, 0);
+        // `receive_latest` hands the same heartbeat to every poll until the next comes.
+        for _ in 0..5 {
+            fr.push_status(&second);
+        }
+        assert_eq!(fr.pending(), None, "60 misses, not 300");
+        assert_eq!(fr.statuses.len(), 2, "one timing snapshot per heartbeat");
+        fr.push_status(&heartbeat(3, 10_200, 99, 0));
+        assert_eq!(fr.pending(), None, "99 misses in all");
+        fr.push_status(&heartbeat(4, 10_300, 100, 0));
+        assert_eq!(fr.pending(), Some(Cause::MissBurst));
+    }
+
+    const MS: u64 = 1_000_000;
+    /// A running mode (track).
+    const TRACK: Option<u32> = Some(3);
+
+    #[test]
+    fn a_sensor_loss_is_reported_once_per_loss() {
+        let t0 = 100_000 * MS;
+        let mut w = SensorLossWatch::new(t0);
+        w.samples_came(t0);
+        // rt-loop's heartbeat keeps coming (10 Hz), the samples do not.
+        let rt = |now: u64| Some(now - now % (100 * MS));
+        assert!(!w.lost(t0 + 400 * MS, rt(t0 + 400 * MS), TRACK), "not yet");
+        assert!(w.lost(t0 + 600 * MS, rt(t0 + 600 * MS), TRACK));
+        for k in 7..50 {
+            let now = t0 + k * 100 * MS;
+            assert!(!w.lost(now, rt(now), TRACK), "the same loss, at {k}00 ms");
+        }
+        assert_eq!(w.silent_ns(t0 + 5_000 * MS), 5_000 * MS);
+        // The samples came back and stopped again: a second loss.
+        let t1 = t0 + 6_000 * MS;
+        w.samples_came(t1);
+        assert!(!w.lost(t1 + 300 * MS, rt(t1 + 300 * MS), TRACK));
+        assert!(w.lost(t1 + 501 * MS, rt(t1 + 501 * MS), TRACK));
+        assert!(!w.lost(t1 + 900 * MS, rt(t1 + 900 * MS), TRACK));
+    }
+
+    #[test]
+    fn no_sensor_loss_while_the_loop_is_off_or_rt_loop_is_gone() {
+        let t0 = 100_000 * MS;
+        let now = t0 + 2_000 * MS;
+        let mut w = SensorLossWatch::new(t0);
+        w.samples_came(t0);
+        let off = Some(bus::Mode::Off.as_u32());
+        assert!(!w.lost(now, Some(now - 50 * MS), off), "the loop is off");
+        assert!(
+            !w.lost(now, Some(now - 50 * MS), None),
+            "no sample ever came"
+        );
+        assert!(!w.lost(now, None, TRACK), "no heartbeat from rt-loop");
+        assert!(
+            !w.lost(now, Some(now - 600 * MS), TRACK),
+            "rt-loop ended too: the set stopped"
+        );
+        // None of these used up the report: the loss, once it is one, is reported.
+        assert!(w.lost(now, Some(now - 50 * MS), TRACK));
+    }
+
+    #[test]
+    fn no_sensor_loss_while_samples_flow() {
+        let t0 = 100_000 * MS;
+        let mut w = SensorLossWatch::new(t0);
+        // 10 s of polls every 10 ms; a batch every 1 ms, so most polls find one, and a
+        // hiccup of 400 ms every 2 s (a slow I/O process, not a lost one).
+        for k in 0..1_000u64 {
+            let now = t0 + k * 10 * MS;
+            if k % 200 < 160 {
+                w.samples_came(now);
+            } else {
+                assert!(!w.lost(now, Some(now - 20 * MS), TRACK), "poll {k}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_file_not_written_is_counted_and_said() {
+        let blocker = std::env::temp_dir().join(format!("flight-blocker-{}", std::process::id()));
+        std::fs::write(&blocker, "a file, not a directory").unwrap();
+        let mut fr = FlightRecorder::new(FlightConfig {
+            seconds: 0.01,
+            after_seconds: 0.0,
+            dir: blocker.join("events"),
+            ..FlightConfig::default()
+        })
+        .unwrap();
+        fr.push_sample(sample(1));
+        fr.trigger(Cause::Trip, 1);
+        assert!(fr.write_pending().unwrap().result.is_err());
+        assert_eq!((fr.files_written(), fr.files_failed()), (0, 1));
+        let last = fr.last_file().unwrap();
+        assert_eq!((last.cause, last.event_seq), (Cause::Trip, 1));
+        let text = fr.status_text();
+        assert!(
+            text.contains("0 event files (1 not written); last: trip (seq 1) not written:"),
+            "{text}"
+        );
+        std::fs::remove_file(&blocker).unwrap();
     }
 
     #[test]

@@ -46,8 +46,7 @@ pub struct LiveSession {
     pub flight: Option<crate::recorder::FlightRecorder>,
     flight_prev_mode: Option<u32>,
     flight_tracker: crate::live::SeqTracker,
-    last_telemetry: Instant,
-    loss_noted: bool,
+    loss_watch: crate::recorder::SensorLossWatch,
 }
 
 impl LiveSession {
@@ -109,8 +108,7 @@ impl LiveSession {
             flight,
             flight_prev_mode: None,
             flight_tracker: crate::live::SeqTracker::default(),
-            last_telemetry: Instant::now(),
-            loss_noted: false,
+            loss_watch: crate::recorder::SensorLossWatch::new(bus::monotonic_ns()),
         })
     }
 
@@ -153,30 +151,20 @@ impl LiveSession {
                 }
             }
         })?;
+        let now_ns = bus::monotonic_ns();
         if n > 0 {
-            self.last_telemetry = Instant::now();
-            self.loss_noted = false;
+            self.loss_watch.samples_came(now_ns);
         } else if let Some(flight) = self.flight.as_mut() {
-            let silent = self.last_telemetry.elapsed();
-            let rt_alive = self
-                .rt
-                .is_some_and(|s| bus::monotonic_ns().saturating_sub(s.published_ns) < 500_000_000);
-            let running = self
-                .state
-                .mode
-                .is_some_and(|m| m != bus::Mode::Off.as_u32());
-            if silent > crate::recorder::SENSOR_LOSS_AFTER
-                && rt_alive
-                && running
-                && !self.loss_noted
+            if self
+                .loss_watch
+                .lost(now_ns, self.rt.map(|s| s.published_ns), self.state.mode)
             {
                 // rt-loop runs, its controller was on, and no sample comes: the sensor
                 // stream stopped (an I/O process that ended while the loop controlled).
-                self.loss_noted = true;
                 flight.trigger(crate::recorder::Cause::SensorLoss, 0);
             }
             if flight.pending().is_some()
-                && silent > std::time::Duration::from_secs(1)
+                && self.loss_watch.silent_ns(now_ns) > 1_000_000_000
                 && let Some(written) = flight.write_pending()
             {
                 // The telemetry stopped (a sensor loss, the set ended): what came is written.
@@ -333,16 +321,12 @@ fn status_line(s: &mut LiveSession, cpu: &CpuMeter) -> String {
         s.stalls.io_zero,
         s.trips
     );
-    if let Some(flight) = &s.flight {
-        match (&flight.pending(), &flight.last_note) {
-            (Some(cause), _) => {
-                let _ = write!(line, " | flight recorder: {} pending", cause.name());
-            }
-            (None, Some(note)) => {
-                let _ = write!(line, " | {note}");
-            }
-            (None, None) => {}
-        }
+    // Once there is something to say (a file waits or was written): before, the line is
+    // long enough, and the recorder's directory was said at the start.
+    if let Some(flight) = &s.flight
+        && (flight.pending().is_some() || flight.last_file().is_some())
+    {
+        let _ = write!(line, " | {}", flight.status_text());
     }
     if let Some(io) = &s.io {
         let _ = write!(

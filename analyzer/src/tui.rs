@@ -6,6 +6,7 @@
 //! quits and the terminal is restored (also on an error or a panic).
 
 use crate::live::{CpuMeter, LiveConfig, LiveError};
+use crate::recorder::FlightRecorder;
 use crate::session::{LiveSession, mode_name};
 use bus::TimingStats;
 use ratatui::crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
@@ -212,7 +213,7 @@ impl View<'_> {
         let rows = Layout::default()
             .direction(Direction::Vertical)
             .constraints([
-                Constraint::Length(5),
+                Constraint::Length(6),
                 Constraint::Min(10),
                 Constraint::Length(11),
                 Constraint::Length(1),
@@ -311,6 +312,7 @@ impl View<'_> {
                     },
                 ),
             ]),
+            flight_line(s.flight.as_ref()),
         ];
         let block = Block::default()
             .borders(Borders::ALL)
@@ -461,6 +463,27 @@ impl View<'_> {
     }
 }
 
+/// The header's flight recorder line: what waits, the files written and the newest one
+/// (cause and path), so that after a trip the file to open is on the screen (issue 16:
+/// "says so in the status"). Yellow while an event waits for its after-window, red when the
+/// newest file could not be written.
+fn flight_line(flight: Option<&FlightRecorder>) -> Line<'static> {
+    let Some(f) = flight else {
+        return Line::from(Span::styled(
+            "flight recorder off (--no-flight)",
+            Style::default().fg(Color::DarkGray),
+        ));
+    };
+    let style = if f.last_file().is_some_and(|l| l.result.is_err()) {
+        Style::default().fg(Color::Red).add_modifier(Modifier::BOLD)
+    } else if f.pending().is_some() {
+        Style::default().fg(Color::Yellow)
+    } else {
+        Style::default()
+    };
+    Line::from(Span::styled(f.status_text(), style))
+}
+
 /// A log axis over whole decades that contains `[lo, hi]` (log10 values)
 /// with at most `max_labels` labels: ratatui spreads the labels evenly over
 /// the axis, so the bounds are widened to a whole number of label steps and
@@ -478,7 +501,45 @@ fn log_axis(lo: f64, hi: f64, max_labels: usize) -> (f64, f64, Vec<f64>) {
 
 #[cfg(test)]
 mod tests {
-    use super::log_axis;
+    use super::{flight_line, log_axis};
+    use crate::recorder::{Cause, FlightConfig, FlightRecorder};
+    use recfile::mcap::SampleRecord;
+
+    fn text(line: &ratatui::text::Line<'_>) -> String {
+        line.spans.iter().map(|s| s.content.as_ref()).collect()
+    }
+
+    /// The header names the newest event file, its cause and the count.
+    #[test]
+    fn the_flight_line_names_the_last_event_file() {
+        assert!(text(&flight_line(None)).contains("off"));
+        let dir = std::env::temp_dir().join(format!("flight-tui-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut fr = FlightRecorder::new(FlightConfig {
+            seconds: 0.01,
+            after_seconds: 0.0,
+            dir: dir.clone(),
+            ..FlightConfig::default()
+        })
+        .unwrap();
+        let idle = text(&flight_line(Some(&fr)));
+        assert!(idle.contains("0 event files"), "{idle}");
+        fr.push_sample(SampleRecord {
+            seq: 1,
+            ..SampleRecord::default()
+        });
+        let (path, _) = fr.trigger(Cause::Snapshot, 0);
+        assert!(text(&flight_line(Some(&fr))).contains("snapshot pending"));
+        assert!(fr.write_pending().unwrap().result.is_ok());
+        let line = text(&flight_line(Some(&fr)));
+        assert!(
+            line.contains("1 event file;")
+                && line.contains("last: snapshot (seq 1)")
+                && line.contains(&path.display().to_string()),
+            "{line}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn log_axis_puts_labels_on_decades() {

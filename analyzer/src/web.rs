@@ -81,7 +81,13 @@ const UM2_TO_NM2: f64 = 1e6;
 /// What `analyzer serve` is asked.
 #[derive(Clone, Debug)]
 pub struct WebOptions {
-    /// The telemetry intake (no flight recorder: `analyzer live` keeps that).
+    /// The telemetry intake, and its flight recorder (`config.flight`, on unless
+    /// `--no-flight`): `analyzer serve` is the analyzer of a set started with `run.sh --web`,
+    /// instead of `analyzer live`, so it keeps the last seconds of every stream and writes the
+    /// event files on a trip, a burst, a sensor loss or a snapshot as `analyzer live` does;
+    /// `/api/status` shows them (`flight_recorder`). Unlike `analyzer live`, an event still
+    /// waiting for its after-window when serve stops is not written (`run_serve` does not
+    /// call [`LiveSession::finish_flight`]).
     pub config: LiveConfig,
     /// Where to listen.
     pub listen: SocketAddr,
@@ -769,6 +775,7 @@ impl PanelBuilder {
                 "io_zero": session.stalls.io_zero,
             },
             "events_lost": session.events_lost,
+            "flight_recorder": flight_status(session.flight.as_ref()),
             "processes": {
                 "rt_loop": process("rt_loop"),
                 "io": process("io"),
@@ -1098,9 +1105,76 @@ impl HlogTail {
     }
 }
 
+/// `/api/status`'s `flight_recorder`: `null` when off; else its directory, what waits, the
+/// files written and not written, and the newest one (`path`, `cause`, `event_seq`,
+/// `samples` or `error`), so that a page or a script sees which file to open after a trip.
+fn flight_status(flight: Option<&crate::recorder::FlightRecorder>) -> Value {
+    let Some(f) = flight else {
+        return Value::Null;
+    };
+    let last = f.last_file().map(|l| {
+        json!({
+            "path": l.path.display().to_string(),
+            "cause": l.cause.name(),
+            "event_seq": l.event_seq,
+            "samples": l.result.as_ref().ok(),
+            "error": l.result.as_ref().err(),
+        })
+    });
+    json!({
+        "dir": f.config().dir.display().to_string(),
+        "seconds": f.config().seconds,
+        "pending": f.pending().map(crate::recorder::Cause::name),
+        "files_written": f.files_written(),
+        "files_failed": f.files_failed(),
+        "last_file": last,
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `/api/status`'s `flight_recorder` names the newest event file, its cause and the
+    /// count written (null when the recorder is off).
+    #[test]
+    fn the_status_json_names_the_last_event_file() {
+        use crate::recorder::{Cause, FlightConfig, FlightRecorder};
+        assert_eq!(flight_status(None), Value::Null);
+        let dir = std::env::temp_dir().join(format!("flight-web-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut fr = FlightRecorder::new(FlightConfig {
+            seconds: 0.01,
+            after_seconds: 0.0,
+            dir: dir.clone(),
+            ..FlightConfig::default()
+        })
+        .unwrap();
+        let idle = flight_status(Some(&fr));
+        assert_eq!(idle["files_written"], 0);
+        assert_eq!(idle["last_file"], Value::Null);
+        assert_eq!(idle["dir"], dir.display().to_string());
+        for seq in 1..=3 {
+            fr.push_sample(recfile::mcap::SampleRecord {
+                seq,
+                ..Default::default()
+            });
+        }
+        let (path, seq) = fr.trigger(Cause::Snapshot, 0);
+        assert_eq!(flight_status(Some(&fr))["pending"], "snapshot");
+        fr.write_pending().unwrap().result.unwrap();
+        let after = flight_status(Some(&fr));
+        assert_eq!(after["pending"], Value::Null);
+        assert_eq!(after["files_written"], 1);
+        assert_eq!(after["files_failed"], 0);
+        let last = &after["last_file"];
+        assert_eq!(last["path"], path.display().to_string());
+        assert_eq!(last["cause"], "snapshot");
+        assert_eq!(last["event_seq"], seq);
+        assert_eq!(last["samples"], 3);
+        assert_eq!(last["error"], Value::Null);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 
     #[test]
     fn a_control_body_names_what_is_wrong() {
