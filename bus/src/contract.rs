@@ -35,7 +35,7 @@ pub use crate::flags::{CommandFlags, SensorFlags, StallFlags, TelemetryFlags};
 
 /// Version of this contract. Bump it on **any** change of a payload's layout or meaning
 /// (fields, flag bits, enum values, units) and update the `.vN` suffix of every type name.
-pub const CONTRACT_VERSION: u32 = 6;
+pub const CONTRACT_VERSION: u32 = 7;
 
 /// Service attribute key that carries [`CONTRACT_VERSION`] (decimal).
 pub const CONTRACT_ATTRIBUTE_KEY: &str = "nanotrack.contract";
@@ -164,7 +164,7 @@ pub const MODE_CHANGE_EXCITED: u32 = 1;
 /// (stalls when they end, trips, mode changes). Rare: at most a few per second on a noisy
 /// machine; a reader detects its own losses from gaps in `event_seq`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.LoopEvent.v6")]
+#[type_name("nanotrack.LoopEvent.v7")]
 #[repr(C)]
 pub struct LoopEvent {
     /// +1 per event, from 1.
@@ -205,7 +205,7 @@ impl LoopEvent {
 /// One distance measurement, published by the I/O process (plant-sim or hardware) every 50 µs
 /// on `nanotrack/<instance>/sensor`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.SensorSample.v6")]
+#[type_name("nanotrack.SensorSample.v7")]
 #[repr(C)]
 pub struct SensorSample {
     /// Sample number, +1 per sample, starting at 1. Gaps mean lost samples.
@@ -229,7 +229,7 @@ pub struct SensorSample {
 /// The controller's answer to one [`SensorSample`], published by rt-loop on
 /// `nanotrack/<instance>/command`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ActuatorCommand.v6")]
+#[type_name("nanotrack.ActuatorCommand.v7")]
 #[repr(C)]
 pub struct ActuatorCommand {
     /// `seq` of the [`SensorSample`] this command answers.
@@ -248,7 +248,7 @@ pub struct ActuatorCommand {
 
 /// One control cycle as recorded for the analyzer.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TelemetrySample.v6")]
+#[type_name("nanotrack.TelemetrySample.v7")]
 #[repr(C)]
 pub struct TelemetrySample {
     /// Sensor sample number.
@@ -270,7 +270,7 @@ pub struct TelemetrySample {
 /// [`TELEMETRY_BATCH_LEN`] consecutive cycles, published by rt-loop once per millisecond on
 /// `nanotrack/<instance>/telemetry`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TelemetryBatch.v6")]
+#[type_name("nanotrack.TelemetryBatch.v7")]
 #[repr(C)]
 pub struct TelemetryBatch {
     /// `seq` of `samples[0]`.
@@ -312,7 +312,7 @@ impl TelemetryBatch {
 
 /// p50 / p99 / p99.9 / max of one timing quantity over the status interval, ns (0 = no data).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("nanotrack.TimingStats.v6")]
+#[type_name("nanotrack.TimingStats.v7")]
 #[repr(C)]
 pub struct TimingStats {
     /// Median, ns.
@@ -327,7 +327,7 @@ pub struct TimingStats {
 
 /// Heartbeat of the rt-loop process on `nanotrack/<instance>/status/rt-loop` (about 10 Hz).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.RtLoopStatus.v6")]
+#[type_name("nanotrack.RtLoopStatus.v7")]
 #[repr(C)]
 pub struct RtLoopStatus {
     /// Heartbeat counter, +1 per status message.
@@ -401,7 +401,7 @@ pub struct RtLoopStatus {
 
 /// The tracked peak filters of the running C_mp ([`PeakFilterSpec::tracks`]).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TrackingStatus.v6")]
+#[type_name("nanotrack.TrackingStatus.v7")]
 #[repr(C)]
 pub struct TrackingStatus {
     /// Tracked filters (entries from `count` on are zero).
@@ -432,7 +432,7 @@ impl TrackingStatus {
 
 /// Heartbeat of the I/O process (plant-sim or hardware) on `nanotrack/<instance>/status/io`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.IoStatus.v6")]
+#[type_name("nanotrack.IoStatus.v7")]
 #[repr(C)]
 pub struct IoStatus {
     /// Heartbeat counter, +1 per status message.
@@ -479,7 +479,7 @@ pub struct IoStatus {
 
 /// Excitation settings of a [`ModeRequest`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ExcitationSettings.v6")]
+#[type_name("nanotrack.ExcitationSettings.v7")]
 #[repr(C)]
 pub struct ExcitationSettings {
     /// [`ExcitationKind`] as `u32`.
@@ -501,7 +501,7 @@ pub struct ExcitationSettings {
 
 /// One line of a [`LineTable`]: `amplitude_um · cos(2π bin k / period + phase_rad)`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ExcitationLine.v6")]
+#[type_name("nanotrack.ExcitationLine.v7")]
 #[repr(C)]
 pub struct ExcitationLine {
     /// The bin of the period (1 ..= (period − 1)/2: above DC, below Nyquist).
@@ -519,7 +519,7 @@ pub struct ExcitationLine {
 /// request stays one flat payload (6 KiB) and rt-loop's tabulation (`period × count`
 /// cosines on its control thread) stays bounded ([`request_limits`]).
 #[derive(Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.LineTable.v6")]
+#[type_name("nanotrack.LineTable.v7")]
 #[repr(C)]
 pub struct LineTable {
     /// The multisine's period (samples); its bins are `f_s / period` apart.
@@ -647,6 +647,9 @@ pub mod request_limits {
     /// Most peak filters of a [`super::PeakDesign`]: the paper uses two, the automatic design
     /// up to four lines between 40 and 300 Hz; eight leaves room for harmonics.
     pub const MAX_PEAK_FILTERS: u32 = 8;
+    /// Most notches of a [`super::NotchDesign`]: the paper's plant needs two (Table II), the
+    /// rule of eq. (10) one per resonance group; four leaves room for a plant with more.
+    pub const MAX_NOTCHES: u32 = 4;
 }
 
 /// A count or size of a request above its bound ([`request_limits`]).
@@ -700,12 +703,15 @@ pub mod mode_changes {
     pub const PEAK_DESIGN: u32 = 1 << 4;
     /// Replace the PID of track-peaks' controller with [`super::ModeRequest::tracking_pid`].
     pub const TRACKING_PID: u32 = 1 << 5;
+    /// Replace the notches of track-peaks' controller with
+    /// [`super::ModeRequest::tracking_notches`] (contract v7).
+    pub const TRACKING_NOTCHES: u32 = 1 << 6;
 }
 
 /// The tamed PID gains of eq. (3) for the controller of track-peaks (an autotuned design,
 /// issue 20): C_mp = C_pid · Π notches · Π C_pf,i with these gains.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.PidSpec.v6")]
+#[type_name("nanotrack.PidSpec.v7")]
 #[repr(C)]
 pub struct PidSpec {
     /// K_p (A/µm).
@@ -720,7 +726,7 @@ pub struct PidSpec {
 
 /// One peak filter of eq. (11) in a [`PeakDesign`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.PeakFilterSpec.v6")]
+#[type_name("nanotrack.PeakFilterSpec.v7")]
 #[repr(C)]
 pub struct PeakFilterSpec {
     /// ω_p/2π (Hz).
@@ -780,7 +786,7 @@ impl PeakFilterSpec {
 /// and proves the loop before it replaces anything (`Settings::build`), and switches it in
 /// bumplessly; an empty design (count 0) is C_m itself.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.PeakDesign.v6")]
+#[type_name("nanotrack.PeakDesign.v7")]
 #[repr(C)]
 pub struct PeakDesign {
     /// Number of valid entries of `filters`.
@@ -818,11 +824,66 @@ impl PeakDesign {
     }
 }
 
+/// One notch of eq. (10) in a [`NotchDesign`] (the fields of Table II).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.NotchSpec.v7")]
+#[repr(C)]
+pub struct NotchSpec {
+    /// ω_n/2π (Hz).
+    pub freq_hz: f64,
+    /// ζ_n (width).
+    pub zeta: f64,
+    /// η_n (depth).
+    pub eta: f64,
+}
+
+/// The notches of track-peaks' controller (autotuning on a fitted plant, issue 20: the
+/// notches the rule of eq. (10) gives for the fitted modes). Sent with a peak design; rt-loop
+/// builds and proves the whole C_mp before it replaces anything.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.NotchDesign.v7")]
+#[repr(C)]
+pub struct NotchDesign {
+    /// Number of valid entries of `notches`.
+    pub count: u32,
+    /// Padding, zero.
+    pub _reserved: u32,
+    /// The notches; entries from `count` on are zero.
+    pub notches: [NotchSpec; request_limits::MAX_NOTCHES as usize],
+}
+
+impl NotchDesign {
+    /// A design of `notches`; refuses more than [`request_limits::MAX_NOTCHES`].
+    pub fn new(notches: &[NotchSpec]) -> Result<Self, SizeLimitError> {
+        let mut design = Self {
+            count: count_of(notches.len()),
+            ..Self::default()
+        };
+        design.check_sizes()?;
+        design.notches[..notches.len()].copy_from_slice(notches);
+        Ok(design)
+    }
+
+    /// The valid notches (at most the array, whatever `count` says).
+    pub fn valid(&self) -> &[NotchSpec] {
+        valid_prefix(&self.notches, self.count)
+    }
+
+    /// Checks `count` against [`request_limits::MAX_NOTCHES`].
+    pub fn check_sizes(&self) -> Result<(), SizeLimitError> {
+        SizeLimitError::check(
+            "tracking_notches.count",
+            self.count,
+            request_limits::MAX_NOTCHES,
+        )
+    }
+}
+
 /// Request on `nanotrack/<instance>/mode` (request-response; rt-loop is the server).
 ///
 /// Only the parts flagged in `changes` are applied; build it with the `with_*` methods.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ModeRequest.v6")]
+#[type_name("nanotrack.ModeRequest.v7")]
 #[repr(C)]
 pub struct ModeRequest {
     /// Chosen by the client, echoed in the response.
@@ -841,6 +902,9 @@ pub struct ModeRequest {
     pub peak_design: PeakDesign,
     /// The PID of track-peaks' controller from now on ([`mode_changes::TRACKING_PID`]).
     pub tracking_pid: PidSpec,
+    /// The notches of track-peaks' controller from now on
+    /// ([`mode_changes::TRACKING_NOTCHES`]).
+    pub tracking_notches: NotchDesign,
 }
 
 impl ModeRequest {
@@ -894,6 +958,18 @@ impl ModeRequest {
         self
     }
 
+    /// Replaces the notches of track-peaks' controller with `notches`.
+    pub fn with_tracking_notches(mut self, notches: NotchDesign) -> Self {
+        self.changes |= mode_changes::TRACKING_NOTCHES;
+        self.tracking_notches = notches;
+        self
+    }
+
+    /// The requested notches of track-peaks, if requested.
+    pub fn requested_tracking_notches(&self) -> Option<&NotchDesign> {
+        (self.changes & mode_changes::TRACKING_NOTCHES != 0).then_some(&self.tracking_notches)
+    }
+
     /// The requested PID gains of track-peaks, if requested.
     pub fn requested_tracking_pid(&self) -> Option<&PidSpec> {
         (self.changes & mode_changes::TRACKING_PID != 0).then_some(&self.tracking_pid)
@@ -941,7 +1017,7 @@ impl ModeRequest {
 
 /// Response to a [`ModeRequest`].
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ModeResponse.v6")]
+#[type_name("nanotrack.ModeResponse.v7")]
 #[repr(C)]
 pub struct ModeResponse {
     /// [`ModeRequest::request_id`] echoed.
@@ -1141,7 +1217,7 @@ u32_enum! {
 ///
 /// Build it with [`AnalysisRequest::new`] and the `with_*` / window methods.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.AnalysisRequest.v6")]
+#[type_name("nanotrack.AnalysisRequest.v7")]
 #[repr(C)]
 pub struct AnalysisRequest {
     /// Chosen by the client, echoed in the response.
@@ -1266,7 +1342,7 @@ impl Default for AnalysisRequest {
 /// | psd, cpsd | bin frequency, Hz | PSD, unit²/Hz | cumulative PSD, unit² | – |
 /// | frf | bin frequency, Hz | Re Ĥ | Im Ĥ | coherence γ² |
 #[derive(Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.AnalysisResponse.v6")]
+#[type_name("nanotrack.AnalysisResponse.v7")]
 #[repr(C)]
 pub struct AnalysisResponse {
     /// [`AnalysisRequest::request_id`] echoed.
@@ -1522,8 +1598,14 @@ mod tests {
         assert_eq!(size_of::<ExcitationSettings>(), 40 + size_of::<LineTable>());
         assert_eq!(
             size_of::<ModeRequest>(),
-            8 + 16 + size_of::<ExcitationSettings>() + size_of::<PeakDesign>() + 32
+            8 + 16
+                + size_of::<ExcitationSettings>()
+                + size_of::<PeakDesign>()
+                + 32
+                + size_of::<NotchDesign>()
         );
+        assert_eq!(size_of::<NotchSpec>(), 24);
+        assert_eq!(size_of::<NotchDesign>(), 8 + 4 * 24);
         assert_eq!(size_of::<PeakFilterSpec>(), 56);
         assert_eq!(size_of::<PeakDesign>(), 8 + 8 * 56);
         assert_eq!(size_of::<ModeResponse>(), 16 + 16 + MESSAGE_LEN);

@@ -408,6 +408,7 @@ pub fn prove_peak_design(
 ) -> Result<Option<ProvenPeaks>, Refusal> {
     {
         let pid = request.requested_tracking_pid();
+        let notches = request.requested_tracking_notches();
         let Some(design) = request.requested_peak_design() else {
             if pid.is_some() {
                 return Err(refuse(
@@ -415,8 +416,19 @@ pub fn prove_peak_design(
                     "tracking_pid comes with the peak_design it was tuned with",
                 ));
             }
+            if notches.is_some() {
+                return Err(refuse(
+                    ReasonCode::InvalidValue,
+                    "tracking_notches come with the peak_design they were tuned with",
+                ));
+            }
             return Ok(None);
         };
+        if let Some(notches) = notches {
+            notches
+                .check_sizes()
+                .map_err(|err| refuse(ReasonCode::InvalidValue, err.to_string()))?;
+        }
         design
             .check_sizes()
             .map_err(|err| refuse(ReasonCode::InvalidValue, err.to_string()))?;
@@ -452,6 +464,21 @@ pub fn prove_peak_design(
                 kd: pid.kd,
                 kt: pid.kt,
             };
+        }
+        // The notches replace track-peaks' own: C_m (track) keeps the configured ones, so
+        // only the track-peaks controller built below changes.
+        let track_notches = notches.map(|n| {
+            n.valid()
+                .iter()
+                .map(|spec| control::config::NotchSettings {
+                    freq_hz: spec.freq_hz,
+                    zeta: spec.zeta,
+                    eta: spec.eta,
+                })
+                .collect::<Vec<_>>()
+        });
+        if let Some(n) = &track_notches {
+            settings.tracking.notches = n.clone();
         }
         // The names in the settings' own messages (tracking.peak_filters[i]) are those of
         // the request's filters, in order.

@@ -166,6 +166,79 @@ fn an_autotuned_pid_comes_with_its_peak_design_and_is_proven_with_it() {
     );
 }
 
+/// Autotuning on a fitted plant sends the notches eq. (10)'s rule gives for the fitted
+/// modes (contract v7): they come with a peak design, are proven with it, and a value the
+/// settings refuse is refused naming the field.
+#[test]
+fn autotuned_notches_come_with_their_peak_design_and_are_proven_with_it() {
+    let validator = validator();
+    let design = [
+        spec(100.0, 10.0, 0.005, PeakZerosKind::Lhp),
+        spec(150.0, 10.0, 0.005, PeakZerosKind::Lhp),
+    ];
+    let notch = |freq_hz: f64, zeta: f64, eta: f64| bus::NotchSpec { freq_hz, zeta, eta };
+    let fitted =
+        bus::NotchDesign::new(&[notch(2549.8, 0.2, 0.05), notch(5000.1, 0.5, 0.1)]).unwrap();
+    let proven = validator
+        .validate_peak_design(&request(&design).with_tracking_notches(fitted))
+        .expect("proven")
+        .expect("a design");
+    let notches: Vec<(f64, f64, f64)> = proven
+        .settings
+        .tracking
+        .notches
+        .iter()
+        .map(|n| (n.freq_hz, n.zeta, n.eta))
+        .collect();
+    assert_eq!(notches, vec![(2549.8, 0.2, 0.05), (5000.1, 0.5, 0.1)]);
+    // The built controller is not the one of the configured notches.
+    let configured = validator
+        .validate_peak_design(&request(&design))
+        .expect("proven")
+        .expect("a design");
+    assert_ne!(
+        format!("{:?}", proven.built),
+        format!("{:?}", configured.built)
+    );
+    // Alone, notches are refused: they are tuned together with the peak filters.
+    let refusal = validator
+        .validate_peak_design(&ModeRequest::new(3).with_tracking_notches(fitted))
+        .expect_err("refused");
+    assert_eq!(refusal.code, ReasonCode::InvalidValue);
+    assert!(
+        refusal.message.contains("tracking_notches"),
+        "{}",
+        refusal.message
+    );
+    // A notch above Nyquist is refused by the settings' own check, naming it.
+    let wild = bus::NotchDesign::new(&[notch(12_000.0, 0.2, 0.05)]).unwrap();
+    let refusal = validator
+        .validate_peak_design(&request(&design).with_tracking_notches(wild))
+        .expect_err("refused");
+    assert_eq!(
+        refusal.code,
+        ReasonCode::InvalidValue,
+        "{}",
+        refusal.message
+    );
+    assert!(
+        refusal.message.contains("tracking.notches"),
+        "{}",
+        refusal.message
+    );
+    // More notches than the contract carries.
+    let mut too_many = fitted;
+    too_many.count = bus::request_limits::MAX_NOTCHES + 1;
+    let refusal = validator
+        .validate_peak_design(&request(&design).with_tracking_notches(too_many))
+        .expect_err("refused");
+    assert!(
+        refusal.message.contains("tracking_notches.count"),
+        "{}",
+        refusal.message
+    );
+}
+
 #[test]
 fn a_tracking_design_is_proven_over_its_range_and_runs_after_c_m() {
     let validator = validator();

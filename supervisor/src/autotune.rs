@@ -99,6 +99,21 @@ pub struct AutotuneResults {
     pub notches_from_model: Option<NotchesFromModel>,
 }
 
+/// The notches as the mode request carries them.
+fn notch_design_of(
+    notches: &[control::config::NotchSettings],
+) -> Result<bus::NotchDesign, ExperimentError> {
+    let specs: Vec<bus::NotchSpec> = notches
+        .iter()
+        .map(|n| bus::NotchSpec {
+            freq_hz: n.freq_hz,
+            zeta: n.zeta,
+            eta: n.eta,
+        })
+        .collect();
+    bus::NotchDesign::new(&specs).map_err(|e| ExperimentError::Analysis(e.to_string()))
+}
+
 fn pid_spec(pid: &PidGainSettings) -> PidSpec {
     PidSpec {
         kp: pid.kp,
@@ -201,8 +216,8 @@ impl PlantModel {
 }
 
 /// The notches the rule of eq. (10) proposes for the model's modes (issue 15's proposal,
-/// `ident::notches`), beside the running ones. They are reported, not switched in: the
-/// mode request carries the PID and the peak filters of track-peaks, not its notches.
+/// `ident::notches`), beside the running ones. On a fitted plant an accepted proposal is
+/// part of the tuned controller: searched with, predicted with and switched in with it.
 #[derive(Clone, Debug, Serialize)]
 pub struct NotchesFromModel {
     /// The proposal, increasing in frequency.
@@ -211,6 +226,9 @@ pub struct NotchesFromModel {
     pub accepted: bool,
     /// The largest |proposed − running| centre frequency (Hz), where both have as many.
     pub max_shift_hz: Option<f64>,
+    /// Switched in with the tuned controller: the proposal is accepted and the model is
+    /// a fitted plant (`--plant`); on the configured plant the running notches stay.
+    pub switched_in: bool,
 }
 
 fn notches_from_model(configured: &Settings, model: &Settings) -> Option<NotchesFromModel> {
@@ -230,6 +248,7 @@ fn notches_from_model(configured: &Settings, model: &Settings) -> Option<Notches
         proposed,
         accepted: proposal.accepted,
         max_shift_hz,
+        switched_in: false,
     })
 }
 
@@ -243,8 +262,16 @@ pub fn run(
 ) -> Result<AutotuneOutcome, ExperimentError> {
     // d̂ = e/S and every prediction on the model (the fitted plant where one is given);
     // what runs and what comes back on a revert is the configured controller.
-    let settings = plant.settings(configured);
-    let notches = notches_from_model(configured, settings);
+    let mut notches = notches_from_model(configured, plant.settings(configured));
+    let mut model = plant.settings(configured).clone();
+    if let (PlantModel::Fitted { .. }, Some(n)) = (plant, notches.as_mut())
+        && n.accepted
+    {
+        model.tracking.notches = n.proposed.clone();
+        n.switched_in = true;
+    }
+    let settings = &model;
+    let switch_notches = notches.as_ref().is_some_and(|n| n.switched_in);
     crate::experiment::run_with_default_durations(sup, configured, stop, log, |run| {
         (run.log)(&format!(
             "the plant model: {}{}",
@@ -322,9 +349,12 @@ pub fn run(
             tuned.configured.predicted_nm,
             tuned.configured.modulus_margin
         ));
-        let request = Request::peak_filters(true)
+        let mut request = Request::peak_filters(true)
             .with_peak_design(peak_design_of(&chosen.peak_filters)?)
             .with_tracking_pid(pid_spec(&chosen.pid));
+        if switch_notches {
+            request = request.with_tracking_notches(notch_design_of(&settings.tracking.notches)?);
+        }
         let effective = run.ask("tuned controller", request)?;
         let samples = run.durations.record;
         let tuned_record = run.record(effective + settle, samples)?;
@@ -365,9 +395,12 @@ pub fn run(
             (run.log)(
                 "  worse than predicted or than the baseline: the configured C_mp comes back",
             );
-            let back = Request::peak_filters(true)
+            let mut back = Request::peak_filters(true)
                 .with_peak_design(peak_design_of(&configured.tracking.peak_filters)?)
                 .with_tracking_pid(pid_spec(&configured.tracking.pid));
+            if switch_notches {
+                back = back.with_tracking_notches(notch_design_of(&configured.tracking.notches)?);
+            }
             run.ask("configured controller back", back)?;
         }
         run.ask("analyze", Request::mode(Mode::Analyze))?;
@@ -542,7 +575,12 @@ pub fn render(results: &AutotuneResults, settings: &Settings) -> String {
     if let Some(n) = &results.notches_from_model {
         let _ = writeln!(
             out,
-            "notches its modes call for (eq. (10)'s rule, not switched in): {:?} Hz{}",
+            "notches its modes call for (eq. (10)'s rule, {}): {:?} Hz{}",
+            if n.switched_in {
+                "switched in with the tuned controller"
+            } else {
+                "not switched in"
+            },
             n.proposed
                 .iter()
                 .map(|n| (n.freq_hz * 10.0).round() / 10.0)

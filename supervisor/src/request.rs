@@ -2,7 +2,10 @@
 
 use core::fmt;
 
-use bus::{ExcitationKind, ExcitationSettings, Mode, ModeRequest, PeakDesign, PidSpec, ReasonCode};
+use bus::{
+    ExcitationKind, ExcitationSettings, Mode, ModeRequest, NotchDesign, PeakDesign, PidSpec,
+    ReasonCode,
+};
 
 /// A change for the rt-loop: any combination of a mode, the peak filters, the robot servo
 /// (simulation) and excitation settings. Build it with [`Request::mode`] and the `with_*`
@@ -23,6 +26,8 @@ pub struct Request {
     pub peak_design: Option<PeakDesign>,
     /// The PID gains the peak design was tuned with (an autotuned controller; track-peaks).
     pub tracking_pid: Option<PidSpec>,
+    /// The notches the design was tuned with (autotuning on a fitted plant; track-peaks).
+    pub tracking_notches: Option<NotchDesign>,
     /// Set when converted from a [`ModeRequest`] with an undecodable field.
     invalid: Option<InvalidField>,
 }
@@ -90,6 +95,12 @@ impl Request {
         self
     }
 
+    /// Adds the notches of an autotuned track-peaks controller (with its peak design).
+    pub fn with_tracking_notches(mut self, notches: NotchDesign) -> Self {
+        self.tracking_notches = Some(notches);
+        self
+    }
+
     /// Whether the request carries anything besides the robot servo switch.
     pub fn changes_loop(&self) -> bool {
         self.mode.is_some()
@@ -135,6 +146,11 @@ impl Request {
         {
             return Err(Refusal::new(RefusalCode::InvalidValue, err.to_string()));
         }
+        if let Some(n) = &self.tracking_notches
+            && let Err(err) = n.check_sizes()
+        {
+            return Err(Refusal::new(RefusalCode::InvalidValue, err.to_string()));
+        }
         Ok(())
     }
 
@@ -158,6 +174,9 @@ impl Request {
         }
         if let Some(p) = self.tracking_pid {
             r = r.with_tracking_pid(p);
+        }
+        if let Some(n) = self.tracking_notches {
+            r = r.with_tracking_notches(n);
         }
         r
     }
@@ -194,6 +213,7 @@ impl From<ModeRequest> for Request {
             excitation: r.requested_excitation().copied(),
             peak_design: r.requested_peak_design().copied(),
             tracking_pid: r.requested_tracking_pid().copied(),
+            tracking_notches: r.requested_tracking_notches().copied(),
             invalid,
         }
     }
@@ -224,6 +244,14 @@ impl fmt::Display for Request {
                 "tracking PID K_p {} K_i {} K_d {} K_t {}",
                 p.kp, p.ki, p.kd, p.kt
             ));
+        }
+        if let Some(n) = &self.tracking_notches {
+            let freqs: Vec<String> = n
+                .valid()
+                .iter()
+                .map(|n| format!("{:.1}", n.freq_hz))
+                .collect();
+            parts.push(format!("tracking notches at [{}] Hz", freqs.join(", ")));
         }
         if let Some(s) = self.robot_servo {
             parts.push(format!("robot servo {}", on_off(s)));

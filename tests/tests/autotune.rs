@@ -54,6 +54,9 @@ fn run_sh_autotune_beats_the_paper_with_a_better_margin() {
         notches["max_shift_hz"].as_f64().unwrap() < 10.0,
         "{notches}"
     );
+    // On the fitted plant they are part of the tuned controller (contract v7).
+    assert_eq!(notches["switched_in"], true, "{notches}");
+    assert_eq!(json["design"]["notches"], notches["proposed"], "{json:#}");
     assert!(tuned <= 13.8, "tuned {tuned} nm (baseline {baseline})");
     assert!(tuned < baseline);
     assert!(
