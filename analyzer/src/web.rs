@@ -85,9 +85,9 @@ pub struct WebOptions {
     /// `--no-flight`): `analyzer serve` is the analyzer of a set started with `run.sh --web`,
     /// instead of `analyzer live`, so it keeps the last seconds of every stream and writes the
     /// event files on a trip, a burst, a sensor loss or a snapshot as `analyzer live` does;
-    /// `/api/status` shows them (`flight_recorder`). Unlike `analyzer live`, an event still
-    /// waiting for its after-window when serve stops is not written (`run_serve` does not
-    /// call [`LiveSession::finish_flight`]).
+    /// `/api/status` shows them (`flight_recorder`). An event still waiting for its
+    /// after-window when serve stops is written with what came
+    /// ([`LiveSession::finish_flight`]), as by `analyzer live`.
     pub config: LiveConfig,
     /// Where to listen.
     pub listen: SocketAddr,
@@ -364,6 +364,9 @@ pub fn run_serve(options: &WebOptions, stop: &AtomicBool) -> Result<WebSummary, 
         sleep_rest_of(POLL_INTERVAL, poll);
     };
     server_stop.store(true, Ordering::Relaxed);
+    // An event still waiting for its after-window is written with what came, as
+    // `analyzer live` does.
+    session.finish_flight();
     let served = server.join();
     let requests = shared.counters.requests.load(Ordering::Relaxed);
     let dropped_updates = shared.counters.dropped_updates.load(Ordering::Relaxed);
