@@ -341,6 +341,79 @@ fn candidate_settings(
     (s, pid)
 }
 
+/// How the candidates of the grid fared against each floor: when none passes, the refusal
+/// says which floor held them back and how close the best came.
+#[derive(Clone, Copy, Debug)]
+struct FloorTally {
+    candidates: usize,
+    modulus_failed: usize,
+    best_modulus: f64,
+    gain_failed: usize,
+    phase_failed: usize,
+    best_phase_deg: f64,
+    current_failed: usize,
+    least_current_a: f64,
+}
+
+impl FloorTally {
+    fn new() -> Self {
+        Self {
+            candidates: 0,
+            modulus_failed: 0,
+            best_modulus: f64::NEG_INFINITY,
+            gain_failed: 0,
+            phase_failed: 0,
+            best_phase_deg: f64::NEG_INFINITY,
+            current_failed: 0,
+            least_current_a: f64::INFINITY,
+        }
+    }
+
+    fn count(&mut self, f: &Figures, rules: &AutotuneRules, limit_a: f64) {
+        self.candidates += 1;
+        self.best_modulus = self.best_modulus.max(f.modulus_margin);
+        if f.modulus_margin < rules.min_modulus_margin {
+            self.modulus_failed += 1;
+        }
+        if f.gain_margin_db
+            .is_some_and(|g| g < rules.min_gain_margin_db)
+        {
+            self.gain_failed += 1;
+        }
+        let phase = f.phase_margin_deg.unwrap_or(f64::NEG_INFINITY);
+        self.best_phase_deg = self.best_phase_deg.max(phase);
+        if phase < rules.min_phase_margin_deg {
+            self.phase_failed += 1;
+        }
+        let crest_current = rules.current_crest * f.current_rms_a;
+        self.least_current_a = self.least_current_a.min(crest_current);
+        if crest_current > limit_a {
+            self.current_failed += 1;
+        }
+    }
+
+    fn describe(&self, rules: &AutotuneRules, limit_a: f64) -> String {
+        format!(
+            "of {} candidates, {} below the modulus margin floor {} (best {:.3}), {} below the \
+             gain margin floor {} dB, {} below the phase margin floor {}° (best {:.1}°), {} \
+             above the current limit {} A at crest {} (least {:.2} A)",
+            self.candidates,
+            self.modulus_failed,
+            rules.min_modulus_margin,
+            self.best_modulus,
+            self.gain_failed,
+            rules.min_gain_margin_db,
+            self.phase_failed,
+            rules.min_phase_margin_deg,
+            self.best_phase_deg,
+            self.current_failed,
+            limit_a,
+            rules.current_crest,
+            self.least_current_a
+        )
+    }
+}
+
 fn passes(f: &Figures, rules: &AutotuneRules, limit_a: f64) -> bool {
     f.modulus_margin >= rules.min_modulus_margin
         && f.gain_margin_db
@@ -372,12 +445,14 @@ pub fn autotune(
     let method = settings.sampling.discretisation;
     let limit_a = settings.actuator.current_limit_a;
     let mut evaluated = 0;
+    let mut tally = FloorTally::new();
     let mut evaluate = |fc: f64, gamma: f64| -> Option<(Candidate, Settings)> {
         let (s, pid) = candidate_settings(settings, fc, gamma, lines, &peaks);
         let design = s.controller_designs().c_mp;
         let discrete = design.discretise(t, method).ok()?;
         evaluated += 1;
         let f = grid.evaluate(&discrete);
+        tally.count(&f, rules, limit_a);
         Some((
             Candidate {
                 crossover_hz: fc,
@@ -421,6 +496,7 @@ pub fn autotune(
         }
     }
     let evaluated = evaluated;
+    let tally = tally;
     candidates.sort_by(|a, b| a.0.predicted_nm.total_cmp(&b.0.predicted_nm));
     let plant = settings.plant();
     let limits = GateLimits {
@@ -428,7 +504,7 @@ pub fn autotune(
         ..GateLimits::from_modulus_margin(rules.min_modulus_margin)
     };
     let features: Vec<f64> = lines.iter().map(|l| l.freq_hz).collect();
-    let mut last_failure = String::from("every candidate failed a margin or the current limit");
+    let mut last_failure = tally.describe(rules, limit_a);
     for (mut candidate, s) in candidates.into_iter().take(40) {
         let designs = s.controller_designs();
         // The plant on the grids of the gate and of both proofs, evaluated once for all three.

@@ -58,3 +58,23 @@ fn bad_rules_are_refused() {
     let err = autotune(&settings, &[], &spectrum(&settings), &rules).unwrap_err();
     assert!(err.to_string().contains("crossover_hz"), "{err}");
 }
+
+/// When no candidate meets the floors, the refusal says which floor held them back and
+/// how close the best came (a gain margin floor no candidate reaches here).
+#[test]
+fn floors_no_candidate_meets_are_named_with_the_best_figure() {
+    let settings = Settings::paper();
+    let lines = model_lines(&settings);
+    let rules = AutotuneRules {
+        min_gain_margin_db: 40.0,
+        ..AutotuneRules::default()
+    };
+    let err = autotune(&settings, &lines, &spectrum(&settings), &rules).unwrap_err();
+    let message = err.to_string();
+    assert!(message.contains("no candidate met the floors"), "{message}");
+    assert!(
+        message.contains("425 below the gain margin floor 40 dB"),
+        "{message}"
+    );
+    assert!(message.contains("of 425 candidates"), "{message}");
+}

@@ -130,3 +130,62 @@ fn tracked_peak_filters_switch_in_without_a_command_step() {
         assert!(!tripped);
     }
 }
+
+/// An autotuned controller (issue 20): the PID of eq. (4)-(7) at another crossover and γ and
+/// the notches of eq. (10)'s rule for fitted modes, with the peak filters, all in one new
+/// C_mp switched in by the same `replace_track_peaks`: bumpless, and the loop runs on with
+/// the smaller error it was tuned for. The gains and notches are those a real-time
+/// `./run.sh --experiment autotune --plant out/plant.toml` chose (f_c ≈ 394 Hz, γ 10).
+#[test]
+fn an_autotuned_controller_switches_in_without_a_command_step() {
+    let settings = Settings::paper();
+    let mut tuned = settings.clone();
+    tuned.tracking.pid.kp = 2.1251;
+    tuned.tracking.pid.ki = 52.606;
+    tuned.tracking.pid.kd = 8.5844e-3;
+    tuned.tracking.pid.kt = 4.0396e-5;
+    tuned.tracking.notches[0].freq_hz = 2549.8;
+    tuned.tracking.notches[1].freq_hz = 5000.1;
+    let mut new_cmp = CascadeFilter::new(tuned.discrete_controllers().unwrap().c_mp.cascade);
+
+    let (mut kept, mut switched, _, largest_step_before) = two_identical_loops(&settings);
+    let last_command = switched.0.command_a;
+    switched.0.controller.replace_track_peaks(&mut new_cmp);
+    let (kept_a, _) = kept.step();
+    let (switched_a, _) = switched.step();
+    // A new PID answers the same sample differently (its own K_p, K_d), so the switched
+    // command is not the kept one; bumpless means its own step at the switch is within
+    // the command's ordinary sample-to-sample motion, and no larger than the kept
+    // controller's step on that sample by more than that difference.
+    let jump = (switched_a - last_command).abs();
+    let kept_jump = (kept_a - last_command).abs();
+    println!(
+        "autotuned: largest step before {largest_step_before:.3} A; at the switch the command \
+         moves {jump:.4} A (the kept controller's {kept_jump:.4} A; they differ by {:.4} A)",
+        (switched_a - kept_a).abs()
+    );
+    // Measured: 0.35 A against a largest ordinary step of 0.50 A (the kept controller
+    // moved 0.21 A on that sample); a switch that lost the state would jump by the
+    // command itself.
+    assert!(jump < largest_step_before, "{jump} A");
+    // It runs on without a trip; after it settles, the error (e = −y: no reference in
+    // track-peaks) is the tuned one's (the paper's C_mp gives about 15 nm, the tuned one
+    // about 13.5).
+    let (mut kept_sq, mut switched_sq) = (0.0, 0.0);
+    for k in 0..40_000 {
+        let kept_step = kept.0.step();
+        let switched_step = switched.0.step();
+        assert!(!switched_step.tripped, "sample {k} after the switch");
+        if k >= 20_000 {
+            kept_sq += kept_step.record.measured_um.powi(2);
+            switched_sq += switched_step.record.measured_um.powi(2);
+        }
+    }
+    let rms_nm = |sq: f64| (sq / 20_000.0).sqrt() * 1e3;
+    let (kept_nm, switched_nm) = (rms_nm(kept_sq), rms_nm(switched_sq));
+    println!("error after the switch: kept {kept_nm:.2} nm, autotuned {switched_nm:.2} nm");
+    assert!(
+        switched_nm < 0.95 * kept_nm,
+        "kept {kept_nm} nm, autotuned {switched_nm} nm"
+    );
+}

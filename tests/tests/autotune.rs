@@ -92,8 +92,9 @@ fn run_sh_autotune_beats_the_paper_with_a_better_margin() {
 }
 
 /// The search honours the settings' `[autotune]` section: with the crossover and γ held to
-/// a narrow range away from the paper's optimum (f_c ≈ 395 Hz, γ 10), the chosen design
-/// lies in that range, and it still beats the configured C_mp by less.
+/// a range away from the paper's optimum (f_c ≈ 395 Hz, γ 10), the chosen design lies in
+/// that range (one the floors leave room in: at 250-260 Hz and γ 3-3.2 every candidate
+/// falls below the 6 dB gain margin floor), predicted as measured.
 #[test]
 fn run_sh_autotune_searches_the_configured_range() {
     let _serial = serial();
@@ -102,10 +103,10 @@ fn run_sh_autotune_searches_the_configured_range() {
     let narrowed = paper
         .replacen(
             "crossover_hz = [150.0, 500.0]",
-            "crossover_hz = [250.0, 260.0]",
+            "crossover_hz = [300.0, 320.0]",
             1,
         )
-        .replacen("gamma = [1.5, 10.0]", "gamma = [3.0, 3.2]", 1);
+        .replacen("gamma = [1.5, 10.0]", "gamma = [6.0, 7.0]", 1);
     assert_ne!(narrowed, paper, "config/paper.toml's [autotune] changed");
     let config = std::env::temp_dir().join(format!("autotune-range-{}.toml", std::process::id()));
     std::fs::write(&config, narrowed).unwrap();
@@ -127,14 +128,17 @@ fn run_sh_autotune_searches_the_configured_range() {
         design["gamma"].as_f64().unwrap(),
     );
     assert!(
-        (250.0..=260.0).contains(&fc),
+        (300.0..=320.0).contains(&fc),
         "crossover {fc} Hz in {json:#}"
     );
-    assert!((3.0..=3.2).contains(&gamma), "γ {gamma} in {json:#}");
+    assert!((6.0..=7.0).contains(&gamma), "γ {gamma} in {json:#}");
     assert_eq!(json["plant"], "configured", "{json:#}");
-    let tuned = json["tuned_nm"].as_f64().unwrap();
+    let (tuned, predicted) = (
+        json["tuned_nm"].as_f64().unwrap(),
+        json["predicted_nm"].as_f64().unwrap(),
+    );
     assert!(
-        tuned > 13.8,
-        "the narrowed range cannot reach the optimum: {tuned} nm"
+        (predicted / tuned - 1.0).abs() <= 0.1,
+        "predicted {predicted} vs {tuned}"
     );
 }
