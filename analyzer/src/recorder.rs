@@ -660,6 +660,22 @@ pub fn utc_stamp() -> String {
     )
 }
 
+/// A flight recorder of 0.01 s writing into a fresh directory of its own (`tag` and the
+/// process id), for the tests of the views that show it.
+#[cfg(test)]
+pub(crate) fn test_recorder(tag: &str) -> (FlightRecorder, PathBuf) {
+    let dir = std::env::temp_dir().join(format!("flight-{tag}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let recorder = FlightRecorder::new(FlightConfig {
+        seconds: 0.01,
+        after_seconds: 0.0,
+        dir: dir.clone(),
+        ..FlightConfig::default()
+    })
+    .unwrap();
+    (recorder, dir)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

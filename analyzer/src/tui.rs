@@ -502,7 +502,7 @@ fn log_axis(lo: f64, hi: f64, max_labels: usize) -> (f64, f64, Vec<f64>) {
 #[cfg(test)]
 mod tests {
     use super::{flight_line, log_axis};
-    use crate::recorder::{Cause, FlightConfig, FlightRecorder};
+    use crate::recorder::Cause;
     use recfile::mcap::SampleRecord;
 
     fn text(line: &ratatui::text::Line<'_>) -> String {
@@ -513,15 +513,7 @@ mod tests {
     #[test]
     fn the_flight_line_names_the_last_event_file() {
         assert!(text(&flight_line(None)).contains("off"));
-        let dir = std::env::temp_dir().join(format!("flight-tui-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let mut fr = FlightRecorder::new(FlightConfig {
-            seconds: 0.01,
-            after_seconds: 0.0,
-            dir: dir.clone(),
-            ..FlightConfig::default()
-        })
-        .unwrap();
+        let (mut fr, dir) = crate::recorder::test_recorder("tui");
         let idle = text(&flight_line(Some(&fr)));
         assert!(idle.contains("0 event files"), "{idle}");
         fr.push_sample(SampleRecord {

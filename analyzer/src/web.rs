@@ -1142,17 +1142,9 @@ mod tests {
     /// count written (null when the recorder is off).
     #[test]
     fn the_status_json_names_the_last_event_file() {
-        use crate::recorder::{Cause, FlightConfig, FlightRecorder};
+        use crate::recorder::Cause;
         assert_eq!(flight_status(None), Value::Null);
-        let dir = std::env::temp_dir().join(format!("flight-web-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let mut fr = FlightRecorder::new(FlightConfig {
-            seconds: 0.01,
-            after_seconds: 0.0,
-            dir: dir.clone(),
-            ..FlightConfig::default()
-        })
-        .unwrap();
+        let (mut fr, dir) = crate::recorder::test_recorder("web");
         let idle = flight_status(Some(&fr));
         assert_eq!(idle["files_written"], 0);
         assert_eq!(idle["last_file"], Value::Null);

@@ -401,6 +401,21 @@ impl Check<'_> {
             self.fail(field, format!("must be >= 0 (got {v})"));
         }
     }
+    fn at_least(&mut self, field: &str, v: f64, lo: f64) {
+        if self.finite(field, v) && v < lo {
+            self.fail(field, format!("must be >= {lo} (got {v})"));
+        }
+    }
+    fn at_most(&mut self, field: &str, v: f64, hi: f64) {
+        if self.finite(field, v) && v > hi {
+            self.fail(field, format!("must be <= {hi} (got {v})"));
+        }
+    }
+    fn below(&mut self, field: &str, v: f64, hi: f64) {
+        if self.finite(field, v) && v >= hi {
+            self.fail(field, format!("must be < {hi} (got {v})"));
+        }
+    }
     fn frequency(&mut self, field: &str, v: f64, nyquist: f64) {
         if !self.finite(field, v) {
             return;
@@ -714,46 +729,22 @@ impl Settings {
                 format!("must be [lo, hi] with 0 < lo < hi (got {:?})", a.gamma),
             );
         }
-        let within = |v: f64, lo: f64, hi: f64| v.is_finite() && lo <= v && v <= hi;
-        if !(within(a.min_modulus_margin, 0.0, 1.0) && a.min_modulus_margin > 0.0) {
-            c.fail(
-                "autotune.min_modulus_margin",
-                format!(
-                    "must be above 0 and at most 1 (got {})",
-                    a.min_modulus_margin
-                ),
-            );
-        }
-        if !within(a.min_gain_margin_db, 0.0, f64::MAX) {
-            c.fail(
-                "autotune.min_gain_margin_db",
-                format!("must be at least 0 dB (got {})", a.min_gain_margin_db),
-            );
-        }
-        if !(within(a.min_phase_margin_deg, 0.0, 90.0) && a.min_phase_margin_deg < 90.0) {
-            c.fail(
-                "autotune.min_phase_margin_deg",
-                format!(
-                    "must be at least 0 and below 90 degrees (got {})",
-                    a.min_phase_margin_deg
-                ),
-            );
-        }
-        if !within(a.current_crest, 1.0, f64::MAX) {
-            c.fail(
-                "autotune.current_crest",
-                format!("must be at least 1 (got {})", a.current_crest),
-            );
-        }
-        if !within(a.revert_above_predicted, 0.0, 1.0) {
-            c.fail(
-                "autotune.revert_above_predicted",
-                format!(
-                    "must be a fraction from 0 to 1 (got {})",
-                    a.revert_above_predicted
-                ),
-            );
-        }
+        c.positive("autotune.min_modulus_margin", a.min_modulus_margin);
+        c.at_most("autotune.min_modulus_margin", a.min_modulus_margin, 1.0);
+        c.non_negative("autotune.min_gain_margin_db", a.min_gain_margin_db);
+        c.non_negative("autotune.min_phase_margin_deg", a.min_phase_margin_deg);
+        c.below(
+            "autotune.min_phase_margin_deg",
+            a.min_phase_margin_deg,
+            90.0,
+        );
+        c.at_least("autotune.current_crest", a.current_crest, 1.0);
+        c.non_negative("autotune.revert_above_predicted", a.revert_above_predicted);
+        c.at_most(
+            "autotune.revert_above_predicted",
+            a.revert_above_predicted,
+            1.0,
+        );
         match first {
             Some(e) => Err(e),
             None => Ok(()),

@@ -22,6 +22,21 @@ fn request(filters: &[PeakFilterSpec]) -> ModeRequest {
     ModeRequest::new(1).with_peak_design(PeakDesign::new(filters).unwrap())
 }
 
+/// The message of `request`'s refusal, which must carry `code` and name `needle`.
+fn refusal_naming(
+    validator: &RequestValidator,
+    request: &ModeRequest,
+    code: ReasonCode,
+    needle: &str,
+) -> String {
+    let refusal = validator
+        .validate_peak_design(request)
+        .expect_err("refused");
+    assert_eq!(refusal.code, code, "{}", refusal.message);
+    assert!(refusal.message.contains(needle), "{}", refusal.message);
+    refusal.message.to_string()
+}
+
 /// The refusal of `filters`, which must be refused as a design the loop cannot carry.
 fn design_refusal(validator: &RequestValidator, filters: &[PeakFilterSpec]) -> String {
     let refusal = validator
@@ -201,30 +216,19 @@ fn autotuned_notches_come_with_their_peak_design_and_are_proven_with_it() {
         format!("{:?}", configured.built)
     );
     // Alone, notches are refused: they are tuned together with the peak filters.
-    let refusal = validator
-        .validate_peak_design(&ModeRequest::new(3).with_tracking_notches(fitted))
-        .expect_err("refused");
-    assert_eq!(refusal.code, ReasonCode::InvalidValue);
-    assert!(
-        refusal.message.contains("tracking_notches"),
-        "{}",
-        refusal.message
+    refusal_naming(
+        &validator,
+        &ModeRequest::new(3).with_tracking_notches(fitted),
+        ReasonCode::InvalidValue,
+        "tracking_notches",
     );
     // A notch above Nyquist is refused by the settings' own check, naming it.
     let wild = bus::NotchDesign::new(&[notch(12_000.0, 0.2, 0.05)]).unwrap();
-    let refusal = validator
-        .validate_peak_design(&request(&design).with_tracking_notches(wild))
-        .expect_err("refused");
-    assert_eq!(
-        refusal.code,
+    refusal_naming(
+        &validator,
+        &request(&design).with_tracking_notches(wild),
         ReasonCode::InvalidValue,
-        "{}",
-        refusal.message
-    );
-    assert!(
-        refusal.message.contains("tracking.notches"),
-        "{}",
-        refusal.message
+        "tracking.notches",
     );
     // More notches than the contract carries.
     let mut too_many = fitted;
@@ -280,18 +284,10 @@ fn a_tracking_range_the_loop_cannot_carry_is_refused_naming_where() {
     );
     // A range that does not hold the start is refused as a bad value.
     let design = [spec(100.0, 10.0, 0.005, PeakZerosKind::Lhp).tracking([110.0, 130.0], 0.02)];
-    let refusal = validator
-        .validate_peak_design(&request(&design))
-        .expect_err("refused");
-    assert_eq!(
-        refusal.code,
+    refusal_naming(
+        &validator,
+        &request(&design),
         ReasonCode::InvalidValue,
-        "{}",
-        refusal.message
-    );
-    assert!(
-        refusal.message.contains("range_hz[0]"),
-        "{}",
-        refusal.message
+        "range_hz[0]",
     );
 }
