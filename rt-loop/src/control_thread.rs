@@ -465,20 +465,18 @@ pub fn prove_peak_design(
                 kt: pid.kt,
             };
         }
-        // The notches replace track-peaks' own: C_m (track) keeps the configured ones, so
-        // only the track-peaks controller built below changes.
-        let track_notches = notches.map(|n| {
-            n.valid()
+        // The notches replace track-peaks' own. Only the track-peaks controller built here is
+        // switched in (the running C_m keeps its notches), as with the PID above.
+        if let Some(n) = notches {
+            settings.tracking.notches = n
+                .valid()
                 .iter()
                 .map(|spec| control::config::NotchSettings {
                     freq_hz: spec.freq_hz,
                     zeta: spec.zeta,
                     eta: spec.eta,
                 })
-                .collect::<Vec<_>>()
-        });
-        if let Some(n) = &track_notches {
-            settings.tracking.notches = n.clone();
+                .collect();
         }
         // The names in the settings' own messages (tracking.peak_filters[i]) are those of
         // the request's filters, in order.
