@@ -35,7 +35,7 @@ pub use crate::flags::{CommandFlags, SensorFlags, StallFlags, TelemetryFlags};
 
 /// Version of this contract. Bump it on **any** change of a payload's layout or meaning
 /// (fields, flag bits, enum values, units) and update the `.vN` suffix of every type name.
-pub const CONTRACT_VERSION: u32 = 7;
+pub const CONTRACT_VERSION: u32 = 8;
 
 /// Service attribute key that carries [`CONTRACT_VERSION`] (decimal).
 pub const CONTRACT_ATTRIBUTE_KEY: &str = "nanotrack.contract";
@@ -164,7 +164,7 @@ pub const MODE_CHANGE_EXCITED: u32 = 1;
 /// (stalls when they end, trips, mode changes). Rare: at most a few per second on a noisy
 /// machine; a reader detects its own losses from gaps in `event_seq`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.LoopEvent.v7")]
+#[type_name("nanotrack.LoopEvent.v8")]
 #[repr(C)]
 pub struct LoopEvent {
     /// +1 per event, from 1.
@@ -205,7 +205,7 @@ impl LoopEvent {
 /// One distance measurement, published by the I/O process (plant-sim or hardware) every 50 µs
 /// on `nanotrack/<instance>/sensor`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.SensorSample.v7")]
+#[type_name("nanotrack.SensorSample.v8")]
 #[repr(C)]
 pub struct SensorSample {
     /// Sample number, +1 per sample, starting at 1. Gaps mean lost samples.
@@ -229,7 +229,7 @@ pub struct SensorSample {
 /// The controller's answer to one [`SensorSample`], published by rt-loop on
 /// `nanotrack/<instance>/command`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ActuatorCommand.v7")]
+#[type_name("nanotrack.ActuatorCommand.v8")]
 #[repr(C)]
 pub struct ActuatorCommand {
     /// `seq` of the [`SensorSample`] this command answers.
@@ -248,7 +248,7 @@ pub struct ActuatorCommand {
 
 /// One control cycle as recorded for the analyzer.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TelemetrySample.v7")]
+#[type_name("nanotrack.TelemetrySample.v8")]
 #[repr(C)]
 pub struct TelemetrySample {
     /// Sensor sample number.
@@ -270,7 +270,7 @@ pub struct TelemetrySample {
 /// [`TELEMETRY_BATCH_LEN`] consecutive cycles, published by rt-loop once per millisecond on
 /// `nanotrack/<instance>/telemetry`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TelemetryBatch.v7")]
+#[type_name("nanotrack.TelemetryBatch.v8")]
 #[repr(C)]
 pub struct TelemetryBatch {
     /// `seq` of `samples[0]`.
@@ -312,7 +312,7 @@ impl TelemetryBatch {
 
 /// p50 / p99 / p99.9 / max of one timing quantity over the status interval, ns (0 = no data).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-#[type_name("nanotrack.TimingStats.v7")]
+#[type_name("nanotrack.TimingStats.v8")]
 #[repr(C)]
 pub struct TimingStats {
     /// Median, ns.
@@ -327,7 +327,7 @@ pub struct TimingStats {
 
 /// Heartbeat of the rt-loop process on `nanotrack/<instance>/status/rt-loop` (about 10 Hz).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.RtLoopStatus.v7")]
+#[type_name("nanotrack.RtLoopStatus.v8")]
 #[repr(C)]
 pub struct RtLoopStatus {
     /// Heartbeat counter, +1 per status message.
@@ -401,7 +401,7 @@ pub struct RtLoopStatus {
 
 /// The tracked peak filters of the running C_mp ([`PeakFilterSpec::tracks`]).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.TrackingStatus.v7")]
+#[type_name("nanotrack.TrackingStatus.v8")]
 #[repr(C)]
 pub struct TrackingStatus {
     /// Tracked filters (entries from `count` on are zero).
@@ -432,7 +432,7 @@ impl TrackingStatus {
 
 /// Heartbeat of the I/O process (plant-sim or hardware) on `nanotrack/<instance>/status/io`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.IoStatus.v7")]
+#[type_name("nanotrack.IoStatus.v8")]
 #[repr(C)]
 pub struct IoStatus {
     /// Heartbeat counter, +1 per status message.
@@ -477,9 +477,153 @@ pub struct IoStatus {
     pub _reserved: u32,
 }
 
+/// Capacity of [`TimingHistogramInterval::name`] in bytes.
+pub const HISTOGRAM_NAME_LEN: usize = 32;
+
+/// Capacity of [`TimingHistogramInterval::encoded`] in bytes: 8 KiB, three times the largest
+/// V2-deflate encoding among 9 964 intervals of rt-loop's histograms measured on this
+/// project's machines (2 712 bytes, a `transport` interval; the median is 400-900 bytes).
+/// A histogram whose encoding is longer is not carried ([`HISTOGRAM_TOO_LARGE`]), never cut:
+/// a truncated deflate stream would decode to nothing or fail in the reader.
+pub const HISTOGRAM_ENCODED_CAPACITY: usize = 8192;
+
+/// [`TimingHistogramInterval::flags`]: the encoding did not fit
+/// [`HISTOGRAM_ENCODED_CAPACITY`]; `encoded` is all zero and `encoded_len` is the length it
+/// needed.
+pub const HISTOGRAM_TOO_LARGE: u32 = 1;
+
+/// One interval of one of rt-loop's HDR timing histograms, published by rt-loop's control
+/// thread (never its RT thread) on `nanotrack/<instance>/timing/rt-loop` when the interval
+/// has ended: one message per histogram name and interval (rt-loop's four names, 1 s
+/// intervals: four messages a second). The percentiles in [`RtLoopStatus`] summarise these
+/// histograms; this carries the histogram itself, so a recording can hold the whole
+/// distribution (docs/recording.md).
+///
+/// `encoded` is the histogram in HdrHistogram's V2 deflate encoding, the bytes an `.hlog`
+/// line carries in base64 (values in ns, 1 ns to 10 s, 3 significant digits), so any
+/// HdrHistogram library decodes it without this project.
+#[derive(Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("nanotrack.TimingHistogramInterval.v8")]
+#[repr(C)]
+pub struct TimingHistogramInterval {
+    /// +1 per interval, from 1; the messages of one interval (one per name) share it.
+    pub interval_seq: u64,
+    /// Interval start, `CLOCK_MONOTONIC` ns.
+    pub start_ns: u64,
+    /// Interval end, `CLOCK_MONOTONIC` ns.
+    pub end_ns: u64,
+    /// Values recorded in the interval (the decoded histogram's total count).
+    pub total_count: u64,
+    /// The largest value recorded, ns (0: none).
+    pub max_ns: u64,
+    /// Values above 10 s, recorded as 10 s.
+    pub saturated: u64,
+    /// Intervals of this name so far, this one included, whose encoding did not fit
+    /// [`HISTOGRAM_ENCODED_CAPACITY`] (a reader that lost the message with the flag still
+    /// sees that some were not carried).
+    pub too_large_total: u64,
+    /// The histogram's name (`period`, `transport`, `compute`, `sample_to_command`), UTF-8,
+    /// `name_len` bytes valid, the rest zero.
+    pub name: [u8; HISTOGRAM_NAME_LEN],
+    /// Valid bytes of `name`.
+    pub name_len: u32,
+    /// Valid bytes of `encoded`; with [`HISTOGRAM_TOO_LARGE`], the length the encoding needed.
+    pub encoded_len: u32,
+    /// [`HISTOGRAM_TOO_LARGE`] or 0.
+    pub flags: u32,
+    /// Explicit padding, always 0.
+    pub _reserved: u32,
+    /// The V2 deflate encoding, `encoded_len` bytes valid, the rest zero.
+    pub encoded: [u8; HISTOGRAM_ENCODED_CAPACITY],
+}
+
+impl Default for TimingHistogramInterval {
+    fn default() -> Self {
+        Self {
+            interval_seq: 0,
+            start_ns: 0,
+            end_ns: 0,
+            total_count: 0,
+            max_ns: 0,
+            saturated: 0,
+            too_large_total: 0,
+            name: [0; HISTOGRAM_NAME_LEN],
+            name_len: 0,
+            encoded_len: 0,
+            flags: 0,
+            _reserved: 0,
+            encoded: [0; HISTOGRAM_ENCODED_CAPACITY],
+        }
+    }
+}
+
+impl core::fmt::Debug for TimingHistogramInterval {
+    /// Everything but the encoding's bytes (8 KiB of them).
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("TimingHistogramInterval")
+            .field("interval_seq", &self.interval_seq)
+            .field("name", &self.name())
+            .field("start_ns", &self.start_ns)
+            .field("end_ns", &self.end_ns)
+            .field("total_count", &self.total_count)
+            .field("max_ns", &self.max_ns)
+            .field("saturated", &self.saturated)
+            .field("encoded_len", &self.encoded_len)
+            .field("flags", &self.flags)
+            .field("too_large_total", &self.too_large_total)
+            .finish_non_exhaustive()
+    }
+}
+
+impl TimingHistogramInterval {
+    /// Sets the name; a name beyond [`HISTOGRAM_NAME_LEN`] bytes is refused (and the old one
+    /// kept), naming its length and the bound.
+    pub fn set_name(&mut self, name: &str) -> Result<(), SizeLimitError> {
+        SizeLimitError::check(
+            "timing_histogram.name",
+            count_of(name.len()),
+            HISTOGRAM_NAME_LEN as u32,
+        )?;
+        self.name = [0; HISTOGRAM_NAME_LEN];
+        self.name[..name.len()].copy_from_slice(name.as_bytes());
+        self.name_len = name.len() as u32;
+        Ok(())
+    }
+
+    /// The name (empty if a peer's bytes are not UTF-8).
+    pub fn name(&self) -> &str {
+        let len = (self.name_len as usize).min(HISTOGRAM_NAME_LEN);
+        core::str::from_utf8(&self.name[..len]).unwrap_or("")
+    }
+
+    /// Stores the encoding when it fits [`HISTOGRAM_ENCODED_CAPACITY`] and returns `true`;
+    /// otherwise stores none, sets [`HISTOGRAM_TOO_LARGE`] with the length it needed in
+    /// `encoded_len`, counts it in `too_large_total`, and returns `false`.
+    pub fn set_encoding(&mut self, encoded: &[u8]) -> bool {
+        self.encoded = [0; HISTOGRAM_ENCODED_CAPACITY];
+        self.encoded_len = u32::try_from(encoded.len()).unwrap_or(u32::MAX);
+        if encoded.len() > HISTOGRAM_ENCODED_CAPACITY {
+            self.flags |= HISTOGRAM_TOO_LARGE;
+            self.too_large_total += 1;
+            return false;
+        }
+        self.flags &= !HISTOGRAM_TOO_LARGE;
+        self.encoded[..encoded.len()].copy_from_slice(encoded);
+        true
+    }
+
+    /// The V2 deflate encoding, `None` when it did not fit ([`HISTOGRAM_TOO_LARGE`]) or a
+    /// peer's length is beyond the array.
+    pub fn encoding(&self) -> Option<&[u8]> {
+        let len = self.encoded_len as usize;
+        (self.flags & HISTOGRAM_TOO_LARGE == 0 && len <= HISTOGRAM_ENCODED_CAPACITY)
+            .then(|| &self.encoded[..len])
+    }
+}
+
 /// Excitation settings of a [`ModeRequest`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ExcitationSettings.v7")]
+#[type_name("nanotrack.ExcitationSettings.v8")]
 #[repr(C)]
 pub struct ExcitationSettings {
     /// [`ExcitationKind`] as `u32`.
@@ -501,7 +645,7 @@ pub struct ExcitationSettings {
 
 /// One line of a [`LineTable`]: `amplitude_um · cos(2π bin k / period + phase_rad)`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ExcitationLine.v7")]
+#[type_name("nanotrack.ExcitationLine.v8")]
 #[repr(C)]
 pub struct ExcitationLine {
     /// The bin of the period (1 ..= (period − 1)/2: above DC, below Nyquist).
@@ -519,7 +663,7 @@ pub struct ExcitationLine {
 /// request stays one flat payload (6 KiB) and rt-loop's tabulation (`period × count`
 /// cosines on its control thread) stays bounded ([`request_limits`]).
 #[derive(Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.LineTable.v7")]
+#[type_name("nanotrack.LineTable.v8")]
 #[repr(C)]
 pub struct LineTable {
     /// The multisine's period (samples); its bins are `f_s / period` apart.
@@ -711,7 +855,7 @@ pub mod mode_changes {
 /// The tamed PID gains of eq. (3) for the controller of track-peaks (an autotuned design,
 /// issue 20): C_mp = C_pid · Π notches · Π C_pf,i with these gains.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.PidSpec.v7")]
+#[type_name("nanotrack.PidSpec.v8")]
 #[repr(C)]
 pub struct PidSpec {
     /// K_p (A/µm).
@@ -726,7 +870,7 @@ pub struct PidSpec {
 
 /// One peak filter of eq. (11) in a [`PeakDesign`].
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.PeakFilterSpec.v7")]
+#[type_name("nanotrack.PeakFilterSpec.v8")]
 #[repr(C)]
 pub struct PeakFilterSpec {
     /// ω_p/2π (Hz).
@@ -786,7 +930,7 @@ impl PeakFilterSpec {
 /// and proves the loop before it replaces anything (`Settings::build`), and switches it in
 /// bumplessly; an empty design (count 0) is C_m itself.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.PeakDesign.v7")]
+#[type_name("nanotrack.PeakDesign.v8")]
 #[repr(C)]
 pub struct PeakDesign {
     /// Number of valid entries of `filters`.
@@ -826,7 +970,7 @@ impl PeakDesign {
 
 /// One notch of eq. (10) in a [`NotchDesign`] (the fields of Table II).
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.NotchSpec.v7")]
+#[type_name("nanotrack.NotchSpec.v8")]
 #[repr(C)]
 pub struct NotchSpec {
     /// ω_n/2π (Hz).
@@ -841,7 +985,7 @@ pub struct NotchSpec {
 /// notches the rule of eq. (10) gives for the fitted modes). Sent with a peak design; rt-loop
 /// builds and proves the whole C_mp before it replaces anything.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.NotchDesign.v7")]
+#[type_name("nanotrack.NotchDesign.v8")]
 #[repr(C)]
 pub struct NotchDesign {
     /// Number of valid entries of `notches`.
@@ -883,7 +1027,7 @@ impl NotchDesign {
 ///
 /// Only the parts flagged in `changes` are applied; build it with the `with_*` methods.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ModeRequest.v7")]
+#[type_name("nanotrack.ModeRequest.v8")]
 #[repr(C)]
 pub struct ModeRequest {
     /// Chosen by the client, echoed in the response.
@@ -1017,7 +1161,7 @@ impl ModeRequest {
 
 /// Response to a [`ModeRequest`].
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.ModeResponse.v7")]
+#[type_name("nanotrack.ModeResponse.v8")]
 #[repr(C)]
 pub struct ModeResponse {
     /// [`ModeRequest::request_id`] echoed.
@@ -1217,7 +1361,7 @@ u32_enum! {
 ///
 /// Build it with [`AnalysisRequest::new`] and the `with_*` / window methods.
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.AnalysisRequest.v7")]
+#[type_name("nanotrack.AnalysisRequest.v8")]
 #[repr(C)]
 pub struct AnalysisRequest {
     /// Chosen by the client, echoed in the response.
@@ -1342,7 +1486,7 @@ impl Default for AnalysisRequest {
 /// | psd, cpsd | bin frequency, Hz | PSD, unit²/Hz | cumulative PSD, unit² | – |
 /// | frf | bin frequency, Hz | Re Ĥ | Im Ĥ | coherence γ² |
 #[derive(Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("nanotrack.AnalysisResponse.v7")]
+#[type_name("nanotrack.AnalysisResponse.v8")]
 #[repr(C)]
 pub struct AnalysisResponse {
     /// [`AnalysisRequest::request_id`] echoed.
@@ -1569,6 +1713,7 @@ mod tests {
             type_name::<ModeRequest>(),
             type_name::<ModeResponse>(),
             type_name::<LoopEvent>(),
+            type_name::<TimingHistogramInterval>(),
         ] {
             assert!(name.starts_with("nanotrack."), "{name}");
             assert!(
@@ -1609,6 +1754,52 @@ mod tests {
         assert_eq!(size_of::<PeakFilterSpec>(), 56);
         assert_eq!(size_of::<PeakDesign>(), 8 + 8 * 56);
         assert_eq!(size_of::<ModeResponse>(), 16 + 16 + MESSAGE_LEN);
+        assert_eq!(
+            size_of::<TimingHistogramInterval>(),
+            7 * 8 + HISTOGRAM_NAME_LEN + 4 * 4 + HISTOGRAM_ENCODED_CAPACITY
+        );
+        assert_eq!(size_of::<TimingHistogramInterval>(), 8_296);
+    }
+
+    #[test]
+    fn a_timing_histogram_carries_an_encoding_that_fits_and_flags_one_that_does_not() {
+        let mut h = TimingHistogramInterval::default();
+        h.set_name("sample_to_command").unwrap();
+        assert_eq!(h.name(), "sample_to_command");
+        let err = h.set_name(&"n".repeat(HISTOGRAM_NAME_LEN + 1)).unwrap_err();
+        assert_eq!(err.field, "timing_histogram.name");
+        assert_eq!((err.value, err.bound), (33, 32));
+        assert_eq!(
+            h.name(),
+            "sample_to_command",
+            "a refused name changes nothing"
+        );
+
+        let bytes: Vec<u8> = (0..700u32).map(|i| (i * 7 % 251) as u8).collect();
+        assert!(h.set_encoding(&bytes));
+        assert_eq!(h.encoding(), Some(&bytes[..]));
+        assert_eq!((h.flags, h.too_large_total), (0, 0));
+
+        // One byte beyond the capacity: not carried at all, said, counted.
+        let big = vec![0x5a; HISTOGRAM_ENCODED_CAPACITY + 1];
+        assert!(!h.set_encoding(&big));
+        assert_eq!(h.encoding(), None);
+        assert_eq!(h.flags, HISTOGRAM_TOO_LARGE);
+        assert_eq!(h.encoded_len as usize, HISTOGRAM_ENCODED_CAPACITY + 1);
+        assert!(h.encoded.iter().all(|&b| b == 0), "nothing of it is kept");
+        assert_eq!(h.too_large_total, 1);
+        // The next that fits clears the flag; the count stays.
+        assert!(h.set_encoding(&bytes[..HISTOGRAM_ENCODED_CAPACITY.min(bytes.len())]));
+        assert_eq!((h.flags, h.too_large_total), (0, 1));
+        let exact = vec![1u8; HISTOGRAM_ENCODED_CAPACITY];
+        assert!(h.set_encoding(&exact));
+        assert_eq!(
+            h.encoding().map(<[u8]>::len),
+            Some(HISTOGRAM_ENCODED_CAPACITY)
+        );
+        // A peer's length beyond the array never reads past it.
+        h.encoded_len = u32::MAX;
+        assert_eq!(h.encoding(), None);
     }
 
     #[test]

@@ -28,8 +28,8 @@ pub use error::{BusError, PortError, SeenContract};
 pub use names::{DEFAULT_INSTANCE, Instance, InstanceNameError, Role, ServiceNames};
 pub use ports::{
     Bus, BusNode, BusPublisher, BusSubscriber, CleanupReport, Liveness, ModeClient, ModeServer,
-    Peer, PeerState, QOS_EVENTS, QOS_LATEST, QOS_SENSOR, QOS_STATUS, QOS_TELEMETRY, Qos,
-    SENSOR_QUEUE_DEPTH,
+    Peer, PeerState, QOS_EVENTS, QOS_LATEST, QOS_SENSOR, QOS_STATUS, QOS_TELEMETRY,
+    QOS_TIMING_HISTOGRAMS, Qos, SENSOR_QUEUE_DEPTH,
 };
 pub use service::RtIpc;
 

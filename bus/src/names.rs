@@ -172,6 +172,9 @@ pub struct ServiceNames {
     pub mode: String,
     /// `nanotrack/<instance>/events`: [`crate::LoopEvent`], publish-subscribe.
     pub events: String,
+    /// `nanotrack/<instance>/timing/rt-loop`: [`crate::TimingHistogramInterval`],
+    /// publish-subscribe.
+    pub timing_rt_loop: String,
 }
 
 impl ServiceNames {
@@ -186,11 +189,12 @@ impl ServiceNames {
             status_io: format!("{base}/status/io"),
             mode: format!("{base}/mode"),
             events: format!("{base}/events"),
+            timing_rt_loop: format!("{base}/timing/rt-loop"),
         }
     }
 
     /// All names.
-    pub fn all(&self) -> [&str; 7] {
+    pub fn all(&self) -> [&str; 8] {
         [
             &self.sensor,
             &self.command,
@@ -199,6 +203,7 @@ impl ServiceNames {
             &self.status_io,
             &self.mode,
             &self.events,
+            &self.timing_rt_loop,
         ]
     }
 }
@@ -283,6 +288,7 @@ mod tests {
         assert_eq!(s.status_rt_loop, "nanotrack/lab1/status/rt-loop");
         assert_eq!(s.status_io, "nanotrack/lab1/status/io");
         assert_eq!(s.mode, "nanotrack/lab1/mode");
+        assert_eq!(s.timing_rt_loop, "nanotrack/lab1/timing/rt-loop");
         assert_eq!(Role::from_name("io"), Some(Role::Io));
     }
 }

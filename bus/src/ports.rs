@@ -129,6 +129,22 @@ pub const QOS_EVENTS: Qos = Qos {
     max_nodes: 16,
 };
 
+/// `timing/rt-loop`: rt-loop's HDR interval histograms, four messages a second (one per
+/// histogram name of a 1 s interval). A late joiner gets the newest interval's four
+/// (history 4); a queue of 32 holds 8 s of them, far beyond any reader's poll gap, and the
+/// oldest are replaced beyond that: the control thread that publishes never blocks. The
+/// payload is 8 296 bytes, so the publisher's data segment is about 2.4 MB.
+pub const QOS_TIMING_HISTOGRAMS: Qos = Qos {
+    history: 4,
+    buffer: 32,
+    max_loaned: 2,
+    max_borrowed: 4,
+    safe_overflow: true,
+    max_publishers: 1,
+    max_subscribers: 8,
+    max_nodes: 16,
+};
+
 /// Settings of the `mode` request-response service.
 pub mod mode_qos {
     /// One server: the rt-loop.
@@ -365,6 +381,20 @@ impl Bus {
     /// Subscriber of the loop's events.
     pub fn event_subscriber(&self) -> Result<BusSubscriber<LoopEvent>, BusError> {
         self.subscriber(&self.names.events, &QOS_EVENTS)
+    }
+
+    /// Publisher of rt-loop's HDR interval histograms (rt-loop's control thread).
+    pub fn timing_histogram_publisher(
+        &self,
+    ) -> Result<BusPublisher<TimingHistogramInterval>, BusError> {
+        self.publisher(&self.names.timing_rt_loop, &QOS_TIMING_HISTOGRAMS)
+    }
+
+    /// Subscriber of rt-loop's HDR interval histograms (the analyzer's recordings).
+    pub fn timing_histogram_subscriber(
+        &self,
+    ) -> Result<BusSubscriber<TimingHistogramInterval>, BusError> {
+        self.subscriber(&self.names.timing_rt_loop, &QOS_TIMING_HISTOGRAMS)
     }
 
     fn publisher<T: Debug + Copy + ZeroCopySend>(

@@ -212,6 +212,53 @@ fn instances_are_isolated() {
 }
 
 #[test]
+fn timing_histograms_round_trip_with_the_newest_interval_for_late_joiners() {
+    let (_io, rt) = pair("th");
+    let tx = rt.timing_histogram_publisher().unwrap();
+    let rx = rt.timing_histogram_subscriber().unwrap();
+    let interval = |seq: u64, name: &str| {
+        let mut h = TimingHistogramInterval {
+            interval_seq: seq,
+            start_ns: seq * 1_000_000_000,
+            end_ns: (seq + 1) * 1_000_000_000,
+            total_count: 20_000,
+            max_ns: 61_000,
+            ..TimingHistogramInterval::default()
+        };
+        h.set_name(name).unwrap();
+        assert!(h.set_encoding(&[0x1c, 0x84, 0x93, 0x14, seq as u8]));
+        h
+    };
+    let names = ["period", "transport", "compute", "sample_to_command"];
+    for seq in 1..=2 {
+        for name in names {
+            tx.publish(interval(seq, name)).unwrap();
+        }
+    }
+    let mut got = Vec::new();
+    rx.drain(|h| got.push(*h)).unwrap();
+    assert_eq!(got.len(), 8);
+    assert_eq!(got[7], interval(2, "sample_to_command"));
+    assert_eq!(got[7].encoding(), Some(&[0x1c, 0x84, 0x93, 0x14, 2][..]));
+    // A subscriber that joins later gets the newest interval's four (history 4).
+    let late = Bus::open(rt.instance().as_str(), Role::Analyzer).unwrap();
+    let late_rx = late.timing_histogram_subscriber().unwrap();
+    tx.update_connections().unwrap();
+    let mut history = Vec::new();
+    late_rx
+        .drain(|h| history.push((h.interval_seq, h.name().to_owned())))
+        .unwrap();
+    assert_eq!(
+        history,
+        names.map(|n| (2, n.to_owned())).to_vec(),
+        "the last interval, every name"
+    );
+    // One writer: a second publisher is refused.
+    let other = Bus::open(rt.instance().as_str(), Role::Tool).unwrap();
+    assert!(other.timing_histogram_publisher().is_err());
+}
+
+#[test]
 fn second_writer_is_refused() {
     let (io, _rt) = pair("sw");
     let _first = io.sensor_publisher().unwrap();

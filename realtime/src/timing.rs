@@ -43,10 +43,10 @@
 use crate::clock::NS_PER_SEC;
 use base64::Engine as _;
 use hdrhistogram::Histogram;
-use hdrhistogram::serialization::V2DeflateSerializer;
 use hdrhistogram::serialization::interval_log::{
     IntervalLogIterator, IntervalLogWriterBuilder, LogEntry, Tag,
 };
+use hdrhistogram::serialization::{Serializer as _, V2DeflateSerializer};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::fmt;
@@ -718,6 +718,59 @@ impl HlogWriter<recfile::files::PartialFile> {
     }
 }
 
+/// Encodes histograms as HdrHistogram's V2 deflate bytes, the encoding an hlog line
+/// carries in base64 (cookie `0x1c849304`, then zlib over the V2 header and counts), so
+/// that a histogram can travel in a flat message: rt-loop's control thread publishes each
+/// interval's histograms this way (`bus::TimingHistogramInterval`). The serializer and its
+/// output buffer are made once and reused; deflating still allocates and takes about
+/// 100 µs, so this is for a non-RT thread only.
+pub struct V2Encoder {
+    serializer: V2DeflateSerializer,
+    buffer: Vec<u8>,
+}
+
+impl fmt::Debug for V2Encoder {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("V2Encoder")
+            .field("buffer_capacity", &self.buffer.capacity())
+            .finish_non_exhaustive()
+    }
+}
+
+impl Default for V2Encoder {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl V2Encoder {
+    /// A serializer and a 16 KiB buffer (the largest encoding of rt-loop's intervals
+    /// measured is under 3 KiB; the buffer grows for a larger one).
+    pub fn new() -> Self {
+        Self {
+            serializer: V2DeflateSerializer::new(),
+            buffer: Vec::with_capacity(16 * 1024),
+        }
+    }
+
+    /// `h` encoded; the bytes are valid until the next call.
+    pub fn encode(&mut self, h: &TimingHistogram) -> io::Result<&[u8]> {
+        self.buffer.clear();
+        self.serializer
+            .serialize(h.histogram(), &mut self.buffer)
+            .map_err(|e| io::Error::other(format!("V2 deflate encoding: {e:?}")))?;
+        Ok(&self.buffer)
+    }
+}
+
+/// Decodes HdrHistogram V2 (deflate or plain) bytes, as [`V2Encoder::encode`] writes them
+/// and as an hlog line carries them (after base64).
+pub fn decode_v2(bytes: &[u8]) -> Result<Histogram<u64>, HlogError> {
+    hdrhistogram::serialization::Deserializer::new()
+        .deserialize(&mut &bytes[..])
+        .map_err(|e| HlogError::Decode(format!("{e:?}")))
+}
+
 /// Error reading an hlog.
 #[derive(Debug, thiserror::Error)]
 pub enum HlogError {
@@ -894,6 +947,67 @@ mod tests {
         assert_eq!(by["lateness"].1, 2);
         assert_eq!(by["compute"].0.len(), 1);
         assert!(read_hlog_bytes(b"garbage,line\n", None).is_err());
+    }
+
+    #[test]
+    fn a_v2_encoding_decodes_to_the_same_counts_and_is_the_hlog_lines_histogram() {
+        // A loop-like spread: 20 000 periods around 50 µs, a tail, two stalls, a value
+        // beyond the 10 s range (saturated).
+        let mut h = TimingHistogram::new();
+        for k in 0..20_000u64 {
+            h.record(49_000 + (k * 7_919) % 2_000);
+        }
+        for v in [
+            80_000,
+            250_000,
+            1_200_000,
+            7_000_000,
+            3 * NS_PER_SEC,
+            20 * NS_PER_SEC,
+        ] {
+            h.record(v);
+        }
+        let mut encoder = V2Encoder::new();
+        let bytes = encoder.encode(&h).unwrap().to_vec();
+        assert_eq!(
+            &bytes[..4],
+            &[0x1c, 0x84, 0x93, 0x14],
+            "the V2 deflate cookie"
+        );
+        let back = decode_v2(&bytes).unwrap();
+        assert_eq!(back.len(), h.count());
+        assert_eq!(back.max(), h.histogram().max());
+        assert_eq!(back.min(), h.histogram().min());
+        let pairs = |x: &Histogram<u64>| {
+            x.iter_recorded()
+                .map(|v| (v.value_iterated_to(), v.count_at_value()))
+                .collect::<Vec<_>>()
+        };
+        assert_eq!(pairs(&back), pairs(h.histogram()), "every bucket's count");
+        assert!(pairs(&back).len() > 60, "the spread is many buckets");
+
+        // The same bytes an hlog line of that interval carries in base64.
+        let mut set = TimingSet::from_names(&["period"]).unwrap();
+        set.get_mut(set.id("period").unwrap()).unwrap().add(&h);
+        let mut log = Vec::new();
+        let mut w = HlogWriter::new(&mut log, 0, SystemTime::now(), None).unwrap();
+        w.write_set(&set, 0, NS_PER_SEC).unwrap();
+        drop(w);
+        let text = String::from_utf8(log).unwrap();
+        let line = text.lines().find(|l| l.starts_with("Tag=period,")).unwrap();
+        let b64 = line.rsplit(',').next().unwrap();
+        let from_log = base64::engine::general_purpose::STANDARD
+            .decode(b64)
+            .unwrap();
+        assert_eq!(from_log, bytes);
+
+        // The encoder's buffer is reused: a second, empty histogram encodes on its own.
+        let empty = encoder.encode(&TimingHistogram::new()).unwrap().to_vec();
+        assert_eq!(decode_v2(&empty).unwrap().len(), 0);
+        assert!(
+            decode_v2(&bytes[..bytes.len() / 2]).is_err(),
+            "a cut encoding fails"
+        );
     }
 
     #[test]

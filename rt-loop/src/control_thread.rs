@@ -1,7 +1,8 @@
 //! The control thread of rt-loop: serves mode requests (validating them and
 //! building excitations off the RT thread), hands them to the RT thread
-//! through the wait-free rings, publishes the status heartbeat, writes the
-//! timing logs. It may allocate and block; the RT thread never waits on it.
+//! through the wait-free rings, publishes the status heartbeat and each timing
+//! interval's histograms, writes the timing logs. It may allocate and block; the RT
+//! thread never waits on it.
 
 use crate::handoff::{Change, ControlEnd, Submitted, TrackPeaks};
 use crate::shared::SharedStatus;
@@ -657,6 +658,8 @@ pub struct ControlThread {
     pub validator: RequestValidator,
     /// Timing intervals from the RT thread.
     pub collector: IntervalCollector,
+    /// Each interval's histograms out, on `timing/rt-loop` (as they come).
+    pub histograms: crate::histograms::HistogramPublisher,
     /// Interval logs, one per histogram name (written as they come).
     pub hlogs: Hlogs,
     /// All intervals merged: the run's totals.
@@ -968,6 +971,7 @@ impl ControlThread {
     fn collect_timing(&mut self) -> Option<realtime::timing::PercentileTable> {
         let mut last = None;
         while let Some(snapshot) = self.collector.try_recv() {
+            self.histograms.publish(&snapshot);
             for (name, writer) in &mut self.hlogs.0 {
                 if let Some(h) = snapshot.set.by_name(name) {
                     let mut one = TimingSet::new();

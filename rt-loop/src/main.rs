@@ -169,13 +169,16 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
         Ok(_) => {}
         Err(e) => eprintln!("rt-loop: warning: dead-node cleanup failed: {e}"),
     }
-    let (server, status, events) = match (
+    let (server, status, events, histograms) = match (
         bus.mode_server(),
         bus.rt_status_publisher(),
         bus.event_publisher(),
+        bus.timing_histogram_publisher(),
     ) {
-        (Ok(s), Ok(p), Ok(e)) => (s, p, e),
-        (Err(e), _, _) | (_, Err(e), _) | (_, _, Err(e)) => return Err(port_fail(&bus, e)),
+        (Ok(s), Ok(p), Ok(e), Ok(h)) => (s, p, e, h),
+        (Err(e), _, _, _) | (_, Err(e), _, _) | (_, _, Err(e), _) | (_, _, _, Err(e)) => {
+            return Err(port_fail(&bus, e));
+        }
     };
     // An I/O process of another sample rate or current limit: refused
     // before the RT thread answers a single sample (its last heartbeat is
@@ -376,6 +379,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
         shared: Arc::clone(&shared),
         validator,
         collector,
+        histograms: rt_loop::histograms::HistogramPublisher::new(histograms, TIMING_NAMES.len()),
         hlogs: rt_loop::control_thread::Hlogs(hlogs),
         totals: template.empty_clone(),
         started_ns: start_ns,
