@@ -15,10 +15,16 @@
 //! detector, the key names, the Zenoh configuration ([`zenoh_config`], [`session_config`])
 //! and the publishers' declaration ([`publisher`]), each tested (`tests/acl.rs` opens a
 //! session with the very configuration the binary uses and shows what its access control
-//! refuses). `main.rs` is the thin shell that connects both sides. Nothing here runs in
-//! or beside rt-loop's RT thread: the bridge is its own process, and a slow or lost
-//! network costs it samples (counted and published in `status`), never the loop, which it
-//! cannot reach (it holds no mode client and declares no Zenoh subscriber or queryable).
+//! refuses); [`queue`] is the bounded queue between the intake and the publisher thread,
+//! where a slow network's loss happens and is counted. `main.rs` is the thin shell that
+//! connects both sides. Nothing here runs in or beside rt-loop's RT thread: the bridge is
+//! its own process, and a slow or lost network costs it messages (dropped at its queue,
+//! counted per key and published in `status`), never the loop, which it cannot reach (it
+//! holds no mode client and declares no Zenoh subscriber or queryable).
+
+pub mod queue;
+
+pub use queue::{Capacity, OutQueue, Stream, StreamCounts, publish_all};
 
 use bus::{RtLoopStatus, TelemetrySample};
 use serde_json::{Value, json};
@@ -465,18 +471,21 @@ pub fn session_config(
     zenoh::Config::from_json5(&zenoh_config(keys, listen, connect)).map_err(|e| e.to_string())
 }
 
-/// A publisher of the bridge on `key`, with congestion control `Drop`: when the network
-/// is slow or cut, Zenoh drops the message after its `wait_before_drop` (1 ms by default)
-/// instead of blocking the bridge's intake thread. Such a drop is not reported to the
-/// caller: `put` still returns `Ok` (docs/zenoh.md, "What is counted").
-pub fn publisher<'a>(
-    session: &'a zenoh::Session,
+/// A publisher of the bridge on `key`, with congestion control `Block`: when the network
+/// is slow, `put` waits for room in Zenoh's transmission queue instead of dropping the
+/// message there, where nothing reports it (with `Drop`, zenoh 1.10's `put` returns `Ok`
+/// for a message it then drops: docs/zenoh.md, "What is counted"). Only the bridge's
+/// publisher thread calls `put`; the intake hands it messages through [`OutQueue`], which
+/// drops and counts what a blocked publisher cannot take. A link that stays blocked for
+/// Zenoh's `wait_before_close` (5 s) is closed by Zenoh (that watcher reconnects).
+pub fn publisher(
+    session: &zenoh::Session,
     key: &str,
-) -> zenoh::Result<zenoh::pubsub::Publisher<'a>> {
+) -> zenoh::Result<zenoh::pubsub::Publisher<'static>> {
     use zenoh::Wait;
     session
         .declare_publisher(key.to_owned())
-        .congestion_control(zenoh::qos::CongestionControl::Drop)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
         .wait()
 }
 

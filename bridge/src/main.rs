@@ -1,8 +1,11 @@
 //! `nanotrack-bridge`: publishes a running set's status, events, decimated telemetry and
 //! timing on Zenoh, read-only (the crate doc; docs/zenoh.md). A thin shell: the iceoryx2
 //! subscribers on one side, the Zenoh publishers on the other, the pure parts in the
-//! library. One plain thread polls the bus every 20 ms; Zenoh's own runtime threads send.
+//! library. One plain thread polls the bus every 20 ms and hands what it read to the
+//! bridge's bounded queue ([`OutQueue`]); one publisher thread puts it on Zenoh (with
+//! congestion control `Block`: it may wait on a slow network, the intake never does).
 
+use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
@@ -10,8 +13,8 @@ use app::{ConfigArg, Exit, Fail, InstanceArg};
 use bus::Role;
 use clap::Parser;
 use nanotrack_bridge::{
-    BridgeSettings, DEFAULT_LISTEN, Decimator, Keys, MissBursts, io_timing, loopback_only,
-    session_config,
+    BridgeSettings, Capacity, DEFAULT_LISTEN, Decimator, Keys, MissBursts, OutQueue, Stream,
+    io_timing, loopback_only, publish_all, session_config,
 };
 use recfile::bus_records::{event_record, timing_snapshot};
 use serde_json::json;
@@ -20,7 +23,7 @@ use zenoh::Wait;
 const EXIT_STATUS_HELP: &str = "\
 EXIT STATUS
   0  stopped by SIGINT/SIGTERM or --duration (the pending block sent first)
-  1  a signal handler or a Zenoh publisher could not be made
+  1  a signal handler, a Zenoh publisher or the publisher thread could not be made
   2  bad command line or config (the message names the option or field), instance
      name, contract version mismatch, or a Zenoh endpoint that cannot be listened on
   4  the bus failed (an iceoryx2 node, service or port could not be created)";
@@ -30,6 +33,14 @@ EXIT STATUS
 /// rt-loop's deadline misses in real time), and the telemetry queue holds 1 s
 /// (`bus::ports`), the heartbeats' 4 (0.4 s): 20 ms loses nothing.
 const POLL_INTERVAL: Duration = Duration::from_millis(20);
+
+/// rt-loop's heartbeats per second (one `timing` message each): about 10 in real time.
+/// Only sizes the `timing` queue.
+const TIMING_HZ: f64 = 10.0;
+
+/// At the stop, how long the publisher may take to get out what still waits in the queue
+/// before it is dropped (and counted): a cut network must not hold the bridge's exit.
+const STOP_GRACE: Duration = Duration::from_secs(2);
 
 /// Publishes a nanotrack set on Zenoh, read-only: `nanotrack/<instance>/status`,
 /// `/events`, `/telemetry` (decimated blocks) and `/timing`.
@@ -58,24 +69,14 @@ struct Cli {
     /// Deadline misses within one rt-loop heartbeat interval that make a burst event.
     #[arg(long, value_name = "N", default_value_t = 20)]
     miss_burst: u64,
+    /// How many seconds of each key's messages the bridge's queue holds while the network
+    /// does not take them; beyond that they are dropped and counted (`status`,
+    /// `bridge.keys`).
+    #[arg(long, value_name = "S", default_value_t = 2.0)]
+    queue_seconds: f64,
     /// Stop after this many seconds (default: until SIGINT / SIGTERM).
     #[arg(long, value_name = "S")]
     duration: Option<f64>,
-}
-
-/// What the bridge counts (published in `status` under `bridge`). A message counted as
-/// published is one Zenoh accepted: congestion control `Drop` may still drop it inside
-/// Zenoh when the network is slow or cut, and Zenoh 1.10's `put` does not report that
-/// (docs/zenoh.md, "What is counted").
-#[derive(Debug, Default)]
-struct Counters {
-    blocks: u64,
-    events: u64,
-    timing: u64,
-    statuses: u64,
-    /// `put` returned an error: the session or publisher is closed, or the payload could
-    /// not be handed to Zenoh at all; never a drop by congestion or by the access control.
-    put_errors: u64,
 }
 
 fn run(cli: Cli) -> Result<Exit, Fail> {
@@ -92,6 +93,12 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
         && !(d.is_finite() && d > 0.0)
     {
         return Err(Fail::bad_input(format!("--duration {d}: must be positive")));
+    }
+    if !(cli.queue_seconds.is_finite() && (0.1..=60.0).contains(&cli.queue_seconds)) {
+        return Err(Fail::bad_input(format!(
+            "--queue-seconds {}: must be 0.1 to 60",
+            cli.queue_seconds
+        )));
     }
     if cli.listen.is_empty() {
         return Err(Fail::bad_input("--listen: at least one endpoint"));
@@ -130,13 +137,35 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
     let events_pub = publisher(&keys.events)?;
     let telemetry_pub = publisher(&keys.telemetry)?;
     let timing_pub = publisher(&keys.timing)?;
+    let queue = Arc::new(OutQueue::new(Capacity::for_seconds(
+        cli.queue_seconds,
+        cli.decimation_hz / cli.block_samples as f64,
+        cli.status_hz,
+        TIMING_HZ,
+    )));
+    let publisher_thread = {
+        let queue = Arc::clone(&queue);
+        std::thread::Builder::new()
+            .name("zenoh-publish".into())
+            .spawn(move || {
+                publish_all(&queue, |stream, payload| {
+                    let publisher = match stream {
+                        Stream::Status => &status_pub,
+                        Stream::Events => &events_pub,
+                        Stream::Telemetry => &telemetry_pub,
+                        Stream::Timing => &timing_pub,
+                    };
+                    publisher.put(payload).wait()
+                })
+            })
+            .map_err(|e| Fail::failed(format!("cannot start the publisher thread: {e}")))?
+    };
     eprintln!(
         "nanotrack-bridge: instance {instance} on Zenoh under nanotrack/{instance}/ \
          (listening on {:?}; telemetry every {factor}th sample, {} per block)",
         cli.listen, cli.block_samples
     );
 
-    let mut counters = Counters::default();
     let mut decimator = Decimator::new(factor, cli.block_samples, bridge.sample_rate_hz);
     let mut bursts = MissBursts::new(cli.miss_burst);
     let mut last_event_seq: Option<u64> = None;
@@ -147,22 +176,16 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
     let mut next_status = started;
     loop {
         let poll = Instant::now();
-        let mut blocks = Vec::new();
+        let mut out: Vec<(Stream, Vec<u8>)> = Vec::new();
         telemetry
             .drain(|batch| {
                 for s in batch.valid() {
-                    blocks.extend(decimator.push(s));
+                    if let Some(block) = decimator.push(s) {
+                        out.push((Stream::Telemetry, block.encode()));
+                    }
                 }
             })
             .map_err(|e| Fail::bus(format!("telemetry: {e:?}")))?;
-        for block in blocks {
-            put(
-                &telemetry_pub,
-                block.encode(),
-                &mut counters.blocks,
-                &mut counters.put_errors,
-            );
-        }
         let mut loop_events = Vec::new();
         events
             .drain(|e| loop_events.push(*e))
@@ -175,12 +198,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             }
             last_event_seq = Some(e.event_seq);
             let text = serde_json::to_vec(&event_record(&e)).expect("an event record");
-            put(
-                &events_pub,
-                text,
-                &mut counters.events,
-                &mut counters.put_errors,
-            );
+            out.push((Stream::Events, text));
         }
         if let Ok(Some((io, _))) = io_status.receive_latest() {
             latest_io = Some(io);
@@ -191,23 +209,13 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             .map_err(|e| Fail::bus(format!("rt-loop status: {e:?}")))?;
         for beat in beats {
             if let Some(burst) = bursts.observe(&beat) {
-                put(
-                    &events_pub,
-                    burst.to_string().into_bytes(),
-                    &mut counters.events,
-                    &mut counters.put_errors,
-                );
+                out.push((Stream::Events, burst.to_string().into_bytes()));
             }
             let timing = json!({
                 "rt_loop": timing_snapshot(&beat),
                 "io": latest_io.as_ref().map(io_timing),
             });
-            put(
-                &timing_pub,
-                timing.to_string().into_bytes(),
-                &mut counters.timing,
-                &mut counters.put_errors,
-            );
+            out.push((Stream::Timing, timing.to_string().into_bytes()));
         }
         if poll >= next_status {
             next_status += status_every;
@@ -219,21 +227,15 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
                 "samples_in": decimator.samples_in,
                 "samples_lost": decimator.samples_lost,
                 "events_lost": events_lost,
-                "blocks_published": counters.blocks,
-                "events_published": counters.events,
-                "timing_published": counters.timing,
-                "statuses_published": counters.statuses,
-                "put_errors": counters.put_errors,
                 "decimation": factor,
+                "queue_seconds": cli.queue_seconds,
+                "keys": queue.counts_json(),
                 "uptime_s": started.elapsed().as_secs_f64(),
             });
-            put(
-                &status_pub,
-                status.to_string().into_bytes(),
-                &mut counters.statuses,
-                &mut counters.put_errors,
-            );
+            out.push((Stream::Status, status.to_string().into_bytes()));
         }
+        // One hand-over (one lock, one wake-up of the publisher) per poll; never a wait.
+        queue.offer(out);
         if stop.load(Ordering::Relaxed)
             || cli
                 .duration
@@ -246,39 +248,38 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
         }
     }
     if let Some(block) = decimator.take() {
-        put(
-            &telemetry_pub,
-            block.encode(),
-            &mut counters.blocks,
-            &mut counters.put_errors,
-        );
+        queue.offer([(Stream::Telemetry, block.encode())]);
     }
+    queue.close();
+    let closing = Instant::now();
+    while !publisher_thread.is_finished() && closing.elapsed() < STOP_GRACE {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // What the network did not take within the grace is dropped (counted); a put still
+    // blocked returns within Zenoh's wait_before_close.
+    let late = queue.discard();
+    if publisher_thread.join().is_err() {
+        return Err(Fail::failed("the publisher thread panicked"));
+    }
+    let counts = |stream| queue.counts(stream);
+    let dropped: Vec<String> = Stream::ALL
+        .iter()
+        .map(|&s| format!("{} {}", s.name(), counts(s).dropped))
+        .collect();
+    let put_errors: u64 = Stream::ALL.iter().map(|&s| counts(s).put_errors).sum();
     eprintln!(
-        "nanotrack-bridge: {} samples read ({} lost), {} blocks, {} events, {} timing, {} status published",
+        "nanotrack-bridge: {} samples read ({} lost), {} blocks, {} events, {} timing, {} status published; \
+         dropped at the bridge's queue: {} ({late} still waiting at the stop); {put_errors} put errors",
         decimator.samples_in,
         decimator.samples_lost,
-        counters.blocks,
-        counters.events,
-        counters.timing,
-        counters.statuses
+        counts(Stream::Telemetry).published,
+        counts(Stream::Events).published,
+        counts(Stream::Timing).published,
+        counts(Stream::Status).published,
+        dropped.join(", "),
     );
     let _ = session.close().wait();
     Ok(Exit::Ok)
-}
-
-/// One message out; a refused put is counted, never waited on (congestion control
-/// `Drop`: a slow or cut network loses messages inside Zenoh, not time here, and uncounted:
-/// Zenoh returns `Ok` for a message it then drops).
-fn put(
-    publisher: &zenoh::pubsub::Publisher<'_>,
-    payload: Vec<u8>,
-    sent: &mut u64,
-    errors: &mut u64,
-) {
-    match publisher.put(payload).wait() {
-        Ok(()) => *sent += 1,
-        Err(_) => *errors += 1,
-    }
 }
 
 fn main() -> std::process::ExitCode {
