@@ -83,7 +83,13 @@ pub struct BridgeSettings {
     pub status_hz: f64,
     /// Deadline misses between two heartbeats that make a burst event.
     pub miss_burst: u64,
+    /// Seconds of each key's messages the bridge's queue holds ([`BridgeSettings::queue_capacity`]).
+    pub queue_seconds: f64,
 }
+
+/// rt-loop's heartbeats per second, one `timing` message each: about 10 in real time.
+/// Only sizes the `timing` queue.
+pub const HEARTBEAT_HZ: f64 = 10.0;
 
 impl BridgeSettings {
     /// The decimation factor, or what is wrong (naming the option).
@@ -122,7 +128,25 @@ impl BridgeSettings {
         if self.miss_burst == 0 {
             return Err("--miss-burst 0: must be at least 1".into());
         }
+        if !(self.queue_seconds.is_finite() && (0.1..=60.0).contains(&self.queue_seconds)) {
+            return Err(format!(
+                "--queue-seconds {}: must be 0.1 to 60",
+                self.queue_seconds
+            ));
+        }
         Ok(factor.round() as u64)
+    }
+
+    /// The bridge's queue: `queue_seconds` of each key's messages at its rate (telemetry
+    /// `decimation_hz / block_samples` blocks, `status_hz` statuses and [`HEARTBEAT_HZ`]
+    /// timing messages per second) and [`queue::EVENTS_CAPACITY`] events.
+    pub fn queue_capacity(&self) -> Capacity {
+        Capacity::for_seconds(
+            self.queue_seconds,
+            self.decimation_hz / self.block_samples as f64,
+            self.status_hz,
+            HEARTBEAT_HZ,
+        )
     }
 }
 
@@ -635,8 +659,15 @@ mod tests {
             block_samples: 50,
             status_hz: 2.0,
             miss_burst: 20,
+            queue_seconds: 2.0,
         };
         assert_eq!(good.validate(), Ok(20));
+        // 20 blocks/s of 50 at 1 kHz, 2 statuses/s, 10 heartbeats/s, for 2 s.
+        let capacity = good.queue_capacity();
+        assert_eq!(
+            (capacity.telemetry, capacity.status, capacity.timing),
+            (40, 4, 20)
+        );
         let bad = |f: fn(&mut BridgeSettings), what: &str| {
             let mut s = good.clone();
             f(&mut s);
@@ -649,6 +680,8 @@ mod tests {
         bad(|s| s.block_samples = 0, "--block-samples");
         bad(|s| s.status_hz = 20.0, "--status-hz");
         bad(|s| s.miss_burst = 0, "--miss-burst");
+        bad(|s| s.queue_seconds = 0.0, "--queue-seconds");
+        bad(|s| s.queue_seconds = f64::INFINITY, "--queue-seconds");
     }
 
     #[test]

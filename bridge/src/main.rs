@@ -13,8 +13,8 @@ use app::{ConfigArg, Exit, Fail, InstanceArg};
 use bus::Role;
 use clap::Parser;
 use nanotrack_bridge::{
-    BridgeSettings, Capacity, DEFAULT_LISTEN, Decimator, Keys, MissBursts, OutQueue, Stream,
-    io_timing, loopback_only, publish_all, session_config,
+    BridgeSettings, DEFAULT_LISTEN, Decimator, Keys, MissBursts, OutQueue, Stream, io_timing,
+    loopback_only, publish_all, session_config,
 };
 use recfile::bus_records::{event_record, timing_snapshot};
 use serde_json::json;
@@ -22,7 +22,8 @@ use zenoh::Wait;
 
 const EXIT_STATUS_HELP: &str = "\
 EXIT STATUS
-  0  stopped by SIGINT/SIGTERM or --duration (the pending block sent first)
+  0  stopped by SIGINT/SIGTERM or --duration (the pending block and what waits in the
+     queue sent first, for at most 2 s; the rest dropped and counted)
   1  a signal handler, a Zenoh publisher or the publisher thread could not be made
   2  bad command line or config (the message names the option or field), instance
      name, contract version mismatch, or a Zenoh endpoint that cannot be listened on
@@ -33,10 +34,6 @@ EXIT STATUS
 /// rt-loop's deadline misses in real time), and the telemetry queue holds 1 s
 /// (`bus::ports`), the heartbeats' 4 (0.4 s): 20 ms loses nothing.
 const POLL_INTERVAL: Duration = Duration::from_millis(20);
-
-/// rt-loop's heartbeats per second (one `timing` message each): about 10 in real time.
-/// Only sizes the `timing` queue.
-const TIMING_HZ: f64 = 10.0;
 
 /// At the stop, how long the publisher may take to get out what still waits in the queue
 /// before it is dropped (and counted): a cut network must not hold the bridge's exit.
@@ -87,18 +84,13 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
         block_samples: cli.block_samples,
         status_hz: cli.status_hz,
         miss_burst: cli.miss_burst,
+        queue_seconds: cli.queue_seconds,
     };
     let factor = bridge.validate().map_err(Fail::bad_input)?;
     if let Some(d) = cli.duration
         && !(d.is_finite() && d > 0.0)
     {
         return Err(Fail::bad_input(format!("--duration {d}: must be positive")));
-    }
-    if !(cli.queue_seconds.is_finite() && (0.1..=60.0).contains(&cli.queue_seconds)) {
-        return Err(Fail::bad_input(format!(
-            "--queue-seconds {}: must be 0.1 to 60",
-            cli.queue_seconds
-        )));
     }
     if cli.listen.is_empty() {
         return Err(Fail::bad_input("--listen: at least one endpoint"));
@@ -137,12 +129,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
     let events_pub = publisher(&keys.events)?;
     let telemetry_pub = publisher(&keys.telemetry)?;
     let timing_pub = publisher(&keys.timing)?;
-    let queue = Arc::new(OutQueue::new(Capacity::for_seconds(
-        cli.queue_seconds,
-        cli.decimation_hz / cli.block_samples as f64,
-        cli.status_hz,
-        TIMING_HZ,
-    )));
+    let queue = Arc::new(OutQueue::new(bridge.queue_capacity()));
     let publisher_thread = {
         let queue = Arc::clone(&queue);
         std::thread::Builder::new()
