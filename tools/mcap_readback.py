@@ -6,7 +6,10 @@ project), decodes every channel from the schemas the file carries, and checks it
 
 Checks: every nanotrack channel is there; each sample block decodes by the layout its
 schema describes (docs/recording.md); the telemetry, sensor and command channels carry the
-same samples; sequence numbers rise; events and timing snapshots are JSON objects. With
+same samples; sequence numbers rise; events and timing snapshots are JSON objects; every
+HDR interval histogram decodes from its base64 HdrHistogram V2 deflate bytes (by hand here:
+the cookie, zlib, the V2 header and the zig-zag LEB128 counts) to the total count and the
+largest value its message states. With
 --npy (an `analyzer record` NPY of the same run): the same sample count and, column by
 column, the same values (seq, time_s, measurement_um, command_a, excitation_um, mode, flags).
 Prints a summary (one JSON object with --json); exit 0 when every check holds, 1 otherwise,
@@ -14,9 +17,11 @@ Prints a summary (one JSON object with --json); exit 0 when every check holds, 1
 """
 
 import argparse
+import base64
 import json
 import struct
 import sys
+import zlib
 
 from mcap.reader import make_reader
 
@@ -27,7 +32,66 @@ TOPICS = (
     "/nanotrack/command",
     "/nanotrack/events",
     "/nanotrack/timing",
+    "/nanotrack/timing/histograms",
 )
+
+# HdrHistogram's V2 encoding (HdrHistogram's "Histogram encoding" documentation; the Java,
+# C, Python and Rust libraries write it alike). Big-endian throughout.
+V2_COMPRESSED_COOKIE = 0x1C849314
+V2_COOKIE = 0x1C849313
+
+
+def decode_hdr_v2_deflate(b64):
+    """A base64 V2 deflate histogram (an hlog line's last column) as (header, counts):
+    counts is a list of (bucket index, count) of the non-empty buckets."""
+    data = base64.b64decode(b64, validate=True)
+    cookie, compressed_len = struct.unpack_from(">II", data, 0)
+    if cookie != V2_COMPRESSED_COOKIE:
+        raise ValueError(f"cookie {cookie:#x} is not V2 deflate ({V2_COMPRESSED_COOKIE:#x})")
+    payload = zlib.decompress(data[8:8 + compressed_len])
+    (cookie, counts_len, offset, sigfig, lowest, highest,
+     ratio) = struct.unpack_from(">IIiIqqd", payload, 0)
+    if cookie != V2_COOKIE:
+        raise ValueError(f"inner cookie {cookie:#x} is not V2 ({V2_COOKIE:#x})")
+    header = {"significant_figures": sigfig, "lowest": lowest, "highest": highest,
+              "normalizing_offset": offset}
+    counts, index, pos, end = [], 0, 40, 40 + counts_len
+    while pos < end:
+        # One LEB128 varint (at most 9 bytes, the ninth carries 8 bits), zig-zag decoded:
+        # a negative value is a run of that many empty buckets.
+        raw, shift = 0, 0
+        for i in range(9):
+            byte = payload[pos]
+            pos += 1
+            if i == 8:
+                raw |= byte << 56
+                break
+            raw |= (byte & 0x7F) << shift
+            shift += 7
+            if byte & 0x80 == 0:
+                break
+        value = (raw >> 1) ^ -(raw & 1)
+        if value < 0:
+            index += -value
+        else:
+            if value > 0:
+                counts.append((index, value))
+            index += 1
+    return header, counts
+
+
+def hdr_highest_equivalent(index, header):
+    """The highest value a bucket index stands for (what a histogram's max reports)."""
+    sub_bucket_count = 1 << (2 * 10 ** header["significant_figures"] - 1).bit_length()
+    half_magnitude = (sub_bucket_count // 2).bit_length() - 1
+    unit_magnitude = header["lowest"].bit_length() - 1
+    bucket = (index >> half_magnitude) - 1
+    sub_bucket = (index & (sub_bucket_count // 2 - 1)) + sub_bucket_count // 2
+    if bucket < 0:
+        sub_bucket -= sub_bucket_count // 2
+        bucket = 0
+    lowest = sub_bucket << (bucket + unit_magnitude)
+    return lowest + (1 << (bucket + unit_magnitude)) - 1
 
 
 def block_decoder(schema_data):
@@ -81,6 +145,33 @@ def read_npy(path):
     return [values[r * cols:(r + 1) * cols] for r in range(rows)]
 
 
+def check_histogram(h, log_time, problems):
+    """Decodes one timing-histogram message; its summary (name, interval, times, the
+    stated and the decoded count)."""
+    where = f"histogram {h.get('name')} of interval {h.get('interval_seq')}"
+    decoded = None
+    if log_time != h["end_ns"]:
+        problems.append(f"{where}: log time {log_time} is not the interval's end {h['end_ns']}")
+    if h["encoding"] != "hdrhistogram-v2-deflate+base64":
+        problems.append(f"{where}: encoding {h['encoding']}")
+    elif h["too_large"]:
+        if h["histogram"] is not None:
+            problems.append(f"{where}: too_large but a histogram is there")
+    else:
+        header, counts = decode_hdr_v2_deflate(h["histogram"])
+        decoded = sum(c for _, c in counts)
+        if (header["significant_figures"], header["lowest"]) != (3, 1):
+            problems.append(f"{where}: header {header}")
+        if decoded != h["total_count"]:
+            problems.append(f"{where}: decodes to {decoded} values, the message says "
+                            f"{h['total_count']}")
+        top = hdr_highest_equivalent(counts[-1][0], header) if counts else 0
+        if top != h["max_ns"]:
+            problems.append(f"{where}: decoded max {top} ns, the message says {h['max_ns']}")
+    return {"name": h["name"], "interval_seq": h["interval_seq"], "start_ns": h["start_ns"],
+            "end_ns": h["end_ns"], "total_count": h["total_count"], "decoded_count": decoded}
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("mcap")
@@ -90,7 +181,7 @@ def main():
     problems = []
     counts = {}
     blocks = {t: [] for t in TOPICS[:3]}
-    events, timing = [], []
+    events, timing, histograms = [], [], []
     settings = None
     try:
         with open(args.mcap, "rb") as f:
@@ -109,6 +200,9 @@ def main():
                         problems.append(f"{channel.topic}: log time {message.log_time} is not "
                                         f"the first sample's time {rows[0]['time_ns']}")
                     blocks[channel.topic].extend(rows)
+                elif channel.topic == "/nanotrack/timing/histograms":
+                    histograms.append(check_histogram(json.loads(message.data),
+                                                      message.log_time, problems))
                 elif channel.message_encoding == "json":
                     obj = json.loads(message.data)
                     (events if channel.topic == "/nanotrack/events" else timing).append(obj)
@@ -122,7 +216,7 @@ def main():
                     if "#[StartTime:" not in text and "#[BaseTime:" not in text:
                         problems.append(f"attachment {attachment.name}: not an HDR interval log")
                 attachments.append(attachment.name)
-    except (OSError, ValueError, KeyError, struct.error) as e:
+    except (OSError, ValueError, KeyError, struct.error, zlib.error, IndexError) as e:
         print(f"mcap_readback: {args.mcap}: {e}", file=sys.stderr)
         return 2
     for topic in TOPICS:
@@ -172,6 +266,10 @@ def main():
         "events": len(events),
         "event_kinds": sorted({e.get("kind") for e in events}),
         "timing_snapshots": len(timing),
+        "timing_histograms": len(histograms),
+        "histogram_names": sorted({h["name"] for h in histograms}),
+        "histograms_decoded": sum(h["decoded_count"] is not None for h in histograms),
+        "histogram_intervals": histograms,
         "attachments": attachments,
         "settings_toml_bytes": len(settings.get("settings_toml", "")) if settings else 0,
         "npy_rows_compared": compared,

@@ -583,8 +583,10 @@ pub struct RecordSummary {
     pub out: Vec<PathBuf>,
     /// Events written to the MCAP files.
     pub events: u64,
-    /// HDR interval logs attached to them.
+    /// HDR interval logs attached to them (`--hlog-dir`).
     pub attached: usize,
+    /// rt-loop's interval histograms written to the MCAP files (one per name and interval).
+    pub histograms: u64,
     /// Timing snapshots written to the MCAP files.
     pub snapshots: u64,
     /// Rows written.
@@ -623,6 +625,9 @@ impl fmt::Display for RecordSummary {
                 "; {} events, {} timing snapshots",
                 self.events, self.snapshots
             )?;
+        }
+        if self.histograms > 0 {
+            write!(f, "; {} HDR interval histograms", self.histograms)?;
         }
         if self.attached > 0 {
             write!(f, "; {} HDR interval logs attached", self.attached)?;
@@ -684,6 +689,43 @@ fn write_all(
     sinks.iter_mut().try_for_each(&mut f)
 }
 
+/// rt-loop's interval histograms as `analyzer record` takes them in.
+#[derive(Debug, Default)]
+struct HistogramIntake {
+    /// Written to the sinks.
+    written: u64,
+    /// The newest interval's end (`CLOCK_MONOTONIC` ns).
+    newest_end_ns: Option<u64>,
+}
+
+impl HistogramIntake {
+    /// Writes every queued interval that overlaps the recording (the service's history
+    /// brings the newest interval from before it: one that ended before `started_ns` is
+    /// skipped); the first write error.
+    fn drain(
+        &mut self,
+        histograms: &Option<bus::BusSubscriber<bus::TimingHistogramInterval>>,
+        started_ns: u64,
+        sinks: &mut [crate::recorder::RecordSink],
+    ) -> Result<(), recfile::RecfileError> {
+        let Some(histograms) = histograms else {
+            return Ok(());
+        };
+        let mut result = Ok(());
+        let _ = histograms.drain(|h| {
+            if h.end_ns < started_ns || result.is_err() {
+                return;
+            }
+            self.newest_end_ns = Some(self.newest_end_ns.map_or(h.end_ns, |e| e.max(h.end_ns)));
+            result = write_all(sinks, |sink| sink.write_timing_histogram(h));
+            if result.is_ok() {
+                self.written += 1;
+            }
+        });
+        result
+    }
+}
+
 /// Runs `analyzer record` until the limit or `stop`; the file is finished
 /// on every path (also on an error after it was created).
 pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummary, LiveError> {
@@ -714,6 +756,16 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
     let reader = TelemetryReader::new(&bus)?;
     let rt_status = bus.rt_status_subscriber()?;
     let events = bus.event_subscriber()?;
+    // Only an MCAP file carries them.
+    let histograms = if options
+        .out
+        .iter()
+        .any(|o| matches!(recfile::Format::from_path(o), Ok(recfile::Format::Mcap)))
+    {
+        Some(bus.timing_histogram_subscriber()?)
+    } else {
+        None
+    };
     let mut sinks = Vec::with_capacity(options.out.len());
     for out in &options.out {
         match crate::recorder::RecordSink::create(out, &options.header) {
@@ -740,6 +792,9 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
     let mut block = Vec::with_capacity(bus::TELEMETRY_BATCH_LEN);
     let mut last_status_seq = None;
     let (mut event_count, mut snapshots) = (0u64, 0u64);
+    // rt-loop's interval histograms: written, and the newest interval's end.
+    let mut intervals = HistogramIntake::default();
+    let mut last_time_ns = None;
     let target = match options.limit {
         RecordLimit::Samples(n) => n,
         _ => u64::MAX,
@@ -771,6 +826,7 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
                 rows += 1;
                 first_seq.get_or_insert(s.seq);
                 last_seq = Some(s.seq);
+                last_time_ns = Some(s.time_ns);
                 prev_mode = Some(s.mode);
             }
             if let Err(e) = write_all(&mut sinks, |sink| sink.write_block(&block, options.fs_hz)) {
@@ -788,6 +844,11 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
                 write_error = Some(err);
             }
         });
+        if write_error.is_none()
+            && let Err(e) = intervals.drain(&histograms, started_ns, &mut sinks)
+        {
+            write_error = Some(e);
+        }
         if let Ok(Some((status, _))) = rt_status.receive_latest()
             && last_status_seq != Some(status.status_seq)
             && status.published_ns >= started_ns
@@ -823,6 +884,34 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
         sleep_rest_of(POLL_INTERVAL, poll);
     }
     let interrupted = stop.load(Ordering::Relaxed);
+    // The interval covering the last samples ends up to a second after them: waited for
+    // (HISTOGRAM_WAIT at most), unless a signal ended the recording or rt-loop publishes
+    // none.
+    if let Some(last) = last_time_ns
+        && write_error.is_none()
+        && !interrupted
+        && intervals.newest_end_ns.is_some()
+    {
+        let give_up = Instant::now() + crate::recorder::HISTOGRAM_WAIT;
+        while intervals.newest_end_ns.is_some_and(|end| end < last)
+            && Instant::now() < give_up
+            && !stop.load(Ordering::Relaxed)
+        {
+            let poll = Instant::now();
+            if let Err(e) = intervals.drain(&histograms, started_ns, &mut sinks) {
+                write_error = Some(e);
+                break;
+            }
+            sleep_rest_of(POLL_INTERVAL, poll);
+        }
+        // The interval's other names, published with it.
+        std::thread::sleep(POLL_INTERVAL);
+        if write_error.is_none()
+            && let Err(e) = intervals.drain(&histograms, started_ns, &mut sinks)
+        {
+            write_error = Some(e);
+        }
+    }
     let mut finish_error = None;
     let mut attached = 0;
     if let Some(dir) = &options.hlog_dir {
@@ -862,6 +951,7 @@ pub fn record(options: &RecordOptions, stop: &AtomicBool) -> Result<RecordSummar
     Ok(RecordSummary {
         out: options.out.clone(),
         attached,
+        histograms: intervals.written,
         events: event_count,
         snapshots,
         rows,

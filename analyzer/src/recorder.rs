@@ -3,16 +3,17 @@
 //! `analyzer live` keeps of the last seconds of every stream and writes around an event.
 //!
 //! Nothing here runs on rt-loop's real-time thread: the analyzer reads what rt-loop
-//! publishes (telemetry batches, events, heartbeats) in its own process.
+//! publishes (telemetry batches, events, heartbeats, the interval histograms its control
+//! thread encodes) in its own process.
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
 
-use bus::{EventKind, LoopEvent, RtLoopStatus};
+use bus::{EventKind, LoopEvent, RtLoopStatus, TimingHistogramInterval};
 use recfile::mcap::{EventRecord, McapWriter, RecordingHeader, SampleRecord};
 use recfile::{RECORDING, RecfileError, StreamWriter};
 
-pub use recfile::bus_records::{event_record, sample_record, timing_snapshot};
+pub use recfile::bus_records::{event_record, histogram_record, sample_record, timing_snapshot};
 
 /// Where a recording goes: a table file (`.npy`, `.csv`) or an MCAP file.
 #[derive(Debug)]
@@ -66,6 +67,17 @@ impl RecordSink {
         match self {
             Self::Table(_) => Ok(()),
             Self::Mcap(w) => w.write_timing(status.published_ns, &timing_snapshot(status)),
+        }
+    }
+
+    /// Writes one interval of one of rt-loop's HDR histograms (MCAP only).
+    pub fn write_timing_histogram(
+        &mut self,
+        histogram: &TimingHistogramInterval,
+    ) -> Result<(), RecfileError> {
+        match self {
+            Self::Table(_) => Ok(()),
+            Self::Mcap(w) => w.write_timing_histogram(&histogram_record(histogram)),
         }
     }
 
@@ -323,6 +335,26 @@ pub const FLIGHT_EVENTS: usize = 4096;
 /// Heartbeats kept (10 Hz: 100 s).
 pub const FLIGHT_STATUSES: usize = 1024;
 
+/// rt-loop's interval histograms a second: four names (`period`, `transport`, `compute`,
+/// `sample_to_command`), one interval a second.
+pub const HISTOGRAMS_PER_SECOND: usize = 4;
+
+/// Interval histograms the flight recorder keeps for a window of `seconds`: the window's
+/// seconds and three more (the interval that began before the window, the one that ends
+/// after it, and the wait for it), four a second. The default 10 s keep 52 (431 KB, a
+/// message is 8 296 bytes); in lockstep the window's sample time passes faster than the
+/// wall clock the intervals run on, so they cover more than the window.
+pub fn flight_histograms(seconds: f64) -> usize {
+    (seconds.ceil() as usize + 3) * HISTOGRAMS_PER_SECOND
+}
+
+/// How long a complete window waits for the interval histogram that covers its last
+/// sample: rt-loop's intervals are 1 s long and its control thread publishes one within its
+/// 10 ms pace of the interval's end, so it comes within about 1.01 s; 1.5 s leaves the margin
+/// of a loaded machine. Past it (rt-loop stopped, or it never publishes) the file is closed
+/// with the histograms that came.
+pub const HISTOGRAM_WAIT: std::time::Duration = std::time::Duration::from_millis(1500);
+
 /// The last file the flight recorder wrote or tried to, as the status views show it (the
 /// terminal view, the web view's `/api/status`, the `--no-tui` line): the engineer looking
 /// at a trip wants the file's name without searching stderr.
@@ -351,17 +383,83 @@ pub struct Written {
     pub result: Result<u64, RecfileError>,
 }
 
+/// An event file whose window is written and that waits for the interval histogram that
+/// covers its last sample ([`HISTOGRAM_WAIT`]): the samples went into it when the window was
+/// complete (waiting with them in the ring would let the ring slide past the event), the
+/// histograms are added as they come, and the file gets its name when it is closed.
+#[derive(Debug)]
+struct Finishing {
+    writer: McapWriter,
+    cause: Cause,
+    path: PathBuf,
+    event_seq: u64,
+    /// Sample times of the window's first and last sample.
+    first_ns: u64,
+    last_ns: u64,
+    /// The first error writing it (it is then closed as failed).
+    error: Option<RecfileError>,
+    /// When the wait began, and when a histogram covering `last_ns` was first seen (the
+    /// caller's `CLOCK_MONOTONIC` ns, [`FlightRecorder::poll`]).
+    since_ns: Option<u64>,
+    covered_ns: Option<u64>,
+}
+
+impl Finishing {
+    fn overlaps(&self, h: &TimingHistogramInterval) -> bool {
+        h.end_ns >= self.first_ns && h.start_ns <= self.last_ns
+    }
+
+    fn add(&mut self, h: &TimingHistogramInterval) {
+        if self.error.is_none() && self.overlaps(h) {
+            self.error = self
+                .writer
+                .write_timing_histogram(&histogram_record(h))
+                .err();
+        }
+    }
+
+    fn close(self) -> Written {
+        let result = match self.error {
+            Some(e) => Err(e),
+            None => self.writer.finish(),
+        };
+        Written {
+            cause: self.cause,
+            path: self.path,
+            event_seq: self.event_seq,
+            result,
+        }
+    }
+}
+
+/// A window asked for that waits for its after-part.
+#[derive(Debug)]
+struct Pending {
+    cause: Cause,
+    event_seq: u64,
+    /// The last sample of the window.
+    until_seq: u64,
+    path: PathBuf,
+}
+
 /// The last seconds of every stream, in memory allocated once ([`FlightRecorder::bytes`]),
 /// and the pending event: when its `after_seconds` have come in, the window around it goes
-/// to `<dir>/<UTC>-<cause>.mcap`.
+/// to `<dir>/<UTC>-<cause>.mcap`, with the interval histograms of its time (the file waits
+/// for the one covering its end: [`HISTOGRAM_WAIT`]).
 #[derive(Debug)]
 pub struct FlightRecorder {
     config: FlightConfig,
     samples: FixedRing<SampleRecord>,
     events: FixedRing<LoopEvent>,
     statuses: FixedRing<RtLoopStatus>,
-    /// (cause, event sample, last sample of the window, the file).
-    pending: Option<(Cause, u64, u64, PathBuf)>,
+    /// rt-loop's interval histograms ([`flight_histograms`] of them).
+    histograms: FixedRing<TimingHistogramInterval>,
+    /// Whether any came: an rt-loop that publishes them is waited for.
+    histograms_seen: bool,
+    pending: Option<Pending>,
+    finishing: Option<Finishing>,
+    /// Files closed and not yet taken ([`Self::take_written`]); at most two at a time.
+    written: VecDeque<Written>,
     /// (time of a miss or stall, count) within the last second.
     misses: VecDeque<(u64, u64)>,
     last_status: Option<RtLoopStatus>,
@@ -400,7 +498,11 @@ impl FlightRecorder {
             samples: FixedRing::new(capacity),
             events: FixedRing::new(FLIGHT_EVENTS),
             statuses: FixedRing::new(FLIGHT_STATUSES),
+            histograms: FixedRing::new(flight_histograms(config.seconds)),
+            histograms_seen: false,
             pending: None,
+            finishing: None,
+            written: VecDeque::with_capacity(4),
             misses: VecDeque::with_capacity(256),
             last_status: None,
             files_written: 0,
@@ -416,11 +518,20 @@ impl FlightRecorder {
         self.samples.capacity() * std::mem::size_of::<SampleRecord>()
             + FLIGHT_EVENTS * std::mem::size_of::<LoopEvent>()
             + FLIGHT_STATUSES * std::mem::size_of::<RtLoopStatus>()
+            + self.histograms.capacity() * std::mem::size_of::<TimingHistogramInterval>()
     }
 
-    /// Whether an event waits for its after-window.
+    /// The bytes of its ring of interval histograms (part of [`Self::bytes`]).
+    pub fn histogram_bytes(&self) -> usize {
+        self.histograms.capacity() * std::mem::size_of::<TimingHistogramInterval>()
+    }
+
+    /// Whether an event waits for its after-window, or its file for the histograms.
     pub fn pending(&self) -> Option<Cause> {
-        self.pending.as_ref().map(|(c, _, _, _)| *c)
+        self.pending
+            .as_ref()
+            .map(|p| p.cause)
+            .or(self.finishing.as_ref().map(|f| f.cause))
     }
 
     /// Its settings.
@@ -475,14 +586,74 @@ impl FlightRecorder {
         text
     }
 
-    /// Keeps one sample; writes a pending event's file when its window is complete.
+    /// Keeps one sample. When it completes a pending event's window, the window is
+    /// written: closed at once if no interval histograms come (none did so far), else kept
+    /// open for the one covering its end ([`Self::poll`]). Returns a file closed now.
     pub fn push_sample(&mut self, s: SampleRecord) -> Option<Written> {
         let seq = s.seq;
         self.samples.push(s);
         match &self.pending {
-            Some((_, _, until, _)) if seq >= *until => self.write_pending(),
+            Some(p) if seq >= p.until_seq => self.write_window_of_pending(self.histograms_seen),
             _ => None,
         }
+    }
+
+    /// Keeps one of rt-loop's interval histograms (and adds it to a file waiting for it).
+    pub fn push_histogram(&mut self, h: &TimingHistogramInterval) {
+        self.histograms_seen = true;
+        self.histograms.push(*h);
+        if let Some(f) = self.finishing.as_mut() {
+            f.add(h);
+        }
+    }
+
+    /// Closes a file waiting for its histograms once the interval covering its last sample
+    /// came (one poll later, so that the interval's other histograms, published with it,
+    /// came too) or [`HISTOGRAM_WAIT`] has passed; `now_ns` is `CLOCK_MONOTONIC`. Returns
+    /// the file closed.
+    pub fn poll(&mut self, now_ns: u64) -> Option<Written> {
+        let newest_end = self.histograms.iter().map(|h| h.end_ns).max();
+        let f = self.finishing.as_mut()?;
+        let since = *f.since_ns.get_or_insert(now_ns);
+        if newest_end.is_some_and(|end| end >= f.last_ns) {
+            let covered = *f.covered_ns.get_or_insert(now_ns);
+            if now_ns > covered {
+                return self.close_finishing();
+            }
+        }
+        if now_ns.saturating_sub(since) >= HISTOGRAM_WAIT.as_nanos() as u64 {
+            return self.close_finishing();
+        }
+        None
+    }
+
+    /// A file closed earlier and not returned then (a window completed while another file
+    /// still waited: that one was closed first).
+    pub fn take_written(&mut self) -> Option<Written> {
+        self.written.pop_front()
+    }
+
+    fn close_finishing(&mut self) -> Option<Written> {
+        let written = self.finishing.take()?.close();
+        self.note(&written);
+        Some(written)
+    }
+
+    fn note(&mut self, written: &Written) {
+        match &written.result {
+            Ok(_) => self.files_written += 1,
+            Err(_) => self.files_failed += 1,
+        }
+        self.last_file = Some(LastFile {
+            cause: written.cause,
+            path: written.path.clone(),
+            event_seq: written.event_seq,
+            result: written
+                .result
+                .as_ref()
+                .map(|n| *n)
+                .map_err(ToString::to_string),
+        });
     }
 
     /// Keeps one event; a trip, or a burst of stalls, triggers a file.
@@ -537,8 +708,8 @@ impl FlightRecorder {
     /// sample it is centred on. An event while one waits is part of the same window (the
     /// first cause names the file).
     pub fn trigger(&mut self, cause: Cause, seq: u64) -> (PathBuf, u64) {
-        if let Some((_, seq, _, path)) = &self.pending {
-            return (path.clone(), *seq);
+        if let Some(p) = &self.pending {
+            return (p.path.clone(), p.event_seq);
         }
         let seq = if seq == 0 {
             self.samples.back().map_or(0, |s| s.seq)
@@ -558,34 +729,75 @@ impl FlightRecorder {
             .config
             .dir
             .join(format!("{}-{}.mcap", utc_stamp(), cause.name()));
-        self.pending = Some((cause, seq, seq + after, path.clone()));
+        self.pending = Some(Pending {
+            cause,
+            event_seq: seq,
+            until_seq: seq + after,
+            path: path.clone(),
+        });
         (path, seq)
     }
 
-    /// Writes the pending event's window now (also when its after-window is not complete:
-    /// the set stopped).
+    /// Writes and closes now (the set stopped): a file waiting for its histograms, then the
+    /// pending event's window, also when its after-window is not complete. Returns the last
+    /// file closed; one closed before it is kept for [`Self::take_written`].
     pub fn write_pending(&mut self) -> Option<Written> {
-        let (cause, event_seq, _, path) = self.pending.take()?;
-        let result = self.write_window(&path, cause, event_seq);
-        match &result {
-            Ok(_) => self.files_written += 1,
-            Err(_) => self.files_failed += 1,
+        let waiting = self.close_finishing();
+        match self.write_window_of_pending(false) {
+            Some(written) => {
+                self.written.extend(waiting);
+                Some(written)
+            }
+            None => waiting,
         }
-        self.last_file = Some(LastFile {
-            cause,
-            path: path.clone(),
-            event_seq,
-            result: result.as_ref().map(|n| *n).map_err(ToString::to_string),
-        });
-        Some(Written {
-            cause,
-            path,
-            event_seq,
-            result,
-        })
     }
 
-    fn write_window(&self, path: &Path, cause: Cause, event_seq: u64) -> Result<u64, RecfileError> {
+    /// Writes the pending window; closes it at once unless `wait` (then it waits for its
+    /// histograms in `finishing`). A file that waited already is closed first (kept for
+    /// [`Self::take_written`]).
+    fn write_window_of_pending(&mut self, wait: bool) -> Option<Written> {
+        let Pending {
+            cause,
+            event_seq,
+            path,
+            ..
+        } = self.pending.take()?;
+        if let Some(earlier) = self.close_finishing() {
+            self.written.push_back(earlier);
+        }
+        let finishing = match self.write_window(&path, cause, event_seq) {
+            Ok(f) => f,
+            Err(e) => {
+                let written = Written {
+                    cause,
+                    path,
+                    event_seq,
+                    result: Err(e),
+                };
+                self.note(&written);
+                return Some(written);
+            }
+        };
+        let covered = self
+            .histograms
+            .iter()
+            .any(|h| h.end_ns >= finishing.last_ns);
+        self.finishing = Some(finishing);
+        if wait && !covered {
+            return None;
+        }
+        self.close_finishing()
+    }
+
+    /// Creates the window's file and writes every stream the rings hold around the event,
+    /// with the interval histograms that overlap its samples' time; the file stays open
+    /// (`.partial`) for those still to come.
+    fn write_window(
+        &self,
+        path: &Path,
+        cause: Cause,
+        event_seq: u64,
+    ) -> Result<Finishing, RecfileError> {
         std::fs::create_dir_all(&self.config.dir).map_err(|e| RecfileError {
             path: path.to_path_buf(),
             kind: recfile::ErrorKind::Write(e),
@@ -630,7 +842,24 @@ impl FlightRecorder {
                 w.write_timing(s.published_ns, &timing_snapshot(s))?;
             }
         }
-        w.finish()
+        let mut finishing = Finishing {
+            writer: w,
+            cause,
+            path: path.to_path_buf(),
+            event_seq,
+            first_ns: first_time,
+            last_ns: self.samples.back().map_or(0, |s| s.time_ns),
+            error: None,
+            since_ns: None,
+            covered_ns: None,
+        };
+        for h in self.histograms.iter() {
+            finishing.add(h);
+        }
+        match finishing.error.take() {
+            Some(e) => Err(e),
+            None => Ok(finishing),
+        }
     }
 }
 
@@ -768,6 +997,212 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// One interval of rt-loop's `name` histogram, `count` values, encoded as rt-loop does.
+    fn interval(
+        seq: u64,
+        name: &str,
+        start_ns: u64,
+        end_ns: u64,
+        count: u64,
+    ) -> TimingHistogramInterval {
+        let mut h = realtime::timing::TimingHistogram::new();
+        for k in 0..count {
+            h.record(40_000 + k % 20_000);
+        }
+        let mut encoder = realtime::timing::V2Encoder::new();
+        let mut message = TimingHistogramInterval {
+            interval_seq: seq,
+            start_ns,
+            end_ns,
+            total_count: h.count(),
+            max_ns: h.histogram().max(),
+            ..TimingHistogramInterval::default()
+        };
+        message.set_name(name).unwrap();
+        assert!(message.set_encoding(encoder.encode(&h).unwrap()));
+        message
+    }
+
+    /// Counts of a recorded histogram, decoded from its base64 as any HdrHistogram
+    /// library would.
+    fn decoded_count(record: &recfile::mcap::HistogramRecord) -> u64 {
+        use base64::Engine as _;
+        let bytes = base64::engine::general_purpose::STANDARD
+            .decode(record.histogram.as_deref().unwrap())
+            .unwrap();
+        realtime::timing::decode_v2(&bytes).unwrap().len()
+    }
+
+    const NAMES: [&str; 2] = ["period", "compute"];
+
+    /// A recorder of 0.05 s (1000 samples), 0.01 s after the event, that has seen rt-loop's
+    /// histograms: intervals of 20 ms (sample times `seq · 50 µs`), two names each.
+    fn recorder_with_histograms(dir: &Path) -> FlightRecorder {
+        let mut fr = FlightRecorder::new(FlightConfig {
+            seconds: 0.05,
+            after_seconds: 0.01,
+            dir: dir.to_path_buf(),
+            header: RecordingHeader {
+                sample_rate_hz: 20_000.0,
+                ..RecordingHeader::default()
+            },
+            ..FlightConfig::default()
+        })
+        .unwrap();
+        for seq in 1..=3000 {
+            assert!(fr.push_sample(sample(seq)).is_none());
+            // An interval ends every 400 samples (20 ms).
+            if seq % 400 == 0 {
+                let k = seq / 400;
+                for name in NAMES {
+                    fr.push_histogram(&interval(k, name, (seq - 400) * 50_000, seq * 50_000, 400));
+                }
+            }
+        }
+        fr
+    }
+
+    #[test]
+    fn an_event_file_waits_for_the_histogram_covering_its_window_and_holds_those_of_its_window() {
+        let dir = std::env::temp_dir().join(format!("flight-hist-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut fr = recorder_with_histograms(&dir);
+        let (path, _) = fr.trigger(Cause::Trip, 3000);
+        for seq in 3001..=3200 {
+            assert!(
+                fr.push_sample(sample(seq)).is_none(),
+                "waits for its histograms"
+            );
+        }
+        // The samples are written, under the temporary name until it is closed.
+        assert!(!path.exists());
+        assert_eq!(fr.pending(), Some(Cause::Trip));
+        let t0 = 1_000_000_000_000;
+        assert!(fr.poll(t0).is_none());
+        assert!(
+            fr.poll(t0 + 500_000_000).is_none(),
+            "the interval has not come"
+        );
+        // The interval covering samples 2801..=3200 (its end is the window's last sample).
+        for name in NAMES {
+            fr.push_histogram(&interval(8, name, 2800 * 50_000, 3200 * 50_000, 400));
+        }
+        assert!(
+            fr.poll(t0 + 500_000_001).is_none(),
+            "one poll for the rest of the interval"
+        );
+        let written = fr.poll(t0 + 505_000_000).expect("closed");
+        assert_eq!(written.result.as_ref().unwrap(), &1000);
+        assert!(path.exists());
+        let back = recfile::mcap::read_mcap(&path).unwrap();
+        let window = (
+            back.samples[0].time_ns,
+            back.samples.last().unwrap().time_ns,
+        );
+        assert_eq!(back.samples[0].seq, 2201);
+        // Intervals 6 (2000..2400), 7 and 8 overlap samples 2201..=3200; 5 and before do not.
+        let mut got: Vec<(u64, &str)> = back
+            .timing_histograms
+            .iter()
+            .map(|h| (h.interval_seq, h.name.as_str()))
+            .collect();
+        got.sort_unstable();
+        assert_eq!(
+            got,
+            [
+                (6, "compute"),
+                (6, "period"),
+                (7, "compute"),
+                (7, "period"),
+                (8, "compute"),
+                (8, "period")
+            ]
+        );
+        for h in &back.timing_histograms {
+            assert!(h.end_ns >= window.0 && h.start_ns <= window.1, "{h:?}");
+            assert_eq!((h.total_count, decoded_count(h)), (400, 400));
+        }
+        assert!(fr.poll(t0 + 600_000_000).is_none() && fr.pending().is_none());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn an_event_file_is_closed_after_the_wait_when_its_histogram_does_not_come() {
+        let dir = std::env::temp_dir().join(format!("flight-wait-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut fr = recorder_with_histograms(&dir);
+        let (path, _) = fr.trigger(Cause::Snapshot, 3000);
+        for seq in 3001..=3200 {
+            assert!(fr.push_sample(sample(seq)).is_none());
+        }
+        let t0 = 5_000_000_000;
+        assert!(fr.poll(t0).is_none());
+        let wait = HISTOGRAM_WAIT.as_nanos() as u64;
+        assert!(fr.poll(t0 + wait - 1).is_none());
+        let written = fr.poll(t0 + wait).expect("closed after the wait");
+        assert!(written.result.is_ok() && path.exists());
+        let back = recfile::mcap::read_mcap(&path).unwrap();
+        assert_eq!(
+            back.timing_histograms.len(),
+            4,
+            "intervals 6 and 7, what came"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_window_completed_while_a_file_waits_closes_that_file_first() {
+        let dir = std::env::temp_dir().join(format!("flight-two-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut fr = recorder_with_histograms(&dir);
+        let (first, _) = fr.trigger(Cause::Trip, 3000);
+        for seq in 3001..=3200 {
+            fr.push_sample(sample(seq));
+        }
+        let (second, _) = fr.trigger(Cause::Snapshot, 3300);
+        assert_ne!(first, second);
+        for seq in 3201..=3499 {
+            assert!(fr.push_sample(sample(seq)).is_none());
+        }
+        // The second window is complete: the first file is closed (taken later), the
+        // second waits.
+        assert!(fr.push_sample(sample(3500)).is_none());
+        let closed = fr.take_written().expect("the first file");
+        assert_eq!(
+            (closed.cause, closed.path.as_path()),
+            (Cause::Trip, first.as_path())
+        );
+        assert!(first.exists() && !second.exists());
+        // The set stops: the waiting one is written as it is.
+        let last = fr.write_pending().expect("the second file");
+        assert_eq!(last.path, second);
+        assert!(second.exists() && fr.take_written().is_none());
+        assert_eq!(fr.files_written(), 2);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_recorders_memory_is_fixed_and_its_histograms_are_part_of_it() {
+        let fr = FlightRecorder::new(FlightConfig::default()).unwrap();
+        assert_eq!(fr.histograms.capacity(), 52);
+        assert_eq!(std::mem::size_of::<TimingHistogramInterval>(), 8_296);
+        assert_eq!(fr.histogram_bytes(), 52 * 8_296);
+        println!(
+            "flight recorder of 10 s: {} bytes, of which {} the interval histograms",
+            fr.bytes(),
+            fr.histogram_bytes()
+        );
+        assert_eq!(
+            FlightRecorder::new(FlightConfig {
+                seconds: 600.0,
+                ..FlightConfig::default()
+            })
+            .unwrap()
+            .histogram_bytes(),
+            603 * 4 * 8_296
+        );
+    }
+
     #[test]
     fn a_burst_of_stalls_triggers_and_single_ones_do_not() {
         let config = FlightConfig {
@@ -835,12 +1270,12 @@ mod tests {
         fr.push_status(&heartbeat(3, 10_200, 90, 10));
         assert_eq!(fr.pending(), Some(Cause::MissBurst));
         // Centred on the newest sample the burst's heartbeat names.
-        assert_eq!(fr.pending.as_ref().unwrap().1, 10_200 * 20);
+        assert_eq!(fr.pending.as_ref().unwrap().event_seq, 10_200 * 20);
         assert!(
             fr.pending
                 .as_ref()
                 .unwrap()
-                .3
+                .path
                 .to_str()
                 .unwrap()
                 .ends_with("-miss-burst.mcap"),

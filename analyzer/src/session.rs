@@ -1,11 +1,14 @@
-//! The open live analyzer: its ports (telemetry, heartbeats, events) and the
+//! The open live analyzer: its ports (telemetry, heartbeats, events, rt-loop's interval
+//! histograms for the flight recorder) and the
 //! results service it serves from the telemetry [`crate::live`] keeps. Above
 //! `live` and `results`, below the terminal view and the run loop.
 
 use crate::live::{CpuMeter, LiveConfig, LiveError, LiveState, TelemetryReader};
 use bus::ports::AnalysisServer;
 use bus::stall::StallSummary;
-use bus::{Bus, BusSubscriber, EventKind, IoStatus, LoopEvent, Role, RtLoopStatus};
+use bus::{
+    Bus, BusSubscriber, EventKind, IoStatus, LoopEvent, Role, RtLoopStatus, TimingHistogramInterval,
+};
 use std::time::Instant;
 
 /// An open live analyzer: its ports and its state. Everything runs on the
@@ -18,6 +21,8 @@ pub struct LiveSession {
     rt_status: BusSubscriber<RtLoopStatus>,
     io_status: BusSubscriber<IoStatus>,
     events: BusSubscriber<LoopEvent>,
+    /// rt-loop's interval histograms, subscribed to when the flight recorder is on.
+    histograms: Option<BusSubscriber<TimingHistogramInterval>>,
     server: Option<AnalysisServer>,
     /// Why the results service is not served, if it is not.
     pub server_note: Option<String>,
@@ -64,10 +69,12 @@ impl LiveSession {
         if let (Some(f), Some(c)) = (&flight, &config.flight) {
             eprintln!(
                 "analyzer: flight recorder: the last {} s of every stream ({:.1} MB, allocated \
-                 now) -> {}/<UTC>-<cause>.mcap on a trip, a burst of {} misses/stalls in 1 s, \
+                 now, of which {:.2} MB rt-loop's interval histograms) -> \
+                 {}/<UTC>-<cause>.mcap on a trip, a burst of {} misses/stalls in 1 s, \
                  a sensor loss or `supervisor snapshot`",
                 c.seconds,
                 f.bytes() as f64 / 1e6,
+                f.histogram_bytes() as f64 / 1e6,
                 c.dir.display(),
                 c.miss_burst
             );
@@ -77,6 +84,10 @@ impl LiveSession {
         let rt_status = bus.rt_status_subscriber()?;
         let io_status = bus.io_status_subscriber()?;
         let events = bus.event_subscriber()?;
+        let histograms = match flight {
+            Some(_) => Some(bus.timing_histogram_subscriber()?),
+            None => None,
+        };
         let (server, server_note) = if config.serve_results {
             match bus.analysis_server() {
                 Ok(s) => (Some(s), None),
@@ -91,6 +102,7 @@ impl LiveSession {
             rt_status,
             io_status,
             events,
+            histograms,
             server,
             server_note,
             state,
@@ -171,6 +183,15 @@ impl LiveSession {
                 report_written(&written);
             }
         }
+        if let (Some(flight), Some(histograms)) = (self.flight.as_mut(), &self.histograms) {
+            let _ = histograms.drain(|h| flight.push_histogram(h));
+            if let Some(written) = flight.poll(now_ns) {
+                report_written(&written);
+            }
+            while let Some(written) = flight.take_written() {
+                report_written(&written);
+            }
+        }
         if let Ok(Some((s, _))) = self.rt_status.receive_latest() {
             if let Some(flight) = self.flight.as_mut()
                 && s.published_ns >= self.started_ns
@@ -239,7 +260,13 @@ impl LiveSession {
 
     /// Writes what the flight recorder waits for now (the set is stopping).
     pub fn finish_flight(&mut self) {
-        if let Some(written) = self.flight.as_mut().and_then(|f| f.write_pending()) {
+        let Some(flight) = self.flight.as_mut() else {
+            return;
+        };
+        if let Some(written) = flight.write_pending() {
+            report_written(&written);
+        }
+        while let Some(written) = flight.take_written() {
             report_written(&written);
         }
     }

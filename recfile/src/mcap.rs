@@ -8,6 +8,7 @@
 //! | [`TOPIC_COMMAND`] | [`FLAT_ENCODING`], [`COMMAND_LAYOUT`] | the same block, the commands answering it |
 //! | [`TOPIC_EVENTS`] | `json`, JSON schema [`EVENT_JSON_SCHEMA`] | one [`EventRecord`] (mode change, trip, stall, peak filters replaced, sensor loss) |
 //! | [`TOPIC_TIMING`] | `json`, JSON schema [`TIMING_JSON_SCHEMA`] | one timing snapshot of rt-loop's heartbeat (percentiles, counters) |
+//! | [`TOPIC_TIMING_HISTOGRAMS`] | `json`, JSON schema [`TIMING_HISTOGRAM_JSON_SCHEMA`] | one [`HistogramRecord`]: one interval of one of rt-loop's HDR histograms, base64 V2 deflate as an hlog line carries it |
 //!
 //! A block is a little-endian header — `first_seq: u64`, `count: u32`, `record_size: u32` —
 //! followed by `count` fixed-size records whose fields the channel's schema lists (the
@@ -36,6 +37,10 @@ pub const TOPIC_COMMAND: &str = "/nanotrack/command";
 pub const TOPIC_EVENTS: &str = "/nanotrack/events";
 /// Topic of the timing snapshots.
 pub const TOPIC_TIMING: &str = "/nanotrack/timing";
+/// Topic of rt-loop's HDR interval histograms ([`HistogramRecord`]).
+pub const TOPIC_TIMING_HISTOGRAMS: &str = "/nanotrack/timing/histograms";
+/// [`HistogramRecord::encoding`]: what its `histogram` text is.
+pub const HISTOGRAM_ENCODING: &str = "hdrhistogram-v2-deflate+base64";
 /// Name of the metadata record with the settings ([`RecordingHeader`]).
 pub const METADATA_SETTINGS: &str = "nanotrack.settings";
 /// Message encoding of the sample blocks: the flat little-endian layout of the module doc.
@@ -217,6 +222,66 @@ pub const TIMING_JSON_SCHEMA: &str = r##"{
   }
 }"##;
 
+/// One interval of one of rt-loop's HDR timing histograms (JSON on
+/// [`TOPIC_TIMING_HISTOGRAMS`], log time: the interval's end). `histogram` is the
+/// interval's histogram in HdrHistogram's V2 deflate encoding, base64 (standard alphabet,
+/// padded): the text of an `.hlog` line's last column, so HdrHistogram's libraries
+/// (`Histogram.decodeFromCompressedByteBuffer` after base64, Python `hdrh`'s
+/// `HdrHistogram.decode`, Rust `hdrhistogram::serialization::Deserializer`) decode it.
+/// Values in ns, 1 ns to 10 s, 3 significant digits.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct HistogramRecord {
+    /// The histogram: `period`, `transport`, `compute`, `sample_to_command` (rt-loop's
+    /// status and docs/timing.md say what each measures).
+    pub name: String,
+    /// rt-loop's interval number (+1 per interval; the histograms of one interval share it).
+    pub interval_seq: u64,
+    /// Interval start, `CLOCK_MONOTONIC` ns (the samples' time base).
+    pub start_ns: u64,
+    /// Interval end, `CLOCK_MONOTONIC` ns.
+    pub end_ns: u64,
+    /// Values recorded in the interval (the decoded histogram's total count).
+    pub total_count: u64,
+    /// The largest value, ns.
+    pub max_ns: u64,
+    /// Values above 10 s, recorded as 10 s.
+    pub saturated: u64,
+    /// [`HISTOGRAM_ENCODING`].
+    pub encoding: String,
+    /// The histogram (base64 of the V2 deflate bytes); `None` when its encoding did not fit
+    /// the bus message (`too_large`).
+    pub histogram: Option<String>,
+    /// Bytes of the V2 deflate encoding (before base64).
+    pub encoded_bytes: u64,
+    /// The encoding did not fit the bus message: the counts are here, the histogram is not
+    /// (rt-loop's `--out` hlog has it).
+    pub too_large: bool,
+    /// Intervals of this name so far whose encoding did not fit.
+    pub too_large_total: u64,
+}
+
+/// The JSON schema of [`HistogramRecord`].
+pub const TIMING_HISTOGRAM_JSON_SCHEMA: &str = r#"{
+  "title": "nanotrack.TimingHistogram",
+  "type": "object",
+  "description": "one interval of one of rt-loop's HDR timing histograms (values in ns, 1 ns to 10 s, 3 significant digits); histogram is HdrHistogram's V2 deflate encoding in base64, exactly the last column of an .hlog line, so any HdrHistogram library decodes it",
+  "properties": {
+    "name": {"type": "string", "description": "period, transport, compute or sample_to_command"},
+    "interval_seq": {"type": "integer", "description": "rt-loop's interval number; the histograms of one interval share it"},
+    "start_ns": {"type": "integer", "description": "interval start, CLOCK_MONOTONIC ns"},
+    "end_ns": {"type": "integer", "description": "interval end, CLOCK_MONOTONIC ns (the message's log time)"},
+    "total_count": {"type": "integer", "description": "values recorded in the interval"},
+    "max_ns": {"type": "integer"},
+    "saturated": {"type": "integer", "description": "values above 10 s, recorded as 10 s"},
+    "encoding": {"type": "string", "const": "hdrhistogram-v2-deflate+base64"},
+    "histogram": {"type": ["string", "null"], "description": "base64 of the V2 deflate bytes (cookie 0x1c849304); null when too_large"},
+    "encoded_bytes": {"type": "integer", "description": "bytes of the V2 deflate encoding"},
+    "too_large": {"type": "boolean", "description": "the encoding did not fit the bus message and is not carried"},
+    "too_large_total": {"type": "integer", "description": "intervals of this name so far that did not fit"}
+  },
+  "required": ["name", "interval_seq", "start_ns", "end_ns", "total_count", "encoding", "histogram", "too_large"]
+}"#;
+
 /// What a recording says about itself (the [`METADATA_SETTINGS`] record).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct RecordingHeader {
@@ -276,6 +341,7 @@ pub struct McapWriter {
     command: u16,
     events: u16,
     timing: u16,
+    timing_histograms: u16,
     sequence: u32,
     samples: u64,
     buffer: Vec<u8>,
@@ -354,6 +420,13 @@ impl McapWriter {
             TIMING_JSON_SCHEMA,
             "json",
         )?;
+        let timing_histograms = channel(
+            TOPIC_TIMING_HISTOGRAMS,
+            "nanotrack.TimingHistogram",
+            "jsonschema",
+            TIMING_HISTOGRAM_JSON_SCHEMA,
+            "json",
+        )?;
         writer
             .write_metadata(&mcap::records::Metadata {
                 name: METADATA_SETTINGS.into(),
@@ -369,6 +442,7 @@ impl McapWriter {
             command,
             events,
             timing,
+            timing_histograms,
             sequence: 0,
             samples: 0,
             buffer: Vec::with_capacity(BLOCK_HEADER_LEN + 64 * 64),
@@ -471,6 +545,13 @@ impl McapWriter {
         self.message(self.timing, time_ns)
     }
 
+    /// Writes one interval of one of rt-loop's HDR histograms (log time: the interval's end).
+    pub fn write_timing_histogram(&mut self, record: &HistogramRecord) -> Result<(), RecfileError> {
+        self.buffer.clear();
+        serde_json::to_writer(&mut self.buffer, record).map_err(|e| mcap_error(&self.path, e))?;
+        self.message(self.timing_histograms, record.end_ns)
+    }
+
     /// Attaches a file's bytes (rt-loop's `.hlog` HDR interval logs).
     pub fn attach(
         &mut self,
@@ -525,6 +606,8 @@ pub struct McapRecording {
     pub events: Vec<EventRecord>,
     /// The timing snapshots (JSON).
     pub timing: Vec<serde_json::Value>,
+    /// rt-loop's HDR interval histograms.
+    pub timing_histograms: Vec<HistogramRecord>,
     /// Messages per topic.
     pub messages: BTreeMap<String, u64>,
     /// Attachments' names.
@@ -619,6 +702,10 @@ pub fn read_mcap(path: &Path) -> Result<McapRecording, RecfileError> {
                         serde_json::from_slice(&data)
                             .map_err(|e| err(format!("a timing snapshot: {e}")))?,
                     ),
+                    TOPIC_TIMING_HISTOGRAMS => out.timing_histograms.push(
+                        serde_json::from_slice(&data)
+                            .map_err(|e| err(format!("a timing histogram: {e}")))?,
+                    ),
                     _ => {}
                 }
             }
@@ -673,6 +760,19 @@ mod tests {
         assert_eq!(schema["record"][2][0], "measurement_um");
         serde_json::from_str::<serde_json::Value>(EVENT_JSON_SCHEMA).unwrap();
         serde_json::from_str::<serde_json::Value>(TIMING_JSON_SCHEMA).unwrap();
+        let schema: serde_json::Value = serde_json::from_str(TIMING_HISTOGRAM_JSON_SCHEMA).unwrap();
+        assert_eq!(
+            schema["properties"]["encoding"]["const"],
+            HISTOGRAM_ENCODING
+        );
+        // Every field of the record is in the schema, and the schema names no other.
+        let record = serde_json::to_value(HistogramRecord::default()).unwrap();
+        let fields: Vec<_> = record.as_object().unwrap().keys().collect();
+        let described: Vec<_> = schema["properties"].as_object().unwrap().keys().collect();
+        assert_eq!(
+            fields.iter().collect::<std::collections::BTreeSet<_>>(),
+            described.iter().collect()
+        );
     }
 
     #[test]
@@ -716,6 +816,19 @@ mod tests {
         w.write_event(&event).unwrap();
         w.write_timing(2_100_000, &serde_json::json!({"status_seq": 1}))
             .unwrap();
+        let histogram = HistogramRecord {
+            name: "compute".into(),
+            interval_seq: 2,
+            start_ns: 1_000_000,
+            end_ns: 2_000_000,
+            total_count: 20,
+            max_ns: 3_100,
+            encoding: HISTOGRAM_ENCODING.into(),
+            histogram: Some("HISThpIkAAAAAQ==".into()),
+            encoded_bytes: 11,
+            ..HistogramRecord::default()
+        };
+        w.write_timing_histogram(&histogram).unwrap();
         assert!(partial_path(&path).exists() && !path.exists());
         assert_eq!(w.finish().unwrap(), 45);
         assert!(path.exists() && !partial_path(&path).exists());
@@ -724,6 +837,8 @@ mod tests {
         assert_eq!(back.samples, samples);
         assert_eq!(back.events, vec![event]);
         assert_eq!(back.timing.len(), 1);
+        assert_eq!(back.timing_histograms, vec![histogram]);
+        assert_eq!(back.messages[TOPIC_TIMING_HISTOGRAMS], 1);
         assert_eq!(back.messages[TOPIC_SENSOR], 3);
         let table = back.to_table(&path);
         assert_eq!(table.rows(), 45);

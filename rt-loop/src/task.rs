@@ -597,6 +597,11 @@ impl<C: Clock> RtTask<C> {
                 PollOutcome::Answered
             }
             Ok(None) | Err(_) => {
+                // The timing interval ends on time while no sample comes too (before the
+                // first, a lost sensor, a lockstep I/O side that paused): its histograms
+                // reach the control thread, and the recordings and event files, within a
+                // second of its end. A rotation is two wait-free ring operations.
+                self.timing.maybe_rotate(now);
                 if self.last_receive_ns == 0 || self.sensor_lost {
                     // Not running: requests take effect from the next sample.
                     self.apply_pending(self.last_seq.saturating_add(1));

@@ -47,11 +47,14 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
     let (recorder, mut collector) = interval_channel(&template, 10_000_000, clock.now_ns());
     let done = Arc::new(AtomicBool::new(false));
     let collector_done = Arc::clone(&done);
+    let received = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    let collector_received = Arc::clone(&received);
     let collector_thread = std::thread::spawn(move || {
         let mut intervals = 0;
         while !collector_done.load(Ordering::Relaxed) || !collector.is_done() {
             while let Some(s) = collector.try_recv() {
                 intervals += 1;
+                collector_received.store(intervals, Ordering::Relaxed);
                 collector.recycle(s);
             }
             std::thread::sleep(std::time::Duration::from_millis(1));
@@ -165,6 +168,27 @@ fn rt_task_makes_no_allocation_over_100_000_cycles() {
             counted += 1;
         }
     }
+    // Then no sample for 100 ms of the clock (a stalled I/O side): the idle polls end the
+    // 10 ms intervals on time, allocation-free as well (2 ms of wall time
+    // between them, for the collector to hand the spare back).
+    std::thread::sleep(std::time::Duration::from_millis(5));
+    let before_idle = received.load(Ordering::Relaxed);
+    for _ in 0..100 {
+        clock.advance(1_000_000);
+        start_counting();
+        let outcome = task.poll(clock.now_ns());
+        let stats = stop_counting();
+        allocations += stats.allocations;
+        deallocations += stats.deallocations;
+        // Idle, and once the sensor timeout has passed its 0 A command.
+        assert_ne!(outcome, PollOutcome::Answered);
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    let idle_intervals = received.load(Ordering::Relaxed) - before_idle;
+    assert!(
+        idle_intervals >= 9,
+        "{idle_intervals} intervals ended in 100 ms without samples"
+    );
     task.finish();
     done.store(true, Ordering::Relaxed);
     let intervals = collector_thread.join().unwrap();

@@ -1,14 +1,14 @@
 //! Recordings of a running set (issue 16): an MCAP recording of a lockstep run read back
 //! by Python's `mcap` package and replayed bit for bit by `analyzer replay` (and a
 //! divergence found where the test plants one), and the flight recorder's event file
-//! around a forced trip.
+//! around a forced trip; both carry rt-loop's HDR interval histograms of their time.
 
 use std::path::Path;
 use std::process::Command;
 use std::time::Duration;
 
 use bus::{Bus, ExcitationKind, ExcitationSettings, Mode, ModeRequest, Role};
-use recfile::mcap::read_mcap;
+use recfile::mcap::{HistogramRecord, SampleRecord, read_mcap};
 use testkit::io_peer::{IoPeer, lockstep_sample as sample};
 use testkit::outside::python_module;
 use testkit::set::{ProcessSet, args_on};
@@ -36,6 +36,59 @@ fn config() -> String {
         .to_str()
         .expect("utf-8 path")
         .to_owned()
+}
+
+/// rt-loop's histograms.
+const HISTOGRAM_NAMES: [&str; 4] = ["period", "transport", "compute", "sample_to_command"];
+
+/// Samples of `samples` whose time lies in the interval `(start_ns, end_ns]`.
+fn samples_in(samples: &[SampleRecord], h: &HistogramRecord) -> u64 {
+    samples
+        .iter()
+        .filter(|s| s.time_ns > h.start_ns && s.time_ns <= h.end_ns)
+        .count() as u64
+}
+
+/// The intervals of `name`, in order.
+fn intervals_of<'a>(histograms: &'a [HistogramRecord], name: &str) -> Vec<&'a HistogramRecord> {
+    let mut of: Vec<_> = histograms.iter().filter(|h| h.name == name).collect();
+    of.sort_by_key(|h| h.interval_seq);
+    of
+}
+
+/// rt-loop counts one `compute` value per sample it answers, when it has answered it (a
+/// few µs after the sample's time in lockstep): an interval's count is the samples of its
+/// time, give or take the few at its edges. Checked for every interval that lies within the
+/// recorded samples (the others hold samples from before or after the recording too).
+fn assert_counts_are_the_samples_of_each_interval(
+    samples: &[SampleRecord],
+    histograms: &[HistogramRecord],
+) -> usize {
+    let (first, last) = (samples[0].time_ns, samples.last().unwrap().time_ns);
+    let mut inside = 0;
+    for h in intervals_of(histograms, "compute") {
+        let n = samples_in(samples, h);
+        println!(
+            "interval {} [{}, {}] ns: compute counts {}, {n} recorded samples in it",
+            h.interval_seq, h.start_ns, h.end_ns, h.total_count
+        );
+        assert!(
+            n <= h.total_count + 10,
+            "interval {}: {n} samples but {} values",
+            h.interval_seq,
+            h.total_count
+        );
+        if h.start_ns >= first && h.end_ns <= last {
+            inside += 1;
+            assert!(
+                h.total_count.abs_diff(n) <= 10 + n / 1000,
+                "interval {}: {} values for {n} samples",
+                h.interval_seq,
+                h.total_count
+            );
+        }
+    }
+    inside
 }
 
 fn replay_json(file: &Path, extra: &[&str]) -> (i32, serde_json::Value, String) {
@@ -185,6 +238,36 @@ fn a_lockstep_recording_reads_back_in_python_replays_identically_and_a_planted_c
     assert_eq!(rec.samples[0].seq, 1);
     assert!(!rec.header.settings_toml.is_empty());
     assert!(!rec.timing.is_empty(), "timing snapshots");
+    // rt-loop's interval histograms, from its bus service (without --hlog-dir as well): every
+    // name, consecutive intervals from before the first sample to after the last, whose
+    // counts are the samples answered in each.
+    for name in HISTOGRAM_NAMES {
+        let of = intervals_of(&rec.timing_histograms, name);
+        assert!(!of.is_empty(), "no {name} histogram: {:?}", rec.messages);
+        assert!(
+            of.windows(2)
+                .all(|w| w[1].interval_seq == w[0].interval_seq + 1),
+            "{name}: intervals missing"
+        );
+        assert!(
+            of[0].start_ns <= rec.samples[0].time_ns
+                && of.last().unwrap().end_ns >= rec.samples.last().unwrap().time_ns,
+            "{name}: the intervals do not cover the recording"
+        );
+        assert!(
+            of.iter().all(|h| !h.too_large && h.histogram.is_some()),
+            "{name}"
+        );
+    }
+    let compute = intervals_of(&rec.timing_histograms, "compute");
+    let counted: u64 = compute.iter().map(|h| h.total_count).sum();
+    assert!(counted >= SAMPLES, "{counted} values for {SAMPLES} samples");
+    let inside =
+        assert_counts_are_the_samples_of_each_interval(&rec.samples, &rec.timing_histograms);
+    println!(
+        "{} intervals of compute, {inside} within the recording",
+        compute.len()
+    );
     // rt-loop's HDR interval logs, attached (flushed after every interval while it runs).
     for name in ["period", "transport", "compute", "sample_to_command"] {
         let hlog = format!("rt-loop-{name}.hlog");
@@ -270,6 +353,14 @@ fn a_lockstep_recording_reads_back_in_python_replays_identically_and_a_planted_c
         assert!(v["messages"]["/nanotrack/events"].as_u64() >= Some(3));
         assert!(v["messages"]["/nanotrack/timing"].as_u64() >= Some(1));
         assert_eq!(v["attachments"].as_array().map(Vec::len), Some(4), "{v}");
+        // Every interval histogram decoded by hand from its base64 V2 deflate bytes to the
+        // count and the largest value its message states (the script checks both).
+        assert_eq!(v["timing_histograms"], rec.timing_histograms.len(), "{v}");
+        assert_eq!(v["histograms_decoded"], rec.timing_histograms.len(), "{v}");
+        assert_eq!(
+            v["histogram_names"],
+            serde_json::json!(["compute", "period", "sample_to_command", "transport"])
+        );
     }
     set.finish();
 }
@@ -305,6 +396,10 @@ fn a_forced_trip_leaves_one_event_file_whose_window_holds_the_trip_sample() {
         read_log(&io.dir, "analyzer")
     );
     std::thread::sleep(Duration::from_millis(300));
+    let tool = Bus::open(&io.instance, Role::Tool).expect("tool node");
+    let histograms = tool
+        .timing_histogram_subscriber()
+        .expect("histogram subscriber");
     // The loop trips on the reading out of range; then 0.5 s more (the after-window is
     // 0.25 s).
     let exchange = |io: &mut IoPeer, y: f64| {
@@ -320,6 +415,26 @@ fn a_forced_trip_leaves_one_event_file_whose_window_holds_the_trip_sample() {
     for k in 0..50_000u64 {
         exchange(&mut io, 0.05 * (k as f64 * 0.01).sin());
     }
+    // rt-loop's RT thread ends an interval of its histograms with the first sample after
+    // each second, and its control thread publishes it: once the first has come (to this
+    // test's subscriber, and so to the analyzer's), the event file waits for the interval
+    // covering its window.
+    let mut published = Vec::new();
+    let mut k = 50_000u64;
+    while published.is_empty() {
+        for _ in 0..1_000 {
+            exchange(&mut io, 0.05 * (k as f64 * 0.01).sin());
+            k += 1;
+        }
+        let _ = histograms.drain(|h| published.push((h.interval_seq, h.name().to_owned())));
+        assert!(
+            k < 5_000_000,
+            "no interval histogram from rt-loop\n{}",
+            io.log()
+        );
+    }
+    std::thread::sleep(Duration::from_millis(20));
+    println!("rt-loop's histograms after {k} samples: {published:?}");
     let trip_seq = exchange(&mut io, 1.4);
     for _ in 0..10_000 {
         exchange(&mut io, 0.0);
@@ -366,6 +481,36 @@ fn a_forced_trip_leaves_one_event_file_whose_window_holds_the_trip_sample() {
     assert_eq!(trips[0].first_seq, trip_seq);
     assert_eq!(trips[0].reason.as_deref(), Some("out-of-range"));
     assert!(rec.header.settings_toml.contains("[sampling]"));
+    // The interval histograms of the window's time: each overlaps it, and for every name
+    // the interval of the trip's sample time is there (the file waited for it); the
+    // counts hold the window's samples of their time.
+    let (t_first, t_last) = (rec.samples[0].time_ns, rec.samples.last().unwrap().time_ns);
+    let trip_time = at_trip.time_ns;
+    println!(
+        "{} interval histograms in the event file: {:?}",
+        rec.timing_histograms.len(),
+        rec.timing_histograms
+            .iter()
+            .map(|h| (h.interval_seq, h.name.as_str(), h.total_count))
+            .collect::<Vec<_>>()
+    );
+    for h in &rec.timing_histograms {
+        assert!(
+            h.end_ns >= t_first && h.start_ns <= t_last,
+            "outside the window: {h:?}"
+        );
+        assert!(h.histogram.is_some(), "{h:?}");
+    }
+    for name in HISTOGRAM_NAMES {
+        assert!(
+            intervals_of(&rec.timing_histograms, name)
+                .iter()
+                .any(|h| h.start_ns <= trip_time && trip_time <= h.end_ns),
+            "no {name} interval holds the trip's time {trip_time}"
+        );
+    }
+    assert_counts_are_the_samples_of_each_interval(&rec.samples, &rec.timing_histograms);
+    drop((histograms, tool));
 
     // `supervisor snapshot` asks for the window around now: a second file.
     let (code, out, err) = run("supervisor", &["--instance", &io.instance, "snapshot"]);
