@@ -235,6 +235,11 @@ fn a_second_writer_is_refused_on_every_service_of_a_running_instance() {
         "second telemetry writer"
     );
     assert!(rogue.rt_status_publisher().is_err(), "second status writer");
+    assert!(rogue.event_publisher().is_err(), "second event writer");
+    assert!(
+        rogue.timing_histogram_publisher().is_err(),
+        "second writer of rt-loop's interval histograms"
+    );
     assert!(rogue.mode_server().is_err(), "second mode server");
     // and a second I/O process refuses to start, exit 2
     let (code, _, err) = testkit::run(
