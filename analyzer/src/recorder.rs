@@ -738,6 +738,19 @@ impl FlightRecorder {
         (path, seq)
     }
 
+    /// Ends the pending event's window at what came (the telemetry stopped: a sensor loss,
+    /// the I/O process ended) and writes it; like a complete window, it waits for the
+    /// interval histogram covering its last sample ([`Self::poll`]). Returns a file closed
+    /// now.
+    pub fn end_window(&mut self) -> Option<Written> {
+        self.write_window_of_pending(self.histograms_seen)
+    }
+
+    /// Whether an event's window waits for samples (not a file for its histograms).
+    pub fn awaits_samples(&self) -> bool {
+        self.pending.is_some()
+    }
+
     /// Writes and closes now (the set stopped): a file waiting for its histograms, then the
     /// pending event's window, also when its after-window is not complete. Returns the last
     /// file closed; one closed before it is kept for [`Self::take_written`].
@@ -1178,6 +1191,31 @@ mod tests {
         assert_eq!(last.path, second);
         assert!(second.exists() && fr.take_written().is_none());
         assert_eq!(fr.files_written(), 2);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_window_ended_by_silence_waits_for_its_histograms_too() {
+        let dir = std::env::temp_dir().join(format!("flight-end-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let mut fr = recorder_with_histograms(&dir);
+        let (path, _) = fr.trigger(Cause::SensorLoss, 0);
+        assert!(fr.awaits_samples());
+        // No sample comes any more: the window is what came.
+        assert!(
+            fr.end_window().is_none(),
+            "waits for the interval covering sample 3000"
+        );
+        assert!(!fr.awaits_samples() && fr.pending() == Some(Cause::SensorLoss));
+        for name in NAMES {
+            fr.push_histogram(&interval(8, name, 2800 * 50_000, 3200 * 50_000, 400));
+        }
+        assert!(fr.poll(7).is_none());
+        let written = fr.poll(8).expect("closed once the interval came");
+        assert_eq!(written.result.unwrap(), 1000);
+        let back = recfile::mcap::read_mcap(&path).unwrap();
+        assert_eq!(back.samples.last().unwrap().seq, 3000);
+        assert!(back.timing_histograms.iter().any(|h| h.interval_seq == 8));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

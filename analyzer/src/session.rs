@@ -175,11 +175,12 @@ impl LiveSession {
                 // stream stopped (an I/O process that ended while the loop controlled).
                 flight.trigger(crate::recorder::Cause::SensorLoss, 0);
             }
-            if flight.pending().is_some()
+            if flight.awaits_samples()
                 && self.loss_watch.silent_ns(now_ns) > 1_000_000_000
-                && let Some(written) = flight.write_pending()
+                && let Some(written) = flight.end_window()
             {
-                // The telemetry stopped (a sensor loss, the set ended): what came is written.
+                // The telemetry stopped (a sensor loss, the set ended): what came is written
+                // (and waits for its histograms like any window).
                 report_written(&written);
             }
         }

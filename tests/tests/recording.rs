@@ -41,12 +41,18 @@ fn config() -> String {
 /// rt-loop's histograms.
 const HISTOGRAM_NAMES: [&str; 4] = ["period", "transport", "compute", "sample_to_command"];
 
-/// Samples of `samples` whose time lies in the interval `(start_ns, end_ns]`.
-fn samples_in(samples: &[SampleRecord], h: &HistogramRecord) -> u64 {
-    samples
+/// Samples of `samples` whose time lies in the interval `(start_ns, end_ns]` and that
+/// rt-loop answered (not caught up after a stall: those it ran without a command and
+/// without timing them), and whether their `seq` runs without a gap (nothing lost).
+fn samples_in(samples: &[SampleRecord], h: &HistogramRecord) -> (u64, bool) {
+    let caught_up = bus::CommandFlags::CAUGHT_UP.bits() << bus::TelemetryFlags::COMMAND_SHIFT;
+    let within: Vec<_> = samples
         .iter()
         .filter(|s| s.time_ns > h.start_ns && s.time_ns <= h.end_ns)
-        .count() as u64
+        .collect();
+    let contiguous = within.windows(2).all(|w| w[1].seq == w[0].seq + 1);
+    let answered = within.iter().filter(|s| s.flags & caught_up == 0).count();
+    (answered as u64, contiguous)
 }
 
 /// The intervals of `name`, in order.
@@ -57,9 +63,10 @@ fn intervals_of<'a>(histograms: &'a [HistogramRecord], name: &str) -> Vec<&'a Hi
 }
 
 /// rt-loop counts one `compute` value per sample it answers, when it has answered it (a
-/// few µs after the sample's time in lockstep): an interval's count is the samples of its
-/// time, give or take the few at its edges. Checked for every interval that lies within the
-/// recorded samples (the others hold samples from before or after the recording too).
+/// few µs after the sample's time in lockstep, later after a stall): an interval's count
+/// is the answered samples of its time, give or take the few at its edges. Checked for
+/// every interval that lies within the recorded samples and lost none of them (the others
+/// hold samples from before or after the recording too); returns how many there were.
 fn assert_counts_are_the_samples_of_each_interval(
     samples: &[SampleRecord],
     histograms: &[HistogramRecord],
@@ -67,7 +74,7 @@ fn assert_counts_are_the_samples_of_each_interval(
     let (first, last) = (samples[0].time_ns, samples.last().unwrap().time_ns);
     let mut inside = 0;
     for h in intervals_of(histograms, "compute") {
-        let n = samples_in(samples, h);
+        let (n, contiguous) = samples_in(samples, h);
         println!(
             "interval {} [{}, {}] ns: compute counts {}, {n} recorded samples in it",
             h.interval_seq, h.start_ns, h.end_ns, h.total_count
@@ -78,7 +85,7 @@ fn assert_counts_are_the_samples_of_each_interval(
             h.interval_seq,
             h.total_count
         );
-        if h.start_ns >= first && h.end_ns <= last {
+        if h.start_ns >= first && h.end_ns <= last && contiguous {
             inside += 1;
             assert!(
                 h.total_count.abs_diff(n) <= 10 + n / 1000,
@@ -592,6 +599,11 @@ fn a_real_time_recording_replays_identically() {
         rec.samples.len()
     );
     assert!(changes >= 2, "{:?}", rec.events);
+    // In real time the intervals are seconds of the sample clock too: of the 2.7 s of
+    // samples, at least one whole interval lies within the recording.
+    let inside =
+        assert_counts_are_the_samples_of_each_interval(&rec.samples, &rec.timing_histograms);
+    assert!(inside >= 1, "no whole interval in the recording");
     let (code, report, text) = replay_json(&mcap, &[]);
     println!("{text}");
     assert_eq!(code, 0, "{text}");
