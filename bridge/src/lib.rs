@@ -139,7 +139,9 @@ impl BridgeSettings {
 
     /// The bridge's queue: `queue_seconds` of each key's messages at its rate (telemetry
     /// `decimation_hz / block_samples` blocks, `status_hz` statuses and [`HEARTBEAT_HZ`]
-    /// timing messages per second) and [`queue::EVENTS_CAPACITY`] events.
+    /// timing messages per second), and never less than one poll can bring from the bus
+    /// ([`BridgeSettings::one_poll`]): a drop at the queue then always means that the
+    /// network had not taken the messages before it, never that a poll was large.
     pub fn queue_capacity(&self) -> Capacity {
         Capacity::for_seconds(
             self.queue_seconds,
@@ -147,6 +149,25 @@ impl BridgeSettings {
             self.status_hz,
             HEARTBEAT_HZ,
         )
+        .at_least(self.one_poll())
+    }
+
+    /// The most messages one poll of the bus can bring, each stream's subscriber queue
+    /// full (`bus::ports`): events, the event queue's 1024 and a miss burst per
+    /// heartbeat (at the bridge's start the history of 64 comes at once, and a stalling
+    /// loop sends hundreds); timing, one per heartbeat of the status queue's 4; telemetry,
+    /// the blocks of the telemetry queue's 1000 batches (1 s in real time) and one that a
+    /// gap ended; status, the one a poll makes.
+    pub fn one_poll(&self) -> Capacity {
+        let heartbeats = bus::ports::QOS_STATUS.buffer;
+        let samples = bus::ports::QOS_TELEMETRY.buffer * bus::TELEMETRY_BATCH_LEN;
+        let factor = (self.sample_rate_hz / self.decimation_hz).round().max(1.0) as usize;
+        Capacity {
+            status: 1,
+            events: bus::ports::QOS_EVENTS.buffer + heartbeats,
+            telemetry: (samples / factor).div_ceil(self.block_samples.max(1)) + 1,
+            timing: heartbeats,
+        }
     }
 }
 
@@ -662,12 +683,25 @@ mod tests {
             queue_seconds: 2.0,
         };
         assert_eq!(good.validate(), Ok(20));
-        // 20 blocks/s of 50 at 1 kHz, 2 statuses/s, 10 heartbeats/s, for 2 s.
-        let capacity = good.queue_capacity();
+        // 20 blocks/s of 50 at 1 kHz, 2 statuses/s, 10 heartbeats/s, for 2 s; events
+        // as many as one poll can bring (the event queue's 1024 and 4 miss bursts).
         assert_eq!(
-            (capacity.telemetry, capacity.status, capacity.timing),
-            (40, 4, 20)
+            good.queue_capacity(),
+            Capacity {
+                status: 4,
+                events: 1028,
+                telemetry: 40,
+                timing: 20,
+            }
         );
+        // 0.1 s would hold 2 blocks; one poll can bring the 1 s of the telemetry queue:
+        // 1000 decimated samples in 20 blocks, and one that a gap ended.
+        let short = BridgeSettings {
+            queue_seconds: 0.1,
+            ..good.clone()
+        };
+        assert_eq!(short.queue_capacity().telemetry, 21);
+        assert_eq!(short.queue_capacity().timing, 4);
         let bad = |f: fn(&mut BridgeSettings), what: &str| {
             let mut s = good.clone();
             f(&mut s);

@@ -90,21 +90,31 @@ pub struct Capacity {
 /// and one waiting, so that a network that only hiccups loses nothing.
 pub const MIN_CAPACITY: usize = 2;
 
-/// Events a queue holds: as many as the bus keeps for a late subscriber
-/// (`bus::ports::QOS_EVENTS`'s history), so that a burst the bus delivers fits.
-pub const EVENTS_CAPACITY: usize = 64;
-
 impl Capacity {
     /// Room for `seconds` of each stream at its rate: `telemetry_hz` blocks, `status_hz`
-    /// statuses and `timing_hz` timing messages per second ([`MIN_CAPACITY`] at least),
-    /// and [`EVENTS_CAPACITY`] events (they come in bursts, not at a rate).
+    /// statuses and `timing_hz` timing messages per second, [`MIN_CAPACITY`] at least.
+    /// Events come in bursts, not at a rate: they get [`MIN_CAPACITY`] here, and their
+    /// room from [`Capacity::at_least`].
     pub fn for_seconds(seconds: f64, telemetry_hz: f64, status_hz: f64, timing_hz: f64) -> Self {
         let room = |hz: f64| ((seconds * hz).ceil() as usize).max(MIN_CAPACITY);
         Self {
             status: room(status_hz),
-            events: EVENTS_CAPACITY,
+            events: MIN_CAPACITY,
             telemetry: room(telemetry_hz),
             timing: room(timing_hz),
+        }
+    }
+
+    /// Each stream's room raised to `floor`'s where that is larger. The bridge's floor is
+    /// what one poll can bring from the bus, so that a poll's messages always fit behind
+    /// an idle publisher and the queue drops only when the network has not taken the
+    /// messages before them.
+    pub fn at_least(self, floor: Capacity) -> Self {
+        Self {
+            status: self.status.max(floor.status),
+            events: self.events.max(floor.events),
+            telemetry: self.telemetry.max(floor.telemetry),
+            timing: self.timing.max(floor.timing),
         }
     }
 
@@ -454,14 +464,31 @@ mod tests {
             c,
             Capacity {
                 status: 4,
-                events: EVENTS_CAPACITY,
+                events: MIN_CAPACITY,
                 telemetry: 40,
                 timing: 20,
             }
         );
+        let c = Capacity::for_seconds(0.1, 1.0, 1.0, 10.0);
         assert_eq!(
-            Capacity::for_seconds(0.1, 1.0, 1.0, 10.0).status,
-            MIN_CAPACITY
+            (c.status, c.telemetry, c.timing),
+            (MIN_CAPACITY, MIN_CAPACITY, MIN_CAPACITY)
+        );
+        // A floor raises only what lies below it.
+        let floor = Capacity {
+            status: 1,
+            events: 1028,
+            telemetry: 21,
+            timing: 4,
+        };
+        assert_eq!(
+            c.at_least(floor),
+            Capacity {
+                status: MIN_CAPACITY,
+                events: 1028,
+                telemetry: 21,
+                timing: 4,
+            }
         );
     }
 }
