@@ -612,10 +612,9 @@ impl FlightRecorder {
     /// came too) or [`HISTOGRAM_WAIT`] has passed; `now_ns` is `CLOCK_MONOTONIC`. Returns
     /// the file closed.
     pub fn poll(&mut self, now_ns: u64) -> Option<Written> {
-        let newest_end = self.histograms.iter().map(|h| h.end_ns).max();
         let f = self.finishing.as_mut()?;
         let since = *f.since_ns.get_or_insert(now_ns);
-        if newest_end.is_some_and(|end| end >= f.last_ns) {
+        if self.histograms.iter().any(|h| h.end_ns >= f.last_ns) {
             let covered = *f.covered_ns.get_or_insert(now_ns);
             if now_ns > covered {
                 return self.close_finishing();
