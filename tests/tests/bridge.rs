@@ -497,16 +497,29 @@ fn two_sets_publish_side_by_side_and_a_forced_trip_arrives_as_an_event_with_its_
         "B from {}",
         b_tripped.0
     );
-    // The status rate: the statuses that arrived within the measured interval, per second.
+    // The status rate: over the measured interval, the statuses that arrived in it, from
+    // the first one's arrival to the last one's (a count over the interval alone is off
+    // by up to one status at either end: ±25 % at 2 Hz over 4 s).
     for (instance, seen) in [(&a, &seen_a), (&b, &seen_b)] {
-        let count = seen
+        let arrived: Vec<Instant> = seen
             .status_at
             .iter()
-            .filter(|t| **t >= measured_from)
-            .count();
-        let hz = count as f64 / measured.as_secs_f64();
+            .copied()
+            .filter(|t| *t >= measured_from)
+            .collect();
+        assert!(
+            arrived.len() >= 3,
+            "{instance}: {} statuses in {measured:?}",
+            arrived.len()
+        );
+        let span = arrived[arrived.len() - 1]
+            .duration_since(arrived[0])
+            .as_secs_f64();
+        let hz = (arrived.len() - 1) as f64 / span;
         println!(
-            "{instance}: {count} statuses in {:.2} s: {hz:.2} Hz (--status-hz 2)",
+            "{instance}: {} statuses in {:.2} s of the {:.2} s measured: {hz:.2} Hz (--status-hz 2)",
+            arrived.len(),
+            span,
             measured.as_secs_f64()
         );
         assert!(
