@@ -147,10 +147,18 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
             })
             .map_err(|e| Fail::failed(format!("cannot start the publisher thread: {e}")))?
     };
+    let room = queue.capacity();
     eprintln!(
         "nanotrack-bridge: instance {instance} on Zenoh under nanotrack/{instance}/ \
-         (listening on {:?}; telemetry every {factor}th sample, {} per block)",
-        cli.listen, cli.block_samples
+         (listening on {:?}; telemetry every {factor}th sample, {} per block; queue of {} s \
+         per key: telemetry {}, events {}, status {}, timing {})",
+        cli.listen,
+        cli.block_samples,
+        cli.queue_seconds,
+        room.telemetry,
+        room.events,
+        room.status,
+        room.timing
     );
 
     let mut decimator = Decimator::new(factor, cli.block_samples, bridge.sample_rate_hz);
