@@ -12,8 +12,10 @@
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use nanotrack_bridge::{Keys, publisher, session_config};
-use testkit::outside::free_port;
+mod common;
+
+use common::{bridge_on_loopback, watcher};
+use nanotrack_bridge::publisher;
 use zenoh::Wait;
 
 /// How long what is allowed may take to arrive, and how long what is denied is waited
@@ -21,23 +23,6 @@ use zenoh::Wait;
 /// millisecond, so a second is ample for both and keeps the test short.
 const ARRIVE: Duration = Duration::from_secs(5);
 const DENIED_WINDOW: Duration = Duration::from_secs(1);
-
-/// A plain peer session (no access control) connected to `endpoint`.
-fn watcher(endpoint: &str) -> zenoh::Session {
-    let mut config = zenoh::Config::default();
-    config.insert_json5("mode", r#""peer""#).unwrap();
-    config.insert_json5("listen/endpoints", "[]").unwrap();
-    config
-        .insert_json5(
-            "connect/endpoints",
-            &serde_json::to_string(&[endpoint]).unwrap(),
-        )
-        .unwrap();
-    config
-        .insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    zenoh::open(config).wait().expect("the watcher's session")
-}
 
 /// Every sample of `key_expr` that reaches `session` from the network (not the
 /// session's own puts, which Zenoh delivers locally without any access control), as
@@ -62,11 +47,7 @@ fn collect(session: &zenoh::Session, key_expr: &str) -> mpsc::Receiver<(String, 
 #[test]
 fn the_access_control_lets_out_the_instances_puts_and_nothing_else_in_or_out() {
     let instance = "acl-test";
-    let keys = Keys::of(instance);
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let config = session_config(&keys, std::slice::from_ref(&endpoint), &[])
-        .expect("the bridge's configuration");
-    let bridge = zenoh::open(config).wait().expect("the bridge's session");
+    let (keys, endpoint, bridge) = bridge_on_loopback(instance);
 
     // What the bridge's session must never take from the network: a subscriber on a key
     // a watcher might put to (a command key, were there one) and a queryable of its

@@ -13,8 +13,10 @@
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use nanotrack_bridge::{Capacity, Keys, OutQueue, Stream, publish_all, publisher, session_config};
-use testkit::outside::free_port;
+mod common;
+
+use common::{bridge_on_loopback, watcher};
+use nanotrack_bridge::{Capacity, OutQueue, Stream, publish_all, publisher};
 use zenoh::Wait;
 
 /// Blocks offered: 600 of 32 KiB, 19 MB, far more than loopback TCP's buffers (a few MB
@@ -40,26 +42,10 @@ fn block(k: u32) -> Vec<u8> {
 #[test]
 fn a_stalled_watcher_costs_blocks_the_bridge_drops_and_counts_and_nothing_else() {
     let instance = "stall-test";
-    let keys = Keys::of(instance);
-    let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-    let config = session_config(&keys, std::slice::from_ref(&endpoint), &[])
-        .expect("the bridge's configuration");
-    let bridge = zenoh::open(config).wait().expect("the bridge's session");
+    let (keys, endpoint, bridge) = bridge_on_loopback(instance);
     let telemetry = publisher(&bridge, &keys.telemetry).expect("the telemetry publisher");
 
-    let mut config = zenoh::Config::default();
-    config.insert_json5("mode", r#""peer""#).unwrap();
-    config.insert_json5("listen/endpoints", "[]").unwrap();
-    config
-        .insert_json5(
-            "connect/endpoints",
-            &serde_json::to_string(&[&endpoint]).unwrap(),
-        )
-        .unwrap();
-    config
-        .insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    let watcher = zenoh::open(config).wait().expect("the watcher's session");
+    let watcher = watcher(&endpoint);
     let (got_tx, got) = mpsc::channel::<u32>();
     let (release, released) = mpsc::channel::<()>();
     // (Zenoh's callbacks must be `Sync`.)
