@@ -277,17 +277,7 @@ impl Multisine {
                 }
             }
         }
-        let n = spec.record_len;
-        let mut table = vec![0.0; n];
-        tabulate(&lines, &mut table);
-        let peak = peak_of(&table);
-        Ok(Self {
-            lines,
-            table,
-            position: 0,
-            peak,
-            sample_rate_hz: spec.sample_rate_hz,
-        })
+        Ok(Self::tabulated(lines, spec.record_len, spec.sample_rate_hz))
     }
 
     /// Equal amplitude on every line.
@@ -348,6 +338,21 @@ impl Multisine {
 }
 
 impl Multisine {
+    /// The multisine of validated `lines` over a record of `record_len` samples: one
+    /// period tabulated (the real-time path reads the table), its peak, from sample 0.
+    fn tabulated(lines: Vec<MultisineLine>, record_len: usize, sample_rate_hz: f64) -> Self {
+        let mut table = vec![0.0; record_len];
+        tabulate(&lines, &mut table);
+        let peak = peak_of(&table);
+        Self {
+            lines,
+            table,
+            position: 0,
+            peak,
+            sample_rate_hz,
+        }
+    }
+
     /// The exact peak over one period of this multisine passed through a
     /// linear system with response `h(f)` (e.g. the current it causes,
     /// C·S): `max_k |Σ |h_i| A_i cos(2π m_i k/N + φ_i + ∠h_i)|`. Allocates
@@ -431,16 +436,7 @@ impl Multisine {
                 ),
             ));
         }
-        let mut table = vec![0.0; record_len];
-        tabulate(&lines, &mut table);
-        let peak = peak_of(&table);
-        Ok(Self {
-            lines,
-            table,
-            position: 0,
-            peak,
-            sample_rate_hz,
-        })
+        Ok(Self::tabulated(lines, record_len, sample_rate_hz))
     }
 }
 

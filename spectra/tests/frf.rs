@@ -17,29 +17,9 @@ use control::plant_sim::PlantSimulator;
 use control::{Cascade, Method, Settings};
 use spectra::frf::{self, FrfPoint};
 use spectra::{WelchConfig, Window};
-use std::f64::consts::TAU;
+use testkit::noise::Gaussian;
 
 const FS: f64 = 20_000.0;
-
-/// Standard normal samples (splitmix64 + Box–Muller): a dependency-free,
-/// seeded generator for the tests.
-struct Gaussian(u64);
-
-impl Gaussian {
-    fn uniform(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^= z >> 31;
-        ((z >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-    }
-
-    fn next(&mut self) -> f64 {
-        let (u, v) = (self.uniform(), self.uniform());
-        (-2.0 * u.ln()).sqrt() * (TAU * v).cos()
-    }
-}
 
 #[test]
 fn h1_of_filtered_white_noise_matches_the_biquads_and_the_coherence_theory() {

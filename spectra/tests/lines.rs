@@ -19,28 +19,10 @@ use spectra::lines::{
 };
 use spectra::{Psd, WelchConfig, Window, welch};
 use std::f64::consts::{FRAC_1_SQRT_2, TAU};
+use testkit::noise::Gaussian;
 
 const FS: f64 = 20_000.0;
 const N: usize = 10_000;
-
-/// Standard normal samples (splitmix64 + Box–Muller), seeded.
-struct Gaussian(u64);
-
-impl Gaussian {
-    fn uniform(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^= z >> 31;
-        ((z >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-    }
-
-    fn next(&mut self) -> f64 {
-        let (u, v) = (self.uniform(), self.uniform());
-        (-2.0 * u.ln()).sqrt() * (TAU * v).cos()
-    }
-}
 
 /// (frequency Hz, rms, phase rad).
 fn sines(lines: &[(f64, f64, f64)], n: usize) -> Vec<f64> {

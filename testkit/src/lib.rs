@@ -18,6 +18,7 @@
 //!   [`io_peer`]: the test as the I/O process of a real rt-loop.
 //! * [`machine`]: processes by identity (`/proc`), the machine lock, the machine's
 //!   real-time tuning as a test can see it.
+//! * [`noise`]: seeded test signals without a dependency ([`noise::Gaussian`]).
 //! * [`http`]: a minimal HTTP/1.1 client for the web view (`analyzer serve`).
 //! * [`text`]: reading what the processes wrote (logs and text outputs; recordings are read with `recfile::read`);
 //!   [`compare`]: against the reference fixtures.
@@ -30,6 +31,7 @@ pub mod instance;
 pub mod io_peer;
 pub mod machine;
 pub mod names;
+pub mod noise;
 pub mod outside;
 pub mod peers;
 pub mod process;
