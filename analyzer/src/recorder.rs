@@ -452,10 +452,9 @@ pub struct FlightRecorder {
     samples: FixedRing<SampleRecord>,
     events: FixedRing<LoopEvent>,
     statuses: FixedRing<RtLoopStatus>,
-    /// rt-loop's interval histograms ([`flight_histograms`] of them).
+    /// rt-loop's interval histograms ([`flight_histograms`] of them). Never emptied, so
+    /// it holds one once any came: an rt-loop that publishes them is waited for.
     histograms: FixedRing<TimingHistogramInterval>,
-    /// Whether any came: an rt-loop that publishes them is waited for.
-    histograms_seen: bool,
     pending: Option<Pending>,
     finishing: Option<Finishing>,
     /// Files closed and not yet taken ([`Self::take_written`]); at most two at a time.
@@ -499,7 +498,6 @@ impl FlightRecorder {
             events: FixedRing::new(FLIGHT_EVENTS),
             statuses: FixedRing::new(FLIGHT_STATUSES),
             histograms: FixedRing::new(flight_histograms(config.seconds)),
-            histograms_seen: false,
             pending: None,
             finishing: None,
             written: VecDeque::with_capacity(4),
@@ -593,14 +591,15 @@ impl FlightRecorder {
         let seq = s.seq;
         self.samples.push(s);
         match &self.pending {
-            Some(p) if seq >= p.until_seq => self.write_window_of_pending(self.histograms_seen),
+            Some(p) if seq >= p.until_seq => {
+                self.write_window_of_pending(!self.histograms.is_empty())
+            }
             _ => None,
         }
     }
 
     /// Keeps one of rt-loop's interval histograms (and adds it to a file waiting for it).
     pub fn push_histogram(&mut self, h: &TimingHistogramInterval) {
-        self.histograms_seen = true;
         self.histograms.push(*h);
         if let Some(f) = self.finishing.as_mut() {
             f.add(h);
@@ -742,7 +741,7 @@ impl FlightRecorder {
     /// interval histogram covering its last sample ([`Self::poll`]). Returns a file closed
     /// now.
     pub fn end_window(&mut self) -> Option<Written> {
-        self.write_window_of_pending(self.histograms_seen)
+        self.write_window_of_pending(!self.histograms.is_empty())
     }
 
     /// Whether an event's window waits for samples (not a file for its histograms).

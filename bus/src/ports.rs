@@ -134,15 +134,11 @@ pub const QOS_EVENTS: Qos = Qos {
 /// (history 4); a queue of 32 holds 8 s of them, far beyond any reader's poll gap, and the
 /// oldest are replaced beyond that: the control thread that publishes never blocks. The
 /// payload is 8 296 bytes, so the publisher's data segment is about 2.4 MB.
+/// The port limits are the events' (one publisher, eight readers).
 pub const QOS_TIMING_HISTOGRAMS: Qos = Qos {
     history: 4,
     buffer: 32,
-    max_loaned: 2,
-    max_borrowed: 4,
-    safe_overflow: true,
-    max_publishers: 1,
-    max_subscribers: 8,
-    max_nodes: 16,
+    ..QOS_EVENTS
 };
 
 /// Settings of the `mode` request-response service.
