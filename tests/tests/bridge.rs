@@ -59,6 +59,8 @@ struct Seen {
     status: Vec<serde_json::Value>,
     /// When each status arrived (this process's clock), for the status rate.
     status_at: Vec<Instant>,
+    /// How many telemetry blocks had arrived before each status.
+    blocks_before_status: Vec<usize>,
     events: Vec<serde_json::Value>,
     timing: Vec<serde_json::Value>,
     blocks: Vec<TelemetryBlock>,
@@ -72,6 +74,7 @@ impl Seen {
             Some("status") => {
                 self.status.push(json());
                 self.status_at.push(Instant::now());
+                self.blocks_before_status.push(self.blocks.len());
             }
             Some("events") => self.events.push(json()),
             Some("timing") => self.timing.push(json()),
@@ -300,10 +303,15 @@ fn a_subscriber_sees_status_events_timing_and_the_recorded_telemetry() {
     );
     let status = seen.status.last().unwrap();
     assert_nothing_dropped(status);
+    // The status counts what the bridge had queued when it made it: every block that
+    // arrived before the status was queued before it (one publisher thread, one link, one
+    // priority: the blocks arrive in the order they were put, and the status is taken
+    // before any telemetry queued with or after it). Blocks that arrived after the status
+    // may be newer than its counts, so they are not compared.
+    let blocks_before = *seen.blocks_before_status.last().unwrap();
     assert!(
-        status["bridge"]["keys"]["telemetry"]["published"].as_u64()
-            >= Some(seen.blocks.len() as u64),
-        "{status}"
+        status["bridge"]["keys"]["telemetry"]["queued"].as_u64() >= Some(blocks_before as u64),
+        "{blocks_before} blocks arrived before the status: {status}"
     );
 
     run.terminate(Duration::from_secs(20));
