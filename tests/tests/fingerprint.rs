@@ -10,6 +10,12 @@
 //! is bit-identical, `lockstep.rs`); the five scenarios here start each configuration from
 //! the first sample instead.
 //!
+//! Each scenario has two fingerprints: `loop`, of the columns the loop sees and makes (the
+//! sequence, the reading, the applied current and the flags), and `record`, of every column,
+//! the simulation's truth (`z_um`, `disturbance_um`) too. A change of the simulated
+//! disturbance's last bits below the sensor's step (issue 19's sine) changes `record` and
+//! leaves `loop`; a change of what the loop does changes both.
+//!
 //! An intended change of what the loop computes (the plant, the disturbance model, a
 //! controller) changes the fingerprints: regenerate the fixture with
 //! `NANOTRACK_WRITE_FINGERPRINT=1 cargo test --release -p nanotrack-tests --test fingerprint`
@@ -41,8 +47,21 @@ fn fnv1a(bytes: &[u8]) -> u64 {
     h
 }
 
-/// One lockstep run; the fingerprint of plant-sim's record (its data, header excluded).
-fn fingerprint(name: &str, mode: &str, servo: &str) -> String {
+/// The columns of the simulation's truth, which the loop never sees.
+const TRUTH_COLUMNS: [&str; 2] = ["z_um", "disturbance_um"];
+
+/// FNV-1a of `columns` as the file holds them: little-endian float64, row after row.
+fn columns_fingerprint(columns: &[&[f64]]) -> String {
+    let rows = columns.first().map_or(0, |c| c.len());
+    let data: Vec<u8> = (0..rows)
+        .flat_map(|r| columns.iter().flat_map(move |c| c[r].to_le_bytes()))
+        .collect();
+    format!("{:016x} {} bytes", fnv1a(&data), data.len())
+}
+
+/// One lockstep run; the fingerprints (`loop`, `record`) of plant-sim's record (its data,
+/// header excluded).
+fn fingerprint(name: &str, mode: &str, servo: &str) -> BTreeMap<String, String> {
     let dir = temp_dir(&format!("fp{name}"));
     let instance = unique_instance("fp");
     let record = dir.join("record.npy");
@@ -50,21 +69,33 @@ fn fingerprint(name: &str, mode: &str, servo: &str) -> String {
     // The data as the file holds it: little-endian float64, row after row.
     let table = recfile::read(&record).expect("record");
     assert_eq!(table.rows() as u64, SAMPLES, "{name}: whole rows");
-    let columns: Vec<&[f64]> = table
+    for truth in TRUTH_COLUMNS {
+        assert!(
+            table.names().iter().any(|n| n == truth),
+            "{name}: no column {truth}"
+        );
+    }
+    let all: Vec<&[f64]> = table
         .names()
         .iter()
         .map(|n| table.require(n).unwrap())
         .collect();
-    let data: Vec<u8> = (0..table.rows())
-        .flat_map(|r| columns.iter().flat_map(move |c| c[r].to_le_bytes()))
+    let seen_by_the_loop: Vec<&[f64]> = table
+        .names()
+        .iter()
+        .filter(|n| !TRUTH_COLUMNS.contains(&n.as_str()))
+        .map(|n| table.require(n).unwrap())
         .collect();
     let _ = std::fs::remove_dir_all(&dir);
-    format!("{:016x} {} bytes", fnv1a(&data), data.len())
+    BTreeMap::from([
+        ("loop".to_owned(), columns_fingerprint(&seen_by_the_loop)),
+        ("record".to_owned(), columns_fingerprint(&all)),
+    ])
 }
 
 #[test]
 fn the_loop_records_the_same_stream_as_when_the_fixture_was_made() {
-    let got: BTreeMap<String, String> = SCENARIOS
+    let got: BTreeMap<String, BTreeMap<String, String>> = SCENARIOS
         .iter()
         .map(|(name, mode, servo)| ((*name).to_owned(), fingerprint(name, mode, servo)))
         .collect();
@@ -82,7 +113,8 @@ fn the_loop_records_the_same_stream_as_when_the_fixture_was_made() {
             path.display()
         )
     });
-    let want: BTreeMap<String, String> = serde_json::from_str(&text).expect("fixture json");
+    let want: BTreeMap<String, BTreeMap<String, String>> =
+        serde_json::from_str(&text).expect("fixture json (scenario → loop, record)");
     assert_eq!(
         want.keys().collect::<Vec<_>>(),
         got.keys().collect::<Vec<_>>(),
@@ -90,8 +122,15 @@ fn the_loop_records_the_same_stream_as_when_the_fixture_was_made() {
     );
     for (name, fp) in &got {
         assert_eq!(
-            &want[name], fp,
-            "scenario {name}: the process set no longer records the same sample stream"
+            want[name].get("loop"),
+            fp.get("loop"),
+            "scenario {name}: the loop no longer reads and commands the same sample stream"
+        );
+        assert_eq!(
+            want[name].get("record"),
+            fp.get("record"),
+            "scenario {name}: the loop's own columns are the same, the simulation's truth \
+             (z_um, disturbance_um) is not"
         );
     }
 }
