@@ -330,6 +330,55 @@ impl Line {
     }
 }
 
+/// sin(2π·`turns`) for `turns` in [0, 1], in plain IEEE arithmetic: a robot line's value
+/// from its phase in cycles.
+///
+/// Why not `f64::sin`: the platform's libm call was a quarter of the in-process
+/// simulation's time (three lines a sample; issue 19's 500× real time), and its last bits
+/// are the library's and the CPU's (glibc picks an FMA variant at run time), so a
+/// disturbance stream could differ between machines. Here the reduction is exact (4·turns
+/// is split into the nearest quadrant q and a remainder r in [−½, ½] with no rounding) and
+/// sin or cos of θ = r·π/2, |θ| ≤ π/4, comes from fdlibm's kernel polynomials
+/// (`__kernel_sin`, `__kernel_cos`, minimax on [−π/4, π/4]), both evaluated and the
+/// quadrant's one selected without a branch. The error against the exact sine is at most
+/// 2.3·10⁻¹⁶, an ulp near ±1 (the test holds it below 4·10⁻¹⁶ over a million phases); on
+/// the lines' 0.1 µm that is 2·10⁻¹⁷ µm, 10¹⁴ times below the sensor's 2 nm step, and the
+/// loop's readings and commands over 200 s of each paper configuration are bit for bit
+/// those of the libm sine (BENCHMARKS.md).
+#[inline]
+fn sin_of_turns(turns: f64) -> f64 {
+    // Adding 1.5·2⁵² rounds 4·turns to an integer (to even on a tie) in the last bits of
+    // the mantissa; subtracting it again gives that integer exactly.
+    const ROUNDER: f64 = 6_755_399_441_055_744.0;
+    // fdlibm's k_sin.c and k_cos.c, written as the shortest decimals of the same doubles
+    // (the test below holds the polynomials' accuracy).
+    const S1: f64 = -0.166_666_666_666_666_32;
+    const S2: f64 = 0.008_333_333_333_322_49;
+    const S3: f64 = -0.000_198_412_698_298_579_5;
+    const S4: f64 = 2.755_731_370_707_006_8e-6;
+    const S5: f64 = -2.505_076_025_340_686_3e-8;
+    const S6: f64 = 1.589_690_995_211_55e-10;
+    const C1: f64 = 0.041_666_666_666_666_6;
+    const C2: f64 = -0.001_388_888_888_887_411;
+    const C3: f64 = 2.480_158_728_947_673e-5;
+    const C4: f64 = -2.755_731_435_139_066_3e-7;
+    const C5: f64 = 2.087_572_321_298_175e-9;
+    const C6: f64 = -1.135_964_755_778_819_5e-11;
+    let quarter_turns = 4.0 * turns;
+    let shifted = quarter_turns + ROUNDER;
+    let quadrant = shifted.to_bits() & 3;
+    let theta = (quarter_turns - (shifted - ROUNDER)) * std::f64::consts::FRAC_PI_2;
+    let z = theta * theta;
+    let sin = theta + theta * z * (S1 + z * (S2 + z * (S3 + z * (S4 + z * (S5 + z * S6)))));
+    let cos_tail = z * z * (C1 + z * (C2 + z * (C3 + z * (C4 + z * (C5 + z * C6)))));
+    let half_z = 0.5 * z;
+    let one_minus = 1.0 - half_z;
+    // fdlibm's compensated 1 − z/2 + tail: the rounding of 1 − z/2 is added back.
+    let cos = one_minus + (((1.0 - one_minus) - half_z) + cos_tail);
+    let value = if quadrant & 1 == 0 { sin } else { cos };
+    if quadrant & 2 == 0 { value } else { -value }
+}
+
 /// The whole disturbance model; one [`DisturbanceModel::next`] per
 /// sample.
 #[derive(Clone, Debug)]
@@ -473,9 +522,15 @@ impl DisturbanceModel {
         let broadband_um = self.broadband.next();
         let mut lines_sum = 0.0;
         for line in &mut self.lines {
-            lines_sum += line.amplitude_um * (TAU * line.phase).sin();
+            if self.servo {
+                lines_sum += line.amplitude_um * sin_of_turns(line.phase);
+            }
             line.phase += line.increment;
-            line.phase -= line.phase.floor();
+            // `phase − ⌊phase⌋`; ⌊phase⌋ is 0 in [0, 1), so only a phase that left it
+            // pays for the library's floor, and every bit is what the floor gives.
+            if !(0.0..1.0).contains(&line.phase) {
+                line.phase -= line.phase.floor();
+            }
             if self.servo {
                 line.sweep();
             }
@@ -560,6 +615,48 @@ mod tests {
             energy += y * y;
         }
         energy
+    }
+
+    /// sin(2π·turns) to about 10⁻³² : 2π·turns split exactly into a double and its
+    /// rounding (`mul_add` is the correctly rounded fused multiply-add; 2π's own rounding
+    /// is the second constant), then sin(x + δ) = sin x + δ·cos x, with the library's sin
+    /// and cos within an ulp.
+    fn reference_sin_of_turns(turns: f64) -> f64 {
+        const TAU_ROUNDING: f64 = 2.449_293_598_294_706_4e-16;
+        let x = TAU * turns;
+        let delta = TAU.mul_add(turns, -x) + TAU_ROUNDING * turns;
+        x.sin() + delta * x.cos()
+    }
+
+    #[test]
+    fn sin_of_turns_is_within_an_ulp_or_two_of_the_sine() {
+        // Exact at the quadrant points (the library's sin(2π·½) is 1.2·10⁻¹⁶, not 0).
+        assert_eq!(sin_of_turns(0.0), 0.0);
+        assert_eq!(sin_of_turns(0.25), 1.0);
+        assert_eq!(sin_of_turns(0.5), 0.0);
+        assert_eq!(sin_of_turns(0.75), -1.0);
+        assert_eq!(sin_of_turns(1.0), 0.0);
+        // A dense grid, the quadrants' edges (where the reduction switches polynomial)
+        // and a million seeded phases.
+        let mut rng = ChaCha8Rng::seed_from_u64(19);
+        let grid = (0..=100_000).map(|k| f64::from(k) / 100_000.0);
+        let edges = (0..=8).flat_map(|k| {
+            let edge = f64::from(k) / 8.0;
+            [edge, edge.next_up(), edge.next_down()]
+        });
+        let random = (0..1_000_000).map(|_| rng.random::<f64>());
+        let mut worst = (0.0f64, 0.0f64);
+        for turns in grid
+            .chain(edges)
+            .chain(random)
+            .filter(|t| (0.0..=1.0).contains(t))
+        {
+            let error = (sin_of_turns(turns) - reference_sin_of_turns(turns)).abs();
+            if error > worst.0 {
+                worst = (error, turns);
+            }
+        }
+        assert!(worst.0 < 4e-16, "error {:e} at {} turns", worst.0, worst.1);
     }
 
     #[test]
