@@ -232,13 +232,46 @@ fn a_subscriber_sees_status_events_timing_and_the_recorded_telemetry() {
         .flat_map(|b| b.records.iter().copied())
         .filter(|r| (first..=last).contains(&r.seq))
         .collect();
-    // Contiguous: every 20th sample of the recorded interval, none missing.
-    assert_eq!(records.first().unwrap().seq, first.div_ceil(20) * 20);
+    // What the bridge lost at its intake by then (a status that counts past `last`: it
+    // read from its first sample to at least `last`, in or lost). The lockstep set runs
+    // ~20× real time, so the telemetry queue's 1 000 batches are ~50 ms of it and a bridge
+    // the host holds that long loses samples; that loss is allowed, uncounted loss is not.
     assert!(
-        records.windows(2).all(|w| w[1].seq == w[0].seq + 20),
-        "a gap in the decimated telemetry"
+        wait_for(Duration::from_secs(10), || {
+            seen.take(&rx, &instance);
+            seen.status.last().is_some_and(|s| {
+                let counted = |k: &str| s["bridge"][k].as_u64().unwrap_or(0);
+                counted("samples_in") + counted("samples_lost") >= last
+            })
+        }),
+        "no status counting the bridge's intake past sample {last}"
     );
-    assert_eq!(records.len() as u64, (last / 20) - (first - 1) / 20);
+    let lost = seen.status.last().unwrap()["bridge"]["samples_lost"]
+        .as_u64()
+        .expect("bridge.samples_lost");
+    let decimated_in_range = (last / 20) - (first - 1) / 20;
+    let missing = decimated_in_range - records.len() as u64;
+    assert!(
+        records
+            .windows(2)
+            .all(|w| w[1].seq > w[0].seq && (w[1].seq - w[0].seq) % 20 == 0),
+        "the decimated telemetry is not every 20th sample in order"
+    );
+    if lost == 0 {
+        // Contiguous: every 20th sample of the recorded interval, none missing.
+        assert_eq!(records.first().unwrap().seq, first.div_ceil(20) * 20);
+        assert_eq!(
+            missing, 0,
+            "a gap in the decimated telemetry, none counted lost"
+        );
+    } else {
+        // Each missing decimated sample is at least one lost sample the status counted.
+        assert!(
+            missing <= lost,
+            "{missing} decimated samples missing, the bridge counted {lost} lost"
+        );
+        eprintln!("the bridge lost {lost} samples at its intake ({missing} decimated missing)");
+    }
     for b in &records {
         let k = rows[&b.seq];
         // The block's error is the recording's e = r − y (recfile's derived `error_um`).
