@@ -127,8 +127,16 @@ pub fn run(
     let before: Vec<_> = pids.iter().map(|(_, p)| cpu_ticks(*p)).collect();
     let t0 = monotonic_ns();
     let end = t0 + (seconds * 1e9) as u64;
-    while monotonic_ns() < end && !stop_flag().load(std::sync::atomic::Ordering::Relaxed) {
-        std::thread::sleep(Duration::from_millis(20));
+    // Half-second naps: this process shares the I/O process's core, and a nap of 20 ms
+    // woke it 50 times a second there, a third of the preemptions of plant-sim's sample
+    // clock in the measured window that the bare loop's stage does not have
+    // (BENCHMARKS.md, "What preempts the sample clock"). A stop signal waits at most 0.5 s.
+    loop {
+        let now = monotonic_ns();
+        if now >= end || stop_flag().load(std::sync::atomic::Ordering::Relaxed) {
+            break;
+        }
+        std::thread::sleep(Duration::from_nanos((end - now).min(500_000_000)));
     }
     let after: Vec<_> = pids.iter().map(|(_, p)| cpu_ticks(*p)).collect();
     let wall = (monotonic_ns() - t0) as f64 / 1e9;
