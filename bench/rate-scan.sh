@@ -20,6 +20,9 @@
 #   --tune         the standard RT tuning (rt-loop SCHED_FIFO on core 1), as
 #                  bench/latency.sh --tune
 #
+# NANOTRACK_BIN_DIR=DIR takes the binaries from DIR and does not build (the
+# tests, as run.sh); otherwise they are built into target/release.
+#
 # Exit status: 0 done (targets are reported, not enforced); 1 a stage failed;
 # 2 bad arguments.
 set -euo pipefail
@@ -34,15 +37,19 @@ while [ $# -gt 0 ]; do
     --json) need "$@"; json="$2"; shift ;;
     --tune) tune=1 ;;
     --out) need "$@"; out="$2"; shift ;;
-    -h|--help) sed -n '2,25p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,27p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "bench/rate-scan.sh: unknown argument '$1'" >&2; exit 2 ;;
   esac
   shift
 done
 [[ "$seconds" =~ ^[0-9]+([.][0-9]+)?$ ]] || { echo "bench/rate-scan.sh: --seconds '$seconds': a number of seconds" >&2; exit 2; }
 [[ "$rounds" =~ ^[1-9][0-9]*$ ]] || { echo "bench/rate-scan.sh: --rounds '$rounds': a whole number >= 1" >&2; exit 2; }
-cargo build --release --bins --quiet
-bin=target/release
+if [ -n "${NANOTRACK_BIN_DIR:-}" ]; then
+  bin=$NANOTRACK_BIN_DIR
+else
+  cargo build --release --bins --quiet
+  bin=target/release
+fi
 pids=()
 cleanup() { for pid in "${pids[@]}"; do kill -TERM "$pid" 2>/dev/null || true; done; wait 2>/dev/null || true; }
 trap cleanup EXIT

@@ -9,6 +9,13 @@ Reads OUT_DIR/<rate>/round-<k>/set/process_set.json and .../bare/bare_pacing.jso
 bare pacing loop's (1 µs floor on the denominator), rt-loop's period p99, its deadline
 misses (count, per cent of its cycles), sample→command p50/p99/p99.9, and the CPU of
 each process. Prints the table, writes JSON_FILE.
+
+rt-loop's lateness is how long after its event its thread ran on it: the sample's
+reception minus its publication (rt-loop's `transport` histogram). It is the like of the
+bare loop's lateness, its wake-up minus its deadline: rt-loop is not paced, it reacts to
+each sample, so its event is the sample's publication, not a grid deadline. Its ratio to
+the bare loop's (the same 1 µs floor) is the issue's "rt-loop's lateness p99 within 1.2×
+the bare loop's", judged per rate (`rt_loop_lateness_target_met`).
 """
 
 import json
@@ -17,6 +24,7 @@ import statistics
 import sys
 
 FLOOR_NS = 1000.0
+TARGET_RATIO = 1.2
 
 
 def load(path):
@@ -41,6 +49,7 @@ def main():
             b = load(r / "bare" / "bare_pacing.json")
             tick, bare = s["histograms"]["tick_lateness"], b["histograms"]["lateness"]
             s2c = s["histograms"]["rt_loop.sample_to_command"]
+            rt_late = s["histograms"]["rt_loop.transport"]
             cycles = max(s["counters"].get("rt_loop_cycles", 0), 1)
             misses = s["counters"].get("rt_loop_late_commands", 0)
             values = {
@@ -54,6 +63,10 @@ def main():
                 "ratio_p99": tick["p99_ns"] / max(bare["p99_ns"], FLOOR_NS),
                 "ratio_p999": tick["p999_ns"] / max(bare["p999_ns"], FLOOR_NS),
                 "rt_loop_period_p99_us": s["histograms"]["rt_loop.period"]["p99_ns"] / 1e3,
+                "rt_loop_lateness_p50_us": rt_late["p50_ns"] / 1e3,
+                "rt_loop_lateness_p99_us": rt_late["p99_ns"] / 1e3,
+                "rt_loop_lateness_p999_us": rt_late["p999_ns"] / 1e3,
+                "rt_loop_lateness_ratio_p99": rt_late["p99_ns"] / max(bare["p99_ns"], FLOOR_NS),
                 "misses": misses,
                 "misses_percent": 100.0 * misses / cycles,
                 "sample_to_command_p50_us": s2c["p50_ns"] / 1e3,
@@ -73,14 +86,18 @@ def main():
             for p99, bare in zip(per["rt_loop_period_p99_us"], per["bare_lateness_p99_us"])
         ]
         row.update({k: spread(v) for k, v in per.items()})
+        row["rt_loop_lateness_target_met"] = row["rt_loop_lateness_ratio_p99"]["median"] <= TARGET_RATIO
         rates.append(row)
     report = {"refused": refused, "rates": rates}
     json_file.write_text(json.dumps(report, indent=1))
-    print("rate   tick lateness p50/p99/p99.9 (us)   ratio to bare p50/p99/p99.9   rt-loop misses (%)   s->c p50/p99/p99.9 (us)")
+    print("rate   tick lateness p50/p99/p99.9 (us)   ratio to bare p50/p99/p99.9   rt-loop lateness p99 (us), / bare"
+          "   rt-loop misses (%)   s->c p50/p99/p99.9 (us)")
     for r in rates:
         m = lambda k: r[k]["median"]
         print(f"{r['rate_hz'] / 1e3:5.0f} kHz  {m('tick_lateness_p50_us'):6.2f} {m('tick_lateness_p99_us'):7.2f} "
               f"{m('tick_lateness_p999_us'):8.2f}   {m('ratio_p50'):5.2f} {m('ratio_p99'):5.2f} {m('ratio_p999'):5.2f}"
+              f"   {m('rt_loop_lateness_p99_us'):7.2f}, {m('rt_loop_lateness_ratio_p99'):5.2f}"
+              f"{' (met)' if r['rt_loop_lateness_target_met'] else ' (missed)'}"
               f"   {m('misses'):8.0f} ({m('misses_percent'):.3f} %)   {m('sample_to_command_p50_us'):6.2f} "
               f"{m('sample_to_command_p99_us'):7.2f} {m('sample_to_command_p999_us'):8.2f}")
     for line in refused:
