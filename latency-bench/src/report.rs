@@ -666,7 +666,8 @@ pub fn plot(dir: &Path) -> Result<Vec<PathBuf>, String> {
 }
 
 /// The plot of `bench/rate-scan.sh` (issue 19): the I/O process's tick lateness
-/// p50/p99/p99.9 and the bare pacing loop's against the rate (kHz), medians over the
+/// p50/p99/p99.9, rt-loop's (a sample's reception minus its publication: rt-loop reacts,
+/// it is not paced) and the bare pacing loop's against the rate (kHz), medians over the
 /// rounds, from the scan's JSON (`tools/rate_scan_report.py`); written as
 /// `DIR/STEM.svg` and `.png`.
 pub fn rate_plot(json: &Path, dir: &Path, stem: &str) -> Result<Vec<PathBuf>, String> {
@@ -684,11 +685,36 @@ pub fn rate_plot(json: &Path, dir: &Path, stem: &str) -> Result<Vec<PathBuf>, St
         "Lateness (µs)",
     );
     lateness.y_scale = Scale::Log;
-    for (who, prefix) in [
-        ("I/O process tick", "tick_lateness"),
-        ("bare pacing loop", "bare_lateness"),
+    // Room right of the last rate, where the legend stands.
+    let highest_khz = rates
+        .iter()
+        .filter_map(|row| row["rate_hz"].as_f64())
+        .fold(0.0, f64::max)
+        / 1e3;
+    lateness.x_range = Some((0.0, 1.6 * highest_khz));
+    // Colour says the percentile, the marker says whose: nine series stay apart.
+    for (who, prefix, shape) in [
+        (
+            "I/O process tick",
+            "tick_lateness",
+            plot::PointShape::Circle,
+        ),
+        (
+            "rt-loop (reception − publication)",
+            "rt_loop_lateness",
+            plot::PointShape::Square,
+        ),
+        (
+            "bare pacing loop",
+            "bare_lateness",
+            plot::PointShape::OpenCircle,
+        ),
     ] {
-        for (label, suffix) in [("p50", "p50_us"), ("p99", "p99_us"), ("p99.9", "p999_us")] {
+        for (label, suffix, color) in [
+            ("p50", "p50_us", (0x1b, 0x9e, 0x77)),
+            ("p99", "p99_us", (0xd9, 0x5f, 0x02)),
+            ("p99.9", "p999_us", (0xc0, 0x1c, 0x28)),
+        ] {
             let key = format!("{prefix}_{suffix}");
             let points: Vec<(f64, f64)> = rates
                 .iter()
@@ -696,13 +722,11 @@ pub fn rate_plot(json: &Path, dir: &Path, stem: &str) -> Result<Vec<PathBuf>, St
                     Some((row["rate_hz"].as_f64()? / 1e3, median(row, &key)?.max(0.01)))
                 })
                 .collect();
-            let series =
-                Series::new(format!("{who} {label}"), points).with_points(plot::PointShape::Circle);
-            lateness.series.push(if prefix == "bare_lateness" {
-                series.with_dashes()
-            } else {
-                series
-            });
+            lateness.series.push(
+                Series::new(format!("{who} {label}"), points)
+                    .with_points(shape)
+                    .with_color(color),
+            );
         }
     }
     let figure = Figure::new(
