@@ -6,7 +6,10 @@
 #
 #   1. the real process set at 20 kHz: plant-sim (the sample clock) on the
 #      I/O core, rt-loop (track-peaks) on the RT core, as ./run.sh starts them
-#   2. the bare pacing loop: the same pacer, class, core and wait, no IPC
+#   2. the bare pacing loop: the same pacer, class, core and wait, no IPC,
+#      with the RT core kept busy in the controller's class (a spinning
+#      thread), as rt-loop keeps it: a second busy vCPU costs the first one
+#      on this VM class, so a bare loop alone is not like the set
 #   3. a raw iceoryx2 ping-pong (stock ipc::Service, SensorSample out,
 #      ActuatorCommand back), ping paced at 20 kHz like plant-sim, pong
 #      answering like rt-loop, pinned like them
@@ -50,7 +53,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-usage() { sed -n '2,49p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,52p' "$0" | sed 's/^# \{0,1\}//'; }
 seconds=5 rounds=3 json="" tune=0 wait=spin margin=20 io_sched=other io_core=0 rt_core=1 out=out/latency plot=1
 if [ $# -gt 0 ] && [[ "$1" != --* ]]; then seconds="$1"; shift; fi
 need() { [ $# -ge 2 ] || { echo "bench/latency.sh: $1 needs a value" >&2; exit 2; }; }
@@ -121,7 +124,7 @@ for round in $(seq "$rounds"); do
   mkdir -p "$dir"
   echo "[round $round/$rounds] process set, bare pacing loop, raw iceoryx2 ping-pong" >&2
   "$lb" process-set --bin "$bin" --duration "$seconds" --out "$dir" "${io[@]}" --rt-core "$rt_core" --rt-sched "$rt_sched"
-  "$lb" pacing --duration "$seconds" --out "$dir" "${io[@]}"
+  "$lb" pacing --duration "$seconds" --out "$dir" "${io[@]}" --busy-core "$rt_core" --busy-sched "$rt_sched"
   "$lb" ping-pong --transport iceoryx2 --duration "$seconds" --out "$dir" "${io[@]}" --pong-core "$rt_core" --pong-sched "$rt_sched"
 done
 echo "[references] raw iceoryx2 ping-pong with the bus's service limits" >&2

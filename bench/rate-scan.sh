@@ -3,7 +3,9 @@
 # track-peaks with C_mp, servo on; the controllers re-discretised at each rate
 # from the same continuous design: config/paper.toml with sampling.fs_hz set) at
 # 20, 40, 50 and 100 kHz, each beside the bare pacing loop at the same period, on
-# the same core, class and wait strategy, interleaved: for ROUNDS rounds, for
+# the same core, class and wait strategy, with the RT core kept as busy as rt-loop
+# keeps it (a spinning thread in rt-loop's class: a second busy vCPU costs the
+# first on this VM class), interleaved: for ROUNDS rounds, for
 # each rate, the set then the bare loop. Per rate (medians over the rounds, with
 # their range): the I/O process's tick lateness p50/p99/p99.9 and its ratio to the
 # bare loop's lateness (1 µs floor on the denominator), rt-loop's period p99,
@@ -37,7 +39,7 @@ while [ $# -gt 0 ]; do
     --json) need "$@"; json="$2"; shift ;;
     --tune) tune=1 ;;
     --out) need "$@"; out="$2"; shift ;;
-    -h|--help) sed -n '2,27p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,29p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "bench/rate-scan.sh: unknown argument '$1'" >&2; exit 2 ;;
   esac
   shift
@@ -85,7 +87,7 @@ for round in $(seq "$rounds"); do
       --out "$dir/set" --core 0 --rt-core 1 --rt-sched "$rt_sched" > "$dir/set.log" 2>&1 \
       || { echo "bench/rate-scan.sh: the set at $rate Hz failed:" >&2; tail -5 "$dir/set.log" >&2; exit 1; }
     "$bin/latency-bench" pacing --period-us "$period_us" --duration "$seconds" --out "$dir/bare" \
-      --core 0 > "$dir/bare.log" 2>&1 \
+      --core 0 --busy-core 1 --busy-sched "$rt_sched" > "$dir/bare.log" 2>&1 \
       || { echo "bench/rate-scan.sh: the bare loop at $rate Hz failed:" >&2; tail -5 "$dir/bare.log" >&2; exit 1; }
   done
 done

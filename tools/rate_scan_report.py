@@ -6,7 +6,8 @@
 Reads OUT_DIR/<rate>/round-<k>/set/process_set.json and .../bare/bare_pacing.json
 (latency-bench's stage summaries), and for each rate gives the median over the rounds
 (and the range) of: the I/O process's tick lateness p50/p99/p99.9 and its ratio to the
-bare pacing loop's (1 µs floor on the denominator), rt-loop's period p99, its deadline
+bare pacing loop's (1 µs floor on the denominator; the bare loop runs beside a busy RT
+core, as the set's I/O process runs beside rt-loop), rt-loop's period p99, its deadline
 misses (count, per cent of its cycles), sample→command p50/p99/p99.9, and the CPU of
 each process. Prints the table, writes JSON_FILE.
 
@@ -73,8 +74,10 @@ def main():
                 "sample_to_command_p99_us": s2c["p99_ns"] / 1e3,
                 "sample_to_command_p999_us": s2c["p999_ns"] / 1e3,
             }
-            for c in s["cpu"] + b["cpu"]:
-                name = c["process"] if c in s["cpu"] else "bare pacing loop"
+            for c in s["cpu"]:
+                values[f"cpu_percent[{c['process']}]"] = c["percent_of_core"]
+            for c in b["cpu"]:
+                name = "bare loop's busy core" if c["process"] == "busy core" else "bare pacing loop"
                 values[f"cpu_percent[{name}]"] = c["percent_of_core"]
             for k, v in values.items():
                 per.setdefault(k, []).append(v)

@@ -91,6 +91,15 @@ enum Cmd {
         /// Result directory.
         #[arg(long)]
         out: PathBuf,
+        /// Keep this core busy while the loop runs (a spinning thread), as the process
+        /// set's controller keeps the RT core: the like-with-like reference of the I/O
+        /// process's tick. On this class of VM a second busy vCPU costs the first one
+        /// (BENCHMARKS.md, "The bare loop beside a busy RT core").
+        #[arg(long)]
+        busy_core: Option<usize>,
+        /// Scheduling class of the busy core's thread (rt-loop's).
+        #[arg(long, value_enum, default_value = "other")]
+        busy_sched: Sched,
         #[command(flatten)]
         lp: Loop,
     },
@@ -212,6 +221,8 @@ fn run(cli: Cli) -> Result<(), String> {
             duration,
             period_us,
             out,
+            busy_core,
+            busy_sched,
             lp,
         } => {
             ensure(&out)?;
@@ -219,7 +230,8 @@ fn run(cli: Cli) -> Result<(), String> {
                 return Err(format!("--period-us {period_us}: must be 1 to 1000000"));
             }
             let period_ns = (period_us * 1e3).round() as u64;
-            let s = run_pacing(&lp.setup(), duration, period_ns, &out)?;
+            let busy = busy_core.map(|core| with_class(&lp, Some(core), busy_sched));
+            let s = run_pacing(&lp.setup(), busy.as_ref(), duration, period_ns, &out)?;
             eprintln!("bare_pacing: {}", s.setup);
         }
         Cmd::PingPong {
@@ -303,6 +315,21 @@ fn run(cli: Cli) -> Result<(), String> {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if let Cmd::Pacing {
+        busy_core: Some(busy),
+        lp,
+        ..
+    } = &cli.command
+        && lp.core == Some(*busy)
+    {
+        // A bad command line (exit 2, as clap's own refusals).
+        <Cli as clap::CommandFactory>::command()
+            .error(
+                clap::error::ErrorKind::ArgumentConflict,
+                format!("--busy-core {busy}: the loop's own core (--core); the busy core is the other one"),
+            )
+            .exit();
+    }
     bus::iceoryx2::prelude::set_log_level(bus::iceoryx2::prelude::LogLevel::Error);
     app::run("latency-bench", || {
         latency_bench::stages::install_stop_handler().map_err(Fail::failed)?;

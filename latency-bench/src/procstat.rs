@@ -6,6 +6,12 @@ pub fn cpu_ticks(pid: u32) -> Option<(String, u64)> {
     parse_stat(&text)
 }
 
+/// Like [`cpu_ticks`] for one thread of this process (`/proc/self/task/TID/stat`).
+pub fn thread_cpu_ticks(tid: u32) -> Option<(String, u64)> {
+    let text = std::fs::read_to_string(format!("/proc/self/task/{tid}/stat")).ok()?;
+    parse_stat(&text)
+}
+
 /// Parses a `/proc/PID/stat` line: `comm` (between the first '(' and the
 /// last ')', it may contain spaces) and utime + stime (fields 14 and 15).
 pub fn parse_stat(line: &str) -> Option<(String, u64)> {

@@ -1,7 +1,7 @@
 //! The bare pacing loop and the ping-pong (ping: paced like plant-sim; pong:
 //! answers like rt-loop) with their RT set-up, child process and results.
 
-use crate::procstat::{cpu_ticks, percent};
+use crate::procstat::{cpu_ticks, percent, thread_cpu_ticks};
 use crate::summary::{CpuUse, StageSummary, dists, write_hlog};
 use crate::transport::{IoxPing, IoxPong, PingEnd, PongEnd, Transport, UdsEnd};
 use bus::{ActuatorCommand, SensorSample};
@@ -90,12 +90,91 @@ fn own_cpu() -> Option<(String, u64)> {
     cpu_ticks(std::process::id())
 }
 
+/// A thread that keeps one core busy, spinning, for as long as it lives: beside the bare
+/// pacing loop it stands for the process set's controller on the RT core. Two busy vCPUs
+/// are not one on this class of VM (the host takes more from each), so the set's I/O tick
+/// is compared with a bare loop under the same load, not with one alone.
+#[derive(Debug)]
+pub struct BusyCore {
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<Vec<String>>>,
+    setup: LoopSetup,
+    /// The spinning thread's id, for its CPU apart from the loop's.
+    tid: u32,
+}
+
+impl BusyCore {
+    /// Starts the spinning thread on `setup.core` in `setup.policy`; returns once it runs
+    /// there (what the set-up refused is in [`BusyCore::stop`]'s warnings).
+    pub fn start(setup: &LoopSetup) -> Result<Self, String> {
+        let stop = Arc::new(AtomicBool::new(false));
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let thread = {
+            let stop = Arc::clone(&stop);
+            let setup = setup.clone();
+            std::thread::Builder::new()
+                .name("busy-core".into())
+                .spawn(move || {
+                    let warnings = setup.apply("busy core");
+                    let _ = ready_tx.send(rustix::thread::gettid().as_raw_nonzero().get() as u32);
+                    while !stop.load(Ordering::Relaxed) {
+                        std::hint::spin_loop();
+                    }
+                    warnings
+                })
+                .map_err(|e| format!("cannot start the busy core's thread: {e}"))?
+        };
+        let tid = ready_rx
+            .recv_timeout(Duration::from_secs(5))
+            .map_err(|_| "the busy core's thread did not start within 5 s".to_string())?;
+        Ok(Self {
+            stop,
+            thread: Some(thread),
+            setup: setup.clone(),
+            tid,
+        })
+    }
+
+    /// Stops the thread; what its set-up refused.
+    pub fn stop(mut self) -> Vec<String> {
+        self.stop.store(true, Ordering::Relaxed);
+        self.thread
+            .take()
+            .and_then(|t| t.join().ok())
+            .unwrap_or_default()
+    }
+
+    /// The spinning thread's CPU ticks so far.
+    pub fn cpu_ticks(&self) -> Option<u64> {
+        thread_cpu_ticks(self.tid).map(|(_, ticks)| ticks)
+    }
+
+    /// `busy core N (SCHED_..., spinning)`.
+    pub fn describe(&self) -> String {
+        format!(
+            "busy core {} ({}, spinning)",
+            self.setup.core.map_or("-".to_string(), |c| c.to_string()),
+            self.setup.policy
+        )
+    }
+}
+
+impl Drop for BusyCore {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+}
+
 /// The bare pacing loop: [`Pacer`] at `period_ns` (the loop's 50 µs: [`PERIOD_NS`];
-/// `bench/rate-scan.sh` runs it at each rate it scans) for `seconds`, nothing else.
-/// Writes `DIR/bare_pacing.{hlog,json}` (histogram `lateness`: wake-up minus
-/// deadline, as cyclictest reports it).
+/// `bench/rate-scan.sh` runs it at each rate it scans) for `seconds`, nothing else but,
+/// with `busy`, a [`BusyCore`] beside it. Writes `DIR/bare_pacing.{hlog,json}`
+/// (histogram `lateness`: wake-up minus deadline, as cyclictest reports it).
 pub fn run_pacing(
     setup: &LoopSetup,
+    busy: Option<&LoopSetup>,
     seconds: f64,
     period_ns: u64,
     dir: &Path,
@@ -105,9 +184,11 @@ pub fn run_pacing(
     }
     let mut set = TimingSet::from_names(&["lateness"]).map_err(|e| e.to_string())?;
     let lateness = set.id("lateness").ok_or("lateness")?;
-    let warnings = setup.apply("pacing");
+    let busy = busy.map(BusyCore::start).transpose()?;
+    let mut warnings = setup.apply("pacing");
     let wall = SystemTime::now();
     let cpu0 = own_cpu();
+    let busy_cpu0 = busy.as_ref().and_then(BusyCore::cpu_ticks);
     let t0 = monotonic_ns();
     let end = t0 + (seconds * NS_PER_SEC as f64) as u64;
     let mut pacer = Pacer::new(period_ns, setup.wait);
@@ -118,10 +199,19 @@ pub fn run_pacing(
             break;
         }
     }
-    check_stop()?;
     let t1 = monotonic_ns();
     let cpu1 = own_cpu();
+    let busy_cpu1 = busy.as_ref().and_then(BusyCore::cpu_ticks);
+    let busy_described = busy.as_ref().map(BusyCore::describe);
+    if let Some(busy) = busy {
+        warnings.extend(busy.stop());
+    }
+    check_stop()?;
     let secs = (t1 - t0) as f64 / 1e9;
+    let described = match &busy_described {
+        Some(b) => format!("{}; {b}", setup.describe()),
+        None => setup.describe(),
+    };
     let hlog = dir.join("bare_pacing.hlog");
     write_hlog(
         &hlog,
@@ -130,25 +220,39 @@ pub fn run_pacing(
         t1,
         wall,
         &format!(
-            "bare pacing loop, {} µs, {}",
-            period_ns as f64 / 1e3,
-            setup.describe()
+            "bare pacing loop, {} µs, {described}",
+            period_ns as f64 / 1e3
         ),
     )?;
     let mut counters = BTreeMap::new();
     counters.insert("ticks".into(), pacer.ticks());
     counters.insert("missed_deadlines".into(), pacer.missed_total());
-    let cpu = match (cpu0, cpu1) {
-        (Some((comm, a)), Some((_, b))) => vec![CpuUse {
-            process: comm,
-            pid: std::process::id(),
-            percent_of_core: percent(a, b, secs),
-        }],
+    // The process's ticks hold the busy thread's: the loop's own are the rest.
+    let busy_ticks = match (busy_cpu0, busy_cpu1) {
+        (Some(a), Some(b)) => Some((a, b)),
+        _ => None,
+    };
+    let mut cpu = match (cpu0, cpu1) {
+        (Some((comm, a)), Some((_, b))) => {
+            let (busy_a, busy_b) = busy_ticks.unwrap_or((0, 0));
+            vec![CpuUse {
+                process: comm,
+                pid: std::process::id(),
+                percent_of_core: percent(a - busy_a.min(a), b - busy_b.min(b), secs),
+            }]
+        }
         _ => Vec::new(),
     };
+    if let Some((a, b)) = busy_ticks {
+        cpu.push(CpuUse {
+            process: "busy core".into(),
+            pid: std::process::id(),
+            percent_of_core: percent(a, b, secs),
+        });
+    }
     let summary = StageSummary {
         stage: "bare_pacing".into(),
-        setup: setup.describe(),
+        setup: described,
         seconds: secs,
         histograms: dists(&set),
         counters,

@@ -166,6 +166,59 @@ fn every_stage_and_the_report_run_with_tiny_durations() {
     // Counts, not timing: on a loaded machine a loop may get few ticks.
     assert!(samples(&scratch.0, "bare_pacing", "lateness") > 0);
     assert!(hlog_has(&scratch.0.join("bare_pacing.hlog"), "lateness") > 0);
+    let alone = StageSummary::read(&scratch.0, "bare_pacing").unwrap();
+    assert_eq!(alone.cpu.len(), 1, "{:?}", alone.cpu);
+
+    // Beside a busy RT core (the like of the set's controller): the stage says so, and the
+    // spinning thread's CPU is its own entry, not counted as the loop's.
+    ok(&[
+        "pacing",
+        "--duration",
+        "1",
+        "--out",
+        dir,
+        "--core",
+        "0",
+        "--busy-core",
+        "1",
+    ]);
+    let beside = StageSummary::read(&scratch.0, "bare_pacing").unwrap();
+    assert!(
+        beside.setup.contains("busy core 1 (SCHED_OTHER, spinning)"),
+        "{}",
+        beside.setup
+    );
+    let cpu = |name: &str| {
+        beside
+            .cpu
+            .iter()
+            .find(|c| c.process == name)
+            .map(|c| c.percent_of_core)
+            .unwrap_or_else(|| panic!("no CPU of {name}: {:?}", beside.cpu))
+    };
+    // A spinning thread and a spinning loop: each near a core, neither near two (loose
+    // bounds, a loaded host still meets them; /proc counts in 10 ms ticks).
+    for name in ["latency-bench", "busy core"] {
+        let percent = cpu(name);
+        assert!((30.0..=130.0).contains(&percent), "{name}: {percent} %");
+    }
+    let same = run(
+        &[
+            "pacing",
+            "--duration",
+            "0.2",
+            "--out",
+            dir,
+            "--core",
+            "0",
+            "--busy-core",
+            "0",
+        ],
+        Duration::from_secs(10),
+    );
+    let err = String::from_utf8_lossy(&same.stderr);
+    assert_eq!(same.status.code(), Some(2), "{err}");
+    assert!(err.contains("--busy-core 0: the loop's own core"), "{err}");
 
     for (transport, stage) in [
         ("iceoryx2", "iceoryx2_raw"),

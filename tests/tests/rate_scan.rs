@@ -72,6 +72,7 @@ fn the_scan_refuses_a_rate_with_its_reason_and_reports_every_figure_of_the_other
         "cpu_percent[plant-sim]",
         "cpu_percent[rt-loop]",
         "cpu_percent[bare pacing loop]",
+        "cpu_percent[bare loop's busy core]",
     ] {
         let figure = &row[key];
         let median = figure["median"].as_f64();
