@@ -128,7 +128,7 @@ pub fn run(
     let t0 = monotonic_ns();
     let end = t0 + (seconds * 1e9) as u64;
     // Half-second naps: this process shares the I/O process's core, and a nap of 20 ms
-    // woke it 50 times a second there, a third of the preemptions of plant-sim's sample
+    // woke it 50 times a second there, a quarter of the preemptions of plant-sim's sample
     // clock in the measured window that the bare loop's stage does not have
     // (BENCHMARKS.md, "What preempts the sample clock"). A stop signal waits at most 0.5 s.
     loop {

@@ -137,6 +137,10 @@ impl BusyCore {
 
     /// Stops the thread; what its set-up refused.
     pub fn stop(mut self) -> Vec<String> {
+        self.halt()
+    }
+
+    fn halt(&mut self) -> Vec<String> {
         self.stop.store(true, Ordering::Relaxed);
         self.thread
             .take()
@@ -160,11 +164,9 @@ impl BusyCore {
 }
 
 impl Drop for BusyCore {
+    /// A stage that fails on the way stops the spinning thread too.
     fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(thread) = self.thread.take() {
-            let _ = thread.join();
-        }
+        self.halt();
     }
 }
 
