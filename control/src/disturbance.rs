@@ -340,8 +340,9 @@ impl Line {
 /// is split into the nearest quadrant q and a remainder r in [−½, ½] with no rounding) and
 /// sin or cos of θ = r·π/2, |θ| ≤ π/4, comes from fdlibm's kernel polynomials
 /// (`__kernel_sin`, `__kernel_cos`, minimax on [−π/4, π/4]), both evaluated and the
-/// quadrant's one selected without a branch. The error against the exact sine is at most
-/// 2.3·10⁻¹⁶, an ulp near ±1 (the test holds it below 4·10⁻¹⁶ over a million phases); on
+/// quadrant's one selected without a branch. Against a reference as close as libm's own
+/// sin and cos it differs by at most 2.2·10⁻¹⁶, an ulp near ±1 (the test holds it below
+/// 4·10⁻¹⁶ over a million phases); on
 /// the lines' 0.1 µm that is 2·10⁻¹⁷ µm, 10¹⁴ times below the sensor's 2 nm step, and the
 /// loop's readings and commands over 200 s of each paper configuration are bit for bit
 /// those of the libm sine (BENCHMARKS.md).
@@ -617,10 +618,11 @@ mod tests {
         energy
     }
 
-    /// sin(2π·turns) to about 10⁻³² : 2π·turns split exactly into a double and its
-    /// rounding (`mul_add` is the correctly rounded fused multiply-add; 2π's own rounding
-    /// is the second constant), then sin(x + δ) = sin x + δ·cos x, with the library's sin
-    /// and cos within an ulp.
+    /// sin(2π·turns) as close as the library's sin and cos (within an ulp): 2π·turns split
+    /// exactly into a double x and its rounding δ (`mul_add` is the correctly rounded fused
+    /// multiply-add; 2π's own rounding is the second constant), then sin(x + δ) =
+    /// sin x + δ·cos x, whose dropped δ² term is below 10⁻³¹. Without δ the argument's own
+    /// rounding (up to 4·10⁻¹⁶) would dominate the comparison.
     fn reference_sin_of_turns(turns: f64) -> f64 {
         const TAU_ROUNDING: f64 = 2.449_293_598_294_706_4e-16;
         let x = TAU * turns;
