@@ -381,51 +381,29 @@ impl McapWriter {
                 .add_channel(schema_id, topic, msg, &BTreeMap::new())
                 .map_err(|e| mcap_error(path, e))
         };
-        let flat = |layout: &FlatLayout| (layout.name, layout.schema_json());
-        let (name, json) = flat(&TELEMETRY_LAYOUT);
-        let telemetry = channel(
-            TOPIC_TELEMETRY,
-            name,
-            FLAT_SCHEMA_ENCODING,
-            &json,
-            FLAT_ENCODING,
-        )?;
-        let (name, json) = flat(&SENSOR_LAYOUT);
-        let sensor = channel(
-            TOPIC_SENSOR,
-            name,
-            FLAT_SCHEMA_ENCODING,
-            &json,
-            FLAT_ENCODING,
-        )?;
-        let (name, json) = flat(&COMMAND_LAYOUT);
-        let command = channel(
-            TOPIC_COMMAND,
-            name,
-            FLAT_SCHEMA_ENCODING,
-            &json,
-            FLAT_ENCODING,
-        )?;
-        let events = channel(
-            TOPIC_EVENTS,
-            "nanotrack.LoopEvent",
-            "jsonschema",
-            EVENT_JSON_SCHEMA,
-            "json",
-        )?;
-        let timing = channel(
-            TOPIC_TIMING,
-            "nanotrack.TimingSnapshot",
-            "jsonschema",
-            TIMING_JSON_SCHEMA,
-            "json",
-        )?;
-        let timing_histograms = channel(
+        // The sample blocks: each layout's schema, in the flat encoding.
+        let mut flat_channel = |topic: &str, layout: &FlatLayout| {
+            channel(
+                topic,
+                layout.name,
+                FLAT_SCHEMA_ENCODING,
+                &layout.schema_json(),
+                FLAT_ENCODING,
+            )
+        };
+        let telemetry = flat_channel(TOPIC_TELEMETRY, &TELEMETRY_LAYOUT)?;
+        let sensor = flat_channel(TOPIC_SENSOR, &SENSOR_LAYOUT)?;
+        let command = flat_channel(TOPIC_COMMAND, &COMMAND_LAYOUT)?;
+        // The JSON streams, each described by its JSON schema.
+        let mut json_channel = |topic: &str, schema_name: &str, json_schema: &str| {
+            channel(topic, schema_name, "jsonschema", json_schema, "json")
+        };
+        let events = json_channel(TOPIC_EVENTS, "nanotrack.LoopEvent", EVENT_JSON_SCHEMA)?;
+        let timing = json_channel(TOPIC_TIMING, "nanotrack.TimingSnapshot", TIMING_JSON_SCHEMA)?;
+        let timing_histograms = json_channel(
             TOPIC_TIMING_HISTOGRAMS,
             "nanotrack.TimingHistogram",
-            "jsonschema",
             TIMING_HISTOGRAM_JSON_SCHEMA,
-            "json",
         )?;
         writer
             .write_metadata(&mcap::records::Metadata {
@@ -472,13 +450,37 @@ impl McapWriter {
             .map_err(|e| mcap_error(&self.path, e))
     }
 
-    fn block_header(&mut self, samples: &[SampleRecord], layout: &FlatLayout) {
+    /// Writes one block of `samples` in `layout` to `channel_id`: the block header, then
+    /// each sample's record as `encode` appends it (the layout's fields, in order).
+    fn write_flat_block(
+        &mut self,
+        samples: &[SampleRecord],
+        layout: &FlatLayout,
+        channel_id: u16,
+        encode: impl Fn(&mut Vec<u8>, &SampleRecord),
+    ) -> Result<(), RecfileError> {
         self.buffer.clear();
         self.buffer.extend_from_slice(&samples[0].seq.to_le_bytes());
         self.buffer
             .extend_from_slice(&(samples.len() as u32).to_le_bytes());
         self.buffer
             .extend_from_slice(&(layout.record_size() as u32).to_le_bytes());
+        for s in samples {
+            encode(&mut self.buffer, s);
+        }
+        self.message(channel_id, samples[0].time_ns)
+    }
+
+    /// Writes `value` as one JSON message to `channel_id` at `log_time`.
+    fn write_json(
+        &mut self,
+        channel_id: u16,
+        log_time: u64,
+        value: &impl Serialize,
+    ) -> Result<(), RecfileError> {
+        self.buffer.clear();
+        serde_json::to_writer(&mut self.buffer, value).map_err(|e| mcap_error(&self.path, e))?;
+        self.message(channel_id, log_time)
     }
 
     /// Writes one block of consecutive samples to the telemetry, sensor and command
@@ -488,10 +490,7 @@ impl McapWriter {
         if samples.is_empty() {
             return Ok(());
         }
-        let time = samples[0].time_ns;
-        self.block_header(samples, &TELEMETRY_LAYOUT);
-        for s in samples {
-            let b = &mut self.buffer;
+        self.write_flat_block(samples, &TELEMETRY_LAYOUT, self.telemetry, |b, s| {
             b.extend_from_slice(&s.seq.to_le_bytes());
             b.extend_from_slice(&s.time_ns.to_le_bytes());
             b.extend_from_slice(&s.measurement_um.to_le_bytes());
@@ -502,36 +501,27 @@ impl McapWriter {
             b.extend_from_slice(&s.flags.to_le_bytes());
             b.extend_from_slice(&s.recording_flags.to_le_bytes());
             b.extend_from_slice(&0u32.to_le_bytes());
-        }
-        self.message(self.telemetry, time)?;
-        self.block_header(samples, &SENSOR_LAYOUT);
-        for s in samples {
-            let b = &mut self.buffer;
+        })?;
+        self.write_flat_block(samples, &SENSOR_LAYOUT, self.sensor, |b, s| {
             b.extend_from_slice(&s.seq.to_le_bytes());
             b.extend_from_slice(&s.time_ns.to_le_bytes());
             b.extend_from_slice(&s.measurement_um.to_le_bytes());
             b.extend_from_slice(&(s.flags & 0xffff).to_le_bytes());
             b.extend_from_slice(&0u32.to_le_bytes());
-        }
-        self.message(self.sensor, time)?;
-        self.block_header(samples, &COMMAND_LAYOUT);
-        for s in samples {
-            let b = &mut self.buffer;
+        })?;
+        self.write_flat_block(samples, &COMMAND_LAYOUT, self.command, |b, s| {
             b.extend_from_slice(&s.seq.to_le_bytes());
             b.extend_from_slice(&s.command_a.to_le_bytes());
             b.extend_from_slice(&(s.flags >> 16).to_le_bytes());
             b.extend_from_slice(&s.mode.to_le_bytes());
-        }
-        self.message(self.command, time)?;
+        })?;
         self.samples += samples.len() as u64;
         Ok(())
     }
 
     /// Writes one event (log time: its sample time).
     pub fn write_event(&mut self, event: &EventRecord) -> Result<(), RecfileError> {
-        self.buffer.clear();
-        serde_json::to_writer(&mut self.buffer, event).map_err(|e| mcap_error(&self.path, e))?;
-        self.message(self.events, event.time_ns)
+        self.write_json(self.events, event.time_ns, event)
     }
 
     /// Writes one timing snapshot (any JSON object; log time `time_ns`).
@@ -540,16 +530,12 @@ impl McapWriter {
         time_ns: u64,
         snapshot: &impl Serialize,
     ) -> Result<(), RecfileError> {
-        self.buffer.clear();
-        serde_json::to_writer(&mut self.buffer, snapshot).map_err(|e| mcap_error(&self.path, e))?;
-        self.message(self.timing, time_ns)
+        self.write_json(self.timing, time_ns, snapshot)
     }
 
     /// Writes one interval of one of rt-loop's HDR histograms (log time: the interval's end).
     pub fn write_timing_histogram(&mut self, record: &HistogramRecord) -> Result<(), RecfileError> {
-        self.buffer.clear();
-        serde_json::to_writer(&mut self.buffer, record).map_err(|e| mcap_error(&self.path, e))?;
-        self.message(self.timing_histograms, record.end_ns)
+        self.write_json(self.timing_histograms, record.end_ns, record)
     }
 
     /// Attaches a file's bytes (rt-loop's `.hlog` HDR interval logs).

@@ -58,6 +58,14 @@ fn numpy_header(descr: &str, fortran: bool, shape: &str, version: u8) -> Vec<u8>
     bytes
 }
 
+/// A version 1.0, C-order NPY file: the header of `descr` and `shape`, then `data_len` zero
+/// bytes.
+fn npy_file(descr: &str, shape: &str, data_len: usize) -> Vec<u8> {
+    let mut bytes = numpy_header(descr, false, shape, 1);
+    bytes.resize(bytes.len() + data_len, 0);
+    bytes
+}
+
 #[test]
 fn npy_and_csv_round_trip_bit_for_bit() {
     let r = recording(20_000);
@@ -341,24 +349,28 @@ fn errors_name_the_file_and_what_is_wrong() {
     );
     check("twice.csv", b"a,a\n1,2\n", "names column `a` twice");
     check("ext.txt", b"1\n", "unknown file type");
-    let mut npy = numpy_header("<f8", false, "(4,)", 1);
-    npy.extend_from_slice(&[0u8; 16]);
-    check("short.npy", &npy, "truncated");
-    let mut npy = numpy_header("<f8", false, "(2, 3)", 1);
-    npy.extend_from_slice(&[0u8; 48]);
-    check("shape.npy", &npy, "shape (2, 3): expected (N,) or (N, 1)");
-    let mut npy = numpy_header("<f8", false, "(2, 3, 1)", 1);
-    npy.extend_from_slice(&[0u8; 48]);
-    check("3d.npy", &npy, "shape (2, 3, 1): expected a 1-D signal");
-    let mut npy = numpy_header("<f8", false, "(1, 5)", 1);
-    npy.extend_from_slice(&[0u8; 40]);
-    check("old.npy", &npy, "without the disturbance_um column");
-    let mut npy = numpy_header("<f4", false, "(2,)", 1);
-    npy.extend_from_slice(&[0u8; 8]);
-    check("f4.npy", &npy, "dtype '<f4' is not float64");
-    let mut npy = numpy_header("<f8", false, "(0, 7)", 1);
-    npy.extend_from_slice(&[]);
-    check("zero.npy", &npy, "no samples");
+    check("short.npy", &npy_file("<f8", "(4,)", 16), "truncated");
+    check(
+        "shape.npy",
+        &npy_file("<f8", "(2, 3)", 48),
+        "shape (2, 3): expected (N,) or (N, 1)",
+    );
+    check(
+        "3d.npy",
+        &npy_file("<f8", "(2, 3, 1)", 48),
+        "shape (2, 3, 1): expected a 1-D signal",
+    );
+    check(
+        "old.npy",
+        &npy_file("<f8", "(1, 5)", 40),
+        "without the disturbance_um column",
+    );
+    check(
+        "f4.npy",
+        &npy_file("<f4", "(2,)", 8),
+        "dtype '<f4' is not float64",
+    );
+    check("zero.npy", &npy_file("<f8", "(0, 7)", 0), "no samples");
     let missing = temp("missing.npy");
     let _ = std::fs::remove_file(&missing);
     let e = read(&missing).unwrap_err();
