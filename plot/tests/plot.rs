@@ -21,45 +21,39 @@ fn logspace(a: f64, b: f64, n: usize) -> Vec<f64> {
         .collect()
 }
 
+/// `h(s)` at s = j 2 pi f for each of `freqs`.
+fn frequency_response(freqs: &[f64], h: impl Fn(Complex64) -> Complex64) -> Vec<Complex64> {
+    freqs
+        .iter()
+        .map(|f| h(Complex64::new(0.0, 2.0 * PI * f)))
+        .collect()
+}
+
 /// wn^2 / (s^2 + 2 zeta wn s + wn^2) at s = j 2 pi f.
 fn second_order(freqs: &[f64], fn_hz: f64, zeta: f64) -> Vec<Complex64> {
     let wn = 2.0 * PI * fn_hz;
-    freqs
-        .iter()
-        .map(|f| {
-            let s = Complex64::new(0.0, 2.0 * PI * f);
-            wn * wn / (s * s + 2.0 * zeta * wn * s + wn * wn)
-        })
-        .collect()
+    frequency_response(freqs, |s| wn * wn / (s * s + 2.0 * zeta * wn * s + wn * wn))
 }
 
 /// Loop gain of a PI-controlled double-lag plant, with a delay.
 fn loop_gain(freqs: &[f64]) -> Vec<Complex64> {
-    freqs
-        .iter()
-        .map(|f| {
-            let s = Complex64::new(0.0, 2.0 * PI * f);
-            let w0 = 2.0 * PI * 200.0;
-            let c = 0.8 * (1.0 + w0 / s);
-            let p = 1.0 / ((1.0 + s / w0) * (1.0 + s / (5.0 * w0)));
-            let delay = (-s * 1e-4).exp();
-            c * p * delay
-        })
-        .collect()
+    frequency_response(freqs, |s| {
+        let w0 = 2.0 * PI * 200.0;
+        let c = 0.8 * (1.0 + w0 / s);
+        let p = 1.0 / ((1.0 + s / w0) * (1.0 + s / (5.0 * w0)));
+        let delay = (-s * 1e-4).exp();
+        c * p * delay
+    })
 }
 
 /// Type-0 loop: gain over a triple lag, with a small delay (crosses the
 /// negative real axis at about -0.5).
 fn type0_loop(freqs: &[f64]) -> Vec<Complex64> {
-    freqs
-        .iter()
-        .map(|f| {
-            let s = Complex64::new(0.0, 2.0 * PI * f);
-            let w = 2.0 * PI * 100.0;
-            let lag = Complex64::new(1.0, 0.0) + s / w;
-            4.0 / (lag * lag * lag) * (-s * 2e-4).exp()
-        })
-        .collect()
+    frequency_response(freqs, |s| {
+        let w = 2.0 * PI * 100.0;
+        let lag = Complex64::new(1.0, 0.0) + s / w;
+        4.0 / (lag * lag * lag) * (-s * 2e-4).exp()
+    })
 }
 
 /// Checks the PNG signature and the IHDR size, returns (width, height).
@@ -83,6 +77,14 @@ fn svg_texts(svg: &str) -> Vec<String> {
             Some(t[start..end].trim().to_string())
         })
         .collect()
+}
+
+/// Writes `fig` as `<stem>.svg` and `<stem>.png` into the test's directory `stem` and checks
+/// both files ([`check_outputs`]).
+fn write_and_check(fig: &Figure, stem: &str, texts: &[&str]) {
+    let dir = out_dir(stem);
+    let paths = write_figure(fig, &dir, stem).unwrap();
+    check_outputs(&paths, &dir, stem, (fig.width, fig.height), texts);
 }
 
 fn check_outputs(paths: &[PathBuf], dir: &Path, stem: &str, size: (u32, u32), texts: &[&str]) {
@@ -127,13 +129,9 @@ fn bode_of_second_order_system() {
     // Phase is unwrapped and ends near -180 deg.
     let last = fig.panels[1].series[0].points.last().unwrap().1;
     assert!((last + 180.0).abs() < 5.0, "{last}");
-    let dir = out_dir("bode");
-    let paths = write_figure(&fig, &dir, "bode").unwrap();
-    check_outputs(
-        &paths,
-        &dir,
+    write_and_check(
+        &fig,
         "bode",
-        (fig.width, fig.height),
         &[
             "Frequency (Hz)",
             "Magnitude (dB)",
@@ -174,13 +172,9 @@ fn nyquist_figure() {
         Some((-2.0, 1.0)),
     );
     let fig = Figure::new("Nyquist diagrams", vec![auto, zoom], 2);
-    let dir = out_dir("nyquist");
-    let paths = write_figure(&fig, &dir, "nyquist").unwrap();
-    check_outputs(
-        &paths,
-        &dir,
+    write_and_check(
+        &fig,
         "nyquist",
-        (fig.width, fig.height),
         &[
             "Real axis",
             "Imaginary axis",
@@ -337,13 +331,9 @@ fn grid_2x2() {
         ),
     ];
     let fig = Figure::new("Closed-loop overview", panels, 2);
-    let dir = out_dir("grid");
-    let paths = write_figure(&fig, &dir, "grid").unwrap();
-    check_outputs(
-        &paths,
-        &dir,
+    write_and_check(
+        &fig,
         "grid",
-        (fig.width, fig.height),
         &[
             "Time (ms)",
             "Position (µm)",
