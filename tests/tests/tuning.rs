@@ -67,10 +67,32 @@ impl Machine {
         })
     }
 
+    /// [`Machine::take`], asserting that RT throttling is on before the test
+    /// (what every hold here turns off and must put back).
+    fn take_throttled(tag: &str) -> Option<Self> {
+        let m = Self::take(tag)?;
+        assert_rt_throttled_before(&m);
+        Some(m)
+    }
+
     fn hold(&self, label: &str, args: &[&str]) -> Proc {
         let mut command = Command::new(bin("rt-tune"));
         command.arg("hold").args(args);
         Proc::spawn_command(label, command, &self.dir)
+    }
+
+    /// `rt-tune hold OPTIONS -- sleep 60` as `label`, returned once its
+    /// tuning is applied and its `sleep` runs ([`wait_applied`], the shield
+    /// looked for if OPTIONS shield a core).
+    fn applied_hold(&self, label: &str, options: &[&str]) -> Proc {
+        let args: Vec<&str> = options
+            .iter()
+            .copied()
+            .chain(["--", "sleep", "60"])
+            .collect();
+        let holder = self.hold(label, &args);
+        wait_applied(self, &holder, label, options.contains(&"--shield-core"));
+        holder
     }
 
     /// `rt-tune ARGS` to completion: (exit code, stderr + stdout).
@@ -87,6 +109,13 @@ impl Machine {
                 String::from_utf8_lossy(&out.stdout)
             ),
         )
+    }
+
+    /// `rt-tune ARGS`, which must exit 0: its stderr + stdout.
+    fn rt_tune_ok(&self, args: &[&str]) -> String {
+        let (code, out) = self.rt_tune(args);
+        assert_eq!(code, 0, "rt-tune {args:?}:\n{out}");
+        out
     }
 
     fn log(&self, label: &str) -> String {
@@ -200,36 +229,27 @@ fn kill_tree(p: &mut Proc) -> Vec<ProcInfo> {
     below
 }
 
-fn original_rt_runtime(m: &Machine) -> &str {
+/// RT throttling was on when the test took the machine (`m.before`).
+fn assert_rt_throttled_before(m: &Machine) {
     assert_ne!(
         m.before.rt_runtime, "-1",
         "RT throttling is already off before the test: another tuned run without the machine lock?"
     );
-    &m.before.rt_runtime
 }
 
 #[test]
 fn a_sigkilled_hold_is_restored_by_the_next_one_not_taken_as_its_baseline() {
-    let Some(m) = Machine::take("killed") else {
+    let Some(m) = Machine::take_throttled("killed") else {
         return;
     };
-    let original = original_rt_runtime(&m).to_string();
-    let mut a = m.hold("a", &["--shield-core", "1", "--", "sleep", "60"]);
-    wait_applied(&m, &a, "a", true);
+    let original = m.before.rt_runtime.clone();
+    let mut a = m.applied_hold("a", &["--shield-core", "1"]);
     kill_tree(&mut a);
     // What a lost holder leaves: RT throttling off, the shield up.
     assert_eq!(rt_runtime(), "-1");
     assert!(shielded());
 
-    let (code, out) = m.rt_tune(&[
-        "hold",
-        "--shield-core",
-        "1",
-        "--",
-        "cat",
-        "/proc/sys/kernel/sched_rt_runtime_us",
-    ]);
-    assert_eq!(code, 0, "{out}");
+    let out = m.rt_tune_ok(&["hold", "--shield-core", "1", "--", "cat", RT_RUNTIME]);
     assert!(out.contains("-1"), "the second hold ran tuned: {out}");
     assert_eq!(
         rt_runtime(),
@@ -241,24 +261,11 @@ fn a_sigkilled_hold_is_restored_by_the_next_one_not_taken_as_its_baseline() {
 
 #[test]
 fn rt_tune_restore_puts_back_what_a_lost_holder_left_and_is_idempotent() {
-    let Some(m) = Machine::take("restore") else {
+    let Some(m) = Machine::take_throttled("restore") else {
         return;
     };
-    original_rt_runtime(&m);
     let instance = "wt13-restore";
-    let mut a = m.hold(
-        "a",
-        &[
-            "--instance",
-            instance,
-            "--shield-core",
-            "1",
-            "--",
-            "sleep",
-            "60",
-        ],
-    );
-    wait_applied(&m, &a, "a", true);
+    let mut a = m.applied_hold("a", &["--instance", instance, "--shield-core", "1"]);
     assert!(
         Path::new(&format!("/run/nanotrack/tune-{instance}.json")).is_file(),
         "no record of the hold: {:?}",
@@ -267,8 +274,7 @@ fn rt_tune_restore_puts_back_what_a_lost_holder_left_and_is_idempotent() {
     kill_tree(&mut a);
     assert_eq!(rt_runtime(), "-1");
 
-    let (code, out) = m.rt_tune(&["restore"]);
-    assert_eq!(code, 0, "{out}");
+    let out = m.rt_tune_ok(&["restore"]);
     assert!(
         out.contains(instance),
         "names the holder it restored for: {out}"
@@ -277,20 +283,17 @@ fn rt_tune_restore_puts_back_what_a_lost_holder_left_and_is_idempotent() {
     assert!(out.contains("core 1"), "{out}");
     m.assert_as_before("after rt-tune restore");
 
-    let (code, again) = m.rt_tune(&["restore"]);
-    assert_eq!(code, 0, "{again}");
+    let again = m.rt_tune_ok(&["restore"]);
     assert!(again.contains("nothing to restore"), "{again}");
     m.assert_as_before("after a second rt-tune restore");
 }
 
 #[test]
 fn a_sigkilled_rt_tune_is_restored_by_its_guardian_and_its_command_ends() {
-    let Some(m) = Machine::take("guardian") else {
+    let Some(m) = Machine::take_throttled("guardian") else {
         return;
     };
-    original_rt_runtime(&m);
-    let mut a = m.hold("a", &["--shield-core", "1", "--", "sleep", "60"]);
-    wait_applied(&m, &a, "a", true);
+    let mut a = m.applied_hold("a", &["--shield-core", "1"]);
     let below = descendants(a.pid());
     let sleep: Vec<ProcInfo> = below
         .iter()
@@ -315,12 +318,10 @@ fn a_sigkilled_rt_tune_is_restored_by_its_guardian_and_its_command_ends() {
 
 #[test]
 fn a_second_hold_of_the_shielded_core_is_refused_and_changes_nothing() {
-    let Some(m) = Machine::take("samecore") else {
+    let Some(m) = Machine::take_throttled("samecore") else {
         return;
     };
-    original_rt_runtime(&m);
-    let mut a = m.hold("a", &["--shield-core", "1", "--", "sleep", "60"]);
-    wait_applied(&m, &a, "a", true);
+    let mut a = m.applied_hold("a", &["--shield-core", "1"]);
     let held = tuning_snapshot();
 
     let (code, out) = m.rt_tune(&["hold", "--shield-core", "1", "--", "true"]);
@@ -340,8 +341,7 @@ fn a_second_hold_of_the_shielded_core_is_refused_and_changes_nothing() {
     );
 
     // Without a shield it may share the rest; the first holder keeps its own.
-    let (code, out) = m.rt_tune(&["hold", "--", "cat", RT_RUNTIME]);
-    assert_eq!(code, 0, "{out}");
+    let out = m.rt_tune_ok(&["hold", "--", "cat", RT_RUNTIME]);
     assert!(out.contains("-1"), "{out}");
     assert_eq!(
         tuning_snapshot(),
@@ -355,12 +355,10 @@ fn a_second_hold_of_the_shielded_core_is_refused_and_changes_nothing() {
 
 #[test]
 fn the_last_holder_to_end_restores_rt_throttling() {
-    let Some(m) = Machine::take("lastholder") else {
+    let Some(m) = Machine::take_throttled("lastholder") else {
         return;
     };
-    original_rt_runtime(&m);
-    let mut a = m.hold("a", &["--", "sleep", "60"]);
-    wait_applied(&m, &a, "a", false);
+    let mut a = m.applied_hold("a", &[]);
     let mut b = m.hold("b", &["--", "sleep", "60"]);
     assert!(wait_for(Duration::from_secs(5), || m
         .log("b")
@@ -380,30 +378,15 @@ fn the_last_holder_to_end_restores_rt_throttling() {
 
 #[test]
 fn a_lost_shield_holder_is_cleaned_up_while_a_live_holder_keeps_its_tuning() {
-    let Some(m) = Machine::take("deadholder") else {
+    let Some(m) = Machine::take_throttled("deadholder") else {
         return;
     };
-    original_rt_runtime(&m);
-    let mut a = m.hold("a", &["--instance", "wt13-live", "--", "sleep", "60"]);
-    wait_applied(&m, &a, "a", false);
-    let mut b = m.hold(
-        "b",
-        &[
-            "--instance",
-            "wt13-lost",
-            "--shield-core",
-            "1",
-            "--",
-            "sleep",
-            "60",
-        ],
-    );
-    wait_applied(&m, &b, "b", true);
+    let mut a = m.applied_hold("a", &["--instance", "wt13-live"]);
+    let mut b = m.applied_hold("b", &["--instance", "wt13-lost", "--shield-core", "1"]);
     kill_tree(&mut b);
     assert!(shielded());
 
-    let (code, out) = m.rt_tune(&["restore"]);
-    assert_eq!(code, 0, "{out}");
+    let out = m.rt_tune_ok(&["restore"]);
     assert!(out.contains("wt13-lost"), "{out}");
     assert!(
         out.contains("wt13-live"),
@@ -433,7 +416,7 @@ fn a_stale_shield_cpuset_without_a_record_is_released_by_the_next_hold() {
         eprintln!("skipped: the stale v1 cpuset needs a cgroup-v1 cpuset hierarchy");
         return;
     }
-    original_rt_runtime(&m);
+    assert_rt_throttled_before(&m);
     let stale = Path::new(CPUSET).join("nanotrack-system");
     std::fs::create_dir(&stale).unwrap();
     std::fs::write(stale.join("cpuset.cpus"), "0").unwrap();
@@ -449,8 +432,7 @@ fn a_stale_shield_cpuset_without_a_record_is_released_by_the_next_hold() {
     );
     std::fs::write(stale.join("tasks"), sleeper.pid().to_string()).unwrap();
 
-    let (code, out) = m.rt_tune(&["hold", "--shield-core", "1", "--", "true"]);
-    assert_eq!(code, 0, "{out}");
+    let out = m.rt_tune_ok(&["hold", "--shield-core", "1", "--", "true"]);
     let cgroup = std::fs::read_to_string(format!("/proc/{}/cpuset", sleeper.pid())).unwrap();
     sleeper.kill_now();
     assert_eq!(
@@ -465,17 +447,20 @@ fn a_stale_shield_cpuset_without_a_record_is_released_by_the_next_hold() {
 // ---- a tuned run.sh whose launcher is SIGKILLed (item 2) --------------------
 
 /// Starts `run.sh --headless` tuned (real time, rt-loop SCHED_FIFO on the
-/// shielded core 1) and waits for its set: (rt-tune, the set below it).
-fn tuned_run(m: &Machine, instance: &str) -> (Proc, Vec<ProcInfo>) {
+/// shielded core 1) on a new instance named after `tag` and waits for its
+/// set: (the instance's clean-up, rt-tune, the set below it).
+fn tuned_run(m: &Machine, tag: &str) -> (CleanOnDrop, Proc, Vec<ProcInfo>) {
+    let instance = unique_instance(tag);
+    let clean = CleanOnDrop(instance.clone());
     let run = run_sh_on(
         "run.sh",
         &["--headless", "--tune"],
-        instance,
+        &instance,
         &m.dir.join("out"),
         &m.dir,
     );
     assert!(
-        headless_set_came_up(run.pid(), instance),
+        headless_set_came_up(run.pid(), &instance),
         "the tuned set never came up: {:?}\n{}",
         descendants(run.pid()),
         m.log("run.sh")
@@ -486,7 +471,7 @@ fn tuned_run(m: &Machine, instance: &str) -> (Proc, Vec<ProcInfo>) {
         "the tuned set: {:?}",
         below.iter().map(|p| (p.pid, &p.comm)).collect::<Vec<_>>()
     );
-    (run, below)
+    (clean, run, below)
 }
 
 fn assert_all_ended_and_untuned(m: &Machine, below: &[ProcInfo], what: &str) {
@@ -506,13 +491,10 @@ fn assert_all_ended_and_untuned(m: &Machine, below: &[ProcInfo], what: &str) {
 
 #[test]
 fn a_sigkilled_rt_tune_under_run_sh_takes_the_set_and_the_tuning_with_it() {
-    let Some(m) = Machine::take("runtune") else {
+    let Some(m) = Machine::take_throttled("runtune") else {
         return;
     };
-    original_rt_runtime(&m);
-    let instance = unique_instance("kt");
-    let _clean = CleanOnDrop(instance.clone());
-    let (mut rt_tune, below) = tuned_run(&m, &instance);
+    let (_clean, mut rt_tune, below) = tuned_run(&m, "kt");
     assert!(
         below.iter().any(|p| cmdline(p.pid).contains("run.sh")),
         "{below:?}"
@@ -523,13 +505,10 @@ fn a_sigkilled_rt_tune_under_run_sh_takes_the_set_and_the_tuning_with_it() {
 
 #[test]
 fn a_sigkilled_tuned_run_sh_takes_its_set_with_it_and_rt_tune_restores() {
-    let Some(m) = Machine::take("runsh") else {
+    let Some(m) = Machine::take_throttled("runsh") else {
         return;
     };
-    original_rt_runtime(&m);
-    let instance = unique_instance("ks");
-    let _clean = CleanOnDrop(instance.clone());
-    let (mut rt_tune, below) = tuned_run(&m, &instance);
+    let (_clean, mut rt_tune, below) = tuned_run(&m, "ks");
     let script = below
         .iter()
         .find(|p| cmdline(p.pid).contains("run.sh"))
