@@ -141,53 +141,76 @@ pub const QOS_TIMING_HISTOGRAMS: Qos = Qos {
     ..QOS_EVENTS
 };
 
-/// Settings of the `mode` request-response service.
-pub mod mode_qos {
-    /// One server: the rt-loop.
-    pub const MAX_SERVERS: usize = 1;
-    /// Clients (supervisor, tools).
-    pub const MAX_CLIENTS: usize = 8;
+/// Limits of one request-response service: the counterpart of [`Qos`]. Requests are
+/// never overwritten; responses overflow, so a slow client never blocks the server.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ReqResQos {
+    /// Servers (1 = a second server is refused).
+    pub max_servers: usize,
+    /// Clients.
+    pub max_clients: usize,
     /// Outstanding requests per client.
-    pub const MAX_ACTIVE_REQUESTS_PER_CLIENT: usize = 4;
+    pub max_active_requests_per_client: usize,
     /// Responses buffered per request.
-    pub const MAX_RESPONSE_BUFFER: usize = 2;
+    pub max_response_buffer: usize,
+    /// Responses a client may hold borrowed per pending request (`None`: iceoryx2's
+    /// default).
+    pub max_borrowed_responses: Option<usize>,
+    /// Responses the server may hold loaned per request (`None`: iceoryx2's default).
+    pub max_loaned_responses: Option<usize>,
     /// Nodes that may open the service.
-    pub const MAX_NODES: usize = 16;
+    pub max_nodes: usize,
 }
 
-/// Settings of the `analysis` request-response service (results of the live analyzer).
+/// The `mode` request-response service: one server (rt-loop), clients are the supervisor
+/// and tools, four outstanding requests per client, two responses buffered per request.
+pub const QOS_MODE: ReqResQos = ReqResQos {
+    max_servers: 1,
+    max_clients: 8,
+    max_active_requests_per_client: 4,
+    max_response_buffer: 2,
+    max_borrowed_responses: None,
+    max_loaned_responses: None,
+    max_nodes: 16,
+};
+
+/// The `analysis` request-response service (results of the live analyzer): one server
+/// (a second live analyzer in the same instance cannot serve), one request at a time per
+/// client, one answer per request.
 ///
 /// A response is [`AnalysisResponse`] (65 792 bytes). The server's response segment holds
-/// `MAX_CLIENTS · 2 · MAX_ACTIVE_REQUESTS_PER_CLIENT · (MAX_RESPONSE_BUFFER +
-/// MAX_BORROWED_RESPONSES + MAX_LOANED_RESPONSES)` = 8 · 2 · 1 · 3 = 48 responses ≈ 3.2 MB of
-/// shared memory; each client's request segment is a few hundred bytes.
-pub mod analysis_qos {
-    /// One server: the live analyzer (a second one in the same instance cannot serve).
-    pub const MAX_SERVERS: usize = 1;
-    /// Clients (supervisor, tools, tests).
-    pub const MAX_CLIENTS: usize = 8;
-    /// Outstanding requests per client: one at a time.
-    pub const MAX_ACTIVE_REQUESTS_PER_CLIENT: usize = 1;
-    /// Responses buffered per request (one answer per request).
-    pub const MAX_RESPONSE_BUFFER: usize = 1;
-    /// Responses a client may hold borrowed per pending request.
-    pub const MAX_BORROWED_RESPONSES: usize = 1;
-    /// Responses the server may hold loaned per request.
-    pub const MAX_LOANED_RESPONSES: usize = 1;
-    /// Nodes that may open the service.
-    pub const MAX_NODES: usize = 16;
-}
+/// `max_clients · 2 · max_active_requests_per_client · (max_response_buffer +
+/// max_borrowed_responses + max_loaned_responses)` = 8 · 2 · 1 · 3 = 48 responses ≈ 3.2 MB
+/// of shared memory; each client's request segment is a few hundred bytes.
+pub const QOS_ANALYSIS: ReqResQos = ReqResQos {
+    max_servers: 1,
+    max_clients: 8,
+    max_active_requests_per_client: 1,
+    max_response_buffer: 1,
+    max_borrowed_responses: Some(1),
+    max_loaned_responses: Some(1),
+    max_nodes: 16,
+};
 
-/// Limits of a request-response service.
-#[derive(Debug, Clone, Copy)]
-struct ReqResQos {
-    servers: usize,
-    clients: usize,
-    active_requests_per_client: usize,
-    response_buffer: usize,
-    /// `None`: iceoryx2's default.
-    borrowed_responses: Option<usize>,
-    nodes: usize,
+/// The server of a request-response service, with the loan limit of `qos`. Responding
+/// never blocks: a response that finds a client's buffer full is discarded.
+fn server_of<Req, Res>(
+    service: &ReqResFactory<RtIpc, Req, (), Res, ()>,
+    qos: &ReqResQos,
+    name: &str,
+) -> Result<IoxServer<RtIpc, Req, (), Res, ()>, BusError>
+where
+    Req: Debug + ZeroCopySend,
+    Res: Debug + ZeroCopySend,
+{
+    let mut server = service.server_builder();
+    if let Some(loaned) = qos.max_loaned_responses {
+        server = server.max_loaned_responses_per_request(loaned);
+    }
+    server
+        .backpressure_strategy(BackpressureStrategy::DiscardData)
+        .create()
+        .map_err(port_error(name, "server"))
 }
 
 /// Liveness of a role's node.
@@ -508,15 +531,15 @@ impl Bus {
         let service = self.open_checked(name, MessagingPattern::RequestResponse, |builder| {
             let mut builder = builder
                 .request_response::<Req, Res>()
-                .max_servers(qos.servers)
-                .max_clients(qos.clients)
-                .max_active_requests_per_client(qos.active_requests_per_client)
-                .max_response_buffer_size(qos.response_buffer)
-                .max_nodes(qos.nodes)
+                .max_servers(qos.max_servers)
+                .max_clients(qos.max_clients)
+                .max_active_requests_per_client(qos.max_active_requests_per_client)
+                .max_response_buffer_size(qos.max_response_buffer)
+                .max_nodes(qos.max_nodes)
                 .enable_safe_overflow_for_requests(false)
                 .enable_safe_overflow_for_responses(true)
                 .enable_fire_and_forget_requests(false);
-            if let Some(borrowed) = qos.borrowed_responses {
+            if let Some(borrowed) = qos.max_borrowed_responses {
                 builder = builder.max_borrowed_responses_per_pending_response(borrowed);
             }
             builder.open_or_create_with_attributes(&contract_verifier())
@@ -524,21 +547,21 @@ impl Bus {
         // As for publish-subscribe: exactly the contract's limits (one server).
         let c = service.static_config();
         let mut limits = vec![
-            ("max_servers", qos.servers, c.max_servers()),
-            ("max_clients", qos.clients, c.max_clients()),
+            ("max_servers", qos.max_servers, c.max_servers()),
+            ("max_clients", qos.max_clients, c.max_clients()),
             (
                 "max_active_requests_per_client",
-                qos.active_requests_per_client,
+                qos.max_active_requests_per_client,
                 c.max_active_requests_per_client(),
             ),
             (
                 "max_response_buffer_size",
-                qos.response_buffer,
+                qos.max_response_buffer,
                 c.max_response_buffer_size(),
             ),
-            ("max_nodes", qos.nodes, c.max_nodes()),
+            ("max_nodes", qos.max_nodes, c.max_nodes()),
         ];
-        if let Some(borrowed) = qos.borrowed_responses {
+        if let Some(borrowed) = qos.max_borrowed_responses {
             limits.push((
                 "max_borrowed_responses_per_pending_response",
                 borrowed,
@@ -553,26 +576,12 @@ impl Bus {
     pub fn mode_service(
         &self,
     ) -> Result<ReqResFactory<RtIpc, ModeRequest, (), ModeResponse, ()>, BusError> {
-        self.request_response_service(
-            &self.names.mode,
-            &ReqResQos {
-                servers: mode_qos::MAX_SERVERS,
-                clients: mode_qos::MAX_CLIENTS,
-                active_requests_per_client: mode_qos::MAX_ACTIVE_REQUESTS_PER_CLIENT,
-                response_buffer: mode_qos::MAX_RESPONSE_BUFFER,
-                borrowed_responses: None,
-                nodes: mode_qos::MAX_NODES,
-            },
-        )
+        self.request_response_service(&self.names.mode, &QOS_MODE)
     }
 
     /// Server of the mode service (rt-loop). Responding never blocks.
     pub fn mode_server(&self) -> Result<ModeServer, BusError> {
-        self.mode_service()?
-            .server_builder()
-            .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .create()
-            .map_err(port_error(&self.names.mode, "server"))
+        server_of(&self.mode_service()?, &QOS_MODE, &self.names.mode)
     }
 
     /// Client of the mode service (supervisor, tools).
@@ -584,31 +593,20 @@ impl Bus {
     }
 
     /// The results service `nanotrack/<instance>/analysis` (request-response; see
-    /// [`analysis_qos`]).
+    /// [`QOS_ANALYSIS`]).
     pub fn analysis_service(
         &self,
     ) -> Result<ReqResFactory<RtIpc, AnalysisRequest, (), AnalysisResponse, ()>, BusError> {
-        self.request_response_service(
-            &self.instance.analysis_service_name(),
-            &ReqResQos {
-                servers: analysis_qos::MAX_SERVERS,
-                clients: analysis_qos::MAX_CLIENTS,
-                active_requests_per_client: analysis_qos::MAX_ACTIVE_REQUESTS_PER_CLIENT,
-                response_buffer: analysis_qos::MAX_RESPONSE_BUFFER,
-                borrowed_responses: Some(analysis_qos::MAX_BORROWED_RESPONSES),
-                nodes: analysis_qos::MAX_NODES,
-            },
-        )
+        self.request_response_service(&self.instance.analysis_service_name(), &QOS_ANALYSIS)
     }
 
     /// Server of the results service (the live analyzer). Responding never blocks.
     pub fn analysis_server(&self) -> Result<AnalysisServer, BusError> {
-        self.analysis_service()?
-            .server_builder()
-            .max_loaned_responses_per_request(analysis_qos::MAX_LOANED_RESPONSES)
-            .backpressure_strategy(BackpressureStrategy::DiscardData)
-            .create()
-            .map_err(port_error(&self.instance.analysis_service_name(), "server"))
+        server_of(
+            &self.analysis_service()?,
+            &QOS_ANALYSIS,
+            &self.instance.analysis_service_name(),
+        )
     }
 
     /// Client of the results service (supervisor, tools).

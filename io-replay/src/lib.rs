@@ -167,11 +167,7 @@ impl IoBackend for ReplayBackend {
             z_um: r.z_um,
             disturbance_um: d_um,
         };
-        Reading {
-            measured_um: r.measured_um,
-            out_of_range: r.out_of_range,
-            applied_a: r.applied_a,
-        }
+        Reading::from(&r)
     }
 
     /// The model's position and the disturbance played back.

@@ -22,6 +22,19 @@ pub struct Reading {
     pub applied_a: f64,
 }
 
+impl From<&control::plant_sim::SensorReading> for Reading {
+    /// What a backend built on `control`'s plant model (the simulator, a replay) reports of
+    /// one of its samples: the model's truth stays apart, in [`ModelTruth`].
+    #[inline]
+    fn from(sample: &control::plant_sim::SensorReading) -> Self {
+        Self {
+            measured_um: sample.measured_um,
+            out_of_range: sample.out_of_range,
+            applied_a: sample.applied_a,
+        }
+    }
+}
+
 /// What only a model of the plant knows about the last sample (the simulator,
 /// a replay): recorded by `--record` beside the reading, NaN for hardware.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -40,11 +40,7 @@ impl IoBackend for SimBackend {
             z_um: r.z_um,
             disturbance_um: r.disturbance.d_um + r.disturbance.noise_um,
         };
-        Reading {
-            measured_um: r.measured_um,
-            out_of_range: r.out_of_range,
-            applied_a: r.applied_a,
-        }
+        Reading::from(&r)
     }
 
     #[inline]
