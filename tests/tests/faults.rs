@@ -28,6 +28,9 @@ trait FaultSet {
     fn pid(&self, i: usize) -> u64;
     /// Waits until rt-loop and plant-sim are up and report each other.
     fn wait_running(&self) -> Value;
+    /// Starts the two processes every test here kills or keeps: rt-loop and
+    /// plant-sim recording as `plant-sim` for 60 s: (rt-loop, plant-sim).
+    fn start_loop(&mut self) -> (usize, usize);
 }
 
 impl FaultSet for ProcessSet {
@@ -75,6 +78,30 @@ impl FaultSet for ProcessSet {
             alive(v, "rt_loop") && alive(v, "io") && v["rt_loop"]["cycles"].as_u64() > Some(0)
         })
     }
+
+    fn start_loop(&mut self) -> (usize, usize) {
+        let rt = self.rt_loop("rt-loop", &[]);
+        let io = self.plant_sim_recorded("plant-sim", 60);
+        (rt, io)
+    }
+}
+
+/// A set on a new instance named after `tag`, returned once the processes
+/// of [`FaultSet::start_loop`] run: (the set, rt-loop, plant-sim).
+fn running_set(tag: &str) -> (ProcessSet, usize, usize) {
+    let mut set = ProcessSet::new(tag);
+    let (rt, io) = set.start_loop();
+    set.wait_running();
+    (set, rt, io)
+}
+
+/// Waits until the status lists the (restarted) I/O process `io` and it
+/// has received over 1000 commands: rt-loop answers its samples.
+fn wait_answered(set: &ProcessSet, io: usize) -> Value {
+    set.status_until(Duration::from_secs(20), |v| {
+        v["processes"]["io"]["pid"].as_u64() == Some(set.pid(io))
+            && v["io"]["commands_received"].as_u64() > Some(1000)
+    })
 }
 
 fn alive(v: &Value, who: &str) -> bool {
@@ -115,10 +142,7 @@ fn longest_late_run(flag_column: &[f64]) -> (usize, usize) {
 #[test]
 fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_to_tracking() {
     let _serial = serial();
-    let mut set = ProcessSet::new("krt");
-    let rt = set.rt_loop("rt-loop", &[]);
-    let io = set.plant_sim_recorded("plant-sim", 60);
-    set.wait_running();
+    let (mut set, rt, io) = running_set("krt");
     analyze(&set);
     // plant-sim's heartbeat (10 Hz) shows the loop's current applied
     set.status_until(Duration::from_secs(10), |v| {
@@ -238,10 +262,7 @@ fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_t
     // restarted rt-loop follows it at once), the supervisor brings the
     // restarted rt-loop back to tracking: analyze, then track once settled.
     let io2 = set.plant_sim_recorded("plant-sim-rehomed", 60);
-    set.status_until(Duration::from_secs(20), |v| {
-        v["processes"]["io"]["pid"].as_u64() == Some(set.pid(io2))
-            && v["io"]["commands_received"].as_u64() > Some(1000)
-    });
+    wait_answered(&set, io2);
     analyze(&set);
     let tracking = wait_for(Duration::from_secs(20), || {
         let (code, _) = set.supervisor(&["mode", "track"]);
@@ -257,10 +278,7 @@ fn killed_rt_loop_plant_sim_drives_0_a_and_a_restarted_rt_loop_is_brought_back_t
 #[test]
 fn killed_plant_sim_rt_loop_commands_0_a_and_the_supervisor_shows_it() {
     let _serial = serial();
-    let mut set = ProcessSet::new("kio");
-    set.rt_loop("rt-loop", &[]);
-    let io = set.plant_sim_recorded("plant-sim", 60);
-    set.wait_running();
+    let (mut set, _, io) = running_set("kio");
     analyze(&set);
     std::thread::sleep(Duration::from_millis(300));
     // A subscriber on the command service, as a second I/O reader would be.
@@ -389,8 +407,7 @@ const ONE_STALL_PER_WINDOW: f64 = 200.0 / 20_000.0;
 fn killed_analyzer_costs_the_loop_nothing_and_a_restarted_one_reattaches() {
     let _serial = serial();
     let mut set = ProcessSet::new("kan");
-    set.rt_loop("rt-loop", &[]);
-    set.plant_sim_recorded("plant-sim", 60);
+    set.start_loop();
     let an = set.analyzer("analyzer");
     set.wait_running();
     analyze(&set);
@@ -489,26 +506,26 @@ fn killed_analyzer_costs_the_loop_nothing_and_a_restarted_one_reattaches() {
     set.finish();
 }
 
+/// Asserts that `supervisor watch` logging as `label` shows the loop in
+/// analyze within 10 s.
+fn assert_watch_shows_analyze(set: &ProcessSet, label: &str) {
+    assert!(
+        wait_for(Duration::from_secs(10), || read_stdout(&set.dir, label)
+            .contains("mode analyze")),
+        "{}",
+        read_stdout(&set.dir, label)
+    );
+}
+
 #[test]
 fn killed_supervisor_leaves_the_mode_and_a_restarted_one_sees_the_true_state() {
     let _serial = serial();
-    let mut set = ProcessSet::new("ksv");
-    set.rt_loop("rt-loop", &[]);
-    set.plant_sim_recorded("plant-sim", 60);
-    set.wait_running();
+    let (mut set, _, _) = running_set("ksv");
     analyze(&set);
     let instance = set.instance.clone();
     let watch_args = ["--instance", &instance, "watch", "--interval-ms", "200"];
     let watch = set.spawn("supervisor-watch", "supervisor", &watch_args);
-    assert!(
-        wait_for(Duration::from_secs(10), || read_stdout(
-            &set.dir,
-            "supervisor-watch"
-        )
-        .contains("mode analyze")),
-        "{}",
-        read_stdout(&set.dir, "supervisor-watch")
-    );
+    assert_watch_shows_analyze(&set, "supervisor-watch");
 
     set.proc_mut(watch).kill_now();
     let node = format!("dead node nanotrack/{}/supervisor", set.instance);
@@ -538,15 +555,7 @@ fn killed_supervisor_leaves_the_mode_and_a_restarted_one_sees_the_true_state() {
 
     // A restarted watch reattaches and shows the true state at once.
     let watch2 = set.spawn("supervisor-watch-restarted", "supervisor", &watch_args);
-    assert!(
-        wait_for(Duration::from_secs(10), || read_stdout(
-            &set.dir,
-            "supervisor-watch-restarted"
-        )
-        .contains("mode analyze")),
-        "{}",
-        read_stdout(&set.dir, "supervisor-watch-restarted")
-    );
+    assert_watch_shows_analyze(&set, "supervisor-watch-restarted");
     assert!(set.proc_mut(watch2).running());
     // and it can still drive the loop
     let (code, out) = set.supervisor(&["mode", "off"]);
@@ -563,10 +572,7 @@ fn killed_supervisor_leaves_the_mode_and_a_restarted_one_sees_the_true_state() {
 #[test]
 fn a_restarted_plant_sim_is_answered_from_its_first_sample() {
     let _serial = serial();
-    let mut set = ProcessSet::new("rio");
-    set.rt_loop("rt-loop", &[]);
-    let io = set.plant_sim_recorded("plant-sim", 60);
-    set.wait_running();
+    let (mut set, _, io) = running_set("rio");
     // 3 s of samples: the old numbering reaches about 60 000
     std::thread::sleep(Duration::from_secs(3));
     let old_last = status_json(&set.instance).1["io"]["last_seq"]
@@ -574,10 +580,7 @@ fn a_restarted_plant_sim_is_answered_from_its_first_sample() {
         .unwrap();
     set.proc_mut(io).kill_now();
     let io2 = set.plant_sim_recorded("plant-sim-restarted", 60);
-    let v = set.status_until(Duration::from_secs(20), |v| {
-        v["processes"]["io"]["pid"].as_u64() == Some(set.pid(io2))
-            && v["io"]["commands_received"].as_u64() > Some(1000)
-    });
+    let v = wait_answered(&set, io2);
     let published = v["io"]["samples_published"].as_u64().unwrap();
     println!(
         "old run ended at sample {old_last}; the new one had {published} samples when answered"
