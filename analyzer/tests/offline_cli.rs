@@ -23,6 +23,14 @@ fn input_npy() -> PathBuf {
     fixture("welch_input.npy")
 }
 
+/// `analyzer psd` of the committed input at 20 kHz, with `args` added.
+fn psd_of_input_npy(args: &[&str]) -> Output {
+    let input = input_npy();
+    let mut full = vec!["psd", "--input", input.to_str().unwrap(), "--fs", "20000"];
+    full.extend(args);
+    analyzer(&full)
+}
+
 fn temp_dir() -> PathBuf {
     let dir = std::env::temp_dir().join(format!("nanotrack-offline-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
@@ -41,6 +49,31 @@ fn stderr(out: &Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+/// Runs `analyzer <subcommand> <args>` and checks that it is rejected as bad input: exit
+/// status 2 and `needle` in the message.
+fn assert_rejected(subcommand: &str, args: &[&str], needle: &str) -> Output {
+    let mut full = vec![subcommand];
+    full.extend(args);
+    let out = analyzer(&full);
+    let message = stderr(&out);
+    assert_eq!(out.status.code(), Some(2), "{full:?}: {message}");
+    assert!(
+        message.contains(needle),
+        "{full:?}: `{needle}` not in {message}"
+    );
+    out
+}
+
+/// `--plot <dir>/<stem>.png` writes the PNG and the SVG beside it, each more than 1000 bytes.
+fn assert_plot_written(dir: &Path, stem: &str) {
+    for ext in ["png", "svg"] {
+        let len = std::fs::metadata(dir.join(format!("{stem}.{ext}")))
+            .unwrap()
+            .len();
+        assert!(len > 1000, "{stem}.{ext}: {len} bytes");
+    }
+}
+
 fn json_of(out: &Output) -> Value {
     assert!(out.status.success(), "{}", stderr(out));
     serde_json::from_slice(&out.stdout).unwrap()
@@ -54,12 +87,7 @@ fn psd_json_matches_scipy_for_every_fixture_case() {
         let nperseg = case["nperseg"].as_u64().unwrap();
         let noverlap = case["noverlap"].as_u64().unwrap();
         let overlap = (noverlap as f64 / nperseg as f64).to_string();
-        let out = analyzer(&[
-            "psd",
-            "--input",
-            input_npy().to_str().unwrap(),
-            "--fs",
-            "20000",
+        let out = psd_of_input_npy(&[
             "--nperseg",
             &nperseg.to_string(),
             "--window",
@@ -110,17 +138,7 @@ fn psd_json_matches_scipy_for_every_fixture_case() {
 fn psd_text_names_the_100_hz_line_and_the_plot_is_written() {
     let dir = temp_dir();
     let png = dir.join("welch.png");
-    let out = analyzer(&[
-        "psd",
-        "--input",
-        input_npy().to_str().unwrap(),
-        "--fs",
-        "20000",
-        "--nperseg",
-        "2048",
-        "--plot",
-        png.to_str().unwrap(),
-    ]);
+    let out = psd_of_input_npy(&["--nperseg", "2048", "--plot", png.to_str().unwrap()]);
     assert!(out.status.success(), "{}", stderr(&out));
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(text.contains("rms 0.05201"), "{text}");
@@ -132,12 +150,7 @@ fn psd_text_names_the_100_hz_line_and_the_plot_is_written() {
         .unwrap_or_default();
     // The 0.02 µm sine at 100 Hz (rms 0.0141), on the 97.66 Hz bin.
     assert!(line.trim_start().starts_with("97.66"), "{text}");
-    for ext in ["png", "svg"] {
-        let len = std::fs::metadata(dir.join(format!("welch.{ext}")))
-            .unwrap()
-            .len();
-        assert!(len > 1000, "{ext}: {len} bytes");
-    }
+    assert_plot_written(&dir, "welch");
 }
 
 #[test]
@@ -230,31 +243,30 @@ fn bad_inputs_exit_2_naming_the_problem() {
     std::fs::write(&nan_csv, "1.0\nNaN\n2.0\n3.0\n").unwrap();
     let missing = dir.join("missing.npy");
     let _ = std::fs::remove_file(&missing);
-    let cases: Vec<(Vec<&str>, &str)> = vec![
-        (vec!["--input", good, "--fs", "0"], "--fs: the sample rate"),
-        (vec!["--input", good, "--fs", "-20000"], "(got -20000)"),
+    let (missing, wide) = (missing.to_str().unwrap(), wide.to_str().unwrap());
+    let (text_csv, nan_csv) = (text_csv.to_str().unwrap(), nan_csv.to_str().unwrap());
+    let cases: &[(&[&str], &str)] = &[
+        (&["--input", good, "--fs", "0"], "--fs: the sample rate"),
+        (&["--input", good, "--fs", "-20000"], "(got -20000)"),
+        (&["--input", good, "--fs", "NaN"], "--fs: the sample rate"),
         (
-            vec!["--input", good, "--fs", "NaN"],
-            "--fs: the sample rate",
-        ),
-        (
-            vec!["--input", good, "--fs", "20000", "--overlap", "1"],
+            &["--input", good, "--fs", "20000", "--overlap", "1"],
             "[0, 1) (got 1)",
         ),
         (
-            vec!["--input", good, "--fs", "20000", "--overlap", "-0.1"],
+            &["--input", good, "--fs", "20000", "--overlap", "-0.1"],
             "[0, 1) (got -0.1)",
         ),
         (
-            vec!["--input", good, "--fs", "20000", "--nperseg", "30000"],
+            &["--input", good, "--fs", "20000", "--nperseg", "30000"],
             "longer than the signal (20000 samples",
         ),
         (
-            vec!["--input", good, "--fs", "20000", "--nperseg", "1"],
+            &["--input", good, "--fs", "20000", "--nperseg", "1"],
             "at least 2 samples",
         ),
         (
-            vec![
+            &[
                 "--input",
                 good,
                 "--fs",
@@ -265,46 +277,26 @@ fn bad_inputs_exit_2_naming_the_problem() {
             "no column `measurement_um`",
         ),
         (
-            vec!["--input", good, "--fs", "20000", "--window", "kaiser"],
+            &["--input", good, "--fs", "20000", "--window", "kaiser"],
             "kaiser",
         ),
         (
-            vec!["--input", good, "--fs", "20000", "--plot", "/tmp/x.jpg"],
+            &["--input", good, "--fs", "20000", "--plot", "/tmp/x.jpg"],
             ".png",
         ),
         (
-            vec!["--input", missing.to_str().unwrap(), "--fs", "1"],
+            &["--input", missing, "--fs", "1"],
             "missing.npy: cannot read",
         ),
-        (
-            vec!["--input", wide.to_str().unwrap(), "--fs", "1"],
-            "shape (2, 3)",
-        ),
-        (
-            vec!["--input", text_csv.to_str().unwrap(), "--fs", "1"],
-            "line 3",
-        ),
-        (
-            vec!["--input", nan_csv.to_str().unwrap(), "--fs", "1"],
-            "row 2",
-        ),
-        (vec!["--fs", "1"], "required arguments were not provided"),
-        (
-            vec!["--input", good],
-            "required arguments were not provided",
-        ),
+        (&["--input", wide, "--fs", "1"], "shape (2, 3)"),
+        (&["--input", text_csv, "--fs", "1"], "line 3"),
+        (&["--input", nan_csv, "--fs", "1"], "row 2"),
+        (&["--fs", "1"], "required arguments were not provided"),
+        (&["--input", good], "required arguments were not provided"),
     ];
-    for (args, needle) in cases {
-        let mut full = vec!["psd"];
-        full.extend(&args);
-        let out = analyzer(&full);
-        let message = stderr(&out);
-        assert_eq!(out.status.code(), Some(2), "{full:?}: {message}");
-        assert!(
-            message.contains(needle),
-            "{full:?}: `{needle}` not in {message}"
-        );
-        assert!(out.stdout.is_empty(), "{full:?}");
+    for &(args, needle) in cases {
+        let out = assert_rejected("psd", args, needle);
+        assert!(out.stdout.is_empty(), "psd {args:?}");
     }
 }
 
@@ -432,14 +424,7 @@ fn frf_of_an_identification_recording_recovers_the_plant() {
     );
     println!("frf CLI: P̂ within {db:.3} dB, {deg:.2}°");
     assert!(db < 1.0 && deg < 5.0, "{dev}");
-    for ext in ["png", "svg"] {
-        assert!(
-            std::fs::metadata(dir.join(format!("frf.{ext}")))
-                .unwrap()
-                .len()
-                > 1000
-        );
-    }
+    assert_plot_written(&dir, "frf");
 
     // The text report.
     let out = analyzer(&["frf", "--input", rec.to_str().unwrap()]);
@@ -530,58 +515,34 @@ fn frf_refuses_a_saturated_run_and_rejects_bad_input() {
     synthetic(&constant, Mode::Identify, false, None);
     let one = dir.join("one.npy");
     recfile::write_rows(&one, &SIGNAL, [[0.0], [1.0], [2.0]]).unwrap();
-    let cases: Vec<(Vec<&str>, &str)> = vec![
-        (vec!["--input", one.to_str().unwrap()], "a single column"),
-        (vec!["--input", off.to_str().unwrap()], "mode off"),
+    let (one, off, constant) = (
+        one.to_str().unwrap(),
+        off.to_str().unwrap(),
+        constant.to_str().unwrap(),
+    );
+    let clean = clean.to_str().unwrap();
+    // (input, the other arguments, what the message names)
+    let cases: &[(&str, &[&str], &str)] = &[
+        (one, &[], "a single column"),
+        (off, &[], "mode off"),
+        (constant, &[], "excitation_um column is constant"),
+        (clean, &["--controller", "C_x"], "unknown controller"),
+        (clean, &["--fs", "0"], "--fs: the sample rate"),
+        (clean, &["--fs", "-1"], "(got -1)"),
+        (clean, &["--skip", "6000"], "--skip"),
         (
-            vec!["--input", constant.to_str().unwrap()],
-            "excitation_um column is constant",
-        ),
-        (
-            vec!["--input", clean.to_str().unwrap(), "--controller", "C_x"],
-            "unknown controller",
-        ),
-        (
-            vec!["--input", clean.to_str().unwrap(), "--fs", "0"],
-            "--fs: the sample rate",
-        ),
-        (
-            vec!["--input", clean.to_str().unwrap(), "--fs", "-1"],
-            "(got -1)",
-        ),
-        (
-            vec!["--input", clean.to_str().unwrap(), "--skip", "6000"],
-            "--skip",
-        ),
-        (
-            vec![
-                "--input",
-                clean.to_str().unwrap(),
-                "--config",
-                "nowhere.toml",
-            ],
+            clean,
+            &["--config", "nowhere.toml"],
             "cannot read config nowhere.toml",
         ),
     ];
-    for (args, needle) in cases {
-        let mut full = vec!["frf"];
-        full.extend(&args);
-        let out = analyzer(&full);
-        let message = stderr(&out);
-        assert_eq!(out.status.code(), Some(2), "{full:?}: {message}");
-        assert!(
-            message.contains(needle),
-            "{full:?}: `{needle}` not in {message}"
-        );
+    for &(input, rest, needle) in cases {
+        let mut args = vec!["--input", input];
+        args.extend(rest);
+        assert_rejected("frf", &args, needle);
     }
     // Mode off with --controller: analysed, with a note.
-    let out = analyzer(&[
-        "frf",
-        "--input",
-        off.to_str().unwrap(),
-        "--controller",
-        "C_60",
-    ]);
+    let out = analyzer(&["frf", "--input", off, "--controller", "C_60"]);
     assert!(out.status.success(), "{}", stderr(&out));
     assert!(
         String::from_utf8(out.stdout)
