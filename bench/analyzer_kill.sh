@@ -13,6 +13,7 @@
 # rt-loop then starts in $NANOTRACK_RT_CPUSET, the cpuset with core 1, and
 # everything else (analyzer included) runs on core 0.
 set -euo pipefail
+source "$(dirname "$0")/machine-lock.sh"
 cd "$(dirname "$0")/.."
 seconds=${1:-20}
 rounds=${2:-3}

@@ -11,6 +11,7 @@
 # with the spread within one kind.
 #   bench/bridge.sh [SECONDS] [ROUNDS] [OUT]      TUNE=--no-tune  CONNECT=ENDPOINT
 set -euo pipefail
+source "$(dirname "$0")/machine-lock.sh"
 cd "$(dirname "$0")/.."
 seconds=${1:-30}
 rounds=${2:-3}

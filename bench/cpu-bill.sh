@@ -23,6 +23,7 @@
 #
 # Exit status: 0 done; 1 a stage failed; 2 bad arguments.
 set -euo pipefail
+source "$(dirname "$0")/machine-lock.sh"
 cd "$(dirname "$0")/.."
 seconds=5 rounds=3 margin=20 json="" out=out/cpu-bill
 need() { [ $# -ge 2 ] || { echo "bench/cpu-bill.sh: $1 needs a value" >&2; exit 2; }; }

@@ -15,6 +15,7 @@
 #    status is run.sh's.
 # --seed N records with another disturbance seed than config/paper.toml's.
 set -euo pipefail
+source "$(dirname "$0")/machine-lock.sh"
 cd "$(dirname "$0")/.."
 
 pace=--lockstep seed="" seconds=110 out=out/io-replay

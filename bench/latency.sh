@@ -51,6 +51,7 @@
 # Exit status: 0 done (targets are reported, not enforced); 1 a stage failed;
 # 2 bad arguments or cyclictest cannot be installed.
 set -euo pipefail
+source "$(dirname "$0")/machine-lock.sh"
 cd "$(dirname "$0")/.."
 
 usage() { sed -n '2,52p' "$0" | sed 's/^# \{0,1\}//'; }

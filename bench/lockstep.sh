@@ -5,6 +5,7 @@
 # The in-process figure is the criterion bench `lockstep_one_second`
 # (cargo bench -p control --bench controller_step).
 set -euo pipefail
+source "$(dirname "$0")/machine-lock.sh"
 cd "$(dirname "$0")/.."
 samples=${1:-1000000}
 cargo build --release -p rt-loop -p plant-sim --quiet

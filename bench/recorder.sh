@@ -17,6 +17,7 @@
 # written only on an event). ANALYZER_CORE=0 pins the analyzer (and the recorder) to core 0, off rt-loop's
 # core, as `rt-tune hold --shield-core 1` does for everything but rt-loop.
 set -euo pipefail
+source "$(dirname "$0")/machine-lock.sh"
 cd "$(dirname "$0")/.."
 seconds=${1:-15}
 rounds=${2:-3}

@@ -14,6 +14,7 @@
 # Prints the rms of the sensor reading after the first second (nm) from
 # plant-sim's recording, and the two processes' miss counters.
 set -euo pipefail
+source "$(dirname "$0")/machine-lock.sh"
 cd "$(dirname "$0")/.."
 secs=${1:-6}; mode=${2:-track-peaks}; rt_sched=${3:-fifo}; io_sched=${4:-other}
 bin=${BIN:-target/release}

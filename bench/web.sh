@@ -9,6 +9,7 @@
 # slow clients, and its CPU; compare the two kinds with the spread within one kind.
 #   bench/web.sh [SECONDS] [ROUNDS] [OUT]      CLIENTS=N  TUNE=--no-tune
 set -euo pipefail
+source "$(dirname "$0")/machine-lock.sh"
 cd "$(dirname "$0")/.."
 seconds=${1:-60}
 rounds=${2:-2}
