@@ -134,6 +134,16 @@ fn busy_and_applied_answers_agree_with_what_the_rt_thread_did() {
         applied
     });
     let (mut busy, mut accepted) = (BTreeSet::new(), BTreeSet::new());
+    let mut submit = |id: u64, timeout: Duration| {
+        match control.submit(id, change(Mode::Analyze), timeout) {
+            Submitted::Applied { .. } => accepted.insert(id),
+            Submitted::Busy => busy.insert(id),
+            Submitted::RtGone => panic!("the RT side is running"),
+        };
+        // Whether both answers have occurred.
+        !accepted.is_empty() && !busy.is_empty()
+    };
+    let mut both_answers = false;
     for id in 1..=REQUESTS {
         // around the RT side's delay, and every 16th long enough to be taken
         // even when this VM's sleeps overshoot by milliseconds (so that both
@@ -143,20 +153,32 @@ fn busy_and_applied_answers_agree_with_what_the_rt_thread_did() {
         } else {
             Duration::from_micros((id * 37) % 300)
         };
-        match control.submit(id, change(Mode::Analyze), timeout) {
-            Submitted::Applied { .. } => accepted.insert(id),
-            Submitted::Busy => busy.insert(id),
-            Submitted::RtGone => panic!("the RT side is running"),
+        both_answers = submit(id, timeout);
+    }
+    // A host that starves one side for the whole run (a SCHED_FIFO benchmark on both
+    // cores) can leave one answer unseen. Then more requests follow, alternating a
+    // timeout of zero (withdrawn before the RT side polls) and one of a second (taken),
+    // until both answers have occurred; each is judged like the others.
+    for id in REQUESTS + 1..=2 * REQUESTS {
+        if both_answers {
+            break;
+        }
+        let timeout = if id % 2 == 0 {
+            Duration::ZERO
+        } else {
+            Duration::from_secs(1)
         };
+        both_answers = submit(id, timeout);
     }
     stop.store(true, Relaxed);
     let applied = rt_thread.join().unwrap();
     let applied_set: BTreeSet<u64> = applied.iter().copied().collect();
     assert_eq!(applied.len(), applied_set.len(), "a request applied twice");
     println!(
-        "{} applied, {} busy of {REQUESTS}",
+        "{} applied, {} busy of {}",
         accepted.len(),
-        busy.len()
+        busy.len(),
+        accepted.len() + busy.len()
     );
     assert!(
         !accepted.is_empty() && !busy.is_empty(),
