@@ -23,6 +23,10 @@ use testkit::{
     CleanOnDrop, Scratch, clean_up_instance, read_log, serial, temp_dir, unique_instance, wait_for,
 };
 
+#[path = "common/process_exit.rs"]
+mod process_exit;
+use process_exit::assert_exits;
+
 /// run.sh's options in these tests: the headless set in lockstep, untuned.
 const HEADLESS: [&str; 3] = ["--headless", "--lockstep", "--no-tune"];
 
@@ -41,6 +45,13 @@ fn wait_for_set(launcher: u32, instance: &str, dir: &Path, label: &str) -> Vec<P
         .collect()
 }
 
+/// Waits up to 5 s for every process of `set` to end and SIGKILLs those
+/// that did not: (whether all ended, those it SIGKILLed).
+fn ended_within_5_s(set: &[ProcInfo]) -> (bool, Vec<ProcInfo>) {
+    let ended = wait_for(Duration::from_secs(5), || set.iter().all(has_ended));
+    (ended, kill_leftovers(set))
+}
+
 #[test]
 fn a_sigkilled_run_sh_takes_its_whole_set_with_it() {
     let _serial = serial();
@@ -49,8 +60,7 @@ fn a_sigkilled_run_sh_takes_its_whole_set_with_it() {
     let mut run = run_sh_on("run.sh", &HEADLESS, instance, &dir.join("out"), dir);
     let set = wait_for_set(run.pid(), instance, dir, "run.sh");
     run.kill_now();
-    let ended = wait_for(Duration::from_secs(5), || set.iter().all(has_ended));
-    let left = kill_leftovers(&set);
+    let (ended, left) = ended_within_5_s(&set);
     assert!(
         ended && left.is_empty(),
         "5 s after run.sh was SIGKILLed these still ran (now SIGKILLed): {left:?}"
@@ -132,14 +142,12 @@ fn a_second_run_on_the_same_out_dir_is_refused_and_wipes_nothing() {
 
     // A run that died holds nothing: the next one may use the directory.
     a.kill_now();
-    let a_ended = wait_for(Duration::from_secs(5), || a_set.iter().all(has_ended));
-    let a_left = kill_leftovers(&a_set);
+    let (a_ended, a_left) = ended_within_5_s(&a_set);
     assert!(a_ended, "run a's set outlived it: {a_left:?}");
     let mut c = run_sh_on("c", &HEADLESS, &b_instance, &out, &dir);
     let c_set = wait_for_set(c.pid(), &b_instance, &dir, "c");
     c.terminate(Duration::from_secs(10));
-    let c_ended = wait_for(Duration::from_secs(5), || c_set.iter().all(has_ended));
-    let c_left = kill_leftovers(&c_set);
+    let (c_ended, c_left) = ended_within_5_s(&c_set);
     assert!(c_ended, "run c's set outlived it: {c_left:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -170,13 +178,21 @@ fn nices_under<S: AsRef<std::ffi::OsStr>>(
     nices
 }
 
-/// Every thread of `what` (there is one at least) runs at `nice`.
-fn assert_all_at(nice: i32, what: &str, nices: &[(String, i32)]) {
-    assert!(!nices.is_empty(), "{what}: no threads seen");
+/// [`nices_under`], asserting that every thread of `name` (there is one at
+/// least) runs at `nice`: the nice value of each.
+fn assert_keeps_nice<S: AsRef<std::ffi::OsStr>>(
+    nice: i32,
+    name: &str,
+    args: &[S],
+    ready: &str,
+) -> Vec<(String, i32)> {
+    let nices = nices_under(nice, name, args, ready);
+    assert!(!nices.is_empty(), "{name}: no threads seen");
     assert!(
         nices.iter().all(|(_, n)| *n == nice),
-        "{what} started at nice {nice}: {nices:?}"
+        "{name} started at nice {nice}: {nices:?}"
     );
+    nices
 }
 
 #[test]
@@ -185,7 +201,7 @@ fn an_io_process_started_under_nice_keeps_it() {
     let instance = unique_instance("nio");
     let _clean = CleanOnDrop(instance.clone());
     // `--sched other` is plant-sim's default: the RT set-up applies SCHED_OTHER.
-    let nices = nices_under(
+    assert_keeps_nice(
         10,
         "plant-sim",
         &[
@@ -200,7 +216,6 @@ fn an_io_process_started_under_nice_keeps_it() {
         ],
         "pid ",
     );
-    assert_all_at(10, "plant-sim", &nices);
 }
 
 #[test]
@@ -208,12 +223,11 @@ fn rt_loop_with_sched_other_started_under_nice_keeps_it() {
     let _serial = serial();
     let instance = unique_instance("nrt");
     let _clean = CleanOnDrop(instance.clone());
-    let nices = nices_under(10, "rt-loop", &rt_loop_args(&instance, &[]), "started");
+    let nices = assert_keeps_nice(10, "rt-loop", &rt_loop_args(&instance, &[]), "started");
     assert!(
         nices.iter().any(|(t, _)| t == "rt-loop-rt"),
         "no RT thread among {nices:?}"
     );
-    assert_all_at(10, "rt-loop", &nices);
 }
 
 /// The reading "run.sh's nice 19 for the analyzer and the supervisor is
@@ -223,15 +237,13 @@ fn the_analyzer_and_the_supervisor_started_at_nice_19_keep_it() {
     let _serial = serial();
     let instance = unique_instance("nan");
     let _clean = CleanOnDrop(instance.clone());
-    let analyzer = nices_under(
+    assert_keeps_nice(
         19,
         "analyzer",
         &["live", "--instance", &instance, "--no-tui"],
         "",
     );
-    assert_all_at(19, "analyzer", &analyzer);
-    let supervisor = nices_under(19, "supervisor", &["--instance", &instance, "watch"], "");
-    assert_all_at(19, "supervisor", &supervisor);
+    assert_keeps_nice(19, "supervisor", &["--instance", &instance, "watch"], "");
 }
 
 /// What the I/O process does when its launcher's signals come fast: run.sh's
@@ -272,12 +284,13 @@ fn a_second_stop_signal_does_not_skip_the_io_process_zero_current() {
     io.signal(libc::SIGINT);
     io.signal(libc::SIGTERM);
     io.signal(libc::SIGCONT);
-    let status = io.wait_timeout(Duration::from_secs(10));
-    let log = read_log(dir, "io-driver-template");
-    assert_eq!(
-        status.and_then(|s| s.code()),
-        Some(0),
-        "SIGINT then SIGTERM: a clean stop (exit 0) with 0 A driven:\n{log}"
+    let log = assert_exits(
+        &mut io,
+        dir,
+        "io-driver-template",
+        Duration::from_secs(10),
+        0,
+        "SIGINT then SIGTERM: a clean stop with 0 A driven",
     );
     assert!(log.contains("actuator 0 A"), "{log}");
 }

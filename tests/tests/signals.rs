@@ -21,6 +21,10 @@ use testkit::{
     wait_for,
 };
 
+#[path = "common/process_exit.rs"]
+mod process_exit;
+use process_exit::assert_exits;
+
 struct Set {
     instance: String,
     dir: PathBuf,
@@ -90,21 +94,19 @@ fn start(tag: &str) -> Set {
 /// is left.
 fn assert_outputs_complete(set: &Set, what: &str) {
     let dir = &set.dir;
-    let t = recfile::read(&dir.join("io/record.npy")).unwrap();
-    println!("{what}: plant-sim record {} rows", t.rows());
-    assert_eq!(t.schema(), Some(&recfile::IO_RECORD), "{what}");
-    assert!(
-        t.rows() > 40_000,
-        "{what}: plant-sim recorded {} rows",
-        t.rows()
+    assert_recorded(
+        &dir.join("io/record.npy"),
+        &recfile::IO_RECORD,
+        40_000,
+        "plant-sim",
+        what,
     );
-    let t = recfile::read(&dir.join("analyzer.npy")).unwrap();
-    println!("{what}: analyzer record {} rows", t.rows());
-    assert_eq!(t.schema(), Some(&recfile::RECORDING), "{what}");
-    assert!(
-        t.rows() > 20_000,
-        "{what}: the analyzer recorded {} rows",
-        t.rows()
+    assert_recorded(
+        &dir.join("analyzer.npy"),
+        &recfile::RECORDING,
+        20_000,
+        "the analyzer",
+        what,
     );
     for (sub, program, names) in [
         (
@@ -138,6 +140,25 @@ fn assert_outputs_complete(set: &Set, what: &str) {
     assert!(partial.is_empty(), "{what}: left {partial:?}");
 }
 
+/// `who`'s recording at `path` reads back with `schema` and more than
+/// `more_than` rows.
+fn assert_recorded(
+    path: &Path,
+    schema: &'static recfile::Schema,
+    more_than: usize,
+    who: &str,
+    what: &str,
+) {
+    let t = recfile::read(path).unwrap();
+    println!("{what}: {who} record {} rows", t.rows());
+    assert_eq!(t.schema(), Some(schema), "{what}");
+    assert!(
+        t.rows() > more_than,
+        "{what}: {who} recorded {} rows",
+        t.rows()
+    );
+}
+
 fn walk(dir: &Path) -> Vec<PathBuf> {
     let mut out = Vec::new();
     for e in std::fs::read_dir(dir).into_iter().flatten().flatten() {
@@ -169,17 +190,7 @@ fn stop_with(tag: &str, signals: &[i32]) {
             }
             p.signal(sig);
         }
-        let status = p.wait_timeout(Duration::from_secs(20));
-        let log = read_log(&set.dir, who);
-        println!(
-            "{tag}: {who} {status:?}: {}",
-            log.trim().lines().last().unwrap_or("")
-        );
-        assert_eq!(
-            status.and_then(|s| s.code()),
-            Some(0),
-            "{tag}: {who} did not stop cleanly ({status:?})\n{log}"
-        );
+        assert_exits(p, &set.dir, who, Duration::from_secs(20), 0, tag);
     }
     // the I/O process drove 0 A before it ended
     let io_log = read_log(&set.dir, "plant-sim");
