@@ -931,6 +931,39 @@ mod tests {
         }
     }
 
+    /// Pushes the samples `seqs`, checking that none of them completes a file.
+    fn push_samples_completing_none(fr: &mut FlightRecorder, seqs: impl IntoIterator<Item = u64>) {
+        for seq in seqs {
+            assert!(
+                fr.push_sample(sample(seq)).is_none(),
+                "a file was completed at sample {seq}"
+            );
+        }
+    }
+
+    /// An empty directory `flight-<name>-<pid>` in the temporary directory, for one test.
+    fn empty_temp_dir(name: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("flight-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        dir
+    }
+
+    /// A recorder of 0.05 s (1000 samples at 20 kHz), 0.01 s after the event, writing into
+    /// `dir`.
+    fn small_recorder(dir: &Path) -> FlightRecorder {
+        FlightRecorder::new(FlightConfig {
+            seconds: 0.05,
+            after_seconds: 0.01,
+            dir: dir.to_path_buf(),
+            header: RecordingHeader {
+                sample_rate_hz: 20_000.0,
+                ..RecordingHeader::default()
+            },
+            ..FlightConfig::default()
+        })
+        .unwrap()
+    }
+
     #[test]
     fn the_fixed_ring_keeps_the_newest_in_order() {
         let mut ring = FixedRing::<u64>::new(3);
@@ -960,24 +993,10 @@ mod tests {
 
     #[test]
     fn a_trip_writes_the_window_around_it_once_the_after_part_came() {
-        let dir = std::env::temp_dir().join(format!("flight-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        let config = FlightConfig {
-            seconds: 0.05,
-            after_seconds: 0.01,
-            fs_hz: 20_000.0,
-            dir: dir.clone(),
-            header: RecordingHeader {
-                sample_rate_hz: 20_000.0,
-                ..RecordingHeader::default()
-            },
-            ..FlightConfig::default()
-        };
-        let mut fr = FlightRecorder::new(config).unwrap();
+        let dir = empty_temp_dir("trip");
+        let mut fr = small_recorder(&dir);
         assert_eq!(fr.samples.capacity(), 1000);
-        for seq in 1..=3000 {
-            assert!(fr.push_sample(sample(seq)).is_none());
-        }
+        push_samples_completing_none(&mut fr, 1..=3000);
         fr.push_event(&LoopEvent {
             event_seq: 1,
             kind: EventKind::Trip.into(),
@@ -988,9 +1007,7 @@ mod tests {
             ..LoopEvent::default()
         });
         assert_eq!(fr.pending(), Some(Cause::Trip));
-        for seq in 3001..3200 {
-            assert!(fr.push_sample(sample(seq)).is_none());
-        }
+        push_samples_completing_none(&mut fr, 3001..3200);
         let written = fr
             .push_sample(sample(3200))
             .expect("the after-window is complete");
@@ -1049,42 +1066,38 @@ mod tests {
     /// A recorder of 0.05 s (1000 samples), 0.01 s after the event, that has seen rt-loop's
     /// histograms: intervals of 20 ms (sample times `seq · 50 µs`), two names each.
     fn recorder_with_histograms(dir: &Path) -> FlightRecorder {
-        let mut fr = FlightRecorder::new(FlightConfig {
-            seconds: 0.05,
-            after_seconds: 0.01,
-            dir: dir.to_path_buf(),
-            header: RecordingHeader {
-                sample_rate_hz: 20_000.0,
-                ..RecordingHeader::default()
-            },
-            ..FlightConfig::default()
-        })
-        .unwrap();
+        let mut fr = small_recorder(dir);
         for seq in 1..=3000 {
             assert!(fr.push_sample(sample(seq)).is_none());
             // An interval ends every 400 samples (20 ms).
             if seq % 400 == 0 {
-                let k = seq / 400;
-                for name in NAMES {
-                    fr.push_histogram(&interval(k, name, (seq - 400) * 50_000, seq * 50_000, 400));
-                }
+                push_intervals(&mut fr, seq / 400, seq);
             }
         }
         fr
     }
 
+    /// Interval `interval_seq` of both histograms ([`NAMES`]): the 400 samples (20 ms) up to
+    /// sample `last_seq`.
+    fn push_intervals(fr: &mut FlightRecorder, interval_seq: u64, last_seq: u64) {
+        for name in NAMES {
+            fr.push_histogram(&interval(
+                interval_seq,
+                name,
+                (last_seq - 400) * 50_000,
+                last_seq * 50_000,
+                400,
+            ));
+        }
+    }
+
     #[test]
     fn an_event_file_waits_for_the_histogram_covering_its_window_and_holds_those_of_its_window() {
-        let dir = std::env::temp_dir().join(format!("flight-hist-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let dir = empty_temp_dir("hist");
         let mut fr = recorder_with_histograms(&dir);
         let (path, _) = fr.trigger(Cause::Trip, 3000);
-        for seq in 3001..=3200 {
-            assert!(
-                fr.push_sample(sample(seq)).is_none(),
-                "waits for its histograms"
-            );
-        }
+        // The window is complete at 3200: it waits for its histograms.
+        push_samples_completing_none(&mut fr, 3001..=3200);
         // The samples are written, under the temporary name until it is closed.
         assert!(!path.exists());
         assert_eq!(fr.pending(), Some(Cause::Trip));
@@ -1095,9 +1108,7 @@ mod tests {
             "the interval has not come"
         );
         // The interval covering samples 2801..=3200 (its end is the window's last sample).
-        for name in NAMES {
-            fr.push_histogram(&interval(8, name, 2800 * 50_000, 3200 * 50_000, 400));
-        }
+        push_intervals(&mut fr, 8, 3200);
         assert!(
             fr.poll(t0 + 500_000_001).is_none(),
             "one poll for the rest of the interval"
@@ -1139,13 +1150,10 @@ mod tests {
 
     #[test]
     fn an_event_file_is_closed_after_the_wait_when_its_histogram_does_not_come() {
-        let dir = std::env::temp_dir().join(format!("flight-wait-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let dir = empty_temp_dir("wait");
         let mut fr = recorder_with_histograms(&dir);
         let (path, _) = fr.trigger(Cause::Snapshot, 3000);
-        for seq in 3001..=3200 {
-            assert!(fr.push_sample(sample(seq)).is_none());
-        }
+        push_samples_completing_none(&mut fr, 3001..=3200);
         let t0 = 5_000_000_000;
         assert!(fr.poll(t0).is_none());
         let wait = HISTOGRAM_WAIT.as_nanos() as u64;
@@ -1163,8 +1171,7 @@ mod tests {
 
     #[test]
     fn a_window_completed_while_a_file_waits_closes_that_file_first() {
-        let dir = std::env::temp_dir().join(format!("flight-two-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let dir = empty_temp_dir("two");
         let mut fr = recorder_with_histograms(&dir);
         let (first, _) = fr.trigger(Cause::Trip, 3000);
         for seq in 3001..=3200 {
@@ -1172,9 +1179,7 @@ mod tests {
         }
         let (second, _) = fr.trigger(Cause::Snapshot, 3300);
         assert_ne!(first, second);
-        for seq in 3201..=3499 {
-            assert!(fr.push_sample(sample(seq)).is_none());
-        }
+        push_samples_completing_none(&mut fr, 3201..=3499);
         // The second window is complete: the first file is closed (taken later), the
         // second waits.
         assert!(fr.push_sample(sample(3500)).is_none());
@@ -1194,8 +1199,7 @@ mod tests {
 
     #[test]
     fn a_window_ended_by_silence_waits_for_its_histograms_too() {
-        let dir = std::env::temp_dir().join(format!("flight-end-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let dir = empty_temp_dir("end");
         let mut fr = recorder_with_histograms(&dir);
         let (path, _) = fr.trigger(Cause::SensorLoss, 0);
         assert!(fr.awaits_samples());
@@ -1205,9 +1209,7 @@ mod tests {
             "waits for the interval covering sample 3000"
         );
         assert!(!fr.awaits_samples() && fr.pending() == Some(Cause::SensorLoss));
-        for name in NAMES {
-            fr.push_histogram(&interval(8, name, 2800 * 50_000, 3200 * 50_000, 400));
-        }
+        push_intervals(&mut fr, 8, 3200);
         assert!(fr.poll(7).is_none());
         let written = fr.poll(8).expect("closed once the interval came");
         assert_eq!(written.result.unwrap(), 1000);
@@ -1241,12 +1243,7 @@ mod tests {
 
     #[test]
     fn a_burst_of_stalls_triggers_and_single_ones_do_not() {
-        let config = FlightConfig {
-            miss_burst: 3,
-            dir: std::env::temp_dir(),
-            ..FlightConfig::default()
-        };
-        let mut fr = FlightRecorder::new(config).unwrap();
+        let mut fr = burst_recorder(3);
         let stall = |seq: u64, time_ns: u64| LoopEvent {
             kind: EventKind::Stall.into(),
             first_seq: seq,
@@ -1445,17 +1442,20 @@ mod tests {
 
     #[test]
     fn bad_settings_are_refused_naming_the_flag() {
-        let e = FlightRecorder::new(FlightConfig {
+        let no_window = FlightConfig {
             seconds: 0.0,
             ..FlightConfig::default()
-        })
-        .unwrap_err();
-        assert!(e.contains("--flight-seconds"), "{e}");
-        let e = FlightRecorder::new(FlightConfig {
+        };
+        let after_longer_than_window = FlightConfig {
             after_seconds: 20.0,
             ..FlightConfig::default()
-        })
-        .unwrap_err();
-        assert!(e.contains("--flight-after"), "{e}");
+        };
+        for (config, flag) in [
+            (no_window, "--flight-seconds"),
+            (after_longer_than_window, "--flight-after"),
+        ] {
+            let e = FlightRecorder::new(config).unwrap_err();
+            assert!(e.contains(flag), "{e}");
+        }
     }
 }
