@@ -36,6 +36,21 @@ impl Set {
             read_log(&self.dir, "plant-sim")
         )
     }
+
+    /// Waits up to `within` for the experiment to end, prints the logs and
+    /// asserts that it exited with `code` (else fails saying `failure`): the
+    /// logs.
+    fn assert_experiment_exits(&mut self, within: Duration, code: i32, failure: &str) -> String {
+        let status = self.sup.wait_timeout(within);
+        let logs = self.logs();
+        println!("{logs}");
+        assert_eq!(
+            status.and_then(|s| s.code()),
+            Some(code),
+            "{failure}\n{logs}"
+        );
+        logs
+    }
 }
 
 /// The set in real time, the experiment started, and running its tracking
@@ -88,13 +103,10 @@ fn the_io_process_killed_mid_experiment_leaves_the_loop_off() {
     let _serial = serial();
     let mut set = start_in_tracking("expkill");
     set.io.kill_now();
-    let status = set.sup.wait_timeout(Duration::from_secs(60));
-    let logs = set.logs();
-    println!("{logs}");
-    assert_eq!(
-        status.and_then(|s| s.code()),
-        Some(5),
-        "the experiment did not stop on the lost telemetry\n{logs}"
+    let logs = set.assert_experiment_exits(
+        Duration::from_secs(60),
+        5,
+        "the experiment did not stop on the lost telemetry",
     );
     let v = status_json(&set.instance).1;
     assert_eq!(
@@ -117,13 +129,10 @@ fn a_signal_to_the_experiment_leaves_the_loop_in_analyze() {
     // a second signal (as after a Ctrl-C on run.sh) waits for the safe mode
     std::thread::sleep(Duration::from_millis(3));
     set.sup.signal(libc::SIGINT);
-    let status = set.sup.wait_timeout(Duration::from_secs(30));
-    let logs = set.logs();
-    println!("{logs}");
-    assert_eq!(
-        status.and_then(|s| s.code()),
-        Some(6),
-        "the experiment did not stop cleanly on SIGTERM\n{logs}"
+    let logs = set.assert_experiment_exits(
+        Duration::from_secs(30),
+        6,
+        "the experiment did not stop cleanly on SIGTERM",
     );
     let v = status_json(&set.instance).1;
     // Left in analyze; on a loaded machine a stall in analyze may since have
