@@ -20,6 +20,10 @@ use testkit::{
     unique_instance, wait_for, workspace,
 };
 
+#[path = "common/process_exit.rs"]
+mod process_exit;
+use process_exit::assert_exits;
+
 /// The paper's config with `from` replaced by `to` (the text must occur).
 fn edited(from: &str, to: &str) -> String {
     let text = std::fs::read_to_string(workspace().join("config/paper.toml")).expect("paper.toml");
@@ -426,8 +430,15 @@ impl RunningSet {
         Self(set)
     }
 
-    fn supervisor(&self, args: &[&str]) -> (i32, String) {
-        self.0.supervisor(args)
+    /// `supervisor ARGS`, which must exit `code` with each of `named` in
+    /// its output (printed).
+    fn supervisor_exits(&self, args: &[&str], code: i32, named: &[&str]) {
+        let (got, out) = self.0.supervisor(args);
+        println!("supervisor {args:?}: exit {got}: {out}");
+        assert_eq!(got, code, "supervisor {args:?}: {out}");
+        for n in named {
+            assert!(out.contains(n), "supervisor {args:?}: `{n}` not in\n{out}");
+        }
     }
 
     /// (mode, accepted, rejected) and rt-loop's `status_seq` of the status
@@ -485,6 +496,29 @@ impl Drop for RunningSet {
     }
 }
 
+/// The supervisor's `mode identify` with an `excitation` of `amplitude_um`
+/// over `band` (`LOW,HIGH` in Hz), then `extra`.
+fn identify_request<'a>(
+    excitation: &'a str,
+    amplitude_um: &'a str,
+    band: &'a str,
+    extra: &[&'a str],
+) -> Vec<&'a str> {
+    [
+        "mode",
+        "identify",
+        "--excitation",
+        excitation,
+        "--amplitude-um",
+        amplitude_um,
+        "--band",
+        band,
+    ]
+    .into_iter()
+    .chain(extra.iter().copied())
+    .collect()
+}
+
 #[test]
 fn refused_requests_change_nothing_on_a_running_set() {
     let _serial = serial();
@@ -493,12 +527,10 @@ fn refused_requests_change_nothing_on_a_running_set() {
     assert_eq!(before.0, "off");
     // illegal transition: off → track (tracking starts only from a settled
     // analyze or identify): refused by the supervisor, nothing sent
-    let (code, out) = set.supervisor(&["mode", "track"]);
-    println!("off → track: exit {code}: {out}");
-    assert_eq!(code, 1, "{out}");
-    assert!(
-        out.contains("refused by the supervisor") && out.contains("off → track"),
-        "{out}"
+    set.supervisor_exits(
+        &["mode", "track"],
+        1,
+        &["refused by the supervisor", "off → track"],
     );
     assert_eq!(
         set.fresh_state(),
@@ -506,23 +538,13 @@ fn refused_requests_change_nothing_on_a_running_set() {
         "a refused request changed the loop"
     );
 
-    let (code, out) = set.supervisor(&["mode", "analyze"]);
-    assert_eq!(code, 0, "{out}");
+    set.supervisor_exits(&["mode", "analyze"], 0, &[]);
     let before = set.fresh_state();
     assert_eq!(before.0, "analyze", "{}", read_log(&set.0.dir, "rt-loop"));
     // unknown mode: bad input, nothing sent
-    let (code, out) = set.supervisor(&["mode", "tracking"]);
-    println!("mode tracking: exit {code}: {out}");
-    assert_eq!(code, 2, "{out}");
-    assert!(
-        out.contains("tracking") && out.contains("track-peaks"),
-        "{out}"
-    );
+    set.supervisor_exits(&["mode", "tracking"], 2, &["tracking", "track-peaks"]);
     // peaks on outside tracking: not in the table either
-    let (code, out) = set.supervisor(&["peaks", "on"]);
-    println!("analyze → peaks on: exit {code}: {out}");
-    assert_eq!(code, 1, "{out}");
-    assert!(out.contains("refused by the supervisor"), "{out}");
+    set.supervisor_exits(&["peaks", "on"], 1, &["refused by the supervisor"]);
     // nothing of these reached rt-loop
     let after = set.fresh_state();
     assert_eq!(after, before, "a refused request changed the loop");
@@ -530,46 +552,27 @@ fn refused_requests_change_nothing_on_a_running_set() {
     // an excitation that would saturate the current: refused by rt-loop (the
     // supervisor passes it on; rt-loop's check is the one that knows the
     // controller's gain over the band), counted as rejected, mode unchanged
-    let (code, out) = set.supervisor(&[
-        "mode",
-        "identify",
-        "--excitation",
-        "multisine",
-        "--amplitude-um",
-        "1",
-        "--band",
-        "10,5000",
-    ]);
-    println!("saturating excitation: exit {code}: {out}");
-    assert_eq!(code, 1, "{out}");
-    assert!(
-        out.contains("excitation would saturate the current") && out.contains("A limit"),
-        "{out}"
+    set.supervisor_exits(
+        &identify_request("multisine", "1", "10,5000", &[]),
+        1,
+        &["excitation would saturate the current", "A limit"],
     );
     let after = set.fresh_state();
     assert_eq!(after.0, before.0, "mode changed");
     assert_eq!(after.1, before.1, "accepted count changed");
     assert_eq!(after.2, before.2 + 1, "the refusal is counted once");
     // a band above Nyquist: the same
-    let (code, out) = set.supervisor(&[
-        "mode",
-        "identify",
-        "--excitation",
-        "chirp",
-        "--amplitude-um",
-        "0.01",
-        "--band",
-        "10,12000",
-    ]);
-    assert_eq!(code, 1, "{out}");
-    assert!(out.contains("excitation band must satisfy"), "{out}");
+    set.supervisor_exits(
+        &identify_request("chirp", "0.01", "10,12000", &[]),
+        1,
+        &["excitation band must satisfy"],
+    );
     let after = set.fresh_state();
     assert_eq!((after.0.clone(), after.1), (before.0.clone(), before.1));
     assert_eq!(after.2, before.2 + 2);
 
     // and a valid request still works afterwards
-    let (code, out) = set.supervisor(&["mode", "off"]);
-    assert_eq!(code, 0, "{out}");
+    set.supervisor_exits(&["mode", "off"], 0, &[]);
     assert!(wait_for(Duration::from_secs(5), || set.state().0 == "off"));
 }
 
@@ -665,8 +668,7 @@ fn send_raw(instance: &str, request: bus::ModeRequest) -> Option<bus::ModeRespon
 fn a_request_with_an_unbounded_count_is_refused_and_changes_nothing() {
     let _serial = serial();
     let set = RunningSet::start("lines");
-    let (code, out) = set.supervisor(&["mode", "analyze"]);
-    assert_eq!(code, 0, "{out}");
+    set.supervisor_exits(&["mode", "analyze"], 0, &[]);
     let before = set.fresh_state();
     assert_eq!(before.0, "analyze");
     let bound = format!(
@@ -675,21 +677,11 @@ fn a_request_with_an_unbounded_count_is_refused_and_changes_nothing() {
     );
 
     // the supervisor refuses it as bad input and sends nothing
-    let (code, out) = set.supervisor(&[
-        "mode",
-        "identify",
-        "--excitation",
-        "multisine",
-        "--amplitude-um",
-        "0.001",
-        "--band",
-        "200,5000",
-        "--lines",
-        "4294967295",
-    ]);
-    println!("supervisor, lines = u32::MAX: exit {code}: {out}");
-    assert_eq!(code, 2, "{out}");
-    assert!(out.contains(&bound), "{out}");
+    set.supervisor_exits(
+        &identify_request("multisine", "0.001", "200,5000", &["--lines", "4294967295"]),
+        2,
+        &[&bound],
+    );
     // (the counts, not the mode: a loaded machine can stall this untuned
     // set into a sensor-loss trip, which is not what is under test)
     let after = set.fresh_state();
@@ -798,17 +790,7 @@ fn rt_loop_refuses_an_io_process_of_another_rate_or_current_limit() {
             );
             io = Some(Proc::spawn("plant-sim", &io_args, &dir));
         }
-        let status = rt.wait_timeout(Duration::from_secs(10));
-        let log = read_log(&dir, "rt-loop");
-        println!(
-            "{what}: rt-loop {status:?}: {}",
-            log.trim().lines().last().unwrap_or("")
-        );
-        assert_eq!(
-            status.and_then(|s| s.code()),
-            Some(1),
-            "{what}: rt-loop ran with it\n{log}"
-        );
+        let log = assert_exits(&mut rt, &dir, "rt-loop", Duration::from_secs(10), 1, what);
         for n in named {
             assert!(log.contains(n), "{what}: `{n}` not in\n{log}");
         }

@@ -21,25 +21,14 @@ use testkit::{
     wait_for,
 };
 
+#[path = "common/test_io.rs"]
+mod test_io;
+use test_io::TestIo;
+
 /// The test as the I/O process of one rt-loop (started in `analyze`), in
 /// lockstep: each sample is answered before the next goes out, so no
 /// timing is involved and rt-loop applies no sensor timeout.
-struct FakeIo(IoPeer);
-
-impl std::ops::Deref for FakeIo {
-    type Target = IoPeer;
-    fn deref(&self) -> &IoPeer {
-        &self.0
-    }
-}
-
-impl std::ops::DerefMut for FakeIo {
-    fn deref_mut(&mut self) -> &mut IoPeer {
-        &mut self.0
-    }
-}
-
-impl FakeIo {
+impl TestIo {
     fn start(tag: &str) -> Self {
         Self(IoPeer::start(tag, &[]))
     }
@@ -106,7 +95,7 @@ impl FakeIo {
 /// actuator is safe within one period of the reading; the loop stays off.
 fn assert_trips(name: &str, distance_um: f64, flags: SensorFlags, message: &str) {
     let _serial = serial();
-    let mut io = FakeIo::start(name);
+    let mut io = TestIo::start(name);
     io.warm_up();
     let c = io.next(distance_um, flags);
     println!("{name}: reading {distance_um} flags {flags:?} answered with {c:?}");
@@ -189,7 +178,7 @@ fn a_reading_flagged_as_a_sensor_fault_trips_within_the_same_step() {
 #[test]
 fn repeated_and_older_sample_numbers_are_not_answered() {
     let _serial = serial();
-    let mut io = FakeIo::start("seq");
+    let mut io = TestIo::start("seq");
     io.warm_up();
     let last = io.seq;
     // the same number again, an older one, and 0: none is answered (a
@@ -224,7 +213,7 @@ fn repeated_and_older_sample_numbers_are_not_answered() {
 #[test]
 fn a_second_writer_is_refused_on_every_service_of_a_running_instance() {
     let _serial = serial();
-    let io = FakeIo::start("two");
+    let io = TestIo::start("two");
     let rogue = Bus::open(&io.instance, Role::Tool).expect("a tool node");
     let err = rogue.sensor_publisher().unwrap_err().to_string();
     println!("second sensor publisher: {err}");

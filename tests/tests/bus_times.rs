@@ -18,23 +18,12 @@ use bus::{ActuatorCommand, CommandFlags, Mode, SensorFlags, SensorSample};
 use testkit::io_peer::{IoPeer, assert_answers_of_an_in_process_controller};
 use testkit::{serial, status_json, wait_for};
 
+#[path = "common/test_io.rs"]
+mod test_io;
+use test_io::TestIo;
+
 /// The test as the I/O process of one rt-loop in real time.
-struct RealTimeIo(IoPeer);
-
-impl std::ops::Deref for RealTimeIo {
-    type Target = IoPeer;
-    fn deref(&self) -> &IoPeer {
-        &self.0
-    }
-}
-
-impl std::ops::DerefMut for RealTimeIo {
-    fn deref_mut(&mut self) -> &mut IoPeer {
-        &mut self.0
-    }
-}
-
-impl RealTimeIo {
+impl TestIo {
     fn start(tag: &str, wait: &str) -> Self {
         Self(IoPeer::start(tag, &["--wait", wait]))
     }
@@ -112,7 +101,7 @@ impl RealTimeIo {
 #[test]
 fn a_sample_from_the_far_future_neither_hangs_rt_loop_nor_keeps_it_from_stopping() {
     let _serial = serial();
-    let mut io = RealTimeIo::start("farfut", "sleep-spin");
+    let mut io = TestIo::start("farfut", "sleep-spin");
     io.run(2000);
     io.seq += 1;
     let far = u64::MAX - 1;
@@ -152,7 +141,7 @@ fn a_sample_from_the_far_future_neither_hangs_rt_loop_nor_keeps_it_from_stopping
 #[test]
 fn a_short_sensor_loss_is_resumed_as_is_and_a_long_one_trips() {
     let _serial = serial();
-    let mut io = RealTimeIo::start("senloss", "spin");
+    let mut io = TestIo::start("senloss", "spin");
     io.run(2000);
 
     // short loss: 30 ms without a sample
