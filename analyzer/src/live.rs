@@ -543,6 +543,37 @@ pub(crate) fn sleep_rest_of(period: Duration, since: Instant) {
     }
 }
 
+/// Something a polling loop does every `period` (redraw, publish): due at most once per poll,
+/// and after a stall longer than a period it is next due a whole period after that poll,
+/// not in a burst of catch-ups.
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct Periodic {
+    next: Instant,
+    period: Duration,
+}
+
+impl Periodic {
+    /// First due at `first`, then every `period`.
+    pub(crate) fn starting_at(first: Instant, period: Duration) -> Self {
+        Self {
+            next: first,
+            period,
+        }
+    }
+
+    /// Whether it is due at the poll of `now`; if so, when it is next due moves on.
+    pub(crate) fn due(&mut self, now: Instant) -> bool {
+        if now < self.next {
+            return false;
+        }
+        self.next += self.period;
+        if self.next < now {
+            self.next = now + self.period;
+        }
+        true
+    }
+}
+
 // ---------------------------------------------------------------------------
 // analyzer record
 // ---------------------------------------------------------------------------
@@ -1051,27 +1082,42 @@ mod tests {
     }
 
     #[test]
+    fn a_periodic_job_is_due_once_per_period_and_not_in_a_burst_after_a_stall() {
+        let start = Instant::now();
+        let ms = Duration::from_millis;
+        let mut job = Periodic::starting_at(start + ms(250), ms(250));
+        assert!(!job.due(start));
+        assert!(job.due(start + ms(250)));
+        assert!(!job.due(start + ms(260)), "once per period");
+        assert!(job.due(start + ms(510)));
+        assert!(!job.due(start + ms(749)));
+        assert!(
+            job.due(start + ms(755)),
+            "on the period's grid, not 250 ms after a late poll"
+        );
+        // A stall of 2 s: due once, then a whole period after that poll.
+        assert!(job.due(start + ms(2_750)));
+        assert!(!job.due(start + ms(2_900)));
+        assert!(job.due(start + ms(3_000)));
+    }
+
+    #[test]
     fn config_validation_names_the_flag() {
-        let bad = LiveConfig {
+        let nperseg_too_large = LiveConfig {
             nperseg: 8192,
             ..LiveConfig::default()
         };
-        assert!(
-            bad.validate()
-                .unwrap_err()
-                .to_string()
-                .contains("--nperseg")
-        );
-        let bad = LiveConfig {
+        let no_ring = LiveConfig {
             ring_seconds: 0.0,
             ..LiveConfig::default()
         };
-        assert!(
-            bad.validate()
-                .unwrap_err()
-                .to_string()
-                .contains("--ring-seconds")
-        );
+        for (bad, flag) in [
+            (nperseg_too_large, "--nperseg"),
+            (no_ring, "--ring-seconds"),
+        ] {
+            let message = bad.validate().unwrap_err().to_string();
+            assert!(message.contains(flag), "{message}");
+        }
         assert_eq!(LiveConfig::default().ring_capacity(), 1_200_000);
     }
 

@@ -2,7 +2,7 @@
 //! with the terminal view or a status line per second. The top of the
 //! analyzer's live side: it uses `session` and `tui`, nothing uses it.
 
-use crate::live::{CpuMeter, LiveConfig, LiveError, POLL_INTERVAL, sleep_rest_of};
+use crate::live::{CpuMeter, LiveConfig, LiveError, POLL_INTERVAL, Periodic, sleep_rest_of};
 use crate::session::LiveSession;
 use std::fmt;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -78,18 +78,14 @@ pub fn run_live(options: &LiveOptions, stop: &AtomicBool) -> Result<LiveSummary,
     } else {
         crate::tui::REFRESH
     };
-    let mut next_output = Instant::now() + refresh;
+    let mut output = Periodic::starting_at(Instant::now() + refresh, refresh);
     let result = loop {
         let poll = Instant::now();
         if let Err(e) = session.poll() {
             break Err(e);
         }
         cpu.update();
-        if poll >= next_output {
-            next_output += refresh;
-            if next_output < poll {
-                next_output = poll + refresh;
-            }
+        if output.due(poll) {
             match &mut terminal {
                 None => println!("{}", session.status_line(&cpu)),
                 Some(t) => {

@@ -23,7 +23,7 @@
 //! cookie: another site's page in the same browser cannot send it). Binding to anything
 //! but loopback prints a warning that names what is exposed.
 
-use crate::live::{CpuMeter, LiveConfig, LiveError, POLL_INTERVAL, sleep_rest_of};
+use crate::live::{CpuMeter, LiveConfig, LiveError, POLL_INTERVAL, Periodic, sleep_rest_of};
 use crate::session::{LiveSession, mode_name};
 use axum::Router;
 use axum::extract::{Query, State};
@@ -339,18 +339,14 @@ pub fn run_serve(options: &WebOptions, stop: &AtomicBool) -> Result<WebSummary, 
     let deadline = options
         .duration
         .map(|d| session.started + Duration::from_secs_f64(d));
-    let mut next_publish = Instant::now();
+    let mut publish = Periodic::starting_at(Instant::now(), PUBLISH_INTERVAL);
     let result = loop {
         let poll = Instant::now();
         if let Err(e) = session.poll() {
             break Err(e);
         }
         cpu.update();
-        if poll >= next_publish {
-            next_publish += PUBLISH_INTERVAL;
-            if next_publish < poll {
-                next_publish = poll + PUBLISH_INTERVAL;
-            }
+        if publish.due(poll) {
             if supervisor.is_none() {
                 supervisor = supervisor::Supervisor::connect(&options.config.instance).ok();
             }
