@@ -114,8 +114,12 @@ pub fn answer(
         *out = AnalysisResponse::refused(request, status, message);
     };
     let invalid = AnalysisStatus::InvalidRequest;
+    // A field whose wire value names no choice the contract has.
+    let refuse_unknown = |out: &mut AnalysisResponse, field: &str, value: u32| {
+        refuse(out, invalid, &format!("unknown {field} {value}"));
+    };
     let Ok(kind) = request.kind() else {
-        return refuse(out, invalid, &format!("unknown kind {}", request.kind));
+        return refuse_unknown(out, "kind", request.kind);
     };
     if kind == AnalysisKind::Snapshot {
         return refuse(
@@ -125,24 +129,16 @@ pub fn answer(
         );
     }
     let Ok(window_kind) = request.window() else {
-        return refuse(out, invalid, &format!("unknown window {}", request.window));
+        return refuse_unknown(out, "window", request.window);
     };
     let Ok(sw) = request.spectral_window() else {
-        return refuse(
-            out,
-            invalid,
-            &format!("unknown spectral_window {}", request.spectral_window),
-        );
+        return refuse_unknown(out, "spectral_window", request.spectral_window);
     };
     let Ok(signal) = request.signal() else {
-        return refuse(out, invalid, &format!("unknown signal {}", request.signal));
+        return refuse_unknown(out, "signal", request.signal);
     };
     let Ok(frf_output) = request.frf_output() else {
-        return refuse(
-            out,
-            invalid,
-            &format!("unknown frf_output {}", request.frf_output),
-        );
+        return refuse_unknown(out, "frf_output", request.frf_output);
     };
     let nperseg = request.nperseg as usize;
     if nperseg == 1 || nperseg > ANALYSIS_MAX_NPERSEG {

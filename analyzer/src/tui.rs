@@ -188,6 +188,16 @@ fn us(ns: u64) -> String {
     }
 }
 
+/// `points` as a line of braille dots in `color`.
+fn line<'a>(name: &'a str, color: Color, points: &'a [(f64, f64)]) -> Dataset<'a> {
+    Dataset::default()
+        .name(name)
+        .marker(Marker::Braille)
+        .graph_type(GraphType::Line)
+        .style(Style::default().fg(color))
+        .data(points)
+}
+
 fn timing_row<'a>(name: &'a str, t: Option<&TimingStats>) -> Row<'a> {
     let cells = match t {
         Some(t) => vec![
@@ -321,7 +331,6 @@ impl View<'_> {
     }
 
     fn psd_chart(&self, frame: &mut Frame, area: ratatui::layout::Rect) {
-        let (x_lo, x_hi) = self.x_bounds();
         let (mut y_lo, mut y_hi) = self
             .psd
             .iter()
@@ -336,46 +345,46 @@ impl View<'_> {
             .into_iter()
             .map(|e| Span::raw(format!("1e{}", e as i32)))
             .collect();
-        let data = Dataset::default()
-            .name("PSD")
-            .marker(Marker::Braille)
-            .graph_type(GraphType::Line)
-            .style(Style::default().fg(Color::Yellow))
-            .data(self.psd);
-        let chart = Chart::new(vec![data])
-            .block(
-                Block::default()
-                    .borders(Borders::ALL)
-                    .title(" PSD of the measurement (nm²/Hz) vs f (Hz), log-log "),
-            )
-            .x_axis(self.x_axis(x_lo, x_hi))
-            .y_axis(Axis::default().bounds([y_lo, y_hi]).labels(y_labels))
-            .legend_position(None);
-        frame.render_widget(chart, area);
+        self.frequency_chart(
+            frame,
+            area,
+            " PSD of the measurement (nm²/Hz) vs f (Hz), log-log ",
+            line("PSD", Color::Yellow, self.psd),
+            Axis::default().bounds([y_lo, y_hi]).labels(y_labels),
+        );
     }
 
     fn cumulative_chart(&self, frame: &mut Frame, area: ratatui::layout::Rect) {
-        let (x_lo, x_hi) = self.x_bounds();
         let top = self.cumulative.last().map_or(1.0, |p| p.1).max(1e-12);
-        let data = Dataset::default()
-            .name("cumulative")
-            .marker(Marker::Braille)
-            .graph_type(GraphType::Line)
-            .style(Style::default().fg(Color::Cyan))
-            .data(self.cumulative);
         let labels = vec![
             Span::raw("0"),
             Span::raw(format!("{:.3}", top / 2.0)),
             Span::raw(format!("{top:.3}")),
         ];
-        let chart = Chart::new(vec![data])
-            .block(
-                Block::default()
-                    .borders(Borders::ALL)
-                    .title(" cumulative PSD (nm²) vs f (Hz), log-x; the end is rms² "),
-            )
+        self.frequency_chart(
+            frame,
+            area,
+            " cumulative PSD (nm²) vs f (Hz), log-x; the end is rms² ",
+            line("cumulative", Color::Cyan, self.cumulative),
+            Axis::default().bounds([0.0, top]).labels(labels),
+        );
+    }
+
+    /// A chart of `line` against the log frequency axis of the PSD's bins, in a box titled
+    /// `title`, with no legend (the title says what the line is).
+    fn frequency_chart(
+        &self,
+        frame: &mut Frame,
+        area: ratatui::layout::Rect,
+        title: &str,
+        line: Dataset,
+        y_axis: Axis,
+    ) {
+        let (x_lo, x_hi) = self.x_bounds();
+        let chart = Chart::new(vec![line])
+            .block(Block::default().borders(Borders::ALL).title(title))
             .x_axis(self.x_axis(x_lo, x_hi))
-            .y_axis(Axis::default().bounds([0.0, top]).labels(labels))
+            .y_axis(y_axis)
             .legend_position(None);
         frame.render_widget(chart, area);
     }
