@@ -12,9 +12,7 @@
 # does; under `target/release/rt-tune hold --shield-core 1 -- bench/analyzer_kill.sh`
 # rt-loop then starts in $NANOTRACK_RT_CPUSET, the cpuset with core 1, and
 # everything else (analyzer included) runs on core 0.
-set -euo pipefail
-source "$(dirname "$0")/machine-lock.sh"
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/prelude.sh"
 seconds=${1:-20}
 rounds=${2:-3}
 out=${3:-out/analyzer-kill}

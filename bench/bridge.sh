@@ -10,9 +10,7 @@
 # published, what it dropped at its own queue per key, and its CPU; compare the two kinds
 # with the spread within one kind.
 #   bench/bridge.sh [SECONDS] [ROUNDS] [OUT]      TUNE=--no-tune  CONNECT=ENDPOINT
-set -euo pipefail
-source "$(dirname "$0")/machine-lock.sh"
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/prelude.sh"
 seconds=${1:-30}
 rounds=${2:-3}
 out=${3:-out/bridge-bench}

@@ -22,9 +22,7 @@
 #   --rounds N     interleaved rounds (default 3)
 #
 # Exit status: 0 done; 1 a stage failed; 2 bad arguments.
-set -euo pipefail
-source "$(dirname "$0")/machine-lock.sh"
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/prelude.sh"
 seconds=5 rounds=3 margin=20 json="" out=out/cpu-bill
 need() { [ $# -ge 2 ] || { echo "bench/cpu-bill.sh: $1 needs a value" >&2; exit 2; }; }
 while [ $# -gt 0 ]; do

@@ -14,9 +14,7 @@
 #    each command chooses the trace. Prints the experiment's table; exit
 #    status is run.sh's.
 # --seed N records with another disturbance seed than config/paper.toml's.
-set -euo pipefail
-source "$(dirname "$0")/machine-lock.sh"
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/prelude.sh"
 
 pace=--lockstep seed="" seconds=110 out=out/io-replay
 while [ $# -gt 0 ]; do
@@ -25,7 +23,7 @@ while [ $# -gt 0 ]; do
     --seed) seed="--seed $2"; shift ;;
     --seconds) seconds="$2"; shift ;;
     --out) out="$2"; shift ;;
-    -h|--help) sed -n '2,18p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,16p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "io-replay.sh: unknown argument '$1'" >&2; exit 2 ;;
   esac
   shift

@@ -50,9 +50,7 @@
 #
 # Exit status: 0 done (targets are reported, not enforced); 1 a stage failed;
 # 2 bad arguments or cyclictest cannot be installed.
-set -euo pipefail
-source "$(dirname "$0")/machine-lock.sh"
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/prelude.sh"
 
 usage() { sed -n '2,52p' "$0" | sed 's/^# \{0,1\}//'; }
 seconds=5 rounds=3 json="" tune=0 wait=spin margin=20 io_sched=other io_core=0 rt_core=1 out=out/latency plot=1

@@ -4,9 +4,7 @@
 # of simulated time); prints wall time and the multiple of real time.
 # The in-process figure is the criterion bench `lockstep_one_second`
 # (cargo bench -p control --bench controller_step).
-set -euo pipefail
-source "$(dirname "$0")/machine-lock.sh"
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/prelude.sh"
 samples=${1:-1000000}
 cargo build --release -p rt-loop -p plant-sim --quiet
 instance="lsbench$$"

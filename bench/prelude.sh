@@ -1,7 +1,9 @@
 # shellcheck shell=bash
-# Sourced first by every benchmark (before its `cd`): runs the benchmark under the
-# machine lock, /tmp/nanotrack-machine.lock (testkit's MACHINE_LOCK, the lock rt-tune's
-# own tests take). Two benchmarks, or a benchmark and a tuned test, then never overlap:
+# Sourced first by every benchmark: bash's strict mode, the machine lock, and the
+# workspace root as the working directory.
+#
+# The benchmark runs under the machine lock, /tmp/nanotrack-machine.lock (testkit's
+# MACHINE_LOCK, the lock rt-tune's own tests take). Two benchmarks, or a benchmark and a tuned test, then never overlap:
 # rt-tune shares the machine's tuning between concurrent holders, so an overlap would
 # not fail, it would quietly measure the other run's load.
 #
@@ -12,7 +14,7 @@
 #   latency.sh);
 # - a descriptor of the lock file handed down by the caller: the benchmark was started
 #   as `flock /tmp/nanotrack-machine.lock bench/…`.
-# `--help` does not wait for the lock.
+set -euo pipefail
 nanotrack_machine_lock=/tmp/nanotrack-machine.lock
 nanotrack_lock_ours() {
   [ -n "${NANOTRACK_MACHINE_LOCK_HELD:-}" ] && return 0
@@ -22,18 +24,14 @@ nanotrack_lock_ours() {
   done
   return 1
 }
-case " $* " in
-  *" --help "* | *" -h "*) ;;
-  *)
-    if ! nanotrack_lock_ours; then
-      if command -v flock >/dev/null; then
-        export NANOTRACK_MACHINE_LOCK_HELD=1
-        if ! flock -n "$nanotrack_machine_lock" true; then
-          echo "$0: waiting for the machine lock ($nanotrack_machine_lock: another benchmark or tuned test is running)" >&2
-        fi
-        exec flock -o "$nanotrack_machine_lock" bash "$0" "$@"
-      fi
-      echo "$0: warning: no flock(1): this benchmark is not kept apart from other tuned runs" >&2
+if ! nanotrack_lock_ours; then
+  if command -v flock >/dev/null; then
+    export NANOTRACK_MACHINE_LOCK_HELD=1
+    if ! flock -n "$nanotrack_machine_lock" true; then
+      echo "$0: waiting for the machine lock ($nanotrack_machine_lock: another benchmark or tuned test is running)" >&2
     fi
-    ;;
-esac
+    exec flock -o "$nanotrack_machine_lock" bash "$0" "$@"
+  fi
+  echo "$0: warning: no flock(1): this benchmark is not kept apart from other tuned runs" >&2
+fi
+cd "$(dirname "${BASH_SOURCE[0]}")/.."

@@ -27,9 +27,7 @@
 #
 # Exit status: 0 done (targets are reported, not enforced); 1 a stage failed;
 # 2 bad arguments.
-set -euo pipefail
-source "$(dirname "$0")/machine-lock.sh"
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/prelude.sh"
 seconds=5 rounds=3 rates=20000,40000,50000,100000 json="" tune=0 out=out/rate-scan
 need() { [ $# -ge 2 ] || { echo "bench/rate-scan.sh: $1 needs a value" >&2; exit 2; }; }
 while [ $# -gt 0 ]; do

@@ -16,9 +16,7 @@
 # both: the flight recorder as a set runs it every day, its rings filled and a file
 # written only on an event). ANALYZER_CORE=0 pins the analyzer (and the recorder) to core 0, off rt-loop's
 # core, as `rt-tune hold --shield-core 1` does for everything but rt-loop.
-set -euo pipefail
-source "$(dirname "$0")/machine-lock.sh"
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/prelude.sh"
 seconds=${1:-15}
 rounds=${2:-3}
 out=${3:-out/recorder}

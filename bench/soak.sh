@@ -9,9 +9,7 @@
 #                                     NANOTRACK_SOAK_SCHED (other | fifo)
 # The tuned layout of run.sh (rt-loop SCHED_FIFO alone on a shielded core 1):
 #   NANOTRACK_SOAK_SCHED=fifo target/release/rt-tune hold --shield-core 1 -- bench/soak.sh 600
-set -euo pipefail
-source "$(dirname "$0")/machine-lock.sh"
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/prelude.sh"
 duration=${1:-600}
 out=${2:-out/soak}
 mkdir -p "$out"

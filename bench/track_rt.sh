@@ -13,9 +13,7 @@
 # BIN=DIR takes the binaries from DIR (A/B of two builds).
 # Prints the rms of the sensor reading after the first second (nm) from
 # plant-sim's recording, and the two processes' miss counters.
-set -euo pipefail
-source "$(dirname "$0")/machine-lock.sh"
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/prelude.sh"
 secs=${1:-6}; mode=${2:-track-peaks}; rt_sched=${3:-fifo}; io_sched=${4:-other}
 bin=${BIN:-target/release}
 instance="trackrt$$"

@@ -7,9 +7,7 @@
 #
 # SECONDS per stage (default 10); results in out/wait/<strategy>-<tuning>/.
 # Exit status: that of the first bench/latency.sh run that failed, else 0.
-set -euo pipefail
-source "$(dirname "$0")/machine-lock.sh"
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/prelude.sh"
 seconds=10
 if [ $# -gt 0 ] && [[ "$1" != --* ]]; then seconds="$1"; shift; fi
 runs=()

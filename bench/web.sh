@@ -8,9 +8,7 @@
 # heartbeat counters), the samples `analyzer serve` lost, its updates dropped for
 # slow clients, and its CPU; compare the two kinds with the spread within one kind.
 #   bench/web.sh [SECONDS] [ROUNDS] [OUT]      CLIENTS=N  TUNE=--no-tune
-set -euo pipefail
-source "$(dirname "$0")/machine-lock.sh"
-cd "$(dirname "$0")/.."
+source "$(dirname "$0")/prelude.sh"
 seconds=${1:-60}
 rounds=${2:-2}
 out=${3:-out/web-bench}

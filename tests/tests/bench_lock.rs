@@ -1,4 +1,4 @@
-//! The benchmarks take the machine lock (`bench/machine-lock.sh`): a benchmark started
+//! The benchmarks take the machine lock (`bench/prelude.sh`): a benchmark started
 //! while another run holds `/tmp/nanotrack-machine.lock` waits for it, so two timing runs
 //! never measure each other; one started under a lock that is already its own (a
 //! `flock LOCK bench/…` wrapper, or a benchmark run by another) does not wait for itself.
