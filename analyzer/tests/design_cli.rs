@@ -3,14 +3,27 @@
 
 use serde_json::Value;
 use std::path::PathBuf;
-use std::process::Command;
+use std::process::{Command, Output};
 use testkit::compare::fixture_json;
 use testkit::workspace;
 
-fn analyzer() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_analyzer"));
-    c.current_dir(workspace());
-    c
+/// Runs `analyzer design <args>` from the workspace.
+fn design(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_analyzer"))
+        .current_dir(workspace())
+        .arg("design")
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+/// The run exited 0 (else the failure shows its stderr).
+fn assert_success(out: &Output) {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 fn reference() -> Value {
@@ -29,12 +42,8 @@ fn temp_config(name: &str, from: &str, to: &str) -> PathBuf {
 
 #[test]
 fn json_report_agrees_with_python_control() {
-    let out = analyzer().args(["design", "--json"]).output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = design(&["--json"]);
+    assert_success(&out);
     let got: Value = serde_json::from_slice(&out.stdout).unwrap();
     let want = reference();
     assert_eq!(got["fs_hz"], 20000.0);
@@ -135,26 +144,13 @@ fn json_report_agrees_with_python_control() {
 #[test]
 fn the_printed_integral_gain_is_refused_as_unstable() {
     let config = temp_config("unstable.toml", "ki = 1.38e3", "ki = 1.38e4");
-    let out = analyzer()
-        .args(["design", "--json", "--config"])
-        .arg(&config)
-        .output()
-        .unwrap();
+    let out = design(&["--json", "--config", config.to_str().unwrap()]);
     assert_eq!(out.status.code(), Some(1));
     let got: Value = serde_json::from_slice(&out.stdout).unwrap();
-    assert_eq!(got["controllers"]["C_m"]["discrete"]["stable"], false);
-    assert!(
-        got["controllers"]["C_m"]["discrete"]["worst_pole"]
-            .as_f64()
-            .unwrap()
-            > 1.0
-    );
-    assert!(
-        got["controllers"]["C_m"]["continuous"]["worst_pole"]
-            .as_f64()
-            .unwrap()
-            > 0.0
-    );
+    let c_m = &got["controllers"]["C_m"];
+    assert_eq!(c_m["discrete"]["stable"], false);
+    assert!(c_m["discrete"]["worst_pole"].as_f64().unwrap() > 1.0);
+    assert!(c_m["continuous"]["worst_pole"].as_f64().unwrap() > 0.0);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(
         stderr.contains("unstable") && stderr.contains("C_m"),
@@ -171,31 +167,21 @@ fn bad_config_is_rejected_with_the_field_named() {
         ("[sampling]", "[sampling]\nbogus = 1", "bogus"),
     ] {
         let config = temp_config("bad.toml", from, to);
-        let out = analyzer()
-            .args(["design", "--config"])
-            .arg(&config)
-            .output()
-            .unwrap();
+        let out = design(&["--config", config.to_str().unwrap()]);
         assert_eq!(out.status.code(), Some(2), "{from} -> {to}");
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert!(stderr.contains(field), "{stderr}");
         assert!(out.stdout.is_empty());
     }
-    let out = analyzer()
-        .args(["design", "--config", "/nonexistent.toml"])
-        .output()
-        .unwrap();
+    let out = design(&["--config", "/nonexistent.toml"]);
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent.toml"));
 }
 
 #[test]
 fn peak_design_picks_lhp_zeros_below_the_crossover_and_refuses_what_fails() {
-    let out = analyzer()
-        .args(["design", "--json", "--peak", "100,150"])
-        .output()
-        .unwrap();
-    assert!(out.status.success());
+    let out = design(&["--json", "--peak", "100,150"]);
+    assert_success(&out);
     let got: Value = serde_json::from_slice(&out.stdout).unwrap();
     let choices = got["peak_design"]["choices"].as_array().unwrap();
     assert_eq!(choices.len(), 2);
@@ -206,10 +192,7 @@ fn peak_design_picks_lhp_zeros_below_the_crossover_and_refuses_what_fails() {
         assert!(band["lo_hz"].as_f64().unwrap() > c["request"]["freq_hz"].as_f64().unwrap());
     }
     // 400 Hz, above the crossover: neither location is acceptable here.
-    let out = analyzer()
-        .args(["design", "--peak", "400"])
-        .output()
-        .unwrap();
+    let out = design(&["--peak", "400"]);
     assert_eq!(out.status.code(), Some(1));
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(
@@ -221,16 +204,8 @@ fn peak_design_picks_lhp_zeros_below_the_crossover_and_refuses_what_fails() {
 #[test]
 fn plots_are_written_as_svg_and_png() {
     let dir = std::env::temp_dir().join(format!("nanotrack-plots-{}", std::process::id()));
-    let out = analyzer()
-        .args(["design", "--plots"])
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let out = design(&["--plots", dir.to_str().unwrap()]);
+    assert_success(&out);
     for stem in [
         "fig4_plant",
         "fig6a_peak_filter_lhp",

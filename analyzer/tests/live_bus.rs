@@ -156,12 +156,39 @@ fn small_config(instance: &str) -> LiveConfig {
     }
 }
 
+/// A live session on a new instance, and this test's bus node publishing telemetry to it.
+struct LiveBus {
+    instance: String,
+    analyzer: AnalyzerThread,
+    bus: Bus,
+    publisher: bus::BusPublisher<TelemetryBatch>,
+}
+
+impl LiveBus {
+    /// On a new instance named after `tag`.
+    fn start(tag: &str) -> Self {
+        let instance = unique_instance(tag);
+        let analyzer = AnalyzerThread::start(small_config(&instance));
+        let bus = Bus::open(&instance, Role::Tool).unwrap();
+        let publisher = bus.telemetry_publisher().unwrap();
+        Self {
+            instance,
+            analyzer,
+            bus,
+            publisher,
+        }
+    }
+}
+
 #[test]
 fn the_reader_sees_every_sample_and_counts_forced_gaps_exactly() {
-    let instance = unique_instance("g");
-    let analyzer = AnalyzerThread::start(small_config(&instance));
-    let bus = Bus::open(&instance, Role::Tool).unwrap();
-    let publisher = bus.telemetry_publisher().unwrap();
+    // `_bus` keeps this test's node open while it publishes.
+    let LiveBus {
+        analyzer,
+        bus: _bus,
+        publisher,
+        ..
+    } = LiveBus::start("g");
 
     let mut rng = XorShift(0x1234_5678_9abc_def1);
     let mut ys = Vec::new();
@@ -206,10 +233,12 @@ fn the_reader_sees_every_sample_and_counts_forced_gaps_exactly() {
 
 #[test]
 fn results_service_answers_rms_psd_frf_and_refuses_windows_it_does_not_hold() {
-    let instance = unique_instance("r");
-    let analyzer = AnalyzerThread::start(small_config(&instance));
-    let bus = Bus::open(&instance, Role::Tool).unwrap();
-    let publisher = bus.telemetry_publisher().unwrap();
+    let LiveBus {
+        instance,
+        analyzer,
+        bus,
+        publisher,
+    } = LiveBus::start("r");
 
     // 5 s of signal starting at seq 1001.
     let first = 1001u64;
