@@ -4,22 +4,20 @@
 //! design switched into the running loop brings the error back to the paper's level, as
 //! predicted.
 
-use std::time::Duration;
-use testkit::machine::{lockstep_run, read_json};
+use testkit::machine::read_json;
 use testkit::serial;
+
+#[path = "common/lockstep_experiment.rs"]
+mod lockstep_experiment;
+use lockstep_experiment::run_experiment;
 
 #[test]
 fn run_sh_auto_peaks_finds_moved_lines_and_switches_in_a_design_that_rejects_them() {
     let _serial = serial();
-    let (scratch, _) = lockstep_run(
+    let (scratch, _) = run_experiment(
         "autopeaks",
-        &[
-            "--experiment",
-            "auto-peaks",
-            "--config",
-            "config/scenarios/lines-120-180.toml",
-        ],
-        Duration::from_secs(300),
+        "auto-peaks",
+        &["--config", "config/scenarios/lines-120-180.toml"],
     );
     let out = scratch.path("out");
     let json = read_json(&out.join("auto-peaks.json"));
@@ -75,16 +73,14 @@ fn run_sh_auto_peaks_finds_moved_lines_and_switches_in_a_design_that_rejects_the
 #[test]
 fn run_sh_auto_peaks_track_follows_a_line_that_sweeps_100_to_120_hz() {
     let _serial = serial();
-    let (scratch, _) = lockstep_run(
+    let (scratch, _) = run_experiment(
         "autotrack",
+        "auto-peaks",
         &[
-            "--experiment",
-            "auto-peaks",
             "--track",
             "--config",
             "config/scenarios/track-sweep-100-120.toml",
         ],
-        Duration::from_secs(300),
     );
     let json = read_json(&scratch.path("out").join("auto-peaks.json"));
     let tracking = &json["tracking"];

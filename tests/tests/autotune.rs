@@ -3,31 +3,25 @@
 //! C_mp with a larger modulus margin, rt-loop proves and switches it in, and the measured
 //! error is what was predicted.
 
-use std::time::Duration;
-use testkit::machine::{lockstep_run, read_json};
+use testkit::machine::read_json;
 use testkit::serial;
+
+#[path = "common/lockstep_experiment.rs"]
+mod lockstep_experiment;
+use lockstep_experiment::run_experiment;
 
 #[test]
 fn run_sh_autotune_beats_the_paper_with_a_better_margin() {
     let _serial = serial();
     // The fitted plant first (issue 20: d̂ = e/S "with the fitted plant"): the
     // identification's plant.toml, then autotune on it.
-    let (identified, _) = lockstep_run(
-        "autotune-identify",
-        &["--experiment", "identify"],
-        Duration::from_secs(300),
-    );
+    let (identified, _) = run_experiment("autotune-identify", "identify", &[]);
     let plant = identified.path("out").join("plant.toml");
     assert!(plant.is_file(), "identify wrote no plant.toml");
-    let (scratch, _) = lockstep_run(
+    let (scratch, _) = run_experiment(
         "autotune",
-        &[
-            "--experiment",
-            "autotune",
-            "--plant",
-            plant.to_str().unwrap(),
-        ],
-        Duration::from_secs(300),
+        "autotune",
+        &["--plant", plant.to_str().unwrap()],
     );
     let out = scratch.path("out");
     let json = read_json(&out.join("autotune.json"));
@@ -110,15 +104,10 @@ fn run_sh_autotune_searches_the_configured_range() {
     assert_ne!(narrowed, paper, "config/paper.toml's [autotune] changed");
     let config = std::env::temp_dir().join(format!("autotune-range-{}.toml", std::process::id()));
     std::fs::write(&config, narrowed).unwrap();
-    let (scratch, _) = lockstep_run(
+    let (scratch, _) = run_experiment(
         "autotune-range",
-        &[
-            "--experiment",
-            "autotune",
-            "--config",
-            config.to_str().unwrap(),
-        ],
-        Duration::from_secs(300),
+        "autotune",
+        &["--config", config.to_str().unwrap()],
     );
     let _ = std::fs::remove_file(&config);
     let json = read_json(&scratch.path("out").join("autotune.json"));

@@ -6,9 +6,12 @@
 //! pass's record was written.
 
 use control::Settings;
-use std::time::Duration;
-use testkit::machine::{lockstep_run, read_json};
+use testkit::machine::read_json;
 use testkit::serial;
+
+#[path = "common/lockstep_experiment.rs"]
+mod lockstep_experiment;
+use lockstep_experiment::run_experiment;
 
 /// Mode `i` of Table I at `FACTORS[i]` times its frequency (pole 2250, RHP zero 2350, pole
 /// 2750, pole 4500 Hz → 1980, 2115, 3080, 4050 Hz): every mode moved, all inside the band.
@@ -49,15 +52,10 @@ fn run_sh_identify_fits_a_plant_with_moved_modes_within_the_targets() {
     let config_dir = testkit::temp_dir("identify-config");
     let config = config_dir.join("moved.toml");
     std::fs::write(&config, text).unwrap();
-    let (scratch, table) = lockstep_run(
+    let (scratch, table) = run_experiment(
         "identify",
-        &[
-            "--experiment",
-            "identify",
-            "--config",
-            config.to_str().unwrap(),
-        ],
-        Duration::from_secs(300),
+        "identify",
+        &["--config", config.to_str().unwrap()],
     );
     let dir = &scratch.dir;
     let out = scratch.path("out");
