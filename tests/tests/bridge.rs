@@ -114,19 +114,24 @@ fn start_set(scratch: &Scratch, endpoint: &str) -> Proc {
     )
 }
 
-/// `supervisor --instance INSTANCE ARGS`, which must exit 0: its stdout.
-fn supervisor(instance: &str, args: &[&str]) -> String {
-    let out = Command::new(bin("supervisor"))
-        .args(["--instance", instance])
-        .args(args)
-        .output()
-        .unwrap();
+/// `NAME ARGS`, which must exit 0: its stdout.
+fn run_ok(name: &str, args: &[&str]) -> String {
+    let out = Command::new(bin(name)).args(args).output().unwrap();
     assert!(
         out.status.success(),
-        "supervisor {args:?}: {}",
+        "{name} {args:?}: {}",
         String::from_utf8_lossy(&out.stderr)
     );
     String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// `supervisor --instance INSTANCE ARGS`, which must exit 0: its stdout.
+fn supervisor(instance: &str, args: &[&str]) -> String {
+    let all: Vec<&str> = ["--instance", instance]
+        .into_iter()
+        .chain(args.iter().copied())
+        .collect();
+    run_ok("supervisor", &all)
 }
 
 /// The bridge's counts per key in a status (`bridge.keys`): every key dropped nothing.
@@ -187,8 +192,9 @@ fn a_subscriber_sees_status_events_timing_and_the_recorded_telemetry() {
 
     // The analyzer's recording of 100 000 samples against the blocks of the same samples.
     let recording = scratch.path("record.npy");
-    let recorded = Command::new(bin("analyzer"))
-        .args([
+    run_ok(
+        "analyzer",
+        &[
             "record",
             "--instance",
             &instance,
@@ -196,13 +202,7 @@ fn a_subscriber_sees_status_events_timing_and_the_recorded_telemetry() {
             recording.to_str().unwrap(),
             "--samples",
             "100000",
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        recorded.status.success(),
-        "{}",
-        String::from_utf8_lossy(&recorded.stderr)
+        ],
     );
     let table = recfile::read(&recording).expect("the recording");
     let column = |name: &str| table.column(name).expect(name).to_vec();
