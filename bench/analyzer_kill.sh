@@ -49,13 +49,8 @@ one_run() { # kind run-index
     fi
   done
   wait "$io" || true
-  kill -TERM "$an" 2>/dev/null || true; wait "$an" 2>/dev/null || true
-  kill -TERM "$rt" 2>/dev/null || true; wait "$rt" 2>/dev/null || true
-  # (bash may already have reaped it: wait until it is gone and has written its table)
-  for _ in $(seq 100); do
-    kill -0 "$rt" 2>/dev/null || [ ! -e "$dir/rt-loop-timing.txt" ] || break
-    sleep 0.1
-  done
+  stop_and_reap "$an" "$rt"
+  await_rt_loop_table "$rt" "$dir"
   "$bin/supervisor" --instance "$instance" cleanup >/dev/null 2>&1 || true
   local misses
   misses=$(grep -o "deadline misses [0-9]*" "$dir/rt-loop.log" | tail -1 || true)

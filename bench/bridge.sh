@@ -22,7 +22,7 @@ rm -rf "$out"; mkdir -p "$out"
 NANOTRACK_BIN_DIR=target/release ./run.sh --headless ${TUNE:-} \
   --instance "$instance" --out "$out/run" >"$out/run.sh.log" 2>&1 &
 run_pid=$!
-trap 'kill -TERM $run_pid 2>/dev/null || true; wait $run_pid 2>/dev/null || true' EXIT
+trap 'stop_and_reap "$run_pid"' EXIT
 python3 - "$port" "$seconds" "$rounds" "$instance" "$connect" "$out" <<'PY'
 import json, re, subprocess, sys, time
 port, seconds, rounds, instance, connect, out = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), sys.argv[4], sys.argv[5], sys.argv[6]

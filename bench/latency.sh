@@ -110,9 +110,8 @@ trap 'exit 143' TERM
 
 rt_sched=other
 if [ $tune -eq 1 ]; then
-  "$bin/rt-tune" hold --quiet -- sleep 1000000 &
-  pids+=($!)
-  sleep 0.2
+  hold_tuning "$bin"
+  pids+=("$tuning_pid")
   rt_sched=fifo
 fi
 io=(--core "$io_core" --sched "$io_sched" --wait "$wait" --spin-margin-us "$margin")

@@ -35,3 +35,32 @@ if ! nanotrack_lock_ours; then
   echo "$0: warning: no flock(1): this benchmark is not kept apart from other tuned runs" >&2
 fi
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+# Shared steps of the benchmarks.
+
+# Stops each process named (SIGTERM) and reaps it; one already gone is skipped.
+stop_and_reap() {
+  local pid
+  for pid in "$@"; do
+    kill -TERM "$pid" 2>/dev/null || true
+    wait "$pid" 2>/dev/null || true
+  done
+}
+
+# Waits (up to 10 s) for rt-loop (pid $1) to be gone with its timing table written in
+# directory $2: bash may already have reaped it while it was still writing.
+await_rt_loop_table() {
+  local _
+  for _ in $(seq 100); do
+    kill -0 "$1" 2>/dev/null || [ ! -e "$2/rt-loop-timing.txt" ] || break
+    sleep 0.1
+  done
+}
+
+# Holds the standard RT tuning (`rt-tune hold`, binaries in $1) in the background until
+# the benchmark stops it: its pid is left in `tuning_pid`.
+hold_tuning() {
+  "$1/rt-tune" hold --quiet -- sleep 1000000 &
+  tuning_pid=$!
+  sleep 0.2
+}

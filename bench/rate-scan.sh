@@ -57,9 +57,8 @@ trap cleanup EXIT
 rt_sched=other
 if [ $tune -eq 1 ]; then
   # The tuning held for the whole scan (restored when this script ends), as bench/latency.sh.
-  "$bin/rt-tune" hold --quiet -- sleep 1000000 &
-  pids+=($!)
-  sleep 0.2
+  hold_tuning "$bin"
+  pids+=("$tuning_pid")
   rt_sched=fifo
 fi
 rm -rf "$out"; mkdir -p "$out"

@@ -63,13 +63,8 @@ one_run() { # kind run-index
   wait "$io" || true
   sleep 2.5 # the last snapshot's after-window
   an_hwm=$(hwm_kb "$an")
-  kill -TERM "$an" 2>/dev/null || true; wait "$an" 2>/dev/null || true
-  [ -n "$rec" ] && { kill -TERM "$rec" 2>/dev/null || true; wait "$rec" 2>/dev/null || true; }
-  kill -TERM "$rt" 2>/dev/null || true; wait "$rt" 2>/dev/null || true
-  for _ in $(seq 100); do
-    kill -0 "$rt" 2>/dev/null || [ ! -e "$dir/rt-loop-timing.txt" ] || break
-    sleep 0.1
-  done
+  stop_and_reap "$an" ${rec:+"$rec"} "$rt"
+  await_rt_loop_table "$rt" "$dir"
   "$bin/supervisor" --instance "$instance" cleanup >/dev/null 2>&1 || true
   local misses files
   misses=$(grep -o "deadline misses [0-9]*" "$dir/rt-loop.log" | tail -1 || true)

@@ -20,7 +20,7 @@ rm -rf "$out"; mkdir -p "$out"
 NANOTRACK_BIN_DIR=target/release ./run.sh --headless ${TUNE:-} --web "127.0.0.1:$port" \
   --instance "$instance" --out "$out/run" >"$out/run.sh.log" 2>&1 &
 run_pid=$!
-trap 'kill -TERM $run_pid 2>/dev/null || true; wait $run_pid 2>/dev/null || true' EXIT
+trap 'stop_and_reap "$run_pid"' EXIT
 python3 - "$port" "$seconds" "$rounds" "$clients" "$instance" "$out/web-bench.json" <<'PY'
 import json, subprocess, sys, threading, time, urllib.request
 port, seconds, rounds, clients, instance = sys.argv[1], float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
