@@ -2,10 +2,11 @@
 //! with the terminal view or a status line per second. The top of the
 //! analyzer's live side: it uses `session` and `tui`, nothing uses it.
 
-use crate::live::{CpuMeter, LiveConfig, LiveError, POLL_INTERVAL, Periodic, sleep_rest_of};
+use crate::live::{CpuMeter, LiveConfig, LiveError, Periodic};
 use crate::session::LiveSession;
 use std::fmt;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::ops::ControlFlow;
+use std::sync::atomic::AtomicBool;
 use std::time::{Duration, Instant};
 
 /// What `analyzer live` is asked.
@@ -65,9 +66,6 @@ pub fn run_live(options: &LiveOptions, stop: &AtomicBool) -> Result<LiveSummary,
         eprintln!("analyzer: {note}");
     }
     let mut cpu = CpuMeter::new();
-    let deadline = options
-        .duration
-        .map(|d| session.started + Duration::from_secs_f64(d));
     let mut terminal = if options.no_tui {
         None
     } else {
@@ -78,35 +76,27 @@ pub fn run_live(options: &LiveOptions, stop: &AtomicBool) -> Result<LiveSummary,
     } else {
         crate::tui::REFRESH
     };
-    let mut output = Periodic::starting_at(Instant::now() + refresh, refresh);
-    let result = loop {
-        let poll = Instant::now();
-        if let Err(e) = session.poll() {
-            break Err(e);
-        }
-        cpu.update();
-        if output.due(poll) {
-            match &mut terminal {
-                None => println!("{}", session.status_line(&cpu)),
-                Some(t) => {
-                    if let Err(e) = t.draw(&mut session, &cpu) {
-                        break Err(e);
-                    }
+    let output = Periodic::starting_at(Instant::now() + refresh, refresh);
+    let result = session.poll_until_stopped(
+        &mut cpu,
+        output,
+        options.duration,
+        stop,
+        |session, cpu, output_due| {
+            if output_due {
+                match &mut terminal {
+                    None => println!("{}", session.status_line(cpu)),
+                    Some(t) => t.draw(session, cpu)?,
                 }
             }
-        }
-        if let Some(t) = &mut terminal {
-            match t.quit_requested() {
-                Ok(true) => break Ok(()),
-                Ok(false) => {}
-                Err(e) => break Err(e),
+            if let Some(t) = &mut terminal
+                && t.quit_requested()?
+            {
+                return Ok(ControlFlow::Break(()));
             }
-        }
-        if stop.load(Ordering::Relaxed) || deadline.is_some_and(|d| Instant::now() >= d) {
-            break Ok(());
-        }
-        sleep_rest_of(POLL_INTERVAL, poll);
-    };
+            Ok(ControlFlow::Continue(()))
+        },
+    );
     if let Some(t) = terminal {
         t.stop();
     }

@@ -3,13 +3,18 @@
 //! results service it serves from the telemetry [`crate::live`] keeps. Above
 //! `live` and `results`, below the terminal view and the run loop.
 
-use crate::live::{CpuMeter, LiveConfig, LiveError, LiveState, TelemetryReader};
+use crate::live::{
+    CpuMeter, LiveConfig, LiveError, LiveState, POLL_INTERVAL, Periodic, TelemetryReader,
+    sleep_rest_of,
+};
 use bus::ports::AnalysisServer;
 use bus::stall::StallSummary;
 use bus::{
     Bus, BusSubscriber, EventKind, IoStatus, LoopEvent, Role, RtLoopStatus, TimingHistogramInterval,
 };
-use std::time::Instant;
+use std::ops::ControlFlow;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
 
 /// An open live analyzer: its ports and its state. Everything runs on the
 /// thread that opened it (the ports are `!Send`): call [`poll`](Self::poll)
@@ -257,6 +262,33 @@ impl LiveSession {
     /// heartbeat comes at 10 Hz.
     pub fn loop_gaps(&self) -> Option<u64> {
         Some(self.rt?.sensor_gaps.saturating_sub(self.rt_gaps_base?))
+    }
+
+    /// The loop of `analyzer live` and `analyzer serve`: polls the session and `cpu` every
+    /// [`POLL_INTERVAL`] and calls `each_poll` after every poll (with whether `schedule` is
+    /// due), until `each_poll` breaks, `stop` is set or `duration` seconds from the session's
+    /// start have passed. A poll's or `each_poll`'s error ends it.
+    pub(crate) fn poll_until_stopped(
+        &mut self,
+        cpu: &mut CpuMeter,
+        mut schedule: Periodic,
+        duration: Option<f64>,
+        stop: &AtomicBool,
+        mut each_poll: impl FnMut(&mut Self, &CpuMeter, bool) -> Result<ControlFlow<()>, LiveError>,
+    ) -> Result<(), LiveError> {
+        let deadline = duration.map(|d| self.started + Duration::from_secs_f64(d));
+        loop {
+            let poll = Instant::now();
+            self.poll()?;
+            cpu.update();
+            if each_poll(self, cpu, schedule.due(poll))?.is_break() {
+                return Ok(());
+            }
+            if stop.load(Ordering::Relaxed) || deadline.is_some_and(|d| Instant::now() >= d) {
+                return Ok(());
+            }
+            sleep_rest_of(POLL_INTERVAL, poll);
+        }
     }
 
     /// Writes what the flight recorder waits for now (the set is stopping).

@@ -23,7 +23,7 @@
 //! cookie: another site's page in the same browser cannot send it). Binding to anything
 //! but loopback prints a warning that names what is exposed.
 
-use crate::live::{CpuMeter, LiveConfig, LiveError, POLL_INTERVAL, Periodic, sleep_rest_of};
+use crate::live::{CpuMeter, LiveConfig, LiveError, Periodic};
 use crate::session::{LiveSession, mode_name};
 use axum::Router;
 use axum::extract::{Query, State};
@@ -37,6 +37,7 @@ use serde_json::{Value, json};
 use spectra::{WelchConfig, Window};
 use std::collections::{HashMap, VecDeque};
 use std::net::SocketAddr;
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
@@ -336,29 +337,24 @@ pub fn run_serve(options: &WebOptions, stop: &AtomicBool) -> Result<WebSummary, 
     let mut supervisor = supervisor::Supervisor::connect(&options.config.instance).ok();
     let mut cpu = CpuMeter::new();
     let mut builder = PanelBuilder::new(options);
-    let deadline = options
-        .duration
-        .map(|d| session.started + Duration::from_secs_f64(d));
-    let mut publish = Periodic::starting_at(Instant::now(), PUBLISH_INTERVAL);
-    let result = loop {
-        let poll = Instant::now();
-        if let Err(e) = session.poll() {
-            break Err(e);
-        }
-        cpu.update();
-        if publish.due(poll) {
-            if supervisor.is_none() {
-                supervisor = supervisor::Supervisor::connect(&options.config.instance).ok();
+    let publish = Periodic::starting_at(Instant::now(), PUBLISH_INTERVAL);
+    let result = session.poll_until_stopped(
+        &mut cpu,
+        publish,
+        options.duration,
+        stop,
+        |session, cpu, publish_due| {
+            if publish_due {
+                if supervisor.is_none() {
+                    supervisor = supervisor::Supervisor::connect(&options.config.instance).ok();
+                }
+                let system = supervisor.as_mut().map(|s| s.status().to_json());
+                let panels = builder.build(session, cpu, system, &shared);
+                shared.publish(panels);
             }
-            let system = supervisor.as_mut().map(|s| s.status().to_json());
-            let panels = builder.build(&mut session, &cpu, system, &shared);
-            shared.publish(panels);
-        }
-        if stop.load(Ordering::Relaxed) || deadline.is_some_and(|d| Instant::now() >= d) {
-            break Ok(());
-        }
-        sleep_rest_of(POLL_INTERVAL, poll);
-    };
+            Ok(ControlFlow::Continue(()))
+        },
+    );
     server_stop.store(true, Ordering::Relaxed);
     // An event still waiting for its after-window is written with what came, as
     // `analyzer live` does.
