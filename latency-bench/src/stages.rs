@@ -9,7 +9,7 @@ use realtime::clock::{NS_PER_SEC, sleep_until_ns};
 use realtime::monotonic_ns;
 use realtime::pacing::{Pacer, WaitStrategy};
 use realtime::setup::{Policy, RtSetup};
-use realtime::timing::TimingSet;
+use realtime::timing::{TimingId, TimingSet};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -334,6 +334,48 @@ struct PingCounters {
     send_failures: u64,
 }
 
+/// The ping loop's view of the newest sample it published.
+#[derive(Debug)]
+struct PingState {
+    counters: PingCounters,
+    /// The newest sample's number.
+    seq: u64,
+    /// Its `sample_time_ns` (the tick's wake-up).
+    sample_time: u64,
+    /// Its tick's grid deadline.
+    grid_deadline: u64,
+    /// A command has answered it.
+    answered: bool,
+}
+
+impl PingState {
+    /// Takes every command waiting: the first answer to the newest sample is recorded as
+    /// the round trip (`round_trip`, received minus sample time) and the reaction
+    /// (`reaction`, the command's publish time minus the tick's grid deadline); any other
+    /// command is late.
+    fn take_commands(
+        &mut self,
+        end: &mut dyn PingEnd,
+        set: &mut TimingSet,
+        round_trip: TimingId,
+        reaction: TimingId,
+    ) {
+        while let Some(cmd) = end.recv() {
+            if cmd.answers_seq == self.seq && !self.answered {
+                let now = monotonic_ns();
+                set.record(round_trip, now.saturating_sub(self.sample_time));
+                set.record(
+                    reaction,
+                    cmd.published_ns.saturating_sub(self.grid_deadline),
+                );
+                self.answered = true;
+            } else {
+                self.counters.late_commands += 1;
+            }
+        }
+    }
+}
+
 /// The ping loop: plant-sim's real-time loop without the plant. Tick k
 /// publishes sample k (`sample_time_ns` = wake-up, as plant-sim does);
 /// between ticks the commands are polled (with sleep-spin: once, then sleep
@@ -351,28 +393,12 @@ fn ping_loop(
         set.id("round_trip").expect("names"),
         set.id("reaction").expect("names"),
     );
-    let mut counters = PingCounters::default();
-    let mut seq = 0u64;
-    let mut sample_time = 0u64;
-    let mut grid_deadline = 0u64;
-    let mut answered = true;
-    let poll = |end: &mut dyn PingEnd,
-                set: &mut TimingSet,
-                seq: u64,
-                sample_time: u64,
-                grid_deadline: u64,
-                answered: &mut bool,
-                counters: &mut PingCounters| {
-        while let Some(cmd) = end.recv() {
-            if cmd.answers_seq == seq && !*answered {
-                let now = monotonic_ns();
-                set.record(ids.1, now.saturating_sub(sample_time));
-                set.record(ids.2, cmd.published_ns.saturating_sub(grid_deadline));
-                *answered = true;
-            } else {
-                counters.late_commands += 1;
-            }
-        }
+    let mut ping = PingState {
+        counters: PingCounters::default(),
+        seq: 0,
+        sample_time: 0,
+        grid_deadline: 0,
+        answered: true,
     };
     let t0 = monotonic_ns();
     let stop_at = t0 + (seconds * NS_PER_SEC as f64) as u64;
@@ -380,30 +406,14 @@ fn ping_loop(
     loop {
         let deadline = pacer.next_deadline_ns();
         if let WaitStrategy::SleepSpin { spin_margin_ns } = wait {
-            poll(
-                end,
-                set,
-                seq,
-                sample_time,
-                grid_deadline,
-                &mut answered,
-                &mut counters,
-            );
+            ping.take_commands(end, set, ids.1, ids.2);
             let wake = deadline.saturating_sub(spin_margin_ns);
             if monotonic_ns() < wake {
                 sleep_until_ns(wake);
             }
         }
         loop {
-            poll(
-                end,
-                set,
-                seq,
-                sample_time,
-                grid_deadline,
-                &mut answered,
-                &mut counters,
-            );
+            ping.take_commands(end, set, ids.1, ids.2);
             if monotonic_ns() >= deadline {
                 break;
             }
@@ -411,27 +421,27 @@ fn ping_loop(
         }
         let tick = pacer.wait_next();
         set.record(ids.0, tick.lateness_ns);
-        if !answered {
-            counters.unanswered += 1;
+        if !ping.answered {
+            ping.counters.unanswered += 1;
         }
-        seq += 1;
-        sample_time = tick.woke_ns;
-        grid_deadline = tick.deadline_ns;
-        answered = false;
+        ping.seq += 1;
+        ping.sample_time = tick.woke_ns;
+        ping.grid_deadline = tick.deadline_ns;
+        ping.answered = false;
         let sample = SensorSample {
-            seq,
-            sample_time_ns: sample_time,
+            seq: ping.seq,
+            sample_time_ns: ping.sample_time,
             published_ns: monotonic_ns(),
             ..Default::default()
         };
         if !end.send(&sample) {
-            counters.send_failures += 1;
+            ping.counters.send_failures += 1;
         }
         if tick.woke_ns >= stop_at || stop_flag().load(Ordering::Relaxed) {
             break;
         }
     }
-    (pacer, counters, t0, monotonic_ns())
+    (pacer, ping.counters, t0, monotonic_ns())
 }
 
 /// Arguments the ping passes to its pong child.
