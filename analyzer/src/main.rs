@@ -465,6 +465,17 @@ fn bad(e: impl std::fmt::Display) -> Fail {
 
 /// The status of a live or record failure: a bus that failed is 4, a setting
 /// or the recording's path 2, the terminal 1.
+/// Runs `record`, `live` or `serve` with the stop flag of SIGINT / SIGTERM
+/// ([`live::stop_on_signals`]) and prints the summary it ends with.
+fn until_stopped<S: std::fmt::Display>(
+    run: impl FnOnce(&std::sync::atomic::AtomicBool) -> Result<S, live::LiveError>,
+) -> Result<Exit, Fail> {
+    let stop = live::stop_on_signals().map_err(live_fail)?;
+    let summary = run(&stop).map_err(live_fail)?;
+    print_stdout(&format!("analyzer: {summary}\n"));
+    Ok(Exit::Ok)
+}
+
 fn live_fail(e: live::LiveError) -> Fail {
     match e {
         live::LiveError::Bus(e) => e.into(),
@@ -669,21 +680,15 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
                 (None, Some(n)) => RecordLimit::Samples(n),
                 (None, None) => RecordLimit::Unlimited,
             };
-            let stop = live::stop_on_signals().map_err(live_fail)?;
-            let summary = live::record(
-                &RecordOptions {
-                    out,
-                    header,
-                    hlog_dir,
-                    instance: instance.instance,
-                    limit,
-                    fs_hz: fs,
-                },
-                &stop,
-            )
-            .map_err(live_fail)?;
-            print_stdout(&format!("analyzer: {summary}\n"));
-            Ok(Exit::Ok)
+            let options = RecordOptions {
+                out,
+                header,
+                hlog_dir,
+                instance: instance.instance,
+                limit,
+                fs_hz: fs,
+            };
+            until_stopped(|stop| live::record(&options, stop))
         }
         Command::Live {
             instance,
@@ -712,10 +717,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
                 duration,
             };
             options.config.validate().map_err(live_fail)?;
-            let stop = live::stop_on_signals().map_err(live_fail)?;
-            let summary = run_live(&options, &stop).map_err(live_fail)?;
-            print_stdout(&format!("analyzer: {summary}\n"));
-            Ok(Exit::Ok)
+            until_stopped(|stop| run_live(&options, stop))
         }
         Command::Serve {
             instance,
@@ -762,10 +764,7 @@ fn run(cli: Cli) -> Result<Exit, Fail> {
                 duration,
             };
             options.config.validate().map_err(live_fail)?;
-            let stop = live::stop_on_signals().map_err(live_fail)?;
-            let summary = analyzer::web::run_serve(&options, &stop).map_err(live_fail)?;
-            print_stdout(&format!("analyzer: {summary}\n"));
-            Ok(Exit::Ok)
+            until_stopped(|stop| analyzer::web::run_serve(&options, stop))
         }
         Command::Query {
             instance,
