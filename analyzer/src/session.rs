@@ -2,6 +2,8 @@
 //! histograms for the flight recorder) and the
 //! results service it serves from the telemetry [`crate::live`] keeps. Above
 //! `live` and `results`, below the terminal view and the run loop.
+//! `LiveSession::poll_until_stopped` is the poll loop `analyzer live` (`run.rs`) and
+//! `analyzer serve` (`web.rs`) both run, each with its own work after a poll.
 
 use crate::live::{
     CpuMeter, LiveConfig, LiveError, LiveState, POLL_INTERVAL, Periodic, TelemetryReader,
