@@ -63,7 +63,7 @@ fn percentiles(t: &TimingStats) -> serde_json::Value {
 }
 
 /// rt-loop's heartbeat as a timing snapshot (the JSON of
-/// [`recfile::mcap::TIMING_JSON_SCHEMA`]): the percentiles of its HDR interval histograms
+/// [`crate::mcap::TIMING_JSON_SCHEMA`]): the percentiles of its HDR interval histograms
 /// over the status interval and its counters.
 pub fn timing_snapshot(s: &RtLoopStatus) -> serde_json::Value {
     json!({
