@@ -17,7 +17,7 @@ pub fn parse_instance(s: &str) -> Result<String, String> {
 /// parsed: a bad name is a usage error (status 2) naming `--instance`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct InstanceArg {
-    /// Instance name: services are nanotrack/<instance>/... (1-32 characters
+    /// Instance name: services are nanotrack/NAME/... (1-32 characters
     /// [A-Za-z0-9_-], starting with a letter or digit).
     #[arg(long, global = true, value_name = "NAME", default_value = bus::DEFAULT_INSTANCE,
           value_parser = parse_instance)]

@@ -157,7 +157,7 @@ impl StateSpace {
     /// (λ = jω for continuous systems, λ = e^{jωT} for discrete ones).
     ///
     /// Systems of up to [`STACK_ORDER`] states (every plant and loop of this
-    /// project) are solved on the stack by [`eval_on_stack`]: nalgebra's LU with
+    /// project) are solved on the stack (`eval_on_stack`): nalgebra's LU with
     /// partial pivoting and its two triangular solves, the same operations in the
     /// same order, so the value is the same to the bit (unit test) without the
     /// heap matrix and the generic views that made this evaluation most of an

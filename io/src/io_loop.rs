@@ -14,14 +14,14 @@
 //!    is stale (`commands_late`); one answering a sample not yet published, a
 //!    non-finite current or `|current_a|` above `actuator.current_limit_a` is
 //!    refused (`commands_refused`, the first one reported on stderr) and
-//!    treated as missing. The one exception: a [`CommandFlags::SAFE_STATE`]
+//!    treated as missing. The one exception: a [`bus::CommandFlags::SAFE_STATE`]
 //!    command answering the *next* sample `k` is the controller's sensor
 //!    timeout ("no sample came after `k − 1`"): it is kept as the answer to
 //!    sample `k` from its publication on, and applied at tick `k + 1` unless
 //!    a regular answer to `k` replaces it (`early_safe_requests`);
 //! 2. with the answer to `k − 1`: it is applied (0 A if it carries
-//!    [`CommandFlags::SAFE_STATE`]), and the robot servo follows its
-//!    [`CommandFlags::SERVO_ON`]. Without it (`commands_missing`, sample flag
+//!    [`bus::CommandFlags::SAFE_STATE`]), and the robot servo follows its
+//!    [`bus::CommandFlags::SERVO_ON`]. Without it (`commands_missing`, sample flag
 //!    `COMMAND_LATE`) the last applied command is held; after
 //!    `io.command_timeout_periods` consecutive periods without a valid command
 //!    the current is forced to 0 A and the samples carry `SAFE_STATE` until a

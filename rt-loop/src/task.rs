@@ -579,7 +579,7 @@ impl<C: Clock> RtTask<C> {
     /// One poll at time `now_ns` (the clock read just before it: the
     /// samples' receive time, and the time the sensor timeout is judged at):
     /// runs the controller over every queued sample, oldest first, and
-    /// answers the newest ([`Self::catch_up`] for the older ones); if none
+    /// answers the newest (`catch_up` for the older ones); if none
     /// arrived, checks the sensor timeout and pending requests. Never waits.
     #[inline]
     pub fn poll(&mut self, now_ns: u64) -> PollOutcome {

@@ -88,7 +88,7 @@ pub const MIN_CLEAN_FRACTION: f64 = 0.5;
 /// peak.
 pub const SETTLE_FRACTION: f64 = 0.02;
 
-/// How many records [`Runner::record_clean`] takes before it gives up.
+/// How many records the runner takes for a clean one (`Runner::record_clean`) before it gives up.
 pub const CLEAN_RECORD_ATTEMPTS: usize = 20;
 
 /// A phase a trip interrupted is repeated at most this many times.

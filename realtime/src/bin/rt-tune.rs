@@ -50,7 +50,7 @@ that waits for its death), else by the next hold or by `rt-tune restore`. Withou
 writable /run/nanotrack only cpu_dma_latency is held (the other steps are refused,
 since a killed holder could not be restored).
 
---instance NAME  the holder's name (default pid<PID>; run.sh passes its instance)
+--instance NAME  the holder's name (default: pid and the process id, e.g. pid4242; run.sh passes its instance)
 --root DIR       a fake root tree instead of / (tests)
 
 exit status (app::Exit): 0 done; 1 restore refused a step or could not read the
@@ -92,7 +92,7 @@ enum Cmd {
         /// A fake root tree instead of / (tests).
         #[arg(long, value_name = "DIR", default_value = "/")]
         root: PathBuf,
-        /// The holder's name (default pid<PID>; run.sh passes its instance).
+        /// The holder's name (default: pid and the process id, e.g. pid4242; run.sh passes its instance).
         #[arg(long, value_name = "NAME", value_parser = parse_holder)]
         instance: Option<String>,
         /// Leave RT throttling (sched_rt_runtime_us) as it is.
