@@ -94,14 +94,16 @@ fn the_scan_refuses_a_rate_with_its_reason_and_reports_every_figure_of_the_other
         row["rt_loop_lateness_target_met"].as_bool(),
         Some(median("rt_loop_lateness_ratio_p99") <= 1.2)
     );
-    // rt-loop answered samples in the second it ran: its cycles are counted (≥ half the
-    // nominal 20 000, a loose bound a loaded host still meets) and the CPU is a core's.
+    // rt-loop answered samples in the second it ran: its cycles are counted. The bound is
+    // a tenth of the nominal 20 000: the scan runs rt-loop SCHED_OTHER untuned, and beside
+    // two builds on this 2-core class it answered 7 369 in the second (BENCHMARKS.md has
+    // the machine's figures; this only proves the loop ran and was counted).
     let cycles: u64 = std::fs::read_to_string(out.join("20000/round-1/set/process_set.json"))
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
         .and_then(|v| v["counters"]["rt_loop_cycles"].as_u64())
         .expect("the set's stage summary");
-    assert!(cycles >= 10_000, "rt-loop ran {cycles} cycles in 1 s");
+    assert!(cycles >= 2_000, "rt-loop ran {cycles} cycles in 1 s");
     for file in ["rate-scan.png", "rate-scan.svg"] {
         let plot = out.join(file);
         assert!(
