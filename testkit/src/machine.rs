@@ -200,7 +200,7 @@ pub fn run_sh_on(
 /// `./run.sh --lockstep --no-tune OPTIONS` on a fresh instance and directory, which must
 /// exit 0 within `timeout`: the scratch (the run's results are in `scratch.path("out")`)
 /// and the table it printed. A failure shows the table and run.sh's log.
-pub fn lockstep_run(
+pub fn run_sh_lockstep(
     tag: &str,
     options: &[&str],
     timeout: std::time::Duration,

@@ -47,11 +47,11 @@ pub fn plant_sim_args(instance: &str, extra: &[&str]) -> Vec<String> {
     args_on(instance, &PLANT_SIM_SHARING, extra)
 }
 
-/// One lockstep run on `instance`: rt-loop in `mode`, plant-sim for `samples` samples
-/// with the robot servo `servo` (`on`/`off`), recording every sample to `record`; logs
-/// in `dir`. Panics, naming the run `what` and with both logs, unless plant-sim ends within
-/// 120 s and both exit 0.
-pub fn lockstep_run(
+/// Records one lockstep run of the two loops on `instance` (no run.sh, no supervisor):
+/// rt-loop in `mode`, plant-sim for `samples` samples with the robot servo `servo`
+/// (`on`/`off`), recording every sample to `record`; logs in `dir`. Panics, naming the run
+/// `what` and with both logs, unless plant-sim ends within 120 s and both exit 0.
+pub fn record_lockstep(
     what: &str,
     instance: &str,
     dir: &Path,

@@ -22,7 +22,7 @@
 //! and say why in the commit.
 
 use std::collections::BTreeMap;
-use testkit::set::lockstep_run;
+use testkit::set::record_lockstep;
 use testkit::{temp_dir, unique_instance, workspace};
 
 /// Samples per scenario (2 s at 20 kHz).
@@ -65,7 +65,7 @@ fn fingerprint(name: &str, mode: &str, servo: &str) -> BTreeMap<String, String> 
     let dir = temp_dir(&format!("fp{name}"));
     let instance = unique_instance("fp");
     let record = dir.join("record.npy");
-    lockstep_run(name, &instance, &dir, mode, servo, SAMPLES, &record);
+    record_lockstep(name, &instance, &dir, mode, servo, SAMPLES, &record);
     // The data as the file holds it: little-endian float64, row after row.
     let table = recfile::read(&record).expect("record");
     assert_eq!(table.rows() as u64, SAMPLES, "{name}: whole rows");

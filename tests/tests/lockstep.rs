@@ -6,7 +6,7 @@
 use control::Settings;
 use control::loop_controller::Mode;
 use control::simulation;
-use testkit::set::lockstep_run;
+use testkit::set::record_lockstep;
 use testkit::{temp_dir, unique_instance};
 
 const SAMPLES: u64 = 200_000; // 10 s at 20 kHz
@@ -16,7 +16,7 @@ fn run(tag: &str) -> Vec<f64> {
     let dir = temp_dir(tag);
     let instance = unique_instance(tag);
     let record = dir.join("record.npy");
-    lockstep_run(tag, &instance, &dir, "track-peaks", "on", SAMPLES, &record);
+    record_lockstep(tag, &instance, &dir, "track-peaks", "on", SAMPLES, &record);
     let mut t = recfile::read(&record).unwrap();
     assert_eq!(t.rows() as u64, SAMPLES);
     let _ = std::fs::remove_dir_all(&dir);
