@@ -6,8 +6,9 @@
 //!   fails the test with that instruction. `NANOTRACK_BIN_DIR` names another directory.
 //! * [`names`]: an iceoryx2 instance name and a scratch directory no other test uses.
 //! * [`process`]: [`Proc`], a child that is SIGKILLed and reaped when it drops (also when an
-//!   assertion fails) and that never signals anything but its own child; running a binary to
-//!   completion; its logs; [`wait_for`]; [`serial`].
+//!   assertion fails) and that never signals anything but its own child, and its exit code
+//!   waited for ([`Proc::assert_exits`]); running a binary to completion; its logs;
+//!   [`wait_for`]; [`serial`].
 //! * [`instance`]: what a test asks of an instance: `supervisor status --json`, what is left
 //!   in shared memory, the clean-up of what killed processes left; [`Scratch`], a test's own
 //!   instance and directory.

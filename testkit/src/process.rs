@@ -171,9 +171,39 @@ impl Proc {
         status
     }
 
+    /// Waits up to `within` for the child to exit: its exit code, `None` when it still runs
+    /// (or a signal ended it).
+    pub fn exit_code_within(&mut self, within: Duration) -> Option<i32> {
+        self.wait_timeout(within).and_then(|s| s.code())
+    }
+
+    /// Waits up to `within` for the child to exit; prints its status and the last line of
+    /// its stderr log, asserts that it exited with `code` (the failure names `what` and shows
+    /// the log) and returns the log.
+    pub fn assert_exits(&mut self, within: Duration, code: i32, what: &str) -> String {
+        let status = self.wait_timeout(within);
+        let log = self.stderr();
+        let name = &self.name;
+        println!(
+            "{what}: {name} {status:?}: {}",
+            log.trim().lines().last().unwrap_or("")
+        );
+        assert_eq!(
+            status.and_then(|s| s.code()),
+            Some(code),
+            "{what}: {name} {status:?} within {within:?}, not exit {code}\n{log}"
+        );
+        log
+    }
+
+    /// The whole stderr log so far.
+    pub fn stderr(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
     /// The stderr log so far (the last 4 kB), for failure messages.
     pub fn stderr_tail(&self) -> String {
-        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
+        let text = self.stderr();
         let start = text.len().saturating_sub(4096);
         let start = (start..text.len())
             .find(|&i| text.is_char_boundary(i))

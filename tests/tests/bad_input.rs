@@ -20,10 +20,6 @@ use testkit::{
     unique_instance, wait_for, workspace,
 };
 
-#[path = "common/process_exit.rs"]
-mod process_exit;
-use process_exit::assert_exits;
-
 /// The paper's config with `from` replaced by `to` (the text must occur).
 fn edited(from: &str, to: &str) -> String {
     let text = std::fs::read_to_string(workspace().join("config/paper.toml")).expect("paper.toml");
@@ -790,7 +786,7 @@ fn rt_loop_refuses_an_io_process_of_another_rate_or_current_limit() {
             );
             io = Some(Proc::spawn("plant-sim", &io_args, &dir));
         }
-        let log = assert_exits(&mut rt, &dir, "rt-loop", Duration::from_secs(10), 1, what);
+        let log = rt.assert_exits(Duration::from_secs(10), 1, what);
         for n in named {
             assert!(log.contains(n), "{what}: `{n}` not in\n{log}");
         }

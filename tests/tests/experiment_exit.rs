@@ -41,14 +41,10 @@ impl Set {
     /// asserts that it exited with `code` (else fails saying `failure`): the
     /// logs.
     fn assert_experiment_exits(&mut self, within: Duration, code: i32, failure: &str) -> String {
-        let status = self.sup.wait_timeout(within);
+        let exit = self.sup.exit_code_within(within);
         let logs = self.logs();
         println!("{logs}");
-        assert_eq!(
-            status.and_then(|s| s.code()),
-            Some(code),
-            "{failure}\n{logs}"
-        );
+        assert_eq!(exit, Some(code), "{failure}\n{logs}");
         logs
     }
 }

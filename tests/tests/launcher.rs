@@ -23,10 +23,6 @@ use testkit::{
     CleanOnDrop, Scratch, clean_up_instance, read_log, serial, temp_dir, unique_instance, wait_for,
 };
 
-#[path = "common/process_exit.rs"]
-mod process_exit;
-use process_exit::assert_exits;
-
 /// run.sh's options in these tests: the headless set in lockstep, untuned.
 const HEADLESS: [&str; 3] = ["--headless", "--lockstep", "--no-tune"];
 
@@ -116,9 +112,9 @@ fn a_second_run_on_the_same_out_dir_is_refused_and_wipes_nothing() {
     let before = hlogs(&out);
 
     let mut b = run_sh_on("b", &HEADLESS, &b_instance, &out, &dir);
-    let status = b.wait_timeout(Duration::from_secs(10));
+    let exit = b.exit_code_within(Duration::from_secs(10));
     // Only while it runs: a reaped pid may be another process's by now.
-    let b_set = if status.is_none() {
+    let b_set = if b.running() {
         descendants(b.pid())
     } else {
         Vec::new()
@@ -128,7 +124,7 @@ fn a_second_run_on_the_same_out_dir_is_refused_and_wipes_nothing() {
     let b_log = read_log(&dir, "b");
     let after = hlogs(&out);
     assert_eq!(
-        status.and_then(|s| s.code()),
+        exit,
         Some(2),
         "a second run on {} must be refused (exit 2); stderr:\n{b_log}",
         out.display()
@@ -284,10 +280,7 @@ fn a_second_stop_signal_does_not_skip_the_io_process_zero_current() {
     io.signal(libc::SIGINT);
     io.signal(libc::SIGTERM);
     io.signal(libc::SIGCONT);
-    let log = assert_exits(
-        &mut io,
-        dir,
-        "io-driver-template",
+    let log = io.assert_exits(
         Duration::from_secs(10),
         0,
         "SIGINT then SIGTERM: a clean stop with 0 A driven",

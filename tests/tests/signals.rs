@@ -21,10 +21,6 @@ use testkit::{
     wait_for,
 };
 
-#[path = "common/process_exit.rs"]
-mod process_exit;
-use process_exit::assert_exits;
-
 struct Set {
     instance: String,
     dir: PathBuf,
@@ -190,7 +186,7 @@ fn stop_with(tag: &str, signals: &[i32]) {
             }
             p.signal(sig);
         }
-        assert_exits(p, &set.dir, who, Duration::from_secs(20), 0, tag);
+        p.assert_exits(Duration::from_secs(20), 0, tag);
     }
     // the I/O process drove 0 A before it ended
     let io_log = read_log(&set.dir, "plant-sim");
@@ -252,11 +248,10 @@ fn a_sigkill_leaves_readable_partial_files() {
         assert!(!h.is_empty(), "{} holds no interval", path.display());
     }
     set.io.signal(libc::SIGTERM);
-    assert_eq!(
-        set.io
-            .wait_timeout(Duration::from_secs(20))
-            .and_then(|s| s.code()),
-        Some(0)
+    set.io.assert_exits(
+        Duration::from_secs(20),
+        0,
+        "sigkill: the I/O process stopped by SIGTERM",
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
