@@ -69,6 +69,20 @@ pub fn clean_up_instance(instance: &str) -> Vec<String> {
 #[derive(Debug)]
 pub struct CleanOnDrop(pub String);
 
+impl CleanOnDrop {
+    /// A fresh instance ([`unique_instance`] of `tag`) with its clean-up: a test that starts
+    /// its processes on the instance itself and needs no scratch directory (else
+    /// [`Scratch`]).
+    pub fn unique(tag: &str) -> Self {
+        Self(unique_instance(tag))
+    }
+
+    /// The instance's name.
+    pub fn name(&self) -> &str {
+        &self.0
+    }
+}
+
 impl Drop for CleanOnDrop {
     fn drop(&mut self) {
         let _ = clean_up_instance(&self.0);

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use bus::{ActuatorCommand, Bus, BusPublisher, BusSubscriber, Role, SensorSample};
 
 use crate::instance::{CleanOnDrop, clean_up_instance};
-use crate::names::{temp_dir, unique_instance};
+use crate::names::temp_dir;
 use crate::process::{Proc, read_log, wait_for};
 
 /// A sample as a lockstep I/O process sends it (flags `LOCKSTEP | SIMULATED`: no sample
@@ -62,7 +62,8 @@ impl IoPeer {
     /// (SCHED_OTHER, no mlockall, plus `rt_extra`); returns once rt-loop's
     /// ports are up and connected.
     pub fn start(tag: &str, rt_extra: &[&str]) -> Self {
-        let instance = unique_instance(tag);
+        let clean = CleanOnDrop::unique(tag);
+        let instance = clean.name().to_owned();
         let dir = temp_dir(tag);
         let bus = Bus::open(&instance, Role::Io).expect("open as the I/O process");
         let sensor = bus.sensor_publisher().expect("sensor publisher");
@@ -81,7 +82,7 @@ impl IoPeer {
         .collect();
         let rt = Proc::spawn("rt-loop", &args, &dir);
         let peer = Self {
-            instance: instance.clone(),
+            instance,
             dir,
             rt,
             sensor,
@@ -89,7 +90,7 @@ impl IoPeer {
             seq: 0,
             answered: Vec::new(),
             _bus: bus,
-            _clean: CleanOnDrop(instance),
+            _clean: clean,
         };
         assert!(
             wait_for(Duration::from_secs(20), || peer.log().contains(", started")),

@@ -10,8 +10,8 @@
 //!   waited for ([`Proc::assert_exits`]); running a binary to completion; its logs;
 //!   [`wait_for`]; [`serial`].
 //! * [`instance`]: what a test asks of an instance: `supervisor status --json`, what is left
-//!   in shared memory, the clean-up of what killed processes left; [`Scratch`], a test's own
-//!   instance and directory.
+//!   in shared memory, the clean-up of what killed processes left; [`CleanOnDrop::unique`], a
+//!   test's own instance; [`Scratch`], a test's own instance and directory.
 //! * [`set`]: [`ProcessSet`], the set of one test (rt-loop, plant-sim, analyzer, ...) on its
 //!   own instance, and the arguments the process tests start the loops with.
 //! * [`alloc`]: the counting global allocator (per thread) of the allocation tests.

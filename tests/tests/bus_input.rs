@@ -17,8 +17,7 @@ use bus::{ActuatorCommand, Bus, CommandFlags, Mode, Role, SensorFlags, SensorSam
 use testkit::io_peer::{IoPeer, assert_answers_of_an_in_process_controller};
 use testkit::set::plant_sim_args;
 use testkit::{
-    CleanOnDrop, Proc, Scratch, clean_up_instance, number_after, read_log, serial, unique_instance,
-    wait_for,
+    CleanOnDrop, Proc, Scratch, clean_up_instance, number_after, read_log, serial, wait_for,
 };
 
 #[path = "common/test_io.rs"]
@@ -413,12 +412,12 @@ fn plant_sim_never_applies_a_nan_or_over_limit_current() {
 fn a_service_created_first_with_room_for_a_second_writer_is_refused() {
     let _serial = serial();
     for service in ["command", "sensor"] {
-        let instance = unique_instance("twow");
-        let _clean = CleanOnDrop(instance.clone());
-        let names = bus::Instance::new(&instance).unwrap().services();
+        let clean = CleanOnDrop::unique("twow");
+        let instance = clean.name();
+        let names = bus::Instance::new(instance).unwrap().services();
         // the rogue tool: the right payload type and contract version, one
         // publisher more than the contract allows, and it holds one
-        let tool = Bus::open(&instance, Role::Tool).expect("a tool node");
+        let tool = Bus::open(instance, Role::Tool).expect("a tool node");
         let (name, writer): (String, Box<dyn std::any::Any>) = if service == "command" {
             let qos = bus::Qos {
                 max_publishers: 2,
@@ -442,7 +441,7 @@ fn a_service_created_first_with_room_for_a_second_writer_is_refused() {
             let args: Vec<&str> = if bin == "rt-loop" {
                 vec![
                     "--instance",
-                    &instance,
+                    instance,
                     "--sched",
                     "other",
                     "--no-mlock",
@@ -450,7 +449,7 @@ fn a_service_created_first_with_room_for_a_second_writer_is_refused() {
                     "3",
                 ]
             } else {
-                vec!["--instance", &instance, "--samples", "2000", "--quiet"]
+                vec!["--instance", instance, "--samples", "2000", "--quiet"]
             };
             let (code, _, err) = testkit::run(bin, &args);
             println!(
@@ -469,6 +468,6 @@ fn a_service_created_first_with_room_for_a_second_writer_is_refused() {
             );
         }
         drop((writer, tool));
-        assert!(clean_up_instance(&instance).is_empty());
+        assert!(clean_up_instance(instance).is_empty());
     }
 }

@@ -14,17 +14,15 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use testkit::set::{plant_sim_args, rt_loop_args};
-use testkit::{
-    CleanOnDrop, Proc, read_log, serial, status_json, temp_dir, unique_instance, wait_for,
-};
+use testkit::{CleanOnDrop, Proc, read_log, serial, status_json, temp_dir, wait_for};
 
 struct Set {
-    instance: String,
     dir: PathBuf,
     rt: Proc,
     io: Proc,
     sup: Proc,
-    _clean: CleanOnDrop,
+    /// Last, so that it is cleaned up after the processes are killed.
+    instance: CleanOnDrop,
 }
 
 impl Set {
@@ -52,41 +50,41 @@ impl Set {
 /// The set in real time, the experiment started, and running its tracking
 /// phase (C_m, after the two C_30 records).
 fn start_in_tracking(tag: &str) -> Set {
-    let instance = unique_instance(tag);
+    let clean = CleanOnDrop::unique(tag);
+    let instance = clean.name();
     let dir = temp_dir(tag);
     let rt = Proc::spawn(
         "rt-loop",
-        &rt_loop_args(&instance, &["--mode", "analyze"]),
+        &rt_loop_args(instance, &["--mode", "analyze"]),
         &dir,
     );
     let io = Proc::spawn(
         "plant-sim",
-        &plant_sim_args(&instance, &["--duration", "600"]),
+        &plant_sim_args(instance, &["--duration", "600"]),
         &dir,
     );
     assert!(
         wait_for(Duration::from_secs(30), || {
-            status_json(&instance).1["rt_loop"]["last_seq"].as_u64() > Some(20_000)
+            status_json(instance).1["rt_loop"]["last_seq"].as_u64() > Some(20_000)
         }),
         "the set did not run\n{}",
         read_log(&dir, "rt-loop")
     );
     let sup = Proc::spawn(
         "supervisor",
-        &["--instance", &instance, "experiment", "paper"],
+        &["--instance", instance, "experiment", "paper"],
         &dir,
     );
     let set = Set {
-        instance: instance.clone(),
         dir,
         rt,
         io,
         sup,
-        _clean: CleanOnDrop(instance),
+        instance: clean,
     };
     assert!(
         wait_for(Duration::from_secs(120), || {
-            status_json(&set.instance).1["mode"] == "track"
+            status_json(set.instance.name()).1["mode"] == "track"
         }),
         "the experiment did not reach its tracking phase\n{}",
         set.logs()
@@ -104,7 +102,7 @@ fn the_io_process_killed_mid_experiment_leaves_the_loop_off() {
         5,
         "the experiment did not stop on the lost telemetry",
     );
-    let v = status_json(&set.instance).1;
+    let v = status_json(set.instance.name()).1;
     assert_eq!(
         v["mode"], "off",
         "the loop was not left safe: {v:#}\n{logs}"
@@ -130,7 +128,7 @@ fn a_signal_to_the_experiment_leaves_the_loop_in_analyze() {
         6,
         "the experiment did not stop cleanly on SIGTERM",
     );
-    let v = status_json(&set.instance).1;
+    let v = status_json(set.instance.name()).1;
     // Left in analyze; on a loaded machine a stall in analyze may since have
     // tripped it to off, which is safe as well, but only a trip that came
     // in analyze (the mode the experiment left it in) is accepted.

@@ -19,9 +19,7 @@ use testkit::machine::{
     run_sh_on, thread_nices,
 };
 use testkit::set::rt_loop_args;
-use testkit::{
-    CleanOnDrop, Scratch, clean_up_instance, read_log, serial, temp_dir, unique_instance, wait_for,
-};
+use testkit::{CleanOnDrop, Scratch, clean_up_instance, read_log, serial, temp_dir, wait_for};
 
 /// run.sh's options in these tests: the headless set in lockstep, untuned.
 const HEADLESS: [&str; 3] = ["--headless", "--lockstep", "--no-tune"];
@@ -96,13 +94,11 @@ fn hlogs(dir: &Path) -> Vec<(String, u64)> {
 #[test]
 fn a_second_run_on_the_same_out_dir_is_refused_and_wipes_nothing() {
     let _serial = serial();
-    let (a_instance, b_instance) = (unique_instance("oa"), unique_instance("ob"));
-    let _clean_a = CleanOnDrop(a_instance.clone());
-    let _clean_b = CleanOnDrop(b_instance.clone());
+    let (a_instance, b_instance) = (CleanOnDrop::unique("oa"), CleanOnDrop::unique("ob"));
     let dir = temp_dir("outdir");
     let out = dir.join("out");
-    let mut a = run_sh_on("a", &HEADLESS, &a_instance, &out, &dir);
-    let a_set = wait_for_set(a.pid(), &a_instance, &dir, "a");
+    let mut a = run_sh_on("a", &HEADLESS, a_instance.name(), &out, &dir);
+    let a_set = wait_for_set(a.pid(), a_instance.name(), &dir, "a");
     assert!(
         wait_for(Duration::from_secs(10), || hlogs(&out).len() >= 2),
         "run a wrote no hlog files in {}: {:?}",
@@ -111,7 +107,7 @@ fn a_second_run_on_the_same_out_dir_is_refused_and_wipes_nothing() {
     );
     let before = hlogs(&out);
 
-    let mut b = run_sh_on("b", &HEADLESS, &b_instance, &out, &dir);
+    let mut b = run_sh_on("b", &HEADLESS, b_instance.name(), &out, &dir);
     let exit = b.exit_code_within(Duration::from_secs(10));
     // Only while it runs: a reaped pid may be another process's by now.
     let b_set = if b.running() {
@@ -140,8 +136,8 @@ fn a_second_run_on_the_same_out_dir_is_refused_and_wipes_nothing() {
     a.kill_now();
     let (a_ended, a_left) = ended_within_5_s(&a_set);
     assert!(a_ended, "run a's set outlived it: {a_left:?}");
-    let mut c = run_sh_on("c", &HEADLESS, &b_instance, &out, &dir);
-    let c_set = wait_for_set(c.pid(), &b_instance, &dir, "c");
+    let mut c = run_sh_on("c", &HEADLESS, b_instance.name(), &out, &dir);
+    let c_set = wait_for_set(c.pid(), b_instance.name(), &dir, "c");
     c.terminate(Duration::from_secs(10));
     let (c_ended, c_left) = ended_within_5_s(&c_set);
     assert!(c_ended, "run c's set outlived it: {c_left:?}");
@@ -194,15 +190,14 @@ fn assert_keeps_nice<S: AsRef<std::ffi::OsStr>>(
 #[test]
 fn an_io_process_started_under_nice_keeps_it() {
     let _serial = serial();
-    let instance = unique_instance("nio");
-    let _clean = CleanOnDrop(instance.clone());
+    let instance = CleanOnDrop::unique("nio");
     // `--sched other` is plant-sim's default: the RT set-up applies SCHED_OTHER.
     assert_keeps_nice(
         10,
         "plant-sim",
         &[
             "--instance",
-            &instance,
+            instance.name(),
             "--pace",
             "realtime",
             "--wait",
@@ -217,9 +212,13 @@ fn an_io_process_started_under_nice_keeps_it() {
 #[test]
 fn rt_loop_with_sched_other_started_under_nice_keeps_it() {
     let _serial = serial();
-    let instance = unique_instance("nrt");
-    let _clean = CleanOnDrop(instance.clone());
-    let nices = assert_keeps_nice(10, "rt-loop", &rt_loop_args(&instance, &[]), "started");
+    let instance = CleanOnDrop::unique("nrt");
+    let nices = assert_keeps_nice(
+        10,
+        "rt-loop",
+        &rt_loop_args(instance.name(), &[]),
+        "started",
+    );
     assert!(
         nices.iter().any(|(t, _)| t == "rt-loop-rt"),
         "no RT thread among {nices:?}"
@@ -231,15 +230,19 @@ fn rt_loop_with_sched_other_started_under_nice_keeps_it() {
 #[test]
 fn the_analyzer_and_the_supervisor_started_at_nice_19_keep_it() {
     let _serial = serial();
-    let instance = unique_instance("nan");
-    let _clean = CleanOnDrop(instance.clone());
+    let instance = CleanOnDrop::unique("nan");
     assert_keeps_nice(
         19,
         "analyzer",
-        &["live", "--instance", &instance, "--no-tui"],
+        &["live", "--instance", instance.name(), "--no-tui"],
         "",
     );
-    assert_keeps_nice(19, "supervisor", &["--instance", &instance, "watch"], "");
+    assert_keeps_nice(
+        19,
+        "supervisor",
+        &["--instance", instance.name(), "watch"],
+        "",
+    );
 }
 
 /// What the I/O process does when its launcher's signals come fast: run.sh's

@@ -17,20 +17,21 @@ use std::time::Duration;
 
 use testkit::set::{plant_sim_args, rt_loop_args};
 use testkit::{
-    CleanOnDrop, Proc, clean_up_instance, read_log, serial, status_json, temp_dir, unique_instance,
-    wait_for,
+    CleanOnDrop, Proc, clean_up_instance, read_log, serial, status_json, temp_dir, wait_for,
 };
 
 struct Set {
-    instance: String,
     dir: PathBuf,
     rt: Proc,
     io: Proc,
     an: Proc,
+    /// Last, so that it is cleaned up after the processes are killed.
+    instance: CleanOnDrop,
 }
 
 fn start(tag: &str) -> Set {
-    let instance = unique_instance(tag);
+    let clean = CleanOnDrop::unique(tag);
+    let instance = clean.name();
     let dir = temp_dir(tag);
     for d in ["rt", "io"] {
         std::fs::create_dir_all(dir.join(d)).unwrap();
@@ -38,13 +39,13 @@ fn start(tag: &str) -> Set {
     let p = |rel: &str| dir.join(rel).to_str().unwrap().to_owned();
     let rt = Proc::spawn(
         "rt-loop",
-        &rt_loop_args(&instance, &["--mode", "analyze", "--out", &p("rt")]),
+        &rt_loop_args(instance, &["--mode", "analyze", "--out", &p("rt")]),
         &dir,
     );
     let io = Proc::spawn(
         "plant-sim",
         &plant_sim_args(
-            &instance,
+            instance,
             &[
                 "--duration",
                 "60",
@@ -61,7 +62,7 @@ fn start(tag: &str) -> Set {
         &[
             "record",
             "--instance",
-            &instance,
+            instance,
             "--out",
             &p("analyzer.npy"),
             "--duration",
@@ -70,15 +71,15 @@ fn start(tag: &str) -> Set {
         &dir,
     );
     let set = Set {
-        instance,
         dir,
         rt,
         io,
         an,
+        instance: clean,
     };
     assert!(
         wait_for(Duration::from_secs(30), || {
-            status_json(&set.instance).1["rt_loop"]["last_seq"].as_u64() > Some(40_000)
+            status_json(set.instance.name()).1["rt_loop"]["last_seq"].as_u64() > Some(40_000)
         }),
         "the set did not run\n{}",
         read_log(&set.dir, "rt-loop")
@@ -171,7 +172,6 @@ fn walk(dir: &Path) -> Vec<PathBuf> {
 fn stop_with(tag: &str, signals: &[i32]) {
     let _serial = serial();
     let mut set = start(tag);
-    let _clean = CleanOnDrop(set.instance.clone());
     // the analyzer, the I/O process, the controller: each gets the signals
     // a few milliseconds apart, as after a Ctrl-C on run.sh
     for who in ["analyzer", "plant-sim", "rt-loop"] {
@@ -192,7 +192,7 @@ fn stop_with(tag: &str, signals: &[i32]) {
     let io_log = read_log(&set.dir, "plant-sim");
     assert!(io_log.contains("actuator 0 A"), "{tag}\n{io_log}");
     assert_outputs_complete(&set, tag);
-    assert!(clean_up_instance(&set.instance).is_empty());
+    assert!(clean_up_instance(set.instance.name()).is_empty());
     let _ = std::fs::remove_dir_all(&set.dir);
 }
 
@@ -220,7 +220,6 @@ fn sigquit_stops_every_binary_cleanly() {
 fn a_sigkill_leaves_readable_partial_files() {
     let _serial = serial();
     let mut set = start("sigkill");
-    let _clean = CleanOnDrop(set.instance.clone());
     let dir = set.dir.clone();
     // a second beyond the first flush of the recording and of the hlogs
     std::thread::sleep(Duration::from_millis(2500));

@@ -46,7 +46,7 @@ use std::time::{Duration, Instant};
 
 use testkit::{
     CleanOnDrop, Proc, clean_up_instance, number_after, read_log, read_stdout, rss_kib, run,
-    serial, status_json, temp_dir, unique_instance, wait_for,
+    serial, status_json, temp_dir, wait_for,
 };
 
 /// Growth of resident memory allowed after the warm-up, KiB.
@@ -72,8 +72,8 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
         .unwrap_or_else(|_| dir.join("out"));
     std::fs::create_dir_all(&out).unwrap();
     let out_s = out.to_str().unwrap().to_owned();
-    let instance = unique_instance("soak");
-    let _clean = CleanOnDrop(instance.clone());
+    let clean = CleanOnDrop::unique("soak");
+    let instance = clean.name();
     // the analyzer's ring is filled after `ring` seconds: RSS is compared from then on
     let ring = (seconds / 4).clamp(5, 60);
     let ring_s = ring.to_string();
@@ -91,7 +91,7 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
         "rt-loop",
         &[
             "--instance",
-            &instance,
+            instance,
             "--core",
             "1",
             "--sched",
@@ -119,7 +119,7 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
         &[
             "live",
             "--instance",
-            &instance,
+            instance,
             "--no-tui",
             "--ring-seconds",
             &ring_s,
@@ -134,7 +134,7 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
     let mut watch = Proc::spawn_niced(
         "supervisor-watch",
         "supervisor",
-        &["--instance", &instance, "watch", "--interval-ms", "1000"],
+        &["--instance", instance, "watch", "--interval-ms", "1000"],
         &dir,
         19,
     );
@@ -142,7 +142,7 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
     // every telemetry batch rt-loop publishes
     assert!(
         wait_for(Duration::from_secs(30), || {
-            let v = status_json(&instance).1;
+            let v = status_json(instance).1;
             v["processes"]["analyzer"]["alive"] == true
                 && v["processes"]["rt_loop"]["alive"] == true
         }),
@@ -156,7 +156,7 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
         "plant-sim",
         &[
             "--instance",
-            &instance,
+            instance,
             "--pace",
             "realtime",
             "--core",
@@ -178,7 +178,7 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
     assert!(
         wait_for(
             Duration::from_secs(10),
-            || status_json(&instance).1["io"]["samples_published"].as_u64() > Some(0)
+            || status_json(instance).1["io"]["samples_published"].as_u64() > Some(0)
         ),
         "plant-sim did not come up:\n{}",
         read_log(&dir, "plant-sim")
@@ -186,7 +186,7 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
 
     // the supervisor brings the loop to tracking with peak filters (C_mp)
     let sup = |args: &[&str]| {
-        let mut all = vec!["--instance", instance.as_str()];
+        let mut all = vec!["--instance", instance];
         all.extend_from_slice(args);
         let (code, o, e) = run("supervisor", &all);
         (code, format!("{o}{e}").trim().to_owned())
@@ -264,7 +264,7 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
     // the status is published at 10 Hz: the last request's mode shows within 2 s
     let mut now_status = serde_json::Value::Null;
     wait_for(Duration::from_secs(2), || {
-        now_status = status_json(&instance).1;
+        now_status = status_json(instance).1;
         now_status["rt_loop"]["mode"].as_str() == Some(mode.as_str())
     });
     check_mode(&now_status, started.elapsed().as_secs_f64());
@@ -299,7 +299,7 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
         }
         rss.push((started.elapsed().as_secs_f64(), row));
         if rss.len().is_multiple_of(5) {
-            let v = status_json(&instance).1;
+            let v = status_json(instance).1;
             // Once plant-sim has published its last sample, rt-loop ends the session (off,
             // from sample `seconds · 20 kHz + 1`) while plant-sim may still be writing its
             // summary: not a mode the loop left (CI saw it at 22 s of a 20 s soak).
@@ -479,7 +479,7 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
             growth[i]
         );
     }
-    let left = clean_up_instance(&instance);
+    let left = clean_up_instance(instance);
     assert!(left.is_empty(), "left: {left:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }

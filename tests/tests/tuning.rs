@@ -17,7 +17,7 @@ use testkit::machine::{
     MachineLock, ProcInfo, TuningSnapshot, descendants, has_ended, headless_set_came_up, is_root,
     kill_leftovers, machine_lock, run_sh_on, signal_proc, tuning_snapshot,
 };
-use testkit::{CleanOnDrop, Proc, bin, read_log, serial, temp_dir, unique_instance, wait_for};
+use testkit::{CleanOnDrop, Proc, bin, read_log, serial, temp_dir, wait_for};
 
 const RT_RUNTIME: &str = "/proc/sys/kernel/sched_rt_runtime_us";
 const CPUSET: &str = "/sys/fs/cgroup/cpuset";
@@ -450,17 +450,17 @@ fn a_stale_shield_cpuset_without_a_record_is_released_by_the_next_hold() {
 /// shielded core 1) on a new instance named after `tag` and waits for its
 /// set: (the instance's clean-up, rt-tune, the set below it).
 fn tuned_run(m: &Machine, tag: &str) -> (CleanOnDrop, Proc, Vec<ProcInfo>) {
-    let instance = unique_instance(tag);
-    let clean = CleanOnDrop(instance.clone());
+    let clean = CleanOnDrop::unique(tag);
+    let instance = clean.name();
     let run = run_sh_on(
         "run.sh",
         &["--headless", "--tune"],
-        &instance,
+        instance,
         &m.dir.join("out"),
         &m.dir,
     );
     assert!(
-        headless_set_came_up(run.pid(), &instance),
+        headless_set_came_up(run.pid(), instance),
         "the tuned set never came up: {:?}\n{}",
         descendants(run.pid()),
         m.log("run.sh")
