@@ -12,7 +12,8 @@ use bus::{ActuatorCommand, Bus, BusPublisher, BusSubscriber, Role, SensorSample}
 
 use crate::instance::{CleanOnDrop, clean_up_instance};
 use crate::names::temp_dir;
-use crate::process::{Proc, read_log, wait_for};
+use crate::process::{Proc, read_log};
+use crate::set::wait_until_rt_loop_started;
 
 /// A sample as a lockstep I/O process sends it (flags `LOCKSTEP | SIMULATED`: no sample
 /// clock, so rt-loop applies no sensor timeout), timed now.
@@ -92,11 +93,7 @@ impl IoPeer {
             _bus: bus,
             _clean: clean,
         };
-        assert!(
-            wait_for(Duration::from_secs(20), || peer.log().contains(", started")),
-            "rt-loop did not start:\n{}",
-            peer.log()
-        );
+        wait_until_rt_loop_started(&peer.rt);
         // rt-loop's subscriber exists now (it opens its ports before it says
         // "started"): connect to it.
         peer.sensor

@@ -13,7 +13,8 @@
 //!   in shared memory, the clean-up of what killed processes left; [`CleanOnDrop::unique`], a
 //!   test's own instance; [`Scratch`], a test's own instance and directory.
 //! * [`set`]: [`ProcessSet`], the set of one test (rt-loop, plant-sim, analyzer, ...) on its
-//!   own instance, and the arguments the process tests start the loops with.
+//!   own instance, the arguments the process tests start the loops with, and the wait for
+//!   rt-loop's start ([`set::wait_until_rt_loop_started`]).
 //! * [`alloc`]: the counting global allocator (per thread) of the allocation tests.
 //! * [`peers`]: fake peers on the bus (the I/O side, a tool) for in-process tests;
 //!   [`io_peer`]: the test as the I/O process of a real rt-loop.

@@ -47,6 +47,23 @@ pub fn plant_sim_args(instance: &str, extra: &[&str]) -> Vec<String> {
     args_on(instance, &PLANT_SIM_SHARING, extra)
 }
 
+/// The end of rt-loop's start-up line (`rt-loop: instance …, started`): it opens its ports
+/// before it logs it, so a peer that connects after this line finds them.
+pub const RT_LOOP_STARTED: &str = ", started";
+
+/// Waits up to 20 s until rt-loop `rt` logs [`RT_LOOP_STARTED`]; panics with its log if it
+/// does not.
+pub fn wait_until_rt_loop_started(rt: &Proc) {
+    assert!(
+        wait_for(Duration::from_secs(20), || rt
+            .stderr()
+            .contains(RT_LOOP_STARTED)),
+        "{} did not start within 20 s:\n{}",
+        rt.name,
+        rt.stderr()
+    );
+}
+
 /// Records one lockstep run of the two loops on `instance` (no run.sh, no supervisor):
 /// rt-loop in `mode`, plant-sim for `samples` samples with the robot servo `servo`
 /// (`on`/`off`), recording every sample to `record`; logs in `dir`. Panics, naming the run

@@ -14,7 +14,7 @@ use std::time::Duration;
 use bus::iceoryx2::prelude::*;
 use bus::iceoryx2::service::attribute::{AttributeKey, AttributeValue};
 use serde_json::Value;
-use testkit::set::{plant_sim_args, rt_loop_args};
+use testkit::set::{RT_LOOP_STARTED, plant_sim_args, rt_loop_args, wait_until_rt_loop_started};
 use testkit::{
     Proc, ProcessSet, clean_up_instance, leftovers, read_log, run, serial, status_json, temp_dir,
     unique_instance, wait_for, workspace,
@@ -778,12 +778,7 @@ fn rt_loop_refuses_an_io_process_of_another_rate_or_current_limit() {
         }
         let mut rt = Proc::spawn("rt-loop", &rt_args, &dir);
         if !io_first {
-            assert!(
-                wait_for(Duration::from_secs(20), || read_log(&dir, "rt-loop")
-                    .contains(", started")),
-                "rt-loop did not start\n{}",
-                read_log(&dir, "rt-loop")
-            );
+            wait_until_rt_loop_started(&rt);
             io = Some(Proc::spawn("plant-sim", &io_args, &dir));
         }
         let log = rt.assert_exits(Duration::from_secs(10), 1, what);
@@ -793,7 +788,7 @@ fn rt_loop_refuses_an_io_process_of_another_rate_or_current_limit() {
         assert!(log.contains("refusing to close the loop"), "{log}");
         if io_first {
             // refused before the RT thread answered a sample
-            assert!(!log.contains(", started"), "{log}");
+            assert!(!log.contains(RT_LOOP_STARTED), "{log}");
         }
         let mut io = io.unwrap();
         assert!(

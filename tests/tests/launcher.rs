@@ -18,7 +18,7 @@ use testkit::machine::{
     HEADLESS_SET, ProcInfo, descendants, has_ended, headless_set_came_up, kill_leftovers,
     run_sh_on, thread_nices,
 };
-use testkit::set::rt_loop_args;
+use testkit::set::{RT_LOOP_STARTED, rt_loop_args};
 use testkit::{CleanOnDrop, Scratch, clean_up_instance, read_log, serial, temp_dir, wait_for};
 
 /// run.sh's options in these tests: the headless set in lockstep, untuned.
@@ -217,7 +217,7 @@ fn rt_loop_with_sched_other_started_under_nice_keeps_it() {
         10,
         "rt-loop",
         &rt_loop_args(instance.name(), &[]),
-        "started",
+        RT_LOOP_STARTED,
     );
     assert!(
         nices.iter().any(|(t, _)| t == "rt-loop-rt"),

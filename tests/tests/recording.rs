@@ -11,7 +11,7 @@ use bus::{Bus, ExcitationKind, ExcitationSettings, Mode, ModeRequest, Role};
 use recfile::mcap::{HistogramRecord, SampleRecord, read_mcap};
 use testkit::io_peer::{IoPeer, lockstep_sample as sample};
 use testkit::outside::python_module;
-use testkit::set::{ProcessSet, args_on};
+use testkit::set::{ProcessSet, args_on, wait_until_rt_loop_started};
 use testkit::{Proc, read_log, run, serial, wait_for, workspace};
 
 /// Samples recorded of the lockstep run (30 s of loop time; the lockstep runs at several
@@ -110,7 +110,7 @@ fn replay_json(file: &Path, extra: &[&str]) -> (i32, serde_json::Value, String) 
 fn a_lockstep_recording_reads_back_in_python_replays_identically_and_a_planted_change_diverges() {
     let _serial = serial();
     let mut set = ProcessSet::new("rec");
-    set.spawn(
+    let rt = set.spawn(
         "rt-loop",
         "rt-loop",
         &args_on(
@@ -119,12 +119,7 @@ fn a_lockstep_recording_reads_back_in_python_replays_identically_and_a_planted_c
             &["--config", &config(), "--out", set.dir.to_str().unwrap()],
         ),
     );
-    assert!(
-        wait_for(Duration::from_secs(20), || read_log(&set.dir, "rt-loop")
-            .contains(", started")),
-        "{}",
-        set.logs()
-    );
+    wait_until_rt_loop_started(set.proc(rt));
     let (mcap, npy) = (set.path("run.mcap"), set.path("run.npy"));
     let samples = SAMPLES.to_string();
     let io_samples = (10 * SAMPLES).to_string();
@@ -546,13 +541,8 @@ fn a_real_time_recording_replays_identically() {
     // recording is still bit for bit (BENCHMARKS.md: the machine, not the software).
     let _serial = serial();
     let mut set = ProcessSet::new("rrt");
-    set.rt_loop("rt-loop", &["--mode", "off", "--config", &config()]);
-    assert!(
-        wait_for(Duration::from_secs(20), || read_log(&set.dir, "rt-loop")
-            .contains(", started")),
-        "{}",
-        set.logs()
-    );
+    let rt = set.rt_loop("rt-loop", &["--mode", "off", "--config", &config()]);
+    wait_until_rt_loop_started(set.proc(rt));
     let mcap = set.path("rt.mcap");
     let record_args = [
         "record",
