@@ -5,29 +5,14 @@
 //! find no stall and the table must not print a real-time witness.
 
 use std::time::Duration;
-use testkit::machine::run_sh_on;
-use testkit::{Scratch, read_log, serial};
+use testkit::machine::run_sh_lockstep;
+use testkit::serial;
 
 #[test]
 fn run_sh_lockstep_reproduces_the_paper_table_and_exits_0() {
     let _serial = serial();
-    let scratch = Scratch::new("paper");
-    let dir = &scratch.dir;
-    let out = dir.join("out");
-    let mut run = run_sh_on(
-        "run.sh",
-        &["--lockstep", "--no-tune"],
-        &scratch.instance,
-        &out,
-        dir,
-    );
-    let status = run.wait_timeout(Duration::from_secs(600));
-    let table = std::fs::read_to_string(dir.join("run.sh.stdout")).unwrap_or_default();
-    let log = read_log(dir, "run.sh");
-    assert!(
-        status.is_some_and(|s| s.success()),
-        "run.sh --lockstep: {status:?}\n{table}\n{log}"
-    );
+    let (scratch, table) = run_sh_lockstep("paper", &[], Duration::from_secs(600));
+    let out = scratch.path("out");
 
     // The table: every judged row within tolerance, no real-time witness.
     assert!(
