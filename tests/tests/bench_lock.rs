@@ -4,58 +4,52 @@
 //! `flock LOCK bench/…` wrapper, or a benchmark run by another) does not wait for itself.
 //!
 //! `bench/latency.sh --no-such-option` stands in for a benchmark: it takes the lock, then
-//! refuses the option with exit status 2 before it builds or runs anything.
+//! refuses the option with exit status 2 before it builds or runs anything. Each one runs
+//! as a [`Proc`], killed on drop: a benchmark stuck on the lock fails the test, and leaves
+//! nothing waiting behind it.
 
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
 
 use testkit::machine::{MACHINE_LOCK, machine_lock};
-use testkit::workspace;
+use testkit::{Proc, temp_dir, workspace};
 
-/// `bench/latency.sh --no-such-option`, started by `program` with `args` before it.
-fn refused_benchmark(program: &str, args: &[&str]) -> Child {
-    Command::new(program)
+/// `bench/latency.sh --no-such-option`, started by `program` with `args` before it, with
+/// `NANOTRACK_MACHINE_LOCK_HELD` set as given (logs as `label` in `dir`).
+fn refused_benchmark(
+    label: &str,
+    dir: &Path,
+    program: &str,
+    args: &[&str],
+    lock_held: bool,
+) -> Proc {
+    let mut command = Command::new(program);
+    command
         .args(args)
         .arg(workspace().join("bench/latency.sh"))
         .arg("--no-such-option")
         .current_dir(workspace())
-        .env_remove("NANOTRACK_MACHINE_LOCK_HELD")
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("starting bench/latency.sh")
-}
-
-/// Waits up to `limit` for `child` to end: its exit code, or `None` if it still runs.
-fn ended_within(child: &mut Child, limit: Duration) -> Option<i32> {
-    let start = Instant::now();
-    while start.elapsed() < limit {
-        if let Some(status) = child.try_wait().expect("waiting for the benchmark") {
-            return Some(status.code().unwrap_or(-1));
-        }
-        std::thread::sleep(Duration::from_millis(20));
+        .env_remove("NANOTRACK_MACHINE_LOCK_HELD");
+    if lock_held {
+        command.env("NANOTRACK_MACHINE_LOCK_HELD", "1");
     }
-    None
-}
-
-fn stderr_of(child: Child) -> String {
-    let out = child.wait_with_output().expect("the benchmark's output");
-    String::from_utf8_lossy(&out.stderr).into_owned()
+    Proc::spawn_command(label, command, dir)
 }
 
 #[test]
 fn a_benchmark_waits_for_the_machine_lock_and_runs_once_it_is_free() {
+    let dir = temp_dir("benchlock-wait");
     let held = machine_lock();
-    let mut benchmark = refused_benchmark("bash", &[]);
+    let mut benchmark = refused_benchmark("waiting", &dir, "bash", &[], false);
     assert_eq!(
-        ended_within(&mut benchmark, Duration::from_secs(2)),
+        benchmark.exit_code_within(Duration::from_secs(2)),
         None,
-        "bench/latency.sh ran while {MACHINE_LOCK} was held by another run"
+        "bench/latency.sh ran while {MACHINE_LOCK} was held by another run:\n{}",
+        benchmark.stderr()
     );
     drop(held);
-    let code = ended_within(&mut benchmark, Duration::from_secs(30));
-    let stderr = stderr_of(benchmark);
-    assert_eq!(code, Some(2), "{stderr}");
+    let stderr = benchmark.assert_exits(Duration::from_secs(30), 2, "once the lock was free");
     assert!(
         stderr.contains("waiting for the machine lock"),
         "it did not say why it waited:\n{stderr}"
@@ -64,29 +58,25 @@ fn a_benchmark_waits_for_the_machine_lock_and_runs_once_it_is_free() {
         stderr.contains("unknown argument '--no-such-option'"),
         "{stderr}"
     );
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
 fn a_benchmark_under_a_lock_of_its_own_does_not_wait_for_itself() {
+    let dir = temp_dir("benchlock-own");
     // Started as `flock LOCK bench/latency.sh …`: the lock's descriptor is inherited.
-    let mut wrapped = refused_benchmark("flock", &[MACHINE_LOCK]);
-    let code = ended_within(&mut wrapped, Duration::from_secs(30));
-    let stderr = stderr_of(wrapped);
-    assert_eq!(code, Some(2), "under flock(1):\n{stderr}");
+    let mut wrapped = refused_benchmark("wrapped", &dir, "flock", &[MACHINE_LOCK], false);
+    let stderr = wrapped.assert_exits(Duration::from_secs(30), 2, "under flock(1)");
     assert!(!stderr.contains("waiting for the machine lock"), "{stderr}");
 
     // Run by another benchmark that holds the lock (wait-strategies.sh runs latency.sh).
     let held = machine_lock();
-    let mut nested = Command::new("bash")
-        .arg(workspace().join("bench/latency.sh"))
-        .arg("--no-such-option")
-        .current_dir(workspace())
-        .env("NANOTRACK_MACHINE_LOCK_HELD", "1")
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("starting bench/latency.sh");
-    let code = ended_within(&mut nested, Duration::from_secs(30));
+    let mut nested = refused_benchmark("nested", &dir, "bash", &[], true);
+    nested.assert_exits(
+        Duration::from_secs(30),
+        2,
+        "run by a benchmark that holds the lock",
+    );
     drop(held);
-    let stderr = stderr_of(nested);
-    assert_eq!(code, Some(2), "nested:\n{stderr}");
+    let _ = std::fs::remove_dir_all(&dir);
 }
