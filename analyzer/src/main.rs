@@ -463,8 +463,6 @@ fn bad(e: impl std::fmt::Display) -> Fail {
     Fail::bad_input(e.to_string())
 }
 
-/// The status of a live or record failure: a bus that failed is 4, a setting
-/// or the recording's path 2, the terminal 1.
 /// Runs `record`, `live` or `serve` with the stop flag of SIGINT / SIGTERM
 /// ([`live::stop_on_signals`]) and prints the summary it ends with.
 fn until_stopped<S: std::fmt::Display>(
@@ -476,6 +474,8 @@ fn until_stopped<S: std::fmt::Display>(
     Ok(Exit::Ok)
 }
 
+/// The status of a live or record failure: a bus that failed is 4, a setting
+/// or the recording's path 2, the terminal 1.
 fn live_fail(e: live::LiveError) -> Fail {
     match e {
         live::LiveError::Bus(e) => e.into(),

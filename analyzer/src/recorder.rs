@@ -931,17 +931,23 @@ mod tests {
         }
     }
 
-    /// Pushes the samples `seqs`, checking that none of them completes a file.
-    fn push_samples_completing_none(fr: &mut FlightRecorder, seqs: impl IntoIterator<Item = u64>) {
+    /// Pushes the samples `seqs`, checking that none of them completes a file (`why` says
+    /// why none may).
+    fn push_samples_completing_none(
+        fr: &mut FlightRecorder,
+        seqs: impl IntoIterator<Item = u64>,
+        why: &str,
+    ) {
         for seq in seqs {
             assert!(
                 fr.push_sample(sample(seq)).is_none(),
-                "a file was completed at sample {seq}"
+                "a file was completed at sample {seq}: {why}"
             );
         }
     }
 
-    /// An empty directory `flight-<name>-<pid>` in the temporary directory, for one test.
+    /// The path `flight-<name>-<pid>` in the temporary directory, for one test, with
+    /// nothing there (whatever an earlier run left is removed; the recorder makes it).
     fn empty_temp_dir(name: &str) -> PathBuf {
         let dir = std::env::temp_dir().join(format!("flight-{name}-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
@@ -996,7 +1002,7 @@ mod tests {
         let dir = empty_temp_dir("trip");
         let mut fr = small_recorder(&dir);
         assert_eq!(fr.samples.capacity(), 1000);
-        push_samples_completing_none(&mut fr, 1..=3000);
+        push_samples_completing_none(&mut fr, 1..=3000, "nothing was triggered");
         fr.push_event(&LoopEvent {
             event_seq: 1,
             kind: EventKind::Trip.into(),
@@ -1007,7 +1013,7 @@ mod tests {
             ..LoopEvent::default()
         });
         assert_eq!(fr.pending(), Some(Cause::Trip));
-        push_samples_completing_none(&mut fr, 3001..3200);
+        push_samples_completing_none(&mut fr, 3001..3200, "the window ends at 3200");
         let written = fr
             .push_sample(sample(3200))
             .expect("the after-window is complete");
@@ -1097,7 +1103,7 @@ mod tests {
         let mut fr = recorder_with_histograms(&dir);
         let (path, _) = fr.trigger(Cause::Trip, 3000);
         // The window is complete at 3200: it waits for its histograms.
-        push_samples_completing_none(&mut fr, 3001..=3200);
+        push_samples_completing_none(&mut fr, 3001..=3200, "it waits for its histograms");
         // The samples are written, under the temporary name until it is closed.
         assert!(!path.exists());
         assert_eq!(fr.pending(), Some(Cause::Trip));
@@ -1153,7 +1159,7 @@ mod tests {
         let dir = empty_temp_dir("wait");
         let mut fr = recorder_with_histograms(&dir);
         let (path, _) = fr.trigger(Cause::Snapshot, 3000);
-        push_samples_completing_none(&mut fr, 3001..=3200);
+        push_samples_completing_none(&mut fr, 3001..=3200, "it waits for its histograms");
         let t0 = 5_000_000_000;
         assert!(fr.poll(t0).is_none());
         let wait = HISTOGRAM_WAIT.as_nanos() as u64;
@@ -1179,7 +1185,7 @@ mod tests {
         }
         let (second, _) = fr.trigger(Cause::Snapshot, 3300);
         assert_ne!(first, second);
-        push_samples_completing_none(&mut fr, 3201..=3499);
+        push_samples_completing_none(&mut fr, 3201..=3499, "the second window ends at 3500");
         // The second window is complete: the first file is closed (taken later), the
         // second waits.
         assert!(fr.push_sample(sample(3500)).is_none());

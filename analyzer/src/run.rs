@@ -1,5 +1,5 @@
-//! `analyzer live`: the run loop around a [`crate::session::LiveSession`],
-//! with the terminal view or a status line per second. The top of the
+//! `analyzer live`: a [`crate::session::LiveSession`]'s poll loop with the terminal view
+//! or a status line per second after each due poll. The top of the
 //! analyzer's live side: it uses `session` and `tui`, nothing uses it.
 
 use crate::live::{CpuMeter, LiveConfig, LiveError, Periodic};

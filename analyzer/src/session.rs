@@ -1,9 +1,9 @@
 //! The open live analyzer: its ports (telemetry, heartbeats, events, rt-loop's interval
 //! histograms for the flight recorder) and the
-//! results service it serves from the telemetry [`crate::live`] keeps. Above
-//! `live` and `results`, below the terminal view and the run loop.
-//! `LiveSession::poll_until_stopped` is the poll loop `analyzer live` (`run.rs`) and
-//! `analyzer serve` (`web.rs`) both run, each with its own work after a poll.
+//! results service it serves from the telemetry [`crate::live`] keeps, and the poll loop
+//! `analyzer live` (`run.rs`) and `analyzer serve` (`web.rs`) both run
+//! (`LiveSession::poll_until_stopped`), each with its own work after a poll. Above `live`
+//! and `results`, below the terminal view, `run` and `web`.
 
 use crate::live::{
     CpuMeter, LiveConfig, LiveError, LiveState, POLL_INTERVAL, Periodic, TelemetryReader,

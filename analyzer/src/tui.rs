@@ -189,7 +189,7 @@ fn us(ns: u64) -> String {
 }
 
 /// `points` as a line of braille dots in `color`.
-fn line<'a>(name: &'a str, color: Color, points: &'a [(f64, f64)]) -> Dataset<'a> {
+fn braille_line<'a>(name: &'a str, color: Color, points: &'a [(f64, f64)]) -> Dataset<'a> {
     Dataset::default()
         .name(name)
         .marker(Marker::Braille)
@@ -349,7 +349,7 @@ impl View<'_> {
             frame,
             area,
             " PSD of the measurement (nm²/Hz) vs f (Hz), log-log ",
-            line("PSD", Color::Yellow, self.psd),
+            braille_line("PSD", Color::Yellow, self.psd),
             Axis::default().bounds([y_lo, y_hi]).labels(y_labels),
         );
     }
@@ -365,7 +365,7 @@ impl View<'_> {
             frame,
             area,
             " cumulative PSD (nm²) vs f (Hz), log-x; the end is rms² ",
-            line("cumulative", Color::Cyan, self.cumulative),
+            braille_line("cumulative", Color::Cyan, self.cumulative),
             Axis::default().bounds([0.0, top]).labels(labels),
         );
     }

@@ -116,13 +116,9 @@ fn start_set(scratch: &Scratch, endpoint: &str) -> Proc {
 
 /// `NAME ARGS`, which must exit 0: its stdout.
 fn run_ok(name: &str, args: &[&str]) -> String {
-    let out = Command::new(bin(name)).args(args).output().unwrap();
-    assert!(
-        out.status.success(),
-        "{name} {args:?}: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    String::from_utf8_lossy(&out.stdout).into_owned()
+    let (code, stdout, stderr) = testkit::run(name, args);
+    assert_eq!(code, 0, "{name} {args:?}: {stderr}");
+    stdout
 }
 
 /// `supervisor --instance INSTANCE ARGS`, which must exit 0: its stdout.

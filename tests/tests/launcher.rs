@@ -41,7 +41,7 @@ fn wait_for_set(launcher: u32, instance: &str, dir: &Path, label: &str) -> Vec<P
 
 /// Waits up to 5 s for every process of `set` to end and SIGKILLs those
 /// that did not: (whether all ended, those it SIGKILLed).
-fn ended_within_5_s(set: &[ProcInfo]) -> (bool, Vec<ProcInfo>) {
+fn wait_5_s_then_kill_leftovers(set: &[ProcInfo]) -> (bool, Vec<ProcInfo>) {
     let ended = wait_for(Duration::from_secs(5), || set.iter().all(has_ended));
     (ended, kill_leftovers(set))
 }
@@ -54,7 +54,7 @@ fn a_sigkilled_run_sh_takes_its_whole_set_with_it() {
     let mut run = run_sh_on("run.sh", &HEADLESS, instance, &dir.join("out"), dir);
     let set = wait_for_set(run.pid(), instance, dir, "run.sh");
     run.kill_now();
-    let (ended, left) = ended_within_5_s(&set);
+    let (ended, left) = wait_5_s_then_kill_leftovers(&set);
     assert!(
         ended && left.is_empty(),
         "5 s after run.sh was SIGKILLed these still ran (now SIGKILLed): {left:?}"
@@ -134,12 +134,12 @@ fn a_second_run_on_the_same_out_dir_is_refused_and_wipes_nothing() {
 
     // A run that died holds nothing: the next one may use the directory.
     a.kill_now();
-    let (a_ended, a_left) = ended_within_5_s(&a_set);
+    let (a_ended, a_left) = wait_5_s_then_kill_leftovers(&a_set);
     assert!(a_ended, "run a's set outlived it: {a_left:?}");
     let mut c = run_sh_on("c", &HEADLESS, b_instance.name(), &out, &dir);
     let c_set = wait_for_set(c.pid(), b_instance.name(), &dir, "c");
     c.terminate(Duration::from_secs(10));
-    let (c_ended, c_left) = ended_within_5_s(&c_set);
+    let (c_ended, c_left) = wait_5_s_then_kill_leftovers(&c_set);
     assert!(c_ended, "run c's set outlived it: {c_left:?}");
     let _ = std::fs::remove_dir_all(&dir);
 }
