@@ -312,8 +312,10 @@ impl LiveSession {
     }
 }
 
-/// Says on stderr what the flight recorder wrote.
+/// Says on stderr what the flight recorder wrote, and gives the heap its writing freed back
+/// to the system.
 fn report_written(written: &crate::recorder::Written) {
+    return_freed_heap();
     match &written.result {
         Ok(n) => eprintln!(
             "analyzer: flight recorder: {} at seq {}: wrote {} ({n} samples)",
@@ -326,6 +328,21 @@ fn report_written(written: &crate::recorder::Written) {
             written.cause.name(),
             written.event_seq
         ),
+    }
+}
+
+/// Returns the heap pages that are free back to the system.
+///
+/// Writing a flight file encodes the whole ring (about a megabyte at the default 1 s) and then
+/// frees it; glibc keeps freed memory in its arenas, so without this a long-running analyzer
+/// shows each window's encoding buffers as resident memory it never uses again (the soak test
+/// saw +1.1 MiB after a window written mid-session). `malloc_trim` is glibc's: other C
+/// libraries return large blocks themselves, and there this does nothing.
+fn return_freed_heap() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim takes no pointers; it only walks glibc's own arenas under their locks.
+    unsafe {
+        libc::malloc_trim(0);
     }
 }
 

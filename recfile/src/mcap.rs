@@ -330,6 +330,10 @@ impl RecordingHeader {
     }
 }
 
+/// The file buffer of an [`McapWriter`] (its chunks go straight to the file: seekable, not
+/// compressed, so nothing else of size is held).
+const WRITE_BUFFER_BYTES: usize = 64 * 1024;
+
 /// Writes one MCAP recording: to `.NAME.mcap.partial` beside it, renamed to NAME at
 /// [`McapWriter::finish`] (a killed writer leaves no half file under the real name).
 pub struct McapWriter {
@@ -370,8 +374,12 @@ impl McapWriter {
             .compression(None)
             .profile("nanotrack")
             .library(concat!("nanotrack recfile ", env!("CARGO_PKG_VERSION")));
+        // 64 KiB: a write(2) per 64 KiB is a few dozen a second at the full rate, and the
+        // buffer is the bulk of what a file being written holds (the analyzer's flight
+        // recorder writes a window as a burst in a long-running process; a 1 MiB buffer showed
+        // in its resident memory as 1.1 MiB more after each window).
         let mut writer = options
-            .create(BufWriter::with_capacity(1 << 20, file))
+            .create(BufWriter::with_capacity(WRITE_BUFFER_BYTES, file))
             .map_err(|e| mcap_error(path, e))?;
         let mut channel = |topic: &str, schema: &str, encoding: &str, data: &str, msg: &str| {
             let schema_id = writer

@@ -11,7 +11,9 @@
 //!   analyzer stalls for a second; the bound checked is 0.1 % of the samples
 //!   (the exact count is printed);
 //! - resident memory (VmRSS) of each process, sampled every second: after a
-//!   warm-up (the analyzer's ring filled) it may grow by at most 1 MiB;
+//!   warm-up (the analyzer's ring filled) it may grow by at most 1 MiB, with
+//!   the analyzer's flight recorder writing a snapshot 2 s after the warm-up
+//!   (and every 60 s after): each file it names is written;
 //! - the loop is soaked in the mode asked for: every supervisor request is
 //!   accepted (exit 0), every status taken from then to the end shows that
 //!   mode (and the peak filters for `track-peaks`), and the loop never trips
@@ -282,7 +284,29 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
     // plant-sim publishes `seconds` of samples; a tick more than a period
     // late skips samples, so on a loaded machine the wall time is longer
     let limit = Duration::from_secs(2 * seconds + 60);
+    // resident memory counts from the warm-up on (the analyzer's ring filled)
+    let warm = (ring as f64 + 5.0).max(0.2 * seconds as f64);
+    // The flight recorder writes a file in the middle of a long-running analyzer (a trip,
+    // a burst of misses on a loaded host, an operator's snapshot): one is asked for 2 s
+    // after the warm-up and every 60 s after, inside the memory bound.
+    let mut next_snapshot = warm + 2.0;
+    let mut snapshots = Vec::new();
     while started.elapsed() < limit {
+        if started.elapsed().as_secs_f64() >= next_snapshot
+            && started.elapsed().as_secs_f64() + 3.0 < seconds as f64
+        {
+            let (code, text) = sup(&["snapshot"]);
+            let _ = writeln!(requests, "supervisor snapshot: exit {code}: {text}");
+            assert_eq!(code, 0, "supervisor snapshot: {text}");
+            // the file it names: a snapshot's own, or a window already pending that holds
+            // the seconds asked for (a miss burst on a loaded host)
+            let file = text
+                .rsplit_once(" to ")
+                .map(|(_, f)| PathBuf::from(f.trim()))
+                .unwrap_or_else(|| panic!("supervisor snapshot names no file: {text}"));
+            snapshots.push(file);
+            next_snapshot += 60.0;
+        }
         if let Some(s) = io.wait_timeout(Duration::from_secs(1)) {
             io_status = Some(s);
             break;
@@ -366,8 +390,6 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
     let published = stepped / bus::TELEMETRY_BATCH_LEN as u64 * bus::TELEMETRY_BATCH_LEN as u64;
     let transit_lost = published.saturating_sub(received);
 
-    // resident memory: from the warm-up on
-    let warm = (ring as f64 + 5.0).max(0.2 * seconds as f64);
     let mut text = String::new();
     let _ = writeln!(
         text,
@@ -477,6 +499,14 @@ fn soak_realtime_set_with_analyzer_and_supervisor() {
             growth[i] <= RSS_GROWTH_LIMIT_KIB as i64,
             "{name} grew by {} KiB after the warm-up\n{text}",
             growth[i]
+        );
+    }
+    assert!(!snapshots.is_empty(), "no snapshot asked for\n{text}");
+    for file in &snapshots {
+        assert!(
+            file.is_file(),
+            "the snapshot's {} was not written\n{text}\n{an_out}",
+            file.display()
         );
     }
     let left = clean_up_instance(instance);
