@@ -162,20 +162,7 @@ pub fn arm(sup: &mut Supervisor, given: Option<Mode>, wait: Duration) -> Result<
         .map_err(|e| not_armable(format!("C_30 did not run: {e}")))?;
     // The guard reads the sensor's flags from the I/O heartbeat (10 Hz): a heartbeat taken
     // in the 0 A before C_30 started, or during a short stall, shows SAFE_STATE for a moment.
-    let give_up = Instant::now() + Duration::from_secs(10);
-    let ack = loop {
-        match sup.request_when_settled(Request::mode(target), Duration::from_secs(10)) {
-            Err(r)
-                if matches!(
-                    r.code,
-                    RefusalCode::SensorNotInRange | RefusalCode::NotSettled
-                ) && Instant::now() < give_up =>
-            {
-                std::thread::sleep(Duration::from_millis(50));
-            }
-            other => break other?,
-        }
-    };
+    let ack = sup.request_when_clear(Request::mode(target), Duration::from_secs(10))?;
     Ok(Armed {
         trip,
         mode: ack.mode,

@@ -555,7 +555,10 @@ impl Runner<'_> {
         self.answer(step, answer)
     }
 
-    /// [`Runner::ask`], waiting (up to 10 s) for the loop to be seen settled.
+    /// [`Runner::ask`], waiting (up to 10 s) for the loop to be seen settled with the sensor
+    /// in range ([`crate::Supervisor::request_when_clear`]: CI saw the tracking step refused
+    /// for a heartbeat taken during a 3 ms stall on a loaded machine, and the whole
+    /// experiment stopped).
     pub(crate) fn ask_when_settled(
         &mut self,
         step: &'static str,
@@ -564,7 +567,7 @@ impl Runner<'_> {
         self.check_stop(step)?;
         let answer = self
             .sup
-            .request_when_settled(request, Duration::from_secs(10));
+            .request_when_clear(request, Duration::from_secs(10));
         self.answer(step, answer)
     }
 

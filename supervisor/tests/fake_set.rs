@@ -253,6 +253,54 @@ fn another_clients_change_restarts_the_mode_epoch() {
 }
 
 #[test]
+fn request_when_clear_waits_out_a_moment_of_safe_state_and_refuses_a_lasting_one() {
+    let instance = unique_instance("cl");
+    let fake = fake_set(&instance);
+    let mut sup = connected(&instance);
+    sup.request(Mode::Analyze).unwrap();
+    sup.wait_for(|s| s.settled(), Duration::from_secs(3))
+        .unwrap_or_else(|s| panic!("never settled: {}", s.report()));
+
+    // a heartbeat taken during a stall shows SAFE_STATE: the plain request is refused ...
+    fake.script.lock().unwrap().io_flags |= SensorFlags::SAFE_STATE;
+    sup.wait_for(|s| !s.settled(), Duration::from_secs(2))
+        .unwrap();
+    let e = sup.request(Mode::Track).unwrap_err();
+    assert_eq!(e.code, RefusalCode::SensorNotInRange, "{e}");
+    // ... and so is one that lasts past the timeout, with the guard's reason, nothing sent
+    let sent = fake.script.lock().unwrap().seen.len();
+    let e = sup
+        .request_when_clear(Mode::Track, Duration::from_millis(300))
+        .unwrap_err();
+    assert_eq!(e.code, RefusalCode::SensorNotInRange, "{e}");
+    assert!(e.message.contains("SAFE_STATE"), "{e}");
+    assert_eq!(
+        fake.script.lock().unwrap().seen.len(),
+        sent,
+        "a refused request was sent"
+    );
+
+    // the moment passes 0.5 s later: the request goes once the guard allows it
+    let script = Arc::clone(&fake.script);
+    let clear = std::thread::spawn(move || {
+        std::thread::sleep(Duration::from_millis(500));
+        script.lock().unwrap().io_flags &= !SensorFlags::SAFE_STATE;
+    });
+    let t0 = Instant::now();
+    let ack = sup
+        .request_when_clear(Mode::Track, Duration::from_secs(5))
+        .unwrap_or_else(|e| panic!("refused after the SAFE_STATE went: {e}"));
+    assert_eq!(ack.mode, Mode::Track);
+    assert!(
+        t0.elapsed() >= Duration::from_millis(450),
+        "sent before the SAFE_STATE went: {:?}",
+        t0.elapsed()
+    );
+    assert_eq!(fake.script.lock().unwrap().seen.len(), sent + 1);
+    clear.join().unwrap();
+}
+
+#[test]
 fn the_rt_loops_refusal_is_passed_on_verbatim() {
     let instance = unique_instance("rf");
     let fake = fake_set(&instance);
