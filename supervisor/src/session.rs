@@ -374,38 +374,42 @@ impl Supervisor {
         request: impl Into<Request>,
         timeout: Duration,
     ) -> Result<Ack, Refusal> {
-        let request = request.into();
-        let end = Instant::now() + timeout;
-        loop {
-            match self.check(request) {
-                Err(r) if r.code == RefusalCode::NotSettled && Instant::now() < end => {
-                    std::thread::sleep(Duration::from_millis(10));
-                }
-                _ => return self.request(request),
-            }
-        }
+        self.request_waiting_out(request.into(), timeout, &[RefusalCode::NotSettled])
     }
 
     /// Like [`Supervisor::request_when_settled`], and also waits out an I/O status that shows
-    /// `OUT_OF_RANGE` or `SAFE_STATE` (or is not fresh), for up to `timeout` in all: a step of
-    /// a sequence (re-arming after a trip, the paper's experiment) asks again as an operator
-    /// would. On a loaded machine a short stall of rt-loop makes the I/O process drive 0 A
-    /// and raise `SAFE_STATE` in a heartbeat (10 Hz) taken during it; a lasting one is still
-    /// refused, with the guard's reason, and nothing is sent while it is refused.
+    /// `OUT_OF_RANGE` or `SAFE_STATE` (or is not fresh): a step of a sequence (re-arming
+    /// after a trip, the paper's experiment) asks again as an operator would. On a loaded
+    /// machine a short stall of rt-loop makes the I/O process drive 0 A and raise
+    /// `SAFE_STATE` in a heartbeat (10 Hz) taken during it; one that lasts past `timeout` is
+    /// still refused, with the guard's reason, and nothing is sent while it is refused.
     pub fn request_when_clear(
         &mut self,
         request: impl Into<Request>,
         timeout: Duration,
     ) -> Result<Ack, Refusal> {
-        let request = request.into();
+        self.request_waiting_out(
+            request.into(),
+            timeout,
+            &[RefusalCode::NotSettled, RefusalCode::SensorNotInRange],
+        )
+    }
+
+    /// Sends `request` as soon as the guard allows it, watching for up to `timeout` while
+    /// its only refusals are the `passing` ones; then the guard's answer, whatever it is.
+    fn request_waiting_out(
+        &mut self,
+        request: Request,
+        timeout: Duration,
+        passing: &[RefusalCode],
+    ) -> Result<Ack, Refusal> {
         let end = Instant::now() + timeout;
         loop {
-            let left = end.saturating_duration_since(Instant::now());
-            match self.request_when_settled(request, left) {
-                Err(r) if r.code == RefusalCode::SensorNotInRange && Instant::now() < end => {
-                    std::thread::sleep(Duration::from_millis(50));
+            match self.check(request) {
+                Err(r) if passing.contains(&r.code) && Instant::now() < end => {
+                    std::thread::sleep(Duration::from_millis(10));
                 }
-                answer => return answer,
+                _ => return self.request(request),
             }
         }
     }
