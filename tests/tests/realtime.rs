@@ -15,8 +15,10 @@ fn count_line(log: &str, key: &str) -> u64 {
 
 /// Runs of the pair the test may take: the host of this VM takes the cores for
 /// milliseconds at a time, and some 4 s runs keep fewer than 5 clean blocks (the run's
-/// other checks, the machine's evidence included, hold on every run).
-const ATTEMPTS: usize = 3;
+/// other checks, the machine's evidence included, hold on every run). CI once saw three
+/// runs in a row at 0-3 clean blocks of 30 (58-100 stalls at 0 A each, every one a
+/// safe-state entry of the I/O side: the host, for ~15 s); six runs are at most ~30 s.
+const ATTEMPTS: usize = 6;
 
 #[test]
 fn realtime_run_writes_histograms_and_counts_every_miss() {
